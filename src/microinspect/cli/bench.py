@@ -1,0 +1,22 @@
+"""``microinspect bench NAME``: benchmark programs that print a table and one JSON line.
+
+Each benchmark lives in ``microinspect.bench.<name>`` and exposes a click command ``cli``.
+"""
+
+from __future__ import annotations
+
+import click
+
+from microinspect.cli.main import LazyGroup
+
+
+@click.group(
+    cls=LazyGroup,
+    lazy_subcommands={
+        "partition": ("microinspect.bench.partition:cli", "Reference vs fast partitioner on trunk and car masks."),
+        "calibration": ("microinspect.bench.calibration:cli", "Calibration accuracy: paper method, refinement, OpenCV."),
+        "sim": ("microinspect.bench.sim:cli", "Simulator real-time factor: physics only and with rendering."),
+    },
+)
+def bench():
+    """Speed and accuracy benchmarks (a table and one JSON line each; never a pass/fail)."""

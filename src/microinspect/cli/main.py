@@ -1,0 +1,79 @@
+"""The ``microinspect`` command: a thin group whose subcommands are imported only when used.
+
+Each subcommand lives in its own module under ``microinspect.cli`` and calls one library function. Known errors
+(:class:`microinspect.errors.MicroInspectError`) print as one line and exit with status 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from microinspect import __version__
+from microinspect.errors import MicroInspectError
+
+
+class LazyGroup(click.Group):
+    """A click group whose subcommands are ``name -> ("module:attribute", short help)``, imported on first use.
+
+    ``--help`` lists them from the short help without importing anything, so a subcommand's heavy dependencies
+    (MuJoCo, onnxruntime) cost nothing until it runs.
+    """
+
+    def __init__(self, *args, lazy_subcommands: dict[str, tuple[str, str]] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lazy_subcommands = dict(lazy_subcommands or {})
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy_subcommands))
+
+    def get_command(self, ctx, cmd_name):
+        if cmd_name in self.lazy_subcommands:
+            module_name, attr = self.lazy_subcommands[cmd_name][0].split(":")
+            return getattr(importlib.import_module(module_name), attr)
+        return super().get_command(ctx, cmd_name)
+
+    def format_commands(self, ctx, formatter):
+        rows = [(name, self.lazy_subcommands[name][1]) for name in sorted(self.lazy_subcommands)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+@click.group(
+    cls=LazyGroup,
+    lazy_subcommands={
+        "demo": ("microinspect.cli.demo:demo", "Partition a synthetic tree trunk and point the gimbal at every window."),
+        "bench": ("microinspect.cli.bench:bench", "Speed and accuracy benchmarks (table + JSON line)."),
+        "calibrate": ("microinspect.cli.calibrate:calibrate", "Dual-camera extrinsic calibration from ArUco samples."),
+        "sim": ("microinspect.cli.sim:sim", "Run the embedded MuJoCo simulator and write frames to check by eye."),
+    },
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110},
+)
+@click.version_option(__version__, prog_name="microinspect")
+def cli():
+    """microinspect: dual-camera aerial micro-inspection (segment, partition, point, sweep)."""
+
+
+def main(argv=None) -> int:
+    """Console entry point: known errors become one line on stderr and exit status 1."""
+    try:
+        cli.main(args=argv, prog_name="microinspect", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        return 130
+    except click.ClickException as e:
+        e.show()
+        return e.exit_code
+    except click.exceptions.Exit as e:
+        return e.exit_code
+    except MicroInspectError as e:
+        click.echo(f"error: {e}", err=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

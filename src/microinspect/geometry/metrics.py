@@ -1,0 +1,32 @@
+"""The angular pointing error of the paper's real-world evaluation.
+
+For an observed inspection-footprint centre ``c_o`` and the intended window centre ``c_r``, both in the navigation
+image, the error is the angle between their back-projected rays ``d = K_nav^-1 [u, v, 1]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from microinspect.geometry._validate import as_points
+from microinspect.geometry.camera import Intrinsics
+
+
+def angle_between(a, b) -> np.ndarray:
+    """Angle (radians) between vectors a and b, (3,) or (N, 3); numerically stable near 0 (atan2 form)."""
+    va, single = as_points(a, 3, "a")
+    vb, _ = as_points(b, 3, "b")
+    cross = np.linalg.norm(np.cross(va, vb), axis=1)
+    dot = np.einsum("ni,ni->n", va, vb)
+    ang = np.arctan2(cross, dot)
+    return ang[0] if single else ang
+
+
+def angular_error_rad(uv_observed, uv_reference, K_nav: Intrinsics) -> np.ndarray:
+    """The paper's angular error between navigation pixels ``uv_observed`` and ``uv_reference`` (2,) or (N, 2).
+
+    >>> cam = Intrinsics.from_hfov(640, 480, 120.0)
+    >>> float(angular_error_rad([319.5, 239.5], [319.5, 239.5], cam))
+    0.0
+    """
+    return angle_between(K_nav.rays(uv_observed), K_nav.rays(uv_reference))

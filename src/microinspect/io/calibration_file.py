@@ -1,0 +1,155 @@
+"""The dual-camera calibration file: what ``microinspect calibrate`` writes and the pipeline loads.
+
+A YAML file::
+
+    format: microinspect-calibration/1
+    created: 2026-12-14T10:00:00+00:00
+    method: joint-mounting          # paper | joint | joint-mounting | opencv-handeye | simulator-truth | ...
+    G_T_N: [[...4x4...]]            # navigation optical frame N -> gimbal base G (FRD)
+    C_T_Gt: [[...4x4...]]           # inspection camera mounting; translation = the one observable offset (metres)
+    nav_intrinsics: {fx, fy, cx, cy, width, height, dist}    # or a path to a ROS camera_info YAML
+    ins_intrinsics: {...}                                     # or a path
+    reprojection_rms_px: {nav: 0.4, ins: 0.6}
+    samples: {used: 20, rejected: [{sample: "p2_j1", reason: "..."}]}
+    notes: ["pan zero-offset folded into G_T_N", ...]
+
+Pan zero-offset is folded into ``G_T_N``, tilt zero-offset into ``C_T_Gt``'s rotation, and the induced translation
+and mounting offset are one vector (``C_T_Gt``'s translation): see :mod:`microinspect.geometry.kinematics`.
+The file is never overwritten unless asked.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from microinspect.errors import CalibrationError, InputError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.transforms import RigidTransform
+from microinspect.io.camera_info import load_camera_info
+
+FORMAT = "microinspect-calibration/1"
+
+
+class RejectedSample(BaseModel):
+    sample: str
+    reason: str
+
+
+class SampleCounts(BaseModel):
+    used: int = 0
+    rejected: list[RejectedSample] = Field(default_factory=list)
+    skipped: list[RejectedSample] = Field(default_factory=list)
+
+
+def _check_matrix4(v):
+    a = np.asarray(v, dtype=float)
+    if a.shape != (4, 4):
+        raise ValueError(f"expected a 4x4 matrix, got shape {a.shape}")
+    RigidTransform.from_matrix(a)  # raises on a non-rigid matrix
+    return a.tolist()
+
+
+class CalibrationFile(BaseModel):
+    """The schema of the calibration file (validated; an error names the field)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    format: str = FORMAT
+    created: str = Field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    method: str
+    G_T_N: list[list[float]]
+    C_T_Gt: list[list[float]] = Field(default_factory=lambda: np.eye(4).tolist())
+    nav_intrinsics: dict[str, Any] | str
+    ins_intrinsics: dict[str, Any] | str
+    reprojection_rms_px: dict[str, float] = Field(default_factory=dict)
+    samples: SampleCounts = Field(default_factory=SampleCounts)
+    notes: list[str] = Field(default_factory=list)
+
+    @field_validator("G_T_N", "C_T_Gt")
+    @classmethod
+    def _v_transform(cls, v):
+        return _check_matrix4(v)
+
+    @field_validator("format")
+    @classmethod
+    def _v_format(cls, v):
+        if not v.startswith("microinspect-calibration/"):
+            raise ValueError(f"not a microinspect calibration file (format '{v}')")
+        return v
+
+
+def _intrinsics(value, base: Path, field: str) -> Intrinsics:
+    if isinstance(value, str):
+        p = Path(value)
+        return load_camera_info(p if p.is_absolute() else base / p)
+    try:
+        return Intrinsics.from_dict(value)
+    except InputError as e:
+        raise CalibrationError(f"calibration file: {field}: {e}") from None
+
+
+def model_from_file(doc: CalibrationFile, base_dir=".") -> KinematicModel:
+    """The kinematic model a calibration file describes (offset carried in ``C_T_Gt``, ``Gt_t_G`` zero)."""
+    base = Path(base_dir)
+    return KinematicModel(
+        K_nav=_intrinsics(doc.nav_intrinsics, base, "nav_intrinsics"),
+        K_ins=_intrinsics(doc.ins_intrinsics, base, "ins_intrinsics"),
+        G_T_N=RigidTransform.from_matrix(doc.G_T_N),
+        C_T_Gt=RigidTransform.from_matrix(doc.C_T_Gt),
+    )
+
+
+def file_from_model(model: KinematicModel, method: str, **extra) -> CalibrationFile:
+    """A calibration file for ``model``; ``Gt_t_G`` and the mounting offset are stored as their observable sum."""
+    C_T_Gt = RigidTransform(model.C_T_Gt.R, model.combined_offset_C)
+    return CalibrationFile(
+        method=method,
+        G_T_N=model.G_T_N.matrix.tolist(),
+        C_T_Gt=C_T_Gt.matrix.tolist(),
+        nav_intrinsics=model.K_nav.to_dict(),
+        ins_intrinsics=model.K_ins.to_dict(),
+        **extra,
+    )
+
+
+def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
+    """Load a calibration file: the kinematic model and the file's full contents.
+
+    Raises:
+        CalibrationError: missing file, invalid YAML or a field that fails validation (named in the message).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"calibration file not found: {p}; create one with 'microinspect calibrate'")
+    try:
+        raw = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise CalibrationError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(raw, dict):
+        raise CalibrationError(f"{p}: expected a mapping, got {type(raw).__name__}")
+    try:
+        doc = CalibrationFile.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise CalibrationError(f"{p}: field '{where}': {first['msg']}") from None
+    return model_from_file(doc, p.parent), doc
+
+
+def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path:
+    """Write the calibration file; refuses to overwrite an existing file unless ``force``."""
+    p = Path(path)
+    if p.exists() and not force:
+        raise CalibrationError(f"{p} exists; pass --force to overwrite it or choose another output path")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(yaml.safe_dump(doc.model_dump(mode="json"), sort_keys=False))
+    tmp.replace(p)
+    return p
