@@ -23,7 +23,8 @@ def undistort_points(uv, cam: Intrinsics) -> np.ndarray:
     px, single = as_points(uv, 2, "uv")
     if not cam.has_distortion:
         return px[0] if single else px
-    out = cv2.undistortPoints(px.reshape(-1, 1, 2), cam.K, _dist(cam), P=cam.K).reshape(-1, 2)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    out = cv2.undistortPointsIter(px.reshape(-1, 1, 2), cam.K, _dist(cam), None, cam.K, criteria).reshape(-1, 2)
     return out[0] if single else out
 
 
