@@ -24,7 +24,7 @@ def undistort_points(uv, cam: Intrinsics) -> np.ndarray:
     if not cam.has_distortion:
         return px[0] if single else px
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    out = cv2.undistortPointsIter(px.reshape(-1, 1, 2), cam.K, _dist(cam), None, cam.K, criteria).reshape(-1, 2)
+    out = cv2.undistortPoints(px.reshape(-1, 1, 2), cam.K, _dist(cam), None, None, cam.K, criteria).reshape(-1, 2)
     return out[0] if single else out
 
 
