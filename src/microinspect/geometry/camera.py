@@ -70,7 +70,8 @@ class Intrinsics:
             raise InputError(f"intrinsics: OpenCV distortion has 4, 5, 8, 12 or 14 coefficients, got {len(dist)}")
         if not all(math.isfinite(d) for d in dist):
             raise InputError("intrinsics: distortion coefficients must be finite")
-        object.__setattr__(self, "dist", dist)
+        # All-zero coefficients are no distortion: normalise so that equal cameras compare equal.
+        object.__setattr__(self, "dist", dist if any(dist) else ())
 
     # constructors -------------------------------------------------------------------------------------------
     @classmethod

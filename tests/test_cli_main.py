@@ -1,0 +1,27 @@
+"""The CLI entry point: help without heavy imports, known errors as one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from microinspect.cli.main import main
+
+
+def test_help_lists_commands(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ("demo", "bench", "calibrate", "sim"):
+        assert name in out
+
+
+def test_unknown_command_is_a_usage_error(capsys):
+    assert main(["no-such-command"]) == 2
+    assert "No such command" in capsys.readouterr().err
+
+
+def test_help_does_not_import_mujoco():
+    code = "import sys; from microinspect.cli.main import main; main(['--help']); print('mujoco' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
