@@ -1,0 +1,666 @@
+"""Extrinsic calibration of the dual-camera system: the paper's method, a joint refinement, OpenCV's hand-eye.
+
+All three take the same :class:`~microinspect.calibration.samples.CalibrationSample` list (undistorted pixels,
+body-relative reported gimbal orientation ``G_R_Gt``) and return a :class:`CalibrationResult`.
+
+* :func:`calibrate_paper`: the paper's section "Extrinsic Calibration": for every sample
+  ``N_T_G(k) = N_T_M(k) I_T_M(k)^-1 Gt_T_I^-1 G_T_Gt(k)^-1`` with the re-axis ``Gt_T_I`` (``I_R_C``), translations
+  averaged, rotations averaged by SVD projection of their sum (chordal mean). Beyond the paper, samples whose
+  estimate lies far from the others (a multiple of the median absolute deviation of rotation angle or
+  translation distance from a robust centre) are rejected and named.
+* :func:`calibrate_joint`: one robust ``scipy.optimize.least_squares`` problem minimising corner reprojection
+  error in both images over all samples, estimating ``G_T_N``, one target pose per placement and, with
+  ``mounting=True``, the inspection camera's mounting rotation ``C_R_Gt`` and the one observable offset.
+* :func:`calibrate_opencv_handeye`: OpenCV's ``calibrateRobotWorldHandEye`` per placement (world = target,
+  base = G, gripper = G_t, camera = I), then ``G_T_N`` through the navigation camera's target poses.
+
+What the data cannot tell apart (see :mod:`microinspect.geometry.kinematics`) is parameterised once: a pan
+zero-offset lives in ``G_T_N``, a tilt zero-offset in ``C_R_Gt``, the induced translation and the mounting offset
+are one vector (stored as ``C_T_Gt.t`` with ``Gt_t_G = 0``). Each result says so in ``notes``.
+
+Samples not seen by both cameras, or whose corners give no pose, are skipped and listed in ``rejected``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from microinspect.calibration.pnp import estimate_pose
+from microinspect.calibration.samples import CalibrationSample
+from microinspect.calibration.targets import CharucoTarget, MarkerTarget
+from microinspect.errors import CalibrationError, InputError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.geometry.kinematics import I_R_C, KinematicModel, mounting_angles_deg
+from microinspect.geometry.transforms import RigidTransform
+
+METHODS = ("paper", "joint", "joint-mounting", "opencv-handeye")
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+MIN_SAMPLES = 3
+_MAD_TO_SIGMA = 1.4826  # median absolute deviation of a normal distribution, in standard deviations
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """What a calibration found and how well it explains the corners.
+
+    Attributes:
+        model: the estimate: the given intrinsics, ``G_T_N``, and ``C_T_Gt`` (mounting rotation and the combined
+            offset) when the method estimates it (``Gt_t_G`` is always zero: only the combination is observable).
+        method: "paper", "joint", "joint-mounting" or "opencv-handeye".
+        rms_px: {"nav": ..., "ins": ...}: RMS reprojection error (pixels) of the used samples' corners with the
+            estimate (the target pose per placement fitted with the model held fixed when the method has none).
+        used: names of the samples used.
+        rejected: (sample name, reason) for every sample left out.
+        notes: what cannot be observed or was folded into what, in words.
+        N_T_M: per placement id, the target pose in N that goes with ``model`` (for drawing reprojections).
+        sample_rms_px: per used sample name, {"nav": ..., "ins": ...} RMS reprojection error in pixels.
+    """
+
+    model: KinematicModel
+    method: str
+    rms_px: dict[str, float]
+    used: list[str]
+    rejected: list[tuple[str, str]]
+    notes: list[str]
+    N_T_M: dict[int, RigidTransform] = field(default_factory=dict)
+    sample_rms_px: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+# --- preparation: validation, usable samples, per-sample poses -------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class _Prepared:
+    sample: CalibrationSample
+    N_T_M: RigidTransform  # target pose from the navigation image alone
+    I_T_M: RigidTransform  # target pose from the inspection image alone
+
+
+def _validate(samples, K_nav, K_ins, target) -> list[CalibrationSample]:
+    for name, K in (("K_nav", K_nav), ("K_ins", K_ins)):
+        if not isinstance(K, Intrinsics):
+            raise InputError(f"{name}: expected Intrinsics, got {type(K).__name__}")
+    if not isinstance(target, (MarkerTarget, CharucoTarget)):
+        raise InputError(f"target: expected MarkerTarget or CharucoTarget, got {type(target).__name__}")
+    samples = list(samples)
+    for s in samples:
+        if not isinstance(s, CalibrationSample):
+            raise InputError(f"samples: expected CalibrationSample items, got {type(s).__name__}")
+    return samples
+
+
+def _prepare(samples, K_nav, K_ins, target) -> tuple[list[_Prepared], list[tuple[str, str]]]:
+    """Samples with a target pose in both images, and (name, reason) for the others."""
+    usable, rejected = [], []
+    for s in samples:
+        if not s.seen_by_both:
+            missing = [cam for cam, obs in (("navigation", s.nav), ("inspection", s.ins)) if obs is None or not len(obs)]
+            rejected.append((s.name, f"target not seen by the {' and '.join(missing)} camera"))
+            continue
+        N_T_M = estimate_pose(s.nav, K_nav, target)
+        I_T_M = estimate_pose(s.ins, K_ins, target)
+        if N_T_M is None or I_T_M is None:
+            which = " and ".join(c for c, p in (("navigation", N_T_M), ("inspection", I_T_M)) if p is None)
+            rejected.append((s.name, f"no target pose from the {which} image (too few corners, or on one line)"))
+            continue
+        usable.append(_Prepared(s, N_T_M, I_T_M))
+    return usable, rejected
+
+
+def _require_enough(usable: list[_Prepared], rejected, what: str) -> None:
+    if len(usable) < MIN_SAMPLES:
+        detail = f"; skipped: {len(rejected)}" if rejected else ""
+        raise CalibrationError(
+            f"{what}: only {len(usable)} usable sample(s), need at least {MIN_SAMPLES} in which both cameras see "
+            f"the whole target{detail}. Add placements or gimbal orientations where the target is in both views."
+        )
+
+
+# --- averaging --------------------------------------------------------------------------------------------------
+
+def chordal_mean(R) -> np.ndarray:
+    """The rotation (3, 3) nearest (Frobenius) to the sum of rotations (N, 3, 3): SVD projection, det fixed to +1."""
+    M = np.sum(np.asarray(R, dtype=float).reshape(-1, 3, 3), axis=0)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt
+
+
+def mean_transform(transforms: list[RigidTransform]) -> RigidTransform:
+    """Translations averaged, rotations by chordal mean (the paper's averaging)."""
+    R = np.stack([T.R for T in transforms])
+    t = np.mean([T.t for T in transforms], axis=0)
+    return RigidTransform(chordal_mean(R), t)
+
+
+def _angles_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Rotation angles (N,) of R_a[i]^T R_b[i] (or against one R_b (3, 3))."""
+    rel = np.einsum("nji,njk->nik", R_a, np.broadcast_to(R_b, R_a.shape))
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return np.arccos(cos)
+
+
+def _mad_threshold(values: np.ndarray, k: float, floor: float) -> float:
+    med = float(np.median(values))
+    mad = float(np.median(np.abs(values - med)))
+    return max(med + k * _MAD_TO_SIGMA * mad, floor)
+
+
+def robust_mean(
+    transforms: list[RigidTransform], k_mad: float, *, floor_rad: float = math.radians(0.05), floor_m: float = 0.002
+) -> tuple[RigidTransform, np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+    """Average transforms after dropping those far from a robust centre.
+
+    The centre is the medoid rotation (least summed angle to the others) and the coordinate-wise median
+    translation; a transform is an outlier when its angle or its distance to the centre exceeds
+    ``median + k_mad * 1.4826 * MAD`` of those quantities (with small floors, so that noise-free data keeps all).
+
+    Returns:
+        the mean of the inliers, the inlier mask (N,), angles (N,) and distances (N,) to the centre, and the
+        (angle, distance) thresholds.
+    """
+    R = np.stack([T.R for T in transforms])
+    t = np.stack([T.t for T in transforms])
+    n = len(R)
+    if n <= 2:
+        return mean_transform(transforms), np.ones(n, bool), np.zeros(n), np.zeros(n), (math.inf, math.inf)
+    pair = np.stack([_angles_between(R, R[i]) for i in range(n)])
+    R_c = R[int(np.argmin(pair.sum(axis=1)))]
+    t_c = np.median(t, axis=0)
+    ang = _angles_between(R, R_c)
+    dist = np.linalg.norm(t - t_c, axis=1)
+    thr_a = _mad_threshold(ang, k_mad, floor_rad)
+    thr_d = _mad_threshold(dist, k_mad, floor_m)
+    inlier = (ang <= thr_a) & (dist <= thr_d)
+    mean = mean_transform([T for T, ok in zip(transforms, inlier) if ok])
+    return mean, inlier, ang, dist, (thr_a, thr_d)
+
+
+# --- the joint problem --------------------------------------------------------------------------------------------
+
+def _exp(rotvecs: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(rotvecs.reshape(-1, 3)).as_matrix()
+
+
+class _Problem:
+    """Corner reprojection residuals in both images for samples grouped by placement.
+
+    Unknowns (each rotation as a local rotation vector on a reference, R = R0 exp(w)):
+    ``G_T_N`` (6, optional), mounting ``C_R_Gt`` and the combined offset ``c`` in C (6, optional), and one target
+    pose per placement, parameterised as ``G_T_M(k)`` (6 each): the inspection camera pins that pose tightly, so
+    the problem stays well conditioned, and it maps one-to-one onto ``N_T_M(k) = N_T_G G_T_M(k)``.
+
+    Navigation residual:  K_nav proj(N_T_G G_T_M(k) X)
+    Inspection residual:  K_ins proj(I_R_C (C_R_Gt Gt_R_G(s) G_T_M(k) X + c))
+    """
+
+    def __init__(self, prepared: list[_Prepared], K_nav: Intrinsics, K_ins: Intrinsics, *,
+                 G_T_N: RigidTransform, C_T_Gt: RigidTransform, G_T_M: dict[int, RigidTransform],
+                 estimate_extrinsic: bool, mounting: bool):
+        self.K_nav, self.K_ins = K_nav, K_ins
+        self.estimate_extrinsic, self.mounting = estimate_extrinsic, mounting
+        self.placements = sorted({p.sample.placement for p in prepared})
+        index = {pl: i for i, pl in enumerate(self.placements)}
+        self.names = [p.sample.name for p in prepared]
+        X_n, uv_n, pl_n, s_n, X_i, uv_i, pl_i, s_i, R_i = [], [], [], [], [], [], [], [], []
+        for si, p in enumerate(prepared):
+            k = index[p.sample.placement]
+            nav, ins = p.sample.nav, p.sample.ins
+            X_n.append(nav.object_points), uv_n.append(nav.image_points)
+            pl_n.append(np.full(len(nav), k)), s_n.append(np.full(len(nav), si))
+            X_i.append(ins.object_points), uv_i.append(ins.image_points)
+            pl_i.append(np.full(len(ins), k)), s_i.append(np.full(len(ins), si))
+            R_i.append(np.broadcast_to(p.sample.G_R_Gt.T, (len(ins), 3, 3)))
+        self.X_n, self.uv_n = np.concatenate(X_n), np.concatenate(uv_n)
+        self.pl_n, self.s_n = np.concatenate(pl_n), np.concatenate(s_n)
+        self.X_i, self.uv_i = np.concatenate(X_i), np.concatenate(uv_i)
+        self.pl_i, self.s_i = np.concatenate(pl_i), np.concatenate(s_i)
+        self.Gt_R_G = np.concatenate(R_i)
+        # reference values
+        self.R0_GN, self.t0_GN = G_T_N.R.copy(), G_T_N.t.copy()
+        self.R0_C, self.c0 = C_T_Gt.R.copy(), C_T_Gt.t.copy()
+        self.R0_M = np.stack([G_T_M[pl].R for pl in self.placements])
+        self.t0_M = np.stack([G_T_M[pl].t for pl in self.placements])
+        # layout
+        self.o_ext = 0
+        self.o_mnt = 6 if estimate_extrinsic else 0
+        self.o_pl = self.o_mnt + (6 if mounting else 0)
+        self.n_params = self.o_pl + 6 * len(self.placements)
+
+    def x0(self) -> np.ndarray:
+        x = np.zeros(self.n_params)
+        if self.estimate_extrinsic:
+            x[3:6] = self.t0_GN
+        if self.mounting:
+            x[self.o_mnt + 3:self.o_mnt + 6] = self.c0
+        x[self.o_pl:].reshape(-1, 6)[:, 3:] = self.t0_M
+        return x
+
+    def unpack(self, x: np.ndarray):
+        if self.estimate_extrinsic:
+            R_GN, t_GN = self.R0_GN @ _exp(x[0:3])[0], x[3:6]
+        else:
+            R_GN, t_GN = self.R0_GN, self.t0_GN
+        if self.mounting:
+            o = self.o_mnt
+            R_C, c = self.R0_C @ _exp(x[o:o + 3])[0], x[o + 3:o + 6]
+        else:
+            R_C, c = self.R0_C, self.c0
+        pl = x[self.o_pl:].reshape(-1, 6)
+        R_M = np.einsum("nij,njk->nik", self.R0_M, _exp(pl[:, :3]))
+        return R_GN, t_GN, R_C, c, R_M, pl[:, 3:]
+
+    @staticmethod
+    def _project(K: Intrinsics, p: np.ndarray) -> np.ndarray:
+        z = np.maximum(p[:, 2], 1e-9)  # the start is near the truth; keep a stray point finite
+        return np.stack([K.fx * p[:, 0] / z + K.cx, K.fy * p[:, 1] / z + K.cy], axis=1)
+
+    def residual_parts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R_GN, t_GN, R_C, c, R_M, t_M = self.unpack(x)
+        p_G = np.einsum("nij,nj->ni", R_M[self.pl_n], self.X_n) + t_M[self.pl_n]
+        p_N = (p_G - t_GN) @ R_GN  # N_T_G = G_T_N^-1: R^T (p - t)
+        r_n = self._project(self.K_nav, p_N) - self.uv_n
+        p_G = np.einsum("nij,nj->ni", R_M[self.pl_i], self.X_i) + t_M[self.pl_i]
+        p_Gt = np.einsum("nij,nj->ni", self.Gt_R_G, p_G)
+        p_I = (p_Gt @ R_C.T + c) @ I_R_C.T
+        r_i = self._project(self.K_ins, p_I) - self.uv_i
+        return r_n, r_i
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        r_n, r_i = self.residual_parts(x)
+        return np.concatenate([r_n.ravel(), r_i.ravel()])
+
+    def sparsity(self) -> lil_matrix:
+        n_n, n_i = len(self.X_n), len(self.X_i)
+        S = lil_matrix((2 * (n_n + n_i), self.n_params), dtype=np.int8)
+        for i, k in enumerate(self.pl_n):
+            rows = slice(2 * i, 2 * i + 2)
+            if self.estimate_extrinsic:
+                S[rows, 0:6] = 1
+            S[rows, self.o_pl + 6 * k:self.o_pl + 6 * k + 6] = 1
+        for i, k in enumerate(self.pl_i):
+            rows = slice(2 * (n_n + i), 2 * (n_n + i) + 2)
+            if self.mounting:
+                S[rows, self.o_mnt:self.o_mnt + 6] = 1
+            S[rows, self.o_pl + 6 * k:self.o_pl + 6 * k + 6] = 1
+        return S
+
+    def solve(self, loss: str, f_scale_px: float, x0: np.ndarray | None = None) -> np.ndarray:
+        x0 = self.x0() if x0 is None else x0
+        res = least_squares(
+            self.residual, x0, jac_sparsity=self.sparsity(), method="trf", loss=loss, f_scale=f_scale_px,
+            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200,
+        )
+        return res.x
+
+    def sample_rms(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per sample (in ``names`` order) RMS reprojection error in the navigation and inspection images."""
+        r_n, r_i = self.residual_parts(x)
+        n = len(self.names)
+        sq_n = np.bincount(self.s_n, np.sum(r_n ** 2, axis=1), minlength=n)
+        sq_i = np.bincount(self.s_i, np.sum(r_i ** 2, axis=1), minlength=n)
+        c_n = np.bincount(self.s_n, minlength=n)
+        c_i = np.bincount(self.s_i, minlength=n)
+        return np.sqrt(sq_n / np.maximum(c_n, 1)), np.sqrt(sq_i / np.maximum(c_i, 1))
+
+    def camera_rms(self, x: np.ndarray) -> dict[str, float]:
+        r_n, r_i = self.residual_parts(x)
+        return {"nav": float(np.sqrt(np.mean(np.sum(r_n ** 2, axis=1)))),
+                "ins": float(np.sqrt(np.mean(np.sum(r_i ** 2, axis=1))))}
+
+    def transforms(self, x: np.ndarray):
+        R_GN, t_GN, R_C, c, R_M, t_M = self.unpack(x)
+        G_T_N = RigidTransform(R_GN, t_GN)
+        C_T_Gt = RigidTransform(R_C, c)
+        N_T_G = G_T_N.inverse()
+        N_T_M = {pl: N_T_G @ RigidTransform(R_M[i], t_M[i]) for i, pl in enumerate(self.placements)}
+        return G_T_N, C_T_Gt, N_T_M
+
+
+def _G_T_M_from_ins(prepared: list[_Prepared], model: KinematicModel) -> dict[int, RigidTransform]:
+    """Per placement, the target pose in G from the inspection images' PnP poses under ``model`` (averaged)."""
+    by_pl: dict[int, list[RigidTransform]] = {}
+    for p in prepared:
+        G_T_I = model.I_T_G(p.sample.G_R_Gt).inverse()
+        by_pl.setdefault(p.sample.placement, []).append(G_T_I @ p.I_T_M)
+    return {pl: mean_transform(ts) for pl, ts in by_pl.items()}
+
+
+def _fit_target_poses(prepared, model: KinematicModel):
+    """Per placement target poses (model held fixed) and the resulting reprojection errors."""
+    G_T_M = _G_T_M_from_ins(prepared, model)
+    prob = _Problem(prepared, model.K_nav, model.K_ins, G_T_N=model.G_T_N,
+                    C_T_Gt=RigidTransform(model.C_T_Gt.R, model.combined_offset_C), G_T_M=G_T_M,
+                    estimate_extrinsic=False, mounting=False)
+    x = prob.solve("linear", 1.0)
+    return prob, x
+
+
+def _finish(model, method, prepared, rejected, notes, prob=None, x=None) -> CalibrationResult:
+    if prob is None:
+        prob, x = _fit_target_poses(prepared, model)
+    rms_n, rms_i = prob.sample_rms(x)
+    _, _, N_T_M = prob.transforms(x)
+    return CalibrationResult(
+        model=model, method=method, rms_px=prob.camera_rms(x), used=list(prob.names), rejected=list(rejected),
+        notes=list(notes), N_T_M=N_T_M,
+        sample_rms_px={n: {"nav": float(a), "ins": float(b)} for n, a, b in zip(prob.names, rms_n, rms_i)},
+    )
+
+
+# --- the paper's method -----------------------------------------------------------------------------------------
+
+_NOTE_IDEAL = (
+    "assumes the paper's ideal gimbal: the inspection camera on the gimbal axes (C_T_Gt = identity, no induced "
+    "translation); a tilt zero-offset or a mounting misalignment cannot be represented and biases G_T_N"
+)
+_NOTE_PAN = (
+    "a constant pan zero-offset is indistinguishable from a rotation of G_T_N about the pan axis "
+    "(Rz(pan + b) = Rz(b) Rz(pan)); it is contained in G_T_N, not reported separately"
+)
+
+
+def _paper_estimates(prepared: list[_Prepared]) -> list[RigidTransform]:
+    I_T_Gt = RigidTransform(I_R_C)  # Gt_T_I^-1: the re-axis only (paper's assumption)
+    return [p.N_T_M @ p.I_T_M.inverse() @ I_T_Gt @ RigidTransform(p.sample.G_R_Gt.T) for p in prepared]
+
+
+def _paper(prepared, outlier_mad):
+    N_T_G_k = _paper_estimates(prepared)
+    N_T_G, inlier, ang, dist, (thr_a, thr_d) = robust_mean(N_T_G_k, outlier_mad)
+    rejected = []
+    for p, ok, a, d in zip(prepared, inlier, ang, dist):
+        if not ok:
+            rejected.append((p.sample.name, (
+                f"paper's method: its N_T_G lies {math.degrees(a):.2f} deg / {1000 * d:.0f} mm from the robust "
+                f"centre of the others (limits {math.degrees(thr_a):.2f} deg / {1000 * thr_d:.0f} mm, "
+                f"{outlier_mad:g} MAD)")))
+    kept = [p for p, ok in zip(prepared, inlier) if ok]
+    return N_T_G.inverse(), kept, rejected
+
+
+def calibrate_paper(samples, K_nav: Intrinsics, K_ins: Intrinsics, target, *, outlier_mad: float = 3.5
+                    ) -> CalibrationResult:
+    """The paper's method with robust rejection of per-sample outliers (see the module docstring)."""
+    samples = _validate(samples, K_nav, K_ins, target)
+    _check_mad(outlier_mad)
+    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    _require_enough(prepared, rejected, "paper's method")
+    G_T_N, kept, rej = _paper(prepared, outlier_mad)
+    _require_enough(kept, rejected + rej, "paper's method after outlier rejection")
+    model = KinematicModel(K_nav, K_ins, G_T_N)
+    return _finish(model, "paper", kept, rejected + rej, [_NOTE_IDEAL, _NOTE_PAN])
+
+
+# --- joint refinement -------------------------------------------------------------------------------------------
+
+def mounting_observable(samples: list[CalibrationSample], *, min_angle_deg: float = 0.2,
+                        min_axis_spread_deg: float = 10.0) -> tuple[bool, str]:
+    """Whether the gimbal orientations can determine the mounting (rotation and offset), and why not.
+
+    The mounting is seen through how the inspection view changes while the gimbal turns at one placement
+    (the hand-eye relation AX = XB): it needs relative rotations within placements about at least two axes at
+    least ``min_axis_spread_deg`` apart. Across placements alone it rests on the navigation camera's own target
+    pose, far too weak with a small target, so that does not count.
+    """
+    by_pl: dict[int, list[np.ndarray]] = {}
+    for s in samples:
+        by_pl.setdefault(s.placement, []).append(s.G_R_Gt)
+    axes = []
+    for Rs in by_pl.values():
+        for i in range(len(Rs)):
+            for j in range(i + 1, len(Rs)):
+                rv = Rotation.from_matrix(Rs[j].T @ Rs[i]).as_rotvec()  # Gt(i) -> Gt(j), axis in G_t
+                if np.linalg.norm(rv) >= math.radians(min_angle_deg):
+                    axes.append(rv / np.linalg.norm(rv))
+    single = sum(1 for Rs in by_pl.values() if len(Rs) < 2)
+    if len(axes) >= 2:
+        s = np.linalg.svd(np.asarray(axes), compute_uv=False)
+        if s[1] / s[0] >= math.tan(math.radians(min_axis_spread_deg) / 2):
+            return True, ""
+    why = (
+        "the mounting (C_R_Gt and the combined offset) cannot be observed from these samples: it needs at least "
+        "2 gimbal orientations at a placement, and the changes between orientations must turn about two "
+        f"different axes (vary both pan and tilt); {single} of {len(by_pl)} placement(s) have a single "
+        "orientation. Add gimbal orientations that differ in pan and in tilt at each placement (4 per placement "
+        "is a good protocol), or use method='joint'"
+    )
+    return False, why
+
+
+def _check_mad(outlier_mad) -> None:
+    if not (isinstance(outlier_mad, (int, float)) and math.isfinite(outlier_mad) and outlier_mad > 0):
+        raise InputError(f"outlier_mad: expected a number > 0 (e.g. 3.5), got {outlier_mad!r}")
+
+
+def _resection_G_T_N(prepared, model: KinematicModel) -> RigidTransform | None:
+    """``G_T_N`` by one PnP of all navigation corners against their positions in G from the inspection poses."""
+    G_T_M = _G_T_M_from_ins(prepared, model)
+    X_G = np.concatenate([G_T_M[p.sample.placement] @ p.sample.nav.object_points for p in prepared])
+    uv = np.concatenate([p.sample.nav.image_points for p in prepared])
+    try:
+        ok, rvec, tvec = cv2.solvePnP(X_G, uv, model.K_nav.K, np.zeros(5), flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None
+    if not ok:
+        return None
+    R, _ = cv2.Rodrigues(rvec)
+    return RigidTransform(R, tvec.reshape(3)).inverse()
+
+
+def calibrate_joint(
+    samples,
+    K_nav: Intrinsics,
+    K_ins: Intrinsics,
+    target,
+    *,
+    mounting: bool,
+    loss: str = "soft_l1",
+    outlier_mad: float = 3.5,
+    initial: KinematicModel | None = None,
+    f_scale_px: float = 1.0,
+    max_rounds: int = 3,
+    min_outlier_px: float = 1.0,
+) -> CalibrationResult:
+    """Joint refinement: one robust least-squares problem over all samples (see the module docstring).
+
+    Args:
+        mounting: also estimate the inspection camera's mounting rotation ``C_R_Gt`` and the combined offset.
+        loss: a ``scipy.optimize.least_squares`` loss; ``f_scale_px`` is where it turns robust (pixels).
+        outlier_mad: after each solve, a sample whose RMS reprojection error in either image exceeds the median
+            over samples by this many (normalised) MADs, and ``min_outlier_px``, is rejected; then it re-solves.
+        initial: a starting model (its ``G_T_N`` and mounting); default: the paper's method or a resection of
+            all navigation corners, whichever explains the corners better.
+
+    Raises:
+        CalibrationError: fewer than 3 usable samples, or (``mounting``) orientations that cannot determine it.
+    """
+    samples = _validate(samples, K_nav, K_ins, target)
+    _check_mad(outlier_mad)
+    if loss not in LOSSES:
+        raise InputError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    if initial is not None and not isinstance(initial, KinematicModel):
+        raise InputError(f"initial: expected a KinematicModel or None, got {type(initial).__name__}")
+    method = "joint-mounting" if mounting else "joint"
+    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    _require_enough(prepared, rejected, f"joint refinement ({method})")
+    if mounting:
+        ok, why = mounting_observable([p.sample for p in prepared])
+        if not ok:
+            raise CalibrationError(why)
+
+    # Start: G_T_N from the given model, else the better of the paper's method and a resection.
+    if initial is not None:
+        G_T_N0 = initial.G_T_N
+        C_T_Gt0 = RigidTransform(initial.C_T_Gt.R, initial.combined_offset_C) if mounting else RigidTransform()
+        candidates = [G_T_N0]
+    else:
+        C_T_Gt0 = RigidTransform()
+        candidates = [_paper(prepared, outlier_mad)[0]]
+        ideal0 = KinematicModel(K_nav, K_ins, candidates[0])
+        res = _resection_G_T_N(prepared, ideal0)
+        if res is not None:
+            candidates.append(res)
+    best = None
+    for G_T_N0 in candidates:
+        model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
+        G_T_M0 = _G_T_M_from_ins(prepared, model0)
+        prob = _Problem(prepared, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0, G_T_M=G_T_M0,
+                        estimate_extrinsic=True, mounting=mounting)
+        cost = float(np.sum(prob.residual(prob.x0()) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, G_T_N0)
+    G_T_N0 = best[1]
+
+    kept = list(prepared)
+    x = None
+    prob = None
+    for _round in range(max_rounds):
+        model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
+        prob = _Problem(kept, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0,
+                        G_T_M=_G_T_M_from_ins(kept, model0), estimate_extrinsic=True, mounting=mounting)
+        x = prob.solve(loss, f_scale_px)
+        G_T_N0, C_T_Gt0, _ = prob.transforms(x)
+        rms_n, rms_i = prob.sample_rms(x)
+        thr_n = _mad_threshold(rms_n, outlier_mad, min_outlier_px)
+        thr_i = _mad_threshold(rms_i, outlier_mad, min_outlier_px)
+        bad = (rms_n > thr_n) | (rms_i > thr_i)
+        if not np.any(bad):
+            break
+        for p, b, rn, ri in zip(kept, bad, rms_n, rms_i):
+            if b:
+                rejected.append((p.sample.name, (
+                    f"joint refinement: reprojection RMS {rn:.2f} px (navigation) / {ri:.2f} px (inspection), "
+                    f"above the limits {thr_n:.2f} / {thr_i:.2f} px ({outlier_mad:g} MAD over samples)")))
+        kept = [p for p, b in zip(kept, bad) if not b]
+        _require_enough(kept, rejected, f"joint refinement ({method}) after outlier rejection")
+        if mounting:
+            ok, why = mounting_observable([p.sample for p in kept])
+            if not ok:
+                raise CalibrationError(f"after outlier rejection, {why}")
+    else:
+        # The last round rejected samples: solve once more on what is left.
+        model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
+        prob = _Problem(kept, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0,
+                        G_T_M=_G_T_M_from_ins(kept, model0), estimate_extrinsic=True, mounting=mounting)
+        x = prob.solve(loss, f_scale_px)
+
+    G_T_N, C_T_Gt, _ = prob.transforms(x)
+    if mounting:
+        model = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+        ang = mounting_angles_deg(C_T_Gt)
+        notes = [
+            "pan zero-offset: folded into G_T_N (a rotation about the pan axis; the data cannot separate them)",
+            "tilt zero-offset: folded into the mounting rotation C_R_Gt (a rotation about y; the data cannot "
+            "separate them), so the reported mounting pitch includes it",
+            "induced translation Gt_t_G and mounting offset C_t_Gt: only C_R_Gt Gt_t_G + C_t_Gt is observable; "
+            "estimated as one offset, stored as C_T_Gt.t with Gt_t_G = 0",
+            "mounting estimate: roll {roll_deg:.3f} deg, pitch {pitch_deg:.3f} deg, yaw {yaw_deg:.3f} deg; "
+            "combined offset ".format(**ang) + np.array2string(1000 * C_T_Gt.t, precision=1) + " mm (in C)",
+        ]
+    else:
+        model = KinematicModel(K_nav, K_ins, G_T_N)
+        notes = [_NOTE_IDEAL, _NOTE_PAN]
+    return _finish(model, method, kept, rejected, notes, prob, x)
+
+
+# --- OpenCV's robot-world hand-eye -------------------------------------------------------------------------------
+
+def calibrate_opencv_handeye(samples, K_nav: Intrinsics, K_ins: Intrinsics, target, *,
+                             cv_method: int = cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH) -> CalibrationResult:
+    """OpenCV's ``calibrateRobotWorldHandEye`` as a baseline on the same samples.
+
+    Per placement (the target must stay put, so the target is the world only within one placement):
+    world = target M, base = G, gripper = G_t, camera = I. OpenCV takes ``cam_T_world = I_T_M`` (PnP of the
+    inspection image) and ``gripper_T_base = Gt_T_G = G_R_Gt^T`` (no translation: the gimbal reports a rotation)
+    and returns ``world_T_base = M_T_G`` and ``cam_T_gripper = I_T_Gt``. Then every sample gives
+    ``N_T_G = N_T_M M_T_G`` with its navigation PnP pose, averaged as the paper averages. It needs 3 or more
+    orientations per placement; the others are rejected. No outlier rejection (a plain baseline).
+    """
+    samples = _validate(samples, K_nav, K_ins, target)
+    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    _require_enough(prepared, rejected, "OpenCV hand-eye")
+    by_pl: dict[int, list[_Prepared]] = {}
+    for p in prepared:
+        by_pl.setdefault(p.sample.placement, []).append(p)
+    N_T_G_all, I_T_Gt_all, kept = [], [], []
+    for pl, group in sorted(by_pl.items()):
+        if len(group) < 3:
+            rejected.extend((p.sample.name, (
+                f"OpenCV hand-eye: placement {pl} has {len(group)} usable orientation(s); "
+                "calibrateRobotWorldHandEye needs 3 or more")) for p in group)
+            continue
+        R_w2c = [p.I_T_M.R for p in group]
+        t_w2c = [p.I_T_M.t.reshape(3, 1) for p in group]
+        R_b2g = [np.ascontiguousarray(p.sample.G_R_Gt.T) for p in group]
+        t_b2g = [np.zeros((3, 1)) for _ in group]
+        try:
+            R_b2w, t_b2w, R_g2c, t_g2c = cv2.calibrateRobotWorldHandEye(R_w2c, t_w2c, R_b2g, t_b2g, method=cv_method)
+            M_T_G = RigidTransform(_orthonormal(R_b2w), np.asarray(t_b2w).reshape(3))
+            I_T_Gt = RigidTransform(_orthonormal(R_g2c), np.asarray(t_g2c).reshape(3))
+        except (cv2.error, InputError) as e:
+            rejected.extend((p.sample.name, f"OpenCV hand-eye failed on placement {pl}: {e}") for p in group)
+            continue
+        I_T_Gt_all.append(I_T_Gt)
+        for p in group:
+            N_T_G_all.append(p.N_T_M @ M_T_G)
+            kept.append(p)
+    _require_enough(kept, rejected, "OpenCV hand-eye")
+    G_T_N = mean_transform(N_T_G_all).inverse()
+    I_T_Gt = mean_transform(I_T_Gt_all)
+    C_T_Gt = RigidTransform(I_R_C).inverse() @ I_T_Gt
+    model = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+    notes = [
+        "OpenCV calibrateRobotWorldHandEye per placement (world = target, base = G, gripper = G_t, camera = I); "
+        "G_T_N averaged over samples through the navigation camera's target poses; I_T_Gt averaged over placements "
+        "and kept as the mounting (C_T_Gt)",
+        _NOTE_PAN,
+    ]
+    return _finish(model, "opencv-handeye", kept, rejected, notes)
+
+
+def _orthonormal(R) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float).reshape(3, 3))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+
+
+# --- entry point ---------------------------------------------------------------------------------------------------
+
+def calibrate(
+    samples,
+    K_nav: Intrinsics,
+    K_ins: Intrinsics,
+    target,
+    method: str = "joint-mounting",
+    *,
+    loss: str = "soft_l1",
+    outlier_mad: float = 3.5,
+    initial: KinematicModel | None = None,
+) -> CalibrationResult:
+    """Calibrate ``G_T_N`` (and, for "joint-mounting", the mounting) from samples with one of :data:`METHODS`.
+
+    Args:
+        samples: calibration samples (undistorted pixels, body-relative reported ``G_R_Gt``).
+        K_nav, K_ins: the two cameras' intrinsics (distortion already removed from the pixels).
+        target: the target the corners belong to.
+        method: "paper", "joint", "joint-mounting" (default) or "opencv-handeye".
+        loss, outlier_mad, initial: see :func:`calibrate_joint` (``outlier_mad`` also for the paper's method).
+
+    Raises:
+        InputError: unknown method or bad arguments.
+        CalibrationError: when the samples cannot determine what was asked (the message names what to add).
+    """
+    if method == "paper":
+        return calibrate_paper(samples, K_nav, K_ins, target, outlier_mad=outlier_mad)
+    if method in ("joint", "joint-mounting"):
+        return calibrate_joint(samples, K_nav, K_ins, target, mounting=method == "joint-mounting", loss=loss,
+                               outlier_mad=outlier_mad, initial=initial)
+    if method == "opencv-handeye":
+        return calibrate_opencv_handeye(samples, K_nav, K_ins, target)
+    raise InputError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
