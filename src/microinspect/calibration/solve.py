@@ -276,7 +276,20 @@ class _Problem:
         r_n, r_i = self.residual_parts(x)
         return np.concatenate([r_n.ravel(), r_i.ravel()])
 
+    def column_groups(self) -> list[np.ndarray]:
+        """Parameter columns that touch disjoint residual rows, so one evaluation differences a whole group.
+
+        Each shared parameter (``G_T_N``, mounting) is its own group; the j-th parameter of every placement
+        shares a group, because a placement's pose touches only its own corners. That is 6 + 6 + 6 evaluations
+        per Jacobian however many placements there are.
+        """
+        groups = [np.array([i]) for i in range(self.o_pl)]
+        n_pl = len(self.placements)
+        groups += [self.o_pl + 6 * np.arange(n_pl) + j for j in range(6)]
+        return groups
+
     def sparsity(self) -> lil_matrix:
+        """The Jacobian's structure (rows: residuals, columns: parameters), for inspection and tests."""
         n_n, n_i = len(self.X_n), len(self.X_i)
         S = lil_matrix((2 * (n_n + n_i), self.n_params), dtype=np.int8)
         for i, k in enumerate(self.pl_n):
@@ -291,11 +304,33 @@ class _Problem:
             S[rows, self.o_pl + 6 * k:self.o_pl + 6 * k + 6] = 1
         return S
 
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Forward-difference Jacobian, dense, evaluated group by group along the sparsity structure."""
+        if not hasattr(self, "_row_placement"):
+            n_n, n_i = len(self.X_n), len(self.X_i)
+            self._row_placement = np.concatenate([np.repeat(self.pl_n, 2), np.repeat(self.pl_i, 2)])
+            self._n_rows = 2 * (n_n + n_i)
+        r0 = self.residual(x)
+        J = np.zeros((self._n_rows, self.n_params))
+        h = 1e-7  # radians and metres: both scales put the step far above rounding, far below curvature
+        for g in self.column_groups():
+            xp = x.copy()
+            xp[g] += h
+            d = (self.residual(xp) - r0) / h
+            if len(g) == 1:
+                J[:, g[0]] = d
+            else:  # column o_pl + 6k + j owns the rows of placement k
+                cols = g[self._row_placement]
+                J[np.arange(self._n_rows), cols] = d
+        return J
+
     def solve(self, loss: str, f_scale_px: float, x0: np.ndarray | None = None) -> np.ndarray:
         x0 = self.x0() if x0 is None else x0
+        # A small dense problem (6 per placement + 12): the exact trust-region solver converges in a handful of
+        # iterations where LSMR on the sparse form crawls (the target poses and G_T_N are strongly coupled).
         res = least_squares(
-            self.residual, x0, jac_sparsity=self.sparsity(), method="trf", loss=loss, f_scale=f_scale_px,
-            x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200,
+            self.residual, x0, jac=self.jacobian, method="trf", tr_solver="exact", loss=loss, f_scale=f_scale_px,
+            x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100,
         )
         return res.x
 

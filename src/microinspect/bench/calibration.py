@@ -1,0 +1,211 @@
+"""``microinspect bench calibration``: accuracy of the calibration solvers on synthetic samples with a known truth.
+
+Part 1 (accuracy): the simulation rig's cameras (640x480 at 120 deg, 1280x720 at 12 deg), its G_T_N, 5 target
+placements x 4 gimbal orientations at 2-3 m across the navigation view, 0.5 px corner noise, seeded trials, for
+the single 0.185 m marker and the ChArUco board (about 0.4 x 0.3 m, partly outside the inspection view). Rotation
+(deg) and translation (mm) error of G_T_N against the scenario's identifiable truth, median and 95th percentile,
+for the paper's method, the joint refinement without and with mounting terms, and OpenCV's
+``calibrateRobotWorldHandEye``. The paper's method is the reference in the same run.
+
+Part 2 (pointing): the same protocol with a 1.3 deg pan and -1.0 deg tilt zero-offset and a 0.5 deg mounting roll
+injected. Each calibration then points the gimbal (``solve_pan_tilt`` with its model, commanded angles = reported
+angles) at held-out navigation-view targets at 2-6 m; the truth (actual angle = commanded + offset, full model)
+decides where the inspection camera really looks. The error is the angle between the true optical axis and the
+direction from the camera to the target point.
+
+Goals (from the calibration issue) are reported as met or not; nothing here is tuned to meet them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import click
+import numpy as np
+
+from microinspect.calibration.solve import calibrate
+from microinspect.calibration.synthetic import make_scenario, observe
+from microinspect.calibration.targets import CharucoTarget, MarkerTarget
+from microinspect.errors import CalibrationError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.geometry.kinematics import I_R_C, KinematicModel
+from microinspect.geometry.metrics import angle_between
+from microinspect.geometry.pointing import solve_pan_tilt
+from microinspect.geometry.transforms import gimbal_rotation
+
+ACCURACY_METHODS = ("paper", "joint", "joint-mounting", "opencv-handeye")
+POINTING_METHODS = ("paper", "joint", "joint-mounting")
+GOALS = {  # joint refinement medians (issue 3)
+    "marker": {"rot_deg": 0.2, "trans_mm": 10.0},
+    "charuco": {"rot_deg": 0.08, "trans_mm": 4.0},
+}
+POINTING_GOAL_DEG = 0.1  # with mounting terms, ChArUco, median
+IMPROVEMENT_GOAL = 10.0
+
+
+def rig_cameras() -> tuple[Intrinsics, Intrinsics]:
+    """The simulation rig's navigation and inspection intrinsics (facts file)."""
+    return Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0)
+
+
+def pointing_errors_rad(estimate: KinematicModel, truth: KinematicModel, pan_offset_rad: float,
+                        tilt_offset_rad: float, uv_N: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+    """True pointing error (N,) when the gimbal is aimed at navigation pixels ``uv_N`` (N, 2) with ``estimate``.
+
+    The commanded (reported) angles come from ``solve_pan_tilt(estimate, ...)``; the gimbal actually sits at
+    ``commanded + offset``; the true inspection optical axis (origin and direction in G, from ``truth``) is
+    compared with the true target point ``truth.nav_to_G(uv_N, depth_m)``.
+    """
+    sol = solve_pan_tilt(estimate, uv_N, depth_m)
+    G_R_Gt = gimbal_rotation(sol.pan_rad + pan_offset_rad, sol.tilt_rad + tilt_offset_rad)  # (N, 3, 3)
+    C_R_Gt, C_t_Gt = truth.C_T_Gt.R, truth.C_T_Gt.t
+    # The inspection optical frame's origin and z axis, carried back through C, G_t to G (truth's chain).
+    o_Gt = -C_R_Gt.T @ C_t_Gt - truth.Gt_t_G
+    z_Gt = C_R_Gt.T @ (I_R_C.T @ np.array([0.0, 0.0, 1.0]))
+    o_G = G_R_Gt @ o_Gt
+    z_G = G_R_Gt @ z_Gt
+    p_G = truth.nav_to_G(uv_N, depth_m)
+    return angle_between(z_G, p_G - o_G)
+
+
+def _targets(rng, K_nav: Intrinsics, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out targets: navigation pixels over the central 80% of the view, depths 2-6 m."""
+    uv = np.stack([rng.uniform(0.1, 0.9, n) * (K_nav.width - 1), rng.uniform(0.1, 0.9, n) * (K_nav.height - 1)], 1)
+    return uv, rng.uniform(2.0, 6.0, n)
+
+
+def _stats(values) -> dict[str, float | None]:
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {"median": None, "p95": None}
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
+
+
+def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets: int = 200) -> dict:
+    """Both parts of the benchmark; returns the JSON-able summary."""
+    K_nav, K_ins = rig_cameras()
+    targets = {"marker": MarkerTarget(), "charuco": CharucoTarget()}
+    acc = {t: {m: {"rot_deg": [], "trans_mm": [], "rejected": 0, "failed": 0, "seconds": 0.0}
+               for m in ACCURACY_METHODS} for t in targets}
+    pnt = {t: {m: {"err_deg": [], "failed": 0} for m in POINTING_METHODS} for t in targets}
+    for ti, (tname, target) in enumerate(targets.items()):
+        for trial in range(trials):
+            # Part 1: ideal truth (the paper's assumptions hold), the rig's G_T_N.
+            rng = np.random.default_rng([seed, ti, trial, 1])
+            sc = make_scenario(rng, target, K_nav, K_ins)
+            samples = observe(sc, rng, noise_px)
+            truth_id = sc.identifiable_truth()
+            for m in ACCURACY_METHODS:
+                rec = acc[tname][m]
+                t0 = time.perf_counter()
+                try:
+                    res = calibrate(samples, K_nav, K_ins, target, method=m)
+                except CalibrationError:
+                    rec["failed"] += 1
+                    continue
+                finally:
+                    rec["seconds"] += time.perf_counter() - t0
+                rec["rot_deg"].append(math.degrees(res.model.G_T_N.angle_to(truth_id.G_T_N)))
+                rec["trans_mm"].append(1000.0 * float(np.linalg.norm(res.model.G_T_N.t - truth_id.G_T_N.t)))
+                rec["rejected"] += len(res.rejected)
+            # Part 2: zero-offsets and a mounting roll; pointing on held-out targets.
+            rng = np.random.default_rng([seed, ti, trial, 2])
+            sc = make_scenario(rng, target, K_nav, K_ins, pan_offset_deg=1.3, tilt_offset_deg=-1.0,
+                               mounting_rotvec_deg=(0.5, 0.0, 0.0))
+            samples = observe(sc, rng, noise_px)
+            uv, depth = _targets(rng, K_nav, pointing_targets)
+            for m in POINTING_METHODS:
+                try:
+                    res = calibrate(samples, K_nav, K_ins, target, method=m)
+                except CalibrationError:
+                    pnt[tname][m]["failed"] += 1
+                    continue
+                err = pointing_errors_rad(res.model, sc.truth, sc.pan_offset_rad, sc.tilt_offset_rad, uv, depth)
+                pnt[tname][m]["err_deg"].extend(np.degrees(err).tolist())
+
+    out = {"benchmark": "calibration", "trials": trials, "seed": seed, "noise_px": noise_px,
+           "protocol": "5 placements x 4 orientations, 2-3 m", "accuracy": {}, "pointing": {}, "goals": {}}
+    for tname in targets:
+        out["accuracy"][tname] = {}
+        for m in ACCURACY_METHODS:
+            rec = acc[tname][m]
+            out["accuracy"][tname][m] = {
+                "rot_deg": _stats(rec["rot_deg"]), "trans_mm": _stats(rec["trans_mm"]),
+                "rejected_samples": rec["rejected"], "failed_trials": rec["failed"],
+                "ms_per_solve": 1000.0 * rec["seconds"] / max(trials, 1),
+            }
+        out["pointing"][tname] = {m: {"err_deg": _stats(pnt[tname][m]["err_deg"]),
+                                      "failed_trials": pnt[tname][m]["failed"]} for m in POINTING_METHODS}
+    # goals
+    goals = {}
+    for tname, g in GOALS.items():
+        a = out["accuracy"][tname]
+        for m in ("joint", "joint-mounting"):
+            r, t = a[m]["rot_deg"]["median"], a[m]["trans_mm"]["median"]
+            pr, pt = a["paper"]["rot_deg"]["median"], a["paper"]["trans_mm"]["median"]
+            ok = r is not None and t is not None
+            goals[f"{tname}/{m}/median_within"] = bool(ok and r <= g["rot_deg"] and t <= g["trans_mm"])
+            ratio_r = pr / r if ok and pr is not None and r > 0 else None
+            ratio_t = pt / t if ok and pt is not None and t > 0 else None
+            goals[f"{tname}/{m}/vs_paper_rot_x"] = ratio_r
+            goals[f"{tname}/{m}/vs_paper_trans_x"] = ratio_t
+            goals[f"{tname}/{m}/10x_better_than_paper"] = bool(
+                ratio_r is not None and ratio_t is not None and ratio_r >= IMPROVEMENT_GOAL
+                and ratio_t >= IMPROVEMENT_GOAL)
+    pm = out["pointing"]["charuco"]["joint-mounting"]["err_deg"]["median"]
+    goals["charuco/joint-mounting/pointing_median_within_0.1deg"] = bool(pm is not None and pm <= POINTING_GOAL_DEG)
+    out["goals"] = goals
+    return out
+
+
+def _fmt(v, digits=3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def format_table(out: dict) -> str:
+    lines = [
+        f"Calibration accuracy of G_T_N vs the identifiable truth: {out['trials']} trials, {out['protocol']}, "
+        f"{out['noise_px']} px corner noise (simulation rig)",
+        f"{'target':8s} {'method':15s} {'rot med':>8s} {'rot p95':>8s} {'t med':>8s} {'t p95':>8s} "
+        f"{'rejected':>8s} {'failed':>6s} {'ms/solve':>8s}",
+        f"{'':8s} {'':15s} {'(deg)':>8s} {'(deg)':>8s} {'(mm)':>8s} {'(mm)':>8s}",
+    ]
+    for tname, methods in out["accuracy"].items():
+        for m, r in methods.items():
+            lines.append(
+                f"{tname:8s} {m:15s} {_fmt(r['rot_deg']['median']):>8s} {_fmt(r['rot_deg']['p95']):>8s} "
+                f"{_fmt(r['trans_mm']['median'], 1):>8s} {_fmt(r['trans_mm']['p95'], 1):>8s} "
+                f"{r['rejected_samples']:>8d} {r['failed_trials']:>6d} {r['ms_per_solve']:>8.0f}")
+    lines += [
+        "",
+        "Pointing error with 1.3 deg pan / -1.0 deg tilt zero-offsets and 0.5 deg mounting roll "
+        "(held-out targets at 2-6 m)",
+        f"{'target':8s} {'method':15s} {'med (deg)':>10s} {'p95 (deg)':>10s} {'failed':>6s}",
+    ]
+    for tname, methods in out["pointing"].items():
+        for m, r in methods.items():
+            lines.append(f"{tname:8s} {m:15s} {_fmt(r['err_deg']['median']):>10s} {_fmt(r['err_deg']['p95']):>10s} "
+                         f"{r['failed_trials']:>6d}")
+    lines += ["", "Goals (issue 3):"]
+    for k, v in out["goals"].items():
+        if isinstance(v, bool):
+            lines.append(f"  {k}: {'met' if v else 'NOT met'}")
+        else:
+            lines.append(f"  {k}: {_fmt(v, 1)}")
+    return "\n".join(lines)
+
+
+@click.command()
+@click.option("--trials", default=20, show_default=True, type=click.IntRange(min=1), help="Seeded trials per target.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Base seed.")
+@click.option("--noise-px", default=0.5, show_default=True, type=click.FloatRange(min=0.0),
+              help="Corner noise (standard deviation per axis, pixels).")
+def cli(trials: int, seed: int, noise_px: float):
+    """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye) and pointing error."""
+    t0 = time.perf_counter()
+    out = run(trials=trials, seed=seed, noise_px=noise_px)
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    click.echo(format_table(out))
+    click.echo(json.dumps(out, sort_keys=False))
