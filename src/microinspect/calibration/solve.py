@@ -500,7 +500,7 @@ def calibrate_joint(
     outlier_mad: float = 3.5,
     initial: KinematicModel | None = None,
     f_scale_px: float = 1.0,
-    max_rounds: int = 3,
+    max_rounds: int = 5,
     min_outlier_px: float = 1.0,
 ) -> CalibrationResult:
     """Joint refinement: one robust least-squares problem over all samples (see the module docstring).
@@ -565,7 +565,10 @@ def calibrate_joint(
         rms_n, rms_i = prob.sample_rms(x)
         thr_n = _mad_threshold(rms_n, outlier_mad, min_outlier_px)
         thr_i = _mad_threshold(rms_i, outlier_mad, min_outlier_px)
-        bad = (rms_n > thr_n) | (rms_i > thr_i)
+        score = np.maximum(rms_n / thr_n, rms_i / thr_i)
+        # Worst first: a gross outlier drags its neighbours above the limit too; they are judged again after
+        # the re-solve without it.
+        bad = (score > 1.0) & (score >= 0.5 * score.max())
         if not np.any(bad):
             break
         for p, b, rn, ri in zip(kept, bad, rms_n, rms_i):
