@@ -1,0 +1,68 @@
+"""Loading the pipeline configuration from YAML, with command-line overrides.
+
+An invalid value raises a ConfigError that names the field (``partition.overlap: Input should be less than 1``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from microinspect.errors import ConfigError
+from microinspect.pipeline.config import PipelineConfig
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _dotted(overrides: dict[str, Any]) -> dict:
+    """``{"partition.overlap": 0.2}`` -> ``{"partition": {"overlap": 0.2}}``."""
+    tree: dict = {}
+    for key, value in overrides.items():
+        node = tree
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return tree
+
+
+def build_config(data: dict | None = None, overrides: dict[str, Any] | None = None, source: str = "config") -> PipelineConfig:
+    """A validated configuration from a mapping plus dotted overrides."""
+    doc = _merge(data or {}, _dotted(overrides or {}))
+    try:
+        return PipelineConfig.model_validate(doc)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"]) or "(root)"
+        more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+        raise ConfigError(f"{source}: {where}: {first['msg']}{more}") from None
+
+
+def load_config(path=None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    """Load a YAML configuration file (or the defaults when ``path`` is None) and apply dotted overrides."""
+    data: dict = {}
+    source = "defaults"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: expected a mapping of configuration fields")
+    return build_config(data, overrides, source)
+
+
+def dump_config(cfg: PipelineConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)

@@ -1,0 +1,78 @@
+"""The pipeline's configuration: one typed tree, a help text per field, validated by pydantic.
+
+Everything the paper calls use-case specific lives here (checkpoints, overlap, occupancy, dwell, cameras,
+calibration). YAML loading is at the edge (:func:`microinspect.io.config.load_config`); an invalid value raises a
+ConfigError naming the field.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ComponentConfig(_Model):
+    """A component picked by name from its registry, with keyword arguments for its constructor."""
+
+    name: str = Field(description="backend name in the component registry")
+    params: dict[str, Any] = Field(default_factory=dict, description="keyword arguments for the backend")
+
+
+class PartitionConfig(_Model):
+    overlap: float = Field(0.0, ge=0.0, lt=1.0, description="window overlap o in [0, 1) (Algorithm 1)")
+    occupancy: float = Field(0.5, gt=0.0, le=1.0, description="occupancy threshold tau in (0, 1] (sim 0.5, real 0.3)")
+    variant: Literal["complete", "paper"] = Field(
+        "complete", description="'complete': coverage-complete grid; 'paper': Algorithm 1 as printed"
+    )
+    order: Literal["serpentine", "paper"] = Field("serpentine", description="window visit order")
+
+
+class SettleConfig(_Model):
+    angle_tol_deg: float = Field(0.1, gt=0.0, description="capture when the inspection axis is this close to the setpoint")
+    rate_tol_deg_s: float = Field(2.0, gt=0.0, description="... and the gimbal turns slower than this (sharp image)")
+    hold_s: float = Field(0.0, ge=0.0, description="settled for at least this long before capturing")
+
+
+class TrackingConfig(_Model):
+    max_jump_frac: float = Field(0.5, gt=0, description="a centre jump above this fraction of the box size is a lost track")
+    max_scale_step: float = Field(0.2, gt=0, description="a per-frame scale change above this is a lost track")
+
+
+class PipelineConfig(_Model):
+    """The whole pipeline configuration."""
+
+    segmentor: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="color"))
+    tracker: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="medianflow"))
+    detector: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="blob"))
+    partition: PartitionConfig = Field(default_factory=PartitionConfig)
+    settle: SettleConfig = Field(default_factory=SettleConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    feedback: bool = Field(True, description="surface-tracking feedback; false = the paper's open-loop baseline")
+    dwell_s: float = Field(2.0, gt=0.0, description="longest time spent on one window (robot clock)")
+    depth_range_m: tuple[float, float] = Field((0.2, 19.0), description="valid navigation depth range, metres")
+    max_attempts: int = Field(2, ge=1, description="visits per window before it is given up (1 = no revisit)")
+    max_sweeps: int = Field(2, ge=1, description="sweeps per run: the first, then passes over the gaps left")
+    gap_min_pixels: int = Field(
+        40, ge=1, description="a later sweep runs only when at least this many surface pixels are left uncovered"
+    )
+    calibration: str | None = Field(None, description="calibration file from 'microinspect calibrate' (None: simulator truth)")
+    detect: bool = Field(True, description="run the micro detector on every capture")
+
+    @field_validator("depth_range_m")
+    @classmethod
+    def _range(cls, v):
+        lo, hi = v
+        if not 0 < lo < hi:
+            raise ValueError(f"expected 0 < min < max, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _feedback_needs_tracker(self):
+        if self.feedback and not self.tracker.name:
+            raise ValueError("feedback: true needs a tracker name")
+        return self

@@ -1,0 +1,448 @@
+"""The sweep executor: the paper's pipeline (its Figs. "pipeline" and "freqs") as a state machine over frames.
+
+    acquire the surface -> partition -> visit each window -> sweep done -> re-partition (over the gaps)
+
+Partitioning runs only at sweep start or after a lost track. Every navigation frame: the tracker's offset moves the
+current window centre, the window's robust depth and the kinematic model give pan/tilt (the exact solver when the
+model has offsets), and the gimbal is commanded. Each window is held for at most the dwell time measured on the
+robot's clock; the inspection frame is captured as soon as the gimbal has settled on the setpoint, which ends the
+dwell early. A window whose capture failed is revisited at the end of the sweep, and the executor keeps a map of
+what its captures covered on the tracked surface, so the next sweep partitions only the gaps left by wobble.
+
+``feedback=False`` reproduces the paper's open-loop baseline: no tracker, window centres and their angles fixed at
+partition time.
+
+Everything abnormal that can happen in flight (no surface, no valid depth, a lost track, no gimbal report, a lost
+link) is an event with a reason in the log, never an exception.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+
+import cv2
+import numpy as np
+
+from microinspect.errors import InputError
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.metrics import angle_between, angular_error_rad
+from microinspect.geometry.pointing import GimbalAngles, point_at
+from microinspect.geometry.transforms import gimbal_rotation
+from microinspect.pipeline.config import PipelineConfig
+from microinspect.pipeline.protocols import (
+    Detection, GimbalLink, GimbalState, InspectionFrame, MicroDetector, NavFrame, SurfaceMask, SurfaceSegmentor,
+    SurfaceTracker,
+)
+from microinspect.planning.depth import window_depth
+from microinspect.planning.partition import (
+    Window, partition_complete, partition_fast, visit_order, window_size,
+)
+
+log = logging.getLogger("microinspect.sweep")
+
+
+class Phase(str, Enum):
+    ACQUIRE = "acquire"
+    VISIT = "visit"
+    DONE = "done"
+
+
+@dataclass
+class WindowTask:
+    """One window of a sweep and its fate."""
+
+    index: int
+    sweep: int
+    window: Window
+    attempts: int = 0
+    status: str = "pending"  # pending | captured | failed
+    fixed_angles: GimbalAngles | None = None  # open loop: angles computed at partition time
+    fixed_depth_m: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureRecord:
+    """One captured inspection frame and what the pipeline knew when it took it.
+
+    ``est_error_rad`` is the paper's angular error computed from the estimated footprint centre (the inspection
+    principal point mapped into the navigation image through the model with the reported gimbal attitude) against
+    the window centre, both in the navigation image.
+    """
+
+    task: int
+    sweep: int
+    attempt: int
+    stamp_s: float
+    window: Window
+    center_uv: tuple[float, float]
+    depth_m: float
+    setpoint: GimbalAngles
+    G_R_Gt: np.ndarray
+    rate_rad_s: float
+    footprint_uv: np.ndarray  # (4, 2) estimated inspection footprint corners in the capture's navigation frame
+    est_error_rad: float
+    detections: list[Detection]
+    image: np.ndarray | None = None
+
+
+@dataclass
+class Event:
+    stamp_s: float
+    kind: str
+    message: str
+
+
+@dataclass
+class StepOutput:
+    """What one navigation frame did (for recorders, overlays and tests)."""
+
+    stamp_s: float
+    phase: Phase
+    task: int | None = None
+    center_uv: tuple[float, float] | None = None
+    depth_m: float | None = None
+    setpoint: GimbalAngles | None = None
+    capture: CaptureRecord | None = None
+    events: list[Event] = field(default_factory=list)
+
+
+def _box_xywh(bbox) -> tuple[float, float, float, float]:
+    x0, y0, x1, y1 = bbox
+    return (float(x0), float(y0), float(x1 - x0), float(y1 - y0))
+
+
+class SweepExecutor:
+    """Runs sweeps over navigation frames; call :meth:`step` once per navigation frame.
+
+    Args:
+        model: the kinematic model (from the calibration file).
+        config: the pipeline configuration.
+        segmentor: finds the surface at each partitioning.
+        tracker: follows the surface between partitionings (ignored with ``config.feedback`` false).
+        link: the gimbal (body-relative commands and states).
+        capture: returns the current inspection frame (or None when the camera has none).
+        detector: the micro detector, or None.
+    """
+
+    def __init__(
+        self,
+        model: KinematicModel,
+        config: PipelineConfig,
+        segmentor: SurfaceSegmentor,
+        tracker: SurfaceTracker | None,
+        link: GimbalLink,
+        capture: Callable[[], InspectionFrame | None],
+        detector: MicroDetector | None = None,
+        *,
+        keep_images: bool = True,
+    ):
+        if config.feedback and tracker is None:
+            raise InputError("feedback is on but no tracker was given; pass one or set feedback: false")
+        self.model = model
+        self.config = config
+        self.segmentor = segmentor
+        self.tracker = tracker if config.feedback else None
+        self.link = link
+        self.capture_fn = capture
+        self.detector = detector
+        self.keep_images = keep_images
+        self.size = window_size(model.K_nav, model.K_ins)
+        self._ins_corners = np.array(
+            [[-0.5, -0.5], [model.K_ins.width - 0.5, -0.5],
+             [model.K_ins.width - 0.5, model.K_ins.height - 0.5], [-0.5, model.K_ins.height - 0.5]]
+        )
+
+        self.phase = Phase.ACQUIRE
+        self.sweeps_done = 0
+        self.partitions = 0
+        self.revisits = 0
+        self.tasks: list[WindowTask] = []
+        self.queue: deque[WindowTask] = deque()
+        self.captures: list[CaptureRecord] = []
+        self.events: list[Event] = []
+        self._next_index = 0
+        self._task_start: float | None = None
+        self._settled_since: float | None = None
+        self._last_stamp: float | None = None
+        self._paused_reason: str | None = None
+        # Partition-time reference: the surface mask and the tracked box, and the map of what captures covered,
+        # all in the navigation pixels of the frame the current partition was made in.
+        self._mask0: np.ndarray | None = None
+        self._box0: tuple[float, float, float, float] | None = None
+        self._covered0: np.ndarray | None = None
+        self._offset = (0.0, 0.0, 1.0)  # du, dv, scale of the tracked box since partitioning
+        self._last_setpoint: GimbalAngles | None = None
+        self._last_depth: float | None = None
+        self._partition_seq: int | None = None
+
+    # ------------------------------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.DONE
+
+    def _event(self, out: StepOutput, kind: str, message: str, level=logging.INFO) -> None:
+        ev = Event(out.stamp_s, kind, message)
+        out.events.append(ev)
+        self.events.append(ev)
+        log.log(level, "t=%.3f %s: %s", out.stamp_s, kind, message)
+
+    def _to_current(self, uv0) -> np.ndarray:
+        """Partition-frame pixels (N, 2) to the current frame with the tracked offset and scale."""
+        du, dv, s = self._offset
+        x, y, w, h = self._box0
+        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
+        return c0 + np.array([du, dv]) + s * (np.asarray(uv0, dtype=float) - c0)
+
+    def _to_partition(self, uv) -> np.ndarray:
+        du, dv, s = self._offset
+        x, y, w, h = self._box0
+        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
+        return c0 + (np.asarray(uv, dtype=float) - c0 - np.array([du, dv])) / s
+
+    # ------------------------------------------------------------------------------------------------------------
+    def step(self, frame: NavFrame) -> StepOutput:
+        """Advance the executor by one navigation frame."""
+        out = StepOutput(frame.stamp_s, self.phase)
+        dt = 0.0 if self._last_stamp is None else max(0.0, frame.stamp_s - self._last_stamp)
+        self._last_stamp = frame.stamp_s
+        if self.phase is Phase.DONE:
+            return out
+
+        reason = self.link.lost_reason
+        if reason is not None:
+            if self._paused_reason is None:
+                self._event(out, "paused", f"gimbal link lost ({reason}); sweep paused", logging.WARNING)
+            self._paused_reason = reason
+            if self._task_start is not None:
+                self._task_start += dt  # the dwell clock stands still while paused
+            return out
+        if self._paused_reason is not None:
+            self._event(out, "resumed", "gimbal link back; sweep resumed")
+            self._paused_reason = None
+
+        if self.phase is Phase.ACQUIRE:
+            self._acquire(frame, out)
+        if self.phase is Phase.VISIT:
+            self._visit(frame, out)
+        out.phase = self.phase
+        return out
+
+    # --- acquire and partition ----------------------------------------------------------------------------------
+    def _acquire(self, frame: NavFrame, out: StepOutput) -> None:
+        seg: SurfaceMask | None = self.segmentor.segment(frame)
+        if seg is None:
+            why = getattr(self.segmentor, "last_reason", None) or "segmentor found no surface"
+            self._event(out, "no_surface", why)
+            return
+        mask = np.asarray(seg.mask, dtype=bool)
+        gaps = mask
+        if self._covered0 is not None and self.sweeps_done > 0:
+            gaps = mask & ~self._carry_covered(mask.shape)
+            left = int(gaps.sum())
+            if left < self.config.gap_min_pixels:
+                self._event(out, "complete", f"{left} surface pixels left uncovered: no further sweep needed")
+                self.phase = Phase.DONE
+                return
+        p = self.config.partition
+        partition = partition_complete if p.variant == "complete" else partition_fast
+        windows = partition(gaps, self.size, p.overlap, p.occupancy)
+        if not windows:
+            self._event(out, "no_windows", f"surface of {int(mask.sum())} px holds no {self.size.width}x"
+                                           f"{self.size.height} px window at occupancy {p.occupancy}")
+            if self.sweeps_done > 0:
+                self.phase = Phase.DONE
+            return
+        windows = visit_order(windows, p.order)
+        sweep = self.sweeps_done
+        self.tasks = [WindowTask(self._next_index + i, sweep, w) for i, w in enumerate(windows)]
+        self._next_index += len(windows)
+        self.queue = deque(self.tasks)
+        self._mask0 = mask
+        self._box0 = _box_xywh(seg.bbox)
+        self._offset = (0.0, 0.0, 1.0)
+        self._covered0 = self._carry_covered(mask.shape) if self._covered0 is not None else np.zeros(mask.shape, bool)
+        if self.tracker is not None:
+            self.tracker.init(frame.rgb, self._box0)
+        else:
+            for t in self.tasks:  # open loop: fix each window's depth and angles now
+                t.fixed_depth_m, t.fixed_angles = self._aim(frame, t.window.center_uv, t.window, out)
+        self.partitions += 1
+        self._partition_seq = frame.seq
+        self._task_start = None
+        self.phase = Phase.VISIT
+        self._event(out, "partition", f"sweep {sweep}: {len(windows)} windows ({p.variant}, {p.order} order)")
+
+    def _carry_covered(self, shape) -> np.ndarray:
+        """The covered map moved from the last partition frame into the current one (tracked offset/scale)."""
+        if self._covered0 is None or self._box0 is None:
+            return np.zeros(shape, bool)
+        du, dv, s = self._offset
+        x, y, w, h = self._box0
+        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
+        # current = c0 + d + s (p - c0)  ->  affine [s, 0, (1 - s) c0 + d]
+        M = np.array([[s, 0.0, (1 - s) * c0[0] + du], [0.0, s, (1 - s) * c0[1] + dv]])
+        warped = cv2.warpAffine(self._covered0.astype(np.uint8), M, (shape[1], shape[0]), flags=cv2.INTER_NEAREST)
+        return warped.astype(bool)
+
+    # --- visit ----------------------------------------------------------------------------------------------------
+    def _aim(self, frame: NavFrame, center_uv, window: Window, out: StepOutput):
+        """Robust depth and pan/tilt for a window centre in the current frame; (None, None) with an event if not."""
+        x0, y0 = window.x0, window.y0
+        cu, cv_ = center_uv
+        w, h = window.x1 - window.x0, window.y1 - window.y0
+        box = (cu - (w - 1) / 2.0, cv_ - (h - 1) / 2.0, cu + (w + 1) / 2.0, cv_ + (h + 1) / 2.0)
+        mask = None
+        if self._mask0 is not None:
+            # The partition-time mask under the window, placed where the window is now.
+            mask = np.zeros(frame.depth_m.shape, bool)
+            sx, sy = int(round(box[0] - x0)), int(round(box[1] - y0))
+            src = self._mask0[max(y0, 0):max(window.y1, 0), max(x0, 0):max(window.x1, 0)]
+            ty0, tx0 = max(y0, 0) + sy, max(x0, 0) + sx
+            ty1, tx1 = ty0 + src.shape[0], tx0 + src.shape[1]
+            cy0, cx0 = max(ty0, 0), max(tx0, 0)
+            cy1, cx1 = min(ty1, mask.shape[0]), min(tx1, mask.shape[1])
+            if cy1 > cy0 and cx1 > cx0:
+                mask[cy0:cy1, cx0:cx1] = src[cy0 - ty0:cy1 - ty0, cx0 - tx0:cx1 - tx0]
+        wd = window_depth(frame.depth_m, box, mask, depth_range_m=self.config.depth_range_m)
+        if wd.depth_m is None:
+            self._event(out, "no_depth", f"window at ({cu:.1f}, {cv_:.1f}): {wd.reason}")
+            return None, None
+        try:
+            return wd.depth_m, point_at(self.model, (cu, cv_), wd.depth_m)
+        except InputError as e:
+            self._event(out, "no_pointing", str(e))
+            return None, None
+
+    def _visit(self, frame: NavFrame, out: StepOutput) -> None:
+        if self.tracker is not None and frame.seq != self._partition_seq:  # the partition frame has zero offset
+            tr = self.tracker.update(frame.rgb)
+            if not tr.ok:
+                self._event(out, "track_lost", f"{tr.reason or 'tracker failed'}; re-partitioning", logging.WARNING)
+                self._lost_track()
+                return
+            self._offset = (tr.du, tr.dv, tr.scale)
+        if self._work_on_task(frame, out):
+            # The window was captured or given up: start on the next one in this same frame.
+            self._work_on_task(frame, out)
+
+    def _work_on_task(self, frame: NavFrame, out: StepOutput) -> bool:
+        """Aim at, command and maybe capture the current window; True when it is finished (captured or given up)."""
+        if not self.queue:
+            self._finish_sweep(out)
+            return False
+        task = self.queue[0]
+        if self._task_start is None:
+            self._task_start = frame.stamp_s
+            self._settled_since = None
+            task.attempts += 1
+        out.task = task.index
+
+        if self.tracker is None:
+            center = task.window.center_uv
+            depth, angles = task.fixed_depth_m, task.fixed_angles
+        else:
+            center = tuple(self._to_current(task.window.center_uv).tolist())
+            depth, angles = self._aim(frame, center, task.window, out)
+        if angles is None:  # no depth / no solution this frame: hold the last setpoint
+            angles, depth = self._last_setpoint, self._last_depth
+        out.center_uv, out.depth_m, out.setpoint = center, depth, angles
+        if angles is not None:
+            self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s)
+            self._last_setpoint, self._last_depth = angles, depth
+            state = self.link.state_at(frame.stamp_s)
+            if state is None:
+                self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
+            elif self._settled(state, angles, frame.stamp_s):
+                if self._capture(frame, task, center, depth, angles, state, out):
+                    return True
+        if frame.stamp_s - self._task_start >= self.config.dwell_s - 1e-9:
+            self._give_up(task, out)
+            return True
+        return False
+
+    def _settled(self, state: GimbalState, angles: GimbalAngles, stamp_s: float) -> bool:
+        want = gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
+        err = float(angle_between(state.G_R_Gt[:, 0], want))
+        rate = float(np.linalg.norm(state.angular_velocity_rad_s))
+        ok = err <= math.radians(self.config.settle.angle_tol_deg) and rate <= math.radians(
+            self.config.settle.rate_tol_deg_s
+        )
+        if not ok:
+            self._settled_since = None
+            return False
+        if self._settled_since is None:
+            self._settled_since = stamp_s
+        return stamp_s - self._settled_since >= self.config.settle.hold_s
+
+    def _capture(self, frame, task, center, depth, angles, state: GimbalState, out: StepOutput) -> bool:
+        insp = self.capture_fn()
+        if insp is None:
+            self._event(out, "no_inspection_frame", "inspection camera delivered no frame")
+            return False
+        detections: list[Detection] = []
+        if self.detector is not None and self.config.detect:
+            detections = self.detector.detect(insp.rgb)
+        footprint = self.model.ins_to_nav_at_depth(self._ins_corners, depth, state.G_R_Gt)
+        centre_est = self.model.ins_to_nav_at_depth([self.model.K_ins.principal_point], depth, state.G_R_Gt)[0]
+        err = float(angular_error_rad(centre_est, center, self.model.K_nav)) if np.all(np.isfinite(centre_est)) else math.nan
+        rec = CaptureRecord(
+            task=task.index, sweep=task.sweep, attempt=task.attempts, stamp_s=frame.stamp_s, window=task.window,
+            center_uv=tuple(center), depth_m=float(depth), setpoint=angles, G_R_Gt=state.G_R_Gt,
+            rate_rad_s=float(np.linalg.norm(state.angular_velocity_rad_s)), footprint_uv=footprint,
+            est_error_rad=err, detections=detections, image=insp.rgb if self.keep_images else None,
+        )
+        self.captures.append(rec)
+        out.capture = rec
+        task.status = "captured"
+        self._mark_covered(footprint)
+        self._event(out, "capture", f"window {task.index} captured (attempt {task.attempts}, "
+                                    f"{len(detections)} detections, est. error {math.degrees(err):.3f} deg)")
+        self._next_task()
+        return True
+
+    def _mark_covered(self, footprint_uv: np.ndarray) -> None:
+        if self._covered0 is None or not np.all(np.isfinite(footprint_uv)):
+            return
+        poly = self._to_partition(footprint_uv)
+        m = np.zeros(self._covered0.shape, np.uint8)
+        cv2.fillPoly(m, [np.round(poly).astype(np.int32)], 1)
+        self._covered0 |= m.astype(bool)
+
+    def _give_up(self, task: WindowTask, out: StepOutput) -> None:
+        self.queue.popleft()
+        if task.attempts < self.config.max_attempts:
+            self.queue.append(task)  # revisit at the end of the sweep
+            self.revisits += 1
+            self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s; "
+                                        f"queued for another visit")
+        else:
+            task.status = "failed"
+            self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits",
+                        logging.WARNING)
+        self._task_start = None
+
+    def _next_task(self) -> None:
+        self.queue.popleft()
+        self._task_start = None
+
+    def _finish_sweep(self, out: StepOutput) -> None:
+        self.sweeps_done += 1
+        captured = sum(t.status == "captured" for t in self.tasks)
+        self._event(out, "sweep_done", f"sweep {self.sweeps_done - 1} done: {captured}/{len(self.tasks)} windows captured")
+        self.phase = Phase.DONE if self.sweeps_done >= self.config.max_sweeps else Phase.ACQUIRE
+
+    def _lost_track(self) -> None:
+        # The pending windows are dropped; the coverage map cannot be carried without the tracked offset, so the
+        # re-partition starts from the whole surface (captured windows are kept in the records).
+        for t in self.queue:
+            if t.status == "pending":
+                t.status = "replanned"
+        self.queue.clear()
+        self._covered0 = None
+        self._task_start = None
+        self.phase = Phase.ACQUIRE

@@ -1,0 +1,218 @@
+"""The sweep executor's state machine, with fake components (no simulator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from microinspect.errors import InputError
+from microinspect.geometry import gimbal_rotation
+from microinspect.pipeline.config import PipelineConfig
+from microinspect.pipeline.protocols import GimbalState, InspectionFrame, NavFrame, SurfaceMask, TrackResult
+from microinspect.pipeline.sweep import Phase, SweepExecutor
+
+
+class FakeSegmentor:
+    def __init__(self, mask):
+        self.mask = mask
+        self.calls = 0
+        self.last_reason = None
+
+    def segment(self, frame):
+        self.calls += 1
+        if self.mask is None:
+            self.last_reason = "nothing in HSV range"
+            return None
+        ys, xs = np.nonzero(self.mask)
+        return SurfaceMask(self.mask, (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1))
+
+
+class FakeTracker:
+    """Reports a drift of ``drift`` px per frame; lost when ``lose_at`` frames have passed."""
+
+    def __init__(self, drift=(0.0, 0.0), lose_at=None):
+        self.drift, self.lose_at = np.asarray(drift), lose_at
+        self.inits = 0
+        self.n = 0
+
+    def init(self, rgb, bbox):
+        self.inits += 1
+        self.n = 0
+        self.bbox = bbox
+
+    def update(self, rgb):
+        self.n += 1
+        if self.lose_at is not None and self.n == self.lose_at:
+            return TrackResult(False, self.bbox, reason="box left the image")
+        du, dv = self.drift * self.n
+        return TrackResult(True, self.bbox, du, dv, 1.0)
+
+
+class FakeLink:
+    """A gimbal that reaches each command after ``lag`` frames; ``lost`` makes it report a lost link."""
+
+    def __init__(self, lag=1):
+        self.lag = lag
+        self.commands = []
+        self.lost_reason = None
+
+    def command(self, pan, tilt, stamp):
+        self.commands.append((stamp, pan, tilt))
+
+    def state_at(self, stamp):
+        if len(self.commands) < self.lag:
+            return None
+        _, pan, tilt = self.commands[-self.lag]
+        return GimbalState(stamp, gimbal_rotation(pan, tilt))
+
+    def attitude_at(self, stamp):
+        return None
+
+    def close(self):
+        pass
+
+
+def _mask(shape=(480, 640), box=(250, 150, 390, 330)):
+    m = np.zeros(shape, bool)
+    x0, y0, x1, y1 = box
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def _frames(n, dt=1 / 15, depth=3.0):
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    d = np.full((480, 640), depth, np.float32)
+    for i in range(n):
+        yield NavFrame(rgb, d, i * dt, i)
+
+
+def _capture():
+    return InspectionFrame(np.zeros((720, 1280, 3), np.uint8), 0.0)
+
+
+def _run(ex, n, **kw):
+    outs = []
+    for f in _frames(n, **kw):
+        outs.append(ex.step(f))
+        if ex.done:
+            break
+    return outs
+
+
+def test_one_sweep_visits_every_window_once(ideal_model):
+    seg = FakeSegmentor(_mask())
+    cfg = PipelineConfig(max_sweeps=1)
+    ex = SweepExecutor(ideal_model, cfg, seg, FakeTracker(), FakeLink(lag=1), _capture)
+    _run(ex, 2000)
+    assert ex.done and seg.calls == 1 and ex.partitions == 1
+    assert len(ex.captures) == len(ex.tasks) > 4
+    assert all(t.status == "captured" for t in ex.tasks)
+    # Serpentine by default: the second row is visited right to left.
+    rows = [c.window.row for c in ex.captures]
+    second = [c.window.col for c in ex.captures if c.window.row == rows[-1]]
+    assert second == sorted(second, reverse=len(set(rows)) % 2 == 0) or len(set(rows)) == 1
+
+
+def test_windows_follow_the_tracker_offset(ideal_model):
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), FakeSegmentor(_mask()),
+                       FakeTracker(drift=(0.5, -0.25)), FakeLink(), _capture)
+    outs = _run(ex, 2000)
+    for o in outs:
+        if o.capture is not None:
+            w = o.capture.window
+            n = round(o.stamp_s * 15)
+            np.testing.assert_allclose(o.capture.center_uv, np.add(w.center_uv, (0.5 * n, -0.25 * n)), atol=1e-6)
+
+
+def test_open_loop_fixes_angles_at_partition_time(ideal_model):
+    cfg = PipelineConfig(feedback=False, max_sweeps=1)
+    link = FakeLink()
+    ex = SweepExecutor(ideal_model, cfg, FakeSegmentor(_mask()), None, link, _capture)
+    _run(ex, 2000)
+    assert ex.done
+    fixed = {t.index: (t.fixed_angles.pan_rad, t.fixed_angles.tilt_rad) for t in ex.tasks}
+    for c in ex.captures:
+        assert (c.setpoint.pan_rad, c.setpoint.tilt_rad) == fixed[c.task]
+
+
+def test_dwell_runs_on_the_robot_clock_and_failed_windows_are_revisited(ideal_model):
+    # The gimbal never reports: no window can be captured; each is visited max_attempts times for dwell_s each.
+    class NoState(FakeLink):
+        def state_at(self, stamp):
+            return None
+
+    cfg = PipelineConfig(max_sweeps=1, dwell_s=0.5, max_attempts=2)
+    ex = SweepExecutor(ideal_model, cfg, FakeSegmentor(_mask()), FakeTracker(), NoState(), _capture)
+    outs = _run(ex, 100000, dt=0.1)
+    n = len(ex.tasks)
+    assert ex.done and not ex.captures
+    assert ex.revisits == n and all(t.status == "failed" for t in ex.tasks)
+    # Each visit lasts dwell_s on the frame clock (0.5 s = 5 frames at 10 Hz), whatever the wall clock does.
+    assert outs[-1].stamp_s == pytest.approx(n * 2 * 0.5 + 0.1, abs=0.25)
+
+
+def test_repartition_only_after_a_sweep_or_a_lost_track(ideal_model):
+    seg = FakeSegmentor(_mask())
+    tracker = FakeTracker(lose_at=10)
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), seg, tracker, FakeLink(), _capture)
+    outs = _run(ex, 15)
+    kinds = [e.kind for o in outs for e in o.events]
+    assert kinds.count("partition") == 2 and "track_lost" in kinds
+    assert seg.calls == 2 and tracker.inits == 2
+    # Between partitions the segmentor is not called; the frame after the loss re-partitions.
+    first, second = [i for i, o in enumerate(outs) if any(e.kind == "partition" for e in o.events)]
+    lost = [i for i, o in enumerate(outs) if any(e.kind == "track_lost" for e in o.events)]
+    assert first == 0 and lost == [10] and second == 11
+
+
+def test_gap_sweep_covers_only_what_is_left(ideal_model):
+    seg = FakeSegmentor(_mask())
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=3), seg, FakeTracker(), FakeLink(), _capture)
+    _run(ex, 5000)
+    # A perfect first sweep leaves (almost) nothing: the executor ends without a second pass.
+    kinds = [e.kind for e in ex.events]
+    assert ex.done and kinds.count("partition") == 1 and "complete" in kinds
+
+
+def test_no_surface_is_an_event_not_a_crash(ideal_model):
+    ex = SweepExecutor(ideal_model, PipelineConfig(), FakeSegmentor(None), FakeTracker(), FakeLink(), _capture)
+    outs = _run(ex, 5)
+    assert all(o.phase is Phase.ACQUIRE for o in outs)
+    assert outs[0].events[0].kind == "no_surface" and "HSV" in outs[0].events[0].message
+
+
+def test_no_depth_holds_and_the_window_times_out(ideal_model):
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1, max_attempts=1, dwell_s=0.2),
+                       FakeSegmentor(_mask()), FakeTracker(), FakeLink(), _capture)
+    outs = _run(ex, 3000, depth=np.nan)
+    kinds = {e.kind for o in outs for e in o.events}
+    assert "no_depth" in kinds and "window_failed" in kinds and ex.done and not ex.captures
+
+
+def test_lost_link_pauses_and_resumes(ideal_model):
+    link = FakeLink()
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), FakeSegmentor(_mask()), FakeTracker(), link, _capture)
+    frames = list(_frames(400))
+    for f in frames[:5]:
+        ex.step(f)
+    link.lost_reason = "no heartbeat for 3.0 s"
+    paused = [ex.step(f) for f in frames[5:20]]
+    assert paused[0].events[0].kind == "paused" and all(not o.events for o in paused[1:])
+    n_cmd = len(link.commands)
+    link.lost_reason = None
+    out = ex.step(frames[20])
+    assert out.events[0].kind == "resumed" and len(link.commands) > n_cmd
+
+
+def test_feedback_without_tracker_is_refused(ideal_model):
+    with pytest.raises(InputError, match="no tracker"):
+        SweepExecutor(ideal_model, PipelineConfig(), FakeSegmentor(_mask()), None, FakeLink(), _capture)
+
+
+def test_offset_model_uses_the_exact_solver(real_model):
+    ex = SweepExecutor(real_model, PipelineConfig(max_sweeps=1), FakeSegmentor(_mask()), FakeTracker(),
+                       FakeLink(), _capture)
+    _run(ex, 3000)
+    for c in ex.captures[:5]:
+        uv_I = real_model.nav_to_ins(c.center_uv, c.depth_m, gimbal_rotation(c.setpoint.pan_rad, c.setpoint.tilt_rad))
+        np.testing.assert_allclose(uv_I, real_model.K_ins.principal_point, atol=0.01)
