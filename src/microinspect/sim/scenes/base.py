@@ -383,3 +383,137 @@ def box_mesh(half_size, tile_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarr
                 uvs.append([(p[t1] + h[t1]) / tile_m, (p[t2] + h[t2]) / tile_m])
             faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
     return np.array(verts), np.array(faces, dtype=np.int64), np.array(uvs)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Low-polygon meshes. MuJoCo tessellates every primitive sphere, ellipsoid and capsule finely (~900 triangles at
+# the default quality); hundreds of millimetre-sized objects then dominate the software renderer's frame time
+# while covering a few pixels. These meshes carry a few dozen triangles each.
+
+
+def ellipsoid_mesh(semi_axes, n_az: int = 10, n_el: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """A closed UV-sphere ellipsoid centred at the origin: vertices (V, 3), faces (F, 3) counter-clockwise outside.
+
+    ``n_az`` segments around z, ``n_el`` bands from pole to pole.
+    """
+    a = np.asarray(semi_axes, dtype=float)
+    verts = [[0.0, 0.0, -1.0]]
+    for i in range(1, n_el):
+        el = -math.pi / 2 + math.pi * i / n_el
+        for j in range(n_az):
+            az = 2 * math.pi * j / n_az
+            verts.append([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    verts.append([0.0, 0.0, 1.0])
+    faces = []
+    top = len(verts) - 1
+    ring = lambda i, j: 1 + (i - 1) * n_az + (j % n_az)  # noqa: E731
+    for j in range(n_az):
+        faces.append([0, ring(1, j + 1), ring(1, j)])
+        faces.append([top, ring(n_el - 1, j), ring(n_el - 1, j + 1)])
+    for i in range(1, n_el - 1):
+        for j in range(n_az):
+            p, q, r, s = ring(i, j), ring(i, j + 1), ring(i + 1, j + 1), ring(i + 1, j)
+            faces += [[p, q, r], [p, r, s]]
+    return np.asarray(verts) * a, np.asarray(faces, dtype=np.int64)
+
+
+def tube_mesh(centres: np.ndarray, radii: np.ndarray, n_around: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """A closed tube along a polyline: centres (K, 3), radius per centre (K,); flat caps at both ends.
+
+    Cross-sections are perpendicular to the local direction, with a frame propagated along the path (no twist
+    flips), so bent tubes (caterpillars, branches) stay smooth.
+    """
+    C = np.asarray(centres, dtype=float)
+    r = np.asarray(radii, dtype=float)
+    K = len(C)
+    tang = np.gradient(C, axis=0)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    n0 = frame_from_normal(tang[0])[:, 0]
+    verts = []
+    n = n0
+    for k in range(K):
+        n = n - tang[k] * (n @ tang[k])
+        n /= np.linalg.norm(n)
+        b = np.cross(tang[k], n)
+        for j in range(n_around):
+            ang = 2 * math.pi * j / n_around
+            verts.append(C[k] + r[k] * (math.cos(ang) * n + math.sin(ang) * b))
+    verts.append(C[0])
+    verts.append(C[-1])
+    c0, c1 = K * n_around, K * n_around + 1
+    faces = []
+    for k in range(K - 1):
+        for j in range(n_around):
+            p, q = k * n_around + j, k * n_around + (j + 1) % n_around
+            faces += [[p, q, q + n_around], [p, q + n_around, p + n_around]]
+    for j in range(n_around):
+        faces.append([c0, (j + 1) % n_around, j])
+        faces.append([c1, (K - 1) * n_around + j, (K - 1) * n_around + (j + 1) % n_around])
+    return np.asarray(verts), np.asarray(faces, dtype=np.int64)
+
+
+def patch_mesh(half_a: float, half_b: float, height_fn, *, rim_m: float, sink_m: float, n_rings: int = 8,
+               n_sectors: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """A closed raised patch over an ellipse (x semi-axis ``half_a``, y ``half_b``) in its local frame (z out of
+    the surface): top ``z = rim_m + height_fn(x, y)`` on a polar grid, vertical wall at the rim, flat bottom at
+    ``z = -sink_m``. Sinking the bottom into the host surface and raising the rim above it avoids coplanar
+    (z-fighting) faces on slightly curved hosts.
+    """
+    verts = [[0.0, 0.0, rim_m + float(height_fn(np.array([0.0]), np.array([0.0]))[0])]]
+    for i in range(1, n_rings + 1):
+        rho = i / n_rings
+        ang = 2 * np.pi * np.arange(n_sectors) / n_sectors
+        x, y = half_a * rho * np.cos(ang), half_b * rho * np.sin(ang)
+        z = rim_m + height_fn(x, y) * (1.0 if i < n_rings else 0.0)
+        verts += np.column_stack([x, y, z]).tolist()
+    ang = 2 * np.pi * np.arange(n_sectors) / n_sectors
+    verts += np.column_stack([half_a * np.cos(ang), half_b * np.sin(ang), np.full(n_sectors, -sink_m)]).tolist()
+    verts.append([0.0, 0.0, -sink_m])
+    ring = lambda i, j: 1 + (i - 1) * n_sectors + (j % n_sectors)  # noqa: E731
+    faces = []
+    for j in range(n_sectors):
+        faces.append([0, ring(1, j), ring(1, j + 1)])
+    for i in range(1, n_rings):
+        for j in range(n_sectors):
+            p, q, r, s = ring(i, j), ring(i, j + 1), ring(i + 1, j + 1), ring(i + 1, j)
+            faces += [[p, s, r], [p, r, q]]
+    bottom_centre = len(verts) - 1
+    for j in range(n_sectors):  # wall from the rim (ring n_rings) down to the bottom ring (ring n_rings + 1)
+        p, q, r, s = ring(n_rings, j), ring(n_rings, j + 1), ring(n_rings + 1, j + 1), ring(n_rings + 1, j)
+        faces += [[p, s, r], [p, r, q]]
+        faces.append([bottom_centre, ring(n_rings + 1, j + 1), ring(n_rings + 1, j)])
+    return np.asarray(verts), np.asarray(faces, dtype=np.int64)
+
+
+def merge_meshes(parts) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate meshes given as (vertices (V, 3), faces (F, 3)) pairs into one pair."""
+    Vs, Fs, off = [], [], 0
+    for V, F in parts:
+        Vs.append(np.asarray(V, dtype=float))
+        Fs.append(np.asarray(F, dtype=np.int64) + off)
+        off += len(V)
+    return np.concatenate(Vs), np.concatenate(Fs)
+
+
+def place(V: np.ndarray, R: np.ndarray | None = None, t=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Vertices (V, 3) rotated by ``R`` (3, 3) then translated by ``t`` (3,)."""
+    out = np.asarray(V, dtype=float)
+    if R is not None:
+        out = out @ np.asarray(R).T
+    return out + np.asarray(t, dtype=float)
+
+
+def prism_mesh(profile_yz, x0: float, x1: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed prism: a convex polygon ``profile_yz`` (K, 2) in the y-z plane, counter-clockwise seen from +x,
+    extruded from x = ``x0`` to x = ``x1`` (x0 < x1). Vertices (2K, 3), faces (4K - 4, 3)."""
+    P = np.asarray(profile_yz, dtype=float)
+    K = len(P)
+    V = np.vstack([np.column_stack([np.full(K, x0), P]), np.column_stack([np.full(K, x1), P])])
+    F = []
+    for i in range(1, K - 1):
+        F.append([K, K + i, K + i + 1])  # +x cap, counter-clockwise seen from +x
+        F.append([0, i + 1, i])  # -x cap
+    for i in range(K):
+        j = (i + 1) % K
+        F += [[i, j, K + j], [i, K + j, K + i]]
+    return V, np.asarray(F, dtype=np.int64)

@@ -19,8 +19,8 @@ import numpy as np
 
 from microinspect.sim import textures
 from microinspect.sim.scenes.base import (
-    GROUP_CLUTTER, GROUP_MICRO, GROUP_TARGET, MicroTarget, MjcfWriter, Scene, box_mesh, frame_from_normal,
-    yaw_facing,
+    GROUP_CLUTTER, GROUP_MICRO, GROUP_TARGET, MicroTarget, MjcfWriter, Scene, box_mesh, ellipsoid_mesh,
+    frame_from_normal, merge_meshes, place, tube_mesh, yaw_facing,
 )
 
 NAME = "trap"
@@ -32,68 +32,95 @@ GRID_M = 0.025  # printed grid pitch of commercial sticky traps
 HSV_RANGE = ((20, 150, 90), (34, 255, 255))
 
 
+def _insect_meshes(w: MjcfWriter, rng: np.random.Generator) -> dict[str, list[tuple[str, np.ndarray]]]:
+    """Low-poly meshes shared by the insects, a few size variants per kind: kind -> [(mesh name, semi-axes)]."""
+    out: dict[str, list[tuple[str, np.ndarray]]] = {"whitefly": [], "whitefly_body": [], "thrips": [],
+                                                    "fungus_gnat": [], "gnat_wing": []}
+    for k in range(3):
+        wf = np.array([rng.uniform(0.7e-3, 0.9e-3), rng.uniform(0.42e-3, 0.52e-3), 0.24e-3])
+        out["whitefly"].append((w.mesh(f"whitefly_mesh{k}", *ellipsoid_mesh(wf, 10, 4)), wf))
+        body = wf * [0.55, 0.30, 0.9]
+        out["whitefly_body"].append((w.mesh(f"whitefly_body_mesh{k}", *ellipsoid_mesh(body, 8, 4)), body))
+        th = np.array([rng.uniform(0.65e-3, 0.9e-3), rng.uniform(0.14e-3, 0.19e-3), 0.13e-3])
+        out["thrips"].append((w.mesh(f"thrips_mesh{k}", *ellipsoid_mesh(th, 8, 4)), th))
+    gn = np.array([1.15e-3, 0.28e-3, 0.26e-3])
+    out["fungus_gnat"].append((w.mesh("gnat_mesh", *ellipsoid_mesh(gn, 8, 4)), gn))
+    wing = np.array([0.9e-3, 0.35e-3, 0.08e-3])
+    out["gnat_wing"].append((w.mesh("gnat_wing_mesh", *ellipsoid_mesh(wing, 8, 3)), wing))
+    return out
+
+
 def _insect(w: MjcfWriter, name: str, kind: str, centre_on_face: np.ndarray, yaw: float,
-            rng: np.random.Generator, mats: dict[str, str]) -> MicroTarget:
+            rng: np.random.Generator, mats: dict[str, str], meshes) -> MicroTarget:
     """Write the geoms of one insect stuck in the glue at ``centre_on_face`` (a point on the front face)."""
     n = np.array([-1.0, 0.0, 0.0])
-    # In-plane heading of the insect's long axis.
-    t = np.array([0.0, math.cos(yaw), math.sin(yaw)])
+    t = np.array([0.0, math.cos(yaw), math.sin(yaw)])  # in-plane heading of the body's long axis
     R = frame_from_normal(n, t)  # local x along the body, z out of the board
+    v = int(rng.integers(0, 3))
     if kind == "whitefly":
-        a, b, c = rng.uniform(0.7e-3, 0.9e-3), rng.uniform(0.42e-3, 0.52e-3), 0.24e-3
+        mesh, (a, b, c) = meshes["whitefly"][v]
         # Sunk to 30% of its height into the glue: proud of the face, no coplanar surfaces to z-fight.
         p = centre_on_face + n * (0.4 * c)
-        full = w.geom(name, "ellipsoid", [a, b, c], p, R=R, material=mats["whitefly"], group=GROUP_MICRO)
-        w.geom(f"{name}_body", "ellipsoid", [0.55 * a, 0.30 * b, 0.9 * c], p + n * (0.5 * c), R=R,
+        full = w.geom(name, "mesh", None, p, R=R, mesh=mesh, material=mats["whitefly"], group=GROUP_MICRO)
+        body_mesh, _ = meshes["whitefly_body"][v]
+        w.geom(f"{name}_body", "mesh", None, p + n * (0.5 * c), R=R, mesh=body_mesh,
                material=mats["whitefly_body"], group=GROUP_MICRO)
         size = 2 * a
     elif kind == "thrips":
-        a, b, c = rng.uniform(0.65e-3, 0.9e-3), rng.uniform(0.14e-3, 0.19e-3), 0.13e-3
+        mesh, (a, b, c) = meshes["thrips"][v]
         p = centre_on_face + n * (0.4 * c)
-        full = w.geom(name, "ellipsoid", [a, b, c], p, R=R, material=mats["thrips"], group=GROUP_MICRO)
+        full = w.geom(name, "mesh", None, p, R=R, mesh=mesh, material=mats["thrips"], group=GROUP_MICRO)
         size = 2 * a
     else:  # fungus gnat: black body and two grey wings splayed backwards
-        a, b, c = rng.uniform(1.0e-3, 1.3e-3), 0.28e-3, 0.26e-3
+        mesh, (a, b, c) = meshes["fungus_gnat"][0]
         p = centre_on_face + n * (0.4 * c)
-        full = w.geom(name, "ellipsoid", [a, b, c], p, R=R, material=mats["gnat"], group=GROUP_MICRO)
+        full = w.geom(name, "mesh", None, p, R=R, mesh=mesh, material=mats["gnat"], group=GROUP_MICRO)
+        wing_mesh, _ = meshes["gnat_wing"][0]
         for side, sgn in (("l", 1.0), ("r", -1.0)):
             ang = sgn * math.radians(25.0)
             tw = math.cos(ang) * R[:, 0] + math.sin(ang) * R[:, 1]
-            Rw = frame_from_normal(n, tw)
             pw = p - tw * 0.8e-3 + n * 0.05e-3
-            w.geom(f"{name}_wing_{side}", "ellipsoid", [0.9e-3, 0.35e-3, 0.08e-3], pw, R=Rw,
+            w.geom(f"{name}_wing_{side}", "mesh", None, pw, R=frame_from_normal(n, tw), mesh=wing_mesh,
                    material=mats["gnat_wing"], group=GROUP_MICRO)
         size = 2 * a + 0.6e-3
     return MicroTarget(full, p, float(size), kind, n)
 
 
-def _plant(w: MjcfWriter, name: str, base: np.ndarray, rng: np.random.Generator, mats: dict[str, str]) -> None:
-    """A potted plant: terracotta pot, a few green leaf ellipsoids, sometimes a flower."""
-    pot_r = rng.uniform(0.07, 0.09)
-    pot_h = 0.14
-    w.geom(f"{name}_pot", "cylinder", [pot_r, pot_h / 2], base + [0, 0, pot_h / 2], material=mats["pot"],
-           group=GROUP_CLUTTER)
-    top = base + [0, 0, pot_h]
+def _shared_clutter_meshes(w: MjcfWriter) -> dict[str, str]:
+    pot_c = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.14]])
+    return {
+        "pot": w.mesh("pot_mesh", *tube_mesh(pot_c, np.array([0.06, 0.08]), 12)),
+        "flower": w.mesh("flower_mesh", *ellipsoid_mesh([0.04, 0.04, 0.02], 10, 4)),
+    }
+
+
+def _plant(w: MjcfWriter, name: str, base: np.ndarray, rng: np.random.Generator, mats: dict[str, str],
+           shared: dict[str, str]) -> None:
+    """A potted plant: terracotta pot, one mesh of stem and green leaves, sometimes a flower."""
+    w.geom(f"{name}_pot", "mesh", None, base, mesh=shared["pot"], material=mats["pot"], group=GROUP_CLUTTER)
+    top_z = 0.14
     height = rng.uniform(0.18, 0.32)
-    w.geom(f"{name}_stem", "capsule", [0.008], None, fromto=np.r_[top, top + [0, 0, height]],
-           material=mats["stem"], group=GROUP_CLUTTER)
-    for k in range(int(rng.integers(3, 6))):
+    stem = tube_mesh(np.array([[0.0, 0.0, top_z - 0.02], [0.0, 0.0, top_z + height]]), np.array([0.008, 0.006]), 6)
+    parts = [stem]
+    for _ in range(int(rng.integers(3, 6))):
         az = rng.uniform(0, 2 * math.pi)
-        z = rng.uniform(0.3, 0.9) * height
+        z = top_z + rng.uniform(0.3, 0.9) * height
         d = np.array([math.cos(az), math.sin(az), 0.35])
-        c = top + [0, 0, z] + d * 0.07
         R = frame_from_normal([0.0, 0.0, 1.0], d)
-        w.geom(f"{name}_leaf{k}", "ellipsoid", [rng.uniform(0.06, 0.09), 0.035, 0.008], c, R=R,
-               material=mats["leaf_a" if k % 2 else "leaf_b"], group=GROUP_CLUTTER)
+        leaf = ellipsoid_mesh([rng.uniform(0.06, 0.09), 0.035, 0.008], 8, 4)
+        parts.append((place(leaf[0], R, np.array([0.0, 0.0, z]) + d * 0.07), leaf[1]))
+    foliage = w.mesh(f"{name}_foliage_mesh", *merge_meshes(parts))
+    w.geom(f"{name}_foliage", "mesh", None, base, mesh=foliage,
+           material=mats["leaf_a" if rng.random() < 0.5 else "leaf_b"], group=GROUP_CLUTTER)
     if rng.random() < 0.6:
         flower = ("flower_pink", "flower_red", "flower_white")[int(rng.integers(0, 3))]
-        w.geom(f"{name}_flower", "ellipsoid", [0.04, 0.04, 0.02], top + [0, 0, height + 0.01], material=mats[flower],
-               group=GROUP_CLUTTER)
+        w.geom(f"{name}_flower", "mesh", None, base + [0, 0, top_z + height + 0.01], mesh=shared["flower"],
+               material=mats[flower], group=GROUP_CLUTTER)
 
 
 def _bench(w: MjcfWriter, name: str, x0: float, x1: float, y0: float, y1: float, rng: np.random.Generator,
-           mats: dict[str, str]) -> None:
-    """A greenhouse bench (top at 0.75 m) with a row of potted plants."""
+           mats: dict[str, str], shared: dict[str, str]) -> None:
+    """A greenhouse bench (top at 0.75 m) with a grid of potted plants."""
     top_z = 0.75
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     w.geom(f"{name}_top", "box", [(x1 - x0) / 2, (y1 - y0) / 2, 0.015], [cx, cy, top_z - 0.015],
@@ -110,7 +137,7 @@ def _bench(w: MjcfWriter, name: str, x0: float, x1: float, y0: float, y1: float,
         for j in range(ny):
             px = x0 + (i + 0.5) * (x1 - x0) / nx + rng.uniform(-0.03, 0.03)
             py = y0 + (j + 0.5) * (y1 - y0) / ny + rng.uniform(-0.03, 0.03)
-            _plant(w, f"{name}_plant{k}", np.array([px, py, top_z]), rng, mats)
+            _plant(w, f"{name}_plant{k}", np.array([px, py, top_z]), rng, mats, shared)
             k += 1
 
 
@@ -121,8 +148,6 @@ def build(rng: np.random.Generator) -> Scene:
     front_x = -BOARD_THICKNESS_M / 2
 
     trap_tex = w.png_texture("board_tex", textures.png_bytes(textures.sticky_trap_tile(rng, 512, cells=4)))
-    leaf_tex = w.png_texture("leaf_tex", textures.png_bytes(
-        textures.speckle_texture(rng, 64, (0.16, 0.42, 0.12), (0.10, 0.30, 0.10), scale_px=3.0)))
     mats = {
         "board": w.material("board", texture=trap_tex, specular=0.15, shininess=0.3),
         "whitefly": w.material("whitefly", (0.97, 0.97, 0.95, 1), specular=0.05),
@@ -134,7 +159,7 @@ def build(rng: np.random.Generator) -> Scene:
         "bench": w.material("bench", (0.75, 0.76, 0.78, 1), specular=0.2),
         "pot": w.material("pot", (0.62, 0.30, 0.16, 1)),
         "stem": w.material("stem", (0.20, 0.40, 0.12, 1)),
-        "leaf_a": w.material("leaf_a", texture=leaf_tex),
+        "leaf_a": w.material("leaf_a", (0.16, 0.42, 0.12, 1)),
         "leaf_b": w.material("leaf_b", (0.13, 0.45, 0.20, 1)),
         "flower_pink": w.material("flower_pink", (0.90, 0.40, 0.65, 1)),
         "flower_red": w.material("flower_red", (0.80, 0.10, 0.15, 1)),
@@ -159,7 +184,8 @@ def build(rng: np.random.Generator) -> Scene:
 
     # --- insects -----------------------------------------------------------------------------------------
     w.comment("insects (micro-targets)")
-    counts = {"whitefly": int(rng.integers(40, 71)), "thrips": int(rng.integers(8, 16)),
+    insect_meshes = _insect_meshes(w, rng)
+    counts = {"whitefly": int(rng.integers(80, 141)), "thrips": int(rng.integers(8, 16)),
               "fungus_gnat": int(rng.integers(3, 7))}
     margin = 0.012
     placed: list[np.ndarray] = []
@@ -173,13 +199,14 @@ def build(rng: np.random.Generator) -> Scene:
                 if all(np.linalg.norm(q - o) > 0.006 for o in placed):
                     break
             placed.append(q)
-            targets.append(_insect(w, f"{kind}{i:02d}", kind, q, rng.uniform(0, 2 * math.pi), rng, mats))
+            targets.append(_insect(w, f"{kind}{i:02d}", kind, q, rng.uniform(0, 2 * math.pi), rng, mats, insect_meshes))
 
     # --- benches with plants (clutter); the aisle in front of the board stays free --------------------------
     w.comment("benches and plants")
-    _bench(w, "bench_back", 0.35, 1.25, -1.6, 1.6, rng, mats)
-    _bench(w, "bench_left", -2.6, -0.2, 1.0, 1.9, rng, mats)
-    _bench(w, "bench_right", -2.6, -0.2, -1.9, -1.0, rng, mats)
+    shared = _shared_clutter_meshes(w)
+    _bench(w, "bench_back", 0.35, 1.25, -1.6, 1.6, rng, mats, shared)
+    _bench(w, "bench_left", -2.6, -0.2, 1.0, 1.9, rng, mats, shared)
+    _bench(w, "bench_right", -2.6, -0.2, -1.9, -1.0, rng, mats, shared)
     for i, y in enumerate((-2.4, 2.4)):
         w.geom(f"frame_pillar{i}", "box", [0.04, 0.04, 1.6], [1.8, y, 1.6], material=mats["bench"],
                group=GROUP_CLUTTER)
