@@ -27,16 +27,20 @@ from microinspect.sim.vehicle import (
 )
 
 DT = 0.004
+#: The two loop timings: one physics step per control step at 4 ms (the paper's Gazebo step), and the simulator's
+#: default, control at 120 Hz over four 1/480 s physics steps (zero-order hold).
+RATES = [pytest.param(DT, 1, id="4ms"), pytest.param(1 / 120, 4, id="120Hz-zoh")]
 
 
-def fly(params, ctrl, body, setpoint, yaw_sp, seconds, dt=DT, force_W=None):
+def fly(params, ctrl, body, setpoint, yaw_sp, seconds, dt=DT, force_W=None, substeps=1):
     """Close the loop with perfect estimates; returns time series of position, speed, tilt, yaw, thrusts."""
     n = int(round(seconds / dt))
     log = {k: [] for k in ("pos", "vel", "tilt", "yaw", "thrust")}
     for k in range(n):
         est = VehicleState(body.pos_W, body.vel_W, body.quat_wxyz, body.omega_B)
         f = ctrl.update(est, setpoint, yaw_sp, dt)
-        body.step(f, dt, force_W=None if force_W is None else force_W(k * dt))
+        for _ in range(substeps):
+            body.step(f, dt / substeps, force_W=None if force_W is None else force_W(k * dt))
         log["pos"].append(body.pos_W.copy())
         log["vel"].append(body.vel_W.copy())
         log["tilt"].append(tilt_angle_rad(body.quat_wxyz))
@@ -144,12 +148,13 @@ def test_rotor_dynamics_first_order_lag():
 # --- closed loop -------------------------------------------------------------------------------------------------
 
 
-def test_hover_holds_within_1cm():
+@pytest.mark.parametrize("dt, substeps", RATES)
+def test_hover_holds_within_1cm(dt, substeps):
     p = QuadParams()
     body = RigidBodyModel(p, [1.0, -2.0, 3.0], yaw_rad=0.4)
     ctrl = PositionController(p)
     sp = np.array([1.0, -2.0, 3.0])
-    log = fly(p, ctrl, body, sp, 0.4, 5.0)
+    log = fly(p, ctrl, body, sp, 0.4, 5.0, dt=dt, substeps=substeps)
     err = np.linalg.norm(log["pos"] - sp, axis=1)
     assert err.max() < 0.01
     np.testing.assert_allclose(log["thrust"][-1], p.hover_thrust_per_rotor_N, rtol=1e-3)
@@ -165,14 +170,15 @@ def test_hover_rejects_constant_wind_force_with_integrator():
     assert np.linalg.norm(log["pos"][-1] - sp) < 0.02
 
 
+@pytest.mark.parametrize("dt, substeps", RATES)
 @pytest.mark.parametrize("target", [(2.0, 0.0, 2.0), (0.0, -2.0, 2.0), (-1.2, 1.6, 2.0), (8.0, 0.0, 2.0)])
-def test_step_settles_within_speed_and_tilt_limits(target):
+def test_step_settles_within_speed_and_tilt_limits(target, dt, substeps):
     p = QuadParams()
     body = RigidBodyModel(p, [0.0, 0.0, 2.0])
     ctrl = PositionController(p, tilt_limit_deg=30.0, vel_limit_mps=1.0)
     sp = np.array(target)
     dist = np.linalg.norm(sp - body.pos_W)
-    log = fly(p, ctrl, body, sp, 0.0, dist / 1.0 + 8.0)
+    log = fly(p, ctrl, body, sp, 0.0, dist / 1.0 + 8.0, dt=dt, substeps=substeps)
     speed_xy = np.hypot(log["vel"][:, 0], log["vel"][:, 1])
     assert speed_xy.max() <= 1.0 * 1.01  # the limit, within 1 % of discrete-time tracking
     assert speed_xy.max() > 0.9  # and it does use the allowed speed (8 m step) or nearly (2 m)
@@ -217,7 +223,8 @@ def test_yaw_wraps_the_short_way():
     assert np.all(np.abs(log["yaw"]) > math.radians(150.0))
 
 
-def test_saturation_does_not_flip():
+@pytest.mark.parametrize("dt, substeps", RATES)
+def test_saturation_does_not_flip(dt, substeps):
     p = QuadParams()
     ctrl = PositionController(p)
     # Start upset: 60 deg roll, spinning, falling, with a far setpoint demanding everything at once.
@@ -225,9 +232,9 @@ def test_saturation_does_not_flip():
     body.quat_wxyz = np.array([math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0, 0.0])
     body.omega_B = np.array([3.0, -2.0, 4.0])
     body.vel_W = np.array([2.0, 0.0, -3.0])
-    log = fly(p, ctrl, body, np.array([50.0, -50.0, 30.0]), 2.5, 6.0)
+    log = fly(p, ctrl, body, np.array([50.0, -50.0, 30.0]), 2.5, 6.0, dt=dt, substeps=substeps)
     assert np.degrees(log["tilt"].max()) < 90.0
-    assert np.degrees(log["tilt"][int(1.0 / DT):].max()) <= 30.5  # back inside the tilt limit after 1 s
+    assert np.degrees(log["tilt"][int(1.0 / dt):].max()) <= 30.5  # back inside the tilt limit after 1 s
     assert np.all(log["thrust"] <= p.max_rotor_thrust_N + 1e-12) and np.all(log["thrust"] >= 0)
     assert log["pos"][:, 2].min() > 5.0  # it caught the fall
 
@@ -243,6 +250,18 @@ def test_controller_reset_forgets_integrators():
     fresh = ctrl.update(est, np.array([0.0, 0.0, 2.0]), 0.0, DT)
     assert not np.allclose(charged, fresh)
     np.testing.assert_allclose(fresh, p.hover_thrust_per_rotor_N, rtol=1e-9)
+
+
+def test_heavier_plant_than_tuned_still_settles():
+    """The simulator's vehicle carries a gimbal: 10-30 % more roll/pitch inertia than QuadParams says."""
+    p = QuadParams()
+    heavy = QuadParams(inertia_diag_kgm2=(0.029, 0.029, 0.046), motor_time_constant_s=0.03)
+    body = RigidBodyModel(heavy, [0.0, 0.0, 2.0])
+    log = fly(p, PositionController(p), body, np.array([2.0, 1.0, 2.5]), 1.0, 10.0, dt=1 / 120, substeps=4)
+    assert np.linalg.norm(log["pos"][-1] - [2.0, 1.0, 2.5]) < 0.01
+    assert np.hypot(log["vel"][:, 0], log["vel"][:, 1]).max() <= 1.01
+    # No sustained oscillation: the last second is quiet.
+    assert np.abs(np.diff(log["tilt"][-120:])).max() < 1e-3
 
 
 def test_same_inputs_same_outputs():

@@ -195,7 +195,8 @@ def test_closed_loop_wobble_follows_the_estimate_error():
         r = closed_loop_wobble(sigma, 60.0, seed=1)
         wob = float(np.sqrt(np.mean(r["wobble_std"][:2] ** 2)))
         err = float(np.sqrt(np.mean(r["est_err_std"][:2] ** 2)))
-        # The drone chases its estimate: the true position wanders by about the estimate error.
-        assert 0.5 * err < wob < 1.5 * err
+        # The drone chases its estimate: the true position wanders by about the estimate error, a little more
+        # (the estimate also jumps at each fix and the controller follows those jumps: ~1.2-1.4x here).
+        assert 0.8 * err < wob < 2.0 * err
         assert wob > prev
         prev = wob

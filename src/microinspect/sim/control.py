@@ -134,6 +134,19 @@ class VehicleState:
             raise InputError(f"VehicleState.quat_wxyz must be a non-zero quaternion (w, x, y, z) of shape (4,), got {self.quat_wxyz!r}")
         object.__setattr__(self, "quat_wxyz", q / n)
 
+    @classmethod
+    def _trusted(cls, pos_W: np.ndarray, vel_W: np.ndarray, quat_wxyz: np.ndarray, omega_B: np.ndarray) -> VehicleState:
+        """Build without validation (hot path; callers pass float arrays of the right shapes). Normalises q."""
+        self = object.__new__(cls)
+        n = math.sqrt(float(quat_wxyz @ quat_wxyz))
+        if not (n > 1e-6 and math.isfinite(n)):
+            raise InputError(f"VehicleState.quat_wxyz must be a non-zero finite quaternion, got {quat_wxyz!r}")
+        object.__setattr__(self, "pos_W", pos_W)
+        object.__setattr__(self, "vel_W", vel_W)
+        object.__setattr__(self, "quat_wxyz", quat_wxyz / n)
+        object.__setattr__(self, "omega_B", omega_B)
+        return self
+
     @property
     def W_R_B(self) -> np.ndarray:
         """Rotation matrix (3, 3) taking body (FLU) vectors to W."""

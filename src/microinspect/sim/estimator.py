@@ -396,7 +396,9 @@ class GpsImuEstimator:
             )
         if not self.exact and self.gyro_noise_radps > 0.0:
             w = w + self.gyro_noise_radps * self.rng.standard_normal(3)
-        return VehicleState(self._x[:, 0].copy(), self._x[:, 1].copy(), q, w)
+        if q.shape != (4,) or w.shape != (3,):
+            raise InputError(f"vehicle_state expects a (4,) quaternion and (3,) rates, got {q.shape} and {w.shape}")
+        return VehicleState._trusted(self._x[:, 0].copy(), self._x[:, 1].copy(), q, w.copy())
 
     # --- statistics --------------------------------------------------------------------------------------------
 

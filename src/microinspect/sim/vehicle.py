@@ -331,7 +331,10 @@ class RigidBodyModel:
         J = np.array(p.inertia_diag_kgm2)
         tau = wrench[1:] if torque_B is None else wrench[1:] + np.asarray(torque_B, dtype=float)
         w = self.omega_B
-        self.omega_B = w + dt * (tau - np.cross(w, J * w)) / J
+        Jw = J * w
+        # omega x J omega, written out (np.cross costs ~20 us on 3-vectors).
+        gyro = np.array([w[1] * Jw[2] - w[2] * Jw[1], w[2] * Jw[0] - w[0] * Jw[2], w[0] * Jw[1] - w[1] * Jw[0]])
+        self.omega_B = w + dt * (tau - gyro) / J
         self.vel_W = self.vel_W + dt * self.acc_W
         self.pos_W = self.pos_W + dt * self.vel_W
         # Body-rate rotation: q <- q (x) exp(omega dt / 2), exact for a constant rate over the step.
