@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import doctest
 import math
 
 import numpy as np
@@ -278,3 +279,33 @@ def test_yaw_quat_and_angles_roundtrip():
         q = yaw_quat_wxyz(yaw)
         assert abs(yaw_angle_rad(q) - yaw) < 1e-12
         assert tilt_angle_rad(q) < 1e-7
+
+
+def test_quaternion_sign_does_not_matter():
+    p = QuadParams()
+    q = np.array([0.9, 0.1, -0.2, 0.3])
+    a = PositionController(p).update(VehicleState([0, 0, 2.0], [0.1, 0, 0], q, [0.2, 0, 0.1]), [1, 0, 2.0], 0.5, DT)
+    b = PositionController(p).update(VehicleState([0, 0, 2.0], [0.1, 0, 0], -q, [0.2, 0, 0.1]), [1, 0, 2.0], 0.5, DT)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_module_doctests():
+    import microinspect.sim.control as control_mod
+    import microinspect.sim.disturbance as disturbance_mod
+    import microinspect.sim.vehicle as vehicle_mod
+
+    for mod in (vehicle_mod, control_mod, disturbance_mod):
+        result = doctest.testmod(mod)
+        assert result.attempted > 0 and result.failed == 0, mod.__name__
+
+
+def test_flight_modules_do_not_import_mujoco():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import microinspect.sim.vehicle, microinspect.sim.control, microinspect.sim.estimator, microinspect.sim.disturbance\n"
+        "assert 'mujoco' not in sys.modules, 'flight physics helpers must stay MuJoCo-free'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

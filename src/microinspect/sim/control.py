@@ -49,7 +49,8 @@ class ControlGains:
         att_yaw_p: yaw attitude gain (MC_YAW_P 2.8); as in PX4 it sets how much of the yaw error is corrected
             alongside the tilt (weight att_yaw_p / att_rp_p), so tilt always has priority.
         rate_rp_p, rate_rp_i, rate_rp_d: roll/pitch rate PID in angular acceleration per rate error: 1/s, 1/s^2, -
-            (PX4's MC_ROLLRATE_P 0.15 of normalised torque is about 25 1/s on an X500).
+            (PX4's MC_ROLLRATE_P 0.15 of normalised torque is some 20-40 1/s on an X500, depending on how
+            its mixer normalises).
         rate_yaw_p, rate_yaw_i: yaw rate PI (the yaw authority of drag torques is small).
         rate_int_limit_radps2: bound on each rate integrator (angular acceleration units).
         rate_d_cutoff_hz: low-pass on the angular acceleration used by the rate D term.

@@ -143,8 +143,8 @@ def mixer(params: QuadParams) -> np.ndarray:
     about the FLU body axes at the centre of mass.
 
     >>> A = mixer(QuadParams())
-    >>> np.round(A @ np.full(4, 5.0), 9)  # equal thrusts: pure lift, no torque
-    array([20.,  0.,  0.,  0.])
+    >>> (np.round(A @ np.full(4, 5.0), 9) + 0.0).tolist()  # equal thrusts: pure lift, no torque
+    [20.0, 0.0, 0.0, 0.0]
     """
     return params._A
 
