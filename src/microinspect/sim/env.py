@@ -1,0 +1,775 @@
+"""The simulation environment: a Gymnasium-like ``reset``/``step`` around the MuJoCo world.
+
+    env = SimEnv(SimConfig(scene="tree", gps_noise_m=0.5, seed=3))
+    obs = env.reset()                          # nav frame at t = 0
+    obs = env.step(GimbalCommand.body(pan_rad, tilt_rad))
+    rgb = env.render_inspection()              # (720, 1280, 3) uint8, expensive: on request only
+    truth = env.ground_truth()                 # what the pipeline must not see
+    model = env.true_model()                   # the true KinematicModel (zero-offsets folded)
+
+Time. The physics steps at ``physics_dt_s`` (default 1/360 s, implicitfast); every ``control_decimation`` physics
+steps (default 3: 120 Hz) the estimator fuses its sensors, the controller computes rotor thrusts from the
+*estimated* position and velocity (true attitude and rates, as a real IMU gives them nearly), the gimbal servo
+updates its targets and the disturbances and wind are applied. One :meth:`SimEnv.step` advances ``step_s``
+seconds (default one navigation frame period, 1/30 s, rounded to whole control periods); a navigation frame is
+rendered at the end of a step whenever one is due at ``nav_rate_hz``. With the defaults every step returns a
+frame. Reports (gimbal, attitude) describe the state at the end of the step.
+
+Frames: see :mod:`microinspect.sim.world` (W is ENU z-up, the MuJoCo body is FLU, N and I are OpenCV optical
+frames, G and G_t FRD). The observation speaks MAVLink: attitude as ATTITUDE (NED earth, FRD body), the gimbal as
+GIMBAL_DEVICE_ATTITUDE_STATUS (see :mod:`microinspect.sim.gimbal`). Ground truth (:class:`GroundTruth`) speaks W.
+
+Failures. A contact between any drone geom and the scene (or the ground) ends the run: the observation has
+``collision=True`` and ``terminated=True``, ``info["contacts"]`` names the geoms, and further ``step`` calls
+raise :class:`SimError` until :meth:`SimEnv.reset`.
+
+Determinism: the same config and seed give the same run, bit for bit (one numpy Generator per noise source,
+spawned from the seed; MuJoCo is deterministic on one machine).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from microinspect.errors import ConfigError, InputError, SimError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.transforms import RigidTransform, rot_y, rot_z
+from microinspect.pipeline.protocols import NavFrame, VehicleAttitude
+from microinspect.sim.gimbal import GimbalCommand, GimbalParams, GimbalReport, GimbalServo, qmul
+from microinspect.sim.world import F_R_B, NED_R_W, RenderSettings, RigGeometry, ServoParams, World
+
+Vec3 = tuple[float, float, float]
+
+#: The simulated rig (reference facts): navigation 640x480 at 120 deg HFOV, inspection 1280x720 at 12 deg.
+NAV_INTRINSICS = Intrinsics.from_hfov(640, 480, 120.0)
+INS_INTRINSICS = Intrinsics.from_hfov(1280, 720, 12.0)
+
+
+# --- configuration ----------------------------------------------------------------------------------------------
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DisturbanceConfig(_Model):
+    """A force applied at the centre of mass (sim/disturbance.py). The paper's: (-50, -100, 0) N in 'nav'."""
+
+    force_N: Vec3 = Field(description="force in `frame`, newtons")
+    frame: Literal["world", "body", "nav"] = Field("nav", description="world (W, z up), body (FLU) or nav (N optical)")
+    start_s: float = Field(ge=0.0, description="simulation time at which it starts")
+    duration_s: float = Field(0.004, gt=0.0, le=10.0, description="how long it acts (0.004 s: the paper's one step)")
+
+
+class WindConfig(_Model):
+    """Mean wind plus first-order gusts (sim/disturbance.py Wind)."""
+
+    mean_mps: Vec3 = Field((0.0, 0.0, 0.0), description="mean wind velocity in W, m/s")
+    gust_std_mps: float = Field(0.0, ge=0.0, le=10.0, description="gust standard deviation per axis, m/s")
+    correlation_time_s: float = Field(2.0, gt=0.0, description="gust correlation time, s")
+    drag_coeff: float = Field(0.06, ge=0.0, description="0.5 rho Cd A, N s^2/m^2")
+
+
+class GimbalConfig(_Model):
+    """The gimbal's behaviour and its (true) non-idealities."""
+
+    mode: Literal["lock", "follow"] = Field("lock", description="lock: horizon-stabilised; follow: body-relative")
+    max_rate_deg_s: float = Field(120.0, gt=0.0, le=1000.0, description="slew rate limit per axis")
+    zero_offset_deg: Vec3 = Field((0.0, 0.0, 0.0), description="boot bias (yaw, roll, pitch): true = reported + offset")
+    rotation_centre_offset_m: Vec3 = Field((0.0, 0.0, 0.0), description="induced translation Gt_t_G, metres")
+    mount_rotvec_deg: Vec3 = Field((0.0, 0.0, 0.0), description="camera mounting misalignment C_R_Gt as axis*angle")
+    mount_offset_m: Vec3 = Field((0.0, 0.0, 0.0), description="camera mounting offset C_t_Gt, metres")
+    initial_pitch_deg: float = Field(0.0, ge=-135.0, le=45.0, description="horizon pitch held at reset")
+
+    @field_validator("zero_offset_deg")
+    @classmethod
+    def _v_offset(cls, v):
+        if max(abs(x) for x in v) > 10.0:
+            raise ValueError("zero-offsets are small boot biases: expected at most 10 deg each")
+        return v
+
+    @field_validator("rotation_centre_offset_m", "mount_offset_m")
+    @classmethod
+    def _v_small(cls, v):
+        if math.sqrt(sum(x * x for x in v)) > 0.1:
+            raise ValueError("a mechanical offset of at most 0.1 m is expected")
+        return v
+
+    @field_validator("mount_rotvec_deg")
+    @classmethod
+    def _v_rot(cls, v):
+        if math.sqrt(sum(x * x for x in v)) > 10.0:
+            raise ValueError("a mounting misalignment of at most 10 deg is expected")
+        return v
+
+
+class RenderConfig(_Model):
+    """What the cameras render."""
+
+    nav: bool = Field(True, description="render navigation RGB + depth frames at nav_rate_hz")
+    segmentation: bool = Field(False, description="also render ground-truth segmentation with every nav frame")
+    shadows: bool = Field(False, description="sun shadows (about 3x the render cost on a software renderer)")
+    min_depth_m: float = Field(0.2, gt=0.0, description="navigation depth below this is NaN (too close)")
+    max_depth_m: float = Field(19.0, gt=0.0, description="navigation depth beyond this (or no return) is +inf")
+
+
+class SimConfig(_Model):
+    """Everything that defines a simulation run (validated; an error names the field)."""
+
+    scene: str = Field("tree", description="scene name: tree, car or trap")
+    scene_seed: int = Field(0, ge=0, description="seed of the scene's layout (fixed for the life of an env)")
+    seed: int = Field(0, ge=0, description="seed of the noise (GPS, IMU, wind); reset(seed=...) overrides it")
+    gps_noise_m: float = Field(0.0, ge=0.0, le=10.0, description="GPS position noise sigma per axis, metres")
+    gps_rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="GPS fix rate")
+    physics_dt_s: float = Field(1.0 / 360.0, ge=0.0002, le=0.004, description="MuJoCo time step (2.8 ms)")
+    control_decimation: int = Field(3, ge=1, le=20, description="physics steps per control/estimator step (120 Hz)")
+    step_s: float | None = Field(None, gt=0.0, le=10.0, description="time one step() advances; default 1/nav_rate_hz")
+    nav_rate_hz: float = Field(30.0, gt=0.0, le=120.0, description="navigation camera frame rate")
+    disturbances: tuple[DisturbanceConfig, ...] = Field((), description="timed forces")
+    wind: WindConfig | None = Field(None, description="wind with gusts (None: still air)")
+    gimbal: GimbalConfig = Field(default_factory=GimbalConfig)
+    render: RenderConfig = Field(default_factory=RenderConfig)
+    tilt_limit_deg: float = Field(30.0, gt=0.0, lt=90.0, description="controller tilt limit (PX4 MPC_TILTMAX_AIR)")
+    vel_limit_mps: float = Field(1.0, gt=0.0, le=20.0, description="controller horizontal speed limit")
+
+    @field_validator("scene")
+    @classmethod
+    def _v_scene(cls, v):
+        from microinspect.sim.scenes import SCENES
+
+        if v not in SCENES and v != "probe":
+            raise ValueError(f"unknown scene {v!r}; expected one of: {', '.join(SCENES)}")
+        return v
+
+    @property
+    def control_dt_s(self) -> float:
+        return self.physics_dt_s * self.control_decimation
+
+    @classmethod
+    def build(cls, **kwargs) -> SimConfig:
+        """Like the constructor, but a bad value raises :class:`ConfigError` naming the field (for CLIs)."""
+        try:
+            return cls(**kwargs)
+        except ValidationError as e:
+            first = e.errors()[0]
+            where = ".".join(str(x) for x in first["loc"]) or "config"
+            raise ConfigError(f"simulator config: {where}: {first['msg']}") from None
+
+
+# --- observations -----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class AttitudeReport:
+    """The vehicle attitude as MAVLink ATTITUDE gives it: FRD body in NED, ZYX Euler angles, body rates.
+
+    Attributes:
+        stamp_s, time_boot_ms: simulation time.
+        roll_rad, pitch_rad, yaw_rad: ZYX Euler angles of ``NED_R_B`` (yaw clockwise from North).
+        rollspeed_rad_s, pitchspeed_rad_s, yawspeed_rad_s: body (FRD) angular rates.
+        quat_wxyz: (4,) ``NED_R_B`` as (w, x, y, z) (ATTITUDE_QUATERNION).
+    """
+
+    stamp_s: float
+    time_boot_ms: int
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rollspeed_rad_s: float
+    pitchspeed_rad_s: float
+    yawspeed_rad_s: float
+    quat_wxyz: tuple[float, float, float, float]
+
+    def to_protocol(self) -> VehicleAttitude:
+        """The pipeline's VehicleAttitude."""
+        return VehicleAttitude(self.stamp_s, self.roll_rad, self.pitch_rad, self.yaw_rad)
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What the pipeline may see after a step.
+
+    Attributes:
+        t_s: simulation time.
+        nav: the navigation frame (rgb (480, 640, 3) uint8, depth_m (480, 640) float32 along the optical axis:
+            NaN closer than min_depth_m, +inf beyond max_depth_m or where nothing is hit) when one was due, else None.
+        gimbal: the gimbal's GIMBAL_DEVICE_ATTITUDE_STATUS.
+        attitude: the vehicle's ATTITUDE.
+        collision: the drone touched the scene during this step (the run is over).
+        terminated: no further steps are possible (collision).
+        info: extras: ``contacts`` [(drone geom, scene geom)], ``steps`` physics steps taken.
+    """
+
+    t_s: float
+    nav: NavFrame | None
+    gimbal: GimbalReport
+    attitude: AttitudeReport
+    collision: bool = False
+    terminated: bool = False
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """What the pipeline must not see: true poses, gimbal angles, estimator error, segmentation, the scene.
+
+    Attributes:
+        t_s: simulation time.
+        W_T_B: FRD body pose in W; ``W_T_N``, ``W_T_G``, ``W_T_Gt``, ``W_T_I`` likewise (N, I optical frames).
+        G_R_Gt: (3, 3) true body-relative gimbal orientation.
+        joint_angles_rad: (3,) true (yaw, roll, pitch) joint angles; ``reported_joint_angles_rad`` what the
+            gimbal believes (true minus zero-offset).
+        pos_W, vel_W: (3,) true position and velocity of the centre of mass.
+        est_pos_W, est_vel_W: (3,) what the controller sees; ``est_error_W`` = est_pos_W - pos_W.
+        setpoint_pos_W: (3,) the vehicle position setpoint.
+        nav_stamp_s: time of the last navigation frame (None before the first).
+        nav_depth_m: (H, W) float32 true depth of the last frame (+inf where nothing is hit, no range limits).
+        nav_segmentation: (H, W) int32 geom ids of the last frame (-1: none), or None when not rendered.
+        nav_target_mask: (H, W) bool target-surface pixels; ``nav_micro_ids`` (H, W) int32 micro-target index
+            into ``scene.micro_targets`` (-1: none). None with the segmentation.
+        scene: the scene (target geoms, micro-targets, start pose).
+        collided: the run ended in a contact.
+    """
+
+    t_s: float
+    W_T_B: RigidTransform
+    W_T_N: RigidTransform
+    W_T_G: RigidTransform
+    W_T_Gt: RigidTransform
+    W_T_I: RigidTransform
+    G_R_Gt: np.ndarray
+    joint_angles_rad: np.ndarray
+    reported_joint_angles_rad: np.ndarray
+    pos_W: np.ndarray
+    vel_W: np.ndarray
+    est_pos_W: np.ndarray
+    est_vel_W: np.ndarray
+    est_error_W: np.ndarray
+    setpoint_pos_W: np.ndarray
+    nav_stamp_s: float | None
+    nav_depth_m: np.ndarray | None
+    nav_segmentation: np.ndarray | None
+    nav_target_mask: np.ndarray | None
+    nav_micro_ids: np.ndarray | None
+    scene: object
+    collided: bool
+
+
+@dataclass(frozen=True)
+class Command:
+    """One step's command.
+
+    Attributes:
+        gimbal: a gimbal setpoint (None: keep the last).
+        position_W: (3,) vehicle position setpoint in W (None: keep; the scenario holds the stand-off waypoint).
+        yaw_rad: vehicle heading setpoint about +z_W (None: keep).
+    """
+
+    gimbal: GimbalCommand | None = None
+    position_W: tuple[float, float, float] | None = None
+    yaw_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class TrueParameters:
+    """Everything raw about the simulated rig (see :meth:`SimEnv.true_parameters`)."""
+
+    K_nav: Intrinsics
+    K_ins: Intrinsics
+    B_T_N: RigidTransform
+    B_t_G: np.ndarray
+    G_T_N: RigidTransform
+    Gt_t_G: np.ndarray
+    C_T_Gt: RigidTransform
+    zero_offset_rad: tuple[float, float, float]
+    gimbal_mode: str
+    max_rate_rad_s: tuple[float, float, float]
+    roll_limit_rad: float
+    pitch_limits_rad: tuple[float, float]
+    servo: ServoParams
+    physics_dt_s: float
+    control_dt_s: float
+    notes: tuple[str, ...]
+
+    def to_dict(self) -> dict:
+        return {
+            "K_nav": self.K_nav.to_dict(), "K_ins": self.K_ins.to_dict(), "B_T_N": self.B_T_N.matrix.tolist(),
+            "B_t_G": self.B_t_G.tolist(), "G_T_N": self.G_T_N.matrix.tolist(), "Gt_t_G": self.Gt_t_G.tolist(),
+            "C_T_Gt": self.C_T_Gt.matrix.tolist(), "zero_offset_deg": np.degrees(self.zero_offset_rad).tolist(),
+            "gimbal_mode": self.gimbal_mode, "max_rate_deg_s": np.degrees(self.max_rate_rad_s).tolist(),
+            "roll_limit_deg": math.degrees(self.roll_limit_rad),
+            "pitch_limits_deg": np.degrees(self.pitch_limits_rad).tolist(),
+            "physics_dt_s": self.physics_dt_s, "control_dt_s": self.control_dt_s, "notes": list(self.notes),
+        }
+
+
+# --- the environment --------------------------------------------------------------------------------------------
+
+#: Quaternions (w, x, y, z) of NED_R_W (half-turn about (1, 1, 0)/sqrt 2) and F_R_B (half-turn about x).
+_Q_NED_W = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
+_Q_F_B = (0.0, 1.0, 0.0, 0.0)
+
+
+def _ned_attitude(q) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of the FRD body in NED from MuJoCo's FLU-in-ENU quaternion (w, x, y, z).
+
+    With R = W_R_F, ``NED_R_B = NED_R_W R F_R_B`` has entries (2,0) = -R20, (2,1) = R21, (2,2) = R22,
+    (0,0) = R10, (1,0) = R00, so the ZYX angles follow without building the matrix.
+    """
+    w, x, y, z = q
+    r00 = 1 - 2 * (y * y + z * z)
+    r10 = 2 * (x * y + w * z)
+    r20 = 2 * (x * z - w * y)
+    r21 = 2 * (y * z + w * x)
+    r22 = 1 - 2 * (x * x + y * y)
+    return math.atan2(r21, r22), math.asin(max(-1.0, min(1.0, r20))), math.atan2(r00, r10)
+
+
+class SimEnv:
+    """The simulated drone, gimbal and cameras in one scene (see the module docstring).
+
+    Args:
+        config: the run's configuration.
+        scene: a scene object to use instead of ``config.scene`` (tests; e.g. :func:`world.probe_scene`).
+        rig: the camera/gimbal placement (default :class:`RigGeometry`); the gimbal config's offsets replace
+            its ``Gt_t_G`` and ``C_T_Gt``.
+    """
+
+    def __init__(self, config: SimConfig | None = None, *, scene=None, rig: RigGeometry | None = None):
+        from microinspect.sim.control import PositionController
+        from microinspect.sim.vehicle import QuadParams
+
+        if config is None:
+            config = SimConfig()
+        if not isinstance(config, SimConfig):
+            raise InputError(f"SimEnv needs a SimConfig, got {type(config).__name__}")
+        self.config = config
+        if scene is None:
+            if config.scene == "probe":
+                from microinspect.sim.world import probe_scene
+
+                scene = probe_scene()
+            else:
+                from microinspect.sim.scenes import build_scene
+
+                scene = build_scene(config.scene, np.random.default_rng(config.scene_seed))
+        gc = config.gimbal
+        base = rig or RigGeometry()
+        # The gimbal config's offsets, when set, replace the rig's (the config is what CLIs and YAML drive).
+        Gt_t_G = np.array(gc.rotation_centre_offset_m) if any(gc.rotation_centre_offset_m) else base.Gt_t_G
+        C_T_Gt = base.C_T_Gt
+        if any(gc.mount_rotvec_deg) or any(gc.mount_offset_m):
+            C_T_Gt = RigidTransform.from_rotvec(np.radians(gc.mount_rotvec_deg), gc.mount_offset_m)
+        self.rig = RigGeometry(B_t_N=base.B_t_N, B_R_N=base.B_R_N, B_t_G=base.B_t_G, Gt_t_G=Gt_t_G, C_T_Gt=C_T_Gt)
+        self.params = QuadParams()
+        self.servo_params = ServoParams()
+        self.gimbal_params = GimbalParams(
+            mode=gc.mode, max_rate_rad_s=(math.radians(gc.max_rate_deg_s),) * 3,
+            zero_offset_rad=tuple(math.radians(v) for v in gc.zero_offset_deg),
+            roll_limit_rad=self.servo_params.roll_limit_rad, pitch_limits_rad=self.servo_params.pitch_limits_rad,
+        )
+        self.K_nav = NAV_INTRINSICS
+        self.K_ins = INS_INTRINSICS
+        self.world = World(scene, self.params, self.rig, self.servo_params, self.K_nav, self.K_ins,
+                           physics_dt_s=config.physics_dt_s, render=RenderSettings(shadows=config.render.shadows))
+        self.scene = scene
+        self.control_dt_s = config.control_dt_s
+        step_s = config.step_s if config.step_s is not None else 1.0 / config.nav_rate_hz
+        self.controls_per_step = max(1, int(round(step_s / self.control_dt_s)))
+        self.step_s = self.controls_per_step * self.control_dt_s
+        self._controller = PositionController(self.params, tilt_limit_deg=config.tilt_limit_deg,
+                                              vel_limit_mps=config.vel_limit_mps)
+        self._servo = GimbalServo(self.gimbal_params)
+        self._nav_renderer = None
+        self._ins_renderer = None
+        self._seg_renderer_ok = True
+        self._overview_renderer = None
+        self._F_R_N = F_R_B @ self.rig.B_R_N
+        self._reset_done = False
+
+    # --- lifecycle --------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> Observation:
+        """Start a run at the scene's stand-off waypoint, hovering, gimbal level ahead; returns the first frame.
+
+        Args:
+            seed: noise seed for this run (default ``config.seed``); the scene layout stays as built.
+        """
+        from microinspect.sim.disturbance import DisturbanceSchedule, ForceDisturbance, Wind
+        from microinspect.sim.estimator import GpsImuEstimator
+
+        cfg = self.config
+        seed = cfg.seed if seed is None else seed
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InputError(f"seed: expected a non-negative integer, got {seed!r}")
+        self.seed = int(seed)
+        est_ss, wind_ss = np.random.SeedSequence(self.seed).spawn(2)
+        start = np.asarray(self.scene.start_position_W, dtype=float)
+        yaw = float(self.scene.start_yaw_rad)
+        self._sp_pos = start.copy()
+        self._sp_yaw = yaw
+        self._servo.reset((0.0, math.radians(cfg.gimbal.initial_pitch_deg)))
+        self._last_target = self._servo.update(0.0, 0.0, 0.0, np.zeros(3))
+        self.world.reset_state(start, yaw, self._last_target)
+        self._controller.reset()
+        self._est = GpsImuEstimator(cfg.gps_noise_m, np.random.default_rng(est_ss), gps_rate_hz=cfg.gps_rate_hz)
+        self._est.reset(start, np.zeros(3), t=0.0, settled=True, dt=self.control_dt_s)
+        self._dist = DisturbanceSchedule(
+            ForceDisturbance(tuple(d.force_N), d.frame, d.start_s, d.duration_s) for d in cfg.disturbances)
+        self._wind = None
+        if cfg.wind is not None:
+            w = cfg.wind
+            self._wind = Wind(w.mean_mps, w.gust_std_mps, w.correlation_time_s, np.random.default_rng(wind_ss),
+                              drag_coeff=w.drag_coeff)
+        self._k = 0  # control steps taken
+        self._nav_seq = 0
+        self._next_nav_k = 0
+        self._terminated = False
+        self._collided = False
+        self._contacts: list = []
+        self._last_nav = None
+        self._last_nav_k = None
+        self._last_depth_true = None
+        self._last_seg = None
+        self._reset_done = True
+        self._wobble = _Welford()
+        return self._observe(physics_steps=0)
+
+    def close(self) -> None:
+        """Free the renderers (call from the thread that rendered)."""
+        for r in (self._nav_renderer, self._ins_renderer, self._overview_renderer):
+            if r is not None:
+                r.close()
+        self._nav_renderer = self._ins_renderer = self._overview_renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def t_s(self) -> float:
+        return self._k * self.control_dt_s
+
+    # --- stepping ---------------------------------------------------------------------------------------------
+    def step(self, command: Command | GimbalCommand | None = None) -> Observation:
+        """Apply ``command`` and advance ``step_s`` seconds (see the module docstring)."""
+        if not self._reset_done:
+            raise SimError("call reset() before step()")
+        if self._terminated:
+            raise SimError(f"the run ended at t = {self.t_s:.3f} s (collision: {self._contacts[:2]}); call reset()")
+        if isinstance(command, GimbalCommand):
+            command = Command(gimbal=command)
+        if command is not None and not isinstance(command, Command):
+            raise InputError(f"step: expected a Command, a GimbalCommand or None, got {type(command).__name__}")
+        w = self.world
+        d = w.data
+        a = w.qadr_free
+        va = w.vadr_free
+        if command is not None:
+            if command.position_W is not None:
+                p = np.asarray(command.position_W, dtype=float)
+                if p.shape != (3,) or not np.all(np.isfinite(p)):
+                    raise InputError(f"Command.position_W: expected 3 finite numbers (W, metres), got {command.position_W!r}")
+                self._sp_pos = p
+            if command.yaw_rad is not None:
+                if not math.isfinite(command.yaw_rad):
+                    raise InputError(f"Command.yaw_rad: expected a finite angle, got {command.yaw_rad!r}")
+                self._sp_yaw = float(command.yaw_rad)
+            if command.gimbal is not None:
+                roll, pitch, _ = _ned_attitude(d.qpos[a + 3:a + 7].tolist())
+                self._servo.command(command.gimbal, roll, pitch)
+        mujoco = w._mujoco
+        m = w.model
+        dt = self.control_dt_s
+        nsub = self.config.control_decimation
+        ctrl_rotor = w.act_rotor
+        ctrl_gimbal = w.act_gimbal
+        qg = w.qadr_gimbal
+        body = w.drone_body
+        est, ctrl, servo = self._est, self._controller, self._servo
+        ff = self.servo_params.kv_Nms_per_rad / self.servo_params.kp_Nm_per_rad / dt
+        dist, wind = self._dist, self._wind
+        sp, sp_yaw = self._sp_pos, self._sp_yaw
+        have_dist = len(dist) > 0
+        steps = 0
+        for _ in range(self.controls_per_step):
+            t = self._k * dt
+            q = d.qpos[a + 3:a + 7]
+            omega = d.qvel[va + 3:va + 6]
+            state = est.vehicle_state(q, omega)
+            d.ctrl[ctrl_rotor] = ctrl.update(state, sp, sp_yaw, dt)
+            roll, pitch, _ = _ned_attitude(q.tolist())
+            target = servo.update(dt, roll, pitch, d.qpos[qg])
+            # A position servo with damping lags a moving reference by kv/kp times its rate; leading the
+            # setpoint by that much makes it a PD on the reference's position and velocity.
+            lead = [(x - x0) * ff for x, x0 in zip(target, self._last_target)]
+            self._last_target = target
+            d.ctrl[ctrl_gimbal] = [x + y for x, y in zip(target, lead)]
+            if have_dist or wind is not None:
+                F = np.zeros(3)
+                if have_dist and dist.active(t, dt):
+                    W_R_F = d.xmat[body].reshape(3, 3)
+                    F += dist.force_W(t, W_R_F, W_R_F @ self._F_R_N, dt)
+                if wind is not None:
+                    wind.step(dt)
+                    F += wind.force_W(d.qvel[va:va + 3])
+                d.xfrc_applied[body, :3] = F
+            vel0 = d.qvel[va:va + 3].copy()
+            mujoco.mj_step(m, d, nsub)
+            steps += nsub
+            self._k += 1
+            vel1 = d.qvel[va:va + 3]
+            est.step(self._k * dt, dt, d.qpos[a:a + 3], vel1, (vel1 - vel0) / dt)
+            self._wobble.add(d.qpos[a:a + 3])
+            if d.ncon:  # static scene geoms never touch each other: a contact involves the drone
+                contacts = w.drone_contacts()
+                if contacts:
+                    self._contacts = contacts
+                    self._collided = True
+                    self._terminated = True
+                    break
+        return self._observe(physics_steps=steps)
+
+    def _observe(self, physics_steps: int) -> Observation:
+        w = self.world
+        d = w.data
+        w._mujoco.mj_forward(w.model, d)
+        t = self.t_s
+        nav = None
+        if self.config.render.nav and self._k >= self._next_nav_k and not self._collided:
+            nav = self._render_nav(t)
+            period = 1.0 / self.config.nav_rate_hz
+            self._nav_seq += 1
+            self._next_nav_k = int(math.ceil((self._nav_seq * period - 1e-9) / self.control_dt_s))
+        info = {"steps": physics_steps}
+        if self._collided:
+            info["contacts"] = list(self._contacts)
+        return Observation(t_s=t, nav=nav, gimbal=self._gimbal_report(t), attitude=self._attitude(t),
+                           collision=self._collided, terminated=self._terminated, info=info)
+
+    # --- reports ----------------------------------------------------------------------------------------------
+    def _body_rates_frd(self) -> np.ndarray:
+        w = self.world
+        return F_R_B @ w.data.qvel[w.vadr_free + 3:w.vadr_free + 6]
+
+    def _attitude(self, t: float) -> AttitudeReport:
+        w = self.world
+        a = w.qadr_free
+        q_WF = w.data.qpos[a + 3:a + 7].tolist()
+        roll, pitch, yaw = _ned_attitude(q_WF)
+        p, q, r = self._body_rates_frd().tolist()
+        quat = qmul(qmul(_Q_NED_W, q_WF), _Q_F_B)
+        if quat[0] < 0:
+            quat = tuple(-v for v in quat)
+        return AttitudeReport(t, int(round(t * 1000)), roll, pitch, yaw, p, q, r, tuple(float(v) for v in quat))
+
+    def _gimbal_report(self, t: float) -> GimbalReport:
+        w = self.world
+        d = w.data
+        roll, pitch, yaw = _ned_attitude(d.qpos[w.qadr_free + 3:w.qadr_free + 7].tolist())
+        p, q, r = self._body_rates_frd().tolist()
+        cp = math.cos(pitch)
+        yaw_rate = (q * math.sin(roll) + r * math.cos(roll)) / cp if abs(cp) > 1e-6 else 0.0
+        # Angular velocity of G_t relative to V, in V: world rate -> NED -> V (Rz(yaw)^T), minus the heading rate.
+        wx, wy, wz = d.cvel[w.gimbal_link_body, :3].tolist()
+        nx, ny, nz = wy, wx, -wz  # NED_R_W
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        omega_V = np.array([cy * nx + sy * ny, -sy * nx + cy * ny, nz - yaw_rate])
+        return self._servo.report(t, w.gimbal_joint_angles(), roll, pitch, omega_V, yaw, yaw_rate)
+
+    # --- rendering --------------------------------------------------------------------------------------------
+    def _renderer(self, which: str):
+        from microinspect.sim.render import CameraRenderer
+
+        w = self.world
+        if which == "nav":
+            if self._nav_renderer is None:
+                self._nav_renderer = CameraRenderer(w.model, w.cam_nav, self.K_nav.width, self.K_nav.height)
+            return self._nav_renderer
+        if which == "ins":
+            if self._ins_renderer is None:
+                self._ins_renderer = CameraRenderer(w.model, w.cam_ins, self.K_ins.width, self.K_ins.height)
+            return self._ins_renderer
+        if self._overview_renderer is None:
+            self._overview_renderer = CameraRenderer(w.model, w.cam_overview, 640, 480, show_groups=(0, 1, 2, 3))
+        return self._overview_renderer
+
+    def _render_nav(self, t: float) -> NavFrame:
+        r = self._renderer("nav")
+        rgb, depth_true = r.render(self.world.data, rgb=True, depth=True)
+        depth = depth_true.copy()
+        rc = self.config.render
+        depth[depth > rc.max_depth_m] = np.inf
+        depth[depth < rc.min_depth_m] = np.nan
+        self._last_depth_true = depth_true
+        self._last_seg = r.segmentation(self.world.data) if rc.segmentation else None
+        self._last_nav_k = self._k
+        frame = NavFrame(rgb=rgb, depth_m=depth, stamp_s=t, seq=self._nav_seq)
+        self._last_nav = frame
+        return frame
+
+    def render_inspection(self) -> np.ndarray:
+        """The inspection camera's view now: (720, 1280, 3) uint8 RGB (tens of milliseconds: call on capture)."""
+        self._require_reset()
+        return self._renderer("ins").render(self.world.data)[0]
+
+    def render_inspection_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of the inspection view now: depth (720, 1280) float32 metres along I's axis (+inf: no
+        hit) and geom ids (720, 1280) int32 (-1: none). For coverage evaluation, not for the pipeline."""
+        self._require_reset()
+        r = self._renderer("ins")
+        return r.render(self.world.data, rgb=False, depth=True)[1], r.segmentation(self.world.data)
+
+    def render_nav_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth of the navigation view now (whether or not a frame is due): depth (480, 640) float32
+        metres along N's axis (+inf: no hit, no range limits) and geom ids (480, 640) int32 (-1: none)."""
+        self._require_reset()
+        r = self._renderer("nav")
+        return r.render(self.world.data, rgb=False, depth=True)[1], r.segmentation(self.world.data)
+
+    def masks(self, geom_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Target-surface mask (H, W) bool and micro-target index (H, W) int32 (-1: none) of a geom-id image."""
+        ids = np.asarray(geom_ids)
+        valid = ids >= 0
+        target = np.zeros(ids.shape, dtype=bool)
+        target[valid] = self.world.target_geom[ids[valid]]
+        micro = np.full(ids.shape, -1, dtype=np.int32)
+        micro[valid] = self.world.micro_index[ids[valid]]
+        return target, micro
+
+    def render_overview(self) -> np.ndarray:
+        """A third-person view of the drone at the target (640x480 RGB, drone geoms drawn), for contact sheets."""
+        self._require_reset()
+        return self._renderer("overview").render(self.world.data)[0]
+
+    def _require_reset(self):
+        if not self._reset_done:
+            raise SimError("call reset() first")
+
+    # --- ground truth -----------------------------------------------------------------------------------------
+    def ground_truth(self) -> GroundTruth:
+        """True poses, gimbal, estimator error, last nav frame's depth and segmentation (kept apart from obs).
+
+        Segmentation is rendered with every frame when ``render.segmentation`` is set; otherwise it is rendered
+        here on request, which is exact only while the state is still that of the last frame (no step since).
+        """
+        self._require_reset()
+        w = self.world
+        d = w.data
+        seg = self._last_seg
+        if seg is None and self._last_nav is not None and self._last_nav_k == self._k:
+            seg = self._renderer("nav").segmentation(d)
+            self._last_seg = seg
+        target = micro = None
+        if seg is not None:
+            target, micro = self.masks(seg)
+        W_T_G = w.W_T_G()
+        W_T_Gt = w.W_T_Gt()
+        a, va = w.qadr_free, w.vadr_free
+        pos = d.qpos[a:a + 3].copy()
+        q = w.gimbal_joint_angles()
+        return GroundTruth(
+            t_s=self.t_s, W_T_B=w.W_T_B(), W_T_N=w.W_T_camera(w.cam_nav), W_T_G=W_T_G, W_T_Gt=W_T_Gt,
+            W_T_I=w.W_T_camera(w.cam_ins), G_R_Gt=W_T_G.R.T @ W_T_Gt.R, joint_angles_rad=q,
+            reported_joint_angles_rad=self._servo.believed_angles(q), pos_W=pos, vel_W=d.qvel[va:va + 3].copy(),
+            est_pos_W=self._est.pos_W, est_vel_W=self._est.vel_W, est_error_W=self._est.pos_W - pos,
+            setpoint_pos_W=self._sp_pos.copy(),
+            nav_stamp_s=None if self._last_nav is None else self._last_nav.stamp_s,
+            nav_depth_m=self._last_depth_true, nav_segmentation=seg, nav_target_mask=target, nav_micro_ids=micro,
+            scene=self.scene, collided=self._collided,
+        )
+
+    def estimator_stats(self) -> dict:
+        """The estimator's error spread since reset (sim/estimator.py) plus the true position wobble about its
+        mean: ``wobble_std_m`` [x, y, z] and ``wobble_rms_m`` (3-D), the figures that make runs comparable."""
+        self._require_reset()
+        s = dict(self._est.stats())
+        std = self._wobble.std()
+        s["wobble_std_m"] = std.tolist()
+        s["wobble_rms_m"] = float(np.sqrt((std ** 2).sum()))
+        s["max_offset_from_setpoint_m"] = float(self._wobble.max_dist(self._sp_pos))
+        return s
+
+    # --- calibration truth ------------------------------------------------------------------------------------
+    def true_parameters(self) -> TrueParameters:
+        """Everything raw: intrinsics, mounting, gimbal zero-offsets, offsets, limits, servo and time steps."""
+        gp = self.gimbal_params
+        notes = []
+        if gp.zero_offset_rad[1] != 0.0:
+            notes.append("roll zero-offset cannot be folded into the kinematic model; true_model() ignores it")
+        return TrueParameters(
+            K_nav=self.K_nav, K_ins=self.K_ins, B_T_N=self.rig.B_T_N, B_t_G=self.rig.B_t_G.copy(),
+            G_T_N=self.rig.G_T_N, Gt_t_G=self.rig.Gt_t_G.copy(), C_T_Gt=self.rig.C_T_Gt,
+            zero_offset_rad=gp.zero_offset_rad, gimbal_mode=gp.mode, max_rate_rad_s=gp.max_rate_rad_s,
+            roll_limit_rad=gp.roll_limit_rad, pitch_limits_rad=gp.pitch_limits_rad, servo=self.servo_params,
+            physics_dt_s=self.config.physics_dt_s, control_dt_s=self.control_dt_s, notes=tuple(notes),
+        )
+
+    def true_model(self, *, fold_zero_offsets: bool = True) -> KinematicModel:
+        """The true kinematic model for *reported* gimbal angles (what a perfect calibration would find).
+
+        The gimbal sits at ``Rz(b_yaw) G_R_Gt_reported Ry(b_pitch)`` (yaw outermost, pitch innermost), so the
+        zero-offsets fold exactly (geometry/kinematics.py): ``G_T_N <- Rz(b_yaw)^T G_T_N`` (rotation and
+        translation), ``C_R_Gt <- C_R_Gt Ry(b_pitch)^T`` and ``Gt_t_G <- Ry(b_pitch) Gt_t_G``. With
+        ``fold_zero_offsets=False`` the model is the raw geometry (for true joint angles).
+        """
+        base = self.rig.kinematic_model(self.K_nav, self.K_ins)
+        if not fold_zero_offsets:
+            return base
+        by, _, bp = self.gimbal_params.zero_offset_rad
+        Rz_b = RigidTransform(rot_z(by))
+        G_T_N = Rz_b.inverse() @ base.G_T_N
+        C_T_Gt = RigidTransform(base.C_T_Gt.R @ rot_y(bp).T, base.C_T_Gt.t)
+        return KinematicModel(base.K_nav, base.K_ins, G_T_N, rot_y(bp) @ base.Gt_t_G, C_T_Gt)
+
+    def pointing_angles(self, p_W, *, reported: bool = True) -> GimbalCommand:
+        """Body-relative pan/tilt that put the world point ``p_W`` (3,) on the inspection principal point now,
+        with the true model (exact solver with offsets); for scripted views and tests."""
+        from microinspect.geometry.pointing import point_at
+
+        p = np.asarray(p_W, dtype=float)
+        gt = self.ground_truth()
+        model = self.true_model(fold_zero_offsets=reported)
+        p_N = gt.W_T_N.inverse() @ p
+        if p_N[2] <= 0:
+            raise InputError(f"point {p.tolist()} is behind the navigation camera")
+        uv = self.K_nav.project(p_N)
+        ang = point_at(model, uv, float(p_N[2]))
+        return GimbalCommand.body(ang.pan_rad, ang.tilt_rad)
+
+
+class _Welford:
+    """Running mean/variance of positions (3,) and the largest distance from a point (for wobble figures)."""
+
+    def __init__(self):
+        self.n = 0
+        self.mean = np.zeros(3)
+        self.m2 = np.zeros(3)
+        self._pts_max: list = []
+
+    def add(self, p) -> None:
+        self.n += 1
+        delta = p - self.mean
+        self.mean = self.mean + delta / self.n
+        self.m2 = self.m2 + delta * (p - self.mean)
+        if self.n % 12 == 0:
+            self._pts_max.append(np.array(p))
+
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.m2 / max(self.n - 1, 1))
+
+    def max_dist(self, c) -> float:
+        if not self._pts_max:
+            return 0.0
+        return float(np.max(np.linalg.norm(np.array(self._pts_max) - c, axis=1)))
+
+
+__all__ = [
+    "AttitudeReport", "Command", "DisturbanceConfig", "GimbalConfig", "GroundTruth", "INS_INTRINSICS",
+    "NAV_INTRINSICS", "Observation", "RenderConfig", "SimConfig", "SimEnv", "TrueParameters", "WindConfig",
+]
