@@ -1,0 +1,686 @@
+"""MAVLink gimbal protocol v2 client (pymavlink, MAVLink 2, dialect common): the ``mavlink`` gimbal link.
+
+The companion computer talks to the autopilot's gimbal manager (PX4: the autopilot component, with MNT_MODE_IN
+and MNT_MODE_OUT set to MAVLink gimbal protocol v2), as a ground station would:
+
+* HEARTBEAT out at 1 Hz as MAV_TYPE_ONBOARD_CONTROLLER, from ``source_system`` / ``source_component`` (by
+  default sysid 1, the vehicle's usual id, and MAV_COMP_ID_ONBOARD_COMPUTER); the vehicle (target system) is the
+  first autopilot heartbeat heard unless configured, the gimbal manager the sender of GIMBAL_MANAGER_STATUS /
+  INFORMATION (else the autopilot component).
+* Control: MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE with primary sysid/compid -2 ("set itself in control") and the
+  secondary -1 ("leave unchanged"), acknowledged by COMMAND_ACK (timeout, retries; a refusal raises LinkError);
+  on close -3 ("remove control if currently in control"), after a neutral setpoint if asked.
+  GIMBAL_MANAGER_STATUS says who is in control: someone else (a pilot's ground station) makes the link "lost"
+  until :meth:`MavlinkGimbalLink.take_control` is called again; nobody (the manager restarted) is re-requested.
+* Setpoints: GIMBAL_MANAGER_SET_PITCHYAW, pitch and yaw in radians, rates NaN ("ignored"), flags ROLL_LOCK |
+  PITCH_LOCK (roll and pitch relative to the horizon, what a stabilised gimbal holds) | YAW_IN_VEHICLE_FRAME
+  (yaw relative to the vehicle heading; no YAW_LOCK, which would make yaw relative to North).
+* Reports: GIMBAL_DEVICE_ATTITUDE_STATUS (quaternion and angular velocity; yaw in the vehicle frame or, with
+  YAW_IN_EARTH_FRAME, or YAW_LOCK when neither frame flag is set, in the earth frame, turned to the vehicle frame
+  with ``delta_yaw`` or the vehicle's yaw), ATTITUDE (roll, pitch, yaw of the body), GIMBAL_MANAGER_INFORMATION
+  (angle limits, requested once with MAV_CMD_REQUEST_MESSAGE; setpoints are clipped to them).
+
+Time: ``time_boot_ms`` of each sender is mapped to the robot clock by a
+:class:`~microinspect.gimbal.timeline.BootClock` per component: a fixed ``clock_offset_s`` (0 in the simulator,
+where boot time is simulation time) or, with ``estimate_clock_offset=True``, an estimate from receive times on
+the link's clock (use it on a drone whose frames are stamped with the companion computer's clock, and for a
+gimbal device with its own boot clock). Timeouts and the 1 Hz heartbeat run on the link's clock too (``clock``:
+the simulator's clock in lockstep, ``time.monotonic`` by default); blocking waits (connect, take_control) are
+bounded on the wall clock so that they end even when nobody advances a simulated clock.
+
+Receiving, two ways (pick with ``background``):
+
+* ``background=False`` (default): nothing runs behind the caller's back. Every public call drains what the
+  socket holds without blocking (``auto_poll``), or call :meth:`~TimelineGimbalLink.poll` once per frame. Blocking
+  waits take a ``pump`` callable, run between reads, so a peer stepped in the same thread (the simulator's MAVLink
+  endpoint, a test peer) can answer. This is the mode for lockstep with the simulator.
+* ``background=True``: a daemon thread reads the connection, so a slow frame cannot let a serial buffer overflow;
+  the public calls only take a lock.
+
+``MAVLINK20=1`` is set in the environment before pymavlink is imported (pymavlink reads it to pick its MAVLink 2
+message set); do not import pymavlink with a different setting before this module.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink: it picks its v1 or v2 dialect modules from this variable
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from microinspect.errors import InputError, LinkError, MissingDependencyError  # noqa: E402
+from microinspect.gimbal.links import GimbalLimits, TimelineGimbalLink  # noqa: E402
+from microinspect.gimbal.timeline import BootClock, GimbalReport  # noqa: E402
+from microinspect.pipeline.protocols import VehicleAttitude  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+#: Flags of every GIMBAL_MANAGER_SET_PITCHYAW: roll and pitch relative to the horizon, yaw to the vehicle heading.
+SETPOINT_FLAGS = (mavlink.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
+                  | mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
+
+# Heartbeats of these are not a vehicle's (pymavlink's own rule, plus cameras).
+_NOT_VEHICLE_TYPES = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
+                      mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_CAMERA}
+
+_RESULT_HINTS = {
+    mavlink.MAV_RESULT_DENIED: "another controller may hold gimbal control, or the manager does not allow it",
+    mavlink.MAV_RESULT_UNSUPPORTED: ("the autopilot has no gimbal protocol v2 manager: on PX4 set MNT_MODE_IN and "
+                                     "MNT_MODE_OUT to MAVLink gimbal protocol v2 and reboot"),
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "the manager is busy; try again",
+    mavlink.MAV_RESULT_FAILED: "the manager failed to apply it",
+}
+
+
+def result_name(result: int) -> str:
+    """The MAV_RESULT name of a COMMAND_ACK result."""
+    entry = mavlink.enums["MAV_RESULT"].get(int(result))
+    return entry.name if entry is not None else f"MAV_RESULT {result}"
+
+
+def yaw_frame_from_device_flags(flags: int) -> str:
+    """"vehicle" or "earth": the frame of a GIMBAL_DEVICE_ATTITUDE_STATUS yaw, by the message's rules.
+
+    YAW_IN_VEHICLE_FRAME or YAW_IN_EARTH_FRAME decide; with neither set (older gimbals), YAW_LOCK means earth.
+    """
+    if flags & mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME:
+        return "vehicle"
+    if flags & mavlink.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME:
+        return "earth"
+    return "earth" if flags & mavlink.GIMBAL_DEVICE_FLAGS_YAW_LOCK else "vehicle"
+
+
+@dataclass(frozen=True)
+class ControlStatus:
+    """Who controls the gimbal (GIMBAL_MANAGER_STATUS) and when that was heard (link clock)."""
+
+    primary_sysid: int
+    primary_compid: int
+    secondary_sysid: int
+    secondary_compid: int
+    flags: int
+    received_s: float
+
+
+def _float(x) -> float:
+    return float(x) if x is not None else float("nan")
+
+
+class MavlinkGimbalLink(TimelineGimbalLink):
+    """Gimbal protocol v2 client; body-relative to the pipeline, horizon-relative on the wire.
+
+    Opening the link opens the socket or serial port only; :meth:`connect` waits for the vehicle and
+    :meth:`take_control` takes the gimbal (``microinspect.pipeline.registry.create("gimbal", "mavlink", ...)``
+    does all three).
+
+    Args:
+        url: ``udpin:HOST:PORT`` (listen), ``udpout:HOST:PORT`` (send first), ``tcp:HOST:PORT``, or a serial
+            device path (``/dev/ttyTHS1``, ``/dev/ttyACM0``) with ``baud``.
+        baud: serial baud rate.
+        source_system, source_component: our ids (a companion computer: the vehicle's sysid and
+            MAV_COMP_ID_ONBOARD_COMPUTER).
+        target_system: the vehicle's sysid; discovered from its heartbeat when None.
+        target_component: the gimbal manager's compid; discovered when None.
+        gimbal_device_id: the gimbal device to address and listen to (0: all / any).
+        clock: the robot clock (see :class:`~microinspect.gimbal.links.TimelineGimbalLink`).
+        clock_offset_s: robot time minus the senders' boot time (fixed mode).
+        estimate_clock_offset: estimate that offset per sender from receive times (see BootClock).
+        heartbeat_timeout_s: no vehicle heartbeat for this long is a lost link.
+        attitude_timeout_s, report_timeout_s: likewise for ATTITUDE and GIMBAL_DEVICE_ATTITUDE_STATUS.
+        heartbeat_interval_s: our heartbeat period.
+        command_timeout_s, command_retries: COMMAND_ACK wait per try, and the number of tries.
+        setpoint_flags: GIMBAL_MANAGER_FLAGS of the setpoints (default :data:`SETPOINT_FLAGS`).
+        message_rates_hz: ask the autopilot to stream these messages at these rates (MAV_CMD_SET_MESSAGE_INTERVAL
+            on connect, not waited for), e.g. ``{"ATTITUDE": 50, "GIMBAL_DEVICE_ATTITUDE_STATUS": 20}``.
+        background: read in a background thread instead of on each call (see the module docstring).
+        reopen_interval_s: after a connection error (a serial cable pulled), how often to try to reopen.
+        **kwargs: :class:`~microinspect.gimbal.links.TimelineGimbalLink` options (neutral_on_close, auto_poll,
+            G_R_B, latency_log_interval_s, the timeline's limits).
+
+    Raises:
+        InputError: a malformed URL or option.
+        LinkError: the port cannot be opened.
+        MissingDependencyError: a serial device without pyserial installed.
+    """
+
+    def __init__(self, url: str, *, baud: int = 921600, source_system: int = 1,
+                 source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, target_system: int | None = None,
+                 target_component: int | None = None, gimbal_device_id: int = 0,
+                 clock: Callable[[], float] | None = None, clock_offset_s: float = 0.0,
+                 estimate_clock_offset: bool = False, heartbeat_timeout_s: float = 3.0,
+                 attitude_timeout_s: float = 0.5, report_timeout_s: float = 1.0, heartbeat_interval_s: float = 1.0,
+                 command_timeout_s: float = 1.0, command_retries: int = 3, setpoint_flags: int = SETPOINT_FLAGS,
+                 message_rates_hz: dict[str, float] | None = None, background: bool = False,
+                 reopen_interval_s: float = 1.0, **kwargs):
+        super().__init__(clock=clock, attitude_timeout_s=attitude_timeout_s, report_timeout_s=report_timeout_s,
+                         **kwargs)
+        if not isinstance(url, str) or not url:
+            raise InputError("MAVLink url: expected 'udpin:HOST:PORT', 'udpout:HOST:PORT', 'tcp:HOST:PORT' or a "
+                             f"serial device, got {url!r}")
+        for name, v, lo, hi in (("source_system", source_system, 1, 255),
+                                ("source_component", source_component, 1, 255),
+                                ("gimbal_device_id", gimbal_device_id, 0, 255)):
+            if not (isinstance(v, int) and lo <= v <= hi):
+                raise InputError(f"{name} must be an integer in {lo}..{hi}, got {v!r}")
+        for name, v in (("heartbeat_timeout_s", heartbeat_timeout_s), ("heartbeat_interval_s", heartbeat_interval_s),
+                        ("command_timeout_s", command_timeout_s), ("reopen_interval_s", reopen_interval_s)):
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise InputError(f"{name} must be > 0 seconds, got {v!r}")
+        if not (isinstance(command_retries, int) and command_retries >= 1):
+            raise InputError(f"command_retries must be an integer >= 1, got {command_retries!r}")
+        self.url = url
+        self.baud = int(baud)
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self._configured_target_component = target_component
+        self.gimbal_device_id = gimbal_device_id
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.heartbeat_interval_s = float(heartbeat_interval_s)
+        self.command_timeout_s = float(command_timeout_s)
+        self.command_retries = command_retries
+        self.setpoint_flags = int(setpoint_flags)
+        self.message_rates_hz = dict(message_rates_hz or {})
+        for name in self.message_rates_hz:
+            if f"MAVLINK_MSG_ID_{name}" not in vars(mavlink):
+                raise InputError(f"message_rates_hz: unknown MAVLink message {name!r}")
+        self.reopen_interval_s = float(reopen_interval_s)
+        self._clock_offset_s = float(clock_offset_s)
+        self._estimate_clock = bool(estimate_clock_offset)
+        self._boot_clocks: dict[tuple[int, int], BootClock] = {}
+        self._autopilot_component: int | None = None
+        self._manager_component: int | None = None
+        self._last_heartbeat_rx: float | None = None
+        self._last_heartbeat_tx: float | None = None
+        self._acks: dict[int, tuple[int, float]] = {}
+        self.control: ControlStatus | None = None
+        self._want_control = False
+        self._control_ack_s: float | None = None
+        self._rerequest_s: float | None = None
+        self._conn_error: str | None = None
+        self._last_reopen_try: float | None = None
+        self._clock_warned = False
+        self._failure_flags = 0
+        self.counts: dict[str, int] = {}
+        self._cv = threading.Condition(self._lock)
+        self._close_timeout_s = 0.5
+        self._close_pump: Callable[[], object] | None = None
+        self._background = bool(background)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._conn = self._open()
+        if self._background:
+            self._thread = threading.Thread(target=self._rx_loop, name=f"mavlink-rx {url}", daemon=True)
+            self._thread.start()
+
+    # --- transport -----------------------------------------------------------------------------------------
+    def _open(self):
+        url = self.url
+        is_net = url.startswith(("udpin:", "udpout:", "tcp:"))
+        if not is_net:
+            if url.startswith(("udp:", "tcpin:", "udpbcast:", "mcast:", "ws")):
+                raise InputError(f"MAVLink url {url!r}: use udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT "
+                                 "or a serial device")
+            try:
+                import serial  # noqa: F401  (pymavlink imports it only when opening)
+            except ImportError:
+                raise MissingDependencyError("pyserial", "serial", f"MAVLink over the serial device {url}") from None
+            if not os.path.exists(url):
+                raise LinkError(f"serial device {url} does not exist: check the cable and the device name "
+                                "(e.g. /dev/ttyTHS1 on a Jetson, /dev/ttyACM0 for USB)")
+        else:
+            hostport = url.split(":", 1)[1]
+            host, _, port = hostport.rpartition(":")
+            if not host or not port.isdigit():
+                raise InputError(f"MAVLink url {url!r}: expected {url.split(':')[0]}:HOST:PORT, "
+                                 "e.g. udpin:0.0.0.0:14540")
+        try:
+            conn = mavutil.mavlink_connection(url, baud=self.baud, source_system=self.source_system,
+                                              source_component=self.source_component, dialect="common")
+        except Exception as e:  # sockets and serial raise OSError; pyserial's SerialException is one
+            raise LinkError(f"cannot open MAVLink connection {url}: {e}") from e
+        self._conn_error = None
+        return conn
+
+    def _connection_failed(self, err: Exception) -> None:
+        self._conn_error = f"connection error on {self.url}: {err}; reopening every {self.reopen_interval_s:.1f} s"
+        log.warning("%s", self._conn_error)
+        try:
+            if self._conn is not None:
+                self._conn.close()
+        except Exception:  # already broken
+            pass
+        self._conn = None
+
+    def _try_reopen(self) -> None:
+        mono = time.monotonic()
+        if self._last_reopen_try is not None and mono - self._last_reopen_try < self.reopen_interval_s:
+            return
+        self._last_reopen_try = mono
+        try:
+            self._conn = self._open()
+        except (LinkError, MissingDependencyError) as e:
+            self._conn_error = f"{e}; retrying every {self.reopen_interval_s:.1f} s"
+            return
+        log.info("MAVLink connection %s reopened", self.url)
+        self._send_heartbeat()
+        if self._want_control:
+            self._request_control()
+
+    def _send(self, fn_name: str, *args) -> bool:
+        conn = self._conn
+        if conn is None:
+            return False
+        try:
+            getattr(conn.mav, fn_name)(*args)
+        except Exception as e:  # a dead serial port or a closed socket
+            self._connection_failed(e)
+            return False
+        if getattr(conn, "portdead", False):
+            self._connection_failed(OSError("serial port is dead"))
+            return False
+        return True
+
+    def _send_heartbeat(self) -> bool:
+        return self._send("heartbeat_send", mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                          0, 0, mavlink.MAV_STATE_ACTIVE)
+
+    def _send_command(self, command: int, params, confirmation: int = 0) -> bool:
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        return self._send("command_long_send", self.target_system or 0, self.manager_component, command,
+                          confirmation, *p)
+
+    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> bool:
+        if self.target_system is None:
+            return False
+        flags = self.setpoint_flags | (mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL if neutral else 0)
+        nan = float("nan")
+        return self._send("gimbal_manager_set_pitchyaw_send", self.target_system, self.manager_component, flags,
+                          self.gimbal_device_id, float(pitch_rad), float(yaw_rad), nan, nan)
+
+    @property
+    def manager_component(self) -> int:
+        """The gimbal manager's compid: configured, else the sender of its status, else the autopilot's."""
+        for c in (self._configured_target_component, self._manager_component, self._autopilot_component):
+            if c is not None:
+                return c
+        return mavlink.MAV_COMP_ID_AUTOPILOT1
+
+    # --- receiving -----------------------------------------------------------------------------------------
+    def _receive(self, now_s: float) -> int:
+        if self._background and threading.current_thread() is not self._thread:
+            return 0  # the thread reads; callers only see its results
+        if self._conn is None:
+            self._try_reopen()
+            if self._conn is None:
+                return 0
+        n = 0
+        for _ in range(10000):  # bounded: a flood must not stall the frame
+            try:
+                msg = self._conn.recv_match(blocking=False)
+            except Exception as e:
+                self._connection_failed(e)
+                break
+            if msg is None:
+                break
+            n += 1
+            try:
+                self._handle(msg, now_s)
+            except InputError as e:  # a malformed message (NaN quaternion, ...) is skipped, not fatal
+                self._count("malformed")
+                log.debug("skipped %s: %s", msg.get_type(), e)
+        if n:
+            self._cv.notify_all()
+        return n
+
+    def _count(self, key: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _boot_clock(self, src: tuple[int, int]) -> BootClock:
+        bc = self._boot_clocks.get(src)
+        if bc is None:
+            bc = self._boot_clocks[src] = BootClock(self._clock_offset_s, estimate=self._estimate_clock)
+        return bc
+
+    def _handle(self, msg, now_s: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._count("bad_data")
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == (self.source_system, self.source_component):
+            return
+        self._count(mtype)
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg, src, now_s)
+            return
+        if self.target_system is None or src[0] != self.target_system:
+            return  # another vehicle, or one not identified yet
+        handler = {
+            "ATTITUDE": self._on_attitude_msg,
+            "GIMBAL_DEVICE_ATTITUDE_STATUS": self._on_device_attitude,
+            "GIMBAL_MANAGER_STATUS": self._on_manager_status,
+            "GIMBAL_MANAGER_INFORMATION": self._on_manager_information,
+            "COMMAND_ACK": self._on_ack,
+        }.get(mtype)
+        if handler is not None:
+            handler(msg, src, now_s)
+
+    def _on_heartbeat(self, msg, src, now_s: float) -> None:
+        vehicle_like = (msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID and msg.type not in _NOT_VEHICLE_TYPES
+                        and src[1] != mavlink.MAV_COMP_ID_GIMBAL)
+        if self.target_system is None and vehicle_like:
+            self.target_system = src[0]
+            log.info("vehicle found on %s: sysid %d, autopilot compid %d", self.url, src[0], src[1])
+        if src[0] != self.target_system:
+            return
+        if self._autopilot_component is None and vehicle_like:
+            self._autopilot_component = src[1]
+        if src[1] == self._autopilot_component:
+            self._last_heartbeat_rx = now_s
+
+    def _on_attitude_msg(self, msg, src, now_s: float) -> None:
+        stamp = self._boot_clock(src).to_robot(msg.time_boot_ms * 1e-3, now_s)
+        self._on_attitude(VehicleAttitude(stamp, float(msg.roll), float(msg.pitch), float(msg.yaw)), now_s)
+
+    def _on_device_attitude(self, msg, src, now_s: float) -> None:
+        dev = self.gimbal_device_id
+        if dev and src[1] != dev and getattr(msg, "gimbal_device_id", 0) != dev:
+            return
+        stamp = self._boot_clock(src).to_robot(msg.time_boot_ms * 1e-3, now_s)
+        newest_att = self.timeline.attitude.newest_s
+        if not self._clock_warned and newest_att is not None and abs(stamp - newest_att) > 1.0:
+            self._clock_warned = True
+            log.warning("gimbal reports from %d/%d are stamped %.1f s away from the vehicle attitude: the gimbal "
+                        "has its own boot clock; use estimate_clock_offset=True", src[0], src[1], stamp - newest_att)
+        if msg.failure_flags != self._failure_flags:
+            self._failure_flags = msg.failure_flags
+            if msg.failure_flags:
+                log.warning("gimbal %d/%d reports failure flags 0x%x (GIMBAL_DEVICE_ERROR_FLAGS)",
+                            *src, msg.failure_flags)
+        w = [_float(msg.angular_velocity_x), _float(msg.angular_velocity_y), _float(msg.angular_velocity_z)]
+        report = GimbalReport(stamp, list(msg.q), yaw_frame_from_device_flags(msg.flags), w,
+                              delta_yaw_rad=_float(getattr(msg, "delta_yaw", None)),
+                              delta_yaw_velocity_rad_s=_float(getattr(msg, "delta_yaw_velocity", None)),
+                              flags=int(msg.flags), source=f"{src[0]}/{src[1]}")
+        self._on_report(report, now_s)
+
+    def _on_manager_status(self, msg, src, now_s: float) -> None:
+        if self.gimbal_device_id and msg.gimbal_device_id not in (0, self.gimbal_device_id):
+            return
+        if self._manager_component is None:
+            self._manager_component = src[1]
+        self.control = ControlStatus(msg.primary_control_sysid, msg.primary_control_compid,
+                                     msg.secondary_control_sysid, msg.secondary_control_compid, msg.flags, now_s)
+
+    def _on_manager_information(self, msg, src, now_s: float) -> None:
+        if self.gimbal_device_id and msg.gimbal_device_id not in (0, self.gimbal_device_id):
+            return
+        if self._manager_component is None:
+            self._manager_component = src[1]
+        self.limits = GimbalLimits(_float(msg.pitch_min), _float(msg.pitch_max), _float(msg.yaw_min),
+                                   _float(msg.yaw_max), _float(msg.roll_min), _float(msg.roll_max))
+        log.info("gimbal limits: pitch %.1f..%.1f deg, yaw %.1f..%.1f deg", *(math.degrees(v) for v in (
+            self.limits.pitch_min_rad, self.limits.pitch_max_rad, self.limits.yaw_min_rad, self.limits.yaw_max_rad)))
+
+    def _on_ack(self, msg, src, now_s: float) -> None:
+        ts, tc = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        if (ts and ts != self.source_system) or (tc and tc != self.source_component):
+            return  # an answer to someone else's command
+        self._acks[int(msg.command)] = (int(msg.result), now_s)
+        if msg.command == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and self._rerequest_s is not None:
+            # The answer to a re-request sent without waiting (after a reconnect or a manager restart).
+            self._rerequest_s = None
+            if msg.result == mavlink.MAV_RESULT_ACCEPTED:
+                self._control_ack_s = now_s
+                log.info("gimbal control taken back")
+            else:
+                log.warning("gimbal control re-request refused: %s", result_name(msg.result))
+
+    # --- periodic work and loss ----------------------------------------------------------------------------
+    def _housekeeping(self, now_s: float) -> None:
+        last = self._last_heartbeat_tx
+        if last is None or now_s - last >= self.heartbeat_interval_s or now_s < last:
+            if self._send_heartbeat():
+                self._last_heartbeat_tx = now_s
+
+    def _request_control(self) -> None:
+        """Ask for control without waiting; :meth:`_on_ack` takes the answer."""
+        self._rerequest_s = self.now_s()
+        self._send_command(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, [-2, -2, -1, -1, 0, 0, self.gimbal_device_id])
+
+    def _extra_reason(self, now_s: float) -> str | None:
+        if self._conn is None:
+            return self._conn_error or f"connection {self.url} closed"
+        if self.target_system is None or self._last_heartbeat_rx is None:
+            return f"no heartbeat from a vehicle on {self.url} yet"
+        if now_s < self._last_heartbeat_rx:
+            self._last_heartbeat_rx = now_s
+        age = now_s - self._last_heartbeat_rx
+        if age > self.heartbeat_timeout_s:
+            return (f"no heartbeat from vehicle {self.target_system} for {age:.2f} s "
+                    f"(timeout {self.heartbeat_timeout_s:.2f} s)")
+        st = self.control
+        # Only a status heard after our request was acknowledged says anything about our control.
+        if (self._want_control and st is not None and self._control_ack_s is not None
+                and st.received_s >= self._control_ack_s):
+            ours = (st.primary_sysid, st.primary_compid) == (self.source_system, self.source_component)
+            if not ours:
+                if (st.primary_sysid, st.primary_compid) == (0, 0):
+                    last = self._rerequest_s
+                    if last is None or now_s - last > self.command_timeout_s or now_s < last:
+                        log.info("gimbal control was released by the manager; requesting it again")
+                        self._request_control()
+                    return "gimbal control released by the manager; requesting it again"
+                return (f"gimbal control held by sysid {st.primary_sysid} compid {st.primary_compid} "
+                        "(another controller took it; call take_control() to take it back)")
+        return None
+
+    # --- blocking steps ------------------------------------------------------------------------------------
+    def _wait_step(self, pump: Callable[[], object] | None) -> None:
+        if pump is not None:
+            pump()
+        if self._background:
+            with self._cv:
+                self._cv.wait(0.01)
+            self.poll()
+            return
+        conn = self._conn
+        if conn is not None:
+            try:
+                conn.select(0.002 if pump is not None else 0.02)
+            except Exception:  # a closed descriptor: poll() reports it
+                pass
+        else:
+            time.sleep(0.01)
+        self.poll()
+
+    def _wait_for(self, predicate: Callable[[], bool], timeout_s: float, pump) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                if predicate():
+                    return True
+            if time.monotonic() >= deadline:
+                return False
+            self._wait_step(pump)
+
+    def connect(self, timeout_s: float = 5.0, *, pump: Callable[[], object] | None = None) -> None:
+        """Wait for the vehicle's heartbeat (announcing ourselves first), then ask for the gimbal's limits.
+
+        Raises:
+            LinkError: no vehicle heartbeat within ``timeout_s`` (wall clock).
+        """
+        self._send_heartbeat()
+        if not self._wait_for(lambda: self._last_heartbeat_rx is not None, timeout_s, pump):
+            hint = ("for a serial link check the device and the baud rate" if not self.url.startswith(("udp", "tcp"))
+                    else "check the address and that the autopilot sends MAVLink there (PX4: a mavlink instance "
+                         "in onboard mode on that port)")
+            raise LinkError(f"no vehicle heartbeat on {self.url} within {timeout_s:.1f} s: {hint}")
+        with self._lock:
+            self._send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, [mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION])
+            for name, hz in self.message_rates_hz.items():
+                interval_us = 1e6 / hz if hz > 0 else -1
+                self._send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                   [vars(mavlink)[f"MAVLINK_MSG_ID_{name}"], interval_us])
+
+    def command_with_ack(self, command: int, params, *, timeout_s: float | None = None, retries: int | None = None,
+                         pump: Callable[[], object] | None = None) -> int:
+        """Send a COMMAND_LONG to the gimbal manager and wait for its COMMAND_ACK; the MAV_RESULT.
+
+        Each try waits ``timeout_s`` (wall clock; IN_PROGRESS extends it) and is resent with the confirmation
+        count raised.
+
+        Raises:
+            LinkError: no vehicle yet, or no acknowledgement after all tries.
+        """
+        timeout = self.command_timeout_s if timeout_s is None else float(timeout_s)
+        tries = self.command_retries if retries is None else int(retries)
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        if self.target_system is None:
+            raise LinkError(f"{name}: no vehicle known yet on {self.url}; call connect() first")
+        for attempt in range(tries):
+            self.poll()  # drain a backlog first, so that the answer finds room in the receive buffer
+            with self._lock:
+                self._acks.pop(command, None)
+                self._send_command(command, params, confirmation=attempt)
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                with self._lock:
+                    ack = self._acks.pop(command, None)
+                if ack is not None:
+                    if ack[0] == mavlink.MAV_RESULT_IN_PROGRESS:
+                        deadline = time.monotonic() + timeout
+                        continue
+                    return ack[0]
+                self._wait_step(pump)
+            log.info("%s: no COMMAND_ACK within %.2f s (try %d of %d)", name, timeout, attempt + 1, tries)
+        raise LinkError(f"{name}: no COMMAND_ACK from {self.target_system}/{self.manager_component} after {tries} "
+                        f"tries of {timeout:.1f} s; is the gimbal manager running (PX4: MNT_MODE_IN/OUT set to "
+                        "MAVLink gimbal protocol v2)?")
+
+    def take_control(self, *, timeout_s: float | None = None, retries: int | None = None,
+                     pump: Callable[[], object] | None = None) -> None:
+        """Become the gimbal's primary controller (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, sysid/compid -2).
+
+        Raises:
+            LinkError: refused (the MAV_RESULT and what it usually means) or not acknowledged.
+        """
+        if self.target_system is None:
+            self.connect(timeout_s=5.0 if timeout_s is None else timeout_s, pump=pump)
+        result = self.command_with_ack(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+                                       [-2, -2, -1, -1, 0, 0, self.gimbal_device_id],
+                                       timeout_s=timeout_s, retries=retries, pump=pump)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"gimbal manager {self.target_system}/{self.manager_component} refused control "
+                            f"(MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE): {result_name(result)}: "
+                            f"{_RESULT_HINTS.get(result, 'see the autopilot log')}")
+        with self._lock:
+            self._want_control = True
+            self._rerequest_s = None
+            self._control_ack_s = self.now_s()
+        log.info("gimbal control taken (%d/%d in primary control)", self.source_system, self.source_component)
+
+    def release_control(self, *, timeout_s: float | None = None, retries: int | None = None,
+                        pump: Callable[[], object] | None = None) -> bool:
+        """Give control back (sysid/compid -3, "remove control if currently in control"); True if accepted."""
+        with self._lock:
+            self._want_control = False
+        try:
+            result = self.command_with_ack(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+                                           [-3, -3, -1, -1, 0, 0, self.gimbal_device_id],
+                                           timeout_s=timeout_s, retries=retries, pump=pump)
+        except LinkError as e:
+            log.warning("gimbal control release not acknowledged: %s", e)
+            return False
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            log.warning("gimbal control release refused: %s", result_name(result))
+        return result == mavlink.MAV_RESULT_ACCEPTED
+
+    @property
+    def has_control(self) -> bool | None:
+        """Whether the manager's last status names us in primary control (None before any status)."""
+        st = self.control
+        if st is None:
+            return None
+        return (st.primary_sysid, st.primary_compid) == (self.source_system, self.source_component)
+
+    def reconnect(self, timeout_s: float = 5.0, *, pump: Callable[[], object] | None = None) -> None:
+        """Close and reopen the connection, forget the buffers, wait for the vehicle and take control again if
+        we had it.
+
+        Raises:
+            LinkError: as :meth:`connect` and :meth:`take_control`.
+        """
+        with self._lock:
+            want = self._want_control
+            if self._conn is not None:
+                try:
+                    self._conn.close()
+                except Exception:  # already broken
+                    pass
+            self._conn = None
+            self.timeline.clear()
+            self._last_rx = {"attitude": None, "report": None}
+            self._last_heartbeat_rx = None
+            self._boot_clocks.clear()
+            self.control = None
+            self._conn = self._open()
+        self.connect(timeout_s, pump=pump)
+        if want:
+            self.take_control(pump=pump)
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            conn = self._conn
+            if conn is not None:
+                try:
+                    conn.select(0.02)
+                except Exception:  # closed while waiting: the next round sees it
+                    pass
+            else:
+                self._stop.wait(0.05)
+            with self._lock:
+                if self._closed or self._stop.is_set():
+                    break
+                now = self.now_s()
+                self._receive(now)
+                self._housekeeping(now)
+                self._update_loss(now)
+                self._cv.notify_all()
+
+    def close(self, neutral: bool | None = None, *, timeout_s: float = 0.5,
+              pump: Callable[[], object] | None = None) -> None:
+        """Neutral setpoint (default ``neutral_on_close``), release control (-3, waiting ``timeout_s`` for the
+        ACK), stop the reader, close the port. Never raises for a lost link; idempotent."""
+        self._close_timeout_s = float(timeout_s)
+        self._close_pump = pump
+        super().close(neutral)
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def _close_transport(self, neutral: bool) -> None:
+        try:
+            if self._conn is not None and self.target_system is not None:
+                if neutral:
+                    self._send_setpoint(0.0, 0.0, neutral=True)
+                if self._want_control:
+                    self.release_control(timeout_s=self._close_timeout_s, retries=1, pump=self._close_pump)
+        except Exception as e:  # closing must always finish
+            log.warning("while closing the gimbal link: %s", e)
+        finally:
+            self._stop.set()  # the reader exits at its next round; close() joins it outside the lock
+            conn, self._conn = self._conn, None
+            if conn is not None:
+                try:
+                    conn.close()
+                except Exception:
+                    pass
