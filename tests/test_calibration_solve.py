@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from microinspect.calibration.pnp import estimate_pose, reprojection_rms
-from microinspect.calibration.samples import CalibrationSample, MarkerObservation
+from microinspect.calibration.samples import MarkerObservation
 from microinspect.calibration.solve import (
-    METHODS, CalibrationResult, _prepare, _Problem, _G_T_M_from_ins, calibrate, chordal_mean, mounting_observable,
+    METHODS, CalibrationResult, _G_T_M_from_ins, _prepare, _Problem, calibrate, chordal_mean, mounting_observable,
+    reproject,
 )
 from microinspect.calibration.synthetic import make_scenario, observe
 from microinspect.calibration.targets import CharucoTarget, MarkerTarget
@@ -275,10 +276,27 @@ def test_jacobian_follows_the_declared_sparsity(K_nav, K_ins, G_T_N, rng):
 
 
 def test_result_is_usable_for_reports(K_nav, K_ins, G_T_N, rng):
-    target = MarkerTarget()
-    _, samples = _scene(rng, target, K_nav, K_ins, G_T_N)
+    target = CharucoTarget()
+    sc, samples = _scene(rng, target, K_nav, K_ins, G_T_N, pan_offset_deg=1.3, tilt_offset_deg=-1.0)
+    samples[3] = dataclasses.replace(samples[3], ins=None)
+    samples = _corrupt(samples, "p1_o2", 6.0)
     res = calibrate(samples, K_nav, K_ins, target)
     assert res.method == "joint-mounting"
+    assert res.skipped == [samples[3].name]
+    assert [n for n, _ in res.outliers] == ["p1_o2"]
     assert set(res.sample_rms_px) == set(res.used)
     assert all(set(v) == {"nav", "ins"} for v in res.sample_rms_px.values())
-    assert isinstance(samples[0], CalibrationSample)
+    # reprojections: exact for a used sample, visibly off for the corrupted one, full target for a missing image
+    used = samples[0]
+    uv_nav, uv_ins = reproject(res, used, target)
+    np.testing.assert_allclose(uv_nav, used.nav.image_points, atol=1e-6)
+    np.testing.assert_allclose(uv_ins, used.ins.image_points, atol=1e-6)
+    bad = next(s for s in samples if s.name == "p1_o2")
+    _, uv_bad = reproject(res, bad, target)
+    assert np.nanmax(np.linalg.norm(uv_bad - bad.ins.image_points, axis=1)) > 100
+    _, uv_missing = reproject(res, samples[3], target)
+    assert uv_missing.shape == (len(target.corner_points()), 2)
+    # a placement the result never solved: the pose is fitted to the sample itself
+    alone = dataclasses.replace(samples[0], placement=99)
+    uv_nav, uv_ins = reproject(res, alone, target)
+    np.testing.assert_allclose(uv_ins, alone.ins.image_points, atol=1e-6)

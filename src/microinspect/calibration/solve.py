@@ -61,6 +61,8 @@ class CalibrationResult:
         notes: what cannot be observed or was folded into what, in words.
         N_T_M: per placement id, the target pose in N that goes with ``model`` (for drawing reprojections).
         sample_rms_px: per used sample name, {"nav": ..., "ins": ...} RMS reprojection error in pixels.
+        skipped: names (a subset of ``rejected``) left out before solving: target not in both images, or no
+            pose from its corners. The rest of ``rejected`` are outliers or samples the method cannot use.
     """
 
     model: KinematicModel
@@ -71,6 +73,13 @@ class CalibrationResult:
     notes: list[str]
     N_T_M: dict[int, RigidTransform] = field(default_factory=dict)
     sample_rms_px: dict[str, dict[str, float]] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+
+    @property
+    def outliers(self) -> list[tuple[str, str]]:
+        """(name, reason) of the rejected samples that were not merely skipped."""
+        skipped = set(self.skipped)
+        return [(n, r) for n, r in self.rejected if n not in skipped]
 
 
 # --- preparation: validation, usable samples, per-sample poses -------------------------------------------------
@@ -100,7 +109,8 @@ def _prepare(samples, K_nav, K_ins, target) -> tuple[list[_Prepared], list[tuple
     usable, rejected = [], []
     for s in samples:
         if not s.seen_by_both:
-            missing = [cam for cam, obs in (("navigation", s.nav), ("inspection", s.ins)) if obs is None or not len(obs)]
+            missing = [cam for cam, obs in (("navigation", s.nav), ("inspection", s.ins))
+                       if obs is None or not len(obs)]
             rejected.append((s.name, f"target not seen by the {' and '.join(missing)} camera"))
             continue
         N_T_M = estimate_pose(s.nav, K_nav, target)
@@ -146,10 +156,11 @@ def _angles_between(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.arccos(cos)
 
 
-def _mad_threshold(values: np.ndarray, k: float, floor: float) -> float:
+def _mad_threshold(values: np.ndarray, k: float, floor: float, *, min_ratio: float = 0.0) -> float:
+    """``median + k * 1.4826 * MAD``, but at least ``floor`` and ``min_ratio * median``."""
     med = float(np.median(values))
     mad = float(np.median(np.abs(values - med)))
-    return max(med + k * _MAD_TO_SIGMA * mad, floor)
+    return max(med + k * _MAD_TO_SIGMA * mad, floor, min_ratio * med)
 
 
 def robust_mean(
@@ -368,16 +379,23 @@ def _G_T_M_from_ins(prepared: list[_Prepared], model: KinematicModel) -> dict[in
 
 
 def _fit_target_poses(prepared, model: KinematicModel):
-    """Per placement target poses (model held fixed) and the resulting reprojection errors."""
+    """Per placement target poses (model held fixed) and the problem that scores them.
+
+    The placements do not interact once the model is fixed, so each is a 6-parameter fit of its own.
+    """
     G_T_M = _G_T_M_from_ins(prepared, model)
-    prob = _Problem(prepared, model.K_nav, model.K_ins, G_T_N=model.G_T_N,
-                    C_T_Gt=RigidTransform(model.C_T_Gt.R, model.combined_offset_C), G_T_M=G_T_M,
-                    estimate_extrinsic=False, mounting=False)
-    x = prob.solve("linear", 1.0)
-    return prob, x
+    C_T_Gt = RigidTransform(model.C_T_Gt.R, model.combined_offset_C)
+    common = dict(G_T_N=model.G_T_N, C_T_Gt=C_T_Gt, estimate_extrinsic=False, mounting=False)
+    for pl in list(G_T_M):
+        sub = [p for p in prepared if p.sample.placement == pl]
+        prob = _Problem(sub, model.K_nav, model.K_ins, G_T_M={pl: G_T_M[pl]}, **common)
+        _, _, _, _, R_M, t_M = prob.unpack(prob.solve("linear", 1.0))
+        G_T_M[pl] = RigidTransform(R_M[0], t_M[0])
+    prob = _Problem(prepared, model.K_nav, model.K_ins, G_T_M=G_T_M, **common)
+    return prob, prob.x0()
 
 
-def _finish(model, method, prepared, rejected, notes, prob=None, x=None) -> CalibrationResult:
+def _finish(model, method, prepared, rejected, notes, skipped, prob=None, x=None) -> CalibrationResult:
     if prob is None:
         prob, x = _fit_target_poses(prepared, model)
     rms_n, rms_i = prob.sample_rms(x)
@@ -386,6 +404,7 @@ def _finish(model, method, prepared, rejected, notes, prob=None, x=None) -> Cali
         model=model, method=method, rms_px=prob.camera_rms(x), used=list(prob.names), rejected=list(rejected),
         notes=list(notes), N_T_M=N_T_M,
         sample_rms_px={n: {"nav": float(a), "ins": float(b)} for n, a, b in zip(prob.names, rms_n, rms_i)},
+        skipped=list(skipped),
     )
 
 
@@ -430,7 +449,7 @@ def calibrate_paper(samples, K_nav: Intrinsics, K_ins: Intrinsics, target, *, ou
     G_T_N, kept, rej = _paper(prepared, outlier_mad)
     _require_enough(kept, rejected + rej, "paper's method after outlier rejection")
     model = KinematicModel(K_nav, K_ins, G_T_N)
-    return _finish(model, "paper", kept, rejected + rej, [_NOTE_IDEAL, _NOTE_PAN])
+    return _finish(model, "paper", kept, rejected + rej, [_NOTE_IDEAL, _NOTE_PAN], [n for n, _ in rejected])
 
 
 # --- joint refinement -------------------------------------------------------------------------------------------
@@ -509,7 +528,9 @@ def calibrate_joint(
         mounting: also estimate the inspection camera's mounting rotation ``C_R_Gt`` and the combined offset.
         loss: a ``scipy.optimize.least_squares`` loss; ``f_scale_px`` is where it turns robust (pixels).
         outlier_mad: after each solve, a sample whose RMS reprojection error in either image exceeds the median
-            over samples by this many (normalised) MADs, and ``min_outlier_px``, is rejected; then it re-solves.
+            over samples by this many (normalised) MADs, twice the median and ``min_outlier_px`` is an outlier;
+            the worst of them (within a factor 2 of the worst) are rejected and it re-solves, up to
+            ``max_rounds`` times.
         initial: a starting model (its ``G_T_N`` and mounting); default: the paper's method or a resection of
             all navigation corners, whichever explains the corners better.
 
@@ -524,6 +545,7 @@ def calibrate_joint(
         raise InputError(f"initial: expected a KinematicModel or None, got {type(initial).__name__}")
     method = "joint-mounting" if mounting else "joint"
     prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    skipped = [n for n, _ in rejected]
     _require_enough(prepared, rejected, f"joint refinement ({method})")
     if mounting:
         ok, why = mounting_observable([p.sample for p in prepared])
@@ -563,8 +585,10 @@ def calibrate_joint(
         x = prob.solve(loss, f_scale_px)
         G_T_N0, C_T_Gt0, _ = prob.transforms(x)
         rms_n, rms_i = prob.sample_rms(x)
-        thr_n = _mad_threshold(rms_n, outlier_mad, min_outlier_px)
-        thr_i = _mad_threshold(rms_i, outlier_mad, min_outlier_px)
+        # A marker sample has only 4 corners: its RMS is a chi variable with 8 degrees of freedom, whose right
+        # tail reaches past median + 3.5 MAD a few times in a hundred. Twice the median keeps honest samples.
+        thr_n = _mad_threshold(rms_n, outlier_mad, min_outlier_px, min_ratio=2.0)
+        thr_i = _mad_threshold(rms_i, outlier_mad, min_outlier_px, min_ratio=2.0)
         score = np.maximum(rms_n / thr_n, rms_i / thr_i)
         # Worst first: a gross outlier drags its neighbours above the limit too; they are judged again after
         # the re-solve without it.
@@ -605,7 +629,7 @@ def calibrate_joint(
     else:
         model = KinematicModel(K_nav, K_ins, G_T_N)
         notes = [_NOTE_IDEAL, _NOTE_PAN]
-    return _finish(model, method, kept, rejected, notes, prob, x)
+    return _finish(model, method, kept, rejected, notes, skipped, prob, x)
 
 
 # --- OpenCV's robot-world hand-eye -------------------------------------------------------------------------------
@@ -623,6 +647,7 @@ def calibrate_opencv_handeye(samples, K_nav: Intrinsics, K_ins: Intrinsics, targ
     """
     samples = _validate(samples, K_nav, K_ins, target)
     prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    skipped = [n for n, _ in rejected]
     _require_enough(prepared, rejected, "OpenCV hand-eye")
     by_pl: dict[int, list[_Prepared]] = {}
     for p in prepared:
@@ -660,12 +685,41 @@ def calibrate_opencv_handeye(samples, K_nav: Intrinsics, K_ins: Intrinsics, targ
         "and kept as the mounting (C_T_Gt)",
         _NOTE_PAN,
     ]
-    return _finish(model, "opencv-handeye", kept, rejected, notes)
+    return _finish(model, "opencv-handeye", kept, rejected, notes, skipped)
 
 
 def _orthonormal(R) -> np.ndarray:
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float).reshape(3, 3))
     return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0]) @ Vt
+
+
+# --- drawing support ------------------------------------------------------------------------------------------------
+
+def reproject(result: CalibrationResult, sample: CalibrationSample, target
+              ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Where ``result`` puts a sample's corners in both images: (uv_nav (M, 2), uv_ins (K, 2)), either may be None.
+
+    The corners predicted are those the sample observed in that image (in its order), or every target corner
+    when the image saw none. The target pose is the placement's from ``result.N_T_M``; for a placement the
+    result never solved (all its samples skipped or rejected), it is fitted to this sample with the model fixed,
+    and both are None when the sample gives no pose. Inspection pixels behind the camera are NaN.
+    """
+    if not isinstance(result, CalibrationResult):
+        raise InputError(f"result: expected a CalibrationResult, got {type(result).__name__}")
+    model = result.model
+    N_T_M = result.N_T_M.get(sample.placement)
+    if N_T_M is None:
+        prepared, _ = _prepare([sample], model.K_nav, model.K_ins, target)
+        if not prepared:
+            return None, None
+        prob, x = _fit_target_poses(prepared, model)
+        N_T_M = prob.transforms(x)[2][sample.placement]
+    X_all = target.corner_points()
+    X_nav = sample.nav.object_points if sample.nav is not None and len(sample.nav) else X_all
+    X_ins = sample.ins.object_points if sample.ins is not None and len(sample.ins) else X_all
+    uv_nav = model.K_nav.project(N_T_M @ X_nav)
+    uv_ins = model.K_ins.project(model.I_T_N(sample.G_R_Gt) @ (N_T_M @ X_ins))
+    return uv_nav, uv_ins
 
 
 # --- entry point ---------------------------------------------------------------------------------------------------

@@ -123,7 +123,8 @@ def _visible(K: Intrinsics, cam_T_M: RigidTransform, target, X_M: np.ndarray, ma
 
 def _check_rng(rng) -> None:
     if not isinstance(rng, np.random.Generator):
-        raise InputError(f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+        raise InputError(
+            f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
 
 
 def make_scenario(
