@@ -1,0 +1,411 @@
+"""Surface trackers (registry kind ``tracker``): follow the surface box between partitionings.
+
+The tracker is initialised with the surface bounding box at each partitioning (paper, Sec. "pipeline"); every
+navigation frame its :class:`~microinspect.pipeline.protocols.TrackResult` gives the offset ``(du, dv)`` of the
+box centre from the box at initialisation, which moves every window centre, and ``scale``, which scales the
+windows' offsets from the box centre.
+
+Backends:
+
+* ``medianflow`` (default, :class:`MedianFlowTracker`): OpenCV contrib's Median Flow (``cv2.legacy``), the
+  paper's tracker. It estimates translation and scale.
+* ``kcf`` (:class:`KcfTracker`): kernelized correlation filter; fixed-scale, so ``scale`` is always 1.
+* ``csrt`` (:class:`CsrtTracker`): discriminative correlation filter with channel and spatial reliability;
+  estimates scale.
+* ``flow`` (:class:`FlowTracker`): sparse Lucas-Kanade optical flow with a forward-backward check and a RANSAC
+  similarity (``cv2.estimateAffinePartial2D``) for translation and scale.
+
+``scale`` is the geometric mean of the per-axis size ratios, ``sqrt(w h / (w0 h0))``: for a tracker that scales
+its box uniformly it is that factor, and for one that does not it is the factor that preserves the area.
+
+Lost track: every backend shares the same checks, each with a reason in ``TrackResult.reason``:
+
+* the backend's update fails (or OpenCV raises on a degenerate frame);
+* the box leaves the image (less than ``min_visible_frac`` of its area inside);
+* an implausible jump: the centre moves more than ``max_jump_frac`` of the box width (or height) in one frame;
+* an implausible scale change: more than ``max_scale_step`` in one frame, or a total scale outside
+  ``[min_scale, max_scale]``;
+* the content of the box changes at once (the surface disappeared, or a blank frame): the normalised
+  cross-correlation of the box content with that of the previous frame, both shrunk to 32x32 grey, falls below
+  ``min_ncc`` (None disables). Shrinking makes the check blind to sub-pixel motion and cheap (~0.05 ms).
+
+Once lost, a tracker stays lost (``update`` keeps returning ``ok=False``) until the next ``init``: OpenCV's
+trackers are in an undefined state after a failure. Bad input (not an image, a box outside the image at init)
+raises :class:`~microinspect.errors.InputError`; a blank or featureless frame is a lost track, never an exception.
+
+Cost: the pipeline step budget is 3 ms at 640x480 for tracking + depth + kinematics + command. Median Flow and
+``flow`` take about 1 ms at full resolution with a 300x200 box on this machine (``microinspect bench pipeline``
+measures the whole step). ``downscale`` (0 < f <= 1) tracks on the image resized by ``f`` (INTER_AREA) and maps
+the box back to full resolution: cost drops roughly with f^2, precision with f.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from microinspect.errors import ConfigError, InputError
+from microinspect.pipeline.protocols import TrackResult
+from microinspect.pipeline.registry import register
+
+_NCC_SIZE = 32
+
+
+def _check_rgb(rgb) -> np.ndarray:
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3))) or a.size == 0:
+        raise InputError(f"tracker: expected an (H, W, 3) RGB or (H, W) grey uint8 image, got shape {a.shape} "
+                         f"dtype {a.dtype}")
+    return a[..., 0] if a.ndim == 3 and a.shape[2] == 1 else a
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def _visible_fraction(box, shape) -> float:
+    x, y, w, h = box
+    H, W = shape[:2]
+    iw = max(0.0, min(x + w, W) - max(x, 0.0))
+    ih = max(0.0, min(y + h, H) - max(y, 0.0))
+    return (iw * ih) / (w * h) if w > 0 and h > 0 else 0.0
+
+
+def _thumb(gray: np.ndarray, box) -> np.ndarray | None:
+    """The box content shrunk to 32x32 float32, zero-mean unit-norm; None when it is uniform or outside."""
+    H, W = gray.shape
+    x, y, w, h = box
+    x0, y0 = int(max(0, math.floor(x))), int(max(0, math.floor(y)))
+    x1, y1 = int(min(W, math.ceil(x + w))), int(min(H, math.ceil(y + h)))
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    t = cv2.resize(gray[y0:y1, x0:x1], (_NCC_SIZE, _NCC_SIZE), interpolation=cv2.INTER_AREA).astype(np.float32)
+    t -= t.mean()
+    n = float(np.linalg.norm(t))
+    return None if n < 1e-3 * _NCC_SIZE else t / n
+
+
+class _BoxTracker:
+    """Shared validation, lost-track checks and resolution mapping; subclasses wrap one tracking method."""
+
+    #: what the backend wants: "gray" or "bgr"
+    _input = "gray"
+    name = "tracker"
+
+    def __init__(self, *, max_jump_frac: float = 0.25, max_scale_step: float = 0.15, min_scale: float = 0.25,
+                 max_scale: float = 4.0, min_visible_frac: float = 0.5, min_ncc: float | None = 0.3,
+                 downscale: float = 1.0):
+        checks = {"max_jump_frac": max_jump_frac, "max_scale_step": max_scale_step, "min_scale": min_scale,
+                  "max_scale": max_scale, "downscale": downscale}
+        for k, v in checks.items():
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{self.name} tracker {k}: expected a positive number, got {v!r}")
+        if not min_scale < 1.0 < max_scale:
+            raise ConfigError(f"{self.name} tracker: expected min_scale < 1 < max_scale, got {min_scale}, {max_scale}")
+        if not 0.0 <= min_visible_frac <= 1.0:
+            raise ConfigError(f"{self.name} tracker min_visible_frac: expected 0..1, got {min_visible_frac!r}")
+        if min_ncc is not None and not -1.0 <= min_ncc <= 1.0:
+            raise ConfigError(f"{self.name} tracker min_ncc: expected -1..1 or None, got {min_ncc!r}")
+        if downscale > 1.0:
+            raise ConfigError(f"{self.name} tracker downscale: expected 0 < f <= 1, got {downscale!r}")
+        self.max_jump_frac = float(max_jump_frac)
+        self.max_scale_step = float(max_scale_step)
+        self.min_scale, self.max_scale = float(min_scale), float(max_scale)
+        self.min_visible_frac = float(min_visible_frac)
+        self.min_ncc = None if min_ncc is None else float(min_ncc)
+        self.downscale = float(downscale)
+        self._box0: tuple[float, float, float, float] | None = None
+        self._box: tuple[float, float, float, float] | None = None
+        self._thumb: np.ndarray | None = None
+        self._lost: str | None = None
+
+    # --- backend hooks (boxes in the tracker's working resolution) -------------------------------------------
+    def _init_backend(self, img: np.ndarray, box) -> None:
+        raise NotImplementedError
+
+    def _update_backend(self, img: np.ndarray) -> tuple[bool, tuple[float, float, float, float], str | None]:
+        raise NotImplementedError
+
+    # --- public --------------------------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self._box0 is not None
+
+    @property
+    def lost_reason(self) -> str | None:
+        return self._lost
+
+    def _prepare(self, rgb) -> tuple[np.ndarray, np.ndarray]:
+        """(full-resolution grey, backend image at working resolution)."""
+        a = _check_rgb(rgb)
+        gray = _gray(a)
+        if self._input == "gray":
+            img = gray
+        else:
+            img = cv2.cvtColor(a, cv2.COLOR_GRAY2BGR) if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+        if self.downscale != 1.0:
+            H, W = img.shape[:2]
+            size = (max(8, round(W * self.downscale)), max(8, round(H * self.downscale)))
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        return gray, img
+
+    def _work_scale(self, img, gray) -> tuple[float, float]:
+        return img.shape[1] / gray.shape[1], img.shape[0] / gray.shape[0]
+
+    def init(self, rgb: np.ndarray, bbox_xywh: tuple[float, float, float, float]) -> None:
+        """Start tracking the box (x, y, w, h) (pixels, top-left corner and size) in ``rgb`` (H, W, 3) uint8."""
+        gray, img = self._prepare(rgb)
+        try:
+            x, y, w, h = (float(v) for v in bbox_xywh)
+        except (TypeError, ValueError):
+            raise InputError(f"{self.name} tracker init: expected bbox (x, y, w, h), got {bbox_xywh!r}") from None
+        if not all(math.isfinite(v) for v in (x, y, w, h)) or w < 2 or h < 2:
+            raise InputError(f"{self.name} tracker init: expected a finite box at least 2x2 px, got {bbox_xywh!r}")
+        if _visible_fraction((x, y, w, h), gray.shape) < 0.5:
+            raise InputError(f"{self.name} tracker init: box {bbox_xywh!r} lies mostly outside the "
+                             f"{gray.shape[1]}x{gray.shape[0]} image")
+        sx, sy = self._work_scale(img, gray)
+        self._box0 = self._box = (x, y, w, h)
+        self._thumb = _thumb(gray, self._box)
+        self._lost = None
+        try:
+            self._init_backend(img, (x * sx, y * sy, w * sx, h * sy))
+        except cv2.error as e:
+            self._lost = f"{self.name} init failed in OpenCV: {str(e).strip().splitlines()[-1]}"
+
+    def _result(self, ok: bool, box, reason: str | None = None) -> TrackResult:
+        x0, y0, w0, h0 = self._box0
+        x, y, w, h = box
+        du = (x + w / 2.0) - (x0 + w0 / 2.0)
+        dv = (y + h / 2.0) - (y0 + h0 / 2.0)
+        scale = math.sqrt(max(w, 0.0) * max(h, 0.0) / (w0 * h0))
+        return TrackResult(ok=ok, bbox=tuple(float(v) for v in box), du=float(du), dv=float(dv), scale=float(scale),
+                           reason=reason)
+
+    def _fail(self, reason: str) -> TrackResult:
+        self._lost = reason
+        return self._result(False, self._box, reason)
+
+    def update(self, rgb: np.ndarray) -> TrackResult:
+        """Track into the next frame ``rgb`` (H, W, 3) uint8 RGB (or (H, W) grey)."""
+        if self._box0 is None:
+            return TrackResult(ok=False, bbox=(0.0, 0.0, 0.0, 0.0), reason=f"{self.name} tracker not initialised")
+        gray, img = self._prepare(rgb)
+        if self._lost is not None:
+            return self._result(False, self._box, f"lost earlier: {self._lost}")
+        try:
+            ok, box_w, why = self._update_backend(img)
+        except cv2.error as e:
+            return self._fail(f"{self.name} update raised in OpenCV: {str(e).strip().splitlines()[-1]}")
+        if not ok:
+            return self._fail(why or f"{self.name} update failed")
+        sx, sy = self._work_scale(img, gray)
+        box = (box_w[0] / sx, box_w[1] / sy, box_w[2] / sx, box_w[3] / sy)
+        reason = self._implausible(box, gray)
+        if reason is not None:
+            return self._fail(reason)
+        self._box = box
+        return self._result(True, box)
+
+    def _implausible(self, box, gray) -> str | None:
+        x, y, w, h = box
+        if not all(math.isfinite(v) for v in box) or w <= 0 or h <= 0:
+            return f"degenerate box {box}"
+        px, py, pw, ph = self._box
+        dx, dy = (x + w / 2) - (px + pw / 2), (y + h / 2) - (py + ph / 2)
+        if abs(dx) > self.max_jump_frac * pw or abs(dy) > self.max_jump_frac * ph:
+            return (f"implausible jump of ({dx:.1f}, {dy:.1f}) px in one frame (limit {self.max_jump_frac:g} of the "
+                    f"{pw:.0f}x{ph:.0f} box)")
+        step = math.sqrt(w * h / (pw * ph))
+        if not 1.0 / (1.0 + self.max_scale_step) <= step <= 1.0 + self.max_scale_step:
+            return f"implausible scale change x{step:.3f} in one frame (limit {self.max_scale_step:g})"
+        total = math.sqrt(w * h / (self._box0[2] * self._box0[3]))
+        if not self.min_scale <= total <= self.max_scale:
+            return f"scale x{total:.3f} since init outside [{self.min_scale:g}, {self.max_scale:g}]"
+        vis = _visible_fraction(box, gray.shape)
+        if vis < self.min_visible_frac:
+            return f"box left the image ({vis:.0%} inside, limit {self.min_visible_frac:.0%})"
+        if self.min_ncc is not None:
+            t = _thumb(gray, box)
+            if t is None or self._thumb is None:
+                return "box content is uniform (blank frame or featureless surface)"
+            ncc = float(np.dot(t.ravel(), self._thumb.ravel()))
+            if ncc < self.min_ncc:
+                return f"box content changed at once (NCC {ncc:.2f} with the previous frame, limit {self.min_ncc:g})"
+            self._thumb = t
+        return None
+
+
+# --- OpenCV trackers ----------------------------------------------------------------------------------------------
+
+class _OpenCvTracker(_BoxTracker):
+    _factory = None
+
+    def _create(self):
+        return type(self)._factory()
+
+    def _init_backend(self, img, box):
+        self._cv = self._create()
+        self._cv.init(img, tuple(float(v) for v in box))
+
+    def _update_backend(self, img):
+        ok, box = self._cv.update(img)
+        if not ok:
+            return False, self._box, f"{self.name} update reported failure"
+        return True, tuple(float(v) for v in box), None
+
+
+def _legacy(name: str):
+    def make():
+        try:
+            return getattr(cv2.legacy, name)()
+        except AttributeError:
+            raise ConfigError(
+                f"OpenCV has no cv2.legacy.{name}: the contrib build is missing (was opencv-python installed over "
+                "it, e.g. by ultralytics?). Fix: pip uninstall -y opencv-python && pip install --force-reinstall "
+                "--no-deps opencv-contrib-python-headless") from None
+    return make
+
+
+@register("tracker", "medianflow")
+class MedianFlowTracker(_OpenCvTracker):
+    """OpenCV contrib's Median Flow (``cv2.legacy.TrackerMedianFlow_create``), the paper's tracker.
+
+    Median Flow tracks a grid of points with forward-backward-checked Lucas-Kanade flow and moves and scales the
+    box by their median displacement and median pairwise distance ratio; it reports failure itself when the
+    median displacements disagree. Keyword arguments: the shared lost-track checks (module docstring).
+    """
+
+    name = "medianflow"
+    _input = "gray"
+    _factory = staticmethod(_legacy("TrackerMedianFlow_create"))
+
+
+@register("tracker", "kcf")
+class KcfTracker(_OpenCvTracker):
+    """Kernelized correlation filter (``cv2.legacy.TrackerKCF_create``). Fixed-scale: ``scale`` stays 1."""
+
+    name = "kcf"
+    _input = "bgr"
+    _factory = staticmethod(_legacy("TrackerKCF_create"))
+
+
+@register("tracker", "csrt")
+class CsrtTracker(_OpenCvTracker):
+    """CSRT (``cv2.legacy.TrackerCSRT_create``): correlation filter with scale estimation; slower (~5-30 ms)."""
+
+    name = "csrt"
+    _input = "bgr"
+    _factory = staticmethod(_legacy("TrackerCSRT_create"))
+
+
+# --- sparse optical flow ------------------------------------------------------------------------------------------
+
+@register("tracker", "flow")
+class FlowTracker(_BoxTracker):
+    """Sparse optical flow with a RANSAC similarity: translation and scale of the box.
+
+    Features (``cv2.goodFeaturesToTrack``) inside the box are tracked frame to frame with pyramidal Lucas-Kanade
+    (``cv2.calcOpticalFlowPyrLK``), forward and backward; points whose backward track misses their start by more
+    than ``fb_max_px`` are dropped. A similarity (rotation, uniform scale, translation) fitted with RANSAC
+    (``cv2.estimateAffinePartial2D``) moves the box centre and scales its size (the box stays axis-aligned; any
+    rotation is ignored). Features are re-seeded inside the new box when fewer than ``reseed_below`` remain;
+    the track is lost when fewer than ``min_inliers`` points support the similarity.
+
+    Args:
+        max_corners, quality_level, min_distance_px: feature seeding (goodFeaturesToTrack).
+        win_px, max_level: Lucas-Kanade window size and pyramid levels.
+        fb_max_px: forward-backward error limit, pixels (working resolution).
+        ransac_px: RANSAC inlier threshold, pixels.
+        min_inliers: fewer inliers than this is a lost track.
+        reseed_below: re-seed when fewer tracked points than this remain.
+        **checks: the shared lost-track checks and ``downscale`` (module docstring).
+    """
+
+    name = "flow"
+    _input = "gray"
+
+    def __init__(self, max_corners: int = 40, quality_level: float = 0.01, min_distance_px: float = 10.0,
+                 win_px: int = 15, max_level: int = 2, fb_max_px: float = 1.0, ransac_px: float = 1.5,
+                 min_inliers: int = 8, reseed_below: int = 20, **checks):
+        super().__init__(**checks)
+        if min_inliers < 3:
+            raise ConfigError(f"flow tracker min_inliers: expected >= 3 (a similarity needs 2 points plus "
+                              f"support), got {min_inliers!r}")
+        self.max_corners, self.quality_level = int(max_corners), float(quality_level)
+        self.min_distance_px = float(min_distance_px)
+        self.win = (int(win_px), int(win_px))
+        self.max_level = int(max_level)
+        self.fb_max_px, self.ransac_px = float(fb_max_px), float(ransac_px)
+        self.min_inliers, self.reseed_below = int(min_inliers), int(reseed_below)
+        self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
+
+    def _seed(self, gray, box) -> np.ndarray:
+        H, W = gray.shape
+        x, y, w, h = box
+        x0, y0 = int(max(0, math.floor(x))), int(max(0, math.floor(y)))
+        x1, y1 = int(min(W, math.ceil(x + w))), int(min(H, math.ceil(y + h)))
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return np.zeros((0, 1, 2), np.float32)
+        # seed on the crop: cheaper than a mask over the whole frame
+        p = cv2.goodFeaturesToTrack(gray[y0:y1, x0:x1], self.max_corners, self.quality_level, self.min_distance_px,
+                                    blockSize=5)
+        if p is None:
+            return np.zeros((0, 1, 2), np.float32)
+        return (p + np.array([x0, y0], np.float32)).astype(np.float32)
+
+    def _init_backend(self, img, box):
+        self._prev = img
+        self._wbox = tuple(box)
+        self._pts = self._seed(img, box)
+
+    def _lk(self, a, b, p, init=None):
+        flags = 0 if init is None else cv2.OPTFLOW_USE_INITIAL_FLOW
+        q, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None if init is None else init.copy(), winSize=self.win,
+                                            maxLevel=self.max_level, criteria=self._criteria, flags=flags)
+        return q, st
+
+    def _roi(self, shape) -> tuple[int, int, int, int]:
+        """The image region LK needs: the box grown by the reach of the LK pyramid."""
+        H, W = shape[:2]
+        x, y, w, h = self._wbox
+        m = self.win[0] * 2 ** self.max_level  # beyond what the pyramid reaches LK cannot follow anyway
+        return (int(max(0, math.floor(x - m))), int(max(0, math.floor(y - m))),
+                int(min(W, math.ceil(x + w + m))), int(min(H, math.ceil(y + h + m))))
+
+    def _update_backend(self, img):
+        pts = self._pts
+        if len(pts) < self.min_inliers:
+            return False, self._box, f"flow: only {len(pts)} features in the box (featureless surface?)"
+        # LK on a crop around the box: building the image pyramids dominates the cost, and a crop of both frames
+        # (motion above max_jump_frac is rejected anyway) makes it proportional to the box, not the frame.
+        x0, y0, x1, y1 = self._roi(img.shape)
+        off = np.array([x0, y0], np.float32)
+        a_img, b_img = self._prev[y0:y1, x0:x1], img[y0:y1, x0:x1]
+        p1, st1 = self._lk(a_img, b_img, pts - off)
+        p0b, st2 = self._lk(b_img, a_img, p1)
+        p1, p0b = p1 + off, p0b + off
+        fb = np.linalg.norm((p0b - pts).reshape(-1, 2), axis=1)
+        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px)
+        n_good = int(good.sum())
+        if n_good < self.min_inliers:
+            return False, self._box, (f"flow: {n_good} of {len(pts)} points passed the forward-backward check "
+                                      f"(need {self.min_inliers})")
+        a, b = pts[good].reshape(-1, 2), p1[good].reshape(-1, 2)
+        M, inl = cv2.estimateAffinePartial2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
+                                             maxIters=200, confidence=0.99, refineIters=10)
+        n_in = 0 if inl is None else int(inl.sum())
+        if M is None or n_in < self.min_inliers:
+            return False, self._box, f"flow: {n_in} RANSAC inliers (need {self.min_inliers})"
+        s = float(math.hypot(M[0, 0], M[1, 0]))
+        x, y, w, h = self._wbox
+        c = M @ np.array([x + w / 2.0, y + h / 2.0, 1.0])
+        w, h = w * s, h * s
+        box = (float(c[0] - w / 2.0), float(c[1] - h / 2.0), float(w), float(h))
+        self._wbox, self._prev = box, img
+        self._pts = b[inl.ravel() == 1].reshape(-1, 1, 2).astype(np.float32)
+        if len(self._pts) < self.reseed_below:
+            self._pts = self._seed(img, box)
+        return True, box, None
