@@ -48,7 +48,7 @@ class Peer:
     """Autopilot (1/1) + gimbal manager (1/1) + gimbal device (1/154), stepped by :meth:`serve`."""
 
     def __init__(self, url: str, clock: Clock, *, attitude=(ROLL, PITCH, YAW), earth_frame=False, delta_yaw=True,
-                 ack_result=mavlink.MAV_RESULT_ACCEPTED, answer_configure=True):
+                 ack_result=mavlink.MAV_RESULT_ACCEPTED, answer_configure=True, minus2="sender"):
         self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1, dialect="common")
         self.gimbal = mavlink.MAVLink(self.conn, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_GIMBAL)
         self.clock = clock
@@ -57,6 +57,7 @@ class Peer:
         self.delta_yaw = delta_yaw
         self.ack_result = ack_result
         self.answer_configure = answer_configure
+        self.minus2 = minus2  # what -2 ("set itself in control") means: "sender" (ArduPilot) or "manager" (PX4)
         self.silent = False
         self.primary = (0, 0)
         self.setpoint = (0.0, 0.0, 0)  # pitch, yaw, flags
@@ -80,9 +81,12 @@ class Peer:
                 return
             if self.ack_result == mavlink.MAV_RESULT_ACCEPTED:
                 if m.param1 == -2:
-                    self.primary = src
-                elif m.param1 == -3 and self.primary == src:
-                    self.primary = (0, 0)
+                    self.primary = src if self.minus2 == "sender" else (1, 1)
+                elif m.param1 == -3:
+                    if self.primary == src:
+                        self.primary = (0, 0)
+                elif m.param1 >= 0:
+                    self.primary = (int(m.param1), int(m.param2))
             self.conn.mav.command_ack_send(m.command, self.ack_result, 0, 0, *src)
             self.send_status()
         elif t == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
@@ -173,7 +177,7 @@ def test_round_trip_take_control_command_report_loss_resume_release(pair, earth_
         link.connect(timeout_s=3.0, pump=peer.serve)
         assert link.target_system == 1 and link.manager_component == 1
         link.take_control(pump=peer.serve)
-        assert peer.configure[-1][0] == (-2, -2, -1, -1, 0)  # "set itself in control", secondary unchanged
+        assert peer.configure[-1][0] == (*ME, -1, -1, 0)  # us, by our ids; secondary unchanged
         assert peer.primary == ME
         assert run_until(lambda: link.has_control and link.lost_reason is None, peer.serve)
         # Limits from GIMBAL_MANAGER_INFORMATION (requested on connect).
@@ -234,6 +238,29 @@ def test_refused_control_raises_with_the_result(pair):
     try:
         link.connect(timeout_s=3.0, pump=peer.serve)
         with pytest.raises(LinkError, match="refused control.*MAV_RESULT_DENIED"):
+            link.take_control(pump=peer.serve)
+    finally:
+        link.close(pump=peer.serve)
+        peer.close()
+
+
+def test_claiming_with_minus_two_works_where_it_means_the_sender_and_is_caught_where_it_does_not(pair):
+    clock = Clock()
+    link, peer = make(pair, clock, minus2="sender")
+    link.claim_with = "self"
+    try:
+        link.connect(timeout_s=3.0, pump=peer.serve)
+        link.take_control(pump=peer.serve)
+        assert peer.configure[-1][0][:2] == (-2, -2) and peer.primary == ME
+    finally:
+        link.close(pump=peer.serve)
+        peer.close()
+    port = free_port()
+    link, peer = make((f"udpin:127.0.0.1:{port}", f"udpout:127.0.0.1:{port}"), clock, minus2="manager")
+    link.claim_with = "self"
+    try:
+        link.connect(timeout_s=3.0, pump=peer.serve)
+        with pytest.raises(LinkError, match="put sysid 1 compid 1 in primary control.*claim_with='explicit'"):
             link.take_control(pump=peer.serve)
     finally:
         link.close(pump=peer.serve)
@@ -397,6 +424,8 @@ def test_bad_urls_and_options():
 def test_bad_options():
     with pytest.raises(InputError, match="source_component"):
         MavlinkGimbalLink("udpin:127.0.0.1:1", source_component=0)
+    with pytest.raises(InputError, match="claim_with"):
+        MavlinkGimbalLink("udpin:127.0.0.1:1", claim_with="-2")
     with pytest.raises(InputError, match="unknown MAVLink message"):
         MavlinkGimbalLink("udpin:127.0.0.1:1", message_rates_hz={"NOT_A_MESSAGE": 5})
 

@@ -431,7 +431,7 @@ def open_mavlink_link(url: str, *, connect: bool = True, take_control: bool = Tr
         url: ``udpin:HOST:PORT``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT`` or a serial device (``/dev/ttyTHS1``,
             with ``baud=``).
         connect: wait (up to ``connect_timeout_s``) for the vehicle's heartbeat.
-        take_control: then take gimbal control (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, -2).
+        take_control: then take gimbal control (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE naming us).
         pump: called while waiting, for a peer stepped in the same thread (the simulator endpoint).
         **kwargs: :class:`~microinspect.gimbal.mavlink.MavlinkGimbalLink` options.
 

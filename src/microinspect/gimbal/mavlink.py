@@ -7,9 +7,11 @@ and MNT_MODE_OUT set to MAVLink gimbal protocol v2), as a ground station would:
   default sysid 1, the vehicle's usual id, and MAV_COMP_ID_ONBOARD_COMPUTER); the vehicle (target system) is the
   first autopilot heartbeat heard unless configured, the gimbal manager the sender of GIMBAL_MANAGER_STATUS /
   INFORMATION (else the autopilot component).
-* Control: MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE with primary sysid/compid -2 ("set itself in control") and the
-  secondary -1 ("leave unchanged"), acknowledged by COMMAND_ACK (timeout, retries; a refusal raises LinkError);
-  on close -3 ("remove control if currently in control"), after a neutral setpoint if asked.
+* Control: MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE naming us as the primary controller (our sysid/compid; the spec's
+  -2, "set itself in control ... for missions", is read by PX4 as the *autopilot itself*, so it is only an
+  option, ``claim_with="self"``) and the secondary -1 ("leave unchanged"), acknowledged by COMMAND_ACK (timeout,
+  retries; a refusal raises LinkError) and confirmed by the next GIMBAL_MANAGER_STATUS; on close -3 ("remove
+  control if currently in control"), after a neutral setpoint if asked.
   GIMBAL_MANAGER_STATUS says who is in control: someone else (a pilot's ground station) makes the link "lost"
   until :meth:`MavlinkGimbalLink.take_control` is called again; nobody (the manager restarted) is re-requested.
 * Setpoints: GIMBAL_MANAGER_SET_PITCHYAW, pitch and yaw in radians, rates NaN ("ignored"), flags ROLL_LOCK |
@@ -108,6 +110,7 @@ class ControlStatus:
     secondary_compid: int
     flags: int
     received_s: float
+    seq: int = 0  # order of arrival among all messages, to tell a status sent after an ACK from one before it
 
 
 def _float(x) -> float:
@@ -142,6 +145,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
             on connect, not waited for), e.g. ``{"ATTITUDE": 50, "GIMBAL_DEVICE_ATTITUDE_STATUS": 20}``.
         background: read in a background thread instead of on each call (see the module docstring).
         reopen_interval_s: after a connection error (a serial cable pulled), how often to try to reopen.
+        claim_with: how the configure command names the new primary controller: "explicit" (our sysid/compid;
+            default, understood alike by PX4 and ArduPilot) or "self" (-2; PX4 gives control to the autopilot).
         **kwargs: :class:`~microinspect.gimbal.links.TimelineGimbalLink` options (neutral_on_close, auto_poll,
             G_R_B, latency_log_interval_s, the timeline's limits).
 
@@ -159,7 +164,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                  attitude_timeout_s: float = 0.5, report_timeout_s: float = 1.0, heartbeat_interval_s: float = 1.0,
                  command_timeout_s: float = 1.0, command_retries: int = 3, setpoint_flags: int = SETPOINT_FLAGS,
                  message_rates_hz: dict[str, float] | None = None, background: bool = False,
-                 reopen_interval_s: float = 1.0, **kwargs):
+                 reopen_interval_s: float = 1.0, claim_with: str = "explicit", **kwargs):
         super().__init__(clock=clock, attitude_timeout_s=attitude_timeout_s, report_timeout_s=report_timeout_s,
                          **kwargs)
         if not isinstance(url, str) or not url:
@@ -174,6 +179,9 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                         ("command_timeout_s", command_timeout_s), ("reopen_interval_s", reopen_interval_s)):
             if not (isinstance(v, (int, float)) and v > 0):
                 raise InputError(f"{name} must be > 0 seconds, got {v!r}")
+        if claim_with not in ("explicit", "self"):
+            raise InputError(f"claim_with must be 'explicit' (our sysid/compid) or 'self' (-2), got {claim_with!r}")
+        self.claim_with = claim_with
         if not (isinstance(command_retries, int) and command_retries >= 1):
             raise InputError(f"command_retries must be an integer >= 1, got {command_retries!r}")
         self.url = url
@@ -203,7 +211,9 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         self._acks: dict[int, tuple[int, float]] = {}
         self.control: ControlStatus | None = None
         self._want_control = False
-        self._control_ack_s: float | None = None
+        self._control_ack_seq: int | None = None
+        self._ack_seq: dict[int, int] = {}
+        self._rx_seq = 0
         self._rerequest_s: float | None = None
         self._conn_error: str | None = None
         self._last_reopen_try: float | None = None
@@ -358,6 +368,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if src == (self.source_system, self.source_component):
             return
+        self._rx_seq += 1
         self._count(mtype)
         if mtype == "HEARTBEAT":
             self._on_heartbeat(msg, src, now_s)
@@ -419,7 +430,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         if self._manager_component is None:
             self._manager_component = src[1]
         self.control = ControlStatus(msg.primary_control_sysid, msg.primary_control_compid,
-                                     msg.secondary_control_sysid, msg.secondary_control_compid, msg.flags, now_s)
+                                     msg.secondary_control_sysid, msg.secondary_control_compid, msg.flags, now_s,
+                                     self._rx_seq)
 
     def _on_manager_information(self, msg, src, now_s: float) -> None:
         if self.gimbal_device_id and msg.gimbal_device_id not in (0, self.gimbal_device_id):
@@ -436,11 +448,12 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         if (ts and ts != self.source_system) or (tc and tc != self.source_component):
             return  # an answer to someone else's command
         self._acks[int(msg.command)] = (int(msg.result), now_s)
+        self._ack_seq[int(msg.command)] = self._rx_seq
         if msg.command == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and self._rerequest_s is not None:
             # The answer to a re-request sent without waiting (after a reconnect or a manager restart).
             self._rerequest_s = None
             if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-                self._control_ack_s = now_s
+                self._control_ack_seq = self._rx_seq
                 log.info("gimbal control taken back")
             else:
                 log.warning("gimbal control re-request refused: %s", result_name(msg.result))
@@ -455,7 +468,18 @@ class MavlinkGimbalLink(TimelineGimbalLink):
     def _request_control(self) -> None:
         """Ask for control without waiting; :meth:`_on_ack` takes the answer."""
         self._rerequest_s = self.now_s()
-        self._send_command(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, [-2, -2, -1, -1, 0, 0, self.gimbal_device_id])
+        self._send_command(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, self._claim_params())
+
+    def _claim_params(self) -> list[float]:
+        """MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE params 1-7 that make us the primary controller.
+
+        The spec's -2 ("set itself in control, for missions where the own sysid is still unknown") means the
+        *receiving* system: PX4 puts its own sysid/compid in control for -2 (the autopilot running a mission),
+        ArduPilot the sender's. Our own ids, stated explicitly, mean the same to both; ``claim_with="self"``
+        sends -2 for managers that want it. The secondary controller is left unchanged (-1).
+        """
+        ids = (-2, -2) if self.claim_with == "self" else (self.source_system, self.source_component)
+        return [ids[0], ids[1], -1, -1, 0, 0, self.gimbal_device_id]
 
     def _extra_reason(self, now_s: float) -> str | None:
         if self._conn is None:
@@ -470,8 +494,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                     f"(timeout {self.heartbeat_timeout_s:.2f} s)")
         st = self.control
         # Only a status heard after our request was acknowledged says anything about our control.
-        if (self._want_control and st is not None and self._control_ack_s is not None
-                and st.received_s >= self._control_ack_s):
+        if (self._want_control and st is not None and self._control_ack_seq is not None
+                and st.seq > self._control_ack_seq):
             ours = (st.primary_sysid, st.primary_compid) == (self.source_system, self.source_component)
             if not ours:
                 if (st.primary_sysid, st.primary_compid) == (0, 0):
@@ -569,24 +593,41 @@ class MavlinkGimbalLink(TimelineGimbalLink):
 
     def take_control(self, *, timeout_s: float | None = None, retries: int | None = None,
                      pump: Callable[[], object] | None = None) -> None:
-        """Become the gimbal's primary controller (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, sysid/compid -2).
+        """Become the gimbal's primary controller (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, see :meth:`_claim_params`).
+
+        After the ACK, the next GIMBAL_MANAGER_STATUS must name us in primary control; a manager that does not
+        send one within the command timeout is trusted on its ACK (with a warning).
 
         Raises:
-            LinkError: refused (the MAV_RESULT and what it usually means) or not acknowledged.
+            LinkError: refused (the MAV_RESULT and what it usually means), not acknowledged, or acknowledged with
+                someone else put in control.
         """
         if self.target_system is None:
             self.connect(timeout_s=5.0 if timeout_s is None else timeout_s, pump=pump)
-        result = self.command_with_ack(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
-                                       [-2, -2, -1, -1, 0, 0, self.gimbal_device_id],
-                                       timeout_s=timeout_s, retries=retries, pump=pump)
+        cmd = mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
+        result = self.command_with_ack(cmd, self._claim_params(), timeout_s=timeout_s, retries=retries, pump=pump)
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise LinkError(f"gimbal manager {self.target_system}/{self.manager_component} refused control "
                             f"(MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE): {result_name(result)}: "
                             f"{_RESULT_HINTS.get(result, 'see the autopilot log')}")
         with self._lock:
+            ack_seq = self._ack_seq.get(cmd, self._rx_seq)
             self._want_control = True
             self._rerequest_s = None
-            self._control_ack_s = self.now_s()
+            self._control_ack_seq = ack_seq
+        wait = self.command_timeout_s if timeout_s is None else float(timeout_s)
+        if not self._wait_for(lambda: self.control is not None and self.control.seq > ack_seq, wait, pump):
+            log.warning("gimbal manager sent no GIMBAL_MANAGER_STATUS after accepting control; cannot confirm it")
+            return
+        st = self.control
+        if (st.primary_sysid, st.primary_compid) != (self.source_system, self.source_component):
+            with self._lock:
+                self._want_control = False
+            hint = (" (PX4 reads -2 as the autopilot itself: use claim_with='explicit')"
+                    if self.claim_with == "self" else "")
+            raise LinkError(f"gimbal manager accepted the configure command but put sysid {st.primary_sysid} "
+                            f"compid {st.primary_compid} in primary control, not us "
+                            f"({self.source_system}/{self.source_component}){hint}")
         log.info("gimbal control taken (%d/%d in primary control)", self.source_system, self.source_component)
 
     def release_control(self, *, timeout_s: float | None = None, retries: int | None = None,
