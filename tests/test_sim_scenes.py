@@ -110,6 +110,9 @@ def test_geom_names_unique_grouped_and_accounted_for(built):
         assert all(model.geom(g).group[0] == group for g in listed)
     for t in scene.micro_targets:
         assert t.name in scene.micro_target_geoms
+    for g in range(model.ngeom):
+        collides = model.geom_contype[g] or model.geom_conaffinity[g]
+        assert bool(collides) == (model.geom(g).name not in scene.micro_target_geoms)
     assert len({t.name for t in scene.micro_targets}) == len(scene.micro_targets)
     assert len(scene.micro_targets) >= 5
     assert scene.assets and all(f in scene.assets_xml for f in scene.assets)

@@ -64,7 +64,8 @@ def _mix(a, b, t: np.ndarray) -> np.ndarray:
 
 
 def bark_texture(rng: np.random.Generator, height: int = 1024, width: int = 1024, *, px_per_m: float = 1700.0,
-                 base_rgb=(0.40, 0.29, 0.19), fissure_rgb=(0.13, 0.09, 0.06), ridge_rgb=(0.55, 0.43, 0.31)) -> np.ndarray:
+                 base_rgb=(0.40, 0.29, 0.19), fissure_rgb=(0.13, 0.09, 0.06),
+                 ridge_rgb=(0.55, 0.43, 0.31)) -> np.ndarray:
     """Old-oak bark: long ridges broken into blocks, separated by wide dark furrows, relief-shaded, with fine grain
     (uint8 (H, W, 3)).
 

@@ -34,7 +34,9 @@ def build_scene(name: str, rng: np.random.Generator) -> Scene:
     if name not in _MODULES:
         raise SimError(f"unknown scene {name!r}; expected one of: {', '.join(SCENES)}")
     if not isinstance(rng, np.random.Generator):
-        raise InputError(f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
+        raise InputError(
+            f"rng: expected a numpy.random.Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
+        )
     try:
         module = importlib.import_module(_MODULES[name])
     except ModuleNotFoundError as e:  # a scene still being written

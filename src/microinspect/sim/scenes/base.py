@@ -13,8 +13,10 @@ Conventions shared by every scene:
   collide with the world builder's names. Every geom is named.
 * Geom groups: 0 target surface, 1 micro-targets, 2 clutter (branches, wheels, post, plants). All three are drawn
   by MuJoCo's default visual options; groups 3-5 are left to the world builder.
-* All scene geoms are static (children of ``<worldbody>``) and collide with the drone (default contype and
-  conaffinity), so a contact ends a run instead of passing through.
+* All scene geoms are static (children of ``<worldbody>``). Target surface and clutter collide with the drone
+  (default contype and conaffinity), so a contact ends a run instead of passing through. Micro-target geoms have
+  ``contype="0" conaffinity="0"``: they stand at most 7 mm proud of a surface that collides, and hundreds of
+  millimetre-sized geoms would otherwise double the collision broad phase.
 * Textures are generated in code (:mod:`microinspect.sim.textures`) and shipped as PNG bytes in
   :attr:`Scene.assets`; MJCF refers to them by file name. Pass the dict to MuJoCo:
   ``mujoco.MjModel.from_xml_string(xml, assets)`` or ``mujoco.MjSpec.from_string(xml, assets=assets)``.
@@ -271,6 +273,8 @@ class MjcfWriter:
         if rgba is not None:
             attrs.append(f'rgba="{fmt(rgba)}"')
         attrs.append(f'group="{group}"')
+        if group == GROUP_MICRO:  # millimetre parts on a surface that collides anyway: keep them out of physics
+            attrs.append('contype="0" conaffinity="0"')
         self._body.append(f"<geom {' '.join(attrs)}/>")
         self.groups.setdefault(group, []).append(full)
         return full

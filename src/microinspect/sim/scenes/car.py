@@ -4,8 +4,10 @@ rust spots) on the side that faces the drone.
 Layout (W: z up, z = 0 is ground level): the car's long axis is y (4.4 m, front towards +y), its left side is the
 plane x = -0.9 facing the drone, its roof at ~1.45 m. The painted panels (lower body and cabin pillars/roof) are
 target surface; windows, tyres, rims, bumpers, lights, mirrors and door seams are not. The drone starts 3 m from
-the side (x = -3.9), 0.8 m above the ground (level with the door handles), looking along +x. A concrete wall behind the car and a few traffic
-cones are clutter. The paint is a saturated blue (OpenCV H ~110), the only blue in the scene.
+the side (x = -3.9), 0.8 m above the ground (level with the door handles), looking along +x. A concrete wall
+behind the car and a few traffic cones are clutter. The paint is a saturated blue (OpenCV H ~110, S > 140): the
+only such colour in the scene (the world's sky gradient reaches S ~100 at the top of the navigation view, and it
+has no depth).
 
 At 3 m the navigation camera sees the car ~270 x 60 px: about 7 windows of 38 x 21 px across and 3 tall. The
 inspection camera resolves ~0.5 mm per pixel: a 1 mm wide scratch spans 2 px, a 2 cm dent 40 px.
@@ -30,15 +32,17 @@ BODY_Z = (0.32, 0.88)
 WHEEL_R_M = 0.32
 WHEEL_Y_M = 1.38
 ARCH_R_M = 0.365
+HANDLES_Y = (-0.25, 0.85)
+HANDLE_Z = 0.78
 STAND_OFF_M = 3.0
 DRONE_HEIGHT_M = 0.8
 #: Blue paint in OpenCV HSV: H ~108-112, S >= ~150 in light and shade; windows and tyres are near-neutral dark,
 #: the ground and wall grey, the cones orange.
-HSV_RANGE = ((98, 110, 60), (122, 255, 255))
+HSV_RANGE = ((98, 140, 60), (122, 255, 255))
 
 
 def _side_defect_spots(rng: np.random.Generator, count: int) -> list[tuple[float, float]]:
-    """(y, z) centres on the lower body side, clear of the wheel arches, the door seams and each other."""
+    """(y, z) centres on the lower body side, clear of the wheel arches, door seams, handles and each other."""
     seams = (-0.55, 0.55, 1.55)
     spots: list[tuple[float, float]] = []
     for _ in range(count):
@@ -48,6 +52,8 @@ def _side_defect_spots(rng: np.random.Generator, count: int) -> list[tuple[float
             if any(math.hypot(y - sy * WHEEL_Y_M, z - WHEEL_R_M) < WHEEL_R_M + 0.13 for sy in (-1, 1)):
                 continue
             if any(abs(y - s) < 0.04 for s in seams) or abs(z - 0.62) < 0.03:
+                continue
+            if any(abs(y - hy) < 0.13 for hy in HANDLES_Y) and abs(z - HANDLE_Z) < 0.045:
                 continue
             if all(math.hypot(y - yy, z - zz) > 0.15 for yy, zz in spots):
                 break
@@ -109,7 +115,8 @@ def build(rng: np.random.Generator) -> Scene:
             w.geom(f"window_{label}_{side}", "mesh", None, [0, 0, 0], mesh=mesh, material=mats["glass"],
                    group=GROUP_CLUTTER)
     # Windscreen and rear screen on the slopes (seen at a grazing angle from the side).
-    for label, (ya, za, yb, zb) in (("windscreen", (1.05, z1, 0.35, roof_z)), ("rear_screen", (-1.50, z1, -1.10, roof_z))):
+    screens = (("windscreen", (1.05, z1, 0.35, roof_z)), ("rear_screen", (-1.50, z1, -1.10, roof_z)))
+    for label, (ya, za, yb, zb) in screens:
         mid = np.array([0.0, (ya + yb) / 2, (za + zb) / 2])
         along = np.array([0.0, yb - ya, zb - za])
         half_len = np.linalg.norm(along) / 2 - 0.05
@@ -145,8 +152,8 @@ def build(rng: np.random.Generator) -> Scene:
                material=mats["seam"], group=GROUP_CLUTTER)
     w.geom("seam_h", "box", [0.0005, hl - 0.05, 0.0015], [-HALF_WIDTH_M - 0.0003, 0.0, 0.62], material=mats["seam"],
            group=GROUP_CLUTTER)
-    for i, y in enumerate((-0.25, 0.85)):
-        w.geom(f"handle{i}", "box", [0.012, 0.09, 0.012], [-HALF_WIDTH_M - 0.01, y, 0.78], material=mats["chrome"],
+    for i, y in enumerate(HANDLES_Y):
+        w.geom(f"handle{i}", "box", [0.012, 0.09, 0.012], [-HALF_WIDTH_M - 0.01, y, HANDLE_Z], material=mats["chrome"],
                group=GROUP_CLUTTER)
     w.geom("mirror", "box", [0.08, 0.06, 0.05], [-cabin_half - 0.1, 0.95, z1 + 0.1], material=mats["paint"],
            group=GROUP_CLUTTER)

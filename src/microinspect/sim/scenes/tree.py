@@ -49,7 +49,8 @@ class _Trunk:
 
         def radius(theta, z):
             bumps = sum(a * np.cos(kk * theta + ph + tw * z) for a, kk, ph, tw in zip(amp, k, phase, twist))
-            flare = 0.30 * np.exp(-z / 0.35) + 0.12 * np.exp(-z / 0.6) * np.maximum(0.0, np.cos(lobes * theta + lobe_phase)) ** 2
+            buttress = np.maximum(0.0, np.cos(lobes * theta + lobe_phase)) ** 2  # root lobes
+            flare = 0.30 * np.exp(-z / 0.35) + 0.12 * np.exp(-z / 0.6) * buttress
             return radius_m * (1.0 + flare) * (1.0 + bumps) * (1.0 - 0.025 * z)
 
         self.radius = radius
