@@ -58,7 +58,7 @@ os.environ["MAVLINK20"] = "1"  # before pymavlink: it picks its v1 or v2 dialect
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from microinspect.errors import InputError, LinkError, MissingDependencyError  # noqa: E402
+from microinspect.errors import InputError, LinkError  # noqa: E402
 from microinspect.gimbal.links import GimbalLimits, TimelineGimbalLink  # noqa: E402
 from microinspect.gimbal.timeline import BootClock, GimbalReport  # noqa: E402
 from microinspect.pipeline.protocols import VehicleAttitude  # noqa: E402
@@ -153,7 +153,6 @@ class MavlinkGimbalLink(TimelineGimbalLink):
     Raises:
         InputError: a malformed URL or option.
         LinkError: the port cannot be opened.
-        MissingDependencyError: a serial device without pyserial installed.
     """
 
     def __init__(self, url: str, *, baud: int = 921600, source_system: int = 1,
@@ -241,8 +240,9 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                                  "or a serial device")
             try:
                 import serial  # noqa: F401  (pymavlink imports it only when opening)
-            except ImportError:
-                raise MissingDependencyError("pyserial", "serial", f"MAVLink over the serial device {url}") from None
+            except ImportError:  # a dependency of microinspect; missing only in a broken install
+                raise LinkError(f"MAVLink over the serial device {url} needs pyserial: "
+                                "pip install 'pyserial>=3.5'") from None
             if not os.path.exists(url):
                 raise LinkError(f"serial device {url} does not exist: check the cable and the device name "
                                 "(e.g. /dev/ttyTHS1 on a Jetson, /dev/ttyACM0 for USB)")
@@ -277,7 +277,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         self._last_reopen_try = mono
         try:
             self._conn = self._open()
-        except (LinkError, MissingDependencyError) as e:
+        except LinkError as e:
             self._conn_error = f"{e}; retrying every {self.reopen_interval_s:.1f} s"
             return
         log.info("MAVLink connection %s reopened", self.url)
