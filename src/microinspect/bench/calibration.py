@@ -89,7 +89,8 @@ def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets
     targets = {"marker": MarkerTarget(), "charuco": CharucoTarget()}
     acc = {t: {m: {"rot_deg": [], "trans_mm": [], "rejected": 0, "failed": 0, "seconds": 0.0}
                for m in ACCURACY_METHODS} for t in targets}
-    pnt = {t: {m: {"err_deg": [], "failed": 0} for m in POINTING_METHODS} for t in targets}
+    pnt = {t: {m: {"err_deg": [], "failed": 0, "rot_deg": [], "trans_mm": []} for m in POINTING_METHODS}
+           for t in targets}
     for ti, (tname, target) in enumerate(targets.items()):
         for trial in range(trials):
             # Part 1: ideal truth (the paper's assumptions hold), the rig's G_T_N.
@@ -116,14 +117,18 @@ def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets
                                mounting_rotvec_deg=(0.5, 0.0, 0.0))
             samples = observe(sc, rng, noise_px)
             uv, depth = _targets(rng, K_nav, pointing_targets)
+            truth_id = sc.identifiable_truth()
             for m in POINTING_METHODS:
+                rec = pnt[tname][m]
                 try:
                     res = calibrate(samples, K_nav, K_ins, target, method=m)
                 except CalibrationError:
-                    pnt[tname][m]["failed"] += 1
+                    rec["failed"] += 1
                     continue
                 err = pointing_errors_rad(res.model, sc.truth, sc.pan_offset_rad, sc.tilt_offset_rad, uv, depth)
-                pnt[tname][m]["err_deg"].extend(np.degrees(err).tolist())
+                rec["err_deg"].extend(np.degrees(err).tolist())
+                rec["rot_deg"].append(math.degrees(res.model.G_T_N.angle_to(truth_id.G_T_N)))
+                rec["trans_mm"].append(1000.0 * float(np.linalg.norm(res.model.G_T_N.t - truth_id.G_T_N.t)))
 
     out = {"benchmark": "calibration", "trials": trials, "seed": seed, "noise_px": noise_px,
            "protocol": "5 placements x 4 orientations, 2-3 m", "accuracy": {}, "pointing": {}, "goals": {}}
@@ -137,6 +142,8 @@ def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets
                 "ms_per_solve": 1000.0 * rec["seconds"] / max(trials, 1),
             }
         out["pointing"][tname] = {m: {"err_deg": _stats(pnt[tname][m]["err_deg"]),
+                                      "G_T_N_rot_deg": _stats(pnt[tname][m]["rot_deg"]),
+                                      "G_T_N_trans_mm": _stats(pnt[tname][m]["trans_mm"]),
                                       "failed_trials": pnt[tname][m]["failed"]} for m in POINTING_METHODS}
     # goals
     goals = {}
@@ -182,12 +189,14 @@ def format_table(out: dict) -> str:
         "",
         "Pointing error with 1.3 deg pan / -1.0 deg tilt zero-offsets and 0.5 deg mounting roll "
         "(held-out targets at 2-6 m)",
-        f"{'target':8s} {'method':15s} {'med (deg)':>10s} {'p95 (deg)':>10s} {'failed':>6s}",
+        f"{'target':8s} {'method':15s} {'med (deg)':>10s} {'p95 (deg)':>10s} {'failed':>6s}   "
+        f"G_T_N error (median): rotation, translation",
     ]
     for tname, methods in out["pointing"].items():
         for m, r in methods.items():
             lines.append(f"{tname:8s} {m:15s} {_fmt(r['err_deg']['median']):>10s} {_fmt(r['err_deg']['p95']):>10s} "
-                         f"{r['failed_trials']:>6d}")
+                         f"{r['failed_trials']:>6d}   {_fmt(r['G_T_N_rot_deg']['median'])} deg, "
+                         f"{_fmt(r['G_T_N_trans_mm']['median'], 1)} mm")
     lines += ["", "Goals (issue 3):"]
     for k, v in out["goals"].items():
         if isinstance(v, bool):
