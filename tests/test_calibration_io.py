@@ -339,3 +339,18 @@ def test_rosbag_errors(tmp_path, sqlite_bag):
     # a .db3 file inside the bag directory is accepted as the bag
     db3 = next(bag.glob("*.db3"))
     assert len(read_bag_samples(db3, TOPICS).samples) == 6
+
+
+def test_run_calibration_on_a_bag(tmp_path, scene, sqlite_bag):
+    from microinspect.calibration.tool import run_calibration
+
+    sc = scene[0]
+    bag, _ = sqlite_bag
+    out = tmp_path / "calib.yaml"
+    tool = run_calibration(bag, K_NAV, K_INS, TARGET, output=out, method="joint", bag_topics=TOPICS)
+    assert tool.source == "rosbag2" and out.is_file()
+    assert sorted({s.placement for s in tool.samples}) == [0, 1]
+    truth = sc.identifiable_truth()
+    assert math.degrees(truth.G_T_N.angle_to(tool.model.G_T_N)) < 0.5
+    assert np.linalg.norm(truth.G_T_N.t - tool.model.G_T_N.t) < 0.02
+    assert tool.document.sources["kind"] == "rosbag2"

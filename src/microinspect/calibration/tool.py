@@ -66,7 +66,8 @@ def parse_charuco_spec(spec: str) -> CharucoTarget:
     """``SX:SY:SQUARE:MARKER:DICT`` (e.g. ``5:4:0.08:0.06:DICT_4X4_50``, sizes in metres) to a CharucoTarget."""
     parts = str(spec).split(":")
     if len(parts) != 5:
-        raise InputError(f"charuco spec {spec!r}: expected SX:SY:SQUARE_M:MARKER_M:DICT, e.g. 5:4:0.08:0.06:DICT_4X4_50")
+        raise InputError(
+            f"charuco spec {spec!r}: expected SX:SY:SQUARE_M:MARKER_M:DICT, e.g. 5:4:0.08:0.06:DICT_4X4_50")
     try:
         sx, sy, square, marker = int(parts[0]), int(parts[1]), float(parts[2]), float(parts[3])
     except ValueError:
@@ -116,6 +117,13 @@ def source_kind(path) -> str:
     raise CalibrationError(f"{p}: expected a sample folder or a rosbag2 directory, got a file")
 
 
+def looks_like_bag(path) -> bool:
+    """Whether ``path`` is (or is a storage file in) a rosbag2 directory; never raises."""
+    p = Path(path)
+    return (p.is_dir() and (p / "metadata.yaml").is_file() and not (p / SAMPLES_CSV).is_file()) or (
+        p.is_file() and p.suffix in (".db3", ".mcap"))
+
+
 def read_raw_samples(samples_path, *, bag_topics=None, bag_options: BagOptions | None = None):
     """The raw samples of a folder or bag, and (label, reason) for moments a bag could not turn into samples."""
     kind = source_kind(samples_path)
@@ -139,7 +147,8 @@ def observe_samples(raws: list[RawSample], target: Target, K_nav: Intrinsics, K_
     if progress:
         from tqdm import tqdm
 
-        raws = tqdm(raws, desc="detecting", unit="sample", leave=False)
+        # disable=None: no bar when stderr is not a terminal (logs, tests), so errors stay one line
+        raws = tqdm(raws, desc="detecting", unit="sample", leave=False, disable=None)
     samples = [observe_raw_sample(r, target, K_nav, K_ins) for r in raws]
     return assign_placements(samples)
 
@@ -329,29 +338,62 @@ def _to_bgr(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
 
 
-def _draw(img: np.ndarray, K: Intrinsics, detected, reprojected, scale: float) -> np.ndarray:
-    """Detected corners (green circles) and reprojected ones (red crosses), both in undistorted pixels."""
-    from microinspect.perception.distortion import distort_points
-
-    out = cv2.resize(_to_bgr(img), None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1
-                     else cv2.INTER_LINEAR)
-    r = max(3, int(round(4 * max(scale, 0.5))))
-    for pts, colour, cross in ((detected, (0, 200, 0), False), (reprojected, (0, 0, 255), True)):
-        if pts is None or len(pts) == 0:
-            continue
-        pts = np.asarray(pts, dtype=float)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        if len(pts) == 0:
-            continue
-        raw = distort_points(pts, K) if K.has_distortion else pts
-        for u, v in (raw + 0.5) * scale - 0.5:
-            if not (-50 < u < out.shape[1] + 50 and -50 < v < out.shape[0] + 50):
-                continue
+def _marks(canvas: np.ndarray, pts_raw, colour, cross: bool, to_canvas, r: int) -> None:
+    for u, v in to_canvas(pts_raw):
+        if -50 < u < canvas.shape[1] + 50 and -50 < v < canvas.shape[0] + 50:
             c = (int(round(u)), int(round(v)))
             if cross:
-                cv2.drawMarker(out, c, colour, cv2.MARKER_CROSS, 2 * r + 2, 1, cv2.LINE_AA)
+                cv2.drawMarker(canvas, c, colour, cv2.MARKER_CROSS, 2 * r + 2, 1, cv2.LINE_AA)
             else:
-                cv2.circle(out, c, r, colour, 1, cv2.LINE_AA)
+                cv2.circle(canvas, c, r, colour, 1, cv2.LINE_AA)
+
+
+def _draw(img: np.ndarray, K: Intrinsics, detected, reprojected, scale: float) -> np.ndarray:
+    """Detected corners (green circles) and reprojected ones (red crosses), given in undistorted pixels.
+
+    A target under a tenth of the image across (the navigation view at a few metres) also gets a magnified
+    inset in the top-left corner, where the corners can be told apart.
+    """
+    from microinspect.perception.distortion import distort_points
+
+    def raw(pts):
+        if pts is None or len(pts) == 0:
+            return np.zeros((0, 2))
+        pts = np.asarray(pts, dtype=float)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        return distort_points(pts, K) if K.has_distortion and len(pts) else pts
+
+    det, rep = raw(detected), raw(reprojected)
+    base = _to_bgr(img)
+    out = cv2.resize(base, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    r = max(3, int(round(4 * max(scale, 0.5))))
+
+    def to_out(p):
+        return (p + 0.5) * scale - 0.5
+
+    _marks(out, det, (0, 200, 0), False, to_out, r)
+    _marks(out, rep, (0, 0, 255), True, to_out, r)
+    if len(det):
+        lo, hi = det.min(axis=0), det.max(axis=0)
+        span = float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0))
+        if span < 0.1 * img.shape[1]:
+            pad = 0.4 * span + 4
+            x0, y0 = np.floor(lo - pad).astype(int)
+            x1, y1 = np.ceil(hi + pad).astype(int)
+            x0, y0 = max(x0, 0), max(y0, 0)
+            x1, y1 = min(x1, img.shape[1]), min(y1, img.shape[0])
+            side = int(0.45 * out.shape[0])
+            zoom = side / max(x1 - x0, y1 - y0, 1)
+            inset = cv2.resize(base[y0:y1, x0:x1], None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST)
+
+            def to_inset(p):
+                return (p - np.array([x0, y0]) + 0.5) * zoom - 0.5
+
+            _marks(inset, det, (0, 200, 0), False, to_inset, 6)
+            _marks(inset, rep, (0, 0, 255), True, to_inset, 6)
+            h, w = inset.shape[:2]
+            out[2:2 + h, 2:2 + w] = inset[: out.shape[0] - 2, : out.shape[1] - 2]
+            cv2.rectangle(out, (1, 1), (2 + w, 2 + h), (255, 255, 255), 1)
     return out
 
 
@@ -509,7 +551,7 @@ def write_synthetic_folder(
     if progress:
         from tqdm import tqdm
 
-        jobs = tqdm(jobs, desc="rendering", unit="sample", leave=False)
+        jobs = tqdm(jobs, desc="rendering", unit="sample", leave=False, disable=None)
     rows, detected_both = [], 0
     for k, j in jobs:
         N_T_M = scenario.N_T_M[k]

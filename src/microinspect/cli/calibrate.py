@@ -1,0 +1,197 @@
+"""``microinspect calibrate``: dual-camera extrinsic calibration, and ``calibrate synth`` for synthetic samples.
+
+Thin wrappers: :func:`microinspect.calibration.tool.run_calibration` and
+:func:`microinspect.calibration.tool.write_synthetic_folder` do the work; these commands parse options and print.
+"""
+
+from __future__ import annotations
+
+import click
+
+from microinspect.errors import InputError
+
+_METHODS = ("joint-mounting", "joint", "paper", "opencv-handeye")
+
+
+def _target(marker: str | None, charuco: str | None):
+    from microinspect.calibration.targets import MarkerTarget
+    from microinspect.calibration.tool import parse_charuco_spec, parse_marker_spec
+
+    if marker and charuco:
+        raise click.UsageError("give either --marker or --charuco, not both")
+    if charuco:
+        return parse_charuco_spec(charuco)
+    if marker:
+        return parse_marker_spec(marker)
+    return MarkerTarget()
+
+
+def _range(text: str, what: str) -> tuple[float, float]:
+    parts = text.split(":")
+    try:
+        lo, hi = (float(parts[0]), float(parts[-1])) if len(parts) in (1, 2) else (None, None)
+    except ValueError:
+        lo = hi = None
+    if lo is None:
+        raise InputError(f"{what}: expected MIN:MAX or one number, got {text!r}")
+    return lo, hi
+
+
+_TARGET_OPTIONS = [
+    click.option("--marker", metavar="DICT:ID:SIDE", help="Single ArUco marker, side in metres "
+                 "[default: DICT_4X4_50:23:0.185]."),
+    click.option("--charuco", metavar="SX:SY:SQUARE:MARKER:DICT",
+                 help="ChArUco board: squares across and down, square and marker size in metres, dictionary "
+                      "(e.g. 5:4:0.08:0.06:DICT_4X4_50)."),
+]
+
+
+def _with_target_options(f):
+    for opt in reversed(_TARGET_OPTIONS):
+        f = opt(f)
+    return f
+
+
+@click.group(invoke_without_command=True, context_settings={"max_content_width": 110})
+@click.option("--samples", "samples_path", type=click.Path(), metavar="DIR|BAG",
+              help="Sample folder (images + samples.csv) or rosbag2 directory.")
+@click.option("--nav-info", type=click.Path(), help="camera_info YAML of the navigation camera.")
+@click.option("--ins-info", type=click.Path(), help="camera_info YAML of the inspection camera.")
+@_with_target_options
+@click.option("--method", type=click.Choice(_METHODS), default="joint-mounting", show_default=True,
+              help="joint-mounting: joint refinement with the camera mounting; joint: without it; paper: the "
+                   "paper's averaging; opencv-handeye: OpenCV's robot-world hand-eye solver.")
+@click.option("-o", "--output", type=click.Path(), help="Calibration file to write (YAML).")
+@click.option("--force", is_flag=True, help="Overwrite an existing calibration file.")
+@click.option("--report", "report_dir", type=click.Path(), metavar="DIR",
+              help="Write PNGs of rejected and a few accepted samples (detected and reprojected corners).")
+@click.option("--nav-topic", help="rosbag2: navigation image topic (Image or CompressedImage).")
+@click.option("--ins-topic", help="rosbag2: inspection image topic (Image or CompressedImage).")
+@click.option("--gimbal-topic", help="rosbag2: gimbal attitude (QuaternionStamped or Vector3Stamped roll/pitch/yaw).")
+@click.option("--vehicle-topic", help="rosbag2: vehicle attitude (QuaternionStamped, PoseStamped or Imu).")
+@click.option("--placement-topic", help="rosbag2: integer placement id (std_msgs Int32, ...); default: found "
+                                        "from the target's position in the navigation image.")
+@click.option("--gimbal-reference", type=click.Choice(["auto", "body", "horizon", "earth"]), default="auto",
+              show_default=True, help="rosbag2: frame the gimbal attitude is relative to (auto: horizon when a "
+                                      "vehicle topic is given, else body).")
+@click.option("--gimbal-angles", "gimbal_unit", type=click.Choice(["deg", "rad"]), default="deg", show_default=True,
+              help="rosbag2: unit of Vector3Stamped gimbal angles.")
+@click.option("--vehicle-frame", type=click.Choice(["ned", "enu"]), default="ned", show_default=True,
+              help="rosbag2: vehicle attitude convention (ned: PX4 FRD-in-NED; enu: ROS FLU-in-ENU).")
+@click.option("--slop", "slop_s", type=float, default=0.05, show_default=True,
+              help="rosbag2: largest time difference between the two images of a sample, seconds.")
+@click.option("--steady", "steady_s", type=float, default=0.5, show_default=True,
+              help="rosbag2: how long the gimbal must have held still before a sample, seconds.")
+@click.option("--steady-tol", "steady_tol_deg", type=float, default=0.1, show_default=True,
+              help="rosbag2: how much the gimbal reading may wander while holding still, degrees.")
+@click.pass_context
+def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, output, force, report_dir,
+              nav_topic, ins_topic, gimbal_topic, vehicle_topic, placement_topic, gimbal_reference, gimbal_unit,
+              vehicle_frame, slop_s, steady_s, steady_tol_deg):
+    """Calibrate G_T_N (and the inspection camera's mounting) from target samples.
+
+    The protocol: place the marker (or board) in several positions across the navigation view; at each, step
+    the gimbal through a few orientations (vary pan and tilt) while marker and drone stay still. Record images
+    and gimbal angles into a folder with samples.csv, or into a rosbag2. See docs/calibration.md.
+
+    \b
+    Example:
+      microinspect calibrate --samples calib/ --nav-info nav.yaml --ins-info ins.yaml -o calib.yaml
+      microinspect calibrate synth --out synth/   # a synthetic sample folder to try it on
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    missing = [flag for flag, v in (("--samples", samples_path), ("--nav-info", nav_info),
+                                    ("--ins-info", ins_info), ("-o/--output", output)) if not v]
+    if missing:
+        raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth)")
+    from microinspect.calibration.tool import BagOptions, looks_like_bag, run_calibration, summary_lines
+
+    target = _target(marker, charuco)
+    bag_topics = None
+    if looks_like_bag(samples_path):
+        need = [f for f, v in (("--nav-topic", nav_topic), ("--ins-topic", ins_topic),
+                               ("--gimbal-topic", gimbal_topic)) if not v]
+        if need:
+            raise click.UsageError(f"{samples_path} is a rosbag2: name its topics ({', '.join(need)})")
+        from microinspect.io.rosbag_samples import BagTopics
+
+        bag_topics = BagTopics(nav_image=nav_topic, ins_image=ins_topic, gimbal=gimbal_topic, vehicle=vehicle_topic,
+                               placement=placement_topic, gimbal_reference=gimbal_reference,
+                               gimbal_angles_unit=gimbal_unit, vehicle_frame=vehicle_frame)
+    tool = run_calibration(
+        samples_path, nav_info, ins_info, target, output=output, method=method, force=force,
+        report_dir=report_dir, bag_topics=bag_topics,
+        bag_options=BagOptions(slop_s=slop_s, steady_s=steady_s, steady_tol_deg=steady_tol_deg), progress=True,
+    )
+    for line in summary_lines(tool):
+        click.echo(line)
+    if tool.report_files:
+        click.echo(f"report    {len(tool.report_files)} PNG(s) in {report_dir}")
+    click.echo(f"written   {tool.output}")
+
+
+@calibrate.command("synth")
+@click.option("--out", "out_dir", type=click.Path(), required=True, help="Folder to write the samples into.")
+@_with_target_options
+@click.option("--placements", type=int, default=5, show_default=True, help="Target placements.")
+@click.option("--orientations", type=int, default=4, show_default=True, help="Gimbal orientations per placement.")
+@click.option("--distance-m", "distance", default="2:3", show_default=True, metavar="MIN:MAX",
+              help="Target distance from the navigation camera, metres.")
+@click.option("--noise-px", type=float, default=0.0, show_default=True,
+              help="Random displacement (std, pixels) of the rendered target's outer corners in each image.")
+@click.option("--image-noise", type=float, default=2.0, show_default=True, help="Image noise, grey levels (std).")
+@click.option("--blur-px", type=float, default=0.5, show_default=True, help="Gaussian blur, pixels (std).")
+@click.option("--pan-offset-deg", type=float, default=0.0, show_default=True, help="Gimbal pan zero-offset.")
+@click.option("--tilt-offset-deg", type=float, default=0.0, show_default=True, help="Gimbal tilt zero-offset.")
+@click.option("--mounting-roll-deg", type=float, default=0.0, show_default=True,
+              help="Inspection camera roll on the gimbal (about its optical axis), as the summary reports it.")
+@click.option("--vehicle-roll-deg", type=float, default=0.0, show_default=True,
+              help="Vehicle roll on uneven ground: angles are then written horizon-relative.")
+@click.option("--vehicle-pitch-deg", type=float, default=0.0, show_default=True,
+              help="Vehicle pitch on uneven ground: angles are then written horizon-relative.")
+@click.option("--nav-hfov-deg", type=float, default=120.0, show_default=True,
+              help="Navigation camera horizontal FOV (640x480; the simulation rig).")
+@click.option("--ins-hfov-deg", type=float, default=12.0, show_default=True,
+              help="Inspection camera horizontal FOV (1280x720; the simulation rig).")
+@click.option("--nav-info", type=click.Path(exists=True, dir_okay=False),
+              help="Use this camera_info for the navigation camera instead (its distortion is rendered).")
+@click.option("--ins-info", type=click.Path(exists=True, dir_okay=False),
+              help="Use this camera_info for the inspection camera instead.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--force", is_flag=True, help="Overwrite samples already in --out.")
+def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px, image_noise, blur_px,
+          pan_offset_deg, tilt_offset_deg, mounting_roll_deg, vehicle_roll_deg, vehicle_pitch_deg, nav_hfov_deg,
+          ins_hfov_deg, nav_info, ins_info, seed, force):
+    """Write a synthetic sample folder with a known truth (truth.yaml) to try the tool on.
+
+    \b
+    Then:  microinspect calibrate --samples OUT --nav-info OUT/nav.yaml --ins-info OUT/ins.yaml -o calib.yaml
+    and compare calib.yaml with OUT/truth.yaml.
+    """
+    import numpy as np
+
+    from microinspect.calibration.tool import nav_attitude_deg, write_synthetic_folder
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.io.camera_info import load_camera_info
+
+    target = _target(marker, charuco)
+    K_nav = load_camera_info(nav_info) if nav_info else Intrinsics.from_hfov(640, 480, nav_hfov_deg)
+    K_ins = load_camera_info(ins_info) if ins_info else Intrinsics.from_hfov(1280, 720, ins_hfov_deg)
+    res = write_synthetic_folder(
+        out_dir, np.random.default_rng(seed), target, K_nav, K_ins, placements=placements,
+        orientations=orientations, distance_m=_range(distance, "--distance-m"), corner_noise_px=noise_px,
+        image_noise_sigma=image_noise, blur_sigma_px=blur_px, pan_offset_deg=pan_offset_deg,
+        tilt_offset_deg=tilt_offset_deg, mounting_roll_deg=mounting_roll_deg, vehicle_roll_deg=vehicle_roll_deg,
+        vehicle_pitch_deg=vehicle_pitch_deg, force=force, progress=True,
+    )
+    att = nav_attitude_deg(res.truth.G_T_N)
+    t_mm = res.truth.G_T_N.t * 1000.0
+    click.echo(f"wrote     {res.samples} samples to {res.folder} ({res.detected_both} with the {target.kind} "
+               "found in both images)")
+    click.echo(f"truth     G_T_N roll {att['roll_deg']:+.3f} pitch {att['pitch_deg']:+.3f} "
+               f"yaw {att['yaw_deg']:+.3f} deg, x {t_mm[0]:+.1f} y {t_mm[1]:+.1f} z {t_mm[2]:+.1f} mm (truth.yaml)")
+    for w in res.warnings:
+        click.echo(f"warning   {w}")
+    click.echo(f"next      microinspect calibrate --samples {res.folder} --nav-info {res.folder}/nav.yaml "
+               f"--ins-info {res.folder}/ins.yaml -o calib.yaml")
