@@ -343,6 +343,7 @@ class _Problem:
             self.residual, x0, jac=self.jacobian, method="trf", tr_solver="exact", loss=loss, f_scale=f_scale_px,
             x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100,
         )
+        self.converged = bool(res.status > 0)  # 0: stopped at max_nfev
         return res.x
 
     def sample_rms(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -629,6 +630,9 @@ def calibrate_joint(
     else:
         model = KinematicModel(K_nav, K_ins, G_T_N)
         notes = [_NOTE_IDEAL, _NOTE_PAN]
+    if not prob.converged:
+        notes.append("the solver stopped at its evaluation limit before converging; check the result's "
+                     "reprojection RMS, and the samples for gross errors")
     return _finish(model, method, kept, rejected, notes, skipped, prob, x)
 
 
