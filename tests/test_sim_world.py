@@ -81,17 +81,15 @@ def test_drone_geoms_hidden_from_sensors_and_collide_with_scene_only(world):
     assert len(drone) > 5
     assert (m.geom_group[drone] == GROUP_DRONE).all()
     assert (m.geom_contype[drone] == 2).all() and (m.geom_conaffinity[drone] == 1).all()
-    # At rest in the air: no contacts at all (drone parts never touch each other).
+    # In the air: no contacts at all (drone parts never touch each other).
     world.reset_state([0.0, 0.0, 2.0], 0.0)
-    for _ in range(20):
-        mujoco.mj_step(m, world.data)
-    assert world.data.ncon == 0
-    # Resting on the ground: contacts with the ground are reported by name.
+    assert world.check_contacts() == [] and world.data.ncon == 0
+    # Legs on the ground: contacts with the ground are reported by name.
     world.reset_state([0.0, 0.0, 0.1], 0.0, thrust_N=0.0)
-    for _ in range(100):
-        mujoco.mj_step(m, world.data)
-    contacts = world.drone_contacts()
+    contacts = world.check_contacts()
     assert contacts and all(other == "world_ground" for _, other in contacts)
+    # Contact forces are off in the physics (a contact ends the run): detection runs on demand.
+    assert m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
 
 
 def test_ground_truth_geom_maps(world):

@@ -114,6 +114,7 @@ class RenderConfig(_Model):
     nav: bool = Field(True, description="render navigation RGB + depth frames at nav_rate_hz")
     segmentation: bool = Field(False, description="also render ground-truth segmentation with every nav frame")
     shadows: bool = Field(False, description="sun shadows (about 3x the render cost on a software renderer)")
+    inspection_samples: int = Field(4, ge=0, le=16, description="anti-aliasing samples of inspection captures")
     min_depth_m: float = Field(0.2, gt=0.0, description="navigation depth below this is NaN (too close)")
     max_depth_m: float = Field(19.0, gt=0.0, description="navigation depth beyond this (or no return) is +inf")
 
@@ -386,7 +387,7 @@ class SimEnv:
         self._servo = GimbalServo(self.gimbal_params)
         self._nav_renderer = None
         self._ins_renderer = None
-        self._seg_renderer_ok = True
+        self._ins_truth_renderer = None
         self._overview_renderer = None
         self._F_R_N = F_R_B @ self.rig.B_R_N
         self._reset_done = False
@@ -440,10 +441,10 @@ class SimEnv:
 
     def close(self) -> None:
         """Free the renderers (call from the thread that rendered)."""
-        for r in (self._nav_renderer, self._ins_renderer, self._overview_renderer):
+        for r in (self._nav_renderer, self._ins_renderer, self._ins_truth_renderer, self._overview_renderer):
             if r is not None:
                 r.close()
-        self._nav_renderer = self._ins_renderer = self._overview_renderer = None
+        self._nav_renderer = self._ins_renderer = self._ins_truth_renderer = self._overview_renderer = None
 
     def __enter__(self):
         return self
@@ -487,8 +488,8 @@ class SimEnv:
         m = w.model
         dt = self.control_dt_s
         nsub = self.config.control_decimation
-        ctrl_rotor = w.act_rotor
-        ctrl_gimbal = w.act_gimbal
+        ctrl_rotor = w.ctrl_rotor
+        ctrl_gimbal = w.ctrl_gimbal
         qg = w.qadr_gimbal
         body = w.drone_body
         est, ctrl, servo = self._est, self._controller, self._servo
@@ -507,9 +508,10 @@ class SimEnv:
             target = servo.update(dt, roll, pitch, d.qpos[qg])
             # A position servo with damping lags a moving reference by kv/kp times its rate; leading the
             # setpoint by that much makes it a PD on the reference's position and velocity.
-            lead = [(x - x0) * ff for x, x0 in zip(target, self._last_target)]
+            last = self._last_target
             self._last_target = target
-            d.ctrl[ctrl_gimbal] = [x + y for x, y in zip(target, lead)]
+            d.ctrl[ctrl_gimbal] = (target[0] + (target[0] - last[0]) * ff, target[1] + (target[1] - last[1]) * ff,
+                                   target[2] + (target[2] - last[2]) * ff)
             if have_dist or wind is not None:
                 F = np.zeros(3)
                 if have_dist and dist.active(t, dt):
@@ -526,13 +528,12 @@ class SimEnv:
             vel1 = d.qvel[va:va + 3]
             est.step(self._k * dt, dt, d.qpos[a:a + 3], vel1, (vel1 - vel0) / dt)
             self._wobble.add(d.qpos[a:a + 3])
-            if d.ncon:  # static scene geoms never touch each other: a contact involves the drone
-                contacts = w.drone_contacts()
-                if contacts:
-                    self._contacts = contacts
-                    self._collided = True
-                    self._terminated = True
-                    break
+            contacts = w.check_contacts()
+            if contacts:
+                self._contacts = contacts
+                self._collided = True
+                self._terminated = True
+                break
         return self._observe(physics_steps=steps)
 
     def _observe(self, physics_steps: int) -> Observation:
@@ -591,12 +592,18 @@ class SimEnv:
             if self._nav_renderer is None:
                 self._nav_renderer = CameraRenderer(w.model, w.cam_nav, self.K_nav.width, self.K_nav.height)
             return self._nav_renderer
+        if which == "ins_truth":  # no multisampling: a resolve would blend the id colours at edges
+            if self._ins_truth_renderer is None:
+                self._ins_truth_renderer = CameraRenderer(w.model, w.cam_ins, self.K_ins.width, self.K_ins.height)
+            return self._ins_truth_renderer
         if which == "ins":
             if self._ins_renderer is None:
-                self._ins_renderer = CameraRenderer(w.model, w.cam_ins, self.K_ins.width, self.K_ins.height)
+                self._ins_renderer = CameraRenderer(w.model, w.cam_ins, self.K_ins.width, self.K_ins.height,
+                                                    samples=self.config.render.inspection_samples)
             return self._ins_renderer
         if self._overview_renderer is None:
-            self._overview_renderer = CameraRenderer(w.model, w.cam_overview, 640, 480, show_groups=(0, 1, 2, 3))
+            self._overview_renderer = CameraRenderer(w.model, w.cam_overview, 640, 480, show_groups=(0, 1, 2, 3),
+                                                     samples=4)
         return self._overview_renderer
 
     def _render_nav(self, t: float) -> NavFrame:
@@ -622,7 +629,7 @@ class SimEnv:
         """Ground truth of the inspection view now: depth (720, 1280) float32 metres along I's axis (+inf: no
         hit) and geom ids (720, 1280) int32 (-1: none). For coverage evaluation, not for the pipeline."""
         self._require_reset()
-        r = self._renderer("ins")
+        r = self._renderer("ins_truth")
         return r.render(self.world.data, rgb=False, depth=True)[1], r.segmentation(self.world.data)
 
     def render_nav_truth(self) -> tuple[np.ndarray, np.ndarray]:
@@ -744,32 +751,254 @@ class SimEnv:
 
 
 class _Welford:
-    """Running mean/variance of positions (3,) and the largest distance from a point (for wobble figures)."""
+    """Running mean/variance of positions (3,) (Welford, on floats: it runs every control step) and a sparse
+    sample of them for the largest distance from a point (wobble figures)."""
 
     def __init__(self):
         self.n = 0
-        self.mean = np.zeros(3)
-        self.m2 = np.zeros(3)
-        self._pts_max: list = []
+        self.mean = [0.0, 0.0, 0.0]
+        self.m2 = [0.0, 0.0, 0.0]
+        self._pts: list = []
 
     def add(self, p) -> None:
+        x = p.tolist()
         self.n += 1
-        delta = p - self.mean
-        self.mean = self.mean + delta / self.n
-        self.m2 = self.m2 + delta * (p - self.mean)
-        if self.n % 12 == 0:
-            self._pts_max.append(np.array(p))
+        n = self.n
+        mean, m2 = self.mean, self.m2
+        for i in range(3):
+            delta = x[i] - mean[i]
+            mean[i] += delta / n
+            m2[i] += delta * (x[i] - mean[i])
+        if n % 12 == 0:
+            self._pts.append(x)
 
     def std(self) -> np.ndarray:
-        return np.sqrt(self.m2 / max(self.n - 1, 1))
+        return np.sqrt(np.array(self.m2) / max(self.n - 1, 1))
 
     def max_dist(self, c) -> float:
-        if not self._pts_max:
+        if not self._pts:
             return 0.0
-        return float(np.max(np.linalg.norm(np.array(self._pts_max) - c, axis=1)))
+        return float(np.max(np.linalg.norm(np.array(self._pts) - c, axis=1)))
 
 
 __all__ = [
     "AttitudeReport", "Command", "DisturbanceConfig", "GimbalConfig", "GroundTruth", "INS_INTRINSICS",
     "NAV_INTRINSICS", "Observation", "RenderConfig", "SimConfig", "SimEnv", "TrueParameters", "WindConfig",
 ]
+
+
+# --- a short recorded run to check the world by eye (``microinspect sim``) ------------------------------------
+
+@dataclass(frozen=True)
+class PreviewResult:
+    """What :func:`record_preview` wrote.
+
+    Attributes:
+        out_dir: the run folder.
+        nav_frames: navigation PNGs, in time order.
+        inspections: inspection PNGs, one per micro-target visited.
+        contact_sheet: the contact sheet PNG.
+        calibration: the true calibration file (microinspect-calibration YAML, method "simulator-truth").
+        summary: what summary.json holds (estimator spread, wobble, captures with their true pointing errors).
+    """
+
+    out_dir: object
+    nav_frames: tuple
+    inspections: tuple
+    contact_sheet: object
+    calibration: object
+    summary: dict
+
+
+def _pick_targets(env: SimEnv, gt: GroundTruth, k: int) -> list[int]:
+    """Up to ``k`` micro-targets visible (unoccluded, inside the image) in the navigation view, spread out."""
+    scene = env.scene
+    N_T_W = gt.W_T_N.inverse()
+    depth = gt.nav_depth_m
+    cands, uvs = [], []
+    for i, t in enumerate(scene.micro_targets):
+        p_N = N_T_W @ np.asarray(t.position_W)
+        if p_N[2] <= 0.2:
+            continue
+        uv = env.K_nav.project(p_N)
+        if not env.K_nav.contains(uv[None, :], margin=20)[0]:
+            continue
+        u, v = int(round(uv[0])), int(round(uv[1]))
+        d = depth[v - 1:v + 2, u - 1:u + 2]
+        if not np.any(np.abs(d - p_N[2]) < max(0.05, 3 * t.size_m)):
+            continue  # hidden behind something
+        cands.append(i)
+        uvs.append(uv)
+    if not cands:
+        return []
+    uvs = np.array(uvs)
+    chosen = [int(np.argmin(np.linalg.norm(uvs - uvs.mean(axis=0), axis=1)))]
+    while len(chosen) < min(k, len(cands)):
+        dist = np.min(np.linalg.norm(uvs[:, None, :] - uvs[chosen][None, :, :], axis=2), axis=1)
+        chosen.append(int(np.argmax(dist)))
+    return [cands[c] for c in chosen]
+
+
+def _colour_depth(depth_m: np.ndarray, near: float, far: float) -> np.ndarray:
+    import cv2
+
+    d = np.asarray(depth_m, dtype=np.float32)
+    ok = np.isfinite(d)
+    x = np.zeros(d.shape, np.float32)
+    x[ok] = (np.log(np.clip(d[ok], near, far)) - np.log(near)) / (np.log(far) - np.log(near))
+    img = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
+    img[~ok] = 0
+    return img
+
+
+def _colour_segmentation(env: SimEnv, ids: np.ndarray) -> np.ndarray:
+    import cv2
+
+    target, micro = env.masks(ids)
+    img = np.zeros(ids.shape + (3,), np.uint8)
+    other = (ids >= 0) & ~target & (micro < 0)
+    shade = (60 + (ids * 53) % 120).astype(np.uint8)
+    img[other] = np.stack([shade[other]] * 3, axis=1)
+    img[target] = (40, 190, 60)
+    m = (micro >= 0).astype(np.uint8)
+    img[cv2.dilate(m, np.ones((5, 5), np.uint8)) > 0] = (255, 40, 40)
+    return img
+
+
+def _tile(img: np.ndarray, label: str, size=(640, 480)) -> np.ndarray:
+    import cv2
+
+    W, H = size
+    h, w = img.shape[:2]
+    s = min(W / w, (H - 24) / h)
+    small = cv2.resize(img, (int(round(w * s)), int(round(h * s))), interpolation=cv2.INTER_AREA)
+    out = np.full((H, W, 3), 24, np.uint8)
+    y0, x0 = 24 + (H - 24 - small.shape[0]) // 2, (W - small.shape[1]) // 2
+    out[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+    cv2.putText(out, label, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (235, 235, 235), 1, cv2.LINE_AA)
+    return out
+
+
+def record_preview(config: SimConfig, seconds: float, out_dir, *, n_targets: int = 4, nav_every_s: float = 0.5,
+                   scene=None, progress=None) -> PreviewResult:
+    """Fly ``seconds`` at the stand-off, point the gimbal (with the true model) at a few visible micro-targets in
+    turn, and write navigation and inspection PNGs, a contact sheet, the true calibration and a summary.
+
+    Args:
+        config: the simulation (scene, GPS noise, gimbal ...).
+        seconds: simulated time, > 0.
+        out_dir: folder to write (created).
+        n_targets: micro-targets to visit (each gets ``seconds / n_targets`` of dwell, at least 0.6 s).
+        nav_every_s: save a navigation frame this often.
+        scene: a scene object to use instead of ``config.scene``.
+        progress: optional callable(t_s, seconds) for a progress bar.
+    """
+    import json
+    from pathlib import Path
+
+    import cv2
+
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and 0 < seconds <= 600):
+        raise InputError(f"seconds: expected 0 < seconds <= 600, got {seconds!r}")
+    if not (isinstance(n_targets, int) and 0 <= n_targets <= 12):
+        raise InputError(f"n_targets: expected 0..12, got {n_targets!r}")
+    if not nav_every_s > 0:
+        raise InputError(f"nav_every_s: expected > 0, got {nav_every_s!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = config.model_copy(update={"render": config.render.model_copy(update={"nav": True, "segmentation": True})})
+    env = SimEnv(cfg, scene=scene)
+    try:
+        obs = env.reset()
+        gt0 = env.ground_truth()
+        first_nav = obs.nav
+        n_targets = min(n_targets, max(0, int(seconds / 0.6)))
+        targets = _pick_targets(env, gt0, n_targets)
+        dwell = seconds / max(len(targets), 1)
+        nav_paths, ins_paths, captures, ins_imgs = [], [], [], []
+        next_save = 0.0
+        t_start = obs.t_s
+        k = 0
+        while True:
+            if obs.nav is not None and obs.t_s >= next_save - 1e-9:
+                p = out / f"nav_{len(nav_paths):04d}.png"
+                cv2.imwrite(str(p), obs.nav.rgb[..., ::-1])
+                nav_paths.append(p)
+                next_save += nav_every_s
+            if obs.terminated or obs.t_s >= t_start + seconds - 1e-9:
+                break
+            cmd = None
+            if targets:
+                k = min(int((obs.t_s - t_start) / dwell), len(targets) - 1)
+                try:
+                    cmd = env.pointing_angles(env.scene.micro_targets[targets[k]].position_W)
+                except InputError:
+                    cmd = None
+            obs = env.step(cmd)
+            if progress is not None:
+                progress(obs.t_s, seconds)
+            end_of_dwell = targets and (obs.t_s - t_start) >= (len(captures) + 1) * dwell - 1e-9
+            if end_of_dwell and len(captures) < len(targets):
+                i = targets[len(captures)]
+                t = env.scene.micro_targets[i]
+                img = env.render_inspection()
+                gt = env.ground_truth()
+                p_I = gt.W_T_I.inverse() @ np.asarray(t.position_W)
+                uv_I = env.K_ins.project(p_I)
+                err = math.degrees(math.atan2(math.hypot(p_I[0], p_I[1]), p_I[2]))
+                p = out / f"ins_{len(captures):02d}_{t.name}.png"
+                cv2.imwrite(str(p), img[..., ::-1])
+                ins_paths.append(p)
+                ins_imgs.append((img, t, uv_I))
+                captures.append({"target": t.name, "kind": t.kind, "size_m": t.size_m, "t_s": obs.t_s,
+                                 "true_pointing_error_deg": err, "uv_ins": [float(x) for x in uv_I],
+                                 "gimbal_rate_rad_s": float(np.linalg.norm(obs.gimbal.angular_velocity_rad_s)),
+                                 "file": p.name})
+        # The contact sheet.
+        tiles = []
+        nav_img = first_nav.rgb.copy()
+        model = env.true_model()
+        for i in targets:
+            uv = env.K_nav.project(gt0.W_T_N.inverse() @ np.asarray(env.scene.micro_targets[i].position_W))
+            cv2.circle(nav_img, (int(round(uv[0])), int(round(uv[1]))), 6, (255, 0, 255), 1, cv2.LINE_AA)
+        tiles.append(_tile(nav_img, f"navigation t=0 s ({len(targets)} targets circled)"))
+        near, far = env.scene.depth_range_m if hasattr(env.scene, "depth_range_m") else (0.2, 19.0)
+        tiles.append(_tile(_colour_depth(first_nav.depth_m, 0.2, max(far, 1.0)),
+                           "depth (log 0.2 m red .. far blue; black: none)"))
+        tiles.append(_tile(_colour_segmentation(env, gt0.nav_segmentation),
+                           "segmentation (green target, red micro-targets)"))
+        tiles.append(_tile(env.render_overview(), f"overview t={obs.t_s:.1f} s"))
+        for img, t, uv_I in ins_imgs:
+            tiles.append(_tile(img, f"inspection: {t.name} ({t.kind}, {t.size_m * 1000:.1f} mm)"))
+            # A 4x crop around the target, so that it is resolved on the sheet.
+            u, v = int(round(np.clip(uv_I[0], 80, 1199))), int(round(np.clip(uv_I[1], 60, 659)))
+            crop = img[v - 60:v + 60, u - 80:u + 80]
+            tiles.append(_tile(cv2.resize(crop, (640, 480), interpolation=cv2.INTER_NEAREST),
+                               f"crop 160x120 px around {t.name}"))
+        cols = 3
+        while len(tiles) % cols:
+            tiles.append(np.full_like(tiles[0], 24))
+        rows = [np.hstack(tiles[r:r + cols]) for r in range(0, len(tiles), cols)]
+        sheet = np.vstack(rows)
+        sheet_path = out / "contact_sheet.png"
+        cv2.imwrite(str(sheet_path), sheet[..., ::-1])
+        # Truth for the pipeline: the calibration file and everything raw.
+        doc = file_from_model(model, "simulator-truth", notes=[
+            "true geometry of the simulated rig; pan zero-offset folded into G_T_N, tilt zero-offset into C_T_Gt",
+            f"scene {env.scene.name}, gimbal mode {env.gimbal_params.mode}",
+        ])
+        cal_path = save_calibration(doc, out / "calibration.yaml", force=True)
+        (out / "true_parameters.json").write_text(json.dumps(env.true_parameters().to_dict(), indent=2))
+        summary = {
+            "scene": env.scene.name, "seconds": obs.t_s, "seed": env.seed, "gps_noise_m": cfg.gps_noise_m,
+            "gimbal_mode": env.gimbal_params.mode, "collision": obs.collision,
+            "contacts": [list(c) for c in obs.info.get("contacts", [])],
+            "estimator": env.estimator_stats(), "captures": captures,
+            "nav_frames": [p.name for p in nav_paths], "contact_sheet": sheet_path.name,
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        return PreviewResult(out, tuple(nav_paths), tuple(ins_paths), sheet_path, cal_path, summary)
+    finally:
+        env.close()

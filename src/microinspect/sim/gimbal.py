@@ -303,23 +303,26 @@ class GimbalServo:
             vehicle_roll_rad, vehicle_pitch_rad: the vehicle's attitude relative to the horizon (NED/FRD).
             q_true: (3,) current true joint angles (for yaw unwrapping).
         """
-        ry, _, rp = self.params.max_rate_rad_s
+        p = self.params
+        ry, _, rp = p.max_rate_rad_s
         s = self._smooth
-        e = _wrap(self._goal[0] - s[0])
-        s[0] = _wrap(s[0] + min(max(e, -ry * dt), ry * dt))
-        e = self._goal[1] - s[1]
-        s[1] += min(max(e, -rp * dt), rp * dt)
-        if self.params.mode == "lock":
+        g0, g1 = self._goal
+        if g0 != s[0]:
+            e = _wrap(g0 - s[0])
+            s[0] = _wrap(s[0] + min(max(e, -ry * dt), ry * dt))
+        if g1 != s[1]:
+            s[1] += min(max(g1 - s[1], -rp * dt), rp * dt)
+        if p.mode == "lock":
             by, br, bp = _body_from_horizon_angles(s[0], s[1], vehicle_roll_rad, vehicle_pitch_rad)
         else:
             by, br, bp = s[0], 0.0, s[1]
-        oy, orl, op = self.params.zero_offset_rad
+        oy, orl, op = p.zero_offset_rad
         # Yaw is continuous: go the short way from where the joint is.
         q0 = float(q_true[0])
         yaw = q0 + _wrap(by + oy - q0)
-        rl = self.params.roll_limit_rad
+        rl = p.roll_limit_rad
         roll = min(max(br + orl, -rl), rl)
-        lo, hi = self.params.pitch_limits_rad
+        lo, hi = p.pitch_limits_rad
         pitch = min(max(bp + op, lo), hi)
         return [yaw, roll, pitch]
 

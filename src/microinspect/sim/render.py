@@ -119,12 +119,14 @@ class CameraRenderer:
         camera_id: the camera to render.
         width, height: image size in pixels (must fit the model's offscreen buffer).
         show_groups: geom groups to draw (default 0-2: the scene; the drone's group 3 stays hidden).
+        samples: multisample anti-aliasing of the offscreen buffer (0: none). On a software renderer 4x costs
+            twice the time of none; the navigation camera does not need it, an inspection capture may.
 
     One :meth:`render` call draws the scene once and reads colour and depth from the same pass. Only the thread
     that created it may use it (see the module docstring).
     """
 
-    def __init__(self, model, camera_id: int, width: int, height: int, show_groups=(0, 1, 2)):
+    def __init__(self, model, camera_id: int, width: int, height: int, show_groups=(0, 1, 2), samples: int = 0):
         mujoco = import_mujoco()
         self._mujoco = mujoco
         self._thread = threading.get_ident()
@@ -142,7 +144,13 @@ class CameraRenderer:
         try:
             self._gl = ctx_cls(self.width, self.height)
             self._gl.make_current()
-            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50.value)
+            # The context takes its multisampling from the model when it is made.
+            saved = model.vis.quality.offsamples
+            model.vis.quality.offsamples = int(samples)
+            try:
+                self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50.value)
+            finally:
+                model.vis.quality.offsamples = saved
         except Exception as e:  # EGL/OSMesa failures surface as assorted exception types
             raise SimError(
                 f"could not create an offscreen OpenGL context with {self.backend} ({e}); rerun with "

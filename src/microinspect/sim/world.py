@@ -21,7 +21,10 @@ navigation camera would otherwise see the propeller tips at the edge of its 120 
 of the contact sheet draws them.
 
 Contacts: drone geoms have ``contype=2 conaffinity=1`` so they collide with the scene (default ``contype=1``) and
-the ground but never with each other.
+the ground but never with each other. A contact ends a run, so contact *forces* are never needed: the physics
+steps with contacts disabled (collision detection against hundreds of static scene geoms would be a third of a
+step) and :meth:`World.check_contacts` runs the detection once per control period (8 ms: at 1 m/s the drone
+moves 8 mm, less than the thinnest drone part plus scene part it could pass through).
 """
 
 from __future__ import annotations
@@ -404,6 +407,11 @@ class World:
         self.vadr_gimbal = np.array([m.jnt_dofadr[j] for j in joints])
         self.act_rotor = np.array([_id(OBJ.mjOBJ_ACTUATOR, f"drone_motor{i}") for i in range(4)])
         self.act_gimbal = np.array([_id(OBJ.mjOBJ_ACTUATOR, f"{n}_servo") for n in GIMBAL_JOINTS])
+        # The builder writes the actuators in order: contiguous slices are cheaper than fancy indexing.
+        if not (np.array_equal(self.act_rotor, np.arange(4)) and np.array_equal(self.act_gimbal, np.arange(4, 7))):
+            raise SimError("world: unexpected actuator order (rotors 0-3, gimbal servos 4-6)")
+        self.ctrl_rotor = slice(0, 4)
+        self.ctrl_gimbal = slice(4, 7)
         self.cam_nav = _id(OBJ.mjOBJ_CAMERA, NAV_CAMERA)
         self.cam_ins = _id(OBJ.mjOBJ_CAMERA, INS_CAMERA)
         self.cam_overview = _id(OBJ.mjOBJ_CAMERA, OVERVIEW_CAMERA)
@@ -430,6 +438,8 @@ class World:
             for g, n in enumerate(self.geom_names):
                 if n == t.name or n.startswith(t.name + "_"):
                     self.micro_index[g] = k
+        self._contact_bit = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        m.opt.disableflags |= self._contact_bit
         gear_z = m.actuator_gear[self.act_rotor, 2]
         if not np.allclose(gear_z, 1.0):
             raise SimError("world: rotor actuators must push 1 N per unit of control")
@@ -481,8 +491,18 @@ class World:
         """True joint angles (yaw, roll, pitch), radians."""
         return self.data.qpos[self.qadr_gimbal].copy()
 
+    def check_contacts(self) -> list[tuple[str, str]]:
+        """Run collision detection on the current geom poses; (drone geom, other geom) names of the contacts."""
+        m, d = self.model, self.data
+        m.opt.disableflags &= ~self._contact_bit
+        try:
+            self._mujoco.mj_collision(m, d)
+        finally:
+            m.opt.disableflags |= self._contact_bit
+        return self.drone_contacts() if d.ncon else []
+
     def drone_contacts(self) -> list[tuple[str, str]]:
-        """(drone geom, other geom) names of the current contacts that involve the drone."""
+        """(drone geom, other geom) names of the contacts found by the last collision detection."""
         d = self.data
         out = []
         for c in d.contact[: d.ncon]:
