@@ -6,14 +6,15 @@ scene."""
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-mujoco = pytest.importorskip("mujoco")
+pytest.importorskip("mujoco")
+from microinspect.sim.render import import_mujoco  # noqa: E402  (sets MUJOCO_GL before the first import)
+
+mujoco = import_mujoco()
 
 from microinspect.errors import InputError, SimError  # noqa: E402
 from microinspect.geometry import Intrinsics  # noqa: E402
@@ -37,30 +38,30 @@ def built(request):
     return scene, model, data
 
 
+def _renderer(model, width: int, height: int):
+    """The simulator's own offscreen renderer (one GL context per renderer, as the environment uses it; mixing
+    it with ``mujoco.Renderer`` in one process is fragile) on the standalone camera, ground plane included."""
+    from microinspect.sim.render import CameraRenderer
+
+    try:
+        return CameraRenderer(model, model.camera("standoff").id, width, height, show_groups=(0, 1, 2, 3))
+    except SimError as e:  # no OpenGL here: the geometry tests still run
+        pytest.skip(f"offscreen rendering unavailable: {e}")
+
+
 @pytest.fixture(scope="module")
 def nav_renders(built):
-    """RGB, depth and segmentation of the standalone scene from the stand-off with the navigation camera's
+    """RGB, depth and geom ids of the standalone scene from the stand-off with the navigation camera's
     intrinsics (640x480, 120 deg HFOV: fovy 104.8 deg)."""
     scene, model, data = built
-    cam = model.camera("standoff").id
-    model.cam_fovy[cam] = K_NAV.vfov_deg
+    model.cam_fovy[model.camera("standoff").id] = K_NAV.vfov_deg
     mujoco.mj_forward(model, data)
-    opt = mujoco.MjvOption()
-    opt.geomgroup[3] = 1  # the standalone ground plane
+    r = _renderer(model, K_NAV.width, K_NAV.height)
     try:
-        r = mujoco.Renderer(model, K_NAV.height, K_NAV.width)
-    except Exception as e:  # no OpenGL here: the geometry tests still run
-        pytest.skip(f"offscreen rendering unavailable: {e}")
-    r.update_scene(data, cam, scene_option=opt)
-    rgb = r.render().copy()
-    r.enable_depth_rendering()
-    r.update_scene(data, cam, scene_option=opt)
-    depth = r.render().copy()
-    r.disable_depth_rendering()
-    r.enable_segmentation_rendering()
-    r.update_scene(data, cam, scene_option=opt)
-    seg = r.render()[:, :, 0].copy()
-    r.close()
+        rgb, depth = r.render(data, rgb=True, depth=True)
+        seg = r.segmentation(data)
+    finally:
+        r.close()
     return rgb, depth, seg
 
 
@@ -230,20 +231,17 @@ def test_target_spans_the_papers_windows(built, nav_renders):
     assert rows.min() > 0 and cols.min() > 0 and cols.max() < K_NAV.width - 1
 
 
-def test_render_time_is_printed(built):
+def test_render_time_is_printed(built, nav_renders):
     """Not asserted (machines differ): the navigation frame cost of the scene alone, for the record."""
     scene, model, data = built
+    r = _renderer(model, K_NAV.width, K_NAV.height)
     try:
-        r = mujoco.Renderer(model, K_NAV.height, K_NAV.width)
-    except Exception as e:
-        pytest.skip(f"offscreen rendering unavailable: {e}")
-    r.update_scene(data, "standoff")
-    r.render()
-    t0 = time.perf_counter()
-    for _ in range(5):
-        r.update_scene(data, "standoff")
-        r.render()
-    dt = (time.perf_counter() - t0) / 5
-    r.close()
-    print(f"\n{scene.name}: {model.ngeom} geoms, {model.nmeshface} mesh faces, RGB 640x480 {dt * 1e3:.1f} ms")
+        r.render(data)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            r.render(data, rgb=True, depth=True)
+        dt = (time.perf_counter() - t0) / 5
+    finally:
+        r.close()
+    print(f"\n{scene.name}: {model.ngeom} geoms, {model.nmeshface} mesh faces, RGB + depth 640x480 {dt * 1e3:.1f} ms")
     assert dt > 0
