@@ -206,3 +206,30 @@ def test_renderer_refuses_another_thread(sphere_env):
     t.start()
     t.join()
     assert errors and "thread" in errors[0] and "worker" in errors[0]
+
+
+def test_osmesa_fallback_renders_the_same_view():
+    """With MUJOCO_GL=osmesa (the fallback when EGL is missing) the renderer works and sees the same scene."""
+    import ctypes.util
+    import subprocess
+    import sys
+
+    if ctypes.util.find_library("OSMesa") is None:
+        pytest.skip("libOSMesa not installed (make install installs libosmesa6)")
+    code = (
+        "import numpy as np\n"
+        "from microinspect.sim.env import SimConfig, SimEnv\n"
+        "env = SimEnv(SimConfig(scene='probe', render={'segmentation': True}))\n"
+        "obs = env.reset()\n"
+        "print(env._nav_renderer.backend, float(obs.nav.depth_m[240, 320]), int((env.ground_truth().nav_target_mask).sum()))\n"
+    )
+    import os
+
+    env = dict(os.environ, MUJOCO_GL="osmesa")
+    env.pop("PYOPENGL_PLATFORM", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    backend, depth, target_px = out.stdout.split()[-3:]
+    assert backend == "osmesa"
+    assert abs(float(depth) - 2.84) < 1e-3
+    assert int(target_px) > 10000
