@@ -229,7 +229,8 @@ def test_osmesa_fallback_renders_the_same_view():
     env.pop("PYOPENGL_PLATFORM", None)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    backend, depth, target_px = out.stdout.split()[-3:]
+    backend, depth, target_px = out.stdout.splitlines()[0].split()
     assert backend == "osmesa"
     assert abs(float(depth) - 2.84) < 1e-3
     assert int(target_px) > 10000
+    assert "Exception ignored" not in out.stderr  # contexts are closed before the interpreter exits

@@ -23,11 +23,13 @@ Segmentation: the geom id seen at each pixel (int32, -1 where no geom: sky).
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import ctypes.util
 import os
 import sys
 import threading
+import weakref
 
 import numpy as np
 
@@ -82,6 +84,21 @@ def import_mujoco():
     except ImportError as e:  # pragma: no cover - mujoco is a hard dependency
         raise SimError(f"the simulator needs mujoco==4.0.1 ({e}); pip install 'mujoco==4.0.1'") from None
     return mujoco
+
+
+#: Renderers not yet closed: closed at exit (from their thread) before the interpreter tears OpenGL down, which
+#: otherwise makes MuJoCo's context destructors print errors.
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_live_renderers() -> None:
+    for r in list(_LIVE):
+        try:
+            if r._thread == threading.get_ident():
+                r.close()
+        except Exception:
+            pass
 
 
 def _gl_context_class():
@@ -190,6 +207,7 @@ class CameraRenderer:
         norm = np.sqrt(rx * rx + ry * ry + 1.0)
         self._ray_mj = (rx / norm, ry / norm, -1.0 / norm)
         self._closed = False
+        _LIVE.add(self)
 
     def _check(self) -> None:
         if self._closed:
