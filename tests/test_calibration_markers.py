@@ -110,6 +110,31 @@ def test_small_marker_refinement_does_not_rely_on_the_renderers_blur(K_nav, rng)
     assert _errors(obs, K_nav, T).max() < TOL_PX
 
 
+def test_small_marker_under_uneven_light(K_nav, rng):
+    target = MarkerTarget()
+    T = _facing_marker(rng, 2.2, (-0.3, 0.2))
+    img = render_target(target, K_nav, T, rng=rng, image_noise_sigma=1.5, blur_sigma_px=0.5).astype(float)
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    centre = K_nav.project(T.t)
+    img = np.clip(img * (1.0 + 0.04 * (u - centre[0]) + 0.02 * (v - centre[1])), 0, 255).astype(np.uint8)
+    obs = detect(img, target, K_nav)
+    assert obs is not None
+    assert _errors(obs, K_nav, T).max() < TOL_PX
+
+
+def test_refinement_is_not_trusted_when_the_model_does_not_fit(K_nav, rng):
+    # Half the marker covered by a grey card: the pattern no longer explains the grey levels.
+    target = MarkerTarget()
+    T = _facing_marker(rng, 1.5)
+    img = render_target(target, K_nav, T, rng=rng, image_noise_sigma=1.0)
+    uv = K_nav.project(T.apply(target.corner_points()))
+    good = refine_marker_corners(img, uv + 0.3, target, K_nav)
+    assert good is not None and np.abs(good - uv).max() < TOL_PX
+    lo, hi = uv.min(axis=0).astype(int), uv.max(axis=0).astype(int)
+    img[lo[1]:hi[1] + 1, (lo[0] + hi[0]) // 2:hi[0] + 1] = 128
+    assert refine_marker_corners(img, uv + 0.3, target, K_nav) is None
+
+
 def test_large_marker_in_inspection_camera(K_ins, rng):
     target = MarkerTarget()
     for depth in (2.2, 3.0):

@@ -37,7 +37,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -243,8 +243,6 @@ def assign_placements(samples: list[CalibrationSample], *, jump_px: float = 3.0,
     Samples the navigation camera did not see keep the current placement (they are skipped anyway).
     Samples that already have a placement are returned unchanged.
     """
-    from dataclasses import replace
-
     if all(s.placement >= 0 for s in samples):
         return list(samples)
     order = sorted(range(len(samples)), key=lambda i: (samples[i].stamp is None, samples[i].stamp or 0.0, i))

@@ -132,8 +132,9 @@ def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerT
     OpenCV's corner refinement looks at a window around each corner; on a marker of about ten pixels that window
     spans the marker's bits and the corners come out biased by up to a pixel. Here the whole marker is modelled
     instead: the printed pattern (border, bits and a ring of the white quiet zone) warped by the homography of
-    the four corners, area-sampled and blurred by a Gaussian, with black and white levels solved linearly.
-    The eight corner coordinates and the blur are fitted by least squares to the grey levels. With a lens
+    the four corners, area-sampled and blurred by a Gaussian, with black and white levels (each allowed a linear
+    gradient across the marker, for uneven light) solved linearly. The eight corner coordinates and the blur are
+    fitted by least squares to the grey levels; a fit that explains them poorly is not used. With a lens
     distortion the model lives in undistorted pixels (the raw samples are undistorted first), where a plane
     maps by a homography exactly.
 
@@ -201,22 +202,29 @@ def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerT
     observed = crop[mask]
     if observed.size < 16 or np.ptp(observed) < 10:
         return None
+    # Black and white levels may each vary linearly across the marker (uneven light): six linear unknowns,
+    # solved in closed form inside every residual evaluation.
+    du = ((cu - cu.mean()) / max(w, 1))[mask]
+    dv = ((cv_ - cv_.mean()) / max(h, 1))[mask]
 
-    def residuals(x):
+    def levels_fit(x):
         uv = uv0 + x[:8].reshape(4, 2)
-        try:
-            H_inv = np.linalg.inv(_homography_4pt(outline, uv))
-        except np.linalg.LinAlgError:
-            return np.full(observed.size, 1e3)
+        H_inv = np.linalg.inv(_homography_4pt(outline, uv))
         p = H_inv @ samples
         p = p[:2] / p[2]
         vals = map_coordinates(pattern, [p[1], p[0]], order=1, mode="nearest")
         cover = vals.reshape(h, S, w, S).mean(axis=(1, 3))
         cover = cv2.GaussianBlur(cover, (0, 0), float(np.clip(np.exp(x[8]), 0.1, 4.0)))
         P = cover[mask]
-        A = np.column_stack([1.0 - P, P])
-        levels, *_ = np.linalg.lstsq(A, observed, rcond=None)  # black and white levels, solved in closed form
-        return A @ levels - observed
+        A = np.column_stack([1.0 - P, P, (1.0 - P) * du, (1.0 - P) * dv, P * du, P * dv])
+        coef, *_ = np.linalg.lstsq(A, observed, rcond=None)
+        return A @ coef - observed, coef
+
+    def residuals(x):
+        try:
+            return levels_fit(x)[0]
+        except np.linalg.LinAlgError:
+            return np.full(observed.size, 1e3)
 
     x_init = np.zeros(9)
     x_init[8] = np.log(0.6)
@@ -227,6 +235,12 @@ def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerT
         return None
     shift = fit.x[:8].reshape(4, 2)
     if not fit.success or np.any(np.linalg.norm(shift, axis=1) > max_shift_px):
+        return None
+    # A fit that explains the grey levels poorly (a print without a quiet zone, glare, a partly hidden marker)
+    # is not trusted over the detector's corners.
+    res, coef = levels_fit(fit.x)
+    contrast = abs(coef[1] - coef[0])
+    if contrast < 10 or np.sqrt(np.mean(res**2)) > 0.12 * contrast:
         return None
     return uv0 + shift
 

@@ -31,6 +31,7 @@ from microinspect.calibration.folder import (
     read_samples_csv,
 )
 from microinspect.calibration.samples import CalibrationSample
+from microinspect.calibration.solve import METHODS, CalibrationResult, calibrate
 from microinspect.calibration.targets import CharucoTarget, MarkerTarget, Target
 from microinspect.errors import CalibrationError, InputError
 from microinspect.geometry.camera import Intrinsics
@@ -169,7 +170,7 @@ class ToolResult:
     """What :func:`run_calibration` did.
 
     Attributes:
-        result: the solver's :class:`~microinspect.calibration.solve.CalibrationResult`.
+        result: the solver's result (model, method, RMS, used and rejected samples, notes, target poses).
         document: the calibration file's contents.
         output: where it was written (None when no output path was given).
         samples: every sample read, after detection.
@@ -178,7 +179,7 @@ class ToolResult:
         source: "folder" or "rosbag2".
     """
 
-    result: object
+    result: CalibrationResult
     document: CalibrationFile
     output: Path | None
     samples: list[CalibrationSample]
@@ -225,8 +226,6 @@ def run_calibration(
             samples seen by both cameras, a bag without the named topics (its topics listed), an existing output
             without ``force``, or what the solver cannot determine. Nothing is written then.
     """
-    from microinspect.calibration.solve import METHODS, calibrate
-
     if method not in METHODS:
         raise InputError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     target = MarkerTarget() if target is None else target
