@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from microinspect.errors import SimError  # noqa: E402
+from microinspect.errors import InputError, SimError  # noqa: E402
 from microinspect.geometry.transforms import gimbal_rotation  # noqa: E402
 from microinspect.gimbal.frames import body_from_horizon  # noqa: E402
 from microinspect.sim.env import SimConfig, SimEnv  # noqa: E402
@@ -83,6 +83,28 @@ def test_depth_is_distance_along_optical_axis_to_a_tilted_plane():
     assert np.abs(measured - rng_m).max() > 0.3
     # Sky is +inf in the true depth; the observation marks it +inf as well.
     assert np.isposinf(depth[0, 0]) and np.isposinf(env._last_nav.depth_m[0, 0])
+    env.close()
+
+
+def test_reduced_inspection_depth_has_the_scaled_intrinsics():
+    env = _env(probe_scene(2.5, wall_normal_deg=-20.0))
+    env.reset()
+    env.step(GimbalCommand.horizon(math.radians(-5.0), math.radians(12.0)))
+    for _ in range(20):
+        env.step()
+    gt = env.ground_truth()
+    depth, K = env.render_inspection_depth(0.25)
+    assert depth.shape == (180, 320) and (K.width, K.height) == (320, 180)
+    a = math.radians(-20.0)
+    n_W = -np.array([math.cos(a), math.sin(a), 0.0])
+    c_W = np.array([2.5, 0.0, 2.0])
+    v, u = np.mgrid[2:178:9, 2:318:9]
+    uv = np.stack([u.ravel(), v.ravel()], axis=1).astype(float)
+    rays_W = K.rays(uv) @ gt.W_T_I.R.T
+    s = ((c_W - gt.W_T_I.t) @ n_W) / (rays_W @ n_W)
+    assert np.abs(depth[uv[:, 1].astype(int), uv[:, 0].astype(int)] - s).max() < 2e-3
+    with pytest.raises(InputError, match="whole pixels"):
+        env.render_inspection_depth(0.33)
     env.close()
 
 

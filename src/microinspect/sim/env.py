@@ -389,6 +389,7 @@ class SimEnv:
         self._ins_renderer = None
         self._ins_truth_renderer = None
         self._overview_renderer = None
+        self._extra_renderers: dict = {}
         self._F_R_N = F_R_B @ self.rig.B_R_N
         self._reset_done = False
 
@@ -441,9 +442,11 @@ class SimEnv:
 
     def close(self) -> None:
         """Free the renderers (call from the thread that rendered)."""
-        for r in (self._nav_renderer, self._ins_renderer, self._ins_truth_renderer, self._overview_renderer):
+        for r in (self._nav_renderer, self._ins_renderer, self._ins_truth_renderer, self._overview_renderer,
+                  *self._extra_renderers.values()):
             if r is not None:
                 r.close()
+        self._extra_renderers = {}
         self._nav_renderer = self._ins_renderer = self._ins_truth_renderer = self._overview_renderer = None
 
     def __enter__(self):
@@ -631,6 +634,30 @@ class SimEnv:
         self._require_reset()
         r = self._renderer("ins_truth")
         return r.render(self.world.data, rgb=False, depth=True)[1], r.segmentation(self.world.data)
+
+    def render_inspection_depth(self, scale: float = 0.25) -> tuple[np.ndarray, Intrinsics]:
+        """First-surface depth of the inspection view now at a reduced resolution, for occlusion tests.
+
+        Args:
+            scale: resolution factor; ``1280 * scale`` and ``720 * scale`` must be whole (0.25: 320 x 180).
+
+        Returns:
+            depth (h, w) float32 metres along I's optical axis (+inf: no hit) and its intrinsics, exactly
+            ``K_ins.scaled(scale)`` (same frustum, pixel-centre convention kept).
+        """
+        self._require_reset()
+        from microinspect.sim.render import CameraRenderer
+
+        w_px, h_px = self.K_ins.width * scale, self.K_ins.height * scale
+        if not (0 < scale <= 1 and abs(w_px - round(w_px)) < 1e-9 and abs(h_px - round(h_px)) < 1e-9):
+            raise InputError(f"scale: expected 0 < scale <= 1 giving whole pixels (0.25, 0.5, 1), got {scale}")
+        key = ("ins_depth", int(round(w_px)), int(round(h_px)))
+        r = self._extra_renderers.get(key)
+        if r is None:
+            w = self.world
+            r = CameraRenderer(w.model, w.cam_ins, key[1], key[2])
+            self._extra_renderers[key] = r
+        return r.render(self.world.data, rgb=False, depth=True)[1], self.K_ins.scaled(scale)
 
     def render_nav_truth(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground truth of the navigation view now (whether or not a frame is due): depth (480, 640) float32
