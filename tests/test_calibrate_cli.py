@@ -189,3 +189,25 @@ def test_synth_warns_when_the_target_is_too_small(tmp_path, capsys):
                              "--placements", "1", "--orientations", "2", "--seed", "1")
     assert code == 0, err
     assert "found in both images in only 0 of 2 samples" in stdout and "markers at about" in stdout
+
+
+def test_library_errors_are_calibration_errors(synth_folder, tmp_path):
+    from microinspect.calibration.tool import parse_charuco_spec, parse_marker_spec, run_calibration
+    from microinspect.errors import CalibrationError, InputError
+
+    board = parse_charuco_spec(CHARUCO)
+    nav, ins = synth_folder / "nav.yaml", synth_folder / "ins.yaml"
+    out = tmp_path / "calib.yaml"
+    out.write_text("x")
+    with pytest.raises(CalibrationError, match="calib.yaml exists; pass --force"):
+        run_calibration(synth_folder, nav, ins, board, output=out)
+    # the wrong target: nothing is found in either image, so nothing is usable
+    with pytest.raises(CalibrationError, match=r"only 0 usable sample\(s\) of 9 .*9 target seen by neither camera"):
+        run_calibration(synth_folder, nav, ins, parse_marker_spec("DICT_4X4_50:23:0.185"), output=tmp_path / "b.yaml")
+    assert not (tmp_path / "b.yaml").exists()
+    with pytest.raises(CalibrationError, match="neither a sample folder"):
+        run_calibration(tmp_path, nav, ins, board)
+    with pytest.raises(InputError, match="method: expected one of"):
+        run_calibration(synth_folder, nav, ins, board, method="best")
+    with pytest.raises(InputError, match="expected SX:SY:SQUARE_M:MARKER_M:DICT"):
+        parse_charuco_spec("5:4:0.08")

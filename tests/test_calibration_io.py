@@ -160,8 +160,16 @@ def _stamp(ts, t):
     return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)))
 
 
+def _vehicle_quat_xyzw(roll_deg, pitch_deg, yaw_deg, frame):
+    """The vehicle attitude quaternion as PX4 (FRD body in NED) or ROS/MAVROS (FLU body in ENU) publish it."""
+    if frame == "ned":
+        return Rotation.from_euler("ZYX", [yaw_deg, pitch_deg, roll_deg], degrees=True).as_quat()
+    # ROS: yaw from East counter-clockwise, pitch positive nose down, roll unchanged (REP 103).
+    return Rotation.from_euler("ZYX", [90.0 - yaw_deg, -pitch_deg, roll_deg], degrees=True).as_quat()
+
+
 def _write_bag(path, scene, *, storage="sqlite3", gimbal_type="quaternion", vehicle_deg=None, placement_topic=False,
-               reading_noise_deg=0.005):
+               reading_noise_deg=0.005, gimbal_reference="horizon", vehicle_frame="ned", vehicle_yaw_deg=40.0):
     """A recording of the protocol: per placement, three steady gimbal holds of 1.2 s with moves between.
 
     The gimbal reports at 50 Hz (horizon-relative Vector3 in degrees when ``vehicle_deg`` is given); the cameras
@@ -227,8 +235,11 @@ def _write_bag(path, scene, *, storage="sqlite3", gimbal_type="quaternion", vehi
         msgs = []
         for tt in np.arange(t0, t_end, 0.02):  # gimbal, 50 Hz
             R = gimbal_R(tt) @ Rotation.from_rotvec(rng.normal(0, math.radians(reading_noise_deg), 3)).as_matrix()
-            if vehicle_deg is not None:
+            if vehicle_deg is not None and gimbal_reference == "horizon":
                 R = horizon_from_body(R, math.radians(vehicle_deg[0]), math.radians(vehicle_deg[1]))
+            elif vehicle_deg is not None:  # earth: NED
+                R = Rotation.from_euler("ZYX", [vehicle_yaw_deg, vehicle_deg[1], vehicle_deg[0]],
+                                        degrees=True).as_matrix() @ R
             hdr = Header(stamp=_stamp(ts, tt), frame_id="gimbal")
             if gimbal_type == "quaternion":
                 x, y, z, qw = Rotation.from_matrix(R).as_quat()
@@ -238,9 +249,7 @@ def _write_bag(path, scene, *, storage="sqlite3", gimbal_type="quaternion", vehi
                 msg = V3Stamped(header=hdr, vector=Vector3(x=roll, y=tilt, z=pan))
             msgs.append((tt, c_g, gtype, msg))
             if c_v is not None:
-                E_R_B = Rotation.from_euler("ZYX", [0.7, math.radians(vehicle_deg[1]),
-                                                    math.radians(vehicle_deg[0])]).as_matrix()
-                x, y, z, qw = Rotation.from_matrix(E_R_B).as_quat()
+                x, y, z, qw = _vehicle_quat_xyzw(vehicle_deg[0], vehicle_deg[1], vehicle_yaw_deg, vehicle_frame)
                 msgs.append((tt + 0.001, c_v, QuatStamped,
                              QuatStamped(header=Header(stamp=_stamp(ts, tt + 0.001), frame_id="base_link"),
                                          quaternion=Quaternion(x=x, y=y, z=z, w=qw))))
@@ -312,6 +321,52 @@ def test_rosbag_horizon_relative_vector3_with_vehicle_attitude(tmp_path, scene):
     # Read as body-relative, the same bag is off by the slope.
     body = read_bag_samples(tmp_path / "bag", replace(topics, gimbal_reference="body"))
     assert _rotation_angle_deg(body.samples[0].G_R_Gt, sc.reported[0][0]) > 2.0
+
+
+def test_rosbag_earth_relative_gimbal_with_ros_enu_vehicle_attitude(tmp_path, scene):
+    sc = scene[0]
+    holds = _write_bag(tmp_path / "bag", scene, vehicle_deg=(2.0, 5.0), gimbal_reference="earth", vehicle_frame="enu",
+                       vehicle_yaw_deg=-70.0)
+    topics = replace(TOPICS, vehicle="/vehicle/attitude", gimbal_reference="earth", vehicle_frame="enu")
+    got = read_bag_samples(tmp_path / "bag", topics)
+    assert len(got.samples) == 6
+    for raw, (_, _, k, j) in zip(got.samples, holds):
+        assert _rotation_angle_deg(raw.G_R_Gt, sc.reported[k][j]) < 0.01
+        assert raw.meta["vehicle_roll_deg"] == pytest.approx(2.0, abs=1e-6)
+        assert raw.meta["vehicle_pitch_deg"] == pytest.approx(5.0, abs=1e-6)
+
+
+def test_decode_image_encodings():
+    from rosbags.typesys import Stores, get_typestore
+
+    from microinspect.io.rosbag_samples import decode_image
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Image, Header = ts.types["sensor_msgs/msg/Image"], ts.types["std_msgs/msg/Header"]
+    Compressed = ts.types["sensor_msgs/msg/CompressedImage"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    hdr = Header(stamp=Time(sec=1, nanosec=0), frame_id="c")
+    rng = np.random.default_rng(0)
+    bgr = rng.integers(0, 255, size=(5, 7, 3), dtype=np.uint8)
+
+    def msg(enc, data, step, bigendian=0):
+        return Image(header=hdr, height=5, width=7, encoding=enc, is_bigendian=bigendian, step=step,
+                     data=np.ascontiguousarray(data).ravel().view(np.uint8))
+
+    np.testing.assert_array_equal(decode_image(msg("bgr8", bgr, 21), Image.__msgtype__, "t"), bgr)
+    np.testing.assert_array_equal(decode_image(msg("rgb8", bgr[..., ::-1], 21), Image.__msgtype__, "t"), bgr)
+    padded = np.zeros((5, 24, 1), np.uint8)  # rows padded to 24 bytes
+    padded[:, :21, 0] = bgr.reshape(5, 21)
+    np.testing.assert_array_equal(decode_image(msg("bgr8", padded, 24), Image.__msgtype__, "t"), bgr)
+    grey16 = (np.arange(35, dtype=np.uint16).reshape(5, 7) * 100)
+    for order, flag in (("<u2", 0), (">u2", 1)):
+        out = decode_image(msg("mono16", grey16.astype(order), 14, flag), Image.__msgtype__, "t")
+        assert out.dtype == np.uint8 and out[4, 6] == 255 and out[0, 0] == 0
+    with pytest.raises(CalibrationError, match="encoding 'yuv422' is not supported"):
+        decode_image(msg("yuv422", bgr, 21), Image.__msgtype__, "t")
+    bad = Compressed(header=hdr, format="jpeg", data=np.frombuffer(b"nope", dtype=np.uint8).copy())
+    with pytest.raises(CalibrationError, match=r"cannot decode the compressed image /cam @ 1\.0"):
+        decode_image(bad, Compressed.__msgtype__, "/cam @ 1.0")
 
 
 def test_rosbag_slop_and_steadiness_drop_moments(sqlite_bag):
