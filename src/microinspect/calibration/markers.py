@@ -7,10 +7,13 @@ of the camera matrix, the space the kinematic model and the PnP solvers work in.
 * :class:`MarkerTarget`: ``cv2.aruco.ArucoDetector`` with subpixel corner refinement; only the configured id is
   kept. Corner ids 0..3 are OpenCV's corner order (top-left, top-right, bottom-right, bottom-left of the printed
   marker), which is the order ``SOLVEPNP_IPPE_SQUARE`` expects for the object points of
-  :meth:`MarkerTarget.corner_points`.
+  :meth:`MarkerTarget.corner_points`. A small marker (under :data:`SMALL_MARKER_PX` across: the navigation
+  camera sees the 0.185 m marker at 2-3 m as 11-17 px) is looked for at twice the resolution too, and its corners
+  are refined by fitting the printed pattern to the grey levels (:func:`refine_marker_corners`): OpenCV's corner
+  refinement is off by up to 1.5 px at that size, the fit by a few hundredths on rendered images.
 * :class:`CharucoTarget`: ``cv2.aruco.CharucoDetector``; the chessboard corners with their ids (at least
   :data:`MIN_CHARUCO_CORNERS`), which may be any subset of the board: the inspection camera often sees only part
-  of it.
+  of it. Each corner is refined again with a window that fits between it and the nearest marker.
 
 Not finding the target is a normal outcome (``None``), never an error.
 """

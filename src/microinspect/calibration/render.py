@@ -1,12 +1,12 @@
 """Render a calibration target into a camera image: synthetic samples for ``calibrate synth`` and for tests.
 
 The printed target (OpenCV's own marker or board image, with a white quiet zone) is warped by the plane-induced
-homography ``K [r1 r2 t]`` of ``cam_T_M`` onto a plain or textured background. Edges are antialiased by
-supersampling: the warp samples the target image with nearest-neighbour lookups on a grid ``supersample`` times
-finer than the camera's, then block-averages (``INTER_AREA``), so each pixel holds the fraction of it the target
-covers. Nearest-neighbour sampling of the printed image keeps the black/white boundaries exactly where the
-target's geometry puts them, whatever the printed image's resolution; bilinear sampling would blur them by the
-magnification, which reaches 10x in the inspection camera.
+homography ``K [r1 r2 t]`` of ``cam_T_M`` onto a plain or textured background, on a grid ``supersample`` times
+finer than the camera's, then block-averaged (``INTER_AREA``). The print is generated at a resolution of at most
+one printed pixel per fine pixel (and only the part in view is warped), so bilinear sampling turns every
+black/white boundary into a symmetric ramp at least one fine pixel wide: its sub-pixel position survives the
+sampling and each camera pixel ends up with the fraction of it the target covers (checked to a few thousandths of
+a pixel). Point samples of a sharper edge would snap it to the fine grid, a bias of up to half a fine pixel.
 
 Pixel convention: (0, 0) is the centre of the top-left pixel (as :class:`Intrinsics` and OpenCV's warps), so a
 rendered corner lies exactly at ``K.project(cam_T_M @ p_M)``, which is what the tests check detection against.
