@@ -17,6 +17,7 @@ A camera with distortion coefficients is rendered through the lens (the raw imag
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -116,6 +117,18 @@ def _min_scale_px_per_m(H_M: np.ndarray, pts_M: np.ndarray) -> float:
         J = (H_M[:2, :2] * q[2] - np.outer(q[:2], H_M[2, :2])) / q[2] ** 2
         smallest = min(smallest, np.linalg.svd(J, compute_uv=False)[-1])
     return float(smallest)
+
+
+@lru_cache(maxsize=2)
+def _undistorted_fine_grid(K: Intrinsics, S: int) -> np.ndarray:
+    """Undistorted camera pixels (Hf * Wf, 1, 2) of every raw fine-grid sample; the same for every image of a
+    camera, so it is computed once (iterative undistortion of millions of points takes seconds)."""
+    Wf, Hf = K.width * S, K.height * S
+    U, V = np.meshgrid(np.arange(Wf, dtype=np.float64), np.arange(Hf, dtype=np.float64))
+    raw = np.column_stack([(U.ravel() - (S - 1) / 2.0) / S, (V.ravel() - (S - 1) / 2.0) / S])
+    out = undistort_points(raw, K).reshape(-1, 1, 2)
+    out.setflags(write=False)
+    return out
 
 
 def _homography(K: Intrinsics, cam_T_M: RigidTransform) -> np.ndarray:
@@ -291,10 +304,8 @@ def _warp_print(timg: TargetImage, crop, H_M, K: Intrinsics, S: int, rng, corner
                             borderMode=cv2.BORDER_TRANSPARENT)
     else:
         # Through the lens: each raw fine pixel -> undistorted camera pixel -> printed-image pixel.
-        U, V = np.meshgrid(np.arange(Wf, dtype=np.float64), np.arange(Hf, dtype=np.float64))
-        raw = np.column_stack([(U.ravel() - (S - 1) / 2.0) / S, (V.ravel() - (S - 1) / 2.0) / S])
-        und = undistort_points(raw, K)
-        src_px = cv2.perspectiveTransform(und.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(Hf, Wf, 2)
+        und = _undistorted_fine_grid(K, S)
+        src_px = cv2.perspectiveTransform(und, np.linalg.inv(H)).reshape(Hf, Wf, 2)
         cv2.remap(levels, src_px[..., 0].astype(np.float32), src_px[..., 1].astype(np.float32),
                   cv2.INTER_LINEAR, dst=fine, borderMode=cv2.BORDER_TRANSPARENT)
     if S > 1:
