@@ -197,7 +197,8 @@ class Observation:
     Attributes:
         t_s: simulation time.
         nav: the navigation frame (rgb (480, 640, 3) uint8, depth_m (480, 640) float32 along the optical axis:
-            NaN closer than min_depth_m, +inf beyond max_depth_m or where nothing is hit) when one was due, else None.
+            NaN closer than min_depth_m, +inf beyond max_depth_m or where nothing is hit) when one was due, else
+            None (also on the step that ends in a collision).
         gimbal: the gimbal's GIMBAL_DEVICE_ATTITUDE_STATUS.
         attitude: the vehicle's ATTITUDE.
         collision: the drone touched the scene during this step (the run is over).
@@ -686,17 +687,18 @@ class SimEnv:
             raise SimError("call reset() first")
 
     # --- ground truth -----------------------------------------------------------------------------------------
-    def ground_truth(self) -> GroundTruth:
+    def ground_truth(self, *, segmentation: bool = True) -> GroundTruth:
         """True poses, gimbal, estimator error, last nav frame's depth and segmentation (kept apart from obs).
 
         Segmentation is rendered with every frame when ``render.segmentation`` is set; otherwise it is rendered
-        here on request, which is exact only while the state is still that of the last frame (no step since).
+        here on request (once per frame, then cached), which is possible only while the state is still that of
+        the last frame (no step since); otherwise, or with ``segmentation=False``, it is None unless rendered.
         """
         self._require_reset()
         w = self.world
         d = w.data
         seg = self._last_seg
-        if seg is None and self._last_nav is not None and self._last_nav_k == self._k:
+        if seg is None and segmentation and self._last_nav is not None and self._last_nav_k == self._k:
             seg = self._renderer("nav").segmentation(d)
             self._last_seg = seg
         target = micro = None
@@ -767,7 +769,7 @@ class SimEnv:
         from microinspect.geometry.pointing import point_at
 
         p = np.asarray(p_W, dtype=float)
-        gt = self.ground_truth()
+        gt = self.ground_truth(segmentation=False)
         model = self.true_model(fold_zero_offsets=reported)
         p_N = gt.W_T_N.inverse() @ p
         if p_N[2] <= 0:
