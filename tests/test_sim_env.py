@@ -214,3 +214,17 @@ def test_usage_errors_are_clear():
         env.reset(seed=-1)
     with pytest.raises(InputError, match="SimConfig"):
         SimEnv({"scene": "probe"})
+
+
+def test_gimbal_angular_velocity_is_reported_in_the_vehicle_frame():
+    env = _env(gimbal={"max_rate_deg_s": 90.0})
+    env.reset()
+    env.step(GimbalCommand.horizon(0.0, math.radians(60)))
+    for _ in range(4):
+        obs = env.step()
+    w = obs.gimbal.angular_velocity_rad_s
+    assert math.isclose(w[2], math.radians(90.0), rel_tol=0.03)  # yawing right at the slew limit
+    assert abs(w[0]) < 0.01 and abs(w[1]) < 0.01
+    for _ in range(30):
+        obs = env.step()
+    assert np.linalg.norm(obs.gimbal.angular_velocity_rad_s) < 1e-3  # settled
