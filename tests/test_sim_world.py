@@ -32,10 +32,6 @@ def world():
                  physics_dt_s=1 / 360)
 
 
-def _name(m, kind, i):
-    return mujoco.mj_id2name(m, kind, i)
-
-
 def test_model_options_and_elements(world):
     m = world.model
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST

@@ -39,7 +39,7 @@ so that ``q_earth = q_delta_yaw * q_vehicle``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
