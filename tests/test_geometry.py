@@ -289,3 +289,11 @@ def test_math_core_imports_without_opencv_mujoco_pymavlink():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_gimbal_rotation_closed_form_matches_scipy(rng):
+    from scipy.spatial.transform import Rotation
+
+    zyx = rng.uniform(-np.pi, np.pi, (200, 3))
+    np.testing.assert_allclose(gimbal_rotation(zyx[:, 0], zyx[:, 1], zyx[:, 2]),
+                               Rotation.from_euler("ZYX", zyx).as_matrix(), atol=1e-12)

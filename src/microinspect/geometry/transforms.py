@@ -45,13 +45,20 @@ def gimbal_rotation(pan_rad, tilt_rad, roll_rad=0.0) -> np.ndarray:
     >>> np.round(gimbal_rotation(np.pi / 2, 0.0) @ [1.0, 0.0, 0.0], 6)  # pan right: forward becomes right
     array([0., 1., 0.])
     """
-    pan = np.asarray(pan_rad, dtype=float)
-    tilt = np.asarray(tilt_rad, dtype=float)
-    roll = np.asarray(roll_rad, dtype=float)
-    shape = np.broadcast_shapes(pan.shape, tilt.shape, roll.shape)
-    zyx = np.stack(np.broadcast_arrays(pan, tilt, roll), axis=-1).reshape(-1, 3)
-    R = Rotation.from_euler("ZYX", zyx).as_matrix()
-    return R.reshape(*shape, 3, 3)
+    # Closed form of Rz(a) Ry(b) Rx(c): this runs every frame, and scipy's Rotation costs ~50 us a call.
+    a, b, c = np.broadcast_arrays(*(np.asarray(x, dtype=float) for x in (pan_rad, tilt_rad, roll_rad)))
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    R = np.empty(a.shape + (3, 3))
+    R[..., 0, 0] = ca * cb
+    R[..., 0, 1] = ca * sb * sc - sa * cc
+    R[..., 0, 2] = ca * sb * cc + sa * sc
+    R[..., 1, 0] = sa * cb
+    R[..., 1, 1] = sa * sb * sc + ca * cc
+    R[..., 1, 2] = sa * sb * cc - ca * sc
+    R[..., 2, 0] = -sb
+    R[..., 2, 1] = cb * sc
+    R[..., 2, 2] = cb * cc
+    return R
 
 
 def pan_tilt_roll_from_rotation(G_R_Gt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
