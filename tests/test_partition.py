@@ -19,6 +19,7 @@ from microinspect.geometry.pointing import solve_pan_tilt
 from microinspect.planning.partition import (
     PartitionConfigError,
     Window,
+    WindowSet,
     WindowSize,
     gimbal_travel_rad,
     mask_coverage,
@@ -115,6 +116,9 @@ def test_threshold_ties_are_accepted_by_both():
     ref = partition_reference(m, SIM, 0.0, 0.5)
     assert len(ref) == 1 and ref[0].occupancy == 0.5
     assert partition_fast(m, SIM, 0.0, 0.5) == ref
+    # Just above the tie, tau * A = 399.0000000008 rejects the 399 pixels; in float32 it would round to 399.0.
+    assert partition_reference(m, SIM, 0.0, 0.5 + 1e-12) == []
+    assert partition_fast(m, SIM, 0.0, 0.5 + 1e-12) == []
 
 
 def test_empty_mask_gives_no_windows():
@@ -205,7 +209,8 @@ def _random_mask(seed: int, kind: str) -> np.ndarray:
     kind=st.sampled_from(["blobs", "holes", "speckle", "full"]),
     w=st.integers(1, 60),
     h=st.integers(1, 40),
-    overlap=st.sampled_from([0.0, 0.5, 0.25]),
+    # 0.75 and 0.9 make windows span many strides (h = q sy + r with q up to 10)
+    overlap=st.sampled_from([0.0, 0.5, 0.25, 0.75, 0.9]),
     occupancy=st.one_of(st.sampled_from([0.05, 0.3, 0.5, 1.0]), st.floats(0.01, 1.0)),
 )
 def test_fast_equals_reference(seed, kind, w, h, overlap, occupancy):
@@ -237,13 +242,163 @@ def test_fast_equals_reference_on_the_synthetic_views(K_nav, view, overlap, occu
 
 
 def test_fast_handles_widths_that_are_not_a_multiple_of_eight_and_tall_windows(rng):
-    # The fast path sums eight columns per uint64 word (padding odd widths) and falls back to float32 for
-    # windows taller than 255 rows.
+    # The fast path sums eight columns per uint64 word (padding odd widths), which holds at most 255 rows per sum:
+    # strides of more rows are summed in chunks.
     m = rng.random((600, 37)) < 0.7
-    for size in [(5, 3), (7, 300), (40, 599)]:
-        assert partition_fast(m, size, 0.5, 0.5) == partition_reference(m, size, 0.5, 0.5)
+    for size in [(5, 3), (7, 300), (40, 599), (3, 256)]:
+        for overlap in (0.0, 0.5):
+            assert partition_fast(m, size, overlap, 0.5) == partition_reference(m, size, overlap, 0.5)
     view = np.lib.stride_tricks.as_strided(m, shape=(300, 37), strides=(m.strides[0] * 2, m.strides[1]))
     assert partition_fast(view, (5, 3), 0.0, 0.5) == partition_reference(view, (5, 3), 0.0, 0.5)
+
+
+# the WindowSet returned by the fast and complete partitioners ------------------------------------------------------
+
+
+def _car_sets(K_nav):
+    mask = car_view(K_nav).mask
+    return mask, partition_reference(mask, SIM, 0.0, 0.5), partition_fast(mask, SIM, 0.0, 0.5)
+
+
+def test_window_set_is_a_sequence_of_windows(K_nav):
+    from collections.abc import Sequence
+
+    _, ref, ws = _car_sets(K_nav)
+    assert isinstance(ws, WindowSet) and isinstance(ws, Sequence) and type(ref) is list
+    assert len(ws) == len(ref) > 100 and bool(ws) and not WindowSet.empty()
+    assert ws[0] == ref[0] and ws[-1] == ref[-1] and ws[np.int64(5)] == ref[5]
+    assert type(ws[3]) is Window and type(ws[3].x0) is int and type(ws[3].occupancy) is float
+    assert type(ws[3].rescued) is bool
+    assert list(ws) == ref and list(reversed(ws)) == ref[::-1] and ref[7] in ws
+    assert ws.index(ref[9]) == 9 and ws.count(ref[9]) == 1
+    with pytest.raises(IndexError, match="out of range"):
+        ws[len(ws)]
+    with pytest.raises(IndexError, match="out of range"):
+        ws[-len(ws) - 1]
+    with pytest.raises(TypeError, match="integers or slices"):
+        ws["0"]
+
+
+def test_window_set_windows_are_made_once(K_nav):
+    _, _, ws = _car_sets(K_nav)
+    first = ws[4]  # made alone, before the rest
+    assert ws[4] is first and list(ws)[4] is first and ws[-1] is list(ws)[-1]
+    assert visit_order(ws, "paper")[4] is first  # the pipeline's order hands out the same objects
+
+
+def test_window_set_slicing(K_nav):
+    _, ref, ws = _car_sets(K_nav)
+    for sl in (slice(3, 17), slice(None, None, -1), slice(5, None, 4), slice(50, 10), slice(-3, None)):
+        part = ws[sl]
+        assert isinstance(part, WindowSet) and part == ref[sl] and len(part) == len(ref[sl])
+        np.testing.assert_array_equal(part.boxes, ws.boxes[sl])
+    made = ws[10]
+    assert ws[8:12][2] is made
+
+
+def test_window_set_equality(K_nav):
+    mask, ref, ws = _car_sets(K_nav)
+    assert ws == ref and ref == ws and ws == tuple(ref) and not (ws != ref)
+    assert ws == partition_fast(mask, SIM, 0.0, 0.5) and ws == WindowSet.from_windows(ref)
+    assert ws != ref[:-1] and ws != ref[::-1] and ws != partition_fast(mask, SIM, 0.0, 0.6)
+    changed = list(ref)
+    changed[20] = Window(*changed[20].box, changed[20].occupancy, changed[20].row, changed[20].col, rescued=True)
+    assert ws != changed and ws != WindowSet.from_windows(changed)
+    assert ws != "windows" and ws != None  # noqa: E711 (== with a foreign type is False, not an error)
+    assert WindowSet.empty() == [] and [] == WindowSet.empty() and WindowSet.empty() != ref
+    with pytest.raises(TypeError):
+        hash(ws)
+
+
+def test_window_set_is_immutable(K_nav):
+    _, ref, ws = _car_sets(K_nav)
+    for name in ("boxes", "occupancy", "row", "col", "rescued", "centers_uv"):
+        a = getattr(ws, name)
+        if name == "centers_uv":  # computed: a new array each time, so writing it cannot reach the set
+            a[0] = -1.0
+            assert getattr(ws, name)[0, 0] != -1.0
+            continue
+        with pytest.raises(ValueError, match="read-only"):
+            a[0] = 0
+        with pytest.raises(ValueError):
+            a.setflags(write=True)
+    with pytest.raises(AttributeError, match="immutable"):
+        ws.boxes = np.zeros((1, 4), dtype=int)
+    with pytest.raises(AttributeError, match="immutable"):
+        ws.extra = 1
+    with pytest.raises(AttributeError, match="immutable"):
+        del ws.boxes
+    with pytest.raises(TypeError):
+        ws[0] = ref[0]
+    # the public constructor copies: changing the arrays it was given does not change the set
+    boxes = np.array([[0, 0, 4, 3]])
+    one = WindowSet(boxes, [0.5], [0], [0])
+    boxes[0, 0] = 2
+    assert one[0] == Window(0, 0, 4, 3, 0.5, 0, 0)
+
+
+def test_window_set_arrays_match_the_windows(K_nav):
+    _, ref, ws = _car_sets(K_nav)
+    np.testing.assert_array_equal(ws.boxes, [w.box for w in ref])
+    np.testing.assert_array_equal(ws.centers_uv, [w.center_uv for w in ref])
+    np.testing.assert_array_equal(ws.occupancy, [w.occupancy for w in ref])
+    np.testing.assert_array_equal(ws.row, [w.row for w in ref])
+    np.testing.assert_array_equal(ws.col, [w.col for w in ref])
+    assert ws.boxes.dtype == np.int64 and ws.boxes.shape == (len(ref), 4) and ws.rescued.dtype == bool
+    assert WindowSet.empty().boxes.shape == (0, 4) and WindowSet.empty().centers_uv.shape == (0, 2)
+
+
+def test_window_set_construction_and_pickling(K_nav):
+    import pickle
+
+    _, ref, ws = _car_sets(K_nav)
+    assert WindowSet.from_windows(ref) == ws and WindowSet.from_windows([]) == []
+    back = pickle.loads(pickle.dumps(ws))
+    assert back == ws and back == ref and not back.boxes.flags.writeable
+    assert "WindowSet(182 windows" in repr(ws) and repr(WindowSet.empty()) == "WindowSet([])"
+    with pytest.raises(InputError, match=r"boxes of shape \(N, 4\)"):
+        WindowSet(np.zeros((2, 3), dtype=int), [0.5, 0.5], [0, 0], [0, 1])
+    with pytest.raises(InputError, match=r"occupancy of shape \(2,\)"):
+        WindowSet([[0, 0, 4, 3], [4, 0, 8, 3]], [0.5], [0, 0], [0, 1])
+    with pytest.raises(InputError, match="integer boxes"):
+        WindowSet([[0, 0, 4.5, 3]], [0.5], [0], [0])
+    with pytest.raises(InputError, match="x1 > x0 and y1 > y0"):
+        WindowSet([[4, 0, 4, 3]], [0.5], [0], [0])
+    with pytest.raises(InputError, match=r"occupancy in \[0, 1\]"):
+        WindowSet([[0, 0, 4, 3]], [1.5], [0], [0])
+    with pytest.raises(InputError, match="boolean rescued"):
+        WindowSet([[0, 0, 4, 3]], [0.5], [0], [0], [1])
+    with pytest.raises(InputError, match="expected Window objects"):
+        WindowSet.from_windows([(0, 0, 4, 3)])
+
+
+def test_complete_returns_a_window_set(K_nav):
+    mask = car_view(K_nav).mask
+    wins = partition_complete(mask, SIM, 0.0, 0.5)
+    assert isinstance(wins, WindowSet) and wins.rescued.any() and not wins.rescued.all()
+    assert [w.rescued for w in wins] == wins.rescued.tolist()
+    assert WindowSet.from_windows(list(wins)) == wins
+
+
+@PROPERTY
+@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["blobs", "holes", "speckle"]),
+       overlap=st.sampled_from([0.0, 0.5]), complete=st.booleans())
+def test_pipeline_helpers_accept_window_sets_and_lists(seed, kind, overlap, complete):
+    mask = _random_mask(seed, kind)
+    ws = (partition_complete if complete else partition_fast)(mask, (13, 7), overlap, 0.3)
+    wl = list(ws)
+    assert isinstance(ws, WindowSet)
+    for order in ("paper", "serpentine"):
+        got = visit_order(ws, order)
+        assert type(got) is list and got == visit_order(wl, order)
+    # shuffled input: visit_order sorts a WindowSet the way it sorts a list
+    perm = np.random.default_rng(seed).permutation(len(wl))
+    shuffled = [wl[i] for i in perm]
+    assert visit_order(WindowSet.from_windows(shuffled), "serpentine") == visit_order(shuffled, "serpentine")
+    np.testing.assert_array_equal(window_boxes(ws), window_boxes(wl))
+    np.testing.assert_array_equal(window_centers_uv(ws), window_centers_uv(wl))
+    assert window_boxes(ws).dtype == float and window_boxes(ws).shape == (len(wl), 4)
+    assert mask_coverage(mask, ws) == mask_coverage(mask, wl)
 
 
 # coverage-complete variant ----------------------------------------------------------------------------------------

@@ -1,14 +1,22 @@
 """Partitioning a segmented surface in the navigation image into inspection windows (paper, Algorithm 1).
 
 A window is the inspection camera's footprint projected into the navigation image (:func:`window_size`). Three
-partitioners share one signature ``(mask, size, overlap, occupancy) -> list[Window]``:
+partitioners share one signature ``(mask, size, overlap, occupancy) -> Sequence[Window]``:
 
-* :func:`partition_reference`: Algorithm 1 exactly as printed, in plain Python loops. It is the reference.
-* :func:`partition_fast`: the same windows in the same order, counted with a summed-area table.
-* :func:`partition_complete`: a coverage-complete variant (the pipeline's default). Algorithm 1 anchors its grid
-  at the mask's first pixel, so the last column and row overhang the far edge, often fail the occupancy test and
-  leave a strip of surface that no window covers. This variant fits the grid to the surface and adds a coverage
-  rule so that every mask pixel lies in an accepted window (see its docstring).
+* :func:`partition_reference`: Algorithm 1 exactly as printed, in plain Python loops, returning a list of
+  :class:`Window`. It is the reference.
+* :func:`partition_fast`: the same windows in the same order, counted from per-column sums of row strips (no
+  summed-area table) and returned as a :class:`WindowSet`.
+* :func:`partition_complete`: a coverage-complete variant (the pipeline's default), also a :class:`WindowSet`.
+  Algorithm 1 anchors its grid at the mask's first pixel, so the last column and row overhang the far edge, often
+  fail the occupancy test and leave a strip of surface that no window covers. This variant fits the grid to the
+  surface and adds a coverage rule so that every mask pixel lies in an accepted window (see its docstring).
+
+A :class:`WindowSet` is an immutable, array-backed ``Sequence[Window]``: ``len``, indexing and iteration give
+:class:`Window` objects (made on first access), ``==`` against a list of windows compares element-wise, and
+``boxes`` / ``centers_uv`` / ``occupancy`` / ``row`` / ``col`` / ``rescued`` are read-only arrays. Making a frozen
+dataclass per window costs more than finding the windows, so consumers that want arrays never pay for it.
+:func:`visit_order`, :func:`mask_coverage`, :func:`window_boxes` and :func:`window_centers_uv` take either form.
 
 Boxes are half-open integer pixel ranges ``[x0, x1) x [y0, y1)`` in the navigation image (pixel ``i`` spans
 ``[i, i + 1)``); they may extend past the image, where they count no mask pixels. A window's centre in OpenCV's
@@ -21,6 +29,7 @@ right).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -36,6 +45,7 @@ __all__ = [
     "PartitionConfigError",
     "VISIT_ORDERS",
     "Window",
+    "WindowSet",
     "WindowSize",
     "gimbal_travel_rad",
     "mask_coverage",
@@ -150,13 +160,212 @@ class Window:
         return ((self.x0 + self.x1 - 1) / 2.0, (self.y0 + self.y1 - 1) / 2.0)
 
 
+class WindowSet(Sequence[Window]):
+    """An immutable, array-backed sequence of :class:`Window` (what :func:`partition_fast` and
+    :func:`partition_complete` return).
+
+    It behaves as a ``Sequence[Window]``: ``len``, indexing, iteration, ``in``, ``reversed`` and ``bool`` work as on a
+    list, and ``==`` against a list (or tuple) of windows compares element-wise, so ``partition_fast(...) ==
+    partition_reference(...)`` holds. The :class:`Window` objects are made on first access only and then kept, so
+    ``ws[i] is ws[i]``; building a frozen dataclass per window is the partitioner's largest cost, and a consumer that
+    wants arrays never pays it. Slicing gives a :class:`WindowSet`. Hashing is not supported: a WindowSet equals a
+    list, which has no hash.
+
+    Attributes (read-only numpy arrays, N windows, navigation-image pixels):
+        boxes: (N, 4) int64, half-open boxes ``(x0, y0, x1, y1)``; may extend past the image.
+        occupancy: (N,) float64, share of mask pixels in each window.
+        row, col: (N,) int64, grid row (0 = first visited, the bottom row) and column.
+        rescued: (N,) bool, accepted by :func:`partition_complete`'s coverage rule.
+        centers_uv: (N, 2) float64, window centres ``(u, v)`` in OpenCV's pixel-centre convention.
+    """
+
+    __slots__ = ("_boxes", "_occupancy", "_row", "_col", "_rescued", "_cache")
+
+    def __init__(self, boxes, occupancy, row, col, rescued=None):
+        """Copy and check the arrays: boxes (N, 4) integer ``(x0, y0, x1, y1)`` with ``x1 > x0`` and ``y1 > y0``,
+        occupancy (N,) in [0, 1], row and col (N,) integer, rescued (N,) bool (default all False).
+
+        Raises:
+            InputError: on a wrong shape or dtype, an empty box or an occupancy outside [0, 1].
+        """
+        b = np.asarray(boxes)
+        if b.ndim == 1 and b.size == 0:  # [] : no windows
+            b = b.reshape(0, 4)
+        if b.ndim != 2 or b.shape[1] != 4:
+            raise InputError(f"WindowSet: expected boxes of shape (N, 4) (x0, y0, x1, y1), got shape {b.shape}")
+        n = b.shape[0]
+
+        def column(name, value):
+            a = np.asarray(value)
+            if a.shape != (n,):
+                raise InputError(f"WindowSet: expected {name} of shape ({n},), one per box, got shape {a.shape}")
+            return a
+
+        occ, r, c = column("occupancy", occupancy), column("row", row), column("col", col)
+        resc = np.zeros(n, dtype=bool) if rescued is None else column("rescued", rescued)
+        if n:
+            for name, a in (("boxes", b), ("row", r), ("col", c)):
+                if not np.issubdtype(a.dtype, np.integer):
+                    raise InputError(f"WindowSet: expected integer {name}, got dtype {a.dtype}")
+            if resc.dtype != bool:
+                raise InputError(f"WindowSet: expected boolean rescued, got dtype {resc.dtype}")
+            if not (np.issubdtype(occ.dtype, np.floating) or np.issubdtype(occ.dtype, np.integer)):
+                raise InputError(f"WindowSet: expected real occupancy, got dtype {occ.dtype}")
+            if np.any((b[:, 2] <= b[:, 0]) | (b[:, 3] <= b[:, 1])):
+                raise InputError("WindowSet: expected boxes with x1 > x0 and y1 > y0 (half-open pixel ranges)")
+            if not np.all((occ >= 0) & (occ <= 1)):
+                raise InputError("WindowSet: expected occupancy in [0, 1] (a share of the window area)")
+        # Own copies: a caller who keeps the arrays passed in cannot change this set through them.
+        self._init(np.array(b, dtype=np.int64), np.array(occ, dtype=np.float64), np.array(r, dtype=np.int64),
+                   np.array(c, dtype=np.int64), np.array(resc, dtype=bool))
+
+    def _init(self, boxes, occupancy, row, col, rescued) -> None:
+        # Arrays that only this object holds (their memory too: np.nonzero's outputs are views of one array of its
+        # own), frozen and kept as views: numpy lets the owner of memory turn its WRITEABLE flag back on, but not a
+        # view of a read-only owner, so what the properties give cannot be written.
+        setattr_ = object.__setattr__
+        for name, a in (("_boxes", boxes), ("_occupancy", occupancy), ("_row", row), ("_col", col),
+                        ("_rescued", rescued)):
+            a.setflags(write=False)
+            if a.base is not None:  # numpy's .base is the owner itself, never a chain of views
+                a.base.setflags(write=False)
+            setattr_(self, name, a.view())
+        setattr_(self, "_cache", None)
+
+    @classmethod
+    def _trusted(cls, boxes, occupancy, row, col, rescued) -> WindowSet:
+        """A WindowSet over freshly made arrays of the right dtypes and shapes, without checks or copies; the
+        arrays (and the arrays they are views of) are frozen, so nothing else may hold them."""
+        ws = object.__new__(cls)
+        ws._init(boxes, occupancy, row, col, rescued)
+        return ws
+
+    @classmethod
+    def empty(cls) -> WindowSet:
+        """No windows."""
+        z = np.zeros(0, dtype=np.int64)
+        return cls._trusted(np.zeros((0, 4), dtype=np.int64), np.zeros(0), z, z.copy(), np.zeros(0, dtype=bool))
+
+    @classmethod
+    def from_windows(cls, windows) -> WindowSet:
+        """The windows of any iterable of :class:`Window`, in order."""
+        wins = list(windows)
+        if not all(isinstance(w, Window) for w in wins):
+            raise InputError("WindowSet.from_windows: expected Window objects")
+        return cls(np.array([w.box for w in wins], dtype=np.int64).reshape(-1, 4),
+                   np.array([w.occupancy for w in wins], dtype=float), [w.row for w in wins],
+                   [w.col for w in wins], np.array([w.rescued for w in wins], dtype=bool))
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"WindowSet is immutable: cannot set {name!r}")
+
+    def __delattr__(self, name):
+        raise AttributeError(f"WindowSet is immutable: cannot delete {name!r}")
+
+    def __reduce__(self):
+        return (WindowSet, (self._boxes, self._occupancy, self._row, self._col, self._rescued))
+
+    boxes = property(lambda self: self._boxes, doc="(N, 4) int64 boxes (x0, y0, x1, y1), read-only.")
+    occupancy = property(lambda self: self._occupancy, doc="(N,) float64 share of mask pixels, read-only.")
+    row = property(lambda self: self._row, doc="(N,) int64 grid row (0 = bottom, visited first), read-only.")
+    col = property(lambda self: self._col, doc="(N,) int64 column within the row's grid, read-only.")
+    rescued = property(lambda self: self._rescued, doc="(N,) bool, accepted by the coverage rule, read-only.")
+
+    @property
+    def centers_uv(self) -> np.ndarray:
+        """(N, 2) float64 window centres (u, v) in navigation pixels, pixel-centre convention."""
+        b = self._boxes
+        return np.stack([(b[:, 0] + b[:, 2] - 1) / 2.0, (b[:, 1] + b[:, 3] - 1) / 2.0], axis=1)
+
+    def __len__(self) -> int:
+        return self._boxes.shape[0]
+
+    def _windows(self) -> tuple[Window, ...]:
+        """Every window as a :class:`Window`, made once (those already handed out are kept, for identity)."""
+        # The cache is None (nothing made), a list with None holes (some handed out by indexing) or a tuple (all).
+        cache = self._cache
+        if type(cache) is tuple:
+            return cache
+        fields = zip(*self._boxes.T.tolist(), self._occupancy.tolist(), self._row.tolist(), self._col.tolist(),
+                     self._rescued.tolist()) if len(self) else ()
+        made = [_make_window(*f) for f in fields]
+        if cache is not None:
+            made = [m if c is None else c for m, c in zip(made, cache)]
+        cache = tuple(made)
+        object.__setattr__(self, "_cache", cache)
+        return cache
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            ws = WindowSet._trusted(*(a[index].copy() for a in (self._boxes, self._occupancy, self._row, self._col,
+                                                                 self._rescued)))
+            if self._cache is not None:  # share the windows already made, as a list slice shares its items
+                object.__setattr__(ws, "_cache", self._cache[index])
+            return ws
+        try:
+            i = operator.index(index)
+        except TypeError:
+            raise TypeError(f"WindowSet indices must be integers or slices, not {type(index).__name__}") from None
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"WindowSet index {index} out of range for {n} windows")
+        cache = self._cache
+        if type(cache) is tuple:
+            return cache[i]
+        if cache is None:
+            cache = [None] * n
+            object.__setattr__(self, "_cache", cache)
+        win = cache[i]
+        if win is None:
+            x0, y0, x1, y1 = self._boxes[i].tolist()
+            win = cache[i] = _make_window(x0, y0, x1, y1, float(self._occupancy[i]), int(self._row[i]),
+                                          int(self._col[i]), bool(self._rescued[i]))
+        return win
+
+    def __iter__(self):
+        return iter(self._windows())
+
+    def __reversed__(self):
+        return reversed(self._windows())
+
+    def to_list(self) -> list[Window]:
+        """The windows as a new list."""
+        return list(self._windows())
+
+    def __eq__(self, other):
+        if isinstance(other, WindowSet):
+            return all(np.array_equal(a, b) for a, b in zip(
+                (self._boxes, self._occupancy, self._row, self._col, self._rescued),
+                (other._boxes, other._occupancy, other._row, other._col, other._rescued)))
+        if isinstance(other, (list, tuple)):
+            return len(other) == len(self) and all(a == b for a, b in zip(self._windows(), other))
+        return NotImplemented
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        n = len(self)
+        if n == 0:
+            return "WindowSet([])"
+        shown = ", ".join(repr(w) for w in (self[i] for i in range(min(n, 2))))
+        return f"WindowSet({n} windows: [{shown}{', ...' if n > 2 else ''}])"
+
+
 def window_boxes(windows: Sequence[Window]) -> np.ndarray:
-    """Boxes ``(x0, y0, x1, y1)`` of the windows, shape (N, 4), float (the input of ``window_depths``)."""
+    """Boxes ``(x0, y0, x1, y1)`` of the windows (a list of :class:`Window` or a :class:`WindowSet`), shape (N, 4),
+    float (the input of ``window_depths``); a new array."""
+    if isinstance(windows, WindowSet):
+        return windows.boxes.astype(float)
     return np.array([w.box for w in windows], dtype=float).reshape(-1, 4)
 
 
 def window_centers_uv(windows: Sequence[Window]) -> np.ndarray:
-    """Window centres in navigation pixels (pixel-centre convention), shape (N, 2)."""
+    """Window centres in navigation pixels (pixel-centre convention), shape (N, 2), for a list of :class:`Window`
+    or a :class:`WindowSet`; a new array."""
+    if isinstance(windows, WindowSet):
+        return windows.centers_uv
     return np.array([w.center_uv for w in windows], dtype=float).reshape(-1, 2)
 
 
@@ -331,35 +540,167 @@ def _make_window(x0, y0, x1, y1, occupancy, row, col, rescued=False) -> Window:
     return win
 
 
-def partition_fast(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> list[Window]:
+def _row_extent(M: np.ndarray) -> tuple[int, int] | None:
+    """(ymin, ymax), the first and last rows holding mask pixels of a C-contiguous bool mask; None when empty.
+
+    ``argmax`` on a contiguous bool array stops at the first True, so the first row costs only the rows above it.
+    The last row: blocks of doubling height, from the bottom up, are scanned the same way until one holds a True;
+    only that block is read again with its rows reversed (a contiguous copy). The cost is a few times the empty
+    rows below the surface, never the whole image.
+    """
+    H, W = M.shape
+    if H == 0 or W == 0:
+        return None
+    flat = M.reshape(-1)
+    i = int(flat.argmax())
+    if not flat[i]:
+        return None
+    ymin = i // W
+    hi, step = H, max(1, 8192 // W)
+    while True:
+        lo = max(hi - step, ymin)
+        blk = M[lo:hi]
+        if blk.flat[blk.argmax()]:
+            break
+        hi, step = lo, 2 * step
+    rev = blk[::-1]
+    return ymin, hi - 1 - int(rev.argmax()) // W
+
+
+def _banded_ones(n_rows: int, n_cols: int, start: int, step: int, length: int, dtype) -> np.ndarray:
+    """(n_rows, n_cols) 0/1 matrix whose row i is one on columns ``[start + i step, start + i step + length)``
+    (clipped to n_cols); needs ``0 <= start + i step < n_cols``. A strided view of one zeroed buffer: the ones go in
+    with a single slice assignment on a reshape whose rows are ``step`` longer, so no index arrays are built."""
+    L = n_cols + length
+    buf = np.zeros(n_rows * (L + step), dtype=dtype)
+    buf.reshape(n_rows, L + step)[:, start:start + length] = 1
+    return buf[:n_rows * L].reshape(n_rows, L)[:, :n_cols]
+
+
+def _segment_sums(words: np.ndarray, sy: int, r: int, pad_words: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column mask counts of the row segments, and which columns hold any mask pixel.
+
+    ``words`` (R, W8) uint64 are the surface's rows, eight one-byte pixels a word. The rows are cut into strips of
+    ``sy`` rows and, when ``r > 0``, each strip into a head of ``r`` rows and a tail (segments ordered head 0,
+    tail 0, head 1, ...). Adding words adds eight columns at once: with at most 255 rows in a sum no byte carries
+    into its neighbour, so the sum viewed as bytes is the per-column count (whatever the byte order, since nothing
+    carries). Each row is read once, by one numpy reduction over a (strips, rows, words) view; strips taller than
+    255 rows are added in chunks.
+
+    Returns:
+        (sums, any_col): sums (segments, 8 (W8 + pad_words)) in ``dtype``, the last ``8 pad_words`` columns zero
+        (room for windows that hang past the image); any_col (8 W8,), nonzero where a column holds mask pixels.
+    """
+    R, W8 = words.shape
+    n, full = -(-R // sy), R // sy
+    cuts = (0, r, sy) if r else (0, sy)
+    parts = len(cuts) - 1
+    X = words[:full * sy].reshape(full, sy, W8)
+    rest = words[full * sy:]  # the partial last strip, possibly empty
+    if sy <= 255:
+        seg = np.empty((n, parts, W8 + pad_words), dtype=np.uint64)
+        seg[:, :, W8:] = 0
+        for p in range(parts):
+            # einsum's summing loop has less per-row overhead here than np.add.reduce over the same axis
+            np.einsum("ijk->ik", X[:, cuts[p]:cuts[p + 1]], out=seg[:full, p, :W8])
+            if full < n:
+                np.add.reduce(rest[cuts[p]:cuts[p + 1]], axis=0, out=seg[full, p, :W8])
+        any_col = np.bitwise_or.reduce(seg[:, :, :W8], axis=(0, 1)).view(np.uint8)
+        return seg.reshape(n * parts, -1).view(np.uint8).astype(dtype), any_col
+    out = np.zeros((n, parts, 8 * (W8 + pad_words)), dtype=dtype)
+    for p in range(parts):
+        for a in range(cuts[p], cuts[p + 1], 255):
+            b = min(a + 255, cuts[p + 1])
+            out[:full, p, :8 * W8] += np.add.reduce(X[:, a:b], axis=1).view(np.uint8)
+            if full < n:
+                out[full, p, :8 * W8] += np.add.reduce(rest[a:b], axis=0).view(np.uint8)
+    out = out.reshape(n * parts, -1)
+    return out, out[:, :8 * W8].max(axis=0)
+
+
+def _grid_counts(M: np.ndarray, ymin: int, ymax: int, w: int, h: int, sx: int, sy: int):
+    """Mask counts of Algorithm 1's candidate windows, without a summed-area table: ``counts = Y S X^T``.
+
+    Rows ``[ymin, ymax]`` are cut into strips of ``sy`` rows from ``ymin`` (the grid's row stride); with
+    ``h = q sy + r``, the band of rows ``[ymin + k sy, ymin + k sy + h)`` is strips ``k .. k + q - 1`` plus the
+    first ``r`` rows (the head) of strip ``k + q``. ``S`` holds the per-column counts of the heads and tails
+    (:func:`_segment_sums`, the only pass over the image, eight columns per machine add); ``Y`` (0/1) sums the
+    segments of each band and ``X`` (0/1) the columns of each window. The products are small (tens of rows and
+    columns); every value is an integer below 2**24 (float32) or 2**53 (float64), so they are exact whatever the
+    summation order. Without overlap (``sx == w``, ``sy == h``) both are plain sums of consecutive blocks. Rows and
+    columns past the surface, or past the image, are never read.
+
+    Returns:
+        (counts, xmin): counts (bands, columns) float, band 0 at the top (``y0 = ymin``), column 0 at ``x0 =
+        xmin``, the first mask column; None when no column holds a mask pixel (not for a non-empty mask).
+    """
+    H, W = M.shape
+    dtype = np.float32 if min(w * h, H * W) < 2**24 else np.float64
+    block = M[ymin:ymax + 1]
+    if W % 8:  # whole uint64 words per row: a zero-padded copy of the surface's rows (only then is anything copied)
+        padded = np.zeros((block.shape[0], W + (-W % 8)), dtype=bool)
+        padded[:, :W] = block
+        block = padded
+    q, r = divmod(h, sy)
+    S, any_col = _segment_sums(block.view(np.uint64), sy, r, -(-sx // 8), dtype)  # (segments, Wpad + sx or more)
+    cols = np.flatnonzero(any_col)
+    if cols.size == 0:
+        return None
+    xmin, xmax = int(cols[0]), int(cols[-1])
+    nc = (xmax - xmin) // sx + 1
+    if sx == w:  # windows tile the columns: sums of consecutive blocks (the pad columns take the overhang)
+        counts = np.einsum("ijk->ij", S[:, xmin:xmin + nc * w].reshape(S.shape[0], nc, w))
+    else:
+        counts = S @ _banded_ones(nc, S.shape[1], xmin, sx, w, dtype).T  # (segments, columns)
+    if r:  # band k: heads k .. k + q and tails k .. k + q - 1, i.e. segments 2k .. 2k + 2q
+        n = S.shape[0] // 2
+        counts = _banded_ones(n, 2 * n, 0, 2, 2 * q + 1, dtype) @ counts
+    elif q > 1:  # band k: strips k .. k + q - 1
+        n = S.shape[0]
+        counts = _banded_ones(n, n, 0, 1, q, dtype) @ counts
+    return counts, xmin
+
+
+def partition_fast(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> WindowSet:
     """Algorithm 1, vectorised: the same windows in the same order as :func:`partition_reference`.
 
-    Counts come from a summed-area table restricted to the grid: per-column counts of each row band (eight
-    columns per machine add), then prefix sums along each band evaluated at the window edges. Acceptance is one
-    comparison on the (rows, cols) count array, whose row-major order is Algorithm 1's visit order. A full
-    table over the image would cost more than the reference loop itself: numpy's cumulative sums over a bool
-    image run at several nanoseconds per pixel. Same arguments, returns and errors as :func:`partition_reference`.
+    Returns them as a :class:`WindowSet` (array-backed; its windows equal the reference's list element by element,
+    made only when someone asks for them). Counting (:func:`_grid_counts`) reads each mask row of the surface's
+    bounding box once and adds eight columns per machine add; acceptance is one comparison on the (rows, columns)
+    count array, read bottom row first so that ``np.nonzero``'s row-major order is Algorithm 1's visit order.
+    Same arguments and errors as :func:`partition_reference`.
     """
     ws, _, tau, sx, sy = _check_params(size, overlap, occupancy)
     M = _as_mask(mask)
-    ext = _extents(M)
+    ext = _row_extent(M)
     if ext is None:
-        return []
-    xmin, xmax, ymin, ymax = ext
+        return WindowSet.empty()
+    ymin, ymax = ext
     w, h = ws.width, ws.height
     A = w * h
-    X0 = np.arange(xmin, xmax + 1, sx)
-    Y0 = np.arange(ymin, ymax + 1, sy)[::-1]
-    x_hi = min(int(X0[-1]) + w, M.shape[1])
-    band = _band_column_sums(M, Y0, h, xmin, x_hi)
-    counts = _row_window_counts(band, X0, w, xmin)
-    # The same float threshold as the reference, so ties at exactly tau * A are decided identically.
-    rr, cc = np.nonzero(counts >= tau * A)
-    xs, ys, ns = X0[cc].tolist(), Y0[rr].tolist(), counts[rr, cc].tolist()
-    return [
-        _make_window(x0, y0, x0 + w, y0 + h, n / A, r, c)
-        for x0, y0, n, r, c in zip(xs, ys, ns, rr.tolist(), cc.tolist())
-    ]
+    got = _grid_counts(M, ymin, ymax, w, h, sx, sy)
+    if got is None:
+        return WindowSet.empty()
+    counts, xmin = got
+    counts = counts[::-1]  # row 0 = the bottom band
+    # The reference accepts an integer count c when c >= tau * A (a float64); for integers that is c >= ceil(tau * A),
+    # a threshold the float32 counts compare with exactly.
+    rr, cc = np.nonzero(counts >= math.ceil(tau * A))
+    x0 = cc * sx
+    x0 += xmin
+    y0 = rr * -sy
+    y0 += ymin + (counts.shape[0] - 1) * sy
+    boxes = np.empty((rr.size, 4), dtype=np.int64)
+    boxes[:, 0] = x0
+    boxes[:, 1] = y0
+    x0 += w
+    y0 += h
+    boxes[:, 2] = x0
+    boxes[:, 3] = y0
+    # Exact integer counts in float64, divided once: bit-identical to the reference's Python c / A.
+    occ = counts[rr, cc].astype(np.float64)
+    occ /= A
+    return WindowSet._trusted(boxes, occ, rr, cc, np.zeros(rr.size, dtype=bool))
 
 
 # coverage-complete variant ----------------------------------------------------------------------------------------
@@ -381,7 +722,7 @@ def _fitted_starts(lo: int, hi: int, size: int, stride: int) -> np.ndarray:
     return lo + (np.arange(n) * (span - size)) // (n - 1)
 
 
-def partition_complete(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> list[Window]:
+def partition_complete(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> WindowSet:
     """Coverage-complete partitioning: every mask pixel lies in an accepted window.
 
     Grid, fitted to the surface:
@@ -408,14 +749,14 @@ def partition_complete(mask, size, overlap: float = 0.0, occupancy: float = 0.5)
     so clean the segmentation first. For a convex surface at least a window wide and tall, at the usual
     thresholds (0.3-0.5), the rescued windows are the partial ones on its rim.
 
-    The windows come in visit order (rows bottom to top, each left to right); ``col`` counts within the row's
-    own grid. Same arguments and errors as :func:`partition_reference`.
+    The windows come in visit order (rows bottom to top, each left to right), as a :class:`WindowSet`; ``col``
+    counts within the row's own grid. Same arguments and errors as :func:`partition_reference`.
     """
     ws, _, tau, sx, sy = _check_params(size, overlap, occupancy)
     M = _as_mask(mask)
     ext = _extents(M)
     if ext is None:
-        return []
+        return WindowSet.empty()
     H, W = M.shape
     _, _, ymin, ymax = ext
     w, h = ws.width, ws.height
@@ -433,7 +774,7 @@ def partition_complete(mask, size, overlap: float = 0.0, occupancy: float = 0.5)
         counts = _row_window_counts(band[r:r + 1], x0s, w, 0)[0]
         cands.extend((r, c, int(x0), y0, int(n)) for c, (x0, n) in enumerate(zip(x0s.tolist(), counts.tolist())))
     if not cands:
-        return []
+        return WindowSet.empty()
 
     counts = np.array([c[4] for c in cands])
     accepted = counts >= tau * A
@@ -455,18 +796,19 @@ def partition_complete(mask, size, overlap: float = 0.0, occupancy: float = 0.5)
             rescued[i] = True
             covered[ys, xs] = True
 
-    return [
-        Window(x0, y0, x0 + w, y0 + h, n / A, r, c, rescued=bool(rescued[i]))
-        for i, (r, c, x0, y0, n) in enumerate(cands)
-        if accepted[i] or rescued[i]
-    ]
+    keep = np.flatnonzero(accepted | rescued)
+    rc = np.array(cands, dtype=np.int64)[keep]  # (N, 5): row, col, x0, y0, count
+    boxes = np.empty((keep.size, 4), dtype=np.int64)
+    boxes[:, :2] = rc[:, 2:4]
+    boxes[:, 2:] = rc[:, 2:4] + (w, h)
+    return WindowSet._trusted(boxes, rc[:, 4] / A, rc[:, 0].copy(), rc[:, 1].copy(), rescued[keep])
 
 
 # visit order and coverage -----------------------------------------------------------------------------------------
 
 
 def visit_order(windows: Sequence[Window], order: str = "paper") -> list[Window]:
-    """The windows in the order the gimbal visits them.
+    """The windows (a list of :class:`Window` or a :class:`WindowSet`) in the order the gimbal visits them.
 
     * ``"paper"``: rows bottom to top (ascending ``row``), each left to right: Algorithm 1's output order.
     * ``"serpentine"``: the same rows, every second visited row right to left, the first one left to right, so
@@ -475,6 +817,8 @@ def visit_order(windows: Sequence[Window], order: str = "paper") -> list[Window]
     """
     if order not in VISIT_ORDERS:
         raise InputError(f"visit order: expected one of {', '.join(VISIT_ORDERS)}, got {order!r}")
+    if isinstance(windows, WindowSet):
+        return [windows[i] for i in _visit_indices(windows, order).tolist()]
     ordered = sorted(windows, key=lambda w: (w.row, w.x0, w.y0))
     if order == "paper":
         return ordered
@@ -485,6 +829,19 @@ def visit_order(windows: Sequence[Window], order: str = "paper") -> list[Window]
     for k, row in enumerate(sorted(rows)):
         out.extend(rows[row][::-1] if k % 2 else rows[row])
     return out
+
+
+def _visit_indices(windows: WindowSet, order: str) -> np.ndarray:
+    """Indices of ``windows`` in visit order: :func:`visit_order` on the arrays (the same stable sort by
+    (row, x0, y0), the same reversal of every second row that has windows)."""
+    b = windows.boxes
+    idx = np.lexsort((b[:, 1], b[:, 0], windows.row))  # last key first; stable, like sorted()
+    if order == "serpentine" and idx.size:
+        rows = windows.row[idx]
+        starts = np.flatnonzero(np.diff(rows)) + 1
+        groups = np.split(idx, starts)
+        idx = np.concatenate([g[::-1] if k % 2 else g for k, g in enumerate(groups)])
+    return idx
 
 
 def gimbal_travel_rad(pan_tilt_rad) -> float:
@@ -505,13 +862,15 @@ def gimbal_travel_rad(pan_tilt_rad) -> float:
 
 
 def mask_coverage(mask, windows: Sequence[Window]) -> float:
-    """Share of mask pixels inside the union of the windows (clipped to the image); 1.0 for an empty mask."""
+    """Share of mask pixels inside the union of the windows (a list of :class:`Window` or a :class:`WindowSet`,
+    clipped to the image); 1.0 for an empty mask."""
     M = _as_mask(mask)
     total = int(M.sum())
     if total == 0:
         return 1.0
     H, W = M.shape
     covered = np.zeros_like(M)
-    for win in windows:
-        covered[max(win.y0, 0):min(win.y1, H), max(win.x0, 0):min(win.x1, W)] = True
+    boxes = windows.boxes.tolist() if isinstance(windows, WindowSet) else (w.box for w in windows)
+    for x0, y0, x1, y1 in boxes:
+        covered[max(y0, 0):min(y1, H), max(x0, 0):min(x1, W)] = True
     return int(np.count_nonzero(M & covered)) / total
