@@ -9,7 +9,9 @@ import pytest
 from microinspect.errors import ConfigError, InputError
 from microinspect.geometry import gimbal_rotation
 from microinspect.geometry.pointing import point_at
-from microinspect.perception.detectors import BlobDetector, back_project, depth_along_ins_axis
+from types import SimpleNamespace
+
+from microinspect.perception.detectors import BLOB_PRESETS, BlobDetector, back_project, depth_along_ins_axis
 from microinspect.pipeline.protocols import Detection, MicroDetector
 from microinspect.pipeline.registry import available, create
 
@@ -119,7 +121,62 @@ def test_texture_raises_the_threshold():
     assert flat == det.min_contrast and det.last_threshold > flat
 
 
+def test_bright_target_touching_a_dark_line_is_not_swallowed():
+    img = np.full((200, 300, 3), (220, 200, 40), np.uint8)   # a yellow trap
+    img[:, 148:151] = (90, 80, 20)                            # a dark grid line through the whole image
+    img[100:105, 151:156] = (235, 235, 225)                   # a whitefly touching it
+    dets = BlobDetector(background_scale=1.0).detect(img)
+    assert [d.center_uv for d in dets] == [(153.0, 102.0)]
+
+
+def _pale_and_saturated():
+    img = np.full((200, 300, 3), (150, 110, 70), np.uint8)   # brown bark
+    img[50:58, 50:58] = (215, 210, 200)                       # pale (low saturation): an egg cluster
+    img[50:58, 200:208] = (255, 190, 110)                     # as bright but saturated: bark in the sun
+    return img
+
+
+def test_target_colour_gate():
+    img = _pale_and_saturated()
+    assert len(BlobDetector(background_scale=1.0, polarity="bright").detect(img)) == 2
+    gated = BlobDetector(background_scale=1.0, polarity="bright", target_hsv=((0, 0, 60), (179, 70, 255)))
+    assert [d.center_uv for d in gated.detect(img)] == [(53.5, 53.5)]
+
+
+def test_surface_gate_drops_corners_of_the_surface():
+    img = np.full((200, 300, 3), (20, 40, 140), np.uint8)    # blue paint ...
+    img[:60, 200:] = (200, 215, 235)                          # ... with the sky in the top right corner
+    img[58:62, 198:202] = (200, 215, 235)                     # a notch of sky at the corner: compact, contrasted
+    img[120:126, 80:86] = (230, 230, 230)                     # a scratch-like pale spot inside the paint
+    paint = ((98, 140, 60), (122, 255, 255))
+    ungated = BlobDetector(background_scale=1.0).detect(img)
+    assert len(ungated) == 2 and (82.5, 122.5) in [d.center_uv for d in ungated]  # + a piece of the corner
+    gated = BlobDetector(background_scale=1.0, surface_hsv=paint).detect(img)
+    assert [d.center_uv for d in gated] == [(82.5, 122.5)]
+    assert len(BlobDetector(background_scale=1.0, surface_hsv=((0, 0, 0), (10, 255, 255))).detect(img)) == 0
+
+
+def test_presets_and_from_scene():
+    assert set(BLOB_PRESETS) == {"tree", "car", "trap"}
+    tree = BlobDetector.with_preset("tree", label="egg")
+    assert tree.polarity == "bright" and tree.target_hsv == ((0, 0, 60), (179, 70, 255)) and tree.label == "egg"
+    reg = create("detector", "blob", preset="trap", min_contrast=50.0)
+    assert isinstance(reg, BlobDetector) and reg.max_area_px == 200 and reg.min_contrast == 50.0
+    car = BlobDetector.from_scene(SimpleNamespace(name="car", hsv_range=((98, 140, 60), (122, 255, 255))))
+    assert car.surface_hsv == ((98, 140, 60), (122, 255, 255)) and car.max_aspect == 12.0
+    # the tree's targets sit against fissures outside the bark range: no surface gate there
+    assert BlobDetector.from_scene(SimpleNamespace(name="tree", hsv_range=((5, 60, 18), (24, 215, 235)))).surface_hsv \
+        is None
+    other = BlobDetector.from_scene(SimpleNamespace(name="wall", hsv_range=((0, 0, 100), (179, 40, 255))))
+    assert other.surface_hsv == ((0, 0, 100), (179, 40, 255)) and other.polarity == "both"
+    with pytest.raises(ConfigError, match="preset"):
+        create("detector", "blob", preset="moon")
+
+
 @pytest.mark.parametrize("kwargs, match", [
+    ({"target_hsv": ((0, 0, 0), (180, 255, 255))}, "target_hsv"),
+    ({"surface_hsv": (1, 2)}, "surface_hsv"),
+    ({"surface_sides": 5}, "surface_sides"),
     ({"polarity": "white"}, "polarity"),
     ({"min_area_px": 0}, "min_area_px"),
     ({"min_area_px": 50, "max_area_px": 10}, "max_area_px"),

@@ -42,7 +42,54 @@ def _positive(name: str, v, integer: bool = False) -> float:
     return v
 
 
-@register("detector", "blob")
+HsvRange = tuple[tuple[int, int, int], tuple[int, int, int]]
+
+
+def _hsv_range(v, name: str) -> HsvRange | None:
+    if v is None:
+        return None
+    try:
+        lo, hi = v
+        lo, hi = tuple(int(x) for x in lo), tuple(int(x) for x in hi)
+        if len(lo) != 3 or len(hi) != 3:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ConfigError(f"blob detector {name}: expected ((h, s, v), (h, s, v)), got {v!r}") from None
+    if not (0 <= lo[0] <= 179 and 0 <= hi[0] <= 179 and all(0 <= x <= 255 for x in lo[1:] + hi[1:])
+            and lo[1] <= hi[1] and lo[2] <= hi[2]):
+        raise ConfigError(f"blob detector {name}: expected OpenCV HSV units (H 0-179, S and V 0-255, S and V low "
+                          f"<= high; only H may wrap), got {v!r}")
+    return lo, hi
+
+
+def _in_hsv(rgb_colours: np.ndarray, rng: HsvRange) -> np.ndarray:
+    """Which of the RGB colours (K, 3) lie in the HSV range (hue wrapping through 0 when low > high)."""
+    hsv = cv2.cvtColor(np.clip(rgb_colours, 0, 255).astype(np.uint8)[None], cv2.COLOR_RGB2HSV)[0].astype(int)
+    (h0, s0, v0), (h1, s1, v1) = rng
+    h = hsv[:, 0]
+    hue = (h >= h0) & (h <= h1) if h0 <= h1 else (h >= h0) | (h <= h1)
+    return hue & (hsv[:, 1] >= s0) & (hsv[:, 1] <= s1) & (hsv[:, 2] >= v0) & (hsv[:, 2] <= v1)
+
+
+#: Blob detector settings for the simulated scenes, tuned on rendered inspection frames of each scene (see
+#: docs/perception.md for the recall and precision they reach). :meth:`BlobDetector.from_scene` adds the scene's
+#: surface colour range as ``surface_hsv`` except for the scenes in :data:`NO_SURFACE_GATE`.
+BLOB_PRESETS: dict[str, dict] = {
+    # pale egg clusters and caterpillars on brown bark with dark fissures, dark knots and grey lichen patches:
+    # bright only, low saturation, lichen is larger than any target
+    "tree": {"polarity": "bright", "target_hsv": ((0, 0, 60), (179, 70, 255)), "min_contrast": 60.0,
+             "max_area_px": 1500, "max_aspect": 6.0, "min_fill": 0.1},
+    # pale thin scratches (aspect up to ~10), orange rust spots and dark dents on blue paint
+    "car": {"polarity": "both", "background_px": 81, "min_contrast": 55.0, "min_area_px": 20, "max_area_px": 1500,
+            "max_aspect": 12.0, "min_fill": 0.05},
+    # pale whiteflies (4-8 px) and dark thrips and gnats on a yellow trap with a dark grid
+    "trap": {"polarity": "both", "min_contrast": 45.0, "max_area_px": 200},
+}
+#: Scenes whose surface does not surround its targets in colour: on the tree, egg clusters often sit against dark
+#: fissures outside the bark's HSV range, so the surface gate would drop them (and the colour gate suffices).
+NO_SURFACE_GATE = frozenset({"tree"})
+
+
 class BlobDetector:
     """Small blobs that stand out in colour or brightness from a smooth local background.
 
@@ -52,18 +99,24 @@ class BlobDetector:
     2. Contrast: the colour distance ``|rgb - background|`` (Euclidean over R, G, B, grey levels), so a white
        fly on a yellow trap (mostly a blue-channel difference) stands out as well as a dark egg on pale bark.
        ``polarity`` keeps targets brighter (``bright``), darker (``dark``) or either (``both``) than the
-       background, by the sign of their luma difference.
+       background, by the sign of their luma difference. Bright and dark pixels form separate components, so a
+       pale target touching a dark line (a trap's grid, a bark fissure) is not swallowed by it.
     3. Threshold: ``max(min_contrast, k_noise x median contrast)``; the median contrast of the image measures
        how much the surface texture itself differs from its background, so a rougher texture raises the bar. A
        noise-like texture reaches about 7 times its median contrast once in a megapixel, hence the default 8:
        targets must stand out more than the texture's own extremes.
     4. Connected components (8-connected) with size and shape limits: area in ``[min_area_px, max_area_px]``,
        bounding-box aspect at most ``max_aspect``, fill (area / box area) at least ``min_fill``.
-    5. Score: ``peak / (peak + threshold)`` with the component's peak contrast: 0.5 at the threshold, towards 1
+    5. Optional colour gates (OpenCV HSV units, a hue range with low > high wraps through 0): the component's
+       mean colour in ``target_hsv``; the pixels just outside its box (3 px beyond each side) in ``surface_hsv``
+       on at least ``surface_sides`` of the four sides (the target sits on the inspected surface: a corner of
+       the surface against the sky or a tyre is not a target).
+    6. Score: ``peak / (peak + threshold)`` with the component's peak contrast: 0.5 at the threshold, towards 1
        for strong targets.
 
     All sizes are in pixels of the image passed in. For the simulation rig (fx 6089 px at 1.5 m, 1 mm = 4 px)
-    the defaults take 3-20 px wide targets.
+    the defaults take 3-20 px wide compact targets. :data:`BLOB_PRESETS` holds settings for the simulated scenes
+    (:meth:`with_preset`, :meth:`from_scene`; from the registry ``create("detector", "blob", preset="tree")``).
 
     Args:
         polarity: ``both``, ``bright`` or ``dark``.
@@ -74,13 +127,17 @@ class BlobDetector:
         min_area_px, max_area_px: component area limits.
         max_aspect: the largest bounding-box aspect ratio (long side / short side).
         min_fill: the smallest area / bounding-box area.
+        target_hsv: ((h, s, v) low, (h, s, v) high) for the component's mean colour, or None.
+        surface_hsv: ((h, s, v) low, (h, s, v) high) of the surface around a target, or None.
+        surface_sides: on how many of the four sides the surface must be seen.
         max_detections: the most detections returned (strongest first).
         label: the Detection label.
     """
 
     def __init__(self, polarity: str = "both", background_px: int = 41, background_scale: float = 0.25,
                  min_contrast: float = 30.0, k_noise: float = 8.0, min_area_px: int = 6, max_area_px: int = 600,
-                 max_aspect: float = 3.0, min_fill: float = 0.3, max_detections: int = 500, label: str = "target"):
+                 max_aspect: float = 3.0, min_fill: float = 0.3, target_hsv=None, surface_hsv=None,
+                 surface_sides: int = 4, max_detections: int = 500, label: str = "target"):
         if polarity not in POLARITIES:
             raise ConfigError(f"blob detector polarity: expected one of {POLARITIES}, got {polarity!r}")
         _positive("background_px", background_px, integer=True)
@@ -104,10 +161,31 @@ class BlobDetector:
         self.min_contrast, self.k_noise = float(min_contrast), float(k_noise)
         self.min_area_px, self.max_area_px = int(min_area_px), int(max_area_px)
         self.max_aspect, self.min_fill = float(max_aspect), float(min_fill)
+        self.target_hsv = _hsv_range(target_hsv, "target_hsv")
+        self.surface_hsv = _hsv_range(surface_hsv, "surface_hsv")
+        if surface_sides not in (1, 2, 3, 4):
+            raise ConfigError(f"blob detector surface_sides: expected 1..4, got {surface_sides!r}")
+        self.surface_sides = int(surface_sides)
         self.max_detections = int(max_detections)
         self.label = str(label)
         #: the contrast threshold used by the last ``detect`` (grey levels), for logs and tuning
         self.last_threshold: float | None = None
+
+    @classmethod
+    def with_preset(cls, preset: str, **kwargs) -> BlobDetector:
+        """The settings of :data:`BLOB_PRESETS` ``[preset]``, with keyword arguments overriding them."""
+        if preset not in BLOB_PRESETS:
+            raise ConfigError(f"blob detector preset: expected one of {sorted(BLOB_PRESETS)}, got {preset!r}")
+        return cls(**{**BLOB_PRESETS[preset], **kwargs})
+
+    @classmethod
+    def from_scene(cls, scene, **kwargs) -> BlobDetector:
+        """The detector for a simulated scene (anything with ``name`` and ``hsv_range``): its preset when there is
+        one and the scene's surface colour range as ``surface_hsv``; keyword arguments override both."""
+        kw = dict(kwargs)
+        if scene.name not in NO_SURFACE_GATE:
+            kw.setdefault("surface_hsv", scene.hsv_range)
+        return cls.with_preset(scene.name, **kw) if scene.name in BLOB_PRESETS else cls(**kw)
 
     def background(self, rgb: np.ndarray) -> np.ndarray:
         """The smooth background (H, W, 3) uint8 of ``rgb`` (H, W, 3) uint8."""
@@ -134,10 +212,20 @@ class BlobDetector:
         thr = max(self.min_contrast, self.k_noise * noise)
         self.last_threshold = thr
         m = c > thr
-        if self.polarity == "bright":
-            m &= luma > 0
-        elif self.polarity == "dark":
-            m &= luma < 0
+        if not m.any():
+            return []
+        found: list[tuple[float, tuple[float, float, float, float]]] = []
+        if self.polarity in ("both", "bright"):
+            found += self._components(m & (luma > 0), c, rgb)
+        if self.polarity in ("both", "dark"):
+            found += self._components(m & (luma <= 0), c, rgb)
+        found.sort(key=lambda f: -f[0])
+        return [Detection(bbox=b, score=float(p / (p + thr)), label=self.label)
+                for p, b in found[: self.max_detections]]
+
+    def _components(self, m: np.ndarray, c: np.ndarray, rgb: np.ndarray) \
+            -> list[tuple[float, tuple[float, float, float, float]]]:
+        """(peak contrast, bbox in pixel-centre coordinates) of the components of ``m`` that pass the limits."""
         if not m.any():
             return []
         n, labels, stats, _ = cv2.connectedComponentsWithStats(m.view(np.uint8), connectivity=8)
@@ -148,25 +236,38 @@ class BlobDetector:
                                                cv2.CC_STAT_HEIGHT, cv2.CC_STAT_AREA))
         aspect = np.maximum(w, h) / np.maximum(np.minimum(w, h), 1)
         fill = area / (w * h)
-        ok = ((area >= self.min_area_px) & (area <= self.max_area_px) & (aspect <= self.max_aspect)
-              & (fill >= self.min_fill))
-        idx = np.flatnonzero(ok)
-        if len(idx) == 0:
-            return []
-        # peak contrast per kept component from its own small box (scipy.ndimage.maximum over the labels of the
-        # whole image sorts every pixel: ~100 ms at 1280x720)
-        peak = np.array([c[y[i]:y[i] + h[i], x[i]:x[i] + w[i]][labels[y[i]:y[i] + h[i], x[i]:x[i] + w[i]] == i + 1]
-                         .max() for i in idx], dtype=float)
-        order = np.argsort(-peak, kind="stable")[: self.max_detections]
-        out = []
-        for j in order:
-            i = idx[j]
-            score = peak[j] / (peak[j] + thr)
+        idx = np.flatnonzero((area >= self.min_area_px) & (area <= self.max_area_px) & (aspect <= self.max_aspect)
+                             & (fill >= self.min_fill))
+        if len(idx) and self.surface_hsv is not None:
+            # the surface must surround the component: look just outside its box on each side (a component at the
+            # edge of the surface, where the sky or a tyre begins, has a side off it)
+            H, W = m.shape
+            cx, cy = (x[idx] + w[idx] // 2), (y[idx] + h[idx] // 2)
+            gap = 3
+            px = np.stack([x[idx] - gap, x[idx] + w[idx] - 1 + gap, cx, cx], 1).clip(0, W - 1)
+            py = np.stack([cy, cy, y[idx] - gap, y[idx] + h[idx] - 1 + gap], 1).clip(0, H - 1)
+            on = _in_hsv(rgb[py.ravel(), px.ravel()], self.surface_hsv).reshape(-1, 4)
+            idx = idx[on.sum(axis=1) >= self.surface_sides]
+        out, means = [], []
+        for i in idx:
+            # per component from its own small box (scipy.ndimage.maximum over the labels of the whole image sorts
+            # every pixel: ~100 ms at 1280x720)
+            sl = (slice(y[i], y[i] + h[i]), slice(x[i], x[i] + w[i]))
+            own = labels[sl] == i + 1
+            means.append(rgb[sl][own].mean(axis=0))
             # component pixels x..x+w-1 span [x - 0.5, x + w - 0.5] in pixel-centre coordinates
-            x0, y0, x1, y1 = (float(v) - 0.5 for v in (x[i], y[i], x[i] + w[i], y[i] + h[i]))
-            out.append(Detection(bbox=(x0, y0, x1, y1),
-                                 score=float(score), label=self.label))
+            box = tuple(float(v) - 0.5 for v in (x[i], y[i], x[i] + w[i], y[i] + h[i]))
+            out.append((float(c[sl][own].max()), box))
+        if out and self.target_hsv is not None:
+            keep = _in_hsv(np.array(means), self.target_hsv)
+            out = [o for o, k in zip(out, keep, strict=True) if k]
         return out
+
+
+@register("detector", "blob")
+def blob_detector(preset: str | None = None, **kwargs) -> BlobDetector:
+    """Registry factory: a :class:`BlobDetector`, from a preset of :data:`BLOB_PRESETS` when one is named."""
+    return BlobDetector(**kwargs) if preset is None else BlobDetector.with_preset(preset, **kwargs)
 
 
 @register("detector", "yolo-onnx")
