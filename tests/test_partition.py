@@ -590,7 +590,7 @@ def test_partition_bench_runs_and_reports_every_key():
     assert out.exit_code == 0, out.output
     doc = json.loads(out.output.strip().splitlines()[-1])
     for name in ("trunk", "car"):
-        assert {"reference_ms", "fast_ms", "speedup", "windows", "identical", "coverage_paper",
+        assert {"reference_ms", "fast_ms", "fast_list_ms", "speedup", "windows", "identical", "coverage_paper",
                 "coverage_complete"} <= set(doc[name])
 
 

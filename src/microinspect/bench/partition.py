@@ -6,6 +6,10 @@ Both run on the same synthetic 640x480 navigation masks (a tree trunk and a car 
 both alike; the windows are checked for identity, and the share of mask pixels inside the windows is reported for
 the paper's partitioning and the coverage-complete variant. ``--large`` adds a 2560x1920 view of the car (a
 4x finer navigation camera, same window in pixels), where the per-window cost of the reference loop dominates.
+
+The fast partitioner returns a :class:`~microinspect.planning.partition.WindowSet`, whose :class:`Window` objects
+are made on first access; ``fast+list ms`` also times making all of them (``list(partition_fast(...))``), what a
+consumer that iterates every window pays in all.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class MaskBench:
 
     Attributes:
         reference_ms, fast_ms, complete_ms: median wall time per call, milliseconds.
+        fast_list_ms: median wall time of the fast partitioner plus making every Window (``list(...)``).
         speedup: reference_ms / fast_ms.
         windows: windows accepted by Algorithm 1 (both implementations).
         windows_complete: windows of the coverage-complete variant.
@@ -46,6 +51,7 @@ class MaskBench:
 
     reference_ms: float
     fast_ms: float
+    fast_list_ms: float
     complete_ms: float
     speedup: float
     windows: int
@@ -95,9 +101,11 @@ def bench_mask(mask: np.ndarray, size: WindowSize, overlap: float, occupancy: fl
     comp = partition_complete(mask, size, overlap, occupancy)
     t_ref = _median_ms(lambda: partition_reference(mask, size, overlap, occupancy), repeats, 5.0)
     t_fast = _median_ms(lambda: partition_fast(mask, size, overlap, occupancy), repeats, 5.0)
+    t_list = _median_ms(lambda: list(partition_fast(mask, size, overlap, occupancy)), repeats, 5.0)
     t_comp = _median_ms(lambda: partition_complete(mask, size, overlap, occupancy), repeats, 5.0)
     return MaskBench(
-        reference_ms=round(t_ref, 4), fast_ms=round(t_fast, 4), complete_ms=round(t_comp, 4),
+        reference_ms=round(t_ref, 4), fast_ms=round(t_fast, 4), fast_list_ms=round(t_list, 4),
+        complete_ms=round(t_comp, 4),
         speedup=round(t_ref / t_fast, 2), windows=len(ref), windows_complete=len(comp), identical=ref == fast,
         coverage_paper=round(mask_coverage(mask, ref), 4), coverage_complete=round(mask_coverage(mask, comp), 4),
         mask_pixels=int(np.count_nonzero(mask)), shape=(int(mask.shape[0]), int(mask.shape[1])),
@@ -121,12 +129,13 @@ def run_partition_bench(
 def format_table(result: PartitionBenchResult) -> str:
     head = (f"partition benchmark: window {result.window.width}x{result.window.height} px, overlap "
             f"{result.overlap:g}, occupancy {result.occupancy:g}, median of up to {result.repeats} runs")
-    cols = f"{'mask':<14}{'size':>10}{'reference ms':>14}{'fast ms':>10}{'speedup':>9}{'windows':>9}" \
+    cols = f"{'mask':<14}{'size':>10}{'reference ms':>14}{'fast ms':>10}{'speedup':>9}{'fast+list ms':>14}{'windows':>9}" \
            f"{'identical':>11}{'cover paper':>13}{'complete ms':>13}{'windows':>9}{'cover compl':>13}"
     lines = [head, cols, "-" * len(cols)]
     for name, m in result.masks.items():
         lines.append(
             f"{name:<14}{m.shape[1]:>5}x{m.shape[0]:<4}{m.reference_ms:>14.3f}{m.fast_ms:>10.3f}{m.speedup:>8.1f}x"
+            f"{m.fast_list_ms:>14.3f}"
             f"{m.windows:>9d}{('yes' if m.identical else 'NO'):>11}{m.coverage_paper:>13.4f}{m.complete_ms:>13.3f}"
             f"{m.windows_complete:>9d}{m.coverage_complete:>13.4f}"
         )

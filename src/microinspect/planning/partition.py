@@ -567,14 +567,16 @@ def _row_extent(M: np.ndarray) -> tuple[int, int] | None:
     return ymin, hi - 1 - int(rev.argmax()) // W
 
 
-def _banded_ones(n_rows: int, n_cols: int, start: int, step: int, length: int, dtype) -> np.ndarray:
-    """(n_rows, n_cols) 0/1 matrix whose row i is one on columns ``[start + i step, start + i step + length)``
-    (clipped to n_cols); needs ``0 <= start + i step < n_cols``. A strided view of one zeroed buffer: the ones go in
-    with a single slice assignment on a reshape whose rows are ``step`` longer, so no index arrays are built."""
-    L = n_cols + length
-    buf = np.zeros(n_rows * (L + step), dtype=dtype)
-    buf.reshape(n_rows, L + step)[:, start:start + length] = 1
-    return buf[:n_rows * L].reshape(n_rows, L)[:, :n_cols]
+def _run_sums(a: np.ndarray, length: int, step: int, n: int) -> np.ndarray:
+    """``out[k] = a[k step] + ... + a[k step + length - 1]`` for ``k < n``, along axis 0; rows past the end of ``a``
+    count zero. Differences of one prefix sum over the (few) rows of ``a``."""
+    m = a.shape[0]
+    last = (n - 1) * step + length  # one past the last row any run reaches
+    P = np.empty((max(m, last) + 1,) + a.shape[1:], dtype=a.dtype)
+    P[0] = 0
+    np.cumsum(a, axis=0, out=P[1:m + 1])
+    P[m + 1:] = P[m]
+    return P[length:last + 1:step] - P[:(n - 1) * step + 1:step]
 
 
 def _segment_sums(words: np.ndarray, sy: int, r: int, pad_words: int, dtype) -> tuple[np.ndarray, np.ndarray]:
@@ -605,8 +607,9 @@ def _segment_sums(words: np.ndarray, sy: int, r: int, pad_words: int, dtype) -> 
             np.einsum("ijk->ik", X[:, cuts[p]:cuts[p + 1]], out=seg[:full, p, :W8])
             if full < n:
                 np.add.reduce(rest[cuts[p]:cuts[p + 1]], axis=0, out=seg[full, p, :W8])
-        any_col = np.bitwise_or.reduce(seg[:, :, :W8], axis=(0, 1)).view(np.uint8)
-        return seg.reshape(n * parts, -1).view(np.uint8).astype(dtype), any_col
+        seg = seg.reshape(n * parts, -1)
+        any_col = np.bitwise_or.reduce(seg, axis=0)[:W8].view(np.uint8)  # contiguous rows: faster than a strided OR
+        return seg.view(np.uint8).astype(dtype), any_col
     out = np.zeros((n, parts, 8 * (W8 + pad_words)), dtype=dtype)
     for p in range(parts):
         for a in range(cuts[p], cuts[p + 1], 255):
@@ -619,46 +622,52 @@ def _segment_sums(words: np.ndarray, sy: int, r: int, pad_words: int, dtype) -> 
 
 
 def _grid_counts(M: np.ndarray, ymin: int, ymax: int, w: int, h: int, sx: int, sy: int):
-    """Mask counts of Algorithm 1's candidate windows, without a summed-area table: ``counts = Y S X^T``.
+    """Mask counts of Algorithm 1's candidate windows, without a summed-area table.
 
-    Rows ``[ymin, ymax]`` are cut into strips of ``sy`` rows from ``ymin`` (the grid's row stride); with
-    ``h = q sy + r``, the band of rows ``[ymin + k sy, ymin + k sy + h)`` is strips ``k .. k + q - 1`` plus the
-    first ``r`` rows (the head) of strip ``k + q``. ``S`` holds the per-column counts of the heads and tails
-    (:func:`_segment_sums`, the only pass over the image, eight columns per machine add); ``Y`` (0/1) sums the
-    segments of each band and ``X`` (0/1) the columns of each window. The products are small (tens of rows and
-    columns); every value is an integer below 2**24 (float32) or 2**53 (float64), so they are exact whatever the
-    summation order. Without overlap (``sx == w``, ``sy == h``) both are plain sums of consecutive blocks. Rows and
-    columns past the surface, or past the image, are never read.
+    Rows from ``ymin`` are cut into strips of ``sy`` rows (the grid's row stride); with ``h = q sy + r``, the band
+    of rows ``[ymin + k sy, ymin + k sy + h)`` is strips ``k .. k + q - 1`` plus the first ``r`` rows (the head) of
+    strip ``k + q``. :func:`_segment_sums` gives the per-column counts of every head and tail (the only pass over
+    the image, eight columns per machine add). Along x the same on that small array: strips of ``sx`` columns from
+    ``xmin``, ``w = qx sx + rx``, window ``c`` = strips ``c .. c + qx - 1`` plus the first ``rx`` columns of strip
+    ``c + qx``; strip sums are one ``einsum`` over a reshape, runs of strips (and of segments, for the bands) are
+    differences of prefix sums over a few tens of rows. Without overlap (``sx == w``, ``sy == h``) no prefix sum
+    is needed at all. Integers throughout (int32 below 2**31 pixels), so no sum can round or overflow; no BLAS
+    (OpenBLAS wakes its threads even for these tiny products, which on a busy machine cost milliseconds).
 
     Returns:
-        (counts, xmin): counts (bands, columns) float, band 0 at the top (``y0 = ymin``), column 0 at ``x0 =
-        xmin``, the first mask column; None when no column holds a mask pixel (not for a non-empty mask).
+        (counts, xmin): counts (bands, columns), band 0 at the top (``y0 = ymin``), column 0 at ``x0 = xmin``,
+        the first mask column; None when no column holds a mask pixel (not for a non-empty mask).
     """
     H, W = M.shape
-    dtype = np.float32 if min(w * h, H * W) < 2**24 else np.float64
-    block = M[ymin:ymax + 1]
+    dtype = np.int32 if H * W < 2**31 else np.int64  # no sum exceeds the number of pixels
+    # Whole strips where the image allows: the rows below ymax that complete the last strip hold no mask pixel, and
+    # the reference reads them too (they lie in the last band), while a partial strip costs its own reductions.
+    y_end = ymin + -(-(ymax + 1 - ymin) // sy) * sy
+    block = M[ymin:y_end if y_end <= H else ymax + 1]
     if W % 8:  # whole uint64 words per row: a zero-padded copy of the surface's rows (only then is anything copied)
         padded = np.zeros((block.shape[0], W + (-W % 8)), dtype=bool)
         padded[:, :W] = block
         block = padded
     q, r = divmod(h, sy)
-    S, any_col = _segment_sums(block.view(np.uint64), sy, r, -(-sx // 8), dtype)  # (segments, Wpad + sx or more)
+    qx, rx = divmod(w, sx)
+    # zero columns past the image, for the strips of the windows that overhang it (at most qx + 1 strides)
+    S, any_col = _segment_sums(block.view(np.uint64), sy, r, -(-(qx + 1) * sx // 8), dtype)  # (segments, columns)
     cols = np.flatnonzero(any_col)
     if cols.size == 0:
         return None
     xmin, xmax = int(cols[0]), int(cols[-1])
     nc = (xmax - xmin) // sx + 1
-    if sx == w:  # windows tile the columns: sums of consecutive blocks (the pad columns take the overhang)
-        counts = np.einsum("ijk->ij", S[:, xmin:xmin + nc * w].reshape(S.shape[0], nc, w))
-    else:
-        counts = S @ _banded_ones(nc, S.shape[1], xmin, sx, w, dtype).T  # (segments, columns)
+    mx = nc + qx - 1 + (1 if rx else 0)  # x strips that the windows reach
+    Bx = S[:, xmin:xmin + mx * sx].reshape(S.shape[0], mx, sx)
+    strips = np.einsum("ijk->ij", Bx)  # (segments, mx)
+    C = strips[:, :nc] if qx == 1 else _run_sums(strips.T, qx, 1, nc).T
+    if rx:
+        C = C + np.einsum("ijk->ij", Bx[:, qx:qx + nc, :rx])
     if r:  # band k: heads k .. k + q and tails k .. k + q - 1, i.e. segments 2k .. 2k + 2q
-        n = S.shape[0] // 2
-        counts = _banded_ones(n, 2 * n, 0, 2, 2 * q + 1, dtype) @ counts
-    elif q > 1:  # band k: strips k .. k + q - 1
-        n = S.shape[0]
-        counts = _banded_ones(n, n, 0, 1, q, dtype) @ counts
-    return counts, xmin
+        return _run_sums(C, 2 * q + 1, 2, S.shape[0] // 2), xmin
+    if q > 1:  # band k: strips k .. k + q - 1
+        return _run_sums(C, q, 1, S.shape[0]), xmin
+    return C, xmin
 
 
 def partition_fast(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> WindowSet:
@@ -683,8 +692,7 @@ def partition_fast(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> 
         return WindowSet.empty()
     counts, xmin = got
     counts = counts[::-1]  # row 0 = the bottom band
-    # The reference accepts an integer count c when c >= tau * A (a float64); for integers that is c >= ceil(tau * A),
-    # a threshold the float32 counts compare with exactly.
+    # The reference accepts an integer count c when c >= tau * A (a float64), i.e. when c >= ceil(tau * A).
     rr, cc = np.nonzero(counts >= math.ceil(tau * A))
     x0 = cc * sx
     x0 += xmin
@@ -697,9 +705,8 @@ def partition_fast(mask, size, overlap: float = 0.0, occupancy: float = 0.5) -> 
     y0 += h
     boxes[:, 2] = x0
     boxes[:, 3] = y0
-    # Exact integer counts in float64, divided once: bit-identical to the reference's Python c / A.
-    occ = counts[rr, cc].astype(np.float64)
-    occ /= A
+    # Integers converted exactly to float64 and divided once: bit-identical to the reference's Python c / A.
+    occ = counts[rr, cc] / A
     return WindowSet._trusted(boxes, occ, rr, cc, np.zeros(rr.size, dtype=bool))
 
 
