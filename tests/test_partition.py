@@ -116,7 +116,8 @@ def test_threshold_ties_are_accepted_by_both():
     ref = partition_reference(m, SIM, 0.0, 0.5)
     assert len(ref) == 1 and ref[0].occupancy == 0.5
     assert partition_fast(m, SIM, 0.0, 0.5) == ref
-    # Just above the tie, tau * A = 399.0000000008 rejects the 399 pixels; in float32 it would round to 399.0.
+    # Just above the tie, tau * A = 399.0000000008 rejects the 399 pixels (a threshold rounded to an integer, or
+    # compared in float32, would accept them).
     assert partition_reference(m, SIM, 0.0, 0.5 + 1e-12) == []
     assert partition_fast(m, SIM, 0.0, 0.5 + 1e-12) == []
 
@@ -250,6 +251,13 @@ def test_fast_handles_widths_that_are_not_a_multiple_of_eight_and_tall_windows(r
             assert partition_fast(m, size, overlap, 0.5) == partition_reference(m, size, overlap, 0.5)
     view = np.lib.stride_tricks.as_strided(m, shape=(300, 37), strides=(m.strides[0] * 2, m.strides[1]))
     assert partition_fast(view, (5, 3), 0.0, 0.5) == partition_reference(view, (5, 3), 0.0, 0.5)
+    # a contiguous mask that starts at an odd address: its rows viewed as uint64 words are unaligned
+    buf = np.zeros(120 * 64 + 3, dtype=bool)
+    odd = buf[3:].reshape(120, 64)
+    odd[...] = rng.random((120, 64)) < 0.5
+    assert odd.flags.c_contiguous and not odd.view(np.uint64).flags.aligned
+    for overlap in (0.0, 0.5):
+        assert partition_fast(odd, (9, 5), overlap, 0.5) == partition_reference(odd, (9, 5), overlap, 0.5)
 
 
 # the WindowSet returned by the fast and complete partitioners ------------------------------------------------------
