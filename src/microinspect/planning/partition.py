@@ -821,11 +821,15 @@ def visit_order(windows: Sequence[Window], order: str = "paper") -> list[Window]
     * ``"serpentine"``: the same rows, every second visited row right to left, the first one left to right, so
       the gimbal steps to the neighbouring window at each row change instead of flying back across the surface.
       Rows with no window are skipped before alternating, so consecutive visited rows always reverse.
+
+    Returns a new list. From a :class:`WindowSet` it holds the set's own :class:`Window` objects (made once), so
+    two orders of the same set share their items, as they do for a list.
     """
     if order not in VISIT_ORDERS:
         raise InputError(f"visit order: expected one of {', '.join(VISIT_ORDERS)}, got {order!r}")
     if isinstance(windows, WindowSet):
-        return [windows[i] for i in _visit_indices(windows, order).tolist()]
+        made = windows._windows()
+        return [made[i] for i in _visit_indices(windows, order).tolist()]
     ordered = sorted(windows, key=lambda w: (w.row, w.x0, w.y0))
     if order == "paper":
         return ordered
