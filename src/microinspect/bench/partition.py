@@ -10,6 +10,11 @@ the paper's partitioning and the coverage-complete variant. ``--large`` adds a 2
 The fast partitioner returns a :class:`~microinspect.planning.partition.WindowSet`, whose :class:`Window` objects
 are made on first access; ``fast+list ms`` also times making all of them (``list(partition_fast(...))``), what a
 consumer that iterates every window pays in all.
+
+Each partitioner is timed back to back, with warm caches (what ``timeit`` measures). A single call after other
+work has flushed the CPU caches costs the fast partitioner several times more (its few tens of numpy calls each
+miss, and it streams the surface's rows from memory), while the reference's per-window interpreter loop costs
+about the same either way: in a pipeline the ratio is smaller than the one printed here.
 """
 
 from __future__ import annotations
