@@ -100,6 +100,9 @@ class TrackResult:
         du, dv: offset of the box centre from the box at initialisation, pixels.
         scale: box size relative to initialisation (1.0 = unchanged); window offsets from the box centre scale with it.
         reason: why the track was lost, or None.
+        rotation_rad: in-plane rotation of the surface about the box centre since initialisation, radians, positive
+            from +u towards +v (clockwise on screen); 0 from trackers that do not estimate it. A window at ``w0``
+            at initialisation (box centre ``c0``) is now at ``c0 + (du, dv) + scale * R(rotation_rad) (w0 - c0)``.
     """
 
     ok: bool
@@ -108,6 +111,7 @@ class TrackResult:
     dv: float = 0.0
     scale: float = 1.0
     reason: str | None = None
+    rotation_rad: float = 0.0
 
 
 @dataclass(frozen=True)
