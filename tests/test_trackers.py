@@ -22,12 +22,12 @@ def texture(rng: np.random.Generator, h: int, w: int, sigma: float) -> np.ndarra
 
 
 def sequence(rng, n, step=(0.0, 0.0), scale_step=1.0, sigma=1.2, jump_at=None, jump=(0.0, 0.0),
-             vanish_at=None):
+             vanish_at=None, rot_step_rad=0.0):
     """Frames (H, W, 3) uint8 and the true patch centre (edge coordinates) and scale of each.
 
-    The patch (BOX's size) moves by ``step`` px and grows by ``scale_step`` per frame about its centre, rendered
-    with sub-pixel accuracy by warpAffine; from ``jump_at`` on it is displaced by ``jump``; from ``vanish_at`` on
-    it is gone.
+    The patch (BOX's size) moves by ``step`` px, grows by ``scale_step`` and turns by ``rot_step_rad`` (from +u
+    towards +v) per frame about its centre, rendered with sub-pixel accuracy by warpAffine; from ``jump_at`` on it
+    is displaced by ``jump``; from ``vanish_at`` on it is gone.
     """
     bg = (texture(rng, H, W, 2.0) * 0.5 + 60).astype(np.uint8)
     w, h = int(BOX[2]), int(BOX[3])
@@ -38,8 +38,12 @@ def sequence(rng, n, step=(0.0, 0.0), scale_step=1.0, sigma=1.2, jump_at=None, j
         s = scale_step ** k
         cx = BOX[0] + w / 2 + step[0] * k + (jump[0] if jump_at is not None and k >= jump_at else 0.0)
         cy = BOX[1] + h / 2 + step[1] * k + (jump[1] if jump_at is not None and k >= jump_at else 0.0)
-        # patch pixel centre (i + 0.5) maps to cx + s (i + 0.5 - w / 2): an affine in pixel-centre coordinates
-        M = np.array([[s, 0, cx - s * w / 2 + 0.5 * s - 0.5], [0, s, cy - s * h / 2 + 0.5 * s - 0.5]], np.float32)
+        # patch pixel centre (i + 0.5, edge coordinates) maps to (cx, cy) + s R(a) ((i + 0.5) - (w / 2, h / 2));
+        # warpAffine works in pixel-centre coordinates, hence the -0.5 on both sides
+        a = rot_step_rad * k
+        A = s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        t = np.array([cx - 0.5, cy - 0.5]) - A @ np.array([w / 2 - 0.5, h / 2 - 0.5])
+        M = np.hstack([A, t[:, None]]).astype(np.float32)
         img = bg.copy()
         if vanish_at is None or k < vanish_at:
             warped = cv2.warpAffine(patch, M, (W, H), flags=cv2.INTER_LINEAR)
@@ -89,6 +93,28 @@ def test_flow_follows_a_large_scale_change():
     err, last, scale_err = run(FlowTracker(), frames, truth)
     assert truth[-1][2] > 1.15 and abs(scale_err) < 0.01 and err < 0.5
     assert last.bbox[2] == pytest.approx(BOX[2] * last.scale, rel=1e-9)
+
+
+def test_flow_reports_in_plane_rotation():
+    # a rolling drone turns the surface in the image: 0.3 deg per frame over 15 frames, with translation and scale
+    frames, truth = sequence(np.random.default_rng(7), 16, step=(0.8, -0.4), scale_step=1.003,
+                             rot_step_rad=np.radians(0.3))
+    err, last, scale_err = run(FlowTracker(), frames, truth)
+    assert np.degrees(last.rotation_rad) == pytest.approx(4.5, abs=0.1)
+    assert err < 0.3 and abs(scale_err) < 0.01
+    # the window model: a point w0 of the patch at init is at c0 + (du, dv) + scale R (w0 - c0)
+    c0 = np.array([BOX[0] + BOX[2] / 2, BOX[1] + BOX[3] / 2])
+    a, s = 15 * np.radians(0.3), truth[-1][2]
+    corner0 = np.array([BOX[0], BOX[1]])
+    true_corner = np.array(truth[-1][:2]) + s * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) \
+        @ (corner0 - c0)
+    R = np.array([[np.cos(last.rotation_rad), -np.sin(last.rotation_rad)],
+                  [np.sin(last.rotation_rad), np.cos(last.rotation_rad)]])
+    predicted = c0 + np.array([last.du, last.dv]) + last.scale * R @ (corner0 - c0)
+    assert np.linalg.norm(predicted - true_corner) < 0.5
+    # Median Flow does not estimate it
+    _, mf, _ = run(MedianFlowTracker(), *sequence(np.random.default_rng(7), 4, rot_step_rad=np.radians(0.3)))
+    assert mf.rotation_rad == 0.0
 
 
 def test_downscale_option_tracks_on_a_smaller_image():

@@ -3,7 +3,8 @@
 The tracker is initialised with the surface bounding box at each partitioning (paper, Sec. "pipeline"); every
 navigation frame its :class:`~microinspect.pipeline.protocols.TrackResult` gives the offset ``(du, dv)`` of the
 box centre from the box at initialisation, which moves every window centre, and ``scale``, which scales the
-windows' offsets from the box centre.
+windows' offsets from the box centre; ``flow`` also reports ``rotation_rad`` (in-plane rotation), so that a window
+at ``w0`` at initialisation (box centre ``c0``) is at ``c0 + (du, dv) + scale R(rotation_rad) (w0 - c0)``.
 
 Backends:
 
@@ -13,7 +14,7 @@ Backends:
 * ``csrt`` (:class:`CsrtTracker`): discriminative correlation filter with channel and spatial reliability;
   estimates scale.
 * ``flow`` (:class:`FlowTracker`): sparse Lucas-Kanade optical flow with a forward-backward check and a RANSAC
-  similarity (``cv2.estimateAffinePartial2D``) for translation and scale.
+  similarity (``cv2.estimateAffinePartial2D``) for translation, scale and rotation.
 
 ``scale`` is the geometric mean of the per-axis size ratios, ``sqrt(w h / (w0 h0))``: for a tracker that scales
 its box uniformly it is that factor, and for one that does not it is the factor that preserves the area.
@@ -27,7 +28,9 @@ Lost track: every backend shares the same checks, each with a reason in ``TrackR
   ``[min_scale, max_scale]``;
 * the content of the box changes at once (the surface disappeared, or a blank frame): the normalised
   cross-correlation of the box content with that of the previous frame, both shrunk to 32x32 grey, falls below
-  ``min_ncc`` (None disables). Shrinking makes the check blind to sub-pixel motion and cheap (~0.05 ms).
+  ``min_ncc`` (None disables), or its contrast collapses below ``min_texture`` grey levels (rms) from at least
+  three times that. A box that was already that plain (a uniform sticky trap seen from afar) is not judged: its NCC
+  would be noise. Shrinking makes the check blind to sub-pixel motion and cheap (~0.05 ms).
 
 Once lost, a tracker stays lost (``update`` keeps returning ``ok=False``) until the next ``init``: OpenCV's
 trackers are in an undefined state after a failure. Bad input (not an image, a box outside the image at init)
@@ -53,6 +56,20 @@ from microinspect.pipeline.registry import register
 _NCC_SIZE = 32
 
 
+def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[complex, complex, np.ndarray]:
+    """Least-squares similarity b ~ k a + t between point sets (N, 2), on complex coordinates u + i v.
+
+    Returns k (scale and rotation), t (translation) and each point's residual (N,), pixels.
+    """
+    za, zb = a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1]
+    ma, mb = za.mean(), zb.mean()
+    da, db = za - ma, zb - mb
+    den = float(np.sum(np.abs(da) ** 2))
+    k = complex(np.sum(np.conj(da) * db) / den) if den > 1e-12 else 1.0 + 0.0j
+    t = complex(mb - k * ma)
+    return k, t, np.abs(k * za + t - zb)
+
+
 def _check_rgb(rgb) -> np.ndarray:
     a = np.asarray(rgb)
     if a.dtype != np.uint8 or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3))) or a.size == 0:
@@ -73,8 +90,9 @@ def _visible_fraction(box, shape) -> float:
     return (iw * ih) / (w * h) if w > 0 and h > 0 else 0.0
 
 
-def _thumb(gray: np.ndarray, box) -> np.ndarray | None:
-    """The box content shrunk to 32x32 float32, zero-mean unit-norm; None when it is uniform or outside."""
+def _thumb(gray: np.ndarray, box) -> tuple[np.ndarray, float] | None:
+    """The box content shrunk to 32x32 float32, zero-mean unit-norm, and its standard deviation (grey levels);
+    None when the box lies outside the image."""
     H, W = gray.shape
     x, y, w, h = box
     x0, y0 = int(max(0, math.floor(x))), int(max(0, math.floor(y)))
@@ -84,7 +102,7 @@ def _thumb(gray: np.ndarray, box) -> np.ndarray | None:
     t = cv2.resize(gray[y0:y1, x0:x1], (_NCC_SIZE, _NCC_SIZE), interpolation=cv2.INTER_AREA).astype(np.float32)
     t -= t.mean()
     n = float(np.linalg.norm(t))
-    return None if n < 1e-3 * _NCC_SIZE else t / n
+    return t / max(n, 1e-6), n / _NCC_SIZE
 
 
 class _BoxTracker:
@@ -96,7 +114,7 @@ class _BoxTracker:
 
     def __init__(self, *, max_jump_frac: float = 0.25, max_scale_step: float = 0.15, min_scale: float = 0.25,
                  max_scale: float = 4.0, min_visible_frac: float = 0.5, min_ncc: float | None = 0.3,
-                 downscale: float = 1.0):
+                 min_texture: float = 3.0, downscale: float = 1.0):
         checks = {"max_jump_frac": max_jump_frac, "max_scale_step": max_scale_step, "min_scale": min_scale,
                   "max_scale": max_scale, "downscale": downscale}
         for k, v in checks.items():
@@ -115,6 +133,9 @@ class _BoxTracker:
         self.min_scale, self.max_scale = float(min_scale), float(max_scale)
         self.min_visible_frac = float(min_visible_frac)
         self.min_ncc = None if min_ncc is None else float(min_ncc)
+        if not (isinstance(min_texture, int | float) and min_texture >= 0):
+            raise ConfigError(f"{self.name} tracker min_texture: expected a number >= 0, got {min_texture!r}")
+        self.min_texture = float(min_texture)
         self.downscale = float(downscale)
         self._box0: tuple[float, float, float, float] | None = None
         self._box: tuple[float, float, float, float] | None = None
@@ -182,7 +203,11 @@ class _BoxTracker:
         dv = (y + h / 2.0) - (y0 + h0 / 2.0)
         scale = math.sqrt(max(w, 0.0) * max(h, 0.0) / (w0 * h0))
         return TrackResult(ok=ok, bbox=tuple(float(v) for v in box), du=float(du), dv=float(dv), scale=float(scale),
-                           reason=reason)
+                           reason=reason, rotation_rad=float(self._rotation_rad()))
+
+    def _rotation_rad(self) -> float:
+        """In-plane rotation since init; backends that estimate it override this."""
+        return 0.0
 
     def _fail(self, reason: str) -> TrackResult:
         self._lost = reason
@@ -228,13 +253,23 @@ class _BoxTracker:
         if vis < self.min_visible_frac:
             return f"box left the image ({vis:.0%} inside, limit {self.min_visible_frac:.0%})"
         if self.min_ncc is not None:
-            t = _thumb(gray, box)
-            if t is None or self._thumb is None:
-                return "box content is uniform (blank frame or featureless surface)"
-            ncc = float(np.dot(t.ravel(), self._thumb.ravel()))
-            if ncc < self.min_ncc:
-                return f"box content changed at once (NCC {ncc:.2f} with the previous frame, limit {self.min_ncc:g})"
-            self._thumb = t
+            cur, prev = _thumb(gray, box), self._thumb
+            if cur is None:
+                return "box left the image"
+            if prev is not None:
+                (t, std), (t0, std0) = cur, prev
+                if std < self.min_texture:
+                    # nothing to correlate: fine if the box was as plain before (a plain surface), lost if its
+                    # texture vanished at once (a blank frame, the surface gone)
+                    if std0 >= 3.0 * self.min_texture:
+                        return (f"box content became uniform at once (contrast {std:.1f} grey levels, was "
+                                f"{std0:.1f}): blank frame or surface gone")
+                elif std0 >= self.min_texture:
+                    ncc = float(np.dot(t.ravel(), t0.ravel()))
+                    if ncc < self.min_ncc:
+                        return (f"box content changed at once (NCC {ncc:.2f} with the previous frame, limit "
+                                f"{self.min_ncc:g})")
+            self._thumb = cur
         return None
 
 
@@ -305,17 +340,21 @@ class CsrtTracker(_OpenCvTracker):
 
 @register("tracker", "flow")
 class FlowTracker(_BoxTracker):
-    """Sparse optical flow with a RANSAC similarity: translation and scale of the box.
+    """Sparse optical flow with a RANSAC similarity: translation, scale and in-plane rotation of the surface.
 
     Features (``cv2.goodFeaturesToTrack``) inside the box are tracked frame to frame with pyramidal Lucas-Kanade
     (``cv2.calcOpticalFlowPyrLK``), forward and backward; points whose backward track misses their start by more
     than ``fb_max_px`` are dropped. A similarity (rotation, uniform scale, translation) fitted with RANSAC
-    (``cv2.estimateAffinePartial2D``) moves the box centre and scales its size (the box stays axis-aligned; any
-    rotation is ignored). Features are re-seeded inside the new box when fewer than ``reseed_below`` remain;
+    (``cv2.estimateAffinePartial2D``) moves the box centre and scales its size; the box stays axis-aligned and the
+    accumulated rotation is reported as ``TrackResult.rotation_rad`` (a rolling drone turns the surface in the
+    image by a few degrees, which moves the windows at the ends of a long box by several pixels).
+    Features are topped up inside the new box when fewer than ``reseed_below`` remain;
     the track is lost when fewer than ``min_inliers`` points support the similarity.
 
     Args:
         max_corners, quality_level, min_distance_px: feature seeding (goodFeaturesToTrack).
+        seed_margin_px: when the box holds too few features, they are seeded in the box grown by this margin (a
+            plain surface, e.g. a sticky trap seen from afar, has its only corners on the box's corners).
         win_px, max_level: Lucas-Kanade window size and pyramid levels.
         fb_max_px: forward-backward error limit, pixels (working resolution).
         ransac_px: RANSAC inlier threshold, pixels.
@@ -329,7 +368,7 @@ class FlowTracker(_BoxTracker):
 
     def __init__(self, max_corners: int = 40, quality_level: float = 0.01, min_distance_px: float = 10.0,
                  win_px: int = 15, max_level: int = 2, fb_max_px: float = 1.0, ransac_px: float = 1.5,
-                 min_inliers: int = 8, reseed_below: int = 20, **checks):
+                 min_inliers: int = 6, reseed_below: int = 20, seed_margin_px: float = 8.0, **checks):
         super().__init__(**checks)
         if min_inliers < 3:
             raise ConfigError(f"flow tracker min_inliers: expected >= 3 (a similarity needs 2 points plus "
@@ -340,26 +379,48 @@ class FlowTracker(_BoxTracker):
         self.max_level = int(max_level)
         self.fb_max_px, self.ransac_px = float(fb_max_px), float(ransac_px)
         self.min_inliers, self.reseed_below = int(min_inliers), int(reseed_below)
+        self.seed_margin_px = float(seed_margin_px)
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
-    def _seed(self, gray, box) -> np.ndarray:
+    def _features(self, gray, box, margin: float) -> np.ndarray:
         H, W = gray.shape
         x, y, w, h = box
-        x0, y0 = int(max(0, math.floor(x))), int(max(0, math.floor(y)))
-        x1, y1 = int(min(W, math.ceil(x + w))), int(min(H, math.ceil(y + h)))
+        x0, y0 = int(max(0, math.floor(x - margin))), int(max(0, math.floor(y - margin)))
+        x1, y1 = int(min(W, math.ceil(x + w + margin))), int(min(H, math.ceil(y + h + margin)))
         if x1 - x0 < 4 or y1 - y0 < 4:
             return np.zeros((0, 1, 2), np.float32)
         # seed on the crop: cheaper than a mask over the whole frame
         p = cv2.goodFeaturesToTrack(gray[y0:y1, x0:x1], self.max_corners, self.quality_level, self.min_distance_px,
                                     blockSize=5)
-        if p is None:
-            return np.zeros((0, 1, 2), np.float32)
-        return (p + np.array([x0, y0], np.float32)).astype(np.float32)
+        return np.zeros((0, 1, 2), np.float32) if p is None else (p + np.float32([x0, y0])).astype(np.float32)
+
+    def _seed(self, gray, box, keep: np.ndarray | None = None) -> np.ndarray:
+        """Features in the box, added to ``keep`` (N, 1, 2) at least ``min_distance_px`` from them. When the box
+        itself has fewer than ``reseed_below``, the box grown by ``seed_margin_px`` is searched instead: a plain
+        surface has its only corners on its box's corners (growing it always would add background features,
+        which move differently by parallax)."""
+        p = self._features(gray, box, 0.0)
+        if len(p) < self.reseed_below and self.seed_margin_px > 0:
+            p = self._features(gray, box, self.seed_margin_px)
+        if keep is None or len(keep) == 0:
+            return p
+        if len(p):
+            d = np.linalg.norm(p.reshape(-1, 1, 2) - keep.reshape(1, -1, 2), axis=2).min(axis=1)
+            p = p[d >= self.min_distance_px]
+        return np.concatenate([keep, p[: max(0, self.max_corners - len(keep))]]).astype(np.float32)
 
     def _init_backend(self, img, box):
         self._prev = img
-        self._wbox = tuple(box)
+        self._wbox0 = self._wbox = tuple(box)
         self._pts = self._seed(img, box)
+        # each point's position in the initial frame: the similarity is fitted from these anchors to the current
+        # positions, so per-frame estimation noise does not accumulate as it would by chaining frame-to-frame fits
+        self._anchors = self._pts.reshape(-1, 2).astype(np.float64)
+        self._k, self._t = 1.0 + 0.0j, 0.0 + 0.0j  # the similarity z -> k z + t on complex pixel coordinates
+        self._angle = 0.0
+
+    def _rotation_rad(self) -> float:
+        return self._angle
 
     def _lk(self, a, b, p, init=None):
         flags = 0 if init is None else cv2.OPTFLOW_USE_INITIAL_FLOW
@@ -394,18 +455,35 @@ class FlowTracker(_BoxTracker):
             return False, self._box, (f"flow: {n_good} of {len(pts)} points passed the forward-backward check "
                                       f"(need {self.min_inliers})")
         a, b = pts[good].reshape(-1, 2), p1[good].reshape(-1, 2)
+        # frame-to-frame RANSAC rejects the points that moved unlike the surface (background, occluders)
         M, inl = cv2.estimateAffinePartial2D(a, b, method=cv2.RANSAC, ransacReprojThreshold=self.ransac_px,
-                                             maxIters=200, confidence=0.99, refineIters=10)
+                                             maxIters=200, confidence=0.99, refineIters=0)
         n_in = 0 if inl is None else int(inl.sum())
         if M is None or n_in < self.min_inliers:
             return False, self._box, f"flow: {n_in} RANSAC inliers (need {self.min_inliers})"
-        s = float(math.hypot(M[0, 0], M[1, 0]))
-        x, y, w, h = self._wbox
-        c = M @ np.array([x + w / 2.0, y + h / 2.0, 1.0])
-        w, h = w * s, h * s
-        box = (float(c[0] - w / 2.0), float(c[1] - h / 2.0), float(w), float(h))
+        keep = np.flatnonzero(good)[inl.ravel() == 1]
+        cur = p1.reshape(-1, 2)[keep].astype(np.float64)
+        anchors = self._anchors[keep]
+        k, t, res = _similarity(anchors, cur)
+        # drop points that drifted from the surface's motion since init, then refit
+        ok = res <= max(2.0 * self.ransac_px, 3.0 * float(np.median(res)))
+        if ok.sum() >= self.min_inliers and not ok.all():
+            cur, anchors = cur[ok], anchors[ok]
+            k, t, _ = _similarity(anchors, cur)
+        self._k, self._t = k, t
+        self._angle = float(np.angle(k))  # v points down: a positive angle turns +u towards +v (clockwise)
+        s_ = float(abs(k))
+        x, y, w, h = self._wbox0
+        c = k * complex(x + w / 2.0, y + h / 2.0) + t
+        w, h = w * s_, h * s_
+        box = (float(c.real - w / 2.0), float(c.imag - h / 2.0), float(w), float(h))
         self._wbox, self._prev = box, img
-        self._pts = b[inl.ravel() == 1].reshape(-1, 1, 2).astype(np.float32)
+        self._pts = cur.reshape(-1, 1, 2).astype(np.float32)
+        self._anchors = anchors
         if len(self._pts) < self.reseed_below:
-            self._pts = self._seed(img, box)
+            n_old = len(self._pts)
+            self._pts = self._seed(img, box, keep=self._pts)
+            new = self._pts.reshape(-1, 2)[n_old:].astype(np.float64)
+            z = (new[:, 0] + 1j * new[:, 1] - t) / k  # back to the initial frame
+            self._anchors = np.concatenate([anchors, np.stack([z.real, z.imag], 1)])
         return True, box, None
