@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/microinspect demo --out runs/demo
+	$(BIN)/microinspect run --scene tree --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -16,6 +16,7 @@ from microinspect.cli.main import LazyGroup
         "partition": ("microinspect.bench.partition:cli", "Reference vs fast partitioner on trunk and car masks."),
         "calibration": ("microinspect.bench.calibration:cli", "Calibration accuracy: paper method, refinement, OpenCV."),
         "sim": ("microinspect.bench.sim:cli", "Simulator real-time factor: physics only and with rendering."),
+        "pipeline": ("microinspect.bench.pipeline:cli", "Per-frame cost of the pipeline step (goal < 3 ms)."),
     },
 )
 def bench():

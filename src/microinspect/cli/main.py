@@ -49,6 +49,7 @@ class LazyGroup(click.Group):
         "bench": ("microinspect.cli.bench:bench", "Speed and accuracy benchmarks (table + JSON line)."),
         "calibrate": ("microinspect.cli.calibrate:calibrate", "Dual-camera extrinsic calibration from ArUco samples."),
         "sim": ("microinspect.cli.sim:sim", "Run the embedded MuJoCo simulator and write frames to check by eye."),
+        "run": ("microinspect.cli.run:run", "A whole inspection on the simulator, scored against ground truth."),
     },
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110},
 )

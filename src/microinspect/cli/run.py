@@ -1,0 +1,122 @@
+"""``microinspect run``: a whole inspection on the embedded simulator, written to a run folder."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+from microinspect.errors import ConfigError
+
+
+def _parse_disturbance(text: str, default_start: float):
+    """``FX,FY,FZ[@START[:DURATION]][/FRAME]`` or ``paper[@START]`` -> DisturbanceConfig."""
+    from microinspect.sim.env import DisturbanceConfig
+
+    frame = "nav"
+    if "/" in text:
+        text, frame = text.split("/", 1)
+    start, duration = default_start, 0.004
+    if "@" in text:
+        text, when = text.split("@", 1)
+        if ":" in when:
+            when, dur = when.split(":", 1)
+            duration = float(dur)
+        start = float(when)
+    if text == "paper":
+        force = (-50.0, -100.0, 0.0)
+    else:
+        try:
+            force = tuple(float(x) for x in text.split(","))
+        except ValueError:
+            force = ()
+        if len(force) != 3:
+            raise ConfigError(f"--disturbance: expected 'FX,FY,FZ[@START[:DURATION]][/FRAME]' or 'paper[@START]', "
+                              f"got {text!r}")
+    try:
+        return DisturbanceConfig(force_N=force, frame=frame, start_s=start, duration_s=duration)
+    except Exception as e:  # pydantic's message names the field
+        raise ConfigError(f"--disturbance: {e}") from None
+
+
+@click.command("run")
+@click.option("--scene", default="tree", show_default=True, help="simulated scene: tree, car or trap")
+@click.option("--gps-noise", "gps_noise_m", type=float, default=0.0, show_default=True, help="GPS noise sigma, m")
+@click.option("--disturbance", "disturbances", multiple=True,
+              help="a push: 'paper[@START]' (the paper's [-50,-100,0] N in N) or 'FX,FY,FZ[@START[:DUR]][/FRAME]'")
+@click.option("--no-feedback", is_flag=True, help="the paper's open-loop baseline (no surface tracking)")
+@click.option("--gimbal", type=click.Choice(["inproc", "mavlink"]), default="inproc", show_default=True,
+              help="how the pipeline reaches the simulated gimbal")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="pipeline configuration YAML")
+@click.option("--calibration", type=click.Path(dir_okay=False),
+              help="calibration file to fly with (default: the simulator's true calibration)")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--max-time", "max_time_s", type=float, default=240.0, show_default=True, help="simulated seconds")
+@click.option("--nav-rate", "nav_rate_hz", type=float, default=15.0, show_default=True, help="navigation frame rate")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/run", show_default=True)
+@click.option("--quiet", is_flag=True, help="no progress bar")
+def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
+        nav_rate_hz, out_dir, quiet):
+    """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth."""
+    from tqdm import tqdm
+
+    from microinspect.io.calibration_file import load_calibration
+    from microinspect.io.config import load_config
+    from microinspect.sim.session import RunSpec, run_inspection
+
+    overrides = {"feedback": False} if no_feedback else {}
+    cfg = load_config(config_path, overrides)
+    model = load_calibration(calibration)[0] if calibration else None
+    if model is None and cfg.calibration:
+        model = load_calibration(cfg.calibration)[0]
+    pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
+    spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
+                   gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s)
+    bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
+                                  desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
+
+    def progress(t, total):
+        if bar is not None and int(t) > bar.n:
+            bar.update(int(min(t, total)) - bar.n)
+
+    try:
+        result = run_inspection(spec, out_dir, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    s = result.summary
+    click.echo(format_summary(s))
+    click.echo(f"run folder: {Path(out_dir)}")
+    click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
+                                             "footprint_coverage", "true_error_mean_deg", "micro_targets_found",
+                                             "micro_targets_present")}))
+
+
+def format_summary(s: dict) -> str:
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.1f}%"
+
+    def deg(x):
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f} deg"
+
+    rows = [
+        ("scene / seed", f"{s['scene']} / {s['seed']}"),
+        ("GPS noise", f"{s['gps_noise_m']:g} m"),
+        ("feedback", "on" if s["feedback"] else "off (open loop)"),
+        ("captured coverage", pct(s["captured_coverage"])),
+        ("footprint coverage", pct(s["footprint_coverage"])),
+        ("captures (sharp)", f"{s['captures']} ({s['sharp_captures']})"),
+        ("windows / failed / revisits", f"{s['windows_planned']} / {s['windows_failed']} / {s['revisits']}"),
+        ("partitions / sweeps / track losses", f"{s['partitions']} / {s['sweeps']} / {s['track_losses']}"),
+        ("true pointing error mean / max", f"{deg(s['true_error_mean_deg'])} / {deg(s['true_error_max_deg'])}"),
+        ("estimated error mean / max", f"{deg(s['est_error_mean_deg'])} / {deg(s['est_error_max_deg'])}"),
+        ("micro-targets found / present", f"{s['micro_targets_found']} / {s['micro_targets_present']}"),
+        ("false detections", str(s["false_detections"])),
+        ("collisions", str(s["collisions"])),
+        ("sweep time", "-" if s["sweep_time_s"] is None else f"{s['sweep_time_s']:.1f} s sim"),
+        ("wall time", f"{s['wall_time_s']:.1f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -1,0 +1,446 @@
+"""A whole inspection in the simulator: the pipeline's own code against the simulator's Protocol implementations.
+
+The sweep executor (:mod:`microinspect.pipeline.sweep`) sees only what a drone would give it: navigation frames,
+the gimbal link (in-process or MAVLink through :mod:`microinspect.sim.mavlink_endpoint`), inspection frames on
+request, and a calibration. Beside it, and never seen by it, this module keeps the ground truth that scores the
+run (:mod:`microinspect.sim.coverage`):
+
+* footprint coverage (the paper's): surface points from the true depth and segmentation of the navigation view at
+  the first partitioning; a point is visited when it falls inside the inspection camera's field of view at its
+  true pose at any navigation frame;
+* captured coverage (stricter): a point counts only when it lies inside a captured inspection frame that was sharp
+  (the camera turned less than ``blur_px`` inspection pixels during a ``exposure_s`` exposure) and is not occluded;
+* the true pointing error of each capture: the angle between the true inspection axis and the window's target
+  point (the surface point hit by the navigation ray through the window centre at partition time);
+* micro-targets on the swept surface (seen by the navigation camera at the first partitioning) against those a
+  capture's detections found (a detection box, grown by a margin, holding the target's true projection).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from microinspect import __version__
+from microinspect.errors import ConfigError, InputError
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.transforms import RigidTransform
+from microinspect.pipeline import registry
+from microinspect.pipeline.config import PipelineConfig
+from microinspect.pipeline.protocols import InspectionFrame
+from microinspect.pipeline.sweep import CaptureRecord, StepOutput, SweepExecutor
+from microinspect.sim.coverage import (
+    CapturedCoverage, FootprintCoverage, nav_ray_hit_W, surface_points_W, true_pointing_error_rad,
+)
+from microinspect.sim.env import DisturbanceConfig, SimConfig, SimEnv
+
+log = logging.getLogger("microinspect.run")
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What to run.
+
+    Attributes:
+        scene: tree, car or trap.
+        gps_noise_m: GPS noise sigma per axis (the paper's noise study).
+        seed: noise seed; the same spec and seed give the same run.
+        disturbances: timed forces (the paper's is ``DisturbanceConfig((-50, -100, 0), "nav", start_s)``).
+        pipeline: the pipeline configuration (feedback, partitioning, dwell, components).
+        gimbal: "inproc" (a Python object) or "mavlink" (UDP to the simulator's MAVLink endpoint).
+        calibration: the kinematic model the pipeline uses; None for the simulator's true model.
+        nav_rate_hz: navigation camera rate.
+        max_time_s: simulated time after which the run stops even if the sweeps have not finished.
+        exposure_s, blur_px: a capture is sharp when the camera turns less than blur_px inspection pixels within
+            exposure_s.
+        sim: extra SimConfig fields (e.g. ``{"gimbal": {...}}`` for non-idealities).
+    """
+
+    scene: str = "tree"
+    gps_noise_m: float = 0.0
+    seed: int = 0
+    disturbances: tuple[DisturbanceConfig, ...] = ()
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    gimbal: str = "inproc"
+    calibration: KinematicModel | None = None
+    nav_rate_hz: float = 15.0
+    max_time_s: float = 240.0
+    exposure_s: float = 0.01
+    blur_px: float = 2.0
+    sim: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.gimbal not in ("inproc", "mavlink"):
+            raise ConfigError(f"gimbal link: expected 'inproc' or 'mavlink', got {self.gimbal!r}")
+        if not self.max_time_s > 0:
+            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+
+
+@dataclass
+class CaptureTruth:
+    """Ground truth of one capture (never seen by the pipeline)."""
+
+    true_error_rad: float
+    rate_rad_s: float
+    sharp: bool
+    visible_points: int
+    new_points: int
+    found_targets: list[int]
+    false_detections: int
+
+
+@dataclass
+class RunResult:
+    """A finished run: the summary (what summary.json holds), the capture records and their truth."""
+
+    summary: dict
+    captures: list[CaptureRecord]
+    truth: list[CaptureTruth]
+    events: list
+    out_dir: Path | None = None
+
+
+class _Truth:
+    """Ground-truth bookkeeping beside the pipeline (the pipeline never sees it)."""
+
+    def __init__(self, env: SimEnv, spec: RunSpec):
+        self.env = env
+        self.spec = spec
+        self.K_nav, self.K_ins = env.K_nav, env.K_ins
+        self.footprint: FootprintCoverage | None = None
+        self.captured: CapturedCoverage | None = None
+        self.present: set[int] = set()
+        self.found: set[int] = set()
+        self.partitions: list[dict] = []  # per partition: W_T_N, true depth, rgb
+        self.axis_path_W: list[np.ndarray] = []  # true inspection-axis hits on the scene
+        self.setpoint_path_uv0: list[tuple[int, np.ndarray]] = []  # (partition index, uv in its frame)
+        self.axis_path_idx: list[int] = []
+        self._ray_scratch = np.zeros(1, dtype=np.int32)
+        import mujoco  # the simulator layer may use MuJoCo directly
+
+        self._mj = mujoco
+        self._groups = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # scene groups only, never the drone
+
+    def on_partition(self, rgb: np.ndarray) -> None:
+        gt = self.env.ground_truth(segmentation=True)
+        self.partitions.append({"W_T_N": gt.W_T_N, "depth": gt.nav_depth_m, "rgb": rgb, "mask": gt.nav_target_mask})
+        if self.footprint is None:  # the coverage surface is the first partition's view, as in the paper
+            pts, area = surface_points_W(gt.nav_depth_m, gt.nav_target_mask, self.K_nav, gt.W_T_N, stride=2,
+                                         return_area=True)
+            self.footprint = FootprintCoverage(pts, area)
+            self.captured = CapturedCoverage(pts, area)
+            ids = gt.nav_micro_ids
+            self.present = {int(i) for i in np.unique(ids[ids >= 0])} if ids is not None else set()
+
+    def camera_rate_rad_s(self) -> float:
+        """The inspection camera's true angular speed in the world now (MuJoCo's velocity of the camera)."""
+        w = self.env.world
+        vel = np.zeros(6)
+        self._mj.mj_objectVelocity(w.model, w.data, self._mj.mjtObj.mjOBJ_CAMERA, w.cam_ins, vel, 0)
+        return float(np.linalg.norm(vel[:3]))
+
+    def on_frame(self) -> None:
+        gt = self.env.ground_truth(segmentation=False)
+        if self.footprint is not None:
+            self.footprint.add(gt.W_T_I, self.K_ins)
+            hit = self._axis_hit(gt.W_T_I)
+            if hit is not None:
+                self.axis_path_W.append(hit)
+                self.axis_path_idx.append(len(self.partitions) - 1)
+
+    def _axis_hit(self, W_T_I: RigidTransform) -> np.ndarray | None:
+        w = self.env.world
+        o = np.ascontiguousarray(W_T_I.t, dtype=np.float64)
+        d = np.ascontiguousarray(W_T_I.R[:, 2], dtype=np.float64)
+        dist = self._mj.mj_ray(w.model, w.data, o, d, self._groups, 1, -1, self._ray_scratch)
+        return o + dist * d if dist >= 0 else None
+
+    def on_capture(self, rec: CaptureRecord, image: np.ndarray) -> CaptureTruth:
+        gt = self.env.ground_truth(segmentation=False)
+        sharp_rate = (self.spec.blur_px / self.K_ins.fx) / self.spec.exposure_s
+        rate = self.camera_rate_rad_s()
+        sharp = rate <= sharp_rate
+        depth_I, K_depth = self.env.render_inspection_depth(0.25)
+        rec_c = self.captured.add_capture(gt.W_T_I, self.K_ins, depth_I, sharp, K_depth=K_depth)
+        part = self.partitions[-1]
+        target_W = nav_ray_hit_W(rec.window.center_uv, part["depth"], self.K_nav, part["W_T_N"])
+        err = true_pointing_error_rad(gt.W_T_I, target_W)
+        found, false = self._match(rec, gt, depth_I, K_depth)
+        if sharp:
+            self.found |= set(found)
+        return CaptureTruth(err, rate, sharp, rec_c.n_visible, rec_c.n_new, found, false)
+
+    def _match(self, rec: CaptureRecord, gt, depth_I, K_depth) -> tuple[list[int], int]:
+        targets = gt.scene.micro_targets
+        if not targets or not rec.detections:
+            return [], len(rec.detections)
+        P = np.array([t.position_W for t in targets])
+        p_I = gt.W_T_I.inverse().apply(P)
+        uv = self.K_ins.project(p_I)
+        inside = np.isfinite(uv).all(axis=1) & self.K_ins.contains(np.nan_to_num(uv, nan=-1e9))
+        # Not occluded: its distance matches the first surface in the (reduced) inspection depth within 5 cm.
+        visible = np.zeros(len(P), bool)
+        if np.any(inside):
+            uvd = K_depth.project(p_I[inside])
+            ij = np.clip(np.round(uvd).astype(int), 0, [K_depth.width - 1, K_depth.height - 1])
+            visible[inside] = p_I[inside, 2] <= depth_I[ij[:, 1], ij[:, 0]] + 0.05
+        found, false = [], 0
+        for det in rec.detections:
+            x0, y0, x1, y1 = det.bbox
+            m = max(4.0, 0.25 * max(x1 - x0, y1 - y0))
+            hit = np.nonzero(visible & (uv[:, 0] >= x0 - m) & (uv[:, 0] <= x1 + m)
+                             & (uv[:, 1] >= y0 - m) & (uv[:, 1] <= y1 + m))[0]
+            if hit.size:
+                found.extend(int(i) for i in hit)
+            else:
+                false += 1
+        return sorted(set(found)), false
+
+
+def _make_components(spec: RunSpec, env: SimEnv):
+    cfg = spec.pipeline
+    scene = env.scene
+    seg_params = dict(cfg.segmentor.params)
+    if cfg.segmentor.name == "color":
+        seg_params.setdefault("hsv_range", scene.hsv_range)
+        seg_params.setdefault("depth_range_m", scene.depth_range_m)
+    segmentor = registry.create("segmentor", cfg.segmentor.name, **seg_params)
+    tracker = registry.create("tracker", cfg.tracker.name, **cfg.tracker.params) if cfg.feedback else None
+    det_params = dict(cfg.detector.params)
+    if cfg.detector.name == "blob" and "preset" not in det_params:
+        det_params["preset"] = spec.scene  # the blob detector's settings tuned for each simulated scene
+    detector = registry.create("detector", cfg.detector.name, **det_params) if cfg.detect else None
+    return segmentor, tracker, detector
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class _Link:
+    """The gimbal link the pipeline uses, and the simulator side that steps with it.
+
+    In-process: the link reads and commands a :class:`~microinspect.sim.backend.SimGimbalBackend`. MAVLink: the
+    simulator's endpoint serves the same backend over UDP on 127.0.0.1 (sending to the client's port, as PX4
+    SITL does) and the pipeline's MAVLink client talks to it, in lockstep with simulated time.
+    """
+
+    def __init__(self, spec: RunSpec, env: SimEnv):
+        from microinspect.sim.backend import SimGimbalBackend
+
+        self.backend = SimGimbalBackend(env)
+        self.endpoint = None
+        if spec.gimbal == "mavlink":
+            from microinspect.sim.mavlink_endpoint import SimMavlinkEndpoint
+
+            port = _free_udp_port()
+            self.endpoint = SimMavlinkEndpoint(self.backend, f"udpout:127.0.0.1:{port}")
+        self._driver = self.endpoint or self.backend
+        self.link = None
+
+    def reset(self, seed: int):
+        obs = self._driver.reset(seed)
+        if self.endpoint is None:
+            self.link = registry.create("gimbal", "inproc", backend=self.backend, clock=self.backend.now_s)
+        else:
+            port = self.endpoint.url.rsplit(":", 1)[1]
+            self.link = registry.create("gimbal", "mavlink", url=f"udpin:127.0.0.1:{port}", clock=self.endpoint.now_s,
+                                        pump=self.endpoint.pump, connect_timeout_s=5.0)
+        return obs
+
+    def step(self):
+        return self._driver.step()
+
+    def close(self) -> None:
+        try:
+            if self.link is not None:
+                self.link.close()
+        finally:
+            if self.endpoint is not None:
+                self.endpoint.close()
+
+
+def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, float], None] | None = None,
+                   record: Callable[[StepOutput, object], None] | None = None) -> RunResult:
+    """Run one inspection in the simulator and score it against ground truth.
+
+    Args:
+        spec: what to run.
+        out_dir: the run folder to write (captures, overview, summary.json); None writes nothing.
+        progress: called with (simulated seconds so far, max_time_s) after every frame.
+        record: called with (step output, observation) after every navigation frame (recorders).
+    """
+    wall0 = time.perf_counter()
+    sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
+                              nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **spec.sim)
+    env = SimEnv(sim_cfg)
+    link = None
+    try:
+        link = _Link(spec, env)
+        obs = link.reset(spec.seed)
+        model = spec.calibration or env.true_model()
+        segmentor, tracker, detector = _make_components(spec, env)
+        truth = _Truth(env, spec)
+        capture_truth: list[CaptureTruth] = []
+
+        def capture() -> InspectionFrame:
+            return InspectionFrame(env.render_inspection(), env.t_s)
+
+        ex = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector)
+        n_partitions = 0
+        collided = False
+        sweep_start = sweep_end = None
+        while not ex.done and env.t_s < spec.max_time_s:
+            if obs.nav is not None:
+                out = ex.step(obs.nav)
+                if ex.partitions > n_partitions:
+                    n_partitions = ex.partitions
+                    truth.on_partition(obs.nav.rgb)
+                    sweep_start = obs.t_s if sweep_start is None else sweep_start
+                if truth.footprint is not None and out.center_uv is not None:
+                    truth.setpoint_path_uv0.append((len(truth.partitions) - 1,
+                                                    ex._to_partition(np.asarray(out.center_uv))))
+                if out.capture is not None:
+                    capture_truth.append(truth.on_capture(out.capture, out.capture.image))
+                if record is not None:
+                    record(out, obs)
+                if ex.done:
+                    sweep_end = obs.t_s
+                    break
+            obs = link.step()
+            if obs.collision:
+                collided = True
+                log.warning("collision at t=%.2f s: %s", obs.t_s, obs.info.get("contacts"))
+                break
+            truth.on_frame()
+            if progress is not None:
+                progress(env.t_s, spec.max_time_s)
+        link.close()
+        link = None
+        result = _summarise(spec, env, ex, truth, capture_truth, collided, sweep_start, sweep_end,
+                            time.perf_counter() - wall0)
+        if out_dir is not None:
+            result.out_dir = write_run_folder(out_dir, result, ex, truth, model)
+        return result
+    finally:
+        if link is not None:
+            link.close()
+        env.close()
+
+
+def _deg(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
+
+
+def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTruth], collided, t0, t1, wall_s):
+    true_err = np.array([c.true_error_rad for c in ct], dtype=float)
+    est_err = np.array([c.est_error_rad for c in ex.captures], dtype=float)
+    finite = true_err[np.isfinite(true_err)]
+    est_f = est_err[np.isfinite(est_err)]
+    kinds = Counter(e.kind for e in ex.events)
+    windows = len({c.task for c in ex.captures} | {t.index for t in ex.tasks})
+    summary = {
+        "microinspect_version": __version__,
+        "scene": spec.scene, "seed": spec.seed, "gps_noise_m": spec.gps_noise_m,
+        "feedback": spec.pipeline.feedback, "gimbal_link": spec.gimbal,
+        "disturbances": [d.model_dump(mode="json") for d in spec.disturbances],
+        "calibration": "simulator truth" if spec.calibration is None else "given",
+        "captured_coverage": round(truth.captured.fraction, 5) if truth.captured else 0.0,
+        "footprint_coverage": round(truth.footprint.fraction, 5) if truth.footprint else 0.0,
+        "captures": len(ex.captures),
+        "sharp_captures": int(sum(c.sharp for c in ct)),
+        "windows_planned": windows,
+        "windows_failed": int(kinds.get("window_failed", 0)),
+        "revisits": ex.revisits,
+        "partitions": ex.partitions,
+        "sweeps": ex.sweeps_done,
+        "track_losses": int(kinds.get("track_lost", 0)),
+        "sweep_time_s": None if t0 is None else round((t1 if t1 is not None else env.t_s) - t0, 3),
+        "finished": ex.done,
+        "true_error_mean_deg": _deg(finite.mean()) if finite.size else None,
+        "true_error_max_deg": _deg(finite.max()) if finite.size else None,
+        "est_error_mean_deg": _deg(est_f.mean()) if est_f.size else None,
+        "est_error_max_deg": _deg(est_f.max()) if est_f.size else None,
+        "micro_targets_present": len(truth.present),
+        "micro_targets_found": len(truth.found & truth.present),
+        "false_detections": int(sum(c.false_detections for c in ct)),
+        "collisions": int(collided),
+        "estimator": env.estimator_stats(),
+        "events": dict(kinds),
+        "sim_time_s": round(env.t_s, 3),
+        "wall_time_s": round(wall_s, 2),
+    }
+    return RunResult(summary, ex.captures, ct, ex.events)
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(type(x).__name__)
+
+
+def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Truth, model: KinematicModel) -> Path:
+    """Write the run folder: captures/NNNN.png + .json, overview.png, events.jsonl, summary.json."""
+    out = Path(out_dir)
+    (out / "captures").mkdir(parents=True, exist_ok=True)
+    for i, (rec, tr) in enumerate(zip(result.captures, result.truth)):
+        stem = out / "captures" / f"{i:04d}_w{rec.task:03d}"
+        if rec.image is not None:
+            cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+        doc = {
+            "task": rec.task, "sweep": rec.sweep, "attempt": rec.attempt, "stamp_s": rec.stamp_s,
+            "window": {"x0": rec.window.x0, "y0": rec.window.y0, "x1": rec.window.x1, "y1": rec.window.y1,
+                       "row": rec.window.row, "col": rec.window.col, "occupancy": rec.window.occupancy},
+            "center_uv": rec.center_uv, "depth_m": rec.depth_m,
+            "setpoint_deg": {"pan": rec.setpoint.pan_deg, "tilt": rec.setpoint.tilt_deg},
+            "reported_G_R_Gt": rec.G_R_Gt, "rate_deg_s": math.degrees(rec.rate_rad_s),
+            "est_error_deg": _deg(rec.est_error_rad), "true_error_deg": _deg(tr.true_error_rad),
+            "sharp": tr.sharp, "true_rate_deg_s": math.degrees(tr.rate_rad_s),
+            "footprint_uv": rec.footprint_uv,
+            "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label} for d in rec.detections],
+            "micro_targets_found": tr.found_targets, "false_detections": tr.false_detections,
+        }
+        stem.with_suffix(".json").write_text(json.dumps(doc, default=_jsonable, indent=1))
+    with (out / "events.jsonl").open("w") as f:
+        for e in result.events:
+            f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
+    if truth.partitions:
+        cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(overview_image(ex, truth), cv2.COLOR_RGB2BGR))
+    (out / "summary.json").write_text(json.dumps(result.summary, indent=1, default=_jsonable))
+    return out
+
+
+def overview_image(ex: SweepExecutor, truth: _Truth, scale: int = 2) -> np.ndarray:
+    """The first partition's navigation view with its windows, the setpoint path (red) and the path the true
+    inspection axis traced on the surface (green), as in the paper's coverage figure."""
+    part = truth.partitions[0]
+    img = cv2.resize(part["rgb"], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    first_sweep = [c for c in ex.captures if c.sweep == 0]
+    for t in {c.task: c for c in first_sweep}.values():
+        w = t.window
+        cv2.rectangle(img, (w.x0 * scale, w.y0 * scale), (w.x1 * scale - 1, w.y1 * scale - 1), (255, 255, 255), 1)
+    sp = np.array([uv for k, uv in truth.setpoint_path_uv0 if k == 0])
+    if len(sp) > 1:
+        cv2.polylines(img, [np.round(sp * scale).astype(np.int32)], False, (255, 0, 0), 3, cv2.LINE_AA)
+    W_T_N = part["W_T_N"]
+    axis = [p for p, k in zip(truth.axis_path_W, truth.axis_path_idx) if k == 0]
+    if axis:
+        uv = truth.K_nav.project(W_T_N.inverse().apply(np.array(axis)))
+        uv = uv[np.isfinite(uv).all(axis=1)]
+        if len(uv) > 1:
+            cv2.polylines(img, [np.round(uv * scale).astype(np.int32)], False, (0, 255, 0), 1, cv2.LINE_AA)
+    return img

@@ -1,0 +1,38 @@
+"""A whole inspection in the simulator, end to end (slow: it renders)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from microinspect.cli.main import main
+from microinspect.pipeline.config import PipelineConfig
+from microinspect.sim.session import RunSpec, run_inspection
+
+pytestmark = pytest.mark.slow
+
+
+def test_trap_sweep_end_to_end(tmp_path):
+    spec = RunSpec(scene="trap", pipeline=PipelineConfig(max_sweeps=1), max_time_s=60.0)
+    r = run_inspection(spec, tmp_path / "run")
+    s = r.summary
+    assert s["finished"] and s["collisions"] == 0
+    assert s["captures"] >= s["windows_planned"] - s["windows_failed"] > 3
+    assert s["captured_coverage"] > 0.9 and s["footprint_coverage"] >= s["captured_coverage"]
+    assert s["true_error_mean_deg"] < 0.3
+    assert (tmp_path / "run" / "summary.json").exists() and (tmp_path / "run" / "overview.png").exists()
+    assert len(list((tmp_path / "run" / "captures").glob("*.png"))) == s["captures"]
+
+
+def test_open_loop_run_and_cli(tmp_path, capsys):
+    rc = main(["run", "--scene", "trap", "--no-feedback", "--max-time", "40", "--quiet", "--out", str(tmp_path / "o")])
+    assert rc == 0
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["feedback"] is False and summary["captures"] > 0
+    assert "captured coverage" in capsys.readouterr().out
+
+
+def test_bad_disturbance_is_a_one_line_error(tmp_path, capsys):
+    assert main(["run", "--disturbance", "1,2", "--out", str(tmp_path / "x")]) == 1
+    assert "--disturbance" in capsys.readouterr().err
