@@ -37,8 +37,8 @@ trackers are in an undefined state after a failure. Bad input (not an image, a b
 raises :class:`~microinspect.errors.InputError`; a blank or featureless frame is a lost track, never an exception.
 
 Cost: the pipeline step budget is 3 ms at 640x480 for tracking + depth + kinematics + command. Median Flow and
-``flow`` take about 1 ms at full resolution with a 300x200 box on this machine (``microinspect bench pipeline``
-measures the whole step). ``downscale`` (0 < f <= 1) tracks on the image resized by ``f`` (INTER_AREA) and maps
+``flow`` take about 1.5 ms at full resolution with a 300x200 box on this machine, KCF ~25 ms and CSRT ~80 ms
+(docs/perception.md has the table; ``microinspect bench pipeline`` measures the whole step). ``downscale`` (0 < f <= 1) tracks on the image resized by ``f`` (INTER_AREA) and maps
 the box back to full resolution: cost drops roughly with f^2, precision with f.
 """
 
@@ -329,7 +329,8 @@ class KcfTracker(_OpenCvTracker):
 
 @register("tracker", "csrt")
 class CsrtTracker(_OpenCvTracker):
-    """CSRT (``cv2.legacy.TrackerCSRT_create``): correlation filter with scale estimation; slower (~5-30 ms)."""
+    """CSRT (``cv2.legacy.TrackerCSRT_create``): correlation filter with scale estimation; slow (~80 ms here for a
+    300x200 px box)."""
 
     name = "csrt"
     _input = "bgr"
@@ -344,12 +345,16 @@ class FlowTracker(_BoxTracker):
 
     Features (``cv2.goodFeaturesToTrack``) inside the box are tracked frame to frame with pyramidal Lucas-Kanade
     (``cv2.calcOpticalFlowPyrLK``), forward and backward; points whose backward track misses their start by more
-    than ``fb_max_px`` are dropped. A similarity (rotation, uniform scale, translation) fitted with RANSAC
-    (``cv2.estimateAffinePartial2D``) moves the box centre and scales its size; the box stays axis-aligned and the
-    accumulated rotation is reported as ``TrackResult.rotation_rad`` (a rolling drone turns the surface in the
-    image by a few degrees, which moves the windows at the ends of a long box by several pixels).
-    Features are topped up inside the new box when fewer than ``reseed_below`` remain;
-    the track is lost when fewer than ``min_inliers`` points support the similarity.
+    than ``fb_max_px`` are dropped. A frame-to-frame similarity fitted with RANSAC (``cv2.estimateAffinePartial2D``)
+    rejects points that move unlike the surface; the surface's similarity (rotation, uniform scale, translation)
+    since initialisation is then fitted by least squares from each surviving point's position in the first frame
+    to its position now (points that drifted from it are dropped and the fit repeated), so per-frame estimation
+    noise does not accumulate as it would by chaining frame-to-frame fits. It moves the box centre and scales its
+    size; the box stays axis-aligned and the rotation is reported as ``TrackResult.rotation_rad`` (a rolling drone
+    turns the surface in the image by a few degrees, which moves the windows at the ends of a long box by several
+    pixels). Features are topped up inside the new box when fewer than ``reseed_below`` remain (their first-frame
+    positions through the current similarity); the track is lost when fewer than ``min_inliers`` points support
+    the similarity.
 
     Args:
         max_corners, quality_level, min_distance_px: feature seeding (goodFeaturesToTrack).
