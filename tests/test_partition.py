@@ -590,11 +590,11 @@ def test_mask_coverage():
 def test_partition_bench_runs_and_reports_every_key():
     from microinspect.bench.partition import cli, run_partition_bench
 
-    result = run_partition_bench(repeats=2)
+    result = run_partition_bench(repeats=2, min_time_s=0.0)
     for name in ("trunk", "car"):
         m = result.masks[name]
         assert m.identical and m.windows > 0 and m.coverage_complete == 1.0 and m.coverage_paper < 1.0
-    out = CliRunner().invoke(cli, ["--repeats", "2"])
+    out = CliRunner().invoke(cli, ["--repeats", "2", "--min-time", "0"])
     assert out.exit_code == 0, out.output
     doc = json.loads(out.output.strip().splitlines()[-1])
     for name in ("trunk", "car"):

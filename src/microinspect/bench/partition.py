@@ -77,37 +77,51 @@ class PartitionBenchResult:
     overlap: float
     occupancy: float
     repeats: int
+    min_time_s: float = 0.0
 
     def to_json(self) -> str:
         out = {name: asdict(m) for name, m in self.masks.items()}
         out["config"] = {"window": [self.window.width, self.window.height], "overlap": self.overlap,
-                         "occupancy": self.occupancy, "repeats": self.repeats}
+                         "occupancy": self.occupancy, "repeats": self.repeats, "min_time_s": self.min_time_s}
         return json.dumps(out, sort_keys=False)
 
 
-def _median_ms(fn: Callable[[], object], repeats: int, budget_s: float) -> float:
-    """Median wall time (ms) of ``fn`` over up to ``repeats`` calls, stopping early after ``budget_s`` seconds."""
+def _median_ms(fn: Callable[[], object], repeats: int, budget_s: float, min_s: float = 0.0) -> float:
+    """Median wall time (ms) of ``fn`` over at least ``repeats`` calls and at least ``min_s`` seconds, stopping
+    early after ``budget_s`` seconds (and five calls).
+
+    The time floor is for fast functions: 50 calls of 0.05 ms last 2.5 ms, so one burst of another process on a
+    shared machine would move their median; calls spread over ``min_s`` see the same bursts as the slow reference.
+    """
     fn()  # warm-up: first-call costs (imports, caches) are not the partitioner's
     times = []
     start = time.perf_counter()
-    for _ in range(repeats):
+    while True:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-        if time.perf_counter() - start > budget_s and len(times) >= 5:
+        elapsed = time.perf_counter() - start
+        if (len(times) >= repeats and elapsed >= min_s) or (elapsed > budget_s and len(times) >= 5):
             break
     return float(np.median(times) * 1e3)
 
 
-def bench_mask(mask: np.ndarray, size: WindowSize, overlap: float, occupancy: float, repeats: int) -> MaskBench:
-    """Time the three partitioners on one mask and compare their windows."""
+def bench_mask(
+    mask: np.ndarray, size: WindowSize, overlap: float, occupancy: float, repeats: int, min_time_s: float = 0.0
+) -> MaskBench:
+    """Time the three partitioners on one mask (each over at least ``repeats`` calls and ``min_time_s`` seconds)
+    and compare their windows."""
     ref = partition_reference(mask, size, overlap, occupancy)
     fast = partition_fast(mask, size, overlap, occupancy)
     comp = partition_complete(mask, size, overlap, occupancy)
-    t_ref = _median_ms(lambda: partition_reference(mask, size, overlap, occupancy), repeats, 5.0)
-    t_fast = _median_ms(lambda: partition_fast(mask, size, overlap, occupancy), repeats, 5.0)
-    t_list = _median_ms(lambda: list(partition_fast(mask, size, overlap, occupancy)), repeats, 5.0)
-    t_comp = _median_ms(lambda: partition_complete(mask, size, overlap, occupancy), repeats, 5.0)
+
+    def median_ms(fn):
+        return _median_ms(fn, repeats, 5.0, min_time_s)
+
+    t_ref = median_ms(lambda: partition_reference(mask, size, overlap, occupancy))
+    t_fast = median_ms(lambda: partition_fast(mask, size, overlap, occupancy))
+    t_list = median_ms(lambda: list(partition_fast(mask, size, overlap, occupancy)))
+    t_comp = median_ms(lambda: partition_complete(mask, size, overlap, occupancy))
     return MaskBench(
         reference_ms=round(t_ref, 4), fast_ms=round(t_fast, 4), fast_list_ms=round(t_list, 4),
         complete_ms=round(t_comp, 4),
@@ -118,22 +132,25 @@ def bench_mask(mask: np.ndarray, size: WindowSize, overlap: float, occupancy: fl
 
 
 def run_partition_bench(
-    *, repeats: int = 50, overlap: float = 0.0, occupancy: float = 0.5, large: bool = False
+    *, repeats: int = 50, overlap: float = 0.0, occupancy: float = 0.5, large: bool = False,
+    min_time_s: float = 0.25,
 ) -> PartitionBenchResult:
-    """Run the benchmark on the trunk and car masks (and the 2560x1920 car with ``large``)."""
+    """Run the benchmark on the trunk and car masks (and the 2560x1920 car with ``large``); each timing spans at
+    least ``repeats`` calls and ``min_time_s`` seconds."""
     K_nav = Intrinsics.from_hfov(640, 480, 120.0)
     K_ins = Intrinsics.from_hfov(1280, 720, 12.0)
     size = window_size(K_nav, K_ins)
     views = {"trunk": trunk_view(K_nav).mask, "car": car_view(K_nav).mask}
     if large:
         views["car_2560x1920"] = car_view(Intrinsics.from_hfov(2560, 1920, 120.0)).mask
-    masks = {name: bench_mask(m, size, overlap, occupancy, repeats) for name, m in views.items()}
-    return PartitionBenchResult(masks, size, overlap, occupancy, repeats)
+    masks = {name: bench_mask(m, size, overlap, occupancy, repeats, min_time_s) for name, m in views.items()}
+    return PartitionBenchResult(masks, size, overlap, occupancy, repeats, min_time_s)
 
 
 def format_table(result: PartitionBenchResult) -> str:
     head = (f"partition benchmark: window {result.window.width}x{result.window.height} px, overlap "
-            f"{result.overlap:g}, occupancy {result.occupancy:g}, median of up to {result.repeats} runs")
+            f"{result.overlap:g}, occupancy {result.occupancy:g}, median of at least {result.repeats} runs "
+            f"and {result.min_time_s:g} s each")
     cols = f"{'mask':<14}{'size':>10}{'reference ms':>14}{'fast ms':>10}{'speedup':>9}{'fast+list ms':>14}{'windows':>9}" \
            f"{'identical':>11}{'cover paper':>13}{'complete ms':>13}{'windows':>9}{'cover compl':>13}"
     lines = [head, cols, "-" * len(cols)]
@@ -152,8 +169,11 @@ def format_table(result: PartitionBenchResult) -> str:
 @click.option("--overlap", default=0.0, show_default=True, help="Window overlap o in [0, 1).")
 @click.option("--occupancy", default=0.5, show_default=True, help="Occupancy threshold tau in (0, 1].")
 @click.option("--large", is_flag=True, help="Also time a 2560x1920 car mask.")
-def cli(repeats: int, overlap: float, occupancy: float, large: bool):
+@click.option("--min-time", "min_time_s", default=0.25, show_default=True,
+              help="Least seconds each timing spans (more calls for the fast partitioners; medians).")
+def cli(repeats: int, overlap: float, occupancy: float, large: bool, min_time_s: float):
     """Reference vs fast partitioner on the synthetic trunk and car masks (table + one JSON line)."""
-    result = run_partition_bench(repeats=repeats, overlap=overlap, occupancy=occupancy, large=large)
+    result = run_partition_bench(repeats=repeats, overlap=overlap, occupancy=occupancy, large=large,
+                                 min_time_s=min_time_s)
     click.echo(format_table(result))
     click.echo(result.to_json())
