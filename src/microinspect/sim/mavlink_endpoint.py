@@ -1,0 +1,619 @@
+"""The simulator behind MAVLink: what PX4 and a gimbal play for the ``mavlink`` gimbal link, in lockstep.
+
+    env = SimEnv(SimConfig(scene="car", gps_noise_m=0.5, render={"nav": False}))
+    endpoint = SimMavlinkEndpoint(env, "udpout:127.0.0.1:14540")     # PX4 SITL's onboard port
+    obs = endpoint.reset()
+    link = create("gimbal", "mavlink", url="udpin:127.0.0.1:14540", clock=endpoint.now_s, pump=endpoint.pump)
+    while ...:
+        obs = endpoint.step()                    # setpoints in, one step, that step's messages out
+        state = link.state_at(obs.t_s)           # the client drains them (auto_poll)
+        link.command(pan_rad, tilt_rad, obs.t_s)
+    link.close(pump=endpoint.pump)               # neutral, then control released (-3)
+
+Components (one UDP socket, MAVLink 2, dialect common, system id 1):
+
+* autopilot, compid 1 (MAV_COMP_ID_AUTOPILOT1): HEARTBEAT (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, AUTO.LOITER)
+  at 1 Hz and ATTITUDE (NED earth, FRD body, body rates) at ``attitude_rate_hz``.
+* gimbal manager, also compid 1: PX4 runs its gimbal manager inside the autopilot (vmount with MNT_MODE_OUT =
+  MAVLink gimbal protocol v2), so GIMBAL_MANAGER_STATUS / INFORMATION come from, and commands go to, the autopilot
+  component, with ``gimbal_device_id`` = 154 naming the device. It answers MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
+  with COMMAND_ACK and then a GIMBAL_MANAGER_STATUS (explicit ids; -1 leave unchanged; -2 the autopilot itself,
+  as PX4 reads it; -3 remove the sender if it is in control; 0 nobody), MAV_CMD_REQUEST_MESSAGE (the manager's
+  and the device's messages, ATTITUDE) and MAV_CMD_SET_MESSAGE_INTERVAL (the streamed messages); it sends
+  GIMBAL_MANAGER_STATUS at ``manager_status_rate_hz`` (5 Hz) and GIMBAL_MANAGER_INFORMATION (pitch -135..45 deg,
+  yaw -pi..pi with SUPPORTS_INFINITE_YAW, roll the mechanism's +-45 deg) at ``information_rate_hz``.
+  GIMBAL_MANAGER_SET_PITCHYAW is accepted only from the primary controller (others are ignored and counted, as
+  PX4 does) and goes to the simulated gimbal as a horizon-relative setpoint (the flags:
+  :meth:`SimMavlinkEndpoint._on_setpoint`).
+* gimbal device, compid 154 (MAV_COMP_ID_GIMBAL): HEARTBEAT (MAV_TYPE_GIMBAL) at 1 Hz and
+  GIMBAL_DEVICE_ATTITUDE_STATUS at ``gimbal_rate_hz`` (default: the attitude rate): the quaternion ``V_R_Gt``
+  (roll and pitch relative to the horizon, yaw relative to the heading; YAW_IN_VEHICLE_FRAME, ROLL_LOCK |
+  PITCH_LOCK in lock mode), its angular velocity in V, failure flags 0, ``delta_yaw`` = the vehicle's NED heading
+  and ``delta_yaw_velocity`` its rate (so that ``q_earth = q_delta_yaw * q_vehicle``), ``gimbal_device_id`` 0
+  (a separate component). The data is the simulator's own report
+  (:meth:`microinspect.sim.gimbal.GimbalReport.to_mavlink`).
+
+Lockstep. Nothing runs behind the caller's back and nothing waits on the wall clock. :meth:`SimMavlinkEndpoint.step`
+drains what the client sent since the last step (answering commands, handing setpoints to the gimbal), advances
+the simulation one step with the newest setpoint, and sends that step's due messages, stamped ``time_boot_ms`` =
+simulation time in ms. The order within a step is fixed (heartbeats, ATTITUDE, GIMBAL_DEVICE_ATTITUDE_STATUS,
+GIMBAL_MANAGER_STATUS, GIMBAL_MANAGER_INFORMATION, each when due on the simulation clock), so a seed gives the same
+message sequence every run. A stream faster than the step rate is sent once per step: there is no state between
+steps to describe. :meth:`SimMavlinkEndpoint.pump` serves the client while simulation time stands still (the
+client calls it while it waits for a heartbeat or an ACK): it answers, and re-announces the current state
+(heartbeats, ATTITUDE, gimbal status) until the client has been heard and whenever a client heartbeat arrives, so
+that connecting and reconnecting work at any instant without moving the simulation. A setpoint that arrives in a
+pump is applied by the next step, like one that arrives between steps; so is a command in the in-process run
+(:class:`~microinspect.sim.backend.SimGimbalBackend`), which makes the two runs see the same gimbal.
+
+Time stamps: ``time_boot_ms`` is whole milliseconds. When every step ends on a whole millisecond (a control period
+of whole milliseconds, e.g. ``physics_dt_s=0.002, control_decimation=4``) the client's stamps equal the
+simulation's and a MAVLink run matches the in-process one to float32 (tests/test_sim_mavlink.py: ~1e-7 rad). With
+the default 1/120 s control period a step's time is rounded by up to 1/3 ms
+(:attr:`SimMavlinkEndpoint.stamp_rounding_s`), so the client reads every sample as the state up to 1/3 ms
+earlier or later: the difference is the angular rate times that, e.g. ~1e-3 rad in ``state_at`` while the gimbal
+slews at 2-3 rad/s and ~2e-4 rad in the true pointing.
+
+Link loss: :meth:`SimMavlinkEndpoint.pause` (simulated seconds) or ``online = False`` stop all traffic both ways
+(nothing is sent, what arrives is discarded) while the simulation goes on, so the client's timeouts (on the
+simulation clock) fire; due messages are sent at the first step after the outage.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink: it picks its v1 or v2 dialect modules from this variable
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from microinspect.errors import InputError, LinkError, SimError  # noqa: E402
+from microinspect.sim.backend import SimGimbalBackend  # noqa: E402
+from microinspect.sim.env import Command, Observation, SimEnv  # noqa: E402
+from microinspect.sim.gimbal import GimbalCommand  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+#: PX4's custom_mode for AUTO.LOITER (main mode 4 in bits 16-23, sub mode 3 in bits 24-31): the drone holds its
+#: stand-off waypoint, as the simulated scenario does.
+PX4_CUSTOM_MODE_AUTO_LOITER = (4 << 16) | (3 << 24)
+
+_M = mavlink
+_NEUTRAL_FLAGS = _M.GIMBAL_MANAGER_FLAGS_NEUTRAL | _M.GIMBAL_MANAGER_FLAGS_RETRACT
+
+# Streams in the order they are sent within a step: (name, MAVLink message id or None).
+_STREAMS = (
+    ("heartbeat", None),
+    ("attitude", _M.MAVLINK_MSG_ID_ATTITUDE),
+    ("gimbal_device_attitude_status", _M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS),
+    ("gimbal_manager_status", _M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS),
+    ("gimbal_manager_information", _M.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION),
+)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class ReceivedSetpoint:
+    """A GIMBAL_MANAGER_SET_PITCHYAW the manager accepted, and what it made of it.
+
+    Attributes:
+        t_s: simulation time of arrival.
+        source: (sysid, compid) of the sender.
+        flags: GIMBAL_MANAGER_FLAGS as sent.
+        pitch_rad, yaw_rad: as sent (float32 on the wire; NaN where the sender left an axis alone).
+        command: what went to the gimbal (None for neutral).
+        neutral: NEUTRAL or RETRACT was set.
+    """
+
+    t_s: float
+    source: tuple[int, int]
+    flags: int
+    pitch_rad: float
+    yaw_rad: float
+    command: GimbalCommand | None
+    neutral: bool
+
+
+class _Stream:
+    """A message sent every ``period_us`` microseconds of simulation time, on a fixed grid (0 = off)."""
+
+    __slots__ = ("name", "msg_id", "default_us", "period_us", "due_us")
+
+    def __init__(self, name: str, msg_id: int | None, period_us: int):
+        self.name, self.msg_id = name, msg_id
+        self.default_us = self.period_us = int(period_us)
+        self.due_us = 0
+
+    def take(self, t_us: int) -> bool:
+        """Whether the message is due at ``t_us``; if so, the next due time moves to the next grid point."""
+        if self.period_us <= 0 or t_us < self.due_us:
+            return False
+        self.due_us = (t_us // self.period_us + 1) * self.period_us
+        return True
+
+
+def _period_us(rate_hz: float | None, name: str) -> int:
+    if rate_hz is None or rate_hz == 0:
+        return 0
+    if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
+        raise InputError(f"{name}: expected a rate in Hz in (0, 1000] (0 or None: off), got {rate_hz!r}")
+    return max(1, int(round(1e6 / rate_hz)))
+
+
+class SimMavlinkEndpoint:
+    """Autopilot, gimbal manager and gimbal device of a simulated drone on one UDP socket (see the module docstring).
+
+    Args:
+        sim: the simulation: a :class:`SimEnv` (wrapped in a new :class:`SimGimbalBackend`) or the backend itself
+            (so that an in-process link and the endpoint can share one).
+        url: ``udpout:HOST:PORT`` (send to a client listening there: PX4 SITL's way, the default port being its
+            onboard port 14540) or ``udpin:HOST:PORT`` (listen; the client sends first with ``udpout:``).
+        system_id: the vehicle's sysid.
+        attitude_rate_hz: ATTITUDE rate (simulation time).
+        gimbal_rate_hz: GIMBAL_DEVICE_ATTITUDE_STATUS rate; None: the attitude rate.
+        heartbeat_rate_hz: HEARTBEAT rate of the autopilot and the gimbal device.
+        manager_status_rate_hz: GIMBAL_MANAGER_STATUS rate.
+        information_rate_hz: GIMBAL_MANAGER_INFORMATION rate (also sent on request).
+
+    Attributes:
+        primary_control, secondary_control: (sysid, compid) in control, (0, 0) for nobody.
+        setpoints: the last 1000 accepted setpoints (:class:`ReceivedSetpoint`).
+        events: the last 1000 notable events, ``(t_s, text)``: control changes, outages, refused commands.
+        counts: messages received per type, plus ``ignored_*`` / ``dropped_offline`` counters.
+        sent: the last 10000 messages sent, ``(time_boot_ms, message type, compid)``, in order.
+        clients: (sysid, compid) -> simulation time last heard, for everyone who sent us something.
+
+    Raises:
+        InputError: a malformed URL or rate.
+        LinkError: the socket cannot be opened.
+    """
+
+    def __init__(self, sim: SimEnv | SimGimbalBackend, url: str = "udpout:127.0.0.1:14540", *, system_id: int = 1,
+                 attitude_rate_hz: float = 100.0, gimbal_rate_hz: float | None = None,
+                 heartbeat_rate_hz: float = 1.0, manager_status_rate_hz: float = 5.0,
+                 information_rate_hz: float = 0.2):
+        if isinstance(sim, SimEnv):
+            sim = SimGimbalBackend(sim)
+        if not isinstance(sim, SimGimbalBackend):
+            raise InputError(f"SimMavlinkEndpoint needs a SimEnv or a SimGimbalBackend, got {type(sim).__name__}")
+        if not (isinstance(system_id, int) and 1 <= system_id <= 255):
+            raise InputError(f"system_id must be an integer in 1..255, got {system_id!r}")
+        self.backend = sim
+        self.env = sim.env
+        self.system_id = system_id
+        self.autopilot_component = _M.MAV_COMP_ID_AUTOPILOT1
+        self.manager_component = _M.MAV_COMP_ID_AUTOPILOT1  # PX4: the manager runs in the autopilot
+        self.gimbal_component = _M.MAV_COMP_ID_GIMBAL
+        rates = {
+            "heartbeat": _period_us(heartbeat_rate_hz, "heartbeat_rate_hz"),
+            "attitude": _period_us(attitude_rate_hz, "attitude_rate_hz"),
+            "gimbal_device_attitude_status": _period_us(
+                attitude_rate_hz if gimbal_rate_hz is None else gimbal_rate_hz, "gimbal_rate_hz"),
+            "gimbal_manager_status": _period_us(manager_status_rate_hz, "manager_status_rate_hz"),
+            "gimbal_manager_information": _period_us(information_rate_hz, "information_rate_hz"),
+        }
+        self._streams = [_Stream(name, mid, rates[name]) for name, mid in _STREAMS]
+        self._by_msg_id = {s.msg_id: s for s in self._streams if s.msg_id is not None}
+        self.url = self._check_url(url)
+        try:
+            self._conn = mavutil.mavlink_connection(url, source_system=system_id,
+                                                    source_component=self.autopilot_component, dialect="common")
+        except Exception as e:  # OSError: address in use, bad host
+            raise LinkError(f"simulator MAVLink endpoint: cannot open {url}: {e}") from e
+        self._ap = self._conn.mav
+        self._gimbal = _M.MAVLink(self._conn, srcSystem=system_id, srcComponent=self.gimbal_component)
+        self.primary_control: tuple[int, int] = (0, 0)
+        self.secondary_control: tuple[int, int] = (0, 0)
+        lock = self.env.gimbal_params.mode == "lock"
+        self._default_flags = ((_M.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | _M.GIMBAL_MANAGER_FLAGS_PITCH_LOCK if lock else 0)
+                               | _M.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
+        self._manager_flags = self._default_flags
+        self._target: tuple[float, float] | None = None  # last (pitch, yaw) forwarded, for NaN axes
+        self.setpoints: deque[ReceivedSetpoint] = deque(maxlen=1000)
+        self.events: deque[tuple[float, str]] = deque(maxlen=1000)
+        self.counts: dict[str, int] = {}
+        self.sent: deque[tuple[int, str, int]] = deque(maxlen=10000)
+        self.clients: dict[tuple[int, int], float] = {}
+        self._online = True
+        self._paused_until_s: float | None = None
+        self._closed = False
+        #: Largest rounding of a step's time to whole milliseconds (time_boot_ms), seconds: 0 when the control
+        #: period is whole milliseconds, else the client's stamps are off the simulation's by up to this much.
+        step_ms = self.env.step_s * 1000.0
+        self.stamp_rounding_s = max(abs(k * step_ms - round(k * step_ms)) for k in range(1, 1001)) * 1e-3
+        if self.stamp_rounding_s > 1e-9:
+            log.info("simulator MAVLink endpoint: the step %.4f ms is not whole milliseconds; time_boot_ms rounds "
+                     "stamps by up to %.3f ms", step_ms, self.stamp_rounding_s * 1e3)
+
+    @staticmethod
+    def _check_url(url) -> str:
+        if not isinstance(url, str) or not url.startswith(("udpin:", "udpout:")):
+            raise InputError(f"simulator MAVLink endpoint url: expected 'udpin:HOST:PORT' or 'udpout:HOST:PORT', "
+                             f"got {url!r}")
+        host, _, port = url.split(":", 1)[1].rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise InputError(f"simulator MAVLink endpoint url {url!r}: expected {url.split(':')[0]}:HOST:PORT, "
+                             "e.g. udpout:127.0.0.1:14540")
+        return url
+
+    # --- clock and state -----------------------------------------------------------------------------------
+    def now_s(self) -> float:
+        """Simulation time: the clock to give the client (``clock=endpoint.now_s``)."""
+        return self.backend.now_s()
+
+    @property
+    def observation(self) -> Observation | None:
+        return self.backend.observation
+
+    @property
+    def online(self) -> bool:
+        """Whether traffic flows: not set offline and not inside a :meth:`pause`."""
+        if not self._online:
+            return False
+        if self._paused_until_s is not None:
+            if self.now_s() < self._paused_until_s - 1e-9:
+                return False
+            self._paused_until_s = None
+            self._event("link back after the pause")
+        return True
+
+    @online.setter
+    def online(self, value: bool) -> None:
+        value = bool(value)
+        if value != self._online or (value and self._paused_until_s is not None):
+            self._event("link " + ("back" if value else "cut (online = False)"))
+        self._online = value
+        if value:
+            self._paused_until_s = None
+
+    def pause(self, seconds: float) -> None:
+        """Stop all traffic for ``seconds`` of simulation time from now (a link outage; the simulation goes on).
+
+        Raises:
+            InputError: ``seconds`` not a positive finite number.
+        """
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise InputError(f"pause: expected a positive number of simulated seconds, got {seconds!r}")
+        self._paused_until_s = self.now_s() + float(seconds)
+        self._event(f"link paused for {seconds:.3f} s")
+
+    @property
+    def client_heard(self) -> bool:
+        return bool(self.clients)
+
+    def _event(self, text: str) -> None:
+        t = self.now_s() if self.backend.observation is not None else 0.0
+        self.events.append((t, text))
+        log.info("sim MAVLink endpoint t=%.3f s: %s", t, text)
+
+    def _count(self, key: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _require_obs(self) -> Observation:
+        obs = self.backend.observation
+        if obs is None:
+            raise SimError("simulator MAVLink endpoint: call reset() first")
+        if self._closed:
+            raise SimError("simulator MAVLink endpoint is closed")
+        return obs
+
+    def _ms(self) -> int:
+        return int(round(self.now_s() * 1000.0))
+
+    # --- lockstep ------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> Observation:
+        """Reset the simulation (a new episode: simulation time, and so ``time_boot_ms``, restarts at 0) and send
+        the first state. Control and message rates are kept (the manager did not restart)."""
+        if self._closed:
+            raise SimError("simulator MAVLink endpoint is closed")
+        obs = self.backend.reset(seed)
+        for s in self._streams:
+            s.due_us = 0
+        self._paused_until_s = None
+        self._target = None
+        self._send_due(obs)
+        return obs
+
+    def step(self, command: Command | GimbalCommand | None = None) -> Observation:
+        """Drain and apply what the client sent, advance the simulation one step, send that step's messages.
+
+        Args:
+            command: the environment-side command (vehicle setpoints); a gimbal setpoint received over MAVLink
+                replaces its gimbal part (see :meth:`SimGimbalBackend.step`).
+
+        Returns:
+            the step's observation (the pipeline's navigation frame is ``obs.nav``).
+
+        Raises:
+            SimError: before :meth:`reset`, after a collision ended the run, or after :meth:`close`.
+        """
+        self._require_obs()
+        self._drain()
+        obs = self.backend.step(command)
+        self._send_due(obs)
+        return obs
+
+    def pump(self) -> int:
+        """Serve the client without moving simulation time: drain and answer, and announce the current state
+        (heartbeats, ATTITUDE, GIMBAL_DEVICE_ATTITUDE_STATUS) until the client has been heard and whenever a
+        client heartbeat arrives. Give it to the client as ``pump=`` for its blocking waits.
+
+        Returns:
+            the number of messages received.
+        """
+        obs = self._require_obs()
+        n, heartbeats = self._drain()
+        if self.online and (heartbeats or not self.clients):
+            self._send_heartbeats()
+            self._send_attitude(obs)
+            self._send_device_status(obs)
+        return n
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._conn.close()
+        except Exception:  # already closed
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- sending -------------------------------------------------------------------------------------------
+    def _log_sent(self, ms: int, mtype: str, compid: int) -> None:
+        self.sent.append((ms, mtype, compid))
+
+    def _send_due(self, obs: Observation) -> None:
+        if not self.online:
+            return  # the streams stay due: they go out at the first step after the outage
+        t_us = int(round(obs.t_s * 1e6))
+        for s in self._streams:
+            if not s.take(t_us):
+                continue
+            if s.name == "heartbeat":
+                self._send_heartbeats()
+            elif s.name == "attitude":
+                self._send_attitude(obs)
+            elif s.name == "gimbal_device_attitude_status":
+                self._send_device_status(obs)
+            elif s.name == "gimbal_manager_status":
+                self._send_manager_status()
+            else:
+                self._send_information()
+
+    def _send_heartbeats(self) -> None:
+        ms = self._ms()
+        self._ap.heartbeat_send(_M.MAV_TYPE_QUADROTOR, _M.MAV_AUTOPILOT_PX4,
+                                _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | _M.MAV_MODE_FLAG_SAFETY_ARMED,
+                                PX4_CUSTOM_MODE_AUTO_LOITER, _M.MAV_STATE_ACTIVE)
+        self._log_sent(ms, "HEARTBEAT", self.autopilot_component)
+        self._gimbal.heartbeat_send(_M.MAV_TYPE_GIMBAL, _M.MAV_AUTOPILOT_INVALID, 0, 0, _M.MAV_STATE_ACTIVE)
+        self._log_sent(ms, "HEARTBEAT", self.gimbal_component)
+
+    def _send_attitude(self, obs: Observation) -> None:
+        a = obs.attitude
+        self._ap.attitude_send(a.time_boot_ms, a.roll_rad, a.pitch_rad, a.yaw_rad,
+                               a.rollspeed_rad_s, a.pitchspeed_rad_s, a.yawspeed_rad_s)
+        self._log_sent(a.time_boot_ms, "ATTITUDE", self.autopilot_component)
+
+    def _send_device_status(self, obs: Observation) -> None:
+        f = obs.gimbal.to_mavlink()
+        # target 0/0: broadcast, as a gimbal device publishes it; gimbal_device_id 0: the device is its own component.
+        self._gimbal.gimbal_device_attitude_status_send(
+            0, 0, f["time_boot_ms"], f["flags"], f["q"], f["angular_velocity_x"], f["angular_velocity_y"],
+            f["angular_velocity_z"], f["failure_flags"], f["delta_yaw"], f["delta_yaw_velocity"], 0)
+        self._log_sent(f["time_boot_ms"], "GIMBAL_DEVICE_ATTITUDE_STATUS", self.gimbal_component)
+
+    def _send_manager_status(self) -> None:
+        ms = self._ms()
+        self._ap.gimbal_manager_status_send(ms, self._manager_flags, self.gimbal_component,
+                                            *self.primary_control, *self.secondary_control)
+        self._log_sent(ms, "GIMBAL_MANAGER_STATUS", self.manager_component)
+
+    def _send_information(self) -> None:
+        ms = self._ms()
+        lim = self.backend.limits
+        lock = self.env.gimbal_params.mode == "lock"
+        cap = (_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_NEUTRAL | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_AXIS
+               | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_AXIS
+               | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW | _M.GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_INFINITE_YAW
+               | ((_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_LOCK | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK) if lock
+                  else (_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_FOLLOW | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_FOLLOW)))
+        self._ap.gimbal_manager_information_send(ms, cap, self.gimbal_component, lim.roll_min_rad, lim.roll_max_rad,
+                                                 lim.pitch_min_rad, lim.pitch_max_rad, lim.yaw_min_rad,
+                                                 lim.yaw_max_rad)
+        self._log_sent(ms, "GIMBAL_MANAGER_INFORMATION", self.manager_component)
+
+    def _ack(self, command: int, result: int, src: tuple[int, int]) -> None:
+        self._ap.command_ack_send(command, result, 0, 0, src[0], src[1])
+        self._log_sent(self._ms(), "COMMAND_ACK", self.manager_component)
+
+    # --- receiving -----------------------------------------------------------------------------------------
+    def _drain(self) -> tuple[int, int]:
+        """Handle everything the socket holds; (messages, client heartbeats among them)."""
+        n = heartbeats = 0
+        ours = {(self.system_id, self.autopilot_component), (self.system_id, self.gimbal_component)}
+        for _ in range(10000):  # bounded: a flood must not stall the step
+            try:
+                msg = self._conn.recv_match(blocking=False)
+            except Exception as e:  # noqa: BLE001 - a broken socket must not end the simulation
+                self._count("receive_error")
+                log.warning("simulator MAVLink endpoint: receive failed: %s", e)
+                break
+            if msg is None:
+                break
+            mtype = msg.get_type()
+            if mtype == "BAD_DATA":
+                self._count("bad_data")
+                continue
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if src in ours:
+                continue
+            n += 1
+            if not self.online:
+                self._count("dropped_offline")
+                continue
+            self._count(mtype)
+            if src not in self.clients:
+                self._event(f"heard {src[0]}/{src[1]} ({mtype})")
+            self.clients[src] = self.now_s()
+            if mtype == "HEARTBEAT":
+                heartbeats += 1
+            elif mtype == "COMMAND_LONG":
+                self._on_command(msg, src)
+            elif mtype == "GIMBAL_MANAGER_SET_PITCHYAW":
+                self._on_setpoint(msg, src)
+        return n, heartbeats
+
+    def _for_manager(self, msg) -> bool:
+        return (msg.target_system in (0, self.system_id)
+                and msg.target_component in (0, self.manager_component))
+
+    def _on_command(self, msg, src: tuple[int, int]) -> None:
+        if not self._for_manager(msg):
+            self._count("ignored_command_for_other")
+            return
+        cmd = msg.command
+        if cmd == _M.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
+            self._on_configure(msg, src)
+        elif cmd == _M.MAV_CMD_REQUEST_MESSAGE:
+            self._on_request_message(msg, src)
+        elif cmd == _M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._on_message_interval(msg, src)
+        else:
+            self._ack(cmd, _M.MAV_RESULT_UNSUPPORTED, src)
+
+    def _resolve(self, sysid: float, compid: float, current: tuple[int, int], src: tuple[int, int]):
+        """The controller a pair of configure parameters asks for, or None when they mean nothing."""
+        if not (math.isfinite(sysid) and math.isfinite(compid)):
+            return None
+        s, c = int(round(sysid)), int(round(compid))
+        if s == -1:
+            return current
+        if s == -2:  # "set itself in control": PX4 puts the autopilot (its missions) in control
+            return (self.system_id, self.autopilot_component)
+        if s == -3:  # "remove control if currently in control": only the controller itself can give it up
+            return (0, 0) if current == src else current
+        if 0 <= s <= 255 and 0 <= c <= 255:
+            return (s, c)
+        return None
+
+    def _on_configure(self, msg, src: tuple[int, int]) -> None:
+        cmd = msg.command
+        device = int(round(msg.param7)) if math.isfinite(msg.param7) else -1
+        primary = self._resolve(msg.param1, msg.param2, self.primary_control, src)
+        secondary = self._resolve(msg.param3, msg.param4, self.secondary_control, src)
+        if device not in (0, self.gimbal_component) or primary is None or secondary is None:
+            self._event(f"refused MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE from {src[0]}/{src[1]}: params "
+                        f"{[msg.param1, msg.param2, msg.param3, msg.param4, msg.param7]}")
+            self._ack(cmd, _M.MAV_RESULT_DENIED, src)
+            return
+        if primary != self.primary_control:
+            how = "released by" if primary == (0, 0) and src == self.primary_control else "set by"
+            self._event(f"primary control {self.primary_control[0]}/{self.primary_control[1]} -> "
+                        f"{primary[0]}/{primary[1]} ({how} {src[0]}/{src[1]})")
+        if secondary != self.secondary_control:
+            self._event(f"secondary control -> {secondary[0]}/{secondary[1]} (by {src[0]}/{src[1]})")
+        self.primary_control, self.secondary_control = primary, secondary
+        self._ack(cmd, _M.MAV_RESULT_ACCEPTED, src)
+        # The client confirms control with the first status after the ACK: send it now, not at the next 5 Hz tick.
+        self._send_manager_status()
+
+    def _on_request_message(self, msg, src: tuple[int, int]) -> None:
+        obs = self.backend.observation
+        mid = int(msg.param1) if math.isfinite(msg.param1) else -1
+        senders: dict[int, Callable[[], None]] = {
+            _M.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION: self._send_information,
+            _M.MAVLINK_MSG_ID_GIMBAL_MANAGER_STATUS: self._send_manager_status,
+            _M.MAVLINK_MSG_ID_ATTITUDE: lambda: self._send_attitude(obs),
+            _M.MAVLINK_MSG_ID_GIMBAL_DEVICE_ATTITUDE_STATUS: lambda: self._send_device_status(obs),
+            _M.MAVLINK_MSG_ID_HEARTBEAT: self._send_heartbeats,
+        }
+        send = senders.get(mid)
+        if send is None:
+            self._ack(msg.command, _M.MAV_RESULT_UNSUPPORTED, src)
+            return
+        self._ack(msg.command, _M.MAV_RESULT_ACCEPTED, src)
+        send()
+
+    def _on_message_interval(self, msg, src: tuple[int, int]) -> None:
+        stream = self._by_msg_id.get(int(msg.param1) if math.isfinite(msg.param1) else -1)
+        interval = msg.param2
+        if stream is None or not math.isfinite(interval):
+            self._ack(msg.command, _M.MAV_RESULT_UNSUPPORTED if stream is None else _M.MAV_RESULT_DENIED, src)
+            return
+        if interval < 0:
+            stream.period_us = 0  # -1: stop it
+        elif interval == 0:
+            stream.period_us = stream.default_us
+        else:
+            stream.period_us = max(1, int(round(interval)))
+        stream.due_us = 0  # takes effect at the next step
+        self._ack(msg.command, _M.MAV_RESULT_ACCEPTED, src)
+
+    def _on_setpoint(self, msg, src: tuple[int, int]) -> None:
+        """GIMBAL_MANAGER_SET_PITCHYAW from the primary controller to the simulated gimbal.
+
+        Flags: NEUTRAL (or RETRACT, which this gimbal cannot do) sends it to neutral. PITCH_LOCK: pitch relative to
+        the horizon (what a stabilised gimbal holds, and the client sends), forwarded as is with the yaw; without it
+        the angles are relative to the vehicle body (a follow setpoint, converted by the gimbal with the attitude of
+        that moment). Yaw relative to North (YAW_IN_EARTH_FRAME, or YAW_LOCK without YAW_IN_VEHICLE_FRAME) is turned
+        to the heading frame with the vehicle's yaw now, once: the gimbal then holds it relative to the heading. A
+        NaN angle keeps that axis' last setpoint; rates are ignored (no rate control), so a setpoint with both
+        angles NaN changes nothing (counted as ``ignored_rate_only``).
+        """
+        if not self._for_manager(msg):
+            self._count("ignored_setpoint_for_other")
+            return
+        if msg.gimbal_device_id not in (0, self.gimbal_component):
+            self._count("ignored_setpoint_other_device")
+            return
+        if src != self.primary_control:
+            self._count("ignored_setpoint_not_in_control")
+            return
+        flags = int(msg.flags)
+        pitch, yaw = float(msg.pitch), float(msg.yaw)
+        t = self.now_s()
+        if flags & _NEUTRAL_FLAGS:
+            self.backend.set_pitchyaw(0.0, 0.0, neutral=True)
+            self._target = (0.0, 0.0)
+            self._manager_flags = self._default_flags | _M.GIMBAL_MANAGER_FLAGS_NEUTRAL
+            self.setpoints.append(ReceivedSetpoint(t, src, flags, pitch, yaw, None, True))
+            return
+        if not (math.isfinite(pitch) or math.isfinite(yaw)):
+            self._count("ignored_rate_only")
+            return
+        if math.isfinite(yaw) and (flags & _M.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME or (
+                flags & _M.GIMBAL_MANAGER_FLAGS_YAW_LOCK and not flags & _M.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)):
+            yaw = _wrap(yaw - self.backend.observation.attitude.yaw_rad)
+        if self._target is None:
+            g = self.backend.observation.gimbal
+            self._target = (g.pitch_rad, g.yaw_rad)
+        pitch = pitch if math.isfinite(pitch) else self._target[0]
+        yaw = yaw if math.isfinite(yaw) else self._target[1]
+        self._target = (pitch, yaw)
+        if flags & _M.GIMBAL_MANAGER_FLAGS_PITCH_LOCK:
+            command = GimbalCommand.horizon(pitch, yaw)
+        else:
+            command = GimbalCommand.body(yaw, pitch)
+        self.backend.set_command(command)
+        self._manager_flags = flags
+        self.setpoints.append(ReceivedSetpoint(t, src, flags, float(msg.pitch), float(msg.yaw), command, False))
+
+
+__all__ = ["PX4_CUSTOM_MODE_AUTO_LOITER", "ReceivedSetpoint", "SimMavlinkEndpoint"]
