@@ -151,8 +151,8 @@ def format_table(result: PartitionBenchResult) -> str:
     head = (f"partition benchmark: window {result.window.width}x{result.window.height} px, overlap "
             f"{result.overlap:g}, occupancy {result.occupancy:g}, median of at least {result.repeats} runs "
             f"and {result.min_time_s:g} s each")
-    cols = f"{'mask':<14}{'size':>10}{'reference ms':>14}{'fast ms':>10}{'speedup':>9}{'fast+list ms':>14}{'windows':>9}" \
-           f"{'identical':>11}{'cover paper':>13}{'complete ms':>13}{'windows':>9}{'cover compl':>13}"
+    cols = f"{'mask':<14}{'size':>10}{'reference ms':>14}{'fast ms':>10}{'speedup':>9}{'fast+list ms':>14}" \
+           f"{'windows':>9}{'identical':>11}{'cover paper':>13}{'complete ms':>13}{'windows':>9}{'cover compl':>13}"
     lines = [head, cols, "-" * len(cols)]
     for name, m in result.masks.items():
         lines.append(
