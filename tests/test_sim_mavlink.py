@@ -72,12 +72,12 @@ def open_mavlink(env: SimEnv, *, endpoint_listens: bool = False, **client_kw):
     return ep, link, obs
 
 
-def scripted_run(mode: str, cfg: SimConfig, seconds: float = 3.0) -> dict:
+def scripted_run(mode: str, cfg: SimConfig, seconds: float = 3.0, *, ms_stamps: bool = True) -> dict:
     """Command SEQUENCE every step through the named link; per-step truth, setpoints and link states."""
     env = SimEnv(cfg)
     ep = None
     if mode == "inproc":
-        backend = SimGimbalBackend(env)
+        backend = SimGimbalBackend(env, ms_stamps=ms_stamps)
         obs = backend.reset()
         link = InprocGimbalLink(backend, latency_log_interval_s=0)
         step = backend.step
@@ -147,8 +147,10 @@ def test_backend_speaks_the_gimbal_protocol_and_applies_setpoints_at_the_next_st
 
     backend.set_pitchyaw(-0.3, 0.2)
     assert backend.pending == GimbalCommand.horizon(-0.3, 0.2)
-    backend.step()
+    obs = backend.step()
     assert backend.pending is None
+    # Stamps are time_boot_ms / 1000, as over MAVLink (here a whole millisecond anyway: 32 ms steps).
+    assert backend.gimbal_report().stamp_s == obs.gimbal.time_boot_ms * 1e-3 == backend.vehicle_attitude().stamp_s
     for _ in range(45):
         obs = backend.step()
     assert obs.gimbal.pitch_rad == pytest.approx(-0.3, abs=2e-3) and obs.gimbal.yaw_rad == pytest.approx(0.2, abs=2e-3)
@@ -194,20 +196,24 @@ def test_mavlink_runs_are_deterministic():
     assert a["sent"] == b["sent"]  # the same messages, in the same order, with the same stamps
 
 
-def test_default_clock_rounds_stamps_to_milliseconds_and_the_runs_differ_by_that_much_only():
+def test_default_clock_rounds_stamps_to_milliseconds_and_the_backend_rounds_them_alike():
     cfg = config(whole_ms=False)  # the default 1/120 s control period: steps end between milliseconds
-    inproc = scripted_run("inproc", cfg)
-    mav = scripted_run("mavlink", cfg)
-    d = differences(inproc, mav)
     with SimMavlinkEndpoint(SimEnv(cfg), f"udpout:127.0.0.1:{free_port()}") as ep:
         rounding_s = ep.stamp_rounding_s
     assert 1e-4 < rounding_s < 5e-4
-    # A sample labelled up to `rounding_s` off is read as the state that much earlier or later: the error is
-    # the angular rate times the rounding (twice: the label, and the interpolation across it), plus float32.
-    rate = float(inproc["rates"].max())
+    mav = scripted_run("mavlink", cfg)
+    # The backend labels its samples with time_boot_ms as the endpoint does: the same run, to float32.
+    d = differences(scripted_run("inproc", cfg), mav)
+    assert max(d.values()) < FLOAT32_TOL_RAD, d
+    # With exact stamps in-process, a sample labelled up to `rounding_s` off over MAVLink is read as the state that
+    # much earlier or later: the angular rate times the rounding (twice: the label, and the interpolation across
+    # it), plus float32. Small, but more than float32: what makes thresholded decisions differ in a long run.
+    exact = scripted_run("inproc", cfg, ms_stamps=False)
+    d = differences(exact, mav)
+    rate = float(exact["rates"].max())
     assert d["state_at"] < 2 * rate * rounding_s + FLOAT32_TOL_RAD, (d, rate)
     assert d["true_W_R_I"] < 2 * rate * rounding_s + FLOAT32_TOL_RAD, (d, rate)
-    assert d["state_at"] > 10 * FLOAT32_TOL_RAD  # it is the rounding, not float32, that shows here
+    assert d["state_at"] > 10 * FLOAT32_TOL_RAD and d["true_W_R_I"] > 10 * FLOAT32_TOL_RAD
 
 
 # --- the client against the endpoint ----------------------------------------------------------------------------

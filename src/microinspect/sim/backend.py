@@ -15,6 +15,13 @@ GIMBAL_DEVICE_ATTITUDE_STATUS quaternion ``V_R_Gt``), so the body <-> horizon co
 same code for the in-process and the MAVLink run. A setpoint is held until the next :meth:`SimGimbalBackend.step`,
 which applies it before it advances the simulation: a command computed from the frame of step k acts from step
 k + 1 on, whichever link carried it.
+
+Stamps are whole milliseconds by default, as MAVLink's ``time_boot_ms`` gives them (and a real autopilot): with
+the default 1/120 s control period a step ends between milliseconds, and a sample labelled up to 1/3 ms off is
+read as the state that much earlier or later. That is tiny (the angular rate times 1/3 ms), but a pipeline's
+thresholded decisions (settled or not, track lost or not) can turn it into a different run, so the in-process
+link sees the same labels the MAVLink client does and the two runs stay the same run (``ms_stamps=False``: the
+exact simulation time).
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ class SimGimbalBackend:
     Args:
         env: the simulation; the backend steps it (call :meth:`reset` / :meth:`step` here, not on the env, so that
             setpoints are applied and the newest observation is known).
+        ms_stamps: stamp the attitude and the gimbal report with ``time_boot_ms / 1000`` (what the MAVLink
+            endpoint sends) instead of the exact simulation time (see the module docstring).
 
     Attributes:
         limits: the gimbal's angle limits (pitch -135..45 deg relative to the horizon, yaw unlimited, reported as
@@ -49,10 +58,11 @@ class SimGimbalBackend:
         setpoints: the last 1000 setpoints received, ``(t_s, GimbalCommand, neutral)``.
     """
 
-    def __init__(self, env: SimEnv):
+    def __init__(self, env: SimEnv, *, ms_stamps: bool = True):
         if not isinstance(env, SimEnv):
             raise InputError(f"SimGimbalBackend needs a SimEnv, got {type(env).__name__}")
         self.env = env
+        self.ms_stamps = bool(ms_stamps)
         gp = env.gimbal_params
         self.limits = GimbalLimits(pitch_min_rad=float(gp.pitch_limits_rad[0]),
                                    pitch_max_rad=float(gp.pitch_limits_rad[1]),
@@ -63,6 +73,7 @@ class SimGimbalBackend:
         self._obs: Observation | None = None
         self._pending: GimbalCommand | None = None
         self._report: GimbalReport | None = None
+        self._attitude: VehicleAttitude | None = None
 
     # --- driving the simulation ----------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> Observation:
@@ -100,12 +111,16 @@ class SimGimbalBackend:
 
     def _set_obs(self, obs: Observation) -> None:
         self._obs = obs
-        g = obs.gimbal
+        g, a = obs.gimbal, obs.attitude
+        # `time_boot_ms * 1e-3` is the very expression the MAVLink client evaluates: the same float, bit for bit.
+        g_stamp = g.time_boot_ms * 1e-3 if self.ms_stamps else g.stamp_s
+        a_stamp = a.time_boot_ms * 1e-3 if self.ms_stamps else a.stamp_s
         # The sim report already is GIMBAL_DEVICE_ATTITUDE_STATUS with YAW_IN_VEHICLE_FRAME (sim/gimbal.py); this is
         # the same data in the links' type, built once per step so that repeated polls see one object.
-        self._report = GimbalReport(g.stamp_s, g.quat_wxyz, "vehicle", g.angular_velocity_rad_s,
+        self._report = GimbalReport(g_stamp, g.quat_wxyz, "vehicle", g.angular_velocity_rad_s,
                                     delta_yaw_rad=g.delta_yaw_rad, delta_yaw_velocity_rad_s=g.delta_yaw_velocity_rad_s,
                                     flags=g.flags, source="sim")
+        self._attitude = VehicleAttitude(a_stamp, a.roll_rad, a.pitch_rad, a.yaw_rad)
 
     @property
     def observation(self) -> Observation | None:
@@ -126,7 +141,7 @@ class SimGimbalBackend:
         """The vehicle's attitude at the end of the last step (MAVLink ATTITUDE: NED, FRD), None when offline."""
         if not self.online or self._obs is None:
             return None
-        return self._obs.attitude.to_protocol()
+        return self._attitude
 
     def gimbal_report(self) -> GimbalReport | None:
         """The gimbal's report at the end of the last step (``V_R_Gt``, yaw in the vehicle frame), None offline."""

@@ -46,13 +46,14 @@ that connecting and reconnecting work at any instant without moving the simulati
 pump is applied by the next step, like one that arrives between steps; so is a command in the in-process run
 (:class:`~microinspect.sim.backend.SimGimbalBackend`), which makes the two runs see the same gimbal.
 
-Time stamps: ``time_boot_ms`` is whole milliseconds. When every step ends on a whole millisecond (a control period
-of whole milliseconds, e.g. ``physics_dt_s=0.002, control_decimation=4``) the client's stamps equal the
-simulation's and a MAVLink run matches the in-process one to float32 (tests/test_sim_mavlink.py: ~1e-7 rad). With
-the default 1/120 s control period a step's time is rounded by up to 1/3 ms
-(:attr:`SimMavlinkEndpoint.stamp_rounding_s`), so the client reads every sample as the state up to 1/3 ms
-earlier or later: the difference is the angular rate times that, e.g. ~1e-3 rad in ``state_at`` while the gimbal
-slews at 2-3 rad/s and ~2e-4 rad in the true pointing.
+Time stamps: ``time_boot_ms`` is whole milliseconds, and with the default 1/120 s control period a step ends
+between milliseconds (rounded by up to 1/3 ms, :attr:`SimMavlinkEndpoint.stamp_rounding_s`), so the client reads
+each sample as the state up to 1/3 ms earlier or later: ~1e-3 rad in ``state_at`` while the gimbal slews at
+2-3 rad/s, ~2e-4 rad in the true pointing. Small, but enough for a pipeline's thresholded decisions to make it a
+different run (a trap-scene sweep: 97 % against 91 % captured coverage). The backend therefore stamps the
+in-process run's samples the same way (``SimGimbalBackend(ms_stamps=True)``, the default), and the two runs match
+to float32 (~1e-7 rad, tests/test_sim_mavlink.py) with any control period; with a control period of whole
+milliseconds (e.g. ``physics_dt_s=0.002, control_decimation=4``) the rounding disappears altogether.
 
 Link loss: :meth:`SimMavlinkEndpoint.pause` (simulated seconds) or ``online = False`` stop all traffic both ways
 (nothing is sent, what arrives is discarded) while the simulation goes on, so the client's timeouts (on the
