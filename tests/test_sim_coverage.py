@@ -196,8 +196,13 @@ def test_surface_points_lie_on_the_plane_and_areas_sum_to_its_area(K_nav, rng):
     mask[r0:r1, c0:c1] = True
     depth[200, 300] = np.nan  # holes in the depth are dropped, not crashed on
     depth[201, 300] = 0.0
-    pts, area = surface_points_W(depth, mask, K_nav, W_T_N, return_area=True)
+    pts, area = surface_points_W(depth, mask, K_nav, W_T_N, return_area=True, max_slant=5.0)
     assert pts.shape == (mask.sum() - 2, 3) and area.shape == (len(pts),)
+    # By default grazing pixels (here up to ~73 deg incidence) count as seen at 60 deg at most.
+    _, capped = surface_points_W(depth, mask, K_nav, W_T_N, return_area=True)
+    d_px = (W_T_N.inverse() @ pts)[:, 2]
+    fronto_px = d_px**2 / (K_nav.fx * K_nav.fy)
+    assert np.all(capped <= 2.0 * fronto_px + 1e-15) and capped.sum() < area.sum()
     p_F = (W_T_N @ N_T_F).inverse() @ pts
     assert np.abs(p_F[:, 2] - D).max() < 1e-9
     # Analytic area: the quadrilateral where the rays through the mask's outer pixel corners meet the plane.
@@ -210,7 +215,7 @@ def test_surface_points_lie_on_the_plane_and_areas_sum_to_its_area(K_nav, rng):
     fronto = (depth[mask & np.isfinite(depth) & (depth > 0)] ** 2 / (K_nav.fx * K_nav.fy)).sum()
     assert quad_area > 1.2 * fronto  # the slant matters, so the test above could fail
     # A stride keeps every stride-th pixel and scales the areas to keep the total.
-    pts3, area3 = surface_points_W(depth, mask, K_nav, W_T_N, stride=3, return_area=True)
+    pts3, area3 = surface_points_W(depth, mask, K_nav, W_T_N, stride=3, return_area=True, max_slant=5.0)
     assert len(pts3) == pytest.approx(len(pts) / 9, rel=0.02)
     assert area3.sum() == pytest.approx(quad_area, rel=0.03)
 

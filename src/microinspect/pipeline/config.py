@@ -34,7 +34,9 @@ class PartitionConfig(_Model):
 
 class SettleConfig(_Model):
     angle_tol_deg: float = Field(0.1, gt=0.0, description="capture when the inspection axis is this close to the setpoint")
-    rate_tol_deg_s: float = Field(2.0, gt=0.0, description="... and the gimbal turns slower than this (sharp image)")
+    rate_tol_deg_s: float = Field(
+        1.0, gt=0.0, description="... and the gimbal turns slower than this: at 1 deg/s a 10 ms exposure smears 1 px at 12 deg HFOV"
+    )
     hold_s: float = Field(0.0, ge=0.0, description="settled for at least this long before capturing")
 
 

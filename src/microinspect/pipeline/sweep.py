@@ -175,7 +175,7 @@ class SweepExecutor:
         self._mask0: np.ndarray | None = None
         self._box0: tuple[float, float, float, float] | None = None
         self._covered0: np.ndarray | None = None
-        self._offset = (0.0, 0.0, 1.0)  # du, dv, scale of the tracked box since partitioning
+        self._offset = (0.0, 0.0, 1.0, 0.0)  # du, dv, scale, rotation of the tracked surface since partitioning
         self._last_setpoint: GimbalAngles | None = None
         self._last_depth: float | None = None
         self._partition_seq: int | None = None
@@ -191,18 +191,27 @@ class SweepExecutor:
         self.events.append(ev)
         log.log(level, "t=%.3f %s: %s", out.stamp_s, kind, message)
 
-    def _to_current(self, uv0) -> np.ndarray:
-        """Partition-frame pixels (N, 2) to the current frame with the tracked offset and scale."""
-        du, dv, s = self._offset
+    def _similarity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tracked similarity from the partition frame to the current one: ``uv = A @ uv0 + b``.
+
+        ``uv = c0 + (du, dv) + scale R(rotation) (uv0 - c0)`` with ``c0`` the tracked box's centre at partitioning
+        (the tracker's convention, :class:`~microinspect.pipeline.protocols.TrackResult`).
+        """
+        du, dv, s, rot = self._offset
         x, y, w, h = self._box0
-        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
-        return c0 + np.array([du, dv]) + s * (np.asarray(uv0, dtype=float) - c0)
+        c0 = np.array([x + w / 2.0, y + h / 2.0])
+        c, si = math.cos(rot), math.sin(rot)
+        A = s * np.array([[c, -si], [si, c]])
+        return A, c0 + np.array([du, dv]) - A @ c0
+
+    def _to_current(self, uv0) -> np.ndarray:
+        """Partition-frame pixels (2,) or (N, 2) to the current frame with the tracked similarity."""
+        A, b = self._similarity()
+        return np.asarray(uv0, dtype=float) @ A.T + b
 
     def _to_partition(self, uv) -> np.ndarray:
-        du, dv, s = self._offset
-        x, y, w, h = self._box0
-        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
-        return c0 + (np.asarray(uv, dtype=float) - c0 - np.array([du, dv])) / s
+        A, b = self._similarity()
+        return (np.asarray(uv, dtype=float) - b) @ np.linalg.inv(A).T
 
     # ------------------------------------------------------------------------------------------------------------
     def step(self, frame: NavFrame) -> StepOutput:
@@ -264,7 +273,7 @@ class SweepExecutor:
         self.queue = deque(self.tasks)
         self._mask0 = mask
         self._box0 = _box_xywh(seg.bbox)
-        self._offset = (0.0, 0.0, 1.0)
+        self._offset = (0.0, 0.0, 1.0, 0.0)
         self._covered0 = self._carry_covered(mask.shape) if self._covered0 is not None else np.zeros(mask.shape, bool)
         if self.tracker is not None:
             self.tracker.init(frame.rgb, self._box0)
@@ -281,11 +290,8 @@ class SweepExecutor:
         """The covered map moved from the last partition frame into the current one (tracked offset/scale)."""
         if self._covered0 is None or self._box0 is None:
             return np.zeros(shape, bool)
-        du, dv, s = self._offset
-        x, y, w, h = self._box0
-        c0 = np.array([x + (w - 1) / 2.0, y + (h - 1) / 2.0])
-        # current = c0 + d + s (p - c0)  ->  affine [s, 0, (1 - s) c0 + d]
-        M = np.array([[s, 0.0, (1 - s) * c0[0] + du], [0.0, s, (1 - s) * c0[1] + dv]])
+        A, b = self._similarity()
+        M = np.hstack([A, b[:, None]])
         warped = cv2.warpAffine(self._covered0.astype(np.uint8), M, (shape[1], shape[0]), flags=cv2.INTER_NEAREST)
         return warped.astype(bool)
 
@@ -325,7 +331,7 @@ class SweepExecutor:
                 self._event(out, "track_lost", f"{tr.reason or 'tracker failed'}; re-partitioning", logging.WARNING)
                 self._lost_track()
                 return
-            self._offset = (tr.du, tr.dv, tr.scale)
+            self._offset = (tr.du, tr.dv, tr.scale, getattr(tr, "rotation_rad", 0.0))
         if self._work_on_task(frame, out):
             # The window was captured or given up: start on the next one in this same frame.
             self._work_on_task(frame, out)

@@ -68,8 +68,17 @@ def _valid_depth(d: np.ndarray) -> np.ndarray:
         return np.isfinite(d) & (d > 0)
 
 
+#: Largest slant factor (area over the fronto-parallel area) a pixel's footprint counts with: 2, i.e. surfaces
+#: seen at more than 60 deg incidence count as at 60 deg. A surface seen nearly edge-on gives unreliable areas:
+#: uncapped, a one-pixel strip along the top of a car door, which the navigation camera sees edge-on from above and
+#: the inspection camera below it cannot see at all, weighed 13% of the car.
+MAX_SLANT_FACTOR = 2.0
+#: Beyond this slant factor the central differences straddle a depth edge: the pixel counts as fronto-parallel.
+_EDGE_SLANT_FACTOR = 5.0
+
+
 def surface_points_W(depth_m, target_mask, K_nav: Intrinsics, W_T_N: RigidTransform, stride: int = 1, *,
-                     return_area: bool = False):
+                     return_area: bool = False, max_slant: float = MAX_SLANT_FACTOR):
     """The target surface as points in W, from the navigation view's ground-truth depth and segmentation.
 
     Args:
@@ -84,8 +93,8 @@ def surface_points_W(depth_m, target_mask, K_nav: Intrinsics, W_T_N: RigidTransf
         points_W (P, 3), metres, in row-major pixel order; with ``return_area`` also area_m2 (P,): the area of
         the pixel's footprint on the surface, ``|dP/du x dP/dv| * stride**2`` from central differences of the
         back-projected depth (exact for a plane, including its slant), falling back to the fronto-parallel
-        ``d^2 / (fx fy) * stride**2`` where a neighbour is off the mask or the slant factor would exceed 5
-        (depth edges). An empty mask gives zero points: a normal event, not an error.
+        ``d^2 / (fx fy) * stride**2`` where a neighbour is off the mask or the slant factor exceeds 5
+        (a depth edge), and clipped at ``max_slant`` times that (grazing views, :data:`MAX_SLANT_FACTOR`). An empty mask gives zero points: a normal event, not an error.
     """
     K_nav = _check_intrinsics(K_nav, "K_nav")
     W_T_N = _check_transform(W_T_N, "W_T_N")
@@ -124,8 +133,8 @@ def surface_points_W(depth_m, target_mask, K_nav: Intrinsics, W_T_N: RigidTransf
         with np.errstate(invalid="ignore"):
             cross = np.cross((pr - pl) / 2, (pd - pu) / 2)
             a = np.linalg.norm(cross, axis=1)
-        ok = okr & okl & okd & oku & np.isfinite(a) & (a <= 5.0 * fronto[inner])
-        area_inner = np.where(ok, a, fronto[inner])
+        ok = okr & okl & okd & oku & np.isfinite(a) & (a <= _EDGE_SLANT_FACTOR * fronto[inner])
+        area_inner = np.where(ok, np.minimum(a, max_slant * fronto[inner]), fronto[inner])
         area[inner] = np.maximum(area_inner, fronto[inner])  # a footprint is never smaller than fronto-parallel
     return points_W, area * stride**2
 

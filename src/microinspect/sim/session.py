@@ -214,10 +214,15 @@ def _make_components(spec: RunSpec, env: SimEnv):
         seg_params.setdefault("depth_range_m", scene.depth_range_m)
     segmentor = registry.create("segmentor", cfg.segmentor.name, **seg_params)
     tracker = registry.create("tracker", cfg.tracker.name, **cfg.tracker.params) if cfg.feedback else None
-    det_params = dict(cfg.detector.params)
-    if cfg.detector.name == "blob" and "preset" not in det_params:
-        det_params["preset"] = spec.scene  # the blob detector's settings tuned for each simulated scene
-    detector = registry.create("detector", cfg.detector.name, **det_params) if cfg.detect else None
+    detector = None
+    if cfg.detect:
+        if cfg.detector.name == "blob" and "preset" not in cfg.detector.params:
+            from microinspect.perception.detectors import BlobDetector
+
+            # The blob detector's settings tuned for each simulated scene, gated on the scene's surface colour.
+            detector = BlobDetector.from_scene(scene, **cfg.detector.params)
+        else:
+            detector = registry.create("detector", cfg.detector.name, **cfg.detector.params)
     return segmentor, tracker, detector
 
 
@@ -358,6 +363,7 @@ def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTrut
         "disturbances": [d.model_dump(mode="json") for d in spec.disturbances],
         "calibration": "simulator truth" if spec.calibration is None else "given",
         "captured_coverage": round(truth.captured.fraction, 5) if truth.captured else 0.0,
+        "captured_coverage_points": round(float(np.mean(truth.captured.visited)), 5) if truth.captured else 0.0,
         "footprint_coverage": round(truth.footprint.fraction, 5) if truth.footprint else 0.0,
         "captures": len(ex.captures),
         "sharp_captures": int(sum(c.sharp for c in ct)),
