@@ -154,11 +154,11 @@ def test_start_pose_faces_target_at_stand_off_in_free_space(built):
     for v in dirs:
         dist = mujoco.mj_ray(model, data, scene.start_position_W, v, None, 1, -1, gid)
         assert dist < 0 or dist > 0.8, f"{model.geom(int(gid[0])).name} is {dist:.2f} m from the start point"
-    # Looking along the heading from the start hits the target surface first.
-    fwd = np.array([math.cos(scene.start_yaw_rad), math.sin(scene.start_yaw_rad), 0.0])
+    # Looking from the start towards the target's centre hits the target surface first, at the stand-off.
+    fwd = d / np.linalg.norm(d)
     dist = mujoco.mj_ray(model, data, scene.start_position_W, fwd, None, 1, -1, gid)
     assert model.geom(int(gid[0])).name in scene.target_geoms
-    assert dist == pytest.approx(STAND_OFF_M[scene.name], abs=0.1)
+    assert dist * math.hypot(fwd[0], fwd[1]) == pytest.approx(STAND_OFF_M[scene.name], abs=0.1)
 
 
 def test_micro_targets_visible_from_stand_off_and_just_proud_of_the_surface(built):

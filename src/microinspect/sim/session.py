@@ -271,7 +271,10 @@ class _Link:
     def close(self) -> None:
         try:
             if self.link is not None:
-                self.link.close()
+                if self.endpoint is not None:
+                    self.link.close(pump=self.endpoint.pump)  # the endpoint must answer the release
+                else:
+                    self.link.close()
         finally:
             if self.endpoint is not None:
                 self.endpoint.close()
