@@ -216,3 +216,10 @@ def test_offset_model_uses_the_exact_solver(real_model):
     for c in ex.captures[:5]:
         uv_I = real_model.nav_to_ins(c.center_uv, c.depth_m, gimbal_rotation(c.setpoint.pan_rad, c.setpoint.tilt_rad))
         np.testing.assert_allclose(uv_I, real_model.K_ins.principal_point, atol=0.01)
+
+
+def test_open_loop_runs_one_sweep(ideal_model):
+    ex = SweepExecutor(ideal_model, PipelineConfig(feedback=False, max_sweeps=3), FakeSegmentor(_mask()), None,
+                       FakeLink(), _capture)
+    _run(ex, 5000)
+    assert ex.done and ex.sweeps_done == 1 and ex.partitions == 1

@@ -9,7 +9,7 @@ robot's clock; the inspection frame is captured as soon as the gimbal has settle
 dwell early. A window whose capture failed is revisited at the end of the sweep, and the executor keeps a map of
 what its captures covered on the tracked surface, so the next sweep partitions only the gaps left by wobble.
 
-``feedback=False`` reproduces the paper's open-loop baseline: no tracker, window centres and their angles fixed at
+``feedback=False`` reproduces the paper's open-loop baseline: one sweep, no tracker, window centres and their angles fixed at
 partition time.
 
 Everything abnormal that can happen in flight (no surface, no valid depth, a lost track, no gimbal report, a lost
@@ -440,6 +440,12 @@ class SweepExecutor:
         self.sweeps_done += 1
         captured = sum(t.status == "captured" for t in self.tasks)
         self._event(out, "sweep_done", f"sweep {self.sweeps_done - 1} done: {captured}/{len(self.tasks)} windows captured")
+        if self.tracker is None and self.sweeps_done < self.config.max_sweeps:
+            # Open loop has no tracked coverage map to carry into a new frame: a second sweep would only repeat
+            # the first (the paper's baseline is one sweep).
+            self._event(out, "complete", "open loop: one sweep (no tracked coverage map for a gap sweep)")
+            self.phase = Phase.DONE
+            return
         self.phase = Phase.DONE if self.sweeps_done >= self.config.max_sweeps else Phase.ACQUIRE
 
     def _lost_track(self) -> None:
