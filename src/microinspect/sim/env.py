@@ -127,6 +127,9 @@ class SimConfig(_Model):
     seed: int = Field(0, ge=0, description="seed of the noise (GPS, IMU, wind); reset(seed=...) overrides it")
     gps_noise_m: float = Field(0.0, ge=0.0, le=10.0, description="GPS position noise sigma per axis, metres")
     gps_rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="GPS fix rate")
+    height_source: Literal["baro", "gps"] = Field(
+        "baro", description="height reference of the estimator: 'baro' as PX4's EKF2 by default (GPS noise then "
+                            "acts horizontally), or 'gps' (the noise acts in 3-D)")
     physics_dt_s: float = Field(1.0 / 360.0, ge=0.0002, le=0.004, description="MuJoCo time step (2.8 ms)")
     control_decimation: int = Field(3, ge=1, le=20, description="physics steps per control/estimator step (120 Hz)")
     step_s: float | None = Field(None, gt=0.0, le=10.0, description="time one step() advances; default 1/nav_rate_hz")
@@ -418,7 +421,8 @@ class SimEnv:
         self._last_target = self._servo.update(0.0, 0.0, 0.0, np.zeros(3))
         self.world.reset_state(start, yaw, self._last_target)
         self._controller.reset()
-        self._est = GpsImuEstimator(cfg.gps_noise_m, np.random.default_rng(est_ss), gps_rate_hz=cfg.gps_rate_hz)
+        self._est = GpsImuEstimator(cfg.gps_noise_m, np.random.default_rng(est_ss), gps_rate_hz=cfg.gps_rate_hz,
+                                    height_source=cfg.height_source)
         self._est.reset(start, np.zeros(3), t=0.0, settled=True, dt=self.control_dt_s)
         self._dist = DisturbanceSchedule(
             ForceDisturbance(tuple(d.force_N), d.frame, d.start_s, d.duration_s) for d in cfg.disturbances)
