@@ -137,8 +137,28 @@ class _Truth:
                                          return_area=True)
             self.footprint = FootprintCoverage(pts, area)
             self.captured = CapturedCoverage(pts, area)
-            ids = gt.nav_micro_ids
-            self.present = {int(i) for i in np.unique(ids[ids >= 0])} if ids is not None else set()
+            self.present = self._on_surface(gt)
+
+    def _on_surface(self, gt) -> set[int]:
+        """Micro-targets on the surface the sweep covers: their centre projects into the first partition's true
+        target-surface mask (within a pixel) and nothing nearer hides it. (Most are sub-pixel in the navigation
+        view, so counting the pixels they cover there would miss them.)"""
+        targets = gt.scene.micro_targets
+        if not targets:
+            return set()
+        p_N = gt.W_T_N.inverse().apply(np.array([t.position_W for t in targets]))
+        uv = self.K_nav.project(p_N)
+        mask = cv2.dilate(gt.nav_target_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        out = set()
+        for i, ((u, v), z) in enumerate(zip(uv, p_N[:, 2])):
+            if not (np.isfinite(u) and np.isfinite(v)):
+                continue
+            iu, iv = int(round(u)), int(round(v))
+            if 0 <= iv < mask.shape[0] and 0 <= iu < mask.shape[1] and mask[iv, iu]:
+                d = gt.nav_depth_m[max(iv - 1, 0):iv + 2, max(iu - 1, 0):iu + 2]
+                if np.isfinite(d).any() and z <= np.nanmax(np.where(np.isfinite(d), d, np.nan)) + 0.05:
+                    out.add(i)
+        return out
 
     def camera_rate_rad_s(self) -> float:
         """The inspection camera's true angular speed in the world now (MuJoCo's velocity of the camera)."""
@@ -192,12 +212,17 @@ class _Truth:
             uvd = K_depth.project(p_I[inside])
             ij = np.clip(np.round(uvd).astype(int), 0, [K_depth.width - 1, K_depth.height - 1])
             visible[inside] = p_I[inside, 2] <= depth_I[ij[:, 1], ij[:, 0]] + 0.05
+        # A detection finds a target when its box touches the target's projected extent (a disc of the target's
+        # size around its centre, plus 2 px): a detector may box only part of a long caterpillar or scratch.
+        size = np.array([t.size_m for t in targets])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            radius = np.where(p_I[:, 2] > 0, 0.5 * size * self.K_ins.fx / p_I[:, 2], 0.0) + 2.0
         found, false = [], 0
         for det in rec.detections:
             x0, y0, x1, y1 = det.bbox
-            m = max(4.0, 0.25 * max(x1 - x0, y1 - y0))
-            hit = np.nonzero(visible & (uv[:, 0] >= x0 - m) & (uv[:, 0] <= x1 + m)
-                             & (uv[:, 1] >= y0 - m) & (uv[:, 1] <= y1 + m))[0]
+            dx = np.maximum(np.maximum(x0 - uv[:, 0], uv[:, 0] - x1), 0.0)
+            dy = np.maximum(np.maximum(y0 - uv[:, 1], uv[:, 1] - y1), 0.0)
+            hit = np.nonzero(visible & (np.hypot(dx, dy) <= radius))[0]
             if hit.size:
                 found.extend(int(i) for i in hit)
             else:
