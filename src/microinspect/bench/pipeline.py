@@ -4,7 +4,7 @@ One pipeline step on a navigation frame during a sweep is: tracker update -> win
 depth -> kinematics and pointing -> gimbal command (and the gimbal state lookup for the settle test). The frames
 are rendered by the simulator first (tree scene, GPS noise so that the view moves); only the step is timed, on
 one core. The parts are timed separately on the same frames, and the step is run with each tracker so the table
-compares the default (Median Flow) against the alternatives in the same run. Goal: under 3 ms at 640x480.
+compares the default (sparse flow) against Median Flow (the paper's) and KCF in the same run. Goal: under 3 ms at 640x480.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _frames(n: int, seed: int):
         env.close()
 
 
-def run_pipeline_bench(n_frames: int = 90, seed: int = 0, trackers=("medianflow", "flow", "kcf")) -> PipelineBenchResult:
+def run_pipeline_bench(n_frames: int = 90, seed: int = 0, trackers=("flow", "medianflow", "kcf")) -> PipelineBenchResult:
     """Time the sweep executor's per-frame step on pre-rendered frames (see the module docstring)."""
     import cv2
 
@@ -91,11 +91,11 @@ def run_pipeline_bench(n_frames: int = 90, seed: int = 0, trackers=("medianflow"
     seg = registry.create("segmentor", "color", hsv_range=scene.hsv_range, depth_range_m=scene.depth_range_m)
     surface = seg.segment(f0)
     x0, y0, x1, y1 = surface.bbox
-    tr = registry.create("tracker", "medianflow")
+    tr = registry.create("tracker", "flow")
     tr.init(f0.rgb, (x0, y0, x1 - x0, y1 - y0))
     cu, cv_ = (x0 + x1) / 2, (y0 + y1) / 2
     box = (cu - 19, cv_ - 10.5, cu + 19, cv_ + 10.5)
-    parts = {"tracker_medianflow": [], "window_depth": [], "pointing": []}
+    parts = {"tracker_flow": [], "window_depth": [], "pointing": []}
     for f in frames[1:]:
         t0 = time.perf_counter()
         tr.update(f.rgb)
@@ -104,7 +104,7 @@ def run_pipeline_bench(n_frames: int = 90, seed: int = 0, trackers=("medianflow"
         t2 = time.perf_counter()
         point_at(model, (cu, cv_), wd.depth_m or 3.0)
         t3 = time.perf_counter()
-        parts["tracker_medianflow"].append(t1 - t0)
+        parts["tracker_flow"].append(t1 - t0)
         parts["window_depth"].append(t2 - t1)
         parts["pointing"].append(t3 - t2)
     parts_ms = {k: round(float(np.median(v)) * 1e3, 3) for k, v in parts.items()}

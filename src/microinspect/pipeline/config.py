@@ -49,7 +49,10 @@ class PipelineConfig(_Model):
     """The whole pipeline configuration."""
 
     segmentor: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="color"))
-    tracker: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="medianflow"))
+    # The paper tracks with Median Flow ("medianflow", still one line away). Sparse flow with a RANSAC similarity
+    # ("flow") is the default: in the simulator Median Flow's box drifted ~3.5 px (1.1 deg) during a still hover
+    # in front of the car, and sparse flow also measures the in-plane rotation a rolling drone causes.
+    tracker: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="flow"))
     detector: ComponentConfig = Field(default_factory=lambda: ComponentConfig(name="blob"))
     partition: PartitionConfig = Field(default_factory=PartitionConfig)
     settle: SettleConfig = Field(default_factory=SettleConfig)

@@ -127,9 +127,9 @@ class SimConfig(_Model):
     seed: int = Field(0, ge=0, description="seed of the noise (GPS, IMU, wind); reset(seed=...) overrides it")
     gps_noise_m: float = Field(0.0, ge=0.0, le=10.0, description="GPS position noise sigma per axis, metres")
     gps_rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="GPS fix rate")
-    height_source: Literal["baro", "gps"] = Field(
-        "baro", description="height reference of the estimator: 'baro' as PX4's EKF2 by default (GPS noise then "
-                            "acts horizontally), or 'gps' (the noise acts in 3-D)")
+    height_source: Literal["gps", "baro"] = Field(
+        "gps", description="height source of the estimator: 'gps' (the GPS noise acts per axis, in 3-D, as in the "
+                           "paper's noise study) or 'baro' (a barometer holds the height; the noise acts horizontally)")
     physics_dt_s: float = Field(1.0 / 360.0, ge=0.0002, le=0.004, description="MuJoCo time step (2.8 ms)")
     control_decimation: int = Field(3, ge=1, le=20, description="physics steps per control/estimator step (120 Hz)")
     step_s: float | None = Field(None, gt=0.0, le=10.0, description="time one step() advances; default 1/nav_rate_hz")

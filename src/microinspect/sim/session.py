@@ -11,7 +11,8 @@ run (:mod:`microinspect.sim.coverage`):
 * captured coverage (stricter): a point counts only when it lies inside a captured inspection frame that was sharp
   (the camera turned less than ``blur_px`` inspection pixels during a ``exposure_s`` exposure) and is not occluded;
 * the true pointing error of each capture: the angle between the true inspection axis and the window's target
-  point (the surface point hit by the navigation ray through the window centre at partition time);
+  point (the navigation ray through the window centre at partition time, at the median true depth of the target
+  surface inside the window);
 * micro-targets on the swept surface (seen by the navigation camera at the first partitioning) against those a
   capture's detections found (a detection box, grown by a margin, holding the target's true projection).
 """
@@ -190,13 +191,25 @@ class _Truth:
         sharp = rate <= sharp_rate
         depth_I, K_depth = self.env.render_inspection_depth(0.25)
         rec_c = self.captured.add_capture(gt.W_T_I, self.K_ins, depth_I, sharp, K_depth=K_depth)
-        part = self.partitions[-1]
-        target_W = nav_ray_hit_W(rec.window.center_uv, part["depth"], self.K_nav, part["W_T_N"])
+        target_W = self.window_target_W(rec.window)
         err = true_pointing_error_rad(gt.W_T_I, target_W)
         found, false = self._match(rec, gt, depth_I, K_depth)
         if sharp:
             self.found |= set(found)
         return CaptureTruth(err, rate, sharp, rec_c.n_visible, rec_c.n_new, found, false)
+
+    def window_target_W(self, window) -> np.ndarray:
+        """The surface point a window aims at, in W: the navigation ray through its centre at partition time, at
+        the median true depth of the true target surface inside the window (the centre pixel alone may fall on
+        the background behind a window that straddles the surface's edge)."""
+        part = self.partitions[-1]
+        d, m = part["depth"], part["mask"]
+        y0, y1 = max(window.y0, 0), min(window.y1, d.shape[0])
+        x0, x1 = max(window.x0, 0), min(window.x1, d.shape[1])
+        sel = d[y0:y1, x0:x1][m[y0:y1, x0:x1] & np.isfinite(d[y0:y1, x0:x1])]
+        if sel.size == 0:
+            return nav_ray_hit_W(window.center_uv, d, self.K_nav, part["W_T_N"])
+        return part["W_T_N"].apply(self.K_nav.backproject(window.center_uv, float(np.median(sel))))
 
     def _match(self, rec: CaptureRecord, gt, depth_I, K_depth) -> tuple[list[int], int]:
         targets = gt.scene.micro_targets

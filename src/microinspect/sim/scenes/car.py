@@ -4,7 +4,7 @@ rust spots) on the side that faces the drone.
 Layout (W: z up, z = 0 is ground level): the car's long axis is y (4.4 m, front towards +y), its left side is the
 plane x = -0.9 facing the drone, its roof at ~1.45 m. The painted panels (lower body and cabin pillars/roof) are
 target surface; windows, tyres, rims, bumpers, lights, mirrors and door seams are not. The drone starts 3 m from
-the side (x = -3.9), 1.0 m above the ground (just above the belt line), looking along +x. A concrete wall
+the side (x = -3.9), 1.5 m above the ground (level with the roof), looking along +x. A concrete wall
 behind the car and a few traffic cones are clutter. The paint is a saturated blue (OpenCV H ~110, S > 140): the
 only such colour in the scene (the world's sky gradient reaches S ~100 at the top of the navigation view, and it
 has no depth).
@@ -35,10 +35,11 @@ ARCH_R_M = 0.365
 HANDLES_Y = (-0.25, 0.85)
 HANDLE_Z = 0.78
 STAND_OFF_M = 3.0
-# Above the belt line (0.88 m): the gimbal hangs ~0.1 m below the body origin and the navigation camera sits
-# ~0.25 m above the gimbal, so at 0.8 m the top of the doors lay between them: the navigation camera saw it from
-# above and the inspection camera, from below, could not see it at all.
-DRONE_HEIGHT_M = 1.0
+# Level with the roof, above the belt line (0.88 m): the gimbal hangs ~0.1 m below the body origin and the
+# navigation camera sits ~0.25 m above the gimbal, so at 0.8 m the top of the doors lay between them (the navigation
+# camera saw it from above, the inspection camera from below could not see it at all); and with 1 m of GPS noise
+# in height the drone wobbles up to ~1 m vertically, which at 1 m above the ground ends in the grass.
+DRONE_HEIGHT_M = 1.5
 #: Blue paint in OpenCV HSV: H ~108-112, S >= ~150 in light and shade; windows and tyres are near-neutral dark,
 #: the ground and wall grey, the cones orange.
 HSV_RANGE = ((98, 140, 60), (122, 255, 255))
