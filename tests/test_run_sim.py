@@ -23,6 +23,11 @@ def test_trap_sweep_end_to_end(tmp_path):
     assert s["true_error_mean_deg"] < 0.3
     assert (tmp_path / "run" / "summary.json").exists() and (tmp_path / "run" / "overview.png").exists()
     assert len(list((tmp_path / "run" / "captures").glob("*.png"))) == s["captures"]
+    # Detections are back-projected onto the surface: about the window's distance in front of the nav camera.
+    dets = [(d, c) for c in r.captures for d in c.detections]
+    assert dets and s["micro_targets_found"] > 0
+    for d, c in dets:
+        assert d.p_N is not None and abs(d.p_N[2] - c.depth_m) < 0.2
 
 
 def test_open_loop_run_and_cli(tmp_path, capsys):

@@ -38,6 +38,7 @@ from microinspect.pipeline.protocols import (
     Detection, GimbalLink, GimbalState, InspectionFrame, MicroDetector, NavFrame, SurfaceMask, SurfaceSegmentor,
     SurfaceTracker,
 )
+from microinspect.perception.detectors import back_project, depth_along_ins_axis
 from microinspect.planning.depth import window_depth
 from microinspect.planning.partition import (
     Window, partition_complete, partition_fast, visit_order, window_size,
@@ -393,6 +394,13 @@ class SweepExecutor:
         detections: list[Detection] = []
         if self.detector is not None and self.config.detect:
             detections = self.detector.detect(insp.rgb)
+            if detections:
+                # Each detection back to an approximate 3D position on the surface (N), on the plane through the
+                # window's target point parallel to the inspection image.
+                p_N = self.model.K_nav.backproject(center, depth)
+                depth_I = depth_along_ins_axis(self.model, state.G_R_Gt, p_N)
+                if depth_I > 0:
+                    detections = back_project(detections, self.model, state.G_R_Gt, depth_I)
         footprint = self.model.ins_to_nav_at_depth(self._ins_corners, depth, state.G_R_Gt)
         centre_est = self.model.ins_to_nav_at_depth([self.model.K_ins.principal_point], depth, state.G_R_Gt)[0]
         err = float(angular_error_rad(centre_est, center, self.model.K_nav)) if np.all(np.isfinite(centre_est)) else math.nan

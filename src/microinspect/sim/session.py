@@ -458,7 +458,7 @@ def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Trut
             "est_error_deg": _deg(rec.est_error_rad), "true_error_deg": _deg(tr.true_error_rad),
             "sharp": tr.sharp, "true_rate_deg_s": math.degrees(tr.rate_rad_s),
             "footprint_uv": rec.footprint_uv,
-            "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label} for d in rec.detections],
+            "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label, "p_N": d.p_N} for d in rec.detections],
             "micro_targets_found": tr.found_targets, "false_detections": tr.false_detections,
         }
         stem.with_suffix(".json").write_text(json.dumps(doc, default=_jsonable, indent=1))
