@@ -106,6 +106,7 @@ class RunResult:
     captures: list[CaptureRecord]
     truth: list[CaptureTruth]
     events: list
+    traces: dict = field(default_factory=dict)
     out_dir: Path | None = None
 
 
@@ -121,9 +122,8 @@ class _Truth:
         self.present: set[int] = set()
         self.found: set[int] = set()
         self.partitions: list[dict] = []  # per partition: W_T_N, true depth, rgb
-        self.axis_path_W: list[np.ndarray] = []  # true inspection-axis hits on the scene
-        self.setpoint_path_uv0: list[tuple[int, np.ndarray]] = []  # (partition index, uv in its frame)
-        self.axis_path_idx: list[int] = []
+        # (t, partition, window target point W, true inspection-axis hit W) per navigation frame
+        self.trace: list[tuple[float, int, np.ndarray, np.ndarray]] = []
         self._ray_scratch = np.zeros(1, dtype=np.int32)
         import mujoco  # the simulator layer may use MuJoCo directly
 
@@ -168,14 +168,37 @@ class _Truth:
         self._mj.mj_objectVelocity(w.model, w.data, self._mj.mjtObj.mjOBJ_CAMERA, w.cam_ins, vel, 0)
         return float(np.linalg.norm(vel[:3]))
 
-    def on_frame(self) -> None:
+    def on_frame(self, t_s: float, window) -> None:
+        """After the pipeline's step on a navigation frame: footprint coverage, and the trace of where the true
+        inspection axis meets the scene against the surface point the current window aims at (both in W)."""
         gt = self.env.ground_truth(segmentation=False)
-        if self.footprint is not None:
-            self.footprint.add(gt.W_T_I, self.K_ins)
-            hit = self._axis_hit(gt.W_T_I)
-            if hit is not None:
-                self.axis_path_W.append(hit)
-                self.axis_path_idx.append(len(self.partitions) - 1)
+        if self.footprint is None:
+            return
+        self.footprint.add(gt.W_T_I, self.K_ins)
+        hit = self._axis_hit(gt.W_T_I)
+        target = self.window_target_W(window) if window is not None else None
+        self.trace.append((t_s, len(self.partitions) - 1,
+                           np.full(3, np.nan) if target is None else target,
+                           np.full(3, np.nan) if hit is None else hit))
+
+    def traces(self) -> dict:
+        """The traces as arrays: t (T,), partition (T,), target_W and axis_W (T, 3), and both projected into the
+        first partition's navigation view (target_uv0, axis_uv0 (T, 2); NaN where there is none)."""
+        if not self.trace:
+            return {"t": np.zeros(0), "partition": np.zeros(0, int), "target_W": np.zeros((0, 3)),
+                    "axis_W": np.zeros((0, 3)), "target_uv0": np.zeros((0, 2)), "axis_uv0": np.zeros((0, 2))}
+        t, k, target, axis = (np.array(x) for x in zip(*self.trace))
+        N_T_W = self.partitions[0]["W_T_N"].inverse()
+
+        def uv0(P):
+            out = np.full((len(P), 2), np.nan)
+            ok = np.isfinite(P).all(axis=1)
+            if ok.any():
+                out[ok] = self.K_nav.project(N_T_W.apply(P[ok]))
+            return out
+
+        return {"t": t, "partition": k, "target_W": target, "axis_W": axis,
+                "target_uv0": uv0(target), "axis_uv0": uv0(axis)}
 
     def _axis_hit(self, W_T_I: RigidTransform) -> np.ndarray | None:
         w = self.env.world
@@ -346,6 +369,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
 
         ex = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector)
         n_partitions = 0
+        tasks: dict = {}
         collided = False
         sweep_start = sweep_end = None
         while not ex.done and env.t_s < spec.max_time_s:
@@ -354,10 +378,9 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
                 if ex.partitions > n_partitions:
                     n_partitions = ex.partitions
                     truth.on_partition(obs.nav.rgb)
+                    tasks = {t.index: t for t in ex.tasks}
                     sweep_start = obs.t_s if sweep_start is None else sweep_start
-                if truth.footprint is not None and out.center_uv is not None:
-                    truth.setpoint_path_uv0.append((len(truth.partitions) - 1,
-                                                    ex._to_partition(np.asarray(out.center_uv))))
+                truth.on_frame(obs.t_s, tasks.get(out.task).window if out.task in tasks else None)
                 if out.capture is not None:
                     capture_truth.append(truth.on_capture(out.capture, out.capture.image))
                 if record is not None:
@@ -370,13 +393,13 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
                 collided = True
                 log.warning("collision at t=%.2f s: %s", obs.t_s, obs.info.get("contacts"))
                 break
-            truth.on_frame()
             if progress is not None:
                 progress(env.t_s, spec.max_time_s)
         link.close()
         link = None
         result = _summarise(spec, env, ex, truth, capture_truth, collided, sweep_start, sweep_end,
                             time.perf_counter() - wall0)
+        result.traces = truth.traces()
         if out_dir is not None:
             result.out_dir = write_run_folder(out_dir, result, ex, truth, model)
         return result
@@ -467,6 +490,7 @@ def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Trut
             f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
     if truth.partitions:
         cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(overview_image(ex, truth), cv2.COLOR_RGB2BGR))
+    (out / "traces.json").write_text(json.dumps({k: v for k, v in result.traces.items()}, default=_jsonable))
     (out / "summary.json").write_text(json.dumps(result.summary, indent=1, default=_jsonable))
     return out
 
@@ -480,14 +504,10 @@ def overview_image(ex: SweepExecutor, truth: _Truth, scale: int = 2) -> np.ndarr
     for t in {c.task: c for c in first_sweep}.values():
         w = t.window
         cv2.rectangle(img, (w.x0 * scale, w.y0 * scale), (w.x1 * scale - 1, w.y1 * scale - 1), (255, 255, 255), 1)
-    sp = np.array([uv for k, uv in truth.setpoint_path_uv0 if k == 0])
-    if len(sp) > 1:
-        cv2.polylines(img, [np.round(sp * scale).astype(np.int32)], False, (255, 0, 0), 3, cv2.LINE_AA)
-    W_T_N = part["W_T_N"]
-    axis = [p for p, k in zip(truth.axis_path_W, truth.axis_path_idx) if k == 0]
-    if axis:
-        uv = truth.K_nav.project(W_T_N.inverse().apply(np.array(axis)))
+    tr = truth.traces()
+    for key, colour, width in (("target_uv0", (255, 0, 0), 3), ("axis_uv0", (0, 255, 0), 1)):
+        uv = tr[key][tr["partition"] == 0] if len(tr["t"]) else np.zeros((0, 2))
         uv = uv[np.isfinite(uv).all(axis=1)]
         if len(uv) > 1:
-            cv2.polylines(img, [np.round(uv * scale).astype(np.int32)], False, (0, 255, 0), 1, cv2.LINE_AA)
+            cv2.polylines(img, [np.round(uv * scale).astype(np.int32)], False, colour, width, cv2.LINE_AA)
     return img
