@@ -42,7 +42,7 @@ from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.transforms import RigidTransform, rot_y, rot_z
 from microinspect.pipeline.protocols import NavFrame, VehicleAttitude
 from microinspect.sim.gimbal import GimbalCommand, GimbalParams, GimbalReport, GimbalServo, qmul
-from microinspect.sim.world import F_R_B, NED_R_W, RenderSettings, RigGeometry, ServoParams, World
+from microinspect.sim.world import F_R_B, RenderSettings, RigGeometry, ServoParams, World
 
 Vec3 = tuple[float, float, float]
 
