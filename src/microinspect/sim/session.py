@@ -110,6 +110,22 @@ class RunResult:
     out_dir: Path | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class RecordContext:
+    """What a recorder may read beside the ``record(step_output, observation)`` hook's arguments.
+
+    A ``record`` callable with a ``bind(context)`` method is given this once, before the first frame. Read the
+    gimbal through ``link`` (``state_at(stamp_s)``, ``attitude_at(stamp_s)``, ``last_setpoint``): those are what
+    the pipeline used at that frame. ``env`` is the simulator, for ground truth only (the pipeline never sees it).
+    """
+
+    spec: RunSpec
+    env: SimEnv
+    executor: SweepExecutor
+    link: object
+    model: KinematicModel
+
+
 class _Truth:
     """Ground-truth bookkeeping beside the pipeline (the pipeline never sees it)."""
 
@@ -349,7 +365,8 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         spec: what to run.
         out_dir: the run folder to write (captures, overview, summary.json); None writes nothing.
         progress: called with (simulated seconds so far, max_time_s) after every frame.
-        record: called with (step output, observation) after every navigation frame (recorders).
+        record: called with (step output, observation) after every navigation frame (recorders); if it has a
+            ``bind`` method, that is called once with a :class:`RecordContext` before the first frame.
     """
     wall0 = time.perf_counter()
     sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
@@ -368,6 +385,9 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             return InspectionFrame(env.render_inspection(), env.t_s)
 
         ex = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector)
+        bind = getattr(record, "bind", None)
+        if callable(bind):  # a recorder that wants the run's context (the hook's two arguments stay as they are)
+            bind(RecordContext(spec=spec, env=env, executor=ex, link=link.link, model=model))
         n_partitions = 0
         tasks: dict = {}
         collided = False

@@ -1,0 +1,287 @@
+"""Record a simulated run as a ROS 2 bag, and run the pipeline offline over a recorded bag.
+
+Recording (:class:`BagRunRecorder`) is a ``record`` hook for :func:`microinspect.sim.session.run_inspection`: after
+every navigation frame it writes, through :func:`microinspect.io.topics.record_frame`, the frame (image + depth),
+the vehicle attitude and the gimbal state the pipeline used at that frame, the setpoint sent, the windows at each
+partitioning, the step with its events and capture (and the captured inspection image) and the simulator's ground
+truth. The bag's ``metadata.yaml`` also carries what an offline replay needs to rebuild the same pipeline: the
+configuration, the calibration the run flew with and the scene's colour range (keys ``microinspect.config``,
+``microinspect.calibration``, ``microinspect.scene``).
+
+Replay (:func:`replay_bag`) builds the segmentor, tracker and detector from the configuration, the kinematic model
+from the calibration with the recorded camera_info, a :class:`~microinspect.io.bag.ReplayGimbalLink` and a
+:class:`~microinspect.pipeline.sweep.SweepExecutor` over the bag's navigation frames; a capture is the recorded
+inspection image nearest the frame. No simulator is involved, so the summary has no ground-truth scores; it has
+the paper's estimated pointing error (from the estimated footprint) instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections import Counter
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from microinspect.errors import ConfigError, InputError
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.io import topics as T
+from microinspect.pipeline import registry
+from microinspect.pipeline.config import PipelineConfig
+from microinspect.pipeline.sweep import StepOutput, SweepExecutor
+
+log = logging.getLogger("microinspect.replay")
+
+META_CONFIG = "microinspect.config"
+META_CALIBRATION = "microinspect.calibration"
+META_SCENE = "microinspect.scene"
+
+
+# ================================================================================================================
+# recording a simulated run
+# ================================================================================================================
+
+def _pose(X_T_Y) -> dict:
+    return {"t": [float(v) for v in X_T_Y.t], "q_wxyz": [float(v) for v in X_T_Y.quat_wxyz]}
+
+
+def truth_json(gt) -> dict:
+    """One frame's simulator ground truth (a ``GroundTruth``) as the /sim/truth payload: poses as translation (m)
+    and quaternion (wxyz), ``X_T_Y`` mapping Y to X, W the simulator's world frame."""
+    return {
+        "t_s": float(gt.t_s),
+        "W_T_B": _pose(gt.W_T_B), "W_T_N": _pose(gt.W_T_N), "W_T_I": _pose(gt.W_T_I),
+        "G_R_Gt": np.asarray(gt.G_R_Gt, float).tolist(),
+        "pos_W": np.asarray(gt.pos_W, float).tolist(), "est_error_W": np.asarray(gt.est_error_W, float).tolist(),
+        "setpoint_pos_W": np.asarray(gt.setpoint_pos_W, float).tolist(),
+    }
+
+
+class BagRunRecorder:
+    """``record`` hook for ``run_inspection`` writing the run as a rosbag2 (MCAP) in the topic schema.
+
+    Use as a context manager around the run; ``run_inspection`` calls :meth:`bind` with its context before the
+    first frame (the bag is opened then, with the run's cameras, configuration and calibration in its metadata).
+
+    Args:
+        path: the bag directory to create (e.g. ``RUN/flight.mcap``).
+        truth: also write /sim/truth each frame.
+        overwrite, storage, compress: passed to :class:`~microinspect.io.bag.BagRecorder`.
+    """
+
+    def __init__(self, path, *, truth: bool = True, overwrite: bool = False, storage: str = "mcap",
+                 compress: bool = False):
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            # Fail before the (long) run starts, not after it.
+            raise InputError(f"{self.path} exists; a recording is never overwritten silently: choose another "
+                             "--record-path or remove it")
+        self.truth = truth
+        self._opts = {"overwrite": overwrite, "storage": storage, "compress": compress}
+        self.recorder = None
+        self._ctx = None
+        self.frames = 0
+
+    def bind(self, ctx) -> None:
+        from microinspect.io.bag import BagRecorder
+
+        self._ctx = ctx
+        scene = ctx.env.scene
+        meta = {
+            META_CONFIG: ctx.spec.pipeline.model_dump_json(),
+            META_CALIBRATION: json.dumps(ctx.model.to_dict()),
+            META_SCENE: json.dumps({"name": scene.name, "hsv_range": scene.hsv_range,
+                                    "depth_range_m": scene.depth_range_m}),
+        }
+        self.recorder = BagRecorder(self.path, nav_intrinsics=ctx.env.K_nav, ins_intrinsics=ctx.env.K_ins,
+                                    custom_data=meta, **self._opts)
+
+    def __call__(self, step: StepOutput, obs) -> None:
+        if self.recorder is None or obs.nav is None:
+            return
+        link, ex, t = self._ctx.link, self._ctx.executor, obs.nav.stamp_s
+        partitioned = any(e.kind == "partition" for e in step.events)
+        truth = truth_json(self._ctx.env.ground_truth(segmentation=False)) if self.truth else None
+        T.record_frame(self.recorder, frame=obs.nav, step=step, state=link.state_at(t), attitude=link.attitude_at(t),
+                       setpoint=link.last_setpoint if step.setpoint is not None else None,
+                       windows=ex.tasks if partitioned else None, truth=truth)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self.close()
+        return False
+
+
+# ================================================================================================================
+# replay
+# ================================================================================================================
+
+def bag_metadata(path) -> dict[str, str]:
+    """The ``custom_data`` of a rosbag2's ``metadata.yaml`` ({} when there is none)."""
+    import yaml
+
+    from microinspect.io.rosbag_samples import bag_directory
+
+    try:
+        d = bag_directory(path)
+    except Exception as e:  # CalibrationError from the sample reader: say it as an input problem
+        raise InputError(str(e)) from None
+    meta = Path(d) / "metadata.yaml"
+    if not meta.is_file():
+        return {}
+    doc = yaml.safe_load(meta.read_text()) or {}
+    return dict((doc.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
+
+
+def recorded_config(path) -> PipelineConfig | None:
+    """The pipeline configuration a bag was recorded with (None for a bag that does not carry one)."""
+    text = bag_metadata(path).get(META_CONFIG)
+    return None if text is None else PipelineConfig.model_validate_json(text)
+
+
+def _components(cfg: PipelineConfig, scene):
+    seg_params = dict(cfg.segmentor.params)
+    if cfg.segmentor.name == "color" and scene is not None:
+        seg_params.setdefault("hsv_range", scene.hsv_range)
+        seg_params.setdefault("depth_range_m", scene.depth_range_m)
+    segmentor = registry.create("segmentor", cfg.segmentor.name, **seg_params)
+    tracker = registry.create("tracker", cfg.tracker.name, **cfg.tracker.params) if cfg.feedback else None
+    detector = None
+    if cfg.detect:
+        if cfg.detector.name == "blob" and "preset" not in cfg.detector.params and scene is not None:
+            from microinspect.perception.detectors import BlobDetector
+
+            detector = BlobDetector.from_scene(scene, **cfg.detector.params)
+        else:
+            detector = registry.create("detector", cfg.detector.name, **cfg.detector.params)
+    return segmentor, tracker, detector
+
+
+def _deg(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
+
+
+def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model: KinematicModel | None = None,
+               source_options: dict | None = None) -> dict:
+    """Run the pipeline over a recorded bag, without the simulator, and summarise it.
+
+    Args:
+        bag: the rosbag2 directory (or its .mcap file).
+        out_dir: the run folder to write (captures/, events.jsonl, overview.png, summary.json); None writes nothing.
+        config: the pipeline configuration; None uses the one the bag was recorded with, else the defaults.
+        model: the kinematic model (its intrinsics are replaced by the bag's camera_info); None uses the
+            calibration recorded in the bag.
+        source_options: keyword arguments for :class:`~microinspect.io.bag.BagSource` (a drone's topic names).
+
+    Returns:
+        The summary: captures, windows planned/failed, revisits, partitions, sweeps, track losses, the estimated
+        pointing error (mean/max, degrees), event counts, and how the captures compare with those recorded in the
+        bag (``recorded_captures``, ``same_captures_as_recorded``: same windows at the same stamps).
+
+    Raises:
+        InputError: not a bag, or one the pipeline cannot run on (no navigation depth, no gimbal attitude).
+        ConfigError: no calibration given and none recorded in the bag.
+    """
+    from microinspect.io.bag import BagSource
+
+    wall0 = time.perf_counter()
+    meta = bag_metadata(bag)
+    if config is None:
+        config = PipelineConfig.model_validate_json(meta[META_CONFIG]) if META_CONFIG in meta else PipelineConfig()
+    if model is None:
+        if META_CALIBRATION not in meta:
+            raise ConfigError(f"bag {bag} carries no calibration: pass one (--calibration FILE, or calibration: in "
+                              "the config)")
+        model = KinematicModel.from_dict(json.loads(meta[META_CALIBRATION]))
+    scene = None
+    if META_SCENE in meta:
+        s = json.loads(meta[META_SCENE])
+        scene = SimpleNamespace(name=s["name"], hsv_range=tuple(tuple(x) for x in s["hsv_range"]),
+                                depth_range_m=tuple(s["depth_range_m"]))
+    with BagSource(bag, **(source_options or {})) as src:
+        infos = src.camera_info()
+        if infos.nav is not None and infos.ins is not None:
+            model = dataclasses.replace(model, K_nav=infos.nav, K_ins=infos.ins)
+        segmentor, tracker, detector = _components(config, scene)
+        link = src.replay_link()
+        ex = SweepExecutor(model, config, segmentor, tracker, link, src.capture_inspection, detector)
+        frames = 0
+        first_rgb = None
+        path_uv: list[tuple[float, float]] = []
+        t0 = t1 = None
+        for frame in src:
+            out = ex.step(frame)
+            frames += 1
+            if first_rgb is None and ex.partitions:
+                first_rgb, t0 = frame.rgb, frame.stamp_s
+            if ex.partitions == 1 and out.center_uv is not None:
+                path_uv.append(out.center_uv)
+            if ex.done:
+                t1 = frame.stamp_s
+                break
+        recorded = [(c.value["task"], round(float(c.value["stamp_s"]), 6)) for c in src.captures()]
+        unpaired = src.unpaired_images
+    replayed = [(c.task, round(c.stamp_s, 6)) for c in ex.captures]
+    est = np.array([c.est_error_rad for c in ex.captures], float)
+    est = est[np.isfinite(est)]
+    kinds = Counter(e.kind for e in ex.events)
+    summary = {
+        "source": str(bag), "scene": None if scene is None else scene.name,
+        "feedback": config.feedback, "frames": frames, "unpaired_images": unpaired,
+        "captures": len(ex.captures),
+        "windows_planned": len({c.task for c in ex.captures} | {t.index for t in ex.tasks}),
+        "windows_failed": int(kinds.get("window_failed", 0)),
+        "revisits": ex.revisits, "partitions": ex.partitions, "sweeps": ex.sweeps_done,
+        "track_losses": int(kinds.get("track_lost", 0)),
+        "est_error_mean_deg": _deg(est.mean()) if est.size else None,
+        "est_error_max_deg": _deg(est.max()) if est.size else None,
+        "finished": ex.done,
+        "sweep_time_s": None if t0 is None else round((t1 if t1 is not None else frame.stamp_s) - t0, 3),
+        "recorded_captures": len(recorded),
+        "same_captures_as_recorded": bool(recorded) and replayed == recorded,
+        "events": dict(kinds),
+        "wall_time_s": round(time.perf_counter() - wall0, 2),
+    }
+    if out_dir is not None:
+        _write_folder(Path(out_dir), summary, ex, first_rgb, path_uv)
+    return summary
+
+
+def _write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv) -> None:
+    """The live run's folder layout, without ground truth: captures/NNNN_wTTT.png + .json, events.jsonl,
+    overview.png (first partition's navigation view, its windows and the window-centre path), summary.json."""
+    import cv2
+
+    (out / "captures").mkdir(parents=True, exist_ok=True)
+    for i, rec in enumerate(ex.captures):
+        stem = out / "captures" / f"{i:04d}_w{rec.task:03d}"
+        if rec.image is not None:
+            cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+        stem.with_suffix(".json").write_text(T.dumps(T.capture_json(rec)))
+    with (out / "events.jsonl").open("w") as f:
+        for e in ex.events:
+            f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
+    if first_rgb is not None:
+        scale = 2
+        img = cv2.resize(first_rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        for c in {c.task: c for c in ex.captures if c.sweep == 0}.values():
+            w = c.window
+            cv2.rectangle(img, (w.x0 * scale, w.y0 * scale), (w.x1 * scale - 1, w.y1 * scale - 1), (255, 255, 255), 1)
+        uv = np.array(path_uv, float).reshape(-1, 2)
+        uv = uv[np.isfinite(uv).all(axis=1)]
+        if len(uv) > 1:
+            cv2.polylines(img, [np.round(uv * scale).astype(np.int32)], False, (255, 0, 0), 2, cv2.LINE_AA)
+        cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
