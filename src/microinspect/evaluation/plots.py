@@ -1,0 +1,362 @@
+"""The evaluation suite's figures (matplotlib, headless Agg backend, the DejaVu fonts matplotlib ships).
+
+One function per study, each taking a :class:`~microinspect.evaluation.results.StudyResult` and writing one PNG:
+
+- :func:`plot_noise`: captured (and footprint) coverage versus GPS noise sigma, feedback on against open loop, error
+  bars = std over seeds, one panel per scene (the paper's coverage-versus-noise figure).
+- :func:`plot_disturbance`: the inspection axis path (green) against the setpoint path (red) in the first
+  partition's navigation pixels, open loop and feedback side by side, plus the deviation |axis_W - target_W| (m)
+  over time (the paper's disturbance figure pair).
+- :func:`plot_pointing`: histograms of the paper's angular error per window, estimated and true side by side.
+- :func:`plot_calibration`: rotation / translation error per calibration method.
+
+:func:`plot_study` picks by ``study.name``. Every function draws what there is: an empty or partly failed study
+gives a figure that says "no data" where a panel has nothing, never an exception.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: no display on CI or cluster nodes
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: Colours used across the figures: feedback on / open loop, estimated / true.
+FEEDBACK_COLOUR = "#1f77b4"
+OPEN_LOOP_COLOUR = "#d62728"
+EST_COLOUR = "#ff7f0e"
+TRUE_COLOUR = "#2ca02c"
+DPI = 110
+
+
+def _ok_rows(study) -> list:
+    """Rows that produced a summary (failed runs have ``summary`` None or an ``error``)."""
+    return [r for r in getattr(study, "rows", []) or []
+            if getattr(r, "summary", None) and not getattr(r, "error", None)]
+
+
+def _num(x) -> float:
+    """A finite float or NaN (summaries hold None where a quantity does not exist)."""
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return math.nan
+    return v if math.isfinite(v) else math.nan
+
+
+def _no_data(ax, text: str = "no data") -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=12, color="0.4")
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _scenes(study, rows) -> list[str]:
+    scenes = sorted({str(r.scene) for r in rows})
+    if not scenes:
+        scenes = [str(s) for s in (getattr(study, "params", {}) or {}).get("scenes", []) or []]
+    return scenes
+
+
+def _mean_std(values) -> tuple[float, float, int]:
+    v = np.asarray([x for x in values if math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    return float(v.mean()), float(v.std()), int(v.size)
+
+
+def plot_noise(study, path) -> Path:
+    """Coverage (%) versus GPS noise sigma (m), feedback on and open loop, one panel per scene.
+
+    Captured coverage is the solid curve, footprint coverage the lighter dashed one; error bars are the standard
+    deviation over seeds. Writes ``path`` (PNG) and returns it.
+    """
+    rows = _ok_rows(study)
+    scenes = _scenes(study, rows) or ["(none)"]
+    fig, axes = plt.subplots(1, len(scenes), figsize=(5.2 * len(scenes), 4.2), squeeze=False)
+    for ax, scene in zip(axes[0], scenes):
+        scene_rows = [r for r in rows if str(r.scene) == scene]
+        ax.set_title(f"scene: {scene}")
+        ax.set_xlabel("GPS noise sigma (m)")
+        ax.set_ylabel("coverage (%)")
+        ax.grid(alpha=0.3)
+        if not scene_rows:
+            _no_data(ax)
+            continue
+        drawn = False
+        for feedback, colour, label in ((True, FEEDBACK_COLOUR, "feedback"), (False, OPEN_LOOP_COLOUR, "open loop")):
+            groups: dict[float, list] = defaultdict(list)
+            for r in scene_rows:
+                if bool(r.feedback) == feedback:
+                    groups[float(r.gps_noise_m)].append(r.summary)
+            if not groups:
+                continue
+            sigmas = sorted(groups)
+            for key, style, alpha, suffix in (("captured_coverage", "-o", 1.0, "captured"),
+                                              ("footprint_coverage", "--s", 0.45, "footprint")):
+                stats = [_mean_std([100.0 * _num(s.get(key)) for s in groups[sg]]) for sg in sigmas]
+                mean = np.array([m for m, _, _ in stats])
+                std = np.array([s for _, s, _ in stats])
+                if not np.isfinite(mean).any():
+                    continue
+                ax.errorbar(sigmas, mean, yerr=np.nan_to_num(std), fmt=style, color=colour, alpha=alpha,
+                            capsize=4, markersize=5, label=f"{label}, {suffix}")
+                drawn = True
+        if drawn:
+            ax.set_ylim(-2, 102)
+            ax.legend(fontsize=8, loc="lower left")
+        else:
+            _no_data(ax)
+    fig.suptitle("Coverage versus GPS noise (mean and std over seeds)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _load_traces(study_dir, traces_file) -> dict | None:
+    if not traces_file:
+        return None
+    p = Path(study_dir) / traces_file
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _push_time_s(row) -> float | None:
+    """When the push started (s): from the run's summary (``disturbances``) or its params."""
+    for source in ((row.summary or {}).get("disturbances"), (row.params or {}).get("disturbances")):
+        if isinstance(source, (list, tuple)) and source and isinstance(source[0], dict):
+            t = _num(source[0].get("start_s"))
+            if math.isfinite(t):
+                return t
+    params = row.params or {}
+    for key in ("push_start_s", "disturbance_start_s", "start_s"):
+        t = _num(params.get(key))
+        if math.isfinite(t):
+            return t
+    d = params.get("disturbance")
+    if isinstance(d, dict):
+        t = _num(d.get("start_s"))
+        if math.isfinite(t):
+            return t
+    return None
+
+
+def _recovery_s(study, feedback: bool) -> float | None:
+    """The recovery time (s) the study's table gives for this feedback setting, if it has one."""
+    for entry in getattr(study, "table", []) or []:
+        if not isinstance(entry, dict) or "feedback" not in entry or bool(entry["feedback"]) != feedback:
+            continue
+        for key, value in entry.items():
+            if "recovery" in str(key) and math.isfinite(_num(value)):
+                return _num(value)
+    return None
+
+
+def plot_disturbance(study, study_dir, path) -> Path:
+    """Axis path against setpoint path in the first partition's navigation pixels, open loop and feedback, plus
+    the deviation |axis_W - target_W| (m) over time for both.
+
+    Uses the lowest-seed successful run with traces for each feedback setting. Traces (the run's npz): t (T,) s,
+    partition (T,), target_uv0 / axis_uv0 (T, 2) px in the first partition's navigation view, target_W / axis_W
+    (T, 3) m in W. Writes ``path`` (PNG) and returns it.
+    """
+    rows = sorted(_ok_rows(study), key=lambda r: (r.seed, r.key))
+    picked: dict[bool, tuple] = {}
+    for r in rows:
+        fb = bool(r.feedback)
+        if fb in picked:
+            continue
+        tr = _load_traces(study_dir, r.traces_file)
+        if tr is not None and tr.get("t") is not None and len(tr["t"]):
+            picked[fb] = (r, tr)
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    for ax, fb, title in ((axes[0], False, "open loop"), (axes[1], True, "feedback")):
+        ax.set_title(f"{title}: inspection axis on the surface")
+        ax.set_xlabel("u (navigation px, first partition)")
+        ax.set_ylabel("v (navigation px)")
+        if fb not in picked:
+            _no_data(ax)
+            continue
+        r, tr = picked[fb]
+        part = np.asarray(tr.get("partition", np.zeros(len(tr["t"]))))
+        first = part == (part.min() if part.size else 0)
+        tgt = np.asarray(tr.get("target_uv0", np.full((len(part), 2), np.nan)), dtype=float)[first]
+        axis = np.asarray(tr.get("axis_uv0", np.full((len(part), 2), np.nan)), dtype=float)[first]
+        if not (np.isfinite(tgt).any() or np.isfinite(axis).any()):
+            _no_data(ax, "no surface points in the first partition")
+            continue
+        ax.plot(tgt[:, 0], tgt[:, 1], "-", color="red", lw=1.6, label="setpoint path")
+        ax.plot(axis[:, 0], axis[:, 1], "-", color="green", lw=1.2, label="inspection axis")
+        t_push = _push_time_s(r)
+        t_first = np.asarray(tr["t"], dtype=float)[first]
+        if t_push is not None and t_first.size:
+            i = int(np.argmin(np.abs(t_first - t_push)))
+            ok = np.flatnonzero(np.isfinite(axis).all(axis=1))
+            if ok.size:
+                i = int(ok[np.argmin(np.abs(ok - i))])
+                ax.plot(*axis[i], marker="*", color="black", markersize=14, linestyle="none",
+                        label=f"push at {t_push:.1f} s")
+        ax.invert_yaxis()  # image rows grow downwards
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+
+    ax = axes[2]
+    ax.set_title("deviation of the axis from the setpoint")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("|axis_W - target_W| (m)")
+    ax.grid(alpha=0.3)
+    drawn = False
+    push_marked = False
+    for fb, colour, label in ((False, OPEN_LOOP_COLOUR, "open loop"), (True, FEEDBACK_COLOUR, "feedback")):
+        if fb not in picked:
+            continue
+        r, tr = picked[fb]
+        t = np.asarray(tr["t"], dtype=float)
+        dev = np.linalg.norm(np.asarray(tr.get("axis_W"), dtype=float) - np.asarray(tr.get("target_W"), dtype=float),
+                             axis=1) if "axis_W" in tr and "target_W" in tr else np.full(len(t), np.nan)
+        if not np.isfinite(dev).any():
+            continue
+        rec = _recovery_s(study, fb)
+        text = f"{label}" + (f" (recovery {rec:.2f} s)" if rec is not None else "")
+        ax.plot(t, dev, color=colour, lw=1.2, label=text)
+        drawn = True
+        t_push = _push_time_s(r)
+        if t_push is not None and not push_marked:
+            ax.axvline(t_push, color="black", ls=":", lw=1.2, label="push")
+            push_marked = True
+    if drawn:
+        ax.legend(fontsize=8, loc="best")
+    else:
+        _no_data(ax)
+    fig.suptitle("Disturbance response (red: setpoint path, green: inspection axis)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_pointing(study, path) -> Path:
+    """Histogram of the angular error per window (deg) per scene, estimated and true side by side.
+
+    Reads each successful run's captures (``est_error_deg``, ``true_error_deg``); mean and max go in the legend.
+    Writes ``path`` (PNG) and returns it.
+    """
+    rows = _ok_rows(study)
+    # captures may exist on a run whose summary failed to compute; still count only complete runs
+    scenes = _scenes(study, rows) or ["(none)"]
+    fig, axes = plt.subplots(1, len(scenes), figsize=(5.2 * len(scenes), 4.2), squeeze=False)
+    for ax, scene in zip(axes[0], scenes):
+        ax.set_title(f"scene: {scene}")
+        ax.set_xlabel("angular error per window (deg)")
+        ax.set_ylabel("windows")
+        ax.grid(alpha=0.3)
+        series = {"estimated": [], "true": []}
+        for r in rows:
+            if str(r.scene) != scene:
+                continue
+            for c in getattr(r, "captures", []) or []:
+                series["estimated"].append(_num(c.get("est_error_deg")))
+                series["true"].append(_num(c.get("true_error_deg")))
+        data = {k: np.asarray([x for x in v if math.isfinite(x)]) for k, v in series.items()}
+        if not any(v.size for v in data.values()):
+            _no_data(ax)
+            continue
+        top = max(float(v.max()) for v in data.values() if v.size)
+        bins = np.linspace(0.0, max(top, 1e-3) * 1.05, 16)
+        present = [(k, data[k], c) for k, c in (("estimated", EST_COLOUR), ("true", TRUE_COLOUR)) if data[k].size]
+        # side by side bars (hist with a list of arrays) so neither colour hides the other
+        ax.hist([v for _, v, _ in present], bins=bins, color=[c for _, _, c in present],
+                label=[f"{k}: mean {v.mean():.3f}, max {v.max():.3f} deg (n={v.size})" for k, v, _ in present])
+        ax.legend(fontsize=8, loc="upper right")
+    fig.suptitle("Pointing error per window: estimated footprint vs ground truth")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_calibration(study, path) -> Path:
+    """Bars of rotation error (deg) and translation error (mm) per calibration method.
+
+    Reads table rows with keys ``method``, ``rot_err_deg``, ``trans_err_mm`` (rows without them are skipped).
+    Writes ``path`` (PNG) and returns it.
+    """
+    entries = [e for e in getattr(study, "table", []) or [] if isinstance(e, dict) and "method" in e]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    for ax, key, label, colour in ((axes[0], "rot_err_deg", "rotation error (deg)", "#9467bd"),
+                                   (axes[1], "trans_err_mm", "translation error (mm)", "#8c564b")):
+        ax.set_ylabel(label)
+        ax.set_title(label.split(" (")[0] + " per method")
+        ax.grid(alpha=0.3, axis="y")
+        pts = [(str(e["method"]), _num(e.get(key))) for e in entries]
+        pts = [(m, v) for m, v in pts if math.isfinite(v)]
+        if not pts:
+            _no_data(ax)
+            continue
+        x = np.arange(len(pts))
+        bars = ax.bar(x, [v for _, v in pts], color=colour)
+        ax.bar_label(bars, fmt="%.3g", fontsize=8)
+        ax.set_xticks(x, [m for m, _ in pts], rotation=20, ha="right", fontsize=8)
+    fig.suptitle("Calibration error against the simulator's true G_T_N")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+#: study name -> [(figure name, caption)] for the report.
+CAPTIONS = {
+    "noise": "Captured coverage (solid) and footprint coverage (dashed, lighter) versus GPS noise sigma, feedback "
+             "on (blue) and open loop (red); error bars are the standard deviation over seeds.",
+    "disturbance": "Inspection axis path (green) against the setpoint path (red) in the first partition's "
+                   "navigation image, open loop and with feedback; the star marks the push. Right: deviation of the "
+                   "axis from the setpoint on the surface over time.",
+    "pointing": "Angular error per window (inspection footprint centre versus window centre, both in the "
+                "navigation image), from the estimated footprint (orange) and from ground truth (green).",
+    "calibration": "Rotation and translation error of each calibration method against the simulator's true G_T_N.",
+    "coverage": "Captured and footprint coverage of the sweeps flown with each calibration.",
+}
+
+
+def plot_study(study, study_dir) -> dict[str, str]:
+    """Write the figures that fit ``study.name`` into ``study_dir``; return name -> PNG path relative to it.
+
+    Unknown study names get the figures whose data they have (coverage over noise when rows exist, pointing
+    histograms when captures exist). A figure that fails to draw is skipped (its error goes to ``study.notes``
+    when that is a list), so one bad figure never loses the report.
+    """
+    study_dir = Path(study_dir)
+    study_dir.mkdir(parents=True, exist_ok=True)
+    name = str(getattr(study, "name", "") or "study")
+    jobs: list[tuple[str, callable]] = []
+    if name == "noise":
+        jobs = [("noise", lambda p: plot_noise(study, p))]
+    elif name == "disturbance":
+        jobs = [("disturbance", lambda p: plot_disturbance(study, study_dir, p))]
+    elif name == "pointing":
+        jobs = [("pointing", lambda p: plot_pointing(study, p))]
+    elif name == "calibration":
+        jobs = [("calibration", lambda p: plot_calibration(study, p)),
+                ("pointing", lambda p: plot_pointing(study, p))]
+    else:
+        jobs = [("noise", lambda p: plot_noise(study, p)), ("pointing", lambda p: plot_pointing(study, p))]
+    out: dict[str, str] = {}
+    for fig_name, draw in jobs:
+        rel = f"{name}_{fig_name}.png" if fig_name != name else f"{name}.png"
+        try:
+            draw(study_dir / rel)
+        except Exception as exc:  # noqa: BLE001 - a figure must never take the report down with it
+            plt.close("all")
+            notes = getattr(study, "notes", None)
+            if isinstance(notes, list):
+                notes.append(f"figure {fig_name!r} could not be drawn: {type(exc).__name__}: {exc}")
+            continue
+        out[fig_name] = rel
+    return out
