@@ -50,6 +50,7 @@ class LazyGroup(click.Group):
         "calibrate": ("microinspect.cli.calibrate:calibrate", "Dual-camera extrinsic calibration from ArUco samples."),
         "sim": ("microinspect.cli.sim:sim", "Run the embedded MuJoCo simulator and write frames to check by eye."),
         "run": ("microinspect.cli.run:run", "A whole inspection on the simulator, scored against ground truth."),
+        "evaluate": ("microinspect.cli.evaluate:evaluate", "Evaluation studies: GPS noise, push recovery, pointing."),
     },
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110},
 )

@@ -1,0 +1,100 @@
+"""``microinspect evaluate``: the evaluation studies (noise, disturbance, pointing, calibration, all)."""
+
+from __future__ import annotations
+
+import logging
+
+import click
+
+from microinspect.errors import ConfigError
+
+
+def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"{what}: expected comma-separated numbers such as 0,0.5,1.0, got {text!r}") from None
+    if not vals:
+        raise ConfigError(f"{what}: expected at least one number, got {text!r}")
+    return vals
+
+
+def format_table(rows: list[dict]) -> str:
+    """A plain-text table of dict rows (floats to 4 significant digits)."""
+    if not rows:
+        return "(no rows)"
+    cols: list[str] = []
+    for r in rows:
+        cols.extend(k for k in r if k not in cols)
+
+    def cell(v):
+        if v is None:
+            return "-"
+        if isinstance(v, bool):
+            return "on" if v else "off"
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    cells = [[cell(r.get(c)) for c in cols] for r in rows]
+    w = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(cols))]
+    lines.append("  ".join("-" * x for x in w))
+    lines += ["  ".join(v.ljust(w[i]) for i, v in enumerate(row)) for row in cells]
+    return "\n".join(lines)
+
+
+def format_verdicts(verdicts: list[dict]) -> str:
+    out = []
+    for v in verdicts:
+        mark = {True: "MET", False: "NOT MET", None: "n/a"}[v.get("met")]
+        val = v.get("value")
+        val = f"{val:.4g}" if isinstance(val, float) else val
+        out.append(f"[{mark}] {v['name']}: {val} (goal {v['goal']})")
+    return "\n".join(out) if out else "(no verdicts)"
+
+
+@click.command("evaluate")
+@click.option("--study", default="noise", show_default=True,
+              help="noise, disturbance, pointing, calibration or all")
+@click.option("--scenes", help="comma-separated scenes (default per study: car; pointing: tree,car,trap)")
+@click.option("--seeds", type=int, default=3, show_default=True, help="seeds per configuration")
+@click.option("--sigmas", help="GPS noise sigmas, m, comma-separated (default 0,0.25,0.5,1.0,1.5)")
+@click.option("--feedback", type=click.Choice(["both", "on", "off"]), default="both", show_default=True)
+@click.option("--executor", type=click.Choice(["serial", "process", "ray"]), default=None,
+              help="default: process when --workers > 1, else serial")
+@click.option("--workers", type=int, default=None, help="worker processes (default os.cpu_count())")
+@click.option("--address", help="Ray cluster address (with --executor ray; default a local instance)")
+@click.option("--max-time", "max_time_s", type=float, help="simulated seconds per run (default 240)")
+@click.option("--push-start", "push_start_s", type=float, help="disturbance: push start, sim s (default mid-sweep)")
+@click.option("--push-duration", "push_duration_s", type=float, default=0.004, show_default=True,
+              help="disturbance: how long the paper's push acts, s")
+@click.option("--run-folders", is_flag=True, help="also write every run's folder (captures, overview)")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/eval", show_default=True)
+def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address, max_time_s, push_start_s,
+             push_duration_s, run_folders, quiet, out_dir):
+    """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl."""
+    import os
+
+    from microinspect.evaluation.studies import StudyOptions
+    from microinspect.evaluation.studies import evaluate as run_studies
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if executor is None:
+        n = workers if workers is not None else (os.cpu_count() or 1)
+        executor = "process" if n > 1 else "serial"
+    fb = {"both": (True, False), "on": (True,), "off": (False,)}[feedback]
+    opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",")) if scenes else None,
+                        seeds=seeds, sigmas=_floats(sigmas, "--sigmas"), feedback=fb, executor=executor,
+                        workers=workers, address=address, max_time_s=max_time_s, push_start_s=push_start_s,
+                        push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet)
+    for res in run_studies(study, opts):
+        click.echo(f"\n== {res.name} ==")
+        click.echo(format_table(res.table))
+        click.echo(format_verdicts(res.verdicts))
+        for n in res.notes:
+            click.echo(f"note: {n}")
+        click.echo(f"study folder: {opts.study_dir(res.name)}")

@@ -1,0 +1,295 @@
+"""Run a study's jobs: one simulated inspection per job, serially, in worker processes or on Ray.
+
+A :class:`Job` is a small picklable description of one run; :func:`run_job` turns it into a
+:class:`~microinspect.sim.session.RunSpec`, runs it and returns a :class:`~microinspect.evaluation.results.RunRow`
+(a failing run becomes a row with ``error`` set, so it never stops the others). Every run is seeded by its job, so
+the numbers do not depend on which executor ran it or in which order.
+
+:func:`run_jobs` adds resume and progress: rows are appended to ``<study_dir>/rows.jsonl`` as they finish and a
+rerun skips the keys already recorded without error (failed ones run again).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from microinspect.errors import ConfigError, InputError, MissingDependencyError
+from microinspect.evaluation.results import RunRow
+
+log = logging.getLogger("microinspect.evaluate")
+
+__all__ = ["EXECUTORS", "Job", "execute", "load_rows", "outcome_line", "run_job", "run_jobs"]
+
+EXECUTORS = ("serial", "process", "ray")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One simulated run of a study.
+
+    Attributes:
+        study, scene, seed, gps_noise_m, feedback: what the run is (they make its key).
+        disturbances: pushes as ``(force_N (3,), frame, start_s, duration_s)`` tuples (kept plain to pickle small).
+        max_time_s: simulated seconds before the run stops.
+        gimbal: "inproc" or "mavlink".
+        calibration: a calibration file to fly with (None: the simulator's true model).
+        sim: extra SimConfig fields (e.g. gimbal non-idealities).
+        pipeline: overrides of the pipeline configuration (``feedback`` is set from ``feedback``).
+        label: extra key part that tells runs with the same scene/sigma/feedback/seed apart (e.g. "push0.20s").
+        study_dir: where the traces .npz go (``traces/<key>.npz``); None keeps none.
+        run_folder: also write the full run folder (captures, overview) under ``runs/<key>``.
+        params: free-form parameters copied into the row (e.g. the calibration label).
+    """
+
+    study: str
+    scene: str
+    seed: int
+    gps_noise_m: float = 0.0
+    feedback: bool = True
+    disturbances: tuple = ()
+    max_time_s: float = 240.0
+    gimbal: str = "inproc"
+    calibration: str | None = None
+    sim: dict = field(default_factory=dict, hash=False)
+    pipeline: dict = field(default_factory=dict, hash=False)
+    label: str = ""
+    study_dir: str | None = None
+    run_folder: bool = False
+    params: dict = field(default_factory=dict, hash=False)
+
+    @property
+    def key(self) -> str:
+        """Stable id, e.g. ``noise/car/s0.50/fb1/seed2`` (label inserted before the seed when set)."""
+        parts = [self.study, self.scene, f"s{self.gps_noise_m:.2f}", f"fb{int(bool(self.feedback))}"]
+        if self.label:
+            parts.append(self.label)
+        parts.append(f"seed{self.seed}")
+        return "/".join(parts)
+
+    @property
+    def file_stem(self) -> str:
+        return self.key.replace("/", "_")
+
+
+def _spec(job: Job):
+    from microinspect.pipeline.config import PipelineConfig
+    from microinspect.sim.env import DisturbanceConfig
+    from microinspect.sim.session import RunSpec
+
+    cfg = PipelineConfig.model_validate({**job.pipeline, "feedback": bool(job.feedback)})
+    model = None
+    if job.calibration:
+        from microinspect.io.calibration_file import load_calibration
+
+        model = load_calibration(job.calibration)[0]
+    pushes = tuple(DisturbanceConfig(force_N=tuple(f), frame=fr, start_s=s, duration_s=d)
+                   for f, fr, s, d in job.disturbances)
+    return RunSpec(scene=job.scene, gps_noise_m=float(job.gps_noise_m), seed=int(job.seed), disturbances=pushes,
+                   pipeline=cfg, gimbal=job.gimbal, calibration=model, max_time_s=float(job.max_time_s),
+                   sim=dict(job.sim))
+
+
+def _row_params(job: Job) -> dict:
+    p = {"max_time_s": job.max_time_s, "gimbal_link": job.gimbal,
+         "disturbances": [list(map(_plain, d)) for d in job.disturbances], "label": job.label}
+    if job.calibration:
+        p["calibration"] = job.calibration
+    if job.sim:
+        p["sim"] = job.sim
+    if job.pipeline:
+        p["pipeline"] = job.pipeline
+    p.update(job.params)
+    return p
+
+
+def _plain(x):
+    return list(x) if isinstance(x, tuple) else x
+
+
+def run_job(job: Job) -> RunRow:
+    """Run one job and score it; any exception becomes ``RunRow.error`` (with the seed), never a raise."""
+    wall0 = time.perf_counter()
+    row = RunRow(key=job.key, study=job.study, scene=job.scene, seed=int(job.seed),
+                 gps_noise_m=float(job.gps_noise_m), feedback=bool(job.feedback), params=_row_params(job),
+                 summary=None, captures=[], traces_file=None, error=None, wall_s=0.0)
+    try:
+        from microinspect.sim.session import run_inspection
+
+        spec = _spec(job)
+        run_dir = None
+        if job.run_folder and job.study_dir:
+            run_dir = Path(job.study_dir) / "runs" / job.file_stem
+        result = run_inspection(spec, run_dir)
+        row.summary = result.summary
+        row.captures = [
+            {"task": int(rec.task), "est_error_deg": _deg(rec.est_error_rad),
+             "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp)}
+            for rec, tr in zip(result.captures, result.truth)
+        ]
+        if job.study_dir:
+            rel = Path("traces") / f"{job.file_stem}.npz"
+            path = Path(job.study_dir) / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, **{k: np.asarray(v) for k, v in result.traces.items()})
+            row.traces_file = rel.as_posix()
+    except Exception as e:  # a failing run is a result, reported with its seed; the study goes on
+        tb = traceback.format_exception(type(e), e, e.__traceback__)
+        row.error = f"seed {job.seed}: {type(e).__name__}: {e}\n" + "".join(tb[-3:])
+    row.wall_s = round(time.perf_counter() - wall0, 3)
+    return row
+
+
+def _deg(x) -> float | None:
+    if x is None or not np.isfinite(x):
+        return None
+    return round(float(np.degrees(x)), 5)
+
+
+# --- executors ------------------------------------------------------------------------------------------------
+def _serial(jobs: list[Job]) -> Iterator[RunRow]:
+    for job in jobs:
+        yield run_job(job)
+
+
+def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn: a forked child would inherit the parent's OpenGL/EGL context state (MuJoCo renderers), which is
+    # not fork-safe; each spawned worker makes its own.
+    n = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_job, job): job for job in jobs}
+        for fut in as_completed(futures):
+            job = futures[fut]
+            try:
+                yield fut.result()
+            except Exception as e:  # the worker itself died (run_job catches the run's own errors)
+                yield RunRow(job.key, job.study, job.scene, int(job.seed), float(job.gps_noise_m),
+                             bool(job.feedback), _row_params(job), None, [], None,
+                             f"seed {job.seed}: worker failed: {type(e).__name__}: {e}", 0.0)
+
+
+def _ray(jobs: list[Job], address: str | None, workers: int | None) -> Iterator[RunRow]:
+    try:
+        import ray
+    except ImportError:
+        raise MissingDependencyError("ray", "ray", "the Ray executor") from None
+    if not ray.is_initialized():
+        kw = {"address": address} if address else {"num_cpus": workers or os.cpu_count()}
+        ray.init(ignore_reinit_error=True, log_to_driver=False, **kw)
+    remote = ray.remote(num_cpus=1)(run_job)
+    refs = {remote.remote(job): job for job in jobs}
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        job = refs[done[0]]
+        try:
+            yield ray.get(done[0])
+        except Exception as e:
+            yield RunRow(job.key, job.study, job.scene, int(job.seed), float(job.gps_noise_m),
+                         bool(job.feedback), _row_params(job), None, [], None,
+                         f"seed {job.seed}: ray task failed: {type(e).__name__}: {e}", 0.0)
+
+
+def execute(jobs: Iterable[Job], executor: str = "serial", *, workers: int | None = None,
+            address: str | None = None) -> Iterator[RunRow]:
+    """Run jobs and yield their rows as they finish (completion order, not job order)."""
+    jobs = list(jobs)
+    if executor not in EXECUTORS:
+        raise ConfigError(f"executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None and workers < 1:
+        raise InputError(f"workers must be >= 1, got {workers}")
+    if not jobs:
+        return iter(())
+    if executor == "serial":
+        return _serial(jobs)
+    if executor == "process":
+        return _process(jobs, workers)
+    return _ray(jobs, address, workers)
+
+
+# --- resume and progress --------------------------------------------------------------------------------------
+def load_rows(path) -> dict[str, RunRow]:
+    """The rows recorded in a rows.jsonl, latest per key (a truncated last line from a killed run is skipped)."""
+    path = Path(path)
+    rows: dict[str, RunRow] = {}
+    if not path.exists():
+        return rows
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = RunRow.from_dict(json.loads(line))
+        except (ValueError, KeyError, TypeError):
+            log.warning("%s:%d: unreadable row skipped", path, n)
+            continue
+        rows[row.key] = row
+    return rows
+
+
+def outcome_line(row: RunRow) -> str:
+    """One line per finished run for the progress log."""
+    if row.error:
+        return f"FAIL {row.key}: {row.error.splitlines()[0]}"
+    s = row.summary or {}
+
+    def pct(x):
+        return "-" if x is None else f"{100 * x:.1f}%"
+
+    return (f"ok   {row.key}: captured {pct(s.get('captured_coverage'))}, footprint "
+            f"{pct(s.get('footprint_coverage'))}, captures {s.get('captures')}, collisions {s.get('collisions')}"
+            f" ({row.wall_s:.1f} s)")
+
+
+def run_jobs(jobs: Iterable[Job], study_dir, executor: str = "serial", *, workers: int | None = None,
+             address: str | None = None, progress: bool = True,
+             on_row: Callable[[RunRow], None] | None = None) -> list[RunRow]:
+    """Run the jobs not yet recorded in ``study_dir/rows.jsonl`` and return all rows in job order.
+
+    Finished rows are appended to rows.jsonl as they come in, so an interrupted study resumes where it stopped;
+    keys recorded with an error run again.
+    """
+    jobs = list(jobs)
+    keys = [j.key for j in jobs]
+    if len(set(keys)) != len(keys):
+        raise InputError("jobs: two jobs share a key; give them distinct labels")
+    study_dir = Path(study_dir)
+    study_dir.mkdir(parents=True, exist_ok=True)
+    rows_path = study_dir / "rows.jsonl"
+    done = {k: r for k, r in load_rows(rows_path).items() if r.error is None}
+    todo = [j for j in jobs if j.key not in done]
+    if len(todo) < len(jobs):
+        log.info("%s: %d of %d runs already recorded, %d to run", study_dir.name, len(jobs) - len(todo), len(jobs),
+                 len(todo))
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="run", desc=study_dir.name, smoothing=0.1)
+    try:
+        with rows_path.open("a") as f:
+            for row in execute(todo, executor, workers=workers, address=address):
+                f.write(json.dumps(row.to_dict()) + "\n")
+                f.flush()
+                done[row.key] = row
+                if bar is not None:
+                    bar.write(outcome_line(row))
+                    bar.update(1)
+                else:
+                    log.info("%s", outcome_line(row))
+                if on_row is not None:
+                    on_row(row)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [done[k] for k in keys if k in done]

@@ -1,0 +1,427 @@
+"""The evaluation studies: GPS noise, a mid-sweep push, pointing error; a registry other modules add to.
+
+Each study builds its :class:`~microinspect.evaluation.executors.Job` list, runs it through
+:func:`~microinspect.evaluation.executors.run_jobs` (resume, progress, any executor), aggregates the rows into a
+table and goal verdicts and writes ``DIR/<study>/``: rows.jsonl, results.csv (one flat row per run), study.json
+(:meth:`StudyResult.to_json`) and, when :mod:`microinspect.evaluation.report` is importable, report.html.
+
+A study is a function ``fn(opts: StudyOptions) -> StudyResult``; :func:`register_study` adds one (the
+calibration study registers itself from :mod:`microinspect.evaluation.calibration_study`).
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from microinspect import __version__
+from microinspect.errors import ConfigError, InputError
+from microinspect.evaluation.executors import Job, run_jobs
+from microinspect.evaluation.results import RunRow, StudyResult, jsonable
+
+log = logging.getLogger("microinspect.evaluate")
+
+__all__ = [
+    "DEFAULT_SIGMAS", "PAPER_PUSH_N", "STUDIES", "StudyOptions", "disturbance_study", "evaluate", "finish_study",
+    "noise_study", "pointing_study", "recovery_time", "register_study", "write_results_csv",
+]
+
+DEFAULT_SIGMAS = (0.0, 0.25, 0.5, 1.0, 1.5)
+PAPER_PUSH_N = (-50.0, -100.0, 0.0)  # the paper's push, newtons in the navigation frame N
+# About half the sweep (simulated seconds after the start) per scene, where the push lands mid-sweep.
+PUSH_START_S = {"car": 8.0, "tree": 8.0, "trap": 5.0}
+
+
+@dataclass
+class StudyOptions:
+    """What the user asked for; None means the study's own default.
+
+    Attributes:
+        out_dir: the evaluation folder; a study writes ``out_dir/<name>/``.
+        scenes: scenes to run (noise/disturbance default car; pointing tree, car, trap).
+        seeds: seeds per configuration (0..seeds-1).
+        sigmas: GPS noise sigmas, metres (noise study; the disturbance study uses the first, default 0).
+        feedback: feedback values to compare (default both).
+        executor, workers, address: how the jobs run (see executors.execute).
+        max_time_s: simulated seconds per run (default the RunSpec's 240 s).
+        push_start_s, push_duration_s, push_force_N: the disturbance study's push.
+        run_folders: also write each run's full folder (captures, overview) under ``<study>/runs``.
+        progress: tqdm progress bar.
+        extra: study-specific options (e.g. the calibration study's).
+    """
+
+    out_dir: Path
+    scenes: tuple[str, ...] | None = None
+    seeds: int = 3
+    sigmas: tuple[float, ...] | None = None
+    feedback: tuple[bool, ...] = (True, False)
+    executor: str = "serial"
+    workers: int | None = None
+    address: str | None = None
+    max_time_s: float | None = None
+    push_start_s: float | None = None
+    push_duration_s: float = 0.004
+    push_force_N: tuple[float, float, float] = PAPER_PUSH_N
+    run_folders: bool = False
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.out_dir = Path(self.out_dir)
+        if self.seeds < 1:
+            raise InputError(f"seeds must be >= 1, got {self.seeds}")
+        if self.sigmas is not None and any((not math.isfinite(s)) or s < 0 for s in self.sigmas):
+            raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
+        if self.max_time_s is not None and not self.max_time_s > 0:
+            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+        if not self.push_duration_s > 0:
+            raise InputError(f"push_duration_s must be > 0, got {self.push_duration_s}")
+
+    def study_dir(self, name: str) -> Path:
+        return self.out_dir / name
+
+    def job_kw(self, name: str) -> dict:
+        kw = {"study_dir": str(self.study_dir(name)), "run_folder": self.run_folders}
+        if self.max_time_s is not None:
+            kw["max_time_s"] = float(self.max_time_s)
+        return kw
+
+    def run(self, name: str, jobs: list[Job]) -> list[RunRow]:
+        return run_jobs(jobs, self.study_dir(name), self.executor, workers=self.workers, address=self.address,
+                        progress=self.progress)
+
+    def dump(self) -> dict:
+        d = {k: getattr(self, k) for k in ("scenes", "seeds", "sigmas", "feedback", "executor", "workers",
+                                            "max_time_s", "push_start_s", "push_duration_s", "push_force_N")}
+        d["out_dir"] = str(self.out_dir)
+        d["extra"] = self.extra
+        return jsonable(d)
+
+
+StudyFn = Callable[[StudyOptions], StudyResult]
+STUDIES: dict[str, StudyFn] = {}
+# Studies defined elsewhere, imported on demand so that they register themselves.
+_PLUGIN_MODULES = ("microinspect.evaluation.calibration_study",)
+
+
+def register_study(name: str, fn: StudyFn) -> StudyFn:
+    """Add (or replace) a study ``fn(opts: StudyOptions) -> StudyResult`` under ``name``."""
+    if not name or not name.isidentifier():
+        raise InputError(f"study name must be an identifier, got {name!r}")
+    STUDIES[name] = fn
+    return fn
+
+
+def _load_plugins() -> None:
+    for mod in _PLUGIN_MODULES:
+        try:
+            importlib.import_module(mod)
+        except ImportError as e:
+            log.debug("study module %s not importable: %s", mod, e)
+
+
+# --- statistics helpers ---------------------------------------------------------------------------------------
+def _stats(values) -> dict:
+    v = np.array([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0, "n": int(v.size)}
+
+
+def _est(row: RunRow, key: str):
+    e = (row.summary or {}).get("estimator") or {}
+    return e.get(key)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{name}."))
+        elif isinstance(v, (list, tuple)):
+            out[name] = json.dumps(jsonable(v))
+        else:
+            out[name] = v
+    return out
+
+
+def write_results_csv(rows: list[RunRow], path) -> Path:
+    """One flat row per run: the job's parameters, its error and its summary (nested keys joined with '.')."""
+    path = Path(path)
+    flat = []
+    for r in rows:
+        d = {"key": r.key, "study": r.study, "scene": r.scene, "seed": r.seed, "gps_noise_m": r.gps_noise_m,
+             "feedback": r.feedback, "label": r.params.get("label", ""), "wall_s": r.wall_s,
+             "error": (r.error or "").splitlines()[0] if r.error else "", "traces_file": r.traces_file or ""}
+        d.update(_flat(jsonable(r.summary or {})))
+        flat.append(d)
+    cols: list[str] = []
+    for d in flat:
+        cols.extend(k for k in d if k not in cols)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for d in flat:
+            w.writerow({k: ("" if d.get(k) is None else d.get(k)) for k in cols})
+    return path
+
+
+def finish_study(result: StudyResult, study_dir) -> StudyResult:
+    """Write results.csv and study.json, then the HTML report when the report module is there."""
+    study_dir = Path(study_dir)
+    study_dir.mkdir(parents=True, exist_ok=True)
+    failed = [r for r in result.rows if r.error]
+    if failed:
+        result.notes.append(f"{len(failed)} of {len(result.rows)} runs failed: "
+                            + "; ".join(f"{r.key} ({r.error.splitlines()[0]})" for r in failed[:5]))
+    write_results_csv(result.rows, study_dir / "results.csv")
+    (study_dir / "study.json").write_text(json.dumps(result.to_json(), indent=1))
+    try:
+        from microinspect.evaluation.report import write_study_report
+    except ImportError as e:
+        log.info("report skipped for %s: %s", result.name, e)
+        return result
+    try:
+        write_study_report(result, study_dir)
+    except Exception as e:  # a broken figure must not lose the numbers already written
+        log.warning("report for %s failed: %s: %s", result.name, type(e).__name__, e)
+        result.notes.append(f"report failed: {type(e).__name__}: {e}")
+    (study_dir / "study.json").write_text(json.dumps(result.to_json(), indent=1))
+    return result
+
+
+def _base_params(opts: StudyOptions, **kw) -> dict:
+    from microinspect.pipeline.config import PipelineConfig
+
+    return {"version": __version__, "options": opts.dump(), "pipeline_config": PipelineConfig().model_dump(mode="json"),
+            **jsonable(kw)}
+
+
+# --- noise ----------------------------------------------------------------------------------------------------
+def noise_study(opts: StudyOptions) -> StudyResult:
+    """Captured and footprint coverage against GPS noise sigma, with and without feedback."""
+    name = "noise"
+    scenes = opts.scenes or ("car",)
+    sigmas = tuple(opts.sigmas) if opts.sigmas is not None else DEFAULT_SIGMAS
+    jobs = [Job(name, scene, seed, gps_noise_m=float(s), feedback=fb, **opts.job_kw(name))
+            for scene in scenes for s in sigmas for fb in opts.feedback for seed in range(opts.seeds)]
+    rows = opts.run(name, jobs)
+    result = StudyResult(name, _base_params(opts, scenes=scenes, sigmas=sigmas, seeds=opts.seeds,
+                                            feedback=opts.feedback), rows)
+    result.table = noise_table(rows)
+    result.verdicts = noise_verdicts(result.table, scenes)
+    return finish_study(result, opts.study_dir(name))
+
+
+def noise_table(rows: list[RunRow]) -> list[dict]:
+    groups: dict[tuple, list[RunRow]] = {}
+    for r in rows:
+        groups.setdefault((r.scene, r.gps_noise_m, r.feedback), []).append(r)
+    table = []
+    for (scene, sigma, fb), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], not kv[0][2])):
+        ok = [r for r in rs if r.ok]
+        cap = _stats(r.summary["captured_coverage"] for r in ok)
+        foot = _stats(r.summary["footprint_coverage"] for r in ok)
+        table.append({
+            "scene": scene, "gps_noise_m": sigma, "feedback": fb,
+            "captured_mean": cap["mean"], "captured_std": cap["std"],
+            "footprint_mean": foot["mean"], "footprint_std": foot["std"], "n": cap["n"],
+            "failed": len(rs) - len(ok),
+            "est_err_rms_m": _stats(_est(r, "pos_err_rms_m") for r in ok)["mean"],
+            "wobble_rms_m": _stats(_est(r, "wobble_rms_m") for r in ok)["mean"],
+            "true_error_mean_deg": _stats(r.summary.get("true_error_mean_deg") for r in ok)["mean"],
+            "collisions": int(sum(r.summary.get("collisions", 0) for r in ok)),
+        })
+    return table
+
+
+def noise_verdicts(table: list[dict], scenes) -> list[dict]:
+    out = []
+    for scene in scenes:
+        rows = {(t["gps_noise_m"], t["feedback"]): t for t in table if t["scene"] == scene}
+        pairs = [(s, rows[(s, True)]["captured_mean"], rows[(s, False)]["captured_mean"])
+                 for s in sorted({k[0] for k in rows}) if s > 0 and (s, True) in rows and (s, False) in rows]
+        pairs = [p for p in pairs if p[1] is not None and p[2] is not None]
+        out.append({
+            "name": f"{scene}: feedback above open loop",
+            "goal": "captured coverage with feedback > open loop at every sigma > 0",
+            "value": ", ".join(f"{s:g} m: {a:.3f} vs {b:.3f}" for s, a, b in pairs) or "no data",
+            "met": all(a > b for _, a, b in pairs) if pairs else None,
+        })
+        t = rows.get((1.0, True))
+        v = None if t is None else t["captured_mean"]
+        out.append({"name": f"{scene}: captured coverage at 1 m with feedback", "goal": ">= 0.9",
+                    "value": v, "met": None if v is None else bool(v >= 0.9)})
+    return out
+
+
+# --- disturbance ----------------------------------------------------------------------------------------------
+def recovery_time(t_s, dist_m, push_s: float, *, threshold_m: float = 0.03, margin_m: float = 0.01,
+                  hold_s: float = 0.5, baseline_s: float = 2.0) -> dict:
+    """How long after a push the pointing is back on its target.
+
+    Args:
+        t_s: (T,) sample times, seconds, increasing.
+        dist_m: (T,) distance between the true inspection-axis hit and the window's target point, metres (NaN
+            where there is none; those samples are ignored).
+        push_s: when the push starts.
+        threshold_m, margin_m: back means below max(threshold_m, pre-push median + margin_m).
+        hold_s: and staying there for this long.
+        baseline_s: the pre-push window for the median.
+
+    Returns:
+        ``{"recovery_s", "peak_m", "threshold_m", "baseline_m"}``; recovery_s is None when it never recovers
+        (or the trace ends within hold_s), 0.0 when it never left.
+    """
+    t = np.asarray(t_s, dtype=float)
+    d = np.asarray(dist_m, dtype=float)
+    if t.shape != d.shape or t.ndim != 1:
+        raise InputError(f"t_s and dist_m must be (T,) arrays of one length, got {t.shape} and {d.shape}")
+    ok = np.isfinite(t) & np.isfinite(d)
+    t, d = t[ok], d[ok]
+    pre = d[(t >= push_s - baseline_s) & (t < push_s)]
+    baseline = float(np.median(pre)) if pre.size else None
+    thr = max(threshold_m, baseline + margin_m) if baseline is not None else threshold_m
+    after = t >= push_s
+    ta, da = t[after], d[after]
+    res = {"recovery_s": None, "peak_m": float(da.max()) if da.size else None, "threshold_m": thr,
+           "baseline_m": baseline}
+    if not da.size:
+        return res
+    above = da >= thr
+    # Candidate starts: the first sample and every sample after one above the threshold.
+    for i in range(len(ta)):
+        if above[i] or (i > 0 and not above[i - 1]):
+            continue
+        end = ta[i] + hold_s
+        if ta[-1] < end:
+            break  # not enough trace left to see it stay
+        span = (ta >= ta[i]) & (ta <= end)
+        if not above[span].any():
+            res["recovery_s"] = float(max(ta[i] - push_s, 0.0)) if i > 0 else 0.0
+            res["peak_m"] = float(da[:i + 1].max()) if i > 0 else float(da[0])
+            return res
+    return res
+
+
+def trace_distance_m(traces: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(t (T,), distance (T,) m) between where the true inspection axis meets the scene and the window's target
+    point, both in W (both lie on the surface, so this is the in-surface miss for a locally flat surface)."""
+    t = np.asarray(traces["t"], dtype=float)
+    a = np.asarray(traces["axis_W"], dtype=float).reshape(-1, 3)
+    b = np.asarray(traces["target_W"], dtype=float).reshape(-1, 3)
+    return t, np.linalg.norm(a - b, axis=1)
+
+
+def disturbance_study(opts: StudyOptions) -> StudyResult:
+    """The paper's push mid-sweep, with and without feedback: peak deviation and recovery time."""
+    name = "disturbance"
+    scenes = opts.scenes or ("car",)
+    sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
+    jobs = []
+    for scene in scenes:
+        start = opts.push_start_s if opts.push_start_s is not None else PUSH_START_S.get(scene, 8.0)
+        push = (tuple(float(x) for x in opts.push_force_N), "nav", float(start), float(opts.push_duration_s))
+        for fb in opts.feedback:
+            for seed in range(opts.seeds):
+                jobs.append(Job(name, scene, seed, gps_noise_m=sigma, feedback=fb, disturbances=(push,),
+                                label=f"push{opts.push_duration_s:g}s", params={"push_start_s": start},
+                                **opts.job_kw(name)))
+    rows = opts.run(name, jobs)
+    study_dir = opts.study_dir(name)
+    per_run = []
+    for r in rows:
+        if not r.ok or not r.traces_file:
+            continue
+        with np.load(study_dir / r.traces_file) as z:
+            t, dist = trace_distance_m(dict(z))
+        rec = recovery_time(t, dist, r.params["push_start_s"])
+        r.params["recovery"] = rec
+        per_run.append((r, rec))
+    table = []
+    for scene in scenes:
+        for fb in opts.feedback:
+            sel = [(r, rec) for r, rec in per_run if r.scene == scene and r.feedback == fb]
+            recs = [rec["recovery_s"] for _, rec in sel]
+            table.append({
+                "scene": scene, "feedback": fb, "n": len(sel),
+                "peak_deviation_m": _stats(rec["peak_m"] for _, rec in sel)["mean"],
+                "recovery_s_mean": _stats(recs)["mean"], "recovery_s_max": max((x for x in recs if x is not None),
+                                                                                default=None),
+                "not_recovered": sum(x is None for x in recs),
+                "threshold_m": _stats(rec["threshold_m"] for _, rec in sel)["mean"],
+                "captured_mean": _stats(r.summary["captured_coverage"] for r, _ in sel)["mean"],
+                "collisions": int(sum(r.summary.get("collisions", 0) for r, _ in sel)),
+            })
+    verdicts = []
+    for scene in scenes:
+        on = next((t for t in table if t["scene"] == scene and t["feedback"]), None)
+        off = next((t for t in table if t["scene"] == scene and not t["feedback"]), None)
+        if on and off:
+            a, b = on["recovery_s_mean"], off["recovery_s_mean"]
+            met = None
+            if on["n"] and off["n"]:
+                # Not recovering at all counts as the slowest.
+                met = (on["not_recovered"] < off["not_recovered"]) or (
+                    on["not_recovered"] == off["not_recovered"] and a is not None and b is not None and a <= b)
+            verdicts.append({"name": f"{scene}: feedback recovers from the push", "goal":
+                             "recovery with feedback no slower than open loop", "value": f"{a} s vs {b} s",
+                             "met": met})
+    notes = [f"push: {list(opts.push_force_N)} N in N for {opts.push_duration_s:g} s from "
+             f"{', '.join(str(opts.push_start_s if opts.push_start_s is not None else PUSH_START_S.get(s, 8.0)) for s in scenes)} s"
+             " (the paper's 4 ms push moves the simulated drone only about 5 cm; see --push-duration)",
+             "recovery: axis-to-target distance below max(3 cm, pre-push median + 1 cm) for 0.5 s"]
+    result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, push_force_N=opts.push_force_N,
+                                            push_duration_s=opts.push_duration_s, push_start_s=opts.push_start_s),
+                         rows, table, verdicts, {}, notes)
+    return finish_study(result, study_dir)
+
+
+# --- pointing -------------------------------------------------------------------------------------------------
+def pointing_study(opts: StudyOptions) -> StudyResult:
+    """The paper's angular error per window and scene: from the estimated footprint and from ground truth."""
+    name = "pointing"
+    scenes = opts.scenes or ("tree", "car", "trap")
+    sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
+    jobs = [Job(name, scene, seed, gps_noise_m=sigma, feedback=True, **opts.job_kw(name))
+            for scene in scenes for seed in range(opts.seeds)]
+    rows = opts.run(name, jobs)
+    table = []
+    for scene in scenes:
+        caps = [c for r in rows if r.ok and r.scene == scene for c in r.captures]
+        est = [c["est_error_deg"] for c in caps if c.get("est_error_deg") is not None]
+        true = [c["true_error_deg"] for c in caps if c.get("true_error_deg") is not None]
+        table.append({"scene": scene, "captures": len(caps), "windows": len({(c["task"]) for c in caps}),
+                      "est_error_mean_deg": float(np.mean(est)) if est else None,
+                      "est_error_max_deg": float(np.max(est)) if est else None,
+                      "true_error_mean_deg": float(np.mean(true)) if true else None,
+                      "true_error_max_deg": float(np.max(true)) if true else None,
+                      "runs": sum(r.ok and r.scene == scene for r in rows)})
+    result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, seeds=opts.seeds), rows, table,
+                         [], {}, ["est: the paper's metric on the estimated footprint (what the pipeline sees); "
+                                  "true: the true inspection axis against the window's surface point"])
+    return finish_study(result, opts.study_dir(name))
+
+
+register_study("noise", noise_study)
+register_study("disturbance", disturbance_study)
+register_study("pointing", pointing_study)
+
+
+def evaluate(study: str | list[str], opts: StudyOptions) -> list[StudyResult]:
+    """Run one study, several, or ``"all"`` registered ones, in order; returns their results."""
+    _load_plugins()
+    names = list(STUDIES) if study == "all" else ([study] if isinstance(study, str) else list(study))
+    unknown = [n for n in names if n not in STUDIES]
+    if unknown:
+        raise ConfigError(f"study: unknown {', '.join(unknown)}; expected one of {', '.join(STUDIES)} or 'all'")
+    return [STUDIES[n](opts) for n in names]
