@@ -57,9 +57,16 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--nav-rate", "nav_rate_hz", type=float, default=15.0, show_default=True, help="navigation frame rate")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/run", show_default=True)
 @click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--record", "record_kind", type=click.Choice(["bag", "rerun"]),
+              help="record the run: a ROS 2 bag (OUT/flight.mcap) or a Rerun recording (OUT/flight.rrd, extra 'viz')")
+@click.option("--record-path", type=click.Path(), help="where to write the recording (default in the run folder)")
+@click.option("--replay", "replay_path", type=click.Path(exists=True),
+              help="run the pipeline on a recorded bag instead of the simulator (scene options are ignored)")
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
-        nav_rate_hz, out_dir, quiet):
-    """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth."""
+        nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path):
+    """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
+
+    With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth)."""
     from tqdm import tqdm
 
     from microinspect.io.calibration_file import load_calibration
@@ -67,10 +74,16 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     from microinspect.sim.session import RunSpec, run_inspection
 
     overrides = {"feedback": False} if no_feedback else {}
+    if replay_path is not None:
+        if record_kind is not None:
+            raise ConfigError("--record and --replay do not go together: a replay reads a recording")
+        _replay(replay_path, config_path, overrides, calibration, out_dir)
+        return
     cfg = load_config(config_path, overrides)
     model = load_calibration(calibration)[0] if calibration else None
     if model is None and cfg.calibration:
         model = load_calibration(cfg.calibration)[0]
+    recorder = _recorder(record_kind, record_path, out_dir)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
                    gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s)
@@ -82,16 +95,76 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
             bar.update(int(min(t, total)) - bar.n)
 
     try:
-        result = run_inspection(spec, out_dir, progress=progress)
+        result = run_inspection(spec, out_dir, progress=progress, record=recorder)
     finally:
         if bar is not None:
             bar.close()
+        if recorder is not None:
+            recorder.close()
     s = result.summary
     click.echo(format_summary(s))
     click.echo(f"run folder: {Path(out_dir)}")
+    if recorder is not None:
+        click.echo(f"recording: {recorder.path}")
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
                                              "footprint_coverage", "true_error_mean_deg", "micro_targets_found",
                                              "micro_targets_present")}))
+
+
+def _recorder(kind, path, out_dir):
+    """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record."""
+    if kind is None:
+        if path is not None:
+            raise ConfigError("--record-path needs --record bag or --record rerun")
+        return None
+    if kind == "bag":
+        from microinspect.pipeline.replay import BagRunRecorder
+
+        return BagRunRecorder(Path(path) if path else Path(out_dir) / "flight.mcap")
+    from microinspect.io.rerun_log import RerunRunRecorder
+
+    return RerunRunRecorder(Path(path) if path else Path(out_dir) / "flight.rrd")
+
+
+def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
+    from microinspect.io.calibration_file import load_calibration
+    from microinspect.io.config import load_config
+    from microinspect.pipeline.replay import recorded_config, replay_bag
+
+    cfg = load_config(config_path, overrides) if config_path else None
+    if cfg is None:  # the configuration the bag was recorded with, else the defaults
+        rec = recorded_config(bag)
+        cfg = load_config(None, overrides) if rec is None else rec.model_copy(update=overrides)
+    model = load_calibration(calibration)[0] if calibration else None
+    if model is None and config_path and cfg.calibration:
+        model = load_calibration(cfg.calibration)[0]
+    s = replay_bag(bag, out_dir, config=cfg, model=model)
+    click.echo(format_replay_summary(s))
+    click.echo(f"run folder: {Path(out_dir)}")
+    click.echo(json.dumps({k: s[k] for k in ("source", "captures", "windows_planned", "revisits",
+                                             "est_error_mean_deg", "same_captures_as_recorded")}))
+
+
+def format_replay_summary(s: dict) -> str:
+    """The replay summary (no ground truth) as an aligned table."""
+    def deg(x):
+        return "-" if x is None else f"{x:.3f} deg"
+
+    same = "-" if not s["recorded_captures"] else ("yes" if s["same_captures_as_recorded"] else "no")
+    rows = [
+        ("source", s["source"]),
+        ("frames (unpaired images)", f"{s['frames']} ({s['unpaired_images']})"),
+        ("feedback", "on" if s["feedback"] else "off (open loop)"),
+        ("captures", str(s["captures"])),
+        ("windows / failed / revisits", f"{s['windows_planned']} / {s['windows_failed']} / {s['revisits']}"),
+        ("partitions / sweeps / track losses", f"{s['partitions']} / {s['sweeps']} / {s['track_losses']}"),
+        ("estimated error mean / max", f"{deg(s['est_error_mean_deg'])} / {deg(s['est_error_max_deg'])}"),
+        ("same captures as recorded", f"{same} ({s['recorded_captures']} recorded)"),
+        ("events", ", ".join(f"{k} {v}" for k, v in sorted(s["events"].items())) or "-"),
+        ("wall time", f"{s['wall_time_s']:.1f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 
 
 def format_summary(s: dict) -> str:

@@ -28,7 +28,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from microinspect.errors import ConfigError, InputError
+from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.io import topics as T
 from microinspect.pipeline import registry
@@ -107,7 +107,11 @@ class BagRunRecorder:
         link, ex, t = self._ctx.link, self._ctx.executor, obs.nav.stamp_s
         partitioned = any(e.kind == "partition" for e in step.events)
         truth = truth_json(self._ctx.env.ground_truth(segmentation=False)) if self.truth else None
-        T.record_frame(self.recorder, frame=obs.nav, step=step, state=link.state_at(t), attitude=link.attitude_at(t),
+        state = link.state_at(t)
+        if state is not None and isinstance(state.raw, dict) and state.raw.get("quat_wxyz_V") is not None:
+            # The report as the gimbal sent it (V_R_Gt, MAVLink's vehicle frame), beside the body-relative one.
+            self.recorder.write(T.GIMBAL_REPORT.name, t, state)
+        T.record_frame(self.recorder, frame=obs.nav, step=step, state=state, attitude=link.attitude_at(t),
                        setpoint=link.last_setpoint if step.setpoint is not None else None,
                        windows=ex.tasks if partitioned else None, truth=truth)
         self.frames += 1
@@ -136,7 +140,7 @@ def bag_metadata(path) -> dict[str, str]:
 
     try:
         d = bag_directory(path)
-    except Exception as e:  # CalibrationError from the sample reader: say it as an input problem
+    except CalibrationError as e:  # the sample reader's error: here it is an input problem
         raise InputError(str(e)) from None
     meta = Path(d) / "metadata.yaml"
     if not meta.is_file():
