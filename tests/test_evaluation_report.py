@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import re
 
+import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+import microinspect
 from microinspect.evaluation import plots
 from microinspect.evaluation.report import write_index, write_study_report
 from microinspect.evaluation.results import RunRow, StudyResult
-
-matplotlib = pytest.importorskip("matplotlib")
-import matplotlib.image as mpimg  # noqa: E402
 
 SIGMAS = (0.0, 0.5, 1.0)
 
@@ -22,9 +21,9 @@ def _row(study, scene, seed, sigma, feedback, rng, **kw) -> RunRow:
                "true_error_mean_deg": 0.2, "est_error_mean_deg": 0.1, "collisions": 0}
     captures = [{"task": i, "est_error_deg": float(abs(rng.normal(0.1, 0.05))),
                  "true_error_deg": float(abs(rng.normal(0.3, 0.1))), "sharp": True} for i in range(12)]
-    fields = dict(key=f"{study}/{scene}/s{sigma:.2f}/fb{int(feedback)}/seed{seed}", study=study, scene=scene,
-                  seed=seed, gps_noise_m=sigma, feedback=feedback, params={}, summary=summary, captures=captures,
-                  wall_s=1.5)
+    fields = {"key": f"{study}/{scene}/s{sigma:.2f}/fb{int(feedback)}/seed{seed}", "study": study, "scene": scene,
+              "seed": seed, "gps_noise_m": sigma, "feedback": feedback, "params": {}, "summary": summary,
+              "captures": captures, "wall_s": 1.5}
     fields.update(kw)
     return RunRow(**fields)
 
@@ -77,9 +76,14 @@ def _disturbance_study(rng, tmp_path) -> StudyResult:
 def _calibration_study(rng) -> StudyResult:
     table = [{"method": "marker", "rot_err_deg": 0.21, "trans_err_mm": 4.2},
              {"method": "charuco", "rot_err_deg": 0.08, "trans_err_mm": 1.9},
-             {"flown_with": "true"}]  # a row without the calibration keys: tolerated
-    rows = [_row("calibration", "car", 0, 0.0, True, rng)]
-    return StudyResult(name="calibration", rows=rows, table=table, verdicts=[])
+             {"calibration": "true", "captured_coverage": 0.97, "footprint_coverage": 0.99,
+              "true_error_mean_deg": 0.12},
+             {"calibration": "estimated", "captured_coverage": 0.95, "true_error_mean_deg": None},
+             {"flown_with": "nothing"}]  # a row without any of the keys: tolerated
+    rows = [_row("calibration", "car", 0, 0.0, True, rng, params={"calibration": lab}) for lab in ("true", "est")]
+    # the calibration tool's verdict records say passed/detail rather than met/value
+    verdicts = [{"name": "marker rotation within 0.5 deg", "passed": True, "detail": "0.21 deg"}]
+    return StudyResult(name="calibration", rows=rows, table=table, verdicts=verdicts)
 
 
 def _assert_png(path, min_bytes=5_000):
@@ -163,7 +167,8 @@ def test_study_report_is_self_contained_and_escaped(tmp_path, rng):
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in text
     assert "SimError: drone &lt;fell&gt; &amp; crashed" in text
     assert "noise/car/s1.00/fb1/seed9" in text
-    assert "microinspect_version" in text and "process" in text
+    assert f"<td>microinspect version</td><td>{microinspect.__version__}</td>" in text
+    assert "<td>executor</td><td>process</td>" in text
     _no_external_refs(text)
 
 
@@ -175,7 +180,20 @@ def test_index_embeds_every_study(tmp_path, rng):
         assert f'id="{s.name}"' in text
         for v in s.verdicts:
             assert v["name"] in text
-    assert "2 of 3 verdicts met" in text
+    assert "3 of 4 verdicts met" in text
+    assert "0.21 deg" in text
     assert text.count("data:image/png;base64,") == 4  # noise, disturbance, calibration + its pointing
     assert "&lt;script&gt;" in text
+    _no_external_refs(text)
+
+
+def test_report_reads_nested_study_options(tmp_path, rng):
+    """studies.py nests the CLI options under params["options"] and carries a long pipeline config."""
+    study = _noise_study(rng)
+    study.params = {"version": "9.9.9", "options": {"executor": "ray", "workers": 4, "seeds": 3},
+                    "pipeline_config": {f"field_{i}": i for i in range(80)}, "sigmas": [0.0, 0.5]}
+    text = write_study_report(study, tmp_path).read_text(encoding="utf-8")
+    assert "<td>microinspect version</td><td>9.9.9</td>" in text
+    assert "<td>executor</td><td>ray (4 workers)</td>" in text
+    assert "<details><summary>pipeline_config</summary>" in text and "field_79" in text
     _no_external_refs(text)

@@ -22,8 +22,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # headless: no display on CI or cluster nodes
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.ticker import MaxNLocator
 
 #: Colours used across the figures: feedback on / open loop, estimated / true.
 FEEDBACK_COLOUR = "#1f77b4"
@@ -152,85 +153,129 @@ def _push_time_s(row) -> float | None:
     return None
 
 
-def _recovery_s(study, feedback: bool) -> float | None:
-    """The recovery time (s) the study's table gives for this feedback setting, if it has one."""
-    for entry in getattr(study, "table", []) or []:
-        if not isinstance(entry, dict) or "feedback" not in entry or bool(entry["feedback"]) != feedback:
+def _table_entries(study, feedback: bool, scene: str | None):
+    for e in getattr(study, "table", []) or []:
+        if not isinstance(e, dict) or "feedback" not in e or bool(e["feedback"]) != feedback:
             continue
+        if scene is not None and "scene" in e and str(e["scene"]) != scene:
+            continue
+        yield e
+
+
+def _recovery_s(study, feedback: bool, scene: str | None = None) -> float | None:
+    """The recovery time (s) the study's table gives for this feedback setting (and scene), if it has one."""
+    for entry in _table_entries(study, feedback, scene):
         for key, value in entry.items():
             if "recovery" in str(key) and math.isfinite(_num(value)):
                 return _num(value)
     return None
 
 
+def _has_recovery_column(study, feedback: bool, scene: str | None = None) -> bool:
+    """Whether the table has a recovery entry for this setting (None there means: never recovered)."""
+    return any(any("recovery" in str(k) for k in e) for e in _table_entries(study, feedback, scene))
+
+
 def plot_disturbance(study, study_dir, path) -> Path:
     """Axis path against setpoint path in the first partition's navigation pixels, open loop and feedback, plus
-    the deviation |axis_W - target_W| (m) over time for both.
+    the deviation |axis_W - target_W| (m) over time for both; one row of three panels per scene.
 
-    Uses the lowest-seed successful run with traces for each feedback setting. Traces (the run's npz): t (T,) s,
-    partition (T,), target_uv0 / axis_uv0 (T, 2) px in the first partition's navigation view, target_W / axis_W
-    (T, 3) m in W. Writes ``path`` (PNG) and returns it.
+    Uses the lowest-seed successful run with traces for each (scene, feedback). Traces (the run's npz, relative
+    to ``study_dir``): t (T,) s, partition (T,), target_uv0 / axis_uv0 (T, 2) px in the first partition's
+    navigation view, target_W / axis_W (T, 3) m in W. Writes ``path`` (PNG) and returns it.
     """
     rows = sorted(_ok_rows(study), key=lambda r: (r.seed, r.key))
-    picked: dict[bool, tuple] = {}
+    scenes = _scenes(study, rows) or ["(none)"]
+    picked: dict[tuple[str, bool], tuple] = {}
     for r in rows:
-        fb = bool(r.feedback)
-        if fb in picked:
+        k = (str(r.scene), bool(r.feedback))
+        if k in picked:
             continue
         tr = _load_traces(study_dir, r.traces_file)
         if tr is not None and tr.get("t") is not None and len(tr["t"]):
-            picked[fb] = (r, tr)
+            picked[k] = (r, tr)
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
-    for ax, fb, title in ((axes[0], False, "open loop"), (axes[1], True, "feedback")):
-        ax.set_title(f"{title}: inspection axis on the surface")
-        ax.set_xlabel("u (navigation px, first partition)")
-        ax.set_ylabel("v (navigation px)")
-        if fb not in picked:
-            _no_data(ax)
-            continue
-        r, tr = picked[fb]
-        part = np.asarray(tr.get("partition", np.zeros(len(tr["t"]))))
-        first = part == (part.min() if part.size else 0)
-        tgt = np.asarray(tr.get("target_uv0", np.full((len(part), 2), np.nan)), dtype=float)[first]
-        axis = np.asarray(tr.get("axis_uv0", np.full((len(part), 2), np.nan)), dtype=float)[first]
-        if not (np.isfinite(tgt).any() or np.isfinite(axis).any()):
-            _no_data(ax, "no surface points in the first partition")
-            continue
-        ax.plot(tgt[:, 0], tgt[:, 1], "-", color="red", lw=1.6, label="setpoint path")
-        ax.plot(axis[:, 0], axis[:, 1], "-", color="green", lw=1.2, label="inspection axis")
-        t_push = _push_time_s(r)
-        t_first = np.asarray(tr["t"], dtype=float)[first]
-        if t_push is not None and t_first.size:
-            i = int(np.argmin(np.abs(t_first - t_push)))
-            ok = np.flatnonzero(np.isfinite(axis).all(axis=1))
-            if ok.size:
-                i = int(ok[np.argmin(np.abs(ok - i))])
-                ax.plot(*axis[i], marker="*", color="black", markersize=14, linestyle="none",
-                        label=f"push at {t_push:.1f} s")
-        ax.invert_yaxis()  # image rows grow downwards
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+    fig, axes = plt.subplots(len(scenes), 3, figsize=(16, 4.8 * len(scenes)), squeeze=False)
+    for row_axes, scene in zip(axes, scenes):
+        prefix = f"{scene}, " if len(scenes) > 1 else ""
+        for ax, fb, title in ((row_axes[0], False, "open loop"), (row_axes[1], True, "feedback")):
+            ax.set_title(f"{prefix}{title}: inspection axis on the surface", fontsize=10)
+            ax.set_xlabel("u (navigation px, first partition)")
+            ax.set_ylabel("v (navigation px)")
+            if (scene, fb) not in picked:
+                _no_data(ax)
+                continue
+            r, tr = picked[(scene, fb)]
+            _draw_uv_paths(ax, r, tr)
+        _draw_deviation(row_axes[2], study, picked, scene, prefix)
+    fig.suptitle("Disturbance response (red: setpoint path, green: inspection axis)")
+    fig.tight_layout()
+    return _save(fig, path)
 
-    ax = axes[2]
-    ax.set_title("deviation of the axis from the setpoint")
+
+def _draw_uv_paths(ax, row, tr: dict) -> None:
+    """Setpoint (red) and inspection axis (green) paths in the first partition's navigation pixels."""
+    n = len(tr["t"])
+    part = np.asarray(tr.get("partition", np.zeros(n)))
+    first = part == (part.min() if part.size else 0)
+    tgt = np.asarray(tr.get("target_uv0", np.full((n, 2), np.nan)), dtype=float)[first]
+    axis = np.asarray(tr.get("axis_uv0", np.full((n, 2), np.nan)), dtype=float)[first]
+    if not (np.isfinite(tgt).any() or np.isfinite(axis).any()):
+        _no_data(ax, "no surface points in the first partition")
+        return
+    ax.plot(tgt[:, 0], tgt[:, 1], "-", color="red", lw=2.0, label="setpoint path")
+    ax.plot(axis[:, 0], axis[:, 1], "-", color="green", lw=1.1, label="inspection axis")
+    t_push = _push_time_s(row)
+    t_first = np.asarray(tr["t"], dtype=float)[first]
+    if t_push is not None and t_first.size:
+        ok = np.flatnonzero(np.isfinite(axis).all(axis=1))
+        if ok.size:
+            # the frame nearest the push where the axis met the surface
+            i = int(ok[np.argmin(np.abs(t_first[ok] - t_push))])
+            ax.plot(*axis[i], marker="*", color="black", markersize=14, linestyle="none",
+                    label=f"push at {t_push:.1f} s")
+    ax.invert_yaxis()  # image rows grow downwards
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+
+
+def _row_recovery(row) -> tuple[bool, float | None]:
+    """(known, recovery time s) from the run's own params (studies.py stores ``params["recovery"]``)."""
+    rec = (row.params or {}).get("recovery")
+    if isinstance(rec, dict) and "recovery_s" in rec:
+        v = _num(rec["recovery_s"])
+        return True, (v if math.isfinite(v) else None)
+    return False, None
+
+
+def _draw_deviation(ax, study, picked: dict, scene: str, prefix: str) -> None:
+    ax.set_title(f"{prefix}deviation of the axis from the setpoint", fontsize=10)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("|axis_W - target_W| (m)")
     ax.grid(alpha=0.3)
     drawn = False
     push_marked = False
     for fb, colour, label in ((False, OPEN_LOOP_COLOUR, "open loop"), (True, FEEDBACK_COLOUR, "feedback")):
-        if fb not in picked:
+        if (scene, fb) not in picked:
             continue
-        r, tr = picked[fb]
+        r, tr = picked[(scene, fb)]
         t = np.asarray(tr["t"], dtype=float)
-        dev = np.linalg.norm(np.asarray(tr.get("axis_W"), dtype=float) - np.asarray(tr.get("target_W"), dtype=float),
-                             axis=1) if "axis_W" in tr and "target_W" in tr else np.full(len(t), np.nan)
+        if "axis_W" in tr and "target_W" in tr:
+            dev = np.linalg.norm(np.asarray(tr["axis_W"], dtype=float) - np.asarray(tr["target_W"], dtype=float),
+                                 axis=1)
+        else:
+            dev = np.full(len(t), np.nan)
         if not np.isfinite(dev).any():
             continue
-        rec = _recovery_s(study, fb)
-        text = f"{label}" + (f" (recovery {rec:.2f} s)" if rec is not None else "")
+        known, rec = _row_recovery(r)
+        if not known:
+            rec = _recovery_s(study, fb, scene)
+            known = rec is not None or _has_recovery_column(study, fb, scene)
+        if rec is not None:
+            text = f"{label} (recovery {rec:.2f} s)"
+        else:
+            text = f"{label} (not recovered)" if known else label
         ax.plot(t, dev, color=colour, lw=1.2, label=text)
         drawn = True
         t_push = _push_time_s(r)
@@ -241,9 +286,6 @@ def plot_disturbance(study, study_dir, path) -> Path:
         ax.legend(fontsize=8, loc="best")
     else:
         _no_data(ax)
-    fig.suptitle("Disturbance response (red: setpoint path, green: inspection axis)")
-    fig.tight_layout()
-    return _save(fig, path)
 
 
 def plot_pointing(study, path) -> Path:
@@ -253,17 +295,19 @@ def plot_pointing(study, path) -> Path:
     Writes ``path`` (PNG) and returns it.
     """
     rows = _ok_rows(study)
-    # captures may exist on a run whose summary failed to compute; still count only complete runs
-    scenes = _scenes(study, rows) or ["(none)"]
-    fig, axes = plt.subplots(1, len(scenes), figsize=(5.2 * len(scenes), 4.2), squeeze=False)
-    for ax, scene in zip(axes[0], scenes):
-        ax.set_title(f"scene: {scene}")
+    # the calibration study flies the same scene with several calibrations: one panel per (scene, calibration)
+    labels = sorted({str((r.params or {}).get("calibration")) for r in rows if (r.params or {}).get("calibration")})
+    panels = [(s, lab) for s in (_scenes(study, rows) or ["(none)"]) for lab in (labels if len(labels) > 1 else [None])]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
+    for ax, (scene, label) in zip(axes[0], panels):
+        ax.set_title(f"scene: {scene}" + (f", calibration: {label}" if label else ""), fontsize=10)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("angular error per window (deg)")
         ax.set_ylabel("windows")
         ax.grid(alpha=0.3)
         series = {"estimated": [], "true": []}
         for r in rows:
-            if str(r.scene) != scene:
+            if str(r.scene) != scene or (label and str((r.params or {}).get("calibration")) != label):
                 continue
             for c in getattr(r, "captures", []) or []:
                 series["estimated"].append(_num(c.get("est_error_deg")))
@@ -285,13 +329,17 @@ def plot_pointing(study, path) -> Path:
 
 
 def plot_calibration(study, path) -> Path:
-    """Bars of rotation error (deg) and translation error (mm) per calibration method.
+    """Bars of rotation error (deg) and translation error (mm) per calibration method, and the coverage of the
+    sweeps flown with each calibration when the table has them.
 
-    Reads table rows with keys ``method``, ``rot_err_deg``, ``trans_err_mm`` (rows without them are skipped).
-    Writes ``path`` (PNG) and returns it.
+    Reads table rows with keys ``method``, ``rot_err_deg``, ``trans_err_mm`` (rows without them are skipped) and
+    sweep rows with ``calibration`` and ``captured_coverage`` (optionally ``footprint_coverage``,
+    ``true_error_mean_deg``). Writes ``path`` (PNG) and returns it.
     """
-    entries = [e for e in getattr(study, "table", []) or [] if isinstance(e, dict) and "method" in e]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    table = [e for e in getattr(study, "table", []) or [] if isinstance(e, dict)]
+    entries = [e for e in table if "method" in e and ("rot_err_deg" in e or "trans_err_mm" in e)]
+    sweeps = [e for e in table if "calibration" in e and math.isfinite(_num(e.get("captured_coverage")))]
+    fig, axes = plt.subplots(1, 3 if sweeps else 2, figsize=(15 if sweeps else 10, 4.2))
     for ax, key, label, colour in ((axes[0], "rot_err_deg", "rotation error (deg)", "#9467bd"),
                                    (axes[1], "trans_err_mm", "translation error (mm)", "#8c564b")):
         ax.set_ylabel(label)
@@ -306,6 +354,25 @@ def plot_calibration(study, path) -> Path:
         bars = ax.bar(x, [v for _, v in pts], color=colour)
         ax.bar_label(bars, fmt="%.3g", fontsize=8)
         ax.set_xticks(x, [m for m, _ in pts], rotation=20, ha="right", fontsize=8)
+    if sweeps:
+        ax = axes[2]
+        ax.set_title("sweep flown with each calibration")
+        ax.set_ylabel("coverage (%)")
+        ax.grid(alpha=0.3, axis="y")
+        x = np.arange(len(sweeps))
+        cap = [100.0 * _num(e.get("captured_coverage")) for e in sweeps]
+        foot = [100.0 * _num(e.get("footprint_coverage")) for e in sweeps]
+        bars = ax.bar(x - 0.2, cap, width=0.4, color=FEEDBACK_COLOUR, label="captured")
+        ax.bar_label(bars, fmt="%.1f", fontsize=8)
+        if any(math.isfinite(v) for v in foot):
+            ax.bar(x + 0.2, np.nan_to_num(foot), width=0.4, color=FEEDBACK_COLOUR, alpha=0.45, label="footprint")
+        names = []
+        for e in sweeps:
+            err = _num(e.get("true_error_mean_deg"))
+            names.append(str(e["calibration"]) + (f"\npointing {err:.3f} deg" if math.isfinite(err) else ""))
+        ax.set_xticks(x, names, fontsize=8)
+        ax.set_ylim(0, 105)
+        ax.legend(fontsize=8, loc="lower right")
     fig.suptitle("Calibration error against the simulator's true G_T_N")
     fig.tight_layout()
     return _save(fig, path)
@@ -320,7 +387,9 @@ CAPTIONS = {
                    "axis from the setpoint on the surface over time.",
     "pointing": "Angular error per window (inspection footprint centre versus window centre, both in the "
                 "navigation image), from the estimated footprint (orange) and from ground truth (green).",
-    "calibration": "Rotation and translation error of each calibration method against the simulator's true G_T_N.",
+    "calibration": "Rotation and translation error of each calibration method against the simulator's true G_T_N; "
+                   "right, when flown: captured and footprint coverage (and true pointing error) of the sweep "
+                   "flown with the true and with the estimated calibration.",
     "coverage": "Captured and footprint coverage of the sweeps flown with each calibration.",
 }
 
@@ -343,8 +412,9 @@ def plot_study(study, study_dir) -> dict[str, str]:
     elif name == "pointing":
         jobs = [("pointing", lambda p: plot_pointing(study, p))]
     elif name == "calibration":
-        jobs = [("calibration", lambda p: plot_calibration(study, p)),
-                ("pointing", lambda p: plot_pointing(study, p))]
+        jobs = [("calibration", lambda p: plot_calibration(study, p))]
+        if any(getattr(r, "captures", None) for r in _ok_rows(study)):  # sweeps flown with each calibration
+            jobs.append(("pointing", lambda p: plot_pointing(study, p)))
     else:
         jobs = [("noise", lambda p: plot_noise(study, p)), ("pointing", lambda p: plot_pointing(study, p))]
     out: dict[str, str] = {}

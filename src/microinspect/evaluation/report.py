@@ -86,18 +86,26 @@ def _table(rows: list[dict], columns: list[str] | None = None) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
-def _verdict_table(verdicts: list[dict], study_name: str | None = None) -> str:
+def _verdict_table(verdicts: list[dict], study_name: str | None = None, wrap: bool = True) -> str:
+    """The verdict table (``wrap``) or only its body rows (for the index's combined table)."""
     if not verdicts:
-        return '<p class="muted">no verdicts</p>'
+        if wrap:
+            return '<p class="muted">no verdicts</p>'
+        return (f'<tr><td>{_E(str(study_name))}</td><td colspan="4" class="muted">no verdicts</td></tr>')
     head = ("<th>study</th>" if study_name is not None else "") + "<th>verdict</th><th>goal</th><th>value</th>" \
         "<th>result</th>"
     body = []
     for v in verdicts:
-        met = v.get("met")
+        # the calibration tool's own records say passed/detail; the study records say met/value
+        met = v.get("met", v.get("passed"))
+        if "value" not in v and "detail" in v:
+            v = {**v, "value": v["detail"]}
         cls, word = ("met", "met") if met is True else (("missed", "missed") if met is False else ("", "n/a"))
         study_cell = f"<td>{_E(str(study_name))}</td>" if study_name is not None else ""
         body.append(f"<tr>{study_cell}<td>{_E(_fmt(v.get('name')))}</td><td>{_E(_fmt(v.get('goal')))}</td>"
                     f"<td class=\"num\">{_E(_fmt(v.get('value')))}</td><td class=\"{cls}\">{word}</td></tr>")
+    if not wrap:
+        return "".join(body)
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
@@ -109,23 +117,61 @@ def _image_data_uri(path: Path) -> str | None:
     return "data:image/png;base64," + base64.b64encode(data).decode("ascii")
 
 
-def _run_params(study) -> list[dict]:
-    """The 'what was run' table: the study's params with the version, date and run counts filled in."""
+def _first(params: dict, *keys, default=None):
+    """The first of ``keys`` present (not None) in ``params`` or in its ``options`` (studies.py nests the CLI
+    options there)."""
+    options = params.get("options") if isinstance(params.get("options"), dict) else {}
+    for k in keys:
+        for source in (params, options):
+            if source.get(k) is not None:
+                return source[k]
+    return default
+
+
+#: Params shown in the headline rows (or folded into them), not repeated below.
+_HEADLINE = ("version", "microinspect_version", "scenes", "sigmas", "gps_noise_m", "seeds", "executor", "workers",
+             "address", "date", "started", "options")
+#: A param whose JSON is longer than this goes into a folded <details> block rather than a table cell.
+_FOLD_CHARS = 300
+
+
+def _run_params(study) -> tuple[list[dict], list[tuple[str, str]]]:
+    """The 'what was run' table rows and the folded long params (name, JSON text)."""
     params = dict(getattr(study, "params", {}) or {})
     rows = list(getattr(study, "rows", []) or [])
-    params.setdefault("microinspect_version", __version__)
-    if rows:
-        params.setdefault("scenes", sorted({str(r.scene) for r in rows}))
-        params.setdefault("gps_noise_m", sorted({float(r.gps_noise_m) for r in rows}))
-        params.setdefault("seeds", sorted({int(r.seed) for r in rows}))
-    params.setdefault("executor", "\u2014")
-    params.setdefault("date", _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"))
     failed = sum(1 for r in rows if getattr(r, "error", None) or not getattr(r, "summary", None))
-    params["runs"] = f"{len(rows)} ({failed} failed)"
-    wall = [float(getattr(r, "wall_s", 0.0) or 0.0) for r in rows]
-    if wall:
-        params["run wall time, total (s)"] = round(sum(wall), 1)
-    return [{"parameter": k, "value": v} for k, v in params.items()]
+    executor = _first(params, "executor", default="\u2014")
+    workers = _first(params, "workers")
+    if workers is not None:
+        executor = f"{executor} ({workers} workers)"
+    address = _first(params, "address")
+    if address:
+        executor = f"{executor} at {address}"
+    head = {
+        "microinspect version": _first(params, "version", "microinspect_version", default=__version__),
+        "scenes": _first(params, "scenes", default=sorted({str(r.scene) for r in rows}) or None),
+        "GPS noise sigma (m)": _first(params, "sigmas", "gps_noise_m",
+                                      default=sorted({float(r.gps_noise_m) for r in rows}) or None),
+        "seeds": _first(params, "seeds", default=sorted({int(r.seed) for r in rows}) or None),
+        "executor": executor,
+        "date": _first(params, "date", "started",
+                       default=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC (report)")),
+        "runs": f"{len(rows)} ({failed} failed)",
+    }
+    if rows:
+        head["run wall time, total (s)"] = round(sum(float(getattr(r, "wall_s", 0.0) or 0.0) for r in rows), 1)
+    table = [{"parameter": k, "value": v} for k, v in head.items()]
+    folded = []
+    rest = {k: v for k, v in params.items() if k not in _HEADLINE}
+    options = params.get("options") if isinstance(params.get("options"), dict) else {}
+    rest.update({f"options.{k}": v for k, v in options.items() if k not in _HEADLINE})
+    for k, v in rest.items():
+        text = _fmt(v)
+        if len(text) > _FOLD_CHARS:
+            folded.append((k, json.dumps(v, indent=1, default=str) if isinstance(v, (dict, list)) else text))
+        else:
+            table.append({"parameter": k, "value": v})
+    return table, folded
 
 
 def _study_section(study, study_dir: Path, level: int = 2) -> str:
@@ -135,11 +181,23 @@ def _study_section(study, study_dir: Path, level: int = 2) -> str:
     name = str(getattr(study, "name", "") or "study")
     parts = [f'<section id="{_E(name)}">', f"<{h}>Study: {_E(name)}</{h}>"]
     parts.append(f"<{hs}>What was run</{hs}>")
-    parts.append(_table(_run_params(study), ["parameter", "value"]))
+    run_table, folded = _run_params(study)
+    parts.append(_table(run_table, ["parameter", "value"]))
+    for k, text in folded:
+        # <details> folds without a script
+        parts.append(f"<details><summary>{_E(k)}</summary><pre>{_E(text)}</pre></details>")
     parts.append(f"<{hs}>Verdicts</{hs}>")
     parts.append(_verdict_table(list(getattr(study, "verdicts", []) or [])))
     parts.append(f"<{hs}>Results</{hs}>")
-    parts.append(_table([t for t in getattr(study, "table", []) or [] if isinstance(t, dict)]))
+    entries = [t for t in getattr(study, "table", []) or [] if isinstance(t, dict)]
+    if not entries:
+        parts.append('<p class="muted">no rows</p>')
+    # a table may mix kinds of rows (the calibration study's per-method and per-sweep rows): one table per kind
+    groups: dict[tuple, list[dict]] = {}
+    for t in entries:
+        groups.setdefault(tuple(t), []).append(t)
+    for group in groups.values():
+        parts.append(_table(group))
     parts.append(f"<{hs}>Figures</{hs}>")
     figures = dict(getattr(study, "figures", {}) or {})
     if not figures:
@@ -176,7 +234,7 @@ def _page(title: str, body: str) -> str:
             f"<title>{_E(title)}</title><style>{_CSS}</style></head><body>\n"
             f"<h1>{_E(title)}</h1>\n{body}\n"
             f'<p class="muted">microinspect {_E(__version__)}, written '
-            f"{_E(_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M:%S UTC'))}</p>\n"
+            f"{_E(_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M:%S UTC'))}</p>\n"
             f"</body></html>\n")
 
 
@@ -225,14 +283,15 @@ def write_index(results: list, out_dir, study_dirs: dict | None = None) -> Path:
                 study.figures.update(figures)
             else:
                 study.figures = figures
-        summary.append(_verdict_table(list(getattr(study, "verdicts", []) or []), study_name=name)
-                       if getattr(study, "verdicts", None) else
-                       f'<p class="muted">{_E(name)}: no verdicts</p>')
+        summary.append(_verdict_table(list(getattr(study, "verdicts", []) or []), study_name=name,
+                                      wrap=False))
         toc.append(f'<li><a href="#{_E(name)}">{_E(name)}</a></li>')
         sections.append(_study_section(study, sdir))
-    n_met = sum(1 for s in results for v in getattr(s, "verdicts", []) or [] if v.get("met") is True)
+    n_met = sum(1 for s in results for v in getattr(s, "verdicts", []) or [] if v.get("met", v.get("passed")) is True)
     n_all = sum(len(getattr(s, "verdicts", []) or []) for s in results)
-    body = (f"<h2>Summary: {n_met} of {n_all} verdicts met</h2>\n" + "\n".join(summary)
+    head = "<tr><th>study</th><th>verdict</th><th>goal</th><th>value</th><th>result</th></tr>"
+    body = (f"<h2>Summary: {n_met} of {n_all} verdicts met</h2>\n"
+            f"<table><thead>{head}</thead><tbody>{''.join(summary)}</tbody></table>"
             + f"\n<ul>{''.join(toc)}</ul>\n" + "\n".join(sections))
     path = out_dir / "report.html"
     path.write_text(_page("microinspect evaluation: all studies", body), encoding="utf-8")
