@@ -142,6 +142,7 @@ def test_replay_reaches_the_same_captures(recorded, tmp_path):
     assert s["windows_planned"] == res.summary["windows_planned"]
     assert s["est_error_mean_deg"] == pytest.approx(res.summary["est_error_mean_deg"], abs=1e-4)
     assert s["frames"] == recorded.frames
+    assert s["detections"] == sum(len(c.detections) for c in res.captures)  # the same images, the same detector
     written = json.loads((tmp_path / "replay" / "summary.json").read_text())
     assert written["captures"] == s["captures"]
     caps = sorted((tmp_path / "replay" / "captures").glob("*.json"))
@@ -192,6 +193,7 @@ def test_rerun_recording_logs_views_windows_paths_and_scene(recorded):
     kind, args, kw, _ = by_path["world/scene"][0]
     assert kind == "Points3D" and len(args[0]) > 100 and len(kw["colors"]) == len(args[0])
     assert [k for k, *_ in by_path["world/ins_camera"]].count("Transform3D") == n
+    assert ("Pinhole", True) in [(k, st) for k, _, _, st in by_path["world/nav_camera"]]
     assert all(t == "sim_time" for t, _ in s.times) and len(s.times) == n
 
 

@@ -91,8 +91,8 @@ class RerunRunRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream("microinspect")
         self.rec.save(str(self.path))
-        self.rec.log("nav/image", _pinhole(rr, ctx.env.K_nav), static=True)
-        self.rec.log("ins/image", _pinhole(rr, ctx.env.K_ins), static=True)
+        # The images stay plain 2D views (a pinhole on them would put them into the root 3D space); the camera
+        # frusta live under world/ with the poses.
         if self.truth:
             self.rec.log("world/nav_camera", _pinhole(rr, ctx.env.K_nav), static=True)
             self.rec.log("world/ins_camera", _pinhole(rr, ctx.env.K_ins), static=True)

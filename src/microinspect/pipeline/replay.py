@@ -190,9 +190,9 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         source_options: keyword arguments for :class:`~microinspect.io.bag.BagSource` (a drone's topic names).
 
     Returns:
-        The summary: captures, windows planned/failed, revisits, partitions, sweeps, track losses, the estimated
-        pointing error (mean/max, degrees), event counts, and how the captures compare with those recorded in the
-        bag (``recorded_captures``, ``same_captures_as_recorded``: same windows at the same stamps).
+        The summary: captures, windows planned/failed, revisits, partitions, sweeps, track losses, detections on
+        the captures, the estimated pointing error (mean/max, degrees), event counts, and how the captures compare
+        with those recorded in the bag (``recorded_captures``, ``same_captures_as_recorded``: same windows at the same stamps).
 
     Raises:
         InputError: not a bag, or one the pipeline cannot run on (no navigation depth, no gimbal attitude).
@@ -249,6 +249,7 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         "windows_failed": int(kinds.get("window_failed", 0)),
         "revisits": ex.revisits, "partitions": ex.partitions, "sweeps": ex.sweeps_done,
         "track_losses": int(kinds.get("track_lost", 0)),
+        "detections": int(sum(len(c.detections) for c in ex.captures)),
         "est_error_mean_deg": _deg(est.mean()) if est.size else None,
         "est_error_max_deg": _deg(est.max()) if est.size else None,
         "finished": ex.done,
