@@ -90,6 +90,18 @@ def test_recovery_time_on_synthetic_trace():
     d3 = np.where(t >= push, 0.2, 0.01)
     assert recovery_time(t, d3, push)["recovery_s"] is None
     assert recovery_time(t, np.full_like(t, 0.01), push)["recovery_s"] == 0.0
+    # the axis off the scene (+inf) is off target, not missing data
+    d4 = d.copy()
+    d4[(t >= 5.6) & (t < 5.8)] = np.inf
+    r4 = recovery_time(t, d4, push)
+    assert r4["recovery_s"] == pytest.approx(1.8, abs=0.051) and r4["off_target_samples"] == 4
+    # the sweep's own window switches (target jumps) are not taken for the push's effect
+    target = np.zeros((len(t), 3))
+    target[t >= 7.0, 0] = 0.5
+    d5 = np.full_like(t, 0.01)
+    d5[(t >= 7.0) & (t < 7.15)] = 0.4
+    assert recovery_time(t, d5, 6.9)["recovery_s"] == pytest.approx(0.25, abs=0.051)
+    assert recovery_time(t, d5, 6.9, target_W=target)["recovery_s"] == 0.0
     with pytest.raises(InputError):
         recovery_time(t, d[:-1], push)
 
@@ -99,6 +111,9 @@ def test_trace_distance():
           "target_W": np.array([[0, 0.03, 0.04], [np.nan, 0, 0]])}
     t, d = trace_distance_m(tr)
     assert d[0] == pytest.approx(0.05) and np.isnan(d[1])
+    tr["target_W"][1] = [1, 0, 0]
+    tr["axis_W"][1] = np.nan
+    assert np.isinf(trace_distance_m(tr)[1][1])
 
 
 def test_noise_table_and_verdicts():

@@ -265,61 +265,83 @@ def noise_verdicts(table: list[dict], scenes) -> list[dict]:
 
 
 # --- disturbance ----------------------------------------------------------------------------------------------
-def recovery_time(t_s, dist_m, push_s: float, *, threshold_m: float = 0.03, margin_m: float = 0.01,
-                  hold_s: float = 0.5, baseline_s: float = 2.0) -> dict:
+def recovery_time(t_s, dist_m, push_s: float, *, target_W=None, threshold_m: float = 0.03, margin_m: float = 0.01,
+                  hold_s: float = 0.5, baseline_s: float = 2.0, settle_s: float = 0.2, jump_m: float = 0.01) -> dict:
     """How long after a push the pointing is back on its target.
 
     Args:
         t_s: (T,) sample times, seconds, increasing.
-        dist_m: (T,) distance between the true inspection-axis hit and the window's target point, metres (NaN
-            where there is none; those samples are ignored).
+        dist_m: (T,) distance between the true inspection-axis hit and the window's target point, metres: NaN where
+            there is no target (ignored), +inf where there is a target but the axis meets nothing (off target).
         push_s: when the push starts.
+        target_W: (T, 3) the target points, W; when given, the ``settle_s`` after each change of target (a jump
+            over ``jump_m``: the sweep moving to its next window) are ignored, so that the sweep's own window
+            switches are not taken for the push's effect.
         threshold_m, margin_m: back means below max(threshold_m, pre-push median + margin_m).
         hold_s: and staying there for this long.
         baseline_s: the pre-push window for the median.
 
     Returns:
-        ``{"recovery_s", "peak_m", "threshold_m", "baseline_m"}``; recovery_s is None when it never recovers
-        (or the trace ends within hold_s), 0.0 when it never left.
+        ``{"recovery_s", "peak_m", "threshold_m", "baseline_m", "off_target_samples"}``: recovery_s is None when
+        it never recovers (or the trace ends within hold_s), 0.0 when it never left; peak_m is the largest finite
+        distance until recovery (or the end).
     """
     t = np.asarray(t_s, dtype=float)
     d = np.asarray(dist_m, dtype=float)
     if t.shape != d.shape or t.ndim != 1:
         raise InputError(f"t_s and dist_m must be (T,) arrays of one length, got {t.shape} and {d.shape}")
-    ok = np.isfinite(t) & np.isfinite(d)
-    t, d = t[ok], d[ok]
-    pre = d[(t >= push_s - baseline_s) & (t < push_s)]
+    keep = np.isfinite(t) & ~np.isnan(d)
+    if target_W is not None:
+        P = np.asarray(target_W, dtype=float).reshape(-1, 3)
+        if len(P) != len(t):
+            raise InputError(f"target_W must be (T, 3) with T = {len(t)}, got {P.shape}")
+        step = np.r_[0.0, np.linalg.norm(np.diff(P, axis=0), axis=1)]
+        switch_t = t[np.nan_to_num(step, nan=0.0) > jump_m]
+        if switch_t.size:
+            since = t[:, None] - switch_t[None, :]
+            settling = ((since >= 0) & (since < settle_s)).any(axis=1)
+            keep &= ~settling
+    t, d = t[keep], d[keep]
+    pre = d[(t >= push_s - baseline_s) & (t < push_s) & np.isfinite(d)]
     baseline = float(np.median(pre)) if pre.size else None
     thr = max(threshold_m, baseline + margin_m) if baseline is not None else threshold_m
     after = t >= push_s
     ta, da = t[after], d[after]
-    res = {"recovery_s": None, "peak_m": float(da.max()) if da.size else None, "threshold_m": thr,
-           "baseline_m": baseline}
+
+    def peak(x):
+        x = x[np.isfinite(x)]
+        return float(x.max()) if x.size else None
+
+    res = {"recovery_s": None, "peak_m": peak(da), "threshold_m": thr, "baseline_m": baseline,
+           "off_target_samples": int(np.isinf(da).sum())}
     if not da.size:
         return res
-    above = da >= thr
-    # Candidate starts: the first sample and every sample after one above the threshold.
+    above = ~(da < thr)  # +inf (axis off the scene) counts as above
     for i in range(len(ta)):
         if above[i] or (i > 0 and not above[i - 1]):
-            continue
+            continue  # a candidate start is the first sample or one right after a sample above
         end = ta[i] + hold_s
         if ta[-1] < end:
             break  # not enough trace left to see it stay
-        span = (ta >= ta[i]) & (ta <= end)
-        if not above[span].any():
+        if not above[(ta >= ta[i]) & (ta <= end)].any():
             res["recovery_s"] = float(max(ta[i] - push_s, 0.0)) if i > 0 else 0.0
-            res["peak_m"] = float(da[:i + 1].max()) if i > 0 else float(da[0])
+            res["peak_m"] = peak(da[:i + 1])
             return res
     return res
 
 
 def trace_distance_m(traces: dict) -> tuple[np.ndarray, np.ndarray]:
     """(t (T,), distance (T,) m) between where the true inspection axis meets the scene and the window's target
-    point, both in W (both lie on the surface, so this is the in-surface miss for a locally flat surface)."""
+    point, both in W (both lie on the surface, so this is the in-surface miss for a locally flat surface). NaN
+    where there is no target; +inf where there is one but the axis meets nothing."""
     t = np.asarray(traces["t"], dtype=float)
     a = np.asarray(traces["axis_W"], dtype=float).reshape(-1, 3)
     b = np.asarray(traces["target_W"], dtype=float).reshape(-1, 3)
-    return t, np.linalg.norm(a - b, axis=1)
+    d = np.linalg.norm(a - b, axis=1)
+    has_target = np.isfinite(b).all(axis=1)
+    d[has_target & ~np.isfinite(a).all(axis=1)] = np.inf
+    d[~has_target] = np.nan
+    return t, d
 
 
 def disturbance_study(opts: StudyOptions) -> StudyResult:
@@ -343,8 +365,9 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
         if not r.ok or not r.traces_file:
             continue
         with np.load(study_dir / r.traces_file) as z:
-            t, dist = trace_distance_m(dict(z))
-        rec = recovery_time(t, dist, r.params["push_start_s"])
+            z = dict(z)
+        t, dist = trace_distance_m(z)
+        rec = recovery_time(t, dist, r.params["push_start_s"], target_W=z["target_W"])
         r.params["recovery"] = rec
         per_run.append((r, rec))
     table = []
@@ -379,7 +402,8 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
     notes = [f"push: {list(opts.push_force_N)} N in N for {opts.push_duration_s:g} s from "
              f"{', '.join(str(opts.push_start_s if opts.push_start_s is not None else PUSH_START_S.get(s, 8.0)) for s in scenes)} s"
              " (the paper's 4 ms push moves the simulated drone only about 5 cm; see --push-duration)",
-             "recovery: axis-to-target distance below max(3 cm, pre-push median + 1 cm) for 0.5 s"]
+             "recovery: axis-to-target distance (W, m) below max(3 cm, pre-push median + 1 cm) for 0.5 s, ignoring "
+             "the 0.2 s after each switch to the next window; the axis missing the scene counts as off target"]
     result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, push_force_N=opts.push_force_N,
                                             push_duration_s=opts.push_duration_s, push_start_s=opts.push_start_s),
                          rows, table, verdicts, {}, notes)
