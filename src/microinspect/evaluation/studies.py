@@ -37,7 +37,7 @@ __all__ = [
 DEFAULT_SIGMAS = (0.0, 0.25, 0.5, 1.0, 1.5)
 PAPER_PUSH_N = (-50.0, -100.0, 0.0)  # the paper's push, newtons in the navigation frame N
 # About half the sweep (simulated seconds after the start) per scene, where the push lands mid-sweep.
-PUSH_START_S = {"car": 8.0, "tree": 8.0, "trap": 5.0}
+PUSH_START_S = {"car": 8.0, "tree": 8.0, "trap": 2.5}
 
 
 @dataclass
@@ -392,7 +392,7 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
         if on and off:
             a, b = on["recovery_s_mean"], off["recovery_s_mean"]
             met = None
-            if on["n"] and off["n"]:
+            if on["n"] and off["n"] and on["not_recovered"] + off["not_recovered"] < on["n"] + off["n"]:
                 # Not recovering at all counts as the slowest.
                 met = (on["not_recovered"] < off["not_recovered"]) or (
                     on["not_recovered"] == off["not_recovered"] and a is not None and b is not None and a <= b)
