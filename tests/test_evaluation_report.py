@@ -197,3 +197,18 @@ def test_report_reads_nested_study_options(tmp_path, rng):
     assert "<td>executor</td><td>ray (4 workers)</td>" in text
     assert "<details><summary>pipeline_config</summary>" in text and "field_79" in text
     _no_external_refs(text)
+
+
+def test_push_outside_the_trace_is_not_marked_on_the_path(tmp_path, rng):
+    study = _disturbance_study(rng, tmp_path)
+    for r in study.rows:  # the layout studies.py writes: the push time in params, no summary copy
+        r.summary.pop("disturbances")
+        r.params = {"push_start_s": 50.0}
+    assert plots._push_time_s(study.rows[0]) == pytest.approx(50.0)
+    plots.plot_disturbance(study, tmp_path, tmp_path / "d.png")  # must not raise
+    fig, ax = plots.plt.subplots()
+    r, tr = study.rows[0], plots._load_traces(tmp_path, study.rows[0].traces_file)
+    plots._draw_uv_paths(ax, r, tr)
+    labels = ax.get_legend_handles_labels()[1]
+    plots.plt.close(fig)
+    assert any("outside this trace" in lab for lab in labels), labels

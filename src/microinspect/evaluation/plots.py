@@ -227,7 +227,11 @@ def _draw_uv_paths(ax, row, tr: dict) -> None:
     ax.plot(axis[:, 0], axis[:, 1], "-", color="green", lw=1.1, label="inspection axis")
     t_push = _push_time_s(row)
     t_first = np.asarray(tr["t"], dtype=float)[first]
-    if t_push is not None and t_first.size:
+    if t_push is not None and t_first.size and not (t_first.min() <= t_push <= t_first.max()):
+        # a push outside the traced sweep (e.g. after it finished) has no place on the path: say so instead
+        ax.plot([], [], marker="*", color="0.6", markersize=10, linestyle="none",
+                label=f"push at {t_push:.1f} s: outside this trace ({t_first.min():.1f}-{t_first.max():.1f} s)")
+    elif t_push is not None and t_first.size:
         ok = np.flatnonzero(np.isfinite(axis).all(axis=1))
         if ok.size:
             # the frame nearest the push where the axis met the surface
