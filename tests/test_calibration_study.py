@@ -11,15 +11,19 @@ from microinspect.calibration.markers import detect
 from microinspect.calibration.targets import MarkerTarget
 from microinspect.errors import InputError
 from microinspect.evaluation.calibration_study import (
-    _settle,
     compare_models,
     run_calibration_study,
+    settle_gimbal,
     static_pointing_error_deg,
 )
 from microinspect.geometry.transforms import RigidTransform
 from microinspect.sim.env import SimConfig, SimEnv
 from microinspect.sim.gimbal import GimbalCommand
-from microinspect.sim.scenes.calibration_target import calibration_scene, marker_image, marker_pose_facing
+from microinspect.sim.scenes.calibration_target import (
+    calibration_scene,
+    marker_image,
+    marker_pose_facing,
+)
 
 
 def test_marker_image_has_white_quiet_zone_and_printed_size():
@@ -54,7 +58,7 @@ def test_marker_renders_in_both_cameras_where_the_true_geometry_puts_it():
     try:
         env.reset()
         aim = env.pointing_angles(centre)
-        obs = _settle(env, GimbalCommand.body(aim.yaw_rad + math.radians(1.0), aim.pitch_rad))
+        obs = settle_gimbal(env, GimbalCommand.body(aim.yaw_rad + math.radians(1.0), aim.pitch_rad))
         gt = env.ground_truth(segmentation=False)
         corners_W = W_T_M @ target.corner_points()
         for K, W_T_C, rgb, tol in ((env.K_nav, gt.W_T_N, obs.nav.rgb, 0.2),
@@ -93,23 +97,35 @@ def test_study_rejects_what_it_cannot_simulate(tmp_path):
 
 @pytest.mark.slow
 def test_small_study_recovers_true_G_T_N(tmp_path):
-    """3 placements x 3 orientations, noiseless renders, the default method (joint-mounting).
+    """3 placements x 3 orientations, noiseless renders, the default method (joint-mounting), through the
+    evaluation suite's registered entry.
 
     Bound: G_T_N within 0.5 deg and 30 mm of the simulator's truth and a static pointing error below 0.3 deg
-    mean. The 5 x 4 protocol does about 0.03 deg / 9 mm; with 3 placements the navigation camera's ~14 px view
-    of the marker leaves the rotation/translation trade-off of G_T_N looser (0.14-0.63 deg, 8-23 mm over
+    mean. The 5 x 4 protocol does about 0.03 deg / 6-9 mm; with 3 placements the navigation camera's ~14 px
+    view of the marker leaves the rotation/translation trade-off of G_T_N looser (0.14-0.63 deg, 8-23 mm over
     seeds 0-2).
     """
-    res = run_calibration_study(tmp_path, seed=0, placements=3, orientations=3, methods=("joint-mounting",),
-                                sweeps=False)
-    rows = read_samples_csv(tmp_path / "samples")
+    from microinspect.evaluation.studies import STUDIES, StudyOptions, _load_plugins
+
+    _load_plugins()
+    opts = StudyOptions(out_dir=tmp_path, progress=False,
+                        extra={"placements": 3, "orientations": 3, "methods": ("joint-mounting",), "sweeps": False})
+    res = STUDIES["calibration"](opts)
+    out = tmp_path / "calibration"
+    rows = read_samples_csv(out / "samples")
     assert len(rows) == 9
     assert {"vehicle_roll_deg", "vehicle_pitch_deg"} <= set(rows[0].meta)  # horizon-relative, as a gimbal reports
-    (row,) = res["rows"]
-    assert row["samples_used"] == 9
+    assert res.name == "calibration"
+    (row,) = res.table
+    assert row["method"] == "joint-mounting" and row["samples_used"] == 9
     assert row["rot_err_deg"] < 0.5
     assert row["trans_err_mm"] < 30.0
     assert row["pointing_err_mean_deg"] < 0.3
     assert row["nav_rms_px"] < 0.3 and row["ins_rms_px"] < 1.5
-    assert (tmp_path / "calibration_study.json").is_file() and (tmp_path / "calibration_rows.csv").is_file()
-    assert all(v["passed"] in (True, False) for v in res["verdicts"])
+    # The verdicts hold the protocol's (5 x 4) bounds; they must agree with the numbers they judge.
+    from microinspect.evaluation.calibration_study import ROT_BOUND_DEG, TRANS_BOUND_MM
+
+    met = {v["name"].split(" within ")[0].rsplit(" ", 1)[-1]: v["met"] for v in res.verdicts}
+    assert met["rotation"] == (row["rot_err_deg"] <= ROT_BOUND_DEG)
+    assert met["translation"] == (row["trans_err_mm"] <= TRANS_BOUND_MM)
+    assert (out / "study.json").is_file() and (out / "calibration_rows.csv").is_file()

@@ -4,8 +4,8 @@ The procedure, as a user does it (docs/calibration.md):
 
 1. **Samples.** For each of K placements the marker (default DICT_4X4_50 id 23, 0.185 m, white quiet zone, on a
    post: :mod:`microinspect.sim.scenes.calibration_target`) stands 2.3-3 m from the navigation camera (near and far
-   placements alternating), where the simulation rig's 120 deg navigation camera sees it at 11-15 px and the 12 deg inspection camera sees it
-   whole. Placements spread across the navigation view (centre, then the four quadrants at +-25 deg azimuth and
+   placements alternating), where the simulation rig's 120 deg navigation camera sees it at 11-15 px and the
+   12 deg inspection camera sees it whole. Placements spread across the navigation view (centre, then the four quadrants at +-25 deg azimuth and
    +-10 deg elevation, jittered by the seed), the print turned to face the drone. Each placement is a new
    :class:`~microinspect.sim.env.SimEnv` on a scene with the marker moved (the simplest way: an env builds in a
    fraction of a second). The drone hovers at its start (GPS noise 0). For J orientations the gimbal is
@@ -100,7 +100,7 @@ def static_pointing_error_deg(est, true, rng: np.random.Generator, n: int = 60) 
     return float(e.mean()), float(e.max())
 
 
-def _settle(env, command, *, tol_deg: float = 0.002, min_steps: int = 3, max_steps: int = 40):
+def settle_gimbal(env, command, *, tol_deg: float = 0.002, min_steps: int = 3, max_steps: int = 40):
     """Step with ``command`` until the reported gimbal angles change less than ``tol_deg`` between steps."""
     prev = None
     obs = None
@@ -131,7 +131,10 @@ def collect_samples(folder, *, rng: np.random.Generator, target=None, placements
     from microinspect.io.camera_info import save_camera_info
     from microinspect.sim.env import SimConfig, SimEnv
     from microinspect.sim.gimbal import GimbalCommand
-    from microinspect.sim.scenes.calibration_target import calibration_scene, marker_pose_facing
+    from microinspect.sim.scenes.calibration_target import (
+        calibration_scene,
+        marker_pose_facing,
+    )
     from microinspect.sim.world import RigGeometry
 
     target = MarkerTarget() if target is None else target
@@ -189,7 +192,7 @@ def collect_samples(folder, *, rng: np.random.Generator, target=None, placements
                 dp = math.degrees(pan_max) * float(np.clip(fp + rng.uniform(-0.1, 0.1), -1, 1))
                 dt = math.degrees(tilt_max) * float(np.clip(ft + rng.uniform(-0.1, 0.1), -1, 1))
                 cmd = GimbalCommand.body(aim.yaw_rad + math.radians(dp), aim.pitch_rad + math.radians(dt))
-                obs = _settle(env, cmd)
+                obs = settle_gimbal(env, cmd)
                 if obs.nav is None:
                     raise CalibrationError(f"placement {k}, orientation {j}: no navigation frame after settling")
                 ins = env.render_inspection()
@@ -230,7 +233,7 @@ def compare_models(est, true) -> dict:
 def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", placements: int = 5,
                           orientations: int = 4, scene: str = "car", methods=STUDY_METHODS,
                           gimbal: dict | None = None, sweeps: bool = True, max_time_s: float = 240.0,
-                          progress=None) -> dict:
+                          sweep_methods=(), progress=None) -> dict:
     """Run the whole study (see the module docstring) and write its CSV/JSON under ``out_dir``.
 
     Args:
@@ -245,6 +248,8 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
             for the samples and both sweeps.
         sweeps: fly the two sweeps (minutes); False for the calibration part alone.
         max_time_s: simulated-time limit of each sweep.
+        sweep_methods: further methods whose estimates also fly a sweep (rows "estimated (<method>)"), to show
+            what a worse calibration costs.
         progress: optional callable(str) told what is happening.
 
     Returns:
@@ -303,22 +308,30 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
         verdicts.append({"name": f"{methods[0]} calibration succeeded", "passed": False,
                          "detail": main.get("error", "not run") if main else "not run"})
     sweep_rows = []
+    sweep_captures: dict = {}
     if sweeps and methods[0] in models:
         from microinspect.sim.session import RunSpec, run_inspection
 
         sim_extra = {"gimbal": dict(gimbal)} if gimbal else {}
-        for label, model in (("true", None), ("estimated", models[methods[0]])):
+        flights = [("true", None, None), ("estimated", methods[0], models[methods[0]])]
+        flights += [(f"estimated ({m})", m, models[m]) for m in sweep_methods if m != methods[0] and m in models]
+        for label, method, model in flights:
             say(f"sweep on {scene} with the {label} calibration")
             spec = RunSpec(scene=scene, gps_noise_m=0.0, seed=seed, calibration=model, max_time_s=max_time_s,
                            sim=sim_extra)
-            s = run_inspection(spec, out / f"sweep_{label}").summary
-            sweep_rows.append({"calibration": label, "method": None if model is None else methods[0],
+            run = run_inspection(spec, out / f"sweep_{label}")
+            s = run.summary
+            captures = [{"task": int(rec.task), "est_error_deg": _deg(rec.est_error_rad),
+                         "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp)}
+                        for rec, tr in zip(run.captures, run.truth)]
+            sweep_captures[label] = (s, captures)
+            sweep_rows.append({"calibration": label, "method": method,
                                "scene": scene, "captured_coverage": s["captured_coverage"],
                                "footprint_coverage": s["footprint_coverage"],
                                "true_error_mean_deg": s["true_error_mean_deg"],
                                "true_error_max_deg": s["true_error_max_deg"], "captures": s["captures"],
                                "finished": s["finished"], "collisions": s["collisions"]})
-        t, e = sweep_rows
+        t, e = sweep_rows[:2]
         verdicts.append({"name": "estimated calibration captures within 2 points of the true one",
                          "passed": e["captured_coverage"] >= t["captured_coverage"] - 0.02,
                          "detail": f"{e['captured_coverage']:.3f} vs {t['captured_coverage']:.3f}"})
@@ -326,6 +339,7 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
         "name": "calibration",
         "params": {"seed": seed, "target": target, "placements": placements, "orientations": orientations,
                    "scene": scene, "methods": list(methods), "gimbal": gimbal or {}, "sweeps": sweeps,
+                   "sweep_methods": list(sweep_methods),
                    "samples": col["samples"], "marker_poses_W": col["placements"]},
         "truth": {"G_T_N": true.G_T_N.matrix.tolist(), "C_T_Gt": true.C_T_Gt.matrix.tolist()},
         "rows": rows, "sweep_rows": sweep_rows, "verdicts": verdicts,
@@ -335,7 +349,15 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
     if sweep_rows:
         _write_csv(out / "sweep_rows.csv", sweep_rows)
     (out / "calibration_study.json").write_text(json.dumps(result, indent=2))
+    # Not in the JSON (the run folders hold them): the sweeps' summaries and per-capture errors for reports.
+    result["sweep_runs"] = sweep_captures
     return result
+
+
+def _deg(x) -> float | None:
+    if x is None or not np.isfinite(x):
+        return None
+    return round(float(np.degrees(x)), 5)
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
@@ -364,3 +386,51 @@ def table_lines(result: dict) -> list[str]:
     for v in result["verdicts"]:
         lines.append(f"{'PASS' if v['passed'] else 'FAIL'}  {v['name']}: {v['detail']}")
     return lines
+
+
+# --- the evaluation suite's entry -------------------------------------------------------------------------------
+def calibration_study(opts):
+    """``microinspect evaluate --study calibration``: :func:`run_calibration_study` as a registered study.
+
+    Reads from ``opts``: ``scenes`` (the sweep scene is the first, default car), ``max_time_s``, ``progress``;
+    from ``opts.extra``: ``seed`` (0), ``placements`` (5), ``orientations`` (4), ``methods``, ``gimbal``
+    (GimbalConfig fields), ``sweeps`` (True), ``sweep_methods`` (()). Returns a :class:`~microinspect.evaluation.results.StudyResult`
+    whose table holds one row per method (method, rot_err_deg, trans_err_mm, nav_rms_px, ins_rms_px, ...) and
+    one per sweep (calibration "true" / "estimated", captured_coverage, true_error_mean_deg, ...), and whose
+    rows are the two sweep runs.
+    """
+    from microinspect.evaluation.results import RunRow, StudyResult
+    from microinspect.evaluation.studies import _base_params, finish_study
+
+    NOTE = ("samples, calibration files and sweep run folders are under this folder; the true G_T_N folds the "
+            "gimbal's zero-offsets as the tool does")
+    name = "calibration"
+    ex = dict(opts.extra or {})
+    scene = (opts.scenes or ("car",))[0]
+    seed = int(ex.get("seed", 0))
+    study_dir = opts.study_dir(name)
+    kw = {"max_time_s": float(opts.max_time_s)} if opts.max_time_s is not None else {}
+    res = run_calibration_study(
+        study_dir, seed=seed, placements=int(ex.get("placements", 5)), orientations=int(ex.get("orientations", 4)),
+        scene=scene, methods=tuple(ex.get("methods", STUDY_METHODS)), gimbal=ex.get("gimbal"),
+        sweeps=bool(ex.get("sweeps", True)), sweep_methods=tuple(ex.get("sweep_methods", ())), progress=(print if opts.progress else None), **kw)
+    rows = []
+    for label, (summary, captures) in res["sweep_runs"].items():
+        rows.append(RunRow(key=f"{name}/{scene}/{label}/seed{seed}", study=name, scene=scene, seed=seed,
+                           gps_noise_m=0.0, feedback=True, params={"calibration": label}, summary=summary,
+                           captures=captures))
+    verdicts = [{"name": v["name"], "goal": v["name"], "value": v["detail"], "met": bool(v["passed"])}
+                for v in res["verdicts"]]
+    params = _base_params(opts, **res["params"])
+    params["truth"] = res["truth"]
+    result = StudyResult(name, params, rows=rows, table=res["rows"] + res["sweep_rows"], verdicts=verdicts,
+                         notes=[NOTE])
+    return finish_study(result, study_dir)
+
+
+try:  # register with the evaluation suite when it is there (it imports this module on demand)
+    from microinspect.evaluation.studies import register_study
+except ImportError:  # pragma: no cover - the suite is optional for the study itself
+    pass
+else:
+    register_study("calibration", calibration_study)
