@@ -238,8 +238,23 @@ def _draw_uv_paths(ax, row, tr: dict) -> None:
             i = int(ok[np.argmin(np.abs(t_first[ok] - t_push))])
             ax.plot(*axis[i], marker="*", color="black", markersize=14, linestyle="none",
                     label=f"push at {t_push:.1f} s")
-    ax.invert_yaxis()  # image rows grow downwards
-    ax.set_aspect("equal", adjustable="datalim")
+    # Frame the setpoint path with a margin: an open-loop axis that wanders onto the background projects
+    # thousands of pixels away and would shrink the surface to a dot; off-frame excursions are counted instead.
+    ref = tgt[np.isfinite(tgt).all(axis=1)]
+    if ref.size:
+        lo, hi = ref.min(axis=0), ref.max(axis=0)
+        half = max(float((hi - lo).max()) * 0.5 * 1.6, 40.0)
+        centre = 0.5 * (lo + hi)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] + half, centre[1] - half)  # image rows grow downwards
+        on = np.isfinite(axis).all(axis=1)
+        outside = on & (np.abs(axis - centre) > half).any(axis=1)
+        if outside.any():
+            ax.text(0.02, 0.02, f"axis outside this frame in {outside.sum()} of {on.sum()} samples",
+                    transform=ax.transAxes, fontsize=8, color="green")
+    else:
+        ax.invert_yaxis()
+        ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
 
