@@ -5,9 +5,9 @@ The procedure, as a user does it (docs/calibration.md):
 1. **Samples.** For each of K placements the marker (default DICT_4X4_50 id 23, 0.185 m, white quiet zone, on a
    post: :mod:`microinspect.sim.scenes.calibration_target`) stands 2.3-3 m from the navigation camera (near and far
    placements alternating), where the simulation rig's 120 deg navigation camera sees it at 11-15 px and the
-   12 deg inspection camera sees it whole. Placements spread across the navigation view (centre, then the four quadrants at +-25 deg azimuth and
-   +-10 deg elevation, jittered by the seed), the print turned to face the drone. Each placement is a new
-   :class:`~microinspect.sim.env.SimEnv` on a scene with the marker moved (the simplest way: an env builds in a
+   12 deg inspection camera sees it whole. Placements spread across the navigation view (centre, then the four
+   quadrants at +-25 deg azimuth and +-10 deg elevation, jittered by the seed), the print turned to face the drone.
+   Each placement is a new :class:`~microinspect.sim.env.SimEnv` on a scene with the marker moved (the simplest way: an env builds in a
    fraction of a second). The drone hovers at its start (GPS noise 0). For J orientations the gimbal is
    commanded body-relative to the pan/tilt that centres the marker through the simulator's TRUE model, plus
    offsets of a few degrees that move the marker around the inspection view, varying both pan and tilt (the
@@ -38,7 +38,7 @@ estimated (folded into ``G_T_N`` and the mounting) and the refinement's value sh
 
 Files written under ``out_dir``: ``samples/`` (the folder the tool reads: PNGs, samples.csv, nav.yaml,
 ins.yaml, truth.yaml), ``calib_<method>.yaml``, ``calibration_rows.csv``, ``sweep_rows.csv``,
-``calibration_study.json``, and ``sweep_<true|estimated>/`` run folders.
+``calibration_study.json``, and ``sweep_true/``, ``sweep_estimated/`` (and ``sweep_estimated_<method>/``) run folders.
 """
 
 from __future__ import annotations
@@ -67,6 +67,8 @@ _OFFSETS = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (0.0, 0.0), (0.0
 ROT_BOUND_DEG = 0.25
 TRANS_BOUND_MM = 25.0
 POINT_BOUND_DEG = 0.1
+#: How much the mean true pointing error of a sweep flown with the estimate may exceed the true model's.
+SWEEP_POINT_MARGIN_DEG = 0.05
 
 
 def _rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
@@ -319,7 +321,7 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
             say(f"sweep on {scene} with the {label} calibration")
             spec = RunSpec(scene=scene, gps_noise_m=0.0, seed=seed, calibration=model, max_time_s=max_time_s,
                            sim=sim_extra)
-            run = run_inspection(spec, out / f"sweep_{label}")
+            run = run_inspection(spec, out / ("sweep_" + label.replace(" (", "_").rstrip(")")))
             s = run.summary
             captures = [{"task": int(rec.task), "est_error_deg": _deg(rec.est_error_rad),
                          "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp)}
@@ -335,6 +337,11 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
         verdicts.append({"name": "estimated calibration captures within 2 points of the true one",
                          "passed": e["captured_coverage"] >= t["captured_coverage"] - 0.02,
                          "detail": f"{e['captured_coverage']:.3f} vs {t['captured_coverage']:.3f}"})
+        et, ee = t["true_error_mean_deg"], e["true_error_mean_deg"]
+        verdicts.append({"name": f"estimated calibration's true pointing error within {SWEEP_POINT_MARGIN_DEG} deg "
+                                 "of the true one's",
+                         "passed": et is not None and ee is not None and ee <= et + SWEEP_POINT_MARGIN_DEG,
+                         "detail": f"{ee} vs {et} deg (mean over captures)"})
     result = {
         "name": "calibration",
         "params": {"seed": seed, "target": target, "placements": placements, "orientations": orientations,
@@ -394,7 +401,8 @@ def calibration_study(opts):
 
     Reads from ``opts``: ``scenes`` (the sweep scene is the first, default car), ``max_time_s``, ``progress``;
     from ``opts.extra``: ``seed`` (0), ``placements`` (5), ``orientations`` (4), ``methods``, ``gimbal``
-    (GimbalConfig fields), ``sweeps`` (True), ``sweep_methods`` (()). Returns a :class:`~microinspect.evaluation.results.StudyResult`
+    (GimbalConfig fields), ``sweeps`` (True), ``sweep_methods`` (()). Returns a
+    :class:`~microinspect.evaluation.results.StudyResult`
     whose table holds one row per method (method, rot_err_deg, trans_err_mm, nav_rms_px, ins_rms_px, ...) and
     one per sweep (calibration "true" / "estimated", captured_coverage, true_error_mean_deg, ...), and whose
     rows are the two sweep runs.
@@ -413,7 +421,8 @@ def calibration_study(opts):
     res = run_calibration_study(
         study_dir, seed=seed, placements=int(ex.get("placements", 5)), orientations=int(ex.get("orientations", 4)),
         scene=scene, methods=tuple(ex.get("methods", STUDY_METHODS)), gimbal=ex.get("gimbal"),
-        sweeps=bool(ex.get("sweeps", True)), sweep_methods=tuple(ex.get("sweep_methods", ())), progress=(print if opts.progress else None), **kw)
+        sweeps=bool(ex.get("sweeps", True)), sweep_methods=tuple(ex.get("sweep_methods", ())),
+        progress=(print if opts.progress else None), **kw)
     rows = []
     for label, (summary, captures) in res["sweep_runs"].items():
         rows.append(RunRow(key=f"{name}/{scene}/{label}/seed{seed}", study=name, scene=scene, seed=seed,
