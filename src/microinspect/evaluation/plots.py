@@ -94,7 +94,11 @@ def plot_noise(study, path) -> Path:
             _no_data(ax)
             continue
         drawn = False
-        for feedback, colour, label in ((True, FEEDBACK_COLOUR, "feedback"), (False, OPEN_LOOP_COLOUR, "open loop")):
+        all_sigmas = sorted({float(r.gps_noise_m) for r in scene_rows})
+        # dodge the two settings sideways so their error bars at the same sigma stay apart
+        dodge = 0.012 * ((all_sigmas[-1] - all_sigmas[0]) or 1.0)
+        for feedback, colour, label, shift in ((True, FEEDBACK_COLOUR, "feedback", -dodge),
+                                               (False, OPEN_LOOP_COLOUR, "open loop", dodge)):
             groups: dict[float, list] = defaultdict(list)
             for r in scene_rows:
                 if bool(r.feedback) == feedback:
@@ -109,12 +113,13 @@ def plot_noise(study, path) -> Path:
                 std = np.array([s for _, s, _ in stats])
                 if not np.isfinite(mean).any():
                     continue
-                ax.errorbar(sigmas, mean, yerr=np.nan_to_num(std), fmt=style, color=colour, alpha=alpha,
+                ax.errorbar(np.asarray(sigmas) + shift, mean, yerr=np.nan_to_num(std), fmt=style, color=colour,
+                            alpha=alpha,
                             capsize=4, markersize=5, label=f"{label}, {suffix}")
                 drawn = True
         if drawn:
             ax.set_ylim(-2, 102)
-            ax.legend(fontsize=8, loc="lower left")
+            ax.legend(fontsize=8, loc="best")
         else:
             _no_data(ax)
     fig.suptitle("Coverage versus GPS noise (mean and std over seeds)")
