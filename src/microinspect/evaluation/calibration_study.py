@@ -4,18 +4,17 @@ The procedure, as a user does it (docs/calibration.md):
 
 1. **Samples.** For each of K placements the marker (default DICT_4X4_50 id 23, 0.185 m, white quiet zone, on a
    post: :mod:`microinspect.sim.scenes.calibration_target`) stands 2.3-3 m from the navigation camera (near and far
-   placements alternating), where the simulation rig's 120 deg navigation camera sees it at 11-15 px and the
-   12 deg inspection camera sees it whole. Placements spread across the navigation view (centre, then the four
-   quadrants at +-25 deg azimuth and +-10 deg elevation, jittered by the seed), the print turned to face the drone.
-   Each placement is a new :class:`~microinspect.sim.env.SimEnv` on a scene with the marker moved (the simplest way: an env builds in a
-   fraction of a second). The drone hovers at its start (GPS noise 0). For J orientations the gimbal is
-   commanded body-relative to the pan/tilt that centres the marker through the simulator's TRUE model, plus
-   offsets of a few degrees that move the marker around the inspection view, varying both pan and tilt (the
-   mounting is observable only then). The env steps until the reported gimbal angles hold still, then the
-   navigation RGB frame and ``render_inspection()`` (the same physics state) are written as PNGs and the
-   gimbal's REPORTED attitude (GIMBAL_DEVICE_ATTITUDE_STATUS: horizon-relative pitch/roll, heading-relative
-   yaw) with the vehicle's ATTITUDE roll/pitch go into ``samples.csv`` (the folder format's horizon-relative
-   columns).
+   placements alternating), where the simulation rig's 120 deg navigation camera sees it at 11-15 px and the 12 deg
+   inspection camera sees it whole. Placements spread across the navigation view (centre, then the four quadrants at
+   +-25 deg azimuth and +-10 deg elevation, jittered by the seed), the print turned to face the drone. Each
+   placement is a new :class:`~microinspect.sim.env.SimEnv` on a scene with the marker moved (the simplest way: an
+   env builds in a fraction of a second). The drone hovers at its start (GPS noise 0). For J orientations the gimbal
+   is commanded body-relative to the pan/tilt that centres the marker through the simulator's TRUE model, plus
+   offsets of a few degrees that move the marker around the inspection view, varying both pan and tilt (the mounting
+   is observable only then). The env steps until the reported gimbal angles hold still, then the navigation RGB
+   frame and ``render_inspection()`` (the same physics state) are written as PNGs and the gimbal's REPORTED attitude
+   (GIMBAL_DEVICE_ATTITUDE_STATUS: horizon-relative pitch/roll, heading-relative yaw) with the vehicle's ATTITUDE
+   roll/pitch go into ``samples.csv`` (the folder format's horizon-relative columns).
 2. **Tool.** ``nav.yaml`` / ``ins.yaml`` (the simulator's intrinsics, ROS camera_info) are written and
    :func:`microinspect.calibration.tool.run_calibration` runs on the folder once per method.
 3. **Against truth.** Each estimate is compared with ``env.true_model()`` (zero-offsets folded, as the tool
@@ -24,7 +23,8 @@ The procedure, as a user does it (docs/calibration.md):
    between the true inspection axis and the point when the gimbal is aimed with the estimate.
 4. **Sweeps** (optional, minutes each): one inspection run (:func:`microinspect.sim.session.run_inspection`,
    no noise) flown with the default method's estimate and one with the true model, on the same simulator
-   (non-idealities included): captured coverage and true pointing error side by side.
+   (non-idealities included): captured coverage and true pointing error side by side; ``sweep_methods`` adds a
+   sweep per further method (what a worse calibration costs).
 
 Variant: ``gimbal={"zero_offset_deg": (1.3, 0.0, -1.0)}`` (any :class:`~microinspect.sim.env.GimbalConfig`
 fields) gives the gimbal a boot zero-offset; the samples record what the gimbal reports, so the offset is
