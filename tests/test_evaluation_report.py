@@ -212,3 +212,13 @@ def test_push_outside_the_trace_is_not_marked_on_the_path(tmp_path, rng):
     labels = ax.get_legend_handles_labels()[1]
     plots.plt.close(fig)
     assert any("outside this trace" in lab for lab in labels), labels
+
+
+def test_panels_follow_the_requested_scene_order(rng):
+    study = _noise_study(rng)
+    study.params["scenes"] = ["tree", "car"]
+    rows = plots._ok_rows(study)
+    assert plots._scenes(study, rows) == ["tree", "car"]
+    study.params["scenes"] = ["tree"]  # a scene the params do not name still gets its panel
+    assert plots._scenes(study, rows) == ["tree", "car"]
+    assert plots._scenes(StudyResult(name="noise", params={"scenes": "car"}), []) == ["car"]

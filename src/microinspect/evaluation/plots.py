@@ -62,10 +62,13 @@ def _save(fig, path) -> Path:
 
 
 def _scenes(study, rows) -> list[str]:
-    scenes = sorted({str(r.scene) for r in rows})
-    if not scenes:
-        scenes = [str(s) for s in (getattr(study, "params", {}) or {}).get("scenes", []) or []]
-    return scenes
+    """The scenes in the order the study was asked for (its params), then any others the rows have."""
+    asked = (getattr(study, "params", {}) or {}).get("scenes") or []
+    asked = [str(s) for s in ([asked] if isinstance(asked, str) else asked)]
+    have = sorted({str(r.scene) for r in rows})
+    if not have:
+        return list(dict.fromkeys(asked))
+    return [s for s in dict.fromkeys(asked) if s in have] + [s for s in have if s not in asked]
 
 
 def _mean_std(values) -> tuple[float, float, int]:
