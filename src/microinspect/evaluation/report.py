@@ -52,6 +52,8 @@ def _fmt(value) -> str:
         if not math.isfinite(value):
             return str(value)
         return f"{value:.4g}"
+    if isinstance(value, (list, tuple)) and all(isinstance(v, (str, int, float)) or v is None for v in value):
+        return ", ".join(_fmt(v) for v in value) if value else "[]"
     if isinstance(value, (dict, list, tuple)):
         try:
             return json.dumps(value, default=str)
