@@ -16,7 +16,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	@# The simulator renders headless with EGL; OSMesa (Debian: libosmesa6) is its fallback. Never fatal.
 	@ldconfig -p 2>/dev/null | grep -q libOSMesa || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
-		apt-get install -y -qq libosmesa6 >/dev/null 2>&1 || echo "note: libosmesa6 not installed (needed only without EGL)"; }
+		{ apt-get install -y -qq libosmesa6 >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && \
+		apt-get install -y -qq libosmesa6 >/dev/null 2>&1; }; } || echo "note: libosmesa6 not installed (needed only without EGL)"; }
 	@touch $(STAMP)
 
 install: $(STAMP)
