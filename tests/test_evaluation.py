@@ -224,3 +224,15 @@ def test_tiny_noise_study_writes_its_folder(tmp_path):
     back = StudyResult.from_json(json.loads((d / "study.json").read_text()))
     assert back.table == res.table and len(back.rows) == 1 and back.rows[0].ok
     assert res.table[0]["n"] == 1 and res.table[0]["gps_noise_m"] == 0.5
+
+
+def test_capture_recovery_on_synthetic_captures():
+    from microinspect.evaluation.studies import capture_recovery
+
+    caps = [{"stamp_s": t, "true_error_deg": e} for t, e in
+            [(1.0, 0.02), (2.0, 0.03), (3.0, 0.02), (4.5, 1.5), (5.0, 0.9), (5.5, 0.1), (6.0, 0.05), (7.0, 0.03)]]
+    r = capture_recovery(caps, 4.0)
+    assert r["recovery_s"] == pytest.approx(1.5) and r["peak_deg"] == 1.5 and r["threshold_deg"] == 0.2
+    never = capture_recovery([{"stamp_s": 1.0, "true_error_deg": 0.02}, {"stamp_s": 5.0, "true_error_deg": 2.0}], 4.0)
+    assert never["recovery_s"] is None
+    assert capture_recovery([{"stamp_s": 5.0, "true_error_deg": 0.01}], 4.0)["recovery_s"] == 0.0

@@ -131,7 +131,7 @@ def run_job(job: Job) -> RunRow:
         result = run_inspection(spec, run_dir)
         row.summary = result.summary
         row.captures = [
-            {"task": int(rec.task), "est_error_deg": _deg(rec.est_error_rad),
+            {"task": int(rec.task), "stamp_s": float(rec.stamp_s), "est_error_deg": _deg(rec.est_error_rad),
              "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp)}
             for rec, tr in zip(result.captures, result.truth)
         ]

@@ -265,6 +265,28 @@ def noise_verdicts(table: list[dict], scenes) -> list[dict]:
 
 
 # --- disturbance ----------------------------------------------------------------------------------------------
+def capture_recovery(captures: list[dict], push_s: float, *, floor_deg: float = 0.2, window_s: float = 5.0) -> dict:
+    """Recovery measured where it matters, at the captures: the true pointing error of the captures after the push.
+
+    Back means two captures in a row below ``max(floor_deg, 2 x the pre-push median)``; recovery_s is the time from
+    the push to the first of them (0.0 when the first capture after the push is already back), None when it never
+    comes back. peak_deg is the largest true error among the captures within ``window_s`` after the push.
+    """
+    caps = sorted((c for c in captures if c.get("stamp_s") is not None and c.get("true_error_deg") is not None),
+                  key=lambda c: c["stamp_s"])
+    pre = [c["true_error_deg"] for c in caps if c["stamp_s"] < push_s]
+    thr = max(floor_deg, 2.0 * float(np.median(pre))) if pre else floor_deg
+    post = [c for c in caps if c["stamp_s"] >= push_s]
+    peak = max((c["true_error_deg"] for c in post if c["stamp_s"] <= push_s + window_s), default=None)
+    rec = None
+    for i, c in enumerate(post):
+        nxt = post[i + 1] if i + 1 < len(post) else None
+        if c["true_error_deg"] <= thr and (nxt is None or nxt["true_error_deg"] <= thr):
+            rec = 0.0 if i == 0 else float(c["stamp_s"] - push_s)
+            break
+    return {"recovery_s": rec, "peak_deg": peak, "threshold_deg": thr, "captures_after": len(post)}
+
+
 def recovery_time(t_s, dist_m, push_s: float, *, target_W=None, threshold_m: float = 0.03, margin_m: float = 0.01,
                   hold_s: float = 0.5, baseline_s: float = 2.0, settle_s: float = 0.2, jump_m: float = 0.01) -> dict:
     """How long after a push the pointing is back on its target.
@@ -368,6 +390,7 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
             z = dict(z)
         t, dist = trace_distance_m(z)
         rec = recovery_time(t, dist, r.params["push_start_s"], target_W=z["target_W"])
+        rec["capture"] = capture_recovery(r.captures, r.params["push_start_s"])
         r.params["recovery"] = rec
         per_run.append((r, rec))
     table = []
@@ -382,6 +405,9 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
                                                                                 default=None),
                 "not_recovered": sum(x is None for x in recs),
                 "threshold_m": _stats(rec["threshold_m"] for _, rec in sel)["mean"],
+                "capture_peak_error_deg": _stats(rec["capture"]["peak_deg"] for _, rec in sel)["mean"],
+                "capture_recovery_s": _stats(rec["capture"]["recovery_s"] for _, rec in sel)["mean"],
+                "capture_not_recovered": sum(rec["capture"]["recovery_s"] is None for _, rec in sel),
                 "captured_mean": _stats(r.summary["captured_coverage"] for r, _ in sel)["mean"],
                 "collisions": int(sum(r.summary.get("collisions", 0) for r, _ in sel)),
             })
@@ -399,11 +425,24 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
             verdicts.append({"name": f"{scene}: feedback recovers from the push", "goal":
                              "recovery with feedback no slower than open loop", "value": f"{a} s vs {b} s",
                              "met": met})
+            ca, cb = on["capture_recovery_s"], off["capture_recovery_s"]
+            cmet = None
+            if on["n"] and off["n"]:
+                cmet = (on["capture_not_recovered"] < off["capture_not_recovered"]) or (
+                    on["capture_not_recovered"] == off["capture_not_recovered"] and ca is not None and cb is not None
+                    and ca <= cb)
+            verdicts.append({"name": f"{scene}: captures back on target sooner with feedback",
+                             "goal": "capture recovery with feedback no slower than open loop",
+                             "value": f"{ca} s vs {cb} s (peak {on['capture_peak_error_deg']} vs "
+                                      f"{off['capture_peak_error_deg']} deg)", "met": cmet})
     notes = [f"push: {list(opts.push_force_N)} N in N for {opts.push_duration_s:g} s from "
              f"{', '.join(str(opts.push_start_s if opts.push_start_s is not None else PUSH_START_S.get(s, 8.0)) for s in scenes)} s"
              " (the paper's 4 ms push moves the simulated drone only about 5 cm; see --push-duration)",
              "recovery: axis-to-target distance (W, m) below max(3 cm, pre-push median + 1 cm) for 0.5 s, ignoring "
-             "the 0.2 s after each switch to the next window; the axis missing the scene counts as off target"]
+             "the 0.2 s after each switch to the next window; the axis missing the scene counts as off target",
+             "capture recovery: the true pointing error of the captures after the push back below max(0.2 deg, 2x the "
+             "pre-push median) for two captures in a row (what the inspection images see; the trace distance above "
+             "also counts the gimbal's slews between windows)"]
     result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, push_force_N=opts.push_force_N,
                                             push_duration_s=opts.push_duration_s, push_start_s=opts.push_start_s),
                          rows, table, verdicts, {}, notes)
