@@ -1,0 +1,334 @@
+"""Cross-camera registration of one capture: where the inspection image really lies in the navigation image.
+
+The kinematic model predicts the inspection footprint in the navigation image (the inverse of the paper's f at
+the window depth). That prediction implies a homography ``nav_H_ins`` (inspection pixels -> navigation pixels)
+for a surface fronto-parallel to N. The inspection image, low-passed to the navigation scale (f_nav / f_ins is
+about 0.03 on the simulation rig, so a 12 deg footprint is only about 38 x 21 navigation pixels), is warped with
+that homography into a neighbourhood of the predicted footprint, and the residual translation between the warped
+template and the navigation image is measured in two steps:
+
+1. an integer search by normalised cross-correlation over the neighbourhood (one footprint size of margin), whose
+   second-best local maximum tells a repetitive texture from a unique one;
+2. a sub-pixel refinement, by phase correlation (Hanning window, iterated by re-warping the template so that the
+   last residual is a fraction of a pixel) or by ECC with a translation motion model.
+
+The measured footprint centre is the predicted centre plus that residual. Low texture, an ambiguous or weak
+correlation peak, a peak on the border of the search area or a failed fit give ``ok=False`` with a reason: a
+capture gives no measurement rather than a wrong one.
+
+Pixels are undistorted (undistort the images first with :mod:`microinspect.perception.distortion`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from microinspect.errors import InputError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.metrics import angular_error_rad
+
+METHODS = ("phase", "ecc")
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """The result of registering one inspection frame against the navigation frame of the same instant.
+
+    Attributes:
+        ok: True when the measurement passed every gate; otherwise the measured values are NaN.
+        reason: why there is no measurement (starts with "no measurement"), None when ok.
+        predicted_center_uv: (2,) navigation pixels, the inspection principal point mapped by the model.
+        measured_center_uv: (2,) navigation pixels, predicted centre + residual (NaN when not ok).
+        residual_px: (2,) navigation pixels, measured minus predicted (NaN when not ok).
+        quality: phase-correlation response (method "phase") or ECC correlation coefficient (method "ecc"),
+            NaN where the refinement did not run.
+        texture: RMS intensity gradient of the warped template, intensity units (0..1) per navigation pixel.
+        distinctness: best minus second-best local maximum of the normalised cross-correlation (0..2);
+            small for a repetitive texture. NaN where the search did not run.
+        footprint_uv: (4, 2) navigation pixels, the predicted footprint corners (inspection corners in the order
+            top-left, top-right, bottom-right, bottom-left).
+    """
+
+    ok: bool
+    reason: str | None
+    predicted_center_uv: np.ndarray
+    measured_center_uv: np.ndarray
+    residual_px: np.ndarray
+    quality: float
+    texture: float
+    distinctness: float = float("nan")
+    footprint_uv: np.ndarray | None = None
+
+
+def predicted_homography(model: KinematicModel, G_R_Gt, depth_I_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The homography ``nav_H_ins`` (3, 3), inspection pixels -> navigation pixels, that the model predicts.
+
+    The surface is taken as the plane z_N = d fronto-parallel to N through the point at ``depth_I_m`` along the
+    inspection optical axis (the window's range), which is how a window's depth is measured in the nav image.
+
+    Returns:
+        nav_H_ins (3, 3) and the predicted footprint centre (2,) in navigation pixels; NaN-filled when the
+        inspection rays do not reach that plane.
+    """
+    K_ins = model.K_ins
+    pp_I = np.array([K_ins.cx, K_ins.cy])
+    # The window point on the optical axis at range depth_I_m, in N: its z is the fronto-parallel plane's depth.
+    o_N, d_N = model.ins_rays_in_N(pp_I[None], G_R_Gt)
+    nav_depth_m = float((o_N + depth_I_m * d_N[0])[2])
+    nan = np.full((3, 3), np.nan), np.full(2, np.nan)
+    if not np.isfinite(nav_depth_m) or nav_depth_m <= 0:
+        return nan
+    w, h = K_ins.width, K_ins.height
+    # A 3x3 grid of inspection pixels rather than the 4 corners: the same homography for a plane, but a
+    # least-squares fit stays well conditioned if one corner ray grazes the plane.
+    gu, gv = np.meshgrid([0.0, (w - 1) / 2, w - 1.0], [0.0, (h - 1) / 2, h - 1.0])
+    uv_I = np.column_stack([gu.ravel(), gv.ravel()])
+    uv_N = model.ins_to_nav_at_depth(uv_I, nav_depth_m, G_R_Gt)
+    if not np.all(np.isfinite(uv_N)):
+        return nan
+    H, _ = cv2.findHomography(uv_I, uv_N, 0)
+    if H is None:
+        return nan
+    center = model.ins_to_nav_at_depth(pp_I[None], nav_depth_m, G_R_Gt)[0]
+    return H, center
+
+
+def _gray(img: np.ndarray, name: str, min_hw: tuple[int, int]) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+        raise InputError(f"{name}: expected an RGB image of shape (H, W, 3) and dtype uint8, "
+                         f"got shape {a.shape} and dtype {a.dtype}")
+    if a.shape[0] < min_hw[0] or a.shape[1] < min_hw[1]:
+        raise InputError(f"{name}: expected at least {min_hw[0]} x {min_hw[1]} pixels, got {a.shape[:2]}")
+    return cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+
+def _inner_rect(mask: np.ndarray, center: np.ndarray) -> tuple[int, int, int, int] | None:
+    """The largest rectangle (x0, y0, x1, y1), exclusive ends, centred near ``center`` with every mask pixel set."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    cx, cy = int(round(center[0])), int(round(center[1]))
+    hw, hh = (xs.max() - xs.min()) / 2.0, (ys.max() - ys.min()) / 2.0
+    # Shrink the footprint's bounding box about its centre until it fits inside the (possibly rotated) footprint.
+    for s in np.linspace(1.0, 0.2, 41):
+        ax, ay = int(hw * s), int(hh * s)
+        x0, x1, y0, y1 = cx - ax, cx + ax + 1, cy - ay, cy + ay + 1
+        if x0 < 0 or y0 < 0 or x1 > mask.shape[1] or y1 > mask.shape[0]:
+            continue
+        if mask[y0:y1, x0:x1].all():
+            return x0, y0, x1, y1
+    return None
+
+
+def _second_peak(score: np.ndarray, best_xy: tuple[int, int]) -> float:
+    """The highest local maximum of a correlation surface other than the best one (and its 1-px neighbours)."""
+    dil = cv2.dilate(score, np.ones((3, 3), np.uint8))
+    peaks = (score >= dil) & np.isfinite(score)
+    bx, by = best_xy
+    peaks[max(by - 1, 0):by + 2, max(bx - 1, 0):bx + 2] = False
+    return float(score[peaks].max()) if peaks.any() else -1.0
+
+
+def _no(reason: str, center, quality=np.nan, texture=np.nan, distinctness=np.nan, footprint=None) -> Registration:
+    nan2 = np.full(2, np.nan)
+    return Registration(False, f"no measurement: {reason}", np.asarray(center, float), nan2, nan2.copy(),
+                        float(quality), float(texture), float(distinctness), footprint)
+
+
+def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m: float, *,
+                     method: str = "phase", margin: float = 1.0, min_texture: float = 0.01,
+                     min_ncc: float = 0.6, min_distinctness: float = 0.1, min_quality: float | None = None,
+                     iterations: int = 3) -> Registration:
+    """Measure the inspection footprint in the navigation image of the same instant.
+
+    Args:
+        nav_rgb: (H, W, 3) uint8 navigation image, undistorted, matching ``model.K_nav``.
+        ins_rgb: (h, w, 3) uint8 inspection image, undistorted, matching ``model.K_ins``.
+        model: the kinematic model used for the prediction (the one the gimbal was pointed with).
+        G_R_Gt: (3, 3) the gimbal orientation the gimbal reported for this frame (base frame G).
+        depth_I_m: the window's range along the inspection optical axis, metres (> 0).
+        method: "phase" (phase correlation, Hanning window) or "ecc" (ECC, translation model).
+        margin: search margin around the predicted footprint, in footprint sizes.
+        min_texture: the least RMS gradient of the template (intensity 0..1 per nav pixel) worth measuring.
+        min_ncc: the least normalised cross-correlation at the integer peak.
+        min_distinctness: the least margin of the best correlation peak over the second-best one.
+        min_quality: the least refinement quality; default 0.3 for "phase", 0.8 for "ecc".
+        iterations: phase-correlation passes (each re-warps the template by the residual so far).
+
+    Returns:
+        A :class:`Registration`; ``ok=False`` with a reason when the capture gives no trustworthy measurement.
+
+    Raises:
+        InputError: images of the wrong shape or dtype or size for the model's cameras, a bad rotation, depth,
+            method or threshold.
+    """
+    if method not in METHODS:
+        raise InputError(f"method: expected one of {METHODS}, got {method!r}")
+    if not isinstance(model, KinematicModel):
+        raise InputError(f"model: expected a KinematicModel, got {type(model).__name__}")
+    nav = _gray(nav_rgb, "nav_rgb", (1, 1))
+    ins = _gray(ins_rgb, "ins_rgb", (1, 1))
+    if nav.shape != (model.K_nav.height, model.K_nav.width):
+        raise InputError(f"nav_rgb: expected {model.K_nav.height} x {model.K_nav.width} pixels to match K_nav, "
+                         f"got {nav.shape}; resize the image or scale the intrinsics (Intrinsics.scaled)")
+    if ins.shape != (model.K_ins.height, model.K_ins.width):
+        raise InputError(f"ins_rgb: expected {model.K_ins.height} x {model.K_ins.width} pixels to match K_ins, "
+                         f"got {ins.shape}; resize the image or scale the intrinsics (Intrinsics.scaled)")
+    R = np.asarray(G_R_Gt, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(R) <= 0:
+        raise InputError(f"G_R_Gt: expected a rotation matrix of shape (3, 3), got {np.asarray(G_R_Gt).tolist()}")
+    try:
+        depth = float(depth_I_m)
+    except (TypeError, ValueError):
+        raise InputError(f"depth_I_m: expected a positive number of metres, got {depth_I_m!r}") from None
+    if not np.isfinite(depth) or depth <= 0:
+        raise InputError(f"depth_I_m: expected a positive finite number of metres, got {depth_I_m!r}")
+    if not (np.isfinite(margin) and margin > 0) or iterations < 1:
+        raise InputError(f"margin: expected > 0 and iterations >= 1, got margin={margin}, iterations={iterations}")
+    if min_quality is None:
+        min_quality = 0.3 if method == "phase" else 0.8
+
+    H, center = predicted_homography(model, R, depth)
+    if not np.all(np.isfinite(H)):
+        return _no("the inspection rays do not reach the window plane", center)
+    w, h = model.K_ins.width, model.K_ins.height
+    corners_I = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
+    corners_N = cv2.perspectiveTransform(corners_I[None], H)[0]
+
+    # The neighbourhood: the footprint's bounding box grown by `margin` footprint sizes, clipped to the image.
+    lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
+    size = hi - lo
+    x0, y0 = np.floor(lo - margin * size).astype(int)
+    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, nav.shape[1]), min(y1, nav.shape[0])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return _no("the predicted footprint lies outside the navigation image", center, footprint=corners_N)
+    patch_N = nav[y0:y1, x0:x1]
+    pw, ph = x1 - x0, y1 - y0
+
+    # Low-pass the inspection image to the navigation scale before warping (antialiasing): INTER_AREA over the
+    # local scale of the homography at the image centre, then a near-unit-scale bilinear warp.
+    J = _jacobian(H, np.array([(w - 1) / 2, (h - 1) / 2]))
+    scale = float(np.sqrt(abs(np.linalg.det(J))))
+    if not np.isfinite(scale) or scale <= 0:
+        return _no("degenerate predicted homography", center, footprint=corners_N)
+    if scale < 1.0:
+        sw, sh = max(int(round(w * scale)), 2), max(int(round(h * scale)), 2)
+        ins_small = cv2.resize(ins, (sw, sh), interpolation=cv2.INTER_AREA)
+        # Pixel centres: x_small = (x + 0.5) * sw / w - 0.5.
+        S = np.array([[sw / w, 0, 0.5 * sw / w - 0.5], [0, sh / h, 0.5 * sh / h - 0.5], [0, 0, 1]])
+    else:
+        ins_small, S = ins, np.eye(3)
+    T_patch = np.array([[1.0, 0, -x0], [0, 1, -y0], [0, 0, 1]])
+    patch_H_small = T_patch @ H @ np.linalg.inv(S)
+
+    def warp(shift_xy) -> np.ndarray:
+        T = np.array([[1.0, 0, shift_xy[0]], [0, 1, shift_xy[1]], [0, 0, 1]])
+        return cv2.warpPerspective(ins_small, T @ patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    ones = np.ones_like(ins_small)
+    valid = cv2.warpPerspective(ones, patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR) > 0.999
+    valid = cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    rect = _inner_rect(valid, center - [x0, y0])
+    if rect is None or rect[2] - rect[0] < 6 or rect[3] - rect[1] < 6:
+        return _no("the predicted footprint is too small or cut by the image border", center, footprint=corners_N)
+    rx0, ry0, rx1, ry1 = rect
+    tw, th = rx1 - rx0, ry1 - ry0
+    template = warp((0.0, 0.0))[ry0:ry1, rx0:rx1]
+
+    gx = cv2.Sobel(template, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(template, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    texture = float(np.sqrt(np.mean(gx[1:-1, 1:-1] ** 2 + gy[1:-1, 1:-1] ** 2)))
+    if texture < min_texture or float(patch_N.std()) < min_texture:
+        return _no("low texture", center, texture=texture, footprint=corners_N)
+    if tw >= pw or th >= ph:
+        return _no("the search area is cut by the image border", center, texture=texture, footprint=corners_N)
+
+    # 1. Integer search. score[j, i] compares the template with patch_N[j:j+th, i:i+tw]; zero residual is
+    #    at (rx0, ry0).
+    score = cv2.matchTemplate(patch_N, template, cv2.TM_CCOEFF_NORMED)
+    score[~np.isfinite(score)] = -1.0
+    _, best, _, (bi, bj) = cv2.minMaxLoc(score)
+    distinct = best - _second_peak(score, (bi, bj))
+    if best < min_ncc:
+        return _no(f"weak correlation ({best:.2f} < {min_ncc})", center, texture=texture, distinctness=distinct,
+                   footprint=corners_N)
+    if distinct < min_distinctness:
+        return _no("repetitive texture (ambiguous correlation peak)", center, texture=texture,
+                   distinctness=distinct, footprint=corners_N)
+    if bi in (0, score.shape[1] - 1) or bj in (0, score.shape[0] - 1):
+        return _no("correlation peak on the search border (offset beyond the margin)", center, texture=texture,
+                   distinctness=distinct, footprint=corners_N)
+    shift = np.array([bi - rx0, bj - ry0], float)
+
+    # 2. Sub-pixel refinement on the template-sized window of the navigation image.
+    if method == "phase":
+        win = cv2.createHanningWindow((tw, th), cv2.CV_32F)
+        quality = np.nan
+        for _ in range(iterations):
+            ix, iy = np.round(shift).astype(int)
+            nx0, ny0 = rx0 + ix, ry0 + iy
+            if nx0 < 0 or ny0 < 0 or nx0 + tw > pw or ny0 + th > ph:
+                return _no("refinement left the search area", center, texture=texture, distinctness=distinct,
+                           footprint=corners_N)
+            target = patch_N[ny0:ny0 + th, nx0:nx0 + tw]
+            # The template moved by the sub-pixel part so far, so the last pass only measures what is left.
+            moved = warp(shift - [ix, iy])[ry0:ry1, rx0:rx1]
+            (dx, dy), quality = cv2.phaseCorrelate(moved, target, win)
+            if not (np.isfinite(dx) and np.isfinite(dy)) or abs(dx) > 1.5 or abs(dy) > 1.5:
+                return _no("phase correlation disagrees with the correlation peak", center, quality=quality,
+                           texture=texture, distinctness=distinct, footprint=corners_N)
+            shift = shift + [dx, dy]
+            if abs(dx) < 1e-3 and abs(dy) < 1e-3:
+                break
+    else:
+        warp_m = np.array([[1, 0, rx0 + shift[0]], [0, 1, ry0 + shift[1]]], np.float32)
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
+        try:
+            quality, warp_m = cv2.findTransformECC(template, patch_N, warp_m, cv2.MOTION_TRANSLATION, criteria,
+                                                   None, 1)
+        except cv2.error:
+            return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
+                       footprint=corners_N)
+        new_shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
+        if np.any(np.abs(new_shift - shift) > 1.5):
+            return _no("ECC disagrees with the correlation peak", center, quality=quality, texture=texture,
+                       distinctness=distinct, footprint=corners_N)
+        shift = new_shift
+    if not quality >= min_quality:
+        return _no(f"low quality ({quality:.2f} < {min_quality})", center, quality=quality, texture=texture,
+                   distinctness=distinct, footprint=corners_N)
+    return Registration(True, None, np.asarray(center, float), center + shift, shift, float(quality), texture,
+                        float(distinct), corners_N)
+
+
+def _jacobian(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """The 2x2 Jacobian of the homography H at pixel uv (2,)."""
+    p = H @ np.array([uv[0], uv[1], 1.0])
+    return (H[:2, :2] * p[2] - np.outer(p[:2], H[2, :2])) / p[2] ** 2
+
+
+def angular_error_from_registration(reg: Registration, window_center_uv, K_nav: Intrinsics) -> float:
+    """The paper's angular error (radians) between the measured footprint centre and the window centre.
+
+    Args:
+        reg: a registration; NaN is returned when it gave no measurement.
+        window_center_uv: (2,) navigation pixels, the centre of the window the gimbal was pointed at.
+        K_nav: the navigation intrinsics.
+    """
+    if not isinstance(reg, Registration):
+        raise InputError(f"reg: expected a Registration, got {type(reg).__name__}")
+    c = np.asarray(window_center_uv, dtype=float)
+    if c.shape != (2,) or not np.all(np.isfinite(c)):
+        raise InputError(f"window_center_uv: expected a finite pixel of shape (2,), got {window_center_uv!r}")
+    if not reg.ok:
+        return float("nan")
+    return float(angular_error_rad(reg.measured_center_uv, c, K_nav))

@@ -1,0 +1,182 @@
+"""Cross-camera registration on synthetic pairs: one textured plane z_N = d seen by both cameras."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from microinspect.errors import InputError
+from microinspect.geometry import gimbal_rotation
+from microinspect.geometry.pointing import point_at
+from microinspect.perception.registration import (
+    Registration,
+    angular_error_from_registration,
+    predicted_homography,
+    register_capture,
+)
+
+DEPTH_N_M = 4.0
+WINDOW_UV = np.array([402.3, 201.7])
+TEX_RES_M = 0.004  # texture pixel size on the plane
+
+
+def _plane(kind: str, rng, half_extent_m=(2.5, 2.0), center_xy=(0.0, 0.0), nav_px_m=0.0216):
+    """A texture image of the plane z_N = d around ``center_xy`` and its texture-pixel -> plane (x, y) map."""
+    wt, ht = (int(2 * e / TEX_RES_M) for e in half_extent_m)
+    if kind == "random":
+        # Smooth random texture, band-limited to >= ~1.5 navigation pixels so that point-sampling the nav view
+        # does not alias; two octaves so that it is not a single blob scale.
+        s = nav_px_m / TEX_RES_M
+        noise = rng.standard_normal((ht, wt)).astype(np.float32)
+        tex = cv2.GaussianBlur(noise, (0, 0), 1.5 * s) + 0.5 * cv2.GaussianBlur(noise, (0, 0), 4.0 * s) * 4.0
+        tex = (tex - tex.mean()) / (tex.std() * 6) + 0.5
+    elif kind == "grid":
+        # A fine grid: period 4 navigation pixels, well below the footprint size.
+        period = 4 * nav_px_m / TEX_RES_M
+        yy, xx = np.mgrid[0:ht, 0:wt].astype(np.float32)
+        tex = 0.5 + 0.4 * np.sin(2 * np.pi * xx / period) * np.sin(2 * np.pi * yy / period)
+    else:
+        tex = np.full((ht, wt), 0.5, np.float32)
+    rgb = np.clip(np.dstack([tex, 0.9 * tex + 0.05, 0.8 * tex + 0.1]) * 255, 0, 255).astype(np.uint8)
+    # plane (x, y, 1) = A @ (col, row, 1)
+    A = np.array([[TEX_RES_M, 0, center_xy[0] - half_extent_m[0]],
+                  [0, TEX_RES_M, center_xy[1] - half_extent_m[1]], [0, 0, 1.0]])
+    return rgb, A
+
+
+def _render(model, tex_rgb, A, G_R_Gt_true):
+    """Nav and inspection views of the plane z_N = DEPTH_N_M through the exact homographies of the model."""
+    d = DEPTH_N_M
+    nav_H_plane = model.K_nav.K @ np.diag([1.0, 1.0, d])  # p_N = (x, y, d)
+    nav = cv2.warpPerspective(tex_rgb, nav_H_plane @ A, (model.K_nav.width, model.K_nav.height),
+                              flags=cv2.INTER_LINEAR)
+    I_T_N = model.I_T_N(G_R_Gt_true)
+    M = np.column_stack([I_T_N.R[:, 0], I_T_N.R[:, 1], I_T_N.R[:, 2] * d + I_T_N.t])
+    ins = cv2.warpPerspective(tex_rgb, model.K_ins.K @ M @ A, (model.K_ins.width, model.K_ins.height),
+                              flags=cv2.INTER_LINEAR)
+    return nav, ins
+
+
+def _scene(model, kind, rng, pan_bias_rad=0.0, tilt_bias_rad=0.0):
+    angles = point_at(model, WINDOW_UV, DEPTH_N_M)
+    G_R_reported = gimbal_rotation(angles.pan_rad, angles.tilt_rad)
+    G_R_true = gimbal_rotation(angles.pan_rad + pan_bias_rad, angles.tilt_rad + tilt_bias_rad)
+    p_N = model.K_nav.backproject(WINDOW_UV, DEPTH_N_M)
+    tex, A = _plane(kind, rng, center_xy=(p_N[0], p_N[1]))
+    nav, ins = _render(model, tex, A, G_R_true)
+    pp = np.array([model.K_ins.cx, model.K_ins.cy])
+    true_center = model.ins_to_nav_at_depth(pp[None], DEPTH_N_M, G_R_true)[0]
+    # The caller's window range along I: from the reported pose (what the pipeline knows).
+    o, dirs = model.ins_rays_in_N(pp[None], G_R_reported)
+    depth_I = (DEPTH_N_M - o[2]) / dirs[0, 2]
+    return nav, ins, G_R_reported, depth_I, true_center
+
+
+@pytest.mark.parametrize("method", ["phase", "ecc"])
+@pytest.mark.parametrize("bias_deg", [(0.3, 0.0), (0.0, -0.25), (1.3, -1.0)])
+def test_recovers_injected_bias(real_model, rng, method, bias_deg):
+    pan_b, tilt_b = np.radians(bias_deg)
+    nav, ins, G_R, depth_I, true_c = _scene(real_model, "random", rng, pan_b, tilt_b)
+    reg = register_capture(nav, ins, real_model, G_R, depth_I, method=method)
+    assert reg.ok, reg.reason
+    err_px = np.linalg.norm(reg.measured_center_uv - true_c)
+    assert err_px < 0.2, (err_px, reg)
+    # The prediction itself was off by the bias: registration must have moved it most of the way.
+    assert np.linalg.norm(reg.predicted_center_uv - true_c) > 0.5
+    err_deg = np.degrees(angular_error_from_registration(reg, true_c, real_model.K_nav))
+    assert err_deg < 0.05
+    assert reg.texture > 0.01 and reg.distinctness > 0.1
+
+
+def test_no_bias_gives_near_zero_residual(ideal_model, rng):
+    nav, ins, G_R, depth_I, true_c = _scene(ideal_model, "random", rng)
+    reg = register_capture(nav, ins, ideal_model, G_R, depth_I)
+    assert reg.ok, reg.reason
+    assert np.allclose(reg.predicted_center_uv, true_c, atol=1e-6)
+    assert np.linalg.norm(reg.residual_px) < 0.15
+
+
+def test_angular_error_matches_metric(real_model, rng):
+    nav, ins, G_R, depth_I, true_c = _scene(real_model, "random", rng, np.radians(0.8), 0.0)
+    reg = register_capture(nav, ins, real_model, G_R, depth_I)
+    assert reg.ok, reg.reason
+    # Against the window centre, the error is that of the biased pointing: close to the injected 0.8 deg.
+    err = np.degrees(angular_error_from_registration(reg, WINDOW_UV, real_model.K_nav))
+    truth = np.degrees(angular_error_from_registration(
+        Registration(True, None, true_c, true_c, np.zeros(2), 1.0, 1.0), WINDOW_UV, real_model.K_nav))
+    assert abs(err - truth) < 0.05
+    assert 0.5 < truth < 1.1
+
+
+def test_flat_image_gives_no_measurement(real_model, rng):
+    nav, ins, G_R, depth_I, _ = _scene(real_model, "flat", rng, np.radians(0.3))
+    reg = register_capture(nav, ins, real_model, G_R, depth_I)
+    assert not reg.ok
+    assert reg.reason.startswith("no measurement") and "texture" in reg.reason
+    assert np.all(np.isnan(reg.measured_center_uv)) and np.all(np.isnan(reg.residual_px))
+    assert np.isnan(angular_error_from_registration(reg, WINDOW_UV, real_model.K_nav))
+
+
+@pytest.mark.parametrize("method", ["phase", "ecc"])
+def test_repetitive_grid_gives_no_measurement(real_model, rng, method):
+    nav, ins, G_R, depth_I, _ = _scene(real_model, "grid", rng, np.radians(0.3))
+    reg = register_capture(nav, ins, real_model, G_R, depth_I, method=method)
+    assert not reg.ok
+    assert "repetitive" in reg.reason
+    assert reg.distinctness < 0.1
+
+
+def test_deterministic(real_model):
+    regs = []
+    for _ in range(2):
+        nav, ins, G_R, depth_I, _ = _scene(real_model, "random", np.random.default_rng(7), np.radians(0.3))
+        regs.append(register_capture(nav, ins, real_model, G_R, depth_I))
+    assert np.array_equal(regs[0].measured_center_uv, regs[1].measured_center_uv)
+
+
+def test_predicted_homography_maps_corners_like_the_model(real_model):
+    G_R = gimbal_rotation(0.2, -0.3)
+    pp = np.array([real_model.K_ins.cx, real_model.K_ins.cy])
+    H, center = predicted_homography(real_model, G_R, 5.0)
+    o, d = real_model.ins_rays_in_N(pp[None], G_R)
+    nav_depth = (o + 5.0 * d[0])[0, 2] if o.ndim == 2 else (o + 5.0 * d[0])[2]
+    corners = np.array([[0, 0], [1279, 0], [1279, 719], [0, 719], [100.0, 600.0]])
+    expect = real_model.ins_to_nav_at_depth(corners, nav_depth, G_R)
+    got = cv2.perspectiveTransform(corners[None], H)[0]
+    assert np.allclose(got, expect, atol=1e-6)
+    assert np.allclose(center, real_model.ins_to_nav_at_depth(pp[None], nav_depth, G_R)[0])
+
+
+def test_outside_image_gives_no_measurement(real_model, rng):
+    nav, ins, _, _, _ = _scene(real_model, "random", rng)
+    # Looking far to the right and down: the footprint is not in the navigation image.
+    reg = register_capture(nav, ins, real_model, gimbal_rotation(np.radians(80), np.radians(-80)), 4.0)
+    assert not reg.ok and reg.reason.startswith("no measurement")
+
+
+def test_invalid_inputs_raise(real_model):
+    nav = np.zeros((480, 640, 3), np.uint8)
+    ins = np.zeros((720, 1280, 3), np.uint8)
+    R = np.eye(3)
+    with pytest.raises(InputError, match="nav_rgb: expected an RGB image"):
+        register_capture(nav[..., 0], ins, real_model, R, 4.0)
+    with pytest.raises(InputError, match="ins_rgb: expected an RGB image"):
+        register_capture(nav, ins.astype(np.float32), real_model, R, 4.0)
+    with pytest.raises(InputError, match="to match K_nav"):
+        register_capture(nav[:240], ins, real_model, R, 4.0)
+    with pytest.raises(InputError, match="to match K_ins"):
+        register_capture(nav, ins[:, :640], real_model, R, 4.0)
+    with pytest.raises(InputError, match="G_R_Gt: expected a rotation"):
+        register_capture(nav, ins, real_model, 2 * R, 4.0)
+    with pytest.raises(InputError, match="depth_I_m"):
+        register_capture(nav, ins, real_model, R, -1.0)
+    with pytest.raises(InputError, match="depth_I_m"):
+        register_capture(nav, ins, real_model, R, "far")
+    with pytest.raises(InputError, match="method"):
+        register_capture(nav, ins, real_model, R, 4.0, method="orb")
+    with pytest.raises(InputError, match="model"):
+        register_capture(nav, ins, "model", R, 4.0)
+    with pytest.raises(InputError, match="window_center_uv"):
+        angular_error_from_registration(
+            Registration(False, "no measurement", np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0), [1.0], None)
