@@ -124,7 +124,7 @@ def test_repetitive_grid_gives_no_measurement(real_model, rng, method):
     reg = register_capture(nav, ins, real_model, G_R, depth_I, method=method)
     assert not reg.ok
     assert "repetitive" in reg.reason
-    assert reg.distinctness < 0.1
+    assert reg.distinctness < 0.15
 
 
 def test_deterministic(real_model):
@@ -180,3 +180,46 @@ def test_invalid_inputs_raise(real_model):
     with pytest.raises(InputError, match="window_center_uv"):
         angular_error_from_registration(
             Registration(False, "no measurement", np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0), [1.0], None)
+
+
+@pytest.mark.parametrize("method", ["phase", "ecc"])
+def test_unrelated_content_is_never_a_measurement(real_model, rng, method):
+    # The navigation image shows a different surface from the inspection image (occlusion, wrong window):
+    # a correlation peak exists somewhere, but it must not be reported as a measurement.
+    for _ in range(3):
+        _, ins, G_R, depth_I, _ = _scene(real_model, "random", rng, np.radians(0.5))
+        other_nav, *_ = _scene(real_model, "random", rng, np.radians(0.5))
+        reg = register_capture(other_nav, ins, real_model, G_R, depth_I, method=method)
+        assert not reg.ok, reg
+        assert reg.reason.startswith("no measurement")
+
+
+def test_sensor_noise_keeps_sub_pixel_accuracy(real_model, rng):
+    nav, ins, G_R, depth_I, true_c = _scene(real_model, "random", rng, np.radians(-0.6), np.radians(0.4))
+    nav = np.clip(nav + rng.normal(0.0, 5.0, nav.shape), 0, 255).astype(np.uint8)
+    ins = np.clip(ins + rng.normal(0.0, 5.0, ins.shape), 0, 255).astype(np.uint8)
+    for method in ("phase", "ecc"):
+        reg = register_capture(nav, ins, real_model, G_R, depth_I, method=method)
+        assert reg.ok, reg.reason
+        assert np.linalg.norm(reg.measured_center_uv - true_c) < 0.3
+
+
+def test_narrow_zoom_measures_with_ecc_and_refuses_phase(real_model):
+    # At 6 deg the footprint is about 19 x 11 navigation pixels: ECC still measures, phase correlation
+    # (whose Hanning window would leave a handful of rows) declines instead of returning a poor value.
+    from dataclasses import replace
+
+    from microinspect.geometry import Intrinsics
+
+    model = replace(real_model, K_ins=Intrinsics.from_hfov(1280, 720, 6.0))
+    n_ok = 0
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        nav, ins, G_R, depth_I, true_c = _scene(model, "random", rng, np.radians(0.4), np.radians(-0.3))
+        reg = register_capture(nav, ins, model, G_R, depth_I, method="ecc")
+        if reg.ok:
+            n_ok += 1
+            assert np.linalg.norm(reg.measured_center_uv - true_c) < 0.2
+        phase = register_capture(nav, ins, model, G_R, depth_I, method="phase")
+        assert not phase.ok
+    assert n_ok >= 2

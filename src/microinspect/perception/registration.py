@@ -32,6 +32,10 @@ from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.metrics import angular_error_rad
 
 METHODS = ("phase", "ecc")
+#: The step taken on each phase-correlation pass, as a fraction of the measured residual.
+PHASE_STEP = 0.6
+#: The smallest template side (navigation pixels) that phase correlation is trusted with.
+PHASE_MIN_SIDE_PX = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,9 +145,9 @@ def _no(reason: str, center, quality=np.nan, texture=np.nan, distinctness=np.nan
 
 
 def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m: float, *,
-                     method: str = "phase", margin: float = 1.0, min_texture: float = 0.01,
-                     min_ncc: float = 0.6, min_distinctness: float = 0.1, min_quality: float | None = None,
-                     iterations: int = 3) -> Registration:
+                     method: str = "ecc", margin: float = 1.0, min_texture: float = 0.01,
+                     min_ncc: float = 0.8, min_distinctness: float = 0.15, min_quality: float | None = None,
+                     iterations: int = 15, max_disagreement_px: float = 0.5) -> Registration:
     """Measure the inspection footprint in the navigation image of the same instant.
 
     Args:
@@ -152,13 +156,19 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         model: the kinematic model used for the prediction (the one the gimbal was pointed with).
         G_R_Gt: (3, 3) the gimbal orientation the gimbal reported for this frame (base frame G).
         depth_I_m: the window's range along the inspection optical axis, metres (> 0).
-        method: "phase" (phase correlation, Hanning window) or "ecc" (ECC, translation model).
+        method: "ecc" (ECC, translation model; the default: median error 0.02 nav px on synthetic pairs) or
+            "phase" (phase correlation, Hanning window, iterated; about 0.05-0.1 px, noisier).
         margin: search margin around the predicted footprint, in footprint sizes.
         min_texture: the least RMS gradient of the template (intensity 0..1 per nav pixel) worth measuring.
-        min_ncc: the least normalised cross-correlation at the integer peak.
-        min_distinctness: the least margin of the best correlation peak over the second-best one.
+        min_ncc: the least normalised cross-correlation at the integer peak. On synthetic pairs a true match
+            scored >= 0.95 (with nav noise of 8 grey levels) and a template searched in an unrelated texture
+            <= 0.77: phase response alone does not tell them apart (about 0.9 for both after refinement).
+        min_distinctness: the least margin of the best correlation peak over the second-best local maximum
+            (true matches >= 0.24, unrelated textures <= 0.16, a fine grid about 0).
         min_quality: the least refinement quality; default 0.3 for "phase", 0.8 for "ecc".
         iterations: phase-correlation passes (each re-warps the template by the residual so far).
+        max_disagreement_px: the most the refined residual may differ, per axis, from the parabolic sub-pixel
+            peak of the cross-correlation (a refinement that wanders further has locked onto something else).
 
     Returns:
         A :class:`Registration`; ``ok=False`` with a reason when the capture gives no trustworthy measurement.
@@ -231,8 +241,10 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
 
     def warp(shift_xy) -> np.ndarray:
         T = np.array([[1.0, 0, shift_xy[0]], [0, 1, shift_xy[1]], [0, 0, 1]])
+        # Replicated borders: the phase passes shift the template by up to a pixel, and black entering from
+        # outside the footprint would make the estimate jump between passes (they then oscillate).
         return cv2.warpPerspective(ins_small, T @ patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                                   borderMode=cv2.BORDER_REPLICATE)
 
     ones = np.ones_like(ins_small)
     valid = cv2.warpPerspective(ones, patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR) > 0.999
@@ -268,27 +280,43 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         return _no("correlation peak on the search border (offset beyond the margin)", center, texture=texture,
                    distinctness=distinct, footprint=corners_N)
     shift = np.array([bi - rx0, bj - ry0], float)
+    # A parabola through the peak and its neighbours: a coarse sub-pixel estimate (biased by up to ~0.2 px)
+    # that the refinement must agree with; a refinement that wanders off it has locked onto something else.
+    shift_ncc = shift + [_parabola(score[bj, bi - 1:bi + 2]), _parabola(score[bj - 1:bj + 2, bi])]
 
     # 2. Sub-pixel refinement on the template-sized window of the navigation image.
     if method == "phase":
+        if min(tw, th) < PHASE_MIN_SIDE_PX:
+            # A Hanning window over fewer rows leaves too little signal: on synthetic pairs the phase estimate
+            # was then off by over half a pixel while ECC on the same template stayed within 0.05 px.
+            return _no(f"template {tw} x {th} px too small for phase correlation (use method='ecc')", center,
+                       texture=texture, distinctness=distinct, footprint=corners_N)
         win = cv2.createHanningWindow((tw, th), cv2.CV_32F)
         quality = np.nan
+        # The navigation crop stays at one integer offset: re-rounding at every pass makes the estimate hop
+        # between two crops when the residual sits near half a pixel, and the passes never settle.
+        ix, iy = np.round(shift_ncc).astype(int)
+        nx0, ny0 = rx0 + ix, ry0 + iy
+        if nx0 < 0 or ny0 < 0 or nx0 + tw > pw or ny0 + th > ph:
+            return _no("refinement left the search area", center, texture=texture, distinctness=distinct,
+                       footprint=corners_N)
+        target = patch_N[ny0:ny0 + th, nx0:nx0 + tw]
+        shift = np.array([ix, iy], float)
         for _ in range(iterations):
-            ix, iy = np.round(shift).astype(int)
-            nx0, ny0 = rx0 + ix, ry0 + iy
-            if nx0 < 0 or ny0 < 0 or nx0 + tw > pw or ny0 + th > ph:
-                return _no("refinement left the search area", center, texture=texture, distinctness=distinct,
-                           footprint=corners_N)
-            target = patch_N[ny0:ny0 + th, nx0:nx0 + tw]
             # The template moved by the sub-pixel part so far, so the last pass only measures what is left.
             moved = warp(shift - [ix, iy])[ry0:ry1, rx0:rx1]
             (dx, dy), quality = cv2.phaseCorrelate(moved, target, win)
             if not (np.isfinite(dx) and np.isfinite(dy)) or abs(dx) > 1.5 or abs(dy) > 1.5:
                 return _no("phase correlation disagrees with the correlation peak", center, quality=quality,
                            texture=texture, distinctness=distinct, footprint=corners_N)
-            shift = shift + [dx, dy]
+            # Damped: OpenCV's sub-pixel peak over- or under-shoots depending on the texture (gains of about
+            # 0.7 to 1.6 on synthetic pairs); a full step can then oscillate about the answer.
+            shift = shift + PHASE_STEP * np.array([dx, dy])
             if abs(dx) < 1e-3 and abs(dy) < 1e-3:
                 break
+        if abs(dx) > 0.05 or abs(dy) > 0.05:
+            return _no("phase correlation did not converge", center, quality=quality, texture=texture,
+                       distinctness=distinct, footprint=corners_N)
     else:
         warp_m = np.array([[1, 0, rx0 + shift[0]], [0, 1, ry0 + shift[1]]], np.float32)
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
@@ -298,16 +326,21 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         except cv2.error:
             return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
                        footprint=corners_N)
-        new_shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
-        if np.any(np.abs(new_shift - shift) > 1.5):
-            return _no("ECC disagrees with the correlation peak", center, quality=quality, texture=texture,
-                       distinctness=distinct, footprint=corners_N)
-        shift = new_shift
+        shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
+    if np.any(np.abs(shift - shift_ncc) > max_disagreement_px) or not np.all(np.isfinite(shift)):
+        return _no(f"{method} refinement disagrees with the correlation peak", center, quality=quality,
+                   texture=texture, distinctness=distinct, footprint=corners_N)
     if not quality >= min_quality:
         return _no(f"low quality ({quality:.2f} < {min_quality})", center, quality=quality, texture=texture,
                    distinctness=distinct, footprint=corners_N)
     return Registration(True, None, np.asarray(center, float), center + shift, shift, float(quality), texture,
                         float(distinct), corners_N)
+
+
+def _parabola(f3: np.ndarray) -> float:
+    """Sub-pixel offset (-0.5..0.5) of the vertex of the parabola through three samples around a maximum."""
+    den = float(f3[0] - 2 * f3[1] + f3[2])
+    return 0.0 if den >= 0 else float(np.clip(0.5 * (f3[0] - f3[2]) / den, -0.5, 0.5))
 
 
 def _jacobian(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
