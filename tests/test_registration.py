@@ -140,7 +140,7 @@ def test_predicted_homography_maps_corners_like_the_model(real_model):
     pp = np.array([real_model.K_ins.cx, real_model.K_ins.cy])
     H, center = predicted_homography(real_model, G_R, 5.0)
     o, d = real_model.ins_rays_in_N(pp[None], G_R)
-    nav_depth = (o + 5.0 * d[0])[0, 2] if o.ndim == 2 else (o + 5.0 * d[0])[2]
+    nav_depth = (o + 5.0 * d[0])[2]
     corners = np.array([[0, 0], [1279, 0], [1279, 719], [0, 719], [100.0, 600.0]])
     expect = real_model.ins_to_nav_at_depth(corners, nav_depth, G_R)
     got = cv2.perspectiveTransform(corners[None], H)[0]

@@ -9,8 +9,12 @@ template and the navigation image is measured in two steps:
 
 1. an integer search by normalised cross-correlation over the neighbourhood (one footprint size of margin), whose
    second-best local maximum tells a repetitive texture from a unique one;
-2. a sub-pixel refinement, by phase correlation (Hanning window, iterated by re-warping the template so that the
-   last residual is a fraction of a pixel) or by ECC with a translation motion model.
+2. a sub-pixel refinement, by ECC with a translation motion model (the default) or by phase correlation
+   (Hanning window, damped passes that re-warp the template until the last residual is a few hundredths of a
+   pixel), which must agree with a parabolic fit of the correlation peak.
+
+On synthetic pairs (tests/test_registration.py) the measured centre is within 0.02 navigation pixels (median) of
+the truth with ECC and 0.05 with phase correlation at 12 deg, for biases up to 1.3 deg.
 
 The measured footprint centre is the predicted centre plus that residual. Low texture, an ambiguous or weak
 correlation peak, a peak on the border of the search area or a failed fit give ``ok=False`` with a reason: a
@@ -116,7 +120,7 @@ def _inner_rect(mask: np.ndarray, center: np.ndarray) -> tuple[int, int, int, in
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         return None
-    cx, cy = int(round(center[0])), int(round(center[1]))
+    cx, cy = round(float(center[0])), round(float(center[1]))
     hw, hh = (xs.max() - xs.min()) / 2.0, (ys.max() - ys.min()) / 2.0
     # Shrink the footprint's bounding box about its centre until it fits inside the (possibly rotated) footprint.
     for s in np.linspace(1.0, 0.2, 41):
@@ -230,7 +234,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
     if not np.isfinite(scale) or scale <= 0:
         return _no("degenerate predicted homography", center, footprint=corners_N)
     if scale < 1.0:
-        sw, sh = max(int(round(w * scale)), 2), max(int(round(h * scale)), 2)
+        sw, sh = max(round(w * scale), 2), max(round(h * scale), 2)
         ins_small = cv2.resize(ins, (sw, sh), interpolation=cv2.INTER_AREA)
         # Pixel centres: x_small = (x + 0.5) * sw / w - 0.5.
         S = np.array([[sw / w, 0, 0.5 * sw / w - 0.5], [0, sh / h, 0.5 * sh / h - 0.5], [0, 0, 1]])
