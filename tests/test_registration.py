@@ -21,7 +21,7 @@ WINDOW_UV = np.array([402.3, 201.7])
 TEX_RES_M = 0.004  # texture pixel size on the plane
 
 
-def _plane(kind: str, rng, half_extent_m=(2.5, 2.0), center_xy=(0.0, 0.0), nav_px_m=0.0216):
+def _plane(kind: str, rng, half_extent_m=(2.5, 2.0), center_xy=(0.0, 0.0), nav_px_m=0.0216, grid_period_px=4.0):
     """A texture image of the plane z_N = d around ``center_xy`` and its texture-pixel -> plane (x, y) map."""
     wt, ht = (int(2 * e / TEX_RES_M) for e in half_extent_m)
     if kind == "random":
@@ -32,8 +32,8 @@ def _plane(kind: str, rng, half_extent_m=(2.5, 2.0), center_xy=(0.0, 0.0), nav_p
         tex = cv2.GaussianBlur(noise, (0, 0), 1.5 * s) + 0.5 * cv2.GaussianBlur(noise, (0, 0), 4.0 * s) * 4.0
         tex = (tex - tex.mean()) / (tex.std() * 6) + 0.5
     elif kind == "grid":
-        # A fine grid: period 4 navigation pixels, well below the footprint size.
-        period = 4 * nav_px_m / TEX_RES_M
+        # A grid with a period of a few navigation pixels, well below the footprint size.
+        period = grid_period_px * nav_px_m / TEX_RES_M
         yy, xx = np.mgrid[0:ht, 0:wt].astype(np.float32)
         tex = 0.5 + 0.4 * np.sin(2 * np.pi * xx / period) * np.sin(2 * np.pi * yy / period)
     else:
@@ -58,12 +58,12 @@ def _render(model, tex_rgb, A, G_R_Gt_true):
     return nav, ins
 
 
-def _scene(model, kind, rng, pan_bias_rad=0.0, tilt_bias_rad=0.0):
+def _scene(model, kind, rng, pan_bias_rad=0.0, tilt_bias_rad=0.0, grid_period_px=4.0):
     angles = point_at(model, WINDOW_UV, DEPTH_N_M)
     G_R_reported = gimbal_rotation(angles.pan_rad, angles.tilt_rad)
     G_R_true = gimbal_rotation(angles.pan_rad + pan_bias_rad, angles.tilt_rad + tilt_bias_rad)
     p_N = model.K_nav.backproject(WINDOW_UV, DEPTH_N_M)
-    tex, A = _plane(kind, rng, center_xy=(p_N[0], p_N[1]))
+    tex, A = _plane(kind, rng, center_xy=(p_N[0], p_N[1]), grid_period_px=grid_period_px)
     nav, ins = _render(model, tex, A, G_R_true)
     pp = np.array([model.K_ins.cx, model.K_ins.cy])
     true_center = model.ins_to_nav_at_depth(pp[None], DEPTH_N_M, G_R_true)[0]
@@ -119,8 +119,9 @@ def test_flat_image_gives_no_measurement(real_model, rng):
 
 
 @pytest.mark.parametrize("method", ["phase", "ecc"])
-def test_repetitive_grid_gives_no_measurement(real_model, rng, method):
-    nav, ins, G_R, depth_I, _ = _scene(real_model, "grid", rng, np.radians(0.3))
+@pytest.mark.parametrize("period_px", [3.0, 4.0, 10.0])
+def test_repetitive_grid_gives_no_measurement(real_model, rng, method, period_px):
+    nav, ins, G_R, depth_I, _ = _scene(real_model, "grid", rng, np.radians(0.3), grid_period_px=period_px)
     reg = register_capture(nav, ins, real_model, G_R, depth_I, method=method)
     assert not reg.ok
     assert "repetitive" in reg.reason
