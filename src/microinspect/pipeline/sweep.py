@@ -153,9 +153,10 @@ class SweepExecutor:
         self.detector = detector
         self.keep_images = keep_images
         self.size = window_size(model.K_nav, model.K_ins)
-        self._ins_corners = np.array(
+        self._ins_footprint_px = np.array(
             [[-0.5, -0.5], [model.K_ins.width - 0.5, -0.5],
-             [model.K_ins.width - 0.5, model.K_ins.height - 0.5], [-0.5, model.K_ins.height - 0.5]]
+             [model.K_ins.width - 0.5, model.K_ins.height - 0.5], [-0.5, model.K_ins.height - 0.5],
+             model.K_ins.principal_point]
         )
 
         self.phase = Phase.ACQUIRE
@@ -401,8 +402,9 @@ class SweepExecutor:
                 depth_I = depth_along_ins_axis(self.model, state.G_R_Gt, p_N)
                 if depth_I > 0:
                     detections = back_project(detections, self.model, state.G_R_Gt, depth_I)
-        footprint = self.model.ins_to_nav_at_depth(self._ins_corners, depth, state.G_R_Gt)
-        centre_est = self.model.ins_to_nav_at_depth([self.model.K_ins.principal_point], depth, state.G_R_Gt)[0]
+        # The inspection image's corners and principal point, into the navigation image at the window depth.
+        fp = self.model.ins_to_nav_at_depth(self._ins_footprint_px, depth, state.G_R_Gt)
+        footprint, centre_est = fp[:4], fp[4]
         err = float(angular_error_rad(centre_est, center, self.model.K_nav)) if np.all(np.isfinite(centre_est)) else math.nan
         rec = CaptureRecord(
             task=task.index, sweep=task.sweep, attempt=task.attempts, stamp_s=frame.stamp_s, window=task.window,

@@ -223,7 +223,7 @@ class _Truth:
         dist = self._mj.mj_ray(w.model, w.data, o, d, self._groups, 1, -1, self._ray_scratch)
         return o + dist * d if dist >= 0 else None
 
-    def on_capture(self, rec: CaptureRecord, image: np.ndarray) -> CaptureTruth:
+    def on_capture(self, rec: CaptureRecord) -> CaptureTruth:
         gt = self.env.ground_truth(segmentation=False)
         sharp_rate = (self.spec.blur_px / self.K_ins.fx) / self.spec.exposure_s
         rate = self.camera_rate_rad_s()
@@ -402,7 +402,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
                     sweep_start = obs.t_s if sweep_start is None else sweep_start
                 truth.on_frame(obs.t_s, tasks.get(out.task).window if out.task in tasks else None)
                 if out.capture is not None:
-                    capture_truth.append(truth.on_capture(out.capture, out.capture.image))
+                    capture_truth.append(truth.on_capture(out.capture))
                 if record is not None:
                     record(out, obs)
                 if ex.done:
@@ -421,7 +421,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
                             time.perf_counter() - wall0)
         result.traces = truth.traces()
         if out_dir is not None:
-            result.out_dir = write_run_folder(out_dir, result, ex, truth, model)
+            result.out_dir = write_run_folder(out_dir, result, ex, truth)
         return result
     finally:
         if link is not None:
@@ -483,7 +483,7 @@ def _jsonable(x):
     raise TypeError(type(x).__name__)
 
 
-def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Truth, model: KinematicModel) -> Path:
+def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Truth) -> Path:
     """Write the run folder: captures/NNNN.png + .json, overview.png, events.jsonl, summary.json."""
     out = Path(out_dir)
     (out / "captures").mkdir(parents=True, exist_ok=True)
