@@ -256,3 +256,32 @@ def test_osmesa_fallback_renders_the_same_view():
     assert abs(float(depth) - 2.84) < 1e-3
     assert int(target_px) > 10000
     assert "Exception ignored" not in out.stderr  # contexts are closed before the interpreter exits
+
+
+def test_zoom_changes_the_inspection_intrinsics_and_the_render_follows(sphere_env):
+    """A settable field of view: after zooming out to 24 deg the model with the new K_ins still predicts the
+    sphere in the rendered inspection image (< 0.5 px), and the sphere looks half as large as at 12 deg."""
+    env = sphere_env
+    p = np.array(SPHERES_W[0])
+    obs = env.step(env.pointing_angles(p))
+    for _ in range(45):
+        obs = env.step()
+    geom = env.world.geom_names.index("probe_sphere0")
+    area_12 = (env.render_inspection_truth()[1] == geom).sum()
+    try:
+        K = env.set_inspection_hfov(24.0)
+        assert K.width == 1280 and math.isclose(K.fx, 640 / math.tan(math.radians(12.0)), rel_tol=1e-9)
+        assert env.K_ins is K and env.true_model().K_ins is K
+        gt = env.ground_truth()
+        G_R_Gt = body_from_horizon(obs.gimbal.V_R_Gt, obs.attitude.roll_rad, obs.attitude.pitch_rad)
+        p_N = gt.W_T_N.inverse() @ p
+        uv_I = env.true_model().nav_to_ins(env.K_nav.project(p_N), p_N[2], G_R_Gt)
+        mask = env.render_inspection_truth()[1] == geom
+        assert np.linalg.norm(_centroid(mask) - uv_I) < 0.5
+        assert 0.2 < mask.sum() / area_12 < 0.3  # (tan 6 / tan 12)^2 = 0.245
+        assert env.render_inspection().shape == (720, 1280, 3)
+        with pytest.raises(InputError, match="hfov"):
+            env.set_inspection_hfov(0.5)
+    finally:
+        env.set_inspection_hfov(12.0)
+    assert math.isclose(env.K_ins.fx, 6089.19, abs_tol=0.01)

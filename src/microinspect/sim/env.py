@@ -51,6 +51,14 @@ NAV_INTRINSICS = Intrinsics.from_hfov(640, 480, 120.0)
 INS_INTRINSICS = Intrinsics.from_hfov(1280, 720, 12.0)
 
 
+def _ins_intrinsics(hfov_deg: float) -> Intrinsics:
+    if not 1.0 <= float(hfov_deg) <= 90.0:
+        raise InputError(f"inspection hfov_deg: expected 1..90 degrees, got {hfov_deg}")
+    if float(hfov_deg) == 12.0:
+        return INS_INTRINSICS
+    return Intrinsics.from_hfov(1280, 720, float(hfov_deg))
+
+
 # --- configuration ----------------------------------------------------------------------------------------------
 
 class _Model(BaseModel):
@@ -115,6 +123,9 @@ class RenderConfig(_Model):
     segmentation: bool = Field(False, description="also render ground-truth segmentation with every nav frame")
     shadows: bool = Field(False, description="sun shadows (about 3x the render cost on a software renderer)")
     inspection_samples: int = Field(4, ge=0, le=16, description="anti-aliasing samples of inspection captures")
+    ins_hfov_deg: float = Field(12.0, ge=1.0, le=90.0,
+                                description="inspection camera horizontal field of view at start (zoom); "
+                                            "SimEnv.set_inspection_hfov changes it in flight")
     min_depth_m: float = Field(0.2, gt=0.0, description="navigation depth below this is NaN (too close)")
     max_depth_m: float = Field(19.0, gt=0.0, description="navigation depth beyond this (or no return) is +inf")
 
@@ -378,7 +389,7 @@ class SimEnv:
             roll_limit_rad=self.servo_params.roll_limit_rad, pitch_limits_rad=self.servo_params.pitch_limits_rad,
         )
         self.K_nav = NAV_INTRINSICS
-        self.K_ins = INS_INTRINSICS
+        self.K_ins = _ins_intrinsics(config.render.ins_hfov_deg)
         self.world = World(scene, self.params, self.rig, self.servo_params, self.K_nav, self.K_ins,
                            physics_dt_s=config.physics_dt_s, render=RenderSettings(shadows=config.render.shadows))
         self.scene = scene
@@ -628,6 +639,26 @@ class SimEnv:
         self._last_nav = frame
         return frame
 
+    def set_inspection_hfov(self, hfov_deg: float) -> Intrinsics:
+        """Zoom the inspection camera to ``hfov_deg`` (horizontal field of view, degrees); returns the new K_ins.
+
+        The resolution stays 1280 x 720 and the principal point centred; only the focal length changes, as with
+        a zoom lens. Ground truth, ``true_model()`` and the renders use the new intrinsics from now on.
+        """
+        from microinspect.sim.world import fovy_deg
+
+        K = _ins_intrinsics(hfov_deg)
+        self.K_ins = K
+        self.world.model.cam_fovy[self.world.cam_ins] = fovy_deg(K)
+        # The renderers cache their ray directions (sky painting) for the field of view they were made with.
+        for r in (self._ins_renderer, self._ins_truth_renderer):
+            if r is not None:
+                r.close()
+        self._ins_renderer = self._ins_truth_renderer = None
+        for key in [k for k in self._extra_renderers if k[0] == "ins_depth"]:
+            self._extra_renderers.pop(key).close()
+        return K
+
     def render_inspection(self) -> np.ndarray:
         """The inspection camera's view now: (720, 1280, 3) uint8 RGB (tens of milliseconds: call on capture)."""
         self._require_reset()
@@ -750,18 +781,20 @@ class SimEnv:
             physics_dt_s=self.config.physics_dt_s, control_dt_s=self.control_dt_s, notes=tuple(notes),
         )
 
-    def true_model(self, *, fold_zero_offsets: bool = True) -> KinematicModel:
+    def true_model(self, *, fold_zero_offsets: bool = True, zero_offset_rad=None) -> KinematicModel:
         """The true kinematic model for *reported* gimbal angles (what a perfect calibration would find).
 
         The gimbal sits at ``Rz(b_yaw) G_R_Gt_reported Ry(b_pitch)`` (yaw outermost, pitch innermost), so the
         zero-offsets fold exactly (geometry/kinematics.py): ``G_T_N <- Rz(b_yaw)^T G_T_N`` (rotation and
         translation), ``C_R_Gt <- C_R_Gt Ry(b_pitch)^T`` and ``Gt_t_G <- Ry(b_pitch) Gt_t_G``. With
-        ``fold_zero_offsets=False`` the model is the raw geometry (for true joint angles).
+        ``fold_zero_offsets=False`` the model is the raw geometry (for true joint angles). ``zero_offset_rad``
+        (yaw, roll, pitch) folds these offsets instead of the gimbal's (the calibration of an earlier power cycle,
+        before the zero reference drifted).
         """
         base = self.rig.kinematic_model(self.K_nav, self.K_ins)
         if not fold_zero_offsets:
             return base
-        by, _, bp = self.gimbal_params.zero_offset_rad
+        by, _, bp = self.gimbal_params.zero_offset_rad if zero_offset_rad is None else zero_offset_rad
         Rz_b = RigidTransform(rot_z(by))
         G_T_N = Rz_b.inverse() @ base.G_T_N
         C_T_Gt = RigidTransform(base.C_T_Gt.R @ rot_y(bp).T, base.C_T_Gt.t)
