@@ -109,7 +109,7 @@ def test_link_subtracts_the_offset_from_commands_and_corrects_states():
     assert link.lost_reason == "never connected" and link.attitude_at(1.0) is None
     assert link.extra == "delegated"
     with pytest.raises(AttributeError):
-        link.no_such_attribute
+        getattr(link, "no_such_attribute")  # noqa: B009
     link.close(neutral=False, pump=None)
     assert inner.closed_with == {"neutral": False, "pump": None}
     with pytest.raises(InputError, match="ZeroOffset"):
