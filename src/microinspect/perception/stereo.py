@@ -1,0 +1,579 @@
+"""Stereo depth for a stereo navigation camera without a vendor SDK: rectification, StereoSGBM, depth in metres.
+
+    calib = StereoCalibration.from_camera_info_pair("left.yaml", "right.yaml")   # or from_opencv_yaml(...)
+    stereo = StereoDepth(calib, min_depth_m=0.5, max_depth_m=20.0)
+    K_N = stereo.rectified_intrinsics            # the navigation camera's K for the pipeline (left rectified)
+    depth_m = stereo.compute(left_rgb, right_rgb, roi=(x0, y0, x1, y1))   # (H, W) float32, NaN where invalid
+
+Conventions.
+
+* Extrinsics are OpenCV ``stereoCalibrate``'s: ``p_right = R @ p_left + t`` (right camera from left, metres). For
+  a side-by-side rig with the right eye ``B`` metres to the right of the left one, ``R = I`` and ``t = (-B, 0, 0)``.
+* Depth is planar (along the optical axis of the *rectified* left camera), as the pipeline's ``d``; images, the
+  ROI and the returned arrays are in the rectified left image, whose intrinsics are :attr:`StereoDepth.rectified_intrinsics`
+  (no distortion). With an ideal rig (no distortion, R = I, t along x, equal intrinsics) rectification is the
+  identity and is skipped, so the rectified image is the raw left image, pixel for pixel.
+* Disparity ``disp = x_left - x_right`` in rectified pixels; ``depth = f * B / disp``.
+
+Matching. OpenCV's StereoSGBM on grey images, 1/16 px sub-pixel output. ``numDisparities`` follows from the
+nearest depth: ``ceil(f * B / min_depth_m / 16) * 16``. The left-right consistency check is SGBM's own
+``disp12MaxDiff`` (1 px) when ``lr_check``; uniqueness and speckle filtering as OpenCV has them. Pixels with no match,
+a failed check or a depth outside ``[min_depth_m, max_depth_m]`` are NaN.
+
+Refinement (``refine="zncc"``). SGBM's 1/16 px interpolation is biased towards whole pixels ("pixel locking",
+about 0.1-0.2 px on rendered texture); the optional refinement fits a parabola to the zero-mean normalised
+cross-correlation of a small window at disparities ``d - 1, d, d + 1`` around SGBM's value, on the rectified pair.
+It is vectorised over pixels with box filters (one pass per shift). ``microinspect bench stereo`` measures both.
+
+ROI. ``roi=(x0, y0, x1, y1)`` (half-open, rectified left pixels) limits the work to that box: the box is widened to
+the left by ``num_disparities`` (so that the right image's window holds every candidate match) and by a small margin
+on every side (SGBM's block and its path aggregation), rectified and matched on that crop only; everything outside
+the box is NaN. Inside the box the result matches the full-frame computation except where SGBM's path aggregation
+reaches the crop edge (a few per cent of pixels within a block or two of it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from microinspect.errors import CalibrationError, ConfigError, InputError
+from microinspect.geometry.camera import Intrinsics
+
+_MODES = {"sgbm": 0, "hh": 1, "3way": 2, "hh4": 3}  # cv2.StereoSGBM_MODE_SGBM, _HH, _SGBM_3WAY, _HH4
+_REFINES = ("none", "zncc")
+
+
+def _import_cv2():
+    import cv2
+
+    return cv2
+
+
+def _rotation(R, where: str) -> np.ndarray:
+    R = np.asarray(R, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise CalibrationError(f"{where}: expected a finite 3x3 rotation matrix, got shape {R.shape}")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{where}: the matrix is not a rotation (R R^T != I or det < 0); re-export the "
+                               "stereo calibration")
+    return R
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """The calibration of a stereo pair (OpenCV ``stereoCalibrate``'s convention).
+
+    Attributes:
+        K_left, K_right: intrinsics of the raw (unrectified) images, with their OpenCV distortion.
+        R: (3, 3) rotation of the right camera from the left: ``p_right = R @ p_left + t``.
+        t: (3,) translation of the same transform, metres (``(-B, 0, 0)`` for a right eye B metres to the right).
+        image_size: (width, height) of both raw images, pixels.
+        source: where it was read from (named in error messages).
+    """
+
+    K_left: Intrinsics
+    K_right: Intrinsics
+    R: np.ndarray
+    t: np.ndarray
+    image_size: tuple[int, int]
+    source: str = field(default="<stereo calibration>")
+
+    def __post_init__(self):
+        src = self.source
+        for name in ("K_left", "K_right"):
+            if not isinstance(getattr(self, name), Intrinsics):
+                raise InputError(f"{src}: {name}: expected an Intrinsics, got {type(getattr(self, name)).__name__}")
+        R = _rotation(self.R, f"{src}: R").copy()
+        t = np.asarray(self.t, dtype=float).reshape(-1).copy()
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise CalibrationError(f"{src}: t: expected 3 finite numbers (metres), got {self.t!r}")
+        if not np.linalg.norm(t) > 1e-4:
+            raise CalibrationError(f"{src}: t: the baseline is {np.linalg.norm(t):.3g} m; expected the right camera "
+                                   "from the left in metres (e.g. (-0.12, 0, 0) for a 12 cm rig)")
+        if np.linalg.norm(t) > 10.0:
+            raise CalibrationError(f"{src}: t: a {np.linalg.norm(t):.3g} m baseline; t must be in metres "
+                                   "(was the calibration written in millimetres? divide T by 1000)")
+        try:
+            w, h = (int(v) for v in self.image_size)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{src}: image_size: expected (width, height), got {self.image_size!r}") from None
+        for name in ("K_left", "K_right"):
+            K = getattr(self, name)
+            if (K.width, K.height) != (w, h):
+                raise CalibrationError(f"{src}: {name} is for {K.width}x{K.height} images but image_size is {w}x{h}; "
+                                       "both cameras must be calibrated at the stereo image size")
+        R.setflags(write=False)
+        t.setflags(write=False)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "image_size", (w, h))
+
+    @property
+    def baseline_m(self) -> float:
+        """Distance between the two optical centres, metres."""
+        return float(np.linalg.norm(self.t))
+
+    @property
+    def is_ideal(self) -> bool:
+        """No distortion, parallel axes, right eye along the left's +x, equal intrinsics: already rectified."""
+        return (not self.K_left.has_distortion and not self.K_right.has_distortion
+                and np.allclose(self.R, np.eye(3), atol=1e-12) and abs(self.t[1]) < 1e-12 and abs(self.t[2]) < 1e-12
+                and self.t[0] < 0 and np.allclose(self.K_left.K, self.K_right.K, rtol=0, atol=1e-12))
+
+    # --- files --------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_camera_info_pair(cls, left_yaml, right_yaml) -> StereoCalibration:
+        """From a pair of ROS camera_info files (as ROS ``camera_calibration`` writes them for a stereo pair).
+
+        Each file's ``rectification_matrix`` R_i rotates its raw camera into the common rectified frame and its
+        ``projection_matrix`` P_i projects rectified-left-frame points; the right one carries the baseline as
+        ``P_right[0, 3] = -fx' * B`` (and ``P_right[1, 3] = -fy' * B_y`` for a vertical rig). Then
+        ``R = R_right^T R_left`` and ``t = R_right^T (P_right[0, 3] / fx', P_right[1, 3] / fy', 0)``.
+
+        Raises:
+            ConfigError: missing file, not YAML, or a field missing or malformed (the message names it).
+            CalibrationError: the pair does not describe a stereo rig (no baseline, sizes differ).
+        """
+        from microinspect.io.camera_info import parse_camera_info
+
+        out = []
+        for which, path in (("left", left_yaml), ("right", right_yaml)):
+            p = Path(path)
+            doc = _load_yaml(p)
+            K = parse_camera_info(doc, str(p))
+            R_rect = _camera_info_matrix(doc, "rectification_matrix", 3, 3, p)
+            P = _camera_info_matrix(doc, "projection_matrix", 3, 4, p)
+            out.append((p, K, _rotation(R_rect, f"{p}: rectification_matrix"), P))
+        (pl, K_l, R1, P1), (pr, K_r, R2, P2) = out
+        if abs(P1[0, 3]) > 1e-9 * max(1.0, abs(P1[0, 0])) or abs(P1[1, 3]) > 1e-9 * max(1.0, abs(P1[1, 1])):
+            raise CalibrationError(f"{pl}: projection_matrix: the left camera's P[0,3] and P[1,3] must be 0 (got "
+                                   f"{P1[0, 3]:g}, {P1[1, 3]:g}); are the left and right files swapped?")
+        if P2[0, 0] <= 0 or P2[1, 1] <= 0:
+            raise CalibrationError(f"{pr}: projection_matrix: expected positive focal lengths P[0,0], P[1,1]")
+        t_rect = np.array([P2[0, 3] / P2[0, 0], P2[1, 3] / P2[1, 1], 0.0])
+        if not np.linalg.norm(t_rect) > 1e-4:
+            raise CalibrationError(
+                f"{pr}: projection_matrix: P[0,3] = {P2[0, 3]:g} gives no baseline; a stereo right camera has "
+                "P[0,3] = -fx' * B (B the baseline in metres). Export the pair from a stereo calibration "
+                "(ROS camera_calibration --approximate ... stereo), not two monocular ones")
+        if P2[0, 3] > 0:
+            raise CalibrationError(f"{pr}: projection_matrix: P[0,3] = {P2[0, 3]:g} > 0 puts the right camera to the "
+                                   "left; are the left and right files swapped?")
+        R = R2.T @ R1
+        t = R2.T @ t_rect
+        return cls(K_l, K_r, R, t, (K_l.width, K_l.height), source=f"{pl} + {pr}")
+
+    @classmethod
+    def from_opencv_yaml(cls, path) -> StereoCalibration:
+        """From an OpenCV FileStorage file (YAML or XML) of a stereo calibration.
+
+        Accepted keys (OpenCV's stereo_calib sample writes M1/D1/M2/D2 in intrinsics.yml and R/T in
+        extrinsics.yml; merge them into one file and add the image size):
+
+        * ``K1`` or ``M1``: left camera matrix (3x3); ``D1``: its distortion (1xN, may be empty or absent);
+        * ``K2`` or ``M2``, ``D2``: the same for the right camera;
+        * ``R`` (3x3) and ``T`` (3x1, metres): ``p_right = R p_left + T``;
+        * image size: ``image_size`` or ``imageSize`` as ``[width, height]``, or ``image_width`` and ``image_height``.
+
+        Raises:
+            ConfigError: missing file, unreadable, or a key missing or malformed (the message names it).
+        """
+        cv2 = _import_cv2()
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"stereo calibration file not found: {p}")
+        try:
+            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+        except cv2.error as e:
+            raise ConfigError(f"{p}: not an OpenCV FileStorage YAML/XML file ({str(e).strip().splitlines()[-1]})") \
+                from None
+        if not fs.isOpened():
+            raise ConfigError(f"{p}: not an OpenCV FileStorage YAML/XML file (it must begin with '%YAML:1.0')")
+        try:
+            def mat(keys, shape, required=True):
+                for k in keys:
+                    node = fs.getNode(k)
+                    if not node.empty():
+                        m = node.mat()
+                        if m is None:
+                            raise ConfigError(f"{p}: '{k}' must be an opencv-matrix (rows, cols, dt, data)")
+                        m = np.asarray(m, dtype=float)
+                        if shape is not None and m.size != int(np.prod(shape)):
+                            raise ConfigError(f"{p}: '{k}' must hold {int(np.prod(shape))} numbers "
+                                              f"{shape}, got shape {m.shape}")
+                        return m.reshape(shape) if shape is not None else m.reshape(-1)
+                if required:
+                    raise ConfigError(f"{p}: missing '{' or '.join(keys)}' (expected keys K1/M1, D1, K2/M2, D2, R, T "
+                                      "and image_size: see StereoCalibration.from_opencv_yaml)")
+                return np.zeros(0)
+
+            K1 = mat(("K1", "M1"), (3, 3))
+            K2 = mat(("K2", "M2"), (3, 3))
+            D1 = mat(("D1",), None, required=False)
+            D2 = mat(("D2",), None, required=False)
+            R = mat(("R",), (3, 3))
+            T = mat(("T",), (3,))
+            size = None
+            for k in ("image_size", "imageSize"):
+                node = fs.getNode(k)
+                if not node.empty():
+                    if node.isSeq() and node.size() == 2:
+                        size = (int(node.at(0).real()), int(node.at(1).real()))
+                    else:
+                        m = node.mat()
+                        if m is not None and np.asarray(m).size == 2:
+                            size = tuple(int(v) for v in np.asarray(m).reshape(-1))
+                    if size is None:
+                        raise ConfigError(f"{p}: '{k}' must be [width, height]")
+            if size is None:
+                nw, nh = fs.getNode("image_width"), fs.getNode("image_height")
+                if nw.empty() or nh.empty():
+                    raise ConfigError(f"{p}: missing the image size: add 'image_size: [width, height]' (or "
+                                      "image_width and image_height) for the images the calibration was made on")
+                size = (int(nw.real()), int(nh.real()))
+        finally:
+            fs.release()
+        try:
+            K_l = Intrinsics.from_matrix(K1, size[0], size[1], tuple(D1))
+            K_r = Intrinsics.from_matrix(K2, size[0], size[1], tuple(D2))
+        except InputError as e:
+            raise ConfigError(f"{p}: {e}") from None
+        return cls(K_l, K_r, R, T, size, source=str(p))
+
+    def to_opencv_yaml(self, path) -> Path:
+        """Write the calibration with the keys :meth:`from_opencv_yaml` reads (K1, D1, K2, D2, R, T, image_size)."""
+        cv2 = _import_cv2()
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("image_size", np.array(self.image_size, dtype=np.int32).reshape(1, 2))
+            fs.write("K1", self.K_left.K)
+            fs.write("D1", np.array(self.K_left.dist or (0.0,) * 5, dtype=float).reshape(1, -1))
+            fs.write("K2", self.K_right.K)
+            fs.write("D2", np.array(self.K_right.dist or (0.0,) * 5, dtype=float).reshape(1, -1))
+            fs.write("R", self.R)
+            fs.write("T", self.t.reshape(3, 1))
+        finally:
+            fs.release()
+        return p
+
+    def camera_info_pair(self) -> tuple[dict, dict]:
+        """The pair as ROS camera_info mappings (R and P from ``cv2.stereoRectify``, alpha 0), for saving."""
+        from microinspect.io.camera_info import camera_info_dict
+
+        r = _rectification(self)
+        docs = []
+        for name, K, R_rect, P in (("left", self.K_left, r.R1, r.P1), ("right", self.K_right, r.R2, r.P2)):
+            d = camera_info_dict(K, name)
+            d["rectification_matrix"]["data"] = np.asarray(R_rect, dtype=float).ravel().tolist()
+            d["projection_matrix"]["data"] = np.asarray(P, dtype=float).ravel().tolist()
+            docs.append(d)
+        return docs[0], docs[1]
+
+    def save_camera_info_pair(self, left_yaml, right_yaml) -> tuple[Path, Path]:
+        """Write :meth:`camera_info_pair` to two YAML files."""
+        import yaml
+
+        out = []
+        for path, doc in zip((left_yaml, right_yaml), self.camera_info_pair()):
+            p = Path(path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(yaml.safe_dump(doc, sort_keys=False))
+            out.append(p)
+        return out[0], out[1]
+
+
+def _load_yaml(p: Path) -> dict:
+    import yaml
+
+    if not p.is_file():
+        raise ConfigError(f"camera_info file not found: {p}")
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({e.__class__.__name__}: {str(e).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{p}: expected a YAML mapping in ROS camera_info format, got {type(doc).__name__}")
+    return doc
+
+
+def _camera_info_matrix(doc: dict, key: str, rows: int, cols: int, p: Path) -> np.ndarray:
+    block = doc.get(key)
+    if not isinstance(block, dict) or not isinstance(block.get("data"), list) or len(block["data"]) != rows * cols:
+        raise ConfigError(f"{p}: '{key}' must be a mapping with 'data' of {rows * cols} numbers (ROS camera_info); "
+                          f"a stereo pair needs both files' {key} from a stereo calibration")
+    try:
+        return np.asarray(block["data"], dtype=float).reshape(rows, cols)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{p}: '{key}.data' must hold numbers, got {block['data']!r}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class _Rect:
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    identity: bool
+
+
+def _rectification(calib: StereoCalibration) -> _Rect:
+    """``cv2.stereoRectify`` (alpha 0, zero disparity at infinity), or the identity for an ideal rig."""
+    if calib.is_ideal:
+        K = calib.K_left.K
+        P1 = np.hstack([K, np.zeros((3, 1))])
+        P2 = P1.copy()
+        P2[0, 3] = K[0, 0] * calib.t[0]
+        return _Rect(np.eye(3), np.eye(3), P1, P2, True)
+    cv2 = _import_cv2()
+    D1 = np.array(calib.K_left.dist or (0.0,) * 5)
+    D2 = np.array(calib.K_right.dist or (0.0,) * 5)
+    R1, R2, P1, P2, _Q, _r1, _r2 = cv2.stereoRectify(calib.K_left.K, D1, calib.K_right.K, D2, calib.image_size,
+                                                     calib.R, calib.t.reshape(3, 1), flags=cv2.STEREO_ZERO_DISPARITY,
+                                                     alpha=0.0)
+    if abs(P2[1, 3]) > 1e-6 * abs(P2[0, 3]):
+        raise CalibrationError(f"{calib.source}: the rig's baseline is mostly vertical; StereoDepth matches along "
+                               "image rows: rotate the images by 90 degrees and the calibration with them")
+    return _Rect(R1, R2, P1, P2, False)
+
+
+class StereoDepth:
+    """Depth from a calibrated stereo pair by StereoSGBM (see the module docstring).
+
+    Args:
+        calib: the stereo calibration.
+        num_disparities: SGBM's disparity search range in px (a multiple of 16); default from ``min_depth_m``.
+        block_size: SGBM matching block (odd, 3..11).
+        min_depth_m, max_depth_m: valid depth range; depth outside is NaN.
+        mode: "sgbm" (5 paths), "hh" (8 paths, slower), "3way" or "hh4" (OpenCV's faster variants).
+        uniqueness: SGBM's uniqueness ratio, per cent.
+        speckle: (window px, range px) of SGBM's speckle filter, or None for none.
+        lr_check: left-right consistency check (SGBM's ``disp12MaxDiff`` = 1 px).
+        refine: "none" or "zncc" (parabola fit on the ZNCC of a ``refine_window`` box around SGBM's disparity).
+        refine_window: odd side of the ZNCC window of the refinement.
+    """
+
+    def __init__(self, calib: StereoCalibration, *, num_disparities: int | None = None, block_size: int = 5,
+                 min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "sgbm", uniqueness: int = 10,
+                 speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "none",
+                 refine_window: int = 7):
+        cv2 = _import_cv2()
+        if not isinstance(calib, StereoCalibration):
+            raise InputError(f"calib: expected a StereoCalibration, got {type(calib).__name__}")
+        if not (isinstance(block_size, (int, np.integer)) and block_size % 2 == 1 and 3 <= block_size <= 11):
+            raise InputError(f"block_size: expected an odd integer 3..11, got {block_size!r}")
+        if not 0 < min_depth_m < max_depth_m:
+            raise InputError(f"depth range: expected 0 < min_depth_m < max_depth_m, got {min_depth_m}, {max_depth_m}")
+        if mode not in _MODES:
+            raise InputError(f"mode: expected one of {', '.join(_MODES)}, got {mode!r}")
+        if refine not in _REFINES:
+            raise InputError(f"refine: expected one of {', '.join(_REFINES)}, got {refine!r}")
+        if not (isinstance(refine_window, (int, np.integer)) and refine_window % 2 == 1 and 3 <= refine_window <= 21):
+            raise InputError(f"refine_window: expected an odd integer 3..21, got {refine_window!r}")
+        if not 0 <= uniqueness <= 100:
+            raise InputError(f"uniqueness: expected 0..100 per cent, got {uniqueness}")
+        self.calib = calib
+        self.block_size = int(block_size)
+        self.min_depth_m = float(min_depth_m)
+        self.max_depth_m = float(max_depth_m)
+        self.mode = mode
+        self.refine = refine
+        self.refine_window = int(refine_window)
+        r = _rectification(calib)
+        self._rect = r
+        w, h = calib.image_size
+        self.rectified_intrinsics = Intrinsics.from_matrix(r.P1[:, :3], w, h)
+        #: The rectified baseline (metres): ``P2[0, 3] = -f * B``.
+        self.baseline_m = float(-r.P2[0, 3] / r.P2[0, 0])
+        self.focal_px = float(r.P1[0, 0])
+        fB = self.focal_px * self.baseline_m
+        if num_disparities is None:
+            num_disparities = int(math.ceil(fB / self.min_depth_m / 16.0)) * 16
+        if not (isinstance(num_disparities, (int, np.integer)) and num_disparities > 0 and num_disparities % 16 == 0):
+            raise InputError(f"num_disparities: expected a positive multiple of 16, got {num_disparities!r}")
+        if num_disparities >= w:
+            raise InputError(f"num_disparities {num_disparities} is not below the image width {w}: raise "
+                             f"min_depth_m (now {self.min_depth_m} m)")
+        self.num_disparities = int(num_disparities)
+        self._disp_range = (fB / self.max_depth_m, fB / self.min_depth_m)
+        if r.identity:
+            self._maps = None
+        else:
+            D1 = np.array(calib.K_left.dist or (0.0,) * 5)
+            D2 = np.array(calib.K_right.dist or (0.0,) * 5)
+            # Float maps so that a crop of them rectifies a crop of the image exactly as the full map would.
+            self._maps = (
+                cv2.initUndistortRectifyMap(calib.K_left.K, D1, r.R1, r.P1, (w, h), cv2.CV_32FC1),
+                cv2.initUndistortRectifyMap(calib.K_right.K, D2, r.R2, r.P2, (w, h), cv2.CV_32FC1),
+            )
+        bs = self.block_size
+        sw, sr = (0, 0) if speckle is None else (int(speckle[0]), int(speckle[1]))
+        self._sgbm = cv2.StereoSGBM_create(
+            minDisparity=0, numDisparities=self.num_disparities, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+            disp12MaxDiff=1 if lr_check else -1, uniquenessRatio=int(uniqueness), speckleWindowSize=sw,
+            speckleRange=sr, mode=_MODES[mode])
+        # Crop margin for the ROI: the block half-width plus room for SGBM's path aggregation to settle.
+        self._margin = bs // 2 + 8
+
+    # --- images ---------------------------------------------------------------------------------------------
+    def _grey(self, img, name: str) -> np.ndarray:
+        cv2 = _import_cv2()
+        a = np.asarray(img)
+        w, h = self.calib.image_size
+        if a.shape[:2] != (h, w) or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3)):
+            raise InputError(f"{name}: expected a ({h}, {w}, 3) RGB or ({h}, {w}) grey image (the calibration's "
+                             f"{w}x{h}), got shape {a.shape}")
+        if a.dtype != np.uint8:
+            raise InputError(f"{name}: expected uint8 pixels, got {a.dtype}")
+        if a.ndim == 3 and a.shape[2] == 3:
+            return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
+        return np.ascontiguousarray(a.reshape(h, w))
+
+    def rectify(self, left, right) -> tuple[np.ndarray, np.ndarray]:
+        """Rectified images (same size and channels as given): row v of both shows the same epipolar line."""
+        cv2 = _import_cv2()
+        left, right = np.asarray(left), np.asarray(right)
+        w, h = self.calib.image_size
+        for name, a in (("left", left), ("right", right)):
+            if a.shape[:2] != (h, w):
+                raise InputError(f"{name}: expected a {w}x{h} image (height {h}, width {w}), got shape {a.shape}")
+        if self._maps is None:
+            return left.copy(), right.copy()
+        (m1x, m1y), (m2x, m2y) = self._maps
+        return (cv2.remap(left, m1x, m1y, cv2.INTER_LINEAR), cv2.remap(right, m2x, m2y, cv2.INTER_LINEAR))
+
+    def _rect_crop(self, grey_l, grey_r, x0, y0, x1, y1):
+        cv2 = _import_cv2()
+        if self._maps is None:
+            return grey_l[y0:y1, x0:x1], grey_r[y0:y1, x0:x1]
+        (m1x, m1y), (m2x, m2y) = self._maps
+        s = (slice(y0, y1), slice(x0, x1))
+        return (cv2.remap(grey_l, m1x[s], m1y[s], cv2.INTER_LINEAR),
+                cv2.remap(grey_r, m2x[s], m2y[s], cv2.INTER_LINEAR))
+
+    # --- matching -------------------------------------------------------------------------------------------
+    def _roi_box(self, roi):
+        w, h = self.calib.image_size
+        if roi is None:
+            return 0, 0, w, h
+        try:
+            x0, y0, x1, y1 = (int(math.floor(float(v))) for v in roi)
+        except (TypeError, ValueError):
+            raise InputError(f"roi: expected (x0, y0, x1, y1) pixels, got {roi!r}") from None
+        if not (x1 > x0 and y1 > y0):
+            raise InputError(f"roi: expected x1 > x0 and y1 > y0 (half-open box), got {roi!r}")
+        return max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+
+    def disparity(self, left_rgb, right_rgb, roi=None) -> np.ndarray:
+        """Disparity (H, W) float32 px in the rectified left image; NaN where invalid or outside ``roi``."""
+        gl = self._grey(left_rgb, "left_rgb")
+        gr = self._grey(right_rgb, "right_rgb")
+        w, h = self.calib.image_size
+        out = np.full((h, w), np.nan, dtype=np.float32)
+        x0, y0, x1, y1 = self._roi_box(roi)
+        if x1 <= x0 or y1 <= y0:  # the box lies outside the image: nothing to compute
+            return out
+        m = self._margin
+        cx0, cy0 = max(0, x0 - self.num_disparities - m), max(0, y0 - m)
+        cx1, cy1 = min(w, x1 + m), min(h, y1 + m)
+        rl, rr = self._rect_crop(gl, gr, cx0, cy0, cx1, cy1)
+        if rl.shape[1] <= self.num_disparities:  # OpenCV needs the crop wider than the search range
+            cx0 = max(0, cx1 - self.num_disparities - 16)
+            rl, rr = self._rect_crop(gl, gr, cx0, cy0, cx1, cy1)
+        raw = self._sgbm.compute(rl, rr)
+        d = raw.astype(np.float32) / 16.0
+        lo, hi = self._disp_range
+        valid = (raw > 0) & (d >= lo) & (d <= hi)
+        d[~valid] = np.nan
+        if self.refine == "zncc":
+            d = self._refine_zncc(rl, rr, d)
+            d[~((d >= lo) & (d <= hi))] = np.nan
+        out[y0:y1, x0:x1] = d[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
+        return out
+
+    def depth_from_disparity(self, disparity_px) -> np.ndarray:
+        """Planar depth (metres) of rectified disparities: ``f * B / disp``; NaN stays NaN."""
+        d = np.asarray(disparity_px, dtype=np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = (self.focal_px * self.baseline_m) / d
+        z[~((z >= self.min_depth_m) & (z <= self.max_depth_m))] = np.nan
+        return z.astype(np.float32)
+
+    def compute(self, left_rgb, right_rgb, roi=None) -> np.ndarray:
+        """Depth (H, W) float32 metres along the rectified left camera's axis; NaN where invalid or outside ``roi``.
+
+        Args:
+            left_rgb, right_rgb: raw (unrectified) images, (H, W, 3) uint8 RGB or (H, W) grey, the calibration's size.
+            roi: (x0, y0, x1, y1) half-open box in rectified left pixels to compute (None: the whole frame).
+        """
+        return self.depth_from_disparity(self.disparity(left_rgb, right_rgb, roi))
+
+    def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Sub-pixel disparity by a parabola through the ZNCC at the rounded SGBM disparity and its neighbours.
+
+        For each integer shift s in the band that SGBM's disparities need, the ZNCC of a ``refine_window`` box
+        between the left image and the right image shifted by s is computed for all pixels at once (box filters);
+        each pixel then reads its three scores at ``round(d) - 1, round(d), round(d) + 1``.
+        """
+        cv2 = _import_cv2()
+        ok = np.isfinite(d)
+        if not ok.any():
+            return d
+        L = rl.astype(np.float32)
+        R = rr.astype(np.float32)
+        k = (self.refine_window, self.refine_window)
+        mu_l = cv2.blur(L, k)
+        var_l = cv2.blur(L * L, k) - mu_l * mu_l
+        di = np.zeros(d.shape, dtype=np.int32)
+        di[ok] = np.rint(d[ok]).astype(np.int32)
+        # The valid pixels sorted by rounded disparity: those that need shift s (round(d) in s-1..s+1) are then
+        # one contiguous run, found by binary search, instead of a full-frame mask per shift.
+        ys_all, xs_all = np.nonzero(ok)
+        dv = di[ys_all, xs_all]
+        order = np.argsort(dv, kind="stable")
+        ys_all, xs_all, dv = ys_all[order], xs_all[order], dv[order]
+        h, w = L.shape
+        r = self.refine_window // 2
+        c_m = np.full(d.shape, np.nan, dtype=np.float32)
+        c_0 = np.full(d.shape, np.nan, dtype=np.float32)
+        c_p = np.full(d.shape, np.nan, dtype=np.float32)
+        for s in range(max(0, int(dv[0]) - 1), min(w - 1, int(dv[-1]) + 1) + 1):
+            i0, i1 = np.searchsorted(dv, s - 1, "left"), np.searchsorted(dv, s + 1, "right")
+            if i1 <= i0:
+                continue
+            ys, xs = ys_all[i0:i1], xs_all[i0:i1]
+            # Work on the bounding box of the pixels that need this shift (plus the window), not the frame.
+            a0, a1 = max(0, int(ys.min()) - r), min(h, int(ys.max()) + r + 1)
+            b0, b1 = max(0, int(xs.min()) - r), min(w, int(xs.max()) + r + 1)
+            Lb = L[a0:a1, b0:b1]
+            Rs = np.empty_like(Lb)
+            # Rs[:, x] = R[:, x - s]; columns whose match lies left of the image repeat the first column.
+            src0 = b0 - s
+            if src0 >= 0:
+                Rs[:] = R[a0:a1, src0:b1 - s]
+            else:
+                Rs[:, -src0:] = R[a0:a1, 0:b1 - s]
+                Rs[:, :-src0] = R[a0:a1, :1]
+            mu_r = cv2.blur(Rs, k)
+            var_r = cv2.blur(Rs * Rs, k) - mu_r * mu_r
+            cov = cv2.blur(Lb * Rs, k) - mu_l[a0:a1, b0:b1] * mu_r
+            with np.errstate(invalid="ignore", divide="ignore"):
+                zncc = cov / np.sqrt(np.maximum(var_l[a0:a1, b0:b1] * var_r, 1e-6))
+            off = dv[i0:i1] - s  # this shift is round(d) - off for each pixel
+            vals = zncc[ys - a0, xs - b0]
+            for target, o in ((c_m, 1), (c_0, 0), (c_p, -1)):
+                sel = off == o
+                target[ys[sel], xs[sel]] = vals[sel]
+        denom = c_m - 2.0 * c_0 + c_p
+        with np.errstate(invalid="ignore", divide="ignore"):
+            delta = 0.5 * (c_m - c_p) / denom
+        # Refine only where the three scores make a peak at the middle one; elsewhere keep SGBM's value.
+        good = ok & np.isfinite(delta) & (denom < 0) & (np.abs(delta) <= 1.0)
+        out = d.copy()
+        out[good] = di[good] + delta[good]
+        return out
