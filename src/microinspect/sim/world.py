@@ -57,6 +57,14 @@ ROTOR_SITES = tuple(f"drone_rotor{i}" for i in range(4))
 NAV_CAMERA = "cam_nav"
 INS_CAMERA = "cam_ins"
 OVERVIEW_CAMERA = "cam_overview"
+#: The stereo navigation camera (a ZED 2 at VGA): left eye at the RGB-D navigation camera's optical centre and
+#: orientation, right eye STEREO_BASELINE_M along N's +x (to the right). Drawn only when SimEnv.render_stereo asks.
+STEREO_LEFT_CAMERA = "cam_stereo_left"
+STEREO_RIGHT_CAMERA = "cam_stereo_right"
+STEREO_BASELINE_M = 0.12
+#: Per eye: 672x376 with the real ZED 2's VGA focal length 263.29 px (reference facts; HFOV 103.8 deg, the
+#: 110 deg of ZED's data sheet is the sensor's full width), square pixels, centred principal point.
+STEREO_INTRINSICS = Intrinsics(263.29, 263.29, 335.5, 187.5, 672, 376)
 DRONE_BODY = "drone"
 GIMBAL_LINK_BODY = "gimbal_pitch_link"
 
@@ -206,6 +214,18 @@ def fovy_deg(K: Intrinsics) -> float:
     return math.degrees(2.0 * math.atan((K.height / 2.0) / K.fy))
 
 
+def _stereo_camera_xml(F_t_N: np.ndarray, F_R_N: np.ndarray) -> list[str]:
+    """The two eyes of the stereo navigation camera (MJCF camera elements in the drone body F)."""
+    K = STEREO_INTRINSICS
+    quat = _quat(F_R_N @ N_R_MJCAM)
+    out = []
+    for name, x_N in ((STEREO_LEFT_CAMERA, 0.0), (STEREO_RIGHT_CAMERA, STEREO_BASELINE_M)):
+        pos = F_t_N + F_R_N @ np.array([x_N, 0.0, 0.0])
+        out.append(f'  <camera name="{name}" pos="{_fmt(pos)}" quat="{quat}" fovy="{_fmt(fovy_deg(K))}" '
+                   f'resolution="{K.width} {K.height}"/>')
+    return out
+
+
 def _drone_xml(params: QuadParams, rig: RigGeometry, servo: ServoParams, K_nav: Intrinsics, K_ins: Intrinsics,
                start_pos_W, start_yaw_rad: float) -> tuple[str, str]:
     """The drone body (worldbody XML) and its actuators (actuator XML)."""
@@ -249,6 +269,7 @@ def _drone_xml(params: QuadParams, rig: RigGeometry, servo: ServoParams, K_nav: 
                  f'size="0.015 0.06 0.015" rgba="0.05 0.05 0.05 1" mass="0" {drone_geom}/>')
     lines.append(f'  <camera name="{NAV_CAMERA}" pos="{_fmt(F_t_N)}" quat="{_quat(F_R_mjnav)}" '
                  f'fovy="{_fmt(fovy_deg(K_nav))}" resolution="{K_nav.width} {K_nav.height}"/>')
+    lines.extend(_stereo_camera_xml(F_t_N, F_R_B @ rig.B_R_N))
     # Gimbal: base frame G (FRD) at the rotation centre; yaw -> roll -> pitch links; camera body C on the pitch
     # link; the MuJoCo inspection camera in C.
     j = f'armature="{_fmt(servo.armature_kgm2)}" damping="0"'
@@ -415,6 +436,8 @@ class World:
         self.cam_nav = _id(OBJ.mjOBJ_CAMERA, NAV_CAMERA)
         self.cam_ins = _id(OBJ.mjOBJ_CAMERA, INS_CAMERA)
         self.cam_overview = _id(OBJ.mjOBJ_CAMERA, OVERVIEW_CAMERA)
+        self.cam_stereo_left = _id(OBJ.mjOBJ_CAMERA, STEREO_LEFT_CAMERA)
+        self.cam_stereo_right = _id(OBJ.mjOBJ_CAMERA, STEREO_RIGHT_CAMERA)
         # Geoms of the drone (any body in its subtree) for contact checks.
         root = self.drone_body
         in_drone = np.zeros(m.nbody, dtype=bool)
