@@ -330,6 +330,29 @@ _Q_NED_W = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
 _Q_F_B = (0.0, 1.0, 0.0, 0.0)
 
 
+@dataclass(frozen=True, eq=False)
+class StereoObservation:
+    """One frame of the stereo navigation camera (ZED 2 at VGA, :mod:`microinspect.sim.world`).
+
+    Attributes:
+        left_rgb, right_rgb: (376, 672, 3) uint8 RGB of each eye (ideal pinhole: already rectified).
+        depth_left_m: (376, 672) float32 true depth along the left eye's optical axis, metres (+inf: no hit,
+            no range limits).
+        K: intrinsics of either eye (no distortion).
+        baseline_m: distance between the eyes; the right eye sits at +baseline_m along the left eye's x.
+        stamp_s: simulated time of the frame.
+        segmentation_left: (376, 672) int32 geom ids seen by the left eye (-1: none), when asked for.
+    """
+
+    left_rgb: np.ndarray
+    right_rgb: np.ndarray
+    depth_left_m: np.ndarray
+    K: Intrinsics
+    baseline_m: float
+    stamp_s: float
+    segmentation_left: np.ndarray | None = None
+
+
 def _ned_attitude(q) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of the FRD body in NED from MuJoCo's FLU-in-ENU quaternion (w, x, y, z).
 
@@ -701,6 +724,41 @@ class SimEnv:
         self._require_reset()
         r = self._renderer("nav")
         return r.render(self.world.data, rgb=False, depth=True)[1], r.segmentation(self.world.data)
+
+    def render_stereo(self, *, segmentation: bool = False) -> StereoObservation:
+        """The stereo navigation camera's pair now (two 672x376 renders; on request only, never per step).
+
+        Args:
+            segmentation: also render the left eye's geom ids (ground truth, for evaluation).
+        """
+        self._require_reset()
+        from microinspect.sim.render import CameraRenderer
+        from microinspect.sim.world import STEREO_BASELINE_M, STEREO_INTRINSICS
+
+        K = STEREO_INTRINSICS
+        w = self.world
+        eyes = []
+        for key, cam in ((("stereo", "left"), w.cam_stereo_left), (("stereo", "right"), w.cam_stereo_right)):
+            r = self._extra_renderers.get(key)
+            if r is None:
+                r = CameraRenderer(w.model, cam, K.width, K.height)
+                self._extra_renderers[key] = r
+            eyes.append(r)
+        left_rgb, depth = eyes[0].render(w.data, rgb=True, depth=True)
+        right_rgb = eyes[1].render(w.data, rgb=True)[0]
+        seg = eyes[0].segmentation(w.data) if segmentation else None
+        return StereoObservation(left_rgb=left_rgb, right_rgb=right_rgb, depth_left_m=depth, K=K,
+                                 baseline_m=STEREO_BASELINE_M, stamp_s=self.t_s, segmentation_left=seg)
+
+    def stereo_calibration(self):
+        """The exact calibration of the stereo navigation camera (zero distortion, parallel eyes):
+        a :class:`microinspect.perception.stereo.StereoCalibration` with ``p_right = p_left - (B, 0, 0)``."""
+        from microinspect.perception.stereo import StereoCalibration
+        from microinspect.sim.world import STEREO_BASELINE_M, STEREO_INTRINSICS
+
+        K = STEREO_INTRINSICS
+        return StereoCalibration(K, K, np.eye(3), np.array([-STEREO_BASELINE_M, 0.0, 0.0]), (K.width, K.height),
+                                 source="simulator stereo camera")
 
     def masks(self, geom_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Target-surface mask (H, W) bool and micro-target index (H, W) int32 (-1: none) of a geom-id image."""
