@@ -51,6 +51,8 @@ class LazyGroup(click.Group):
         "sim": ("microinspect.cli.sim:sim", "Run the embedded MuJoCo simulator and write frames to check by eye."),
         "run": ("microinspect.cli.run:run", "A whole inspection on the simulator, scored against ground truth."),
         "evaluate": ("microinspect.cli.evaluate:evaluate", "Evaluation studies: GPS noise, push recovery, pointing."),
+        "dataset": ("microinspect.cli.dataset:dataset", "YOLO training data with perfect labels from the simulator."),
+        "fly": ("microinspect.cli.fly:fly", "Fly the pipeline on a drone: readiness checks, triggered sweeps (--dry-run: simulator)."),
     },
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110},
 )
