@@ -1,0 +1,88 @@
+"""``microinspect fly --config drone.yaml``: readiness table, sweeps on a trigger, clean shutdown.
+
+Exit status: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after Ctrl-C
+(the shutdown still ran), 1 for another known error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+import click
+
+
+def _parse_set(values) -> dict:
+    import yaml
+
+    out = {}
+    for item in values:
+        if "=" not in item:
+            raise click.BadParameter(f"expected KEY=VALUE (e.g. mavlink.baud=57600), got {item!r}", param_hint="--set")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+@click.command("fly")
+@click.option("--config", "config_path", required=True, type=click.Path(dir_okay=False),
+              help="drone configuration YAML (see examples/drone.yaml)")
+@click.option("--dry-run", is_flag=True,
+              help="the simulator's gimbal over MAVLink on 127.0.0.1 and the simulator's cameras; starts by itself")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="override a config field (dotted), repeatable")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), help="session folder (default: out_dir)")
+@click.option("--check-only", is_flag=True, help="print the readiness table and exit (releases the gimbal)")
+@click.option("-v", "--verbose", is_flag=True, help="log at INFO")
+def fly(config_path, dry_run, sets, out_dir, check_only, verbose):
+    """Fly the pipeline: check the rig, then sweep when Enter is pressed or MAV_CMD_USER_1 arrives.
+
+    The pipeline never commands the vehicle's motion; it points the gimbal and captures. 'q' + Enter or Ctrl-C
+    stops; the gimbal goes to neutral and control is released on every exit."""
+    from microinspect.fly.config import load_fly_config
+    from microinspect.fly.readiness import NotReadyError, prepare_dry_rig, prepare_rig
+    from microinspect.fly.runner import FlyRunner, KeyTrigger, MavlinkTrigger
+
+    if verbose:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    overrides = _parse_set(sets)
+    if out_dir:
+        overrides["out_dir"] = out_dir
+    cfg = load_fly_config(config_path, overrides)
+    try:
+        rig, ready = prepare_dry_rig(cfg) if dry_run else prepare_rig(cfg)
+    except NotReadyError as e:
+        click.echo(e.readiness.table())
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    click.echo(ready.table())
+    if check_only:
+        rig.close(neutral=False)
+        click.echo("ready (check only; gimbal released, nothing commanded)")
+        return
+    triggers = []
+    runner = FlyRunner(cfg, rig, cfg.out_dir, auto_start=dry_run, readiness=ready,
+                       max_inspections=1 if dry_run else None, echo=click.echo)
+    if not dry_run:
+        if cfg.trigger.key:
+            key = KeyTrigger()
+            if key.enabled:
+                triggers.append(key)
+                click.echo("press Enter (or s + Enter) to start a sweep, q + Enter to stop")
+            else:
+                click.echo("stdin is not a terminal: key trigger off")
+        if cfg.trigger.mavlink:
+            triggers.append(MavlinkTrigger(rig.link, runner))
+            click.echo(f"MAVLink trigger: MAV_CMD_USER_1 (31010) to {cfg.mavlink.source_system}/"
+                       f"{cfg.mavlink.source_component}, param1 = 1 start, 0 stop")
+        if not triggers:
+            rig.close(neutral=False)
+            raise click.UsageError("no trigger available: enable trigger.key on a terminal or trigger.mavlink")
+    runner.triggers = triggers
+    summary = runner.run()
+    click.echo(json.dumps({k: summary[k] for k in ("dry_run", "stopped")} | {
+        "inspections": len(summary["inspections"]),
+        "captures": sum(s["captures"] for s in summary["inspections"]), "shutdown": summary["shutdown"]}))
+    click.echo(f"session folder: {cfg.out_dir}")
+    if summary["stopped"] == "interrupted":
+        sys.exit(130)

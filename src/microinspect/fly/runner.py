@@ -1,0 +1,468 @@
+"""The flight runner of ``microinspect fly``: triggers, sweeps over live frames, pauses, clean shutdown.
+
+After the readiness checks (:mod:`microinspect.fly.readiness`) the runner waits for a trigger, then runs one
+inspection (a :class:`~microinspect.pipeline.sweep.SweepExecutor` until it is done: the first sweep and the gap
+sweeps) over the frame source's navigation frames, writes its run folder, and waits for the next trigger.
+
+**The pipeline never commands the vehicle's motion.** The pilot or the autopilot's mission flies the drone; the
+only messages the companion computer sends are gimbal protocol v2 setpoints (GIMBAL_MANAGER_SET_PITCHYAW), its
+HEARTBEAT, COMMAND_LONGs that configure the gimbal manager or request messages (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+MAV_CMD_REQUEST_MESSAGE, MAV_CMD_SET_MESSAGE_INTERVAL) and COMMAND_ACKs to triggers. :class:`FlyMavlinkLink`
+refuses to send anything else (no setpoints, no mode changes, no arming), and tests check what goes on the wire.
+
+Triggers: Enter (or ``s`` then Enter) on the terminal when stdin is one; ``q`` then Enter or Ctrl-C stops. Over
+MAVLink: COMMAND_LONG **MAV_CMD_USER_1 (31010)** addressed to our sysid/compid (by default 1/191,
+MAV_COMP_ID_ONBOARD_COMPUTER), param1 = 1 starts a sweep, param1 = 0 stops the running one; answered with
+COMMAND_ACK (ACCEPTED; TEMPORARILY_REJECTED while a sweep runs; DENIED for another param1). Why this command: the
+camera commands that look close are taken by others on the vehicle (MAV_CMD_DO_TRIGGER_CONTROL enables the
+autopilot's own camera-trigger driver; MAV_CMD_IMAGE_START_CAPTURE obliges the receiver to emit
+CAMERA_IMAGE_CAPTURED per image as a MAVLink camera, which the pipeline is not), and mission commands such as
+MAV_CMD_DO_SET_MISSION_CURRENT act on the autopilot. MAV_CMD_USER_1 is reserved for user-defined meaning, is
+ignored by the autopilot, and a ground station "will not show the vehicle as flying through" it.
+
+A camera that stops delivering (its ``lost_reason``) pauses the sweep (event ``camera_lost``; the executor's dwell
+clock stands still) and the sweep resumes when frames return (``camera_back``).
+
+Shutdown, on a normal end, ``q``, Ctrl-C (SIGINT) and an exception alike: the running inspection's folder is
+written, the gimbal goes to neutral and control is released (-3), the cameras are closed, the bag and the session
+files are flushed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+import signal
+import sys
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+
+from microinspect import __version__
+from microinspect.errors import LinkError
+from microinspect.fly.config import TRIGGER_COMMAND, FlyConfig
+from microinspect.gimbal.mavlink import MavlinkGimbalLink, mavlink
+from microinspect.pipeline.sweep import Event, Phase, SweepExecutor
+
+log = logging.getLogger("microinspect.fly")
+
+#: COMMAND_LONG commands the companion computer may send: gimbal manager configuration and message requests.
+ALLOWED_COMMANDS = frozenset({mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                              mavlink.MAV_CMD_SET_MESSAGE_INTERVAL})
+#: pymavlink send functions the companion computer may call.
+ALLOWED_SENDS = frozenset({"heartbeat_send", "command_long_send", "gimbal_manager_set_pitchyaw_send",
+                           "command_ack_send"})
+
+
+class FlyMavlinkLink(MavlinkGimbalLink):
+    """The gimbal link of a flight: :class:`~microinspect.gimbal.mavlink.MavlinkGimbalLink` that also takes the
+    MAVLink sweep trigger (MAV_CMD_USER_1 addressed to us) and refuses to send anything that is not gimbal control,
+    a heartbeat, a message request or an acknowledgement (it never commands the vehicle's motion).
+
+    Attributes:
+        trigger_handler: ``(param1, (sysid, compid)) -> MAV_RESULT``, called for each trigger (the runner sets it);
+            without one a trigger is queued in :attr:`triggers` and accepted.
+        triggers: queued triggers ``(action, stamp_s, (sysid, compid))``, action "start" or "stop".
+    """
+
+    def __init__(self, url: str, **kwargs):
+        self.trigger_handler = None
+        self.triggers: deque = deque(maxlen=16)
+        super().__init__(url, **kwargs)
+
+    def _handle(self, msg, now_s: float) -> None:
+        if (msg.get_type() == "COMMAND_LONG" and msg.command == TRIGGER_COMMAND
+                and (msg.target_system, msg.target_component) == (self.source_system, self.source_component)):
+            self._on_trigger(msg, now_s)
+            return
+        super()._handle(msg, now_s)
+
+    def _on_trigger(self, msg, now_s: float) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        p1 = float(msg.param1)
+        if self.trigger_handler is not None:
+            result = int(self.trigger_handler(p1, src))
+        elif p1 in (0.0, 1.0):
+            self.triggers.append(("start" if p1 == 1.0 else "stop", now_s, src))
+            result = mavlink.MAV_RESULT_ACCEPTED
+        else:
+            result = mavlink.MAV_RESULT_DENIED
+        log.info("MAVLink trigger from %d/%d (param1 %g): %s", *src, p1, mavlink.enums["MAV_RESULT"][result].name)
+        self._send("command_ack_send", TRIGGER_COMMAND, result, 0, 0, src[0], src[1])
+
+    def _send(self, fn_name: str, *args) -> bool:
+        if fn_name not in ALLOWED_SENDS or (fn_name == "command_long_send" and int(args[2]) not in ALLOWED_COMMANDS):
+            # A programming error, never a flight condition: the pipeline must not command the vehicle.
+            raise LinkError(f"refusing to send {fn_name} {args[2] if fn_name == 'command_long_send' else ''}: "
+                            "microinspect fly only controls the gimbal, never the vehicle")
+        return super()._send(fn_name, *args)
+
+
+# --- triggers ---------------------------------------------------------------------------------------------------
+
+class KeyTrigger:
+    """Enter (or 's' + Enter) starts a sweep, 'q' + Enter stops; only when ``stream`` is a terminal."""
+
+    def __init__(self, stream=None):
+        self.stream = sys.stdin if stream is None else stream
+        try:
+            self.enabled = bool(self.stream.isatty())
+        except (AttributeError, ValueError):
+            self.enabled = False
+
+    def poll(self) -> str | None:
+        if not self.enabled:
+            return None
+        try:
+            ready, _, _ = select.select([self.stream], [], [], 0)
+        except (OSError, ValueError):
+            self.enabled = False
+            return None
+        if not ready:
+            return None
+        line = self.stream.readline()
+        if line == "":  # end of input
+            self.enabled = False
+            return None
+        key = line.strip().lower()
+        return {"": "start", "s": "start", "q": "stop-all"}.get(key)
+
+
+class MavlinkTrigger:
+    """Triggers from the link's MAV_CMD_USER_1 handler (see :class:`FlyMavlinkLink`)."""
+
+    def __init__(self, link, runner: FlyRunner):
+        self.link = link
+        self.queue: deque = deque()
+        self.runner = runner
+        link.trigger_handler = self._handle
+
+    def _handle(self, param1: float, src) -> int:
+        if param1 == 1.0:
+            if self.runner.running:
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            self.queue.append("start")
+            return mavlink.MAV_RESULT_ACCEPTED
+        if param1 == 0.0:
+            self.queue.append("stop")
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_DENIED
+
+    def poll(self) -> str | None:
+        return self.queue.popleft() if self.queue else None
+
+
+class _PausableLink:
+    """The link the executor sees: lost while a camera is lost, so that the executor pauses the sweep (and stops
+    its dwell clock) exactly as it does for a lost gimbal link."""
+
+    def __init__(self, link):
+        self._link = link
+        self.camera_reason: str | None = None
+
+    @property
+    def lost_reason(self):
+        return self.camera_reason or self._link.lost_reason
+
+    def __getattr__(self, name):
+        return getattr(self._link, name)
+
+
+# --- the runner -------------------------------------------------------------------------------------------------
+
+def _deg(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
+
+
+class FlyRunner:
+    """Runs inspections on triggers over a prepared rig and shuts it down cleanly (see the module docstring).
+
+    Args:
+        cfg: the drone configuration.
+        rig: the prepared rig (:func:`~microinspect.fly.readiness.prepare_rig` / ``prepare_dry_rig``).
+        out_dir: the session folder: ``inspection_NNN/`` (the simulator's run-folder layout, without ground truth),
+            ``flight.mcap`` (with ``record``), ``session.jsonl`` (events), ``readiness.json``, ``summary.json``.
+        triggers: objects with ``poll() -> "start" | "stop" | "stop-all" | None``.
+        auto_start: start the first inspection without a trigger (the dry run).
+        max_inspections: stop after this many inspections (None: until 'q' or Ctrl-C).
+        readiness: the readiness table, written to ``readiness.json``.
+        idle_sleep_s: how long to wait between polls while idle (wall clock).
+    """
+
+    def __init__(self, cfg: FlyConfig, rig, out_dir, *, triggers=(), auto_start: bool = False,
+                 max_inspections: int | None = None, readiness=None, idle_sleep_s: float = 0.02,
+                 echo=None):
+        self.cfg = cfg
+        self.rig = rig
+        self.out = Path(out_dir)
+        self.triggers = list(triggers)
+        self.auto_start = auto_start
+        self.max_inspections = max_inspections if max_inspections is not None else cfg.max_inspections
+        self.readiness = readiness
+        self.idle_sleep_s = float(idle_sleep_s)
+        self.echo = echo or (lambda s: None)
+        self.link = _PausableLink(rig.link)
+        self.session_events: list[dict] = []
+        self.inspections: list[dict] = []
+        self.ex: SweepExecutor | None = None
+        self.recorder = None
+        self.stopped: str | None = None
+        self.shutdown_info: dict = {}
+        self._camera_lost: str | None = None
+        self._resume_pending = False
+        self._stamp = 0.0
+        self._ins: dict = {}
+
+    @property
+    def running(self) -> bool:
+        return self.ex is not None
+
+    # --- events -------------------------------------------------------------------------------------------------
+    def _event(self, kind: str, message: str, level=logging.INFO) -> None:
+        ev = {"t": round(self._stamp, 4), "wall": round(time.time(), 3), "kind": kind, "message": message}
+        self.session_events.append(ev)
+        log.log(level, "%s: %s", kind, message)
+        self.echo(f"[{kind}] {message}")
+        if self.ex is not None and kind.startswith("camera"):
+            self.ex.events.append(Event(self._stamp, kind, message))
+
+    # --- recording ----------------------------------------------------------------------------------------------
+    def _open_recorder(self) -> None:
+        if not self.cfg.record:
+            return
+        from microinspect.io.bag import BagRecorder
+        from microinspect.pipeline.replay import META_CALIBRATION, META_CONFIG
+
+        meta = {META_CONFIG: self.cfg.pipeline.model_dump_json(), META_CALIBRATION: json.dumps(self.rig.model.to_dict())}
+        self.recorder = BagRecorder(self.out / "flight.mcap", nav_intrinsics=self.rig.model.K_nav,
+                                    ins_intrinsics=self.rig.model.K_ins, custom_data=meta)
+
+    def _record(self, frame, out) -> None:
+        if self.recorder is None:
+            return
+        from microinspect.io import topics as T
+
+        link, t = self.rig.link, frame.stamp_s
+        state = link.state_at(t)
+        if state is not None and isinstance(state.raw, dict) and state.raw.get("quat_wxyz_V") is not None:
+            self.recorder.write(T.GIMBAL_REPORT.name, t, state)
+        partitioned = any(e.kind == "partition" for e in out.events)
+        T.record_frame(self.recorder, frame=frame, step=out, state=state, attitude=link.attitude_at(t),
+                       setpoint=link.last_setpoint if out.setpoint is not None else None,
+                       windows=self.ex.tasks if partitioned else None)
+
+    # --- inspections --------------------------------------------------------------------------------------------
+    def _start(self, why: str) -> None:
+        r = self.rig
+        self.ex = SweepExecutor(r.model, self.cfg.pipeline, r.segmentor, r.tracker, self.link,
+                                r.source.capture_inspection, r.detector)
+        holder = getattr(r.source, "roi_holder", None)
+        if holder is not None:
+            holder["fn"] = self._surface_roi
+        self._ins = {"index": len(self.inspections), "trigger": why, "first_rgb": None, "path_uv": [],
+                     "t0": None, "t1": None, "frames": 0, "wall0": time.perf_counter()}
+        self._event("inspection_start", f"inspection {self._ins['index']} started ({why})")
+
+    def _surface_roi(self):
+        """Where depth is needed: the whole frame while acquiring, else the partition's windows grown by a
+        quarter of their extent (the surface moves between frames; the tracker's offset is not known yet)."""
+        ex = self.ex
+        if ex is None or ex.phase is not Phase.VISIT or not ex.tasks:
+            return None
+        x0 = min(t.window.x0 for t in ex.tasks)
+        y0 = min(t.window.y0 for t in ex.tasks)
+        x1 = max(t.window.x1 for t in ex.tasks)
+        y1 = max(t.window.y1 for t in ex.tasks)
+        gx, gy = (x1 - x0) // 4 + 8, (y1 - y0) // 4 + 8
+        K = self.rig.model.K_nav
+        return (max(0, x0 - gx), max(0, y0 - gy), min(K.width, x1 + gx), min(K.height, y1 + gy))
+
+    def _finish(self, status: str) -> None:
+        from microinspect.pipeline.replay import _write_folder
+
+        ex, ins = self.ex, self._ins
+        self.ex = None
+        holder = getattr(self.rig.source, "roi_holder", None)
+        if holder is not None:
+            holder["fn"] = None
+        est = np.array([c.est_error_rad for c in ex.captures], float)
+        est = est[np.isfinite(est)]
+        kinds = Counter(e.kind for e in ex.events)
+        folder = self.out / f"inspection_{ins['index']:03d}"
+        summary = {
+            "microinspect_version": __version__, "source": "fly" + (" --dry-run" if self.rig.sim else ""),
+            "inspection": ins["index"], "trigger": ins["trigger"], "status": status,
+            "feedback": self.cfg.pipeline.feedback, "frames": ins["frames"], "captures": len(ex.captures),
+            "windows_planned": len({c.task for c in ex.captures} | {t.index for t in ex.tasks}),
+            "windows_failed": int(kinds.get("window_failed", 0)), "revisits": ex.revisits,
+            "partitions": ex.partitions, "sweeps": ex.sweeps_done, "track_losses": int(kinds.get("track_lost", 0)),
+            "detections": int(sum(len(c.detections) for c in ex.captures)),
+            "est_error_mean_deg": _deg(est.mean()) if est.size else None,
+            "est_error_max_deg": _deg(est.max()) if est.size else None,
+            "finished": ex.done,
+            "sweep_time_s": None if ins["t0"] is None else round((ins["t1"] or self._stamp) - ins["t0"], 3),
+            "events": dict(kinds), "wall_time_s": round(time.perf_counter() - ins["wall0"], 2),
+        }
+        _write_folder(folder, summary, ex, ins["first_rgb"], ins["path_uv"])
+        summary["folder"] = str(folder)
+        self.inspections.append(summary)
+        self._event("inspection_end", f"inspection {ins['index']} {status}: {len(ex.captures)} captures, "
+                                      f"{summary['windows_planned']} windows, folder {folder}")
+
+    def _step(self, frame) -> None:
+        ex, ins = self.ex, self._ins
+        out = ex.step(frame)
+        ins["frames"] += 1
+        if ins["first_rgb"] is None and ex.partitions:
+            ins["first_rgb"], ins["t0"] = frame.rgb, frame.stamp_s
+        if ex.partitions == 1 and out.center_uv is not None:
+            ins["path_uv"].append(out.center_uv)
+        self._record(frame, out)
+        if ex.done:
+            ins["t1"] = frame.stamp_s
+            self._finish("done")
+
+    # --- the loop -----------------------------------------------------------------------------------------------
+    def _poll_triggers(self) -> str | None:
+        for t in self.triggers:
+            action = t.poll()
+            if action is not None:
+                return action
+        return None
+
+    def _camera_state(self) -> None:
+        reason = getattr(self.rig.source, "lost_reason", None)
+        if reason and not self._camera_lost:
+            self._camera_lost = reason
+            self._event("camera_lost", f"{reason}; sweep paused" if self.running else reason, logging.WARNING)
+        elif not reason and self._camera_lost:
+            self._event("camera_back", "frames are back" + ("; sweep resumes" if self.running else ""))
+            self._camera_lost = None
+            self._resume_pending = True
+        self.link.camera_reason = self._camera_lost
+
+    def _loop(self) -> None:
+        src = self.rig.source
+        if self.auto_start:
+            self._start("automatic (dry run)")
+        while True:
+            action = self._poll_triggers()
+            if action == "stop-all":
+                self.stopped = "quit"
+                if self.running:
+                    self._finish("stopped")
+                return
+            if action == "stop" and self.running:
+                self._finish("stopped by trigger")
+            elif action == "start":
+                if self.running:
+                    self._event("trigger_ignored", "a sweep is already running")
+                else:
+                    self._start("trigger")
+            if not self.running:
+                if self.max_inspections is not None and len(self.inspections) >= self.max_inspections:
+                    self.stopped = "done"
+                    return
+                self._camera_state()
+                poll = getattr(self.rig.link, "poll", None)
+                if callable(poll):
+                    poll()  # heartbeats and triggers while idle
+                if getattr(src, "finished", False):
+                    self.stopped = "source ended"
+                    return
+                time.sleep(self.idle_sleep_s)
+                continue
+            frame = src.next_nav()
+            self._camera_state()
+            if frame is None:
+                if getattr(src, "finished", False):
+                    self.stopped = "source ended"
+                    self._finish("source ended")
+                    return
+                time.sleep(0.002)
+                continue
+            self._stamp = frame.stamp_s
+            if self._resume_pending:
+                # One step still paused: the executor moves its dwell clock past the outage.
+                self.link.camera_reason = "frames just returned"
+                self._resume_pending = False
+                self._step(frame)
+                self.link.camera_reason = None
+                continue
+            self._step(frame)
+
+    def run(self) -> dict:
+        """Run until the inspections are done, 'q', Ctrl-C or an exception; always shut down cleanly.
+
+        Returns:
+            the session summary (also written to ``summary.json``): ``stopped`` ("done", "quit", "interrupted",
+            "source ended"), the inspections' summaries, and what the shutdown did.
+
+        Raises:
+            whatever the pipeline raised, after the shutdown.
+        """
+        self.out.mkdir(parents=True, exist_ok=True)
+        error = None
+        try:
+            self._open_recorder()
+            self._event("ready", "waiting for a trigger" if not self.auto_start else "starting (dry run)")
+            self._loop()
+        except KeyboardInterrupt:
+            self.stopped = "interrupted"
+            self._event("interrupted", "Ctrl-C: shutting down", logging.WARNING)
+        except BaseException as e:  # noqa: BLE001 - shut down on anything, then re-raise it
+            self.stopped = "error"
+            error = e
+            self._event("error", f"{type(e).__name__}: {e}", logging.ERROR)
+        finally:
+            self._shutdown()
+        if error is not None:
+            raise error
+        return self.summary()
+
+    def _shutdown(self) -> None:
+        """Write the running inspection, neutral + release the gimbal, close cameras, flush the bag."""
+        in_main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None  # a second Ctrl-C must not cut it
+        try:
+            if self.ex is not None:
+                try:
+                    self._finish(self.stopped or "stopped")
+                except Exception as e:  # noqa: BLE001 - the gimbal must still go to neutral
+                    log.error("writing the interrupted inspection: %s", e)
+            self.shutdown_info = self.rig.close(neutral=True)
+            self._event("shutdown", "gimbal to neutral, control released, cameras closed"
+                        + (f" ({self.shutdown_info})" if self.shutdown_info else ""))
+            if self.recorder is not None:
+                try:
+                    self.recorder.close()
+                except Exception as e:  # noqa: BLE001
+                    log.error("closing the bag: %s", e)
+            self._write_session()
+        finally:
+            if in_main and old is not None:
+                signal.signal(signal.SIGINT, old)
+
+    def summary(self) -> dict:
+        return {
+            "microinspect_version": __version__, "dry_run": self.rig.sim is not None, "stopped": self.stopped,
+            "inspections": [{k: v for k, v in s.items() if k != "events"} for s in self.inspections],
+            "shutdown": self.shutdown_info,
+            "bag": str(self.recorder.path) if self.recorder is not None else None,
+        }
+
+    def _write_session(self) -> None:
+        try:
+            with (self.out / "session.jsonl").open("w") as f:
+                for ev in self.session_events:
+                    f.write(json.dumps(ev) + "\n")
+            if self.readiness is not None:
+                (self.out / "readiness.json").write_text(json.dumps(self.readiness.to_json(), indent=1))
+            (self.out / "summary.json").write_text(json.dumps(self.summary(), indent=1, default=str))
+        except Exception as e:  # noqa: BLE001
+            log.error("writing the session files: %s", e)
