@@ -58,7 +58,7 @@ def write_folder(folder, n: int, size=(32, 24), start: int = 0):
 
 def index_of(rgb: np.ndarray, channel: int | None = None) -> int:
     v = rgb.mean() if channel is None else rgb[..., channel].mean()
-    return int(round(v / STEP))
+    return round(float(v) / STEP)
 
 
 def camera_threads():

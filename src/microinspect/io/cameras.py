@@ -22,6 +22,7 @@ UVC depth stream, or a folder of 16-bit PNGs) gives (H, W) uint16 millimetres in
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import logging
 import os
@@ -29,12 +30,20 @@ import re
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from microinspect.errors import ConfigError, InputError, LinkError
 
@@ -115,7 +124,7 @@ class CameraSpec(BaseModel):
     @classmethod
     def _check_source(cls, v):
         if isinstance(v, bool):
-            raise ValueError("expected a device index, path, pipeline or URL, got a boolean")
+            raise ValueError("expected a device index, path, pipeline or URL, got a boolean")  # noqa: TRY004
         if isinstance(v, int) and v < 0:
             raise ValueError(f"device index must be >= 0, got {v}; list devices with 'ls /dev/video*'")
         if isinstance(v, str) and not v.strip():
@@ -621,10 +630,9 @@ class CameraStream:
         self.close()
 
     def __del__(self):
-        try:
+        # a stream dropped without close() must not keep its thread grabbing; errors at interpreter exit are moot
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass
 
     # --- grabbing ---------------------------------------------------------------------------------------------
     def _stamp_for(self, pos_s: float | None, t_grab: float) -> float:
@@ -660,7 +668,7 @@ class CameraStream:
                         return
                     self._stop.wait(0.05)
                     continue
-                except Exception as e:  # a driver error must not kill the thread silently
+                except Exception as e:  # noqa: BLE001 - a driver error must not kill the thread silently
                     with self._cond:
                         self._failed = f"read failed: {type(e).__name__}: {e}"
                         self._cond.notify_all()
