@@ -126,7 +126,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
 
     Args:
         url: ``udpin:HOST:PORT`` (listen), ``udpout:HOST:PORT`` (send first), ``tcp:HOST:PORT``, or a serial
-            device path (``/dev/ttyTHS1``, ``/dev/ttyACM0``) with ``baud``.
+            device path (``/dev/ttyTHS1``, ``/dev/ttyACM0``, also written ``serial:/dev/ttyTHS1``) with ``baud``.
         baud: serial baud rate.
         source_system, source_component: our ids (a companion computer: the vehicle's sysid and
             MAV_COMP_ID_ONBOARD_COMPUTER).
@@ -232,7 +232,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
 
     # --- transport -----------------------------------------------------------------------------------------
     def _open(self):
-        url = self.url
+        url = self.url.removeprefix("serial:")  # "serial:/dev/ttyTHS1" names the same device as "/dev/ttyTHS1"
         is_net = url.startswith(("udpin:", "udpout:", "tcp:"))
         if not is_net:
             if url.startswith(("udp:", "tcpin:", "udpbcast:", "mcast:", "ws")):
