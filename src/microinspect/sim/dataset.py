@@ -763,6 +763,25 @@ def _read_index(path: Path) -> dict[int, dict]:
     return out
 
 
+def generate_frames(spec: DatasetSpec, kind: str, indices, *, with_truth: bool = False):
+    """Yield ``(i, Frame)`` for frames ``indices`` of set ``kind`` of ``spec``, exactly as the export renders
+    them (one world per layout block; ``with_truth`` adds the inspection truth render, which draws nothing from
+    the frame's generator, so the frame is unchanged)."""
+    if kind not in KINDS:
+        raise InputError(f"kind: expected one of {KINDS}, got {kind!r}")
+    idx = sorted({int(i) for i in indices})
+    if idx and idx[0] < 0:
+        raise InputError(f"indices: expected non-negative frame numbers, got {idx[0]}")
+    for b in sorted({i // spec.frames_per_layout for i in idx}):
+        lay = _Layout(spec.scene, layout_seed(spec.seed, b), spec.imgsz_nav)
+        try:
+            for i in (j for j in idx if j // spec.frames_per_layout == b):
+                rng = frame_rng(spec.seed, kind, i)
+                yield i, (nav_frame(lay, rng) if kind == "nav" else ins_frame(lay, rng, with_truth=with_truth))
+        finally:
+            lay.close()
+
+
 def export_dataset(spec: DatasetSpec, out_dir, *, force: bool = False, progress: bool = True) -> ExportResult:
     """Render and write the sets of ``spec`` under ``out_dir`` (see the module docstring), resuming a matching export.
 
@@ -872,6 +891,7 @@ __all__ = [
     "format_box_labels",
     "format_polygon_labels",
     "frame_rng",
+    "generate_frames",
     "ins_frame",
     "is_val",
     "layout_seed",
