@@ -365,3 +365,91 @@ def test_unsynchronised_live_pair_is_reported(tmp_path):
     st.close()
     assert reason is not None and "no pair within max_skew_s 0.010 s" in reason
     assert camera_threads() == []
+
+
+# --- live sources (a scripted reader stands in for cv2.VideoCapture on a device) -------------------------------------
+
+class ScriptedLiveReader:
+    """A live camera at ~200 Hz stamping frames with CLOCK_MONOTONIC (as V4L2 does), failing on request."""
+
+    kind = "device"
+    is_file = False
+    reported_fps = None
+
+    def __init__(self, spec, label, open_timeout_s, *, driver_stamps=True):
+        self.driver_stamps = driver_stamps
+        self.pos: dict[int, float] = {}
+        self.n = 0
+        self.fail = False
+        self.reopened = 0
+
+    def read(self):
+        from microinspect.io.cameras import _ReadFailed
+
+        time.sleep(0.005)
+        if self.fail:
+            raise _ReadFailed("the camera returned no frame")
+        pos = time.monotonic() - 0.002   # exposed 2 ms before the read returns
+        self.pos[self.n] = pos
+        self.n += 1
+        return np.zeros((24, 32, 3), np.uint8), (pos if self.driver_stamps else None)
+
+    def reopen(self):
+        self.reopened += 1
+        self.fail = False
+
+    def release(self):
+        pass
+
+
+@pytest.fixture
+def scripted(monkeypatch):
+    from microinspect.io import cameras
+
+    made = []
+
+    def factory(driver_stamps=True):
+        def make(spec, label, timeout):
+            r = ScriptedLiveReader(spec, label, timeout, driver_stamps=driver_stamps)
+            made.append(r)
+            return r
+        monkeypatch.setattr(cameras, "_CaptureReader", make)
+        return made
+
+    monkeypatch.setattr(cameras, "_RECONNECT_EVERY_S", 0.05)
+    return factory
+
+
+def test_live_driver_stamps_are_moved_onto_the_given_clock(scripted):
+    made = scripted(driver_stamps=True)
+    with CameraStream(CameraSpec(source="/dev/video0"), clock=lambda: time.monotonic() + 1000.0) as cam:
+        f = cam.wait_next(1.0)
+    reader = made[0]
+    # the driver's capture time, not the (later) grab time, shifted by the clock's offset from CLOCK_MONOTONIC
+    assert f.stamp_s - 1000.0 == pytest.approx(reader.pos[f.seq], abs=1e-3)
+
+
+def test_live_without_driver_stamps_uses_the_clock_at_grab(scripted):
+    made = scripted(driver_stamps=False)
+    with CameraStream(CameraSpec(source="/dev/video0")) as cam:
+        f = cam.wait_next(1.0)
+    assert f.stamp_s >= made[0].pos[f.seq] + 0.0015   # after the read returned
+
+
+def test_live_read_failures_are_lost_then_reopened(scripted):
+    made = scripted()
+    with CameraStream(CameraSpec(source="/dev/video0"), name="nav") as cam:
+        assert cam.wait_next(1.0) is not None
+        reader = made[0]
+        reader.fail = True
+        t_end = time.monotonic() + 1.0
+        while cam.lost_reason is None and time.monotonic() < t_end:
+            time.sleep(0.005)
+        assert cam.lost_reason == "read failed: the camera returned no frame"
+        assert cam.stats.read_failures >= 3
+        t_end = time.monotonic() + 1.0
+        while (reader.reopened == 0 or cam.lost_reason is not None) and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert reader.reopened >= 1 and cam.lost_reason is None
+        assert cam.wait_next(1.0) is not None
+    assert camera_threads() == []

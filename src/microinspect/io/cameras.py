@@ -58,6 +58,8 @@ SourceKind = Literal["device", "gstreamer", "url", "file", "folder", "sequence"]
 _MONOTONIC_STAMP_WINDOW_S = 1.0
 # Consecutive failed reads of a live camera before it is reported lost (one failure is a hiccup).
 _MAX_READ_FAILURES = 3
+# Seconds between attempts to reopen a live source that stopped delivering.
+_RECONNECT_EVERY_S = 1.0
 # Nominal rate for image folders without ``fps`` (only sets the pacing and the synthetic timeline).
 _DEFAULT_FOLDER_FPS = 30.0
 
@@ -324,6 +326,18 @@ class _CaptureReader:
             params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
         if spec.format == "depth_mm" and self.kind == "device":
             params += [cv2.CAP_PROP_CONVERT_RGB, 0]
+        self._cv2 = cv2
+        self._open_args = (src, api, params)
+        self._open_capture()
+        self.reported_fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0) or None
+        self._frames_read = 0
+        self._pos_offset_s = 0.0   # added at each loop of a file so its timeline keeps increasing
+        self._last_pos_s = None
+
+    def _open_capture(self) -> None:
+        cv2 = self._cv2
+        src, api, params = self._open_args
+        label = self.label
         self.cap = cv2.VideoCapture(src, api, params) if params else cv2.VideoCapture(src, api)
         if not self.cap.isOpened():
             self.cap.release()
@@ -339,11 +353,11 @@ class _CaptureReader:
             raise LinkError(f"{label}: could not open; {fix}")
         if self.kind == "device":
             self._configure_device(cv2)
-        self.reported_fps = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0) or None
-        self._cv2 = cv2
-        self._frames_read = 0
-        self._pos_offset_s = 0.0   # added at each loop of a file so its timeline keeps increasing
-        self._last_pos_s = None
+
+    def reopen(self) -> None:
+        """Release and open the live source again (after it stopped delivering); raises like the first open."""
+        self.cap.release()
+        self._open_capture()
 
     def _configure_device(self, cv2) -> None:
         spec = self.spec
@@ -480,6 +494,8 @@ class CameraStream:
         self._taken_seq = -1
         self._seq = 0
         self._grabbed = self._delivered = self._dropped = self._stale = self._failures = 0
+        self._read_failures_total = 0
+        self._stale_since_accept = 0   # stale frames since the last accepted one (for lost_reason)
         self._last_stamp: float | None = None
         self._last_grab_clock: float | None = None
         self._stamps: deque[float] = deque(maxlen=30)
@@ -661,12 +677,24 @@ class CameraStream:
                 except _ReadFailed as e:
                     with self._cond:
                         self._failures += 1
+                        self._read_failures_total += 1
                         if reader.is_file or self._failures >= _MAX_READ_FAILURES:
                             self._failed = f"read failed: {e}"
                         self._cond.notify_all()
                     if reader.is_file:
                         return
-                    self._stop.wait(0.05)
+                    if self._failures >= _MAX_READ_FAILURES and hasattr(reader, "reopen"):
+                        # A UVC camera that re-enumerates or an RTSP server that restarts comes back on reopen.
+                        if self._stop.wait(_RECONNECT_EVERY_S):
+                            return
+                        try:
+                            reader.reopen()
+                            log.info("%s: reopened after %d failed reads", self.label, self._failures)
+                        except (InputError, LinkError) as err:
+                            with self._cond:
+                                self._failed = f"read failed: {e}; reopening failed: {err}"
+                    else:
+                        self._stop.wait(0.05)
                     continue
                 except Exception as e:  # noqa: BLE001 - a driver error must not kill the thread silently
                     with self._cond:
@@ -688,13 +716,14 @@ class CameraStream:
         with self._cond:
             self._failures = 0
             self._failed = None
+            if (self._last_stamp is not None and stamp <= self._last_stamp) or (
+                    live and t_grab - stamp > self.spec.stale_after_s):
+                # not a new frame for the consumer: the camera counts as silent until a fresh one arrives
+                self._stale += 1
+                self._stale_since_accept += 1
+                return
             self._last_grab_clock = t_grab
-            if self._last_stamp is not None and stamp <= self._last_stamp:
-                self._stale += 1
-                return
-            if live and t_grab - stamp > self.spec.stale_after_s:
-                self._stale += 1
-                return
+            self._stale_since_accept = 0
             if self._size is not None and raw.shape[1::-1] != self._size:
                 self._failed = (f"read failed: frame of {raw.shape[1]}x{raw.shape[0]} after "
                                 f"{self._size[0]}x{self._size[1]} (the camera changed mode)")
@@ -711,24 +740,21 @@ class CameraStream:
             self._cond.notify_all()
 
     # --- taking frames ----------------------------------------------------------------------------------------
-    def _to_frame(self, slot: _Slot) -> CameraFrame:
-        raw = slot.raw
-        if self.spec.format == "rgb":
-            import cv2
+    def _convert(self, raw: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB from OpenCV's BGR (grey, BGRA, 16-bit too); depth frames pass unchanged."""
+        if self.spec.format != "rgb":
+            return raw
+        import cv2
 
-            if raw.ndim == 2:
-                image = cv2.cvtColor(raw, cv2.COLOR_GRAY2RGB)
-            elif raw.shape[2] == 4:
-                image = cv2.cvtColor(raw, cv2.COLOR_BGRA2RGB)
-            else:
-                image = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
-            if image.dtype != np.uint8:
-                # 16-bit colour PNGs: keep the top byte
-                image = (image >> 8).astype(np.uint8) if image.dtype == np.uint16 else image.astype(np.uint8)
+        if raw.ndim == 2:
+            image = cv2.cvtColor(raw, cv2.COLOR_GRAY2RGB)
+        elif raw.shape[2] == 4:
+            image = cv2.cvtColor(raw, cv2.COLOR_BGRA2RGB)
         else:
-            image = raw
-        dropped = slot.seq - self._taken_seq - 1
-        return CameraFrame(image=image, stamp_s=slot.stamp_s, seq=slot.seq, dropped_before=max(dropped, 0))
+            image = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)   # 16-bit colour PNGs: keep the top byte
+        return image
 
     def _check_opened(self) -> None:
         if not self._opened:
@@ -776,14 +802,14 @@ class CameraStream:
         with self._cond:
             if slot.seq <= self._taken_seq:
                 return None
+            dropped = max(slot.seq - self._taken_seq - 1, 0)
+            self._taken_seq = slot.seq
             if self.realtime and max_age_s is not None and self.clock() - slot.stamp_s > max_age_s:
                 self._stale += 1
-                self._taken_seq = slot.seq
                 return None
-            frame = self._to_frame(slot)
-            self._taken_seq = slot.seq
             self._delivered += 1
-            return frame
+        # colour conversion outside the lock: the grabbing thread never waits for the consumer
+        return CameraFrame(image=self._convert(slot.raw), stamp_s=slot.stamp_s, seq=slot.seq, dropped_before=dropped)
 
     def wait_next(self, timeout_s: float) -> CameraFrame | None:
         """The next new frame, waiting up to ``timeout_s`` for it; None on timeout or when the camera is lost."""
@@ -807,7 +833,7 @@ class CameraStream:
             if len(self._stamps) >= 2 and self._stamps[-1] > self._stamps[0]:
                 fps = (len(self._stamps) - 1) / (self._stamps[-1] - self._stamps[0])
             return CameraStats(grabbed=self._grabbed, delivered=self._delivered, dropped=self._dropped,
-                               stale=self._stale, read_failures=self._failures, fps=fps,
+                               stale=self._stale, read_failures=self._read_failures_total, fps=fps,
                                last_stamp_s=self._last_stamp, size=self._size)
 
     @property
@@ -825,7 +851,8 @@ class CameraStream:
             if self.realtime and self._last_grab_clock is not None:
                 gap = self.clock() - self._last_grab_clock
                 if gap > self.spec.stale_after_s:
-                    return f"no frame for {gap:.1f} s (stale_after_s {self.spec.stale_after_s:g})"
+                    extra = f"; {self._stale_since_accept} stale frames refused" if self._stale_since_accept else ""
+                    return f"no frame for {gap:.1f} s (stale_after_s {self.spec.stale_after_s:g}{extra})"
         return None
 
     def check_rate(self, tolerance: float = 0.25) -> str | None:
