@@ -1,7 +1,9 @@
-"""``microinspect calibrate``: dual-camera extrinsic calibration, and ``calibrate synth`` for synthetic samples.
+"""``microinspect calibrate``: dual-camera extrinsic calibration, ``calibrate synth`` for synthetic samples, and
+``calibrate refine`` for the gimbal zero-offset measured in a flight.
 
-Thin wrappers: :func:`microinspect.calibration.tool.run_calibration` and
-:func:`microinspect.calibration.tool.write_synthetic_folder` do the work; these commands parse options and print.
+Thin wrappers: :func:`microinspect.calibration.tool.run_calibration`,
+:func:`microinspect.calibration.tool.write_synthetic_folder` and :func:`microinspect.pipeline.refinement.fit_offsets`
+do the work; these commands parse options and print.
 """
 
 from __future__ import annotations
@@ -98,13 +100,14 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
     Example:
       microinspect calibrate --samples calib/ --nav-info nav.yaml --ins-info ins.yaml -o calib.yaml
       microinspect calibrate synth --out synth/   # a synthetic sample folder to try it on
+      microinspect calibrate refine --from runs/tree-0 -o calib-refined.yaml   # zero-offset from a flight
     """
     if ctx.invoked_subcommand is not None:
         return
     missing = [flag for flag, v in (("--samples", samples_path), ("--nav-info", nav_info),
                                     ("--ins-info", ins_info), ("-o/--output", output)) if not v]
     if missing:
-        raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth)")
+        raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth, refine)")
     from microinspect.calibration.tool import BagOptions, looks_like_bag, run_calibration, summary_lines
 
     target = _target(marker, charuco)
@@ -195,3 +198,75 @@ def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px
         click.echo(f"warning   {w}")
     click.echo(f"next      microinspect calibrate --samples {res.folder} --nav-info {res.folder}/nav.yaml "
                f"--ins-info {res.folder}/ins.yaml -o calib.yaml")
+
+
+@calibrate.command("refine")
+@click.option("--from", "run_dir", type=click.Path(), required=True, metavar="RUN_DIR",
+              help="Run folder with measurements.jsonl (registered captures) and calibration.yaml.")
+@click.option("--calibration", "calibration_path", type=click.Path(), metavar="FILE",
+              help="The calibration the run used [default: RUN_DIR/calibration.yaml].")
+@click.option("-o", "--out", "output", type=click.Path(), required=True, help="Calibration file to write (YAML).")
+@click.option("--force", is_flag=True, help="Overwrite an existing calibration file.")
+@click.option("--mounting", is_flag=True,
+              help="Also estimate a small mounting rotation of the inspection camera (needs widely varied tilt).")
+def refine(run_dir, calibration_path, output, force, mounting):
+    """Refine the gimbal zero-offset (and optionally the camera mounting) from a flight's registered captures.
+
+    Fits the pan/tilt zero-offset to every registered capture of the run (robust least squares) and writes a
+    copy of the calibration with gimbal_zero_offset_deg updated. See docs/calibration.md.
+
+    \b
+    Example:
+      microinspect calibrate refine --from runs/tree-0 -o calib-refined.yaml
+    """
+    import math
+    from pathlib import Path
+
+    from microinspect.errors import CalibrationError
+    from microinspect.io.calibration_file import (
+        load_calibration,
+        save_calibration,
+        with_zero_offset,
+        zero_offset_from_file,
+    )
+    from microinspect.pipeline.refinement import fit_offsets, load_measurements
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise InputError(f"run folder not found: {run}")
+    cal_path = Path(calibration_path) if calibration_path else run / "calibration.yaml"
+    if not cal_path.is_file():
+        raise CalibrationError(f"calibration file not found: {cal_path}; pass the one the run used with --calibration")
+    out = Path(output)
+    if out.exists() and not force:
+        raise CalibrationError(f"{out} exists; pass --force to overwrite it or choose another output path")
+    model, doc = load_calibration(cal_path)
+    before = zero_offset_from_file(doc)
+    measurements = load_measurements(run / "measurements.jsonl")
+    fit = fit_offsets(model, measurements, initial=before, estimate_mounting=mounting)
+    after = fit.offset
+    note = (f"refined from {run}: {fit.n_measurements} measurements, {fit.n_inliers} inliers, rms "
+            f"{fit.residual_rms_px:.2f} px; zero-offset pan {after.pan_deg:+.3f} tilt {after.tilt_deg:+.3f} deg")
+    C_T_Gt = None
+    if mounting:
+        C_T_Gt = fit.apply_to(model).C_T_Gt
+        m = fit.mounting_deg
+        note += f"; mounting rotation yaw {m['yaw_deg']:+.3f} pitch {m['pitch_deg']:+.3f} deg folded into C_T_Gt"
+    new_doc = with_zero_offset(doc, after, C_T_Gt=C_T_Gt, note=note, base_dir=cal_path.parent)
+    written = save_calibration(new_doc, out, force=force)
+
+    def std(name):
+        v = fit.std_deg[name]
+        return f"{v:9.3f}" if math.isfinite(v) else "    fixed" if name in fit.fixed else "        -"
+
+    click.echo(f"captures  {fit.n_measurements} registered, {fit.n_inliers} inliers; rms {fit.residual_rms_px:.2f} px "
+               f"(before {fit.initial_rms_px:.2f} px)")
+    click.echo(f"{'':14s}{'before':>9s}{'after':>9s}{'std':>9s}  (deg)")
+    click.echo(f"{'pan offset':14s}{before.pan_deg:+9.3f}{after.pan_deg:+9.3f}{std('pan')}")
+    click.echo(f"{'tilt offset':14s}{before.tilt_deg:+9.3f}{after.tilt_deg:+9.3f}{std('tilt')}")
+    if mounting:
+        for name, key in (("mount_yaw", "yaw_deg"), ("mount_pitch", "pitch_deg"), ("mount_roll", "roll_deg")):
+            click.echo(f"{name.replace('_', ' '):14s}{0.0:+9.3f}{fit.mounting_deg[key]:+9.3f}{std(name)}")
+    for n in fit.notes:
+        click.echo(f"note      {n}")
+    click.echo(f"written   {written}")

@@ -12,10 +12,13 @@ A YAML file::
     reprojection_rms_px: {nav: 0.4, ins: 0.6}
     samples: {used: 20, rejected: [{sample: "p2_j1", reason: "..."}]}
     notes: ["pan zero-offset folded into G_T_N", ...]
+    gimbal_zero_offset_deg: {pan: 1.3, tilt: -1.0}   # optional: this boot's zero-offset relative to the model
 
 Pan zero-offset is folded into ``G_T_N``, tilt zero-offset into ``C_T_Gt``'s rotation, and the induced translation
 and mounting offset are one vector (``C_T_Gt``'s translation): see :mod:`microinspect.geometry.kinematics`.
-The file is never overwritten unless asked.
+The optional ``gimbal_zero_offset_deg`` is the gimbal's zero-offset *relative to the model* (true joint angle =
+reported + offset, :class:`microinspect.gimbal.correction.ZeroOffset`), as ``microinspect calibrate refine``
+measures it from a flight; absent means none. The file is never overwritten unless asked.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from microinspect.errors import CalibrationError, InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.transforms import RigidTransform
+from microinspect.gimbal.correction import MAX_OFFSET_DEG, ZeroOffset
 from microinspect.io.camera_info import load_camera_info
 
 FORMAT = "microinspect-calibration/1"
@@ -46,6 +50,22 @@ class SampleCounts(BaseModel):
     used: int = 0
     rejected: list[RejectedSample] = Field(default_factory=list)
     skipped: list[RejectedSample] = Field(default_factory=list)
+
+
+class GimbalZeroOffsetDeg(BaseModel):
+    """The gimbal's pan/tilt zero-offset in degrees (true = reported + offset), relative to the model."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pan: float = 0.0
+    tilt: float = 0.0
+
+    @field_validator("pan", "tilt")
+    @classmethod
+    def _v_angle(cls, v):
+        if not np.isfinite(v) or abs(v) > MAX_OFFSET_DEG:
+            raise ValueError(f"expected a finite zero-offset of at most {MAX_OFFSET_DEG:g} deg, got {v}")
+        return float(v)
 
 
 def _check_matrix4(v):
@@ -71,6 +91,7 @@ class CalibrationFile(BaseModel):
     reprojection_rms_px: dict[str, float] = Field(default_factory=dict)
     samples: SampleCounts = Field(default_factory=SampleCounts)
     notes: list[str] = Field(default_factory=list)
+    gimbal_zero_offset_deg: GimbalZeroOffsetDeg | None = None
 
     @field_validator("G_T_N", "C_T_Gt")
     @classmethod
@@ -119,6 +140,31 @@ def file_from_model(model: KinematicModel, method: str, **extra) -> CalibrationF
     )
 
 
+def zero_offset_from_file(doc: CalibrationFile) -> ZeroOffset:
+    """The gimbal zero-offset a calibration file carries (none when the field is absent)."""
+    z = doc.gimbal_zero_offset_deg
+    return ZeroOffset() if z is None else ZeroOffset.from_deg(z.pan, z.tilt)
+
+
+def with_zero_offset(doc: CalibrationFile, offset: ZeroOffset, *, C_T_Gt: RigidTransform | None = None,
+                     note: str | None = None, base_dir=None) -> CalibrationFile:
+    """A new calibration file: ``doc`` with ``gimbal_zero_offset_deg`` set to ``offset`` (and ``C_T_Gt`` replaced,
+    ``note`` appended to the notes, a fresh ``created``; the method stays). Intrinsics given as relative paths
+    are made absolute against ``base_dir`` (the folder of ``doc``), so the new file can be written anywhere."""
+    data = doc.model_dump()
+    data.pop("created", None)
+    for key in ("nav_intrinsics", "ins_intrinsics"):
+        v = data[key]
+        if isinstance(v, str) and base_dir is not None and not Path(v).is_absolute():
+            data[key] = str((Path(base_dir) / v).resolve())
+    data["gimbal_zero_offset_deg"] = {"pan": offset.pan_deg, "tilt": offset.tilt_deg}
+    if C_T_Gt is not None:
+        data["C_T_Gt"] = C_T_Gt.matrix.tolist()
+    if note:
+        data["notes"] = [*data.get("notes", []), note]
+    return CalibrationFile.model_validate(data)
+
+
 def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
     """Load a calibration file: the kinematic model and the file's full contents.
 
@@ -150,6 +196,9 @@ def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path
         raise CalibrationError(f"{p} exists; pass --force to overwrite it or choose another output path")
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(yaml.safe_dump(doc.model_dump(mode="json"), sort_keys=False))
+    data = doc.model_dump(mode="json")
+    if data.get("gimbal_zero_offset_deg", 0) is None:  # optional: absent rather than null
+        del data["gimbal_zero_offset_deg"]
+    tmp.write_text(yaml.safe_dump(data, sort_keys=False))
     tmp.replace(p)
     return p
