@@ -224,3 +224,61 @@ def test_narrow_zoom_measures_with_ecc_and_refuses_phase(real_model):
         phase = register_capture(nav, ins, model, G_R, depth_I, method="phase")
         assert not phase.ok
     assert n_ok >= 2
+
+
+SILHOUETTE_BIAS_DEG = (0.4, -0.3)
+
+
+def _true_rotation(model):
+    angles = point_at(model, WINDOW_UV, DEPTH_N_M)
+    pan_b, tilt_b = np.radians(SILHOUETTE_BIAS_DEG)
+    return gimbal_rotation(angles.pan_rad + pan_b, angles.tilt_rad + tilt_b)
+
+
+def _silhouette_scene(model, rng, parallax_px=6.0):
+    """A weakly textured plane whose footprint's right part sees a far horizon (depth +inf in the nav image),
+    shifted between the cameras by ``parallax_px`` navigation pixels, as behind a trunk or a car's roof line."""
+    nav, ins, G_R, depth_I, true_c = _scene(model, "random", rng, *np.radians(SILHOUETTE_BIAS_DEG))
+    nav = (0.5 * nav.astype(np.float32) + 64).astype(np.uint8)  # low contrast plane
+    ins = (0.5 * ins.astype(np.float32) + 64).astype(np.uint8)
+    strip_u = true_c[0] + 6.0
+    depth = np.full(nav.shape[:2], DEPTH_N_M, np.float32)
+    v, u = np.mgrid[0:nav.shape[0], 0:nav.shape[1]].astype(np.float32)
+    back = u > strip_u
+    depth[back] = np.inf
+
+    def horizon(row):
+        img = np.where((v < row)[..., None], np.uint8(235), np.uint8(20)).astype(np.uint8)
+        return np.repeat(img, 3, axis=2) if img.shape[2] == 1 else img
+
+    nav[back] = horizon(true_c[1] - 2.0)[back]
+    # The inspection view of the same background, through the true footprint's homography, with the parallax.
+    pp = np.array([model.K_ins.cx, model.K_ins.cy])
+    G_R_true = _true_rotation(model)
+    o, dirs = model.ins_rays_in_N(pp[None], G_R_true)
+    depth_I_true = (DEPTH_N_M - o[2]) / dirs[0, 2]
+    H_true, _ = predicted_homography(model, G_R_true, depth_I_true)
+    w, h = model.K_ins.width, model.K_ins.height
+    to_ins = np.linalg.inv(H_true)
+    back_I = cv2.warpPerspective(back.astype(np.uint8), to_ins, (w, h), flags=cv2.INTER_NEAREST).astype(bool)
+    hor_I = cv2.warpPerspective(horizon(true_c[1] - 2.0 + parallax_px), to_ins, (w, h), flags=cv2.INTER_LINEAR)
+    ins[back_I] = hor_I[back_I]
+    return nav, ins, G_R, depth_I, true_c, depth
+
+
+def test_depth_edge_is_masked_or_refused_never_wrong(real_model, rng):
+    """Background behind a silhouette moves with parallax: the nav depth masks it out of the match, and the
+    result is right or no measurement, where the unmasked match is pulled towards the background's edge."""
+    nav, ins, G_R, depth_I, true_c, depth = _silhouette_scene(real_model, rng)
+    unmasked = register_capture(nav, ins, real_model, G_R, depth_I)
+    masked = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth)
+    assert masked.ok, masked.reason
+    assert np.linalg.norm(masked.measured_center_uv - true_c) < 0.3
+    # What the mask protects against: unmasked, the horizon's edge leads the match several pixels astray.
+    assert not unmasked.ok or np.linalg.norm(unmasked.measured_center_uv - true_c) > 2.0
+    # All background: nothing on the plane is left to match.
+    far = np.full_like(depth, np.inf)
+    reg = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=far)
+    assert not reg.ok and "depth edge" in reg.reason
+    with pytest.raises(InputError, match="nav_depth_m"):
+        register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth[:10])

@@ -151,7 +151,8 @@ def _no(reason: str, center, quality=np.nan, texture=np.nan, distinctness=np.nan
 def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m: float, *,
                      method: str = "ecc", margin: float = 1.0, min_texture: float = 0.01,
                      min_ncc: float = 0.8, min_distinctness: float = 0.15, min_quality: float | None = None,
-                     iterations: int = 15, max_disagreement_px: float = 0.5) -> Registration:
+                     iterations: int = 15, max_disagreement_px: float = 0.5, nav_depth_m=None,
+                     plane_tol: float = 0.15, min_on_plane: float = 0.6) -> Registration:
     """Measure the inspection footprint in the navigation image of the same instant.
 
     Args:
@@ -173,6 +174,13 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         iterations: phase-correlation passes (each re-warps the template by the residual so far).
         max_disagreement_px: the most the refined residual may differ, per axis, from the parabolic sub-pixel
             peak of the cross-correlation (a refinement that wanders further has locked onto something else).
+        nav_depth_m: (H, W) the navigation depth of the same frame (NaN/inf/<= 0 invalid), or None. With it,
+            navigation pixels off the window's plane are masked out of the match: the homography holds for that
+            plane only, and a footprint across a depth edge (a car's roof line against the sky, a trap's border,
+            a trunk's silhouette) sees the background shifted by the parallax between the cameras. In the
+            simulator, unmasked, such captures were registered 1-18 px off.
+        plane_tol: a navigation pixel is on the plane when its depth is within this fraction of the plane's.
+        min_on_plane: the least share of the matched template on the plane.
 
     Returns:
         A :class:`Registration`; ``ok=False`` with a reason when the capture gives no trustworthy measurement.
@@ -211,6 +219,11 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
     H, center = predicted_homography(model, R, depth)
     if not np.all(np.isfinite(H)):
         return _no("the inspection rays do not reach the window plane", center)
+    depth_N = None
+    if nav_depth_m is not None:
+        depth_N = np.asarray(nav_depth_m, dtype=np.float32)
+        if depth_N.shape != nav.shape:
+            raise InputError(f"nav_depth_m: expected shape {nav.shape} like nav_rgb, got {depth_N.shape}")
     w, h = model.K_ins.width, model.K_ins.height
     corners_I = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
     corners_N = cv2.perspectiveTransform(corners_I[None], H)[0]
@@ -284,6 +297,51 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         return _no("correlation peak on the search border (offset beyond the margin)", center, texture=texture,
                    distinctness=distinct, footprint=corners_N)
     shift = np.array([bi - rx0, bj - ry0], float)
+    ecc_mask = None
+    if depth_N is not None:
+        # Only the window's plane obeys the homography: navigation pixels off it (background behind a silhouette,
+        # seen shifted by the parallax between the cameras) must not steer the match. Mask them at the matched
+        # place and search again; the match must stay where it was (else it was led by the background).
+        plane_m = _plane_depth(model, R, depth)
+        d = depth_N[y0:y1, x0:x1]
+        with np.errstate(invalid="ignore"):
+            plane_N = np.isfinite(d) & (d > 0) & (np.abs(d - plane_m) <= plane_tol * plane_m)
+        plane_N = cv2.erode(plane_N.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        for _ in range(2):
+            tm = plane_N[bj:bj + th, bi:bi + tw]
+            share = float(tm.mean())
+            if share < min_on_plane:
+                return _no(f"footprint across a depth edge ({share:.0%} on the window plane < {min_on_plane:.0%})",
+                           center, texture=texture, distinctness=distinct, footprint=corners_N)
+            if share == 1.0:
+                break
+            if method == "phase":
+                return _no("footprint across a depth edge (phase correlation cannot mask it; use method='ecc')",
+                           center, texture=texture, distinctness=distinct, footprint=corners_N)
+            m8 = tm.astype(np.uint8)
+            inner = cv2.erode(m8, np.ones((3, 3), np.uint8)).astype(bool)
+            texture = float(np.sqrt(np.mean((gx ** 2 + gy ** 2)[inner]))) if inner.any() else 0.0
+            if texture < min_texture:
+                return _no("low texture on the window plane", center, texture=texture, footprint=corners_N)
+            score = cv2.matchTemplate(patch_N, template, cv2.TM_CCOEFF_NORMED, mask=tm.astype(np.float32))
+            score[~np.isfinite(score)] = -1.0
+            _, best, _, (ni, nj) = cv2.minMaxLoc(score)
+            distinct = best - _second_peak(score, (ni, nj))
+            if best < min_ncc or distinct < min_distinctness:
+                return _no(f"weak or ambiguous correlation on the window plane (NCC {best:.2f}, margin "
+                           f"{distinct:.2f})", center, texture=texture, distinctness=distinct, footprint=corners_N)
+            if ni in (0, score.shape[1] - 1) or nj in (0, score.shape[0] - 1):
+                return _no("correlation peak on the search border (offset beyond the margin)", center,
+                           texture=texture, distinctness=distinct, footprint=corners_N)
+            moved = max(abs(ni - bi), abs(nj - bj))
+            bi, bj = ni, nj
+            if moved <= 1:
+                break
+        else:
+            return _no("the match moved when the background was masked (led by content off the window plane)",
+                       center, texture=texture, distinctness=distinct, footprint=corners_N)
+        shift = np.array([bi - rx0, bj - ry0], float)
+        ecc_mask = plane_N.astype(np.uint8)
     # A parabola through the peak and its neighbours: a coarse sub-pixel estimate (biased by up to ~0.2 px)
     # that the refinement must agree with; a refinement that wanders off it has locked onto something else.
     shift_ncc = shift + [_parabola(score[bj, bi - 1:bi + 2]), _parabola(score[bj - 1:bj + 2, bi])]
@@ -326,7 +384,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
         try:
             quality, warp_m = cv2.findTransformECC(template, patch_N, warp_m, cv2.MOTION_TRANSLATION, criteria,
-                                                   None, 1)
+                                                   ecc_mask, 1)
         except cv2.error:
             return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
                        footprint=corners_N)
@@ -339,6 +397,13 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
                    distinctness=distinct, footprint=corners_N)
     return Registration(True, None, np.asarray(center, float), center + shift, shift, float(quality), texture,
                         float(distinct), corners_N)
+
+
+def _plane_depth(model: KinematicModel, G_R_Gt, depth_I_m: float) -> float:
+    """z_N of the window point on the inspection axis at range ``depth_I_m`` (the homography's plane)."""
+    pp_I = np.array([[model.K_ins.cx, model.K_ins.cy]])
+    o_N, d_N = model.ins_rays_in_N(pp_I, G_R_Gt)
+    return float((o_N + depth_I_m * d_N[0])[2])
 
 
 def _parabola(f3: np.ndarray) -> float:
