@@ -68,11 +68,13 @@ class FlyMavlinkLink(MavlinkGimbalLink):
         trigger_handler: ``(param1, (sysid, compid)) -> MAV_RESULT``, called for each trigger (the runner sets it);
             without one a trigger is queued in :attr:`triggers` and accepted.
         triggers: queued triggers ``(action, stamp_s, (sysid, compid))``, action "start" or "stop".
+        sent: what was sent, counted by message (``"COMMAND_LONG MAV_CMD_..."`` for commands).
     """
 
     def __init__(self, url: str, **kwargs):
         self.trigger_handler = None
         self.triggers: deque = deque(maxlen=16)
+        self.sent: Counter = Counter()
         super().__init__(url, **kwargs)
 
     def _handle(self, msg, now_s: float) -> None:
