@@ -236,3 +236,28 @@ def test_non_realtime_inspection_is_the_next_frame(tmp_path):
         a, b = src.capture_inspection(), src.capture_inspection()
         assert (a.seq, b.seq) == (0, 1) and b.stamp_s > a.stamp_s
         assert src.capture_inspection() is None and "end of image folder" in src.last_reason
+
+
+def test_with_the_stereo_module_on_a_shifted_texture(tmp_path):
+    # A side-by-side folder whose right eye is the left shifted by 8 px: depth f B / d on the box, NaN elsewhere.
+    stereo = pytest.importorskip("microinspect.perception.stereo")
+    w, h, d_px, fx, B = 160, 120, 8, 100.0, 0.12
+    K = Intrinsics(fx=fx, fy=fx, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    calib = stereo.StereoCalibration(K, K, np.eye(3), np.array([-B, 0.0, 0.0]), (w, h))
+    depth = stereo.StereoDepth(calib, min_depth_m=0.5, max_depth_m=10.0)
+    rng = np.random.default_rng(3)
+    wide = cv2.GaussianBlur(rng.integers(0, 256, (h, w + d_px, 3)).astype(np.uint8), (3, 3), 0)
+    left, right = wide[:, :w], wide[:, d_px:]      # a point at x in the left eye is at x - d in the right
+    (tmp_path / "zed").mkdir()
+    cv2.imwrite(str(tmp_path / "zed" / "000.png"), cv2.cvtColor(np.hstack([left, right]), cv2.COLOR_RGB2BGR))
+    nav = StereoStream(CameraStream(CameraSpec(source=str(tmp_path / "zed"), width=w, height=h,
+                                               layout="side-by-side", realtime=False), name="nav"), name="nav")
+    roi = (40, 30, 120, 90)
+    with DroneFrameSource(nav, ins_camera(tmp_path), depth=depth, K_nav=depth.rectified_intrinsics,
+                          roi_fn=lambda: roi) as src:
+        f = src.next_nav()
+    np.testing.assert_array_equal(f.rgb, left)    # ideal rig: the rectified left eye is the raw one
+    box = f.depth_m[30:90, 40:120]
+    assert np.mean(np.isfinite(box)) > 0.9
+    assert np.nanmedian(box) == pytest.approx(fx * B / d_px, rel=0.02)
+    assert np.isnan(f.depth_m[:30]).all() and np.isnan(f.depth_m[:, 120:]).all()
