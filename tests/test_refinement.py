@@ -105,6 +105,16 @@ def test_from_registration_keeps_only_measurements():
                                              sigma_px=0.3) is None
 
 
+def test_the_estimator_needs_no_opencv_mujoco_or_pymavlink():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfor m in ('cv2', 'mujoco', 'pymavlink'): sys.modules[m] = None\n"
+            "import microinspect.pipeline.refinement, microinspect.gimbal.correction\nprint('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
 # --- the online estimator -------------------------------------------------------------------------------------
 
 def test_ekf_converges_to_the_true_offset_within_five_measurements(real_model, rng):
@@ -300,3 +310,52 @@ def test_measurements_file_errors_name_the_line(tmp_path):
         load_measurements(p)
     with pytest.raises(InputError, match="record 0: 'ok' is true"):
         write_measurements(tmp_path / "w.jsonl", [{**good, "measured_center_uv": None}])
+
+
+# --- against the simulator ------------------------------------------------------------------------------------
+
+def test_estimate_from_simulated_captures_corrects_the_simulated_gimbal():
+    # Sign conventions end to end: measurements made from the simulator's ground truth (where the true
+    # inspection axis meets the window range, seen by the true navigation camera) and the gimbal's own reports
+    # give the simulator's zero-offset, and the correcting link then points the true axis where it is told.
+    pytest.importorskip("mujoco")
+    from microinspect.gimbal.correction import CorrectedGimbalLink
+    from microinspect.gimbal.links import InprocGimbalLink
+    from microinspect.sim.backend import SimGimbalBackend
+    from microinspect.sim.env import SimConfig, SimEnv
+
+    env = SimEnv(SimConfig(scene="car", render={"nav": False}, gimbal={"zero_offset_deg": (1.3, 0.0, -1.0)}))
+    model = env.true_model(fold_zero_offsets=False)  # the rig's geometry, for true joint angles
+    backend = SimGimbalBackend(env)
+    obs = backend.reset()
+    link = CorrectedGimbalLink(InprocGimbalLink(backend, latency_log_interval_s=0))
+    est = BiasEstimator(model)
+    targets = [(0.15, -0.1), (-0.2, 0.05), (0.3, -0.25), (-0.1, -0.3), (0.05, 0.1)]
+    try:
+        for k, (pan, tilt) in enumerate(targets):
+            t_end = obs.t_s + 0.6
+            while obs.t_s < t_end:
+                link.command(pan, tilt, obs.t_s)
+                obs = backend.step()
+            gt = env.ground_truth(segmentation=False)
+            state = link.state_at(obs.t_s)
+            depth_I = 3.0
+            p_W = gt.W_T_I.t + depth_I * gt.W_T_I.R[:, 2]
+            uv = env.K_nav.project(gt.W_T_N.inverse() @ p_W[None])[0]
+            m = BiasMeasurement(obs.t_s, state.raw["reported_G_R_Gt"], depth_I, uv, 0.2, 0.95, k)
+            assert est.update(m).accepted
+        off = est.offset
+        assert off.pan_deg == pytest.approx(1.3, abs=0.02) and off.tilt_deg == pytest.approx(-1.0, abs=0.02)
+        link.set_offset(off)
+        pan, tilt = 0.1, -0.2
+        t_end = obs.t_s + 0.6
+        while obs.t_s < t_end:
+            link.command(pan, tilt, obs.t_s)
+            obs = backend.step()
+        gt = env.ground_truth(segmentation=False)
+        d_G = gt.W_T_G.R.T @ gt.W_T_I.R[:, 2]
+        assert math.degrees(math.atan2(d_G[1], d_G[0])) == pytest.approx(math.degrees(pan), abs=0.03)
+        assert math.degrees(math.atan2(-d_G[2], math.hypot(d_G[0], d_G[1]))) == pytest.approx(math.degrees(tilt),
+                                                                                             abs=0.03)
+    finally:
+        link.close()
