@@ -111,7 +111,7 @@ def test_the_estimator_needs_no_opencv_mujoco_or_pymavlink():
 
     code = ("import sys\nfor m in ('cv2', 'mujoco', 'pymavlink'): sys.modules[m] = None\n"
             "import microinspect.pipeline.refinement, microinspect.gimbal.correction\nprint('ok')")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
