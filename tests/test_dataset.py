@@ -113,6 +113,24 @@ def test_data_yaml_has_the_trainer_keys(tmp_path):
                    "names": {0: "trunk"}}
 
 
+def test_combined_yaml_lists_every_set(tmp_path):
+    for scene, name in (("tree", "trunk"), ("car", "car")):
+        for kind, names in (("nav", {0: name}), ("ins", dict(enumerate(ds.MICRO_CLASSES)))):
+            (tmp_path / scene / kind).mkdir(parents=True)
+            (tmp_path / scene / kind / "data.yaml").write_text(ds.data_yaml_text(tmp_path / scene / kind, names, "t"))
+    nav = yaml.safe_load(ds.combined_data_yaml([tmp_path / "tree/nav", tmp_path / "car/nav"], tmp_path / "n.yaml")
+                         .read_text())
+    assert nav["names"] == {0: "surface"}
+    assert nav["train"] == [str((tmp_path / s / "nav/images/train").resolve()) for s in ("tree", "car")]
+    ins = yaml.safe_load(ds.combined_data_yaml([tmp_path / "tree/ins", tmp_path / "car/ins"], tmp_path / "i.yaml")
+                         .read_text())
+    assert ins["names"] == dict(enumerate(ds.MICRO_CLASSES)) and len(ins["val"]) == 2
+    with pytest.raises(InputError, match="different classes"):
+        ds.combined_data_yaml([tmp_path / "tree/nav", tmp_path / "car/ins"], tmp_path / "x.yaml")
+    with pytest.raises(InputError, match="no data.yaml"):
+        ds.combined_data_yaml([tmp_path], tmp_path / "x.yaml")
+
+
 # --- a real export ----------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -390,11 +390,13 @@ class _Layout:
         m.light_dir[self.sun] = [-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), -math.sin(el)]
         kelvin = float(rng.uniform(3000, 8500))
         tint = cct_rgb(kelvin)
-        sun = float(rng.uniform(0.25, 0.95))
+        sun = float(rng.uniform(0.3, 1.0))
         m.light_diffuse[self.sun] = sun * tint
         amb = float(rng.uniform(0.0, 0.25))
         m.light_ambient[self.sun] = amb * tint
-        head_amb, head_dif = float(rng.uniform(0.08, 0.4)), float(rng.uniform(0.05, 0.4))
+        # Around the simulator's own lighting (headlight 0.3 / 0.3, sun 0.6), more often brighter than darker:
+        # the sun can stand behind the surface, when only the headlight and the ambient light it.
+        head_amb, head_dif = float(rng.uniform(0.15, 0.45)), float(rng.uniform(0.1, 0.45))
         m.vis.headlight.ambient[:] = head_amb
         m.vis.headlight.diffuse[:] = head_dif
         p["light"] = {"sun_azimuth_deg": round(math.degrees(az), 2), "sun_elevation_deg": round(math.degrees(el), 2),
@@ -725,6 +727,40 @@ def data_yaml_text(set_dir: Path, names: dict[int, str], comment: str) -> str:
     return f"# {comment}\n" + yaml.safe_dump(doc, sort_keys=False)
 
 
+def combined_data_yaml(set_dirs, out_path, *, surface_name: str = "surface") -> Path:
+    """One data.yaml over several sets of the same kind (e.g. the tree, car and trap ``ins`` sets), for one model.
+
+    ``train`` and ``val`` list every set's folders (absolute). Inspection sets share :data:`MICRO_CLASSES`;
+    navigation sets all label the surface class 0, named ``surface_name`` when the scenes' names differ.
+
+    Raises:
+        InputError: a folder holds no data.yaml, or the sets mix kinds.
+    """
+    import yaml
+
+    docs = []
+    for d in set_dirs:
+        f = Path(d) / "data.yaml"
+        if not f.is_file():
+            raise InputError(f"{d}: no data.yaml; expected a set folder of an export (OUT/nav or OUT/ins)")
+        docs.append((Path(d).resolve(), yaml.safe_load(f.read_text())))
+    if not docs:
+        raise InputError("set_dirs: expected at least one set folder")
+    names = [doc["names"] for _, doc in docs]
+    if all(n == names[0] for n in names):
+        merged = names[0]
+    elif all(len(n) == 1 for n in names):
+        merged = {0: surface_name}
+    else:
+        raise InputError("set_dirs: the sets have different classes (mixing nav and ins sets?)")
+    doc = {"train": [str(d / "images" / "train") for d, _ in docs], "val": [str(d / "images" / "val") for d, _ in docs],
+           "names": merged}
+    out = Path(out_path)
+    out.write_text("# microinspect dataset: " + ", ".join(str(d) for d, _ in docs) + "\n"
+                   + yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
 def _check_out(spec: DatasetSpec, out: Path, force: bool) -> None:
     man = out / "dataset.json"
     if not out.exists() or not any(out.iterdir()) or force:
@@ -885,6 +921,7 @@ __all__ = [
     "Frame",
     "box_iou",
     "cct_rgb",
+    "combined_data_yaml",
     "data_yaml_text",
     "degrade",
     "export_dataset",
