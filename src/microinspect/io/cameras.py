@@ -309,8 +309,8 @@ class _CaptureReader:
                 raise InputError(f"{label}: could not open: {src} does not exist; check the device exists "
                                  "(ls /dev/video*), that the cable is in, and the user is in group video")
         if self.is_file and self.kind == "file" and not os.path.isfile(str(src)):
-            raise InputError(f"{label}: no such video file; check the path (relative paths are from the "
-                             f"working directory {os.getcwd()})")
+            raise InputError(f"{label}: no such video file or image folder; check the path (relative paths are "
+                             f"from the working directory {os.getcwd()})")
         api = {"auto": {"device": cv2.CAP_V4L2, "gstreamer": cv2.CAP_GSTREAMER, "url": cv2.CAP_FFMPEG,
                         "file": cv2.CAP_FFMPEG, "sequence": cv2.CAP_IMAGES}[self.kind],
                "v4l2": cv2.CAP_V4L2, "gstreamer": cv2.CAP_GSTREAMER, "ffmpeg": cv2.CAP_FFMPEG}[spec.api]
