@@ -92,8 +92,11 @@ class _Recorder:
 
 
 def test_link_subtracts_the_offset_from_commands_and_corrects_states():
+    from microinspect.pipeline.protocols import GimbalLink
+
     inner = _Recorder()
     link = CorrectedGimbalLink(inner)
+    assert isinstance(link, GimbalLink)
     link.command(0.3, 0.1, 2.0)
     assert inner.commands[-1] == (0.3, 0.1, 2.0)  # no offset yet
     off = ZeroOffset.from_deg(1.3, -1.0)

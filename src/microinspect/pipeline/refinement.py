@@ -333,8 +333,9 @@ class BiasUpdate:
 class BiasEstimator:
     """An extended Kalman filter on the gimbal's pan/tilt zero-offset, fed by registered captures.
 
-    State ``x = (b_pan, b_tilt)`` radians; the bias is modelled as a slow random walk (its standard deviation
-    grows by ``process_sigma_deg_per_s`` for every second between measurements). Each measurement is gated on
+    State ``x = (b_pan, b_tilt)`` radians; the bias is modelled as a slow drift: between two measurements
+    ``dt`` seconds apart, each offset's variance grows by ``(process_sigma_deg_per_s * dt)^2`` (a drift of up to
+    about that rate; thermal drift of a gimbal is far below the default). Each measurement is gated on
     its registration quality, then on the squared Mahalanobis distance of its innovation (``gate_chi2``; 13.8 is
     the 99.9 % point of chi-square with 2 dof). The update is an iterated EKF step (Gauss-Newton on the
     linearisation point), with a 2 x 2 Jacobian by central differences; the covariance update is Joseph's form.
@@ -347,7 +348,7 @@ class BiasEstimator:
         model: the kinematic model (for true orientations).
         initial: the starting offset (e.g. from the calibration file).
         prior_sigma_deg: the starting standard deviation of each offset.
-        process_sigma_deg_per_s: random-walk drift of the offset.
+        process_sigma_deg_per_s: drift rate of the offset (see above); 0 for a constant offset.
         gate_chi2: innovation gate (squared Mahalanobis distance).
         min_quality: registrations of lower quality are rejected.
         sigma_floor_px: the measurement standard deviation is at least this (registration's own figure may be
