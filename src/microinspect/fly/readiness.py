@@ -633,6 +633,8 @@ class DrySim:
                 "sim_gimbal_pitch_deg": None if g is None else round(math.degrees(g.pitch_rad), 4),
                 "sim_gimbal_yaw_deg": None if g is None else round(math.degrees(g.yaw_rad), 4),
                 "sim_time_s": round(self.env.t_s, 3),
+                # What the simulated vehicle received from us, by message type (the pipeline never commands motion).
+                "sim_received": {k: v for k, v in self.endpoint.counts.items() if k.isupper()},
             }
         except Exception as e:  # noqa: BLE001 - a broken simulator must not stop the shutdown
             log.warning("dry run: could not settle the simulated gimbal: %s", e)

@@ -102,6 +102,11 @@ class FlyMavlinkLink(MavlinkGimbalLink):
             # A programming error, never a flight condition: the pipeline must not command the vehicle.
             raise LinkError(f"refusing to send {fn_name} {args[2] if fn_name == 'command_long_send' else ''}: "
                             "microinspect fly only controls the gimbal, never the vehicle")
+        name = fn_name.removesuffix("_send").upper()
+        if fn_name == "command_long_send":
+            entry = mavlink.enums["MAV_CMD"].get(int(args[2]))
+            name += f" {entry.name if entry is not None else int(args[2])}"
+        self.sent[name] += 1
         return super()._send(fn_name, *args)
 
 
