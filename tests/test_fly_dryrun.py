@@ -12,13 +12,13 @@ from click.testing import CliRunner
 
 os.environ["MAVLINK20"] = "1"
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from microinspect.errors import LinkError  # noqa: E402
-from microinspect.fly.config import TRIGGER_COMMAND, load_fly_config  # noqa: E402
-from microinspect.fly.readiness import prepare_dry_rig  # noqa: E402
-from microinspect.fly.runner import ALLOWED_COMMANDS, FlyRunner, MavlinkTrigger  # noqa: E402
+from microinspect.errors import LinkError
+from microinspect.fly.config import TRIGGER_COMMAND, load_fly_config
+from microinspect.fly.readiness import prepare_dry_rig
+from microinspect.fly.runner import ALLOWED_COMMANDS, FlyRunner, MavlinkTrigger
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
 
