@@ -195,6 +195,26 @@ def test_ekf_starts_from_the_initial_offset(ideal_model, rng):
         BiasEstimator("model")
 
 
+def test_range_uncertainty_widens_the_gate_along_the_parallax(real_model, rng):
+    # A capture whose range is off by 0.6 m: its centre is predicted a few pixels off along the parallax.
+    ms = synth(real_model, rng, 6)
+    est = BiasEstimator(real_model)
+    for m in ms[:5]:
+        est.update(m)
+    m = ms[5]
+    wrong = BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m + 0.6, m.measured_center_uv, m.sigma_px,
+                            m.quality, m.task)
+    assert np.linalg.norm(est.predict_center_uv(wrong) - est.predict_center_uv(m)) > 1.0
+    assert not est.update(wrong).accepted
+    honest = BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m + 0.6, m.measured_center_uv, m.sigma_px,
+                             m.quality, m.task, depth_sigma_m=0.4)
+    before = est.offset
+    u = est.update(honest)
+    assert u.accepted, u.reason
+    # The range error lies along the parallax direction, which the widened covariance discounts.
+    assert abs(est.offset.pan_deg - before.pan_deg) < 0.03 and abs(est.offset.tilt_deg - before.tilt_deg) < 0.03
+
+
 # --- the batch fit --------------------------------------------------------------------------------------------
 
 def test_batch_fit_recovers_the_offsets_with_outliers(real_model, rng):
@@ -274,6 +294,10 @@ def test_measurements_file_round_trip(tmp_path, real_model, rng):
                                depth_I_m=m.depth_I_m, sigma_px=m.sigma_px, ok=True,
                                measured_center_uv=m.measured_center_uv, predicted_center_uv=m.measured_center_uv - 1,
                                quality=m.quality) for m in ms]
+    m1 = ms[1]
+    recs[1] = measurement_record(task=m1.task, stamp_s=m1.stamp_s, reported_G_R_Gt=m1.G_R_Gt_reported,
+                                 depth_I_m=m1.depth_I_m, sigma_px=m1.sigma_px, ok=True,
+                                 measured_center_uv=m1.measured_center_uv, quality=m1.quality, depth_sigma_m=0.25)
     recs.append(measurement_record(task=9, stamp_s=9.0, reported_G_R_Gt=np.eye(3), depth_I_m=3.0, sigma_px=0.2,
                                    ok=False, measured_center_uv=np.full(2, np.nan), predicted_center_uv=(1.0, 2.0),
                                    quality=float("nan"), reason="no measurement: low texture"))
@@ -284,6 +308,7 @@ def test_measurements_file_round_trip(tmp_path, real_model, rng):
     assert len(path.read_text().splitlines()) == 4
     back = load_measurements(path)
     assert len(back) == 3  # the failed registration is not a measurement
+    assert [b.depth_sigma_m for b in back] == [0.0, 0.25, 0.0]
     for a, b in zip(ms, back):
         assert np.allclose(a.G_R_Gt_reported, b.G_R_Gt_reported) and np.allclose(a.measured_center_uv,
                                                                                    b.measured_center_uv)

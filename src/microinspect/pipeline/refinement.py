@@ -60,7 +60,8 @@ PARAMETERS = ("pan", "tilt", "mount_roll", "mount_pitch", "mount_yaw")
 OBSERVABILITY_RATIO = 1e-3
 _JAC_STEP_RAD = 1e-6
 _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measured_center_uv", "predicted_center_uv",
-                     "quality", "sigma_px", "ok", "reason")
+                     "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)")
+_DEPTH_STEP_M = 1e-3
 
 
 # --- the measurement model ------------------------------------------------------------------------------------
@@ -108,6 +109,12 @@ class _Rig:
         return m.K_nav.project(p_N)
 
 
+def _depth_gradient(rig: _Rig, G_R_Gt: np.ndarray, depth_I_m: np.ndarray, C_R_Gt=None) -> np.ndarray:
+    """d(uv_N)/d(depth_I_m) (N, 2), navigation pixels per metre, by central differences."""
+    e = _DEPTH_STEP_M
+    return (rig.predict(G_R_Gt, depth_I_m + e, C_R_Gt) - rig.predict(G_R_Gt, depth_I_m - e, C_R_Gt)) / (2 * e)
+
+
 def predicted_center_uv(model: KinematicModel, G_R_Gt, depth_I_m) -> np.ndarray:
     """Where the model puts the inspection principal point in the navigation image, at a range along its axis.
 
@@ -153,6 +160,9 @@ class BiasMeasurement:
         sigma_px: the measurement's standard deviation per axis, navigation pixels.
         quality: the registration's quality score (NaN when unknown).
         task: the window/task index, -1 when none.
+        depth_sigma_m: standard deviation of ``depth_I_m``, metres (0: exact). The inspection and navigation
+            cameras are apart (0.14 m on the simulation rig), so a range error moves the predicted centre (there
+            about 3 px per metre at 3 m, 7 at 2 m); the estimators add that to the measurement's covariance.
     """
 
     stamp_s: float
@@ -162,6 +172,7 @@ class BiasMeasurement:
     sigma_px: float
     quality: float = float("nan")
     task: int = -1
+    depth_sigma_m: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "stamp_s", _num(self.stamp_s, "stamp_s"))
@@ -181,26 +192,31 @@ class BiasMeasurement:
         q = float("nan") if self.quality is None else float(self.quality)
         object.__setattr__(self, "quality", q)
         object.__setattr__(self, "task", int(self.task))
+        ds = _num(self.depth_sigma_m, "depth_sigma_m")
+        if ds < 0:
+            raise InputError(f"depth_sigma_m: expected >= 0 metres, got {ds}")
+        object.__setattr__(self, "depth_sigma_m", ds)
 
     @classmethod
     def from_registration(cls, registration, *, stamp_s: float, G_R_Gt_reported, depth_I_m: float,
-                          sigma_px: float, task: int = -1) -> BiasMeasurement | None:
+                          sigma_px: float, task: int = -1, depth_sigma_m: float = 0.0) -> BiasMeasurement | None:
         """The measurement of a :class:`~microinspect.perception.registration.Registration`, or None when it gave
         no measurement (``ok`` False). ``G_R_Gt_reported`` must be the gimbal's own report (for a
         :class:`~microinspect.gimbal.correction.CorrectedGimbalLink` state: ``raw["reported_G_R_Gt"]``)."""
         if not getattr(registration, "ok", False):
             return None
         return cls(stamp_s, G_R_Gt_reported, depth_I_m, registration.measured_center_uv, sigma_px,
-                   registration.quality, task)
+                   registration.quality, task, depth_sigma_m)
 
 
 def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m: float, sigma_px: float,
                        registration=None, ok: bool | None = None, measured_center_uv=None,
-                       predicted_center_uv=None, quality=None, reason: str | None = None) -> dict:
+                       predicted_center_uv=None, quality=None, reason: str | None = None,
+                       depth_sigma_m: float | None = None) -> dict:
     """One line of ``measurements.jsonl`` (plain JSON values), from a Registration or from the values themselves.
 
     With ``registration`` its ``ok``, ``reason``, ``measured_center_uv``, ``predicted_center_uv`` and ``quality``
-    are used; NaN becomes null.
+    are used; NaN becomes null. ``depth_sigma_m`` (optional key) is written only when given.
     """
     if registration is not None:
         ok = bool(registration.ok)
@@ -218,13 +234,16 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
     def num(v):
         return None if v is None or not math.isfinite(float(v)) else float(v)
 
-    return {
+    rec = {
         "task": int(task), "stamp_s": float(stamp_s),
         "reported_G_R_Gt": np.asarray(reported_G_R_Gt, dtype=float).reshape(3, 3).tolist(),
         "depth_I_m": float(depth_I_m), "measured_center_uv": vec(measured_center_uv),
         "predicted_center_uv": vec(predicted_center_uv), "quality": num(quality), "sigma_px": float(sigma_px),
         "ok": bool(ok), "reason": reason,
     }
+    if depth_sigma_m is not None:
+        rec["depth_sigma_m"] = float(depth_sigma_m)
+    return rec
 
 
 def _parse_record(obj, where: str) -> BiasMeasurement | None:
@@ -242,7 +261,8 @@ def _parse_record(obj, where: str) -> BiasMeasurement | None:
         raise InputError(f"{where}: 'ok' is true but 'measured_center_uv' is null")
     try:
         return BiasMeasurement(obj["stamp_s"], obj["reported_G_R_Gt"], obj["depth_I_m"], obj["measured_center_uv"],
-                               obj["sigma_px"], obj.get("quality"), obj.get("task", -1))
+                               obj["sigma_px"], obj.get("quality"), obj.get("task", -1),
+                               obj.get("depth_sigma_m") or 0.0)
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{where}: {e}") from None
 
@@ -422,6 +442,16 @@ class BiasEstimator:
         R = _correct(m.G_R_Gt_reported[None], X[:, 0], X[:, 1])
         return self._rig.predict(R, np.full(len(X), m.depth_I_m))
 
+    def _measurement_cov(self, m: BiasMeasurement, x: np.ndarray) -> np.ndarray:
+        """(2, 2) covariance of a measurement: pixel noise (at least the floor) plus the range error's effect."""
+        sigma = max(m.sigma_px, self.sigma_floor_px)
+        Rm = np.eye(2) * sigma * sigma
+        if m.depth_sigma_m > 0:
+            R = _correct(m.G_R_Gt_reported[None], x[0], x[1])
+            g = _depth_gradient(self._rig, R, np.array([m.depth_I_m]))[0]
+            Rm = Rm + m.depth_sigma_m ** 2 * np.outer(g, g)
+        return Rm
+
     def _h_and_jacobian(self, m: BiasMeasurement, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = _JAC_STEP_RAD
         X = np.array([x, x + (e, 0), x - (e, 0), x + (0, e), x - (0, e)])
@@ -467,8 +497,7 @@ class BiasEstimator:
         uv0, H = self._h_and_jacobian(m, x0)
         if not (np.all(np.isfinite(uv0)) and np.all(np.isfinite(H))):
             return self._reject(m, "no prediction: the window point is behind the navigation camera")
-        sigma = max(m.sigma_px, self.sigma_floor_px)
-        Rm = np.eye(2) * sigma * sigma
+        Rm = self._measurement_cov(m, x0)
         y0 = m.measured_center_uv - uv0
         S = H @ P @ H.T + Rm
         d2 = float(y0 @ np.linalg.solve(S, y0))
@@ -569,8 +598,8 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
                 max_mounting_std_deg: float = 0.1) -> OffsetFit:
     """Batch robust least-squares of the pan/tilt zero-offset (and optionally a mounting rotation) over a flight.
 
-    Residuals are the measured minus predicted footprint centres divided by each measurement's sigma (at least
-    ``sigma_floor_px``), under a robust ``loss`` (scipy's least_squares: "huber", "soft_l1", "cauchy", "linear",
+    Residuals are the measured minus predicted footprint centres whitened by each measurement's covariance (its
+    sigma, at least ``sigma_floor_px``, plus the effect of ``depth_sigma_m``), under a robust ``loss`` (scipy's least_squares: "huber", "soft_l1", "cauchy", "linear",
     ...) with its scale at 1.5 sigma. Directions the measurements cannot determine (smallest / largest singular
     value of the Jacobian below 1e-3) are fixed at their start, mounting parameters first, and named in
     ``notes``; so is a mounting angle whose standard deviation after the fit exceeds ``max_mounting_std_deg``
@@ -598,6 +627,7 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
     depth = np.array([m.depth_I_m for m in ms])
     uv_meas = np.array([m.measured_center_uv for m in ms])
     sigma = np.maximum(np.array([m.sigma_px for m in ms]), float(sigma_floor_px))
+    depth_sigma = np.array([m.depth_sigma_m for m in ms])
     C_R0 = model.C_T_Gt.R
     names = PARAMETERS if estimate_mounting else PARAMETERS[:2]
     p0 = np.zeros(len(names))
@@ -608,13 +638,24 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
         R = _correct(R_rep[rows], p_full[0], p_full[1])
         return uv_meas[rows] - rig.predict(R, depth[rows], C_R)
 
+    # Whitening W_i (N, 2, 2) with W_i^T W_i = inverse of the measurement covariance: isotropic pixel noise plus
+    # the range error along the direction it moves the prediction (fixed at the start; it hardly changes).
+    cov = np.eye(2)[None] * (sigma ** 2)[:, None, None]
+    if np.any(depth_sigma > 0):
+        g = _depth_gradient(rig, _correct(R_rep, p0[0], p0[1]), depth)
+        cov = cov + (depth_sigma ** 2)[:, None, None] * np.einsum("ni,nj->nij", g, g)
+    W = np.transpose(np.linalg.cholesky(np.linalg.inv(cov)), (0, 2, 1))
+
+    def white(r: np.ndarray, rows=slice(None)) -> np.ndarray:
+        return np.einsum("nij,nj->ni", W[rows], r)
+
     def jacobian(p_full: np.ndarray, cols: list[int], rows=slice(None)) -> np.ndarray:
         J = []
         for c in cols:
             e = np.zeros(len(p_full))
             e[c] = _JAC_STEP_RAD
             d = (residual_px(p_full + e, rows) - residual_px(p_full - e, rows)) / (2 * _JAC_STEP_RAD)
-            J.append((d / sigma[rows, None]).ravel())
+            J.append(white(d, rows).ravel())
         return np.column_stack(J)
 
     r0 = residual_px(p0)
@@ -649,13 +690,13 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
             def fun(q: np.ndarray) -> np.ndarray:
                 pf = p0.copy()
                 pf[free] = q
-                return (residual_px(pf) / sigma[:, None]).ravel()
+                return white(residual_px(pf)).ravel()
 
             res = least_squares(fun, p0[free], loss=loss, f_scale=scale, method="trf", x_scale=1e-2,
                                 xtol=1e-12, ftol=1e-12, gtol=1e-12)
             p[free] = res.x
         r = residual_px(p)
-        chi2 = np.sum(r ** 2, axis=1) / sigma ** 2
+        chi2 = np.sum(white(r) ** 2, axis=1)
         inliers = chi2 <= float(gate_chi2)
         std = {k: float("nan") for k in PARAMETERS}
         singular = False
