@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from microinspect.geometry.transforms import RigidTransform
 from microinspect.perception.stereo import StereoDepth
 from microinspect.sim.env import SimConfig, SimEnv
 from microinspect.sim.world import STEREO_BASELINE_M, STEREO_INTRINSICS, probe_scene

@@ -68,7 +68,7 @@ def test_refinement_removes_sgbm_pixel_locking(ideal_calib, rng):
     """At a half-pixel disparity SGBM's 1/16 px output is biased; the ZNCC parabola fit is not."""
     c_m = K_ZED.fx * B / 10.5
     left, right = _plane_pair(rng, K_ZED, K_ZED, np.eye(3), ideal_calib.t, np.array([0.0, 0.0, 1.0]), c_m)
-    raw = StereoDepth(ideal_calib).disparity(left, right)
+    raw = StereoDepth(ideal_calib, refine="none").disparity(left, right)
     ref = StereoDepth(ideal_calib, refine="zncc").disparity(left, right)
     e_raw = np.nanmedian(np.abs(raw - 10.5))
     e_ref = np.nanmedian(np.abs(ref - 10.5))
@@ -221,3 +221,31 @@ def test_bad_files_give_clear_errors(tmp_path):
     (tmp_path / "bad.yaml").write_text("image_width: 672\nimage_height: 376\n")
     with pytest.raises(ConfigError, match=r"bad\.yaml: missing 'camera_matrix'"):
         StereoCalibration.from_camera_info_pair(tmp_path / "bad.yaml", rp)
+
+
+def test_texture_channel_keeps_a_coloured_surface_s_texture(ideal_calib, rng):
+    """Texture only in the blue channel, faint (as on a blue car body): luma keeps 11 % of it, the texture
+    channel all of it, and the error drops."""
+    grey_l, grey_r = _plane_pair(rng, K_ZED, K_ZED, np.eye(3), ideal_calib.t, np.array([0.0, 0.0, 1.0]), 4.0)
+
+    def blue(g):
+        out = np.empty(g.shape + (3,), np.uint8)
+        out[..., 0] = 40
+        out[..., 1] = 60
+        out[..., 2] = np.rint(100 + 0.04 * g.astype(float)).astype(np.uint8)
+        return out
+
+    left, right = blue(grey_l), blue(grey_r)
+    true = K_ZED.fx * B / 4.0
+    roi = (200, 100, 500, 300)
+    valid, err = {}, {}
+    for channels in ("luma", "texture"):
+        # SGBM alone (no refinement, which reads unrounded values and would hide the difference).
+        d = StereoDepth(ideal_calib, channels=channels, refine="none").disparity(left, right, roi=roi)
+        d = d[100:300, 200:500]
+        ok = np.isfinite(d)
+        valid[channels] = ok.mean()
+        err[channels] = np.median(np.abs(d[ok] - true))
+    # Luma rounds the faint texture to a grey level or two: SGBM finds most pixels ambiguous.
+    assert valid["texture"] > 0.95 and valid["texture"] > valid["luma"] + 0.3
+    assert err["texture"] < 0.2

@@ -2,7 +2,8 @@
 
 For the tree and car scenes, at target distances of 3 m and 5 m, a few poses each (scene layouts ``scene_seed``
 0..n-1, each with a random lateral and height offset of the drone), the stereo pair is rendered and matched by
-:class:`microinspect.perception.stereo.StereoDepth` with and without the ZNCC sub-pixel refinement. On the
+:class:`microinspect.perception.stereo.StereoDepth` three ways (``METHODS``: plain SGBM, SGBM with a one-pass 7x7 ZNCC refinement,
+and StereoDepth's defaults). On the
 target's pixels (the left eye's ground-truth segmentation) it reports:
 
 * the median absolute disparity error (px) against the disparity the true depth implies, ``f * B / d_true``
@@ -29,7 +30,12 @@ import click
 import numpy as np
 
 GOAL_DISPARITY_PX = 0.25
-METHODS = {"sgbm": "none", "sgbm+zncc": "zncc"}
+#: The matchers compared: name -> StereoDepth keyword arguments.
+METHODS = {
+    "sgbm": {"channels": "luma", "refine": "none"},                                   # OpenCV's SGBM alone
+    "sgbm+zncc7": {"channels": "luma", "refine": "zncc", "refine_window": 7, "refine_iters": 1},
+    "default": {},  # StereoDepth's defaults: texture channel, ZNCC 11x11, two passes
+}
 
 
 @dataclass(frozen=True)
@@ -89,11 +95,12 @@ class StereoBenchResult:
         })
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _median_ms(stereo, left, right, roi, repeats: int) -> float:
+    """Median wall time of ``stereo.compute(left, right, roi)``, milliseconds."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fn()
+        stereo.compute(left, right, roi=roi)
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
 
@@ -129,7 +136,7 @@ def run_stereo_bench(scenes=("tree", "car"), distances_m=(3.0, 5.0), poses: int 
             with SimEnv(SimConfig(scene=scene, scene_seed=k, render={"nav": False})) as env:
                 env.reset()
                 calib = env.stereo_calibration()
-                matchers = {m: StereoDepth(calib, refine=r) for m, r in METHODS.items()}
+                matchers = {m: StereoDepth(calib, **kw) for m, kw in METHODS.items()}
                 f_B = matchers["sgbm"].focal_px * matchers["sgbm"].baseline_m
                 # Offset between the scene's stand-off (to the target centre) and the target's median depth.
                 obs0 = env.render_stereo(segmentation=True)
@@ -150,8 +157,8 @@ def run_stereo_bench(scenes=("tree", "car"), distances_m=(3.0, 5.0), poses: int 
                         disp = sd.disparity(obs.left_rgb, obs.right_rgb, roi=roi)[tgt]
                         depth = sd.depth_from_disparity(disp)
                         ok = np.isfinite(depth)
-                        box_ms = _median_ms(lambda: sd.compute(obs.left_rgb, obs.right_rgb, roi=roi), repeats)
-                        full_ms = _median_ms(lambda: sd.compute(obs.left_rgb, obs.right_rgb), repeats)
+                        box_ms = _median_ms(sd, obs.left_rgb, obs.right_rgb, roi, repeats)
+                        full_ms = _median_ms(sd, obs.left_rgb, obs.right_rgb, None, repeats)
                         a = acc.setdefault((scene, dist, method), {"e": [], "r": [], "n": 0, "d": [], "box": [],
                                                                    "full": [], "area": [], "frames": 0})
                         a["e"].append(np.abs(disp[ok] - disp_true[ok]))
@@ -180,16 +187,16 @@ def run_stereo_bench(scenes=("tree", "car"), distances_m=(3.0, 5.0), poses: int 
 
 def format_table(result: StereoBenchResult) -> str:
     lines = [
-        f"stereo depth, simulated ZED 2 VGA (672x376, f 263.29 px, B 0.12 m), {result.poses} poses per cell, "
-        f"timing median of {result.repeats}, {result.cpus} CPUs; goal: median disparity error <= "
-        f"{GOAL_DISPARITY_PX} px on the target",
-        f"{'scene':<6}{'dist m':>7}{'depth m':>8}  {'method':<10}{'frames':>7}{'target px':>10}{'valid %':>8}"
-        f"{'disp err px':>12}{'p90 px':>8}{'depth err %':>12}{'box ms':>8}{'full ms':>8}{'box area':>9}"
-        f"{'speedup':>8}{'goal':>6}",
+        (f"stereo depth, simulated ZED 2 VGA (672x376, f 263.29 px, B 0.12 m), {result.poses} poses per cell, "
+         f"timing median of {result.repeats}, {result.cpus} CPUs, load average {os.getloadavg()[0]:.1f}; goal: "
+         f"median disparity error <= {GOAL_DISPARITY_PX} px on the target"),
+        (f"{'scene':<6}{'dist m':>7}{'depth m':>8}  {'method':<11}{'frames':>7}{'target px':>10}{'valid %':>8}"
+         f"{'disp err px':>12}{'p90 px':>8}{'depth err %':>12}{'box ms':>8}{'full ms':>8}{'box area':>9}"
+         f"{'speedup':>8}{'goal':>6}"),
     ]
     for r in result.rows:
         lines.append(
-            f"{r.scene:<6}{r.distance_m:>7.1f}{r.depth_m:>8.2f}  {r.method:<10}{r.frames:>7d}{r.target_px:>10d}"
+            f"{r.scene:<6}{r.distance_m:>7.1f}{r.depth_m:>8.2f}  {r.method:<11}{r.frames:>7d}{r.target_px:>10d}"
             f"{100 * r.valid_share:>8.1f}{r.disparity_err_px:>12.3f}{r.disparity_err_p90_px:>8.3f}"
             f"{r.depth_err_pct:>12.2f}{r.box_ms:>8.1f}{r.full_ms:>8.1f}{100 * r.box_share:>8.0f}%"
             f"{r.speedup:>7.1f}x{'yes' if r.disparity_err_px <= GOAL_DISPARITY_PX else 'no':>6}")

@@ -20,16 +20,24 @@ nearest depth: ``ceil(f * B / min_depth_m / 16) * 16``. The left-right consisten
 ``disp12MaxDiff`` (1 px) when ``lr_check``; uniqueness and speckle filtering as OpenCV has them. Pixels with no match,
 a failed check or a depth outside ``[min_depth_m, max_depth_m]`` are NaN.
 
-Refinement (``refine="zncc"``). SGBM's 1/16 px interpolation is biased towards whole pixels ("pixel locking",
-about 0.1-0.2 px on rendered texture); the optional refinement fits a parabola to the zero-mean normalised
-cross-correlation of a small window at disparities ``d - 1, d, d + 1`` around SGBM's value, on the rectified pair.
-It is vectorised over pixels with box filters (one pass per shift). ``microinspect bench stereo`` measures both.
+Refinement (``refine="zncc"``, the default). SGBM's 1/16 px output is biased towards a few sub-pixel values
+("pixel locking": 0.2-0.3 px at some disparities on a synthetic plane, 0.2-0.35 px median on the simulator's car);
+the refinement fits a parabola to the zero-mean normalised cross-correlation of an 11 x 11 window at disparities
+``d - 1, d, d + 1`` about SGBM's value on the rectified pair, twice. It is vectorised over pixels with box
+filters (one product image per integer shift). OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out:
+it smooths SGBM's map but keeps its sub-pixel bias (0.28 px on the car, as without it).
+
+Channels (``channels="texture"``, the default). Grey by luma keeps 11 % of the blue channel, where the texture of
+a blue car body is; matching on the colour direction with the most fine texture (first principal component of the
+high-passed RGB of the box) keeps it. ``microinspect bench stereo`` measures plain SGBM, SGBM with the
+refinement, and the defaults.
 
 ROI. ``roi=(x0, y0, x1, y1)`` (half-open, rectified left pixels) limits the work to that box: the box is widened to
 the left by ``num_disparities`` (so that the right image's window holds every candidate match) and by a small margin
 on every side (SGBM's block and its path aggregation), rectified and matched on that crop only; everything outside
 the box is NaN. Inside the box the result matches the full-frame computation except where SGBM's path aggregation
-reaches the crop edge (a few per cent of pixels within a block or two of it).
+reaches the crop edge (a few per cent of pixels within a block or two of it) and, for colour images with
+``channels="texture"``, by the colour direction, which is fitted on the box (on the surface) rather than the frame.
 """
 
 from __future__ import annotations
@@ -354,14 +362,21 @@ class StereoDepth:
         uniqueness: SGBM's uniqueness ratio, per cent.
         speckle: (window px, range px) of SGBM's speckle filter, or None for none.
         lr_check: left-right consistency check (SGBM's ``disp12MaxDiff`` = 1 px).
-        refine: "none" or "zncc" (parabola fit on the ZNCC of a ``refine_window`` box around SGBM's disparity).
+        refine: "zncc" (parabola fit on the ZNCC of a ``refine_window`` box about SGBM's disparity) or "none"
+            (SGBM's own 1/16 px: about half the time, twice the error on the simulator's targets).
         refine_window: odd side of the ZNCC window of the refinement.
+        refine_iters: refinement passes (a pixel whose rounded disparity moved is fitted again).
+        channels: "texture" (match on the colour direction with the most fine texture on the box: a coloured
+            surface keeps its texture) or "luma" (OpenCV's RGB to grey).
+
+    The defaults are those that meet the issue's goal in ``microinspect bench stereo`` (median disparity error
+    <= 0.25 px on the tree and car targets at 3 and 5 m); ``refine="none", channels="luma"`` is plain SGBM.
     """
 
     def __init__(self, calib: StereoCalibration, *, num_disparities: int | None = None, block_size: int = 5,
                  min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "sgbm", uniqueness: int = 10,
-                 speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "none",
-                 refine_window: int = 7):
+                 speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "zncc",
+                 refine_window: int = 11, refine_iters: int = 2, channels: str = "texture"):
         cv2 = _import_cv2()
         if not isinstance(calib, StereoCalibration):
             raise InputError(f"calib: expected a StereoCalibration, got {type(calib).__name__}")
@@ -375,6 +390,10 @@ class StereoDepth:
             raise InputError(f"refine: expected one of {', '.join(_REFINES)}, got {refine!r}")
         if not (isinstance(refine_window, (int, np.integer)) and refine_window % 2 == 1 and 3 <= refine_window <= 21):
             raise InputError(f"refine_window: expected an odd integer 3..21, got {refine_window!r}")
+        if channels not in ("luma", "texture"):
+            raise InputError(f"channels: expected 'luma' or 'texture', got {channels!r}")
+        if not (isinstance(refine_iters, (int, np.integer)) and 1 <= refine_iters <= 5):
+            raise InputError(f"refine_iters: expected 1..5, got {refine_iters!r}")
         if not 0 <= uniqueness <= 100:
             raise InputError(f"uniqueness: expected 0..100 per cent, got {uniqueness}")
         self.calib = calib
@@ -384,6 +403,8 @@ class StereoDepth:
         self.mode = mode
         self.refine = refine
         self.refine_window = int(refine_window)
+        self.refine_iters = int(refine_iters)
+        self.channels = channels
         r = _rectification(calib)
         self._rect = r
         w, h = calib.image_size
@@ -393,7 +414,7 @@ class StereoDepth:
         self.focal_px = float(r.P1[0, 0])
         fB = self.focal_px * self.baseline_m
         if num_disparities is None:
-            num_disparities = int(math.ceil(fB / self.min_depth_m / 16.0)) * 16
+            num_disparities = math.ceil(fB / self.min_depth_m / 16.0) * 16
         if not (isinstance(num_disparities, (int, np.integer)) and num_disparities > 0 and num_disparities % 16 == 0):
             raise InputError(f"num_disparities: expected a positive multiple of 16, got {num_disparities!r}")
         if num_disparities >= w:
@@ -421,8 +442,7 @@ class StereoDepth:
         self._margin = bs // 2 + 8
 
     # --- images ---------------------------------------------------------------------------------------------
-    def _grey(self, img, name: str) -> np.ndarray:
-        cv2 = _import_cv2()
+    def _check_image(self, img, name: str) -> np.ndarray:
         a = np.asarray(img)
         w, h = self.calib.image_size
         if a.shape[:2] != (h, w) or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3)):
@@ -430,9 +450,7 @@ class StereoDepth:
                              f"{w}x{h}), got shape {a.shape}")
         if a.dtype != np.uint8:
             raise InputError(f"{name}: expected uint8 pixels, got {a.dtype}")
-        if a.ndim == 3 and a.shape[2] == 3:
-            return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
-        return np.ascontiguousarray(a.reshape(h, w))
+        return a.reshape(h, w) if a.ndim == 3 and a.shape[2] == 1 else a
 
     def rectify(self, left, right) -> tuple[np.ndarray, np.ndarray]:
         """Rectified images (same size and channels as given): row v of both shows the same epipolar line."""
@@ -447,14 +465,49 @@ class StereoDepth:
         (m1x, m1y), (m2x, m2y) = self._maps
         return (cv2.remap(left, m1x, m1y, cv2.INTER_LINEAR), cv2.remap(right, m2x, m2y, cv2.INTER_LINEAR))
 
-    def _rect_crop(self, grey_l, grey_r, x0, y0, x1, y1):
+    def _rect_crop(self, img_l, img_r, x0, y0, x1, y1):
         cv2 = _import_cv2()
         if self._maps is None:
-            return grey_l[y0:y1, x0:x1], grey_r[y0:y1, x0:x1]
+            return img_l[y0:y1, x0:x1], img_r[y0:y1, x0:x1]
         (m1x, m1y), (m2x, m2y) = self._maps
         s = (slice(y0, y1), slice(x0, x1))
-        return (cv2.remap(grey_l, m1x[s], m1y[s], cv2.INTER_LINEAR),
-                cv2.remap(grey_r, m2x[s], m2y[s], cv2.INTER_LINEAR))
+        return (cv2.remap(img_l, m1x[s], m1y[s], cv2.INTER_LINEAR),
+                cv2.remap(img_r, m2x[s], m2y[s], cv2.INTER_LINEAR))
+
+    def _to_grey(self, cl: np.ndarray, cr: np.ndarray, box) -> tuple[np.ndarray, ...]:
+        """Matching images of a rectified crop pair: (left uint8, right uint8, left float32, right float32).
+
+        ``luma``: OpenCV's RGB to grey. ``texture``: the colour direction with the most fine texture on the left
+        box (first principal component of the high-passed RGB), which keeps a coloured surface's texture that
+        luma weights down (blue counts 11 % in luma); the projection is stretched over 0-255 for SGBM, and the
+        refinement reads it unrounded.
+        """
+        cv2 = _import_cv2()
+        if cl.ndim == 2:
+            fl, fr = cl.astype(np.float32), cr.astype(np.float32)
+        else:
+            bx0, by0, bx1, by1 = box
+            if self.channels == "luma":
+                v = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+            else:
+                patch = cl[by0:by1, bx0:bx1].astype(np.float32)
+                hp = patch - cv2.GaussianBlur(patch, (0, 0), 2.0)
+                C = np.cov(hp.reshape(-1, 3).T)
+                _, V = np.linalg.eigh(C)
+                v = V[:, -1].astype(np.float32)
+                v = v if v.sum() >= 0 else -v
+                v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
+            fl = cl.astype(np.float32) @ v
+            fr = cr.astype(np.float32) @ v
+        if self.channels == "luma" and cl.ndim == 3:
+            return cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY), fl, fr
+        if self.channels == "luma":
+            return cl, cr, fl, fr
+        lo, hi = np.percentile(fl, (0.5, 99.5))
+        gain = 239.0 / max(hi - lo, 1.0)
+        ul = np.clip((fl - lo) * gain + 8.0, 0, 255)
+        ur = np.clip((fr - lo) * gain + 8.0, 0, 255)
+        return (np.rint(ul).astype(np.uint8), np.rint(ur).astype(np.uint8), fl, fr)
 
     # --- matching -------------------------------------------------------------------------------------------
     def _roi_box(self, roi):
@@ -462,8 +515,8 @@ class StereoDepth:
         if roi is None:
             return 0, 0, w, h
         try:
-            x0, y0, x1, y1 = (int(math.floor(float(v))) for v in roi)
-        except (TypeError, ValueError):
+            x0, y0, x1, y1 = (math.floor(float(v)) for v in roi)
+        except (TypeError, ValueError, OverflowError):
             raise InputError(f"roi: expected (x0, y0, x1, y1) pixels, got {roi!r}") from None
         if not (x1 > x0 and y1 > y0):
             raise InputError(f"roi: expected x1 > x0 and y1 > y0 (half-open box), got {roi!r}")
@@ -471,8 +524,10 @@ class StereoDepth:
 
     def disparity(self, left_rgb, right_rgb, roi=None) -> np.ndarray:
         """Disparity (H, W) float32 px in the rectified left image; NaN where invalid or outside ``roi``."""
-        gl = self._grey(left_rgb, "left_rgb")
-        gr = self._grey(right_rgb, "right_rgb")
+        il = self._check_image(left_rgb, "left_rgb")
+        ir = self._check_image(right_rgb, "right_rgb")
+        if il.ndim != ir.ndim:
+            raise InputError(f"left_rgb and right_rgb: expected both RGB or both grey, got shapes {il.shape}, {ir.shape}")
         w, h = self.calib.image_size
         out = np.full((h, w), np.nan, dtype=np.float32)
         x0, y0, x1, y1 = self._roi_box(roi)
@@ -481,17 +536,17 @@ class StereoDepth:
         m = self._margin
         cx0, cy0 = max(0, x0 - self.num_disparities - m), max(0, y0 - m)
         cx1, cy1 = min(w, x1 + m), min(h, y1 + m)
-        rl, rr = self._rect_crop(gl, gr, cx0, cy0, cx1, cy1)
-        if rl.shape[1] <= self.num_disparities:  # OpenCV needs the crop wider than the search range
+        if cx1 - cx0 <= self.num_disparities:  # OpenCV needs the crop wider than the search range
             cx0 = max(0, cx1 - self.num_disparities - 16)
-            rl, rr = self._rect_crop(gl, gr, cx0, cy0, cx1, cy1)
+        cl, cr = self._rect_crop(il, ir, cx0, cy0, cx1, cy1)
+        rl, rr, fl, fr = self._to_grey(cl, cr, (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0))
         raw = self._sgbm.compute(rl, rr)
         d = raw.astype(np.float32) / 16.0
         lo, hi = self._disp_range
         valid = (raw > 0) & (d >= lo) & (d <= hi)
         d[~valid] = np.nan
         if self.refine == "zncc":
-            d = self._refine_zncc(rl, rr, d)
+            d = self._refine_zncc(fl, fr, d, (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0))
             d[~((d >= lo) & (d <= hi))] = np.nan
         out[y0:y1, x0:x1] = d[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
         return out
@@ -513,67 +568,75 @@ class StereoDepth:
         """
         return self.depth_from_disparity(self.disparity(left_rgb, right_rgb, roi))
 
-    def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Sub-pixel disparity by a parabola through the ZNCC at the rounded SGBM disparity and its neighbours.
+    def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
+        """Sub-pixel disparity by a parabola through the ZNCC at the rounded disparity and its two neighbours,
+        ``refine_iters`` times (a pixel whose rounded disparity moved is fitted again about its new centre).
 
-        For each integer shift s in the band that SGBM's disparities need, the ZNCC of a ``refine_window`` box
-        between the left image and the right image shifted by s is computed for all pixels at once (box filters);
-        each pixel then reads its three scores at ``round(d) - 1, round(d), round(d) + 1``.
+        Only the pixels inside ``box`` (x0, y0, x1, y1 of the crop) are refined. The window means and variances
+        of both images are box-filtered once (the right image's at shift s are its own, shifted by s); per integer
+        shift s in the band the pixels need, one product image is box-filtered on the bounding box of the pixels
+        that need s, and each pixel reads its scores at ``round(d) - 1, round(d), round(d) + 1``.
         """
         cv2 = _import_cv2()
-        ok = np.isfinite(d)
-        if not ok.any():
+        bx0, by0, bx1, by1 = box
+        todo = np.zeros(d.shape, dtype=bool)
+        todo[by0:by1, bx0:bx1] = np.isfinite(d[by0:by1, bx0:bx1])
+        if not todo.any():
             return d
-        L = rl.astype(np.float32)
-        R = rr.astype(np.float32)
+        L = np.asarray(rl, dtype=np.float32)
+        R = np.asarray(rr, dtype=np.float32)
         k = (self.refine_window, self.refine_window)
         mu_l = cv2.blur(L, k)
         var_l = cv2.blur(L * L, k) - mu_l * mu_l
-        di = np.zeros(d.shape, dtype=np.int32)
-        di[ok] = np.rint(d[ok]).astype(np.int32)
-        # The valid pixels sorted by rounded disparity: those that need shift s (round(d) in s-1..s+1) are then
-        # one contiguous run, found by binary search, instead of a full-frame mask per shift.
-        ys_all, xs_all = np.nonzero(ok)
-        dv = di[ys_all, xs_all]
-        order = np.argsort(dv, kind="stable")
-        ys_all, xs_all, dv = ys_all[order], xs_all[order], dv[order]
+        mu_R = cv2.blur(R, k).ravel()
+        var_R = (cv2.blur(R * R, k).ravel() - mu_R * mu_R)
         h, w = L.shape
         r = self.refine_window // 2
-        c_m = np.full(d.shape, np.nan, dtype=np.float32)
-        c_0 = np.full(d.shape, np.nan, dtype=np.float32)
-        c_p = np.full(d.shape, np.nan, dtype=np.float32)
-        for s in range(max(0, int(dv[0]) - 1), min(w - 1, int(dv[-1]) + 1) + 1):
-            i0, i1 = np.searchsorted(dv, s - 1, "left"), np.searchsorted(dv, s + 1, "right")
-            if i1 <= i0:
-                continue
-            ys, xs = ys_all[i0:i1], xs_all[i0:i1]
-            # Work on the bounding box of the pixels that need this shift (plus the window), not the frame.
-            a0, a1 = max(0, int(ys.min()) - r), min(h, int(ys.max()) + r + 1)
-            b0, b1 = max(0, int(xs.min()) - r), min(w, int(xs.max()) + r + 1)
-            Lb = L[a0:a1, b0:b1]
-            Rs = np.empty_like(Lb)
-            # Rs[:, x] = R[:, x - s]; columns whose match lies left of the image repeat the first column.
-            src0 = b0 - s
-            if src0 >= 0:
-                Rs[:] = R[a0:a1, src0:b1 - s]
-            else:
-                Rs[:, -src0:] = R[a0:a1, 0:b1 - s]
-                Rs[:, :-src0] = R[a0:a1, :1]
-            mu_r = cv2.blur(Rs, k)
-            var_r = cv2.blur(Rs * Rs, k) - mu_r * mu_r
-            cov = cv2.blur(Lb * Rs, k) - mu_l[a0:a1, b0:b1] * mu_r
-            with np.errstate(invalid="ignore", divide="ignore"):
-                zncc = cov / np.sqrt(np.maximum(var_l[a0:a1, b0:b1] * var_r, 1e-6))
-            off = dv[i0:i1] - s  # this shift is round(d) - off for each pixel
-            vals = zncc[ys - a0, xs - b0]
-            for target, o in ((c_m, 1), (c_0, 0), (c_p, -1)):
-                sel = off == o
-                target[ys[sel], xs[sel]] = vals[sel]
-        denom = c_m - 2.0 * c_0 + c_p
-        with np.errstate(invalid="ignore", divide="ignore"):
-            delta = 0.5 * (c_m - c_p) / denom
-        # Refine only where the three scores make a peak at the middle one; elsewhere keep SGBM's value.
-        good = ok & np.isfinite(delta) & (denom < 0) & (np.abs(delta) <= 1.0)
         out = d.copy()
-        out[good] = di[good] + delta[good]
+        flat_out = out.ravel()
+        p_all = np.flatnonzero(todo)
+        mu_l_all, var_l_all = mu_l.ravel()[p_all], var_l.ravel()[p_all]
+        centre = np.rint(flat_out[p_all]).astype(np.int32)
+        active = np.ones(p_all.size, dtype=bool)
+        for _ in range(self.refine_iters):
+            sel = np.flatnonzero(active)
+            if sel.size == 0:
+                break
+            # Sorted by rounded disparity, the pixels that need shift s (centre in s-1..s+1) are one contiguous
+            # run, found by binary search, instead of a full-frame mask per shift.
+            sel = sel[np.argsort(centre[sel], kind="stable")]
+            p, dv = p_all[sel], centre[sel]
+            ys, xs = np.divmod(p, w)
+            scores = np.full((3, sel.size), np.nan, dtype=np.float32)  # at centre - 1, centre, centre + 1
+            for s in range(max(0, int(dv[0]) - 1), min(w - 1, int(dv[-1]) + 1) + 1):
+                i0, i1 = np.searchsorted(dv, s - 1, "left"), np.searchsorted(dv, s + 1, "right")
+                if i1 <= i0:
+                    continue
+                idx = np.arange(i0, i1)
+                idx = idx[xs[idx] - r >= s]  # the window's match lies inside the right image
+                if idx.size == 0:
+                    continue
+                yb, xb = ys[idx], xs[idx]
+                # The product L(x) R(x - s) on the bounding box of these pixels (plus the window), then one box
+                # filter gives every pixel's window sum at this shift.
+                a0, a1 = max(0, int(yb.min()) - r), min(h, int(yb.max()) + r + 1)
+                b0, b1 = max(s, int(xb.min()) - r), min(w, int(xb.max()) + r + 1)
+                cov = cv2.blur(L[a0:a1, b0:b1] * R[a0:a1, b0 - s:b1 - s], k).ravel()
+                q = p[idx] - s
+                num = cov[(yb - a0) * (b1 - b0) + (xb - b0)] - mu_l_all[sel[idx]] * mu_R[q]
+                den = var_l_all[sel[idx]] * var_R[q]
+                scores[s - dv[idx] + 1, idx] = num / np.sqrt(np.maximum(den, 1e-6))
+            c_m, c_0, c_p = scores
+            denom = c_m - 2.0 * c_0 + c_p
+            with np.errstate(invalid="ignore", divide="ignore"):
+                delta = 0.5 * (c_m - c_p) / denom
+            # Refine only where the three scores make a peak at the middle one; elsewhere keep the value.
+            good = np.isfinite(delta) & (denom < 0) & (np.abs(delta) <= 1.0)
+            new = dv[good] + delta[good]
+            flat_out[p[good]] = new
+            moved = np.rint(new).astype(np.int32)
+            active[:] = False
+            changed = sel[good][moved != dv[good]]
+            active[changed] = True
+            centre[changed] = moved[moved != dv[good]]
         return out
