@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,25 @@ def test_stereo_depth_on_the_target_matches_the_truth(scene):
         assert ok.sum() > 0.8 * target.sum()
         rel = np.abs(depth[ok] / obs.depth_left_m[ok] - 1.0)
         assert np.median(rel) < 0.03
+
+
+def test_bench_stereo_prints_a_table_and_a_json_line(capsys):
+    from microinspect.cli.main import main
+
+    assert main(["bench", "stereo", "--scenes", "car", "--distances", "3", "--poses", "1", "--repeats", "1"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    j = json.loads(lines[-1])
+    assert j["bench"] == "stereo" and {r["method"] for r in j["rows"]} == {"sgbm", "sgbm+zncc7", "default"}
+    for r in j["rows"]:
+        assert r["scene"] == "car" and abs(r["depth_m"] - 3.0) < 0.05  # the drone was placed at 3 m
+        assert 0 < r["disparity_err_px"] < 1.0 and r["valid_share"] > 0.8 and r["box_ms"] > 0
+    assert sum(line.startswith("car") for line in lines) == 3
+
+
+def test_bench_stereo_refuses_bad_options(capsys):
+    from microinspect.cli.main import main
+
+    assert main(["bench", "stereo", "--scenes", "forest"]) != 0
+    assert "unknown scene(s) ['forest']" in capsys.readouterr().err
+    assert main(["bench", "stereo", "--distances", "0.2"]) != 0
+    assert "--distances" in capsys.readouterr().err

@@ -229,6 +229,11 @@ def cli(scenes, distances, poses, repeats, seed):
     bad = [s for s in names if s not in SCENES]
     if bad or not names:
         raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {', '.join(SCENES)}", param_hint="--scenes")
-    result = run_stereo_bench(names, _floats(distances), poses=poses, repeats=repeats, seed=seed)
+    try:
+        dists = _floats(distances)
+    except click.BadParameter as e:
+        e.param_hint = "--distances"
+        raise
+    result = run_stereo_bench(names, dists, poses=poses, repeats=repeats, seed=seed)
     click.echo(format_table(result))
     click.echo(result.to_json())
