@@ -90,7 +90,7 @@ def test_rectification_of_a_rotated_rig_with_vertical_offset(rng):
     stereo = StereoDepth(calib, refine="zncc")
     assert stereo.baseline_m == pytest.approx(np.linalg.norm(t), rel=1e-6)
     depth = stereo.compute(left, right)
-    true = _plane_depth_rect(stereo, stereo._rect.R1, n_L, 3.5)
+    true = _plane_depth_rect(stereo, stereo.rect_R_left, n_L, 3.5)
     ok = np.isfinite(depth)
     assert ok.mean() > 0.6
     assert np.median(np.abs(depth[ok] / true[ok] - 1.0)) < 0.01

@@ -441,6 +441,12 @@ class StereoDepth:
         # Crop margin for the ROI: the block half-width plus room for SGBM's path aggregation to settle.
         self._margin = bs // 2 + 8
 
+    @property
+    def rect_R_left(self) -> np.ndarray:
+        """(3, 3) rotation of the raw left camera frame into the rectified left frame: ``p_rect = R @ p_left``
+        (``cv2.stereoRectify``'s R1; identity for an ideal rig). Depth is along the rectified frame's z."""
+        return self._rect.R1.copy()
+
     # --- images ---------------------------------------------------------------------------------------------
     def _check_image(self, img, name: str) -> np.ndarray:
         a = np.asarray(img)
