@@ -364,3 +364,50 @@ def test_end_of_frames_ends_the_inspection_cleanly(tmp_path, ideal_model):
     _assert_clean(rig, tmp_path / "session", "source ended")
     assert summary["inspections"][0]["frames"] == 10
     assert rig.link.commands == []  # no surface: nothing was pointed at
+
+
+# --- the real camera module, on image folders ---------------------------------------------------------------------
+
+def _folder(path: Path, n: int, w: int, h: int, depth: bool = False) -> str:
+    import cv2
+
+    path.mkdir(parents=True)
+    for i in range(n):
+        img = np.full((h, w), 3000, np.uint16) if depth else np.full((h, w, 3), 40 + i, np.uint8)
+        cv2.imwrite(str(path / f"{i:04d}.png"), img)
+    return str(path)
+
+
+def _folder_doc(tmp_path, model, nav_size):
+    doc = _rgbd_doc(tmp_path, model, readiness={"fps_window_s": 0.3, "camera_timeout_s": 2.0})
+    loop = {"loop": True, "fps": 15}
+    doc["cameras"] = {
+        "nav": {"kind": "rgbd", "source": _folder(tmp_path / "nav", 3, *nav_size), "width": nav_size[0],
+                "height": nav_size[1], **loop,
+                "depth": {"source": _folder(tmp_path / "depth", 3, *nav_size, depth=True), "format": "depth_mm",
+                          **loop}},
+        "ins": {"source": _folder(tmp_path / "ins", 3, 128, 72), "width": 128, "height": 72, **loop},
+    }
+    return doc
+
+
+def test_real_cameras_from_folders_pass_and_a_calibration_of_another_size_is_refused(tmp_path):
+    pytest.importorskip("microinspect.io.cameras")
+    from microinspect.geometry import Intrinsics, KinematicModel, RigidTransform
+
+    model = KinematicModel(Intrinsics.from_hfov(64, 48, 90.0), Intrinsics.from_hfov(128, 72, 10.0),
+                           RigidTransform(np.eye(3), np.zeros(3)))
+    # Cameras and calibration agree: every camera row passes on the real CameraStream; the gimbal is not there.
+    cfg = build_fly_config(_folder_doc(tmp_path / "a", model, (64, 48)))
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg)
+    rows = {r.check: r for r in e.value.readiness.rows}
+    assert rows["nav camera"].ok and "64x48" in rows["nav camera"].detail and "fps" in rows["nav camera"].detail
+    assert rows["ins camera"].ok and rows["calibration"].ok
+    assert e.value.readiness.first_failure.check == "gimbal"
+    # The same cameras against a calibration made at 640x480.
+    cfg = build_fly_config(_folder_doc(tmp_path / "b", model, (80, 60)))
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg)
+    bad = e.value.readiness.first_failure
+    assert bad.check == "calibration" and "64x48" in bad.detail and "80x60" in bad.detail
