@@ -96,6 +96,42 @@ def test_rectification_of_a_rotated_rig_with_vertical_offset(rng):
     assert np.median(np.abs(depth[ok] / true[ok] - 1.0)) < 0.01
 
 
+def _distort_image(ideal: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """The raw image a camera with ``K``'s distortion takes of the scene an ideal pinhole ``K.undistorted()``
+    sees as ``ideal``: raw pixel u_d shows the ideal image at K undistort(u_d)."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    pts = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, K.K, np.array(K.dist), P=K.K).reshape(K.height, K.width, 2).astype(np.float32)
+    return cv2.remap(ideal, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_rectification_undoes_lens_distortion(rng):
+    """Both eyes with barrel distortion (ZED-like k1 = -0.04) and a small rotation: depth within 1 %."""
+    K_l = Intrinsics(263.3, 263.1, 334.2, 188.9, 672, 376, (-0.04, 0.012, 0.0004, -0.0002, 0.0))
+    K_r = Intrinsics(262.8, 262.9, 337.0, 186.1, 672, 376, (-0.038, 0.010, 0.0, 0.0003, 0.0))
+    R = RigidTransform.from_rotvec(np.radians([0.3, -0.5, 0.2])).R
+    t = np.array([-0.12, 0.002, -0.001])
+    n_L = np.array([-0.2, 0.1, 1.0])
+    n_L /= np.linalg.norm(n_L)
+    ideal_l, ideal_r = _plane_pair(rng, K_l.undistorted(), K_r.undistorted(), R, t, n_L, 3.0)
+    left, right = _distort_image(ideal_l, K_l), _distort_image(ideal_r, K_r)
+    calib = StereoCalibration(K_l, K_r, R, t, (672, 376))
+    stereo = StereoDepth(calib)
+    assert not stereo.rectified_intrinsics.has_distortion
+    depth = stereo.compute(left, right)
+    true = _plane_depth_rect(stereo, stereo.rect_R_left, n_L, 3.0)
+    ok = np.isfinite(depth)
+    assert ok.mean() > 0.6
+    assert np.median(np.abs(depth[ok] / true[ok] - 1.0)) < 0.01
+    # Ignoring the distortion (same rig, no coefficients) is measurably worse.
+    naive = StereoDepth(StereoCalibration(K_l.undistorted(), K_r.undistorted(), R, t, (672, 376)))
+    depth_n = naive.compute(left, right)
+    true_n = _plane_depth_rect(naive, naive.rect_R_left, n_L, 3.0)
+    ok_n = np.isfinite(depth_n)
+    err, err_n = np.median(np.abs(depth[ok] / true[ok] - 1.0)), np.median(np.abs(depth_n[ok_n] / true_n[ok_n] - 1.0))
+    assert err_n > 2 * err
+
+
 def test_roi_compute_equals_full_compute_inside_the_roi(ideal_calib, rng):
     n_L = np.array([0.3, 0.0, 1.0])
     left, right = _plane_pair(rng, K_ZED, K_ZED, np.eye(3), ideal_calib.t, n_L / np.linalg.norm(n_L), 3.0)
