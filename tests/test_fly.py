@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -411,3 +412,42 @@ def test_real_cameras_from_folders_pass_and_a_calibration_of_another_size_is_ref
         prepare_rig(cfg)
     bad = e.value.readiness.first_failure
     assert bad.check == "calibration" and "64x48" in bad.detail and "80x60" in bad.detail
+
+
+class _AnsweringLink(RecLink):
+    """A gimbal that answered the readiness check (heartbeat, attitude report, control granted)."""
+
+    target_system, has_control = 1, True
+
+    def __init__(self):
+        super().__init__()
+        self.timeline = type("T", (), {"gimbal": type("G", (), {"newest_s": 0.0})()})()
+
+    def poll(self):
+        return 0
+
+
+def test_real_rig_from_folders_runs_and_closes_every_camera(tmp_path):
+    pytest.importorskip("microinspect.io.drone_source")
+    from microinspect.geometry import Intrinsics, KinematicModel, RigidTransform
+
+    model = KinematicModel(Intrinsics.from_hfov(64, 48, 90.0), Intrinsics.from_hfov(128, 72, 10.0),
+                           RigidTransform(np.eye(3), np.zeros(3)))
+    cfg = build_fly_config(_folder_doc(tmp_path, model, (64, 48)))
+    rig, ready = prepare_rig(cfg, link_factory=lambda cfg, **kw: _AnsweringLink())
+    assert ready.ok and [r.check for r in ready.rows][-1] == "gimbal"
+    from microinspect.io.drone_source import DroneFrameSource
+
+    assert isinstance(rig.source, DroneFrameSource)
+    runner = FlyRunner(cfg, rig, tmp_path / "session", auto_start=True, idle_sleep_s=0.0)
+    t_end = time.monotonic() + 10.0
+
+    class QuitAfterFrames:  # the folders deliver at 15 fps: quit after a few frames (or 10 s)
+        def poll(self):
+            return "stop-all" if runner._ins.get("frames", 0) >= 4 or time.monotonic() > t_end else None
+
+    runner.triggers = [QuitAfterFrames()]
+    summary = runner.run()
+    assert summary["stopped"] == "quit" and summary["inspections"][0]["frames"] >= 4
+    assert rig.link.closed_with == {"neutral": True}
+    assert all(not getattr(c, "is_open", False) for c in rig.cameras)  # every stream closed
