@@ -16,7 +16,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from microinspect.errors import LinkError
-from microinspect.fly.config import TRIGGER_COMMAND, load_fly_config
+from microinspect.fly.config import TRIGGER_COMMAND, build_fly_config, load_fly_config
 from microinspect.fly.readiness import prepare_dry_rig
 from microinspect.fly.runner import ALLOWED_COMMANDS, FlyRunner, MavlinkTrigger
 
@@ -136,3 +136,52 @@ def test_mavlink_trigger_starts_and_stops_a_sweep_with_acks(tmp_path):
     sent = rig.link.sent
     assert sent["COMMAND_ACK"] == 4
     assert all(k.split()[0] in ALLOWED_MESSAGES for k in sent)
+
+
+@pytest.mark.slow
+def test_dry_run_with_recorded_cameras_in_lockstep_with_the_simulated_gimbal(tmp_path):
+    """dry_run.cameras: config — image folders (a recording of the tree scene) as the cameras, stamped on the
+    simulation clock, against the simulator's gimbal over MAVLink."""
+    import cv2
+    import numpy as np
+
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+    from microinspect.sim.env import SimConfig, SimEnv
+
+    env = SimEnv(SimConfig.build(scene="tree"))
+    try:
+        obs = env.reset(0)
+        for d in ("nav", "depth", "ins"):
+            (tmp_path / d).mkdir()
+        n = 0
+        while n < 20:
+            if obs.nav is not None:
+                cv2.imwrite(str(tmp_path / "nav" / f"{n:04d}.png"), cv2.cvtColor(obs.nav.rgb, cv2.COLOR_RGB2BGR))
+                mm = np.nan_to_num(obs.nav.depth_m * 1000.0, nan=0.0, posinf=0.0).clip(0, 65535).astype(np.uint16)
+                cv2.imwrite(str(tmp_path / "depth" / f"{n:04d}.png"), mm)
+                cv2.imwrite(str(tmp_path / "ins" / f"{n:04d}.png"),
+                            cv2.cvtColor(env.render_inspection(), cv2.COLOR_RGB2BGR))
+                n += 1
+            obs = env.step()
+        calib = save_calibration(file_from_model(env.true_model(), "simulator truth"), tmp_path / "calib.yaml")
+    finally:
+        env.close()
+    cam = {"loop": True, "fps": 15}
+    cfg = build_fly_config({
+        "cameras": {"nav": {"kind": "rgbd", "source": str(tmp_path / "nav"), "width": 640, "height": 480, **cam,
+                            "depth": {"source": str(tmp_path / "depth"), "format": "depth_mm", **cam}},
+                    "ins": {"source": str(tmp_path / "ins"), "width": 1280, "height": 720, **cam}},
+        "calibration": str(calib), "record": False, "readiness": {"fps_window_s": 0.2},
+        "dry_run": {"cameras": "config", "max_time_s": 8.0, "settle_s": 0.5}})
+    rig, ready = prepare_dry_rig(cfg)
+    assert ready.ok, ready.table()
+    assert {r.check for r in ready.rows} >= {"nav camera", "nav depth camera", "ins camera", "calibration", "gimbal"}
+    summary = FlyRunner(cfg, rig, tmp_path / "session", auto_start=True, max_inspections=1,
+                        readiness=ready).run()
+    (ins,) = summary["inspections"]
+    assert ins["frames"] > 20 and ins["partitions"] >= 1
+    assert ins["captures"] >= 1  # the recorded frames were segmented, windows pointed at, captures taken
+    sd = summary["shutdown"]
+    assert sd["sim_last_setpoint_neutral"] and sd["sim_primary_control"] == [0, 0]
+    assert set(sd["sim_received"]) <= ALLOWED_MESSAGES
+    assert all(not c.is_open for c in rig.cameras)

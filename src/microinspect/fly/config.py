@@ -47,8 +47,9 @@ def _camera_spec(data: dict, where: str):
         return CameraSpec.model_validate(data)
     except ValidationError as e:
         first = e.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
-        raise ValueError(f"{where}{'.' + loc if loc else ''}: {first['msg']}") from None
+        loc = ".".join(str(x) for x in [where, *first["loc"]] if x != "")
+        msg = first["msg"].removeprefix("Value error, ")
+        raise ValueError(f"{loc}: {msg}" if loc else msg) from None
 
 
 class NavCameraConfig(BaseModel):

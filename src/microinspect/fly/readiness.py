@@ -713,13 +713,21 @@ class LockstepSource:
     def lost_reason(self):
         return getattr(self.inner, "lost_reason", None)
 
+    @property
+    def finished(self) -> bool:
+        return self.sim.env.t_s >= self.sim.max_time_s
+
     def next_nav(self):
+        if self.finished:
+            return None
         frame = self.inner.next_nav()
         if frame is None:
             self.sim.endpoint.step()  # time goes on without frames
             return None
         while self.sim.env.t_s < frame.stamp_s:
-            self.sim.endpoint.step()
+            obs = self.sim.endpoint.step()
+            if obs.terminated:
+                raise RuntimeError("dry run: the simulated drone collided")
         return frame
 
     def capture_inspection(self):
