@@ -451,3 +451,67 @@ def test_real_rig_from_folders_runs_and_closes_every_camera(tmp_path):
     assert summary["stopped"] == "quit" and summary["inspections"][0]["frames"] >= 4
     assert rig.link.closed_with == {"neutral": True}
     assert all(not getattr(c, "is_open", False) for c in rig.cameras)  # every stream closed
+
+
+# --- stereo and checkpoints ---------------------------------------------------------------------------------------
+
+class FakeStereo(FakeStream):
+    def latest(self, max_age_s=None):
+        f = super().latest()
+        f.left, f.right = f.image, f.image.copy()
+        return f
+
+
+def _stereo_doc(tmp_path, model, calib_size):
+    from microinspect.geometry import Intrinsics
+    from microinspect.perception.stereo import StereoCalibration
+
+    w, h = calib_size
+    K = Intrinsics(263.29 * w / 672, 263.29 * w / 672, (w - 1) / 2, (h - 1) / 2, w, h)
+    StereoCalibration(K, K, np.eye(3), np.array([-0.12, 0.0, 0.0]), (w, h)).to_opencv_yaml(tmp_path / "zed.yaml")
+    doc = _rgbd_doc(tmp_path, model)
+    doc["cameras"]["nav"] = {"kind": "stereo", "source": 0, "layout": "side-by-side", "width": 672, "height": 376,
+                             "fps": 15, "stereo_calibration": str(tmp_path / "zed.yaml")}
+    return doc
+
+
+def test_stereo_calibration_of_another_size_is_refused_and_a_matching_one_gives_k_nav(tmp_path):
+    from microinspect.geometry import Intrinsics, KinematicModel, RigidTransform
+
+    model = KinematicModel(Intrinsics.from_hfov(672, 376, 104.0), Intrinsics.from_hfov(1280, 720, 9.1),
+                           RigidTransform(np.eye(3), np.zeros(3)))
+    opener, _ = _opener({"nav": (1280, 720), "ins": (1280, 720)})
+    streams = {}
+
+    def stereo_opener(name, spec, timeout_s):
+        streams[name] = FakeStereo(672, 376, 15.0)
+        return streams[name]
+
+    # Calibrated at HD720 while the camera runs at VGA: refused.
+    cfg = build_fly_config(_stereo_doc(tmp_path / "a", model, (1280, 720)))
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg, camera_opener=opener, stereo_opener=stereo_opener)
+    bad = e.value.readiness.first_failure
+    assert bad.check == "stereo calibration" and "1280x720" in bad.detail and "672x376" in bad.detail
+    assert streams["nav"].closed
+    # Calibrated at VGA: the rectified left eye's intrinsics become K_nav (the gimbal is not there).
+    cfg = build_fly_config(_stereo_doc(tmp_path / "b", model, (672, 376)))
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg, camera_opener=opener, stereo_opener=stereo_opener)
+    rows = {r.check: r for r in e.value.readiness.rows}
+    assert rows["stereo calibration"].ok and "rectified 672x376" in rows["stereo calibration"].detail
+    assert rows["calibration"].ok and "stereo rectification" in rows["calibration"].detail
+    assert e.value.readiness.first_failure.check == "gimbal"
+
+
+def test_missing_checkpoint_is_refused(tmp_path, ideal_model):
+    doc = _rgbd_doc(tmp_path, ideal_model)
+    doc["pipeline"]["detector"] = {"name": "yolo-onnx", "params": {"checkpoint": str(tmp_path / "micro.onnx")}}
+    cfg = build_fly_config(doc)
+    opener, _ = _opener({"nav": (640, 480), "nav depth": (640, 480), "ins": (1280, 720)})
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg, camera_opener=opener)
+    bad = e.value.readiness.first_failure
+    assert bad.check == "detector" and "micro.onnx" in bad.detail and "yolo export" in bad.fix
+    gimbal = next(r for r in e.value.readiness.rows if r.check == "gimbal")
+    assert "not contacted" in gimbal.detail

@@ -1,13 +1,14 @@
 """``microinspect fly --config drone.yaml``: readiness table, sweeps on a trigger, clean shutdown.
 
-Exit status: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after Ctrl-C
-(the shutdown still ran), 1 for another known error.
+Exit status: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after Ctrl-C or
+SIGTERM (the shutdown still ran), 1 for another known error.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 
 import click
@@ -79,7 +80,15 @@ def fly(config_path, dry_run, sets, out_dir, check_only, verbose):
             rig.close(neutral=False)
             raise click.UsageError("no trigger available: enable trigger.key on a terminal or trigger.mavlink")
     runner.triggers = triggers
-    summary = runner.run()
+
+    def _terminate(signum, frame):  # systemd's stop: the same clean shutdown as Ctrl-C
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        summary = runner.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     click.echo(json.dumps({k: summary[k] for k in ("dry_run", "stopped")} | {
         "inspections": len(summary["inspections"]),
         "captures": sum(s["captures"] for s in summary["inspections"]), "shutdown": summary["shutdown"]}))
