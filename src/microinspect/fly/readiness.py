@@ -135,8 +135,9 @@ class Rig:
 
     def close(self, *, neutral: bool = True) -> dict:
         """Gimbal to neutral (if ``neutral``), control released (-3), cameras closed; never raises. Returns what
-        was done (``{"neutral": bool, "released": bool, "cameras_closed": int}``)."""
-        done = {"neutral": False, "released": False, "cameras_closed": 0}
+        was done (``{"neutral": bool, "release_sent": bool, "cameras_closed": int}``, plus the simulated gimbal's
+        end state in a dry run)."""
+        done = {"neutral": False, "release_sent": False, "cameras_closed": 0}
         if self.closed:
             return done
         self.closed = True
@@ -150,7 +151,7 @@ class Rig:
             except Exception as e:  # noqa: BLE001 - closing must finish
                 log.warning("closing %s: %s", type(cam).__name__, e)
         if self.sim is not None:
-            done.update(self.sim.finish(self.link if neutral else None))
+            done.update(self.sim.finish())
         return done
 
 
@@ -167,7 +168,7 @@ def _close_link(link, neutral: bool, pump) -> dict:
         link.close(neutral=neutral)
     except Exception as e:  # noqa: BLE001 - closing must finish
         log.warning("closing the gimbal link: %s", e)
-    return {"neutral": bool(neutral), "released": want}
+    return {"neutral": bool(neutral), "release_sent": want}
 
 
 # --- cameras ----------------------------------------------------------------------------------------------------
@@ -617,7 +618,7 @@ class DrySim:
     def url(self) -> str:
         return f"udpin:127.0.0.1:{self.port}"
 
-    def finish(self, link) -> dict:
+    def finish(self) -> dict:
         """After the link closed: run the simulation ``settle_s`` on to see where the gimbal goes, then close."""
         out = {}
         try:
@@ -694,7 +695,7 @@ def prepare_dry_rig(cfg: FlyConfig, *, camera_opener: Callable | None = None,
             source = LockstepSource(source, sim)
             source.roi_holder = holder
     except BaseException:
-        sim.finish(None)
+        sim.finish()
         raise
     rig = Rig(source=source, link=link, model=model, segmentor=comps["segmentor"], tracker=comps["tracker"],
               detector=comps["detector"], cameras=opened, pump=sim.endpoint.pump, sim=sim)

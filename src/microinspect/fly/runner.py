@@ -199,6 +199,7 @@ class FlyRunner:
         max_inspections: stop after this many inspections (None: until 'q' or Ctrl-C).
         readiness: the readiness table, written to ``readiness.json``.
         idle_sleep_s: how long to wait between polls while idle (wall clock).
+        echo: called with each session event as one line (the command prints them), or None.
     """
 
     def __init__(self, cfg: FlyConfig, rig, out_dir, *, triggers=(), auto_start: bool = False,
