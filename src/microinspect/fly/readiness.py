@@ -77,19 +77,16 @@ class Readiness:
         return next((r for r in self.rows if not r.ok), None)
 
     def table(self) -> str:
-        """The rows as an aligned text table (the fix column only where something failed)."""
-        heads = ("check", "status", "detail", "fix")
-        rows = [(r.check, r.status, r.detail, "" if r.ok else r.fix) for r in self.rows]
-        show_fix = any(r[3] for r in rows)
-        cols = 4 if show_fix else 3
-        width = [max(len(heads[i]), *(len(r[i]) for r in rows)) if rows else len(heads[i]) for i in range(cols)]
-        width[2] = min(width[2], 70) if show_fix else width[2]
-
-        def line(cells):
-            return "  ".join(f"{c:<{width[i]}}" for i, c in enumerate(cells[:cols])).rstrip()
-
-        out = [line(heads), line(tuple("-" * w for w in width))]
-        out += [line(r) for r in rows]
+        """The rows as an aligned text table; a failed row's fix on the line under its detail."""
+        heads = ("check", "status", "detail")
+        w0 = max([len(heads[0])] + [len(r.check) for r in self.rows])
+        w1 = len(heads[1])
+        w2 = max([len(heads[2])] + [len(r.detail) for r in self.rows])
+        out = [f"{heads[0]:<{w0}}  {heads[1]:<{w1}}  {heads[2]}", f"{'-' * w0}  {'-' * w1}  {'-' * min(w2, 80)}"]
+        for r in self.rows:
+            out.append(f"{r.check:<{w0}}  {r.status:<{w1}}  {r.detail}")
+            if not r.ok and r.fix:
+                out.append(f"{'':<{w0}}  {'':<{w1}}  fix: {r.fix}")
         return "\n".join(out)
 
     def to_json(self) -> list[dict]:
@@ -473,7 +470,7 @@ def check_components(ready: Readiness, cfg: FlyConfig, scene=None):
         except (MicroInspectError, OSError, TypeError, ValueError) as e:
             ckpt = params.get("checkpoint")
             ready.add(kind, False, f"{comp.name}{f' ({ckpt})' if ckpt else ''}: {e}",
-                      f"fix pipeline.{kind}.name/params (a .pt exports to ONNX with 'yolo export model=best.pt "
+                      f"check pipeline.{kind}.name and params (a .pt exports to ONNX with 'yolo export model=best.pt "
                       "format=onnx imgsz=640')")
             out[kind] = False
             continue
