@@ -62,6 +62,7 @@ def test_split_is_a_stable_hash_of_seed_and_frame():
     assert 0.17 < np.mean(a) < 0.23
     assert a != [ds.is_val(1, i, 0.2) for i in range(2000)]
     assert not any(ds.is_val(0, i, 0.0) for i in range(200))
+    assert all(ds.is_val(0, i, 1.0) for i in range(200))  # a held-out test set
     # A larger fraction only moves frames into val.
     b = [ds.is_val(0, i, 0.3) for i in range(2000)]
     assert all(y for x, y in zip(a, b, strict=True) if x)
@@ -84,7 +85,7 @@ def test_degrade_is_seeded():
 
 
 @pytest.mark.parametrize("kw, word", [
-    ({"scene": "bush"}, "scene"), ({"frames": 0}, "frames"), ({"val_fraction": 1.0}, "val_fraction"),
+    ({"scene": "bush"}, "scene"), ({"frames": 0}, "frames"), ({"val_fraction": 1.5}, "val_fraction"),
     ({"kinds": ("nav", "rgb")}, "kinds"), ({"imgsz_nav": 500}, "imgsz_nav"), ({"seed": -1}, "seed"),
 ])
 def test_spec_rejects_bad_values(kw, word):

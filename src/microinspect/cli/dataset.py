@@ -15,7 +15,7 @@ import click
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
               help="Output folder (nav/ and ins/ sets with data.yaml each); a re-run resumes it.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Export seed: frame i depends on (seed, i) only.")
-@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of frames in the val split.")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Share of frames in the val split (1: a held-out test set).")
 @click.option("--kind", type=click.Choice(["nav", "ins", "both"]), default="both", show_default=True,
               help="nav: surface segmentation set; ins: micro-target detection set.")
 @click.option("--imgsz-nav", type=int, default=640, show_default=True,

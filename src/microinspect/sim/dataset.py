@@ -640,7 +640,7 @@ class DatasetSpec:
         scene: tree, car or trap.
         frames: frames per set (>= 1).
         seed: the export's seed (>= 0).
-        val_fraction: share of frames in the validation split (0 <= f < 1).
+        val_fraction: share of frames in the validation split (0 <= f <= 1; 1 makes a held-out test set).
         kinds: the sets, a subset of ("nav", "ins").
         imgsz_nav: width of the saved navigation images (640: the camera's; smaller is resized, labels unchanged).
         frames_per_layout: frames that share one scene layout.
@@ -661,8 +661,8 @@ class DatasetSpec:
             raise InputError(f"frames: expected a positive integer, got {self.frames!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise InputError(f"seed: expected a non-negative integer, got {self.seed!r}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise InputError(f"val_fraction: expected 0 <= f < 1, got {self.val_fraction!r}")
+        if not 0.0 <= self.val_fraction <= 1.0:  # 1: a held-out test set, every frame in val
+            raise InputError(f"val_fraction: expected 0 <= f <= 1, got {self.val_fraction!r}")
         kinds = tuple(self.kinds)
         if not kinds or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
             raise InputError(f"kinds: expected a non-empty subset of {KINDS}, got {self.kinds!r}")
