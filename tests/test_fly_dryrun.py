@@ -108,6 +108,7 @@ def test_mavlink_trigger_starts_and_stops_a_sweep_with_acks(tmp_path):
                                                      0, 0, 0, 0, 0, 0)
 
         runner = FlyRunner(cfg, rig, tmp_path / "session", max_inspections=1, readiness=ready, idle_sleep_s=0.005)
+        assert runner.cfg.pipeline.segmentor.name == "color"  # flies (and records) the dry run's pipeline
         runner.triggers = [MavlinkTrigger(rig.link, runner)]
         trigger(1)()  # waiting in the link's socket before the runner starts: starts the first sweep
         rig.source = _TriggeringSource(rig.source, {

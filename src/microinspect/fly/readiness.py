@@ -117,6 +117,7 @@ class Rig:
         cameras: the opened camera streams, closed by :meth:`close`.
         pump: called while the link waits for an answer (the simulator's endpoint in a dry run), else None.
         sim: the dry run's simulator (:class:`DrySim`), else None.
+        config: the configuration the rig was prepared with (a dry run's has ``dry_run.pipeline`` applied).
     """
 
     source: object
@@ -128,6 +129,7 @@ class Rig:
     cameras: list = field(default_factory=list)
     pump: Callable[[], object] | None = None
     sim: object | None = None
+    config: FlyConfig | None = None
     closed: bool = False
 
     def close(self, *, neutral: bool = True) -> dict:
@@ -549,7 +551,7 @@ def prepare_rig(cfg: FlyConfig, *, camera_opener: Callable | None = None, stereo
     source = make_source(nav=nav, ins=ins, depth=stereo, depth_stream=depth_stream, K_nav=model.K_nav, roi_fn=roi)
     source.roi_holder = holder
     rig = Rig(source=source, link=link, model=model, segmentor=comps["segmentor"], tracker=comps["tracker"],
-              detector=comps["detector"], cameras=opened)
+              detector=comps["detector"], cameras=opened, config=cfg)
     return rig, ready
 
 
@@ -695,7 +697,7 @@ def prepare_dry_rig(cfg: FlyConfig, *, camera_opener: Callable | None = None,
         sim.finish()
         raise
     rig = Rig(source=source, link=link, model=model, segmentor=comps["segmentor"], tracker=comps["tracker"],
-              detector=comps["detector"], cameras=opened, pump=sim.endpoint.pump, sim=sim)
+              detector=comps["detector"], cameras=opened, pump=sim.endpoint.pump, sim=sim, config=cfg)
     return rig, ready
 
 

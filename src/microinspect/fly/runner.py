@@ -205,7 +205,7 @@ class FlyRunner:
     def __init__(self, cfg: FlyConfig, rig, out_dir, *, triggers=(), auto_start: bool = False,
                  max_inspections: int | None = None, readiness=None, idle_sleep_s: float = 0.02,
                  echo=None):
-        self.cfg = cfg
+        self.cfg = getattr(rig, "config", None) or cfg  # a dry run flies with its dry_run.pipeline applied
         self.rig = rig
         self.out = Path(out_dir)
         self.triggers = list(triggers)
@@ -244,9 +244,17 @@ class FlyRunner:
         if not self.cfg.record:
             return
         from microinspect.io.bag import BagRecorder
-        from microinspect.pipeline.replay import META_CALIBRATION, META_CONFIG
+        from microinspect.pipeline.replay import (
+            META_CALIBRATION,
+            META_CONFIG,
+            META_SCENE,
+        )
 
         meta = {META_CONFIG: self.cfg.pipeline.model_dump_json(), META_CALIBRATION: json.dumps(self.rig.model.to_dict())}
+        if self.rig.sim is not None:  # the simulated scene's colour range, for a replay's colour segmentor
+            scene = self.rig.sim.env.scene
+            meta[META_SCENE] = json.dumps({"name": scene.name, "hsv_range": scene.hsv_range,
+                                           "depth_range_m": scene.depth_range_m})
         self.recorder = BagRecorder(self.out / "flight.mcap", nav_intrinsics=self.rig.model.K_nav,
                                     ins_intrinsics=self.rig.model.K_ins, custom_data=meta)
 
