@@ -280,10 +280,10 @@ def _fake_rig(model, source):
     return Rig(source=source, link=RecLink(), model=model, segmentor=NoSurface(), tracker=None, detector=None)
 
 
-def _runner(tmp_path, model, source, record=False, **kw):
+def _runner(tmp_path, model, source, record=False, compress=False, **kw):
     cfg = build_fly_config({"cameras": {"nav": {"source": 0, "kind": "rgbd", "depth": {"source": 1}},
                                         "ins": {"source": 2}},
-                            "pipeline": {"feedback": False}, "record": record})
+                            "pipeline": {"feedback": False}, "record": record, "record_compress": compress})
     rig = _fake_rig(model, source)
     ready = Readiness()
     ready.add("test", True, "fake rig")
@@ -312,9 +312,11 @@ def _assert_clean(rig, session: Path, stopped: str):
     return summary, kinds, ins
 
 
-def test_quit_after_a_camera_outage_pauses_and_shuts_down_cleanly(tmp_path, ideal_model):
+@pytest.mark.parametrize("compress", [False, True])
+def test_quit_after_a_camera_outage_pauses_and_shuts_down_cleanly(tmp_path, ideal_model, compress):
     src = ScriptedSource(n_frames=1000, lost=range(5, 9))
-    runner, rig = _runner(tmp_path, ideal_model, src, record=True, auto_start=True, triggers=[QuitAfter(20)])
+    runner, rig = _runner(tmp_path, ideal_model, src, record=True, compress=compress, auto_start=True,
+                          triggers=[QuitAfter(20)])
     summary = runner.run()
     _, kinds, ins = _assert_clean(rig, tmp_path / "session", "quit")
     assert "camera_lost" in kinds and "camera_back" in kinds

@@ -255,8 +255,10 @@ class FlyRunner:
             scene = self.rig.sim.env.scene
             meta[META_SCENE] = json.dumps({"name": scene.name, "hsv_range": scene.hsv_range,
                                            "depth_range_m": scene.depth_range_m})
+        compress = self.cfg.record_compress
         self.recorder = BagRecorder(self.out / "flight.mcap", nav_intrinsics=self.rig.model.K_nav,
-                                    ins_intrinsics=self.rig.model.K_ins, custom_data=meta)
+                                    ins_intrinsics=self.rig.model.K_ins, custom_data=meta, compress=compress,
+                                    ins_compression="png" if compress else None)
 
     def _record(self, frame, out) -> None:
         if self.recorder is None:
