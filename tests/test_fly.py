@@ -333,16 +333,17 @@ def test_quit_after_a_camera_outage_pauses_and_shuts_down_cleanly(tmp_path, idea
     assert "microinspect.config" in bag_metadata(summary["bag"])
 
 
-def test_ctrl_c_shuts_down_cleanly(tmp_path, ideal_model):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_and_sigterm_shut_down_cleanly(tmp_path, ideal_model, signum):
     def interrupt(n):
         if n == 6:
-            signal.raise_signal(signal.SIGINT)
+            signal.raise_signal(signum)
 
     src = ScriptedSource(n_frames=1000, on_frame=interrupt)
     runner, rig = _runner(tmp_path, ideal_model, src, auto_start=True)
-    before = signal.getsignal(signal.SIGINT)
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     summary = runner.run()
-    assert signal.getsignal(signal.SIGINT) is before  # restored after the shutdown
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before  # restored
     _assert_clean(rig, tmp_path / "session", "interrupted")
     assert summary["inspections"][0]["status"] == "interrupted"
 

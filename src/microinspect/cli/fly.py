@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 
 import click
@@ -80,15 +79,7 @@ def fly(config_path, dry_run, sets, out_dir, check_only, verbose):
             rig.close(neutral=False)
             raise click.UsageError("no trigger available: enable trigger.key on a terminal or trigger.mavlink")
     runner.triggers = triggers
-
-    def _terminate(signum, frame):  # systemd's stop: the same clean shutdown as Ctrl-C
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        summary = runner.run()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    summary = runner.run()
     click.echo(json.dumps({k: summary[k] for k in ("dry_run", "stopped")} | {
         "inspections": len(summary["inspections"]),
         "captures": sum(s["captures"] for s in summary["inspections"]), "shutdown": summary["shutdown"]}))

@@ -182,6 +182,11 @@ class _PausableLink:
 
 # --- the runner -------------------------------------------------------------------------------------------------
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+
 def _deg(x) -> float | None:
     return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
 
@@ -415,7 +420,7 @@ class FlyRunner:
             self._step(frame)
 
     def run(self) -> dict:
-        """Run until the inspections are done, 'q', Ctrl-C or an exception; always shut down cleanly.
+        """Run until the inspections are done, 'q', Ctrl-C (or SIGTERM) or an exception; always shut down cleanly.
 
         Returns:
             the session summary (also written to ``summary.json``): ``stopped`` ("done", "quit", "interrupted",
@@ -426,6 +431,9 @@ class FlyRunner:
         """
         self.out.mkdir(parents=True, exist_ok=True)
         error = None
+        in_main = threading.current_thread() is threading.main_thread()
+        # SIGTERM (systemd's stop, a kill) shuts down like Ctrl-C.
+        old_term = signal.signal(signal.SIGTERM, _terminate) if in_main else None
         try:
             self._open_recorder()
             self._event("ready", "waiting for a trigger" if not self.auto_start else "starting (dry run)")
@@ -438,7 +446,11 @@ class FlyRunner:
             error = e
             self._event("error", f"{type(e).__name__}: {e}", logging.ERROR)
         finally:
-            self._shutdown()
+            try:
+                self._shutdown()
+            finally:
+                if old_term is not None:
+                    signal.signal(signal.SIGTERM, old_term)
         if error is not None:
             raise error
         return self.summary()
@@ -446,7 +458,8 @@ class FlyRunner:
     def _shutdown(self) -> None:
         """Write the running inspection, neutral + release the gimbal, close cameras, flush the bag."""
         in_main = threading.current_thread() is threading.main_thread()
-        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None  # a second Ctrl-C must not cut it
+        # A second Ctrl-C (or a SIGTERM) must not cut the shutdown short.
+        old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
         try:
             if self.ex is not None:
                 try:
@@ -463,8 +476,8 @@ class FlyRunner:
                     log.error("closing the bag: %s", e)
             self._write_session()
         finally:
-            if in_main and old is not None:
-                signal.signal(signal.SIGINT, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
 
     def summary(self) -> dict:
         return {
