@@ -23,7 +23,7 @@ ignored by the autopilot, and a ground station "will not show the vehicle as fly
 A camera that stops delivering (its ``lost_reason``) pauses the sweep (event ``camera_lost``; the executor's dwell
 clock stands still) and the sweep resumes when frames return (``camera_back``).
 
-Shutdown, on a normal end, ``q``, Ctrl-C (SIGINT) and an exception alike: the running inspection's folder is
+Shutdown, on a normal end, ``q``, Ctrl-C (SIGINT), SIGTERM and an exception alike: the running inspection's folder is
 written, the gimbal goes to neutral and control is released (-3), the cameras are closed, the bag and the session
 files are flushed.
 """
