@@ -23,9 +23,9 @@ ignored by the autopilot, and a ground station "will not show the vehicle as fly
 A camera that stops delivering (its ``lost_reason``) pauses the sweep (event ``camera_lost``; the executor's dwell
 clock stands still) and the sweep resumes when frames return (``camera_back``).
 
-Shutdown, on a normal end, ``q``, Ctrl-C (SIGINT), SIGTERM and an exception alike: the running inspection's folder is
-written, the gimbal goes to neutral and control is released (-3), the cameras are closed, the bag and the session
-files are flushed.
+Shutdown, on a normal end, ``q``, Ctrl-C (SIGINT), SIGTERM and an exception alike: the running inspection's folder
+is written, the gimbal goes to neutral and control is released (-3), the cameras are closed, the bag and the
+session files are flushed.
 """
 
 from __future__ import annotations
@@ -255,7 +255,8 @@ class FlyRunner:
             META_SCENE,
         )
 
-        meta = {META_CONFIG: self.cfg.pipeline.model_dump_json(), META_CALIBRATION: json.dumps(self.rig.model.to_dict())}
+        meta = {META_CONFIG: self.cfg.pipeline.model_dump_json(),
+                META_CALIBRATION: json.dumps(self.rig.model.to_dict())}
         if self.rig.sim is not None:  # the simulated scene's colour range, for a replay's colour segmentor
             scene = self.rig.sim.env.scene
             meta[META_SCENE] = json.dumps({"name": scene.name, "hsv_range": scene.hsv_range,
