@@ -367,7 +367,7 @@ class FlyRunner:
         elif not reason and self._camera_lost:
             self._event("camera_back", "frames are back" + ("; sweep resumes" if self.running else ""))
             self._camera_lost = None
-            self._resume_pending = True
+            self._resume_pending = self.running  # the sweep's first frame back is stepped as still paused
         self.link.camera_reason = self._camera_lost
 
     def _loop(self) -> None:
