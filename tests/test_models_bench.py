@@ -1,0 +1,78 @@
+"""microinspect bench models: ground truth from label files, detection matching, and the command on stored frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from microinspect.bench import models as bm
+
+DATA = Path(__file__).parent / "data" / "models"  # held-out frames (see test_models_shipped.py)
+needs_checkpoints = pytest.mark.skipif(
+    not (bm.SURFACE_CHECKPOINT.is_file() and bm.TARGETS_CHECKPOINT.is_file()),
+    reason="the shipped checkpoints are not in models/")
+
+
+def test_polygon_mask_and_label_boxes_read_yolo_labels():
+    m = bm.polygon_mask("0 0.25 0.25 0.75 0.25 0.75 0.75 0.25 0.75\n", (40, 80))
+    assert m.shape == (40, 80)
+    ys, xs = np.nonzero(m)
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (20, 60, 10, 30)
+    assert not bm.polygon_mask("", (4, 4)).any()
+    b = bm.label_boxes("3 0.5 0.5 0.25 0.5\n1 0.1 0.1 0.1 0.1\n", (100, 200))
+    np.testing.assert_allclose(b, [[75, 25, 125, 75], [10, 5, 30, 15]])
+    assert bm.label_boxes("", (10, 10)).shape == (0, 4)
+
+
+def test_mask_iou():
+    a = np.zeros((10, 10), bool)
+    a[:5] = True
+    b = np.zeros((10, 10), bool)
+    b[:, :5] = True
+    assert bm.mask_iou(a, b) == pytest.approx(25 / 75)
+    assert bm.mask_iou(None, b) == 0.0
+    assert bm.mask_iou(None, np.zeros((3, 3), bool)) == 1.0
+
+
+def test_match_detections_one_to_one_best_score_first():
+    truth = np.array([[100, 100, 106, 106], [200, 200, 260, 240]], float)
+    # a tiny target found by a box 3 px off (IoU small, centre inside the grown box), a duplicate of it, a miss
+    pred = np.array([[101, 99, 109, 107], [100, 100, 106, 106], [400, 400, 420, 420]], float)
+    tp, nd, nt = bm.match_detections(pred, [0.5, 0.9, 0.8], truth)
+    assert (tp, nd, nt) == (1, 3, 2)  # the duplicate does not count twice; the far box is a false detection
+    # a box covering most of the large target matches by IoU
+    tp, _, _ = bm.match_detections(np.array([[205, 205, 255, 238]], float), [0.5], truth)
+    assert tp == 1
+    # nothing detected / nothing there
+    assert bm.match_detections(np.zeros((0, 4)), [], truth) == (0, 0, 2)
+    assert bm.match_detections(pred, [1, 1, 1], np.zeros((0, 4))) == (0, 3, 0)
+
+
+def test_held_out_sets_reads_a_folder_of_exports(tmp_path):
+    (tmp_path / "tree" / "nav").mkdir(parents=True)
+    (tmp_path / "car" / "ins").mkdir(parents=True)
+    sets = bm.held_out_sets(tmp_path, bm.SCENES, 1, 0, tmp_path / "w")
+    assert sets == {"tree": tmp_path / "tree", "car": tmp_path / "car"}
+    with pytest.raises(Exception, match="expected <scene>/nav"):
+        bm.held_out_sets(tmp_path / "car" / "ins", bm.SCENES, 1, 0, tmp_path / "w")
+
+
+@needs_checkpoints
+def test_bench_models_on_the_stored_frames():
+    res = CliRunner().invoke(bm.cli, ["--data", str(DATA), "--max-frames", "1", "--scenes", "tree,trap"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.strip().splitlines()
+    doc = json.loads(lines[-1])
+    comps = {(r["component"], r["scene"]) for r in doc["segmentation"]}
+    assert comps == {("yolo-onnx", "tree"), ("color", "tree"), ("yolo-onnx", "trap"), ("color", "trap")}
+    assert {r["component"] for r in doc["detection"]} == {"yolo-onnx", "blob"}
+    for r in doc["segmentation"]:
+        assert 0.0 <= r["iou_median"] <= 1.0 and r["ms_median"] > 0
+    for r in doc["detection"]:
+        assert r["targets"] > 0 and 0.0 <= r["precision"] <= 1.0 and 0.0 <= r["recall"] <= 1.0
+    assert doc["config"]["det_input"] == [736, 1280] and doc["config"]["color_depth_gate"] is False
+    assert any(line.startswith("yolo-onnx  all") for line in lines)
