@@ -13,8 +13,15 @@ from microinspect.evaluation import executors as ex
 from microinspect.evaluation.executors import Job, load_rows, run_jobs
 from microinspect.evaluation.results import RunRow, StudyResult
 from microinspect.evaluation.studies import (
-    STUDIES, StudyOptions, evaluate, noise_table, noise_verdicts, recovery_time, register_study,
-    trace_distance_m, write_results_csv,
+    STUDIES,
+    StudyOptions,
+    evaluate,
+    noise_table,
+    noise_verdicts,
+    recovery_time,
+    register_study,
+    trace_distance_m,
+    write_results_csv,
 )
 
 
@@ -236,3 +243,42 @@ def test_capture_recovery_on_synthetic_captures():
     never = capture_recovery([{"stamp_s": 1.0, "true_error_deg": 0.02}, {"stamp_s": 5.0, "true_error_deg": 2.0}], 4.0)
     assert never["recovery_s"] is None
     assert capture_recovery([{"stamp_s": 5.0, "true_error_deg": 0.01}], 4.0)["recovery_s"] == 0.0
+
+
+def test_bias_study_jobs_table_and_verdicts(tmp_path, monkeypatch):
+    """The bias study's variants reach RunSpec, and its table and verdicts follow the rows (fake runs)."""
+    seen = []
+
+    def fake(job):
+        seen.append(job)
+        spec = ex._spec(job)  # the job's run fields must make a valid RunSpec
+        refine = spec.pipeline.refine.enabled
+        biased = spec.zero_offset_deg != (0.0, 0.0)
+        err = 0.05 if refine or not biased else 1.6
+        cov = 0.999 if refine or not biased else 0.96
+        caps = [{"task": i, "true_error_deg": (1.6 if i < 2 and biased else err), "measured_error_deg": err}
+                for i in range(8)]
+        summary = {"footprint_coverage": cov, "captured_coverage": cov - 0.01,
+                   "zero_offset": {"estimated_deg": {"pan_deg": 1.3, "tilt_deg": -1.0}} if refine else {}}
+        return RunRow(job.key, job.study, job.scene, job.seed, job.gps_noise_m, job.feedback, ex._row_params(job),
+                      summary, caps)
+
+    monkeypatch.setattr(ex, "run_job", fake)
+    opts = StudyOptions(tmp_path, scenes=("tree",), seeds=1, progress=False)
+    (res,) = evaluate("bias", opts)
+    labels = [j.label for j in seen]
+    assert labels == ["unbiased", "biased", "biased+refine", "zoom3.7-unbiased", "zoom3.7-biased",
+                      "zoom3.7-biased+refine@12"]
+    zoomed = ex._spec(seen[-1])
+    assert zoomed.ins_hfov_deg == 3.7 and zoomed.register_hfov_deg == 12.0 and zoomed.zero_offset_deg == (1.3, -1.0)
+    by = {t["variant"]: t for t in res.table}
+    assert by["biased"]["true_error_mean_after5_deg"] == pytest.approx(1.6)
+    assert by["biased+refine"]["true_error_mean_after5_deg"] == pytest.approx(0.05)
+    assert by["biased+refine"]["est_pan_deg"] == pytest.approx(1.3)
+    met = {v["name"]: v["met"] for v in res.verdicts}
+    assert met == {"refined pointing error after 5 windows (tree)": True, "footprint coverage restored (tree)": True}
+    # Variants can be picked.
+    seen.clear()
+    evaluate("bias", StudyOptions(tmp_path / "b", scenes=("car",), seeds=1, progress=False,
+                                  extra={"variants": ["biased"]}))
+    assert [j.label for j in seen] == ["biased"]

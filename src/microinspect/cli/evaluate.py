@@ -58,7 +58,7 @@ def format_verdicts(verdicts: list[dict]) -> str:
 
 @click.command("evaluate")
 @click.option("--study", default="noise", show_default=True,
-              help="noise, disturbance, pointing, calibration or all")
+              help="noise, disturbance, pointing, bias, calibration or all")
 @click.option("--scenes", help="comma-separated scenes (default per study: car; pointing: tree,car,trap)")
 @click.option("--seeds", type=int, default=3, show_default=True, help="seeds per configuration")
 @click.option("--sigmas", help="GPS noise sigmas, m, comma-separated (default 0,0.25,0.5,1.0,1.5)")
@@ -72,10 +72,13 @@ def format_verdicts(verdicts: list[dict]) -> str:
 @click.option("--push-duration", "push_duration_s", type=float, default=0.004, show_default=True,
               help="disturbance: how long the paper's push acts, s")
 @click.option("--run-folders", is_flag=True, help="also write every run's folder (captures, overview)")
+@click.option("--variants", help="bias study: comma-separated variants to run (default all; e.g. "
+                                "unbiased,biased,biased+refine)")
+@click.option("--no-zoom", is_flag=True, help="bias study: skip the zoomed (3.7 deg) variants")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/eval", show_default=True)
 def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address, max_time_s, push_start_s,
-             push_duration_s, run_folders, quiet, out_dir):
+             push_duration_s, run_folders, variants, no_zoom, quiet, out_dir):
     """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl."""
     import os
 
@@ -90,7 +93,9 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",")) if scenes else None,
                         seeds=seeds, sigmas=_floats(sigmas, "--sigmas"), feedback=fb, executor=executor,
                         workers=workers, address=address, max_time_s=max_time_s, push_start_s=push_start_s,
-                        push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet)
+                        push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet,
+                        extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
+                               "skip_zoom": no_zoom})
     for res in run_studies(study, opts):
         click.echo(f"\n== {res.name} ==")
         click.echo(format_table(res.table))

@@ -62,8 +62,19 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--record-path", type=click.Path(), help="where to write the recording (default in the run folder)")
 @click.option("--replay", "replay_path", type=click.Path(exists=True),
               help="run the pipeline on a recorded bag instead of the simulator (scene options are ignored)")
+@click.option("--zero-offset", "zero_offset", metavar="PAN,TILT",
+              help="drift of the simulated gimbal's zero reference since calibration, degrees (e.g. 1.3,-1.0)")
+@click.option("--refine/--no-refine", default=None,
+              help="estimate the gimbal's zero-offset online from cross-camera registration and correct the "
+                   "pointing (default: the config's refine.enabled)")
+@click.option("--ins-hfov", "ins_hfov_deg", type=float, default=12.0, show_default=True,
+              help="inspection camera field of view (zoom), degrees")
+@click.option("--register-hfov", "register_hfov_deg", type=float,
+              help="register and estimate the zero-offset at this wider zoom first, then zoom to --ins-hfov "
+                   "(implies --refine)")
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
-        nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path):
+        nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
+        register_hfov_deg):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
     With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth)."""
@@ -74,19 +85,29 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     from microinspect.sim.session import RunSpec, run_inspection
 
     overrides = {"feedback": False} if no_feedback else {}
+    if refine is not None or register_hfov_deg is not None:
+        overrides["refine.enabled"] = bool(refine or register_hfov_deg is not None)
     if replay_path is not None:
         if record_kind is not None:
             raise ConfigError("--record and --replay do not go together: a replay reads a recording")
         _replay(replay_path, config_path, overrides, calibration, out_dir)
         return
     cfg = load_config(config_path, overrides)
-    model = load_calibration(calibration)[0] if calibration else None
+    from microinspect.io.calibration_file import zero_offset_from_file
+
+    model, doc = load_calibration(calibration) if calibration else (None, None)
     if model is None and cfg.calibration:
-        model = load_calibration(cfg.calibration)[0]
+        model, doc = load_calibration(cfg.calibration)
+    start_offset = None
+    if doc is not None and doc.gimbal_zero_offset_deg is not None:
+        z = zero_offset_from_file(doc)
+        start_offset = (z.pan_deg, z.tilt_deg)
     recorder = _recorder(record_kind, record_path, out_dir)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
-                   gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s)
+                   gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
+                   zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
+                   register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset)
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
                                   desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
 
@@ -107,8 +128,18 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     if recorder is not None:
         click.echo(f"recording: {recorder.path}")
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
-                                             "footprint_coverage", "true_error_mean_deg", "micro_targets_found",
-                                             "micro_targets_present")}))
+                                             "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
+                                             "micro_targets_found", "micro_targets_present")}))
+
+
+def _parse_pair(text: str | None, option: str) -> tuple[float, float]:
+    if not text:
+        return (0.0, 0.0)
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{option}: expected two numbers PAN,TILT in degrees (e.g. 1.3,-1.0), got {text!r}") from None
+    return (a, b)
 
 
 def _recorder(kind, path, out_dir):
@@ -140,9 +171,29 @@ def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
         model = load_calibration(cfg.calibration)[0]
     s = replay_bag(bag, out_dir, config=cfg, model=model)
     click.echo(format_replay_summary(s))
+    click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))
     click.echo(f"run folder: {Path(out_dir)}")
     click.echo(json.dumps({k: s[k] for k in ("source", "captures", "windows_planned", "revisits",
                                              "est_error_mean_deg", "same_captures_as_recorded")}))
+
+
+def format_angular_error_table(csv_path: Path, limit: int = 40) -> str:
+    """The automatic angular-error table of a run folder (the paper's metric per capture, no hand annotation)."""
+    import csv
+
+    if not csv_path.exists():
+        return ""
+    with csv_path.open() as f:
+        rows = list(csv.DictReader(f))
+    lines = ["automatic angular error per capture (deg): estimated from the model, measured by registration",
+             f"{'task':>5} {'sweep':>5} {'stamp s':>9} {'estimated':>9} {'measured':>9}  note"]
+    for r in rows[:limit]:
+        note = "" if r["measured_error_deg"] else (r["reason"] or "").replace("no measurement: ", "")[:48]
+        lines.append(f"{r['task']:>5} {r['sweep']:>5} {float(r['stamp_s']):9.3f} {r['est_error_deg'] or '-':>9} "
+                     f"{r['measured_error_deg'] or '-':>9}  {note}")
+    if len(rows) > limit:
+        lines.append(f"... {len(rows) - limit} more in {csv_path}")
+    return "\n".join(lines)
 
 
 def format_replay_summary(s: dict) -> str:
@@ -159,12 +210,43 @@ def format_replay_summary(s: dict) -> str:
         ("windows / failed / revisits", f"{s['windows_planned']} / {s['windows_failed']} / {s['revisits']}"),
         ("partitions / sweeps / track losses", f"{s['partitions']} / {s['sweeps']} / {s['track_losses']}"),
         ("estimated error mean / max", f"{deg(s['est_error_mean_deg'])} / {deg(s['est_error_max_deg'])}"),
+        ("measured error mean / median / max",
+         f"{deg(s['measured_error_mean_deg'])} / {deg(s['measured_error_median_deg'])} / "
+         f"{deg(s['measured_error_max_deg'])} ({s['registered_captures']}/{s['registration_tried']} registered)"),
         ("same captures as recorded", f"{same} ({s['recorded_captures']} recorded)"),
         ("events", ", ".join(f"{k} {v}" for k, v in sorted(s["events"].items())) or "-"),
         ("wall time", f"{s['wall_time_s']:.1f} s"),
     ]
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _measured(s: dict) -> str:
+    reg = s.get("registration") or {}
+    if not reg.get("captures"):
+        return "-"
+    m = s.get("measured_error_mean_deg")
+    med = reg.get("error_median_px")
+    extra = "" if med is None else f", registration error median {med:.3f} nav px vs truth"
+    return (f"{'-' if m is None else f'{m:.3f} deg'} ({reg['measured']}/{reg['captures']} captures measured"
+            f"{extra})")
+
+
+def _zero_offset_text(s: dict) -> str:
+    z = s.get("zero_offset") or {}
+    inj = z.get("injected_deg") or {}
+    parts = []
+    if inj.get("pan") or inj.get("tilt"):
+        parts.append(f"injected {inj['pan']:+.2f}/{inj['tilt']:+.2f} deg")
+    est = z.get("estimated_deg")
+    if est:
+        sd = z.get("sigma_deg") or [float("nan")] * 2
+        parts.append(f"estimated {est['pan_deg']:+.3f}/{est['tilt_deg']:+.3f} deg (sigma {sd[0]:.3f}/{sd[1]:.3f}, "
+                     f"{z.get('accepted')} used, {z.get('rejected')} rejected)")
+    elif z.get("applied_deg"):
+        a = z["applied_deg"]
+        parts.append(f"applied {a['pan_deg']:+.3f}/{a['tilt_deg']:+.3f} deg (from the calibration)")
+    return ", ".join(parts) or "-"
 
 
 def format_summary(s: dict) -> str:
@@ -185,6 +267,8 @@ def format_summary(s: dict) -> str:
         ("partitions / sweeps / track losses", f"{s['partitions']} / {s['sweeps']} / {s['track_losses']}"),
         ("true pointing error mean / max", f"{deg(s['true_error_mean_deg'])} / {deg(s['true_error_max_deg'])}"),
         ("estimated error mean / max", f"{deg(s['est_error_mean_deg'])} / {deg(s['est_error_max_deg'])}"),
+        ("measured error mean (registered)", _measured(s)),
+        ("zero-offset", _zero_offset_text(s)),
         ("micro-targets found / present", f"{s['micro_targets_found']} / {s['micro_targets_present']}"),
         ("false detections", str(s["false_detections"])),
         ("collisions", str(s["collisions"])),

@@ -48,6 +48,8 @@ class Job:
         study_dir: where the traces .npz go (``traces/<key>.npz``); None keeps none.
         run_folder: also write the full run folder (captures, overview) under ``runs/<key>``.
         params: free-form parameters copied into the row (e.g. the calibration label).
+        run: further :class:`~microinspect.sim.session.RunSpec` fields (``zero_offset_deg``, ``ins_hfov_deg``,
+            ``register_hfov_deg``, ``register_captures``).
     """
 
     study: str
@@ -65,6 +67,7 @@ class Job:
     study_dir: str | None = None
     run_folder: bool = False
     params: dict = field(default_factory=dict, hash=False)
+    run: dict = field(default_factory=dict, hash=False)
 
     @property
     def key(self) -> str:
@@ -95,7 +98,7 @@ def _spec(job: Job):
                    for f, fr, s, d in job.disturbances)
     return RunSpec(scene=job.scene, gps_noise_m=float(job.gps_noise_m), seed=int(job.seed), disturbances=pushes,
                    pipeline=cfg, gimbal=job.gimbal, calibration=model, max_time_s=float(job.max_time_s),
-                   sim=dict(job.sim))
+                   sim=dict(job.sim), **{k: (tuple(v) if isinstance(v, list) else v) for k, v in job.run.items()})
 
 
 def _row_params(job: Job) -> dict:
@@ -107,6 +110,8 @@ def _row_params(job: Job) -> dict:
         p["sim"] = job.sim
     if job.pipeline:
         p["pipeline"] = job.pipeline
+    if job.run:
+        p["run"] = {k: _plain(v) for k, v in job.run.items()}
     p.update(job.params)
     return p
 
@@ -132,7 +137,10 @@ def run_job(job: Job) -> RunRow:
         row.summary = result.summary
         row.captures = [
             {"task": int(rec.task), "stamp_s": float(rec.stamp_s), "est_error_deg": _deg(rec.est_error_rad),
-             "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp)}
+             "true_error_deg": _deg(tr.true_error_rad), "sharp": bool(tr.sharp),
+             "measured_error_deg": _deg(rec.measured_error_rad),
+             "registered": None if rec.registration is None else bool(rec.registration.ok),
+             "registration_error_px": _reg_error_px(rec, tr)}
             for rec, tr in zip(result.captures, result.truth)
         ]
         if job.study_dir:
@@ -146,6 +154,15 @@ def run_job(job: Job) -> RunRow:
         row.error = f"seed {job.seed}: {type(e).__name__}: {e}\n" + "".join(tb[-3:])
     row.wall_s = round(time.perf_counter() - wall0, 3)
     return row
+
+
+def _reg_error_px(rec, tr) -> float | None:
+    """Distance (navigation px) between the registered footprint centre and the true one; None without either."""
+    reg = rec.registration
+    if reg is None or not reg.ok:
+        return None
+    d = float(np.linalg.norm(np.asarray(reg.measured_center_uv, float) - np.asarray(tr.true_center_uv, float)))
+    return round(d, 5) if np.isfinite(d) else None
 
 
 def _deg(x) -> float | None:

@@ -30,8 +30,19 @@ from microinspect.evaluation.results import RunRow, StudyResult, jsonable
 log = logging.getLogger("microinspect.evaluate")
 
 __all__ = [
-    "DEFAULT_SIGMAS", "PAPER_PUSH_N", "STUDIES", "StudyOptions", "disturbance_study", "evaluate", "finish_study",
-    "noise_study", "pointing_study", "recovery_time", "register_study", "write_results_csv",
+    "DEFAULT_SIGMAS",
+    "PAPER_PUSH_N",
+    "STUDIES",
+    "StudyOptions",
+    "bias_study",
+    "disturbance_study",
+    "evaluate",
+    "finish_study",
+    "noise_study",
+    "pointing_study",
+    "recovery_time",
+    "register_study",
+    "write_results_csv",
 ]
 
 DEFAULT_SIGMAS = (0.0, 0.25, 0.5, 1.0, 1.5)
@@ -451,33 +462,139 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
 
 # --- pointing -------------------------------------------------------------------------------------------------
 def pointing_study(opts: StudyOptions) -> StudyResult:
-    """The paper's angular error per window and scene: from the estimated footprint and from ground truth."""
+    """The paper's angular error per window and scene: estimated, measured by registration, and true."""
     name = "pointing"
     scenes = opts.scenes or ("tree", "car", "trap")
     sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
     jobs = [Job(name, scene, seed, gps_noise_m=sigma, feedback=True, **opts.job_kw(name))
             for scene in scenes for seed in range(opts.seeds)]
     rows = opts.run(name, jobs)
+    table = [dict(scene=scene, **_pointing_row([r for r in rows if r.ok and r.scene == scene]))
+             for scene in scenes]
+    verdicts = [{"name": f"registration accuracy ({t['scene']})", "goal": "median <= 0.3 nav px",
+                 "value": t["registration_error_median_px"],
+                 "met": None if t["registration_error_median_px"] is None else t["registration_error_median_px"] <= 0.3}
+                for t in table if t["scene"] in ("tree", "car")]
+    result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, seeds=opts.seeds), rows, table,
+                         verdicts, {}, [
+                             "est: the paper's metric on the estimated footprint (what the model predicts); "
+                             "measured: on the footprint found by cross-camera registration (automatic, no hand "
+                             "annotation); true: the true inspection axis against the window's surface point",
+                             "registration error: measured footprint centre against the true one, navigation px; "
+                             "'wrong' counts measurements more than 1 px off"])
+    return finish_study(result, opts.study_dir(name))
+
+
+def _pointing_row(rows: list[RunRow]) -> dict:
+    caps = [c for r in rows for c in r.captures]
+
+    def vals(key):
+        return [c[key] for c in caps if c.get(key) is not None]
+
+    def mean(key):
+        v = vals(key)
+        return float(np.mean(v)) if v else None
+
+    reg = vals("registration_error_px")
+    tried = [c for c in caps if c.get("registered") is not None]
+    return {
+        "captures": len(caps), "windows": len({c["task"] for c in caps}), "runs": len(rows),
+        "est_error_mean_deg": mean("est_error_deg"),
+        "measured_error_mean_deg": mean("measured_error_deg"),
+        "true_error_mean_deg": mean("true_error_deg"),
+        "true_error_max_deg": max(vals("true_error_deg"), default=None),
+        "registered_share": (sum(bool(c["registered"]) for c in tried) / len(tried)) if tried else None,
+        "registration_error_median_px": float(np.median(reg)) if reg else None,
+        "registration_error_p95_px": float(np.percentile(reg, 95)) if reg else None,
+        "registration_wrong": int(sum(v > 1.0 for v in reg)),
+    }
+
+
+#: The paper's observed drift of the gimbal's zero reference between power cycles, as (pan, tilt) degrees.
+PAPER_ZERO_OFFSET_DEG = (1.3, -1.0)
+#: The paper's 10x zoom relative to its 55 mm lens (about 36 deg HFOV): about 3.7 deg.
+PAPER_ZOOM_HFOV_DEG = 3.7
+
+
+def bias_study(opts: StudyOptions) -> StudyResult:
+    """Online zero-offset refinement: an injected 1.3/-1.0 deg drift, with and without refinement, at the rig's
+    12 deg and, registering at 12 deg first, at the paper's 10x zoom (3.7 deg); against the unbiased run."""
+    name = "bias"
+    scenes = opts.scenes or ("tree", "car")
+    sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
+    offset = tuple(opts.extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
+    zoom = float(opts.extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
+    refine_on = {"refine": {"enabled": True}}
+    variants = [  # label, run fields, pipeline overrides
+        ("unbiased", {}, {}),
+        ("biased", {"zero_offset_deg": offset}, {}),
+        ("biased+refine", {"zero_offset_deg": offset}, refine_on),
+    ]
+    if zoom and not opts.extra.get("skip_zoom", False):
+        variants += [
+            (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, {}),
+            (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, {}),
+            (f"zoom{zoom:g}-biased+refine@12", {"ins_hfov_deg": zoom, "zero_offset_deg": offset,
+                                                "register_hfov_deg": 12.0}, refine_on),
+        ]
+    wanted = opts.extra.get("variants")
+    if wanted:
+        variants = [v for v in variants if v[0] in wanted]
+    jobs = [Job(name, scene, seed, gps_noise_m=sigma, feedback=True, label=label, run=run, pipeline=pipe,
+                params={"variant": label}, **opts.job_kw(name))
+            for scene in scenes for label, run, pipe in variants for seed in range(opts.seeds)]
+    rows = opts.run(name, jobs)
     table = []
     for scene in scenes:
-        caps = [c for r in rows if r.ok and r.scene == scene for c in r.captures]
-        est = [c["est_error_deg"] for c in caps if c.get("est_error_deg") is not None]
-        true = [c["true_error_deg"] for c in caps if c.get("true_error_deg") is not None]
-        table.append({"scene": scene, "captures": len(caps), "windows": len({(c["task"]) for c in caps}),
-                      "est_error_mean_deg": float(np.mean(est)) if est else None,
-                      "est_error_max_deg": float(np.max(est)) if est else None,
-                      "true_error_mean_deg": float(np.mean(true)) if true else None,
-                      "true_error_max_deg": float(np.max(true)) if true else None,
-                      "runs": sum(r.ok and r.scene == scene for r in rows)})
-    result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, seeds=opts.seeds), rows, table,
-                         [], {}, ["est: the paper's metric on the estimated footprint (what the pipeline sees); "
-                                  "true: the true inspection axis against the window's surface point"])
+        for label, _, _ in variants:
+            rs = [r for r in rows if r.ok and r.scene == scene and r.params.get("variant") == label]
+            if not rs:
+                continue
+            caps = [c for r in rs for c in r.captures]
+            after5 = [c["true_error_deg"] for r in rs for c in r.captures[5:] if c.get("true_error_deg") is not None]
+            est = [r.summary["zero_offset"].get("estimated_deg") for r in rs]
+            est = [e for e in est if e]
+            table.append({
+                "scene": scene, "variant": label, "runs": len(rs), "captures": len(caps),
+                "true_error_mean_deg": _mean([c.get("true_error_deg") for c in caps]),
+                "true_error_mean_after5_deg": float(np.mean(after5)) if after5 else None,
+                "measured_error_mean_deg": _mean([c.get("measured_error_deg") for c in caps]),
+                "footprint_coverage": _mean([r.summary["footprint_coverage"] for r in rs]),
+                "captured_coverage": _mean([r.summary["captured_coverage"] for r in rs]),
+                "est_pan_deg": _mean([e["pan_deg"] for e in est]), "est_tilt_deg": _mean([e["tilt_deg"] for e in est]),
+            })
+    verdicts = []
+    for scene in scenes:
+        by = {t["variant"]: t for t in table if t["scene"] == scene}
+        if "biased+refine" in by:
+            v = by["biased+refine"]["true_error_mean_after5_deg"]
+            verdicts.append({"name": f"refined pointing error after 5 windows ({scene})", "goal": "<= 0.15 deg",
+                             "value": v, "met": None if v is None else v <= 0.15})
+        if "biased+refine" in by and "unbiased" in by:
+            a, b = by["biased+refine"]["footprint_coverage"], by["unbiased"]["footprint_coverage"]
+            verdicts.append({"name": f"footprint coverage restored ({scene})", "goal": "within 1 point of unbiased",
+                             "value": None if a is None or b is None else round(a - b, 5),
+                             "met": None if a is None or b is None else a >= b - 0.01})
+    result = StudyResult(name, _base_params(opts, scenes=scenes, gps_noise_m=sigma, seeds=opts.seeds,
+                                            zero_offset_deg=list(offset), zoom_hfov_deg=zoom), rows, table,
+                         verdicts, {}, [
+                             "biased: the gimbal's zero reference drifted by zero_offset_deg since calibration; "
+                             "refine: the online estimator corrects it from cross-camera registration",
+                             f"zoom{zoom:g}: the inspection camera at {zoom:g} deg HFOV; '+refine@12' registers and "
+                             "estimates at 12 deg first, then zooms in (scores count the zoomed inspection only)",
+                             "coverage at overlap 0 (the default partition)"])
     return finish_study(result, opts.study_dir(name))
+
+
+def _mean(values) -> float | None:
+    v = [float(x) for x in values if x is not None and np.isfinite(x)]
+    return float(np.mean(v)) if v else None
 
 
 register_study("noise", noise_study)
 register_study("disturbance", disturbance_study)
 register_study("pointing", pointing_study)
+register_study("bias", bias_study)
 
 
 def evaluate(study: str | list[str], opts: StudyOptions) -> list[StudyResult]:

@@ -45,6 +45,25 @@ class TrackingConfig(_Model):
     max_scale_step: float = Field(0.2, gt=0, description="a per-frame scale change above this is a lost track")
 
 
+class RegistrationConfig(_Model):
+    """Cross-camera registration of each capture (where the inspection image really lies in the navigation image)."""
+
+    enabled: bool = Field(True, description="register every capture: the measured footprint centre gives the "
+                                            "paper's angular error automatically, and feeds the bias estimator")
+    method: Literal["ecc", "phase"] = Field("ecc", description="sub-pixel refinement: ECC or phase correlation")
+    sigma_px: float = Field(0.3, gt=0.0, description="standard deviation of a measured centre, navigation pixels")
+
+
+class RefineConfig(_Model):
+    """Online estimation of the gimbal's zero-offset (pan/tilt bias) from the registrations."""
+
+    enabled: bool = Field(False, description="correct the pointing online with the estimated zero-offset")
+    prior_sigma_deg: float = Field(2.0, gt=0.0, description="prior uncertainty of the zero-offset per axis")
+    process_sigma_deg_per_s: float = Field(0.002, ge=0.0, description="random walk of the zero-offset")
+    gate_chi2: float = Field(13.8, gt=0.0, description="Mahalanobis gate (chi-square, 2 dof) for outliers")
+    min_quality: float = Field(0.8, ge=0.0, le=1.0, description="least registration quality accepted")
+
+
 class PipelineConfig(_Model):
     """The whole pipeline configuration."""
 
@@ -57,6 +76,8 @@ class PipelineConfig(_Model):
     partition: PartitionConfig = Field(default_factory=PartitionConfig)
     settle: SettleConfig = Field(default_factory=SettleConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
     feedback: bool = Field(True, description="surface-tracking feedback; false = the paper's open-loop baseline")
     dwell_s: float = Field(2.0, gt=0.0, description="longest time spent on one window (robot clock)")
     depth_range_m: tuple[float, float] = Field((0.2, 19.0), description="valid navigation depth range, metres")

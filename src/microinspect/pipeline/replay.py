@@ -240,6 +240,9 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
     replayed = [(c.task, round(c.stamp_s, 6)) for c in ex.captures]
     est = np.array([c.est_error_rad for c in ex.captures], float)
     est = est[np.isfinite(est)]
+    meas = np.array([c.measured_error_rad for c in ex.captures], float)
+    meas = meas[np.isfinite(meas)]
+    tried = [c for c in ex.captures if c.registration is not None]
     kinds = Counter(e.kind for e in ex.events)
     summary = {
         "source": str(bag), "scene": None if scene is None else scene.name,
@@ -252,6 +255,10 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         "detections": int(sum(len(c.detections) for c in ex.captures)),
         "est_error_mean_deg": _deg(est.mean()) if est.size else None,
         "est_error_max_deg": _deg(est.max()) if est.size else None,
+        "registered_captures": len(meas), "registration_tried": len(tried),
+        "measured_error_mean_deg": _deg(meas.mean()) if meas.size else None,
+        "measured_error_median_deg": _deg(float(np.median(meas))) if meas.size else None,
+        "measured_error_max_deg": _deg(meas.max()) if meas.size else None,
         "finished": ex.done,
         "sweep_time_s": None if t0 is None else round((t1 if t1 is not None else frame.stamp_s) - t0, 3),
         "recorded_captures": len(recorded),
@@ -261,7 +268,57 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
     }
     if out_dir is not None:
         _write_folder(Path(out_dir), summary, ex, first_rgb, path_uv)
+        write_refinement_inputs(Path(out_dir), model, [ex], method="recorded")
     return summary
+
+
+def angular_error_rows(executors) -> list[dict]:
+    """The paper's angular error per capture, automatic: estimated (model) and measured (registration)."""
+    rows = []
+    for e in executors:
+        for c in e.captures:
+            r = c.registration
+            rows.append({
+                "task": c.task, "sweep": c.sweep, "stamp_s": round(float(c.stamp_s), 6),
+                "est_error_deg": _deg(c.est_error_rad),
+                "measured_error_deg": _deg(c.measured_error_rad) if np.isfinite(c.measured_error_rad) else None,
+                "registration_quality": None if r is None or not np.isfinite(r.quality) else round(float(r.quality), 4),
+                "reason": None if r is None else r.reason,
+            })
+    return rows
+
+
+def write_refinement_inputs(out: Path, model: KinematicModel, executors, *, method: str) -> None:
+    """A run folder's ``calibration.yaml`` (the model flown, with the zero-offset it started from),
+    ``measurements.jsonl`` (every registration: what ``microinspect calibrate refine --from DIR`` reads) and
+    ``angular_errors.csv`` (the automatic angular-error table)."""
+    import csv
+
+    from microinspect.io.calibration_file import (
+        file_from_model,
+        save_calibration,
+        with_zero_offset,
+    )
+    from microinspect.pipeline.refinement import measurement_record, write_measurements
+
+    executors = [e for e in executors if e is not None]
+    doc = file_from_model(model, method)
+    first = next((c.zero_offset for e in executors for c in e.captures if c.zero_offset is not None), None)
+    if first is not None:
+        doc = with_zero_offset(doc, first)
+    out.mkdir(parents=True, exist_ok=True)
+    save_calibration(doc, out / "calibration.yaml", force=True)
+    rows = [measurement_record(task=c.task, stamp_s=c.stamp_s, reported_G_R_Gt=c.reported_G_R_Gt,
+                               depth_I_m=c.depth_I_m, sigma_px=e.config.registration.sigma_px,
+                               registration=c.registration)
+            for e in executors for c in e.captures if c.registration is not None and c.reported_G_R_Gt is not None]
+    write_measurements(out / "measurements.jsonl", rows)
+    table = angular_error_rows(executors)
+    with (out / "angular_errors.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["task", "sweep", "stamp_s", "est_error_deg", "measured_error_deg",
+                                          "registration_quality", "reason"])
+        w.writeheader()
+        w.writerows(table)
 
 
 def _write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv) -> None:

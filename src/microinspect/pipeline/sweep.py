@@ -9,6 +9,12 @@ robot's clock; the inspection frame is captured as soon as the gimbal has settle
 dwell early. A window whose capture failed is revisited at the end of the sweep, and the executor keeps a map of
 what its captures covered on the tracked surface, so the next sweep partitions only the gaps left by wobble.
 
+Each capture is registered against the navigation frame of the same instant
+(:mod:`microinspect.perception.registration`): the measured footprint centre against the window centre is the
+paper's angular error, measured automatically. With ``config.refine.enabled`` a recursive estimator
+(:mod:`microinspect.pipeline.refinement`) turns those measurements into the gimbal's zero-offset, and the link's
+correction (:class:`~microinspect.gimbal.correction.CorrectedGimbalLink`) applies it to the following windows.
+
 ``feedback=False`` reproduces the paper's open-loop baseline: one sweep, no tracker, window centres and their angles fixed at
 partition time.
 
@@ -33,15 +39,32 @@ from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.metrics import angle_between, angular_error_rad
 from microinspect.geometry.pointing import GimbalAngles, point_at
 from microinspect.geometry.transforms import gimbal_rotation
+from microinspect.gimbal.correction import CorrectedGimbalLink, ZeroOffset
+from microinspect.perception.detectors import back_project, depth_along_ins_axis
+from microinspect.perception.registration import (
+    Registration,
+    angular_error_from_registration,
+    register_capture,
+)
 from microinspect.pipeline.config import PipelineConfig
 from microinspect.pipeline.protocols import (
-    Detection, GimbalLink, GimbalState, InspectionFrame, MicroDetector, NavFrame, SurfaceMask, SurfaceSegmentor,
+    Detection,
+    GimbalLink,
+    GimbalState,
+    InspectionFrame,
+    MicroDetector,
+    NavFrame,
+    SurfaceMask,
+    SurfaceSegmentor,
     SurfaceTracker,
 )
-from microinspect.perception.detectors import back_project, depth_along_ins_axis
 from microinspect.planning.depth import window_depth
 from microinspect.planning.partition import (
-    Window, partition_complete, partition_fast, visit_order, window_size,
+    Window,
+    partition_complete,
+    partition_fast,
+    visit_order,
+    window_size,
 )
 
 log = logging.getLogger("microinspect.sweep")
@@ -89,6 +112,12 @@ class CaptureRecord:
     est_error_rad: float
     detections: list[Detection]
     image: np.ndarray | None = None
+    depth_I_m: float = math.nan  # the window's range along the inspection axis
+    reported_G_R_Gt: np.ndarray | None = None  # the gimbal's own report, before the zero-offset correction
+    registration: Registration | None = None  # None when registration is off
+    measured_error_rad: float = math.nan  # the paper's metric from the registered footprint centre (NaN: none)
+    zero_offset: ZeroOffset | None = None  # the correction the gimbal was pointed with
+    bias_update: object | None = None  # the estimator's update from this capture (refinement on)
 
 
 @dataclass
@@ -128,6 +157,9 @@ class SweepExecutor:
         link: the gimbal (body-relative commands and states).
         capture: returns the current inspection frame (or None when the camera has none).
         detector: the micro detector, or None.
+        zero_offset: the gimbal's zero-offset known at start (the calibration file's ``gimbal_zero_offset_deg``);
+            with it, or with ``config.refine.enabled``, the link is wrapped in a
+            :class:`~microinspect.gimbal.correction.CorrectedGimbalLink`.
     """
 
     def __init__(
@@ -141,6 +173,7 @@ class SweepExecutor:
         detector: MicroDetector | None = None,
         *,
         keep_images: bool = True,
+        zero_offset: ZeroOffset | None = None,
     ):
         if config.feedback and tracker is None:
             raise InputError("feedback is on but no tracker was given; pass one or set feedback: false")
@@ -148,6 +181,19 @@ class SweepExecutor:
         self.config = config
         self.segmentor = segmentor
         self.tracker = tracker if config.feedback else None
+        self.estimator = None
+        if zero_offset is not None or config.refine.enabled:
+            if not isinstance(link, CorrectedGimbalLink):
+                link = CorrectedGimbalLink(link, zero_offset or ZeroOffset())
+            elif zero_offset is not None:
+                link.set_offset(zero_offset)
+        if config.refine.enabled:
+            from microinspect.pipeline.refinement import BiasEstimator
+
+            r = config.refine
+            self.estimator = BiasEstimator(model, initial=link.offset, prior_sigma_deg=r.prior_sigma_deg,
+                                           process_sigma_deg_per_s=r.process_sigma_deg_per_s,
+                                           gate_chi2=r.gate_chi2, min_quality=r.min_quality)
         self.link = link
         self.capture_fn = capture
         self.detector = detector
@@ -393,15 +439,18 @@ class SweepExecutor:
             self._event(out, "no_inspection_frame", "inspection camera delivered no frame")
             return False
         detections: list[Detection] = []
+        # The window's range along the inspection axis: the plane through the window's target point.
+        p_N = self.model.K_nav.backproject(center, depth)
+        depth_I = float(depth_along_ins_axis(self.model, state.G_R_Gt, p_N))
         if self.detector is not None and self.config.detect:
             detections = self.detector.detect(insp.rgb)
-            if detections:
+            if detections and depth_I > 0:
                 # Each detection back to an approximate 3D position on the surface (N), on the plane through the
                 # window's target point parallel to the inspection image.
-                p_N = self.model.K_nav.backproject(center, depth)
-                depth_I = depth_along_ins_axis(self.model, state.G_R_Gt, p_N)
-                if depth_I > 0:
-                    detections = back_project(detections, self.model, state.G_R_Gt, depth_I)
+                detections = back_project(detections, self.model, state.G_R_Gt, depth_I)
+        offset = self.link.offset if isinstance(self.link, CorrectedGimbalLink) else None
+        reported = state.raw.get("reported_G_R_Gt", state.G_R_Gt) if isinstance(state.raw, dict) else state.G_R_Gt
+        reg, measured, update = self._register(frame, insp, state, center, depth_I, reported, out)
         # The inspection image's corners and principal point, into the navigation image at the window depth.
         fp = self.model.ins_to_nav_at_depth(self._ins_footprint_px, depth, state.G_R_Gt)
         footprint, centre_est = fp[:4], fp[4]
@@ -411,15 +460,52 @@ class SweepExecutor:
             center_uv=tuple(center), depth_m=float(depth), setpoint=angles, G_R_Gt=state.G_R_Gt,
             rate_rad_s=float(np.linalg.norm(state.angular_velocity_rad_s)), footprint_uv=footprint,
             est_error_rad=err, detections=detections, image=insp.rgb if self.keep_images else None,
+            depth_I_m=depth_I, reported_G_R_Gt=np.asarray(reported, dtype=float), registration=reg,
+            measured_error_rad=measured, zero_offset=offset, bias_update=update,
         )
         self.captures.append(rec)
         out.capture = rec
         task.status = "captured"
         self._mark_covered(footprint)
+        meas = "no measurement" if not math.isfinite(measured) else f"measured {math.degrees(measured):.3f} deg"
         self._event(out, "capture", f"window {task.index} captured (attempt {task.attempts}, "
-                                    f"{len(detections)} detections, est. error {math.degrees(err):.3f} deg)")
+                                    f"{len(detections)} detections, est. error {math.degrees(err):.3f} deg, {meas})")
         self._next_task()
         return True
+
+    def _register(self, frame: NavFrame, insp: InspectionFrame, state: GimbalState, center, depth_I: float,
+                  reported, out: StepOutput):
+        """Register one capture; update the zero-offset estimate. (registration, measured error, update)."""
+        rc = self.config.registration
+        if not rc.enabled:
+            return None, math.nan, None
+        if not depth_I > 0:
+            return None, math.nan, None
+        try:
+            reg = register_capture(frame.rgb, insp.rgb, self.model, state.G_R_Gt, depth_I, method=rc.method,
+                                  nav_depth_m=frame.depth_m)
+        except InputError as e:  # e.g. images that do not match the calibration's sizes: say so, keep flying
+            self._event(out, "no_registration", str(e), logging.WARNING)
+            return None, math.nan, None
+        if not reg.ok:
+            return reg, math.nan, None
+        measured = float(angular_error_from_registration(reg, center, self.model.K_nav))
+        update = None
+        if self.estimator is not None:
+            from microinspect.pipeline.refinement import BiasMeasurement
+
+            m = BiasMeasurement(stamp_s=frame.stamp_s, G_R_Gt_reported=np.asarray(reported, dtype=float),
+                                depth_I_m=depth_I, measured_center_uv=np.asarray(reg.measured_center_uv, float),
+                                sigma_px=rc.sigma_px, quality=float(reg.quality), task=self.queue[0].index)
+            update = self.estimator.update(m)
+            if update.accepted:
+                self.link.set_offset(self.estimator.offset)
+                off = self.estimator.offset
+                self._event(out, "zero_offset", f"zero-offset estimate pan {off.pan_deg:+.3f} deg, tilt "
+                                                f"{off.tilt_deg:+.3f} deg ({self.estimator.n_accepted} measurements)")
+            else:
+                self._event(out, "measurement_rejected", f"registration not used: {update.reason}")
+        return reg, measured, update
 
     def _mark_covered(self, footprint_uv: np.ndarray) -> None:
         if self._covered0 is None or not np.all(np.isfinite(footprint_uv)):

@@ -40,7 +40,11 @@ from microinspect.pipeline.config import PipelineConfig
 from microinspect.pipeline.protocols import InspectionFrame
 from microinspect.pipeline.sweep import CaptureRecord, StepOutput, SweepExecutor
 from microinspect.sim.coverage import (
-    CapturedCoverage, FootprintCoverage, nav_ray_hit_W, surface_points_W, true_pointing_error_rad,
+    CapturedCoverage,
+    FootprintCoverage,
+    nav_ray_hit_W,
+    surface_points_W,
+    true_pointing_error_rad,
 )
 from microinspect.sim.env import DisturbanceConfig, SimConfig, SimEnv
 
@@ -63,6 +67,16 @@ class RunSpec:
         exposure_s, blur_px: a capture is sharp when the camera turns less than blur_px inspection pixels within
             exposure_s.
         sim: extra SimConfig fields (e.g. ``{"gimbal": {...}}`` for non-idealities).
+        zero_offset_deg: (pan, tilt) drift of the gimbal's zero reference since calibration (the paper's "up to
+            1.3 deg between power cycles"): injected in the simulated gimbal, unknown to the calibration (with
+            ``calibration=None``, the true model of the power cycle before the drift).
+        ins_hfov_deg: the inspection camera's field of view (zoom) for the inspection.
+        register_hfov_deg: when set, a first sweep at this wider zoom registers captures and estimates the
+            zero-offset (``pipeline.refine`` should be enabled), then the camera zooms to ``ins_hfov_deg`` and the
+            inspection proper starts, with the estimate applied. Coverage and errors score the inspection proper.
+        register_captures: accepted registrations after which the wide-zoom phase ends (or its sweep finishes).
+        calibration_zero_offset_deg: the (pan, tilt) zero-offset the calibration file carries
+            (``gimbal_zero_offset_deg``, e.g. from ``microinspect calibrate refine``), applied from the start.
     """
 
     scene: str = "tree"
@@ -77,12 +91,26 @@ class RunSpec:
     exposure_s: float = 0.01
     blur_px: float = 2.0
     sim: dict = field(default_factory=dict)
+    zero_offset_deg: tuple[float, float] = (0.0, 0.0)
+    ins_hfov_deg: float = 12.0
+    register_hfov_deg: float | None = None
+    register_captures: int = 8
+    calibration_zero_offset_deg: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.gimbal not in ("inproc", "mavlink"):
             raise ConfigError(f"gimbal link: expected 'inproc' or 'mavlink', got {self.gimbal!r}")
         if not self.max_time_s > 0:
             raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+        if len(self.zero_offset_deg) != 2 or not all(abs(float(v)) <= 10 for v in self.zero_offset_deg):
+            raise InputError(f"zero_offset_deg: expected (pan, tilt) of at most 10 deg each, got {self.zero_offset_deg}")
+        for name in ("ins_hfov_deg", "register_hfov_deg"):
+            v = getattr(self, name)
+            if v is not None and not 1.0 <= float(v) <= 90.0:
+                raise InputError(f"{name}: expected 1..90 degrees, got {v}")
+        if self.register_hfov_deg is not None and not self.pipeline.refine.enabled:
+            raise ConfigError("register_hfov_deg needs refinement: set pipeline refine.enabled true "
+                              "(or drop the registration zoom)")
 
 
 @dataclass
@@ -91,6 +119,7 @@ class CaptureTruth:
 
     true_error_rad: float
     rate_rad_s: float
+    true_center_uv: np.ndarray  # (2,) where the true inspection axis meets the scene, in the capture's nav image
     sharp: bool
     visible_points: int
     new_points: int
@@ -108,6 +137,7 @@ class RunResult:
     events: list
     traces: dict = field(default_factory=dict)
     out_dir: Path | None = None
+    model: KinematicModel | None = None  # the kinematic model the pipeline used (at the final zoom)
 
 
 @dataclass(frozen=True, eq=False)
@@ -235,7 +265,10 @@ class _Truth:
         found, false = self._match(rec, gt, depth_I, K_depth)
         if sharp:
             self.found |= set(found)
-        return CaptureTruth(err, rate, sharp, rec_c.n_visible, rec_c.n_new, found, false)
+        hit = self._axis_hit(gt.W_T_I)
+        centre = np.full(2, np.nan) if hit is None else \
+            self.K_nav.project(gt.W_T_N.inverse().apply(hit[None]))[0]
+        return CaptureTruth(err, rate, centre, sharp, rec_c.n_visible, rec_c.n_new, found, false)
 
     def window_target_W(self, window) -> np.ndarray:
         """The surface point a window aims at, in W: the navigation ray through its centre at partition time, at
@@ -369,56 +402,70 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             ``bind`` method, that is called once with a :class:`RecordContext` before the first frame.
     """
     wall0 = time.perf_counter()
+    sim_extra = _sim_overrides(spec)
     sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
-                              nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **spec.sim)
+                              nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **sim_extra)
     env = SimEnv(sim_cfg)
     link = None
     try:
         link = _Link(spec, env)
         obs = link.reset(spec.seed)
-        model = spec.calibration or env.true_model()
+        if spec.calibration is not None:
+            model = spec.calibration
+        else:  # the true model of the power cycle before the zero reference drifted by spec.zero_offset_deg
+            yaw, roll, pitch = env.gimbal_params.zero_offset_rad
+            dp, dt = (math.radians(v) for v in spec.zero_offset_deg)
+            model = env.true_model(zero_offset_rad=(yaw - dp, roll, pitch - dt))
         segmentor, tracker, detector = _make_components(spec, env)
-        truth = _Truth(env, spec)
-        capture_truth: list[CaptureTruth] = []
+        start_offset = None
+        if spec.calibration_zero_offset_deg is not None:
+            from microinspect.gimbal.correction import ZeroOffset
+
+            start_offset = ZeroOffset.from_deg(*spec.calibration_zero_offset_deg)
 
         def capture() -> InspectionFrame:
             return InspectionFrame(env.render_inspection(), env.t_s)
 
-        ex = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector)
+        state = _DriveState()
+        registration = None
+        if spec.register_hfov_deg is not None:
+            # Phase 1: register at the wide zoom until the zero-offset estimate has enough measurements.
+            ex0 = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector,
+                                keep_images=False, zero_offset=start_offset)
+            truth0 = _Truth(env, spec)
+            obs, ct0 = _drive(spec, env, link, ex0, truth0, obs, state, None, progress,
+                              stop=lambda: ex0.estimator.n_accepted >= spec.register_captures)
+            registration = {"hfov_deg": spec.register_hfov_deg, "captures": len(ex0.captures),
+                            "accepted": ex0.estimator.n_accepted, "rejected": ex0.estimator.n_rejected,
+                            "time_s": round(env.t_s, 3), "offset_deg": ex0.link.offset.to_dict(),
+                            "true_error_mean_deg": _deg(_nanmean([c.true_error_rad for c in ct0]))}
+            K = env.set_inspection_hfov(spec.ins_hfov_deg)
+            model = KinematicModel(model.K_nav, K, model.G_T_N, model.Gt_t_G, model.C_T_Gt)
+            pipeline = spec.pipeline.model_copy(update={"refine": spec.pipeline.refine.model_copy(
+                update={"enabled": False})})
+            ex = SweepExecutor(model, pipeline, segmentor, tracker, ex0.link, capture, detector,
+                               zero_offset=ex0.link.offset)
+            ex.registration_phase = ex0
+            if obs.nav is None:
+                obs = link.step()
+        else:
+            ex = SweepExecutor(model, spec.pipeline, segmentor, tracker, link.link, capture, detector,
+                               zero_offset=start_offset)
+        truth = _Truth(env, spec)
         bind = getattr(record, "bind", None)
         if callable(bind):  # a recorder that wants the run's context (the hook's two arguments stay as they are)
-            bind(RecordContext(spec=spec, env=env, executor=ex, link=link.link, model=model))
-        n_partitions = 0
-        tasks: dict = {}
-        collided = False
-        sweep_start = sweep_end = None
-        while not ex.done and env.t_s < spec.max_time_s:
-            if obs.nav is not None:
-                out = ex.step(obs.nav)
-                if ex.partitions > n_partitions:
-                    n_partitions = ex.partitions
-                    truth.on_partition(obs.nav.rgb)
-                    tasks = {t.index: t for t in ex.tasks}
-                    sweep_start = obs.t_s if sweep_start is None else sweep_start
-                truth.on_frame(obs.t_s, tasks.get(out.task).window if out.task in tasks else None)
-                if out.capture is not None:
-                    capture_truth.append(truth.on_capture(out.capture))
-                if record is not None:
-                    record(out, obs)
-                if ex.done:
-                    sweep_end = obs.t_s
-                    break
-            obs = link.step()
-            if obs.collision:
-                collided = True
-                log.warning("collision at t=%.2f s: %s", obs.t_s, obs.info.get("contacts"))
-                break
-            if progress is not None:
-                progress(env.t_s, spec.max_time_s)
+            bind(RecordContext(spec=spec, env=env, executor=ex, link=ex.link, model=model))
+        state.sweep_start = state.sweep_end = None
+        capture_truth: list[CaptureTruth] = []
+        if not state.collided:
+            obs, capture_truth = _drive(spec, env, link, ex, truth, obs, state, record, progress)
         link.close()
         link = None
-        result = _summarise(spec, env, ex, truth, capture_truth, collided, sweep_start, sweep_end,
-                            time.perf_counter() - wall0)
+        result = _summarise(spec, env, ex, truth, capture_truth, state.collided, state.sweep_start,
+                            state.sweep_end, time.perf_counter() - wall0)
+        if registration is not None:
+            result.summary["registration_phase"] = registration
+        result.model = model
         result.traces = truth.traces()
         if out_dir is not None:
             result.out_dir = write_run_folder(out_dir, result, ex, truth)
@@ -427,6 +474,68 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         if link is not None:
             link.close()
         env.close()
+
+
+def _sim_overrides(spec: RunSpec) -> dict:
+    """The SimConfig fields of the spec: ``spec.sim`` plus the injected zero-offset drift and the zoom."""
+    extra = {k: (dict(v) if isinstance(v, dict) else v) for k, v in spec.sim.items()}
+    dp, dt = spec.zero_offset_deg
+    if dp or dt:
+        g = dict(extra.get("gimbal", {}))
+        y, r, p = g.get("zero_offset_deg", (0.0, 0.0, 0.0))
+        g["zero_offset_deg"] = (y + dp, r, p + dt)
+        extra["gimbal"] = g
+    hfov = spec.register_hfov_deg if spec.register_hfov_deg is not None else spec.ins_hfov_deg
+    if hfov != 12.0:
+        rnd = dict(extra.get("render", {}))
+        rnd["ins_hfov_deg"] = hfov
+        extra["render"] = rnd
+    return extra
+
+
+def _nanmean(x) -> float:
+    a = np.asarray(x, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else math.nan
+
+
+@dataclass
+class _DriveState:
+    collided: bool = False
+    sweep_start: float | None = None
+    sweep_end: float | None = None
+
+
+def _drive(spec: RunSpec, env: SimEnv, link: _Link, ex: SweepExecutor, truth: _Truth, obs, state: _DriveState,
+           record, progress, stop: Callable[[], bool] | None = None):
+    """Step the simulator and the executor until the executor is done (or ``stop()``); (last obs, truths)."""
+    capture_truth: list[CaptureTruth] = []
+    n_partitions = 0
+    tasks: dict = {}
+    while not ex.done and env.t_s < spec.max_time_s:
+        if obs.nav is not None:
+            out = ex.step(obs.nav)
+            if ex.partitions > n_partitions:
+                n_partitions = ex.partitions
+                truth.on_partition(obs.nav.rgb)
+                tasks = {t.index: t for t in ex.tasks}
+                state.sweep_start = obs.t_s if state.sweep_start is None else state.sweep_start
+            truth.on_frame(obs.t_s, tasks.get(out.task).window if out.task in tasks else None)
+            if out.capture is not None:
+                capture_truth.append(truth.on_capture(out.capture))
+            if record is not None:
+                record(out, obs)
+            if ex.done or (stop is not None and stop()):
+                state.sweep_end = obs.t_s
+                break
+        obs = link.step()
+        if obs.collision:
+            state.collided = True
+            log.warning("collision at t=%.2f s: %s", obs.t_s, obs.info.get("contacts"))
+            break
+        if progress is not None:
+            progress(env.t_s, spec.max_time_s)
+    return obs, capture_truth
 
 
 def _deg(x) -> float | None:
@@ -463,6 +572,9 @@ def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTrut
         "true_error_max_deg": _deg(finite.max()) if finite.size else None,
         "est_error_mean_deg": _deg(est_f.mean()) if est_f.size else None,
         "est_error_max_deg": _deg(est_f.max()) if est_f.size else None,
+        "true_error_mean_after5_deg": _deg(_nanmean(true_err[5:])) if true_err.size > 5 else None,
+        **_registration_summary(ex, ct),
+        "zero_offset": _zero_offset_summary(spec, ex),
         "micro_targets_present": len(truth.present),
         "micro_targets_found": len(truth.found & truth.present),
         "false_detections": int(sum(c.false_detections for c in ct)),
@@ -473,6 +585,49 @@ def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTrut
         "wall_time_s": round(wall_s, 2),
     }
     return RunResult(summary, ex.captures, ct, ex.events)
+
+
+def _registration_summary(ex: SweepExecutor, ct: list[CaptureTruth]) -> dict:
+    """The automatic angular-error metric and, against ground truth, how accurate the registration was."""
+    regs = [c.registration for c in ex.captures]
+    tried = [r for r in regs if r is not None]
+    ok = [(c, t) for c, t in zip(ex.captures, ct) if c.registration is not None and c.registration.ok]
+    measured = np.array([c.measured_error_rad for c, _ in ok], dtype=float)
+    err_px = np.array([np.linalg.norm(np.asarray(c.registration.measured_center_uv) - t.true_center_uv)
+                       for c, t in ok], dtype=float)
+    err_px = err_px[np.isfinite(err_px)]
+    reasons = Counter(_reason_kind(r.reason) for r in tried if not r.ok)
+    return {
+        "registration": {
+            "captures": len(tried), "measured": len(ok),
+            "share": round(len(ok) / len(tried), 4) if tried else None,
+            "error_median_px": round(float(np.median(err_px)), 4) if err_px.size else None,
+            "error_p95_px": round(float(np.percentile(err_px, 95)), 4) if err_px.size else None,
+            "error_max_px": round(float(err_px.max()), 4) if err_px.size else None,
+            "wrong": int(np.sum(err_px > 1.0)),
+            "no_measurement": dict(reasons),
+        },
+        "measured_error_mean_deg": _deg(measured.mean()) if measured.size else None,
+        "measured_error_median_deg": _deg(float(np.median(measured))) if measured.size else None,
+    }
+
+
+def _reason_kind(reason: str | None) -> str:
+    """'no measurement: texture 0.004 < 0.01 ...' -> 'texture' (the gate that refused, for counting)."""
+    text = (reason or "").split(":", 1)[-1].strip()
+    words = [w for w in text.replace(",", " ").split() if w.isalpha()]
+    return " ".join(words[:3]) or "unknown"
+
+
+def _zero_offset_summary(spec: RunSpec, ex: SweepExecutor) -> dict:
+    est = ex.estimator or getattr(getattr(ex, "registration_phase", None), "estimator", None)
+    link_off = getattr(ex.link, "offset", None)
+    out = {"injected_deg": {"pan": float(spec.zero_offset_deg[0]), "tilt": float(spec.zero_offset_deg[1])},
+           "applied_deg": None if link_off is None else link_off.to_dict(), "refine": est is not None}
+    if est is not None:
+        out.update({"estimated_deg": est.offset.to_dict(), "sigma_deg": [round(float(v), 4) for v in est.sigma_deg],
+                    "accepted": est.n_accepted, "rejected": est.n_rejected})
+    return out
 
 
 def _jsonable(x):
@@ -503,8 +658,17 @@ def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Trut
             "footprint_uv": rec.footprint_uv,
             "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label, "p_N": d.p_N} for d in rec.detections],
             "micro_targets_found": tr.found_targets, "false_detections": tr.false_detections,
+            "depth_I_m": rec.depth_I_m, "measured_error_deg": _deg(rec.measured_error_rad),
+            "registration": _registration_doc(rec.registration),
+            "true_center_uv": tr.true_center_uv,
+            "zero_offset_deg": None if rec.zero_offset is None else rec.zero_offset.to_dict(),
         }
         stem.with_suffix(".json").write_text(json.dumps(doc, default=_jsonable, indent=1))
+    if result.model is not None:
+        from microinspect.pipeline.replay import write_refinement_inputs
+
+        method = "simulator-truth" if result.summary.get("calibration") == "simulator truth" else "given"
+        write_refinement_inputs(out, result.model, [getattr(ex, "registration_phase", None), ex], method=method)
     with (out / "events.jsonl").open("w") as f:
         for e in result.events:
             f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
@@ -513,6 +677,16 @@ def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Trut
     (out / "traces.json").write_text(json.dumps({k: v for k, v in result.traces.items()}, default=_jsonable))
     (out / "summary.json").write_text(json.dumps(result.summary, indent=1, default=_jsonable))
     return out
+
+
+def _registration_doc(reg) -> dict | None:
+    if reg is None:
+        return None
+    return {"ok": reg.ok, "reason": reg.reason, "predicted_center_uv": reg.predicted_center_uv,
+            "measured_center_uv": reg.measured_center_uv if reg.ok else None, "residual_px": reg.residual_px,
+            "quality": None if not np.isfinite(reg.quality) else float(reg.quality),
+            "texture": None if not np.isfinite(reg.texture) else float(reg.texture),
+            "distinctness": None if not np.isfinite(reg.distinctness) else float(reg.distinctness)}
 
 
 def overview_image(ex: SweepExecutor, truth: _Truth, scale: int = 2) -> np.ndarray:
