@@ -50,6 +50,10 @@ def test_dry_run_sweeps_the_tree_end_to_end_and_leaves_the_gimbal_neutral(tmp_pa
     folder = Path(ins["folder"])
     assert len(list((folder / "captures").glob("*.png"))) == ins["captures"]
     assert (folder / "overview.png").is_file() and (folder / "events.jsonl").is_file()
+    # The automatic angular error and the inputs of 'calibrate refine' are in every inspection folder.
+    assert (folder / "angular_errors.csv").is_file() and (folder / "calibration.yaml").is_file()
+    assert ins["registered_captures"] > 0 and ins["measured_error_mean_deg"] < 0.2
+    assert len((folder / "measurements.jsonl").read_text().splitlines()) == ins["captures"]
 
     # Shutdown on the emulator: the last setpoint was neutral, control released (-3 -> nobody), and the
     # simulated gimbal went there.

@@ -230,6 +230,9 @@ class FlyRunner:
         self._resume_pending = False
         self._stamp = 0.0
         self._ins: dict = {}
+        # The gimbal's zero-offset: the calibration file's, then each inspection's online estimate carried to
+        # the next (refine.enabled), so a drift measured once keeps being corrected for the rest of the flight.
+        self.zero_offset = self._calibration_zero_offset()
 
     @property
     def running(self) -> bool:
@@ -281,10 +284,19 @@ class FlyRunner:
                        windows=self.ex.tasks if partitioned else None)
 
     # --- inspections --------------------------------------------------------------------------------------------
+    def _calibration_zero_offset(self):
+        path = self.cfg.calibration_path
+        if self.rig.sim is not None or not path:
+            return None
+        from microinspect.io.calibration_file import load_calibration, zero_offset_from_file
+
+        doc = load_calibration(path)[1]
+        return zero_offset_from_file(doc) if doc.gimbal_zero_offset_deg is not None else None
+
     def _start(self, why: str) -> None:
         r = self.rig
         self.ex = SweepExecutor(r.model, self.cfg.pipeline, r.segmentor, r.tracker, self.link,
-                                r.source.capture_inspection, r.detector)
+                                r.source.capture_inspection, r.detector, zero_offset=self.zero_offset)
         holder = getattr(r.source, "roi_holder", None)
         if holder is not None:
             holder["fn"] = self._surface_roi
@@ -307,7 +319,7 @@ class FlyRunner:
         return (max(0, x0 - gx), max(0, y0 - gy), min(K.width, x1 + gx), min(K.height, y1 + gy))
 
     def _finish(self, status: str) -> None:
-        from microinspect.pipeline.replay import _write_folder
+        from microinspect.pipeline.replay import _write_folder, write_refinement_inputs
 
         ex, ins = self.ex, self._ins
         self.ex = None
@@ -316,6 +328,10 @@ class FlyRunner:
             holder["fn"] = None
         est = np.array([c.est_error_rad for c in ex.captures], float)
         est = est[np.isfinite(est)]
+        meas = np.array([c.measured_error_rad for c in ex.captures], float)
+        meas = meas[np.isfinite(meas)]
+        if ex.estimator is not None and ex.estimator.n_accepted:
+            self.zero_offset = ex.estimator.offset
         kinds = Counter(e.kind for e in ex.events)
         folder = self.out / f"inspection_{ins['index']:03d}"
         summary = {
@@ -328,11 +344,16 @@ class FlyRunner:
             "detections": int(sum(len(c.detections) for c in ex.captures)),
             "est_error_mean_deg": _deg(est.mean()) if est.size else None,
             "est_error_max_deg": _deg(est.max()) if est.size else None,
+            "registered_captures": int(meas.size),
+            "measured_error_mean_deg": _deg(meas.mean()) if meas.size else None,
+            "measured_error_max_deg": _deg(meas.max()) if meas.size else None,
+            "zero_offset_deg": None if self.zero_offset is None else self.zero_offset.to_dict(),
             "finished": ex.done,
             "sweep_time_s": None if ins["t0"] is None else round((ins["t1"] or self._stamp) - ins["t0"], 3),
             "events": dict(kinds), "wall_time_s": round(time.perf_counter() - ins["wall0"], 2),
         }
         _write_folder(folder, summary, ex, ins["first_rgb"], ins["path_uv"])
+        write_refinement_inputs(folder, ex.model, [ex], method="flown")
         summary["folder"] = str(folder)
         self.inspections.append(summary)
         self._event("inspection_end", f"inspection {ins['index']} {status}: {len(ex.captures)} captures, "
