@@ -363,3 +363,18 @@ def test_detector_without_candidates_returns_empty(tmp_path):
     path = det_model(tmp_path, candidates([(80, 100, 8, 4, 0.01)]))
     assert YoloOnnxDetector(checkpoint=path).detect(np.zeros((100, 100, 3), np.uint8)) == []
     assert YoloOnnxDetector(checkpoint=path).model.class_name(0) == "0"  # no names metadata
+
+
+def test_providers_auto_picks_what_the_build_has_and_a_missing_one_is_named():
+    import onnxruntime as ort
+
+    from microinspect.perception.yolo import PREFERRED_PROVIDERS, pick_providers
+
+    auto = pick_providers("auto")
+    have = ort.get_available_providers()
+    assert auto and auto[-1] == "CPUExecutionProvider" and all(p in have for p in auto)
+    assert auto == [p for p in PREFERRED_PROVIDERS if p in have]
+    assert pick_providers(["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    if "TensorrtExecutionProvider" not in have:
+        with pytest.raises(ConfigError, match="onnxruntime-gpu"):
+            pick_providers("TensorrtExecutionProvider")

@@ -285,15 +285,16 @@ class YoloOnnxDetector:
         imgsz: input size for a model with a dynamic input shape.
         max_det: the most detections returned.
         threads: ONNX Runtime intra-op threads (0: its default).
+        providers: ONNX Runtime execution providers ("auto": TensorRT, CUDA, then CPU, as present).
     """
 
     def __init__(self, checkpoint, conf: float = 0.05, iou: float = 0.1, classes=None, imgsz: int = 640,
-                 max_det: int = 300, threads: int = 0):
+                 max_det: int = 300, threads: int = 0, providers="auto"):
         if not 0.0 <= conf < 1.0:
             raise ConfigError(f"detector conf: expected 0 <= conf < 1, got {conf!r}")
         if not 0.0 < iou <= 1.0:
             raise ConfigError(f"detector iou: expected 0 < iou <= 1, got {iou!r}")
-        self.model = yolo.YoloOnnxModel(checkpoint, imgsz=imgsz, threads=threads)
+        self.model = yolo.YoloOnnxModel(checkpoint, imgsz=imgsz, threads=threads, providers=providers)
         self.conf, self.iou, self.max_det = float(conf), float(iou), int(max_det)
         self.class_ids = self.model.class_ids_for(classes)
 

@@ -345,8 +345,29 @@ def _parse_names(meta: dict) -> dict[int, str]:
     return {}
 
 
+#: Execution providers tried in this order by ``providers="auto"``: TensorRT, then CUDA (a Jetson or a GPU with
+#: onnxruntime-gpu), then the CPU, which every onnxruntime build has.
+PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+def pick_providers(providers="auto") -> list[str]:
+    """The execution providers to open a session with: ``"auto"`` gives those of :data:`PREFERRED_PROVIDERS`
+    this onnxruntime build has, in that order; a list is checked against the build's."""
+    import onnxruntime as ort
+
+    have = ort.get_available_providers()
+    if providers == "auto" or providers is None:
+        return [p for p in PREFERRED_PROVIDERS if p in have] or ["CPUExecutionProvider"]
+    want = [providers] if isinstance(providers, str) else list(providers)
+    missing = [p for p in want if p not in have]
+    if missing:
+        raise ConfigError(f"onnxruntime has no {', '.join(missing)} here (it has {', '.join(have)}); install "
+                          "onnxruntime-gpu (CUDA, TensorRT) or use providers: auto")
+    return want
+
+
 class YoloOnnxModel:
-    """A YOLO ONNX checkpoint in an ONNX Runtime session (CPU provider by default).
+    """A YOLO ONNX checkpoint in an ONNX Runtime session (TensorRT, CUDA or CPU: whichever the build has).
 
     The input size comes from the model (its fixed input shape); a model with a dynamic input size is run at
     ``imgsz`` rounded up to the stride. Class names come from the checkpoint's ``names`` metadata (written by the
@@ -356,7 +377,8 @@ class YoloOnnxModel:
         checkpoint: path of the ``.onnx`` file (a runtime parameter; nothing is downloaded).
         imgsz: input size for a model whose input size is dynamic.
         stride: the network stride (32 for YOLO v8/11).
-        providers: ONNX Runtime execution providers, CPU by default.
+        providers: ONNX Runtime execution providers, or "auto" (the default: TensorRT, CUDA, then CPU, as
+            present; :func:`pick_providers`).
         threads: intra-op threads for the session (0 lets ONNX Runtime choose).
 
     Raises:
@@ -364,8 +386,7 @@ class YoloOnnxModel:
         MissingDependencyError: onnxruntime is not installed.
     """
 
-    def __init__(self, checkpoint, *, imgsz: int = 640, stride: int = 32, providers=("CPUExecutionProvider",),
-                 threads: int = 0):
+    def __init__(self, checkpoint, *, imgsz: int = 640, stride: int = 32, providers="auto", threads: int = 0):
         path = Path(checkpoint).expanduser()
         if not path.is_file():
             raise ConfigError(f"YOLO checkpoint not found: '{path}'. Pass the path of an exported .onnx model "
@@ -378,7 +399,7 @@ class YoloOnnxModel:
         opts.intra_op_num_threads = int(threads)
         opts.log_severity_level = 3  # unused-initializer warnings of exported models are noise here
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=pick_providers(providers))
         except Exception as e:  # onnxruntime raises its own exception types for bad files
             raise ConfigError(f"cannot load YOLO checkpoint '{path}' with onnxruntime: {e}") from None
         self.path = path
