@@ -524,16 +524,16 @@ def bias_study(opts: StudyOptions) -> StudyResult:
     sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
     offset = tuple(opts.extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
     zoom = float(opts.extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
-    refine_on = {"refine": {"enabled": True}}
+    refine_on, refine_off = {"refine": {"enabled": True}}, {"refine": {"enabled": False}}
     variants = [  # label, run fields, pipeline overrides
-        ("unbiased", {}, {}),
-        ("biased", {"zero_offset_deg": offset}, {}),
+        ("unbiased", {}, refine_off),
+        ("biased", {"zero_offset_deg": offset}, refine_off),
         ("biased+refine", {"zero_offset_deg": offset}, refine_on),
     ]
     if zoom and not opts.extra.get("skip_zoom", False):
         variants += [
-            (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, {}),
-            (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, {}),
+            (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, refine_off),
+            (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, refine_off),
             (f"zoom{zoom:g}-biased+refine@12", {"ins_hfov_deg": zoom, "zero_offset_deg": offset,
                                                 "register_hfov_deg": 12.0}, refine_on),
         ]

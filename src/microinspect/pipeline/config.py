@@ -57,7 +57,9 @@ class RegistrationConfig(_Model):
 class RefineConfig(_Model):
     """Online estimation of the gimbal's zero-offset (pan/tilt bias) from the registrations."""
 
-    enabled: bool = Field(False, description="correct the pointing online with the estimated zero-offset")
+    # On by default: the zero reference moves at every power cycle, and with no drift the estimate stays within
+    # about 0.03 deg of zero (simulator: tree 0.003 deg, car 0.026 deg), costing nothing measurable.
+    enabled: bool = Field(True, description="correct the pointing online with the estimated zero-offset")
     prior_sigma_deg: float = Field(2.0, gt=0.0, description="prior uncertainty of the zero-offset per axis")
     process_sigma_deg_per_s: float = Field(0.002, ge=0.0, description="random walk of the zero-offset")
     gate_chi2: float = Field(13.8, gt=0.0, description="Mahalanobis gate (chi-square, 2 dof) for outliers")
