@@ -119,6 +119,9 @@ def test_train_spec_validates():
     args = ok.train_args()
     assert args["plots"] is False and args["amp"] is False and args["deterministic"] is True
     assert args["device"] == "cpu" and args["pretrained"] is False
+    # a .pt start must hand its weights to the trainer (pretrained=False would start from random weights)
+    ft = training.TrainSpec(data="d.yaml", task="segment", out="o", model="runs/seg/last.pt")
+    assert ft.train_args()["pretrained"] is True and ft.onnx_shape == (256, 320)
     with pytest.raises(ConfigError, match="task"):
         training.TrainSpec(data="d.yaml", task="classify", out="o")
     with pytest.raises(ConfigError, match="multiples"):

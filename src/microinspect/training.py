@@ -283,9 +283,13 @@ class TrainSpec:
 
     def train_args(self) -> dict:
         """The keyword arguments given to ``YOLO.train`` (the overrides last)."""
-        args = {"data": str(self.data[0]), "epochs": self.epochs, "imgsz": self.imgsz, "batch": self.batch, "seed": self.seed,
-                    "deterministic": True, "workers": self.workers, "device": self.device, "project": str(self.out),
-                    "name": "train", "exist_ok": True, "plots": False, "amp": False, "verbose": True, "pretrained": False}
+        args = {"data": str(self.data[0]), "epochs": self.epochs, "imgsz": self.imgsz, "batch": self.batch,
+                "seed": self.seed, "deterministic": True, "workers": self.workers, "device": self.device,
+                "project": str(self.out), "name": "train", "exist_ok": True, "plots": False, "amp": False,
+                "verbose": True,
+                # a .pt start fine-tunes its weights (the trainer ignores them with pretrained=False); a yaml
+                # start has random weights and nothing to fetch
+                "pretrained": self.model_name.endswith(".pt")}
         args.update(self.overrides)
         return args
 
@@ -709,7 +713,8 @@ def model_card_section(res: TrainResult) -> str:
              + (f", cut into {s.tile[0]}x{s.tile[1]} full-resolution tiles (empty tiles kept: {s.empty_keep:g})"
                 if s.tile else "")
              + f"; trainer seed {s.seed}, deterministic, device {s.device}, workers {s.workers}",
-             f"- model: `{s.model_name}` from scratch (random initial weights); epochs {s.epochs}, imgsz {s.imgsz}, "
+             (f"- model: `{s.model_name}` from scratch (random initial weights)" if not s.model_name.endswith(".pt")
+              else f"- model: fine-tuned from `{s.model_name}`") + f"; epochs {s.epochs}, imgsz {s.imgsz}, "
              f"batch {s.batch}" + (f"; overrides {json.dumps(s.overrides, sort_keys=True)}" if s.overrides else ""),
              (f"- ONNX: static input 1x3x{res.onnx_shape[0]}x{res.onnx_shape[1]}, opset {max(MIN_OPSET, s.opset)}, "
              f"{res.onnx_bytes / 1e6:.2f} MB, sha256 `{res.onnx_sha256}`"),

@@ -41,8 +41,9 @@ SCENES = ("tree", "car", "trap")
 MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
 SURFACE_CHECKPOINT = MODELS_DIR / "yolo11n-seg-surface.onnx"
 TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
-#: The score threshold the shipped detector is run with (the model card's recommendation).
+#: The score thresholds the shipped models are run with (the model card's recommendation).
 DETECTOR_CONF = 0.25
+SEGMENTOR_CONF = 0.27  # the yolo-onnx segmentor's default (the paper's)
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 
@@ -272,7 +273,7 @@ def _scene(name: str):
 
 def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = HELD_OUT_SEED,
                      seg_checkpoint=SURFACE_CHECKPOINT, det_checkpoint=TARGETS_CHECKPOINT,
-                     det_conf: float = DETECTOR_CONF, threads: int = 0, split: str | None = None,
+                     det_conf: float = DETECTOR_CONF, seg_conf: float = SEGMENTOR_CONF, threads: int = 0, split: str | None = None,
                      max_frames: int | None = None, margin_px: float = 4.0, log=None) -> ModelsBenchResult:
     """Run the benchmark (see the module docstring); ``split`` picks a split of ``--data`` (default: val)."""
     from microinspect.perception.detectors import BlobDetector, YoloOnnxDetector
@@ -281,7 +282,7 @@ def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = 
     for p in (seg_checkpoint, det_checkpoint):
         if not Path(p).is_file():
             raise ConfigError(f"checkpoint '{p}' not found (the shipped ones live in models/)")
-    yseg = YoloOnnxSegmentor(seg_checkpoint, threads=threads)
+    yseg = YoloOnnxSegmentor(seg_checkpoint, conf=seg_conf, threads=threads)
     ydet = YoloOnnxDetector(det_checkpoint, conf=det_conf, threads=threads)
     seg_rows, det_rows = [], []
     with tempfile.TemporaryDirectory(prefix="microinspect-bench-models-") as tmp:
@@ -317,7 +318,7 @@ def _pooled(rows: list[DetRow]) -> dict[str, tuple[float, float]]:
 def format_table(res: ModelsBenchResult) -> str:
     c = res.config
     lines = [(f"surface segmentation (IoU against the label masks; yolo-onnx input {c['seg_input'][1]}x"
-             f"{c['seg_input'][0]}, colour segmentor without depth gate)"),
+             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}; colour segmentor without depth gate)"),
              (f"{'component':<11}{'scene':<7}{'frames':>7}{'IoU med':>9}{'IoU p10':>9}{'IoU mean':>10}{'none':>6}"
              f"{'ms/frame':>10}")]
     lines.append("-" * len(lines[-1]))
@@ -350,16 +351,17 @@ def format_table(res: ModelsBenchResult) -> str:
 @click.option("--det-checkpoint", type=click.Path(dir_okay=False, path_type=Path), default=TARGETS_CHECKPOINT,
               show_default=True)
 @click.option("--det-conf", default=DETECTOR_CONF, show_default=True, help="yolo-onnx detector score threshold.")
+@click.option("--seg-conf", default=SEGMENTOR_CONF, show_default=True, help="yolo-onnx segmentor score threshold.")
 @click.option("--threads", default=0, show_default=True, help="ONNX Runtime intra-op threads (0: its default).")
 @click.option("--max-frames", type=int, default=None, help="At most this many frames per set.")
-def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, threads, max_frames):
+def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, seg_conf, threads, max_frames):
     """Shipped YOLO checkpoints vs colour segmentor and blob detector on held-out frames (table + JSON line)."""
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
     bad = [s for s in names if s not in SCENES]
     if bad:
         raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {SCENES}")
     res = run_models_bench(data=data, scenes=names, frames=frames, seed=seed, seg_checkpoint=seg_checkpoint,
-                           det_checkpoint=det_checkpoint, det_conf=det_conf, threads=threads, split=split,
-                           max_frames=max_frames, log=lambda m: click.echo(m, err=True))
+                           det_checkpoint=det_checkpoint, det_conf=det_conf, seg_conf=seg_conf, threads=threads,
+                           split=split, max_frames=max_frames, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(res))
     click.echo(res.to_json())
