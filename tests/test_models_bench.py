@@ -76,3 +76,12 @@ def test_bench_models_on_the_stored_frames():
         assert r["targets"] > 0 and 0.0 <= r["precision"] <= 1.0 and 0.0 <= r["recall"] <= 1.0
     assert doc["config"]["det_input"] == [736, 1280] and doc["config"]["color_depth_gate"] is False
     assert any(line.startswith("yolo-onnx  all") for line in lines)
+
+
+@needs_checkpoints
+def test_detector_conf_sweep_is_monotone_in_detections():
+    rows = bm.detector_conf_sweep([DATA / "trap" / "ins"], bm.TARGETS_CHECKPOINT, [0.5, 0.1, 0.3], split="val")
+    assert [r[0] for r in rows] == [0.1, 0.3, 0.5]
+    dets = [r[3] for r in rows]
+    recalls = [r[2] for r in rows]
+    assert dets == sorted(dets, reverse=True) and recalls == sorted(recalls, reverse=True)

@@ -252,6 +252,33 @@ def bench_detection(set_dir: Path, scene, components: dict, split=None, max_fram
     return [_det_row(k, scene.name, len(imgs), *acc[k], times[k]) for k in components if times[k]]
 
 
+def detector_conf_sweep(set_dirs, checkpoint, thresholds, split=None, max_frames=None, margin_px: float = 4.0,
+                        threads: int = 0) -> list[tuple[float, float, float, int]]:
+    """Precision and recall of the yolo-onnx detector at each score threshold: [(conf, precision, recall, dets)].
+
+    One pass at the lowest threshold, then the detections are filtered per threshold: with greedy NMS a box below
+    the threshold never suppresses a better one, so this equals running at each threshold. For choosing the
+    threshold on a data set's *val* split (not on the held-out frames that report the result).
+    """
+    from microinspect.perception.detectors import YoloOnnxDetector
+
+    th = sorted(float(t) for t in thresholds)
+    det = YoloOnnxDetector(checkpoint, conf=th[0], threads=threads)
+    acc = np.zeros((len(th), 3))
+    for set_dir in set_dirs:
+        for p in _set_images(Path(set_dir), split)[:max_frames]:
+            rgb = _rgb(p)
+            truth = label_boxes(_label(p).read_text() if _label(p).is_file() else "", rgb.shape[:2])
+            dets = det.detect(rgb)
+            b = np.array([d.bbox for d in dets], float).reshape(-1, 4) + 0.5
+            sc = np.array([d.score for d in dets], float)
+            for i, t in enumerate(th):
+                k = sc > t
+                acc[i] += match_detections(b[k], sc[k], truth, margin_px)
+    return [(t, float(a[0] / a[1]) if a[1] else 1.0, float(a[0] / a[2]) if a[2] else 1.0, int(a[1]))
+            for t, a in zip(th, acc, strict=True)]
+
+
 # --- the benchmark ------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
