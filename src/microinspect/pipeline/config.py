@@ -38,6 +38,11 @@ class SettleConfig(_Model):
         1.0, gt=0.0, description="... and the gimbal turns slower than this: at 1 deg/s a 10 ms exposure smears 1 px at 12 deg HFOV"
     )
     hold_s: float = Field(0.0, ge=0.0, description="settled for at least this long before capturing")
+    max_smear_px: float | None = Field(
+        1.0, gt=0.0, description="... and slower than smears this many inspection pixels in one exposure: the rate "
+                                 "tolerance follows the zoom (0.94 deg/s at 12 deg HFOV, 0.29 deg/s at 3.7 deg); "
+                                 "null: rate_tol_deg_s alone")
+    exposure_s: float = Field(0.01, gt=0.0, description="inspection camera exposure time, for max_smear_px")
 
 
 class TrackingConfig(_Model):

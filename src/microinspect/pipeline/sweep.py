@@ -199,6 +199,10 @@ class SweepExecutor:
         self.detector = detector
         self.keep_images = keep_images
         self.size = window_size(model.K_nav, model.K_ins)
+        st = config.settle
+        self._rate_tol_rad_s = math.radians(st.rate_tol_deg_s)
+        if st.max_smear_px is not None:  # at a narrow zoom the same turn rate smears more inspection pixels
+            self._rate_tol_rad_s = min(self._rate_tol_rad_s, st.max_smear_px / model.K_ins.fx / st.exposure_s)
         self._ins_footprint_px = np.array(
             [[-0.5, -0.5], [model.K_ins.width - 0.5, -0.5],
              [model.K_ins.width - 0.5, model.K_ins.height - 0.5], [-0.5, model.K_ins.height - 0.5],
@@ -423,9 +427,7 @@ class SweepExecutor:
         want = gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
         err = float(angle_between(state.G_R_Gt[:, 0], want))
         rate = float(np.linalg.norm(state.angular_velocity_rad_s))
-        ok = err <= math.radians(self.config.settle.angle_tol_deg) and rate <= math.radians(
-            self.config.settle.rate_tol_deg_s
-        )
+        ok = err <= math.radians(self.config.settle.angle_tol_deg) and rate <= self._rate_tol_rad_s
         if not ok:
             self._settled_since = None
             return False
