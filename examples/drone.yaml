@@ -52,4 +52,4 @@ record: true                        # OUT/flight.mcap (replay with 'microinspect
 
 dry_run:                            # --dry-run: simulator gimbal over MAVLink on 127.0.0.1, simulator cameras
   scene: tree
-  cameras: sim
+  cameras: auto                     # auto: the simulator's stereo pair for a stereo nav camera (sim: RGB-D)

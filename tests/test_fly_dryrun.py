@@ -41,6 +41,7 @@ def test_dry_run_sweeps_the_tree_end_to_end_and_leaves_the_gimbal_neutral(tmp_pa
                                                        "detector", "gimbal"]
     assert all(line.split()[1 + (line.split()[0] in ("nav", "ins"))] == "ok" for line in table[2:])
     assert "control granted" in table[-1]
+    assert "stereo pair" in table[2]  # the example's stereo navigation camera: the simulator's pair + StereoDepth
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["dry_run"] and summary["stopped"] == "done"
@@ -97,7 +98,7 @@ class _TriggeringSource:
 
 @pytest.mark.slow
 def test_mavlink_trigger_starts_and_stops_a_sweep_with_acks(tmp_path):
-    cfg = load_fly_config(EXAMPLE, {"record": False, "dry_run.settle_s": 0.2})
+    cfg = load_fly_config(EXAMPLE, {"record": False, "dry_run.settle_s": 0.2, "dry_run.cameras": "sim"})
     rig, ready = prepare_dry_rig(cfg)
     gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{rig.sim.port}", source_system=255, source_component=190,
                                      dialect="common")

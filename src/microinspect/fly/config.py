@@ -173,8 +173,11 @@ class DryRunConfig(_Model):
     configured video files with cameras: config); a sweep starts by itself."""
 
     scene: str = Field("tree", description="simulated scene: tree, car or trap")
-    cameras: Literal["sim", "config"] = Field("sim", description="'sim': the simulator renders both cameras; "
-                                                                 "'config': the configured cameras (video files)")
+    cameras: Literal["auto", "sim", "sim-stereo", "config"] = Field(
+        "auto", description="'sim': the simulator renders both cameras (RGB-D navigation camera); 'sim-stereo': "
+                            "its stereo pair (ZED 2 at VGA) with the stereo depth a stereo drone computes; 'auto': "
+                            "sim-stereo when cameras.nav.kind is stereo, else sim; 'config': the configured "
+                            "cameras (video files)")
     seed: int = Field(0, description="simulator seed")
     max_time_s: float = Field(120.0, gt=0, description="simulated seconds after which the dry run stops")
     settle_s: float = Field(1.0, ge=0, description="simulated seconds run after shutdown to watch the gimbal "

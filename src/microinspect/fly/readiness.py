@@ -595,6 +595,28 @@ class SimFrameSource:
         return None
 
 
+class SimStereoFrameSource(SimFrameSource):
+    """The dry run of a stereo drone: the simulator's stereo pair (left eye at the navigation camera's pose) and
+    :class:`~microinspect.perception.stereo.StereoDepth` on the surface box, as a real stereo camera would give."""
+
+    def __init__(self, sim: DrySim):
+        from microinspect.perception.stereo import StereoDepth
+
+        super().__init__(sim)
+        self.depth = StereoDepth(sim.env.stereo_calibration())
+        self.roi_holder, self._roi = _roi_fn_holder()
+
+    def next_nav(self):
+        from microinspect.pipeline.protocols import NavFrame
+
+        frame = super().next_nav()
+        if frame is None:
+            return None
+        st = self.sim.env.render_stereo()
+        depth = self.depth.compute(st.left_rgb, st.right_rgb, roi=self._roi())
+        return NavFrame(rgb=st.left_rgb, depth_m=depth, stamp_s=frame.stamp_s, seq=frame.seq)
+
+
 class DrySim:
     """The dry run's simulator: the environment, its MAVLink endpoint on 127.0.0.1, and the shutdown check."""
 
@@ -604,7 +626,7 @@ class DrySim:
         from microinspect.sim.session import _free_udp_port
 
         d = cfg.dry_run
-        render = {} if d.cameras == "sim" else {"render": {"nav": False}}
+        render = {"render": {"nav": False}} if d.cameras == "config" else {}
         self.env = SimEnv(SimConfig.build(scene=d.scene, seed=d.seed, **render))
         self.port = _free_udp_port()
         self.endpoint = SimMavlinkEndpoint(self.env, f"udpout:127.0.0.1:{self.port}")
@@ -659,15 +681,26 @@ def prepare_dry_rig(cfg: FlyConfig, *, camera_opener: Callable | None = None,
     try:
         scene = sim.env.scene
         opened: list = []
-        if cfg.dry_run.cameras == "sim":
-            K_nav, K_ins = sim.env.K_nav, sim.env.K_ins
-            ready.add("nav camera", True, f"simulator render {K_nav.width}x{K_nav.height} (dry run, scene "
+        mode = cfg.dry_run.cameras
+        if mode == "auto":
+            mode = "sim-stereo" if cfg.cameras.nav.kind == "stereo" else "sim"
+        if mode in ("sim", "sim-stereo"):
+            model = sim.env.true_model()
+            if mode == "sim-stereo":
+                source = SimStereoFrameSource(sim)
+                # The left eye sits at the RGB-D camera's optical frame: the same extrinsics, the eye's intrinsics.
+                model = KinematicModel(source.depth.rectified_intrinsics, model.K_ins, model.G_T_N, model.Gt_t_G,
+                                       model.C_T_Gt)
+                what = "stereo pair, depth by StereoDepth on the surface box"
+            else:
+                source = SimFrameSource(sim)
+                what = "RGB-D"
+            K_nav, K_ins = model.K_nav, model.K_ins
+            ready.add("nav camera", True, f"simulator render {K_nav.width}x{K_nav.height} {what} (dry run, scene "
                                           f"{cfg.dry_run.scene})")
             ready.add("ins camera", True, f"simulator render {K_ins.width}x{K_ins.height} (dry run)")
-            model = sim.env.true_model()
             ready.add("calibration", True, "simulator's true calibration (dry run)"
                       + (f"; {Path(cfg.calibration_path).name} not used" if cfg.calibration_path else ""))
-            source = SimFrameSource(sim)
             stereo = depth_stream = nav = ins = None
             opened = []
         else:
