@@ -15,7 +15,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -284,13 +283,8 @@ def build_fly_config(data: dict, overrides: dict[str, Any] | None = None, source
 
 def load_fly_config(path, overrides: dict[str, Any] | None = None) -> FlyConfig:
     """Load a drone YAML file (paths in it relative to it) and apply dotted overrides."""
+    from microinspect.io.config import read_yaml_mapping
+
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"drone config file not found: {p}")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{p}: expected a mapping of configuration fields")
+    data = read_yaml_mapping(p, "drone config file")
     return build_fly_config(data, overrides, str(p), p.resolve().parent)

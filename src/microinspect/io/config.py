@@ -51,17 +51,24 @@ def load_config(path=None, overrides: dict[str, Any] | None = None) -> PipelineC
     data: dict = {}
     source = "defaults"
     if path is not None:
-        p = Path(path)
-        source = str(p)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{p}: expected a mapping of configuration fields")
+        source = str(path)
+        data = read_yaml_mapping(path, "config file")
     return build_config(data, overrides, source)
+
+
+def read_yaml_mapping(path, what: str = "config file") -> dict:
+    """The mapping a YAML configuration file holds; ConfigError naming the file for a missing file, invalid YAML
+    or a document that is not a mapping."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping of configuration fields")
+    return data
 
 
 def dump_config(cfg: PipelineConfig) -> str:
