@@ -55,6 +55,29 @@ def test_online_refinement_corrects_the_drift_and_refine_saves_it(tmp_path, caps
     assert "zero-offset" in capsys.readouterr().out
 
 
+def test_a_refined_flight_replays_to_the_same_captures(tmp_path):
+    """The bag holds the gimbal's own reports, not the corrected ones: a replay applies its own correction and
+    reaches the same captures and the same estimate."""
+    from microinspect.pipeline.replay import BagRunRecorder, replay_bag
+
+    rec = BagRunRecorder(tmp_path / "flight.mcap")
+    try:
+        res = run_inspection(RunSpec(scene="tree", zero_offset_deg=DRIFT_DEG, max_time_s=6.0,
+                                     pipeline=PipelineConfig(max_sweeps=1)), tmp_path / "live", record=rec)
+    finally:
+        rec.close()
+    assert res.summary["zero_offset"]["accepted"] >= 3
+    s = replay_bag(tmp_path / "flight.mcap", tmp_path / "replay")
+    assert s["same_captures_as_recorded"] and s["captures"] == len(res.captures)
+    measured = [c.measured_error_rad for c in res.captures]
+    with (tmp_path / "replay" / "angular_errors.csv").open() as f:
+        import csv
+
+        replayed = [r["measured_error_deg"] for r in csv.DictReader(f)]
+    assert [None if not np.isfinite(m) else round(float(np.degrees(m)), 4) for m in measured] == \
+        [None if not r else float(r) for r in replayed]
+
+
 def test_register_wide_then_zoom_in_carries_the_estimate():
     cfg = PipelineConfig.model_validate({"refine": {"enabled": True}, "max_sweeps": 1})
     r = run_inspection(RunSpec(scene="tree", zero_offset_deg=DRIFT_DEG, pipeline=cfg, ins_hfov_deg=6.0,
@@ -79,12 +102,14 @@ def test_replayed_bag_gives_the_automatic_angular_error_table_and_refines(tmp_pa
     live = tmp_path / "live"
     rec = BagRunRecorder(live / "flight.mcap")
     try:
-        res = run_inspection(RunSpec(scene="tree", zero_offset_deg=DRIFT_DEG, max_time_s=12.0,
-                                     pipeline=PipelineConfig(max_sweeps=1)), live, record=rec)
+        # Flown without online refinement, so that every capture carries the drift for the replay to measure.
+        cfg = PipelineConfig.model_validate({"max_sweeps": 1, "refine": {"enabled": False}})
+        res = run_inspection(RunSpec(scene="tree", zero_offset_deg=DRIFT_DEG, max_time_s=12.0, pipeline=cfg), live,
+                             record=rec)
     finally:
         rec.close()
     s = replay_bag(live / "flight.mcap", tmp_path / "replay")
-    assert s["registered_captures"] >= 5
+    assert s["same_captures_as_recorded"] and s["registered_captures"] >= 5
     with (tmp_path / "replay" / "angular_errors.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == s["captures"] == len(res.captures)

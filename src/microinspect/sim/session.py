@@ -454,7 +454,9 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         truth = _Truth(env, spec)
         bind = getattr(record, "bind", None)
         if callable(bind):  # a recorder that wants the run's context (the hook's two arguments stay as they are)
-            bind(RecordContext(spec=spec, env=env, executor=ex, link=ex.link, model=model))
+            # The gimbal as it reported itself (not through the zero-offset correction): a replay applies its own.
+            raw_link = getattr(ex.link, "inner", ex.link)
+            bind(RecordContext(spec=spec, env=env, executor=ex, link=raw_link, model=model))
         state.sweep_start = state.sweep_end = None
         capture_truth: list[CaptureTruth] = []
         if not state.collided:
