@@ -41,3 +41,11 @@ def test_open_loop_run_and_cli(tmp_path, capsys):
 def test_bad_disturbance_is_a_one_line_error(tmp_path, capsys):
     assert main(["run", "--disturbance", "1,2", "--out", str(tmp_path / "x")]) == 1
     assert "--disturbance" in capsys.readouterr().err
+
+
+def test_yolo_backends_without_checkpoint_name_the_shipped_one_and_the_fix(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MICROINSPECT_MODELS", str(tmp_path / "empty"))
+    rc = main(["run", "--scene", "tree", "--segmentor", "yolo-onnx", "--max-time", "2", "--quiet",
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "yolo11n-seg-surface.onnx" in err and "MICROINSPECT_MODELS" in err

@@ -72,9 +72,15 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--register-hfov", "register_hfov_deg", type=float,
               help="register and estimate the zero-offset at this wider zoom first, then zoom to --ins-hfov "
                    "(implies --refine)")
+@click.option("--segmentor", "segmentor_name", help="surface segmentor backend (color, yolo-onnx, ultralytics); "
+              "yolo-onnx without --segmentor-checkpoint uses the shipped models/yolo11n-seg-surface.onnx")
+@click.option("--segmentor-checkpoint", type=click.Path(dir_okay=False), help="the segmentor's checkpoint")
+@click.option("--detector", "detector_name", help="micro detector backend (blob, yolo-onnx); yolo-onnx without "
+              "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
+@click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
         nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
-        register_hfov_deg):
+        register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
     With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth)."""
@@ -87,12 +93,13 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     overrides = {"feedback": False} if no_feedback else {}
     if refine is not None or register_hfov_deg is not None:
         overrides["refine.enabled"] = bool(refine or register_hfov_deg is not None)
+    components = {"segmentor": (segmentor_name, segmentor_checkpoint), "detector": (detector_name, detector_checkpoint)}
     if replay_path is not None:
         if record_kind is not None:
             raise ConfigError("--record and --replay do not go together: a replay reads a recording")
         _replay(replay_path, config_path, overrides, calibration, out_dir)
         return
-    cfg = load_config(config_path, overrides)
+    cfg = _with_components(load_config(config_path, overrides), components)
     from microinspect.io.calibration_file import zero_offset_from_file
 
     model, doc = load_calibration(calibration) if calibration else (None, None)
@@ -130,6 +137,21 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
                                              "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
                                              "micro_targets_found", "micro_targets_present")}))
+
+
+def _with_components(cfg, components: dict):
+    """``--segmentor/--detector NAME`` replace the configured backend whole (its parameters belong to it);
+    a checkpoint option alone sets the configured backend's checkpoint."""
+    from microinspect.pipeline.config import ComponentConfig
+
+    update = {}
+    for kind, (name, ckpt) in components.items():
+        if name is not None:
+            update[kind] = ComponentConfig(name=name, params={"checkpoint": ckpt} if ckpt else {})
+        elif ckpt is not None:
+            old = getattr(cfg, kind)
+            update[kind] = ComponentConfig(name=old.name, params={**old.params, "checkpoint": ckpt})
+    return cfg.model_copy(update=update) if update else cfg
 
 
 def _parse_pair(text: str | None, option: str) -> tuple[float, float]:

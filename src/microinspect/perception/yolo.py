@@ -345,6 +345,37 @@ def _parse_names(meta: dict) -> dict[int, str]:
     return {}
 
 
+#: The checkpoints shipped in the repository's ``models/`` folder (see models/MODEL_CARD.md), per component kind,
+#: with the parameters the model card recommends for them.
+SHIPPED_CHECKPOINTS = {
+    "segmentor": ("yolo11n-seg-surface.onnx", {"conf": 0.15}),
+    "detector": ("yolo11n-microtargets.onnx", {"conf": 0.25}),
+}
+
+
+def shipped_checkpoint(kind: str) -> tuple[Path, dict]:
+    """The shipped checkpoint for ``kind`` ("segmentor" or "detector") and its recommended parameters.
+
+    Looked up in ``$MICROINSPECT_MODELS`` when set, else in the repository's ``models/`` folder (a source checkout
+    or an editable install).
+
+    Raises:
+        ConfigError: an unknown kind, or the file is not there (with where it was looked for).
+    """
+    import os
+
+    if kind not in SHIPPED_CHECKPOINTS:
+        raise ConfigError(f"no shipped checkpoint for {kind!r}; expected one of {', '.join(SHIPPED_CHECKPOINTS)}")
+    name, params = SHIPPED_CHECKPOINTS[kind]
+    env = os.environ.get("MICROINSPECT_MODELS")
+    folder = Path(env) if env else Path(__file__).resolve().parents[3] / "models"
+    path = folder / name
+    if not path.is_file():
+        raise ConfigError(f"the shipped {kind} checkpoint {name} is not in {folder}: give a checkpoint explicitly "
+                          "(params: {checkpoint: PATH}) or set MICROINSPECT_MODELS to the folder holding it")
+    return path, dict(params)
+
+
 #: Execution providers tried in this order by ``providers="auto"``: TensorRT, then CUDA (a Jetson or a GPU with
 #: onnxruntime-gpu), then the CPU, which every onnxruntime build has.
 PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")

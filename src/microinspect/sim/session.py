@@ -315,10 +315,21 @@ class _Truth:
         return sorted(set(found)), false
 
 
+def _with_shipped(component, kind: str) -> dict:
+    """The component's parameters; a ``yolo-onnx`` backend without a checkpoint gets the shipped one (models/)."""
+    params = dict(component.params)
+    if component.name == "yolo-onnx" and "checkpoint" not in params:
+        from microinspect.perception.yolo import shipped_checkpoint
+
+        path, recommended = shipped_checkpoint(kind)
+        params = {**recommended, **params, "checkpoint": str(path)}
+    return params
+
+
 def _make_components(spec: RunSpec, env: SimEnv):
     cfg = spec.pipeline
     scene = env.scene
-    seg_params = dict(cfg.segmentor.params)
+    seg_params = _with_shipped(cfg.segmentor, "segmentor")
     if cfg.segmentor.name == "color":
         seg_params.setdefault("hsv_range", scene.hsv_range)
         seg_params.setdefault("depth_range_m", scene.depth_range_m)
@@ -332,7 +343,7 @@ def _make_components(spec: RunSpec, env: SimEnv):
             # The blob detector's settings tuned for each simulated scene, gated on the scene's surface colour.
             detector = BlobDetector.from_scene(scene, **cfg.detector.params)
         else:
-            detector = registry.create("detector", cfg.detector.name, **cfg.detector.params)
+            detector = registry.create("detector", cfg.detector.name, **_with_shipped(cfg.detector, "detector"))
     return segmentor, tracker, detector
 
 
