@@ -42,8 +42,8 @@ MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
 SURFACE_CHECKPOINT = MODELS_DIR / "yolo11n-seg-surface.onnx"
 TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
 #: The score thresholds the shipped models are run with (the model card's recommendation).
-DETECTOR_CONF = 0.25
-SEGMENTOR_CONF = 0.27  # the yolo-onnx segmentor's default (the paper's)
+DETECTOR_CONF = 0.35  # maximises F1 on the training data's val split (detector_conf_sweep)
+SEGMENTOR_CONF = 0.15  # chosen on the training data's val split (the backend's default is the paper's 0.27)
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 
