@@ -35,15 +35,19 @@ import cv2
 import numpy as np
 
 from microinspect.errors import ConfigError
+from microinspect.perception.yolo import SHIPPED_CHECKPOINTS
 
 SCENES = ("tree", "car", "trap")
 #: The repository's models/ folder (the shipped checkpoints and their model card).
 MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
 SURFACE_CHECKPOINT = MODELS_DIR / "yolo11n-seg-surface.onnx"
 TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
-#: The score thresholds the shipped models are run with (the model card's recommendation).
-DETECTOR_CONF = 0.35  # maximises F1 on the training data's val split (detector_conf_sweep)
-SEGMENTOR_CONF = 0.15  # chosen on the training data's val split (the backend's default is the paper's 0.27)
+#: The score thresholds the shipped models are run with: the model card's recommendation, as ``microinspect run``
+#: uses them (:data:`microinspect.perception.yolo.SHIPPED_CHECKPOINTS`). The detector's 0.35 maximises F1 on the
+#: training data's val split (:func:`detector_conf_sweep`); the segmentor's 0.15 keeps the surface in val frames
+#: where the paper's 0.27 finds none.
+DETECTOR_CONF = float(SHIPPED_CHECKPOINTS["detector"][1]["conf"])
+SEGMENTOR_CONF = float(SHIPPED_CHECKPOINTS["segmentor"][1]["conf"])
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 

@@ -349,7 +349,7 @@ def _parse_names(meta: dict) -> dict[int, str]:
 #: with the parameters the model card recommends for them.
 SHIPPED_CHECKPOINTS = {
     "segmentor": ("yolo11n-seg-surface.onnx", {"conf": 0.15}),
-    "detector": ("yolo11n-microtargets.onnx", {"conf": 0.25}),
+    "detector": ("yolo11n-microtargets.onnx", {"conf": 0.35}),
 }
 
 
