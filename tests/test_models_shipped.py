@@ -26,9 +26,9 @@ needs_checkpoints = pytest.mark.skipif(
 
 #: Tolerances: the surface mask against the label polygons; per frame, the share of labelled targets matched by a
 #: detection (the issue's recall goal) and the detections that match nothing (at least 1 allowed, else 20 %).
-#: The surface floor is a regression check set below what the shipped checkpoint reaches on these frames (0.82,
-#: 0.81, 0.92 for car, trap, tree): the issue's goal (IoU 0.85 here, median 0.9 on held-out frames) is NOT met by
-#: the checkpoint trained on this machine's budget; see models/MODEL_CARD.md.
+#: The surface floor is a regression check set below what the shipped checkpoint reaches on these frames (0.83,
+#: 0.86, 0.91 for car, trap, tree): the issue's goal (IoU 0.85 here, median 0.9 on held-out frames) is NOT met by
+#: the checkpoint trained on this machine's budget (the car frame); see models/MODEL_CARD.md.
 SURFACE_IOU_MIN = 0.75
 RECALL_MIN = 0.8
 FALSE_SHARE_MAX = 0.2
