@@ -26,20 +26,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from microinspect.errors import InputError
+from microinspect.gimbal.links import _finite
 from microinspect.pipeline.protocols import GimbalLink, GimbalState, VehicleAttitude
 
 #: The largest zero-offset accepted, degrees: a boot bias, not a re-mounted camera.
 MAX_OFFSET_DEG = 10.0
-
-
-def _finite(x, what: str) -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: expected a number, got {x!r}") from None
-    if not math.isfinite(v):
-        raise InputError(f"{what}: expected a finite number, got {v}")
-    return v
 
 
 @dataclass(frozen=True)
