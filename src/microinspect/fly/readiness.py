@@ -459,16 +459,9 @@ def check_components(ready: Readiness, cfg: FlyConfig, scene=None):
             out[kind] = None
             continue
         params = dict(comp.params)
-        if kind == "segmentor" and comp.name == "color" and scene is not None:
-            params.setdefault("hsv_range", scene.hsv_range)
-            params.setdefault("depth_range_m", scene.depth_range_m)
         try:
-            if kind == "detector" and comp.name == "blob" and "preset" not in params and scene is not None:
-                from microinspect.perception.detectors import BlobDetector
-
-                obj = BlobDetector.from_scene(scene, **params)
-            else:
-                obj = registry.create(kind, comp.name, **params)
+            params = registry.component_params(kind, comp, scene)
+            obj = registry.make_component(kind, comp, scene)
         except (MicroInspectError, OSError, TypeError, ValueError) as e:
             ckpt = params.get("checkpoint")
             ready.add(kind, False, f"{comp.name}{f' ({ckpt})' if ckpt else ''}: {e}",

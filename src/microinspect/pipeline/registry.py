@@ -68,3 +68,40 @@ def create(kind: str, name: str, **kwargs):
     if name not in _REGISTRY[kind]:
         raise ConfigError(f"unknown {kind} '{name}'; available: {', '.join(sorted(_REGISTRY[kind])) or 'none'}")
     return _REGISTRY[kind][name](**kwargs)
+
+
+def component_params(kind: str, component, scene=None) -> dict:
+    """The constructor arguments of a configured component (a ``ComponentConfig``).
+
+    A ``yolo-onnx`` backend without a checkpoint gets the shipped one (``models/``) with the model card's
+    thresholds; the ``color`` segmentor takes its colour and depth ranges from a simulated ``scene`` unless given.
+    """
+    params = dict(component.params)
+    if component.name == "yolo-onnx" and "checkpoint" not in params and kind in ("segmentor", "detector"):
+        from microinspect.perception.yolo import shipped_checkpoint
+
+        path, recommended = shipped_checkpoint(kind)
+        params = {**recommended, **params, "checkpoint": str(path)}
+    if kind == "segmentor" and component.name == "color" and scene is not None:
+        params.setdefault("hsv_range", scene.hsv_range)
+        params.setdefault("depth_range_m", scene.depth_range_m)
+    return params
+
+
+def make_component(kind: str, component, scene=None):
+    """Build one configured component; the ``blob`` detector without a preset is tuned for a simulated ``scene``
+    (gated on the scene's surface colour)."""
+    params = component_params(kind, component, scene)
+    if kind == "detector" and component.name == "blob" and "preset" not in params and scene is not None:
+        from microinspect.perception.detectors import BlobDetector
+
+        return BlobDetector.from_scene(scene, **params)
+    return create(kind, component.name, **params)
+
+
+def make_components(config, scene=None):
+    """(segmentor, tracker or None without feedback, detector or None without detection) of a PipelineConfig."""
+    segmentor = make_component("segmentor", config.segmentor, scene)
+    tracker = make_component("tracker", config.tracker) if config.feedback else None
+    detector = make_component("detector", config.detector, scene) if config.detect else None
+    return segmentor, tracker, detector

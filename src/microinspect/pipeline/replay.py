@@ -155,24 +155,6 @@ def recorded_config(path) -> PipelineConfig | None:
     return None if text is None else PipelineConfig.model_validate_json(text)
 
 
-def _components(cfg: PipelineConfig, scene):
-    seg_params = dict(cfg.segmentor.params)
-    if cfg.segmentor.name == "color" and scene is not None:
-        seg_params.setdefault("hsv_range", scene.hsv_range)
-        seg_params.setdefault("depth_range_m", scene.depth_range_m)
-    segmentor = registry.create("segmentor", cfg.segmentor.name, **seg_params)
-    tracker = registry.create("tracker", cfg.tracker.name, **cfg.tracker.params) if cfg.feedback else None
-    detector = None
-    if cfg.detect:
-        if cfg.detector.name == "blob" and "preset" not in cfg.detector.params and scene is not None:
-            from microinspect.perception.detectors import BlobDetector
-
-            detector = BlobDetector.from_scene(scene, **cfg.detector.params)
-        else:
-            detector = registry.create("detector", cfg.detector.name, **cfg.detector.params)
-    return segmentor, tracker, detector
-
-
 def _deg(x) -> float | None:
     return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
 
@@ -218,7 +200,7 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         infos = src.camera_info()
         if infos.nav is not None and infos.ins is not None:
             model = dataclasses.replace(model, K_nav=infos.nav, K_ins=infos.ins)
-        segmentor, tracker, detector = _components(config, scene)
+        segmentor, tracker, detector = registry.make_components(config, scene)
         link = src.replay_link()
         ex = SweepExecutor(model, config, segmentor, tracker, link, src.capture_inspection, detector)
         frames = 0

@@ -315,38 +315,6 @@ class _Truth:
         return sorted(set(found)), false
 
 
-def _with_shipped(component, kind: str) -> dict:
-    """The component's parameters; a ``yolo-onnx`` backend without a checkpoint gets the shipped one (models/)."""
-    params = dict(component.params)
-    if component.name == "yolo-onnx" and "checkpoint" not in params:
-        from microinspect.perception.yolo import shipped_checkpoint
-
-        path, recommended = shipped_checkpoint(kind)
-        params = {**recommended, **params, "checkpoint": str(path)}
-    return params
-
-
-def _make_components(spec: RunSpec, env: SimEnv):
-    cfg = spec.pipeline
-    scene = env.scene
-    seg_params = _with_shipped(cfg.segmentor, "segmentor")
-    if cfg.segmentor.name == "color":
-        seg_params.setdefault("hsv_range", scene.hsv_range)
-        seg_params.setdefault("depth_range_m", scene.depth_range_m)
-    segmentor = registry.create("segmentor", cfg.segmentor.name, **seg_params)
-    tracker = registry.create("tracker", cfg.tracker.name, **cfg.tracker.params) if cfg.feedback else None
-    detector = None
-    if cfg.detect:
-        if cfg.detector.name == "blob" and "preset" not in cfg.detector.params:
-            from microinspect.perception.detectors import BlobDetector
-
-            # The blob detector's settings tuned for each simulated scene, gated on the scene's surface colour.
-            detector = BlobDetector.from_scene(scene, **cfg.detector.params)
-        else:
-            detector = registry.create("detector", cfg.detector.name, **_with_shipped(cfg.detector, "detector"))
-    return segmentor, tracker, detector
-
-
 def _free_udp_port() -> int:
     import socket
 
@@ -427,7 +395,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             yaw, roll, pitch = env.gimbal_params.zero_offset_rad
             dp, dt = (math.radians(v) for v in spec.zero_offset_deg)
             model = env.true_model(zero_offset_rad=(yaw - dp, roll, pitch - dt))
-        segmentor, tracker, detector = _make_components(spec, env)
+        segmentor, tracker, detector = registry.make_components(spec.pipeline, env.scene)
         start_offset = None
         if spec.calibration_zero_offset_deg is not None:
             from microinspect.gimbal.correction import ZeroOffset
