@@ -288,7 +288,10 @@ class FlyRunner:
         path = self.cfg.calibration_path
         if self.rig.sim is not None or not path:
             return None
-        from microinspect.io.calibration_file import load_calibration, zero_offset_from_file
+        from microinspect.io.calibration_file import (
+            load_calibration,
+            zero_offset_from_file,
+        )
 
         doc = load_calibration(path)[1]
         return zero_offset_from_file(doc) if doc.gimbal_zero_offset_deg is not None else None
@@ -319,7 +322,7 @@ class FlyRunner:
         return (max(0, x0 - gx), max(0, y0 - gy), min(K.width, x1 + gx), min(K.height, y1 + gy))
 
     def _finish(self, status: str) -> None:
-        from microinspect.pipeline.replay import _write_folder, write_refinement_inputs
+        from microinspect.pipeline.replay import write_folder
 
         ex, ins = self.ex, self._ins
         self.ex = None
@@ -352,8 +355,7 @@ class FlyRunner:
             "sweep_time_s": None if ins["t0"] is None else round((ins["t1"] or self._stamp) - ins["t0"], 3),
             "events": dict(kinds), "wall_time_s": round(time.perf_counter() - ins["wall0"], 2),
         }
-        _write_folder(folder, summary, ex, ins["first_rgb"], ins["path_uv"])
-        write_refinement_inputs(folder, ex.model, [ex], method="flown")
+        write_folder(folder, summary, ex, ins["first_rgb"], ins["path_uv"], method="flown")
         summary["folder"] = str(folder)
         self.inspections.append(summary)
         self._event("inspection_end", f"inspection {ins['index']} {status}: {len(ex.captures)} captures, "

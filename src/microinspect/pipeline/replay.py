@@ -249,8 +249,7 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         "wall_time_s": round(time.perf_counter() - wall0, 2),
     }
     if out_dir is not None:
-        _write_folder(Path(out_dir), summary, ex, first_rgb, path_uv)
-        write_refinement_inputs(Path(out_dir), model, [ex], method="recorded")
+        write_folder(Path(out_dir), summary, ex, first_rgb, path_uv, method="recorded")
     return summary
 
 
@@ -303,9 +302,11 @@ def write_refinement_inputs(out: Path, model: KinematicModel, executors, *, meth
         w.writerows(table)
 
 
-def _write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv) -> None:
-    """The live run's folder layout, without ground truth: captures/NNNN_wTTT.png + .json, events.jsonl,
-    overview.png (first partition's navigation view, its windows and the window-centre path), summary.json."""
+def write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv, *, method: str) -> None:
+    """The live run's folder layout, without ground truth (a replay, a flight): captures/NNNN_wTTT.png + .json,
+    events.jsonl, overview.png (first partition's navigation view, its windows and the window-centre path),
+    summary.json, and the refine inputs and angular-error table (:func:`write_refinement_inputs`, calibration
+    ``method`` as given)."""
     import cv2
 
     (out / "captures").mkdir(parents=True, exist_ok=True)
@@ -329,3 +330,4 @@ def _write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_u
             cv2.polylines(img, [np.round(uv * scale).astype(np.int32)], False, (255, 0, 0), 2, cv2.LINE_AA)
         cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_refinement_inputs(out, ex.model, [ex], method=method)
