@@ -85,3 +85,25 @@ def test_detector_conf_sweep_is_monotone_in_detections():
     dets = [r[3] for r in rows]
     recalls = [r[2] for r in rows]
     assert dets == sorted(dets, reverse=True) and recalls == sorted(recalls, reverse=True)
+
+
+@needs_checkpoints
+def test_segmentor_threshold_sweep_matches_single_runs():
+    """One network run per frame decoded at several thresholds equals running each threshold on its own."""
+    from microinspect.perception.segmentors import YoloOnnxSegmentor
+    from microinspect.pipeline.protocols import NavFrame
+
+    set_dir = DATA / "trap" / "nav"
+    rows = bm.segmentor_threshold_sweep([set_dir], bm.SURFACE_CHECKPOINT, [0.7, 0.3], split="val", max_frames=2)
+    assert [r[0] for r in rows] == [0.3, 0.7]
+    for t, med in rows:
+        seg = YoloOnnxSegmentor(bm.SURFACE_CHECKPOINT, conf=bm.SEGMENTOR_CONF, mask_threshold=t)
+        ious = []
+        for j, p in enumerate(bm._set_images(set_dir, "val")[:2]):
+            rgb = bm._rgb(p)
+            truth = bm.polygon_mask(bm._label(p).read_text(), rgb.shape[:2])
+            s = seg.segment(NavFrame(rgb=rgb, depth_m=np.full(rgb.shape[:2], np.nan, np.float32), stamp_s=0.0, seq=j))
+            ious.append(bm.mask_iou(None if s is None else s.mask, truth))
+        assert med["trap"] == pytest.approx(float(np.median(ious))) and med["all"] == med["trap"]
+    with pytest.raises(bm.ConfigError, match="strictly between"):
+        bm.segmentor_threshold_sweep([set_dir], bm.SURFACE_CHECKPOINT, [1.0])

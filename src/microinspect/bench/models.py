@@ -283,6 +283,44 @@ def detector_conf_sweep(set_dirs, checkpoint, thresholds, split=None, max_frames
             for t, a in zip(th, acc, strict=True)]
 
 
+def segmentor_threshold_sweep(set_dirs, checkpoint, mask_thresholds, conf: float = SEGMENTOR_CONF, split=None,
+                              max_frames=None, threads: int = 0) -> list[tuple[float, dict[str, float]]]:
+    """Median surface IoU of the yolo-onnx segmentor at each mask probability threshold:
+    ``[(threshold, {set name: median IoU, "all": pooled median})]``.
+
+    For choosing ``mask_threshold`` on a data set's *val* split (never on the held-out frames that report the
+    result), as :func:`detector_conf_sweep` does for the detector's score threshold. The network runs once per
+    frame; only the mask assembly is repeated per threshold.
+    """
+    from microinspect.perception.segmentors import YoloOnnxSegmentor
+    from microinspect.pipeline.protocols import NavFrame
+
+    th = sorted(float(t) for t in mask_thresholds)
+    if not th or any(not 0.0 < t < 1.0 for t in th):
+        raise ConfigError(f"mask thresholds {mask_thresholds}: give probabilities strictly between 0 and 1")
+    segs = [YoloOnnxSegmentor(checkpoint, conf=conf, mask_threshold=t, threads=threads) for t in th]
+    ious: dict[str, list[list[float]]] = {}
+    for set_dir in set_dirs:
+        set_dir = Path(set_dir)
+        name = set_dir.parent.name if set_dir.name in ("nav", "ins") else set_dir.name
+        per = ious.setdefault(name, [[] for _ in th])
+        for j, p in enumerate(_set_images(set_dir, split)[:max_frames]):
+            rgb = _rgb(p)
+            truth = polygon_mask(_label(p).read_text() if _label(p).is_file() else "", rgb.shape[:2])
+            frame = NavFrame(rgb=rgb, depth_m=np.full(rgb.shape[:2], np.nan, np.float32), stamp_s=float(j), seq=j)
+            outs = segs[0].model.run(rgb)
+            for i, sg in enumerate(segs):
+                s = sg.segment(frame, outputs=outs)
+                per[i].append(mask_iou(None if s is None else s.mask, truth))
+    rows = []
+    for i, t in enumerate(th):
+        med = {k: float(np.median(v[i])) for k, v in ious.items() if v[i]}
+        pooled = [x for v in ious.values() for x in v[i]]
+        med["all"] = float(np.median(pooled)) if pooled else float("nan")
+        rows.append((t, med))
+    return rows
+
+
 # --- the benchmark ------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)

@@ -272,10 +272,14 @@ class YoloOnnxSegmentor:
         self.last_reason: str | None = None
         self.last_candidates = 0
 
-    def instances(self, rgb: np.ndarray) -> tuple[np.ndarray, yolo.Candidates, np.ndarray]:
-        """All instances after NMS: masks (K, H, W) bool, the candidates, and boxes (K, 4) in image pixels."""
+    def instances(self, rgb: np.ndarray, *, outputs=None) -> tuple[np.ndarray, yolo.Candidates, np.ndarray]:
+        """All instances after NMS: masks (K, H, W) bool, the candidates, and boxes (K, 4) in image pixels.
+
+        ``outputs``: this image's ``(outputs, letterbox)`` from ``self.model.run`` when already computed (a
+        threshold sweep runs the network once and decodes it several ways).
+        """
         rgb = yolo.check_image(rgb, "image")
-        (pred, protos), lb = self._run(rgb)
+        (pred, protos), lb = self._run(rgb) if outputs is None else self._check_outputs(*outputs)
         cand = yolo.decode_predictions(pred, nm=protos.shape[1], conf=self.conf, iou=self.iou,
                                        classes=self.class_ids, max_det=self.max_det)
         boxes = lb.boxes_to_image(cand.boxes_in)
@@ -283,15 +287,19 @@ class YoloOnnxSegmentor:
         return masks, cand, boxes
 
     def _run(self, rgb):
-        outs, lb = self.model.run(rgb)
+        return self._check_outputs(*self.model.run(rgb))
+
+    def _check_outputs(self, outs, lb):
         if len(outs) < 2 or np.ndim(outs[0]) != 3 or np.ndim(outs[1]) != 4:
             raise ConfigError(f"YOLO checkpoint '{self.model.path}': expected outputs (1, 4+nc+nm, N) and "
                               f"(1, nm, mh, mw), got shapes {[np.shape(o) for o in outs]}")
         return (outs[0], outs[1]), lb
 
-    def segment(self, frame: NavFrame) -> SurfaceMask | None:
+    def segment(self, frame: NavFrame, *, outputs=None) -> SurfaceMask | None:
+        """The surface in ``frame`` (None with :attr:`last_reason` when there is none); ``outputs`` as in
+        :meth:`instances`."""
         rgb, _ = _check_frame(frame, need_depth=False)
-        masks, cand, _ = self.instances(rgb)
+        masks, cand, _ = self.instances(rgb, outputs=outputs)
         self.last_candidates = len(cand)
         if len(cand) == 0:
             self.last_reason = f"no instance above conf={self.conf:g}"
