@@ -107,7 +107,7 @@ def _surface_from_mask(mask: np.ndarray, min_area_px: int, score: float | None, 
 
 def _hsv_triplet(v, name: str) -> tuple[int, int, int]:
     try:
-        h, s, val = (int(round(float(x))) for x in v)
+        h, s, val = (round(float(x)) for x in v)
     except (TypeError, ValueError):
         raise ConfigError(f"color segmentor {name}: expected (h, s, v), got {v!r}") from None
     if not (0 <= h <= 179 and 0 <= s <= 255 and 0 <= val <= 255):
