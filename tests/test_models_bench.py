@@ -68,7 +68,13 @@ def test_bench_models_on_the_stored_frames():
     lines = res.output.strip().splitlines()
     doc = json.loads(lines[-1])
     comps = {(r["component"], r["scene"]) for r in doc["segmentation"]}
-    assert comps == {("yolo-onnx", "tree"), ("color", "tree"), ("yolo-onnx", "trap"), ("color", "trap")}
+    assert comps == {(c, s) for c in ("yolo-onnx", "color") for s in ("tree", "trap", "all")}
+    for comp in ("yolo-onnx", "color"):  # the pooled row: the median over both scenes' frames (one each here)
+        by = {r["scene"]: r for r in doc["segmentation"] if r["component"] == comp}
+        assert by["all"]["frames"] == 2
+        assert by["all"]["iou_median"] == pytest.approx((by["tree"]["iou_median"] + by["trap"]["iou_median"]) / 2,
+                                                        abs=1e-4)
+    assert doc["config"]["seg_mask_threshold"] == bm.SEGMENTOR_MASK_THRESHOLD
     assert {r["component"] for r in doc["detection"]} == {"yolo-onnx", "blob"}
     for r in doc["segmentation"]:
         assert 0.0 <= r["iou_median"] <= 1.0 and r["ms_median"] > 0

@@ -48,6 +48,8 @@ TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
 #: where the paper's 0.27 finds none.
 DETECTOR_CONF = float(SHIPPED_CHECKPOINTS["detector"][1]["conf"])
 SEGMENTOR_CONF = float(SHIPPED_CHECKPOINTS["segmentor"][1]["conf"])
+#: The segmentor's mask probability threshold (chosen on the val split with :func:`segmentor_threshold_sweep`).
+SEGMENTOR_MASK_THRESHOLD = float(SHIPPED_CHECKPOINTS["segmentor"][1].get("mask_threshold", 0.5))
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 
@@ -212,8 +214,10 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def bench_segmentation(set_dir: Path, scene, components: dict, split=None, max_frames=None) -> list[SegRow]:
-    """IoU and time of each segmentor (name -> object with ``segment(NavFrame)``) on a nav set's frames."""
+def bench_segmentation(set_dir: Path, scene, components: dict, split=None, max_frames=None,
+                       collect: dict | None = None) -> list[SegRow]:
+    """IoU and time of each segmentor (name -> object with ``segment(NavFrame)``) on a nav set's frames;
+    ``collect`` (name -> list), when given, receives every frame's IoU (for the pooled row)."""
     from microinspect.pipeline.protocols import NavFrame
 
     imgs = _set_images(set_dir, split)[:max_frames]
@@ -231,6 +235,12 @@ def bench_segmentation(set_dir: Path, scene, components: dict, split=None, max_f
             times[name].append(dt)
             none[name] += s is None
             ious[name].append(mask_iou(None if s is None else s.mask, truth))
+    if collect is not None:
+        for k, v in ious.items():
+            collect.setdefault(k, {"ious": [], "none": 0, "times": []})
+            collect[k]["ious"] += v
+            collect[k]["none"] += none[k]
+            collect[k]["times"] += times[k]
     return [_seg_row(k, scene.name, ious[k], none[k], times[k]) for k in components if ious[k]]
 
 
@@ -342,7 +352,8 @@ def _scene(name: str):
 
 def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = HELD_OUT_SEED,
                      seg_checkpoint=SURFACE_CHECKPOINT, det_checkpoint=TARGETS_CHECKPOINT,
-                     det_conf: float = DETECTOR_CONF, seg_conf: float = SEGMENTOR_CONF, threads: int = 0, split: str | None = None,
+                     det_conf: float = DETECTOR_CONF, seg_conf: float = SEGMENTOR_CONF,
+                     seg_mask_threshold: float = SEGMENTOR_MASK_THRESHOLD, threads: int = 0, split: str | None = None,
                      max_frames: int | None = None, margin_px: float = 4.0, log=None) -> ModelsBenchResult:
     """Run the benchmark (see the module docstring); ``split`` picks a split of ``--data`` (default: val)."""
     from microinspect.perception.detectors import BlobDetector, YoloOnnxDetector
@@ -351,9 +362,9 @@ def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = 
     for p in (seg_checkpoint, det_checkpoint):
         if not Path(p).is_file():
             raise ConfigError(f"checkpoint '{p}' not found (the shipped ones live in models/)")
-    yseg = YoloOnnxSegmentor(seg_checkpoint, conf=seg_conf, threads=threads)
+    yseg = YoloOnnxSegmentor(seg_checkpoint, conf=seg_conf, mask_threshold=seg_mask_threshold, threads=threads)
     ydet = YoloOnnxDetector(det_checkpoint, conf=det_conf, threads=threads)
-    seg_rows, det_rows = [], []
+    seg_rows, det_rows, pooled = [], [], {}
     with tempfile.TemporaryDirectory(prefix="microinspect-bench-models-") as tmp:
         sets = held_out_sets(data, scenes, frames, seed, Path(tmp), log=log)
         for name, set_dir in sets.items():
@@ -361,15 +372,18 @@ def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = 
             if (set_dir / "nav").is_dir():
                 color = ColorSegmentor(hsv_range=scene.hsv_range, depth_range_m=None)
                 seg_rows += bench_segmentation(set_dir / "nav", scene, {"yolo-onnx": yseg, "color": color},
-                                               split, max_frames)
+                                               split, max_frames, collect=pooled)
             if (set_dir / "ins").is_dir():
                 blob = BlobDetector.from_scene(scene)
                 det_rows += bench_detection(set_dir / "ins", scene, {"yolo-onnx": ydet, "blob": blob}, split,
                                             max_frames, margin_px)
+    if len({r.scene for r in seg_rows}) > 1:  # the median over every frame of every scene
+        seg_rows += [_seg_row(k, "all", v["ious"], v["none"], v["times"]) for k, v in pooled.items() if v["ious"]]
     config = {"data": None if data is None else str(data), "seed": None if data is not None else seed,
               "frames": frames if data is None else None, "split": split, "seg_checkpoint": str(seg_checkpoint),
               "det_checkpoint": str(det_checkpoint), "seg_input": list(yseg.model.input_hw),
               "det_input": list(ydet.model.input_hw), "det_conf": det_conf, "seg_conf": yseg.conf,
+              "seg_mask_threshold": yseg.mask_threshold,
               "threads": threads, "match_margin_px": margin_px, "color_depth_gate": False}
     return ModelsBenchResult(seg_rows, det_rows, config)
 
@@ -387,7 +401,8 @@ def _pooled(rows: list[DetRow]) -> dict[str, tuple[float, float]]:
 def format_table(res: ModelsBenchResult) -> str:
     c = res.config
     lines = [(f"surface segmentation (IoU against the label masks; yolo-onnx input {c['seg_input'][1]}x"
-             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}; colour segmentor without depth gate)"),
+             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}, mask threshold {c.get('seg_mask_threshold', 0.5):g}; "
+             "colour segmentor without depth gate)"),
              (f"{'component':<11}{'scene':<7}{'frames':>7}{'IoU med':>9}{'IoU p10':>9}{'IoU mean':>10}{'none':>6}"
              f"{'ms/frame':>10}")]
     lines.append("-" * len(lines[-1]))
@@ -421,16 +436,20 @@ def format_table(res: ModelsBenchResult) -> str:
               show_default=True)
 @click.option("--det-conf", default=DETECTOR_CONF, show_default=True, help="yolo-onnx detector score threshold.")
 @click.option("--seg-conf", default=SEGMENTOR_CONF, show_default=True, help="yolo-onnx segmentor score threshold.")
+@click.option("--seg-mask-threshold", default=SEGMENTOR_MASK_THRESHOLD, show_default=True,
+              help="yolo-onnx segmentor mask probability threshold.")
 @click.option("--threads", default=0, show_default=True, help="ONNX Runtime intra-op threads (0: its default).")
 @click.option("--max-frames", type=int, default=None, help="At most this many frames per set.")
-def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, seg_conf, threads, max_frames):
+def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, seg_conf, seg_mask_threshold,
+        threads, max_frames):
     """Shipped YOLO checkpoints vs colour segmentor and blob detector on held-out frames (table + JSON line)."""
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
     bad = [s for s in names if s not in SCENES]
     if bad:
         raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {SCENES}")
     res = run_models_bench(data=data, scenes=names, frames=frames, seed=seed, seg_checkpoint=seg_checkpoint,
-                           det_checkpoint=det_checkpoint, det_conf=det_conf, seg_conf=seg_conf, threads=threads,
+                           det_checkpoint=det_checkpoint, det_conf=det_conf, seg_conf=seg_conf,
+                           seg_mask_threshold=seg_mask_threshold, threads=threads,
                            split=split, max_frames=max_frames, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(res))
     click.echo(res.to_json())
