@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -147,6 +149,8 @@ def test_dwell_runs_on_the_robot_clock_and_failed_windows_are_revisited(ideal_mo
     n = len(ex.tasks)
     assert ex.done and not ex.captures
     assert ex.revisits == n and all(t.status == "failed" for t in ex.tasks)
+    gave_up = [e.message for e in ex.events if e.kind in ("revisit", "window_failed")]
+    assert len(gave_up) == 2 * n and all("(last: no gimbal report)" in m for m in gave_up)
     # Each visit lasts dwell_s on the frame clock (0.5 s = 5 frames at 10 Hz), whatever the wall clock does.
     assert outs[-1].stamp_s == pytest.approx(n * 2 * 0.5 + 0.1, abs=0.25)
 
@@ -187,6 +191,27 @@ def test_no_depth_holds_and_the_window_times_out(ideal_model):
     outs = _run(ex, 3000, depth=np.nan)
     kinds = {e.kind for o in outs for e in o.events}
     assert "no_depth" in kinds and "window_failed" in kinds and ex.done and not ex.captures
+    failed = [e.message for e in ex.events if e.kind == "window_failed"]
+    assert failed and all("last: no depth at the window" in m for m in failed)
+
+
+def test_a_window_beyond_the_gimbal_limits_says_so(ideal_model):
+    # The gimbal stops at its limit short of the command; the link reports the setpoint as clipped.
+    from types import SimpleNamespace
+
+    class AtLimit(FakeLink):
+        last_setpoint = SimpleNamespace(clipped=True, pitch_rad=math.radians(45.0), yaw_rad=0.0)
+
+        def state_at(self, stamp):
+            _, pan, tilt = self.commands[-1]
+            return GimbalState(stamp, gimbal_rotation(pan, tilt - math.radians(1.0)))
+
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1, max_attempts=1, dwell_s=0.2),
+                       FakeSegmentor(_mask()), FakeTracker(), AtLimit(), _capture)
+    _run(ex, 3000)
+    failed = [e.message for e in ex.events if e.kind == "window_failed"]
+    assert ex.done and not ex.captures and len(failed) == len(ex.tasks)
+    assert all("beyond the gimbal's angle limits (setpoint clipped to pitch 45.0 deg" in m for m in failed)
 
 
 def test_lost_link_pauses_and_resumes(ideal_model):

@@ -200,6 +200,7 @@ class SweepExecutor:
         self.keep_images = keep_images
         self.size = window_size(model.K_nav, model.K_ins)
         st = config.settle
+        self._why_not = "not visited yet"  # why the current window is not captured yet (for the give-up events)
         self._rate_tol_rad_s = math.radians(st.rate_tol_deg_s)
         if st.max_smear_px is not None:  # at a narrow zoom the same turn rate smears more inspection pixels
             self._rate_tol_rad_s = min(self._rate_tol_rad_s, st.max_smear_px / model.K_ins.fx / st.exposure_s)
@@ -368,11 +369,13 @@ class SweepExecutor:
                 mask[cy0:cy1, cx0:cx1] = src[cy0 - ty0:cy1 - ty0, cx0 - tx0:cx1 - tx0]
         wd = window_depth(frame.depth_m, box, mask, depth_range_m=self.config.depth_range_m)
         if wd.depth_m is None:
+            self._why_not = f"no depth at the window ({wd.reason})"
             self._event(out, "no_depth", f"window at ({cu:.1f}, {cv_:.1f}): {wd.reason}")
             return None, None
         try:
             return wd.depth_m, point_at(self.model, (cu, cv_), wd.depth_m)
         except InputError as e:
+            self._why_not = f"no pointing solution ({e})"
             self._event(out, "no_pointing", str(e))
             return None, None
 
@@ -397,6 +400,7 @@ class SweepExecutor:
         if self._task_start is None:
             self._task_start = frame.stamp_s
             self._settled_since = None
+            self._why_not = "no frame with an aim yet"
             task.attempts += 1
         out.task = task.index
 
@@ -414,10 +418,17 @@ class SweepExecutor:
             self._last_setpoint, self._last_depth = angles, depth
             state = self.link.state_at(frame.stamp_s)
             if state is None:
+                self._why_not = "no gimbal report"
                 self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
             elif self._settled(state, angles, frame.stamp_s):
                 if self._capture(frame, task, center, depth, angles, state, out):
                     return True
+            else:
+                sp = getattr(self.link, "last_setpoint", None)
+                if getattr(sp, "clipped", False):  # the link clipped the setpoint to the gimbal's angle limits
+                    self._why_not = (f"the window lies beyond the gimbal's angle limits (setpoint clipped to pitch "
+                                     f"{math.degrees(sp.pitch_rad):.1f} deg, yaw {math.degrees(sp.yaw_rad):.1f} deg); "
+                                     "out of its reach from here")
         if frame.stamp_s - self._task_start >= self.config.dwell_s - 1e-9:
             self._give_up(task, out)
             return True
@@ -429,6 +440,9 @@ class SweepExecutor:
         rate = float(np.linalg.norm(state.angular_velocity_rad_s))
         ok = err <= math.radians(self.config.settle.angle_tol_deg) and rate <= self._rate_tol_rad_s
         if not ok:
+            self._why_not = (f"gimbal not settled: pointing error {math.degrees(err):.3f} deg (tolerance "
+                             f"{self.config.settle.angle_tol_deg:g}), rate {math.degrees(rate):.3f} deg/s (tolerance "
+                             f"{math.degrees(self._rate_tol_rad_s):.3f})")
             self._settled_since = None
             return False
         if self._settled_since is None:
@@ -438,6 +452,7 @@ class SweepExecutor:
     def _capture(self, frame, task, center, depth, angles, state: GimbalState, out: StepOutput) -> bool:
         insp = self.capture_fn()
         if insp is None:
+            self._why_not = "the inspection camera delivered no frame"
             self._event(out, "no_inspection_frame", "inspection camera delivered no frame")
             return False
         detections: list[Detection] = []
@@ -522,12 +537,12 @@ class SweepExecutor:
         if task.attempts < self.config.max_attempts:
             self.queue.append(task)  # revisit at the end of the sweep
             self.revisits += 1
-            self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s; "
-                                        f"queued for another visit")
+            self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s "
+                                        f"(last: {self._why_not}); queued for another visit")
         else:
             task.status = "failed"
-            self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits",
-                        logging.WARNING)
+            self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits "
+                                              f"(last: {self._why_not})", logging.WARNING)
         self._task_start = None
 
     def _next_task(self) -> None:
