@@ -94,22 +94,22 @@ def test_detector_conf_sweep_is_monotone_in_detections():
 
 
 @needs_checkpoints
-def test_segmentor_threshold_sweep_matches_single_runs():
-    """One network run per frame decoded at several thresholds equals running each threshold on its own."""
+def test_segmentor_decode_sweep_matches_single_runs():
+    """One network run per frame decoded several ways equals running each decoding on its own."""
     from microinspect.perception.segmentors import YoloOnnxSegmentor
     from microinspect.pipeline.protocols import NavFrame
 
-    set_dir = DATA / "trap" / "nav"
-    rows = bm.segmentor_threshold_sweep([set_dir], bm.SURFACE_CHECKPOINT, [0.7, 0.3], split="val", max_frames=2)
-    assert [r[0] for r in rows] == [0.3, 0.7]
-    for t, med in rows:
-        seg = YoloOnnxSegmentor(bm.SURFACE_CHECKPOINT, conf=bm.SEGMENTOR_CONF, mask_threshold=t)
+    set_dir = DATA / "tree" / "nav"
+    rows = bm.segmentor_decode_sweep([set_dir], bm.SURFACE_CHECKPOINT, [0.7, 0.3], [0.0, 0.5], split="val")
+    assert [r[0] for r in rows] == [(0.3, 0.0), (0.3, 0.5), (0.7, 0.0), (0.7, 0.5)]
+    for (t, m), med in rows:
+        seg = YoloOnnxSegmentor(bm.SURFACE_CHECKPOINT, conf=bm.SEGMENTOR_CONF, mask_threshold=t, box_margin=m)
         ious = []
-        for j, p in enumerate(bm._set_images(set_dir, "val")[:2]):
+        for j, p in enumerate(bm._set_images(set_dir, "val")):
             rgb = bm._rgb(p)
             truth = bm.polygon_mask(bm._label(p).read_text(), rgb.shape[:2])
             s = seg.segment(NavFrame(rgb=rgb, depth_m=np.full(rgb.shape[:2], np.nan, np.float32), stamp_s=0.0, seq=j))
             ious.append(bm.mask_iou(None if s is None else s.mask, truth))
-        assert med["trap"] == pytest.approx(float(np.median(ious))) and med["all"] == med["trap"]
+        assert med["tree"] == pytest.approx(float(np.median(ious))) and med["all"] == med["tree"]
     with pytest.raises(bm.ConfigError, match="strictly between"):
-        bm.segmentor_threshold_sweep([set_dir], bm.SURFACE_CHECKPOINT, [1.0])
+        bm.segmentor_decode_sweep([set_dir], bm.SURFACE_CHECKPOINT, [1.0])

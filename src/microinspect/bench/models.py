@@ -43,13 +43,14 @@ MODELS_DIR = Path(__file__).resolve().parents[3] / "models"
 SURFACE_CHECKPOINT = MODELS_DIR / "yolo11n-seg-surface.onnx"
 TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
 #: The score thresholds the shipped models are run with: the model card's recommendation, as ``microinspect run``
-#: uses them (:data:`microinspect.perception.yolo.SHIPPED_CHECKPOINTS`). The detector's 0.35 maximises F1 on the
-#: training data's val split (:func:`detector_conf_sweep`); the segmentor's 0.15 keeps the surface in val frames
-#: where the paper's 0.27 finds none.
+#: uses them (:data:`microinspect.perception.yolo.SHIPPED_CHECKPOINTS`). The detector's 0.40 maximises the smallest
+#: per-scene F1 on the training data's val splits (:func:`detector_conf_sweep` per scene); the segmentor's 0.15
+#: keeps the surface in val frames where the paper's 0.27 finds none.
 DETECTOR_CONF = float(SHIPPED_CHECKPOINTS["detector"][1]["conf"])
 SEGMENTOR_CONF = float(SHIPPED_CHECKPOINTS["segmentor"][1]["conf"])
-#: The segmentor's mask probability threshold (chosen on the val split with :func:`segmentor_threshold_sweep`).
+#: The segmentor's mask probability threshold (chosen on the val split with :func:`segmentor_decode_sweep`).
 SEGMENTOR_MASK_THRESHOLD = float(SHIPPED_CHECKPOINTS["segmentor"][1].get("mask_threshold", 0.5))
+SEGMENTOR_BOX_MARGIN = float(SHIPPED_CHECKPOINTS["segmentor"][1].get("box_margin", 0.0))
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 
@@ -293,27 +294,29 @@ def detector_conf_sweep(set_dirs, checkpoint, thresholds, split=None, max_frames
             for t, a in zip(th, acc, strict=True)]
 
 
-def segmentor_threshold_sweep(set_dirs, checkpoint, mask_thresholds, conf: float = SEGMENTOR_CONF, split=None,
-                              max_frames=None, threads: int = 0) -> list[tuple[float, dict[str, float]]]:
-    """Median surface IoU of the yolo-onnx segmentor at each mask probability threshold:
-    ``[(threshold, {set name: median IoU, "all": pooled median})]``.
+def segmentor_decode_sweep(set_dirs, checkpoint, mask_thresholds=(0.5,), box_margins=(0.0,),
+                           conf: float = SEGMENTOR_CONF, split=None, max_frames=None,
+                           threads: int = 0) -> list[tuple[tuple[float, float], dict[str, float]]]:
+    """Median surface IoU of the yolo-onnx segmentor for each (mask threshold, box margin) pair:
+    ``[((mask_threshold, box_margin), {set name: median IoU, "all": pooled median})]``, sorted.
 
-    For choosing ``mask_threshold`` on a data set's *val* split (never on the held-out frames that report the
-    result), as :func:`detector_conf_sweep` does for the detector's score threshold. The network runs once per
-    frame; only the mask assembly is repeated per threshold.
+    For choosing the decoding parameters ``mask_threshold`` and ``box_margin`` on a data set's *val* split (never
+    on the held-out frames that report the result), as :func:`detector_conf_sweep` does for the detector's score
+    threshold. The network runs once per frame; only the decoding is repeated per pair.
     """
     from microinspect.perception.segmentors import YoloOnnxSegmentor
     from microinspect.pipeline.protocols import NavFrame
 
-    th = sorted(float(t) for t in mask_thresholds)
-    if not th or any(not 0.0 < t < 1.0 for t in th):
+    pairs = sorted({(float(t), float(m)) for t in mask_thresholds for m in box_margins})
+    if not pairs or any(not 0.0 < t < 1.0 for t, _ in pairs):
         raise ConfigError(f"mask thresholds {mask_thresholds}: give probabilities strictly between 0 and 1")
-    segs = [YoloOnnxSegmentor(checkpoint, conf=conf, mask_threshold=t, threads=threads) for t in th]
+    segs = [YoloOnnxSegmentor(checkpoint, conf=conf, mask_threshold=t, box_margin=m, threads=threads)
+            for t, m in pairs]
     ious: dict[str, list[list[float]]] = {}
     for set_dir in set_dirs:
         set_dir = Path(set_dir)
         name = set_dir.parent.name if set_dir.name in ("nav", "ins") else set_dir.name
-        per = ious.setdefault(name, [[] for _ in th])
+        per = ious.setdefault(name, [[] for _ in pairs])
         for j, p in enumerate(_set_images(set_dir, split)[:max_frames]):
             rgb = _rgb(p)
             truth = polygon_mask(_label(p).read_text() if _label(p).is_file() else "", rgb.shape[:2])
@@ -323,11 +326,11 @@ def segmentor_threshold_sweep(set_dirs, checkpoint, mask_thresholds, conf: float
                 s = sg.segment(frame, outputs=outs)
                 per[i].append(mask_iou(None if s is None else s.mask, truth))
     rows = []
-    for i, t in enumerate(th):
+    for i, pair in enumerate(pairs):
         med = {k: float(np.median(v[i])) for k, v in ious.items() if v[i]}
         pooled = [x for v in ious.values() for x in v[i]]
         med["all"] = float(np.median(pooled)) if pooled else float("nan")
-        rows.append((t, med))
+        rows.append((pair, med))
     return rows
 
 
@@ -353,7 +356,8 @@ def _scene(name: str):
 def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = HELD_OUT_SEED,
                      seg_checkpoint=SURFACE_CHECKPOINT, det_checkpoint=TARGETS_CHECKPOINT,
                      det_conf: float = DETECTOR_CONF, seg_conf: float = SEGMENTOR_CONF,
-                     seg_mask_threshold: float = SEGMENTOR_MASK_THRESHOLD, threads: int = 0, split: str | None = None,
+                     seg_mask_threshold: float = SEGMENTOR_MASK_THRESHOLD, seg_box_margin: float = SEGMENTOR_BOX_MARGIN,
+                     threads: int = 0, split: str | None = None,
                      max_frames: int | None = None, margin_px: float = 4.0, log=None) -> ModelsBenchResult:
     """Run the benchmark (see the module docstring); ``split`` picks a split of ``--data`` (default: val)."""
     from microinspect.perception.detectors import BlobDetector, YoloOnnxDetector
@@ -362,7 +366,8 @@ def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = 
     for p in (seg_checkpoint, det_checkpoint):
         if not Path(p).is_file():
             raise ConfigError(f"checkpoint '{p}' not found (the shipped ones live in models/)")
-    yseg = YoloOnnxSegmentor(seg_checkpoint, conf=seg_conf, mask_threshold=seg_mask_threshold, threads=threads)
+    yseg = YoloOnnxSegmentor(seg_checkpoint, conf=seg_conf, mask_threshold=seg_mask_threshold,
+                             box_margin=seg_box_margin, threads=threads)
     ydet = YoloOnnxDetector(det_checkpoint, conf=det_conf, threads=threads)
     seg_rows, det_rows, pooled = [], [], {}
     with tempfile.TemporaryDirectory(prefix="microinspect-bench-models-") as tmp:
@@ -383,7 +388,7 @@ def run_models_bench(*, data=None, scenes=SCENES, frames: int = 12, seed: int = 
               "frames": frames if data is None else None, "split": split, "seg_checkpoint": str(seg_checkpoint),
               "det_checkpoint": str(det_checkpoint), "seg_input": list(yseg.model.input_hw),
               "det_input": list(ydet.model.input_hw), "det_conf": det_conf, "seg_conf": yseg.conf,
-              "seg_mask_threshold": yseg.mask_threshold,
+              "seg_mask_threshold": yseg.mask_threshold, "seg_box_margin": yseg.box_margin,
               "threads": threads, "match_margin_px": margin_px, "color_depth_gate": False}
     return ModelsBenchResult(seg_rows, det_rows, config)
 
@@ -401,7 +406,7 @@ def _pooled(rows: list[DetRow]) -> dict[str, tuple[float, float]]:
 def format_table(res: ModelsBenchResult) -> str:
     c = res.config
     lines = [(f"surface segmentation (IoU against the label masks; yolo-onnx input {c['seg_input'][1]}x"
-             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}, mask threshold {c.get('seg_mask_threshold', 0.5):g}; "
+             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}, mask threshold {c.get('seg_mask_threshold', 0.5):g}, box margin {c.get('seg_box_margin', 0.0):g}; "
              "colour segmentor without depth gate)"),
              (f"{'component':<11}{'scene':<7}{'frames':>7}{'IoU med':>9}{'IoU p10':>9}{'IoU mean':>10}{'none':>6}"
              f"{'ms/frame':>10}")]
@@ -438,10 +443,12 @@ def format_table(res: ModelsBenchResult) -> str:
 @click.option("--seg-conf", default=SEGMENTOR_CONF, show_default=True, help="yolo-onnx segmentor score threshold.")
 @click.option("--seg-mask-threshold", default=SEGMENTOR_MASK_THRESHOLD, show_default=True,
               help="yolo-onnx segmentor mask probability threshold.")
+@click.option("--seg-box-margin", default=SEGMENTOR_BOX_MARGIN, show_default=True,
+              help="yolo-onnx segmentor mask crop growth, fraction of the box size per side.")
 @click.option("--threads", default=0, show_default=True, help="ONNX Runtime intra-op threads (0: its default).")
 @click.option("--max-frames", type=int, default=None, help="At most this many frames per set.")
 def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, seg_conf, seg_mask_threshold,
-        threads, max_frames):
+        seg_box_margin, threads, max_frames):
     """Shipped YOLO checkpoints vs colour segmentor and blob detector on held-out frames (table + JSON line)."""
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
     bad = [s for s in names if s not in SCENES]
@@ -449,7 +456,7 @@ def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_c
         raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {SCENES}")
     res = run_models_bench(data=data, scenes=names, frames=frames, seed=seed, seg_checkpoint=seg_checkpoint,
                            det_checkpoint=det_checkpoint, det_conf=det_conf, seg_conf=seg_conf,
-                           seg_mask_threshold=seg_mask_threshold, threads=threads,
+                           seg_mask_threshold=seg_mask_threshold, seg_box_margin=seg_box_margin, threads=threads,
                            split=split, max_frames=max_frames, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(res))
     click.echo(res.to_json())

@@ -17,6 +17,7 @@ surface is a normal event: ``segment`` returns None and ``last_reason`` says why
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -237,6 +238,10 @@ class YoloOnnxSegmentor:
     (and whose class is in ``classes``), class-aware NMS at ``iou``, assemble each survivor's mask
     (``sigmoid(coeffs @ protos)`` resampled to the original image, cropped to its box, thresholded at
     ``mask_threshold``), pick one instance by ``select`` (:func:`select_instance`), keep its largest component.
+    ``box_margin`` > 0 crops each mask to its box grown by that fraction of the box's width and height on every
+    side instead of to the box itself (ultralytics' rule, 0): a box regressed short (a trunk's root flare, a car's
+    bumper) then no longer cuts off mask the prototypes do carry; the largest-component step still drops what bleeds
+    away from the instance.
 
     Args:
         checkpoint: path of the exported ``.onnx`` segmentation model (required; nothing is downloaded).
@@ -245,6 +250,7 @@ class YoloOnnxSegmentor:
         classes: class indices or names to keep (names need the checkpoint's metadata); None keeps all.
         select: instance selection rule, one of :data:`SELECT_RULES` (default ``score_area``).
         mask_threshold: mask probability threshold.
+        box_margin: growth of the mask's crop box, as a fraction of the box size per side (0: crop to the box).
         min_area_px: the smallest accepted surface component.
         imgsz: input size for a model with a dynamic input shape (a fixed shape in the model wins).
         max_det: the most candidates kept after NMS.
@@ -256,7 +262,8 @@ class YoloOnnxSegmentor:
     """
 
     def __init__(self, checkpoint, conf: float = 0.27, iou: float = 0.3, classes=None, select: str = "score_area",
-                 mask_threshold: float = 0.5, min_area_px: int = 100, imgsz: int = 640, max_det: int = 30,
+                 mask_threshold: float = 0.5, box_margin: float = 0.0, min_area_px: int = 100, imgsz: int = 640,
+                 max_det: int = 30,
                  threads: int = 0, providers="auto"):
         _check_common(conf, iou, select, min_area_px)
         # providers: ONNX Runtime execution providers ("auto": TensorRT, CUDA, then CPU, as present).
@@ -267,6 +274,10 @@ class YoloOnnxSegmentor:
         self.conf, self.iou, self.select = float(conf), float(iou), select
         self.class_ids = self.model.class_ids_for(classes)
         self.mask_threshold = float(mask_threshold)
+        if not (math.isfinite(float(box_margin)) and 0.0 <= float(box_margin) <= 2.0):
+            raise ConfigError(f"yolo-onnx segmentor box_margin={box_margin}: expected a fraction of the box size "
+                              "between 0 (crop masks to their boxes) and 2")
+        self.box_margin = float(box_margin)
         self.min_area_px = int(min_area_px)
         self.max_det = int(max_det)
         self.last_reason: str | None = None
@@ -283,7 +294,11 @@ class YoloOnnxSegmentor:
         cand = yolo.decode_predictions(pred, nm=protos.shape[1], conf=self.conf, iou=self.iou,
                                        classes=self.class_ids, max_det=self.max_det)
         boxes = lb.boxes_to_image(cand.boxes_in)
-        masks = yolo.assemble_masks(protos, cand.coeffs, boxes, lb, self.mask_threshold)
+        crop = boxes
+        if self.box_margin > 0 and len(boxes):
+            grow = (boxes[:, 2:] - boxes[:, :2]) * self.box_margin
+            crop = np.concatenate([boxes[:, :2] - grow, boxes[:, 2:] + grow], axis=1)
+        masks = yolo.assemble_masks(protos, cand.coeffs, crop, lb, self.mask_threshold)
         return masks, cand, boxes
 
     def _run(self, rgb):

@@ -348,8 +348,8 @@ def _parse_names(meta: dict) -> dict[int, str]:
 #: The checkpoints shipped in the repository's ``models/`` folder (see models/MODEL_CARD.md), per component kind,
 #: with the parameters the model card recommends for them.
 SHIPPED_CHECKPOINTS = {
-    "segmentor": ("yolo11n-seg-surface.onnx", {"conf": 0.15}),
-    "detector": ("yolo11n-microtargets.onnx", {"conf": 0.35}),
+    "segmentor": ("yolo11n-seg-surface.onnx", {"conf": 0.15, "mask_threshold": 0.5, "box_margin": 0.5}),
+    "detector": ("yolo11n-microtargets.onnx", {"conf": 0.40}),
 }
 
 
