@@ -35,6 +35,7 @@ def test_open_loop_run_and_cli(tmp_path, capsys):
     assert rc == 0
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["feedback"] is False and summary["captures"] > 0
+    assert "tracker" not in summary["components"] and summary["components"]["segmentor"]["name"] == "color"
     assert "captured coverage" in capsys.readouterr().out
 
 
@@ -49,3 +50,23 @@ def test_yolo_backends_without_checkpoint_name_the_shipped_one_and_the_fix(tmp_p
                "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc != 0 and "yolo11n-seg-surface.onnx" in err and "MICROINSPECT_MODELS" in err
+
+
+def test_tree_run_with_the_shipped_yolo_models(tmp_path, capsys):
+    """The issue-9 path end to end: both shipped ONNX models in the simulated tree inspection (the classical
+    components capture 100 % and find 13 of 14 targets here; see models/MODEL_CARD.md for the figures)."""
+    out = tmp_path / "yolo"
+    rc = main(["run", "--scene", "tree", "--segmentor", "yolo-onnx", "--detector", "yolo-onnx",
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] and s["collisions"] == 0
+    assert s["captured_coverage"] >= 0.97 and s["footprint_coverage"] >= 0.99
+    assert s["micro_targets_found"] >= 12 and s["micro_targets_present"] == 14
+    assert s["false_detections"] <= 10
+    # The run folder names the models that produced it, with the shipped parameters.
+    seg, det = s["components"]["segmentor"], s["components"]["detector"]
+    assert seg["name"] == det["name"] == "yolo-onnx"
+    assert seg["params"]["checkpoint"].endswith("yolo11n-seg-surface.onnx") and seg["params"]["box_margin"] == 0.5
+    assert det["params"]["checkpoint"].endswith("yolo11n-microtargets.onnx") and det["params"]["conf"] == 0.40
+    assert "yolo-onnx (yolo11n-seg-surface.onnx) / yolo-onnx (yolo11n-microtargets.onnx)" in capsys.readouterr().out

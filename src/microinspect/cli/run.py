@@ -271,6 +271,20 @@ def _zero_offset_text(s: dict) -> str:
     return ", ".join(parts) or "-"
 
 
+def _components_text(s: dict) -> str:
+    """``name (checkpoint file)`` of the run's segmentor and detector."""
+    comps = s.get("components") or {}
+
+    def one(kind):
+        c = comps.get(kind)
+        if c is None:
+            return "-"
+        ck = (c.get("params") or {}).get("checkpoint")
+        return c["name"] if not ck else f"{c['name']} ({Path(str(ck)).name})"
+
+    return f"{one('segmentor')} / {one('detector')}"
+
+
 def format_summary(s: dict) -> str:
     def pct(x):
         return "-" if x is None else f"{100 * x:.1f}%"
@@ -282,6 +296,7 @@ def format_summary(s: dict) -> str:
         ("scene / seed", f"{s['scene']} / {s['seed']}"),
         ("GPS noise", f"{s['gps_noise_m']:g} m"),
         ("feedback", "on" if s["feedback"] else "off (open loop)"),
+        ("segmentor / detector", _components_text(s)),
         ("captured coverage", pct(s["captured_coverage"])),
         ("footprint coverage", pct(s["footprint_coverage"])),
         ("captures (sharp)", f"{s['captures']} ({s['sharp_captures']})"),
