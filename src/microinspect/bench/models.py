@@ -406,8 +406,8 @@ def _pooled(rows: list[DetRow]) -> dict[str, tuple[float, float]]:
 def format_table(res: ModelsBenchResult) -> str:
     c = res.config
     lines = [(f"surface segmentation (IoU against the label masks; yolo-onnx input {c['seg_input'][1]}x"
-             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}, mask threshold {c.get('seg_mask_threshold', 0.5):g}, box margin {c.get('seg_box_margin', 0.0):g}; "
-             "colour segmentor without depth gate)"),
+             f"{c['seg_input'][0]} at conf {c['seg_conf']:g}, mask threshold {c['seg_mask_threshold']:g}, "
+             f"box margin {c['seg_box_margin']:g}; colour segmentor without depth gate)"),
              (f"{'component':<11}{'scene':<7}{'frames':>7}{'IoU med':>9}{'IoU p10':>9}{'IoU mean':>10}{'none':>6}"
              f"{'ms/frame':>10}")]
     lines.append("-" * len(lines[-1]))
