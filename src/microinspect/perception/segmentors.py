@@ -263,8 +263,7 @@ class YoloOnnxSegmentor:
 
     def __init__(self, checkpoint, conf: float = 0.27, iou: float = 0.3, classes=None, select: str = "score_area",
                  mask_threshold: float = 0.5, box_margin: float = 0.0, min_area_px: int = 100, imgsz: int = 640,
-                 max_det: int = 30,
-                 threads: int = 0, providers="auto"):
+                 max_det: int = 30, threads: int = 0, providers="auto"):
         _check_common(conf, iou, select, min_area_px)
         # providers: ONNX Runtime execution providers ("auto": TensorRT, CUDA, then CPU, as present).
         self.model = yolo.YoloOnnxModel(checkpoint, imgsz=imgsz, threads=threads, providers=providers)
