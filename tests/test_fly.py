@@ -309,6 +309,8 @@ def _assert_clean(rig, session: Path, stopped: str):
     assert kinds[-1] == "shutdown"
     ins = session / "inspection_000"
     assert (ins / "summary.json").is_file() and (ins / "events.jsonl").is_file()
+    comps = json.loads((ins / "summary.json").read_text())["components"]  # which components produced it
+    assert comps["segmentor"]["name"] == "color" and "tracker" not in comps  # the test config: defaults, open loop
     return summary, kinds, ins
 
 

@@ -142,6 +142,7 @@ def test_replay_reaches_the_same_captures(recorded, tmp_path):
     assert s["windows_planned"] == res.summary["windows_planned"]
     assert s["est_error_mean_deg"] == pytest.approx(res.summary["est_error_mean_deg"], abs=1e-4)
     assert s["frames"] == recorded.frames
+    assert s["components"] == res.summary["components"]  # the same components, built the same way
     assert s["detections"] == sum(len(c.detections) for c in res.captures)  # the same images, the same detector
     written = json.loads((tmp_path / "replay" / "summary.json").read_text())
     assert written["captures"] == s["captures"]

@@ -47,6 +47,7 @@ from microinspect import __version__
 from microinspect.errors import LinkError
 from microinspect.fly.config import TRIGGER_COMMAND, FlyConfig
 from microinspect.gimbal.mavlink import MavlinkGimbalLink, mavlink
+from microinspect.pipeline import registry
 from microinspect.pipeline.sweep import Event, Phase, SweepExecutor
 
 log = logging.getLogger("microinspect.fly")
@@ -340,7 +341,10 @@ class FlyRunner:
         summary = {
             "microinspect_version": __version__, "source": "fly" + (" --dry-run" if self.rig.sim else ""),
             "inspection": ins["index"], "trigger": ins["trigger"], "status": status,
-            "feedback": self.cfg.pipeline.feedback, "frames": ins["frames"], "captures": len(ex.captures),
+            "feedback": self.cfg.pipeline.feedback,
+            "components": registry.components_summary(
+                self.cfg.pipeline, None if self.rig.sim is None else self.rig.sim.env.scene),
+            "frames": ins["frames"], "captures": len(ex.captures),
             "windows_planned": len({c.task for c in ex.captures} | {t.index for t in ex.tasks}),
             "windows_failed": int(kinds.get("window_failed", 0)), "revisits": ex.revisits,
             "partitions": ex.partitions, "sweeps": ex.sweeps_done, "track_losses": int(kinds.get("track_lost", 0)),

@@ -88,6 +88,27 @@ def component_params(kind: str, component, scene=None) -> dict:
     return params
 
 
+def components_summary(config, scene=None) -> dict:
+    """The components a PipelineConfig builds, ``kind -> {"name", "params"}`` with the parameters they are built with
+    (a yolo-onnx backend's shipped checkpoint and thresholds, a colour range taken from the scene), JSON-ready: what a
+    run folder's summary records so that it says which models produced it."""
+    def plain(v):
+        if isinstance(v, dict):
+            return {str(k): plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if hasattr(v, "item") and callable(v.item):  # numpy scalars
+            return v.item()
+        return v if isinstance(v, (str, int, float, bool)) or v is None else str(v)
+
+    out = {}
+    for kind, comp, used in (("segmentor", config.segmentor, True), ("tracker", config.tracker, config.feedback),
+                             ("detector", config.detector, config.detect)):
+        if used:
+            out[kind] = {"name": comp.name, "params": plain(component_params(kind, comp, scene))}
+    return out
+
+
 def make_component(kind: str, component, scene=None):
     """Build one configured component; the ``blob`` detector without a preset is tuned for a simulated ``scene``
     (gated on the scene's surface colour)."""

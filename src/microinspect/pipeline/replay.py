@@ -228,7 +228,8 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
     kinds = Counter(e.kind for e in ex.events)
     summary = {
         "source": str(bag), "scene": None if scene is None else scene.name,
-        "feedback": config.feedback, "frames": frames, "unpaired_images": unpaired,
+        "feedback": config.feedback, "components": registry.components_summary(config, scene),
+        "frames": frames, "unpaired_images": unpaired,
         "captures": len(ex.captures),
         "windows_planned": len({c.task for c in ex.captures} | {t.index for t in ex.tasks}),
         "windows_failed": int(kinds.get("window_failed", 0)),

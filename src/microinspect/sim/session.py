@@ -534,7 +534,7 @@ def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTrut
         "microinspect_version": __version__,
         "scene": spec.scene, "seed": spec.seed, "gps_noise_m": spec.gps_noise_m,
         "feedback": spec.pipeline.feedback, "gimbal_link": spec.gimbal,
-        "components": components_summary(spec.pipeline, env.scene),
+        "components": registry.components_summary(spec.pipeline, env.scene),
         "disturbances": [d.model_dump(mode="json") for d in spec.disturbances],
         "calibration": "simulator truth" if spec.calibration is None else "given",
         "captured_coverage": round(truth.captured.fraction, 5) if truth.captured else 0.0,
@@ -567,27 +567,6 @@ def _summarise(spec, env, ex: SweepExecutor, truth: _Truth, ct: list[CaptureTrut
         "wall_time_s": round(wall_s, 2),
     }
     return RunResult(summary, ex.captures, ct, ex.events)
-
-
-def components_summary(pipeline: PipelineConfig, scene=None) -> dict:
-    """The perception components a run used, ``kind -> {"name", "params"}`` with the parameters they were built
-    with (a yolo-onnx backend's shipped checkpoint and thresholds, the colour range taken from the scene), so a run
-    folder says which models produced it."""
-    def plain(v):
-        if isinstance(v, dict):
-            return {str(k): plain(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [plain(x) for x in v]
-        if isinstance(v, (np.floating, np.integer)):
-            return v.item()
-        return v if isinstance(v, (str, int, float, bool)) or v is None else str(v)
-
-    out = {}
-    for kind, comp, used in (("segmentor", pipeline.segmentor, True), ("tracker", pipeline.tracker, pipeline.feedback),
-                             ("detector", pipeline.detector, pipeline.detect)):
-        if used:
-            out[kind] = {"name": comp.name, "params": plain(registry.component_params(kind, comp, scene))}
-    return out
 
 
 def _registration_summary(ex: SweepExecutor, ct: list[CaptureTruth]) -> dict:
