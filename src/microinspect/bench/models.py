@@ -49,8 +49,8 @@ TARGETS_CHECKPOINT = MODELS_DIR / "yolo11n-microtargets.onnx"
 DETECTOR_CONF = float(SHIPPED_CHECKPOINTS["detector"][1]["conf"])
 SEGMENTOR_CONF = float(SHIPPED_CHECKPOINTS["segmentor"][1]["conf"])
 #: The segmentor's mask probability threshold (chosen on the val split with :func:`segmentor_decode_sweep`).
-SEGMENTOR_MASK_THRESHOLD = float(SHIPPED_CHECKPOINTS["segmentor"][1].get("mask_threshold", 0.5))
-SEGMENTOR_BOX_MARGIN = float(SHIPPED_CHECKPOINTS["segmentor"][1].get("box_margin", 0.0))
+SEGMENTOR_MASK_THRESHOLD = float(SHIPPED_CHECKPOINTS["segmentor"][1]["mask_threshold"])
+SEGMENTOR_BOX_MARGIN = float(SHIPPED_CHECKPOINTS["segmentor"][1]["box_margin"])
 #: The seed of the held-out frames generated when no --data is given (the shipped models trained on seed 1).
 HELD_OUT_SEED = 1000
 

@@ -451,10 +451,8 @@ def open_fly_link(cfg: FlyConfig, *, url: str, clock=None, pump=None):
 
 def check_components(ready: Readiness, cfg: FlyConfig, scene=None):
     """Build the segmentor, tracker and detector (loading their checkpoints); None for each that failed."""
-    pc = cfg.pipeline
     out = {}
-    for kind, comp, needed in (("segmentor", pc.segmentor, True), ("tracker", pc.tracker, pc.feedback),
-                               ("detector", pc.detector, pc.detect)):
+    for kind, comp, needed in registry.component_slots(cfg.pipeline):
         if not needed:
             out[kind] = None
             continue

@@ -88,25 +88,21 @@ def component_params(kind: str, component, scene=None) -> dict:
     return params
 
 
+def component_slots(config) -> list[tuple[str, object, bool]]:
+    """``(kind, ComponentConfig, needed)`` for the segmentor, tracker and detector of a PipelineConfig: the tracker
+    is needed only with feedback, the detector only with detection."""
+    return [("segmentor", config.segmentor, True), ("tracker", config.tracker, config.feedback),
+            ("detector", config.detector, config.detect)]
+
+
 def components_summary(config, scene=None) -> dict:
     """The components a PipelineConfig builds, ``kind -> {"name", "params"}`` with the parameters they are built with
     (a yolo-onnx backend's shipped checkpoint and thresholds, a colour range taken from the scene), JSON-ready: what a
     run folder's summary records so that it says which models produced it."""
-    def plain(v):
-        if isinstance(v, dict):
-            return {str(k): plain(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [plain(x) for x in v]
-        if hasattr(v, "item") and callable(v.item):  # numpy scalars
-            return v.item()
-        return v if isinstance(v, (str, int, float, bool)) or v is None else str(v)
+    from microinspect.evaluation.results import jsonable
 
-    out = {}
-    for kind, comp, used in (("segmentor", config.segmentor, True), ("tracker", config.tracker, config.feedback),
-                             ("detector", config.detector, config.detect)):
-        if used:
-            out[kind] = {"name": comp.name, "params": plain(component_params(kind, comp, scene))}
-    return out
+    return {kind: {"name": comp.name, "params": jsonable(component_params(kind, comp, scene))}
+            for kind, comp, needed in component_slots(config) if needed}
 
 
 def make_component(kind: str, component, scene=None):
@@ -122,7 +118,6 @@ def make_component(kind: str, component, scene=None):
 
 def make_components(config, scene=None):
     """(segmentor, tracker or None without feedback, detector or None without detection) of a PipelineConfig."""
-    segmentor = make_component("segmentor", config.segmentor, scene)
-    tracker = make_component("tracker", config.tracker) if config.feedback else None
-    detector = make_component("detector", config.detector, scene) if config.detect else None
+    segmentor, tracker, detector = (make_component(kind, comp, scene) if needed else None
+                                    for kind, comp, needed in component_slots(config))
     return segmentor, tracker, detector
