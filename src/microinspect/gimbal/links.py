@@ -85,6 +85,8 @@ class Setpoint:
         sent: whether it went out.
         reason: why not, else None.
         clipped: whether the gimbal's limits clipped it.
+        rate_rad_s: the body-relative (pan, tilt) rate of the setpoint given with the command (the feed-forward:
+            how fast the tracked window moves), rad/s; None when not given.
     """
 
     stamp_s: float
@@ -95,6 +97,7 @@ class Setpoint:
     sent: bool = False
     reason: str | None = None
     clipped: bool = False
+    rate_rad_s: tuple[float, float] | None = None
 
 
 @runtime_checkable
@@ -285,8 +288,12 @@ class TimelineGimbalLink:
         return self.timeline.latency.summary()
 
     # --- the GimbalLink protocol ---------------------------------------------------------------------------
-    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float) -> None:
+    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
+                rate_rad_s: tuple[float, float] | None = None) -> None:
         """Point the camera at a body-relative pan/tilt (the kinematic model's G frame), at the frame's stamp.
+
+        ``rate_rad_s`` is the setpoint's own body-relative (pan, tilt) rate, rad/s, when the caller knows it (the
+        tracked window's motion): the rate feed-forward. A NaN component is unknown.
 
         The direction is converted to the horizon-relative setpoint with the vehicle's roll and pitch interpolated
         to ``stamp_s`` (:func:`microinspect.gimbal.frames.horizon_pitch_yaw_from_body`). Without an attitude at that
@@ -298,6 +305,9 @@ class TimelineGimbalLink:
         pan = _finite(pan_rad, "pan_rad")
         tilt = _finite(tilt_rad, "tilt_rad")
         stamp = _finite(stamp_s, "stamp_s")
+        rate = None
+        if rate_rad_s is not None:
+            rate = (float(rate_rad_s[0]), float(rate_rad_s[1]))
         self._auto()
         with self._lock:
             if self._closed:
@@ -310,7 +320,8 @@ class TimelineGimbalLink:
                     pitch, yaw = lk.value
                     pitch, yaw, clipped = self.limits.clip(pitch, yaw)
                     sent = self._send_setpoint(pitch, yaw)
-                    sp = Setpoint(stamp, pan, tilt, pitch, yaw, sent, None if sent else "transport not ready", clipped)
+                    sp = Setpoint(stamp, pan, tilt, pitch, yaw, sent, None if sent else "transport not ready", clipped,
+                                  rate)
             self._last_setpoint = sp
             if not sp.sent:
                 self._last_reason = sp.reason
