@@ -116,7 +116,8 @@ class GimbalBackend(Protocol):
 
     def gimbal_report(self) -> GimbalReport | None: ...
 
-    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> None: ...
+    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                     rate_rad_s: tuple[float, float] | None = None) -> None: ...
 
 
 def _finite(x, what: str) -> float:
@@ -183,7 +184,9 @@ class TimelineGimbalLink:
     def _receive(self, now_s: float) -> int:
         raise NotImplementedError
 
-    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> bool:
+    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                       rate_rad_s: tuple[float, float] | None = None) -> bool:
+        """Send a horizon-relative setpoint; ``rate_rad_s`` is its (pitch, yaw) rate, rad/s (None: no rate)."""
         raise NotImplementedError
 
     def _close_transport(self, neutral: bool) -> None:
@@ -319,12 +322,37 @@ class TimelineGimbalLink:
                 else:
                     pitch, yaw = lk.value
                     pitch, yaw, clipped = self.limits.clip(pitch, yaw)
-                    sent = self._send_setpoint(pitch, yaw)
+                    h_rate = None if rate is None or clipped else self._horizon_rate(pan, tilt, stamp, rate,
+                                                                                      (pitch, yaw))
+                    sent = self._send_setpoint(pitch, yaw, rate_rad_s=h_rate)
                     sp = Setpoint(stamp, pan, tilt, pitch, yaw, sent, None if sent else "transport not ready", clipped,
                                   rate)
             self._last_setpoint = sp
             if not sp.sent:
                 self._last_reason = sp.reason
+
+    #: Step of the finite difference that turns a body-relative setpoint rate into the horizon-relative one.
+    RATE_STEP_S = 0.05
+
+    def _horizon_rate(self, pan: float, tilt: float, stamp: float, rate: tuple[float, float],
+                      setpoint: tuple[float, float]) -> tuple[float, float] | None:
+        """The (pitch, yaw) rate of the horizon setpoint when the body-relative one moves at ``rate``.
+
+        The horizon setpoint depends on the body angles and on the vehicle's roll and pitch; both move, so it is
+        differenced against the setpoint one step back along the body rate, with the attitude of that instant
+        (interpolated, never extrapolated into the future). NaN body rates count as 0; None when the attitude of
+        that instant is not known.
+        """
+        rp = rate[0] if math.isfinite(rate[0]) else 0.0
+        rt = rate[1] if math.isfinite(rate[1]) else 0.0
+        if rp == 0.0 and rt == 0.0 and not (math.isfinite(rate[0]) or math.isfinite(rate[1])):
+            return None
+        h = self.RATE_STEP_S
+        back = self.timeline.horizon_setpoint(pan - rp * h, tilt - rt * h, stamp - h)
+        if not back.ok:
+            return None
+        p0, y0 = back.value
+        return ((setpoint[0] - p0) / h, frames.wrap_angle(setpoint[1] - y0) / h)
 
     def state_at(self, stamp_s: float) -> GimbalState | None:
         """The body-relative gimbal state at ``stamp_s`` (reports and attitude interpolated to it), or None.
@@ -421,8 +449,12 @@ class InprocGimbalLink(TimelineGimbalLink):
             n += 1
         return n
 
-    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> bool:
-        self.backend.set_pitchyaw(pitch_rad, yaw_rad, neutral=neutral)
+    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                       rate_rad_s: tuple[float, float] | None = None) -> bool:
+        if rate_rad_s is None:
+            self.backend.set_pitchyaw(pitch_rad, yaw_rad, neutral=neutral)
+        else:
+            self.backend.set_pitchyaw(pitch_rad, yaw_rad, neutral=neutral, rate_rad_s=rate_rad_s)
         return True
 
     def _close_transport(self, neutral: bool) -> None:
@@ -584,7 +616,8 @@ class FakeGimbal:
         self._report_cache = (entry, rep)
         return rep
 
-    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> None:
+    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                     rate_rad_s: tuple[float, float] | None = None) -> None:
         if not self.online:
             return
         if neutral:

@@ -308,7 +308,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         return self._send("command_long_send", self.target_system or 0, self.manager_component, command,
                           confirmation, *p)
 
-    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> bool:
+    def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                       rate_rad_s: tuple[float, float] | None = None) -> bool:
         if self.target_system is None:
             return False
         flags = self.setpoint_flags | (mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL if neutral else 0)

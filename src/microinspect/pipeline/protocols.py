@@ -170,7 +170,8 @@ class GimbalLink(Protocol):
     link is lost (``lost_reason`` says why).
     """
 
-    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float) -> None: ...
+    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
+                rate_rad_s: tuple[float, float] | None = None) -> None: ...
 
     def state_at(self, stamp_s: float) -> GimbalState | None: ...
 

@@ -149,18 +149,24 @@ class SimGimbalBackend:
             return None
         return self._report
 
-    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False) -> None:
+    def set_pitchyaw(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
+                     rate_rad_s: tuple[float, float] | None = None) -> None:
         """A horizon-relative setpoint (pitch up positive, yaw right of the heading), applied by the next step.
 
-        ``neutral`` sends the gimbal to its neutral attitude (level, ahead). Dropped while offline.
+        ``neutral`` sends the gimbal to its neutral attitude (level, ahead). ``rate_rad_s`` is the setpoint's own
+        (pitch, yaw) rate, the feed-forward the gimbal follows until the next setpoint (NaN: none). Dropped while
+        offline.
 
         Raises:
             InputError: a non-finite angle (unless ``neutral``).
         """
         if neutral:
             self.set_command(GimbalCommand.horizon(0.0, 0.0), neutral=True)
-        else:
+        elif rate_rad_s is None:
             self.set_command(GimbalCommand.horizon(pitch_rad, yaw_rad))
+        else:
+            self.set_command(GimbalCommand.horizon(pitch_rad, yaw_rad, pitch_rate_rad_s=float(rate_rad_s[0]),
+                                                   yaw_rate_rad_s=float(rate_rad_s[1])))
 
     # --- beyond the protocol -------------------------------------------------------------------------------
     def set_command(self, command: GimbalCommand, *, neutral: bool = False) -> None:

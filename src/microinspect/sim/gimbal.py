@@ -23,6 +23,12 @@ is the mode's: level in lock mode, body-relative zero in follow mode). The goal 
 no more than ``max_rate`` per axis (the slew limit); the position servos in MuJoCo track it (world.py: position
 actuators with damping on an armature-loaded joint).
 
+A command may carry the rate of its own angles (GIMBAL_DEVICE_SET_ATTITUDE's angular velocity beside its quaternion:
+the feed-forward of a moving setpoint): the goal then moves at that rate from the moment the command arrives until
+the next one, for at most ``GimbalParams.rate_timeout_s``, so that a setpoint streamed at the frame rate is
+followed smoothly instead of in steps. A command with rates only (NaN angles in MAVLink) is built by the receiver
+as a command at the current goal with those rates.
+
 Non-idealities (true values, for calibration studies):
 
 * zero-offset ``b`` (boot bias, per joint): the gimbal reports angle ``q`` while it sits at ``q + b``. Its own
@@ -148,6 +154,8 @@ class GimbalCommand:
     frame: str
     yaw_rad: float
     pitch_rad: float
+    yaw_rate_rad_s: float = float("nan")
+    pitch_rate_rad_s: float = float("nan")
 
     def __post_init__(self):
         if self.frame not in ("horizon", "body"):
@@ -157,6 +165,11 @@ class GimbalCommand:
             if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
                 raise InputError(f"GimbalCommand.{name}: expected a finite number of radians, got {v!r}")
             object.__setattr__(self, name, float(v))
+        for name in ("yaw_rate_rad_s", "pitch_rate_rad_s"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating)) or math.isinf(v):
+                raise InputError(f"GimbalCommand.{name}: expected a finite rate in rad/s or NaN, got {v!r}")
+            object.__setattr__(self, name, float(v))
 
     @classmethod
     def body(cls, pan_rad: float, tilt_rad: float) -> GimbalCommand:
@@ -164,9 +177,16 @@ class GimbalCommand:
         return cls("body", pan_rad, tilt_rad)
 
     @classmethod
-    def horizon(cls, pitch_rad: float, yaw_rad: float) -> GimbalCommand:
-        """Horizon-relative pitch, heading-relative yaw (GIMBAL_MANAGER_SET_PITCHYAW)."""
-        return cls("horizon", yaw_rad, pitch_rad)
+    def horizon(cls, pitch_rad: float, yaw_rad: float, *, pitch_rate_rad_s: float = float("nan"),
+                yaw_rate_rad_s: float = float("nan")) -> GimbalCommand:
+        """Horizon-relative pitch, heading-relative yaw (GIMBAL_MANAGER_SET_ATTITUDE with PITCH_LOCK), with the
+        rates of those angles as feed-forward (NaN: none)."""
+        return cls("horizon", yaw_rad, pitch_rad, yaw_rate_rad_s, pitch_rate_rad_s)
+
+    @property
+    def has_rate(self) -> bool:
+        """Whether the command carries a usable rate (NaN axes count as 0 when the other is set)."""
+        return math.isfinite(self.yaw_rate_rad_s) or math.isfinite(self.pitch_rate_rad_s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,6 +243,7 @@ class GimbalParams:
         max_rate_rad_s: (yaw, roll, pitch) slew limits of the goal.
         zero_offset_rad: (yaw, roll, pitch) boot bias: true angle = reported angle + offset.
         roll_limit_rad, pitch_limits_rad: joint limits (copied from the mechanics).
+        rate_timeout_s: how long a command's rate moves the goal when no new command arrives.
     """
 
     mode: str = "lock"
@@ -230,6 +251,7 @@ class GimbalParams:
     zero_offset_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     roll_limit_rad: float = math.radians(45.0)
     pitch_limits_rad: tuple[float, float] = (math.radians(-135.0), math.radians(45.0))
+    rate_timeout_s: float = 0.5
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -261,6 +283,8 @@ class GimbalServo:
         self._goal = [float(goal[0]), float(goal[1])]
         self._smooth = list(self._goal)
         self._last_command: GimbalCommand | None = None
+        self._rate: tuple[float, float] | None = None  # (yaw, pitch) goal rate in the mode's frame
+        self._rate_left_s = 0.0
 
     @property
     def goal(self) -> tuple[float, float]:
@@ -294,6 +318,12 @@ class GimbalServo:
             yaw, pitch = axis_pan_tilt(body_from_horizon(R_cmd, vehicle_roll_rad, vehicle_pitch_rad))
         lo, hi = self.params.pitch_limits_rad
         self._goal = [yaw, min(max(pitch, lo), hi)]
+        self._rate = None
+        if cmd.has_rate and (cmd.frame == "horizon") == lock:  # a rate in the other frame is not converted
+            ry = cmd.yaw_rate_rad_s if math.isfinite(cmd.yaw_rate_rad_s) else 0.0
+            rp = cmd.pitch_rate_rad_s if math.isfinite(cmd.pitch_rate_rad_s) else 0.0
+            self._rate = (ry, rp)
+            self._rate_left_s = self.params.rate_timeout_s
 
     def update(self, dt: float, vehicle_roll_rad: float, vehicle_pitch_rad: float, q_true) -> list[float]:
         """Advance the slew by ``dt`` and return the true joint targets (yaw, roll, pitch) for the servos.
@@ -306,6 +336,14 @@ class GimbalServo:
         p = self.params
         ry, _, rp = p.max_rate_rad_s
         s = self._smooth
+        if self._rate is not None:
+            h = min(dt, self._rate_left_s)
+            lo, hi = p.pitch_limits_rad
+            self._goal = [_wrap(self._goal[0] + self._rate[0] * h),
+                          min(max(self._goal[1] + self._rate[1] * h, lo), hi)]
+            self._rate_left_s -= h
+            if self._rate_left_s <= 0.0:
+                self._rate = None
         g0, g1 = self._goal
         if g0 != s[0]:
             e = _wrap(g0 - s[0])

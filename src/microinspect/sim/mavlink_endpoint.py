@@ -86,6 +86,9 @@ log = logging.getLogger(__name__)
 PX4_CUSTOM_MODE_AUTO_LOITER = (4 << 16) | (3 << 24)
 
 _M = mavlink
+
+#: The autopilots whose gimbal manager the endpoint can play (see the module docstring).
+PROFILES = ("px4", "ardupilot")
 _NEUTRAL_FLAGS = _M.GIMBAL_MANAGER_FLAGS_NEUTRAL | _M.GIMBAL_MANAGER_FLAGS_RETRACT
 
 # Streams in the order they are sent within a step: (name, MAVLink message id or None).
@@ -181,13 +184,16 @@ class SimMavlinkEndpoint:
     def __init__(self, sim: SimEnv | SimGimbalBackend, url: str = "udpout:127.0.0.1:14540", *, system_id: int = 1,
                  attitude_rate_hz: float = 100.0, gimbal_rate_hz: float | None = None,
                  heartbeat_rate_hz: float = 1.0, manager_status_rate_hz: float = 5.0,
-                 information_rate_hz: float = 0.2):
+                 information_rate_hz: float = 0.2, profile: str = "px4"):
         if isinstance(sim, SimEnv):
             sim = SimGimbalBackend(sim)
         if not isinstance(sim, SimGimbalBackend):
             raise InputError(f"SimMavlinkEndpoint needs a SimEnv or a SimGimbalBackend, got {type(sim).__name__}")
         if not (isinstance(system_id, int) and 1 <= system_id <= 255):
             raise InputError(f"system_id must be an integer in 1..255, got {system_id!r}")
+        if profile not in PROFILES:
+            raise InputError(f"simulator MAVLink endpoint profile: expected one of {list(PROFILES)}, got {profile!r}")
+        self.profile = profile
         self.backend = sim
         self.env = sim.env
         self.system_id = system_id
@@ -617,4 +623,4 @@ class SimMavlinkEndpoint:
         self.setpoints.append(ReceivedSetpoint(t, src, flags, float(msg.pitch), float(msg.yaw), command, False))
 
 
-__all__ = ["PX4_CUSTOM_MODE_AUTO_LOITER", "ReceivedSetpoint", "SimMavlinkEndpoint"]
+__all__ = ["PROFILES", "PX4_CUSTOM_MODE_AUTO_LOITER", "ReceivedSetpoint", "SimMavlinkEndpoint"]
