@@ -93,10 +93,11 @@ def test_gimbal_link_over_a_serial_device(pty_pair, prefix):
     finally:
         link.close(pump=peer.pump)
     peer.pump()
-    setpoints = [m for m in peer.received if m.get_type() == "GIMBAL_MANAGER_SET_PITCHYAW"]
+    setpoints = [m for m in peer.received if m.get_type() == "GIMBAL_MANAGER_SET_ATTITUDE"]  # a PX4 heartbeat
     assert len(setpoints) >= 2
     assert not setpoints[0].flags & mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL
-    assert abs(setpoints[0].yaw - math.radians(10.0)) < 1e-3
+    w, x, y, z = setpoints[0].q
+    assert abs(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) - math.radians(10.0)) < 1e-3
     assert setpoints[-1].flags & mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL  # neutral on close ...
     configures = [m for m in peer.received if m.get_type() == "COMMAND_LONG"
                   and m.command == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE]

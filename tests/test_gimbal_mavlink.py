@@ -94,10 +94,16 @@ class Peer:
             if int(m.param1) == mavlink.MAVLINK_MSG_ID_GIMBAL_MANAGER_INFORMATION:
                 self.conn.mav.gimbal_manager_information_send(self.ms(), 0, mavlink.MAV_COMP_ID_GIMBAL, 0.0, 0.0,
                                                               math.radians(-135), math.radians(45), -math.pi, math.pi)
-        elif t == "GIMBAL_MANAGER_SET_PITCHYAW":
-            self.setpoints.append((m.pitch, m.yaw, m.flags))
+        elif t in ("GIMBAL_MANAGER_SET_PITCHYAW", "GIMBAL_MANAGER_SET_ATTITUDE"):
+            if t == "GIMBAL_MANAGER_SET_ATTITUDE":  # what the client sends a PX4 (the heartbeat says PX4)
+                w, x, y, z = m.q
+                sp_pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+                sp_yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            else:
+                sp_pitch, sp_yaw = m.pitch, m.yaw
+            self.setpoints.append((sp_pitch, sp_yaw, m.flags))
             if (m.get_srcSystem(), m.get_srcComponent()) == self.primary:
-                pitch, yaw = (0.0, 0.0) if m.flags & mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL else (m.pitch, m.yaw)
+                pitch, yaw = (0.0, 0.0) if m.flags & mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL else (sp_pitch, sp_yaw)
                 self.setpoint = (pitch, yaw, m.flags)
 
     def serve(self, dt: float = 0.01):

@@ -320,17 +320,17 @@ def test_configure_command_semantics():
     try:
         assert link.release_control(pump=ep.pump) and ep.primary_control == (0, 0)  # -3 from the controller
         ok = mavlink.MAV_RESULT_ACCEPTED
-        assert configure(*ME, 5, 6, 0, 0, 0) == ok and ep.primary_control == ME and ep.secondary_control == (5, 6)
+        # PX4's rules (input_mavlink.cpp): every configure is ACCEPTED; sysid and compid resolve field by field;
+        # secondary control is not implemented (always reported 0/0).
+        assert configure(*ME, 5, 6, 0, 0, 0) == ok and ep.primary_control == ME and ep.secondary_control == (0, 0)
         assert configure(-1, -1, -1, -1, 0, 0, 0) == ok and ep.primary_control == ME  # -1: unchanged
-        assert ep.secondary_control == (5, 6)
         assert configure(-2, -2, -1, -1, 0, 0, 154) == ok and ep.primary_control == (1, 1)  # PX4: the autopilot
-        assert configure(-3, -3, -1, -1, 0, 0, 0) == ok and ep.primary_control == (1, 1)  # not ours to release
+        # -3 releases field by field: our sysid 1 is the one in control, our compid 191 is not: (0, 1).
+        assert configure(-3, -3, -1, -1, 0, 0, 0) == ok and ep.primary_control == (0, 1)
         assert configure(0, 0, 0, 0, 0, 0, 0) == ok and ep.primary_control == (0, 0)
-        assert ep.secondary_control == (0, 0)
-        denied = mavlink.MAV_RESULT_DENIED
-        assert configure(1, 191, -1, -1, 0, 0, 7) == denied  # no gimbal device 7 here
-        assert configure(300, 1, -1, -1, 0, 0, 0) == denied and configure(NAN, NAN, -1, -1, 0, 0, 0) == denied
-        assert ep.primary_control == (0, 0)
+        assert configure(300, 1, -1, -1, 0, 0, 0) == ok and ep.primary_control == (0, 1)  # unknown sysid: kept
+        assert configure(NAN, NAN, -1, -1, 0, 0, 0) == ok and ep.primary_control == (0, 1)
+        assert configure(0, 0, -1, -1, 0, 0, 0) == ok and ep.primary_control == (0, 0)
         assert link.command_with_ack(mavlink.MAV_CMD_REQUEST_MESSAGE, [mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION],
                                      pump=ep.pump) == mavlink.MAV_RESULT_UNSUPPORTED
         unsupported = mavlink.MAV_RESULT_UNSUPPORTED
@@ -365,20 +365,44 @@ class RawClient:
         return self.read()
 
     def setpoint(self, ep, flags, pitch, yaw, *, target=(1, 1), device=0, rates=(NAN, NAN), sender=None):
+        """GIMBAL_MANAGER_SET_PITCHYAW; the gimbal's pending command after the endpoint read it."""
         (sender or self.conn.mav).gimbal_manager_set_pitchyaw_send(*target, flags, device, pitch, yaw, *rates)
         ep.pump()
         self.read()
         return ep.backend.pending
 
+    def attitude(self, ep, flags, pitch, yaw, *, target=(1, 1), device=0, rates=(NAN, NAN, NAN), sender=None):
+        """GIMBAL_MANAGER_SET_ATTITUDE of (roll 0, pitch, yaw) (NaN angles: a NaN quaternion)."""
+        if math.isfinite(pitch) and math.isfinite(yaw):
+            cy, sy, cp, sp = math.cos(yaw / 2), math.sin(yaw / 2), math.cos(pitch / 2), math.sin(pitch / 2)
+            q = [cy * cp, -sy * sp, cy * sp, sy * cp]
+        else:
+            q = [NAN] * 4
+        (sender or self.conn.mav).gimbal_manager_set_attitude_send(*target, flags, device, q, *rates)
+        ep.pump()
+        self.read()
+        return ep.backend.pending
+
+    def command(self, ep, command, *params, target=(1, 1), sender=None, as_int=False):
+        """A COMMAND_LONG (or COMMAND_INT) to the endpoint; the COMMAND_ACKs that came back."""
+        p = list(params) + [0.0] * (7 - len(params))
+        mav = sender or self.conn.mav
+        if as_int:
+            mav.command_int_send(*target, 0, command, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6])
+        else:
+            mav.command_long_send(*target, command, 0, *p)
+        ep.pump()
+        return [m for m in self.read() if m.get_type() == "COMMAND_ACK"]
+
     def close(self):
         self.conn.close()
 
 
-@pytest.fixture
-def raw():
+@pytest.fixture(params=["px4"])
+def raw(request):
     port = free_port()
     env = SimEnv(config(gps_noise_m=1.0))
-    ep = SimMavlinkEndpoint(env, f"udpout:127.0.0.1:{port}")
+    ep = SimMavlinkEndpoint(env, f"udpout:127.0.0.1:{port}", profile=request.param)
     client = RawClient(port)
     obs = ep.reset()
     yield ep, client, obs
@@ -422,48 +446,47 @@ def test_wire_messages_ids_stamps_and_fields(raw):
     assert (ans[1].primary_control_sysid, ans[1].primary_control_compid) == ME and ans[1].gimbal_device_id == 154
 
 
-def test_setpoint_flags_and_who_may_send(raw):
+def test_px4_set_attitude_flags_and_who_may_send(raw):
+    """The px4 profile as PX4's input_mavlink.cpp behaves: SET_ATTITUDE from the primary controller only, yaw
+    relative to North only with YAW_LOCK, q with rates is an angle with feed-forward, rates alone a rate."""
     ep, client, obs = raw
     client.read()  # a udpin peer learns where to send from what it receives
     yaw_v = obs.attitude.yaw_rad
     horizon = STD_FLAGS
-    # Not in control yet: ignored, as PX4 does.
-    assert client.setpoint(ep, horizon, -0.2, 0.3) is None
+    # Not in control yet: ignored silently, as PX4 does.
+    assert client.attitude(ep, horizon, -0.2, 0.3) is None
     assert ep.counts["ignored_setpoint_not_in_control"] == 1
     client.configure(ep, 1, 191, -1, -1, 0, 0, 0)
     # From someone else: still ignored.
-    assert client.setpoint(ep, horizon, -0.2, 0.3, sender=client.other) is None
+    assert client.attitude(ep, horizon, -0.2, 0.3, sender=client.other) is None
     assert ep.counts["ignored_setpoint_not_in_control"] == 2
-    # Horizon pitch, heading-relative yaw: forwarded as is (to float32).
-    cmd = client.setpoint(ep, horizon, -0.2, 0.3)
-    assert cmd.frame == "horizon" and (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.2, 0.3), abs=1e-7)
-    # Yaw relative to North: turned to the heading with the vehicle's yaw.
-    earth = (mavlink.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
-             | mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME)
-    cmd = client.setpoint(ep, earth, -0.1, yaw_v + 0.25)
-    assert cmd.yaw_rad == pytest.approx(0.25, abs=1e-6) and cmd.pitch_rad == pytest.approx(-0.1, abs=1e-7)
-    cmd = client.setpoint(ep, mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK,
+    # Horizon pitch, heading-relative yaw: forwarded as is (to float32); PX4 does not read the device id.
+    cmd = client.attitude(ep, horizon, -0.2, 0.3, device=154)
+    assert cmd.frame == "horizon" and (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.2, 0.3), abs=1e-6)
+    assert not cmd.has_rate
+    # YAW_LOCK: yaw relative to North, turned to the heading with the vehicle's yaw.
+    cmd = client.attitude(ep, mavlink.GIMBAL_MANAGER_FLAGS_YAW_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK,
                           -0.1, yaw_v - 0.25)
-    assert cmd.yaw_rad == pytest.approx(-0.25, abs=1e-6)
-    # A NaN angle keeps that axis.
-    cmd = client.setpoint(ep, horizon, NAN, 0.05)
-    assert (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.1, 0.05), abs=1e-6)
+    assert cmd.yaw_rad == pytest.approx(-0.25, abs=1e-6) and cmd.pitch_rad == pytest.approx(-0.1, abs=1e-6)
+    # With rates: the feed-forward rides along.
+    cmd = client.attitude(ep, horizon, -0.1, 0.05, rates=(NAN, 0.02, -0.03))
+    assert (cmd.pitch_rate_rad_s, cmd.yaw_rate_rad_s) == pytest.approx((0.02, -0.03), abs=1e-7)
+    # Rates only: from the current goal at those rates.
+    cmd = client.attitude(ep, horizon, NAN, NAN, rates=(NAN, 0.1, 0.2))
+    assert (cmd.pitch_rate_rad_s, cmd.yaw_rate_rad_s) == pytest.approx((0.1, 0.2), abs=1e-7)
     # No PITCH_LOCK: relative to the body (follow).
-    cmd = client.setpoint(ep, mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME, -0.3, 0.1)
-    assert cmd.frame == "body" and (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.3, 0.1), abs=1e-7)
-    # Rates only (both angles NaN): no rate control here, nothing changes.
+    cmd = client.attitude(ep, mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME, -0.3, 0.1)
+    assert cmd.frame == "body" and (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.3, 0.1), abs=1e-6)
+    # Addressed to the gimbal device instead of the manager: not the manager's.
     before = ep.backend.pending
-    assert client.setpoint(ep, horizon, NAN, NAN, rates=(0.1, 0.1)) is before
-    assert ep.counts["ignored_rate_only"] == 1
-    # Another device, or addressed to the gimbal device instead of the manager: ignored.
-    assert client.setpoint(ep, horizon, 0.4, 0.4, device=7) is before
-    assert client.setpoint(ep, horizon, 0.4, 0.4, target=(1, 154)) is before
-    assert ep.counts["ignored_setpoint_other_device"] == 1 and ep.counts["ignored_setpoint_for_other"] == 1
-    # Neutral (and retract, which this gimbal cannot do) level the gimbal ahead.
-    cmd = client.setpoint(ep, horizon | mavlink.GIMBAL_MANAGER_FLAGS_RETRACT, 0.4, 0.4)
+    assert client.attitude(ep, horizon, 0.4, 0.4, target=(1, 154)) is before
+    assert ep.counts["ignored_set_attitude_for_other"] == 1
+    # RETRACT: not implemented by PX4, nothing happens; NEUTRAL levels the gimbal ahead.
+    assert client.attitude(ep, horizon | mavlink.GIMBAL_MANAGER_FLAGS_RETRACT, 0.4, 0.4) is before
+    cmd = client.attitude(ep, horizon | mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL, 0.4, 0.4)
     assert cmd == GimbalCommand.horizon(0.0, 0.0) and ep.setpoints[-1].neutral
     # The step applies the newest setpoint; the manager status reports the flags in use.
-    client.setpoint(ep, horizon, -0.5, -0.2)
+    client.attitude(ep, horizon, -0.5, -0.2)
     ep.step()
     assert ep.backend.pending is None and ep.backend.setpoints[-1][1] == ep.setpoints[-1].command
     while not (st := [m for m in client.read() if m.get_type() == "GIMBAL_MANAGER_STATUS"]):
@@ -472,6 +495,101 @@ def test_setpoint_flags_and_who_may_send(raw):
     for _ in range(20):
         obs = ep.step()
     assert (obs.gimbal.pitch_rad, obs.gimbal.yaw_rad) == pytest.approx((-0.5, -0.2), abs=2e-3)
+
+
+def test_px4_ignores_set_pitchyaw_and_denies_a_non_primary_pitchyaw_command(raw):
+    """Negative tests: an endpoint that accepted everything would fail them."""
+    ep, client, obs = raw
+    client.read()
+    client.configure(ep, 1, 191, -1, -1, 0, 0, 0)
+    # PX4 has no handler for GIMBAL_MANAGER_SET_PITCHYAW: a stream of them moves nothing.
+    for _ in range(10):
+        assert client.setpoint(ep, STD_FLAGS, -0.4, 0.3) is None
+        ep.step()
+    assert ep.counts["ignored_set_pitchyaw_unhandled"] == 10
+    assert abs(ep.backend.observation.gimbal.pitch_rad) < 0.01
+    # MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (degrees): DENIED from a non-primary, ACCEPTED from the primary.
+    pitchyaw = mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW
+    acks = client.command(ep, pitchyaw, -20.0, 10.0, NAN, NAN, STD_FLAGS, 0, 0, sender=client.other)
+    assert acks and acks[-1].result == mavlink.MAV_RESULT_DENIED and ep.backend.pending is None
+    acks = client.command(ep, pitchyaw, -20.0, 10.0, NAN, NAN, STD_FLAGS, 0, 0)
+    assert acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    cmd = ep.backend.pending
+    assert (math.degrees(cmd.pitch_rad), math.degrees(cmd.yaw_rad)) == pytest.approx((-20.0, 10.0), abs=1e-4)
+    # Every command gets an answer, COMMAND_INT too; unknown ones UNSUPPORTED.
+    acks = client.command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, 4)
+    assert acks[-1].result == mavlink.MAV_RESULT_UNSUPPORTED
+    acks = client.command(ep, mavlink.MAV_CMD_DO_SET_MODE, 1, 4, as_int=True)
+    assert acks[-1].result == mavlink.MAV_RESULT_UNSUPPORTED and acks[-1].command == mavlink.MAV_CMD_DO_SET_MODE
+    acks = client.command(ep, pitchyaw, -10.0, 0.0, NAN, NAN, STD_FLAGS, 0, 0, as_int=True)
+    assert acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_ardupilot_profile_accepts_pitchyaw_from_anyone_and_drops_angle_with_rate():
+    port = free_port()
+    env = SimEnv(config(gps_noise_m=0.0))
+    ep = SimMavlinkEndpoint(env, f"udpout:127.0.0.1:{port}", profile="ardupilot")
+    client = RawClient(port)
+    try:
+        ep.reset()
+        hb = [m for m in client.read() if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1][0]
+        assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        # Primary control is reported, not enforced: a setpoint from nobody-in-control still moves the gimbal.
+        cmd = client.setpoint(ep, STD_FLAGS, -0.2, 0.3)
+        assert (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.2, 0.3), abs=1e-6)
+        # Angles and rates together: dropped (AP_Mount: "do not allow both").
+        assert client.setpoint(ep, STD_FLAGS, -0.1, 0.1, rates=(0.1, 0.1)) is cmd
+        assert ep.counts["ignored_set_pitchyaw_angle_and_rate"] == 1
+        # SET_ATTITUDE with q and a full rate vector: dropped; with q alone: an angle.
+        assert client.attitude(ep, STD_FLAGS, -0.1, 0.1, rates=(0.0, 0.1, 0.1)) is cmd
+        cmd = client.attitude(ep, STD_FLAGS, -0.15, 0.05, rates=(NAN, 0.1, 0.1))
+        assert (cmd.pitch_rad, cmd.yaw_rad) == pytest.approx((-0.15, 0.05), abs=1e-6) and not cmd.has_rate
+        # Another device id than 0 / the first mount: dropped.
+        assert client.setpoint(ep, STD_FLAGS, 0.2, 0.2, device=154) is cmd
+        # -2 puts the sender in control (ArduPilot), the command is answered FAILED for out-of-range values.
+        client.configure(ep, -2, -2, -1, -1, 0, 0, 0)
+        assert ep.primary_control == ME
+        acks = client.command(ep, mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, 300, 1, -1, -1, 0, 0, 0)
+        assert acks[-1].result == mavlink.MAV_RESULT_FAILED
+    finally:
+        client.close()
+        ep.close()
+
+
+def test_device_information_autopilot_version_ping_and_roi(raw):
+    ep, client, obs = raw
+    client.read()
+    acks = client.command(ep, mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION,
+                          target=(1, 154))
+    assert acks[-1].result == mavlink.MAV_RESULT_ACCEPTED and acks[-1].get_srcComponent() == 154
+    client.conn.mav.command_long_send(1, 154, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                      mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION, 0, 0, 0, 0, 0, 0)
+    ep.pump()
+    info = [m for m in client.read() if m.get_type() == "GIMBAL_DEVICE_INFORMATION"]
+    assert info and info[0].get_srcComponent() == 154
+    assert info[0].pitch_min == pytest.approx(math.radians(-135), abs=1e-6)
+    client.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                      mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+    ep.pump()
+    ver = [m for m in client.read() if m.get_type() == "AUTOPILOT_VERSION"]
+    assert ver and ver[0].capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER
+    client.conn.mav.ping_send(123456, 7, 0, 0)
+    ep.pump()
+    pong = [m for m in client.read() if m.get_type() == "PING"]
+    assert pong and (pong[0].seq, pong[0].target_system, pong[0].target_component) == (7, *ME)
+    # ROI: a point 5 m north of and 2 m below the gimbal, as a location: the gimbal turns to it.
+    p = ep.gimbal_position_W() + np.array([0.0, 5.0, -2.0])
+    lat, lon, alt = ep.lat_lon_alt_from_W(p)
+    acks = client.command(ep, mavlink.MAV_CMD_DO_SET_ROI_LOCATION, 0, 0, 0, 0, lat * 1e7, lon * 1e7, alt,
+                          as_int=True)
+    assert acks[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    for _ in range(120):
+        obs = ep.step()
+    e, n, u = p - ep.gimbal_position_W()  # the drone wobbles (1 m GPS noise): from where it is now
+    want_pitch = math.atan2(u, math.hypot(e, n))
+    want_yaw = (math.atan2(e, n) - obs.attitude.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+    assert obs.gimbal.pitch_rad == pytest.approx(want_pitch, abs=math.radians(0.5))
+    assert obs.gimbal.yaw_rad == pytest.approx(want_yaw, abs=math.radians(0.5))
 
 
 def test_endpoint_validation():

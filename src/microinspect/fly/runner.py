@@ -5,7 +5,8 @@ inspection (a :class:`~microinspect.pipeline.sweep.SweepExecutor` until it is do
 sweeps) over the frame source's navigation frames, writes its run folder, and waits for the next trigger.
 
 **The pipeline never commands the vehicle's motion.** The pilot or the autopilot's mission flies the drone; the
-only messages the companion computer sends are gimbal protocol v2 setpoints (GIMBAL_MANAGER_SET_PITCHYAW), its
+only messages the companion computer sends are gimbal protocol v2 setpoints (GIMBAL_MANAGER_SET_ATTITUDE to PX4,
+GIMBAL_MANAGER_SET_PITCHYAW to ArduPilot, MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW when configured), its
 HEARTBEAT, COMMAND_LONGs that configure the gimbal manager or request messages (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
 MAV_CMD_REQUEST_MESSAGE, MAV_CMD_SET_MESSAGE_INTERVAL) and COMMAND_ACKs to triggers. :class:`FlyMavlinkLink`
 refuses to send anything else (no setpoints, no mode changes, no arming), and tests check what goes on the wire.
@@ -54,9 +55,10 @@ log = logging.getLogger("microinspect.fly")
 
 #: COMMAND_LONG commands the companion computer may send: gimbal manager configuration and message requests.
 ALLOWED_COMMANDS = frozenset({mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, mavlink.MAV_CMD_REQUEST_MESSAGE,
-                              mavlink.MAV_CMD_SET_MESSAGE_INTERVAL})
+                              mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW})
 #: pymavlink send functions the companion computer may call.
 ALLOWED_SENDS = frozenset({"heartbeat_send", "command_long_send", "gimbal_manager_set_pitchyaw_send",
+                           "gimbal_manager_set_attitude_send",
                            "command_ack_send"})
 
 

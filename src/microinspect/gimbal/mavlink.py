@@ -14,9 +14,23 @@ and MNT_MODE_OUT set to MAVLink gimbal protocol v2), as a ground station would:
   control if currently in control"), after a neutral setpoint if asked.
   GIMBAL_MANAGER_STATUS says who is in control: someone else (a pilot's ground station) makes the link "lost"
   until :meth:`MavlinkGimbalLink.take_control` is called again; nobody (the manager restarted) is re-requested.
-* Setpoints: GIMBAL_MANAGER_SET_PITCHYAW, pitch and yaw in radians, rates NaN ("ignored"), flags ROLL_LOCK |
-  PITCH_LOCK (roll and pitch relative to the horizon, what a stabilised gimbal holds) | YAW_IN_VEHICLE_FRAME
-  (yaw relative to the vehicle heading; no YAW_LOCK, which would make yaw relative to North).
+* Setpoints, by the autopilot's profile (``profile``: "auto" reads it from the autopilot's heartbeat; see
+  docs/flying.md for the source lines behind each choice):
+
+  - **px4**: GIMBAL_MANAGER_SET_ATTITUDE, the quaternion of (roll 0, pitch, yaw) and the angular velocity
+    (x: roll rate NaN, y: pitch rate, z: yaw rate; NaN where unknown) as the feed-forward of the moving window.
+    PX4's receiver handles SET_ATTITUDE and forwards q and rates to the gimbal device (GIMBAL_DEVICE_SET_ATTITUDE);
+    it has no handler for GIMBAL_MANAGER_SET_PITCHYAW. ``setpoint_message="command"`` sends
+    MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW instead (degrees, deg/s), unacknowledged-in-the-loop, as a fallback.
+  - **ardupilot**: GIMBAL_MANAGER_SET_PITCHYAW with angles only: AP_Mount drops a setpoint carrying both angles
+    and rates, so the feed-forward is not sent.
+
+  Flags: ROLL_LOCK | PITCH_LOCK (roll and pitch relative to the horizon, what a stabilised gimbal holds) |
+  YAW_IN_VEHICLE_FRAME (yaw relative to the vehicle heading; no YAW_LOCK, which both autopilots read as North).
+* Losing control: both autopilots report who holds primary control in GIMBAL_MANAGER_STATUS; PX4 drops a
+  non-primary sender's setpoints silently. A status that no longer names us makes the link "lost" (the sweep
+  pauses with the reason) and is re-claimed up to ``reclaim_retries`` times per loss (``reclaim``: "released" only
+  when nobody holds it, the default; "always" also from another controller; "never").
 * Reports: GIMBAL_DEVICE_ATTITUDE_STATUS (quaternion and angular velocity; yaw in the vehicle frame or, with
   YAW_IN_EARTH_FRAME, or YAW_LOCK when neither frame flag is set, in the earth frame, turned to the vehicle frame
   with ``delta_yaw`` or the vehicle's yaw), ATTITUDE (roll, pitch, yaw of the body), GIMBAL_MANAGER_INFORMATION
@@ -65,7 +79,11 @@ from microinspect.pipeline.protocols import VehicleAttitude  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-#: Flags of every GIMBAL_MANAGER_SET_PITCHYAW: roll and pitch relative to the horizon, yaw to the vehicle heading.
+#: The autopilot profiles and the setpoint messages (see the module docstring).
+PROFILES = ("auto", "px4", "ardupilot")
+SETPOINT_MESSAGES = ("auto", "set_attitude", "set_pitchyaw", "command")
+
+#: Flags of every setpoint: roll and pitch relative to the horizon, yaw to the vehicle heading.
 SETPOINT_FLAGS = (mavlink.GIMBAL_MANAGER_FLAGS_ROLL_LOCK | mavlink.GIMBAL_MANAGER_FLAGS_PITCH_LOCK
                   | mavlink.GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
 
@@ -147,6 +165,11 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         reopen_interval_s: after a connection error (a serial cable pulled), how often to try to reopen.
         claim_with: how the configure command names the new primary controller: "explicit" (our sysid/compid;
             default, understood alike by PX4 and ArduPilot) or "self" (-2; PX4 gives control to the autopilot).
+        profile: "auto" (from the autopilot's heartbeat: MAV_AUTOPILOT_PX4 or MAV_AUTOPILOT_ARDUPILOTMEGA, PX4's
+            rules for anything else), "px4" or "ardupilot": which setpoint message the manager gets.
+        setpoint_message: "auto" (the profile's), "set_attitude", "set_pitchyaw" or "command".
+        reclaim: "released", "always" or "never" (see the module docstring).
+        reclaim_retries: re-claims per loss of control before the link stays lost.
         **kwargs: :class:`~microinspect.gimbal.links.TimelineGimbalLink` options (neutral_on_close, auto_poll,
             G_R_B, latency_log_interval_s, the timeline's limits).
 
@@ -163,7 +186,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                  attitude_timeout_s: float = 0.5, report_timeout_s: float = 1.0, heartbeat_interval_s: float = 1.0,
                  command_timeout_s: float = 1.0, command_retries: int = 3, setpoint_flags: int = SETPOINT_FLAGS,
                  message_rates_hz: dict[str, float] | None = None, background: bool = False,
-                 reopen_interval_s: float = 1.0, claim_with: str = "explicit", **kwargs):
+                 reopen_interval_s: float = 1.0, claim_with: str = "explicit", profile: str = "auto",
+                 setpoint_message: str = "auto", reclaim: str = "released", reclaim_retries: int = 3, **kwargs):
         super().__init__(clock=clock, attitude_timeout_s=attitude_timeout_s, report_timeout_s=report_timeout_s,
                          **kwargs)
         if not isinstance(url, str) or not url:
@@ -181,6 +205,20 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         if claim_with not in ("explicit", "self"):
             raise InputError(f"claim_with must be 'explicit' (our sysid/compid) or 'self' (-2), got {claim_with!r}")
         self.claim_with = claim_with
+        for name, v, allowed in (("profile", profile, PROFILES), ("setpoint_message", setpoint_message,
+                                                                 SETPOINT_MESSAGES),
+                                 ("reclaim", reclaim, ("released", "always", "never"))):
+            if v not in allowed:
+                raise InputError(f"{name} must be one of {list(allowed)}, got {v!r}")
+        if not (isinstance(reclaim_retries, int) and reclaim_retries >= 0):
+            raise InputError(f"reclaim_retries must be an integer >= 0, got {reclaim_retries!r}")
+        self._profile_setting = profile
+        self._setpoint_setting = setpoint_message
+        self.reclaim = reclaim
+        self.reclaim_retries = reclaim_retries
+        self._reclaims = 0  # re-claims sent in the current loss of control
+        self._had_control = False
+        self._autopilot_kind: int | None = None
         if not (isinstance(command_retries, int) and command_retries >= 1):
             raise InputError(f"command_retries must be an integer >= 1, got {command_retries!r}")
         self.url = url
@@ -308,14 +346,45 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         return self._send("command_long_send", self.target_system or 0, self.manager_component, command,
                           confirmation, *p)
 
+    @property
+    def profile(self) -> str:
+        """The autopilot profile in use: the configured one, else read from the heartbeat ("px4" until then)."""
+        if self._profile_setting != "auto":
+            return self._profile_setting
+        return "ardupilot" if self._autopilot_kind == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else "px4"
+
+    @property
+    def setpoint_message(self) -> str:
+        """The message the setpoints go in: configured, else the profile's."""
+        if self._setpoint_setting != "auto":
+            return self._setpoint_setting
+        return "set_pitchyaw" if self.profile == "ardupilot" else "set_attitude"
+
     def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
                        rate_rad_s: tuple[float, float] | None = None) -> bool:
         if self.target_system is None:
             return False
         flags = self.setpoint_flags | (mavlink.GIMBAL_MANAGER_FLAGS_NEUTRAL if neutral else 0)
         nan = float("nan")
+        pitch, yaw = float(pitch_rad), float(yaw_rad)
+        pr, yr = (nan, nan) if rate_rad_s is None or neutral else (float(rate_rad_s[0]), float(rate_rad_s[1]))
+        kind = self.setpoint_message
+        self._count(f"sent_{kind}")
+        if kind == "set_attitude":
+            # q of (roll 0, pitch, yaw) ZYX; the roll rate is unknown (NaN). ArduPilot drops q with a full rate
+            # vector, so for it the rates stay NaN.
+            if self.profile == "ardupilot":
+                pr = yr = nan
+            q = [math.cos(yaw / 2) * math.cos(pitch / 2), -math.sin(yaw / 2) * math.sin(pitch / 2),
+                 math.cos(yaw / 2) * math.sin(pitch / 2), math.sin(yaw / 2) * math.cos(pitch / 2)]
+            return self._send("gimbal_manager_set_attitude_send", self.target_system, self.manager_component, flags,
+                              self.gimbal_device_id, q, nan, pr, yr)
+        if kind == "command":
+            deg = math.degrees
+            return self._send_command(mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+                                      [deg(pitch), deg(yaw), deg(pr), deg(yr), flags, 0, self.gimbal_device_id])
         return self._send("gimbal_manager_set_pitchyaw_send", self.target_system, self.manager_component, flags,
-                          self.gimbal_device_id, float(pitch_rad), float(yaw_rad), nan, nan)
+                          self.gimbal_device_id, pitch, yaw, nan, nan)
 
     @property
     def manager_component(self) -> int:
@@ -391,6 +460,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                         and src[1] != mavlink.MAV_COMP_ID_GIMBAL)
         if self.target_system is None and vehicle_like:
             self.target_system = src[0]
+            self._autopilot_kind = int(msg.autopilot)
             log.info("vehicle found on %s: sysid %d, autopilot compid %d", self.url, src[0], src[1])
         if src[0] != self.target_system:
             return
@@ -497,16 +567,35 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         # Only a status heard after our request was acknowledged says anything about our control.
         if (self._want_control and st is not None and self._control_ack_seq is not None
                 and st.seq > self._control_ack_seq):
-            ours = (st.primary_sysid, st.primary_compid) == (self.source_system, self.source_component)
-            if not ours:
-                if (st.primary_sysid, st.primary_compid) == (0, 0):
-                    last = self._rerequest_s
-                    if last is None or now_s - last > self.command_timeout_s or now_s < last:
-                        log.info("gimbal control was released by the manager; requesting it again")
-                        self._request_control()
-                    return "gimbal control released by the manager; requesting it again"
-                return (f"gimbal control held by sysid {st.primary_sysid} compid {st.primary_compid} "
-                        "(another controller took it; call take_control() to take it back)")
+            holder = (st.primary_sysid, st.primary_compid)
+            if holder == (self.source_system, self.source_component):
+                if not self._had_control and self._reclaims:
+                    log.info("gimbal control regained after %d re-claim(s)", self._reclaims)
+                self._had_control = True
+                self._reclaims = 0
+                return None
+            if self._had_control:
+                self._had_control = False
+                self._count("control_lost")
+                log.warning("gimbal control lost: %s", "released by the manager" if holder == (0, 0)
+                            else f"taken by sysid {holder[0]} compid {holder[1]}")
+            released = holder == (0, 0)
+            who = ("released by the manager" if released
+                   else f"held by sysid {holder[0]} compid {holder[1]} (another controller took it)")
+            may = self.reclaim == "always" or (self.reclaim == "released" and released)
+            if not may:
+                return f"gimbal control {who}; call take_control() to take it back"
+            last = self._rerequest_s
+            due = last is None or now_s - last > self.command_timeout_s or now_s < last
+            if due and self._reclaims < self.reclaim_retries:
+                self._reclaims += 1
+                self._count("reclaims")
+                log.info("gimbal control %s; re-claiming (%d of %d)", who, self._reclaims, self.reclaim_retries)
+                self._request_control()
+            if self._reclaims >= self.reclaim_retries and due:
+                return (f"gimbal control {who}; {self._reclaims} re-claim(s) did not get it back: check who "
+                        "controls the gimbal (GIMBAL_MANAGER_STATUS) and call take_control()")
+            return f"gimbal control {who}; re-claiming ({self._reclaims} of {self.reclaim_retries})"
         return None
 
     # --- blocking steps ------------------------------------------------------------------------------------
@@ -616,6 +705,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
             self._want_control = True
             self._rerequest_s = None
             self._control_ack_seq = ack_seq
+            self._reclaims = 0
+            self._had_control = True
         wait = self.command_timeout_s if timeout_s is None else float(timeout_s)
         if not self._wait_for(lambda: self.control is not None and self.control.seq > ack_seq, wait, pump):
             log.warning("gimbal manager sent no GIMBAL_MANAGER_STATUS after accepting control; cannot confirm it")
