@@ -608,3 +608,50 @@ def test_endpoint_validation():
         ep.reset()
         with pytest.raises(InputError, match="positive"):
             ep.pause(0)
+
+
+def test_lost_control_pauses_the_link_and_is_reclaimed_a_bounded_number_of_times():
+    """PX4 drops a non-primary's setpoints silently: a lost control must show as a lost link and be re-claimed."""
+    env = SimEnv(config(gps_noise_m=0.0))
+    ep, link, obs = open_mavlink(env, command_timeout_s=0.2)
+    try:
+        for _ in range(5):
+            obs = ep.step()
+        assert link.state_at(obs.t_s) is not None and link.has_control
+        ep.reset_control()  # the manager restarted, or (older PX4) saw no input for a while
+        obs = ep.step()
+        assert link.state_at(obs.t_s) is None and "re-claiming (1 of 3)" in link.lost_reason
+        for _ in range(10):
+            obs = ep.step()
+        assert link.state_at(obs.t_s) is not None and link.has_control and ep.primary_control == ME
+        assert link.counts["control_lost"] == 1 and link.counts["reclaims"] == 1
+        # Taken by another controller: paused and said, not fought over (reclaim="released", the default).
+        other = (255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        ep.primary_control = other
+        ep._send_manager_status()
+        obs = ep.step()
+        assert link.state_at(obs.t_s) is None and "held by sysid 255" in link.lost_reason
+        for _ in range(60):
+            obs = ep.step()
+            assert link.state_at(obs.t_s) is None
+        assert ep.primary_control == other and link.counts["reclaims"] == 1
+    finally:
+        link.close(pump=ep.pump)
+        ep.close()
+
+
+def test_a_manager_that_never_gives_control_back_ends_the_reclaims():
+    env = SimEnv(config(gps_noise_m=0.0))
+    ep, link, obs = open_mavlink(env, command_timeout_s=0.05, reclaim="always", reclaim_retries=2)
+    try:
+        ep.primary_control = (255, 190)  # a ground station holds it and keeps it (ignore our configure)
+        ep._on_configure = lambda cmd, src: ep._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, src)
+        ep._send_manager_status()
+        for _ in range(120):  # 1 s: many command timeouts
+            obs = ep.step()
+            link.state_at(obs.t_s)  # the pipeline asks every frame
+        assert link.state_at(obs.t_s) is None and link.counts["reclaims"] == 2
+        assert "2 re-claim(s) did not get it back" in link.lost_reason
+    finally:
+        link.close(pump=ep.pump)
+        ep.close()

@@ -49,6 +49,8 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--no-feedback", is_flag=True, help="the paper's open-loop baseline (no surface tracking)")
 @click.option("--gimbal", type=click.Choice(["inproc", "mavlink"]), default="inproc", show_default=True,
               help="how the pipeline reaches the simulated gimbal")
+@click.option("--mavlink-profile", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
+              help="with --gimbal mavlink: the autopilot whose gimbal manager the simulator plays")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="pipeline configuration YAML")
 @click.option("--calibration", type=click.Path(dir_okay=False),
               help="calibration file to fly with (default: the simulator's true calibration)")
@@ -78,7 +80,7 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--detector", "detector_name", help="micro detector backend (blob, yolo-onnx); yolo-onnx without "
               "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
 @click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
-def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
+def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, config_path, calibration, seed, max_time_s,
         nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
         register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
@@ -112,7 +114,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     recorder = _recorder(record_kind, record_path, out_dir)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
-                   gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
+                   gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset)
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,

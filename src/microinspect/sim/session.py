@@ -61,6 +61,8 @@ class RunSpec:
         disturbances: timed forces (the paper's is ``DisturbanceConfig((-50, -100, 0), "nav", start_s)``).
         pipeline: the pipeline configuration (feedback, partitioning, dwell, components).
         gimbal: "inproc" (a Python object) or "mavlink" (UDP to the simulator's MAVLink endpoint).
+        mavlink_profile: which autopilot's gimbal manager the endpoint plays with ``gimbal="mavlink"``: "px4" or
+            "ardupilot" (the client reads it from the heartbeat).
         calibration: the kinematic model the pipeline uses; None for the simulator's true model.
         nav_rate_hz: navigation camera rate.
         max_time_s: simulated time after which the run stops even if the sweeps have not finished.
@@ -85,6 +87,7 @@ class RunSpec:
     disturbances: tuple[DisturbanceConfig, ...] = ()
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     gimbal: str = "inproc"
+    mavlink_profile: str = "px4"
     calibration: KinematicModel | None = None
     nav_rate_hz: float = 15.0
     max_time_s: float = 240.0
@@ -100,6 +103,8 @@ class RunSpec:
     def __post_init__(self):
         if self.gimbal not in ("inproc", "mavlink"):
             raise ConfigError(f"gimbal link: expected 'inproc' or 'mavlink', got {self.gimbal!r}")
+        if self.mavlink_profile not in ("px4", "ardupilot"):
+            raise ConfigError(f"mavlink profile: expected 'px4' or 'ardupilot', got {self.mavlink_profile!r}")
         if not self.max_time_s > 0:
             raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
         if len(self.zero_offset_deg) != 2 or not all(abs(float(v)) <= 10 for v in self.zero_offset_deg):
@@ -340,7 +345,7 @@ class _Link:
             from microinspect.sim.mavlink_endpoint import SimMavlinkEndpoint
 
             port = _free_udp_port()
-            self.endpoint = SimMavlinkEndpoint(self.backend, f"udpout:127.0.0.1:{port}")
+            self.endpoint = SimMavlinkEndpoint(self.backend, f"udpout:127.0.0.1:{port}", profile=spec.mavlink_profile)
         self._driver = self.endpoint or self.backend
         self.link = None
 
@@ -356,6 +361,15 @@ class _Link:
 
     def step(self):
         return self._driver.step()
+
+    def message_counts(self) -> dict | None:
+        """Messages each side of a MAVLink run received, by type, with the ignored and unparseable ones; None
+        in-process."""
+        if self.endpoint is None:
+            return None
+        return {"client": dict(sorted(self.link.counts.items())),
+                "endpoint": dict(sorted(self.endpoint.counts.items())),
+                "profile": self.endpoint.profile}
 
     def close(self) -> None:
         try:
@@ -440,10 +454,13 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         capture_truth: list[CaptureTruth] = []
         if not state.collided:
             obs, capture_truth = _drive(spec, env, link, ex, truth, obs, state, record, progress)
+        mavlink_counts = link.message_counts()
         link.close()
         link = None
         result = _summarise(spec, env, ex, truth, capture_truth, state.collided, state.sweep_start,
                             state.sweep_end, time.perf_counter() - wall0)
+        if mavlink_counts is not None:  # what each side received, ignored or could not parse
+            result.summary["mavlink"] = mavlink_counts
         if registration is not None:
             result.summary["registration_phase"] = registration
         result.model = model
