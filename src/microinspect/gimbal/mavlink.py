@@ -75,6 +75,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from microinspect.errors import InputError, LinkError  # noqa: E402
 from microinspect.gimbal.links import GimbalLimits, TimelineGimbalLink  # noqa: E402
 from microinspect.gimbal.timeline import BootClock, GimbalReport  # noqa: E402
+from microinspect.gimbal.wire import MavlinkReader, bind_exactly, load_signing_key, setup_signing  # noqa: E402
 from microinspect.pipeline.protocols import VehicleAttitude  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -170,6 +171,9 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         setpoint_message: "auto" (the profile's), "set_attitude", "set_pitchyaw" or "command".
         reclaim: "released", "always" or "never" (see the module docstring).
         reclaim_retries: re-claims per loss of control before the link stays lost.
+        signing_key: MAVLink 2 message signing: a key file (64 hex digits or a passphrase) or the 32-byte key;
+            everything sent is signed, and unsigned or wrongly signed messages are refused (counted as
+            ``bad_crc_or_signature`` in :attr:`wire_counts`). PX4 supports signing; MAVSDK does not.
         **kwargs: :class:`~microinspect.gimbal.links.TimelineGimbalLink` options (neutral_on_close, auto_poll,
             G_R_B, latency_log_interval_s, the timeline's limits).
 
@@ -187,7 +191,8 @@ class MavlinkGimbalLink(TimelineGimbalLink):
                  command_timeout_s: float = 1.0, command_retries: int = 3, setpoint_flags: int = SETPOINT_FLAGS,
                  message_rates_hz: dict[str, float] | None = None, background: bool = False,
                  reopen_interval_s: float = 1.0, claim_with: str = "explicit", profile: str = "auto",
-                 setpoint_message: str = "auto", reclaim: str = "released", reclaim_retries: int = 3, **kwargs):
+                 setpoint_message: str = "auto", reclaim: str = "released", reclaim_retries: int = 3,
+                 signing_key: str | os.PathLike | bytes | None = None, **kwargs):
         super().__init__(clock=clock, attitude_timeout_s=attitude_timeout_s, report_timeout_s=report_timeout_s,
                          **kwargs)
         if not isinstance(url, str) or not url:
@@ -258,6 +263,11 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         self._failure_flags = 0
         self.counts: dict[str, int] = {}
         self._cv = threading.Condition(self._lock)
+        if signing_key is None or isinstance(signing_key, (bytes, bytearray)):
+            self._signing_key = bytes(signing_key) if signing_key is not None else None
+        else:
+            self._signing_key = load_signing_key(signing_key)
+        self._reader: MavlinkReader | None = None
         self._close_timeout_s = 0.5
         self._close_pump: Callable[[], object] | None = None
         self._background = bool(background)
@@ -293,8 +303,13 @@ class MavlinkGimbalLink(TimelineGimbalLink):
         try:
             conn = mavutil.mavlink_connection(url, baud=self.baud, source_system=self.source_system,
                                               source_component=self.source_component, dialect="common")
+            bind_exactly(conn, url)
         except Exception as e:  # sockets and serial raise OSError; pyserial's SerialException is one
-            raise LinkError(f"cannot open MAVLink connection {url}: {e}") from e
+            raise LinkError(f"cannot open MAVLink connection {url}: {e}; check the address (is another program "
+                            "bound to that port?) or the device") from e
+        if self._signing_key is not None:
+            setup_signing(conn, self._signing_key)
+        self._reader = MavlinkReader(conn)
         self._conn_error = None
         return conn
 
@@ -403,18 +418,16 @@ class MavlinkGimbalLink(TimelineGimbalLink):
             if self._conn is None:
                 return 0
         n = 0
-        for _ in range(10000):  # bounded: a flood must not stall the frame
-            try:
-                msg = self._conn.recv_match(blocking=False)
-            except Exception as e:
-                self._connection_failed(e)
-                break
-            if msg is None:
-                break
+        try:
+            msgs = self._reader.read()  # every datagram waiting, frames resynchronised after garbage
+        except Exception as e:
+            self._connection_failed(e)
+            msgs = []
+        for msg in msgs:
             n += 1
             try:
                 self._handle(msg, now_s)
-            except InputError as e:  # a malformed message (NaN quaternion, ...) is skipped, not fatal
+            except (InputError, ValueError, TypeError) as e:  # a malformed message (NaN quaternion, ...): skipped
                 self._count("malformed")
                 log.debug("skipped %s: %s", msg.get_type(), e)
         if n:
@@ -423,6 +436,11 @@ class MavlinkGimbalLink(TimelineGimbalLink):
 
     def _count(self, key: str) -> None:
         self.counts[key] = self.counts.get(key, 0) + 1
+
+    @property
+    def wire_counts(self) -> dict[str, int]:
+        """What the reader could not use, by reason (garbage bytes, truncated frames, bad CRC or signature)."""
+        return dict(self._reader.counts) if self._reader is not None else {}
 
     def _boot_clock(self, src: tuple[int, int]) -> BootClock:
         bc = self._boot_clocks.get(src)

@@ -76,6 +76,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from microinspect.errors import InputError, LinkError, SimError  # noqa: E402
+from microinspect.gimbal.wire import MavlinkReader, bind_exactly, load_signing_key, setup_signing  # noqa: E402
 from microinspect.sim.backend import SimGimbalBackend  # noqa: E402
 from microinspect.sim.env import Command, Observation, SimEnv  # noqa: E402
 from microinspect.sim.gimbal import GimbalCommand, euler_zyx_from_quat  # noqa: E402
@@ -178,6 +179,9 @@ class SimMavlinkEndpoint:
         heartbeat_rate_hz: HEARTBEAT rate of the autopilot and the gimbal device.
         manager_status_rate_hz: GIMBAL_MANAGER_STATUS rate.
         information_rate_hz: GIMBAL_MANAGER_INFORMATION rate (also sent on request).
+        profile: whose gimbal manager to play: "px4" or "ardupilot" (the module docstring, docs/flying.md).
+        signing_key: MAVLink 2 signing (a key file or 32 bytes): everything sent is signed, unsigned or wrongly
+            signed messages are refused (``wire`` counts them as ``bad_crc_or_signature``).
 
     Attributes:
         primary_control, secondary_control: (sysid, compid) in control, (0, 0) for nobody.
@@ -195,7 +199,7 @@ class SimMavlinkEndpoint:
     def __init__(self, sim: SimEnv | SimGimbalBackend, url: str = "udpout:127.0.0.1:14540", *, system_id: int = 1,
                  attitude_rate_hz: float = 100.0, gimbal_rate_hz: float | None = None,
                  heartbeat_rate_hz: float = 1.0, manager_status_rate_hz: float = 5.0,
-                 information_rate_hz: float = 0.2, profile: str = "px4"):
+                 information_rate_hz: float = 0.2, profile: str = "px4", signing_key=None):
         if isinstance(sim, SimEnv):
             sim = SimGimbalBackend(sim)
         if not isinstance(sim, SimGimbalBackend):
@@ -225,10 +229,19 @@ class SimMavlinkEndpoint:
         try:
             self._conn = mavutil.mavlink_connection(url, source_system=system_id,
                                                     source_component=self.autopilot_component, dialect="common")
+            bind_exactly(self._conn, url)
         except Exception as e:  # OSError: address in use, bad host
-            raise LinkError(f"simulator MAVLink endpoint: cannot open {url}: {e}") from e
+            raise LinkError(f"simulator MAVLink endpoint: cannot open {url}: {e}; pick a free port or another "
+                            "address") from e
+        if signing_key is not None:
+            key = bytes(signing_key) if isinstance(signing_key, (bytes, bytearray)) else load_signing_key(signing_key)
+            setup_signing(self._conn, key)
+        self.signed = signing_key is not None
+        self._reader = MavlinkReader(self._conn)
         self._ap = self._conn.mav
         self._gimbal = _M.MAVLink(self._conn, srcSystem=system_id, srcComponent=self.gimbal_component)
+        if self.signed:  # the device component signs with the same key (one link, one signing state)
+            self._gimbal.signing = self._conn.mav.signing
         self.primary_control: tuple[int, int] = (0, 0)
         self.secondary_control: tuple[int, int] = (0, 0)
         lock = self.env.gimbal_params.mode == "lock"
@@ -506,15 +519,13 @@ class SimMavlinkEndpoint:
         """Handle everything the socket holds; (messages, client heartbeats among them)."""
         n = heartbeats = 0
         ours = {(self.system_id, self.autopilot_component), (self.system_id, self.gimbal_component)}
-        for _ in range(10000):  # bounded: a flood must not stall the step
-            try:
-                msg = self._conn.recv_match(blocking=False)
-            except Exception as e:  # noqa: BLE001 - a broken socket must not end the simulation
-                self._count("receive_error")
-                log.warning("simulator MAVLink endpoint: receive failed: %s", e)
-                break
-            if msg is None:
-                break
+        try:
+            msgs = self._reader.read()  # every datagram waiting, frames resynchronised after garbage
+        except Exception as e:  # noqa: BLE001 - a broken socket must not end the simulation
+            self._count("receive_error")
+            log.warning("simulator MAVLink endpoint: receive failed: %s", e)
+            msgs = []
+        for msg in msgs:
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
                 self._count("bad_data")
@@ -543,7 +554,7 @@ class SimMavlinkEndpoint:
                     self._on_manual_control(msg, src)
                 elif mtype == "PING":
                     self._on_ping(msg, src)
-            except (InputError, ValueError, OverflowError) as e:  # NaN/inf where a number is needed: ignored
+            except (InputError, ValueError, OverflowError, TypeError) as e:  # NaN/inf where a number is needed
                 self._count(f"malformed_{mtype}")
                 log.debug("simulator MAVLink endpoint: ignored %s from %s: %s", mtype, src, e)
         return n, heartbeats
