@@ -1,6 +1,7 @@
-"""``microinspect sim``: a short simulated flight at the stand-off, written as PNGs and a contact sheet.
+"""``microinspect sim``: a short simulated flight at the stand-off, written as PNGs and a contact sheet;
+``microinspect sim serve``: the simulator in real time behind its MAVLink endpoint, like a SITL.
 
-A thin wrapper around :func:`microinspect.sim.env.record_preview`.
+Thin wrappers around :func:`microinspect.sim.env.record_preview` and :func:`microinspect.sim.serve.serve`.
 """
 
 from __future__ import annotations
@@ -8,13 +9,13 @@ from __future__ import annotations
 import click
 
 
-@click.command(context_settings={"max_content_width": 110})
+@click.group(invoke_without_command=True, context_settings={"max_content_width": 110})
 @click.option("--scene", default="tree", show_default=True, metavar="tree|car|trap",
               help="Scene to fly in ('probe' is a plain wall for camera checks).")
 @click.option("--seconds", type=float, default=4.0, show_default=True, help="Simulated seconds.")
 @click.option("--gps-noise", "gps_noise", type=float, default=0.0, show_default=True,
               help="GPS noise sigma per axis, metres.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Output folder (required without a command).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Noise seed.")
 @click.option("--scene-seed", type=int, default=0, show_default=True, help="Scene layout seed.")
 @click.option("--gimbal-mode", type=click.Choice(["lock", "follow"]), default="lock", show_default=True,
@@ -22,9 +23,16 @@ import click
 @click.option("--targets", "n_targets", type=click.IntRange(0, 12), default=4, show_default=True,
               help="Micro-targets to point the inspection camera at.")
 @click.option("--nav-every", type=float, default=0.5, show_default=True, help="Save a navigation frame every S s.")
-def sim(scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_targets, nav_every):
+@click.pass_context
+def sim(ctx, scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_targets, nav_every):
     """Fly the simulated drone for SECONDS at the scene's stand-off, point the gimbal at a few micro-targets, and
-    write navigation/inspection PNGs, contact_sheet.png, calibration.yaml (the true rig) and summary.json."""
+    write navigation/inspection PNGs, contact_sheet.png, calibration.yaml (the true rig) and summary.json.
+
+    With the command ``serve``: serve the simulator over MAVLink in real time (see ``sim serve --help``)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if out_dir is None:
+        raise click.UsageError("Missing option '--out' (the output folder).", ctx=ctx)
     from tqdm import tqdm
 
     from microinspect.errors import InputError
@@ -56,3 +64,46 @@ def sim(scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_tar
                    f"{c['true_pointing_error_deg']:.3f} deg")
     click.echo(f"wrote {len(result.nav_frames)} navigation and {len(result.inspections)} inspection frames, "
                f"{result.contact_sheet}, {result.calibration}")
+
+
+@sim.command("serve", context_settings={"max_content_width": 110})
+@click.option("--scene", default="tree", show_default=True, metavar="tree|car|trap", help="Scene to hover in.")
+@click.option("--mavlink", "url", default="udpout:127.0.0.1:14540", show_default=True, metavar="URL",
+              help="udpout:HOST:PORT sends to a client listening there (PX4 SITL's way; 14540 is its onboard port), "
+                   "udpin:HOST:PORT listens for a client that sends first.")
+@click.option("--profile", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
+              help="The autopilot whose gimbal manager the endpoint plays.")
+@click.option("--seconds", type=float, default=None, help="Simulated seconds to serve (default: until Ctrl-C).")
+@click.option("--gps-noise", "gps_noise", type=float, default=0.0, show_default=True,
+              help="GPS noise sigma per axis, metres.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Noise seed.")
+def serve_command(scene, url, profile, seconds, gps_noise, seed):
+    """Serve the simulator over MAVLink in real time, like a SITL: the drone hovers at the scene's stand-off and
+    the gimbal does what MAVLink clients (a ground station, MAVSDK, ``microinspect fly``) command. Ctrl-C or
+    SIGTERM stops it: the socket is closed and one summary line printed."""
+    import signal
+    import threading
+
+    from microinspect.sim.serve import serve
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        stop.set()
+
+    def on_start(endpoint):
+        until = f"for {seconds:g} s" if seconds is not None else "until Ctrl-C"
+        click.echo(f"serving scene {scene} ({profile}) on {url} at {1.0 / endpoint.env.step_s:.0f} Hz {until}",
+                   err=True)
+
+    handled = (signal.SIGINT, signal.SIGTERM)
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {s: signal.signal(s, on_signal) for s in handled}
+    try:
+        result = serve(scene, url, profile=profile, seconds=seconds, gps_noise_m=gps_noise, seed=seed, stop=stop,
+                       on_start=on_start)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    click.echo(result.summary_line())
