@@ -199,6 +199,8 @@ class MavsdkRig:
         return e.pitch_deg, e.yaw_deg
 
     def take_control(self) -> None:
+        if self.gimbal_id is None:
+            pytest.fail("MAVSDK found no gimbal")
         assert self.gimbal.take_control(self.gimbal_id, ControlMode.PRIMARY) == GimbalResult.SUCCESS
         assert wait_until(lambda: self.gimbal.get_control_status(self.gimbal_id).control_mode == ControlMode.PRIMARY,
                           2.0), "MAVSDK does not see itself in primary control"
@@ -239,8 +241,6 @@ def test_mavsdk_finds_the_gimbal_on_its_first_discovery_round(rig):
 
 
 def test_mavsdk_takes_primary_control(rig):
-    if rig.gimbal_id is None:
-        pytest.fail("MAVSDK found no gimbal")
     rig.take_control()
     status = rig.gimbal.get_control_status(rig.gimbal_id)
     assert (status.sysid_primary_control, status.compid_primary_control) == rig.own_id
@@ -331,8 +331,6 @@ def test_mavsdk_set_roi_location_points_at_the_location(rig):
 
 
 def test_mavsdk_release_leaves_primary_control_0_0(rig):
-    if rig.gimbal_id is None:
-        pytest.fail("MAVSDK found no gimbal")
     rig.take_control()
     assert rig.gimbal.release_control(rig.gimbal_id) == GimbalResult.SUCCESS
 
