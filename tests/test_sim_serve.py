@@ -4,6 +4,7 @@ client on 127.0.0.1; the stop event, the seconds limit, SIGTERM, bad URLs."""
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -161,15 +162,25 @@ def test_sigterm_stops_the_cli_cleanly():
                              "--mavlink", f"udpin:127.0.0.1:{port}"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        line = proc.stderr.readline()  # printed once the endpoint is open and stepping
-        assert line.startswith("serving scene car (px4)"), line
+        # "serving ..." is printed once the endpoint is open and stepping; other lines (library warnings) may come
+        # first. A reader thread and a deadline, so that a silent process fails the test instead of hanging it.
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in iter(proc.stderr.readline, "")], daemon=True).start()
+        seen, t_end = [], time.monotonic() + 30.0
+        while not any(x.startswith("serving scene car (px4)") for x in seen) and time.monotonic() < t_end:
+            try:
+                seen.append(lines.get(timeout=max(0.01, t_end - time.monotonic())))
+            except queue.Empty:
+                break
+        assert any(x.startswith("serving scene car (px4)") for x in seen), seen
         time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=10)
+        proc.wait(timeout=10)
+        out, err = proc.stdout.read(), "".join(seen)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, err
-    lines = out.strip().splitlines()
-    assert len(lines) == 1 and "stopped by stop" in lines[0] and "real-time factor" in lines[0]
+    printed = out.strip().splitlines()
+    assert len(printed) == 1 and "stopped by stop" in printed[0] and "real-time factor" in printed[0]
