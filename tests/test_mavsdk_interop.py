@@ -41,9 +41,6 @@ from microinspect.sim.world import NED_R_W  # noqa: E402
 
 from pymavlink import mavutil  # noqa: E402  (after the endpoint module set MAVLINK20)
 
-#: The endpoint's px4 / ardupilot profiles do not yet behave as the autopilots do (issue 14): these tests are the
-#: specification they must meet. Remove the marker once the endpoint lands.
-PENDING = pytest.mark.xfail(strict=False, reason="endpoint px4 profile pending")
 
 AP = (1, mavlink.MAV_COMP_ID_AUTOPILOT1)
 GIMBAL_COMPID = mavlink.MAV_COMP_ID_GIMBAL
@@ -229,7 +226,6 @@ def rig(request):
         mavsdk.log_unsubscribe()
 
 
-@PENDING
 def test_mavsdk_finds_the_gimbal_on_its_first_discovery_round(rig):
     # First round: the request MAVSDK sends on the manager's information (or the next 1 Hz heartbeat) is answered.
     # Without GIMBAL_DEVICE_INFORMATION MAVSDK waits out its 5 requests (~5 s) and announces a gimbal with no names.
@@ -237,7 +233,9 @@ def test_mavsdk_finds_the_gimbal_on_its_first_discovery_round(rig):
     assert rig.item is not None, "MAVSDK found no gimbal in 10 s"
     assert rig.discovery_s < 2.5, f"gimbal found after {rig.discovery_s:.2f} s: not on the first discovery round"
     assert rig.item.model_name, "announced without GIMBAL_DEVICE_INFORMATION (empty model name)"
-    assert rig.item.gimbal_manager_component_id == AP[1] and rig.item.gimbal_device_id == GIMBAL_COMPID
+    # PX4: a MAVLink gimbal device of its own (compid 154); ArduPilot: the autopilot's first mount (device id 1).
+    device_id = GIMBAL_COMPID if rig.sim.profile == "px4" else 1
+    assert rig.item.gimbal_manager_component_id == AP[1] and rig.item.gimbal_device_id == device_id
 
 
 def test_mavsdk_takes_primary_control(rig):
@@ -247,7 +245,6 @@ def test_mavsdk_takes_primary_control(rig):
     assert rig.sim.endpoint.primary_control == rig.own_id
 
 
-@PENDING
 def test_mavsdk_set_angles_once_reaches_the_commanded_pitch_and_yaw(rig):
     rig.take_control()
     try:
@@ -259,7 +256,6 @@ def test_mavsdk_set_angles_once_reaches_the_commanded_pitch_and_yaw(rig):
         f"truth {rig.sim.angles_deg()}, MAVSDK {rig.attitude_deg()}"
 
 
-@PENDING
 def test_mavsdk_set_angles_stream_reaches_the_commanded_pitch_and_yaw(rig):
     rig.take_control()
     target = (-10.0, -20.0)
@@ -280,7 +276,6 @@ def test_mavsdk_set_angles_stream_reaches_the_commanded_pitch_and_yaw(rig):
     assert ok, f"truth {rig.sim.angles_deg()}, MAVSDK {rig.attitude_deg()}"
 
 
-@PENDING
 def test_mavsdk_set_angular_rates_stream_moves_at_the_commanded_rate(rig):
     rig.take_control()
     pitch_rate, yaw_rate = -8.0, 15.0  # deg/s
@@ -431,7 +426,6 @@ def raw_px4():
 TARGET = (-30.0, 25.0)  # pitch, yaw (deg): far from the start (level, ahead)
 
 
-@PENDING
 def test_px4_ignores_a_gimbal_manager_set_pitchyaw_stream(raw_px4):
     r = raw_px4
     assert r.configure_primary(r.a, A_ID) == mavlink.MAV_RESULT_ACCEPTED
@@ -446,7 +440,6 @@ def test_px4_ignores_a_gimbal_manager_set_pitchyaw_stream(raw_px4):
     assert r.stream_set_attitude(r.a, *TARGET, 4.0, until=r.near(*TARGET, 1.0)), r.sim.angles_deg()
 
 
-@PENDING
 def test_px4_ignores_set_attitude_from_a_non_primary(raw_px4):
     r = raw_px4
     assert r.configure_primary(r.a, A_ID) == mavlink.MAV_RESULT_ACCEPTED
@@ -456,7 +449,6 @@ def test_px4_ignores_set_attitude_from_a_non_primary(raw_px4):
     assert r.stream_set_attitude(r.a, *TARGET, 4.0, until=r.near(*TARGET, 1.0)), r.sim.angles_deg()
 
 
-@PENDING
 def test_px4_denies_a_non_primary_do_gimbal_manager_pitchyaw(raw_px4):
     r = raw_px4
     assert r.configure_primary(r.a, A_ID) == mavlink.MAV_RESULT_ACCEPTED
@@ -473,7 +465,6 @@ def test_px4_denies_a_non_primary_do_gimbal_manager_pitchyaw(raw_px4):
     assert wait_until(r.near(*TARGET, 1.0), 4.0), r.sim.angles_deg()
 
 
-@PENDING
 def test_every_command_long_and_command_int_gets_a_command_ack(raw):
     r = raw
     commands = [
@@ -494,7 +485,6 @@ def test_every_command_long_and_command_int_gets_a_command_ack(raw):
         assert expected is None or ack.result == expected, (command, ack.result)
 
 
-@PENDING
 def test_autopilot_version_is_answered_with_the_gimbal_manager_capability(raw):
     r = raw
     r.command_long(r.a, mavlink.MAV_CMD_REQUEST_MESSAGE, [mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION])
@@ -505,13 +495,15 @@ def test_autopilot_version_is_answered_with_the_gimbal_manager_capability(raw):
     assert msg.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER, bin(msg.capabilities)
 
 
-@PENDING
 def test_gimbal_device_information_is_answered_on_request_to_the_device_component(raw):
+    """PX4 manages a MAVLink gimbal device that is its own component (154, gimbal_device_id 0); ArduPilot describes
+    the mount it drives itself, from the autopilot, as gimbal device 1."""
     r = raw
+    device = (AP[0], GIMBAL_COMPID) if r.sim.profile == "px4" else AP
     r.command_long(r.a, mavlink.MAV_CMD_REQUEST_MESSAGE, [mavlink.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION],
-                   target=(AP[0], GIMBAL_COMPID))
+                   target=device)
     msg = r.wait(lambda m: m.get_type() == "GIMBAL_DEVICE_INFORMATION", 2.0)
     assert msg is not None, "no GIMBAL_DEVICE_INFORMATION from the device component"
-    assert msg.get_srcComponent() == GIMBAL_COMPID
-    # 0: a device that is its own component (MAVSDK matches it to the manager's gimbal_device_id 154 by its compid).
-    assert msg.gimbal_device_id == 0
+    assert msg.get_srcComponent() == device[1]
+    # MAVSDK matches it to the manager's gimbal_device_id: 154 by the device's compid, 1 by the id itself.
+    assert msg.gimbal_device_id == (0 if r.sim.profile == "px4" else 1)

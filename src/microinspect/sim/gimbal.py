@@ -156,6 +156,7 @@ class GimbalCommand:
     pitch_rad: float
     yaw_rate_rad_s: float = float("nan")
     pitch_rate_rad_s: float = float("nan")
+    rate_only: bool = False
 
     def __post_init__(self):
         if self.frame not in ("horizon", "body"):
@@ -182,6 +183,12 @@ class GimbalCommand:
         """Horizon-relative pitch, heading-relative yaw (GIMBAL_MANAGER_SET_ATTITUDE with PITCH_LOCK), with the
         rates of those angles as feed-forward (NaN: none)."""
         return cls("horizon", yaw_rad, pitch_rad, yaw_rate_rad_s, pitch_rate_rad_s)
+
+    @classmethod
+    def rates(cls, pitch_rate_rad_s: float, yaw_rate_rad_s: float) -> GimbalCommand:
+        """A rate setpoint (horizon pitch and heading yaw rates, NaN: 0): the gimbal moves its own goal at these
+        rates, from wherever it is (a MAVLink setpoint with a NaN quaternion and its angular velocity)."""
+        return cls("horizon", 0.0, 0.0, yaw_rate_rad_s, pitch_rate_rad_s, True)
 
     @property
     def has_rate(self) -> bool:
@@ -317,7 +324,8 @@ class GimbalServo:
         else:  # horizon pitch/yaw -> the body direction of that axis now
             yaw, pitch = axis_pan_tilt(body_from_horizon(R_cmd, vehicle_roll_rad, vehicle_pitch_rad))
         lo, hi = self.params.pitch_limits_rad
-        self._goal = [yaw, min(max(pitch, lo), hi)]
+        if not cmd.rate_only:
+            self._goal = [yaw, min(max(pitch, lo), hi)]
         self._rate = None
         if cmd.has_rate and (cmd.frame == "horizon") == lock:  # a rate in the other frame is not converted
             ry = cmd.yaw_rate_rad_s if math.isfinite(cmd.yaw_rate_rad_s) else 0.0

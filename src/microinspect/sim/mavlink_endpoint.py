@@ -215,6 +215,12 @@ class SimMavlinkEndpoint:
         self.autopilot_component = _M.MAV_COMP_ID_AUTOPILOT1
         self.manager_component = _M.MAV_COMP_ID_AUTOPILOT1  # PX4: the manager runs in the autopilot
         self.gimbal_component = _M.MAV_COMP_ID_GIMBAL
+        # PX4 with MNT_MODE_OUT 2 manages a MAVLink gimbal device that is its own component (154, gimbal_device_id
+        # 0 in its messages); ArduPilot reports the mounts it drives itself, from the autopilot component, as
+        # gimbal device 1 (AP_Mount_Backend: instance + 1).
+        px4 = profile == "px4"
+        self.device_component = self.gimbal_component if px4 else self.autopilot_component
+        self.device_id = 0 if px4 else 1
         rates = {
             "heartbeat": _period_us(heartbeat_rate_hz, "heartbeat_rate_hz"),
             "attitude": _period_us(attitude_rate_hz, "attitude_rate_hz"),
@@ -239,9 +245,12 @@ class SimMavlinkEndpoint:
         self.signed = signing_key is not None
         self._reader = MavlinkReader(self._conn)
         self._ap = self._conn.mav
-        self._gimbal = _M.MAVLink(self._conn, srcSystem=system_id, srcComponent=self.gimbal_component)
-        if self.signed:  # the device component signs with the same key (one link, one signing state)
-            self._gimbal.signing = self._conn.mav.signing
+        if px4:
+            self._gimbal = _M.MAVLink(self._conn, srcSystem=system_id, srcComponent=self.gimbal_component)
+            if self.signed:  # the device component signs with the same key (one link, one signing state)
+                self._gimbal.signing = self._conn.mav.signing
+        else:
+            self._gimbal = self._ap
         self.primary_control: tuple[int, int] = (0, 0)
         self.secondary_control: tuple[int, int] = (0, 0)
         lock = self.env.gimbal_params.mode == "lock"
@@ -438,8 +447,9 @@ class SimMavlinkEndpoint:
                                 | _M.MAV_MODE_FLAG_STABILIZE_ENABLED,
                                 PX4_CUSTOM_MODE_AUTO_LOITER if px4 else ARDUCOPTER_MODE_LOITER, _M.MAV_STATE_ACTIVE)
         self._log_sent(ms, "HEARTBEAT", self.autopilot_component)
-        self._gimbal.heartbeat_send(_M.MAV_TYPE_GIMBAL, _M.MAV_AUTOPILOT_INVALID, 0, 0, _M.MAV_STATE_ACTIVE)
-        self._log_sent(ms, "HEARTBEAT", self.gimbal_component)
+        if self.device_component != self.autopilot_component:
+            self._gimbal.heartbeat_send(_M.MAV_TYPE_GIMBAL, _M.MAV_AUTOPILOT_INVALID, 0, 0, _M.MAV_STATE_ACTIVE)
+            self._log_sent(ms, "HEARTBEAT", self.gimbal_component)
 
     def _send_attitude(self, obs: Observation) -> None:
         a = obs.attitude
@@ -449,15 +459,16 @@ class SimMavlinkEndpoint:
 
     def _send_device_status(self, obs: Observation) -> None:
         f = obs.gimbal.to_mavlink()
-        # target 0/0: broadcast, as a gimbal device publishes it; gimbal_device_id 0: the device is its own component.
+        # target 0/0: broadcast, as a gimbal device publishes it; gimbal_device_id 0 (px4): the device is its own
+        # component, 1 (ardupilot): the autopilot's first mount.
         self._gimbal.gimbal_device_attitude_status_send(
             0, 0, f["time_boot_ms"], f["flags"], f["q"], f["angular_velocity_x"], f["angular_velocity_y"],
-            f["angular_velocity_z"], f["failure_flags"], f["delta_yaw"], f["delta_yaw_velocity"], 0)
-        self._log_sent(f["time_boot_ms"], "GIMBAL_DEVICE_ATTITUDE_STATUS", self.gimbal_component)
+            f["angular_velocity_z"], f["failure_flags"], f["delta_yaw"], f["delta_yaw_velocity"], self.device_id)
+        self._log_sent(f["time_boot_ms"], "GIMBAL_DEVICE_ATTITUDE_STATUS", self.device_component)
 
     def _send_manager_status(self) -> None:
         ms = self._ms()
-        self._ap.gimbal_manager_status_send(ms, self._manager_flags, self.gimbal_component,
+        self._ap.gimbal_manager_status_send(ms, self._manager_flags, self.manager_device_id,
                                             *self.primary_control, *self.secondary_control)
         self._log_sent(ms, "GIMBAL_MANAGER_STATUS", self.manager_component)
 
@@ -495,8 +506,8 @@ class SimMavlinkEndpoint:
         self._gimbal.gimbal_device_information_send(
             ms, b"microinspect", b"simulated gimbal", b"", 1, 1, 0x6D69000000000001, cap, 0,
             lim.roll_min_rad, lim.roll_max_rad, lim.pitch_min_rad, lim.pitch_max_rad, lim.yaw_min_rad,
-            lim.yaw_max_rad, 0)
-        self._log_sent(ms, "GIMBAL_DEVICE_INFORMATION", self.gimbal_component)
+            lim.yaw_max_rad, self.device_id)
+        self._log_sent(ms, "GIMBAL_DEVICE_INFORMATION", self.device_component)
 
     def _send_autopilot_version(self) -> None:
         """AUTOPILOT_VERSION with the capability bits a ground station checks (the gimbal manager among them)."""
@@ -575,7 +586,7 @@ class SimMavlinkEndpoint:
             self._count("ignored_command_for_other_system")
             return
         tc = cmd.target_component
-        if tc == self.gimbal_component:
+        if tc == self.gimbal_component and self.device_component == self.gimbal_component:
             self._on_device_command(cmd, src)
             return
         if tc not in (0, self.autopilot_component):
@@ -703,6 +714,8 @@ class SimMavlinkEndpoint:
             _M.MAVLINK_MSG_ID_HEARTBEAT: self._send_heartbeats,
             _M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._send_autopilot_version,
         }
+        if self.device_component == self.autopilot_component:  # ArduPilot describes its own mounts
+            senders[_M.MAVLINK_MSG_ID_GIMBAL_DEVICE_INFORMATION] = self._send_device_information
         send = senders.get(mid)
         if send is None:
             self._ack(cmd, _M.MAV_RESULT_UNSUPPORTED, src)
@@ -909,9 +922,16 @@ class SimMavlinkEndpoint:
         if not (math.isfinite(pitch) or math.isfinite(yaw) or math.isfinite(pitch_rate) or math.isfinite(yaw_rate)):
             self._count("ignored_empty_setpoint")
             return
+        if not (math.isfinite(pitch) or math.isfinite(yaw)):  # rates only: the gimbal moves its own goal
+            command = GimbalCommand.rates(pitch_rate, yaw_rate)
+            self.backend.set_command(command)
+            self._target = None
+            self._manager_flags = flags
+            self.setpoints.append(ReceivedSetpoint(t, src, flags, pitch, yaw, command, False, kind))
+            return
         if math.isfinite(yaw) and flags & _M.GIMBAL_MANAGER_FLAGS_YAW_LOCK:
             yaw = _wrap(yaw - self.backend.observation.attitude.yaw_rad)
-        if self._target is None or not (math.isfinite(pitch) or math.isfinite(yaw)):
+        if self._target is None:
             g = self.backend.observation.gimbal
             self._target = (g.pitch_rad, g.yaw_rad)
         pitch = pitch if math.isfinite(pitch) else self._target[0]
