@@ -38,6 +38,7 @@ _STX_V2 = 0xFD
 _HEADER_V1 = 6
 _HEADER_V2 = 10
 _SIGNATURE_LEN = 13
+_UNKNOWN = getattr(mavlink, "MAVLink_unknown", ())  # pymavlink >= 2.4.41 decodes unknown ids to this
 
 
 def frame_length(buf: bytes | bytearray, i: int) -> int | None:
@@ -131,6 +132,10 @@ class MavlinkReader:
                 continue
             except (struct.error, ValueError, IndexError):
                 self._count("bad_crc_or_signature")
+                i += 1
+                continue
+            if isinstance(msg, _UNKNOWN):  # an id this dialect lacks: its CRC cannot be checked, so not trusted
+                self._count("unknown_message")
                 i += 1
                 continue
             self._count("frames")

@@ -368,7 +368,9 @@ class _Link:
         if self.endpoint is None:
             return None
         return {"client": dict(sorted(self.link.counts.items())),
+                "client_wire": dict(sorted(self.link.wire_counts.items())),
                 "endpoint": dict(sorted(self.endpoint.counts.items())),
+                "endpoint_wire": dict(sorted(self.endpoint._reader.counts.items())),
                 "profile": self.endpoint.profile}
 
     def close(self) -> None:
