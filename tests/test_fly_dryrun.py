@@ -23,7 +23,7 @@ from microinspect.fly.runner import ALLOWED_COMMANDS, FlyRunner, MavlinkTrigger
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
 
 #: What a companion computer that never commands the vehicle's motion may put on the wire.
-ALLOWED_MESSAGES = {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "GIMBAL_MANAGER_SET_PITCHYAW"}
+ALLOWED_MESSAGES = {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "GIMBAL_MANAGER_SET_ATTITUDE"}  # PX4 gets SET_ATTITUDE
 
 
 @pytest.mark.slow
@@ -64,7 +64,7 @@ def test_dry_run_sweeps_the_tree_end_to_end_and_leaves_the_gimbal_neutral(tmp_pa
     assert abs(sd["sim_gimbal_pitch_deg"]) < 0.5 and abs(sd["sim_gimbal_yaw_deg"]) < 0.5
     # The vehicle received gimbal setpoints, heartbeats and commands to the gimbal manager, nothing else.
     assert set(sd["sim_received"]) <= ALLOWED_MESSAGES
-    assert sd["sim_received"]["GIMBAL_MANAGER_SET_PITCHYAW"] > 10
+    assert sd["sim_received"]["GIMBAL_MANAGER_SET_ATTITUDE"] > 10
     assert summary["bag"] is None and not (out / "flight.mcap").exists()
 
 
