@@ -90,7 +90,7 @@ def test_bench_stereo_prints_a_table_and_a_json_line(capsys):
     assert main(["bench", "stereo", "--scenes", "car", "--distances", "3", "--poses", "1", "--repeats", "1"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     j = json.loads(lines[-1])
-    assert j["bench"] == "stereo" and {r["method"] for r in j["rows"]} == {"sgbm", "sgbm+zncc7", "default"}
+    assert j["bench"] == "stereo" and {r["method"] for r in j["rows"]} == {"sgbm", "zncc-ungated", "default"}
     for r in j["rows"]:
         assert r["scene"] == "car" and abs(r["depth_m"] - 3.0) < 0.05  # the drone was placed at 3 m
         assert 0 < r["disparity_err_px"] < 1.0 and r["valid_share"] > 0.8 and r["box_ms"] > 0

@@ -2,8 +2,8 @@
 
 For the tree and car scenes, at target distances of 3 m and 5 m, a few poses each (scene layouts ``scene_seed``
 0..n-1, each with a random lateral and height offset of the drone), the stereo pair is rendered and matched by
-:class:`microinspect.perception.stereo.StereoDepth` three ways (``METHODS``: plain SGBM, SGBM with a one-pass 7x7 ZNCC refinement,
-and StereoDepth's defaults). On the
+:class:`microinspect.perception.stereo.StereoDepth` three ways (``METHODS``: plain SGBM, the former default with its
+ungated ZNCC refinement, and StereoDepth's defaults). On the
 target's pixels (the left eye's ground-truth segmentation) it reports:
 
 * the median absolute disparity error (px) against the disparity the true depth implies, ``f * B / d_true``
@@ -16,6 +16,11 @@ Distance. The scenes define their stand-off to the target's centre (a tree trunk
 moved (``World.reset_state``, no physics) along the scene's stand-off line so that the target's median true depth
 in the left eye is the named distance: the default pose is rendered once per layout to find the offset between
 the two. The table prints the median true depth it got.
+
+Real pairs. ``--data DIR`` adds (or, with ``--no-sim``, prints only) the figures on real rectified pairs with
+ground-truth disparity in the layout :mod:`microinspect.bench.stereo_real` documents: median error, bad > 1 px,
+valid share and time per pair and pooled, for plain SGBM, OpenCV's SGBM as its samples set it up, the former
+ungated refinement and the defaults, and it names the pairs the defaults were chosen on.
 """
 
 from __future__ import annotations
@@ -33,8 +38,8 @@ GOAL_DISPARITY_PX = 0.25
 #: The matchers compared: name -> StereoDepth keyword arguments.
 METHODS = {
     "sgbm": {"channels": "luma", "refine": "none"},                                   # OpenCV's SGBM alone
-    "sgbm+zncc7": {"channels": "luma", "refine": "zncc", "refine_window": 7, "refine_iters": 1},
-    "default": {},  # StereoDepth's defaults: texture channel, ZNCC 11x11, two passes
+    "zncc-ungated": {"refine": "zncc-ungated", "refine_window": 11},  # the former default: texture, ungated ZNCC 11x11
+    "default": {},  # StereoDepth's defaults: texture channel, gated ZNCC 13x13
 }
 
 
@@ -221,9 +226,29 @@ def _floats(text: str) -> tuple[float, ...]:
 @click.option("--repeats", type=click.IntRange(1, 50), default=3, show_default=True,
               help="Timed runs per frame and mode (median).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the pose offsets.")
-def cli(scenes, distances, poses, repeats, seed):
-    """Stereo depth against simulator ground truth on the target: disparity error, depth error, valid share, time."""
+@click.option("--data", "data_dir", type=click.Path(path_type=str), default=None,
+              help="Folder of real rectified pairs with ground-truth disparity (layout: microinspect.bench.stereo_real).")
+@click.option("--sim/--no-sim", default=True, show_default=True, help="Run the simulated scenes too.")
+def cli(scenes, distances, poses, repeats, seed, data_dir, sim):
+    """Stereo depth against ground truth: the simulator's targets and, with --data, real rectified pairs."""
     from microinspect.sim.scenes import SCENES
+
+    if data_dir is not None:
+        from microinspect.bench.stereo_real import format_real_table, load_pairs, run_real_bench
+        from microinspect.errors import ConfigError
+
+        try:
+            pairs = load_pairs(data_dir)
+        except ConfigError as e:
+            raise click.BadParameter(str(e), param_hint="--data") from None
+        rows = run_real_bench(pairs, repeats=repeats)
+        click.echo(format_real_table(rows, data_dir, [p.source for p in pairs], repeats))
+        click.echo(json.dumps({"bench": "stereo-real", "data": str(data_dir), "repeats": repeats,
+                               "rows": [asdict(r) for r in rows]}))
+    if not sim:
+        if data_dir is None:
+            raise click.BadParameter("--no-sim needs --data DIR (nothing to run otherwise)", param_hint="--no-sim")
+        return
 
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
     bad = [s for s in names if s not in SCENES]

@@ -21,11 +21,20 @@ nearest depth: ``ceil(f * B / min_depth_m / 16) * 16``. The left-right consisten
 a failed check or a depth outside ``[min_depth_m, max_depth_m]`` are NaN.
 
 Refinement (``refine="zncc"``, the default). SGBM's 1/16 px output is biased towards a few sub-pixel values
-("pixel locking": 0.2-0.3 px at some disparities on a synthetic plane, 0.2-0.35 px median on the simulator's car);
-the refinement fits a parabola to the zero-mean normalised cross-correlation of an 11 x 11 window at disparities
-``d - 1, d, d + 1`` about SGBM's value on the rectified pair, twice. It is vectorised over pixels with box
-filters (one product image per integer shift). OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out:
-it smooths SGBM's map but keeps its sub-pixel bias (0.28 px on the car, as without it).
+("pixel locking"); the refinement fits a parabola to the zero-mean normalised cross-correlation (ZNCC) of a
+``refine_window`` box at SGBM's disparity and one pixel either side, and replaces SGBM's value only where it is
+confident: the window lies on one surface (SGBM's disparities in it span at most ``refine_max_range`` px, none
+invalid), the three scores make a peak of curvature >= ``refine_min_curvature`` at a ZNCC >= ``refine_min_zncc``,
+and the refined value stays within ``refine_max_shift`` px of SGBM's; elsewhere SGBM's value stays. Each pixel of the
+window is matched at its own SGBM disparity plus the offset (the right image is resampled once per offset, three
+times in all), so the cost is a dozen box filters of the box, whatever the disparity range. It never adds or removes
+a valid pixel, so SGBM's left-right check (``disp12MaxDiff``) still holds to within ``refine_max_shift``.
+The defaults were chosen on real rectified pairs with ground truth (Middlebury 2006, ten of its 21 scenes; the
+other eleven held out): ``microinspect bench stereo --data DIR`` prints them. ``refine="zncc-ungated"`` is the
+former refinement (an exact ZNCC per integer shift about SGBM's value, ``refine_iters`` passes, no gate): on the
+same pairs it lowers the median error but adds gross errors and costs about twice SGBM's time.
+OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out: it smooths SGBM's map but keeps its sub-pixel
+bias (0.28 px on the simulator's car, as without it).
 
 Channels (``channels="texture"``, the default). Grey by luma keeps 11 % of the blue channel, where the texture of
 a blue car body is; matching on the colour direction with the most fine texture (first principal component of the
@@ -52,7 +61,8 @@ from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.camera import Intrinsics
 
 _MODES = {"sgbm": 0, "hh": 1, "3way": 2, "hh4": 3}  # cv2.StereoSGBM_MODE_SGBM, _HH, _SGBM_3WAY, _HH4
-_REFINES = ("none", "zncc")
+_INTERP = 1  # cv2.INTER_LINEAR
+_REFINES = ("none", "zncc", "zncc-ungated")
 
 
 def _import_cv2():
@@ -362,21 +372,27 @@ class StereoDepth:
         uniqueness: SGBM's uniqueness ratio, per cent.
         speckle: (window px, range px) of SGBM's speckle filter, or None for none.
         lr_check: left-right consistency check (SGBM's ``disp12MaxDiff`` = 1 px).
-        refine: "zncc" (parabola fit on the ZNCC of a ``refine_window`` box about SGBM's disparity) or "none"
-            (SGBM's own 1/16 px: about half the time, twice the error on the simulator's targets).
+        refine: "zncc" (the gated parabola fit on the ZNCC of a ``refine_window`` box about SGBM's disparity, see
+            the module docstring), "zncc-ungated" (the former, ungated refinement) or "none" (SGBM's own 1/16 px).
         refine_window: odd side of the ZNCC window of the refinement.
-        refine_iters: refinement passes (a pixel whose rounded disparity moved is fitted again).
+        refine_iters: passes of the "zncc-ungated" refinement (a pixel whose rounded disparity moved is fitted again).
+        refine_max_shift: the largest change (px) the "zncc" refinement may make to SGBM's disparity.
+        refine_min_zncc: the least ZNCC at SGBM's disparity for the refinement to apply.
+        refine_min_curvature: the least curvature of the ZNCC peak (``2 c0 - c-1 - c+1``).
+        refine_max_range: the most SGBM's disparities may vary (px) within the refinement window.
         channels: "texture" (match on the colour direction with the most fine texture on the box: a coloured
             surface keeps its texture) or "luma" (OpenCV's RGB to grey).
 
-    The defaults are those that meet the issue's goal in ``microinspect bench stereo`` (median disparity error
-    <= 0.25 px on the tree and car targets at 3 and 5 m); ``refine="none", channels="luma"`` is plain SGBM.
+    The refinement's defaults were chosen on real pairs with ground truth (``microinspect bench stereo --data``, see
+    the module docstring); ``refine="none", channels="luma"`` is plain SGBM.
     """
 
     def __init__(self, calib: StereoCalibration, *, num_disparities: int | None = None, block_size: int = 5,
                  min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "sgbm", uniqueness: int = 10,
                  speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "zncc",
-                 refine_window: int = 11, refine_iters: int = 2, channels: str = "texture"):
+                 refine_window: int = 13, refine_iters: int = 2, channels: str = "texture",
+                 refine_max_shift: float = 0.5, refine_min_zncc: float = 0.5, refine_min_curvature: float = 0.02,
+                 refine_max_range: float = 2.0):
         cv2 = _import_cv2()
         if not isinstance(calib, StereoCalibration):
             raise InputError(f"calib: expected a StereoCalibration, got {type(calib).__name__}")
@@ -394,6 +410,14 @@ class StereoDepth:
             raise InputError(f"channels: expected 'luma' or 'texture', got {channels!r}")
         if not (isinstance(refine_iters, (int, np.integer)) and 1 <= refine_iters <= 5):
             raise InputError(f"refine_iters: expected 1..5, got {refine_iters!r}")
+        if not 0 < refine_max_shift <= 1.0:
+            raise InputError(f"refine_max_shift: expected 0 < px <= 1, got {refine_max_shift!r}")
+        if not -1.0 <= refine_min_zncc < 1.0:
+            raise InputError(f"refine_min_zncc: expected -1 <= score < 1, got {refine_min_zncc!r}")
+        if not 0 <= refine_min_curvature < 4.0:
+            raise InputError(f"refine_min_curvature: expected 0 <= curvature < 4, got {refine_min_curvature!r}")
+        if not 0 <= refine_max_range <= 8.0:
+            raise InputError(f"refine_max_range: expected 0..8 px, got {refine_max_range!r}")
         if not 0 <= uniqueness <= 100:
             raise InputError(f"uniqueness: expected 0..100 per cent, got {uniqueness}")
         self.calib = calib
@@ -404,6 +428,10 @@ class StereoDepth:
         self.refine = refine
         self.refine_window = int(refine_window)
         self.refine_iters = int(refine_iters)
+        self.refine_max_shift = float(refine_max_shift)
+        self.refine_min_zncc = float(refine_min_zncc)
+        self.refine_min_curvature = float(refine_min_curvature)
+        self.refine_max_range = float(refine_max_range)
         self.channels = channels
         r = _rectification(calib)
         self._rect = r
@@ -496,20 +524,22 @@ class StereoDepth:
             if self.channels == "luma":
                 v = np.array([0.299, 0.587, 0.114], dtype=np.float32)
             else:
-                patch = cl[by0:by1, bx0:bx1].astype(np.float32)
-                hp = patch - cv2.GaussianBlur(patch, (0, 0), 2.0)
-                C = np.cov(hp.reshape(-1, 3).T)
-                _, V = np.linalg.eigh(C)
+                # At half resolution (every other pixel; sigma 1 there is sigma 2 here): the direction is the
+                # same and it costs a quarter. A high-passed image has zero mean, so X^T X is its covariance.
+                patch = cl[by0:by1:2, bx0:bx1:2].astype(np.float32)
+                hp = (patch - cv2.GaussianBlur(patch, (0, 0), 1.0)).reshape(-1, 3)
+                _, V = np.linalg.eigh((hp.T @ hp).astype(np.float64))
                 v = V[:, -1].astype(np.float32)
                 v = v if v.sum() >= 0 else -v
                 v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
-            fl = cl.astype(np.float32) @ v
-            fr = cr.astype(np.float32) @ v
+            m = v.reshape(1, 3)
+            fl = cv2.transform(cl.astype(np.float32), m)
+            fr = cv2.transform(cr.astype(np.float32), m)
         if self.channels == "luma" and cl.ndim == 3:
             return cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY), fl, fr
         if self.channels == "luma":
             return cl, cr, fl, fr
-        lo, hi = np.percentile(fl, (0.5, 99.5))
+        lo, hi = (float(q) for q in np.percentile(fl[::2, ::2], (0.5, 99.5)))  # every 4th pixel is plenty
         gain = 239.0 / max(hi - lo, 1.0)
         ul = np.clip((fl - lo) * gain + 8.0, 0, 255)
         ur = np.clip((fr - lo) * gain + 8.0, 0, 255)
@@ -551,8 +581,10 @@ class StereoDepth:
         lo, hi = self._disp_range
         valid = (raw > 0) & (d >= lo) & (d <= hi)
         d[~valid] = np.nan
-        if self.refine == "zncc":
-            d = self._refine_zncc(fl, fr, d, (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0))
+        if self.refine != "none":
+            box = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
+            refine = self._refine_gated if self.refine == "zncc" else self._refine_zncc
+            d = refine(fl, fr, d, box)
             d[~((d >= lo) & (d <= hi))] = np.nan
         out[y0:y1, x0:x1] = d[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
         return out
@@ -573,6 +605,61 @@ class StereoDepth:
             roi: (x0, y0, x1, y1) half-open box in rectified left pixels to compute (None: the whole frame).
         """
         return self.depth_from_disparity(self.disparity(left_rgb, right_rgb, roi))
+
+    def _refine_gated(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
+        """The "zncc" refinement (see the module docstring) of the pixels inside ``box`` (x0, y0, x1, y1 of the crop).
+
+        For offsets o in (-1, 0, 1) the right image is resampled (bilinear) at ``x - d(x) - o`` for every pixel, so
+        that the window sums of ZNCC at offset o are box filters of whole images: pixel x's score at offset o pairs
+        every window pixel x' with the right pixel ``x' - d(x') - o``. Where the window lies on one surface (the
+        range gate) that is the ZNCC of the window at ``d(x) + o`` up to SGBM's sub-pixel differences in the window.
+        """
+        cv2 = _import_cv2()
+        bx0, by0, bx1, by1 = box
+        h, w = d.shape
+        win = self.refine_window
+        r = win // 2
+        ya, yb, xa, xb = max(0, by0 - r), min(h, by1 + r), max(0, bx0 - r), min(w, bx1 + r)
+        sub = d[ya:yb, xa:xb]
+        fin = np.isfinite(sub)
+        if not fin.any():
+            return d
+        k = (win, win)
+        L = np.ascontiguousarray(rl[ya:yb, xa:xb], dtype=np.float32)
+        R = np.ascontiguousarray(rr[ya:yb], dtype=np.float32)
+        base = np.where(fin, sub, 0.0).astype(np.float32)
+        mu_l = cv2.blur(L, k)
+        var_l = cv2.blur(L * L, k) - mu_l * mu_l
+        xs = np.arange(xa, xb, dtype=np.float32)[None, :]
+        ys = np.repeat(np.arange(yb - ya, dtype=np.float32)[:, None], xb - xa, axis=1)
+        scores = []
+        for o in (-1.0, 0.0, 1.0):
+            Ro = cv2.remap(R, xs - base - o, ys, _INTERP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mu_r = cv2.blur(Ro, k)
+            var_r = cv2.blur(Ro * Ro, k) - mu_r * mu_r
+            cov = cv2.blur(L * Ro, k) - mu_l * mu_r
+            scores.append(cov / np.sqrt(np.maximum(var_l * var_r, 1e-6)))
+        c_m, c_0, c_p = scores
+        ker = np.ones(k, np.uint8)
+        hi = cv2.dilate(np.where(fin, base, 1e6).astype(np.float32), ker)   # window max (1e6 where any invalid)
+        lo = cv2.erode(np.where(fin, base, -1e6).astype(np.float32), ker)   # window min
+        curv = 2.0 * c_0 - c_m - c_p
+        with np.errstate(invalid="ignore", divide="ignore"):
+            delta = 0.5 * (c_m - c_p) / -curv
+        # The peak offset is the window's mean of (true - SGBM) disparity, so the window's mean SGBM disparity plus
+        # it is the window's mean true disparity: the centre's, on a locally planar surface.
+        new = cv2.blur(base, k) + delta
+        ok = (fin & (hi - lo <= self.refine_max_range) & (xs - hi - 1.0 - r >= 0) & (curv >= self.refine_min_curvature)
+              & (curv > 0) & (c_0 >= self.refine_min_zncc) & (np.abs(delta) <= 1.0)
+              & (np.abs(new - sub) <= self.refine_max_shift))
+        ok[:by0 - ya, :] = False
+        ok[by1 - ya:, :] = False
+        ok[:, :bx0 - xa] = False
+        ok[:, bx1 - xa:] = False
+        out = d.copy()
+        o_sub = out[ya:yb, xa:xb]
+        o_sub[ok] = new[ok]
+        return out
 
     def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
         """Sub-pixel disparity by a parabola through the ZNCC at the rounded disparity and its two neighbours,
