@@ -161,6 +161,39 @@ def test_opencv_contrib_check_names_the_fix(monkeypatch):
         training.check_opencv_contrib()
 
 
+def test_opencv_problem_is_none_with_contrib_alone():
+    assert training.opencv_contrib_problem() is None  # this venv has opencv-contrib-python-headless only
+
+
+def test_opencv_problem_names_a_second_wheel_and_a_shadowed_cv2(monkeypatch):
+    import cv2 as cv
+
+    monkeypatch.setattr(training, "_installed", lambda dist: dist == "opencv-python")
+    beside = training.opencv_contrib_problem()
+    assert "opencv-python is installed beside" in beside and beside.endswith(training.OPENCV_FIX)
+    training.check_opencv_contrib()  # cv2 is still contrib's: no error, only the warning
+    monkeypatch.delattr(cv, "legacy", raising=False)
+    shadowed = training.opencv_contrib_problem()
+    assert "shadowed (cv2 lacks legacy" in shadowed and "opencv-python was installed over" in shadowed
+    assert shadowed.endswith(training.OPENCV_FIX) and "\n" not in shadowed
+
+
+def test_train_prints_the_opencv_fix_before_anything_else(tmp_path, monkeypatch, capsys):
+    """A shadowed cv2 is reported with its one-line fix (training would still go on: it needs no contrib)."""
+    import cv2 as cv
+
+    img = np.zeros((48, 64, 3), np.uint8)
+    data = _write_set(tmp_path / "s", {0: "a"}, {"train/a": (img, ""), "val/b": (img, "")})
+    monkeypatch.setattr(training, "_installed", lambda dist: dist == "opencv-python")
+    monkeypatch.delattr(cv, "ximgproc", raising=False)
+    monkeypatch.setitem(sys.modules, "torch", None)  # stop at the next step, before any training
+    rc = main(["train", "--data", str(data), "--task", "detect", "--out", str(tmp_path / "out")])
+    cap = capsys.readouterr()
+    assert rc == 1 and "'torch'" in cap.err
+    line = next(ln for ln in (cap.out + cap.err).splitlines() if "shadowed" in ln)
+    assert line.startswith("warning: ") and line.endswith(training.OPENCV_FIX)
+
+
 @pytest.mark.parametrize("blocked", ["torch", "ultralytics"])
 def test_train_refuses_without_the_training_stack(tmp_path, monkeypatch, capsys, blocked):
     img = np.zeros((48, 64, 3), np.uint8)

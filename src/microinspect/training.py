@@ -26,15 +26,19 @@ What the wrapper adds to ``YOLO(model).train(...)``:
   epochs, image size, metrics, file size and sha256.
 
 Keeping OpenCV's contrib build: ultralytics depends on ``opencv-python``, whose ``cv2`` replaces the one of
-``opencv-contrib-python-headless`` that this project needs (``cv2.legacy`` trackers, ``cv2.ximgproc``; ``cv2.aruco``
-survives in OpenCV 5). After installing the extra, put contrib back::
+``opencv-contrib-python-headless`` that this project depends on (both install the same ``cv2`` package; the last
+one installed wins). Training itself needs no contrib module, but the ``medianflow``/``kcf``/``csrt`` trackers
+(``cv2.legacy``) do, and ``opencv-python`` is the GUI build (it wants libGL). Install the extra as the README says,
+removing opencv-python and putting contrib back in that order (uninstalling opencv-python afterwards would delete
+the ``cv2`` files both share)::
 
-    pip uninstall -y opencv-python
-    pip install --force-reinstall --no-deps opencv-contrib-python-headless
-    python -c "import cv2; cv2.aruco; cv2.legacy.TrackerMedianFlow_create()"
+    pip install -e '.[train]'
+    pip uninstall -y opencv-python && pip install --force-reinstall --no-deps opencv-contrib-python-headless
 
-:func:`check_opencv_contrib` makes the same check and ``microinspect train`` refuses to start without contrib.
-(``pip check`` will then say that ultralytics lacks opencv-python; the contrib build provides the same ``cv2``.)
+:func:`opencv_contrib_problem` detects both the shadowed ``cv2`` and an ``opencv-python`` left installed beside
+contrib (the next upgrade of either would flip ``cv2``); ``microinspect train`` prints it with the one-line fix and
+trains anyway. (``pip check`` will then say that ultralytics lacks opencv-python; the contrib build provides the
+same ``cv2``.)
 """
 
 from __future__ import annotations
@@ -81,18 +85,49 @@ def require_training_stack():
     return ultralytics, torch
 
 
-def check_opencv_contrib() -> None:
-    """Raise ConfigError when the ``cv2`` in use is not the contrib build (ultralytics' opencv-python won)."""
+OPENCV_FIX = "pip uninstall -y opencv-python && pip install --force-reinstall --no-deps opencv-contrib-python-headless"
+#: OpenCV wheels that install a ``cv2`` package of their own beside the contrib build this project depends on.
+_OTHER_OPENCV = ("opencv-python", "opencv-python-headless", "opencv-contrib-python")
+
+
+def _installed(dist: str) -> bool:
+    from importlib import metadata
+
+    try:
+        metadata.distribution(dist)
+    except metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+def opencv_contrib_problem() -> str | None:
+    """One line naming what is wrong with the OpenCV install and the fix, or None when the contrib build is alone.
+
+    Wrong: the ``cv2`` in use lacks the contrib modules (``cv2.legacy``, ``cv2.ximgproc``): another OpenCV wheel,
+    typically ultralytics' ``opencv-python``, was installed over contrib; or such a wheel is installed beside
+    contrib although ``cv2`` is still contrib's (the next install or upgrade of either decides which ``cv2`` wins).
+    """
     import cv2
 
     missing = [name for name in ("aruco", "legacy", "ximgproc") if not hasattr(cv2, name)]
     if not missing and not hasattr(cv2.legacy, "TrackerMedianFlow_create"):
         missing.append("legacy.TrackerMedianFlow_create")
+    others = [d for d in _OTHER_OPENCV if _installed(d)]
     if missing:
-        raise ConfigError(
-            f"OpenCV's contrib build is shadowed (cv2 lacks {', '.join(missing)}): ultralytics installed "
-            "opencv-python over opencv-contrib-python-headless. Fix: pip uninstall -y opencv-python && "
-            "pip install --force-reinstall --no-deps opencv-contrib-python-headless")
+        who = " or ".join(others) if others else "another OpenCV wheel"
+        return (f"OpenCV's contrib build is shadowed (cv2 lacks {', '.join(missing)}; {who} was installed over "
+                f"opencv-contrib-python-headless, e.g. by ultralytics). Fix: {OPENCV_FIX}")
+    if others:
+        return (f"{' and '.join(others)} is installed beside opencv-contrib-python-headless (ultralytics pulls "
+                f"opencv-python); both own cv2 and the next install decides which wins. Fix: {OPENCV_FIX}")
+    return None
+
+
+def check_opencv_contrib() -> None:
+    """Raise ConfigError when the ``cv2`` in use is not the contrib build (ultralytics' opencv-python won)."""
+    problem = opencv_contrib_problem()
+    if problem is not None and "shadowed" in problem:
+        raise ConfigError(problem)
 
 
 #: Environment variables set while training (ultralytics reads them at import).
@@ -360,14 +395,19 @@ def _metrics(trainer) -> dict:
 def train(spec: TrainSpec, command: str | None = None, log=print) -> TrainResult:
     """Train, export to ONNX and check the export (see the module docstring).
 
+    A shadowed or doubly installed OpenCV (:func:`opencv_contrib_problem`) is logged with its one-line fix;
+    training goes on (it needs no contrib module).
+
     Raises:
         MissingDependencyError: ultralytics or torch is not installed (the ``train`` extra).
-        ConfigError: OpenCV's contrib build is shadowed, or the data set is not found.
+        ConfigError: the data set is not found.
     """
     for d in spec.data:
         read_data_yaml(d)  # clear errors before the slow imports
+    problem = opencv_contrib_problem()
+    if problem is not None:
+        log(f"warning: {problem}")
     require_training_stack()
-    check_opencv_contrib()
     out = Path(spec.out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     data = prepare_data(spec.data, out, spec.task, spec.tile, spec.empty_keep, log=log)

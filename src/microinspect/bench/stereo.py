@@ -227,7 +227,7 @@ def _floats(text: str) -> tuple[float, ...]:
               help="Timed runs per frame and mode (median).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the pose offsets.")
 @click.option("--data", "data_dir", type=click.Path(path_type=str), default=None,
-              help="Folder of real rectified pairs with ground-truth disparity (layout: microinspect.bench.stereo_real).")
+              help="Folder of real rectified pairs with ground truth (layout: microinspect.bench.stereo_real).")
 @click.option("--sim/--no-sim", default=True, show_default=True, help="Run the simulated scenes too.")
 def cli(scenes, distances, poses, repeats, seed, data_dir, sim):
     """Stereo depth against ground truth: the simulator's targets and, with --data, real rectified pairs."""

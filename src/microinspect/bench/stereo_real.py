@@ -163,8 +163,8 @@ def load_pairs(data_dir) -> list[RealPair]:
             continue
         rp, dp = _find(folder, meta, "right"), _find(folder, meta, "disp")
         if rp is None or dp is None:
-            raise ConfigError(f"{folder}: has a left image but no {'right image' if rp is None else 'ground-truth disparity'}"
-                              f" (expected one of {', '.join(_ROLES['right' if rp is None else 'disp'])})")
+            what, role = ("right image", "right") if rp is None else ("ground-truth disparity", "disp")
+            raise ConfigError(f"{folder}: has a left image but no {what} (expected one of {', '.join(_ROLES[role])})")
         left = cv2.cvtColor(_read_image(lp, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         right = cv2.cvtColor(_read_image(rp, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         scale = meta.get("disp_scale")

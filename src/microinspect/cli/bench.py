@@ -18,7 +18,7 @@ from microinspect.cli.main import LazyGroup
         "sim": ("microinspect.bench.sim:cli", "Simulator real-time factor: physics only and with rendering."),
         "pipeline": ("microinspect.bench.pipeline:cli", "Per-frame cost of the pipeline step (goal < 3 ms)."),
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
-        "stereo": ("microinspect.bench.stereo:cli", "Stereo depth vs simulator truth (goal <= 0.25 px) and real pairs (--data DIR)."),
+        "stereo": ("microinspect.bench.stereo:cli", "Stereo vs simulator truth (<= 0.25 px), real pairs (--data)."),
     },
 )
 def bench():
