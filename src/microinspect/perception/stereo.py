@@ -61,7 +61,6 @@ from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.camera import Intrinsics
 
 _MODES = {"sgbm": 0, "hh": 1, "3way": 2, "hh4": 3}  # cv2.StereoSGBM_MODE_SGBM, _HH, _SGBM_3WAY, _HH4
-_INTERP = 1  # cv2.INTER_LINEAR
 _REFINES = ("none", "zncc", "zncc-ungated")
 
 
@@ -513,37 +512,34 @@ class StereoDepth:
 
         ``luma``: OpenCV's RGB to grey. ``texture``: the colour direction with the most fine texture on the left
         box (first principal component of the high-passed RGB), which keeps a coloured surface's texture that
-        luma weights down (blue counts 11 % in luma); the projection is stretched over 0-255 for SGBM, and the
-        refinement reads it unrounded.
+        luma weights down (blue counts 11 % in luma); the projection is stretched over 0-255 for SGBM and the
+        refinement.
         """
         cv2 = _import_cv2()
         if cl.ndim == 2:
-            fl, fr = cl.astype(np.float32), cr.astype(np.float32)
-        else:
-            bx0, by0, bx1, by1 = box
-            if self.channels == "luma":
-                v = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-            else:
-                # At half resolution (every other pixel; sigma 1 there is sigma 2 here): the direction is the
-                # same and it costs a quarter. A high-passed image has zero mean, so X^T X is its covariance.
-                patch = cl[by0:by1:2, bx0:bx1:2].astype(np.float32)
-                hp = (patch - cv2.GaussianBlur(patch, (0, 0), 1.0)).reshape(-1, 3)
-                _, V = np.linalg.eigh((hp.T @ hp).astype(np.float64))
-                v = V[:, -1].astype(np.float32)
-                v = v if v.sum() >= 0 else -v
-                v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
-            m = v.reshape(1, 3)
-            fl = cv2.transform(cl.astype(np.float32), m)
-            fr = cv2.transform(cr.astype(np.float32), m)
-        if self.channels == "luma" and cl.ndim == 3:
-            return cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY), fl, fr
+            return cl, cr, cl.astype(np.float32), cr.astype(np.float32)
         if self.channels == "luma":
-            return cl, cr, fl, fr
-        lo, hi = (float(q) for q in np.percentile(fl[::2, ::2], (0.5, 99.5)))  # every 4th pixel is plenty
+            gl, gr = cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY)
+            return gl, gr, gl.astype(np.float32), gr.astype(np.float32)
+        bx0, by0, bx1, by1 = box
+        # At half resolution (every other pixel; sigma 1 there is sigma 2 here): the direction is the same and it
+        # costs a quarter. A high-passed image has zero mean, so X^T X is its covariance up to a factor.
+        patch = cl[by0:by1:2, bx0:bx1:2].astype(np.float32)
+        hp = (patch - cv2.GaussianBlur(patch, (0, 0), 1.0)).reshape(-1, 3)
+        _, V = np.linalg.eigh((hp.T @ hp).astype(np.float64))
+        v = V[:, -1]
+        v = v if v.sum() >= 0 else -v
+        v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
+        # The stretch over 8..247 from the 0.5 and 99.5 percentiles of the projection (every 4th pixel is plenty),
+        # applied with the projection in one cv2.transform (rounded and saturated to uint8).
+        sample = cl[::2, ::2].reshape(-1, 3).astype(np.float32) @ v.astype(np.float32)
+        lo, hi = (float(q) for q in np.percentile(sample, (0.5, 99.5)))
         gain = 239.0 / max(hi - lo, 1.0)
-        ul = np.clip((fl - lo) * gain + 8.0, 0, 255)
-        ur = np.clip((fr - lo) * gain + 8.0, 0, 255)
-        return (np.rint(ul).astype(np.uint8), np.rint(ur).astype(np.uint8), fl, fr)
+        m = np.append(gain * v, 8.0 - gain * lo).reshape(1, 4)
+        ul, ur = cv2.transform(cl, m), cv2.transform(cr, m)
+        # The refinement reads the stretched image (ZNCC does not see the gain and offset; rounding moves a value
+        # by under half of one of the 239 levels).
+        return ul, ur, ul.astype(np.float32), ur.astype(np.float32)
 
     # --- matching -------------------------------------------------------------------------------------------
     def _roi_box(self, roi):
@@ -632,14 +628,18 @@ class StereoDepth:
         var_l = cv2.blur(L * L, k) - mu_l * mu_l
         xs = np.arange(xa, xb, dtype=np.float32)[None, :]
         ys = np.repeat(np.arange(yb - ya, dtype=np.float32)[:, None], xb - xa, axis=1)
-        scores = []
-        for o in (-1.0, 0.0, 1.0):
-            Ro = cv2.remap(R, xs - base - o, ys, _INTERP, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            mu_r = cv2.blur(Ro, k)
-            var_r = cv2.blur(Ro * Ro, k) - mu_r * mu_r
-            cov = cv2.blur(L * Ro, k) - mu_l * mu_r
-            scores.append(cov / np.sqrt(np.maximum(var_l * var_r, 1e-6)))
-        c_m, c_0, c_p = scores
+        # The right image shifted by each offset o in (-1, 0, 1), as the three channels of one image: one remap and
+        # one box filter per sum serve all three offsets.
+        R3 = np.zeros(R.shape + (3,), np.float32)
+        R3[:, :-1, 0] = R[:, 1:]
+        R3[..., 1] = R
+        R3[:, 1:, 2] = R[:, :-1]
+        Ro = cv2.remap(R3, xs - base, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        mu_r = cv2.blur(Ro, k)
+        var_r = cv2.blur(Ro * Ro, k) - mu_r * mu_r
+        cov = cv2.blur(Ro * L[..., None], k) - mu_l[..., None] * mu_r
+        scores = cov / np.sqrt(np.maximum(var_l[..., None] * var_r, 1e-6))
+        c_m, c_0, c_p = scores[..., 0], scores[..., 1], scores[..., 2]
         ker = np.ones(k, np.uint8)
         hi = cv2.dilate(np.where(fin, base, 1e6).astype(np.float32), ker)   # window max (1e6 where any invalid)
         lo = cv2.erode(np.where(fin, base, -1e6).astype(np.float32), ker)   # window min
