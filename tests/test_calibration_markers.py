@@ -221,3 +221,29 @@ def test_charuco_too_small_to_read_gives_none(K_nav, rng):
     target = CharucoTarget()
     img = render_target(target, K_nav, _facing_board(rng, target, 2.5), rng=rng, image_noise_sigma=1.0)
     assert detect(img, target, K_nav) is None
+
+
+def test_fit_reports_its_residual_and_the_limit_is_a_parameter(K_nav, rng):
+    target = MarkerTarget()
+    T = _facing_marker(rng, 2.4, (0.1, -0.1))
+    img = render_target(target, K_nav, T, rng=rng, image_noise_sigma=1.5, blur_sigma_px=0.5)
+    from microinspect.calibration.markers import _find_marker
+
+    uv = _find_marker(img, target, 2)
+    stats = {}
+    assert refine_marker_corners(img, uv, target, K_nav, stats=stats) is not None
+    assert 0 < stats["residual_ratio"] < 0.05 and stats["contrast"] > 100 and stats["shift_px"] < 2.0
+    # Below the fit's own residual the same fit is not trusted: the detector's corners are kept.
+    assert refine_marker_corners(img, uv, target, K_nav, max_residual=0.5 * stats["residual_ratio"]) is None
+
+
+def test_markers_bench_rows_and_table():
+    from microinspect.bench.markers import format_table, run_markers_bench
+
+    rows = run_markers_bench(("crisp", "sharpen+gamma+jpeg"), poses=3, seed=1)
+    assert [r["condition"] for r in rows] == ["crisp", "sharpen+gamma+jpeg"]
+    crisp = rows[0]
+    assert crisp["found"] == 3 and crisp["accepted"] == 3
+    assert crisp["fit_err_px"] < 0.1 < crisp["opencv_err_px"]  # the fit beats OpenCV's corners on a render
+    assert rows[1]["residual_ratio"] > crisp["residual_ratio"]  # the camera's processing is what the fit misses
+    assert "trusted when residual/contrast <= 0.12" in format_table(rows)

@@ -38,6 +38,10 @@ MIN_CHARUCO_CORNERS = 4
 #: above it OpenCV's subpixel refinement is already within about 0.2 px.
 SMALL_MARKER_PX = 64.0
 
+#: The photometric fit is trusted only when its RMS residual is at most this share of the black/white contrast
+#: (see docs/calibration.md for when that holds: renders and crisp prints, not every real photograph).
+MAX_FIT_RESIDUAL = 0.12
+
 
 def _detector_parameters() -> cv2.aruco.DetectorParameters:
     p = cv2.aruco.DetectorParameters()
@@ -129,7 +133,8 @@ def _homography_4pt(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerTarget, K: Intrinsics | None = None,
-                          *, supersample: int | None = None, max_shift_px: float = 2.0) -> np.ndarray | None:
+                          *, supersample: int | None = None, max_shift_px: float = 2.0,
+                          max_residual: float = MAX_FIT_RESIDUAL, stats: dict | None = None) -> np.ndarray | None:
     """Refine a small marker's four corners by fitting its known printed pattern to the image.
 
     OpenCV's corner refinement looks at a window around each corner; on a marker of about ten pixels that window
@@ -149,6 +154,9 @@ def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerT
         supersample: samples per pixel per axis in the model (default: 4 for cells under 2 px, fewer for
             larger cells, whose edges cover more pixels).
         max_shift_px: a refinement that moves a corner further than this is not trusted.
+        max_residual: a fit whose RMS residual exceeds this share of the black/white contrast is not trusted.
+        stats: when given, filled with ``residual_ratio`` (RMS residual / contrast), ``contrast`` (grey levels) and
+            ``shift_px`` (the largest corner move) of the fit, whether or not it was trusted.
 
     Returns:
         (4, 2) refined corners in undistorted pixels, or None when the fit fails or wanders (keep the detector's
@@ -237,13 +245,20 @@ def refine_marker_corners(grey: np.ndarray, uv0_raw: np.ndarray, target: MarkerT
     except (ValueError, np.linalg.LinAlgError):
         return None
     shift = fit.x[:8].reshape(4, 2)
+    try:
+        res, coef = levels_fit(fit.x)
+    except np.linalg.LinAlgError:
+        return None
+    contrast = abs(coef[1] - coef[0])
+    ratio = float(np.sqrt(np.mean(res**2)) / max(contrast, 1e-9))
+    if stats is not None:
+        stats.update(residual_ratio=ratio, contrast=float(contrast),
+                     shift_px=float(np.max(np.linalg.norm(shift, axis=1))))
     if not fit.success or np.any(np.linalg.norm(shift, axis=1) > max_shift_px):
         return None
     # A fit that explains the grey levels poorly (a print without a quiet zone, glare, a partly hidden marker)
     # is not trusted over the detector's corners.
-    res, coef = levels_fit(fit.x)
-    contrast = abs(coef[1] - coef[0])
-    if contrast < 10 or np.sqrt(np.mean(res**2)) > 0.12 * contrast:
+    if contrast < 10 or ratio > max_residual:
         return None
     return uv0 + shift
 

@@ -17,6 +17,7 @@ from microinspect.cli.main import LazyGroup
         "calibration": ("microinspect.bench.calibration:cli", "Calibration accuracy: paper method, refinement, OpenCV."),
         "sim": ("microinspect.bench.sim:cli", "Simulator real-time factor: physics only and with rendering."),
         "pipeline": ("microinspect.bench.pipeline:cli", "Per-frame cost of the pipeline step (goal < 3 ms)."),
+        "markers": ("microinspect.bench.markers:cli", "Small-marker corners, print/camera effects: OpenCV vs fit."),
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
         "stereo": ("microinspect.bench.stereo:cli", "Stereo vs simulator truth (<= 0.25 px), real pairs (--data)."),
     },
