@@ -159,6 +159,7 @@ def test_bench_scores_every_method_and_pools(data_dir):
         pooled = by[("pooled", m)]
         assert pooled.scored_px == sum(by[(p, m)].scored_px for p in "abc")
         assert pooled.ms == pytest.approx(sum(by[(p, m)].ms for p in "abc"))
+        assert pooled.cpu_ms == pytest.approx(sum(by[(p, m)].cpu_ms for p in "abc"))
         assert 50 < pooled.valid_pct <= 100 and pooled.median_err_px < 0.5
     # Sub-pixel planes: the refinement beats SGBM's pixel locking without adding gross errors.
     assert by[("pooled", "default")].median_err_px < by[("pooled", "sgbm")].median_err_px

@@ -21,7 +21,9 @@ truth) and ``source`` (printed). Ground truth 0, negative, infinite or NaN means
 
 Scored per pair and pooled over all pairs: the median absolute disparity error on the scored pixels where the
 matcher gave a value, the share of those with an error above 1 px (``bad > 1 px``), the share of scored pixels
-with a value (``valid``) and the time per pair (the least of ``repeats`` runs, methods interleaved).
+with a value (``valid``) and the time per pair: wall time and the process's CPU time, each the least of
+``repeats`` runs with the methods interleaved (on a loaded machine the CPU time is the fairer comparison; OpenCV's
+SGBM may use more than one thread, so its CPU time can exceed its wall time).
 """
 
 from __future__ import annotations
@@ -246,7 +248,8 @@ def _matchers(pair: RealPair, methods: dict):
 @dataclass(frozen=True)
 class RealRow:
     """One (pair or "pooled", method) cell: ``median_err_px`` and ``bad1_pct`` over the scored pixels with a value,
-    ``valid_pct`` of the scored pixels with a value, ``ms`` the time per pair (pooled: the sum)."""
+    ``valid_pct`` of the scored pixels with a value, ``ms`` and ``cpu_ms`` the wall and CPU time per pair (pooled:
+    the sums)."""
 
     pair: str
     method: str
@@ -255,36 +258,40 @@ class RealRow:
     median_err_px: float
     bad1_pct: float
     ms: float
+    cpu_ms: float
 
 
 def run_real_bench(pairs: list[RealPair], methods: dict | None = None, repeats: int = 3) -> list[RealRow]:
     """Every method on every pair (see the module docstring); the last rows pool the pairs."""
     methods = REAL_METHODS if methods is None else methods
-    rows, pooled = [], {m: ([], 0, 0.0) for m in methods}
+    rows, pooled = [], {m: ([], 0, 0.0, 0.0) for m in methods}
     for pair in pairs:
         run = _matchers(pair, methods)
-        best = {m: math.inf for m in methods}
+        wall = {m: math.inf for m in methods}
+        cpu = {m: math.inf for m in methods}
         disp = {}
         for _ in range(max(1, repeats)):
             for m, f in run.items():  # interleaved, so that a load burst hits every method alike
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 disp[m] = f(pair.left, pair.right)
-                best[m] = min(best[m], time.perf_counter() - t0)
+                wall[m] = min(wall[m], time.perf_counter() - t0)
+                cpu[m] = min(cpu[m], time.process_time() - c0)
         for m in methods:
             e = np.abs(disp[m] - pair.disp)[pair.scored]
             ok = np.isfinite(e)
-            rows.append(_row(pair.name, m, e[ok], e.size, 1e3 * best[m]))
-            errs, n, t = pooled[m]
-            pooled[m] = (errs + [e[ok]], n + e.size, t + 1e3 * best[m])
-    for m, (errs, n, t) in pooled.items():
-        rows.append(_row("pooled", m, np.concatenate(errs), n, t))
+            rows.append(_row(pair.name, m, e[ok], e.size, 1e3 * wall[m], 1e3 * cpu[m]))
+            errs, n, t, c = pooled[m]
+            pooled[m] = (errs + [e[ok]], n + e.size, t + 1e3 * wall[m], c + 1e3 * cpu[m])
+    for m, (errs, n, t, c) in pooled.items():
+        rows.append(_row("pooled", m, np.concatenate(errs), n, t, c))
     return rows
 
 
-def _row(pair, method, e, n, ms) -> RealRow:
+def _row(pair, method, e, n, ms, cpu_ms) -> RealRow:
     return RealRow(pair=pair, method=method, scored_px=int(n), valid_pct=100.0 * e.size / max(n, 1),
                    median_err_px=float(np.median(e)) if e.size else math.nan,
-                   bad1_pct=100.0 * float(np.mean(e > 1.0)) if e.size else math.nan, ms=float(ms))
+                   bad1_pct=100.0 * float(np.mean(e > 1.0)) if e.size else math.nan, ms=float(ms),
+                   cpu_ms=float(cpu_ms))
 
 
 def format_real_table(rows: list[RealRow], data_dir, sources: list[str], repeats: int) -> str:
@@ -296,11 +303,13 @@ def format_real_table(rows: list[RealRow], data_dir, sources: list[str], repeats
          f"{repeats}, methods interleaved, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}"),
         f"StereoDepth's defaults were chosen on: {DEFAULT_CHOSEN_ON}",
         (f"{'pair':<12}{'method':<14}{'scored px':>10}{'valid %':>8}{'median err px':>14}{'bad>1px %':>10}"
-         f"{'ms':>8}{'x sgbm':>7}"),
+         f"{'ms':>8}{'x sgbm':>7}{'cpu ms':>8}{'x sgbm':>7}"),
     ]
-    base = {r.pair: r.ms for r in rows if r.method == "sgbm"}
+    base = {r.pair: r for r in rows if r.method == "sgbm"}
     for r in rows:
-        rel = r.ms / base[r.pair] if base.get(r.pair) else math.nan
+        b = base.get(r.pair)
+        rel = r.ms / b.ms if b and b.ms > 0 else math.nan
+        rel_cpu = r.cpu_ms / b.cpu_ms if b and b.cpu_ms > 0 else math.nan
         lines.append(f"{r.pair:<12}{r.method:<14}{r.scored_px:>10d}{r.valid_pct:>8.1f}{r.median_err_px:>14.3f}"
-                     f"{r.bad1_pct:>10.2f}{r.ms:>8.1f}{rel:>7.2f}")
+                     f"{r.bad1_pct:>10.2f}{r.ms:>8.1f}{rel:>7.2f}{r.cpu_ms:>8.1f}{rel_cpu:>7.2f}")
     return "\n".join(lines)

@@ -382,6 +382,8 @@ class StereoDepth:
         channels: "texture" (match on the colour direction with the most fine texture on the box: a coloured
             surface keeps its texture) or "luma" (OpenCV's RGB to grey).
 
+    An instance keeps the refinement's work arrays between frames: use one per thread.
+
     The refinement's defaults were chosen on real pairs with ground truth (``microinspect bench stereo --data``, see
     the module docstring); ``refine="none", channels="luma"`` is plain SGBM.
     """
@@ -467,6 +469,7 @@ class StereoDepth:
             speckleRange=sr, mode=_MODES[mode])
         # Crop margin for the ROI: the block half-width plus room for SGBM's path aggregation to settle.
         self._margin = bs // 2 + 8
+        self._work: dict = {}  # the refinement's work arrays, reused between frames (see _buf)
 
     @property
     def rect_R_left(self) -> np.ndarray:
@@ -520,7 +523,7 @@ class StereoDepth:
             return cl, cr, cl.astype(np.float32), cr.astype(np.float32)
         if self.channels == "luma":
             gl, gr = cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY)
-            return gl, gr, gl.astype(np.float32), gr.astype(np.float32)
+            return gl, gr, *self._float_pair(gl, gr)
         bx0, by0, bx1, by1 = box
         # At half resolution (every other pixel; sigma 1 there is sigma 2 here): the direction is the same and it
         # costs a quarter. A high-passed image has zero mean, so X^T X is its covariance up to a factor.
@@ -530,16 +533,25 @@ class StereoDepth:
         v = V[:, -1]
         v = v if v.sum() >= 0 else -v
         v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
-        # The stretch over 8..247 from the 0.5 and 99.5 percentiles of the projection (every 4th pixel is plenty),
+        # The stretch over 8..247 from the 0.5 and 99.5 percentiles of the projection (every 16th pixel is plenty),
         # applied with the projection in one cv2.transform (rounded and saturated to uint8).
-        sample = cl[::2, ::2].reshape(-1, 3).astype(np.float32) @ v.astype(np.float32)
+        sample = cl[::4, ::4].reshape(-1, 3).astype(np.float32) @ v.astype(np.float32)
         lo, hi = (float(q) for q in np.percentile(sample, (0.5, 99.5)))
         gain = 239.0 / max(hi - lo, 1.0)
         m = np.append(gain * v, 8.0 - gain * lo).reshape(1, 4)
         ul, ur = cv2.transform(cl, m), cv2.transform(cr, m)
         # The refinement reads the stretched image (ZNCC does not see the gain and offset; rounding moves a value
         # by under half of one of the 239 levels).
-        return ul, ur, ul.astype(np.float32), ur.astype(np.float32)
+        return ul, ur, *self._float_pair(ul, ur)
+
+    def _float_pair(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float32 copies of the matching pair for the refinement, in reused work arrays (see :meth:`_buf`)."""
+        if self.refine == "none":
+            return a.astype(np.float32), b.astype(np.float32)
+        fa, fb = self._buf("fl", a.shape), self._buf("fr", b.shape)
+        np.copyto(fa, a)
+        np.copyto(fb, b)
+        return fa, fb
 
     # --- matching -------------------------------------------------------------------------------------------
     def _roi_box(self, roi):
@@ -602,6 +614,15 @@ class StereoDepth:
         """
         return self.depth_from_disparity(self.disparity(left_rgb, right_rgb, roi))
 
+    def _buf(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
+        """A work array kept between calls: a fresh array of a frame's size costs more in page faults than the
+        arithmetic on it (the refinement's arithmetic is a third of its time with the arrays reused)."""
+        b = self._work.get(name)
+        if b is None or b.shape != shape or b.dtype != dtype:
+            b = np.empty(shape, dtype)
+            self._work[name] = b
+        return b
+
     def _refine_gated(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
         """The "zncc" refinement (see the module docstring) of the pixels inside ``box`` (x0, y0, x1, y1 of the crop).
 
@@ -609,6 +630,7 @@ class StereoDepth:
         that the window sums of ZNCC at offset o are box filters of whole images: pixel x's score at offset o pairs
         every window pixel x' with the right pixel ``x' - d(x') - o``. Where the window lies on one surface (the
         range gate) that is the ZNCC of the window at ``d(x) + o`` up to SGBM's sub-pixel differences in the window.
+        The work arrays are kept on the instance (:meth:`_buf`): one StereoDepth per thread.
         """
         cv2 = _import_cv2()
         bx0, by0, bx1, by1 = box
@@ -617,49 +639,81 @@ class StereoDepth:
         r = win // 2
         ya, yb, xa, xb = max(0, by0 - r), min(h, by1 + r), max(0, bx0 - r), min(w, bx1 + r)
         sub = d[ya:yb, xa:xb]
-        fin = np.isfinite(sub)
+        fin = np.isfinite(sub, out=self._buf("fin", sub.shape, bool))
         if not fin.any():
             return d
+        n1, n3 = sub.shape, sub.shape + (3,)
+        buf = self._buf
         k = (win, win)
-        L = np.ascontiguousarray(rl[ya:yb, xa:xb], dtype=np.float32)
-        R = np.ascontiguousarray(rr[ya:yb], dtype=np.float32)
-        base = np.where(fin, sub, 0.0).astype(np.float32)
-        mu_l = cv2.blur(L, k)
-        var_l = cv2.blur(L * L, k) - mu_l * mu_l
+        L = buf("L", n1)
+        np.copyto(L, rl[ya:yb, xa:xb])
+        R = rr[ya:yb]
+        base = buf("base", n1)
+        np.copyto(base, sub)
+        base[~fin] = 0.0
+        t1 = buf("t1", n1)
+        mu_l = cv2.blur(L, k, dst=buf("mu_l", n1))
+        var_l = cv2.sqrBoxFilter(L, -1, k, dst=buf("var_l", n1))
+        var_l -= np.multiply(mu_l, mu_l, out=t1)
         xs = np.arange(xa, xb, dtype=np.float32)[None, :]
-        ys = np.repeat(np.arange(yb - ya, dtype=np.float32)[:, None], xb - xa, axis=1)
+        ys = self._work.get(("ys", n1))
+        if ys is None:
+            ys = self._work[("ys", n1)] = np.repeat(np.arange(n1[0], dtype=np.float32)[:, None], n1[1], axis=1)
+        mapx = np.subtract(xs, base, out=buf("mapx", n1))
         # The right image shifted by each offset o in (-1, 0, 1), as the three channels of one image: one remap and
         # one box filter per sum serve all three offsets.
-        R3 = np.zeros(R.shape + (3,), np.float32)
+        R3 = buf("R3", R.shape + (3,))
         R3[:, :-1, 0] = R[:, 1:]
+        R3[:, -1, 0] = 0.0
         R3[..., 1] = R
         R3[:, 1:, 2] = R[:, :-1]
-        Ro = cv2.remap(R3, xs - base, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        mu_r = cv2.blur(Ro, k)
-        var_r = cv2.blur(Ro * Ro, k) - mu_r * mu_r
-        cov = cv2.blur(Ro * L[..., None], k) - mu_l[..., None] * mu_r
-        scores = cov / np.sqrt(np.maximum(var_l[..., None] * var_r, 1e-6))
+        R3[:, 0, 2] = 0.0
+        Ro = cv2.remap(R3, mapx, ys, cv2.INTER_LINEAR, dst=buf("Ro", n3), borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=0)
+        t3 = buf("t3", n3)
+        mu_r = cv2.blur(Ro, k, dst=buf("mu_r", n3))
+        var_r = cv2.sqrBoxFilter(Ro, -1, k, dst=buf("var_r", n3))
+        var_r -= np.multiply(mu_r, mu_r, out=t3)
+        np.multiply(Ro, L[..., None], out=t3)
+        scores = cv2.blur(t3, k, dst=buf("scores", n3))
+        scores -= np.multiply(mu_r, mu_l[..., None], out=t3)
+        np.multiply(var_r, var_l[..., None], out=var_r)
+        np.maximum(var_r, 1e-6, out=var_r)
+        scores /= np.sqrt(var_r, out=var_r)
         c_m, c_0, c_p = scores[..., 0], scores[..., 1], scores[..., 2]
         ker = np.ones(k, np.uint8)
-        hi = cv2.dilate(np.where(fin, base, 1e6).astype(np.float32), ker)   # window max (1e6 where any invalid)
-        lo = cv2.erode(np.where(fin, base, -1e6).astype(np.float32), ker)   # window min
-        curv = 2.0 * c_0 - c_m - c_p
+        np.copyto(t1, base)
+        t1[~fin] = 1e6
+        hi = cv2.dilate(t1, ker, dst=buf("hi", n1))    # window max (1e6 where any is invalid)
+        t1[~fin] = -1e6
+        lo = cv2.erode(t1, ker, dst=buf("lo", n1))     # window min
+        curv = np.multiply(c_0, 2.0, out=buf("curv", n1))
+        curv -= c_m
+        curv -= c_p
+        delta = np.subtract(c_p, c_m, out=buf("delta", n1))
         with np.errstate(invalid="ignore", divide="ignore"):
-            delta = 0.5 * (c_m - c_p) / -curv
+            delta /= curv
+        delta *= 0.5
         # The peak offset is the window's mean of (true - SGBM) disparity, so the window's mean SGBM disparity plus
         # it is the window's mean true disparity: the centre's, on a locally planar surface.
-        new = cv2.blur(base, k) + delta
-        ok = (fin & (hi - lo <= self.refine_max_range) & (xs - hi - 1.0 - r >= 0) & (curv >= self.refine_min_curvature)
-              & (curv > 0) & (c_0 >= self.refine_min_zncc) & (np.abs(delta) <= 1.0)
-              & (np.abs(new - sub) <= self.refine_max_shift))
+        new = cv2.blur(base, k, dst=buf("new", n1))
+        new += delta
+        ok, t = fin, buf("t_ok", n1, bool)
+        np.subtract(hi, lo, out=t1)
+        ok &= np.less_equal(t1, self.refine_max_range, out=t)
+        np.subtract(xs, hi, out=t1)
+        ok &= np.greater_equal(t1, 1.0 + r, out=t)
+        ok &= np.greater_equal(curv, max(self.refine_min_curvature, 1e-9), out=t)
+        ok &= np.greater_equal(c_0, self.refine_min_zncc, out=t)
+        ok &= np.less_equal(np.abs(delta, out=t1), 1.0, out=t)
+        np.subtract(new, sub, out=t1)
+        ok &= np.less_equal(np.abs(t1, out=t1), self.refine_max_shift, out=t)
         ok[:by0 - ya, :] = False
         ok[by1 - ya:, :] = False
         ok[:, :bx0 - xa] = False
         ok[:, bx1 - xa:] = False
-        out = d.copy()
-        o_sub = out[ya:yb, xa:xb]
-        o_sub[ok] = new[ok]
-        return out
+        np.copyto(sub, new, where=ok)  # d is the caller's own array (disparity() made it from SGBM's output)
+        return d
 
     def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
         """Sub-pixel disparity by a parabola through the ZNCC at the rounded disparity and its two neighbours,
