@@ -152,7 +152,7 @@ def test_bad_layouts_name_the_problem(tmp_path, rng):
 def test_bench_scores_every_method_and_pools(data_dir):
     pairs = load_pairs(data_dir)
     rows = run_real_bench(pairs, repeats=1)
-    methods = {"sgbm", "opencv-sgbm", "zncc-ungated", "default"}
+    methods = {"sgbm", "sgbm-3way", "opencv-sgbm", "zncc-ungated", "default"}
     assert {(r.pair, r.method) for r in rows} == {(p, m) for p in ("a", "b", "c", "pooled") for m in methods}
     by = {(r.pair, r.method): r for r in rows}
     for m in methods:

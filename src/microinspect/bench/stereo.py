@@ -37,9 +37,10 @@ import numpy as np
 GOAL_DISPARITY_PX = 0.25
 #: The matchers compared: name -> StereoDepth keyword arguments.
 METHODS = {
-    "sgbm": {"channels": "luma", "refine": "none"},                                   # OpenCV's SGBM alone
-    "zncc-ungated": {"refine": "zncc-ungated", "refine_window": 11},  # the former default: texture, ungated ZNCC 11x11
-    "default": {},  # StereoDepth's defaults: texture channel, gated ZNCC 13x13
+    "sgbm": {"channels": "luma", "refine": "none", "mode": "sgbm"},                   # OpenCV's SGBM alone
+    # the former default: SGBM's 5-path mode, texture channel, ungated ZNCC 11x11
+    "zncc-ungated": {"refine": "zncc-ungated", "refine_window": 11, "mode": "sgbm"},
+    "default": {},  # StereoDepth's defaults: SGBM 3-way, texture channel, gated ZNCC 13x13
 }
 
 

@@ -40,10 +40,12 @@ from microinspect.errors import ConfigError
 #: The matchers compared on real pairs: name -> StereoDepth keyword arguments (None: OpenCV's SGBM as its
 #: samples set it up, outside StereoDepth).
 REAL_METHODS: dict[str, dict | None] = {
-    "sgbm": {"channels": "luma", "refine": "none"},             # StereoDepth's plain SGBM
-    "opencv-sgbm": None,                                          # cv2.StereoSGBM, OpenCV's sample settings
-    "zncc-ungated": {"refine": "zncc-ungated", "refine_window": 11},  # the former default (texture, ungated ZNCC)
-    "default": {},                                                # StereoDepth's defaults
+    "sgbm": {"channels": "luma", "refine": "none", "mode": "sgbm"},        # StereoDepth's plain SGBM (5 paths)
+    "sgbm-3way": {"channels": "luma", "refine": "none", "mode": "3way"},   # the same in OpenCV's 3-way mode
+    "opencv-sgbm": None,                                                     # cv2.StereoSGBM, OpenCV's samples
+    # the former default: 5 paths, texture channel, ungated ZNCC 11x11
+    "zncc-ungated": {"refine": "zncc-ungated", "refine_window": 11, "mode": "sgbm"},
+    "default": {},                                                           # StereoDepth's defaults
 }
 
 #: The pairs the defaults of :class:`microinspect.perception.stereo.StereoDepth` were chosen on.

@@ -15,7 +15,8 @@ Conventions.
   identity and is skipped, so the rectified image is the raw left image, pixel for pixel.
 * Disparity ``disp = x_left - x_right`` in rectified pixels; ``depth = f * B / disp``.
 
-Matching. OpenCV's StereoSGBM on grey images, 1/16 px sub-pixel output. ``numDisparities`` follows from the
+Matching. OpenCV's StereoSGBM (its 3-way mode by default) on grey images, 1/16 px sub-pixel output.
+``numDisparities`` follows from the
 nearest depth: ``ceil(f * B / min_depth_m / 16) * 16``. The left-right consistency check is SGBM's own
 ``disp12MaxDiff`` (1 px) when ``lr_check``; uniqueness and speckle filtering as OpenCV has them. Pixels with no match,
 a failed check or a depth outside ``[min_depth_m, max_depth_m]`` are NaN.
@@ -367,7 +368,9 @@ class StereoDepth:
         num_disparities: SGBM's disparity search range in px (a multiple of 16); default from ``min_depth_m``.
         block_size: SGBM matching block (odd, 3..11).
         min_depth_m, max_depth_m: valid depth range; depth outside is NaN.
-        mode: "sgbm" (5 paths), "hh" (8 paths, slower), "3way" or "hh4" (OpenCV's faster variants).
+        mode: "3way" (OpenCV's SGBM_3WAY, the default: on the Middlebury pairs faster than "sgbm" and with fewer
+            gross errors), "sgbm" (5 paths; the former default and the benchmarks' plain SGBM), "hh" (8 paths,
+            slower) or "hh4".
         uniqueness: SGBM's uniqueness ratio, per cent.
         speckle: (window px, range px) of SGBM's speckle filter, or None for none.
         lr_check: left-right consistency check (SGBM's ``disp12MaxDiff`` = 1 px).
@@ -389,7 +392,7 @@ class StereoDepth:
     """
 
     def __init__(self, calib: StereoCalibration, *, num_disparities: int | None = None, block_size: int = 5,
-                 min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "sgbm", uniqueness: int = 10,
+                 min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "3way", uniqueness: int = 10,
                  speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "zncc",
                  refine_window: int = 13, refine_iters: int = 2, channels: str = "texture",
                  refine_max_shift: float = 0.5, refine_min_zncc: float = 0.5, refine_min_curvature: float = 0.02,
