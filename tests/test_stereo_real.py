@@ -208,3 +208,19 @@ def test_refinement_parameters_are_checked():
                     (dict(refine_max_range=9.0), "refine_max_range"), (dict(refine="fancy"), "refine")):
         with pytest.raises(InputError, match=msg):
             StereoDepth(_calib(), **kw)
+
+
+def test_work_arrays_reused_across_sizes_give_the_same_result(rng):
+    """The refinement keeps its work arrays between calls: other ROI sizes in between change nothing."""
+    left, right, _ = _step_pair(rng)
+    kw = dict(num_disparities=32, min_depth_m=50.0 / 32, max_depth_m=100.0)
+    sd = StereoDepth(_calib(), **kw)
+    roi = (40, 20, 160, 100)
+    first = sd.disparity(left, right, roi=roi)
+    sd.disparity(left, right)
+    sd.disparity(left, right, roi=(10, 10, 60, 50))
+    again = sd.disparity(left, right, roi=roi)
+    fresh = StereoDepth(_calib(), **kw).disparity(left, right, roi=roi)
+    np.testing.assert_array_equal(np.isnan(first), np.isnan(again))
+    np.testing.assert_array_equal(first[np.isfinite(first)], again[np.isfinite(again)])
+    np.testing.assert_array_equal(first[np.isfinite(first)], fresh[np.isfinite(fresh)])

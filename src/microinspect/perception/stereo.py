@@ -659,9 +659,9 @@ class StereoDepth:
         var_l = cv2.sqrBoxFilter(L, -1, k, dst=buf("var_l", n1))
         var_l -= np.multiply(mu_l, mu_l, out=t1)
         xs = np.arange(xa, xb, dtype=np.float32)[None, :]
-        ys = self._work.get(("ys", n1))
-        if ys is None:
-            ys = self._work[("ys", n1)] = np.repeat(np.arange(n1[0], dtype=np.float32)[:, None], n1[1], axis=1)
+        ys = self._work.get("ys")
+        if ys is None or ys.shape != n1:  # row indices, the same every frame of this size
+            ys = self._work["ys"] = np.repeat(np.arange(n1[0], dtype=np.float32)[:, None], n1[1], axis=1)
         mapx = np.subtract(xs, base, out=buf("mapx", n1))
         # The right image shifted by each offset o in (-1, 0, 1), as the three channels of one image: one remap and
         # one box filter per sum serve all three offsets.
