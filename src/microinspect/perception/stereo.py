@@ -26,14 +26,17 @@ Refinement (``refine="zncc"``, the default). SGBM's 1/16 px output is biased tow
 ``refine_window`` box at SGBM's disparity and one pixel either side, and replaces SGBM's value only where it is
 confident: the window lies on one surface (SGBM's disparities in it span at most ``refine_max_range`` px, none
 invalid), the three scores make a peak of curvature >= ``refine_min_curvature`` at a ZNCC >= ``refine_min_zncc``,
-and the refined value stays within ``refine_max_shift`` px of SGBM's; elsewhere SGBM's value stays. Each pixel of the
-window is matched at its own SGBM disparity plus the offset (the right image is resampled once per offset, three
-times in all), so the cost is a dozen box filters of the box, whatever the disparity range. It never adds or removes
-a valid pixel, so SGBM's left-right check (``disp12MaxDiff``) still holds to within ``refine_max_shift``.
-The defaults were chosen on real rectified pairs with ground truth (Middlebury 2006, ten of its 21 scenes; the
-other eleven held out): ``microinspect bench stereo --data DIR`` prints them. ``refine="zncc-ungated"`` is the
-former refinement (an exact ZNCC per integer shift about SGBM's value, ``refine_iters`` passes, no gate): on the
-same pairs it lowers the median error but adds gross errors and costs about twice SGBM's time.
+and the refined value stays within ``refine_max_shift`` px of SGBM's; elsewhere SGBM's value stays. Each pixel of
+the window is matched at its own SGBM disparity plus the offset (the right image is resampled once per offset,
+three times in all), so the peak's offset is the window's mean error of SGBM and the refined value is the window's
+mean SGBM disparity plus it (the centre's true disparity on a locally planar surface). The cost is a dozen box
+filters of the box, whatever the disparity range. It never adds a valid pixel (nor removes one, but for a value
+moved past an end of the depth range), so SGBM's left-right check (``disp12MaxDiff``) still holds to within
+``refine_max_shift``. The defaults were chosen on real rectified pairs with ground truth (Middlebury 2006, ten of
+its 21 scenes; the other eleven held out): ``microinspect bench stereo --data DIR`` prints them.
+``refine="zncc-ungated"`` is the former refinement (an exact ZNCC per integer shift about SGBM's value,
+``refine_iters`` passes, no gate): on the same pairs it lowers the median error less, keeps the gross errors and
+costs about 2.7 times SGBM's time.
 OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out: it smooths SGBM's map but keeps its sub-pixel
 bias (0.28 px on the simulator's car, as without it).
 
