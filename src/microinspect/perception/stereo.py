@@ -15,17 +15,30 @@ Conventions.
   identity and is skipped, so the rectified image is the raw left image, pixel for pixel.
 * Disparity ``disp = x_left - x_right`` in rectified pixels; ``depth = f * B / disp``.
 
-Matching. OpenCV's StereoSGBM on grey images, 1/16 px sub-pixel output. ``numDisparities`` follows from the
+Matching. OpenCV's StereoSGBM (its 3-way mode by default) on grey images, 1/16 px sub-pixel output.
+``numDisparities`` follows from the
 nearest depth: ``ceil(f * B / min_depth_m / 16) * 16``. The left-right consistency check is SGBM's own
 ``disp12MaxDiff`` (1 px) when ``lr_check``; uniqueness and speckle filtering as OpenCV has them. Pixels with no match,
 a failed check or a depth outside ``[min_depth_m, max_depth_m]`` are NaN.
 
 Refinement (``refine="zncc"``, the default). SGBM's 1/16 px output is biased towards a few sub-pixel values
-("pixel locking": 0.2-0.3 px at some disparities on a synthetic plane, 0.2-0.35 px median on the simulator's car);
-the refinement fits a parabola to the zero-mean normalised cross-correlation of an 11 x 11 window at disparities
-``d - 1, d, d + 1`` about SGBM's value on the rectified pair, twice. It is vectorised over pixels with box
-filters (one product image per integer shift). OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out:
-it smooths SGBM's map but keeps its sub-pixel bias (0.28 px on the car, as without it).
+("pixel locking"); the refinement fits a parabola to the zero-mean normalised cross-correlation (ZNCC) of a
+``refine_window`` box at SGBM's disparity and one pixel either side, and replaces SGBM's value only where it is
+confident: the window lies on one surface (SGBM's disparities in it span at most ``refine_max_range`` px, none
+invalid), the three scores make a peak of curvature >= ``refine_min_curvature`` at a ZNCC >= ``refine_min_zncc``,
+and the refined value stays within ``refine_max_shift`` px of SGBM's; elsewhere SGBM's value stays. Each pixel of
+the window is matched at its own SGBM disparity plus the offset (the right image is resampled once per offset,
+three times in all), so the peak's offset is the window's mean error of SGBM and the refined value is the window's
+mean SGBM disparity plus it (the centre's true disparity on a locally planar surface). The cost is a dozen box
+filters of the box, whatever the disparity range. It never adds a valid pixel (nor removes one, but for a value
+moved past an end of the depth range), so SGBM's left-right check (``disp12MaxDiff``) still holds to within
+``refine_max_shift``. The defaults were chosen on real rectified pairs with ground truth (Middlebury 2006, ten of
+its 21 scenes; the other eleven held out): ``microinspect bench stereo --data DIR`` prints them.
+``refine="zncc-ungated"`` is the former refinement (an exact ZNCC per integer shift about SGBM's value,
+``refine_iters`` passes, no gate): on the same pairs it lowers the median error less, keeps the gross errors and
+costs about 2.7 times SGBM's time.
+OpenCV's WLS filter (``cv2.ximgproc``) was measured and left out: it smooths SGBM's map but keeps its sub-pixel
+bias (0.28 px on the simulator's car, as without it).
 
 Channels (``channels="texture"``, the default). Grey by luma keeps 11 % of the blue channel, where the texture of
 a blue car body is; matching on the colour direction with the most fine texture (first principal component of the
@@ -52,7 +65,7 @@ from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.camera import Intrinsics
 
 _MODES = {"sgbm": 0, "hh": 1, "3way": 2, "hh4": 3}  # cv2.StereoSGBM_MODE_SGBM, _HH, _SGBM_3WAY, _HH4
-_REFINES = ("none", "zncc")
+_REFINES = ("none", "zncc", "zncc-ungated")
 
 
 def _import_cv2():
@@ -358,25 +371,35 @@ class StereoDepth:
         num_disparities: SGBM's disparity search range in px (a multiple of 16); default from ``min_depth_m``.
         block_size: SGBM matching block (odd, 3..11).
         min_depth_m, max_depth_m: valid depth range; depth outside is NaN.
-        mode: "sgbm" (5 paths), "hh" (8 paths, slower), "3way" or "hh4" (OpenCV's faster variants).
+        mode: "3way" (OpenCV's SGBM_3WAY, the default: on the Middlebury pairs faster than "sgbm" and with fewer
+            gross errors), "sgbm" (5 paths; the former default and the benchmarks' plain SGBM), "hh" (8 paths,
+            slower) or "hh4".
         uniqueness: SGBM's uniqueness ratio, per cent.
         speckle: (window px, range px) of SGBM's speckle filter, or None for none.
         lr_check: left-right consistency check (SGBM's ``disp12MaxDiff`` = 1 px).
-        refine: "zncc" (parabola fit on the ZNCC of a ``refine_window`` box about SGBM's disparity) or "none"
-            (SGBM's own 1/16 px: about half the time, twice the error on the simulator's targets).
+        refine: "zncc" (the gated parabola fit on the ZNCC of a ``refine_window`` box about SGBM's disparity, see
+            the module docstring), "zncc-ungated" (the former, ungated refinement) or "none" (SGBM's own 1/16 px).
         refine_window: odd side of the ZNCC window of the refinement.
-        refine_iters: refinement passes (a pixel whose rounded disparity moved is fitted again).
+        refine_iters: passes of the "zncc-ungated" refinement (a pixel whose rounded disparity moved is fitted again).
+        refine_max_shift: the largest change (px) the "zncc" refinement may make to SGBM's disparity.
+        refine_min_zncc: the least ZNCC at SGBM's disparity for the refinement to apply.
+        refine_min_curvature: the least curvature of the ZNCC peak (``2 c0 - c-1 - c+1``).
+        refine_max_range: the most SGBM's disparities may vary (px) within the refinement window.
         channels: "texture" (match on the colour direction with the most fine texture on the box: a coloured
             surface keeps its texture) or "luma" (OpenCV's RGB to grey).
 
-    The defaults are those that meet the issue's goal in ``microinspect bench stereo`` (median disparity error
-    <= 0.25 px on the tree and car targets at 3 and 5 m); ``refine="none", channels="luma"`` is plain SGBM.
+    An instance keeps the refinement's work arrays between frames: use one per thread.
+
+    The refinement's defaults were chosen on real pairs with ground truth (``microinspect bench stereo --data``, see
+    the module docstring); ``refine="none", channels="luma"`` is plain SGBM.
     """
 
     def __init__(self, calib: StereoCalibration, *, num_disparities: int | None = None, block_size: int = 5,
-                 min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "sgbm", uniqueness: int = 10,
+                 min_depth_m: float = 0.5, max_depth_m: float = 20.0, mode: str = "3way", uniqueness: int = 10,
                  speckle: tuple[int, int] | None = (100, 2), lr_check: bool = True, refine: str = "zncc",
-                 refine_window: int = 11, refine_iters: int = 2, channels: str = "texture"):
+                 refine_window: int = 13, refine_iters: int = 2, channels: str = "texture",
+                 refine_max_shift: float = 0.5, refine_min_zncc: float = 0.5, refine_min_curvature: float = 0.02,
+                 refine_max_range: float = 2.0):
         cv2 = _import_cv2()
         if not isinstance(calib, StereoCalibration):
             raise InputError(f"calib: expected a StereoCalibration, got {type(calib).__name__}")
@@ -394,6 +417,14 @@ class StereoDepth:
             raise InputError(f"channels: expected 'luma' or 'texture', got {channels!r}")
         if not (isinstance(refine_iters, (int, np.integer)) and 1 <= refine_iters <= 5):
             raise InputError(f"refine_iters: expected 1..5, got {refine_iters!r}")
+        if not 0 < refine_max_shift <= 1.0:
+            raise InputError(f"refine_max_shift: expected 0 < px <= 1, got {refine_max_shift!r}")
+        if not -1.0 <= refine_min_zncc < 1.0:
+            raise InputError(f"refine_min_zncc: expected -1 <= score < 1, got {refine_min_zncc!r}")
+        if not 0 <= refine_min_curvature < 4.0:
+            raise InputError(f"refine_min_curvature: expected 0 <= curvature < 4, got {refine_min_curvature!r}")
+        if not 0 <= refine_max_range <= 8.0:
+            raise InputError(f"refine_max_range: expected 0..8 px, got {refine_max_range!r}")
         if not 0 <= uniqueness <= 100:
             raise InputError(f"uniqueness: expected 0..100 per cent, got {uniqueness}")
         self.calib = calib
@@ -404,6 +435,10 @@ class StereoDepth:
         self.refine = refine
         self.refine_window = int(refine_window)
         self.refine_iters = int(refine_iters)
+        self.refine_max_shift = float(refine_max_shift)
+        self.refine_min_zncc = float(refine_min_zncc)
+        self.refine_min_curvature = float(refine_min_curvature)
+        self.refine_max_range = float(refine_max_range)
         self.channels = channels
         r = _rectification(calib)
         self._rect = r
@@ -440,6 +475,7 @@ class StereoDepth:
             speckleRange=sr, mode=_MODES[mode])
         # Crop margin for the ROI: the block half-width plus room for SGBM's path aggregation to settle.
         self._margin = bs // 2 + 8
+        self._work: dict = {}  # the refinement's work arrays, reused between frames (see _buf)
 
     @property
     def rect_R_left(self) -> np.ndarray:
@@ -485,35 +521,43 @@ class StereoDepth:
 
         ``luma``: OpenCV's RGB to grey. ``texture``: the colour direction with the most fine texture on the left
         box (first principal component of the high-passed RGB), which keeps a coloured surface's texture that
-        luma weights down (blue counts 11 % in luma); the projection is stretched over 0-255 for SGBM, and the
-        refinement reads it unrounded.
+        luma weights down (blue counts 11 % in luma); the projection is stretched over 0-255 for SGBM and the
+        refinement.
         """
         cv2 = _import_cv2()
         if cl.ndim == 2:
-            fl, fr = cl.astype(np.float32), cr.astype(np.float32)
-        else:
-            bx0, by0, bx1, by1 = box
-            if self.channels == "luma":
-                v = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-            else:
-                patch = cl[by0:by1, bx0:bx1].astype(np.float32)
-                hp = patch - cv2.GaussianBlur(patch, (0, 0), 2.0)
-                C = np.cov(hp.reshape(-1, 3).T)
-                _, V = np.linalg.eigh(C)
-                v = V[:, -1].astype(np.float32)
-                v = v if v.sum() >= 0 else -v
-                v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
-            fl = cl.astype(np.float32) @ v
-            fr = cr.astype(np.float32) @ v
-        if self.channels == "luma" and cl.ndim == 3:
-            return cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY), fl, fr
+            return cl, cr, cl.astype(np.float32), cr.astype(np.float32)
         if self.channels == "luma":
-            return cl, cr, fl, fr
-        lo, hi = np.percentile(fl, (0.5, 99.5))
+            gl, gr = cv2.cvtColor(cl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(cr, cv2.COLOR_RGB2GRAY)
+            return gl, gr, *self._float_pair(gl, gr)
+        bx0, by0, bx1, by1 = box
+        # At half resolution (every other pixel; sigma 1 there is sigma 2 here): the direction is the same and it
+        # costs a quarter. A high-passed image has zero mean, so X^T X is its covariance up to a factor.
+        patch = cl[by0:by1:2, bx0:bx1:2].astype(np.float32)
+        hp = (patch - cv2.GaussianBlur(patch, (0, 0), 1.0)).reshape(-1, 3)
+        _, V = np.linalg.eigh((hp.T @ hp).astype(np.float64))
+        v = V[:, -1]
+        v = v if v.sum() >= 0 else -v
+        v = v / max(float(v.sum()), 1e-3 * float(np.abs(v).sum()))  # unit gain on grey
+        # The stretch over 8..247 from the 0.5 and 99.5 percentiles of the projection (every 16th pixel is plenty),
+        # applied with the projection in one cv2.transform (rounded and saturated to uint8).
+        sample = cl[::4, ::4].reshape(-1, 3).astype(np.float32) @ v.astype(np.float32)
+        lo, hi = (float(q) for q in np.percentile(sample, (0.5, 99.5)))
         gain = 239.0 / max(hi - lo, 1.0)
-        ul = np.clip((fl - lo) * gain + 8.0, 0, 255)
-        ur = np.clip((fr - lo) * gain + 8.0, 0, 255)
-        return (np.rint(ul).astype(np.uint8), np.rint(ur).astype(np.uint8), fl, fr)
+        m = np.append(gain * v, 8.0 - gain * lo).reshape(1, 4)
+        ul, ur = cv2.transform(cl, m), cv2.transform(cr, m)
+        # The refinement reads the stretched image (ZNCC does not see the gain and offset; rounding moves a value
+        # by under half of one of the 239 levels).
+        return ul, ur, *self._float_pair(ul, ur)
+
+    def _float_pair(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float32 copies of the matching pair for the refinement, in reused work arrays (see :meth:`_buf`)."""
+        if self.refine == "none":
+            return a.astype(np.float32), b.astype(np.float32)
+        fa, fb = self._buf("fl", a.shape), self._buf("fr", b.shape)
+        np.copyto(fa, a)
+        np.copyto(fb, b)
+        return fa, fb
 
     # --- matching -------------------------------------------------------------------------------------------
     def _roi_box(self, roi):
@@ -551,8 +595,10 @@ class StereoDepth:
         lo, hi = self._disp_range
         valid = (raw > 0) & (d >= lo) & (d <= hi)
         d[~valid] = np.nan
-        if self.refine == "zncc":
-            d = self._refine_zncc(fl, fr, d, (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0))
+        if self.refine != "none":
+            box = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
+            refine = self._refine_gated if self.refine == "zncc" else self._refine_zncc
+            d = refine(fl, fr, d, box)
             d[~((d >= lo) & (d <= hi))] = np.nan
         out[y0:y1, x0:x1] = d[y0 - cy0:y1 - cy0, x0 - cx0:x1 - cx0]
         return out
@@ -573,6 +619,107 @@ class StereoDepth:
             roi: (x0, y0, x1, y1) half-open box in rectified left pixels to compute (None: the whole frame).
         """
         return self.depth_from_disparity(self.disparity(left_rgb, right_rgb, roi))
+
+    def _buf(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
+        """A work array kept between calls: a fresh array of a frame's size costs more in page faults than the
+        arithmetic on it (the refinement's arithmetic is a third of its time with the arrays reused)."""
+        b = self._work.get(name)
+        if b is None or b.shape != shape or b.dtype != dtype:
+            b = np.empty(shape, dtype)
+            self._work[name] = b
+        return b
+
+    def _refine_gated(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
+        """The "zncc" refinement (see the module docstring) of the pixels inside ``box`` (x0, y0, x1, y1 of the crop).
+
+        For offsets o in (-1, 0, 1) the right image is resampled (bilinear) at ``x - d(x) - o`` for every pixel, so
+        that the window sums of ZNCC at offset o are box filters of whole images: pixel x's score at offset o pairs
+        every window pixel x' with the right pixel ``x' - d(x') - o``. Where the window lies on one surface (the
+        range gate) that is the ZNCC of the window at ``d(x) + o`` up to SGBM's sub-pixel differences in the window.
+        The work arrays are kept on the instance (:meth:`_buf`): one StereoDepth per thread.
+        """
+        cv2 = _import_cv2()
+        bx0, by0, bx1, by1 = box
+        h, w = d.shape
+        win = self.refine_window
+        r = win // 2
+        ya, yb, xa, xb = max(0, by0 - r), min(h, by1 + r), max(0, bx0 - r), min(w, bx1 + r)
+        sub = d[ya:yb, xa:xb]
+        fin = np.isfinite(sub, out=self._buf("fin", sub.shape, bool))
+        if not fin.any():
+            return d
+        n1, n3 = sub.shape, sub.shape + (3,)
+        buf = self._buf
+        k = (win, win)
+        L = buf("L", n1)
+        np.copyto(L, rl[ya:yb, xa:xb])
+        R = rr[ya:yb]
+        base = buf("base", n1)
+        np.copyto(base, sub)
+        base[~fin] = 0.0
+        t1 = buf("t1", n1)
+        mu_l = cv2.blur(L, k, dst=buf("mu_l", n1))
+        var_l = cv2.sqrBoxFilter(L, -1, k, dst=buf("var_l", n1))
+        var_l -= np.multiply(mu_l, mu_l, out=t1)
+        xs = np.arange(xa, xb, dtype=np.float32)[None, :]
+        ys = self._work.get("ys")
+        if ys is None or ys.shape != n1:  # row indices, the same every frame of this size
+            ys = self._work["ys"] = np.repeat(np.arange(n1[0], dtype=np.float32)[:, None], n1[1], axis=1)
+        mapx = np.subtract(xs, base, out=buf("mapx", n1))
+        # The right image shifted by each offset o in (-1, 0, 1), as the three channels of one image: one remap and
+        # one box filter per sum serve all three offsets.
+        R3 = buf("R3", R.shape + (3,))
+        R3[:, :-1, 0] = R[:, 1:]
+        R3[:, -1, 0] = 0.0
+        R3[..., 1] = R
+        R3[:, 1:, 2] = R[:, :-1]
+        R3[:, 0, 2] = 0.0
+        Ro = cv2.remap(R3, mapx, ys, cv2.INTER_LINEAR, dst=buf("Ro", n3), borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=0)
+        t3 = buf("t3", n3)
+        mu_r = cv2.blur(Ro, k, dst=buf("mu_r", n3))
+        var_r = cv2.sqrBoxFilter(Ro, -1, k, dst=buf("var_r", n3))
+        var_r -= np.multiply(mu_r, mu_r, out=t3)
+        np.multiply(Ro, L[..., None], out=t3)
+        scores = cv2.blur(t3, k, dst=buf("scores", n3))
+        scores -= np.multiply(mu_r, mu_l[..., None], out=t3)
+        np.multiply(var_r, var_l[..., None], out=var_r)
+        np.maximum(var_r, 1e-6, out=var_r)
+        scores /= np.sqrt(var_r, out=var_r)
+        c_m, c_0, c_p = scores[..., 0], scores[..., 1], scores[..., 2]
+        ker = np.ones(k, np.uint8)
+        np.copyto(t1, base)
+        t1[~fin] = 1e6
+        hi = cv2.dilate(t1, ker, dst=buf("hi", n1))    # window max (1e6 where any is invalid)
+        t1[~fin] = -1e6
+        lo = cv2.erode(t1, ker, dst=buf("lo", n1))     # window min
+        curv = np.multiply(c_0, 2.0, out=buf("curv", n1))
+        curv -= c_m
+        curv -= c_p
+        delta = np.subtract(c_p, c_m, out=buf("delta", n1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            delta /= curv
+        delta *= 0.5
+        # The peak offset is the window's mean of (true - SGBM) disparity, so the window's mean SGBM disparity plus
+        # it is the window's mean true disparity: the centre's, on a locally planar surface.
+        new = cv2.blur(base, k, dst=buf("new", n1))
+        new += delta
+        ok, t = fin, buf("t_ok", n1, bool)
+        np.subtract(hi, lo, out=t1)
+        ok &= np.less_equal(t1, self.refine_max_range, out=t)
+        np.subtract(xs, hi, out=t1)
+        ok &= np.greater_equal(t1, 1.0 + r, out=t)
+        ok &= np.greater_equal(curv, max(self.refine_min_curvature, 1e-9), out=t)
+        ok &= np.greater_equal(c_0, self.refine_min_zncc, out=t)
+        ok &= np.less_equal(np.abs(delta, out=t1), 1.0, out=t)
+        np.subtract(new, sub, out=t1)
+        ok &= np.less_equal(np.abs(t1, out=t1), self.refine_max_shift, out=t)
+        ok[:by0 - ya, :] = False
+        ok[by1 - ya:, :] = False
+        ok[:, :bx0 - xa] = False
+        ok[:, bx1 - xa:] = False
+        np.copyto(sub, new, where=ok)  # d is the caller's own array (disparity() made it from SGBM's output)
+        return d
 
     def _refine_zncc(self, rl: np.ndarray, rr: np.ndarray, d: np.ndarray, box) -> np.ndarray:
         """Sub-pixel disparity by a parabola through the ZNCC at the rounded disparity and its two neighbours,
