@@ -7,13 +7,23 @@ the numbers do not depend on which executor ran it or in which order.
 
 :func:`run_jobs` adds resume and progress: rows are appended to ``<study_dir>/rows.jsonl`` as they finish and a
 rerun skips the keys already recorded without error (failed ones run again).
+
+On Ray (a local instance, or a cluster at ``--address HOST:PORT``) a run does not write into the study folder: it
+writes its traces and run folder in a temporary folder on the node that ran it and returns them, with its row, as
+the task's return value (:func:`run_job_shipped`); the driver writes them under ``study_dir``. The study folder
+therefore needs to exist only where the driver runs, as between machines. A task whose node dies (its raylet
+killed, the machine lost) is retried on another node up to :data:`RAY_MAX_RETRIES` times: the run is seeded by
+its job, so a retried run gives the row the first try would have.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
+import shutil
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -27,9 +37,12 @@ from microinspect.evaluation.results import RunRow
 
 log = logging.getLogger("microinspect.evaluate")
 
-__all__ = ["EXECUTORS", "Job", "execute", "load_rows", "outcome_line", "run_job", "run_jobs"]
+__all__ = ["EXECUTORS", "RAY_MAX_RETRIES", "Job", "execute", "load_rows", "outcome_line", "run_job", "run_job_shipped",
+           "run_jobs"]
 
 EXECUTORS = ("serial", "process", "ray")
+#: Times Ray runs a task again when the node or worker running it dies (a run's own errors are rows, not retried).
+RAY_MAX_RETRIES = 3
 
 
 @dataclass(frozen=True)
@@ -156,6 +169,36 @@ def run_job(job: Job) -> RunRow:
     return row
 
 
+def run_job_shipped(job: Job) -> tuple[RunRow, dict[str, bytes]]:
+    """:func:`run_job` on a node that does not share the driver's disk: the job's files (traces, run folder) are
+    written to a temporary folder here and returned as ``{path relative to the study folder: bytes}``, then the
+    folder is removed. The row is the one :func:`run_job` gives (its ``traces_file`` is relative)."""
+    if not job.study_dir:
+        return run_job(job), {}
+    local = Path(tempfile.mkdtemp(prefix="microinspect-job-"))
+    try:
+        row = run_job(dataclasses.replace(job, study_dir=str(local)))
+        files = {p.relative_to(local).as_posix(): p.read_bytes() for p in sorted(local.rglob("*")) if p.is_file()}
+    finally:
+        shutil.rmtree(local, ignore_errors=True)
+    return row, files
+
+
+def _write_shipped(study_dir: str | None, files: dict[str, bytes]) -> None:
+    """Write the files a remote run returned under ``study_dir`` (paths stay inside it)."""
+    if not files:
+        return
+    if not study_dir:
+        raise InputError("a remote run returned files but its job has no study_dir to write them to")
+    root = Path(study_dir).resolve()
+    for rel, data in files.items():
+        path = (root / rel).resolve()
+        if root not in path.parents:
+            raise InputError(f"a remote run returned the file {rel!r}, outside its study folder {root}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+
+
 def _reg_error_px(rec, tr) -> float | None:
     """Distance (navigation px) between the registered footprint centre and the true one; None without either."""
     reg = rec.registration
@@ -196,22 +239,43 @@ def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
                              f"seed {job.seed}: worker failed: {type(e).__name__}: {e}", 0.0)
 
 
+def _ray_init(ray, address: str | None, workers: int | None) -> None:
+    if ray.is_initialized():
+        return
+    if not address:
+        ray.init(ignore_reinit_error=True, log_to_driver=False, num_cpus=workers or os.cpu_count())
+        return
+    host, sep, port = address.rpartition(":")
+    if not (sep and host and port.isdigit()) and address != "auto":
+        raise ConfigError(f"--address: expected the Ray head's HOST:PORT (e.g. 127.0.0.1:6379), got {address!r}")
+    try:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    except Exception as e:  # Ray raises ConnectionError, RuntimeError or its own auth errors
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ConfigError(
+            f"could not join the Ray cluster at {address} ({type(e).__name__}: {first}); start its head with "
+            "'ray start --head --port=PORT', give this driver the cluster's RAY_AUTH_TOKEN, and pass the head's "
+            "HOST:PORT") from None
+
+
 def _ray(jobs: list[Job], address: str | None, workers: int | None) -> Iterator[RunRow]:
     try:
         import ray
     except ImportError:
         raise MissingDependencyError("ray", "ray", "the Ray executor") from None
-    if not ray.is_initialized():
-        kw = {"address": address} if address else {"num_cpus": workers or os.cpu_count()}
-        ray.init(ignore_reinit_error=True, log_to_driver=False, **kw)
-    remote = ray.remote(num_cpus=1)(run_job)
+    _ray_init(ray, address, workers)
+    # A node that dies takes its tasks with it: Ray runs them again elsewhere (max_retries). A run's own
+    # exception is already a row (run_job), so exceptions are not retried.
+    remote = ray.remote(num_cpus=1, max_retries=RAY_MAX_RETRIES, retry_exceptions=False)(run_job_shipped)
     refs = {remote.remote(job): job for job in jobs}
     pending = list(refs)
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
         job = refs[done[0]]
         try:
-            yield ray.get(done[0])
+            row, files = ray.get(done[0])
+            _write_shipped(job.study_dir, files)
+            yield row
         except Exception as e:
             yield RunRow(job.key, job.study, job.scene, int(job.seed), float(job.gps_noise_m),
                          bool(job.feedback), _row_params(job), None, [], None,
