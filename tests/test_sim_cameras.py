@@ -285,3 +285,25 @@ def test_zoom_changes_the_inspection_intrinsics_and_the_render_follows(sphere_en
     finally:
         env.set_inspection_hfov(12.0)
     assert math.isclose(env.K_ins.fx, 6089.19, abs_tol=0.01)
+
+
+def test_sky_painting_matches_the_per_pixel_formula():
+    """The sky painter (gather/scatter on the sky pixels' flat indices) gives the bytes of the masked formula."""
+    from types import SimpleNamespace
+
+    from microinspect.sim.render import CameraRenderer
+
+    rng = np.random.default_rng(5)
+    h, w = 48, 64
+    planes = [rng.uniform(-1, 1, (h, w)).astype(np.float32) for _ in range(3)]
+    fake = SimpleNamespace(_ray_flat=tuple(p.ravel() for p in planes))
+    R = gimbal_rotation(0.3, -0.4).astype(np.float32)  # any rotation
+    sky = np.flipud(rng.random((h, w)) < 0.4)  # a flipped view, as render() passes it
+    rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    expected = rgb.copy()
+    up = np.clip(R[2, 0] * planes[0][sky] + R[2, 1] * planes[1][sky] + R[2, 2] * planes[2][sky], 0.0, 1.0)[:, None]
+    horizon = np.array([225.0, 232.0, 240.0], dtype=np.float32)
+    zenith = np.array([120.0, 160.0, 215.0], dtype=np.float32)
+    expected[sky] = (horizon + (zenith - horizon) * np.sqrt(up)).astype(np.uint8)
+    CameraRenderer._paint_sky(fake, rgb, sky, R.ravel())
+    np.testing.assert_array_equal(rgb, expected)

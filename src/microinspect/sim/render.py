@@ -86,6 +86,10 @@ def import_mujoco():
     return mujoco
 
 
+#: Sky colours (RGB, float32) at the horizon and the zenith.
+_HORIZON = np.array([225.0, 232.0, 240.0], dtype=np.float32)
+_ZENITH = np.array([120.0, 160.0, 215.0], dtype=np.float32)
+
 #: Renderers not yet closed: closed at exit (from their thread) before the interpreter tears OpenGL down, which
 #: otherwise makes MuJoCo's context destructors print errors.
 _LIVE: weakref.WeakSet = weakref.WeakSet()
@@ -199,13 +203,13 @@ class CameraRenderer:
         self._depth = np.empty((self.height, self.width), dtype=np.float32)
         # The skybox would write a finite depth (it is a box some tens of metres out), so it is not drawn; sky
         # pixels (nothing hit) are painted afterwards from the elevation of their rays. Unit ray directions in
-        # the MuJoCo camera frame (x right, y up, looking along -z), one plane per component.
+        # the MuJoCo camera frame (x right, y up, looking along -z), one flat plane per component.
         self._scn.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
         fy = (self.height / 2.0) / np.tan(np.radians(model.cam_fovy[self.camera_id]) / 2.0)
         v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float32)
         rx, ry = (u - (self.width - 1) / 2.0) / fy, -(v - (self.height - 1) / 2.0) / fy
         norm = np.sqrt(rx * rx + ry * ry + 1.0)
-        self._ray_mj = (rx / norm, ry / norm, -1.0 / norm)
+        self._ray_flat = tuple(np.ascontiguousarray(a).ravel() for a in (rx / norm, ry / norm, -1.0 / norm))
         self._closed = False
         _LIVE.add(self)
 
@@ -247,13 +251,18 @@ class CameraRenderer:
         return out_rgb, out_d
 
     def _paint_sky(self, rgb: np.ndarray, sky: np.ndarray, W_R_mjcam_flat) -> None:
-        """Fill the sky pixels of ``rgb`` with a gradient from a pale horizon to a blue zenith."""
+        """Fill the sky pixels of ``rgb`` (contiguous (H, W, 3)) with a gradient from a pale horizon to a blue
+        zenith, by the elevation of each pixel's ray. On the sky pixels' flat indices (one gather per plane, one
+        scatter per channel): the float32 arithmetic of a per-pixel formula, a third of the time of masking."""
         R = np.asarray(W_R_mjcam_flat, dtype=np.float32).reshape(3, 3)
-        X, Y, Z = self._ray_mj
-        up = np.clip(R[2, 0] * X[sky] + R[2, 1] * Y[sky] + R[2, 2] * Z[sky], 0.0, 1.0)[:, None]
-        horizon = np.array([225.0, 232.0, 240.0], dtype=np.float32)
-        zenith = np.array([120.0, 160.0, 215.0], dtype=np.float32)
-        rgb[sky] = (horizon + (zenith - horizon) * np.sqrt(up)).astype(np.uint8)
+        X, Y, Z = self._ray_flat
+        idx = np.flatnonzero(sky)
+        up = R[2, 0] * X.take(idx) + R[2, 1] * Y.take(idx) + R[2, 2] * Z.take(idx)
+        np.clip(up, 0.0, 1.0, out=up)
+        np.sqrt(up, out=up)
+        flat = rgb.reshape(-1, 3)
+        for c in range(3):
+            flat[idx, c] = (_HORIZON[c] + (_ZENITH[c] - _HORIZON[c]) * up).astype(np.uint8)
 
     def segmentation(self, data) -> np.ndarray:
         """(H, W) int32 geom id at each pixel of the camera's view of ``data``, -1 where no geom was hit."""
