@@ -20,14 +20,17 @@ Sections:
   loop that drives the run).
 
 A reference case in the same process gives the navigation-only real-time factor at the run's frame rate (the
-``nav15`` case of ``microinspect bench sim``), so the ratio run RTF / nav-only RTF is measured on one machine
-state: the share of a run's time that is not physics and navigation rendering.
+``nav15`` case of ``microinspect bench sim``), timed half before and half after the run so that both see the
+same machine state as far as possible; the ratio run RTF / nav-only RTF is the share of a run's time that is
+physics and navigation rendering. It is given on the wall clock and per CPU second of this process (the software
+renderer's threads count), which other processes sharing the machine disturb less.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 import time
@@ -196,11 +199,17 @@ class RunProfile:
     calls: dict
     captures: int
     nav_frames: int
+    cpu_s: float = float("nan")
     ref_rtf: float = float("nan")
+    ref_rtf_cpu: float = float("nan")
 
     @property
     def rtf(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def rtf_cpu(self) -> float:
+        return self.sim_s / self.cpu_s if self.cpu_s > 0 else float("inf")
 
     @property
     def other_s(self) -> float:
@@ -211,8 +220,10 @@ class RunProfile:
 
     def to_json(self) -> dict:
         return {"scene": self.scene, "sim_s": round(self.sim_s, 3), "wall_s": round(self.wall_s, 3),
-                "rtf": round(self.rtf, 3), "nav_only_rtf": round(self.ref_rtf, 3),
+                "cpu_s": round(self.cpu_s, 3), "rtf": round(self.rtf, 3), "rtf_cpu": round(self.rtf_cpu, 3),
+                "nav_only_rtf": round(self.ref_rtf, 3), "nav_only_rtf_cpu": round(self.ref_rtf_cpu, 3),
                 "rtf_to_nav_only": round(self.rtf / self.ref_rtf, 3) if self.ref_rtf > 0 else None,
+                "rtf_to_nav_only_cpu": round(self.rtf_cpu / self.ref_rtf_cpu, 3) if self.ref_rtf_cpu > 0 else None,
                 "captures": self.captures, "nav_frames": self.nav_frames,
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, "other_s": round(self.other_s, 4),
                 "calls": dict(self.calls),
@@ -236,19 +247,20 @@ class RunBenchResult:
                 "runs": {r.scene: r.to_json() for r in self.runs}}
 
 
-def _nav_only_rtf(scene: str, seconds: float, nav_rate_hz: float, gps_noise_m: float, seed: int) -> float:
-    """Real-time factor of the simulator with the navigation camera only (physics + one RGB-D draw per frame)."""
+def _nav_only(scene: str, seconds: float, nav_rate_hz: float, gps_noise_m: float, seed: int) -> tuple[float, float, float]:
+    """(simulated, wall, CPU seconds) of the simulator with the navigation camera only (physics + one RGB-D draw
+    per frame)."""
     from microinspect.sim.env import SimConfig, SimEnv
 
     cfg = SimConfig.build(scene=scene, gps_noise_m=gps_noise_m, seed=seed, nav_rate_hz=nav_rate_hz)
     env = SimEnv(cfg)
     try:
         env.reset()  # creates the renderer (not timed)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while env.t_s < seconds - 1e-9:
             if env.step().terminated:
                 break
-        return env.t_s / (time.perf_counter() - t0)
+        return env.t_s, time.perf_counter() - t0, time.process_time() - c0
     finally:
         env.close()
 
@@ -256,20 +268,28 @@ def _nav_only_rtf(scene: str, seconds: float, nav_rate_hz: float, gps_noise_m: f
 def profile_run(scene: str = "tree", *, max_time_s: float = 20.0, seed: int = 0, gps_noise_m: float = 0.0,
                 ref_seconds: float = 4.0) -> RunProfile:
     """Run one inspection with the section timers and return its profile (the run folder goes to a temporary
-    directory that is removed after). ``ref_seconds`` > 0 also times the navigation-only reference case."""
+    directory that is removed after). ``ref_seconds`` > 0 also times the navigation-only reference case, half
+    before the run and half after."""
     from microinspect.sim.session import RunSpec, run_inspection
 
     spec = RunSpec(scene=scene, seed=seed, gps_noise_m=gps_noise_m, max_time_s=max_time_s)
-    ref = _nav_only_rtf(scene, ref_seconds, spec.nav_rate_hz, gps_noise_m, seed) if ref_seconds > 0 else float("nan")
+    refs = []
+    if ref_seconds > 0:
+        refs.append(_nav_only(scene, ref_seconds / 2, spec.nav_rate_hz, gps_noise_m, seed))
     timer = SectionTimer()
     with tempfile.TemporaryDirectory(prefix="microinspect-bench-run-") as tmp, profiled(timer):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = run_inspection(spec, os.path.join(tmp, "run"))
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if ref_seconds > 0:
+        refs.append(_nav_only(scene, ref_seconds / 2, spec.nav_rate_hz, gps_noise_m, seed))
+    ref_sim, ref_wall, ref_cpu = (sum(x) for x in zip(*refs)) if refs else (math.nan,) * 3
     s = result.summary
     frames = timer.calls.get("render nav rgb+depth", 0)
     return RunProfile(scene=scene, sim_s=float(s["sim_time_s"]), wall_s=wall, seconds=dict(timer.seconds),
-                      calls=dict(timer.calls), captures=int(s["captures"]), nav_frames=int(frames), ref_rtf=ref)
+                      calls=dict(timer.calls), captures=int(s["captures"]), nav_frames=int(frames), cpu_s=cpu,
+                      ref_rtf=ref_sim / ref_wall if refs else math.nan,
+                      ref_rtf_cpu=ref_sim / ref_cpu if refs else math.nan)
 
 
 def run_bench(scenes=SCENES, *, max_time_s: float = 20.0, seed: int = 0, gps_noise_m: float = 0.0,
@@ -327,8 +347,9 @@ def cli(scenes, max_time_s, seed, gps_noise, ref_seconds):
                f"CPUs, load average before {r.load_before[0]:.2f} / after {r.load_after[0]:.2f}")
     click.echo(format_table(r))
     for run in r.runs:
-        ratio = run.rtf / run.ref_rtf if run.ref_rtf > 0 else float("nan")
-        click.echo(f"{run.scene}: {run.sim_s:.2f} s simulated in {run.wall_s:.2f} s wall (RTF {run.rtf:.2f}), "
-                   f"{run.nav_frames} nav frames, {run.captures} captures; nav-only RTF at the same rate "
-                   f"{run.ref_rtf:.2f}; run / nav-only {ratio:.3f}")
+        j = run.to_json()
+        click.echo(f"{run.scene}: {run.sim_s:.2f} s simulated in {run.wall_s:.2f} s wall / {run.cpu_s:.2f} s CPU "
+                   f"(RTF {run.rtf:.2f} wall, {run.rtf_cpu:.2f} CPU), {run.nav_frames} nav frames, {run.captures} "
+                   f"captures; nav-only RTF at the same rate {run.ref_rtf:.2f} wall, {run.ref_rtf_cpu:.2f} CPU; "
+                   f"run / nav-only {j['rtf_to_nav_only']} wall, {j['rtf_to_nav_only_cpu']} CPU")
     click.echo(json.dumps(r.to_json()))
