@@ -206,7 +206,7 @@ def _evaluate(out: Path, env: dict, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "microinspect.cli.main", "evaluate", "--study", "noise", "--scenes", "trap",
            "--seeds", "2", "--sigmas", "0.5", "--feedback", "on", "--max-time", "1.5", "--quiet", "--out", str(out),
            *extra]
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150)
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150, check=False)
 
 
 @pytest.mark.slow
