@@ -20,6 +20,7 @@ from microinspect.cli.main import LazyGroup
         "markers": ("microinspect.bench.markers:cli", "Small-marker corners, print/camera effects: OpenCV vs fit."),
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
         "stereo": ("microinspect.bench.stereo:cli", "Stereo vs simulator truth (<= 0.25 px), real pairs (--data)."),
+        "run": ("microinspect.bench.run:cli", "Where a whole simulated run's wall time goes (physics, renders, ...)."),
     },
 )
 def bench():
