@@ -70,12 +70,17 @@ def test_calibrate_on_synth_recovers_the_truth(synth_folder, tmp_path, capsys):
     est, tru = mounting_angles_deg(model.C_T_Gt), mounting_angles_deg(truth.C_T_Gt)
     assert est["roll_deg"] == pytest.approx(tru["roll_deg"], abs=0.05)
     assert est["pitch_deg"] == pytest.approx(tru["pitch_deg"], abs=0.05)
-    assert doc.method == "joint-mounting"
+    assert doc.method == "auto"
+    sel, unc = doc.model_selection, doc.uncertainty
+    assert "mount roll" in sel["free_terms"] and sel["reason"]
+    assert set(sel["free_terms"]) <= set(unc["sigma"]) and unc["pointing_sigma_deg"] > 0
+    assert [f["term"] for f in sel["fixed"]] == unc["fixed"]
     assert doc.samples.used + len(doc.samples.rejected) + len(doc.samples.skipped) == 9
     assert doc.samples.used >= 7
     assert doc.reprojection_rms_px["ins"] < 0.5 and doc.reprojection_rms_px["nav"] < 0.5
     assert doc.target["kind"] == "charuco"
-    for line in ("G_T_N rotation", "G_T_N translation", "mounting attitude", "reprojection RMS", "written"):
+    for line in ("G_T_N rotation", "G_T_N translation", "mounting attitude", "reprojection RMS", "written",
+                 "model ", "1-sigma G_T_N", "pointing sigma"):
         assert line in stdout
     pngs = sorted(p.name for p in report.glob("*.png"))
     assert sum(p.startswith("accepted_") for p in pngs) == 3

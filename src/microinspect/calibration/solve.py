@@ -40,7 +40,7 @@ from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import I_R_C, KinematicModel, mounting_angles_deg
 from microinspect.geometry.transforms import RigidTransform
 
-METHODS = ("paper", "joint", "joint-mounting", "opencv-handeye")
+METHODS = ("auto", "paper", "joint", "joint-mounting", "opencv-handeye")
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 MIN_SAMPLES = 3
 _MAD_TO_SIGMA = 1.4826  # median absolute deviation of a normal distribution, in standard deviations
@@ -74,6 +74,8 @@ class CalibrationResult:
     N_T_M: dict[int, RigidTransform] = field(default_factory=dict)
     sample_rms_px: dict[str, dict[str, float]] = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
+    uncertainty: dict | None = None
+    selection: dict | None = None
 
     @property
     def outliers(self) -> list[tuple[str, str]]:
@@ -213,9 +215,10 @@ class _Problem:
 
     def __init__(self, prepared: list[_Prepared], K_nav: Intrinsics, K_ins: Intrinsics, *,
                  G_T_N: RigidTransform, C_T_Gt: RigidTransform, G_T_M: dict[int, RigidTransform],
-                 estimate_extrinsic: bool, mounting: bool):
+                 estimate_extrinsic: bool, mounting):
         self.K_nav, self.K_ins = K_nav, K_ins
-        self.estimate_extrinsic, self.mounting = estimate_extrinsic, mounting
+        self.mask = _mounting_mask(mounting)
+        self.estimate_extrinsic, self.mounting = estimate_extrinsic, bool(self.mask.any())
         self.placements = sorted({p.sample.placement for p in prepared})
         index = {pl: i for i, pl in enumerate(self.placements)}
         self.names = [p.sample.name for p in prepared]
@@ -241,7 +244,7 @@ class _Problem:
         # layout
         self.o_ext = 0
         self.o_mnt = 6 if estimate_extrinsic else 0
-        self.o_pl = self.o_mnt + (6 if mounting else 0)
+        self.o_pl = self.o_mnt + int(self.mask.sum())
         self.n_params = self.o_pl + 6 * len(self.placements)
 
     def x0(self) -> np.ndarray:
@@ -249,7 +252,7 @@ class _Problem:
         if self.estimate_extrinsic:
             x[3:6] = self.t0_GN
         if self.mounting:
-            x[self.o_mnt + 3:self.o_mnt + 6] = self.c0
+            x[self.o_mnt:self.o_pl] = np.concatenate([np.zeros(3), self.c0])[self.mask]
         x[self.o_pl:].reshape(-1, 6)[:, 3:] = self.t0_M
         return x
 
@@ -259,8 +262,9 @@ class _Problem:
         else:
             R_GN, t_GN = self.R0_GN, self.t0_GN
         if self.mounting:
-            o = self.o_mnt
-            R_C, c = self.R0_C @ _exp(x[o:o + 3])[0], x[o + 3:o + 6]
+            m = np.concatenate([np.zeros(3), self.c0])
+            m[self.mask] = x[self.o_mnt:self.o_pl]
+            R_C, c = self.R0_C @ _exp(m[:3])[0], m[3:]
         else:
             R_C, c = self.R0_C, self.c0
         pl = x[self.o_pl:].reshape(-1, 6)
@@ -311,7 +315,7 @@ class _Problem:
         for i, k in enumerate(self.pl_i):
             rows = slice(2 * (n_n + i), 2 * (n_n + i) + 2)
             if self.mounting:
-                S[rows, self.o_mnt:self.o_mnt + 6] = 1
+                S[rows, self.o_mnt:self.o_pl] = 1
             S[rows, self.o_pl + 6 * k:self.o_pl + 6 * k + 6] = 1
         return S
 
@@ -361,6 +365,10 @@ class _Problem:
         return {"nav": float(np.sqrt(np.mean(np.sum(r_n ** 2, axis=1)))),
                 "ins": float(np.sqrt(np.mean(np.sum(r_i ** 2, axis=1))))}
 
+    def model(self, x: np.ndarray) -> KinematicModel:
+        G_T_N, C_T_Gt, _ = self.transforms(x)
+        return KinematicModel(self.K_nav, self.K_ins, G_T_N, np.zeros(3), C_T_Gt)
+
     def transforms(self, x: np.ndarray):
         R_GN, t_GN, R_C, c, R_M, t_M = self.unpack(x)
         G_T_N = RigidTransform(R_GN, t_GN)
@@ -368,6 +376,22 @@ class _Problem:
         N_T_G = G_T_N.inverse()
         N_T_M = {pl: N_T_G @ RigidTransform(R_M[i], t_M[i]) for i, pl in enumerate(self.placements)}
         return G_T_N, C_T_Gt, N_T_M
+
+
+#: The six mounting terms in the order of a mounting mask: rotation about C's x (roll, about the optical axis), y
+#: (pitch), z (yaw), and the combined offset along C's x, y, z.
+MOUNTING_TERMS = ("mount roll", "mount pitch", "mount yaw", "offset x", "offset y", "offset z")
+
+
+def _mounting_mask(mounting) -> np.ndarray:
+    """A boolean (6,) mask of the free mounting terms from True/False or six booleans (see MOUNTING_TERMS)."""
+    if isinstance(mounting, (bool, np.bool_)):
+        return np.full(6, bool(mounting))
+    m = np.asarray(mounting, dtype=bool).reshape(-1)
+    if m.shape != (6,):
+        raise InputError(f"mounting: expected True, False or six booleans ({', '.join(MOUNTING_TERMS)}), "
+                         f"got {mounting!r}")
+    return m
 
 
 def _G_T_M_from_ins(prepared: list[_Prepared], model: KinematicModel) -> dict[int, RigidTransform]:
@@ -396,7 +420,8 @@ def _fit_target_poses(prepared, model: KinematicModel):
     return prob, prob.x0()
 
 
-def _finish(model, method, prepared, rejected, notes, skipped, prob=None, x=None) -> CalibrationResult:
+def _finish(model, method, prepared, rejected, notes, skipped, prob=None, x=None, *, uncertainty=None,
+            selection=None) -> CalibrationResult:
     if prob is None:
         prob, x = _fit_target_poses(prepared, model)
     rms_n, rms_i = prob.sample_rms(x)
@@ -405,7 +430,7 @@ def _finish(model, method, prepared, rejected, notes, skipped, prob=None, x=None
         model=model, method=method, rms_px=prob.camera_rms(x), used=list(prob.names), rejected=list(rejected),
         notes=list(notes), N_T_M=N_T_M,
         sample_rms_px={n: {"nav": float(a), "ins": float(b)} for n, a, b in zip(prob.names, rms_n, rms_i)},
-        skipped=list(skipped),
+        skipped=list(skipped), uncertainty=uncertainty, selection=selection,
     )
 
 
@@ -509,54 +534,16 @@ def _resection_G_T_N(prepared, model: KinematicModel) -> RigidTransform | None:
     return RigidTransform(R, tvec.reshape(3)).inverse()
 
 
-def calibrate_joint(
-    samples,
-    K_nav: Intrinsics,
-    K_ins: Intrinsics,
-    target,
-    *,
-    mounting: bool,
-    loss: str = "soft_l1",
-    outlier_mad: float = 3.5,
-    initial: KinematicModel | None = None,
-    f_scale_px: float = 1.0,
-    max_rounds: int = 5,
-    min_outlier_px: float = 1.0,
-) -> CalibrationResult:
-    """Joint refinement: one robust least-squares problem over all samples (see the module docstring).
-
-    Args:
-        mounting: also estimate the inspection camera's mounting rotation ``C_R_Gt`` and the combined offset.
-        loss: a ``scipy.optimize.least_squares`` loss; ``f_scale_px`` is where it turns robust (pixels).
-        outlier_mad: after each solve, a sample whose RMS reprojection error in either image exceeds the median
-            over samples by this many (normalised) MADs, twice the median and ``min_outlier_px`` is an outlier;
-            the worst of them (within a factor 2 of the worst) are rejected and it re-solves, up to
-            ``max_rounds`` times.
-        initial: a starting model (its ``G_T_N`` and mounting); default: the paper's method or a resection of
-            all navigation corners, whichever explains the corners better.
-
-    Raises:
-        CalibrationError: fewer than 3 usable samples, or (``mounting``) orientations that cannot determine it.
-    """
-    samples = _validate(samples, K_nav, K_ins, target)
-    _check_mad(outlier_mad)
-    if loss not in LOSSES:
-        raise InputError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
-    if initial is not None and not isinstance(initial, KinematicModel):
-        raise InputError(f"initial: expected a KinematicModel or None, got {type(initial).__name__}")
-    method = "joint-mounting" if mounting else "joint"
-    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
-    skipped = [n for n, _ in rejected]
-    _require_enough(prepared, rejected, f"joint refinement ({method})")
-    if mounting:
-        ok, why = mounting_observable([p.sample for p in prepared])
-        if not ok:
-            raise CalibrationError(why)
-
+def _joint_solve(prepared, rejected, K_nav, K_ins, *, mask, loss, f_scale_px, outlier_mad, initial, max_rounds,
+                 min_outlier_px, what):
+    """The robust joint fit with outlier rounds: (problem, x, kept samples, rejected with the new ones)."""
+    mask = _mounting_mask(mask)
+    mounting = bool(mask.all())
+    rejected = list(rejected)
     # Start: G_T_N from the given model, else the better of the paper's method and a resection.
     if initial is not None:
         G_T_N0 = initial.G_T_N
-        C_T_Gt0 = RigidTransform(initial.C_T_Gt.R, initial.combined_offset_C) if mounting else RigidTransform()
+        C_T_Gt0 = RigidTransform(initial.C_T_Gt.R, initial.combined_offset_C) if mask.any() else RigidTransform()
         candidates = [G_T_N0]
     else:
         C_T_Gt0 = RigidTransform()
@@ -570,20 +557,30 @@ def calibrate_joint(
         model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
         G_T_M0 = _G_T_M_from_ins(prepared, model0)
         prob = _Problem(prepared, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0, G_T_M=G_T_M0,
-                        estimate_extrinsic=True, mounting=mounting)
+                        estimate_extrinsic=True, mounting=mask)
         cost = float(np.sum(prob.residual(prob.x0()) ** 2))
         if best is None or cost < best[0]:
             best = (cost, G_T_N0)
     G_T_N0 = best[1]
 
+    def make(kept_, G_T_N_, C_T_Gt_):
+        model_ = KinematicModel(K_nav, K_ins, G_T_N_, np.zeros(3), C_T_Gt_)
+        if mounting or not mask.any():
+            ref = C_T_Gt_
+        else:  # partial mounting: the fixed terms stay at zero, so the reference is the identity
+            ref = RigidTransform()
+        prob_ = _Problem(kept_, K_nav, K_ins, G_T_N=G_T_N_, C_T_Gt=ref, G_T_M=_G_T_M_from_ins(kept_, model_),
+                         estimate_extrinsic=True, mounting=mask)
+        x0_ = prob_.x0()
+        if mask.any() and not mounting:
+            x0_[prob_.o_mnt:prob_.o_pl] = np.concatenate([Rotation.from_matrix(C_T_Gt_.R).as_rotvec(),
+                                                          C_T_Gt_.t])[mask]
+        return prob_, x0_
+
     kept = list(prepared)
-    x = None
-    prob = None
     for _round in range(max_rounds):
-        model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
-        prob = _Problem(kept, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0,
-                        G_T_M=_G_T_M_from_ins(kept, model0), estimate_extrinsic=True, mounting=mounting)
-        x = prob.solve(loss, f_scale_px)
+        prob, x0 = make(kept, G_T_N0, C_T_Gt0)
+        x = prob.solve(loss, f_scale_px, x0)
         G_T_N0, C_T_Gt0, _ = prob.transforms(x)
         rms_n, rms_i = prob.sample_rms(x)
         # A marker sample has only 4 corners: its RMS is a chi variable with 8 degrees of freedom, whose right
@@ -602,38 +599,272 @@ def calibrate_joint(
                     f"joint refinement: reprojection RMS {rn:.2f} px (navigation) / {ri:.2f} px (inspection), "
                     f"above the limits {thr_n:.2f} / {thr_i:.2f} px ({outlier_mad:g} MAD over samples)")))
         kept = [p for p, b in zip(kept, bad) if not b]
-        _require_enough(kept, rejected, f"joint refinement ({method}) after outlier rejection")
+        _require_enough(kept, rejected, f"{what} after outlier rejection")
         if mounting:
             ok, why = mounting_observable([p.sample for p in kept])
             if not ok:
                 raise CalibrationError(f"after outlier rejection, {why}")
     else:
         # The last round rejected samples: solve once more on what is left.
-        model0 = KinematicModel(K_nav, K_ins, G_T_N0, np.zeros(3), C_T_Gt0)
-        prob = _Problem(kept, K_nav, K_ins, G_T_N=G_T_N0, C_T_Gt=C_T_Gt0,
-                        G_T_M=_G_T_M_from_ins(kept, model0), estimate_extrinsic=True, mounting=mounting)
-        x = prob.solve(loss, f_scale_px)
+        prob, x0 = make(kept, G_T_N0, C_T_Gt0)
+        x = prob.solve(loss, f_scale_px, x0)
+    return prob, x, kept, rejected
 
+
+def _mounting_notes(C_T_Gt: RigidTransform, mask=None) -> list[str]:
+    ang = mounting_angles_deg(C_T_Gt)
+    notes = [
+        "pan zero-offset: folded into G_T_N (a rotation about the pan axis; the data cannot separate them)",
+        "tilt zero-offset: folded into the mounting rotation C_R_Gt (a rotation about y; the data cannot "
+        "separate them), so the reported mounting pitch includes it",
+        "induced translation Gt_t_G and mounting offset C_t_Gt: only C_R_Gt Gt_t_G + C_t_Gt is observable; "
+        "estimated as one offset, stored as C_T_Gt.t with Gt_t_G = 0",
+        "mounting estimate: roll {roll_deg:.3f} deg, pitch {pitch_deg:.3f} deg, yaw {yaw_deg:.3f} deg; "
+        "combined offset ".format(**ang) + np.array2string(1000 * C_T_Gt.t, precision=1) + " mm (in C)",
+    ]
+    return notes
+
+
+def _centred(prob: _Problem, x: np.ndarray, kept, mask) -> tuple[_Problem, np.ndarray]:
+    """The same fit as a problem linearised at its solution: G_T_N and target poses as references, the mounting
+    rotation as a rotation vector about the identity and the offset absolute (so a term at zero is "fixed")."""
+    G_T_N, C_T_Gt, N_T_M = prob.transforms(x)
+    G_T_M = {pl: G_T_N @ T for pl, T in N_T_M.items()}
+    mask = _mounting_mask(mask)
+    ref_C = RigidTransform(np.eye(3), np.where(mask[3:], 0.0, C_T_Gt.t))
+    cp = _Problem(kept, prob.K_nav, prob.K_ins, G_T_N=G_T_N, C_T_Gt=ref_C, G_T_M=G_T_M, estimate_extrinsic=True,
+                  mounting=mask)
+    xc = cp.x0()
+    m6 = np.concatenate([Rotation.from_matrix(C_T_Gt.R).as_rotvec(), C_T_Gt.t])
+    if mask.any():
+        xc[cp.o_mnt:cp.o_pl] = m6[mask]
+    return cp, xc
+
+
+def _uncertainty(prob: _Problem, x: np.ndarray, kept, mask, loss: str, f_scale_px: float, *, fixed_note=None):
+    """The report of a joint fit's uncertainty (see :mod:`microinspect.calibration.evidence`) and its analysis."""
+    from microinspect.calibration import evidence as ev
+
+    cp, xc = _centred(prob, x, kept, mask)
+    uv, d = ev.focus_points(prob.K_nav)
+    an = ev.analyse(cp, xc, loss, f_scale_px, uv, d)
+    G_T_N, C_T_Gt, _ = cp.transforms(xc)
+    sig = ev.sigmas(an, G_T_N.R, np.eye(3))
+    ps = math.degrees(an.pointing_sigma_rad())
+    unc = {
+        "sigma": {k: round(v, 5) for k, v in sig.items()},
+        "units": {k: ("deg" if ev.is_angle(k) else "mm") for k in sig},
+        "frames": "G_T_N rotation: small rotation about G's x/y/z; G_T_N t: in G; mount roll/pitch/yaw: about "
+                  "C's x/y/z (x: the optical axis); offset: in C",
+        "noise_px": {k: round(v, 4) for k, v in an.noise_px.items()},
+        "pointing_sigma_deg": round(ps, 5),
+        "pointing_sigma_over": "RMS over a 5x4 grid of the central 80 % of the navigation view at 1.5, 3 and 6 m",
+        "predicted_mean_pointing_error_deg": round(ps * math.sqrt(math.pi) / 2, 5),
+        "fixed": list(fixed_note or []),
+    }
+    return unc, an, cp, xc
+
+
+def calibrate_joint(
+    samples,
+    K_nav: Intrinsics,
+    K_ins: Intrinsics,
+    target,
+    *,
+    mounting=True,
+    loss: str = "soft_l1",
+    outlier_mad: float = 3.5,
+    initial: KinematicModel | None = None,
+    f_scale_px: float = 1.0,
+    max_rounds: int = 5,
+    min_outlier_px: float = 1.0,
+) -> CalibrationResult:
+    """Joint refinement: one robust least-squares problem over all samples (see the module docstring).
+
+    Args:
+        mounting: also estimate the inspection camera's mounting rotation ``C_R_Gt`` and the combined offset
+            (True), none of it (False), or six booleans naming which of :data:`MOUNTING_TERMS` to estimate (the
+            others fixed at zero).
+        loss: a ``scipy.optimize.least_squares`` loss; ``f_scale_px`` is where it turns robust (pixels).
+        outlier_mad: after each solve, a sample whose RMS reprojection error in either image exceeds the median
+            over samples by this many (normalised) MADs, twice the median and ``min_outlier_px`` is an outlier;
+            the worst of them (within a factor 2 of the worst) are rejected and it re-solves, up to
+            ``max_rounds`` times.
+        initial: a starting model (its ``G_T_N`` and mounting); default: the paper's method or a resection of
+            all navigation corners, whichever explains the corners better.
+
+    Raises:
+        CalibrationError: fewer than 3 usable samples, or (``mounting``) orientations that cannot determine it.
+    """
+    samples = _validate(samples, K_nav, K_ins, target)
+    _check_mad(outlier_mad)
+    if loss not in LOSSES:
+        raise InputError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    if initial is not None and not isinstance(initial, KinematicModel):
+        raise InputError(f"initial: expected a KinematicModel or None, got {type(initial).__name__}")
+    mask = _mounting_mask(mounting)
+    method = "joint-mounting" if mask.all() else ("joint" if not mask.any() else "joint-partial")
+    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    skipped = [n for n, _ in rejected]
+    _require_enough(prepared, rejected, f"joint refinement ({method})")
+    if mask.all():
+        ok, why = mounting_observable([p.sample for p in prepared])
+        if not ok:
+            raise CalibrationError(why)
+    prob, x, kept, rejected = _joint_solve(
+        prepared, rejected, K_nav, K_ins, mask=mask, loss=loss, f_scale_px=f_scale_px, outlier_mad=outlier_mad,
+        initial=initial, max_rounds=max_rounds, min_outlier_px=min_outlier_px, what=f"joint refinement ({method})")
     G_T_N, C_T_Gt, _ = prob.transforms(x)
-    if mounting:
+    if mask.any():
         model = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
-        ang = mounting_angles_deg(C_T_Gt)
-        notes = [
-            "pan zero-offset: folded into G_T_N (a rotation about the pan axis; the data cannot separate them)",
-            "tilt zero-offset: folded into the mounting rotation C_R_Gt (a rotation about y; the data cannot "
-            "separate them), so the reported mounting pitch includes it",
-            "induced translation Gt_t_G and mounting offset C_t_Gt: only C_R_Gt Gt_t_G + C_t_Gt is observable; "
-            "estimated as one offset, stored as C_T_Gt.t with Gt_t_G = 0",
-            "mounting estimate: roll {roll_deg:.3f} deg, pitch {pitch_deg:.3f} deg, yaw {yaw_deg:.3f} deg; "
-            "combined offset ".format(**ang) + np.array2string(1000 * C_T_Gt.t, precision=1) + " mm (in C)",
-        ]
+        notes = _mounting_notes(C_T_Gt)
+        if not mask.all():
+            notes.append("fixed at zero (not estimated): " + ", ".join(
+                n for n, m in zip(MOUNTING_TERMS, mask) if not m))
     else:
         model = KinematicModel(K_nav, K_ins, G_T_N)
         notes = [_NOTE_IDEAL, _NOTE_PAN]
     if not prob.converged:
         notes.append("the solver stopped at its evaluation limit before converging; check the result's "
                      "reprojection RMS, and the samples for gross errors")
-    return _finish(model, method, kept, rejected, notes, skipped, prob, x)
+    unc, _, _, _ = _uncertainty(prob, x, kept, mask, loss, f_scale_px)
+    return _finish(model, method, kept, rejected, notes, skipped, prob, x, uncertainty=unc)
+
+
+def calibrate_auto(
+    samples,
+    K_nav: Intrinsics,
+    K_ins: Intrinsics,
+    target,
+    *,
+    loss: str = "soft_l1",
+    outlier_mad: float = 3.5,
+    initial: KinematicModel | None = None,
+    f_scale_px: float = 1.0,
+) -> CalibrationResult:
+    """Joint refinement with the mounting terms chosen by evidence (the default method, "auto").
+
+    The outliers are found with the largest model the samples support (all six mounting terms when the
+    orientations can determine them, else none); every nested model (each subset of the six terms fixed at zero)
+    is then scored by its estimated mean squared pointing error over the navigation view
+    (:func:`microinspect.calibration.evidence.select_mounting`), and the best is re-fitted. The result's
+    ``selection`` names the chosen model, why, and every term fixed with its reason; ``uncertainty`` gives the
+    1-sigma of every estimated parameter and the predicted pointing sigma.
+    """
+    from microinspect.calibration import evidence as ev
+
+    samples = _validate(samples, K_nav, K_ins, target)
+    _check_mad(outlier_mad)
+    if loss not in LOSSES:
+        raise InputError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    if initial is not None and not isinstance(initial, KinematicModel):
+        raise InputError(f"initial: expected a KinematicModel or None, got {type(initial).__name__}")
+    prepared, rejected = _prepare(samples, K_nav, K_ins, target)
+    skipped = [n for n, _ in rejected]
+    _require_enough(prepared, rejected, "joint refinement (auto)")
+    common = dict(loss=loss, f_scale_px=f_scale_px, outlier_mad=outlier_mad, max_rounds=5, min_outlier_px=1.0)
+    ok, why = mounting_observable([p.sample for p in prepared])
+    selection: dict = {"criterion": "focused information criterion: estimated mean squared pointing error over "
+                                    "the navigation view (bias of the fixed terms + variance of the estimated ones)"}
+    if not ok:
+        prob, x, kept, rejected = _joint_solve(prepared, rejected, K_nav, K_ins, mask=False, initial=initial,
+                                               what="joint refinement (auto)", **common)
+        free = (False,) * 6
+        selection.update(chosen=ev.model_label(free), free_terms=[], reason=why,
+                         fixed=[{"term": t, "reason": "the orientations cannot determine the mounting"}
+                                for t in MOUNTING_TERMS], candidates=[])
+        unc, an, _, _ = _uncertainty(prob, x, kept, False, loss, f_scale_px)
+    else:
+        prob_f, x_f, kept, rejected = _joint_solve(prepared, rejected, K_nav, K_ins, mask=True, initial=initial,
+                                                   what="joint refinement (auto)", **common)
+        ref = [True] * 6
+        unc_f, an_f, cp_f, xc_f = _uncertainty(prob_f, x_f, kept, ref, loss, f_scale_px)
+        sig_all = dict(unc_f["sigma"])
+        est_all = dict(zip(MOUNTING_TERMS, np.concatenate([np.degrees(xc_f[6:9]), 1000 * xc_f[9:12]])))
+        undetermined = []
+        while (i := ev.worst_undetermined(an_f, ref)) is not None:
+            undetermined.append(i)
+            ref[i] = False
+            G_T_N, C_T_Gt, _ = prob_f.transforms(x_f)
+            init = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+            prob_f, x_f, _, _ = _joint_solve(kept, [], K_nav, K_ins, mask=ref, initial=init,
+                                             what="joint refinement (auto)", **{**common, "max_rounds": 1})
+            unc_f, an_f, cp_f, xc_f = _uncertainty(prob_f, x_f, kept, ref, loss, f_scale_px)
+        x_mount = xc_f[cp_f.o_mnt:cp_f.o_pl]
+        best, cands = ev.select_mounting(an_f, x_mount, ref)
+        free = best.free
+        ref_sig = unc_f["sigma"]
+        ref_est = dict(zip([t for t, f in zip(MOUNTING_TERMS, ref) if f],
+                           [math.degrees(v) if k < 3 else 1000 * v for k, v in
+                            zip([j for j in range(6) if ref[j]], x_mount)]))
+        reference = next(c for c in cands if tuple(c.free) == tuple(ref))
+        none = next((c for c in cands if not any(c.free)), None)
+        fixed = []
+        for i, term in enumerate(MOUNTING_TERMS):
+            if free[i]:
+                continue
+            unit = "deg" if i < 3 else "mm"
+            limit = math.degrees(ev.UNDETERMINED[i]) if i < 3 else 1000 * ev.UNDETERMINED[i]
+            if i in undetermined:
+                why_i = (f"cannot be determined by these samples: {est_all[term]:+.3f} +- {sig_all[term]:.3f} "
+                         f"{unit} with all six terms free (a 1-sigma above {limit:g} {unit}, what is known of a "
+                         "mounting without samples); " + _what_determines(i))
+            else:
+                why_i = (f"estimated {ref_est[term]:+.3f} +- {ref_sig[term]:.3f} {unit}: too uncertain to improve "
+                         "pointing (it would add more pointing variance than the bias it removes); "
+                         + _what_determines(i))
+            fixed.append({"term": term, "value": 0.0, "reason": why_i})
+        reason = (f"lowest estimated pointing RMSE over the view, {best.rmse_deg:.4f} deg (bias "
+                  f"{math.degrees(math.sqrt(best.bias2_rad2)):.4f}, sigma {math.degrees(math.sqrt(best.var_rad2)):.4f})"
+                  f"; {reference.label()} (the reference): {reference.rmse_deg:.4f} deg")
+        if none is not None and none is not reference:
+            reason += f"; no mounting terms: {none.rmse_deg:.4f} deg"
+        selection.update(
+            chosen=best.label(), free_terms=[t for t, f in zip(MOUNTING_TERMS, free) if f], reason=reason,
+            fixed=fixed, undetermined=[MOUNTING_TERMS[i] for i in undetermined],
+            candidates=[{"model": c.label(), "pointing_rmse_deg": round(c.rmse_deg, 5),
+                         "bias_deg": round(math.degrees(math.sqrt(c.bias2_rad2)), 5),
+                         "sigma_deg": round(math.degrees(math.sqrt(c.var_rad2)), 5)} for c in cands[:8]],
+        )
+        if tuple(free) == tuple(ref):
+            prob, x = prob_f, x_f
+            unc, an = unc_f, an_f
+        else:
+            G_T_N, C_T_Gt, _ = prob_f.transforms(x_f)
+            init = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+            prob, x, kept2, rej2 = _joint_solve(kept, [], K_nav, K_ins, mask=free, initial=init,
+                                                what="joint refinement (auto)", **{**common, "max_rounds": 1})
+            rejected = rejected + rej2
+            kept = kept2
+            unc, an, _, _ = _uncertainty(prob, x, kept, free, loss, f_scale_px)
+    G_T_N, C_T_Gt, _ = prob.transforms(x)
+    unc["fixed"] = [f["term"] for f in selection["fixed"]]
+    if any(free):
+        model = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+        notes = _mounting_notes(C_T_Gt)
+    else:
+        model = KinematicModel(K_nav, K_ins, G_T_N)
+        notes = [_NOTE_PAN]
+    notes.insert(0, f"model chosen by evidence: {selection['chosen']} ({selection['reason']})")
+    for f in selection["fixed"]:
+        notes.append(f"{f['term']} fixed at 0: {f['reason']}")
+    if not prob.converged:
+        notes.append("the solver stopped at its evaluation limit before converging; check the result's "
+                     "reprojection RMS, and the samples for gross errors")
+    return _finish(model, "auto", kept, rejected, notes, skipped, prob, x, uncertainty=unc, selection=selection)
+
+
+def _what_determines(i: int) -> str:
+    """What kind of sample would determine mounting term ``i``, in words."""
+    if i == 0:
+        return ("a roll about the optical axis separates from G_T_N only as the gimbal turns: add orientations "
+                "with larger pan and tilt steps at a placement (several degrees, the marker kept in view) and "
+                "placements far apart in the navigation view")
+    if i in (1, 2):
+        return ("separates from G_T_N only as the gimbal turns: add placements near the edges of the navigation "
+                "view (large pan and tilt between placements) and larger steps at each")
+    return ("an offset shows as parallax between placements at different ranges and gimbal angles: add "
+            "placements nearer (about 2 m) and farther, and at the edges of the navigation view")
 
 
 # --- OpenCV's robot-world hand-eye -------------------------------------------------------------------------------
@@ -733,7 +964,7 @@ def calibrate(
     K_nav: Intrinsics,
     K_ins: Intrinsics,
     target,
-    method: str = "joint-mounting",
+    method: str = "auto",
     *,
     loss: str = "soft_l1",
     outlier_mad: float = 3.5,
@@ -752,6 +983,8 @@ def calibrate(
         InputError: unknown method or bad arguments.
         CalibrationError: when the samples cannot determine what was asked (the message names what to add).
     """
+    if method == "auto":
+        return calibrate_auto(samples, K_nav, K_ins, target, loss=loss, outlier_mad=outlier_mad, initial=initial)
     if method == "paper":
         return calibrate_paper(samples, K_nav, K_ins, target, outlier_mad=outlier_mad)
     if method in ("joint", "joint-mounting"):

@@ -145,6 +145,7 @@ def make_scenario(
     max_target_tilt_deg: float = 25.0,
     nav_region=(0.2, 0.8),
     board_overhang: float = 0.45,
+    max_step_deg: float | None = None,
 ) -> SyntheticScenario:
     """A random calibration scene following the user's protocol.
 
@@ -167,6 +168,8 @@ def make_scenario(
             (x: roll about the camera's forward axis).
         mounting_offset_m: the true mounting offset ``C_t_Gt`` (3,), metres.
         induced_translation_m: the true induced translation ``Gt_t_G`` (3,), metres.
+        max_step_deg: at most this far (pan and tilt, degrees) from the aim at the target centre; None: as far
+            as the target stays in the inspection view.
 
     Raises:
         InputError: on bad arguments, or when the target cannot be fitted into both views at these distances.
@@ -185,6 +188,9 @@ def make_scenario(
     r_lo, r_hi = (float(v) for v in nav_region)
     if not 0 <= r_lo < r_hi <= 1:
         raise InputError(f"nav_region: expected 0 <= lo < hi <= 1, got {nav_region}")
+    if max_step_deg is not None and not (math.isfinite(max_step_deg) and max_step_deg > 0):
+        raise InputError(f"max_step_deg: expected a number > 0 or None, got {max_step_deg!r}")
+    max_step = math.inf if max_step_deg is None else math.radians(max_step_deg)
     G_T_N = simulation_rig_G_T_N() if G_T_N is None else G_T_N
     if not isinstance(G_T_N, RigidTransform):
         raise InputError(f"G_T_N: expected a RigidTransform, got {type(G_T_N).__name__}")
@@ -209,7 +215,8 @@ def make_scenario(
             pose = _target_pose(rng, target, p_N, max_tilt, max_roll)
             if not np.all(_visible(K_nav, pose, target, X_M, 2.0)):
                 continue
-            orients = _orientations(rng, truth, target, pose, X_M, orientations, min_corners, board_overhang)
+            orients = _orientations(rng, truth, target, pose, X_M, orientations, min_corners, board_overhang,
+                                    max_step)
             if orients is not None:
                 break
         else:
@@ -225,7 +232,8 @@ def make_scenario(
     return SyntheticScenario(truth, b_pan, b_tilt, target, N_T_M, reported, actual)
 
 
-def _orientations(rng, truth, target, N_T_M, X_M, J, min_corners, overhang) -> list[tuple[float, float]] | None:
+def _orientations(rng, truth, target, N_T_M, X_M, J, min_corners, overhang, max_step=math.inf
+                  ) -> list[tuple[float, float]] | None:
     """J actual (pan, tilt) around the aim at the target centre, each seeing at least ``min_corners`` corners."""
     K_ins = truth.K_ins
     c_N = N_T_M @ X_M.mean(axis=0)
@@ -248,7 +256,7 @@ def _orientations(rng, truth, target, N_T_M, X_M, J, min_corners, overhang) -> l
     else:
         amp_px = np.maximum(room, 0.0) + overhang * half
     # Image shift per radian: fx for tilt; for pan the image moves by fx cos(tilt).
-    amp = amp_px / np.array([K_ins.fx * max(math.cos(tilt0), 0.2), K_ins.fy])
+    amp = np.minimum(amp_px / np.array([K_ins.fx * max(math.cos(tilt0), 0.2), K_ins.fy]), max_step)
     phi0 = rng.uniform(0, 2 * np.pi)
     out = []
     for j in range(J):

@@ -199,7 +199,7 @@ def run_calibration(
     target: Target | None = None,
     *,
     output=None,
-    method: str = "joint-mounting",
+    method: str = "auto",
     force: bool = False,
     report_dir=None,
     report_accepted: int = 3,
@@ -214,7 +214,8 @@ def run_calibration(
         nav_info, ins_info: camera_info YAML paths (or :class:`Intrinsics`) of the two cameras.
         target: the marker or board (default: the paper's DICT_4X4_50 marker, id 23, 0.185 m).
         output: calibration file to write; None to only compute.
-        method: "joint-mounting" (default), "joint", "paper" or "opencv-handeye".
+        method: "auto" (default: the joint refinement with the mounting terms the samples can determine, chosen
+            by evidence), "joint-mounting" (all of them), "joint" (none), "paper" or "opencv-handeye".
         force: overwrite an existing output file.
         report_dir: write a PNG per rejected sample and ``report_accepted`` accepted ones there.
         bag_topics: :class:`~microinspect.io.rosbag_samples.BagTopics` (needed for a rosbag2).
@@ -267,6 +268,8 @@ def run_calibration(
                  "ins_camera_info": ins_path},
         sample_rms_px={n: {k: round(float(v), 4) for k, v in d.items()}
                        for n, d in getattr(result, "sample_rms_px", {}).items()},
+        **({"uncertainty": result.uncertainty} if result.uncertainty is not None else {}),
+        **({"model_selection": result.selection} if result.selection is not None else {}),
     )
     report_files = []
     if report_dir is not None:
@@ -303,7 +306,10 @@ def summary_lines(tool: ToolResult) -> list[str]:
                            "  deg (navigation camera FRD axes in G)"),
         ("G_T_N translation", f"x {t_mm[0]:+8.1f}  y {t_mm[1]:+8.1f}  z {t_mm[2]:+8.1f}  mm (navigation camera in G)"),
     ]
-    if res.method == "joint-mounting":
+    sel = res.selection
+    if sel is not None:
+        rows.insert(1, ("model", f"{sel['chosen']}  ({sel['criterion'].split(':')[0]})"))
+    if res.method == "joint-mounting" or (res.method == "auto" and not model.C_T_Gt.is_identity()):
         m = mounting_angles_deg(model.C_T_Gt)
         off = model.combined_offset_C * 1000.0
         rows.append(("mounting attitude", f"roll {m['roll_deg']:+8.3f}  pitch {m['pitch_deg']:+8.3f}  "
@@ -313,6 +319,17 @@ def summary_lines(tool: ToolResult) -> list[str]:
                                         "(induced translation + camera offset, in C)"))
     else:
         rows.append(("mounting", "not estimated (ideal gimbal assumed)"))
+    unc = res.uncertainty
+    if unc is not None:
+        sg = unc["sigma"]
+        rows.append(("1-sigma G_T_N", "rot x/y/z " + "/".join(f"{sg[f'G_T_N rot {a}']:.3f}" for a in "xyz")
+                     + " deg   t x/y/z " + "/".join(f"{sg[f'G_T_N t {a}']:.1f}" for a in "xyz") + " mm"))
+        mount = [k for k in sg if k.startswith("mount") or k.startswith("offset")]
+        if mount:
+            rows.append(("1-sigma mounting", "   ".join(f"{k} {sg[k]:.3f} {unc['units'][k]}" for k in mount)))
+        rows.append(("pointing sigma", f"{unc['pointing_sigma_deg']:.3f} deg (RMS over the navigation view at "
+                                       f"1.5-6 m; predicted mean error {unc['predicted_mean_pointing_error_deg']:.3f}"
+                                       " deg)"))
     rms = res.rms_px
     rows.append(("reprojection RMS", f"navigation {rms.get('nav', float('nan')):.3f} px   "
                                      f"inspection {rms.get('ins', float('nan')):.3f} px"))

@@ -12,7 +12,7 @@ import click
 
 from microinspect.errors import InputError
 
-_METHODS = ("joint-mounting", "joint", "paper", "opencv-handeye")
+_METHODS = ("auto", "joint-mounting", "joint", "paper", "opencv-handeye")
 
 
 def _target(marker: str | None, charuco: str | None):
@@ -60,8 +60,10 @@ def _with_target_options(f):
 @click.option("--nav-info", type=click.Path(), help="camera_info YAML of the navigation camera.")
 @click.option("--ins-info", type=click.Path(), help="camera_info YAML of the inspection camera.")
 @_with_target_options
-@click.option("--method", type=click.Choice(_METHODS), default="joint-mounting", show_default=True,
-              help="joint-mounting: joint refinement with the camera mounting; joint: without it; paper: the "
+@click.option("--method", type=click.Choice(_METHODS), default="auto", show_default=True,
+              help="auto: joint refinement with the mounting terms the samples can determine (chosen by the "
+                   "estimated pointing error, each fixed term named); joint-mounting: with all six mounting "
+                   "terms; joint: without them; paper: the "
                    "paper's averaging; opencv-handeye: OpenCV's robot-world hand-eye solver.")
 @click.option("-o", "--output", type=click.Path(), help="Calibration file to write (YAML).")
 @click.option("--force", is_flag=True, help="Overwrite an existing calibration file.")

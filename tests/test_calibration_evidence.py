@@ -1,0 +1,83 @@
+"""Model selection by evidence and the stated uncertainty: honest sigmas, named fixed terms, the protocol."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from microinspect.calibration.evidence import MOUNT_TERMS, parameter_errors
+from microinspect.calibration.protocol import make_trial, misread_sample, rig_cameras
+from microinspect.calibration.solve import calibrate
+from microinspect.errors import InputError
+
+
+def _calibrate(trial, method):
+    sc = trial.scenario
+    return calibrate(trial.samples, sc.truth.K_nav, sc.truth.K_ins, sc.target, method=method)
+
+
+def test_protocol_trial_follows_the_issue():
+    tr = make_trial(np.random.default_rng(0), "real")
+    K_nav, K_ins = rig_cameras("real")
+    assert (K_nav.width, K_nav.height, K_nav.fx) == (672, 376, 263.29)
+    assert (K_ins.width, K_ins.height, K_ins.fx) == (1280, 720, 8070.0)
+    sc = tr.scenario
+    assert sc.placements == 5 and all(len(r) == 4 for r in sc.reported)
+    assert len(tr.misread) == 1 and len(tr.uv_N) == 50
+    assert np.all((tr.depth_m >= 1.5) & (tr.depth_m <= 6.0))
+    # orientations within about +-1 deg of each placement's mean, the mounting 0.3 deg and 1 cm
+    for Rs in sc.actual:
+        mean_dir = np.mean([R[:, 0] for R in Rs], axis=0)
+        for R in Rs:
+            ang = math.degrees(math.acos(np.clip(R[:, 0] @ mean_dir / np.linalg.norm(mean_dir), -1, 1)))
+            assert ang < 1.5
+    assert math.degrees(np.linalg.norm(sc.truth.C_T_Gt.rotvec)) == pytest.approx(0.3, abs=1e-9)
+    assert np.linalg.norm(sc.truth.C_T_Gt.t) == pytest.approx(0.01, abs=1e-12)
+    with pytest.raises(InputError):
+        rig_cameras("moon")
+    with pytest.raises(InputError):
+        misread_sample(tr.samples[0], "smudge", np.random.default_rng(0))
+
+
+def test_auto_names_its_model_its_reason_and_every_fixed_term():
+    tr = make_trial(np.random.default_rng(3), "real")
+    res = _calibrate(tr, "auto")
+    sel, unc = res.selection, res.uncertainty
+    assert res.method == "auto"
+    assert sel["chosen"].startswith("joint") and "pointing" in sel["reason"]
+    fixed = [f["term"] for f in sel["fixed"]]
+    assert sorted(fixed + sel["free_terms"]) == sorted(MOUNT_TERMS)
+    assert all(f["reason"] and f["value"] == 0.0 for f in sel["fixed"])
+    # every estimated parameter has a sigma, every fixed one none
+    assert set(unc["sigma"]) == {*(f"G_T_N rot {a}" for a in "xyz"), *(f"G_T_N t {a}" for a in "xyz"),
+                                 *sel["free_terms"]}
+    assert all(v > 0 for v in unc["sigma"].values())
+    assert 0 < unc["pointing_sigma_deg"] < 2.0
+    assert any(n.startswith("model chosen by evidence") for n in res.notes)
+    # the mis-read sample is found
+    assert tr.misread[0][0] in [n for n, _ in res.rejected]
+
+
+def test_auto_keeps_no_mounting_terms_when_the_truth_has_none_and_the_data_are_exact():
+    tr = make_trial(np.random.default_rng(4), "sim", noise_px=0.0, mounting_deg=0.0, offset_m=0.0,
+                    zero_offset_deg=0.0, misread=0)
+    res = _calibrate(tr, "auto")
+    assert res.selection["free_terms"] == []
+    assert tr.pointing_error_deg(res.model) < 1e-4
+
+
+@pytest.mark.slow
+def test_stated_sigmas_are_honest_over_50_trials():
+    """Pooled over the 12 parameters of the full model (correct for the truth), the true errors normalised by the
+    stated 1-sigma fall within 1 about 68 % of the time."""
+    z = []
+    for t in range(50):
+        tr = make_trial(np.random.default_rng([18, t]), "real", misread=0, points=1)
+        res = _calibrate(tr, "joint-mounting")
+        sig = res.uncertainty["sigma"]
+        err = parameter_errors(res.model, tr.scenario.identifiable_truth(), sig)
+        z.extend(abs(err[k]) / sig[k] for k in sig)
+    frac = float(np.mean(np.asarray(z) <= 1.0))
+    assert 0.63 <= frac <= 0.73, frac
