@@ -60,12 +60,24 @@ def test_auto_names_its_model_its_reason_and_every_fixed_term():
     assert tr.misread[0][0] in [n for n, _ in res.rejected]
 
 
-def test_auto_keeps_no_mounting_terms_when_the_truth_has_none_and_the_data_are_exact():
-    tr = make_trial(np.random.default_rng(4), "sim", noise_px=0.0, mounting_deg=0.0, offset_m=0.0,
-                    zero_offset_deg=0.0, misread=0)
+def test_auto_estimates_every_term_exact_data_determine():
+    tr = make_trial(np.random.default_rng(4), "sim", noise_px=0.0, misread=0)
     res = _calibrate(tr, "auto")
-    assert res.selection["free_terms"] == []
+    assert res.selection["free_terms"] == list(MOUNT_TERMS) and res.selection["fixed"] == []
     assert tr.pointing_error_deg(res.model) < 1e-4
+
+
+def test_auto_fixes_and_names_what_the_protocol_cannot_determine():
+    """+-1 deg steps cannot pin the offset across the optical axis: it is fixed, named, with what would fix it."""
+    tr = make_trial(np.random.default_rng(8), "real")
+    sel = _calibrate(tr, "auto").selection
+    assert set(sel["undetermined"]) & {"offset y", "offset z"}
+    reasons = {f["term"]: f["reason"] for f in sel["fixed"]}
+    assert {"offset x", "offset y", "offset z"} <= set(reasons)  # the offset is fixed as one vector
+    term = sel["undetermined"][0]
+    assert "cannot be determined by these samples" in reasons[term] and "add placements" in reasons[term]
+    assert all("fixed with the undetermined offset" in reasons[t] for t in sel["fixed_with_offset"])
+    assert "mount pitch" in sel["free_terms"]
 
 
 @pytest.mark.slow
@@ -81,3 +93,24 @@ def test_stated_sigmas_are_honest_over_50_trials():
         z.extend(abs(err[k]) / sig[k] for k in sig)
     frac = float(np.mean(np.asarray(z) <= 1.0))
     assert 0.63 <= frac <= 0.73, frac
+
+
+def test_an_inconsistent_placement_id_is_flagged_and_solved_apart():
+    import dataclasses
+
+    tr = make_trial(np.random.default_rng(5), "sim", misread=0)
+    samples = list(tr.samples)
+    moved = [s.name for s in samples if s.placement == 1][:2]
+    samples = [dataclasses.replace(s, placement=0) if s.name in moved else s for s in samples]
+    sc = tr.scenario
+    res = calibrate(samples, sc.truth.K_nav, sc.truth.K_ins, sc.target, method="joint")
+    assert sorted(n for n, _ in res.flags) == sorted(moved)
+    assert all("inconsistent placement id 0" in why and "moved" in why for _, why in res.flags)
+    assert set(moved) <= set(res.used) and not res.rejected  # solved as a placement of their own, not outliers
+    assert any("flagged" in n for n in res.notes)
+
+
+def test_opencv_handeye_says_why_it_is_unreliable_with_small_turns():
+    tr = make_trial(np.random.default_rng(6), "real", misread=0)
+    res = _calibrate(tr, "opencv-handeye")
+    assert any("unreliable" in n and "AX = XB" in n for n in res.notes)

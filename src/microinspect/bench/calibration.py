@@ -13,6 +13,14 @@ angles) at held-out navigation-view targets at 2-6 m; the truth (actual angle = 
 decides where the inspection camera really looks. The error is the angle between the true optical axis and the
 direction from the camera to the target point.
 
+Part 3 (protocol, issue 18): the fixed protocol of :mod:`microinspect.calibration.protocol` on the real rig (ZED 2
+VGA navigation, Sony at 4x) beside the simulation rig: 5 placements x 4 orientations of about +-1 deg, 0.5 px
+corner noise, 0.3 deg mounting misalignment with a 1 cm offset, gimbal zero-offsets, one mis-read sample per
+trial; G_T_N rotation (deg) and translation (mm) error and the mean pointing error over 50 fresh points at
+1.5-6 m, medians over the trials, for every method side by side and for the nested models the default chooses
+among (none, the mounting pitch alone, the three mounting rotations, all six terms). The goal: the default's
+median pointing error at most 10 % above the best nested model's.
+
 Goals (from the calibration issue) are reported as met or not; nothing here is tuned to meet them.
 """
 
@@ -25,15 +33,13 @@ import time
 import click
 import numpy as np
 
-from microinspect.calibration.solve import calibrate
+from microinspect.calibration.protocol import make_trial, pointing_errors_rad
+from microinspect.calibration.protocol import rig_cameras as _rig_cameras
+from microinspect.calibration.solve import calibrate, calibrate_joint
 from microinspect.calibration.synthetic import make_scenario, observe
 from microinspect.calibration.targets import CharucoTarget, MarkerTarget
 from microinspect.errors import CalibrationError
 from microinspect.geometry.camera import Intrinsics
-from microinspect.geometry.kinematics import I_R_C, KinematicModel
-from microinspect.geometry.metrics import angle_between
-from microinspect.geometry.pointing import solve_pan_tilt
-from microinspect.geometry.transforms import gimbal_rotation
 
 ACCURACY_METHODS = ("paper", "joint", "joint-mounting", "opencv-handeye")
 POINTING_METHODS = ("paper", "joint", "joint-mounting")
@@ -47,27 +53,97 @@ IMPROVEMENT_GOAL = 10.0
 
 def rig_cameras() -> tuple[Intrinsics, Intrinsics]:
     """The simulation rig's navigation and inspection intrinsics (facts file)."""
-    return Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0)
+    return _rig_cameras("sim")
 
 
-def pointing_errors_rad(estimate: KinematicModel, truth: KinematicModel, pan_offset_rad: float,
-                        tilt_offset_rad: float, uv_N: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
-    """True pointing error (N,) when the gimbal is aimed at navigation pixels ``uv_N`` (N, 2) with ``estimate``.
+#: Part 3: the methods side by side, then the nested models the default chooses among (mounting terms free).
+PROTOCOL_METHODS = ("auto", "paper", "joint", "joint-mounting", "opencv-handeye")
+NESTED = {"joint": (False,) * 6, "joint+pitch": (False, True, False, False, False, False),
+          "joint+rotation": (True, True, True, False, False, False), "joint-mounting": (True,) * 6}
+PROTOCOL_GOAL_RATIO = 1.10
 
-    The commanded (reported) angles come from ``solve_pan_tilt(estimate, ...)``; the gimbal actually sits at
-    ``commanded + offset``; the true inspection optical axis (origin and direction in G, from ``truth``) is
-    compared with the true target point ``truth.nav_to_G(uv_N, depth_m)``.
-    """
-    sol = solve_pan_tilt(estimate, uv_N, depth_m)
-    G_R_Gt = gimbal_rotation(sol.pan_rad + pan_offset_rad, sol.tilt_rad + tilt_offset_rad)  # (N, 3, 3)
-    C_R_Gt, C_t_Gt = truth.C_T_Gt.R, truth.C_T_Gt.t
-    # The inspection optical frame's origin and z axis, carried back through C, G_t to G (truth's chain).
-    o_Gt = -C_R_Gt.T @ C_t_Gt - truth.Gt_t_G
-    z_Gt = C_R_Gt.T @ (I_R_C.T @ np.array([0.0, 0.0, 1.0]))
-    o_G = G_R_Gt @ o_Gt
-    z_G = G_R_Gt @ z_Gt
-    p_G = truth.nav_to_G(uv_N, depth_m)
-    return angle_between(z_G, p_G - o_G)
+
+def run_protocol(trials: int = 12, seed: int = 0, rigs=("real", "sim")) -> dict:
+    """Part 3 (see the module docstring); returns the JSON-able summary."""
+    out = {"trials": trials, "seed": seed, "protocol": "5 placements x 4 orientations of about +-1 deg, 0.185 m "
+           "marker, 0.5 px noise, 0.3 deg mounting + 1 cm offset, zero-offsets, 1 mis-read sample per trial",
+           "rigs": {}, "goals": {}}
+    for ri, rig in enumerate(rigs):
+        names = list(PROTOCOL_METHODS) + [n for n in NESTED if n not in PROTOCOL_METHODS]
+        rec = {m: {"rot_deg": [], "trans_mm": [], "point_deg": [], "failed": 0, "seconds": 0.0} for m in names}
+        chosen: dict[str, int] = {}
+        sig_pred = []
+        for trial in range(trials):
+            tr = make_trial(np.random.default_rng([seed, 18, ri, trial]), rig)
+            sc = tr.scenario
+            K_nav, K_ins = sc.truth.K_nav, sc.truth.K_ins
+            ident = sc.identifiable_truth()
+            for m in names:
+                t0 = time.perf_counter()
+                try:
+                    if m in PROTOCOL_METHODS:
+                        res = calibrate(tr.samples, K_nav, K_ins, sc.target, method=m)
+                    else:
+                        res = calibrate_joint(tr.samples, K_nav, K_ins, sc.target, mounting=NESTED[m])
+                except CalibrationError:
+                    rec[m]["failed"] += 1
+                    continue
+                finally:
+                    rec[m]["seconds"] += time.perf_counter() - t0
+                rec[m]["rot_deg"].append(math.degrees(res.model.G_T_N.angle_to(ident.G_T_N)))
+                rec[m]["trans_mm"].append(1000.0 * float(np.linalg.norm(res.model.G_T_N.t - ident.G_T_N.t)))
+                rec[m]["point_deg"].append(tr.pointing_error_deg(res.model))
+                if m == "auto":
+                    chosen[res.selection["chosen"]] = chosen.get(res.selection["chosen"], 0) + 1
+                    sig_pred.append(res.uncertainty["predicted_mean_pointing_error_deg"])
+        K_nav, K_ins = _rig_cameras(rig)
+        out["rigs"][rig] = {
+            "cameras": {"nav": [K_nav.width, K_nav.height, round(K_nav.fx, 2)],
+                        "ins": [K_ins.width, K_ins.height, round(K_ins.fx, 1)]},
+            "methods": {m: {"rot_deg": _stats(r["rot_deg"])["median"], "trans_mm": _stats(r["trans_mm"])["median"],
+                            "point_deg": _stats(r["point_deg"])["median"],
+                            "point_p95_deg": _stats(r["point_deg"])["p95"], "failed_trials": r["failed"],
+                            "ms_per_solve": 1000.0 * r["seconds"] / max(trials, 1)} for m, r in rec.items()},
+            "auto_chosen": chosen,
+            "auto_predicted_mean_pointing_deg_median": _stats(sig_pred)["median"],
+        }
+        meth = out["rigs"][rig]["methods"]
+        best = min((meth[n]["point_deg"], n) for n in NESTED if meth[n]["point_deg"] is not None)
+        a = meth["auto"]["point_deg"]
+        out["goals"][f"{rig}/auto_vs_best_nested"] = {"best": best[1], "ratio": None if a is None else a / best[0]}
+        out["goals"][f"{rig}/auto_within_10pct_of_best_nested"] = bool(a is not None and
+                                                                       a <= PROTOCOL_GOAL_RATIO * best[0])
+    return out
+
+
+def format_protocol(out: dict) -> str:
+    rigs = list(out["rigs"])
+    head = f"{'method':16s}" + "".join(f" | {rig + ' rig':^30s}" for rig in rigs)
+    lines = [f"Fixed protocol (issue 18): {out['trials']} trials, {out['protocol']}; medians", head]
+    for rig in rigs:
+        c = out["rigs"][rig]["cameras"]
+        lines.append(f"  {rig}: navigation {c['nav'][0]}x{c['nav'][1]} fx {c['nav'][2]}, inspection "
+                     f"{c['ins'][0]}x{c['ins'][1]} fx {c['ins'][2]}")
+    lines.append(f"{'':16s}" + "".join(f" | {'rot deg':>8s} {'t mm':>7s} {'point deg':>9s} {'fail':>3s}"
+                                       for _ in rigs))
+    for m in out["rigs"][rigs[0]]["methods"]:
+        row = f"{m:16s}"
+        for rig in rigs:
+            r = out["rigs"][rig]["methods"][m]
+            row += (f" | {_fmt(r['rot_deg']):>8s} {_fmt(r['trans_mm'], 1):>7s} {_fmt(r['point_deg']):>9s} "
+                    f"{r['failed_trials']:>3d}")
+        lines.append(row)
+    for rig in rigs:
+        r = out["rigs"][rig]
+        pred = _fmt(r["auto_predicted_mean_pointing_deg_median"])
+        lines.append(f"  {rig}: auto chose " + ", ".join(f"{k} x{v}" for k, v in r["auto_chosen"].items())
+                     + f"; its predicted mean pointing error (median) {pred} deg")
+    for k, v in out["goals"].items():
+        if isinstance(v, dict):
+            lines.append(f"  {k}: best nested {v['best']}, ratio {_fmt(v['ratio'])}")
+        else:
+            lines.append(f"  {k}: {'met' if v else 'NOT met'}")
+    return "\n".join(lines)
 
 
 def _targets(rng, K_nav: Intrinsics, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -211,10 +287,23 @@ def format_table(out: dict) -> str:
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed.")
 @click.option("--noise-px", default=0.5, show_default=True, type=click.FloatRange(min=0.0),
               help="Corner noise (standard deviation per axis, pixels).")
-def cli(trials: int, seed: int, noise_px: float):
-    """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye) and pointing error."""
+@click.option("--part", type=click.Choice(["all", "accuracy", "protocol"]), default="all", show_default=True,
+              help="accuracy: parts 1-2 (simulation rig); protocol: part 3, the real rig beside the simulation rig.")
+@click.option("--protocol-trials", default=12, show_default=True, type=click.IntRange(min=1),
+              help="Trials per rig in part 3.")
+def cli(trials: int, seed: int, noise_px: float, part: str, protocol_trials: int):
+    """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye), pointing error, and the fixed
+    protocol on the real rig beside the simulation rig."""
     t0 = time.perf_counter()
-    out = run(trials=trials, seed=seed, noise_px=noise_px)
+    out = {"benchmark": "calibration"}
+    if part in ("all", "accuracy"):
+        out = run(trials=trials, seed=seed, noise_px=noise_px)
+        click.echo(format_table(out))
+    if part in ("all", "protocol"):
+        prot = run_protocol(trials=protocol_trials, seed=seed)
+        out["protocol_rigs"] = prot
+        if part == "all":
+            click.echo("")
+        click.echo(format_protocol(prot))
     out["seconds"] = round(time.perf_counter() - t0, 1)
-    click.echo(format_table(out))
     click.echo(json.dumps(out, sort_keys=False))

@@ -11,7 +11,7 @@ row count). The target poses are nuisance parameters: the model's block is the m
 rotation about C's x (roll, the optical axis), y, z (degrees) and the combined offset (mm, in C).
 
 **Pointing** (the focus): the commanded gimbal angles for a grid of points over the navigation view at 1.5-6 m
-(:func:`focus_points`); their Jacobian with respect to the model parameters carries the covariance into pointing
+(:func:`focus_points`: 5 x 4 cells at four depths spread over 1.5-6 m); their Jacobian with respect to the model parameters carries the covariance into pointing
 (``pan cos(tilt)`` and ``tilt``, radians), stated as the RMS pointing sigma over the view.
 
 **Model selection** (:func:`select_mounting`): from the fit with all six mounting terms, every nested model that
@@ -38,19 +38,26 @@ from microinspect.geometry.pointing import solve_pan_tilt
 #: Parameter names of a joint model, in the order of the problem's model block (G_T_N then the 6 mounting terms).
 EXT_TERMS = ("G_T_N rot x", "G_T_N rot y", "G_T_N rot z", "G_T_N t x", "G_T_N t y", "G_T_N t z")
 MOUNT_TERMS = ("mount roll", "mount pitch", "mount yaw", "offset x", "offset y", "offset z")
-#: A mounting term is determined by the samples only when its 1-sigma is below what is known of it without them:
-#: a camera is mounted on a gimbal to within about a degree and a centimetre (radians, metres).
-UNDETERMINED = np.array([math.radians(1.0)] * 3 + [0.01] * 3)
+#: What is known of the mounting without samples (1-sigma, radians and metres): a camera is mounted on a gimbal to
+#: within about a degree and a centimetre. A term is determined by the samples only when its 1-sigma is below it.
+PRIOR_SIGMA = np.array([math.radians(1.0)] * 3 + [0.01] * 3)
+UNDETERMINED = PRIOR_SIGMA
 
 
 def is_angle(name: str) -> bool:
     return "rot" in name or name.startswith("mount")
 
 
-def focus_points(K_nav: Intrinsics, depths=(1.5, 3.0, 6.0), nu: int = 5, nv: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """A grid over the central 80 % of the navigation view, at each of ``depths`` (metres)."""
-    u = np.linspace(0.1, 0.9, nu) * (K_nav.width - 1)
-    v = np.linspace(0.1, 0.9, nv) * (K_nav.height - 1)
+def _mid(lo: float, hi: float, n: int) -> np.ndarray:
+    return lo + (hi - lo) * (np.arange(n) + 0.5) / n
+
+
+def focus_points(K_nav: Intrinsics, depths=tuple(_mid(1.5, 6.0, 4)), nu: int = 5, nv: int = 4
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres of a 5 x 4 grid over the central 80 % of the navigation view, at each of ``depths`` (the
+    centres of four bins of 1.5-6 m): an even sample of where the pipeline points."""
+    u = _mid(0.1, 0.9, nu) * (K_nav.width - 1)
+    v = _mid(0.1, 0.9, nv) * (K_nav.height - 1)
     uv = np.array([(a, b) for a in u for b in v])
     uv = np.concatenate([uv] * len(depths))
     d = np.repeat(np.asarray(depths, dtype=float), nu * nv)
@@ -90,10 +97,19 @@ class Analysis:
     def model_cov(self) -> np.ndarray:
         return self.cov[:self.n_model, :self.n_model]
 
+    def pointing_variance_rad2(self) -> np.ndarray:
+        """(P,) variance of the pointing direction (both axes together) at each focus point."""
+        V = np.einsum("ij,jk,ik->i", self.F, self.model_cov, self.F)
+        P = len(V) // 2
+        return np.maximum(V[:P] + V[P:], 0.0)
+
     def pointing_sigma_rad(self) -> float:
         """RMS over the view of the pointing sigma (both axes together)."""
-        V = self.F @ self.model_cov @ self.F.T
-        return float(math.sqrt(max(np.trace(V), 0.0) / (len(self.F) // 2)))
+        return float(math.sqrt(np.mean(self.pointing_variance_rad2())))
+
+    def predicted_mean_error_rad(self) -> float:
+        """The expected pointing error averaged over the view: ``sqrt(pi v) / 2`` per point (a circular normal)."""
+        return float(np.mean(np.sqrt(math.pi * self.pointing_variance_rad2()) / 2.0))
 
 
 def _weights(r: np.ndarray, loss: str, f: float) -> np.ndarray:
@@ -213,7 +229,13 @@ def worst_undetermined(an: Analysis, free) -> int | None:
     return worst if ratio[worst] > 1.0 else None
 
 
-def select_mounting(an: Analysis, x_mount: np.ndarray, free_ref=(True,) * 6) -> tuple[Candidate, list[Candidate]]:
+def fixed_terms(fixed_cols, col) -> list[int]:
+    inv = {c: i for i, c in col.items()}
+    return [inv[c] for c in fixed_cols]
+
+
+def select_mounting(an: Analysis, x_mount: np.ndarray, free_ref=(True,) * 6, *, prior_floor: bool = True
+                    ) -> tuple[Candidate, list[Candidate]]:
     """Score every nested model of a reference analysis (see the module docstring).
 
     Args:
@@ -255,6 +277,10 @@ def select_mounting(an: Analysis, x_mount: np.ndarray, free_ref=(True,) * 6) -> 
             d = Fo @ (M @ xF)
             cov_d = Fo @ M @ an.cov[np.ix_(fixed, fixed)] @ M.T @ Fo.T
             bias2 = max(0.0, float(d @ d - np.trace(cov_d)) / P)
+            # What is known of the fixed terms without the samples bounds their bias from below: a mounting term
+            # the data put near zero only within its sigma may still be as large as the prior says.
+            Mp = M * PRIOR_SIGMA[fixed_terms(fixed, col)][None, :]
+            bias2 = max(bias2, float(np.sum((Fo @ Mp) ** 2)) / P) if prior_floor else bias2
         else:
             bias2 = 0.0
         cands.append(Candidate(tuple(free), bias2 + var, bias2, var))

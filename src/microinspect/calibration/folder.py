@@ -267,3 +267,50 @@ def _moved(a, b, jump_px: float, jump_fraction: float) -> bool:
     shift = np.linalg.norm(a.image_points[ia] - b.image_points[ib], axis=1)
     size = float(np.ptp(b.image_points, axis=0).max()) if len(b) > 1 else 0.0
     return bool(np.median(shift) > max(jump_px, jump_fraction * size))
+
+
+def check_placements(samples: list[CalibrationSample], *, jump_px: float = 3.0, jump_fraction: float = 0.05
+                     ) -> tuple[list[CalibrationSample], list[tuple[str, str]]]:
+    """Flag samples whose placement id does not fit where the target sits in the navigation image, and split them.
+
+    Within one placement the target must not move in the navigation image (the camera is fixed to the body). The
+    samples of a placement are grouped by where the target sits (the same test as :func:`assign_placements`);
+    the largest group keeps the id, every other group gets a new id, and each of its samples is flagged with the
+    reason. Samples the navigation camera did not see are left as they are.
+
+    Returns:
+        the samples (with new ids where split) and (sample name, reason) for every flagged sample.
+    """
+    by_pl: dict[int, list[int]] = {}
+    for i, s in enumerate(samples):
+        if s.nav is not None and len(s.nav):
+            by_pl.setdefault(s.placement, []).append(i)
+    out, flags = list(samples), []
+    next_id = max((s.placement for s in samples), default=-1) + 1
+    for pl, idx in sorted(by_pl.items()):
+        idx = sorted(idx, key=lambda i: (samples[i].stamp is None, samples[i].stamp or 0.0, i))
+        groups: list[list[int]] = []
+        for i in idx:
+            for g in groups:
+                if not _moved(samples[g[0]].nav, samples[i].nav, jump_px, jump_fraction):
+                    g.append(i)
+                    break
+            else:
+                groups.append([i])
+        if len(groups) < 2:
+            continue
+        groups.sort(key=len, reverse=True)
+        ref = samples[groups[0][0]].nav
+        for g in groups[1:]:
+            for i in g:
+                s = samples[i]
+                common, ia, ib = np.intersect1d(ref.corner_ids, s.nav.corner_ids, return_indices=True)
+                shift = (float(np.median(np.linalg.norm(ref.image_points[ia] - s.nav.image_points[ib], axis=1)))
+                         if len(common) else float("nan"))
+                flags.append((s.name, (
+                    f"inconsistent placement id {pl}: the target sits {shift:.1f} px away in the navigation image "
+                    f"from the other samples of placement {pl} (the navigation camera is fixed to the body, so the "
+                    f"target or the drone moved); treated as placement {next_id}. Give every placement its own id")))
+                out[i] = replace(s, placement=next_id)
+            next_id += 1
+    return out, flags

@@ -24,7 +24,7 @@ Samples not seen by both cameras, or whose corners give no pose, are skipped and
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -43,6 +43,8 @@ from microinspect.geometry.transforms import RigidTransform
 METHODS = ("auto", "paper", "joint", "joint-mounting", "opencv-handeye")
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 MIN_SAMPLES = 3
+#: Below this median gimbal turn within placements, OpenCV's hand-eye is flagged unreliable (see its notes).
+HANDEYE_MIN_TURN_DEG = 10.0
 _MAD_TO_SIGMA = 1.4826  # median absolute deviation of a normal distribution, in standard deviations
 
 
@@ -63,6 +65,12 @@ class CalibrationResult:
         sample_rms_px: per used sample name, {"nav": ..., "ins": ...} RMS reprojection error in pixels.
         skipped: names (a subset of ``rejected``) left out before solving: target not in both images, or no
             pose from its corners. The rest of ``rejected`` are outliers or samples the method cannot use.
+        uncertainty: for the joint methods, the 1-sigma of every estimated parameter (``sigma``, ``units``,
+            ``frames``), the estimated corner noise, the predicted pointing sigma over the navigation view and the
+            terms held fixed (see :mod:`microinspect.calibration.evidence`); None for the others.
+        selection: for "auto", the chosen model, why, every fixed term with its reason, the candidates' scores.
+        flags: (sample name, reason) for samples whose placement id did not fit where the target sits in the
+            navigation image; they were solved as a placement of their own.
     """
 
     model: KinematicModel
@@ -76,6 +84,7 @@ class CalibrationResult:
     skipped: list[str] = field(default_factory=list)
     uncertainty: dict | None = None
     selection: dict | None = None
+    flags: list[tuple[str, str]] = field(default_factory=list)
 
     @property
     def outliers(self) -> list[tuple[str, str]]:
@@ -658,8 +667,9 @@ def _uncertainty(prob: _Problem, x: np.ndarray, kept, mask, loss: str, f_scale_p
                   "C's x/y/z (x: the optical axis); offset: in C",
         "noise_px": {k: round(v, 4) for k, v in an.noise_px.items()},
         "pointing_sigma_deg": round(ps, 5),
-        "pointing_sigma_over": "RMS over a 5x4 grid of the central 80 % of the navigation view at 1.5, 3 and 6 m",
-        "predicted_mean_pointing_error_deg": round(ps * math.sqrt(math.pi) / 2, 5),
+        "pointing_sigma_over": "RMS over a 5x4 grid of the central 80 % of the navigation view at 4 depths "
+                               "spread over 1.5-6 m",
+        "predicted_mean_pointing_error_deg": round(math.degrees(an.predicted_mean_error_rad()), 5),
         "fixed": list(fixed_note or []),
     }
     return unc, an, cp, xc
@@ -782,9 +792,13 @@ def calibrate_auto(
         sig_all = dict(unc_f["sigma"])
         est_all = dict(zip(MOUNTING_TERMS, np.concatenate([np.degrees(xc_f[6:9]), 1000 * xc_f[9:12]])))
         undetermined = []
+        with_offset = []  # offset components fixed because another component is undetermined
         while (i := ev.worst_undetermined(an_f, ref)) is not None:
             undetermined.append(i)
             ref[i] = False
+            if i >= 3:  # the offset is one vector: a part of it fitted takes up the error of the fixed part
+                with_offset += [j for j in range(3, 6) if ref[j]]
+                ref[3:] = [False] * 3
             G_T_N, C_T_Gt, _ = prob_f.transforms(x_f)
             init = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
             prob_f, x_f, _, _ = _joint_solve(kept, [], K_nav, K_ins, mask=ref, initial=init,
@@ -805,7 +819,13 @@ def calibrate_auto(
                 continue
             unit = "deg" if i < 3 else "mm"
             limit = math.degrees(ev.UNDETERMINED[i]) if i < 3 else 1000 * ev.UNDETERMINED[i]
-            if i in undetermined:
+            if i in with_offset:
+                und_off = ", ".join(MOUNTING_TERMS[j] for j in undetermined if j >= 3)
+                why_i = (f"fixed with the undetermined offset components ({und_off}): "
+                         "the offset is one vector, and a part of it fitted would take up the error of the fixed "
+                         f"part (it was {est_all[term]:+.3f} +- {sig_all[term]:.3f} {unit} with all six terms free); "
+                         + _what_determines(i))
+            elif i in undetermined:
                 why_i = (f"cannot be determined by these samples: {est_all[term]:+.3f} +- {sig_all[term]:.3f} "
                          f"{unit} with all six terms free (a 1-sigma above {limit:g} {unit}, what is known of a "
                          "mounting without samples); " + _what_determines(i))
@@ -822,6 +842,7 @@ def calibrate_auto(
         selection.update(
             chosen=best.label(), free_terms=[t for t, f in zip(MOUNTING_TERMS, free) if f], reason=reason,
             fixed=fixed, undetermined=[MOUNTING_TERMS[i] for i in undetermined],
+            fixed_with_offset=[MOUNTING_TERMS[i] for i in with_offset],
             candidates=[{"model": c.label(), "pointing_rmse_deg": round(c.rmse_deg, 5),
                          "bias_deg": round(math.degrees(math.sqrt(c.bias2_rad2)), 5),
                          "sigma_deg": round(math.degrees(math.sqrt(c.var_rad2)), 5)} for c in cands[:8]],
@@ -914,12 +935,20 @@ def calibrate_opencv_handeye(samples, K_nav: Intrinsics, K_ins: Intrinsics, targ
     I_T_Gt = mean_transform(I_T_Gt_all)
     C_T_Gt = RigidTransform(I_R_C).inverse() @ I_T_Gt
     model = KinematicModel(K_nav, K_ins, G_T_N, np.zeros(3), C_T_Gt)
+    turns = [math.degrees(Rotation.from_matrix(a.sample.G_R_Gt.T @ b.sample.G_R_Gt).magnitude())
+             for pl in by_pl.values() for i, a in enumerate(pl) for b in pl[i + 1:]]
     notes = [
         "OpenCV calibrateRobotWorldHandEye per placement (world = target, base = G, gripper = G_t, camera = I); "
         "G_T_N averaged over samples through the navigation camera's target poses; I_T_Gt averaged over placements "
         "and kept as the mounting (C_T_Gt)",
         _NOTE_PAN,
     ]
+    if turns and float(np.median(turns)) < HANDEYE_MIN_TURN_DEG:
+        notes.append(
+            f"the gimbal turns by a median {float(np.median(turns)):.2f} deg between orientations of a placement: "
+            "hand-eye solves AX = XB from those relative motions, and the inspection camera's own target rotation "
+            "(PnP of a marker seen through a narrow lens) is uncertain by about as much, so this baseline is "
+            f"unreliable here; it needs turns of {HANDEYE_MIN_TURN_DEG:g} deg or more (use the default method)")
     return _finish(model, "opencv-handeye", kept, rejected, notes, skipped)
 
 
@@ -983,13 +1012,21 @@ def calibrate(
         InputError: unknown method or bad arguments.
         CalibrationError: when the samples cannot determine what was asked (the message names what to add).
     """
+    if method not in METHODS:
+        raise InputError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    from microinspect.calibration.folder import check_placements
+
+    samples, flags = check_placements(_validate(samples, K_nav, K_ins, target))
     if method == "auto":
-        return calibrate_auto(samples, K_nav, K_ins, target, loss=loss, outlier_mad=outlier_mad, initial=initial)
-    if method == "paper":
-        return calibrate_paper(samples, K_nav, K_ins, target, outlier_mad=outlier_mad)
-    if method in ("joint", "joint-mounting"):
-        return calibrate_joint(samples, K_nav, K_ins, target, mounting=method == "joint-mounting", loss=loss,
-                               outlier_mad=outlier_mad, initial=initial)
-    if method == "opencv-handeye":
-        return calibrate_opencv_handeye(samples, K_nav, K_ins, target)
-    raise InputError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+        res = calibrate_auto(samples, K_nav, K_ins, target, loss=loss, outlier_mad=outlier_mad, initial=initial)
+    elif method == "paper":
+        res = calibrate_paper(samples, K_nav, K_ins, target, outlier_mad=outlier_mad)
+    elif method in ("joint", "joint-mounting"):
+        res = calibrate_joint(samples, K_nav, K_ins, target, mounting=method == "joint-mounting", loss=loss,
+                              outlier_mad=outlier_mad, initial=initial)
+    else:
+        res = calibrate_opencv_handeye(samples, K_nav, K_ins, target)
+    if not flags:
+        return res
+    return replace(res, flags=flags, notes=[*res.notes, f"{len(flags)} sample(s) flagged for an inconsistent "
+                                                        "placement id and solved as a placement of their own"])

@@ -269,6 +269,7 @@ def run_calibration(
         sample_rms_px={n: {k: round(float(v), 4) for k, v in d.items()}
                        for n, d in getattr(result, "sample_rms_px", {}).items()},
         **({"uncertainty": result.uncertainty} if result.uncertainty is not None else {}),
+        **({"flagged": [{"sample": n, "reason": r} for n, r in result.flags]} if result.flags else {}),
         **({"model_selection": result.selection} if result.selection is not None else {}),
     )
     report_files = []
@@ -339,6 +340,9 @@ def summary_lines(tool: ToolResult) -> list[str]:
         lines.append(f"rejected  {name}: {why}")
     for name, why in tool.skipped:
         lines.append(f"skipped   {name}: {why}")
+    for name, why in res.flags:
+        lines.append(f"flagged   {name}: {why}")
+
     for note in res.notes:
         lines.append(f"note      {note}")
     return lines

@@ -53,7 +53,7 @@ import numpy as np
 from microinspect.errors import CalibrationError, InputError
 
 #: The tool's methods, the default first.
-STUDY_METHODS = ("joint-mounting", "joint", "paper", "opencv-handeye")
+STUDY_METHODS = ("auto", "joint-mounting", "joint", "paper", "opencv-handeye")
 
 #: Placement directions (azimuth right-positive, elevation up-positive, degrees) from the navigation camera.
 _DIRECTIONS_DEG = ((0.0, 0.0), (25.0, 10.0), (-25.0, 10.0), (25.0, -10.0), (-25.0, -10.0),
@@ -63,7 +63,7 @@ _DIRECTIONS_DEG = ((0.0, 0.0), (25.0, 10.0), (-25.0, 10.0), (25.0, -10.0), (-25.
 _OFFSETS = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (0.0, 0.0), (0.0, 1.0), (1.0, 0.0),
             (-1.0, 0.0))
 
-#: Verdict bounds for the default method (joint-mounting) on noiseless renders.
+#: Verdict bounds for the default method (auto) on noiseless renders.
 ROT_BOUND_DEG = 0.25
 TRANS_BOUND_MM = 25.0
 POINT_BOUND_DEG = 0.1
@@ -294,7 +294,10 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
                      "nav_rms_px": round(float(tool.result.rms_px["nav"]), 4),
                      "ins_rms_px": round(float(tool.result.rms_px["ins"]), 4),
                      "pointing_err_mean_deg": round(pm, 5), "pointing_err_max_deg": round(px, 5),
-                     "samples_used": len(tool.result.used), "samples_rejected": len(tool.result.rejected)})
+                     "samples_used": len(tool.result.used), "samples_rejected": len(tool.result.rejected),
+                     # what the tool says of itself: the model it chose and its predicted pointing sigma
+                     "model": (tool.result.selection or {}).get("chosen", method),
+                     "pointing_sigma_deg": (tool.result.uncertainty or {}).get("pointing_sigma_deg")})
     verdicts = []
     main = next((r for r in rows if r["method"] == methods[0]), None)
     if main is not None and main.get("rot_err_deg") is not None:
