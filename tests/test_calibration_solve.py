@@ -281,8 +281,8 @@ def test_result_is_usable_for_reports(K_nav, K_ins, G_T_N, rng):
     samples[3] = dataclasses.replace(samples[3], ins=None)
     samples = _corrupt(samples, "p1_o2", 6.0)
     res = calibrate(samples, K_nav, K_ins, target)
-    assert res.method == "auto"  # the default: exact data determine every mounting term
-    assert len(res.selection["free_terms"]) == 6
+    assert res.method == "auto"  # the default: the tilt zero-offset needs the mounting pitch, nothing else
+    assert res.selection["free_terms"] == ["mount pitch"]
     assert res.skipped == [samples[3].name]
     assert [n for n, _ in res.outliers] == ["p1_o2"]
     assert set(res.sample_rms_px) == set(res.used)

@@ -17,10 +17,12 @@ rotation about C's x (roll, the optical axis), y, z (degrees) and the combined o
 **Model selection** (:func:`select_mounting`): from the fit with all six mounting terms, every nested model that
 fixes a subset of them at zero is scored by its estimated mean squared pointing error over the view, the focused
 information criterion (Claeskens and Hjort): with ``d`` the change of the commanded angles when the subset is fixed
-(linearised: the other parameters re-fitted), ``MSE = max(0, |d|^2 - tr Cov(d)) + tr Var(submodel)``. A term is kept
-only when the bias it removes is worth the variance it adds. Before that, terms the samples cannot determine
-(1-sigma above :data:`UNDETERMINED`, what is known of a mounting without any samples) are fixed one at a time,
-the worst first, and the reference re-fitted without them (:func:`worst_undetermined`).
+(linearised: the other parameters re-fitted), ``MSE = max(0, |d|^2 - tr Cov(d), b_prior^2) + tr Var(submodel)``,
+where ``b_prior`` is the pointing bias of the fixed terms at :data:`PRIOR_FLOOR` (only the pitch, which carries the
+gimbal's tilt zero-offset, has one). A term is kept only when the bias it removes is worth the variance it adds.
+Before that, terms the samples cannot determine (1-sigma above :data:`UNDETERMINED`, what is known of a mounting
+without any samples) are fixed one at a time, the worst first, and the reference re-fitted without them
+(:func:`worst_undetermined`).
 """
 
 from __future__ import annotations
@@ -40,8 +42,11 @@ EXT_TERMS = ("G_T_N rot x", "G_T_N rot y", "G_T_N rot z", "G_T_N t x", "G_T_N t 
 MOUNT_TERMS = ("mount roll", "mount pitch", "mount yaw", "offset x", "offset y", "offset z")
 #: What is known of the mounting without samples (1-sigma, radians and metres): a camera is mounted on a gimbal to
 #: within about a degree and a centimetre. A term is determined by the samples only when its 1-sigma is below it.
-PRIOR_SIGMA = np.array([math.radians(1.0)] * 3 + [0.01] * 3)
-UNDETERMINED = PRIOR_SIGMA
+UNDETERMINED = np.array([math.radians(1.0)] * 3 + [0.01] * 3)
+#: The size a fixed term is known to reach whatever the samples say, which floors the bias of fixing it: only the
+#: mounting pitch has one, since it carries the gimbal's tilt zero-offset, which changes by up to 1.3 deg between
+#: power cycles (reference facts). The other terms have no such floor: the samples alone decide.
+PRIOR_FLOOR = np.array([0.0, math.radians(1.3), 0.0, 0.0, 0.0, 0.0])
 
 
 def is_angle(name: str) -> bool:
@@ -277,9 +282,9 @@ def select_mounting(an: Analysis, x_mount: np.ndarray, free_ref=(True,) * 6, *, 
             d = Fo @ (M @ xF)
             cov_d = Fo @ M @ an.cov[np.ix_(fixed, fixed)] @ M.T @ Fo.T
             bias2 = max(0.0, float(d @ d - np.trace(cov_d)) / P)
-            # What is known of the fixed terms without the samples bounds their bias from below: a mounting term
-            # the data put near zero only within its sigma may still be as large as the prior says.
-            Mp = M * PRIOR_SIGMA[fixed_terms(fixed, col)][None, :]
+            # What is known of the fixed terms without the samples bounds their bias from below: the pitch, put
+            # near zero by the data only within its sigma, may still carry a zero-offset as large as the prior says.
+            Mp = M * PRIOR_FLOOR[fixed_terms(fixed, col)][None, :]
             bias2 = max(bias2, float(np.sum((Fo @ Mp) ** 2)) / P) if prior_floor else bias2
         else:
             bias2 = 0.0
