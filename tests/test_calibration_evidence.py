@@ -77,6 +77,11 @@ def test_auto_fixes_and_names_what_the_protocol_cannot_determine():
     term = sel["undetermined"][0]
     assert "cannot be determined by these samples" in reasons[term] and "add placements" in reasons[term]
     assert all("fixed with the undetermined offset" in reasons[t] for t in sel["fixed_with_offset"])
+    # the placement that would determine it, predicted with the model
+    sug = sel["suggestion"]
+    assert set(sug["sigma_now"]) == set(sel["undetermined"])
+    assert all(sug["sigma_with_it"][k] < sug["sigma_now"][k] for k in sug["sigma_now"])
+    assert sug["range_m"] > 3.0  # the 0.185 m marker fits the 720 px, fx 8070 view only beyond about 3 m
     assert "mount pitch" in sel["free_terms"]
 
 

@@ -33,12 +33,12 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from microinspect.calibration.pnp import estimate_pose
-from microinspect.calibration.samples import CalibrationSample
+from microinspect.calibration.samples import CalibrationSample, MarkerObservation
 from microinspect.calibration.targets import CharucoTarget, MarkerTarget
 from microinspect.errors import CalibrationError, InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import I_R_C, KinematicModel, mounting_angles_deg
-from microinspect.geometry.transforms import RigidTransform
+from microinspect.geometry.transforms import RigidTransform, gimbal_rotation
 
 METHODS = ("auto", "paper", "joint", "joint-mounting", "opencv-handeye")
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
@@ -847,6 +847,12 @@ def calibrate_auto(
                          "bias_deg": round(math.degrees(math.sqrt(c.bias2_rad2)), 5),
                          "sigma_deg": round(math.degrees(math.sqrt(c.var_rad2)), 5)} for c in cands[:8]],
         )
+        if undetermined:
+            G_T_N_f, C_T_Gt_f, _ = prob_f.transforms(x_f)
+            sug = suggest_placement(KinematicModel(K_nav, K_ins, G_T_N_f, np.zeros(3), C_T_Gt_f), kept, target,
+                                    sorted(undetermined))
+            if sug is not None:
+                selection["suggestion"] = sug
         if tuple(free) == tuple(ref):
             prob, x = prob_f, x_f
             unc, an = unc_f, an_f
@@ -869,6 +875,12 @@ def calibrate_auto(
     notes.insert(0, f"model chosen by evidence: {selection['chosen']} ({selection['reason']})")
     for f in selection["fixed"]:
         notes.append(f"{f['term']} fixed at 0: {f['reason']}")
+    sug = selection.get("suggestion")
+    if sug is not None:
+        now = ", ".join(f"{k} {v:g} -> {sug['sigma_with_it'][k]:g}" for k, v in sug["sigma_now"].items())
+        notes.append(f"to determine {', '.join(sug['sigma_now'])}: add a placement at the {sug['nav_position']} of "
+                     f"the navigation view, {sug['range_m']:g} m away, with {sug['orientations']} gimbal orientations "
+                     f"(predicted 1-sigma, deg or mm, with all six terms free: {now})")
     if not prob.converged:
         notes.append("the solver stopped at its evaluation limit before converging; check the result's "
                      "reprojection RMS, and the samples for gross errors")
@@ -879,13 +891,14 @@ def _what_determines(i: int) -> str:
     """What kind of sample would determine mounting term ``i``, in words."""
     if i == 0:
         return ("a roll about the optical axis separates from G_T_N only as the gimbal turns: add orientations "
-                "with larger pan and tilt steps at a placement (several degrees, the marker kept in view) and "
-                "placements far apart in the navigation view")
+                "with larger pan and tilt steps at a placement (as far as the marker stays in the inspection view) "
+                "and placements far apart in the navigation view")
     if i in (1, 2):
         return ("separates from G_T_N only as the gimbal turns: add placements near the edges of the navigation "
                 "view (large pan and tilt between placements) and larger steps at each")
     return ("an offset shows as parallax between placements at different ranges and gimbal angles: add "
-            "placements nearer (about 2 m) and farther, and at the edges of the navigation view")
+            "placements nearer (as near as the marker still fits the inspection view) and farther, and at the "
+            "edges of the navigation view (the note 'to determine' names the placement that helps most)")
 
 
 # --- OpenCV's robot-world hand-eye -------------------------------------------------------------------------------
@@ -1030,3 +1043,84 @@ def calibrate(
         return res
     return replace(res, flags=flags, notes=[*res.notes, f"{len(flags)} sample(s) flagged for an inconsistent "
                                                         "placement id and solved as a placement of their own"])
+
+
+# --- what would determine a fixed term ------------------------------------------------------------------------------
+
+def suggest_placement(result_model: KinematicModel, kept, target, terms: list[int], *, orientations: int = 4,
+                      noise_px: float = 0.5, seed: int = 0) -> dict | None:
+    """The one extra placement (marker position in the navigation view and range) that would most lower the
+    1-sigma of the mounting ``terms`` (indices into :data:`MOUNTING_TERMS`), predicted with the model.
+
+    Candidates: a 3 x 3 grid over the central 80 % of the navigation view, each at the nearest range where the
+    marker still fits the inspection view with room to step the gimbal and at 1.6 times that; each placement gets
+    ``orientations`` gimbal orientations around the aim (as the protocol steps them), its corners predicted
+    noise-free with ``result_model``. The information of the existing samples plus the candidate's gives the
+    predicted sigma (``noise_px`` corner noise). Returns None when no candidate fits both views.
+    """
+    from microinspect.calibration import synthetic as syn
+
+    prepared = [p for p in kept]
+    if not prepared or not terms:
+        return None
+    K_nav, K_ins = result_model.K_nav, result_model.K_ins
+    X_M = target.corner_points()
+    extent = float(np.ptp(X_M[:, :2], axis=0).max())
+    d_near = 1.25 * K_ins.fy * extent / (0.8 * K_ins.height)  # the marker at 80 % of the height, 1.25 for its tilt
+    rng = np.random.default_rng(seed)
+
+    def sigma_of(samples_extra):
+        allp = prepared + samples_extra
+        C_T_Gt = RigidTransform(np.eye(3), np.zeros(3))
+        G_T_M = _G_T_M_from_ins(allp, result_model)
+        prob = _Problem(allp, K_nav, K_ins, G_T_N=result_model.G_T_N, C_T_Gt=C_T_Gt, G_T_M=G_T_M,
+                        estimate_extrinsic=True, mounting=True)
+        x = prob.x0()
+        x[6:12] = np.concatenate([Rotation.from_matrix(result_model.C_T_Gt.R).as_rotvec(),
+                                  result_model.combined_offset_C])
+        J = prob.jacobian(x)
+        cov = np.linalg.pinv(J.T @ J, rcond=1e-12) * noise_px ** 2
+        return np.sqrt(np.maximum(np.diag(cov)[6:12], 0.0))
+
+    base = sigma_of([])
+    best = None
+    next_pl = max(p.sample.placement for p in prepared) + 1
+    for fu in (0.2, 0.5, 0.8):
+        for fv in (0.2, 0.5, 0.8):
+            for d in (d_near, 1.6 * d_near):
+                uv = np.array([fu * (K_nav.width - 1), fv * (K_nav.height - 1)])
+                ray = K_nav.rays(uv)
+                p_N = ray / np.linalg.norm(ray) * d
+                N_T_M = syn._target_pose(rng, target, p_N, 0.0, 0.0)
+                orients = syn._orientations(rng, result_model, target, N_T_M, X_M, orientations, len(X_M), 0.45)
+                if orients is None:
+                    continue
+                extra = []
+                for j, (pan, tilt) in enumerate(orients):
+                    R = gimbal_rotation(pan, tilt)
+                    nav = MarkerObservation(K_nav.project(N_T_M @ X_M), X_M, np.arange(len(X_M)))
+                    ins = MarkerObservation(K_ins.project(result_model.I_T_N(R) @ (N_T_M @ X_M)), X_M,
+                                            np.arange(len(X_M)))
+                    s = CalibrationSample(f"candidate_{j}", next_pl, R, nav, ins)
+                    ip = estimate_pose(ins, K_ins, target)
+                    npose = estimate_pose(nav, K_nav, target)
+                    if ip is None or npose is None:
+                        break
+                    extra.append(_Prepared(s, npose, ip))
+                else:
+                    sig = sigma_of(extra)
+                    score = float(np.sum((sig[terms] / base[terms]) ** 2))
+                    if best is None or score < best[0]:
+                        best = (score, fu, fv, d, sig)
+    if best is None:
+        return None
+    _, fu, fv, d, sig = best
+    where = {0.2: ("upper", "left"), 0.5: ("middle", "centre"), 0.8: ("lower", "right")}
+    return {"nav_position": f"{where[fv][0]} {where[fu][1]}".replace("middle centre", "centre"),
+            "nav_fraction_uv": [fu, fv], "range_m": round(d, 2), "orientations": orientations,
+            "sigma_now": {MOUNTING_TERMS[i]: _unit_value(i, base[i]) for i in terms},
+            "sigma_with_it": {MOUNTING_TERMS[i]: _unit_value(i, sig[i]) for i in terms}}
+
+
+def _unit_value(i: int, v: float) -> float:
+    return round(float(math.degrees(v)), 4) if i < 3 else round(float(1000.0 * v), 2)
