@@ -830,9 +830,8 @@ def calibrate_auto(
                          f"{unit} with all six terms free (a 1-sigma above {limit:g} {unit}, what is known of a "
                          "mounting without samples); " + _what_determines(i))
             else:
-                why_i = (f"estimated {ref_est[term]:+.3f} +- {ref_sig[term]:.3f} {unit}: too uncertain to improve "
-                         "pointing (it would add more pointing variance than the bias it removes); "
-                         + _what_determines(i))
+                why_i = (f"estimated {ref_est[term]:+.3f} +- {ref_sig[term]:.3f} {unit}: not worth estimating "
+                         "(it would add more pointing variance than the bias it removes)")
             fixed.append({"term": term, "value": 0.0, "reason": why_i})
         reason = (f"lowest estimated pointing RMSE over the view, {best.rmse_deg:.4f} deg (bias "
                   f"{math.degrees(math.sqrt(best.bias2_rad2)):.4f}, sigma {math.degrees(math.sqrt(best.var_rad2)):.4f})"
@@ -898,7 +897,7 @@ def _what_determines(i: int) -> str:
                 "view (large pan and tilt between placements) and larger steps at each")
     return ("an offset shows as parallax between placements at different ranges and gimbal angles: add "
             "placements nearer (as near as the marker still fits the inspection view) and farther, and at the "
-            "edges of the navigation view (the note 'to determine' names the placement that helps most)")
+            "edges of the navigation view")
 
 
 # --- OpenCV's robot-world hand-eye -------------------------------------------------------------------------------
