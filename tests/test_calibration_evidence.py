@@ -89,15 +89,22 @@ def test_auto_fixes_and_names_what_the_protocol_cannot_determine():
 def test_stated_sigmas_are_honest_over_50_trials():
     """Pooled over the 12 parameters of the full model (correct for the truth), the true errors normalised by the
     stated 1-sigma fall within 1 about 68 % of the time."""
-    z = []
+    z, predicted, true = [], [], []
     for t in range(50):
-        tr = make_trial(np.random.default_rng([18, t]), "real", misread=0, points=1)
+        tr = make_trial(np.random.default_rng([18, t]), "real", misread=0)
         res = _calibrate(tr, "joint-mounting")
         sig = res.uncertainty["sigma"]
         err = parameter_errors(res.model, tr.scenario.identifiable_truth(), sig)
         z.extend(abs(err[k]) / sig[k] for k in sig)
-    frac = float(np.mean(np.asarray(z) <= 1.0))
+        predicted.append(res.uncertainty["predicted_mean_pointing_error_deg"])
+        true.append(tr.pointing_error_deg(res.model))
+    z = np.asarray(z)
+    frac, frac2 = float(np.mean(z <= 1.0)), float(np.mean(z <= 2.0))
+    print(f"within 1 sigma: {100 * frac:.1f} % of {len(z)}, within 2 sigma: {100 * frac2:.1f} %; mean pointing "
+          f"error predicted {np.mean(predicted):.4f} deg, true {np.mean(true):.4f} deg")
     assert 0.63 <= frac <= 0.73, frac
+    # the predicted pointing error, too, is what the trials show (the mean over trials, within 30 %)
+    assert 0.7 <= np.mean(predicted) / np.mean(true) <= 1.3
 
 
 def test_an_inconsistent_placement_id_is_flagged_and_solved_apart():
