@@ -10,9 +10,10 @@ row count). The target poses are nuisance parameters: the model's block is the m
 ``G_T_N`` rotation as a small rotation about G's x, y, z axes (degrees) and translation (mm, in G), the mounting
 rotation about C's x (roll, the optical axis), y, z (degrees) and the combined offset (mm, in C).
 
-**Pointing** (the focus): the commanded gimbal angles for a grid of points over the navigation view at 1.5-6 m
-(:func:`focus_points`: 5 x 4 cells at four depths spread over 1.5-6 m); their Jacobian with respect to the model parameters carries the covariance into pointing
-(``pan cos(tilt)`` and ``tilt``, radians), stated as the RMS pointing sigma over the view.
+**Pointing** (the focus): the commanded gimbal angles for a grid of points over the navigation view
+(:func:`focus_points`: 5 x 4 cells at four depths spread over 1.5-6 m); their Jacobian with respect to the model
+parameters carries the covariance into pointing (``pan cos(tilt)`` and ``tilt``, radians), stated as the RMS
+pointing sigma over the view and as the predicted mean pointing error.
 
 **Model selection** (:func:`select_mounting`): from the fit with all six mounting terms, every nested model that
 fixes a subset of them at zero is scored by its estimated mean squared pointing error over the view, the focused

@@ -781,8 +781,9 @@ def calibrate_auto(
                                                what="joint refinement (auto)", **common)
         free = (False,) * 6
         selection.update(chosen=ev.model_label(free), free_terms=[], reason=why,
-                         fixed=[{"term": t, "reason": "the orientations cannot determine the mounting"}
-                                for t in MOUNTING_TERMS], candidates=[])
+                         fixed=[{"term": t, "value": 0.0, "reason": "the orientations cannot determine the mounting"}
+                                for t in MOUNTING_TERMS], undetermined=list(MOUNTING_TERMS), fixed_with_offset=[],
+                         candidates=[])
         unc, an, _, _ = _uncertainty(prob, x, kept, False, loss, f_scale_px)
     else:
         prob_f, x_f, kept, rejected = _joint_solve(prepared, rejected, K_nav, K_ins, mask=True, initial=initial,
