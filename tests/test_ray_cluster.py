@@ -6,6 +6,10 @@ The test starts a head (``ray start --head``) and a second node (``ray start --a
 node, that node's raylet is killed by its PID (never ``ray stop``, which would stop both nodes): Ray runs the
 task again on the head and the rows are those of the serial executor. Every process the test starts is stopped
 by PID and the temp dirs are removed.
+
+Ray replaces ``--node-ip-address=127.0.0.1`` by the machine's own address when it has one (ray-project/ray#26293),
+so the nodes and the driver run in a network namespace of the test's own (``ip netns``) that has only the loopback
+interface: there Ray keeps 127.0.0.1, and no traffic can reach any other address.
 """
 
 from __future__ import annotations
@@ -105,9 +109,9 @@ def _cmdline(pid: int) -> str:
 class _Node:
     """One ``ray start --block`` process (its children are the node's processes)."""
 
-    def __init__(self, args: list[str], env: dict, log: Path):
+    def __init__(self, args: list[str], env: dict, log: Path, prefix: list[str]):
         self.log = log
-        self.proc = subprocess.Popen([str(RAY_CLI), "start", "--block", *args], env=env, stdout=log.open("wb"),
+        self.proc = subprocess.Popen([*prefix, str(RAY_CLI), "start", "--block", *args], env=env, stdout=log.open("wb"),
                                      stderr=subprocess.STDOUT, start_new_session=True)
         self.pids: set[int] = set()
 
@@ -171,22 +175,29 @@ def cluster():
            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     dirs = [tempfile.mkdtemp(prefix="mi-ray-", dir="/tmp") for _ in range(2)]  # short: Ray's socket paths
     nodes: list[_Node] = []
+    netns = f"mi-ray-{secrets.token_hex(4)}"
+    made = subprocess.run(["ip", "netns", "add", netns], capture_output=True, text=True)
+    assert made.returncode == 0, (f"the cluster test needs a network namespace of its own (root and iproute2: "
+                                  f"apt-get install iproute2): {made.stderr.strip()}")
+    prefix = ["ip", "netns", "exec", netns]
+    subprocess.run([*prefix, "ip", "link", "set", "lo", "up"], check=True)
     try:
         gcs, dash = _free_ports(2)
         head = _Node(["--head", f"--port={gcs}", "--include-dashboard=false", f"--dashboard-port={dash}",
-                      *_node_args(dirs[0])], env, Path(dirs[0]) / "start.log")
+                      *_node_args(dirs[0])], env, Path(dirs[0]) / "start.log", prefix)
         nodes.append(head)
         head.wait_started()
         address = f"127.0.0.1:{gcs}"
-        second = _Node([f"--address={address}", *_node_args(dirs[1])], env, Path(dirs[1]) / "start.log")
+        second = _Node([f"--address={address}", *_node_args(dirs[1])], env, Path(dirs[1]) / "start.log", prefix)
         nodes.append(second)
         second.wait_started()
-        yield address, env, head, second
+        yield address, {**env, "MI_NETNS_PREFIX": " ".join(prefix)}, head, second
     finally:
         for n in reversed(nodes):
             n.stop()
         for d in dirs:
             shutil.rmtree(d, ignore_errors=True)
+        subprocess.run(["ip", "netns", "delete", netns], capture_output=True)
 
 
 def _rows(study_dir: Path) -> dict:
@@ -203,7 +214,8 @@ def _rows(study_dir: Path) -> dict:
 
 def _evaluate(out: Path, env: dict, *extra: str) -> subprocess.CompletedProcess:
     """``microinspect evaluate`` on a tiny noise study (trap, 2 seeds, 1.5 s each), in its own process."""
-    cmd = [sys.executable, "-m", "microinspect.cli.main", "evaluate", "--study", "noise", "--scenes", "trap",
+    prefix = env.get("MI_NETNS_PREFIX", "").split()  # the cluster's network namespace
+    cmd = [*prefix, sys.executable, "-m", "microinspect.cli.main", "evaluate", "--study", "noise", "--scenes", "trap",
            "--seeds", "2", "--sigmas", "0.5", "--feedback", "on", "--max-time", "1.5", "--quiet", "--out", str(out),
            *extra]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150, check=False)
