@@ -1,0 +1,10 @@
+"""The inspection as its users want it: a surface mosaic at inspection resolution with every finding located
+on it, the resolution certified per capture and per surface cell, in one ``report.html`` per run folder.
+
+>>> from microinspect.report import build_report   # build_report("runs/demo") writes runs/demo/report.html
+"""
+
+from microinspect.report.build import ReportResult, attach_report, build_report
+from microinspect.report.folder import CaptureDoc, RunFolder, load_run_folder
+
+__all__ = ["CaptureDoc", "ReportResult", "RunFolder", "attach_report", "build_report", "load_run_folder"]

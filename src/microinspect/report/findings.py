@@ -1,0 +1,138 @@
+"""Findings: every detection located on the surface, the same object seen in several captures counted once.
+
+A detection's box (inspection pixels) goes through its capture's placement to the mosaic and the partition's
+navigation view, and through the window's plane to a metric position in the navigation frame N (metres) and
+a size (the box's larger side on the plane, millimetres). Detections of one label closer than
+``max(merge_mm, half the larger one's size)`` on the surface are one finding; it keeps the highest score and
+the crop of the capture that saw it best (highest score).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from microinspect.report.mosaic import ImageCache, MosaicLayout, PlacedCapture
+from microinspect.report.surface import partition_shift
+
+MERGE_MM = 5.0
+
+
+@dataclass
+class Finding:
+    """One object on the surface.
+
+    Attributes:
+        id: "F001", ...
+        label: the detector's class.
+        score: the best detection score.
+        mosaic_xy: (2,) mosaic pixels.
+        nav_uv: (2,) partition navigation pixels.
+        p_N_m: (3,) metres in the partition's navigation frame N (on the window's plane).
+        size_mm: largest side of the box on the surface, millimetres.
+        views: how many captures saw it.
+        captures: indices (run order) of those captures.
+        best_capture: the index of the capture the crop comes from.
+        bbox_I: (4,) the best box, inspection pixels of that capture.
+        crop: the crop's path, relative to the report folder (set when written).
+    """
+
+    id: str
+    label: str
+    score: float
+    mosaic_xy: np.ndarray
+    nav_uv: np.ndarray
+    p_N_m: np.ndarray
+    size_mm: float
+    views: int
+    captures: list[int]
+    best_capture: int
+    bbox_I: np.ndarray
+    crop: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "label": self.label, "score": round(self.score, 4),
+                "mosaic_xy": [round(float(v), 1) for v in self.mosaic_xy],
+                "nav_uv": [round(float(v), 3) for v in self.nav_uv],
+                "p_N_m": [round(float(v), 4) for v in self.p_N_m], "size_mm": round(self.size_mm, 2),
+                "views": self.views, "captures": self.captures, "best_capture": self.best_capture,
+                "bbox_I": [round(float(v), 1) for v in self.bbox_I], "crop": self.crop, **self.extra}
+
+
+def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndarray) -> np.ndarray:
+    """(N, 3) inspection pixels of a placed capture on the window's plane, in the partition frame N (metres).
+
+    The mosaic position (with the refinement) is taken back to the partition's navigation pixels and that
+    navigation ray is met with the window's plane moved by the tracked shift (the plane was fitted around the
+    capture's own point)."""
+    uv_P = layout.mosaic_to_nav(p.to_mosaic(uv_I))
+    uv_N = uv_P - partition_shift(p.capture)  # the same surface point in the capture's navigation frame
+    d = model.K_nav.rays(uv_N)
+    s = p.plane.intersect(np.zeros(3), d)
+    pts_cap = s[:, None] * d
+    # Back to the partition frame: the ray through the partition pixel, at the range the point has.
+    d_P = model.K_nav.rays(uv_P)
+    return d_P * (np.linalg.norm(pts_cap, axis=1) / np.linalg.norm(d_P, axis=1))[:, None]
+
+
+def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM) -> list[Finding]:
+    """Every detection of the placed captures on the surface, deduplicated (module docstring)."""
+    dets = []
+    for p in layout.placed:
+        for d in p.capture.detections:
+            x0, y0, x1, y1 = d["bbox"]
+            uv = np.array([[(x0 + x1) / 2, (y0 + y1) / 2], [x0, y0], [x1, y0], [x0, y1]], float)
+            P = _surface_points(layout, model, p, uv)
+            if not np.all(np.isfinite(P)):
+                continue
+            size = 1000.0 * max(np.linalg.norm(P[2] - P[1]), np.linalg.norm(P[3] - P[1]))
+            dets.append({"p": p, "det": d, "M": p.to_mosaic(uv[:1])[0], "P": P[0], "size": size})
+    # Greedy clustering by score: the best detection founds a finding; the others within reach join it.
+    order = sorted(range(len(dets)), key=lambda k: -dets[k]["det"]["score"])
+    groups: list[list[int]] = []
+    for k in order:
+        d = dets[k]
+        for g in groups:
+            f = dets[g[0]]
+            reach = max(merge_mm, 0.5 * max(f["size"], d["size"])) / 1000.0
+            if f["det"]["label"] == d["det"]["label"] and np.linalg.norm(f["P"] - d["P"]) <= reach:
+                g.append(k)
+                break
+        else:
+            groups.append([k])
+    out = []
+    for n, g in enumerate(sorted(groups, key=lambda g: (dets[g[0]]["M"][1], dets[g[0]]["M"][0]))):
+        best = dets[g[0]]
+        P = np.mean([dets[k]["P"] for k in g], axis=0)
+        M = np.mean([dets[k]["M"] for k in g], axis=0)
+        out.append(Finding(
+            id=f"F{n + 1:03d}", label=best["det"]["label"], score=float(best["det"]["score"]), mosaic_xy=M,
+            nav_uv=layout.mosaic_to_nav(M[None])[0], p_N_m=P, size_mm=float(best["size"]), views=len(g),
+            captures=sorted({dets[k]["p"].capture.index for k in g}), best_capture=best["p"].capture.index,
+            bbox_I=np.asarray(best["det"]["bbox"], float)))
+    return out
+
+
+def write_crops(findings: list[Finding], layout: MosaicLayout, folder: Path, rel_to: Path,
+                images: ImageCache | None = None, min_side_px: int = 96) -> None:
+    """One PNG per finding (its best capture around the box, with the box drawn); sets ``Finding.crop``."""
+    images = images or ImageCache()
+    folder.mkdir(parents=True, exist_ok=True)
+    by_index = {p.capture.index: p for p in layout.placed}
+    for f in findings:
+        p = by_index[f.best_capture]
+        img = images.get(p.capture.image_path)
+        x0, y0, x1, y1 = f.bbox_I
+        half = max(min_side_px / 2, 1.0 * max(x1 - x0, y1 - y0))
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        a0, b0 = int(max(0, cx - half)), int(max(0, cy - half))
+        a1, b1 = int(min(img.shape[1], cx + half)), int(min(img.shape[0], cy + half))
+        crop = img[b0:b1, a0:a1].copy()
+        cv2.rectangle(crop, (int(x0 - a0), int(y0 - b0)), (int(x1 - a0), int(y1 - b0)), (255, 60, 60), 1)
+        path = folder / f"{f.id}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+        f.crop = path.relative_to(rel_to).as_posix()

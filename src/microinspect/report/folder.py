@@ -1,0 +1,232 @@
+"""Reading a finished run folder: what the report is built from.
+
+A run folder (``microinspect run``, ``run --replay``, ``fly``) holds ``captures/NNNN_wTTT.png`` + ``.json``,
+``calibration.yaml`` (the kinematic model flown), ``summary.json``, ``events.jsonl``, ``overview.png`` and, from
+the simulator, ``traces.json`` (ground truth). The simulator's capture JSON carries the gimbal's reported
+attitude and the zero-offset it was corrected with; a replay's carries the corrected attitude ``G_R_Gt``
+itself. Both are read here into one :class:`CaptureDoc`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from microinspect.errors import InputError
+from microinspect.geometry.kinematics import KinematicModel
+
+#: Run folders written by these microinspect versions can be reported on (the capture JSON fields read here).
+SUPPORTED_VERSIONS = ("0.1",)
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureDoc:
+    """One capture as the run folder recorded it.
+
+    Attributes:
+        index: position in the run (the NNNN of the file name).
+        task: window index.
+        sweep: sweep number.
+        stamp_s: capture time, seconds.
+        window_uv: (4,) window box x0, y0, x1, y1 (half-open) in the partition's navigation pixels.
+        center_uv: (2,) where the tracked window centre was in the capture's navigation frame.
+        depth_m: window depth along the navigation axis, metres.
+        depth_I_m: window range along the inspection axis, metres (NaN: unknown).
+        G_R_Gt: (3, 3) the gimbal attitude the pipeline used (corrected for the zero-offset).
+        registration_ok: True/False when the capture was registered, None when registration was off.
+        registration_reason: why registration gave no measurement (None when it did).
+        residual_px: (2,) measured minus predicted footprint centre, navigation pixels (NaN: none).
+        sharp: the simulator's sharpness verdict (None outside the simulator: taken as sharp).
+        detections: list of dicts with ``bbox`` (x0, y0, x1, y1 inspection pixels), ``score``, ``label``.
+        image_path: the capture's PNG (None when the run kept no images).
+        true_center_uv: (2,) simulator truth: where the true inspection axis met the scene in the capture's nav
+            frame (None outside the simulator).
+        micro_targets_found: simulator truth: indices of the scene's micro-targets in the frame.
+        predicted_center_uv: (2,) the registration's predicted footprint centre, capture nav frame (or None).
+        measured_center_uv: (2,) the registration's measured footprint centre, capture nav frame (None: none).
+    """
+
+    index: int
+    task: int
+    sweep: int
+    stamp_s: float
+    window_uv: np.ndarray
+    center_uv: np.ndarray
+    depth_m: float
+    depth_I_m: float
+    G_R_Gt: np.ndarray
+    registration_ok: bool | None
+    registration_reason: str | None
+    residual_px: np.ndarray
+    sharp: bool | None
+    detections: list
+    image_path: Path | None
+    true_center_uv: np.ndarray | None = None
+    micro_targets_found: list = field(default_factory=list)
+    predicted_center_uv: np.ndarray | None = None
+    measured_center_uv: np.ndarray | None = None
+
+    @property
+    def window_center_uv(self) -> np.ndarray:
+        """(2,) the window centre in partition navigation pixels (OpenCV's pixel-centre convention)."""
+        x0, y0, x1, y1 = self.window_uv
+        return np.array([(x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0])
+
+
+@dataclass(frozen=True, eq=False)
+class RunFolder:
+    """A finished run folder, read.
+
+    Attributes:
+        path: the folder.
+        model: the kinematic model from ``calibration.yaml``.
+        captures: every capture, in run order.
+        summary: ``summary.json`` as a dict.
+        events: ``events.jsonl`` as a list of dicts.
+        traces: ``traces.json`` (simulator ground truth) or None.
+        partition_stamps_s: start time of each partition (from the ``partition`` events); captures after the k-th
+            belong to partition k.
+    """
+
+    path: Path
+    model: KinematicModel
+    captures: list[CaptureDoc]
+    summary: dict
+    events: list[dict]
+    traces: dict | None
+    partition_stamps_s: list[float]
+
+    def partition_of(self, c: CaptureDoc) -> int:
+        """Which partition (0-based) a capture's window belongs to."""
+        k = 0
+        for i, t in enumerate(self.partition_stamps_s):
+            if c.stamp_s + 1e-9 >= t:
+                k = i
+        return k
+
+
+def _vec(v, n: int) -> np.ndarray:
+    if v is None:
+        return np.full(n, np.nan)
+    a = np.asarray([np.nan if x is None else x for x in np.ravel(v)], dtype=float)
+    return a if a.size == n else np.full(n, np.nan)
+
+
+def _float(v) -> float:
+    return math.nan if v is None else float(v)
+
+
+def _attitude(doc: dict, where: str) -> np.ndarray:
+    from microinspect.gimbal.correction import ZeroOffset, corrected_rotation
+
+    if doc.get("G_R_Gt") is not None:
+        return np.asarray(doc["G_R_Gt"], dtype=float).reshape(3, 3)
+    rep = doc.get("reported_G_R_Gt")
+    if rep is None:
+        raise InputError(f"{where}: no gimbal attitude (G_R_Gt or reported_G_R_Gt); the report needs it to place "
+                         "the capture; rerun the inspection with this microinspect version")
+    R = np.asarray(rep, dtype=float).reshape(3, 3)
+    off = doc.get("zero_offset_deg")
+    if off:
+        R = corrected_rotation(R, ZeroOffset.from_deg(off["pan_deg"], off["tilt_deg"]))
+    return R
+
+
+def _window(w, where: str) -> np.ndarray:
+    if isinstance(w, dict) and all(k in w for k in ("x0", "y0", "x1", "y1")):
+        return np.array([w["x0"], w["y0"], w["x1"], w["y1"]], dtype=float)
+    raise InputError(f"{where}: 'window' must hold x0, y0, x1, y1; is this a microinspect run folder?")
+
+
+def read_capture(json_path: Path, index: int) -> CaptureDoc:
+    """One ``captures/NNNN_wTTT.json`` (and its PNG beside it) as a :class:`CaptureDoc`."""
+    where = str(json_path)
+    try:
+        doc = json.loads(json_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{where}: not readable JSON ({e}); the run folder is damaged, rerun the inspection") from None
+    reg = doc.get("registration")
+    if isinstance(reg, dict):
+        ok = bool(reg.get("ok"))
+        residual = _vec(reg.get("residual_px"), 2) if ok else np.full(2, np.nan)
+        reason = reg.get("reason")
+    else:
+        ok, residual, reason = None, np.full(2, np.nan), None
+    pred = _vec(reg.get("predicted_center_uv"), 2) if isinstance(reg, dict) else None
+    meas = _vec(reg.get("measured_center_uv"), 2) if isinstance(reg, dict) and ok else None
+    dets = []
+    for d in doc.get("detections") or []:
+        bbox = _vec(d.get("bbox"), 4)
+        if np.all(np.isfinite(bbox)):
+            dets.append({"bbox": bbox, "score": _float(d.get("score")), "label": str(d.get("label", "target"))})
+    png = json_path.with_suffix(".png")
+    true_c = doc.get("true_center_uv")
+    return CaptureDoc(
+        index=index, task=int(doc.get("task", -1)), sweep=int(doc.get("sweep", 0)), stamp_s=_float(doc.get("stamp_s")),
+        window_uv=_window(doc.get("window"), where), center_uv=_vec(doc.get("center_uv"), 2),
+        depth_m=_float(doc.get("depth_m")), depth_I_m=_float(doc.get("depth_I_m")), G_R_Gt=_attitude(doc, where),
+        registration_ok=ok, registration_reason=reason, residual_px=residual,
+        sharp=None if doc.get("sharp") is None else bool(doc["sharp"]), detections=dets,
+        image_path=png if png.is_file() else None,
+        true_center_uv=None if true_c is None else _vec(true_c, 2),
+        micro_targets_found=list(doc.get("micro_targets_found") or []),
+        predicted_center_uv=pred if pred is not None and np.all(np.isfinite(pred)) else None,
+        measured_center_uv=meas if meas is not None and np.all(np.isfinite(meas)) else None,
+    )
+
+
+def check_version(summary: dict, where: Path) -> None:
+    """Refuse a run folder from a microinspect version whose capture files the report cannot read."""
+    v = summary.get("microinspect_version")
+    if v is None:
+        return  # a replay's or flight's summary need not carry it; the fields are checked as they are read
+    if not any(str(v) == s or str(v).startswith(s + ".") for s in SUPPORTED_VERSIONS):
+        raise InputError(f"{where}: run folder written by microinspect {v}; this report reads folders from "
+                         f"version {', '.join(SUPPORTED_VERSIONS)}.x: rerun the inspection with this version")
+
+
+def load_run_folder(path) -> RunFolder:
+    """Read a finished run folder (see the module docstring).
+
+    Raises:
+        InputError: not a run folder, no captures, a damaged file, or a folder from an unsupported version.
+    """
+    from microinspect.io.calibration_file import load_calibration
+
+    p = Path(path)
+    if not p.is_dir():
+        raise InputError(f"run folder not found: {p}; pass the --out folder of 'microinspect run' or 'fly'")
+    summary = {}
+    if (p / "summary.json").is_file():
+        try:
+            summary = json.loads((p / "summary.json").read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(f"{p / 'summary.json'}: not valid JSON ({e}); rerun the inspection") from None
+    check_version(summary, p)
+    if not (p / "calibration.yaml").is_file():
+        raise InputError(f"{p}: no calibration.yaml; the report needs the kinematic model flown (run folders "
+                         "written by 'microinspect run' or 'fly' keep it)")
+    model, _ = load_calibration(p / "calibration.yaml")
+    files = sorted((p / "captures").glob("*.json")) if (p / "captures").is_dir() else []
+    captures = [read_capture(f, i) for i, f in enumerate(files)]
+    events = []
+    if (p / "events.jsonl").is_file():
+        for line in (p / "events.jsonl").read_text().splitlines():
+            if line.strip():
+                try:
+                    events.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue  # a line cut short by a crash: the rest of the report still holds
+    traces = None
+    if (p / "traces.json").is_file():
+        try:
+            traces = json.loads((p / "traces.json").read_text())
+        except json.JSONDecodeError:
+            traces = None
+    stamps = [float(e.get("t", 0.0)) for e in events if e.get("kind") == "partition"] or [0.0]
+    return RunFolder(path=p, model=model, captures=captures, summary=summary, events=events, traces=traces,
+                     partition_stamps_s=stamps)

@@ -1,0 +1,507 @@
+"""The surface mosaic: every capture placed on the surface, refined against its neighbours, blended into an
+image pyramid of tiles on disk.
+
+Placement (:mod:`microinspect.report.surface`) puts each capture in the partition's navigation frame P from the
+kinematic model, the window's plane and the capture's registration. The mosaic frame is P scaled to inspection
+resolution (``scale`` mosaic pixels per navigation pixel: the median over the captures of the inspection pixels
+a navigation pixel spans) and shifted to the captures' bounding box.
+
+A navigation pixel is some 30 inspection pixels, so the placement alone leaves seams of a few inspection pixels
+(the registration's hundredths of a navigation pixel, the tracker's shift, the plane). The refinement measures
+the shift between every pair of overlapping captures directly at inspection resolution (normalised
+cross-correlation of the two warps over their common rectangle, with a sub-pixel parabola on the peak) and solves
+one least-squares problem for a translation per capture: the pairs tie neighbours together, and each capture's
+placement is a prior with the accuracy of what placed it (registered or not). A capture whose registration
+refused keeps its outline drawn on the mosaic (a seam that shows); one that no pair tied either is flagged.
+
+Rendering is tile by tile: each output tile warps only the captures that cover it, from a small cache of decoded
+images, so memory stays at a few captures plus one tile whatever the surface's size.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from microinspect.report.folder import CaptureDoc, RunFolder
+from microinspect.report.surface import Plane, capture_homography, local_plane, window_points_N
+
+TILE_PX = 512
+#: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
+PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
+PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
+#: Accuracy of a pairwise shift at inspection resolution, mosaic pixels.
+PAIR_SIGMA_PX = 0.3
+#: Search margin of the pairwise match, mosaic pixels (the placement's error is well inside it).
+PAIR_SEARCH_PX = 24
+PAIR_MIN_NCC = 0.6
+#: A pairwise shift farther than this from the joint solution is an outlier, mosaic pixels.
+PAIR_OUTLIER_PX = 2.0
+BACKGROUND_RGB = (38, 38, 38)
+SEAM_REFUSED_RGB = (255, 0, 255)
+SEAM_UNTIED_RGB = (255, 140, 0)
+
+
+@dataclass
+class PlacedCapture:
+    """One capture in the mosaic.
+
+    Attributes:
+        capture: the run folder's record.
+        plane: the window's plane in the capture's navigation frame.
+        P_H_I: (3, 3) inspection pixels -> partition navigation pixels (placement only).
+        M_H_I: (3, 3) inspection pixels -> mosaic pixels (placement, then the refinement's translation).
+        shift_px: (2,) the refinement's translation, mosaic pixels.
+        tied: how many overlapping neighbours the refinement matched it with.
+    """
+
+    capture: CaptureDoc
+    plane: Plane
+    P_H_I: np.ndarray
+    M_H_I: np.ndarray
+    shift_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    tied: int = 0
+
+    @property
+    def refused(self) -> bool:
+        return self.capture.registration_ok is False
+
+    def corners_M(self, w: int, h: int) -> np.ndarray:
+        """(4, 2) the capture's corners in mosaic pixels (top-left, top-right, bottom-right, bottom-left)."""
+        c = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
+        return cv2.perspectiveTransform(c[None], self.M_H_I)[0]
+
+    def to_mosaic(self, uv_I) -> np.ndarray:
+        """Inspection pixels (N, 2) of this capture to mosaic pixels (N, 2)."""
+        return cv2.perspectiveTransform(np.asarray(uv_I, float).reshape(1, -1, 2), self.M_H_I)[0]
+
+
+@dataclass
+class MosaicLayout:
+    """Where every capture lies in the mosaic.
+
+    Attributes:
+        scale: mosaic pixels per partition navigation pixel.
+        origin_uv: (2,) the partition navigation pixel at mosaic pixel (0, 0).
+        width, height: mosaic size, pixels.
+        placed: the captures placed (partition 0, with an image and a plane the rays meet).
+        skipped: (capture index, reason) of those left out.
+        pairs: the pairwise matches, (i, j, shift (2,), ncc) with indices into ``placed``.
+    """
+
+    scale: float
+    origin_uv: np.ndarray
+    width: int
+    height: int
+    ins_size: tuple[int, int]
+    placed: list[PlacedCapture]
+    skipped: list[tuple[int, str]]
+    pairs: list[tuple[int, int, np.ndarray, float]] = field(default_factory=list)
+
+    def mosaic_to_nav(self, xy_M) -> np.ndarray:
+        """Mosaic pixels (N, 2) to partition navigation pixels (N, 2)."""
+        return np.asarray(xy_M, float) / self.scale + self.origin_uv
+
+    def nav_to_mosaic(self, uv_P) -> np.ndarray:
+        """Partition navigation pixels (N, 2) to mosaic pixels (N, 2)."""
+        return (np.asarray(uv_P, float) - self.origin_uv) * self.scale
+
+    def centers_M(self) -> np.ndarray:
+        """(K, 2) each placed capture's principal point in mosaic pixels."""
+        w, h = self.ins_size
+        return np.array([p.to_mosaic([[(w - 1) / 2, (h - 1) / 2]])[0] for p in self.placed]).reshape(-1, 2)
+
+
+def _scale_M(scale: float, origin: np.ndarray) -> np.ndarray:
+    return np.array([[scale, 0, -scale * origin[0]], [0, scale, -scale * origin[1]], [0, 0, 1.0]])
+
+
+def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool = True,
+                  images: ImageCache | None = None) -> MosaicLayout:
+    """Place every capture of the run's first partition in one mosaic frame (module docstring)."""
+    model = run.model
+    caps = [c for c in run.captures if run.partition_of(c) == 0]
+    skipped = [(c.index, "a later partition (its windows are in another navigation view)")
+               for c in run.captures if run.partition_of(c) != 0]
+    pts = window_points_N(model, caps)
+    w, h = model.K_ins.width, model.K_ins.height
+    placed: list[PlacedCapture] = []
+    scales = []
+    for c in caps:
+        if c.image_path is None:
+            skipped.append((c.index, "no image kept"))
+            continue
+        if not (c.depth_m > 0) or not np.all(np.isfinite(c.center_uv)):
+            skipped.append((c.index, "no depth"))
+            continue
+        plane = local_plane(model, c, pts)
+        H = capture_homography(model, c, plane, use_registration)
+        if H is None:
+            skipped.append((c.index, "the inspection rays miss the window's plane"))
+            continue
+        # Inspection pixels per navigation pixel at the principal point: sqrt of the inverse Jacobian's det.
+        pp = np.array([(w - 1) / 2, (h - 1) / 2])
+        d = np.array([[pp[0], pp[1]], [pp[0] + 1, pp[1]], [pp[0], pp[1] + 1]], float)
+        m = cv2.perspectiveTransform(d[None], H)[0]
+        J = np.column_stack([m[1] - m[0], m[2] - m[0]])
+        scales.append(1.0 / math.sqrt(abs(np.linalg.det(J))))
+        placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy()))
+    if not placed:
+        return MosaicLayout(1.0, np.zeros(2), 0, 0, (w, h), [], skipped)
+    scale = round(float(np.median(scales)), 2)
+    corners = np.vstack([cv2.perspectiveTransform(
+        np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float), p.P_H_I)[0] for p in placed])
+    margin = 2.0 / scale
+    origin = corners.min(axis=0) - margin
+    size = np.ceil((corners.max(axis=0) + margin - origin) * scale).astype(int)
+    S = _scale_M(scale, origin)
+    for p in placed:
+        p.M_H_I = S @ p.P_H_I
+    layout = MosaicLayout(scale, origin, int(size[0]), int(size[1]), (w, h), placed, skipped)
+    if refine and len(placed) > 1:
+        _refine(layout, images or ImageCache())
+    return layout
+
+
+class ImageCache:
+    """A few decoded captures (RGB uint8), least recently used dropped first: what bounds the memory."""
+
+    def __init__(self, capacity: int = 10):
+        self.capacity = capacity
+        self._d: OrderedDict[Path, np.ndarray] = OrderedDict()
+
+    def get(self, path: Path) -> np.ndarray:
+        if path in self._d:
+            self._d.move_to_end(path)
+            return self._d[path]
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            from microinspect.errors import InputError
+
+            raise InputError(f"{path}: not a readable image; the run folder is damaged, rerun the inspection")
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        self._d[path] = img
+        if len(self._d) > self.capacity:
+            self._d.popitem(last=False)
+        return img
+
+
+def _translate(dx: float, dy: float) -> np.ndarray:
+    return np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]])
+
+
+def _gray_warp(img: np.ndarray, M: np.ndarray, x0: int, y0: int, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    T = _translate(-x0, -y0) @ M
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    out = cv2.warpPerspective(g, T, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+    valid = cv2.warpPerspective(np.ones_like(g), T, (w, h), flags=cv2.INTER_NEAREST,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.5
+    return out, valid
+
+
+def _inner_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
+    """A rectangle (x0, y0, x1, y1) with every pixel valid, shrunk from the valid pixels' bounding box."""
+    ys, xs = np.nonzero(valid)
+    if len(xs) == 0:
+        return None
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    ii = cv2.integral(valid.astype(np.uint8))
+    for _ in range(200):
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        full = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
+        if full == (x1 - x0) * (y1 - y0):
+            return int(x0), int(y0), int(x1), int(y1)
+        # Shrink the side with the most invalid pixels along it.
+        sides = [(~valid[y0:y1, x0]).sum(), (~valid[y0:y1, x1 - 1]).sum(),
+                 (~valid[y0, x0:x1]).sum(), (~valid[y1 - 1, x0:x1]).sum()]
+        k = int(np.argmax(sides))
+        step = max(1, (x1 - x0 if k < 2 else y1 - y0) // 50)
+        if k == 0:
+            x0 += step
+        elif k == 1:
+            x1 -= step
+        elif k == 2:
+            y0 += step
+        else:
+            y1 -= step
+    return None
+
+
+def match_pair(img_i: np.ndarray, M_i: np.ndarray, img_j: np.ndarray, M_j: np.ndarray, ins_size,
+               search_px: int = PAIR_SEARCH_PX, max_side_px: int = 768, block_px: int = 192) -> list:
+    """Point correspondences between two overlapping captures, measured at inspection resolution.
+
+    The common rectangle of the two warps is cut into blocks; each block of j's warp (shrunk by the search margin)
+    is searched for in i's warp by normalised cross-correlation, with a sub-pixel parabola on the peak.
+
+    Returns:
+        a list of (X_j (2,), offset (2,), ncc): the content at mosaic pixel X_j in j's placement lies at
+        X_j + offset in i's placement. Empty where they do not overlap enough or no block is trusted.
+    """
+    w, h = ins_size
+    c = np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float)
+    pi = cv2.perspectiveTransform(c, M_i)[0].astype(np.float32)
+    pj = cv2.perspectiveTransform(c, M_j)[0].astype(np.float32)
+    area, inter = cv2.intersectConvexConvex(pi, pj)
+    if inter is None or area < (2 * search_px + 16) ** 2:
+        return []
+    inter = inter.reshape(-1, 2)
+    lo = np.floor(inter.min(axis=0)).astype(int) - search_px
+    hi = np.ceil(inter.max(axis=0)).astype(int) + search_px
+    ctr = (lo + hi) // 2
+    half = np.minimum((hi - lo) // 2, max_side_px // 2 + search_px)
+    lo, hi = ctr - half, ctr + half
+    W, H = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+    gi, vi = _gray_warp(img_i, M_i, int(lo[0]), int(lo[1]), W, H)
+    gj, vj = _gray_warp(img_j, M_j, int(lo[0]), int(lo[1]), W, H)
+    r = _inner_rect(cv2.erode((vi & vj).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    if r is None:
+        return []
+    x0, y0, x1, y1 = r
+    nbx = max(1, round((x1 - x0) / block_px))
+    nby = max(1, round((y1 - y0) / block_px))
+    xs = np.linspace(x0, x1, nbx + 1).astype(int)
+    ys = np.linspace(y0, y1, nby + 1).astype(int)
+    out = []
+    for by in range(nby):
+        for bx in range(nbx):
+            m = _match_block(gi, vi, gj, xs[bx], ys[by], xs[bx + 1], ys[by + 1], search_px)
+            if m is not None:
+                X, off, q = m
+                out.append((X + lo, off, q))
+    return out
+
+
+def _match_block(gi, vi, gj, x0, y0, x1, y1, sp):
+    tx0, ty0, tx1, ty1 = x0 + sp, y0 + sp, x1 - sp, y1 - sp
+    if tx1 - tx0 < 16 or ty1 - ty0 < 16:
+        return None
+    templ = gj[ty0:ty1, tx0:tx1]
+    if float(templ.std()) < 2.0:
+        return None  # no texture to match
+    srch = gi[y0:y1, x0:x1].copy()
+    srch[~vi[y0:y1, x0:x1]] = float(templ.mean())
+    ncc = cv2.matchTemplate(srch, templ, cv2.TM_CCOEFF_NORMED)
+    _, peak, _, (px, py) = cv2.minMaxLoc(ncc)
+    if peak < PAIR_MIN_NCC or not (0 < px < ncc.shape[1] - 1 and 0 < py < ncc.shape[0] - 1):
+        return None
+    # A second peak as high as the best away from it: a repetitive texture, no trusted shift. (A smooth texture
+    # keeps the correlation high around the peak, so only a separate maximum counts; outliers that pass are
+    # dropped by the least squares' residual test.)
+    sup = ncc.copy()
+    cv2.circle(sup, (px, py), 4, -1.0, -1)
+    if peak - float(sup.max()) < 0.002:
+        return None
+
+    def parabola(a, b, cc):
+        den = a - 2 * b + cc
+        return 0.0 if abs(den) < 1e-12 else 0.5 * (a - cc) / den
+
+    sx = px + parabola(ncc[py, px - 1], ncc[py, px], ncc[py, px + 1])
+    sy = py + parabola(ncc[py - 1, px], ncc[py, px], ncc[py + 1, px])
+    # The template's content, at (tx0, ty0) in j's warp, lies at (x0 + sx, y0 + sy) in i's warp.
+    off = np.array([x0 + sx - tx0, y0 + sy - ty0])
+    centre = np.array([(tx0 + tx1 - 1) / 2.0, (ty0 + ty1 - 1) / 2.0])
+    return centre, off, float(peak)
+
+
+def _refine(layout: MosaicLayout, images: ImageCache) -> None:
+    placed = layout.placed
+    n = len(placed)
+    w, h = layout.ins_size
+    links = []  # (i, j, X_j (2,), offset (2,), ncc)
+    for i in range(n):
+        for j in range(i + 1, n):
+            ci, cj = placed[i].corners_M(w, h), placed[j].corners_M(w, h)
+            if (ci.max(0) < cj.min(0)).any() or (cj.max(0) < ci.min(0)).any():
+                continue
+            for X, off, q in match_pair(images.get(placed[i].capture.image_path), placed[i].M_H_I,
+                                        images.get(placed[j].capture.image_path), placed[j].M_H_I, layout.ins_size):
+                links.append((i, j, X, off, q))
+    centres = layout.centers_M()
+    # Robust: solve, drop the links that disagree with the solution by more than PAIR_OUTLIER_PX, solve again.
+    for _ in range(4):
+        x = _solve(placed, links, centres, layout.scale)
+        res = [np.linalg.norm(_residual(x, centres, lk)) for lk in links]
+        keep = [lk for lk, r in zip(links, res) if r <= PAIR_OUTLIER_PX]
+        if len(keep) == len(links):
+            break
+        links = keep
+    layout.pairs = [(i, j, off, q) for i, j, _, off, q in links]
+    for i, j in {(lk[0], lk[1]) for lk in links}:
+        placed[i].tied += 1
+        placed[j].tied += 1
+    for k, p in enumerate(placed):
+        a, B = x[6 * k:6 * k + 2], x[6 * k + 2:6 * k + 6].reshape(2, 2) / AFFINE_UNIT_PX
+        C = np.eye(3)
+        C[:2, :2] += B
+        C[:2, 2] = a - B @ centres[k]
+        p.shift_px = a
+        p.M_H_I = C @ p.M_H_I
+
+
+#: The affine part of a capture's correction is solved per this many pixels (conditioning), with this prior.
+AFFINE_UNIT_PX = 1000.0
+PRIOR_SIGMA_AFFINE = 30.0  # pixels per AFFINE_UNIT_PX: a 3 % scale or shear, a 1.7 deg rotation
+
+
+def _corr_rows(k: int, X: np.ndarray, c: np.ndarray, n: int, sign: float) -> np.ndarray:
+    """(2, 6n) the correction a + B (X - c) of capture k at mosaic pixel X, as rows of the unknowns."""
+    d = (X - c) / AFFINE_UNIT_PX
+    R = np.zeros((2, 6 * n))
+    R[0, 6 * k] = R[1, 6 * k + 1] = sign
+    R[0, 6 * k + 2:6 * k + 4] = sign * d
+    R[1, 6 * k + 4:6 * k + 6] = sign * d
+    return R
+
+
+def _residual(x, centres, lk) -> np.ndarray:
+    i, j, X, off, _ = lk
+    n = len(centres)
+    return (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) @ x + off
+
+
+def _solve(placed, links, centres, scale: float) -> np.ndarray:
+    """Least squares over each capture's affine correction (a (2,), B (2, 2)): links tie neighbours together,
+    priors keep each near its placement."""
+    n = len(placed)
+    rows, rhs = [], []
+    for k, p in enumerate(placed):
+        sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
+        P = np.zeros((6, 6 * n))
+        P[:, 6 * k:6 * k + 6] = np.eye(6)
+        P[:2] /= sig * scale
+        P[2:] /= PRIOR_SIGMA_AFFINE
+        rows.append(P)
+        rhs.append(np.zeros(6))
+    for i, j, X, off, _ in links:
+        R = (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) / PAIR_SIGMA_PX
+        rows.append(R)
+        rhs.append(-off / PAIR_SIGMA_PX)
+    A = np.vstack(rows)
+    b = np.concatenate(rhs)
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def _feather(w: int, h: int) -> np.ndarray:
+    """(h, w) blending weight: distance to the frame's border, capped, so seams fade over ~64 px."""
+    m = np.zeros((h, w), np.uint8)
+    m[1:-1, 1:-1] = 1
+    d = cv2.distanceTransform(m, cv2.DIST_L2, 3)
+    return np.minimum(d, 64.0).astype(np.float32) / 64.0 + 1e-3
+
+
+@dataclass(frozen=True)
+class Pyramid:
+    """The tiles written: ``levels[k]`` = (width, height, columns, rows, [(col, row), ...]) at 2^-k scale."""
+
+    folder: Path
+    tile_px: int
+    ext: str
+    levels: list[tuple[int, int, int, int, list[tuple[int, int]]]]
+
+    def to_json(self) -> dict:
+        return {"tile": self.tile_px, "ext": self.ext,
+                "levels": [{"width": lw, "height": lh, "cols": c, "rows": r, "tiles": [list(t) for t in ts]}
+                           for lw, lh, c, r, ts in self.levels]}
+
+
+def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None = None, tile_px: int = TILE_PX,
+                   ext: str = "jpg", quality: int = 88) -> Pyramid:
+    """Write the mosaic as tiles ``out_dir/<level>/<col>_<row>.<ext>``; level 0 at full resolution, each next
+    level half the size, up to the one that fits one tile. Tiles no capture covers are not written."""
+    images = images or ImageCache()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = layout.ins_size
+    feather = _feather(w, h)
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext == "jpg" else []
+    boxes = []
+    for p in layout.placed:
+        c = p.corners_M(w, h)
+        boxes.append((c.min(0), c.max(0)))
+    cols, rows = math.ceil(layout.width / tile_px), math.ceil(layout.height / tile_px)
+    levels = []
+    written = []
+    (out / "0").mkdir(exist_ok=True)
+    # Row-major over tiles, captures in run order: neighbouring tiles reuse the cached neighbouring captures.
+    for ty in range(rows):
+        for tx in range(cols):
+            x0, y0 = tx * tile_px, ty * tile_px
+            acc = np.zeros((tile_px, tile_px, 3), np.float32)
+            wsum = np.zeros((tile_px, tile_px), np.float32)
+            hit = False
+            for p, (lo, hi) in zip(layout.placed, boxes):
+                if hi[0] < x0 or hi[1] < y0 or lo[0] >= x0 + tile_px or lo[1] >= y0 + tile_px:
+                    continue
+                T = _translate(-x0, -y0) @ p.M_H_I
+                img = images.get(p.capture.image_path)
+                wi = cv2.warpPerspective(feather, T, (tile_px, tile_px), flags=cv2.INTER_LINEAR)
+                if p.capture.sharp is False:
+                    wi *= 0.05  # a blurred frame only fills what no sharp one covers
+                if not wi.any():
+                    continue
+                im = cv2.warpPerspective(img, T, (tile_px, tile_px), flags=cv2.INTER_LINEAR)
+                acc += im.astype(np.float32) * wi[..., None]
+                wsum += wi
+                hit = True
+            if not hit:
+                continue
+            tile = np.empty((tile_px, tile_px, 3), np.uint8)
+            tile[:] = BACKGROUND_RGB
+            ok = wsum > 1e-6
+            tile[ok] = np.clip(acc[ok] / wsum[ok, None] + 0.5, 0, 255).astype(np.uint8)
+            for p in layout.placed:
+                colour = SEAM_REFUSED_RGB if p.refused else SEAM_UNTIED_RGB if p.tied == 0 else None
+                if colour is not None:
+                    poly = p.corners_M(w, h) - np.array([x0, y0])
+                    cv2.polylines(tile, [np.round(poly * 4).astype(np.int32)], True, colour, 3, cv2.LINE_AA, 2)
+            cv2.imwrite(str(out / "0" / f"{tx}_{ty}.{ext}"), cv2.cvtColor(tile, cv2.COLOR_RGB2BGR), params)
+            written.append((tx, ty))
+    levels.append((layout.width, layout.height, cols, rows, written))
+    k = 0
+    while levels[-1][0] > tile_px or levels[-1][1] > tile_px:
+        lw, lh, pc, pr, have = levels[-1]
+        have = set(have)
+        nw, nh = math.ceil(lw / 2), math.ceil(lh / 2)
+        nc, nr = math.ceil(nw / tile_px), math.ceil(nh / tile_px)
+        (out / str(k + 1)).mkdir(exist_ok=True)
+        got = []
+        for ty in range(nr):
+            for tx in range(nc):
+                kids = [(2 * tx + a, 2 * ty + b) for b in (0, 1) for a in (0, 1) if (2 * tx + a, 2 * ty + b) in have]
+                if not kids:
+                    continue
+                canvas = np.empty((2 * tile_px, 2 * tile_px, 3), np.uint8)
+                canvas[:] = BACKGROUND_RGB[::-1]
+                for cx, cy in kids:
+                    t = cv2.imread(str(out / str(k) / f"{cx}_{cy}.{ext}"), cv2.IMREAD_COLOR)
+                    ox, oy = (cx - 2 * tx) * tile_px, (cy - 2 * ty) * tile_px
+                    canvas[oy:oy + tile_px, ox:ox + tile_px] = t
+                small = cv2.resize(canvas, (tile_px, tile_px), interpolation=cv2.INTER_AREA)
+                cv2.imwrite(str(out / str(k + 1) / f"{tx}_{ty}.{ext}"), small, params)
+                got.append((tx, ty))
+        levels.append((nw, nh, nc, nr, got))
+        k += 1
+    pyr = Pyramid(out, tile_px, ext, levels)
+    (out / "pyramid.json").write_text(json.dumps(pyr.to_json()))
+    return pyr
+
+
+def overview_image(pyr: Pyramid) -> np.ndarray:
+    """The coarsest level as one RGB image (it fits one tile)."""
+    lw, lh, _, _, tiles = pyr.levels[-1]
+    k = len(pyr.levels) - 1
+    img = np.empty((max(lh, 1), max(lw, 1), 3), np.uint8)
+    img[:] = BACKGROUND_RGB
+    if tiles:
+        t = cv2.cvtColor(cv2.imread(str(pyr.folder / str(k) / f"0_0.{pyr.ext}")), cv2.COLOR_BGR2RGB)
+        img[:] = t[:lh, :lw]
+    return img
