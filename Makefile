@@ -18,6 +18,10 @@ $(STAMP): pyproject.toml
 	@ldconfig -p 2>/dev/null | grep -q libOSMesa || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
 		{ apt-get install -y -qq libosmesa6 >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && \
 		apt-get install -y -qq libosmesa6 >/dev/null 2>&1; }; } || echo "note: libosmesa6 not installed (needed only without EGL)"; }
+	@# report.html is tested in headless Chromium (Debian: chromium); the test fails without it.
+	@command -v chromium >/dev/null 2>&1 || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+		{ apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && \
+		apt-get install -y -qq chromium >/dev/null 2>&1; }; } || echo "note: chromium not installed (tests/test_report.py needs it)"; }
 	@touch $(STAMP)
 
 install: $(STAMP)

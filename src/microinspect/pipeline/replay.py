@@ -332,3 +332,6 @@ def write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv
         cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_refinement_inputs(out, ex.model, [ex], method=method)
+    from microinspect.report import attach_report
+
+    attach_report(out)  # report.html: mosaic, findings, resolution (a failure is logged, the folder stays)

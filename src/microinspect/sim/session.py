@@ -675,6 +675,9 @@ def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Trut
         cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(overview_image(ex, truth), cv2.COLOR_RGB2BGR))
     (out / "traces.json").write_text(json.dumps({k: v for k, v in result.traces.items()}, default=_jsonable))
     (out / "summary.json").write_text(json.dumps(result.summary, indent=1, default=_jsonable))
+    from microinspect.report import attach_report
+
+    attach_report(out)  # report.html: mosaic, findings, resolution (a failure is logged, the folder stays)
     return out
 
 

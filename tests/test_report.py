@@ -1,0 +1,109 @@
+"""The run-folder report: mosaic placement, findings, resolution, and report.html rendered in headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from microinspect.errors import InputError
+from microinspect.report import build_report, load_run_folder
+from microinspect.report.mosaic import layout_mosaic
+from microinspect.report.synthetic import write_synthetic_run
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    return write_synthetic_run(tmp_path_factory.mktemp("run"), np.random.default_rng(3))
+
+
+@pytest.fixture(scope="module")
+def built(synthetic):
+    return build_report(synthetic.path, target_mm=12.0)
+
+
+def test_mosaic_places_every_capture_where_it_truly_looks(synthetic):
+    layout = layout_mosaic(load_run_folder(synthetic.path))
+    assert len(layout.placed) == 6
+    err_nav = np.linalg.norm(layout.mosaic_to_nav(layout.centers_M()) - synthetic.centers_uv, axis=1)
+    assert np.max(err_nav * layout.scale) < 0.5  # inspection pixels
+    assert sum(p.tied > 0 for p in layout.placed) >= 4  # the horizontal neighbours matched
+    assert [p.refused for p in layout.placed].count(True) == 1
+
+
+def test_findings_deduplicated_located_and_sized(synthetic, built):
+    doc = json.loads((built.folder / "report.json").read_text())
+    assert built.detections == 2 * len(synthetic.targets_N_m)  # every target seen by two captures
+    assert built.findings == len(synthetic.targets_N_m)
+    for f in doc["findings"]:
+        err_mm = 1000 * np.min(np.linalg.norm(synthetic.targets_N_m - np.array(f["p_N_m"]), axis=1))
+        assert err_mm < 1.0
+        assert f["size_mm"] == pytest.approx(synthetic.target_mm, rel=0.1)
+        assert f["views"] == 2
+        assert (synthetic.path / f["crop"]).is_file()
+
+
+def test_resolution_budget_and_coverage(synthetic, built):
+    doc = json.loads((built.folder / "report.json").read_text())
+    r = doc["resolution"]
+    assert r["budget_mm"] == pytest.approx(2.0)  # 6 px across 12 mm
+    # About 3 m range, 320 px over 12 deg: f = 160 / tan(6 deg) px, GSD = range / f, over cos(incidence).
+    f = 160 / np.tan(np.radians(6.0))
+    for c in doc["captures"]:
+        assert c["gsd_normal_mm"] == pytest.approx(1000 * c["range_m"] / f, rel=1e-6)
+        assert c["gsd_mm"] == pytest.approx(c["gsd_normal_mm"] / np.cos(np.radians(c["incidence_deg"])), rel=1e-6)
+        assert 2.9 < c["range_m"] < 3.6
+    worst = max(c["gsd_mm"] for c in doc["captures"])
+    loose = build_report(synthetic.path, target_mm=6 * worst * 1.01)  # every capture within the budget
+    assert loose.coverage_at_resolution > 0.95
+    tight = build_report(synthetic.path, target_mm=1.5)  # 0.25 mm/px: a 2 mm/px camera certifies nothing
+    assert tight.coverage_at_resolution == 0.0
+    build_report(synthetic.path, target_mm=12.0)
+
+
+def test_old_run_folder_refused_with_its_version(tmp_path):
+    run = write_synthetic_run(tmp_path / "old", np.random.default_rng(1), rows=1, cols=2)
+    s = json.loads((run.path / "summary.json").read_text())
+    s["microinspect_version"] = "0.0.3"
+    (run.path / "summary.json").write_text(json.dumps(s))
+    with pytest.raises(InputError, match="microinspect 0.0.3"):
+        build_report(run.path)
+    assert not (run.path / "report.html").exists()
+
+
+def test_not_a_run_folder(tmp_path):
+    with pytest.raises(InputError, match="run folder not found"):
+        build_report(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no calibration.yaml"):
+        build_report(tmp_path / "empty")
+
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--no-first-run", "--enable-logging=stderr", "--v=0",
+                  "--virtual-time-budget=10000"]
+
+
+def test_report_html_renders_in_headless_chromium(synthetic, built, tmp_path):
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.fail("chromium not found: install it (Debian: apt-get install chromium; 'make install' does)")
+    html = built.html.read_text()
+    assert not re.search(r"\bfetch\(|XMLHttpRequest|https?://", html)  # self-contained, offline
+    proc = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
+                           built.html.as_uri()], capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    body = re.search(r"<body([^>]*)>", proc.stdout)
+    assert body, proc.stdout[:500]
+    attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', body.group(1)))
+    assert int(attrs["tiles-requested"]) >= 1
+    assert attrs["tiles-loaded"] == attrs["tiles-requested"]
+    assert attrs["tiles-failed"] == "0"
+    assert attrs["js-errors"] == "0"
+    console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln]
+    assert not [ln for ln in console if re.search(r"error|uncaught", ln, re.I)], console
+    assert proc.stdout.count('class="mark"') == built.findings  # every finding drawn over the mosaic
