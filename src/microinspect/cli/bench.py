@@ -19,6 +19,7 @@ from microinspect.cli.main import LazyGroup
         "pipeline": ("microinspect.bench.pipeline:cli", "Per-frame cost of the pipeline step (goal < 3 ms)."),
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
         "stereo": ("microinspect.bench.stereo:cli", "Stereo depth vs simulator truth on the target (goal <= 0.25 px)."),
+        "report": ("microinspect.bench.report:cli", "Report mosaic/finding accuracy vs simulator truth, build time."),
     },
 )
 def bench():

@@ -1,0 +1,150 @@
+"""``microinspect bench report``: the report's accuracy against the simulator's truth, and its build time.
+
+For each scene (default: tree, the ``make demo`` run: 39 captures at 12 deg), one simulated inspection is run
+and written; then:
+
+* **mosaic registration error**: each capture's principal point in the mosaic against where the true inspection
+  axis met the scene (the simulator's trace, projected into the partition's navigation view and scaled to mosaic
+  pixels = inspection resolution). Reported for the placement alone (model + plane + registration + tracked
+  shift) and after the pairwise refinement, as the median and 95th percentile; also the error of the relative
+  placement of each pair the refinement tied (what a seam shows). Goal: median <= 1 inspection px.
+* **finding localisation error**: each finding's metric position (partition N) against the nearest true
+  micro-target centre (the scene's, moved into N with the partition's camera pose, recovered from the trace's
+  exact 3D-2D pairs by PnP), for findings within 30 mm of one; findings farther are counted as unmatched.
+* **build time** of the whole report (mosaic, tiles, findings, map, page) for the run folder, timed again after
+  the run so that it is the report alone.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+
+import click
+import cv2
+import numpy as np
+
+GOAL_MOSAIC_PX = 1.0
+MATCH_MM = 30.0
+
+
+@dataclass(frozen=True)
+class ReportBenchRow:
+    scene: str
+    captures: int
+    placed: int
+    mosaic_err_placement_median_px: float
+    mosaic_err_placement_p95_px: float
+    mosaic_err_median_px: float
+    mosaic_err_p95_px: float
+    pair_err_median_px: float
+    pair_err_p95_px: float
+    pairs: int
+    findings: int
+    findings_matched: int
+    targets_present: int
+    targets_located: int
+    loc_err_median_mm: float
+    loc_err_p95_mm: float
+    build_s: float
+
+
+class _Grab:
+    """A recorder that keeps the simulator's scene (ground truth only)."""
+
+    def __init__(self):
+        self.scene = None
+
+    def bind(self, ctx):
+        self.scene = ctx.env.scene
+
+    def __call__(self, step, obs):
+        pass
+
+
+def _N_T_W(traces: dict, K_nav) -> tuple[np.ndarray, np.ndarray]:
+    P = np.array(traces["axis_W"], float)
+    uv = np.array(traces["axis_uv0"], float)
+    ok = np.isfinite(P).all(axis=1) & np.isfinite(uv).all(axis=1) & (np.array(traces["partition"]) == 0)
+    _, rvec, tvec = cv2.solvePnP(P[ok], uv[ok], K_nav.K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()
+
+
+def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
+    from microinspect.report import build_report, load_run_folder
+    from microinspect.report.mosaic import layout_mosaic
+    from microinspect.sim.session import RunSpec, run_inspection
+
+    grab = _Grab()
+    run_inspection(RunSpec(scene=scene, seed=seed), out_dir, record=grab)
+    t0 = time.perf_counter()
+    rep = build_report(out_dir)
+    build_s = time.perf_counter() - t0
+    run = load_run_folder(out_dir)
+    tr = run.traces
+    t = np.array(tr["t"])
+    ax = np.array(tr["axis_uv0"], float)
+
+    def centre_errors(layout):
+        est = layout.centers_M()
+        true = np.array([layout.nav_to_mosaic(ax[np.argmin(abs(t - p.capture.stamp_s))][None])[0]
+                         for p in layout.placed])
+        return est, true, np.linalg.norm(est - true, axis=1)
+
+    _, _, e0 = centre_errors(layout_mosaic(run, refine=False))
+    layout = layout_mosaic(run)
+    est, true, e1 = centre_errors(layout)
+    pairs = sorted({(i, j) for i, j, _, _ in layout.pairs})
+    rel = np.array([np.linalg.norm((est[j] - est[i]) - (true[j] - true[i])) for i, j in pairs])
+    # Findings against the true micro-targets, in the partition's N.
+    R, tv = _N_T_W(tr, run.model.K_nav)
+    targets_N = np.array([R @ m.position_W + tv for m in grab.scene.micro_targets]).reshape(-1, 3)
+    doc = json.loads((rep.folder / "report.json").read_text())
+    errs, located = [], set()
+    for f in doc["findings"]:
+        d = 1000 * np.linalg.norm(targets_N - np.array(f["p_N_m"]), axis=1)
+        k = int(np.argmin(d)) if len(d) else -1
+        if k >= 0 and d[k] <= MATCH_MM:
+            errs.append(d[k])
+            located.add(k)
+    errs = np.array(errs)
+
+    def q(a, p):
+        return round(float(np.percentile(a, p)), 3) if len(a) else float("nan")
+
+    return ReportBenchRow(
+        scene=scene, captures=rep.captures, placed=rep.placed,
+        mosaic_err_placement_median_px=q(e0, 50), mosaic_err_placement_p95_px=q(e0, 95),
+        mosaic_err_median_px=q(e1, 50), mosaic_err_p95_px=q(e1, 95),
+        pair_err_median_px=q(rel, 50), pair_err_p95_px=q(rel, 95), pairs=len(pairs),
+        findings=rep.findings, findings_matched=len(errs), targets_present=len(targets_N),
+        targets_located=len(located), loc_err_median_mm=q(errs, 50), loc_err_p95_mm=q(errs, 95),
+        build_s=round(build_s, 2))
+
+
+@click.command()
+@click.option("--scenes", default="tree", show_default=True, help="Comma-separated scenes (tree, car, trap).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/bench-report", show_default=True,
+              help="Where the run folders go (one per scene).")
+def cli(scenes, seed, out_dir):
+    """Mosaic registration error (inspection px) and finding localisation error (mm) against the simulator's
+    truth, and the time to build the report."""
+    from pathlib import Path
+
+    rows = [bench_scene(s.strip(), Path(out_dir) / s.strip(), seed) for s in scenes.split(",") if s.strip()]
+    hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
+           f"{'refined med/p95':>15} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
+           f"{'targets located':>15} | {'loc err mm med/p95':>18} | {'build s':>7}")
+    click.echo(hdr)
+    click.echo("-" * len(hdr))
+    for r in rows:
+        click.echo(f"{r.scene:6} {r.captures:>4} {r.placed:>6} | "
+                   f"{r.mosaic_err_placement_median_px:>15.2f} / {r.mosaic_err_placement_p95_px:<15.2f} | "
+                   f"{r.mosaic_err_median_px:>6.2f} / {r.mosaic_err_p95_px:<6.2f} | "
+                   f"{r.pair_err_median_px:>5.2f} / {r.pair_err_p95_px:<5.2f} ({r.pairs:>3}) | "
+                   f"{r.findings_matched:>9} / {r.findings:<8} | {r.targets_located:>6} / {r.targets_present:<6} | "
+                   f"{r.loc_err_median_mm:>7.2f} / {r.loc_err_p95_mm:<8.2f} | {r.build_s:>7.2f}")
+    click.echo(f"goal: mosaic error median <= {GOAL_MOSAIC_PX} inspection px at 12 deg")
+    click.echo(json.dumps({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))
