@@ -95,7 +95,7 @@ def test_report_html_renders_in_headless_chromium(synthetic, built, tmp_path):
     html = built.html.read_text()
     assert not re.search(r"\bfetch\(|XMLHttpRequest|https?://", html)  # self-contained, offline
     proc = subprocess.run([exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
-                           built.html.as_uri()], capture_output=True, text=True, timeout=90)
+                           built.html.as_uri()], capture_output=True, text=True, timeout=90, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     body = re.search(r"<body([^>]*)>", proc.stdout)
     assert body, proc.stdout[:500]
@@ -105,5 +105,5 @@ def test_report_html_renders_in_headless_chromium(synthetic, built, tmp_path):
     assert attrs["tiles-failed"] == "0"
     assert attrs["js-errors"] == "0"
     console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln]
-    assert not [ln for ln in console if re.search(r"error|uncaught", ln, re.I)], console
+    assert not [ln for ln in console if re.search(r"error|uncaught", ln, re.IGNORECASE)], console
     assert proc.stdout.count('class="mark"') == built.findings  # every finding drawn over the mosaic

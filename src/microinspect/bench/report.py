@@ -10,7 +10,10 @@ and written; then:
   placement of each pair the refinement tied (what a seam shows). Goal: median <= 1 inspection px.
 * **finding localisation error**: each finding's metric position (partition N) against the nearest true
   micro-target centre (the scene's, moved into N with the partition's camera pose, recovered from the trace's
-  exact 3D-2D pairs by PnP), for findings within 30 mm of one; findings farther are counted as unmatched.
+  exact 3D-2D pairs by PnP), for findings within 30 mm of one; findings farther are counted as unmatched (the
+  detector's false detections). Also split into the part across the navigation ray (on the surface) and along
+  it (the range: the window's navigation depth sets it, and a trunk's curvature within a window biases it).
+* **coverage at resolution** with the scene's default budget (6 px across its smallest micro-target).
 * **build time** of the whole report (mosaic, tiles, findings, map, page) for the run folder, timed again after
   the run so that it is the report alone.
 """
@@ -47,6 +50,10 @@ class ReportBenchRow:
     targets_located: int
     loc_err_median_mm: float
     loc_err_p95_mm: float
+    loc_err_surface_median_mm: float
+    loc_err_range_median_mm: float
+    coverage_at_resolution: float
+    budget_mm: float
     build_s: float
 
 
@@ -101,13 +108,19 @@ def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
     R, tv = _N_T_W(tr, run.model.K_nav)
     targets_N = np.array([R @ m.position_W + tv for m in grab.scene.micro_targets]).reshape(-1, 3)
     doc = json.loads((rep.folder / "report.json").read_text())
-    errs, located = [], set()
+    errs, along, across, located = [], [], [], set()
     for f in doc["findings"]:
-        d = 1000 * np.linalg.norm(targets_N - np.array(f["p_N_m"]), axis=1)
+        p = np.array(f["p_N_m"])
+        d = 1000 * np.linalg.norm(targets_N - p, axis=1)
         k = int(np.argmin(d)) if len(d) else -1
         if k >= 0 and d[k] <= MATCH_MM:
             errs.append(d[k])
             located.add(k)
+            # Split along the navigation ray (the range the window's depth sets) and across it (on the surface).
+            ray = targets_N[k] / np.linalg.norm(targets_N[k])
+            e = 1000 * (p - targets_N[k])
+            along.append(abs(float(e @ ray)))
+            across.append(float(np.linalg.norm(e - (e @ ray) * ray)))
     errs = np.array(errs)
 
     def q(a, p):
@@ -120,6 +133,8 @@ def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
         pair_err_median_px=q(rel, 50), pair_err_p95_px=q(rel, 95), pairs=len(pairs),
         findings=rep.findings, findings_matched=len(errs), targets_present=len(targets_N),
         targets_located=len(located), loc_err_median_mm=q(errs, 50), loc_err_p95_mm=q(errs, 95),
+        loc_err_surface_median_mm=q(np.array(across), 50), loc_err_range_median_mm=q(np.array(along), 50),
+        coverage_at_resolution=round(rep.coverage_at_resolution, 4), budget_mm=round(rep.budget_mm, 4),
         build_s=round(build_s, 2))
 
 
@@ -136,7 +151,8 @@ def cli(scenes, seed, out_dir):
     rows = [bench_scene(s.strip(), Path(out_dir) / s.strip(), seed) for s in scenes.split(",") if s.strip()]
     hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
            f"{'refined med/p95':>15} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
-           f"{'targets located':>15} | {'loc err mm med/p95':>18} | {'build s':>7}")
+           f"{'targets located':>15} | {'loc err mm med/p95':>18} | {'on surface / range':>18} | "
+           f"{'cov@res (budget)':>16} | {'build s':>7}")
     click.echo(hdr)
     click.echo("-" * len(hdr))
     for r in rows:
@@ -145,6 +161,8 @@ def cli(scenes, seed, out_dir):
                    f"{r.mosaic_err_median_px:>6.2f} / {r.mosaic_err_p95_px:<6.2f} | "
                    f"{r.pair_err_median_px:>5.2f} / {r.pair_err_p95_px:<5.2f} ({r.pairs:>3}) | "
                    f"{r.findings_matched:>9} / {r.findings:<8} | {r.targets_located:>6} / {r.targets_present:<6} | "
-                   f"{r.loc_err_median_mm:>7.2f} / {r.loc_err_p95_mm:<8.2f} | {r.build_s:>7.2f}")
+                   f"{r.loc_err_median_mm:>7.2f} / {r.loc_err_p95_mm:<8.2f} | "
+                   f"{r.loc_err_surface_median_mm:>7.2f} / {r.loc_err_range_median_mm:<8.2f} | "
+                   f"{r.coverage_at_resolution:>6.3f} ({r.budget_mm:.2f} mm) | {r.build_s:>7.2f}")
     click.echo(f"goal: mosaic error median <= {GOAL_MOSAIC_PX} inspection px at 12 deg")
     click.echo(json.dumps({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))

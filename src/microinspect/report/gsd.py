@@ -11,6 +11,7 @@ capture covers its centre, and takes the best (smallest) GSD among them.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -20,6 +21,8 @@ import numpy as np
 from microinspect.report.folder import RunFolder
 from microinspect.report.mosaic import MosaicLayout
 from microinspect.report.surface import Sampling, sampling_at
+
+log = logging.getLogger(__name__)
 
 DEFAULT_PX_ACROSS = 6.0
 DEFAULT_TARGET_MM = 1.5  # a whitefly, when the run does not say what it looked for
@@ -38,8 +41,8 @@ def smallest_target_mm(summary: dict) -> tuple[float, str]:
                 if s.micro_targets:
                     t = min(s.micro_targets, key=lambda m: m.size_m)
                     return 1000.0 * t.size_m, f"scene {scene}: smallest micro-target ({t.kind})"
-        except Exception:  # noqa: BLE001 - the simulator is optional for a report; fall back to the default
-            pass
+        except Exception as e:  # noqa: BLE001 - the simulator is optional for a report; fall back to the default
+            log.info("scene %s not built (%s): the default target size is used", scene, e)
     return DEFAULT_TARGET_MM, "default (a 1.5 mm whitefly)"
 
 

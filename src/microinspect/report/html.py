@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 
 _CSS = """
 body{font-family:system-ui,sans-serif;margin:0;color:#222;background:#fafafa}
@@ -144,7 +145,7 @@ def _fmt(v, nd=3) -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
-        if v != v:
+        if math.isnan(v):
             return "-"
         return f"{v:.{nd}f}"
     return _esc(v)
@@ -179,9 +180,9 @@ def render_html(doc: dict) -> str:
             f'<td>{f["mosaic_xy"][0]:.0f}, {f["mosaic_xy"][1]:.0f}</td>'
             f'<td>{f["nav_uv"][0]:.2f}, {f["nav_uv"][1]:.2f}</td>'
             f'<td>{p[0]:+.3f}, {p[1]:+.3f}, {p[2]:.3f}</td><td>{f["views"]}</td><td>{crop}</td></tr>')
-    findings_table = ("<table><tr><th>id</th><th>class</th><th>score</th><th>size (mm)</th><th>mosaic px</th>"
-                      "<th>nav px</th><th>p_N (m)</th><th>views</th><th>crop</th></tr>" + "".join(frows)
-                      + "</table>") if frows else "<p>No detections.</p>"
+    head = ("<table><tr><th>id</th><th>class</th><th>score</th><th>size (mm)</th><th>mosaic px</th>"
+            "<th>nav px</th><th>p_N (m)</th><th>views</th><th>crop</th></tr>")
+    findings_table = (head + "".join(frows) + "</table>") if frows else "<p>No detections.</p>"
     crows = "".join(
         f"<tr><td>{c['index']}</td><td>{c['task']}</td><td>{_fmt(c['gsd_mm'])}</td><td>{_fmt(c['incidence_deg'], 1)}</td>"
         f"<td>{_fmt(c['range_m'], 2)}</td><td>{_esc(c['registration'])}</td><td>{c['tied']}</td>"

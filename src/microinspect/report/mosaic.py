@@ -30,7 +30,12 @@ import cv2
 import numpy as np
 
 from microinspect.report.folder import CaptureDoc, RunFolder
-from microinspect.report.surface import Plane, capture_homography, local_plane, window_points_N
+from microinspect.report.surface import (
+    Plane,
+    capture_homography,
+    local_plane,
+    window_points_N,
+)
 
 TILE_PX = 512
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
@@ -468,7 +473,7 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
     levels.append((layout.width, layout.height, cols, rows, written))
     k = 0
     while levels[-1][0] > tile_px or levels[-1][1] > tile_px:
-        lw, lh, pc, pr, have = levels[-1]
+        lw, lh, _, _, have = levels[-1]
         have = set(have)
         nw, nh = math.ceil(lw / 2), math.ceil(lh / 2)
         nc, nr = math.ceil(nw / tile_px), math.ceil(nh / tile_px)
