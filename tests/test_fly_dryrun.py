@@ -55,6 +55,7 @@ def test_dry_run_sweeps_the_tree_end_to_end_and_leaves_the_gimbal_neutral(tmp_pa
     assert (folder / "angular_errors.csv").is_file() and (folder / "calibration.yaml").is_file()
     assert ins["registered_captures"] > 0 and ins["measured_error_mean_deg"] < 0.2
     assert len((folder / "measurements.jsonl").read_text().splitlines()) == ins["captures"]
+    assert (folder / "report.html").is_file()  # the inspection report, as in every run folder
 
     # Shutdown on the emulator: the last setpoint was neutral, control released (-3 -> nobody), and the
     # simulated gimbal went there.

@@ -154,6 +154,9 @@ def test_replay_reaches_the_same_captures(recorded, tmp_path):
     replay_windows = [(d["window"]["x0"], d["window"]["y0"], d["window"]["x1"], d["window"]["y1"])
                       for d in (json.loads(p.read_text()) for p in caps)]
     assert replay_windows == live_windows
+    # A replay's folder gets the report too: the replay's capture JSON (corrected attitude, no truth) reads.
+    rep = json.loads((tmp_path / "replay" / "report" / "report.json").read_text())
+    assert (tmp_path / "replay" / "report.html").is_file() and rep["mosaic"]["placed"] == len(caps)
 
 
 @pytest.mark.slow

@@ -107,3 +107,24 @@ def test_report_html_renders_in_headless_chromium(synthetic, built, tmp_path):
     console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln]
     assert not [ln for ln in console if re.search(r"error|uncaught", ln, re.IGNORECASE)], console
     assert proc.stdout.count('class="mark"') == built.findings  # every finding drawn over the mosaic
+
+
+def test_compare_two_days_new_gone_persisting_and_a_different_surface_refused(tmp_path):
+    from microinspect.report.compare import compare_runs
+
+    a = write_synthetic_run(tmp_path / "day0", np.random.default_rng(5), rows=2, cols=4)
+    T = a.targets_N_m
+    # Day 1, framed 6 x 3 nav px differently: target 0 moved 2 mm (persists), target 1 gone, one new 5 cm off.
+    day1 = np.vstack([T[0] + [0.002, 0.0, 0.0], T[2:], T[1] + [0.0, 0.05, 0.0]])
+    b = write_synthetic_run(tmp_path / "day1", np.random.default_rng(5), rows=2, cols=4, offset_uv=(6.0, 3.0),
+                            targets_N_m=day1)
+    c = compare_runs(a.path, b.path, tmp_path / "cmp")
+    assert (len(c.persisting), len(c.gone), len(c.new)) == (len(T) - 1, 1, 1)
+    assert max(d for _, _, d in c.persisting) == pytest.approx(2.0, abs=0.5)  # the moved one, in mm
+    assert c.score > 0.9
+    doc = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    assert doc["persisting"] == len(T) - 1 and all((tmp_path / "cmp" / "crops").iterdir())
+    other = write_synthetic_run(tmp_path / "other", np.random.default_rng(99), rows=2, cols=4)
+    with pytest.raises(InputError, match="alignment score"):
+        compare_runs(a.path, other.path, tmp_path / "cmp2")
+    assert not (tmp_path / "cmp2").exists()

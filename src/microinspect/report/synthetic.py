@@ -43,7 +43,8 @@ class SyntheticRun:
 
 def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, cols: int = 3, depth_m: float = 3.0,
                         ins_size: tuple[int, int] = (320, 180), refused: tuple[int, ...] = (1,),
-                        target_mm: float = 12.0, step: float = 0.8) -> SyntheticRun:
+                        target_mm: float = 12.0, step: float = 0.8, offset_uv: tuple[float, float] = (0.0, 0.0),
+                        targets_N_m: np.ndarray | None = None) -> SyntheticRun:
     """Write the synthetic run folder (module docstring) and return its truth.
 
     Args:
@@ -54,6 +55,9 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
         ins_size: inspection image (width, height); 12 deg horizontal field of view.
         refused: capture indices whose registration is written as refused.
         target_mm: the targets' diameter.
+        offset_uv: the window grid moved by this many navigation pixels over the same textured plane (another
+            day's flight that framed the surface differently); the texture stays where it is.
+        targets_N_m: (T, 3) the targets to draw instead of the generated ones (their z is the plane's depth).
     """
     from microinspect.io.calibration_file import file_from_model, save_calibration
 
@@ -70,8 +74,8 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
     centres = [c0 + np.array([c * step * fw, r * step * fh]) for r in range(rows) for c in range(cols)]
     # The texture: metric, 0.5 mm per texel, over the captures' extent plus a margin.
     mm_px = 0.5
-    lo_m = K_nav.backproject(c0 - np.array([fw, fh]), depth_m)[:2]
-    hi_m = K_nav.backproject(centres[-1] + np.array([fw, fh]), depth_m)[:2]
+    lo_m = K_nav.backproject(c0 - np.array([2 * fw, 2 * fh]), depth_m)[:2]
+    hi_m = K_nav.backproject(centres[-1] + np.array([2 * fw, 2 * fh]), depth_m)[:2]
     size = np.ceil((hi_m - lo_m) * 1000 / mm_px).astype(int)
     noise = rng.random((size[1] // 8 + 2, size[0] // 8 + 2)).astype(np.float32)
     tex = cv2.resize(noise, (size[0], size[1]), interpolation=cv2.INTER_CUBIC)
@@ -86,6 +90,10 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
         mid = 0.5 * (centres[k] + centres[k + 1]) + rng.uniform(-0.2, 0.2, 2) * np.array([fw * 0.1, fh])
         targets.append(K_nav.backproject(mid, depth_m))
     targets = np.array(targets).reshape(-1, 3)
+    if targets_N_m is not None:
+        targets = np.asarray(targets_N_m, float).reshape(-1, 3)
+    # Another framing of the same plane: the windows move, the texture and the targets stay.
+    centres = [c + np.asarray(offset_uv, float) for c in centres]
     r_px = target_mm / 2 / mm_px
     for p in targets:
         t = (p[:2] - lo_m) * 1000 / mm_px
