@@ -25,5 +25,6 @@ def report(run_dir, target_mm, px_across):
                f"{r.coverage_at_resolution:.3f} (<= {r.budget_mm:.3f} mm/px), {r.build_s:.1f} s")
     click.echo(json.dumps({"report": str(r.html), "captures": r.captures, "placed": r.placed,
                            "findings": r.findings, "detections": r.detections, "tiles": r.tiles,
-                           "coverage_at_resolution": round(r.coverage_at_resolution, 4),
+                           "coverage_at_resolution": (round(r.coverage_at_resolution, 4)
+                                                      if r.coverage_at_resolution == r.coverage_at_resolution else None),
                            "budget_mm": round(r.budget_mm, 4), "build_s": round(r.build_s, 2)}))

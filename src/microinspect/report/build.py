@@ -129,7 +129,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
                        "coverage_sharp": _num(res.coverage_sharp), "cell_nav_px": res.cell_nav_px,
                        "gsd_median_mm": _num(np.median(gsds)) if gsds else None,
                        "gsd_min_mm": _num(min(gsds)) if gsds else None, "gsd_max_mm": _num(max(gsds)) if gsds else None},
-        "gsd_map": f"{REPORT_DIR}/gsd_map.png",
+        "gsd_map": f"{REPORT_DIR}/gsd_map.png" if (out / "gsd_map.png").is_file() else None,
         "captures": caps, "figures": figures,
     }
     build_s = time.perf_counter() - t0

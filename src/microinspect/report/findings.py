@@ -3,7 +3,8 @@
 A detection's box (inspection pixels) goes through its capture's placement to the mosaic and the partition's
 navigation view, and through the window's plane to a metric position in the navigation frame N (metres) and
 a size (the box's larger side on the plane, millimetres). Detections of one label closer than
-``max(merge_mm, half the larger one's size)`` on the surface are one finding; it keeps the highest score and
+``max(merge_mm, 3/4 of the larger one's size)`` on the surface are one finding (views of one object
+disagree by the placement's error, and a sub-part of an egg cluster is boxed on its own); it keeps the highest score and
 the crop of the capture that saw it best (highest score).
 """
 
@@ -98,7 +99,7 @@ def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM) -> 
         d = dets[k]
         for g in groups:
             f = dets[g[0]]
-            reach = max(merge_mm, 0.5 * max(f["size"], d["size"])) / 1000.0
+            reach = max(merge_mm, 0.75 * max(f["size"], d["size"])) / 1000.0
             if f["det"]["label"] == d["det"]["label"] and np.linalg.norm(f["P"] - d["P"]) <= reach:
                 g.append(k)
                 break

@@ -57,6 +57,7 @@ _JS = r"""
   }
   function fit(){
     var w = viewer.clientWidth, h = viewer.clientHeight;
+    if (!(D.mosaic.width > 0 && D.mosaic.height > 0)){ flag(); return; }
     z = Math.min(w / D.mosaic.width, h / D.mosaic.height) * 0.95;
     ox = (w - D.mosaic.width * z) / 2; oy = (h - D.mosaic.height * z) / 2; draw();
   }
@@ -133,6 +134,9 @@ _JS = r"""
   document.getElementById('zfull').onclick = function(){ zoomAt(viewer.clientWidth / 2, viewer.clientHeight / 2, 1 / z); };
   window.addEventListener('resize', draw);
   fit();
+  // report.html#F003 opens on that finding at inspection resolution.
+  var want = decodeURIComponent(location.hash.slice(1));
+  D.findings.forEach(function(F){ if (F.id === want) show(F); });
 })();
 """
 
@@ -216,7 +220,7 @@ captured sharp at any GSD: {_fmt(r['coverage_sharp'], 3)}. GSD per capture: medi
 (range {_fmt(r['gsd_min_mm'])} to {_fmt(r['gsd_max_mm'])}).</p>
 <p class="legend"><span style="background:#28b446"></span>&le; budget <span style="background:#e6aa1e"></span>&le; 2&times; budget
 <span style="background:#d23228"></span>&gt; 2&times; budget <span style="background:#787878"></span>not captured sharp</p>
-<img src="{_esc(doc['gsd_map'])}" alt="GSD map" style="max-width:100%;image-rendering:pixelated">
+{f'<img src="{_esc(doc["gsd_map"])}" alt="GSD map" style="max-width:100%;image-rendering:pixelated">' if doc.get("gsd_map") else '<p>No surface cells (no windows).</p>'}
 <table><tr><th>capture</th><th>window</th><th>GSD (mm/px)</th><th>incidence (deg)</th><th>range (m)</th>
 <th>registration</th><th>neighbours tied</th><th>refinement shift (px)</th></tr>{crows}</table></section>
 <section><h2>Run</h2><table class="kv">{kv}</table><div class="figs">{figs}</div></section>
