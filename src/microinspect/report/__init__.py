@@ -5,6 +5,8 @@ on it, the resolution certified per capture and per surface cell, in one ``repor
 """
 
 from microinspect.report.build import ReportResult, attach_report, build_report
+from microinspect.report.compare import Comparison, compare_runs
 from microinspect.report.folder import CaptureDoc, RunFolder, load_run_folder
 
-__all__ = ["CaptureDoc", "ReportResult", "RunFolder", "attach_report", "build_report", "load_run_folder"]
+__all__ = ["CaptureDoc", "Comparison", "ReportResult", "RunFolder", "attach_report", "build_report", "compare_runs",
+           "load_run_folder"]

@@ -80,7 +80,7 @@ def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndar
     return d_P * (np.linalg.norm(pts_cap, axis=1) / np.linalg.norm(d_P, axis=1))[:, None]
 
 
-def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM) -> list[Finding]:
+def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, size_share: float = 0.75) -> list[Finding]:
     """Every detection of the placed captures on the surface, deduplicated (module docstring)."""
     dets = []
     for p in layout.placed:
@@ -99,7 +99,7 @@ def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM) -> 
         d = dets[k]
         for g in groups:
             f = dets[g[0]]
-            reach = max(merge_mm, 0.75 * max(f["size"], d["size"])) / 1000.0
+            reach = max(merge_mm, size_share * max(f["size"], d["size"])) / 1000.0
             if f["det"]["label"] == d["det"]["label"] and np.linalg.norm(f["P"] - d["P"]) <= reach:
                 g.append(k)
                 break
