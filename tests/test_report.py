@@ -128,3 +128,25 @@ def test_compare_two_days_new_gone_persisting_and_a_different_surface_refused(tm
     with pytest.raises(InputError, match="alignment score"):
         compare_runs(a.path, other.path, tmp_path / "cmp2")
     assert not (tmp_path / "cmp2").exists()
+
+
+def test_refinement_closes_a_seam_the_registration_left(tmp_path):
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(4), rows=1, cols=4, refused=())
+    # Capture 2's registration off by (0.6, -0.4) navigation px: about 6 inspection px at this scale.
+    p = sorted((run.path / "captures").glob("0002_*.json"))[0]
+    doc = json.loads(p.read_text())
+    doc["registration"]["measured_center_uv"] = (np.array(doc["registration"]["measured_center_uv"])
+                                                 + [0.6, -0.4]).tolist()
+    p.write_text(json.dumps(doc))
+    folder = load_run_folder(run.path)
+
+    def seams(layout):
+        c = layout.mosaic_to_nav(layout.centers_M()) * layout.scale
+        t = run.centers_uv * layout.scale
+        return [float(np.linalg.norm((c[j] - c[i]) - (t[j] - t[i]))) for i, j in ((1, 2), (2, 3))]
+
+    before = seams(layout_mosaic(folder, refine=False))
+    after = layout_mosaic(folder)
+    assert min(before) > 5.0
+    assert max(seams(after)) < 1.0  # one block per narrow overlap: the prior keeps a little of the error
+    assert all(p.tied for p in after.placed)

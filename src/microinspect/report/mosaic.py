@@ -270,6 +270,8 @@ def match_pair(img_i: np.ndarray, M_i: np.ndarray, img_j: np.ndarray, M_j: np.nd
     if r is None:
         return []
     x0, y0, x1, y1 = r
+    # A narrow overlap gets a smaller search margin rather than no match (the template needs 24 px).
+    sp = int(min(search_px, max(6, (min(x1 - x0, y1 - y0) - 24) // 2)))
     nbx = max(1, round((x1 - x0) / block_px))
     nby = max(1, round((y1 - y0) / block_px))
     xs = np.linspace(x0, x1, nbx + 1).astype(int)
@@ -277,7 +279,7 @@ def match_pair(img_i: np.ndarray, M_i: np.ndarray, img_j: np.ndarray, M_j: np.nd
     out = []
     for by in range(nby):
         for bx in range(nbx):
-            m = _match_block(gi, vi, gj, xs[bx], ys[by], xs[bx + 1], ys[by + 1], search_px)
+            m = _match_block(gi, vi, gj, xs[bx], ys[by], xs[bx + 1], ys[by + 1], sp)
             if m is not None:
                 X, off, q = m
                 out.append((X + lo, off, q))
@@ -354,7 +356,7 @@ def _refine(layout: MosaicLayout, images: ImageCache) -> None:
 
 #: The affine part of a capture's correction is solved per this many pixels (conditioning), with this prior.
 AFFINE_UNIT_PX = 1000.0
-PRIOR_SIGMA_AFFINE = 30.0  # pixels per AFFINE_UNIT_PX: a 3 % scale or shear, a 1.7 deg rotation
+PRIOR_SIGMA_AFFINE = 5.0  # pixels per AFFINE_UNIT_PX: a 0.5 % scale or shear, a 0.3 deg rotation
 
 
 def _corr_rows(k: int, X: np.ndarray, c: np.ndarray, n: int, sign: float) -> np.ndarray:
