@@ -150,3 +150,11 @@ def test_refinement_closes_a_seam_the_registration_left(tmp_path):
     assert min(before) > 5.0
     assert max(seams(after)) < 1.0  # one block per narrow overlap: the prior keeps a little of the error
     assert all(p.tied for p in after.placed)
+
+
+def test_a_writer_never_fails_for_its_report(tmp_path, caplog):
+    from microinspect.report import attach_report
+
+    (tmp_path / "run").mkdir()
+    assert attach_report(tmp_path / "run") is None  # no calibration.yaml: logged, not raised
+    assert "report.html not written" in caplog.text and "calibration.yaml" in caplog.text

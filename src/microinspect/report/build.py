@@ -158,12 +158,13 @@ def _jsonable(x):
 
 def attach_report(run_dir) -> ReportResult | None:
     """:func:`build_report` for a run folder writer's last line: a report that cannot be built is logged as a
-    warning naming why, and the run folder stays as written."""
-    from microinspect.errors import MicroInspectError
+    warning naming why, and the run folder stays as written.
 
+    Any exception is caught here on purpose: the writers run inside a flight (``fly`` writes each inspection's
+    folder between sweeps), where a report's failure must never stop the drone's loop or its shutdown."""
     try:
         return build_report(run_dir)
-    except (MicroInspectError, OSError, cv2.error, ValueError) as e:
-        log.warning("report.html not written for %s: %s (build it later with 'microinspect report %s')",
-                    run_dir, e, run_dir)
+    except Exception as e:  # noqa: BLE001 - see the docstring
+        log.warning("report.html not written for %s: %s: %s (build it later with 'microinspect report %s')",
+                    run_dir, type(e).__name__, e, run_dir)
         return None
