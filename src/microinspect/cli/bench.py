@@ -21,6 +21,7 @@ from microinspect.cli.main import LazyGroup
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
         "stereo": ("microinspect.bench.stereo:cli", "Stereo vs simulator truth (<= 0.25 px), real pairs (--data)."),
         "run": ("microinspect.bench.run:cli", "Where a whole simulated run's wall time goes (physics, renders, ...)."),
+        "report": ("microinspect.bench.report:cli", "Report mosaic/finding accuracy vs simulator truth, build time."),
     },
 )
 def bench():
