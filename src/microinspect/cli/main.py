@@ -53,6 +53,7 @@ class LazyGroup(click.Group):
         "evaluate": ("microinspect.cli.evaluate:evaluate", "Evaluation studies: GPS noise, push recovery, pointing."),
         "dataset": ("microinspect.cli.dataset:dataset", "YOLO training data with perfect labels from the simulator."),
         "fly": ("microinspect.cli.fly:fly", "Fly the pipeline on a drone: readiness checks, triggered sweeps (--dry-run: simulator)."),
+        "ros2": ("microinspect.cli.ros2:ros2", "ROS 2 (extra 'ros2'): the pipeline as a node, the simulator on topics."),
         "train": ("microinspect.cli.train:train", "Train the YOLO surface/micro-target models (extra 'train'), export ONNX."),
     },
     context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 110},

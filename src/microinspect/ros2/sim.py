@@ -1,0 +1,374 @@
+"""``microinspect ros2 sim``: the simulator on ROS 2 topics, for the node to run against unchanged.
+
+It publishes what a ZED 2 and an inspection camera driver would (the topic names of
+:mod:`microinspect.ros2.topics`): the navigation colour image (rgb8), its registered depth (32FC1 metres) and
+camera_info, the inspection image and camera_info, all stamped on the simulation clock, which it publishes on
+``/clock`` (run the node with ``use_sim_time``). Its MAVLink endpoint (autopilot, gimbal manager and gimbal on
+one UDP socket, :class:`~microinspect.sim.mavlink_endpoint.SimMavlinkEndpoint`) sends to the node's
+``mavlink.url`` (``udpin:127.0.0.1:14540`` by default, PX4 SITL's onboard port).
+
+**Lockstep.** Simulated time stands still while the node works: after each navigation frame the simulator waits
+for the node's step record (``/microinspect/step``, one JSON object per frame the node handled) before it steps
+the physics on, so the run is the same however slow the machine is, and it scores the run against ground truth
+exactly as ``microinspect run`` does (:mod:`microinspect.sim.session`: captured and footprint coverage, true
+pointing error, micro-targets), from the partitions, windows and captures the step records carry. A frame not
+acknowledged within ``step_timeout_s`` (wall) is counted and the simulation goes on.
+
+``camera_gap`` stops the navigation camera for a stretch of simulated time (the clock, the gimbal and the
+inspection camera go on, in real time), to see the node pause its sweep and resume.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from microinspect import __version__
+from microinspect.errors import InputError, SimError
+from microinspect.ros2 import convert, require_rclpy, use_shm_profile
+from microinspect.ros2 import topics as T
+
+log = logging.getLogger("microinspect.ros2.sim")
+
+
+@dataclass(frozen=True)
+class Ros2SimSpec:
+    """What ``microinspect ros2 sim`` runs.
+
+    Attributes:
+        scene, gps_noise_m, seed, nav_rate_hz, max_time_s: as ``microinspect run``.
+        mavlink_port: the UDP port on 127.0.0.1 the node listens on (its ``mavlink.url`` udpin:127.0.0.1:PORT).
+        calibration_out: where to write the simulator's true calibration for the node (None: not written).
+        summary_out: where to write the scored summary (JSON), None: not written.
+        camera_gap: (start_s, duration_s) of simulated time without navigation frames, or None.
+        wait_timeout_s: wall seconds to wait for the node (gimbal control taken, cameras subscribed).
+        step_timeout_s: wall seconds to wait for the node's step record of a frame (lockstep).
+        stop_when_done: end when the node reports its sweep done (else run to max_time_s).
+    """
+
+    scene: str = "tree"
+    gps_noise_m: float = 0.0
+    seed: int = 0
+    nav_rate_hz: float = 15.0
+    max_time_s: float = 240.0
+    mavlink_port: int = 14540
+    calibration_out: str | None = None
+    summary_out: str | None = None
+    camera_gap: tuple[float, float] | None = None
+    wait_timeout_s: float = 60.0
+    step_timeout_s: float = 30.0
+    stop_when_done: bool = True
+
+    def __post_init__(self):
+        if not 0 < int(self.mavlink_port) < 65536:
+            raise InputError(f"mavlink port: expected 1..65535, got {self.mavlink_port}")
+        if not self.max_time_s > 0:
+            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+        if self.camera_gap is not None:
+            start, dur = self.camera_gap
+            if not (start >= 0 and dur > 0):
+                raise InputError(f"camera gap: expected START:DURATION with START >= 0 and DURATION > 0 seconds, "
+                                 f"got {self.camera_gap}")
+
+
+@dataclass
+class _Scoring:
+    truth: object
+    n_partitions: int = 0
+    sweep_start: float | None = None
+    sweep_end: float | None = None
+    capture_truth: list = field(default_factory=list)
+    captures: list = field(default_factory=list)
+    frames_stepped: int = 0
+    paused_frames: int = 0
+    unacknowledged: int = 0
+    done: bool = False
+
+
+def _window(doc) -> SimpleNamespace | None:
+    if doc is None:
+        return None
+    return SimpleNamespace(x0=doc["x0"], y0=doc["y0"], x1=doc["x1"], y1=doc["y1"], center_uv=tuple(doc["center_uv"]))
+
+
+def _capture(doc) -> SimpleNamespace:
+    dets = [SimpleNamespace(bbox=tuple(d["bbox"]), score=d["score"], label=d["label"]) for d in doc["detections"]]
+    return SimpleNamespace(window=_window(doc["window"]), detections=dets, task=doc["window"]["task"],
+                           est_error_rad=math.radians(doc["est_error_deg"]) if doc["est_error_deg"] is not None
+                           else math.nan)
+
+
+class SimRos:
+    """The simulator's ROS side: publishers, the step-record and status subscriptions."""
+
+    def __init__(self, context):
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import CameraInfo, Image
+        from std_msgs.msg import Header, String
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.node = Node(T.SIM_NODE_NAME, context=context)
+        q = T.sensor_qos()
+        self.pub_clock = self.node.create_publisher(Clock, "/clock", T.reliable_qos(1))
+        self.pub_rgb = self.node.create_publisher(Image, T.NAV_RGB, q)
+        self.pub_depth = self.node.create_publisher(Image, T.NAV_DEPTH, q)
+        self.pub_nav_info = self.node.create_publisher(CameraInfo, T.NAV_INFO, q)
+        self.pub_ins = self.node.create_publisher(Image, T.INS_IMAGE, q)
+        self.pub_ins_info = self.node.create_publisher(CameraInfo, T.INS_INFO, q)
+        self.steps: dict[float, dict] = {}
+        self.node_state: str | None = None
+        self._cv = threading.Condition()
+        self.node.create_subscription(String, T.STEP, self._on_step, T.reliable_qos(50))
+        self.node.create_subscription(DiagnosticArray, T.STATUS, self._on_status, T.reliable_qos(10))
+        self.capture_requested = False
+        self.node.create_subscription(Header, T.CAPTURE_REQUEST, self._on_request, T.reliable_qos(5))
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self._Clock = Clock
+
+    def _on_step(self, msg) -> None:
+        rec = json.loads(msg.data)
+        with self._cv:
+            self.steps[round(float(rec["stamp_s"]), 6)] = rec
+            self._cv.notify_all()
+
+    def _on_request(self, msg) -> None:
+        self.capture_requested = True
+
+    def _on_status(self, msg) -> None:
+        for st in msg.status:
+            for kv in st.values:
+                if kv.key == "state":
+                    self.node_state = kv.value
+
+    def spin(self, timeout_s: float = 0.0) -> None:
+        self.executor.spin_once(timeout_sec=timeout_s)
+
+    def clock(self, t_s: float) -> None:
+        self.pub_clock.publish(self._Clock(clock=convert.s_to_stamp(t_s)))
+
+    def wait_step(self, t_s: float, timeout_s: float, on_request=None) -> dict | None:
+        """Spin until the node's step record for the frame at ``t_s`` comes (None after ``timeout_s`` wall),
+        serving capture requests with ``on_request()`` meanwhile."""
+        key = round(float(t_s), 6)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.capture_requested and on_request is not None:
+                self.capture_requested = False
+                on_request()
+            rec = self.steps.pop(key, None)
+            if rec is not None:
+                # Older records (a late idle acknowledgement) are of no use any more.
+                for k in [k for k in self.steps if k < key]:
+                    del self.steps[k]
+                return rec
+            if time.monotonic() >= deadline:
+                return None
+            self.spin(0.002)
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+
+
+def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
+    """Run the simulator on ROS 2 topics until the node's sweep is done (or ``max_time_s``, Ctrl-C, SIGTERM);
+    returns the scored summary (also written to ``summary_out``).
+
+    Raises:
+        SimError: the node did not appear within ``wait_timeout_s``.
+    """
+    require_rclpy()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+    from microinspect.sim.backend import SimGimbalBackend
+    from microinspect.sim.env import SimConfig, SimEnv
+    from microinspect.sim.mavlink_endpoint import SimMavlinkEndpoint
+    from microinspect.sim.session import RunSpec, _Truth
+
+    say = echo or (lambda s: None)
+    wall0 = time.perf_counter()
+    env = SimEnv(SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
+                                 nav_rate_hz=spec.nav_rate_hz))
+    use_shm_profile()
+    context = rclpy.Context()
+    rclpy.init(args=["microinspect_sim"], context=context, signal_handler_options=SignalHandlerOptions.NO)
+    ros = endpoint = None
+    in_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _terminate) if in_main else None
+    stopped = "done"
+    score = None
+    try:
+        endpoint = SimMavlinkEndpoint(SimGimbalBackend(env), f"udpout:127.0.0.1:{int(spec.mavlink_port)}")
+        obs = endpoint.reset(spec.seed)
+        model = env.true_model()
+        if spec.calibration_out:
+            save_calibration(file_from_model(model, method="simulator truth"), spec.calibration_out, force=True)
+            say(f"calibration written: {spec.calibration_out}")
+        ros = SimRos(context)
+        say(f"waiting for the node: MAVLink udpout:127.0.0.1:{spec.mavlink_port}, cameras on {T.NAV_RGB} ...")
+        _wait_for_node(ros, endpoint, spec)
+        say("node up: gimbal control taken, cameras subscribed; running")
+        score = _Scoring(truth=_Truth(env, RunSpec(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed)))
+        period = 1.0 / spec.nav_rate_hz
+        while env.t_s < spec.max_time_s:
+            t = env.t_s
+            ros.clock(t)
+            if obs.nav is not None:
+                if _in_gap(spec, t):
+                    ros.spin(0.0)
+                    time.sleep(period)  # real time, so that the node sees the clock run without frames
+                else:
+                    _publish_frames(ros, obs.nav, model)
+                    rec = ros.wait_step(obs.nav.stamp_s, spec.step_timeout_s,
+                                        on_request=lambda: _publish_inspection(ros, env, model))
+                    if rec is None and ros.pub_rgb.get_subscription_count() == 0:
+                        stopped = "node gone"
+                        break
+                    if rec is None:
+                        score.unacknowledged += 1
+                        log.warning("no step record for t=%.3f s within %g s", t, spec.step_timeout_s)
+                    elif rec.get("state") != "idle":
+                        _score(score, rec, obs)
+                        if score.done and spec.stop_when_done:
+                            break
+            obs = endpoint.step()
+            if obs.collision:
+                stopped = "collision"
+                break
+        else:
+            stopped = "max_time"
+    except KeyboardInterrupt:
+        stopped = "interrupted"
+    finally:
+        try:
+            if ros is not None and endpoint is not None:
+                _serve_release(ros, endpoint, env)
+        finally:
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
+            if ros is not None:
+                ros.close()
+            if context.ok():
+                rclpy.shutdown(context=context)
+            received = dict(endpoint.counts) if endpoint is not None else {}
+            if endpoint is not None:
+                endpoint.close()
+    summary = _summary(spec, env, score, stopped, time.perf_counter() - wall0, received)
+    env.close()
+    if spec.summary_out:
+        p = Path(spec.summary_out)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _in_gap(spec: Ros2SimSpec, t: float) -> bool:
+    return spec.camera_gap is not None and spec.camera_gap[0] <= t < spec.camera_gap[0] + spec.camera_gap[1]
+
+
+def _wait_for_node(ros: SimRos, endpoint, spec: Ros2SimSpec) -> None:
+    """Serve MAVLink (without moving time) until the node has taken the gimbal, subscribed the cameras and its
+    runner is up."""
+    deadline = time.monotonic() + spec.wait_timeout_s
+    while time.monotonic() < deadline:
+        endpoint.pump()
+        ros.clock(endpoint.now_s())
+        ros.spin(0.01)
+        if (endpoint.primary_control != (0, 0) and ros.pub_rgb.get_subscription_count() > 0
+                and ros.pub_ins.get_subscription_count() > 0 and ros.node_state in ("idle", "running")):
+            return
+    raise SimError(f"no microinspect node within {spec.wait_timeout_s:g} s: start 'microinspect ros2 node' with "
+                   f"mavlink.url udpin:127.0.0.1:{spec.mavlink_port} and use_sim_time:=true (same ROS_DOMAIN_ID)")
+
+
+def _publish_frames(ros: SimRos, nav, model) -> None:
+    t = nav.stamp_s
+    ros.pub_nav_info.publish(convert.camera_info_msg(model.K_nav, t, T.NAV_FRAME))
+    ros.pub_ins_info.publish(convert.camera_info_msg(model.K_ins, t, T.INS_FRAME))
+    ros.pub_depth.publish(convert.image_msg(np.asarray(nav.depth_m, np.float32), "32FC1", t, T.NAV_FRAME))
+    ros.pub_rgb.publish(convert.image_msg(nav.rgb, "rgb8", t, T.NAV_FRAME))
+
+
+def _publish_inspection(ros: SimRos, env, model) -> None:
+    """The triggered inspection camera: a frame exposed now (simulated time stands still in lockstep), as
+    ``microinspect run`` renders one for each capture."""
+    ros.pub_ins.publish(convert.image_msg(env.render_inspection(), "rgb8", env.t_s, T.INS_FRAME))
+
+
+def _score(score: _Scoring, rec: dict, obs) -> None:
+    """The ground truth of one stepped frame, in the order :func:`microinspect.sim.session._drive` keeps."""
+    truth = score.truth
+    score.frames_stepped += 1
+    score.paused_frames += rec.get("state") == "paused"
+    if rec["partitions"] > score.n_partitions:
+        score.n_partitions = rec["partitions"]
+        truth.on_partition(obs.nav.rgb)
+        score.sweep_start = obs.t_s if score.sweep_start is None else score.sweep_start
+    truth.on_frame(obs.t_s, _window(rec.get("window")))
+    if rec.get("capture") is not None:
+        cap = _capture(rec["capture"])
+        score.captures.append(cap)
+        score.capture_truth.append(truth.on_capture(cap))
+    if rec.get("done"):
+        score.done = True
+        score.sweep_end = obs.t_s
+
+
+def _serve_release(ros: SimRos, endpoint, env, timeout_s: float = 3.0) -> None:
+    """Answer the node's neutral setpoint and control release (it waits for the ACK) without moving time."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and endpoint.primary_control != (0, 0):
+        endpoint.pump()
+        ros.clock(env.t_s)
+        ros.spin(0.01)
+
+
+def _deg(x) -> float | None:
+    return None if x is None or not np.isfinite(x) else round(math.degrees(float(x)), 4)
+
+
+def _summary(spec: Ros2SimSpec, env, score: _Scoring | None, stopped: str, wall_s: float, received: dict) -> dict:
+    truth = score.truth if score is not None else None
+    ct = score.capture_truth if score is not None else []
+    true_err = np.array([c.true_error_rad for c in ct], float)
+    finite = true_err[np.isfinite(true_err)]
+    captured = truth.captured if truth is not None else None
+    footprint = truth.footprint if truth is not None else None
+    return {
+        "microinspect_version": __version__, "source": "ros2 sim",
+        "scene": spec.scene, "seed": spec.seed, "gps_noise_m": spec.gps_noise_m, "stopped": stopped,
+        "finished": bool(score and score.done),
+        "captured_coverage": round(captured.fraction, 5) if captured else 0.0,
+        "footprint_coverage": round(footprint.fraction, 5) if footprint else 0.0,
+        "captures": len(ct), "sharp_captures": int(sum(c.sharp for c in ct)),
+        "true_error_mean_deg": _deg(finite.mean()) if finite.size else None,
+        "true_error_max_deg": _deg(finite.max()) if finite.size else None,
+        "micro_targets_present": len(truth.present) if truth else 0,
+        "micro_targets_found": len(truth.found & truth.present) if truth else 0,
+        "sweep_time_s": None if not score or score.sweep_start is None else
+        round((score.sweep_end if score.sweep_end is not None else env.t_s) - score.sweep_start, 3),
+        "frames_stepped": score.frames_stepped if score else 0,
+        "paused_frames": score.paused_frames if score else 0,
+        "unacknowledged_frames": score.unacknowledged if score else 0,
+        "camera_gap": list(spec.camera_gap) if spec.camera_gap else None,
+        "mavlink_received": {k: v for k, v in received.items() if k.isupper()},
+        "sim_time_s": round(env.t_s, 3), "wall_time_s": round(wall_s, 2),
+    }

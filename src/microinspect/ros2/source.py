@@ -1,0 +1,220 @@
+"""The FrameSource of the node: navigation and inspection frames from ROS 2 topics.
+
+Subscription callbacks (the rclpy executor's thread) only keep messages; the run loop's thread converts them.
+Colour and depth are paired by equal stamps (within ``max_sync_skew_s``); only the newest pair is kept, so a
+slow step never builds a queue (newest-frame semantics): a pair replaced before it was taken counts as dropped,
+a colour image whose depth never came (or the reverse) as unpaired, and a pair older than the one already taken
+as stale. A camera is lost when no navigation pair has arrived for ``stale_after_s`` of node time (the simulator's
+clock under ``use_sim_time``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from microinspect.errors import InputError
+from microinspect.geometry.camera import Intrinsics
+from microinspect.pipeline.protocols import InspectionFrame, NavFrame
+from microinspect.ros2 import convert
+
+
+@dataclass
+class SourceStats:
+    """Counters of the topic frame source."""
+
+    nav_pairs: int = 0
+    taken: int = 0
+    dropped: int = 0      # a newer pair replaced one before the run loop took it
+    stale: int = 0        # a pair older than the last one taken
+    unpaired: int = 0     # colour or depth images that found no partner
+    ins_frames: int = 0
+    bad_messages: int = 0
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+class RosFrameSource:
+    """Navigation (colour + registered depth) and inspection frames from topics (the FrameSource Protocol).
+
+    Args:
+        clock: the node's clock in seconds (``use_sim_time``: the simulator's).
+        K_nav, K_ins: the calibration's intrinsics; the camera_info and the frames must agree with them.
+        max_sync_skew_s: the largest stamp difference of a colour/depth pair.
+        stale_after_s: no navigation pair for this long (node time) is a lost camera.
+        capture_timeout_s: wall seconds :meth:`capture_inspection` waits for a frame exposed after the request.
+        on_pair: called with each new pair's stamp in the callback thread (the node acknowledges frames the run
+            loop will not take while it is idle).
+        on_capture_request: called with the request time when a capture is wanted (the node publishes it on
+            /microinspect/capture_request for a triggered camera; a free-running one ignores it).
+    """
+
+    def __init__(self, clock: Callable[[], float], K_nav: Intrinsics, K_ins: Intrinsics, *,
+                 max_sync_skew_s: float = 0.005, stale_after_s: float = 0.5, capture_timeout_s: float = 1.0,
+                 on_pair: Callable[[float], None] | None = None,
+                 on_capture_request: Callable[[float], None] | None = None):
+        self.clock = clock
+        self.K_nav, self.K_ins = K_nav, K_ins
+        self.max_sync_skew_s = float(max_sync_skew_s)
+        self.stale_after_s = float(stale_after_s)
+        self.capture_timeout_s = float(capture_timeout_s)
+        self.on_pair = on_pair
+        self.on_capture_request = on_capture_request
+        self.stats = SourceStats()
+        self.last_reason: str | None = None
+        self.last_exposure_s: float | None = None  # stamp of the inspection frame the last capture took
+        self.errors: deque[str] = deque(maxlen=20)
+        self.roi_holder = None
+        self._lock = threading.Condition()
+        self._rgb: deque = deque(maxlen=8)    # (stamp, msg)
+        self._depth: deque = deque(maxlen=8)
+        self._pair = None                     # (stamp, rgb msg, depth msg), not yet taken
+        self._last_pair_s: float | None = None
+        self._last_taken_s: float | None = None
+        self._ins = None                      # (stamp, msg, compressed)
+        self._seq = 0
+        self._info_checked = {"nav": False, "ins": False}
+        self._closed = False
+
+    # --- callbacks (executor thread) ------------------------------------------------------------------------
+    def on_rgb(self, msg) -> None:
+        self._add(self._rgb, self._depth, msg, colour=True)
+
+    def on_depth(self, msg) -> None:
+        self._add(self._depth, self._rgb, msg, colour=False)
+
+    def _add(self, mine: deque, other: deque, msg, colour: bool) -> None:
+        t = convert.stamp_to_s(msg.header.stamp)
+        with self._lock:
+            match = next((m for s, m in other if abs(s - t) <= self.max_sync_skew_s), None)
+            if match is None:
+                if len(mine) == mine.maxlen:
+                    self.stats.unpaired += 1
+                mine.append((t, msg))
+                return
+            other_kept = [(s, m) for s, m in other if s > t + self.max_sync_skew_s]
+            self.stats.unpaired += len(other) - len(other_kept) - 1
+            other.clear()
+            other.extend(other_kept)
+            mine_kept = [(s, m) for s, m in mine if s > t + self.max_sync_skew_s]
+            self.stats.unpaired += len(mine) - len(mine_kept)
+            mine.clear()
+            mine.extend(mine_kept)
+            if self._last_taken_s is not None and t <= self._last_taken_s:
+                self.stats.stale += 1
+                return
+            if self._pair is not None:
+                self.stats.dropped += 1
+            rgb, depth = (msg, match) if colour else (match, msg)
+            self._pair = (t, rgb, depth)
+            self._last_pair_s = t
+            self.stats.nav_pairs += 1
+            self._lock.notify_all()
+        if self.on_pair is not None:
+            self.on_pair(t)
+
+    def on_ins(self, msg, compressed: bool = False) -> None:
+        with self._lock:
+            self._ins = (convert.stamp_to_s(msg.header.stamp), msg, compressed)
+            self.stats.ins_frames += 1
+            self._lock.notify_all()
+
+    def on_nav_info(self, msg) -> None:
+        self._check_info("nav", msg, self.K_nav)
+
+    def on_ins_info(self, msg) -> None:
+        self._check_info("ins", msg, self.K_ins)
+
+    def _check_info(self, which: str, msg, K: Intrinsics) -> None:
+        if self._info_checked[which]:
+            return
+        self._info_checked[which] = True
+        try:
+            got = convert.intrinsics_of(msg)
+        except InputError as e:
+            self.errors.append(str(e))
+            return
+        if (got.width, got.height) != (K.width, K.height) or max(
+                abs(got.fx - K.fx), abs(got.fy - K.fy), abs(got.cx - K.cx), abs(got.cy - K.cy)) > 0.5:
+            self.errors.append(f"{which} camera_info ({got.width}x{got.height}, fx {got.fx:.2f}) does not match the "
+                               f"calibration's ({K.width}x{K.height}, fx {K.fx:.2f}): calibrate at the published "
+                               "resolution or set the camera to the calibrated one")
+
+    # --- the FrameSource protocol (run loop thread) ---------------------------------------------------------
+    def next_nav(self) -> NavFrame | None:
+        """The newest colour/depth pair not yet taken, as a NavFrame (None when there is none)."""
+        with self._lock:
+            pair, self._pair = self._pair, None
+            if pair is not None:
+                self._last_taken_s = pair[0]
+        if pair is None:
+            self.last_reason = self.lost_reason or "no new navigation frame"
+            return None
+        t, rgb_msg, depth_msg = pair
+        try:
+            rgb = convert.image_array(rgb_msg)
+            depth = convert.depth_m(convert.image_array(depth_msg), depth_msg.encoding)
+        except InputError as e:
+            self.stats.bad_messages += 1
+            self.errors.append(str(e))
+            self.last_reason = str(e)
+            return None
+        K = self.K_nav
+        if rgb.shape[:2] != (K.height, K.width) or depth.shape != rgb.shape[:2]:
+            self.stats.bad_messages += 1
+            self.errors.append(f"navigation colour {rgb.shape[1]}x{rgb.shape[0]} / depth {depth.shape[1]}x"
+                               f"{depth.shape[0]} but the calibration's K_nav is {K.width}x{K.height}: publish "
+                               "depth registered to the colour image at the calibrated size")
+            self.last_reason = self.errors[-1]
+            return None
+        self.stats.taken += 1
+        seq = self._seq
+        self._seq += 1
+        self.last_reason = None
+        return NavFrame(rgb=rgb, depth_m=depth, stamp_s=t, seq=seq)
+
+    def capture_inspection(self) -> InspectionFrame | None:
+        """The newest inspection frame exposed at or after this call (node clock), waiting up to
+        ``capture_timeout_s`` wall seconds; None (``last_reason`` says why) when none came."""
+        t_call = self.clock()
+        if self.on_capture_request is not None:
+            self.on_capture_request(t_call)
+        deadline = time.monotonic() + self.capture_timeout_s
+        with self._lock:
+            while self._ins is None or self._ins[0] < t_call - 1e-9:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._closed:
+                    self.last_reason = (f"inspection camera: no frame exposed after t={t_call:.3f} s within "
+                                        f"{self.capture_timeout_s:g} s")
+                    return None
+                self._lock.wait(min(remaining, 0.05))
+            t, msg, compressed = self._ins
+        try:
+            rgb = convert.compressed_array(msg) if compressed else convert.image_array(msg)
+        except InputError as e:
+            self.stats.bad_messages += 1
+            self.last_reason = str(e)
+            return None
+        self.last_reason = None
+        self.last_exposure_s = t
+        return InspectionFrame(rgb=rgb, stamp_s=t, seq=self.stats.ins_frames)
+
+    @property
+    def lost_reason(self) -> str | None:
+        """'navigation camera: no frame for 1.2 s (topic ...)' once frames have come and stopped, else None."""
+        last = self._last_pair_s
+        if last is None:
+            return None
+        gap = self.clock() - last
+        if gap > self.stale_after_s:
+            return f"navigation camera: no colour/depth pair for {gap:.1f} s"
+        return None
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._lock.notify_all()
