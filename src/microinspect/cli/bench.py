@@ -18,6 +18,7 @@ from microinspect.cli.main import LazyGroup
         "sim": ("microinspect.bench.sim:cli", "Simulator real-time factor: physics only and with rendering."),
         "pipeline": ("microinspect.bench.pipeline:cli", "Per-frame cost of the pipeline step (goal < 3 ms)."),
         "models": ("microinspect.bench.models:cli", "Shipped YOLO checkpoints vs colour/blob on held-out frames."),
+        "ros2": ("microinspect.bench.ros2:cli", "Latency ROS 2 adds, image in -> gimbal setpoint out (goal < 5 ms, extra ros2)."),
         "stereo": ("microinspect.bench.stereo:cli", "Stereo depth vs simulator truth on the target (goal <= 0.25 px)."),
     },
 )

@@ -1,0 +1,228 @@
+"""``microinspect bench ros2``: the latency the ROS 2 transport adds, image in -> gimbal setpoint out.
+
+The simulator renders navigation frames first (tree scene, 640x480 RGB-D, GPS noise so that the view moves). Two
+paths then run the same sweep executor step on the same frames, with a gimbal that never settles (every frame is
+a full aim-and-command step, as ``bench pipeline`` does):
+
+* in-process: the frame is in memory; the time is that of ``SweepExecutor.step`` up to the setpoint;
+* ROS 2: a camera-driver process publishes the colour image (rgb8) and the depth (32FC1) as sensor_msgs/Image
+  with the sensor-data QoS, and the node's own frame source (:class:`~microinspect.ros2.source.RosFrameSource`)
+  pairs them and hands them to the step; the time runs from the driver's message construction (a system-wide
+  monotonic clock) to the setpoint. The driver sends the next frame when the step is done (no queueing).
+
+The added latency per frame is the ROS 2 time minus the in-process time of the same frame. Goal: median added
+under 5 ms. Both processes use microinspect's Fast DDS profile (shared memory with a 32 MiB segment).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+import numpy as np
+
+GOAL_MS = 5.0
+
+
+@dataclass
+class Ros2BenchResult:
+    frames: int
+    inproc_ms: list[float]
+    ros2_ms: list[float]
+
+    @property
+    def added_ms(self) -> np.ndarray:
+        return np.asarray(self.ros2_ms) - np.asarray(self.inproc_ms)
+
+    def to_json(self) -> dict:
+        def stats(x):
+            x = np.asarray(x, float)
+            return {"median_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3)}
+
+        return {"bench": "ros2", "frames": self.frames, "resolution": "640x480 RGB-D", "goal_added_median_ms": GOAL_MS,
+                "inproc": stats(self.inproc_ms), "ros2": stats(self.ros2_ms), "added": stats(self.added_ms)}
+
+
+def _frames(n: int, seed: int):
+    from microinspect.sim.env import SimConfig, SimEnv
+
+    env = SimEnv(SimConfig(scene="tree", gps_noise_m=0.5, seed=seed, nav_rate_hz=15.0))
+    try:
+        obs = env.reset(seed=seed)
+        frames = [obs.nav]
+        while len(frames) < n:
+            obs = env.step()
+            if obs.nav is not None:
+                frames.append(obs.nav)
+        return frames, env.true_model(), env.scene
+    finally:
+        env.close()
+
+
+def _executor(model, scene):
+    from microinspect.gimbal.links import FakeGimbal
+    from microinspect.pipeline import registry
+    from microinspect.pipeline.config import PipelineConfig
+    from microinspect.pipeline.protocols import InspectionFrame
+    from microinspect.pipeline.sweep import SweepExecutor
+
+    seg = registry.create("segmentor", "color", hsv_range=scene.hsv_range, depth_range_m=scene.depth_range_m)
+    tracker = registry.create("tracker", "flow")
+    clock = {"t": 0.0}
+    fake = FakeGimbal(tau_s=10.0)  # slow: it never settles, so every frame is a full aim-and-command step
+    link = registry.create("gimbal", "inproc", backend=fake, clock=lambda: clock["t"])
+    blank = InspectionFrame(np.zeros((8, 8, 3), np.uint8), 0.0)
+    cfg = PipelineConfig(dwell_s=1e6, detect=False, max_sweeps=1)
+    ex = SweepExecutor(model, cfg, seg, tracker, link, lambda: blank, None, keep_images=False)
+
+    def step(frame):
+        clock["t"] = frame.stamp_s
+        fake.step_to(frame.stamp_s)
+        return ex.step(frame)
+
+    return step
+
+
+def driver(npz_path: str, n: int) -> None:
+    """The camera-driver process: publish each frame when the previous one's step is acknowledged."""
+    import rclpy
+    from std_msgs.msg import Float64, String
+
+    from microinspect.ros2 import convert, use_shm_profile
+    from microinspect.ros2 import topics as T
+
+    use_shm_profile()
+    data = np.load(npz_path)
+    rclpy.init()
+    node = rclpy.create_node("microinspect_bench_camera")
+    from sensor_msgs.msg import Image
+
+    pub_rgb = node.create_publisher(Image, T.NAV_RGB, T.sensor_qos())
+    pub_depth = node.create_publisher(Image, T.NAV_DEPTH, T.sensor_qos())
+    pub_sent = node.create_publisher(String, "/microinspect_bench/sent", T.reliable_qos(10))
+    acks: list[float] = []
+    node.create_subscription(Float64, "/microinspect_bench/ack", lambda m: acks.append(m.data), T.reliable_qos(10))
+    deadline = time.monotonic() + 30
+    while (pub_rgb.get_subscription_count() == 0 or pub_sent.get_subscription_count() == 0) \
+            and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    time.sleep(0.5)
+    for i in range(n):
+        stamp = float(data["stamp"][i])
+        t_send = time.monotonic()
+        depth = convert.image_msg(data["depth"][i], "32FC1", stamp, T.NAV_FRAME)
+        rgb = convert.image_msg(data["rgb"][i], "rgb8", stamp, T.NAV_FRAME)
+        pub_sent.publish(String(data=json.dumps({"stamp": stamp, "t_send": t_send})))
+        pub_depth.publish(depth)
+        pub_rgb.publish(rgb)
+        wait = time.monotonic() + 5.0
+        while (not acks or round(acks[-1], 6) != round(stamp, 6)) and time.monotonic() < wait:
+            rclpy.spin_once(node, timeout_sec=0.01)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
+    """Time both paths on the same frames (see the module docstring)."""
+    import cv2
+
+    from microinspect.ros2 import require_rclpy, use_shm_profile
+
+    rclpy = require_rclpy()
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64, String
+
+    from microinspect.ros2 import topics as T
+    from microinspect.ros2.source import RosFrameSource
+
+    cv2.setNumThreads(1)
+    frames, model, scene = _frames(n_frames, seed)
+    step = _executor(model, scene)
+    inproc = []
+    for f in frames:
+        t0 = time.perf_counter()
+        step(f)
+        inproc.append(1e3 * (time.perf_counter() - t0))
+
+    use_shm_profile()
+    step = _executor(model, scene)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("microinspect_bench", context=ctx)
+    src = RosFrameSource(time.monotonic, model.K_nav, model.K_ins)
+    from sensor_msgs.msg import Image
+
+    node.create_subscription(Image, T.NAV_RGB, src.on_rgb, T.sensor_qos())
+    node.create_subscription(Image, T.NAV_DEPTH, src.on_depth, T.sensor_qos())
+    sent: dict[float, float] = {}
+    node.create_subscription(String, "/microinspect_bench/sent",
+                             lambda m: sent.__setitem__(*(lambda d: (round(d["stamp"], 6), d["t_send"]))(
+                                 json.loads(m.data))),
+                             T.reliable_qos(10))
+    ack = node.create_publisher(Float64, "/microinspect_bench/ack", T.reliable_qos(10))
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set() and ctx.ok():
+            executor.spin_once(timeout_sec=0.01)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    ros = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "frames.npz"
+        np.savez(npz, rgb=np.stack([f.rgb for f in frames]), depth=np.stack([f.depth_m for f in frames]),
+                 stamp=np.array([f.stamp_s for f in frames]))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[2]), env.get("PYTHONPATH", "")])
+        child = subprocess.Popen([sys.executable, "-c", f"from microinspect.bench.ros2 import driver; "
+                                  f"driver({str(npz)!r}, {len(frames)})"], env=env)
+        try:
+            deadline = time.monotonic() + 60 + 2 * len(frames)
+            while len(ros) < len(frames) and time.monotonic() < deadline and child.poll() is None:
+                f = src.next_nav()
+                if f is None:
+                    time.sleep(0.0002)
+                    continue
+                step(f)
+                t1 = time.monotonic()
+                key = round(f.stamp_s, 6)
+                while key not in sent and time.monotonic() < t1 + 1.0:
+                    time.sleep(0.0005)
+                if key in sent:
+                    ros[key] = 1e3 * (t1 - sent[key])
+                ack.publish(Float64(data=f.stamp_s))
+        finally:
+            child.wait(timeout=30)
+            stop.set()
+            thread.join(timeout=2)
+            executor.shutdown(timeout_sec=1)
+            node.destroy_node()
+            rclpy.shutdown(context=ctx)
+    keep = [i for i, f in enumerate(frames) if round(f.stamp_s, 6) in ros]
+    return Ros2BenchResult(len(keep), [inproc[i] for i in keep], [ros[round(frames[i].stamp_s, 6)] for i in keep])
+
+
+@click.command("ros2")
+@click.option("--frames", "n_frames", type=int, default=60, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+def cli(n_frames, seed):
+    """Latency the ROS 2 transport adds (image in -> gimbal setpoint out) against in-process (goal < 5 ms)."""
+    res = run_ros2_bench(n_frames, seed)
+    j = res.to_json()
+    click.echo(f"{'path':<12} {'median ms':>10} {'p90 ms':>8}")
+    for key in ("inproc", "ros2", "added"):
+        click.echo(f"{key:<12} {j[key]['median_ms']:>10.3f} {j[key]['p90_ms']:>8.3f}")
+    click.echo(f"frames {res.frames} at 640x480 RGB-D; goal: added median < {GOAL_MS:g} ms "
+               f"({'met' if j['added']['median_ms'] < GOAL_MS else 'NOT met'})")
+    click.echo(json.dumps(j))
