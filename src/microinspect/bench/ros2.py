@@ -37,6 +37,7 @@ class Ros2BenchResult:
     frames: int
     inproc_ms: list[float]
     ros2_ms: list[float]
+    transport_ms: list[float]  # message construction in the driver -> both images in the node's callbacks
 
     @property
     def added_ms(self) -> np.ndarray:
@@ -48,7 +49,8 @@ class Ros2BenchResult:
             return {"median_ms": round(float(np.median(x)), 3), "p90_ms": round(float(np.percentile(x, 90)), 3)}
 
         return {"bench": "ros2", "frames": self.frames, "resolution": "640x480 RGB-D", "goal_added_median_ms": GOAL_MS,
-                "inproc": stats(self.inproc_ms), "ros2": stats(self.ros2_ms), "added": stats(self.added_ms)}
+                "inproc": stats(self.inproc_ms), "ros2": stats(self.ros2_ms), "added": stats(self.added_ms),
+                "transport": stats(np.asarray(self.transport_ms)[np.isfinite(self.transport_ms)])}
 
 
 def _frames(n: int, seed: int):
@@ -160,8 +162,16 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
     src = RosFrameSource(time.monotonic, model.K_nav, model.K_ins)
     from sensor_msgs.msg import Image
 
-    node.create_subscription(Image, T.NAV_RGB, src.on_rgb, T.sensor_qos())
-    node.create_subscription(Image, T.NAV_DEPTH, src.on_depth, T.sensor_qos())
+    arrived: dict[float, float] = {}  # stamp -> when the second image of the pair reached its callback
+
+    def on(cb):
+        def f(msg):
+            cb(msg)
+            arrived[round(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, 6)] = time.monotonic()
+        return f
+
+    node.create_subscription(Image, T.NAV_RGB, on(src.on_rgb), T.sensor_qos())
+    node.create_subscription(Image, T.NAV_DEPTH, on(src.on_depth), T.sensor_qos())
     sent: dict[float, float] = {}
     node.create_subscription(String, "/microinspect_bench/sent",
                              lambda m: sent.__setitem__(*(lambda d: (round(d["stamp"], 6), d["t_send"]))(
@@ -178,7 +188,7 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
 
     thread = threading.Thread(target=spin, daemon=True)
     thread.start()
-    ros = {}
+    ros, transport = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         npz = Path(tmp) / "frames.npz"
         np.savez(npz, rgb=np.stack([f.rgb for f in frames]), depth=np.stack([f.depth_m for f in frames]),
@@ -190,9 +200,9 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
         try:
             deadline = time.monotonic() + 60 + 2 * len(frames)
             while len(ros) < len(frames) and time.monotonic() < deadline and child.poll() is None:
+                src.wait_for_pair(0.1)
                 f = src.next_nav()
                 if f is None:
-                    time.sleep(0.0002)
                     continue
                 step(f)
                 t1 = time.monotonic()
@@ -201,6 +211,8 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
                     time.sleep(0.0005)
                 if key in sent:
                     ros[key] = 1e3 * (t1 - sent[key])
+                    if key in arrived:
+                        transport[key] = 1e3 * (arrived[key] - sent[key])
                 ack.publish(Float64(data=f.stamp_s))
         finally:
             child.wait(timeout=30)
@@ -210,7 +222,8 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
             node.destroy_node()
             rclpy.shutdown(context=ctx)
     keep = [i for i, f in enumerate(frames) if round(f.stamp_s, 6) in ros]
-    return Ros2BenchResult(len(keep), [inproc[i] for i in keep], [ros[round(frames[i].stamp_s, 6)] for i in keep])
+    return Ros2BenchResult(len(keep), [inproc[i] for i in keep], [ros[round(frames[i].stamp_s, 6)] for i in keep],
+                           [transport.get(round(frames[i].stamp_s, 6), np.nan) for i in keep])
 
 
 @click.command("ros2")
@@ -221,7 +234,7 @@ def cli(n_frames, seed):
     res = run_ros2_bench(n_frames, seed)
     j = res.to_json()
     click.echo(f"{'path':<12} {'median ms':>10} {'p90 ms':>8}")
-    for key in ("inproc", "ros2", "added"):
+    for key in ("inproc", "ros2", "added", "transport"):
         click.echo(f"{key:<12} {j[key]['median_ms']:>10.3f} {j[key]['p90_ms']:>8.3f}")
     click.echo(f"frames {res.frames} at 640x480 RGB-D; goal: added median < {GOAL_MS:g} ms "
                f"({'met' if j['added']['median_ms'] < GOAL_MS else 'NOT met'})")

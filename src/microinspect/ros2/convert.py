@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import math
 
 import cv2
@@ -45,8 +46,16 @@ def image_msg(array: np.ndarray, encoding: str, stamp_s: float, frame_id: str):
     msg.encoding = encoding
     msg.is_bigendian = 0
     msg.step = int(a.strides[0])
-    msg.data = a.tobytes()
+    msg.data = _byte_array(a)
     return msg
+
+
+def _byte_array(a: np.ndarray) -> array.array:
+    """The bytes of ``a`` as array('B'): the message's own type, which its setter takes without checking every
+    element (assigning bytes costs about 20 ms per megabyte)."""
+    out = array.array("B")
+    out.frombytes(memoryview(a).cast("B"))
+    return out
 
 
 def image_array(msg) -> np.ndarray:

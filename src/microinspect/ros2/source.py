@@ -144,6 +144,12 @@ class RosFrameSource:
                                f"calibration's ({K.width}x{K.height}, fx {K.fx:.2f}): calibrate at the published "
                                "resolution or set the camera to the calibrated one")
 
+    def wait_for_pair(self, timeout_s: float) -> bool:
+        """Block until a pair not yet taken is there (True) or ``timeout_s`` wall seconds passed (False)."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._pair is not None or self._closed, timeout=timeout_s) \
+                and self._pair is not None
+
     # --- the FrameSource protocol (run loop thread) ---------------------------------------------------------
     def next_nav(self) -> NavFrame | None:
         """The newest colour/depth pair not yet taken, as a NavFrame (None when there is none)."""
