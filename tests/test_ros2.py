@@ -99,6 +99,8 @@ def test_frame_source_pairs_by_stamp_keeps_the_newest_and_sees_a_lost_camera():
     assert src.next_nav().stamp_s == pytest.approx(0.4)
     send(0.15)  # older than what was taken
     assert src.stats.stale == 1 and src.next_nav() is None
+    send(0.5)
+    assert not src.discard(0.45) and src.discard(0.5) and src.next_nav() is None  # acknowledged idle: never stepped
     now["t"] = 1.2
     assert "no colour/depth pair for 0.8 s" in src.lost_reason
     assert src.capture_inspection() is None and "no frame exposed after t=1.200" in src.last_reason
@@ -147,7 +149,7 @@ def test_parameters_map_onto_the_config_and_bad_values_are_refused_with_the_fiel
 @needs_rclpy
 def test_node_command_refuses_a_bad_parameter_in_one_line():
     p = subprocess.run([sys.executable, "-m", "microinspect.cli.main", "ros2", "node", "--ros-args", "-p",
-                        "pipeline.partition.overlap:=1.5"], capture_output=True, text=True, timeout=60,
+                        "pipeline.partition.overlap:=1.5"], capture_output=True, text=True, timeout=60, check=False,
                        env=_env())
     assert p.returncode == 1
     assert p.stderr.strip().splitlines()[-1] == ("error: parameter: pipeline.partition.overlap: Input should be "
@@ -179,9 +181,10 @@ class _Pair:
         cal = tmp / "cal.yaml"
         self.summary = tmp / "sim.json"
         cmd = [sys.executable, "-m", "microinspect.cli.main", "ros2"]
+        self._logs = [open(tmp / "sim.log", "w"), open(tmp / "node.log", "w")]  # noqa: SIM115 - closed in close()
         self.sim = subprocess.Popen(cmd + ["sim", "--mavlink-port", str(port), "--calibration-out", str(cal),
                                            "--summary-out", str(self.summary), "--wait", "60", *sim_args],
-                                    stdout=open(tmp / "sim.log", "w"), stderr=subprocess.STDOUT, env=_env())
+                                    stdout=self._logs[0], stderr=subprocess.STDOUT, env=_env())
         deadline = time.monotonic() + 60
         while not cal.exists() and time.monotonic() < deadline and self.sim.poll() is None:
             time.sleep(0.2)
@@ -189,7 +192,7 @@ class _Pair:
         params = {"use_sim_time": "true", "calibration": str(cal), "mavlink.url": f"udpin:127.0.0.1:{port}",
                   "capture_timeout_s": "20.0", **node_params}
         ros = [a for k, v in params.items() for a in ("-p", f"{k}:={v}")]
-        self.node = subprocess.Popen(cmd + ["node", "--ros-args", *ros], stdout=open(tmp / "node.log", "w"),
+        self.node = subprocess.Popen(cmd + ["node", "--ros-args", *ros], stdout=self._logs[1],
                                      stderr=subprocess.STDOUT, env=_env())
 
     def logs(self) -> str:
@@ -205,6 +208,8 @@ class _Pair:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        for f in self._logs:
+            f.close()
 
 
 class _Listener:

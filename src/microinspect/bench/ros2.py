@@ -172,11 +172,13 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
 
     node.create_subscription(Image, T.NAV_RGB, on(src.on_rgb), T.sensor_qos())
     node.create_subscription(Image, T.NAV_DEPTH, on(src.on_depth), T.sensor_qos())
-    sent: dict[float, float] = {}
-    node.create_subscription(String, "/microinspect_bench/sent",
-                             lambda m: sent.__setitem__(*(lambda d: (round(d["stamp"], 6), d["t_send"]))(
-                                 json.loads(m.data))),
-                             T.reliable_qos(10))
+    sent: dict[float, float] = {}  # stamp -> when the driver started building its messages
+
+    def on_sent(msg):
+        d = json.loads(msg.data)
+        sent[round(d["stamp"], 6)] = d["t_send"]
+
+    node.create_subscription(String, "/microinspect_bench/sent", on_sent, T.reliable_qos(10))
     ack = node.create_publisher(Float64, "/microinspect_bench/ack", T.reliable_qos(10))
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
@@ -195,8 +197,8 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
                  stamp=np.array([f.stamp_s for f in frames]))
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[2]), env.get("PYTHONPATH", "")])
-        child = subprocess.Popen([sys.executable, "-c", f"from microinspect.bench.ros2 import driver; "
-                                  f"driver({str(npz)!r}, {len(frames)})"], env=env)
+        code = f"from microinspect.bench.ros2 import driver; driver({str(npz)!r}, {len(frames)})"
+        child = subprocess.Popen([sys.executable, "-c", code], env=env)
         try:
             deadline = time.monotonic() + 60 + 2 * len(frames)
             while len(ros) < len(frames) and time.monotonic() < deadline and child.poll() is None:

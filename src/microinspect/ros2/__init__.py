@@ -35,7 +35,7 @@ def use_shm_profile() -> str:
 def require_rclpy():
     """Import rclpy, or raise MissingDependencyError naming the extra ``ros2``."""
     try:
-        import rclpy  # noqa: F401
+        import rclpy
         from diagnostic_msgs.msg import DiagnosticArray  # noqa: F401
         from sensor_msgs.msg import Image  # noqa: F401
         from std_srvs.srv import Trigger  # noqa: F401

@@ -25,7 +25,7 @@ def s_to_stamp(t_s: float):
     """seconds -> builtin_interfaces/Time."""
     from builtin_interfaces.msg import Time
 
-    ns = int(round(float(t_s) * 1e9))
+    ns = round(float(t_s) * 1e9)
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 

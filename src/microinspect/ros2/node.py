@@ -29,21 +29,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microinspect.errors import ConfigError, MicroInspectError
+from microinspect.errors import ConfigError
 from microinspect.fly.runner import FlyRunner
 from microinspect.ros2 import convert, require_rclpy, use_shm_profile
 from microinspect.ros2 import topics as T
 from microinspect.ros2.config import Ros2NodeConfig, build_node_config, flat_leaves
 
 rclpy = require_rclpy()
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
-from geometry_msgs.msg import TransformStamped  # noqa: E402
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
-from std_msgs.msg import Header, String  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
-from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header, String
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
 
 log = logging.getLogger("microinspect.ros2")
 
@@ -209,9 +209,12 @@ class MicroinspectNode(Node):
         self.pub_capture_request.publish(h)
 
     def on_pair(self, stamp_s: float) -> None:
-        """A colour/depth pair arrived: acknowledge it at once while no sweep will take it."""
+        """A colour/depth pair arrived: while no sweep will take it, drop it and acknowledge it as idle at once
+        (a frame is acknowledged once: idle, or by the step that took it)."""
         r = self.runner
-        if r is None or not r.running:
+        if r is None or r.running or (r.auto_start and not r.inspections and r.stopped is None):
+            return  # still preparing (nobody waits yet), stepping, or about to start by itself
+        if self.source is not None and self.source.discard(stamp_s):
             self._publish_step({"stamp_s": stamp_s, "state": "idle"})
 
     # --- the rig's frames ---------------------------------------------------------------------------------------
@@ -382,7 +385,7 @@ def overlay(rgb: np.ndarray, ex, ins: dict, out) -> np.ndarray:
     if len(path) > 1:
         cv2.polylines(img, [np.round(np.asarray(path)).astype(np.int32)], False, (255, 0, 0), 1, cv2.LINE_AA)
     if out.center_uv is not None and np.all(np.isfinite(out.center_uv)):
-        cv2.circle(img, (int(round(out.center_uv[0])), int(round(out.center_uv[1]))), 4, (255, 255, 0), 1)
+        cv2.circle(img, (round(float(out.center_uv[0])), round(float(out.center_uv[1]))), 4, (255, 255, 0), 1)
     return img
 
 
@@ -518,4 +521,4 @@ def _spin(executor, context) -> None:
             log.error("rclpy executor: %s", e)
 
 
-__all__ = ["MicroinspectNode", "RosRunner", "ServiceTrigger", "prepare", "run_node", "MicroInspectError"]
+__all__ = ["MicroinspectNode", "RosRunner", "ServiceTrigger", "prepare", "run_node"]

@@ -111,12 +111,12 @@ class SimRos:
     """The simulator's ROS side: publishers, the step-record and status subscriptions."""
 
     def __init__(self, context):
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import CameraInfo, Image
         from std_msgs.msg import Header, String
-        from diagnostic_msgs.msg import DiagnosticArray
 
         self.node = Node(T.SIM_NODE_NAME, context=context)
         q = T.sensor_qos()
@@ -332,10 +332,12 @@ def _score(score: _Scoring, rec: dict, obs) -> None:
         score.sweep_end = obs.t_s
 
 
-def _serve_release(ros: SimRos, endpoint, env, timeout_s: float = 3.0) -> None:
-    """Answer the node's neutral setpoint and control release (it waits for the ACK) without moving time."""
+def _serve_release(ros: SimRos, endpoint, env, timeout_s: float = 30.0) -> None:
+    """Answer the node's neutral setpoint and control release (it waits for the ACK, after writing its run folder)
+    without moving time; until released, the node gone or ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and endpoint.primary_control != (0, 0):
+    while time.monotonic() < deadline and endpoint.primary_control != (0, 0) \
+            and ros.pub_rgb.get_subscription_count() > 0:
         endpoint.pump()
         ros.clock(env.t_s)
         ros.spin(0.01)

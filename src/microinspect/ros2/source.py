@@ -144,6 +144,14 @@ class RosFrameSource:
                                f"calibration's ({K.width}x{K.height}, fx {K.fx:.2f}): calibrate at the published "
                                "resolution or set the camera to the calibrated one")
 
+    def discard(self, stamp_s: float) -> bool:
+        """Drop the pending pair if it is the one stamped ``stamp_s`` (True), so that the run loop never takes it."""
+        with self._lock:
+            if self._pair is not None and abs(self._pair[0] - stamp_s) < 1e-9:
+                self._pair = None
+                return True
+            return False
+
     def wait_for_pair(self, timeout_s: float) -> bool:
         """Block until a pair not yet taken is there (True) or ``timeout_s`` wall seconds passed (False)."""
         with self._lock:
