@@ -102,7 +102,7 @@ def test_frame_source_pairs_by_stamp_keeps_the_newest_and_sees_a_lost_camera():
     send(0.5)
     assert not src.discard(0.45) and src.discard(0.5) and src.next_nav() is None  # acknowledged idle: never stepped
     now["t"] = 1.2
-    assert "no colour/depth pair for 0.8 s" in src.lost_reason
+    assert "no colour/depth pair for 0.7 s" in src.lost_reason
     assert src.capture_inspection() is None and "no frame exposed after t=1.200" in src.last_reason
     src.on_ins(convert.image_msg(rgb, "rgb8", 1.25, "i"))
     assert src.capture_inspection().stamp_s == pytest.approx(1.25)
