@@ -11,7 +11,8 @@ a full aim-and-command step, as ``bench pipeline`` does):
   monotonic clock) to the setpoint. The driver sends the next frame when the step is done (no queueing).
 
 The added latency per frame is the ROS 2 time minus the in-process time of the same frame. Goal: median added
-under 5 ms. Both processes use microinspect's Fast DDS profile (shared memory with a 32 MiB segment).
+under 5 ms. Also shown: "transport" (the driver's message construction -> both images in the node's callbacks)
+and the driver's own build and publish calls. Both processes use microinspect's Fast DDS profile (shared memory with a 32 MiB segment).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ class Ros2BenchResult:
     inproc_ms: list[float]
     ros2_ms: list[float]
     transport_ms: list[float]  # message construction in the driver -> both images in the node's callbacks
+    build_ms: list[float]      # the driver building the two messages from arrays
+    publish_ms: list[float]    # the driver's two publish calls
 
     @property
     def added_ms(self) -> np.ndarray:
@@ -50,7 +53,9 @@ class Ros2BenchResult:
 
         return {"bench": "ros2", "frames": self.frames, "resolution": "640x480 RGB-D", "goal_added_median_ms": GOAL_MS,
                 "inproc": stats(self.inproc_ms), "ros2": stats(self.ros2_ms), "added": stats(self.added_ms),
-                "transport": stats(np.asarray(self.transport_ms)[np.isfinite(self.transport_ms)])}
+                **{k: stats(np.asarray(v)[np.isfinite(v)]) for k, v in (
+                    ("transport", self.transport_ms), ("driver_build", self.build_ms),
+                    ("driver_publish", self.publish_ms))}}
 
 
 def _frames(n: int, seed: int):
@@ -102,7 +107,8 @@ def driver(npz_path: str, n: int) -> None:
     from microinspect.ros2 import topics as T
 
     use_shm_profile()
-    data = np.load(npz_path)
+    with np.load(npz_path) as npz:  # read once: indexing an NpzFile reads the whole array again
+        data = {k: npz[k] for k in ("rgb", "depth", "stamp")}
     rclpy.init()
     node = rclpy.create_node("microinspect_bench_camera")
     from sensor_msgs.msg import Image
@@ -122,9 +128,11 @@ def driver(npz_path: str, n: int) -> None:
         t_send = time.monotonic()
         depth = convert.image_msg(data["depth"][i], "32FC1", stamp, T.NAV_FRAME)
         rgb = convert.image_msg(data["rgb"][i], "rgb8", stamp, T.NAV_FRAME)
-        pub_sent.publish(String(data=json.dumps({"stamp": stamp, "t_send": t_send})))
+        t_built = time.monotonic()
         pub_depth.publish(depth)
         pub_rgb.publish(rgb)
+        pub_sent.publish(String(data=json.dumps({"stamp": stamp, "t_send": t_send, "t_built": t_built,
+                                                 "t_published": time.monotonic()})))
         wait = time.monotonic() + 5.0
         while (not acks or round(acks[-1], 6) != round(stamp, 6)) and time.monotonic() < wait:
             rclpy.spin_once(node, timeout_sec=0.01)
@@ -173,10 +181,12 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
     node.create_subscription(Image, T.NAV_RGB, on(src.on_rgb), T.sensor_qos())
     node.create_subscription(Image, T.NAV_DEPTH, on(src.on_depth), T.sensor_qos())
     sent: dict[float, float] = {}  # stamp -> when the driver started building its messages
+    built: dict[float, tuple[float, float]] = {}  # stamp -> (build, publish calls) seconds in the driver
 
     def on_sent(msg):
         d = json.loads(msg.data)
         sent[round(d["stamp"], 6)] = d["t_send"]
+        built[round(d["stamp"], 6)] = (d["t_built"] - d["t_send"], d["t_published"] - d["t_built"])
 
     node.create_subscription(String, "/microinspect_bench/sent", on_sent, T.reliable_qos(10))
     ack = node.create_publisher(Float64, "/microinspect_bench/ack", T.reliable_qos(10))
@@ -224,8 +234,10 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
             node.destroy_node()
             rclpy.shutdown(context=ctx)
     keep = [i for i, f in enumerate(frames) if round(f.stamp_s, 6) in ros]
+    parts = np.array([built.get(round(frames[i].stamp_s, 6), (np.nan, np.nan)) for i in keep]).reshape(-1, 2) * 1e3
     return Ros2BenchResult(len(keep), [inproc[i] for i in keep], [ros[round(frames[i].stamp_s, 6)] for i in keep],
-                           [transport.get(round(frames[i].stamp_s, 6), np.nan) for i in keep])
+                           [transport.get(round(frames[i].stamp_s, 6), np.nan) for i in keep],
+                           list(parts[:, 0]), list(parts[:, 1]))
 
 
 @click.command("ros2")
@@ -235,9 +247,9 @@ def cli(n_frames, seed):
     """Latency the ROS 2 transport adds (image in -> gimbal setpoint out) against in-process (goal < 5 ms)."""
     res = run_ros2_bench(n_frames, seed)
     j = res.to_json()
-    click.echo(f"{'path':<12} {'median ms':>10} {'p90 ms':>8}")
-    for key in ("inproc", "ros2", "added", "transport"):
-        click.echo(f"{key:<12} {j[key]['median_ms']:>10.3f} {j[key]['p90_ms']:>8.3f}")
+    click.echo(f"{'path':<14} {'median ms':>10} {'p90 ms':>8}")
+    for key in ("inproc", "ros2", "added", "transport", "driver_build", "driver_publish"):
+        click.echo(f"{key:<14} {j[key]['median_ms']:>10.3f} {j[key]['p90_ms']:>8.3f}")
     click.echo(f"frames {res.frames} at 640x480 RGB-D; goal: added median < {GOAL_MS:g} ms "
                f"({'met' if j['added']['median_ms'] < GOAL_MS else 'NOT met'})")
     click.echo(json.dumps(j))
