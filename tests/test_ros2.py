@@ -106,6 +106,15 @@ def test_frame_source_pairs_by_stamp_keeps_the_newest_and_sees_a_lost_camera():
     assert src.capture_inspection() is None and "no frame exposed after t=1.200" in src.last_reason
     src.on_ins(convert.image_msg(rgb, "rgb8", 1.25, "i"))
     assert src.capture_inspection().stamp_s == pytest.approx(1.25)
+    import cv2
+    from sensor_msgs.msg import CompressedImage
+
+    png = CompressedImage(format="png")
+    png.header.stamp = convert.s_to_stamp(1.3)
+    png.data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]) + 7)[1].tobytes()
+    src.on_ins(png, compressed=True)
+    got = src.capture_inspection()
+    assert got.stamp_s == pytest.approx(1.3) and got.rgb.shape == (48, 64, 3) and int(got.rgb[0, 0, 0]) == 7
     src.on_nav_info(convert.camera_info_msg(Intrinsics.from_hfov(640, 480, 120.0), 0.0, "n"))
     assert "does not match the calibration" in src.errors[-1]
 

@@ -40,5 +40,5 @@ def require_rclpy():
         from sensor_msgs.msg import Image  # noqa: F401
         from std_srvs.srv import Trigger  # noqa: F401
     except ImportError:
-        raise MissingDependencyError("ros-jazzy-rclpy", "ros2", "the ROS 2 node and simulator") from None
+        raise MissingDependencyError("ros-jazzy-rclpy", "ros2", "microinspect ros2") from None
     return rclpy
