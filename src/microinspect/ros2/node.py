@@ -410,6 +410,29 @@ def _link_factory(cfg, *, url, clock=None, pump=None, sim_time: bool = False):
     return link
 
 
+def with_scene_tuning(cfg: Ros2NodeConfig) -> Ros2NodeConfig:
+    """The configuration with a simulated scene's tuning written into the components' params (the colour
+    segmentor's colour and depth ranges, the blob detector's preset and surface colour), as ``run`` and ``fly
+    --dry-run`` tune them from the scene: explicit, so that the run folders and a recorded bag carry them and
+    ``run --replay`` segments alike. Params given in the configuration win."""
+    from microinspect.perception.detectors import BLOB_PRESETS, NO_SURFACE_GATE
+    from microinspect.pipeline.config import ComponentConfig
+    from microinspect.sim.scenes import build_scene
+
+    scene = build_scene(cfg.scene, np.random.default_rng(0))  # only its colour and depth ranges are read
+    p = cfg.pipeline
+    update = {}
+    if p.segmentor.name == "color":
+        tuned = {"hsv_range": [list(v) for v in scene.hsv_range], "depth_range_m": list(scene.depth_range_m)}
+        update["segmentor"] = ComponentConfig(name="color", params={**tuned, **p.segmentor.params})
+    if p.detector.name == "blob":
+        tuned = {"preset": scene.name} if scene.name in BLOB_PRESETS else {}
+        if scene.name not in NO_SURFACE_GATE:
+            tuned["surface_hsv"] = [list(v) for v in scene.hsv_range]
+        update["detector"] = ComponentConfig(name="blob", params={**tuned, **p.detector.params})
+    return cfg.model_copy(update={"pipeline": p.model_copy(update=update)})
+
+
 def prepare(node: MicroinspectNode):
     """The rig of the node: calibration, components, the topic frame source, the gimbal link (checked as ``fly``
     checks them). Returns (Rig, Readiness); raises NotReadyError on a failed check."""
@@ -432,12 +455,9 @@ def prepare(node: MicroinspectNode):
     model, _ = load_calibration(cfg.calibration)
     ready.add("calibration", True, f"{Path(cfg.calibration).name}: K_nav {model.K_nav.width}x{model.K_nav.height}, "
                                    f"K_ins {model.K_ins.width}x{model.K_ins.height}")
-    scene = None
     if cfg.scene:
-        from microinspect.sim.scenes import build_scene
-
-        scene = build_scene(cfg.scene, np.random.default_rng(0))  # only its colour and depth ranges are used
-    comps = check_components(ready, cfg, scene)
+        cfg = node.cfg = with_scene_tuning(cfg)
+    comps = check_components(ready, cfg)
     source = RosFrameSource(node.now_s, model.K_nav, model.K_ins, max_sync_skew_s=cfg.max_sync_skew_s,
                             stale_after_s=cfg.stale_after_s, capture_timeout_s=cfg.capture_timeout_s,
                             on_pair=node.on_pair, on_capture_request=node.request_capture)
