@@ -140,13 +140,16 @@ def test_backend_speaks_the_gimbal_protocol_and_applies_setpoints_at_the_next_st
     rep = backend.gimbal_report()
     assert rep is backend.gimbal_report()  # one object per step: the link sees no new sample on a re-poll
     assert rep.stamp_s == obs.t_s == backend.now_s() and rep.yaw_frame == "vehicle"
-    np.testing.assert_array_equal(rep.quat_wxyz, obs.gimbal.quat_wxyz)
-    assert rep.flags == obs.gimbal.flags and rep.delta_yaw_rad == obs.gimbal.delta_yaw_rad
-    assert backend.vehicle_attitude() == obs.attitude.to_protocol()
+    # The values as MAVLink carries them: float32, so that the in-process run and the MAVLink run see the same bits.
+    np.testing.assert_array_equal(rep.quat_wxyz, np.float32(obs.gimbal.quat_wxyz))
+    assert rep.flags == obs.gimbal.flags and rep.delta_yaw_rad == np.float32(obs.gimbal.delta_yaw_rad)
+    att, want = backend.vehicle_attitude(), obs.attitude
+    assert (att.roll_rad, att.pitch_rad, att.yaw_rad) == tuple(np.float32([want.roll_rad, want.pitch_rad,
+                                                                             want.yaw_rad]).tolist())
     assert math.isclose(backend.limits.pitch_min_rad, math.radians(-135)) and backend.limits.yaw_max_rad == math.pi
 
-    backend.set_pitchyaw(-0.3, 0.2)
-    assert backend.pending == GimbalCommand.horizon(-0.3, 0.2)
+    backend.set_pitchyaw(-0.3, 0.2)  # carried as SET_ATTITUDE's float32 quaternion
+    assert (backend.pending.pitch_rad, backend.pending.yaw_rad) == pytest.approx((-0.3, 0.2), abs=1e-6)
     obs = backend.step()
     assert backend.pending is None
     # Stamps are time_boot_ms / 1000, as over MAVLink (here a whole millisecond anyway: 32 ms steps).

@@ -18,6 +18,8 @@ budget of a few milliseconds); the tests check them against scipy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -171,6 +173,23 @@ def horizon_rotation(pitch_rad: float, yaw_rad: float, roll_rad: float = 0.0) ->
     ``horizon_rotation(pitch, yaw)`` with roll 0.
     """
     return _rz(yaw_rad) @ _ry(pitch_rad) @ _rx(roll_rad)
+
+
+def setpoint_quat_wxyz(pitch_rad: float, yaw_rad: float) -> list[float]:
+    """The quaternion (w, x, y, z) of a level setpoint ``Rz(yaw) Ry(pitch)``: roll 0, pitch, yaw as ZYX Euler
+    angles, the way GIMBAL_MANAGER_SET_ATTITUDE carries a pitch/yaw setpoint. Plain floats (one per frame)."""
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    return [cy * cp, -sy * sp, cy * sp, sy * cp]
+
+
+def pitch_yaw_from_setpoint_quat(q) -> tuple[float, float]:
+    """(pitch, yaw) of a setpoint quaternion (w, x, y, z), as ZYX Euler angles (the inverse of
+    :func:`setpoint_quat_wxyz` for a level setpoint)."""
+    w, x, y, z = (float(v) for v in q)
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return pitch, yaw
 
 
 def horizon_pitch_yaw_from_direction(d_V) -> tuple[float, float]:

@@ -73,6 +73,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from microinspect.errors import InputError, LinkError  # noqa: E402
+from microinspect.gimbal import frames  # noqa: E402
 from microinspect.gimbal.links import GimbalLimits, TimelineGimbalLink  # noqa: E402
 from microinspect.gimbal.timeline import BootClock, GimbalReport  # noqa: E402
 from microinspect.gimbal.wire import MavlinkReader, bind_exactly, load_signing_key, setup_signing  # noqa: E402
@@ -390,8 +391,7 @@ class MavlinkGimbalLink(TimelineGimbalLink):
             # vector, so for it the rates stay NaN.
             if self.profile == "ardupilot":
                 pr = yr = nan
-            q = [math.cos(yaw / 2) * math.cos(pitch / 2), -math.sin(yaw / 2) * math.sin(pitch / 2),
-                 math.cos(yaw / 2) * math.sin(pitch / 2), math.sin(yaw / 2) * math.cos(pitch / 2)]
+            q = frames.setpoint_quat_wxyz(pitch, yaw)
             return self._send("gimbal_manager_set_attitude_send", self.target_system, self.manager_component, flags,
                               self.gimbal_device_id, q, nan, pr, yr)
         if kind == "command":

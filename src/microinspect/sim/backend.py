@@ -30,7 +30,10 @@ import logging
 import math
 from collections import deque
 
+import numpy as np
+
 from microinspect.errors import InputError
+from microinspect.gimbal import frames
 from microinspect.gimbal.links import GimbalLimits
 from microinspect.gimbal.timeline import GimbalReport
 from microinspect.pipeline.protocols import VehicleAttitude
@@ -117,10 +120,16 @@ class SimGimbalBackend:
         a_stamp = a.time_boot_ms * 1e-3 if self.ms_stamps else a.stamp_s
         # The sim report already is GIMBAL_DEVICE_ATTITUDE_STATUS with YAW_IN_VEHICLE_FRAME (sim/gimbal.py); this is
         # the same data in the links' type, built once per step so that repeated polls see one object.
-        self._report = GimbalReport(g_stamp, g.quat_wxyz, "vehicle", g.angular_velocity_rad_s,
-                                    delta_yaw_rad=g.delta_yaw_rad, delta_yaw_velocity_rad_s=g.delta_yaw_velocity_rad_s,
+        q, w = g.quat_wxyz, g.angular_velocity_rad_s
+        dy, dyr = g.delta_yaw_rad, g.delta_yaw_velocity_rad_s
+        roll, pitch, yaw = a.roll_rad, a.pitch_rad, a.yaw_rad
+        if self.ms_stamps:  # the values as MAVLink carries them (float32), so both runs see the same bits
+            q = np.asarray(q, dtype=np.float32).tolist()
+            w = np.asarray(w, dtype=np.float32).tolist()
+            dy, dyr, roll, pitch, yaw = np.asarray([dy, dyr, roll, pitch, yaw], dtype=np.float32).tolist()
+        self._report = GimbalReport(g_stamp, q, "vehicle", w, delta_yaw_rad=dy, delta_yaw_velocity_rad_s=dyr,
                                     flags=g.flags, source="sim")
-        self._attitude = VehicleAttitude(a_stamp, a.roll_rad, a.pitch_rad, a.yaw_rad)
+        self._attitude = VehicleAttitude(a_stamp, roll, pitch, yaw)
 
     @property
     def observation(self) -> Observation | None:
@@ -162,11 +171,15 @@ class SimGimbalBackend:
         """
         if neutral:
             self.set_command(GimbalCommand.horizon(0.0, 0.0), neutral=True)
-        elif rate_rad_s is None:
-            self.set_command(GimbalCommand.horizon(pitch_rad, yaw_rad))
-        else:
-            self.set_command(GimbalCommand.horizon(pitch_rad, yaw_rad, pitch_rate_rad_s=float(rate_rad_s[0]),
-                                                   yaw_rate_rad_s=float(rate_rad_s[1])))
+            return
+        pr, yr = (float("nan"), float("nan")) if rate_rad_s is None else (float(rate_rad_s[0]), float(rate_rad_s[1]))
+        if self.ms_stamps:
+            # As the MAVLink run carries it (GIMBAL_MANAGER_SET_ATTITUDE: a float32 quaternion and float32 rates), so
+            # that the in-process and the MAVLink run see the same setpoint to the bit.
+            q = np.asarray(frames.setpoint_quat_wxyz(float(pitch_rad), float(yaw_rad)), dtype=np.float32)
+            pitch_rad, yaw_rad = frames.pitch_yaw_from_setpoint_quat(q.tolist())
+            pr, yr = (float(np.float32(v)) for v in (pr, yr))
+        self.set_command(GimbalCommand.horizon(pitch_rad, yaw_rad, pitch_rate_rad_s=pr, yaw_rate_rad_s=yr))
 
     # --- beyond the protocol -------------------------------------------------------------------------------
     def set_command(self, command: GimbalCommand, *, neutral: bool = False) -> None:

@@ -79,7 +79,8 @@ from microinspect.errors import InputError, LinkError, SimError  # noqa: E402
 from microinspect.gimbal.wire import MavlinkReader, bind_exactly, load_signing_key, setup_signing  # noqa: E402
 from microinspect.sim.backend import SimGimbalBackend  # noqa: E402
 from microinspect.sim.env import Command, Observation, SimEnv  # noqa: E402
-from microinspect.sim.gimbal import GimbalCommand, euler_zyx_from_quat  # noqa: E402
+from microinspect.gimbal.frames import pitch_yaw_from_setpoint_quat  # noqa: E402
+from microinspect.sim.gimbal import GimbalCommand  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -851,7 +852,7 @@ class SimMavlinkEndpoint:
             self._apply(flags, 0.0, 0.0, float("nan"), float("nan"), src, "SET_ATTITUDE")
             return
         if q_ok:
-            _, pitch, yaw = euler_zyx_from_quat(q)
+            pitch, yaw = pitch_yaw_from_setpoint_quat(q)
         else:
             pitch = yaw = float("nan")
         self._apply(flags, pitch, yaw, w[1], w[2], src, "SET_ATTITUDE")
