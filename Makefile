@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/microinspect run --scene tree --out runs/demo
+	$(BIN)/microinspect run --scene tree --out runs/demo --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

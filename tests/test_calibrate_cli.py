@@ -180,7 +180,7 @@ def test_usage_errors(tmp_path, capsys):
 
 def test_synth_refuses_to_overwrite(synth_folder, capsys):
     code, _, err = _run(capsys, "calibrate", "synth", "--out", synth_folder, "--placements", "1")
-    assert code == 1 and "already holds a samples.csv; pass --force" in err
+    assert code == 1 and "already holds files" in err and "--force" in err
 
 
 def test_synth_warns_when_the_target_is_too_small(tmp_path, capsys):

@@ -162,7 +162,7 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
 @click.option("--ins-info", type=click.Path(exists=True, dir_okay=False),
               help="Use this camera_info for the inspection camera instead.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
-@click.option("--force", is_flag=True, help="Overwrite samples already in --out.")
+@click.option("--force", is_flag=True, help="Empty --out first when it already holds files (else it is refused).")
 def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px, image_noise, blur_px,
           pan_offset_deg, tilt_offset_deg, mounting_roll_deg, vehicle_roll_deg, vehicle_pitch_deg, nav_hfov_deg,
           ins_hfov_deg, nav_info, ins_info, seed, force):
@@ -178,9 +178,12 @@ def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px
     from microinspect.geometry.camera import Intrinsics
     from microinspect.io.camera_info import load_camera_info
 
+    from microinspect.io.run_folder import prepare_out_dir
+
     target = _target(marker, charuco)
     K_nav = load_camera_info(nav_info) if nav_info else Intrinsics.from_hfov(640, 480, nav_hfov_deg)
     K_ins = load_camera_info(ins_info) if ins_info else Intrinsics.from_hfov(1280, 720, ins_hfov_deg)
+    prepare_out_dir(out_dir, force=force)
     res = write_synthetic_folder(
         out_dir, np.random.default_rng(seed), target, K_nav, K_ins, placements=placements,
         orientations=orientations, distance_m=_range(distance, "--distance-m"), corner_noise_px=noise_px,

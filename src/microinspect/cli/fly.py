@@ -32,9 +32,11 @@ def _parse_set(values) -> dict:
               help="the simulator's gimbal over MAVLink on 127.0.0.1 and the simulator's cameras; starts by itself")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="override a config field (dotted), repeatable")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), help="session folder (default: out_dir)")
+@click.option("--force", is_flag=True, help="empty the session folder first when it already holds files (else a "
+              "used folder is refused before anything is checked or commanded)")
 @click.option("--check-only", is_flag=True, help="print the readiness table and exit (releases the gimbal)")
 @click.option("-v", "--verbose", is_flag=True, help="log at INFO")
-def fly(config_path, dry_run, sets, out_dir, check_only, verbose):
+def fly(config_path, dry_run, sets, out_dir, force, check_only, verbose):
     """Fly the pipeline: check the rig, then sweep when Enter is pressed or MAV_CMD_USER_1 arrives.
 
     The pipeline never commands the vehicle's motion; it points the gimbal and captures. 'q' + Enter or Ctrl-C
@@ -49,6 +51,10 @@ def fly(config_path, dry_run, sets, out_dir, check_only, verbose):
     if out_dir:
         overrides["out_dir"] = out_dir
     cfg = load_fly_config(config_path, overrides)
+    if not check_only:  # a check writes nothing; a session refuses a used folder before it takes the gimbal
+        from microinspect.io.run_folder import prepare_out_dir
+
+        prepare_out_dir(cfg.out_dir, force=force, option="--out" if out_dir else "out_dir")
     try:
         rig, ready = prepare_dry_rig(cfg) if dry_run else prepare_rig(cfg)
     except NotReadyError as e:

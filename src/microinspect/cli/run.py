@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import click
@@ -56,6 +57,8 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--max-time", "max_time_s", type=float, default=240.0, show_default=True, help="simulated seconds")
 @click.option("--nav-rate", "nav_rate_hz", type=float, default=15.0, show_default=True, help="navigation frame rate")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/run", show_default=True)
+@click.option("--force", is_flag=True, help="empty --out first when it already holds files (else a used folder "
+              "is refused)")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option("--record", "record_kind", type=click.Choice(["bag", "rerun"]),
               help="record the run: a ROS 2 bag (OUT/flight.mcap) or a Rerun recording (OUT/flight.rrd, extra 'viz')")
@@ -79,15 +82,18 @@ def _parse_disturbance(text: str, default_start: float):
               "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
 @click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
-        nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
+        nav_rate_hz, out_dir, force, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
         register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
-    With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth)."""
+    With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth).
+    Captures and events are written as they happen; Ctrl-C or SIGTERM ends the run early with its folder
+    complete (summary.json "finished": false, the recording closed) and exit status 130 / 143."""
     from tqdm import tqdm
 
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
+    from microinspect.io.run_folder import GracefulStop, prepare_out_dir
     from microinspect.sim.session import RunSpec, run_inspection
 
     overrides = {"feedback": False} if no_feedback else {}
@@ -97,7 +103,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     if replay_path is not None:
         if record_kind is not None:
             raise ConfigError("--record and --replay do not go together: a replay reads a recording")
-        _replay(replay_path, config_path, overrides, calibration, out_dir)
+        _replay(replay_path, config_path, overrides, calibration, out_dir, force)
         return
     cfg = _with_components(load_config(config_path, overrides), components)
     from microinspect.io.calibration_file import zero_offset_from_file
@@ -109,12 +115,13 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     if doc is not None and doc.gimbal_zero_offset_deg is not None:
         z = zero_offset_from_file(doc)
         start_offset = (z.pan_deg, z.tilt_deg)
-    recorder = _recorder(record_kind, record_path, out_dir)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
                    gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset)
+    recorder = _recorder(record_kind, record_path, out_dir, force)
+    prepare_out_dir(out_dir, force=force)  # everything above checks the inputs; nothing is emptied before
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
                                   desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
 
@@ -122,13 +129,14 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
         if bar is not None and int(t) > bar.n:
             bar.update(int(min(t, total)) - bar.n)
 
-    try:
-        result = run_inspection(spec, out_dir, progress=progress, record=recorder)
-    finally:
-        if bar is not None:
-            bar.close()
-        if recorder is not None:
-            recorder.close()
+    with GracefulStop() as stop:
+        try:
+            result = run_inspection(spec, out_dir, progress=progress, record=recorder, stop=stop)
+        finally:
+            if bar is not None:
+                bar.close()
+            if recorder is not None:
+                recorder.close()
     s = result.summary
     click.echo(format_summary(s))
     click.echo(f"run folder: {Path(out_dir)}")
@@ -137,6 +145,10 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
                                              "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
                                              "micro_targets_found", "micro_targets_present")}))
+    if stop.signal_name is not None:
+        click.echo(f"stopped by {stop.signal_name}: the run folder is complete up to {s['sim_time_s']:.1f} s sim "
+                   "(summary.json \"finished\": false)", err=True)
+        sys.exit(stop.exit_code)
 
 
 def _with_components(cfg, components: dict):
@@ -164,24 +176,29 @@ def _parse_pair(text: str | None, option: str) -> tuple[float, float]:
     return (a, b)
 
 
-def _recorder(kind, path, out_dir):
-    """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record."""
+def _recorder(kind, path, out_dir, force=False):
+    """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record
+    (a recording inside ``out_dir`` goes with the folder that ``--force`` empties; one elsewhere is never
+    overwritten). The recording opens with the run, once the folder is ready."""
     if kind is None:
         if path is not None:
             raise ConfigError("--record-path needs --record bag or --record rerun")
         return None
+    target = Path(path) if path else Path(out_dir) / ("flight.mcap" if kind == "bag" else "flight.rrd")
+    inside = Path(out_dir).resolve() in target.resolve().parents
     if kind == "bag":
         from microinspect.pipeline.replay import BagRunRecorder
 
-        return BagRunRecorder(Path(path) if path else Path(out_dir) / "flight.mcap")
+        return BagRunRecorder(target, overwrite=force and inside)
     from microinspect.io.rerun_log import RerunRunRecorder
 
-    return RerunRunRecorder(Path(path) if path else Path(out_dir) / "flight.rrd")
+    return RerunRunRecorder(target, overwrite=force and inside)
 
 
-def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
+def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
+    from microinspect.io.run_folder import prepare_out_dir
     from microinspect.pipeline.replay import recorded_config, replay_bag
 
     cfg = load_config(config_path, overrides) if config_path else None
@@ -191,6 +208,9 @@ def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
     model = load_calibration(calibration)[0] if calibration else None
     if model is None and config_path and cfg.calibration:
         model = load_calibration(cfg.calibration)[0]
+    if force and Path(out_dir).resolve() in (Path(bag).resolve(), *Path(bag).resolve().parents):
+        raise ConfigError(f"--out {out_dir} holds the recording {bag}: --force would delete it; choose another --out")
+    prepare_out_dir(out_dir, force=force)
     s = replay_bag(bag, out_dir, config=cfg, model=model)
     click.echo(format_replay_summary(s))
     click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))

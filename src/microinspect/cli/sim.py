@@ -15,6 +15,7 @@ import click
 @click.option("--gps-noise", "gps_noise", type=float, default=0.0, show_default=True,
               help="GPS noise sigma per axis, metres.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
+@click.option("--force", is_flag=True, help="Empty --out first when it already holds files (else it is refused).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Noise seed.")
 @click.option("--scene-seed", type=int, default=0, show_default=True, help="Scene layout seed.")
 @click.option("--gimbal-mode", type=click.Choice(["lock", "follow"]), default="lock", show_default=True,
@@ -22,7 +23,7 @@ import click
 @click.option("--targets", "n_targets", type=click.IntRange(0, 12), default=4, show_default=True,
               help="Micro-targets to point the inspection camera at.")
 @click.option("--nav-every", type=float, default=0.5, show_default=True, help="Save a navigation frame every S s.")
-def sim(scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_targets, nav_every):
+def sim(scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal_mode, n_targets, nav_every):
     """Fly the simulated drone for SECONDS at the scene's stand-off, point the gimbal at a few micro-targets, and
     write navigation/inspection PNGs, contact_sheet.png, calibration.yaml (the true rig) and summary.json."""
     from tqdm import tqdm
@@ -36,6 +37,9 @@ def sim(scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_tar
         raise InputError(f"--nav-every: expected > 0, got {nav_every}")
     cfg = SimConfig.build(scene=scene, gps_noise_m=gps_noise, seed=seed, scene_seed=scene_seed,
                           gimbal={"mode": gimbal_mode})
+    from microinspect.io.run_folder import prepare_out_dir
+
+    prepare_out_dir(out_dir, force=force)
     bar = tqdm(total=round(seconds, 2), unit="sim s", leave=False, disable=None)
 
     def progress(t, total):

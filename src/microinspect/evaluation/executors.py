@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -133,6 +134,8 @@ def run_job(job: Job) -> RunRow:
         run_dir = None
         if job.run_folder and job.study_dir:
             run_dir = Path(job.study_dir) / "runs" / job.file_stem
+            if run_dir.is_dir():  # the folder of an earlier, unfinished attempt at this run: never mix the two
+                shutil.rmtree(run_dir)
         result = run_inspection(spec, run_dir)
         row.summary = result.summary
         row.captures = [

@@ -19,6 +19,7 @@ run (:mod:`microinspect.sim.coverage`):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -370,17 +371,24 @@ class _Link:
 
 
 def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, float], None] | None = None,
-                   record: Callable[[StepOutput, object], None] | None = None) -> RunResult:
+                   record: Callable[[StepOutput, object], None] | None = None,
+                   stop: Callable[[], bool] | None = None) -> RunResult:
     """Run one inspection in the simulator and score it against ground truth.
 
     Args:
         spec: what to run.
-        out_dir: the run folder to write (captures, overview, summary.json); None writes nothing.
+        out_dir: the run folder to write (captures, overview, summary.json); None writes nothing. Captures and
+            events are written as they happen (the inspection image is dropped from memory once on disk), and
+            ``summary.json`` holds a provisional ``"finished": false`` summary until the run ends.
         progress: called with (simulated seconds so far, max_time_s) after every frame.
         record: called with (step output, observation) after every navigation frame (recorders); if it has a
             ``bind`` method, that is called once with a :class:`RecordContext` before the first frame.
+        stop: polled every frame; when it returns true the run ends there and its folder is finished with
+            ``"finished": false`` (a :class:`~microinspect.io.run_folder.GracefulStop` after SIGINT/SIGTERM;
+            its ``signal_name``, when it has one, is recorded as ``"interrupted"``).
     """
     wall0 = time.perf_counter()
+    stream = None if out_dir is None else _FolderStream(out_dir, spec)
     sim_extra = _sim_overrides(spec)
     sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
                               nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **sim_extra)
@@ -438,22 +446,30 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             bind(RecordContext(spec=spec, env=env, executor=ex, link=raw_link, model=model))
         state.sweep_start = state.sweep_end = None
         capture_truth: list[CaptureTruth] = []
-        if not state.collided:
-            obs, capture_truth = _drive(spec, env, link, ex, truth, obs, state, record, progress)
+        if not state.collided and not (stop is not None and stop()):
+            obs, capture_truth = _drive(spec, env, link, ex, truth, obs, state, record, progress, halt=stop,
+                                        stream=stream)
         link.close()
         link = None
         result = _summarise(spec, env, ex, truth, capture_truth, state.collided, state.sweep_start,
                             state.sweep_end, time.perf_counter() - wall0)
+        interrupted = stop is not None and stop()
+        result.summary["interrupted"] = (getattr(stop, "signal_name", None) or "stopped") if interrupted else None
+        if interrupted:
+            result.summary["finished"] = False
         if registration is not None:
             result.summary["registration_phase"] = registration
         result.model = model
         result.traces = truth.traces()
         if out_dir is not None:
-            result.out_dir = write_run_folder(out_dir, result, ex, truth)
+            stream.events(ex.events)
+            result.out_dir = write_run_folder(out_dir, result, ex, truth, streamed=True)
         return result
     finally:
         if link is not None:
             link.close()
+        if stream is not None:
+            stream.close()
         env.close()
 
 
@@ -488,12 +504,16 @@ class _DriveState:
 
 
 def _drive(spec: RunSpec, env: SimEnv, link: _Link, ex: SweepExecutor, truth: _Truth, obs, state: _DriveState,
-           record, progress, stop: Callable[[], bool] | None = None):
-    """Step the simulator and the executor until the executor is done (or ``stop()``); (last obs, truths)."""
+           record, progress, stop: Callable[[], bool] | None = None, halt: Callable[[], bool] | None = None,
+           stream: _FolderStream | None = None):
+    """Step the simulator and the executor until the executor is done (or ``stop()`` after a frame, or ``halt()``
+    before one); (last obs, truths). With a ``stream``, every capture and event goes to disk as it happens."""
     capture_truth: list[CaptureTruth] = []
     n_partitions = 0
     tasks: dict = {}
     while not ex.done and env.t_s < spec.max_time_s:
+        if halt is not None and halt():
+            break
         if obs.nav is not None:
             out = ex.step(obs.nav)
             if ex.partitions > n_partitions:
@@ -506,6 +526,12 @@ def _drive(spec: RunSpec, env: SimEnv, link: _Link, ex: SweepExecutor, truth: _T
                 capture_truth.append(truth.on_capture(out.capture))
             if record is not None:
                 record(out, obs)
+            if stream is not None:
+                if out.capture is not None:
+                    stream.capture(out.capture, capture_truth[-1], env.t_s)
+                    if ex.captures and ex.captures[-1] is out.capture:  # on disk now: drop the image from memory
+                        ex.captures[-1] = dataclasses.replace(out.capture, image=None)
+                stream.events(ex.events)
             if ex.done or (stop is not None and stop()):
                 state.sweep_end = obs.t_s
                 break
@@ -620,45 +646,103 @@ def _jsonable(x):
     raise TypeError(type(x).__name__)
 
 
-def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Truth) -> Path:
-    """Write the run folder: captures/NNNN.png + .json, overview.png, events.jsonl, summary.json."""
+class _FolderStream:
+    """The run folder written as the run goes: each capture's PNG and JSON when it is taken (the run then drops
+    the image from the executor's record, so memory does not grow with the captures), each event as a line of
+    ``events.jsonl`` (flushed), and a provisional ``summary.json`` (``"finished": false``) rewritten at every
+    capture until the run's own summary replaces it."""
+
+    def __init__(self, out_dir, spec: RunSpec):
+        self.out = Path(out_dir)
+        (self.out / "captures").mkdir(parents=True, exist_ok=True)
+        self.spec = spec
+        self.n_captures = 0
+        self.n_events = 0
+        self._events = (self.out / "events.jsonl").open("w")
+        self._provisional(0.0)
+
+    def _provisional(self, t_s: float) -> None:
+        from microinspect.io.run_folder import write_json_atomic
+
+        write_json_atomic(self.out / "summary.json", {
+            "microinspect_version": __version__, "scene": self.spec.scene, "seed": self.spec.seed,
+            "finished": False, "running": True, "captures": self.n_captures, "events_written": self.n_events,
+            "sim_time_s": round(t_s, 3)}, indent=1)
+
+    def capture(self, rec: CaptureRecord, tr: CaptureTruth, t_s: float) -> None:
+        write_capture(self.out, self.n_captures, rec, tr)
+        self.n_captures += 1
+        self._provisional(t_s)
+
+    def events(self, events) -> None:
+        if self._events.closed:
+            return
+        for e in events[self.n_events:]:
+            self._events.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
+        if len(events) > self.n_events:
+            self._events.flush()
+        self.n_events = len(events)
+
+    def close(self) -> None:
+        self._events.close()
+
+
+def write_capture(out: Path, i: int, rec: CaptureRecord, tr: CaptureTruth) -> None:
+    """``captures/NNNN_wTTT.png`` (when the record holds its image) and ``.json`` of capture ``i``."""
+    stem = out / "captures" / f"{i:04d}_w{rec.task:03d}"
+    if rec.image is not None:
+        cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+    stem.with_suffix(".json").write_text(json.dumps(_capture_doc(rec, tr), default=_jsonable, indent=1))
+
+
+def write_run_folder(out_dir, result: RunResult, ex: SweepExecutor, truth: _Truth, *, streamed: bool = False) -> Path:
+    """Write the run folder: captures/NNNN.png + .json, overview.png, events.jsonl, summary.json (with
+    ``streamed``, the captures and events are already there)."""
     out = Path(out_dir)
     (out / "captures").mkdir(parents=True, exist_ok=True)
-    for i, (rec, tr) in enumerate(zip(result.captures, result.truth)):
-        stem = out / "captures" / f"{i:04d}_w{rec.task:03d}"
-        if rec.image is not None:
-            cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
-        doc = {
-            "task": rec.task, "sweep": rec.sweep, "attempt": rec.attempt, "stamp_s": rec.stamp_s,
-            "window": {"x0": rec.window.x0, "y0": rec.window.y0, "x1": rec.window.x1, "y1": rec.window.y1,
-                       "row": rec.window.row, "col": rec.window.col, "occupancy": rec.window.occupancy},
-            "center_uv": rec.center_uv, "depth_m": rec.depth_m,
-            "setpoint_deg": {"pan": rec.setpoint.pan_deg, "tilt": rec.setpoint.tilt_deg},
-            "reported_G_R_Gt": rec.G_R_Gt, "rate_deg_s": math.degrees(rec.rate_rad_s),
-            "est_error_deg": _deg(rec.est_error_rad), "true_error_deg": _deg(tr.true_error_rad),
-            "sharp": tr.sharp, "true_rate_deg_s": math.degrees(tr.rate_rad_s),
-            "footprint_uv": rec.footprint_uv,
-            "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label, "p_N": d.p_N} for d in rec.detections],
-            "micro_targets_found": tr.found_targets, "false_detections": tr.false_detections,
-            "depth_I_m": rec.depth_I_m, "measured_error_deg": _deg(rec.measured_error_rad),
-            "registration": _registration_doc(rec.registration),
-            "true_center_uv": tr.true_center_uv,
-            "zero_offset_deg": None if rec.zero_offset is None else rec.zero_offset.to_dict(),
-        }
-        stem.with_suffix(".json").write_text(json.dumps(doc, default=_jsonable, indent=1))
+    if not streamed:
+        for i, (rec, tr) in enumerate(zip(result.captures, result.truth)):
+            write_capture(out, i, rec, tr)
+    _write_run_rest(out, result, ex, truth, write_events=not streamed)
+    return out
+
+
+def _capture_doc(rec: CaptureRecord, tr: CaptureTruth) -> dict:
+    return {
+        "task": rec.task, "sweep": rec.sweep, "attempt": rec.attempt, "stamp_s": rec.stamp_s,
+        "window": {"x0": rec.window.x0, "y0": rec.window.y0, "x1": rec.window.x1, "y1": rec.window.y1,
+                   "row": rec.window.row, "col": rec.window.col, "occupancy": rec.window.occupancy},
+        "center_uv": rec.center_uv, "depth_m": rec.depth_m,
+        "setpoint_deg": {"pan": rec.setpoint.pan_deg, "tilt": rec.setpoint.tilt_deg},
+        "reported_G_R_Gt": rec.G_R_Gt, "rate_deg_s": math.degrees(rec.rate_rad_s),
+        "est_error_deg": _deg(rec.est_error_rad), "true_error_deg": _deg(tr.true_error_rad),
+        "sharp": tr.sharp, "true_rate_deg_s": math.degrees(tr.rate_rad_s),
+        "footprint_uv": rec.footprint_uv,
+        "detections": [{"bbox": d.bbox, "score": d.score, "label": d.label, "p_N": d.p_N} for d in rec.detections],
+        "micro_targets_found": tr.found_targets, "false_detections": tr.false_detections,
+        "depth_I_m": rec.depth_I_m, "measured_error_deg": _deg(rec.measured_error_rad),
+        "registration": _registration_doc(rec.registration),
+        "true_center_uv": tr.true_center_uv,
+        "zero_offset_deg": None if rec.zero_offset is None else rec.zero_offset.to_dict(),
+    }
+
+
+def _write_run_rest(out: Path, result: RunResult, ex: SweepExecutor, truth: _Truth, *, write_events: bool) -> None:
+    from microinspect.io.run_folder import write_json_atomic
+
     if result.model is not None:
         from microinspect.pipeline.replay import write_refinement_inputs
 
         method = "simulator-truth" if result.summary.get("calibration") == "simulator truth" else "given"
         write_refinement_inputs(out, result.model, [getattr(ex, "registration_phase", None), ex], method=method)
-    with (out / "events.jsonl").open("w") as f:
-        for e in result.events:
-            f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
+    if write_events:
+        with (out / "events.jsonl").open("w") as f:
+            for e in result.events:
+                f.write(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message}) + "\n")
     if truth.partitions:
         cv2.imwrite(str(out / "overview.png"), cv2.cvtColor(overview_image(ex, truth), cv2.COLOR_RGB2BGR))
     (out / "traces.json").write_text(json.dumps({k: v for k, v in result.traces.items()}, default=_jsonable))
-    (out / "summary.json").write_text(json.dumps(result.summary, indent=1, default=_jsonable))
-    return out
+    write_json_atomic(out / "summary.json", result.summary, indent=1, default=_jsonable)
 
 
 def _registration_doc(reg) -> dict | None:
