@@ -162,8 +162,11 @@ def read_samples_csv(folder) -> list[RawSample]:
             f"{root}: no {SAMPLES_CSV}; a sample folder needs {SAMPLES_CSV} with the columns "
             f"{', '.join(REQUIRED_COLUMNS)} (optional: {', '.join(OPTIONAL_COLUMNS)})"
         )
-    with path.open(newline="") as f:
-        lines = [(i + 1, text) for i, text in enumerate(f) if text.strip() and not text.lstrip().startswith("#")]
+    from microinspect.io.text import read_text
+
+    text_all = read_text(path, "samples file", CalibrationError)
+    lines = [(i + 1, text) for i, text in enumerate(text_all.splitlines(keepends=True))
+             if text.strip() and not text.lstrip().startswith("#")]
     if not lines:
         raise CalibrationError(f"{path} is empty; it needs a header row ({', '.join(REQUIRED_COLUMNS)}) and samples")
     reader = csv.DictReader([text for _, text in lines], skipinitialspace=True)

@@ -47,6 +47,11 @@ from microinspect.io.calibration_file import (
 from microinspect.io.camera_info import load_camera_info, save_camera_info
 
 MIN_USABLE = 3
+# What a dual-camera rig on a drone can plausibly give: a good ArUco calibration reprojects to about a pixel, and
+# the navigation camera sits within tens of centimetres of the gimbal. Beyond these, something was wrong (the
+# target size, a camera_info, the gimbal angles) and the result is written only on request (--accept-poor).
+PLAUSIBLE_RMS_PX = 5.0
+PLAUSIBLE_TRANSLATION_M = 1.0
 
 
 # --- target specifications -------------------------------------------------------------------------------------
@@ -206,6 +211,7 @@ def run_calibration(
     bag_topics=None,
     bag_options: BagOptions | None = None,
     progress: bool = False,
+    accept_poor: bool = False,
 ) -> ToolResult:
     """Calibrate from a sample folder or rosbag2 and write the calibration file.
 
@@ -220,6 +226,9 @@ def run_calibration(
         bag_topics: :class:`~microinspect.io.rosbag_samples.BagTopics` (needed for a rosbag2).
         bag_options: pairing and stationarity settings for a rosbag2.
         progress: show a progress bar over the samples.
+        accept_poor: write a result that fails the plausibility check (reprojection RMS above
+            ``PLAUSIBLE_RMS_PX`` or a navigation camera further than ``PLAUSIBLE_TRANSLATION_M`` from the gimbal),
+            with a note saying why it is poor.
 
     Raises:
         CalibrationError: unreadable image (named), image size not matching the intrinsics, fewer than 3
@@ -252,6 +261,11 @@ def run_calibration(
             "target, and that it is in both views"
         )
     result = calibrate(usable, K_nav, K_ins, target, method=method)
+    poor = implausible(result)
+    if poor and not accept_poor:
+        raise CalibrationError(f"implausible calibration, not written: {'; '.join(poor)}. Check the target size "
+                               "option, the camera_info files and the gimbal angles, or pass --accept-poor to "
+                               "write it anyway")
 
     document = file_from_model(
         result.model, result.method,
@@ -261,7 +275,7 @@ def run_calibration(
             rejected=[RejectedSample(sample=n, reason=r) for n, r in result.rejected],
             skipped=[RejectedSample(sample=n, reason=r) for n, r in skipped],
         ),
-        notes=list(result.notes),
+        notes=list(result.notes) + [f"written with --accept-poor: {p}" for p in poor],
         target=target_description(target),
         sources={"samples": str(samples_path), "kind": kind, "nav_camera_info": nav_path,
                  "ins_camera_info": ins_path},
@@ -275,6 +289,22 @@ def run_calibration(
     written = save_calibration(document, out, force=force) if out is not None else None
     return ToolResult(result=result, document=document, output=written, samples=samples, skipped=skipped,
                       report_files=report_files, source=kind)
+
+
+def implausible(result) -> list[str]:
+    """Why a calibration result is implausible for a drone rig (empty when it is not)."""
+    out = []
+    rms = {k: float(v) for k, v in result.rms_px.items()}
+    bad = {k: v for k, v in rms.items() if not (np.isfinite(v) and v <= PLAUSIBLE_RMS_PX)}
+    if bad:
+        out.append("reprojection RMS " + ", ".join(f"{'navigation' if k == 'nav' else 'inspection' if k == 'ins' else k}"
+                                                   f" {v:.1f} px" for k, v in bad.items())
+                   + f" (plausible: at most {PLAUSIBLE_RMS_PX:g} px)")
+    d = float(np.linalg.norm(result.model.G_T_N.t))
+    if not (np.isfinite(d) and d <= PLAUSIBLE_TRANSLATION_M):
+        out.append(f"the navigation camera {d:.2f} m from the gimbal centre (plausible: at most "
+                   f"{PLAUSIBLE_TRANSLATION_M:g} m)")
+    return out
 
 
 # --- summary ------------------------------------------------------------------------------------------------

@@ -65,6 +65,9 @@ def _with_target_options(f):
                    "paper's averaging; opencv-handeye: OpenCV's robot-world hand-eye solver.")
 @click.option("-o", "--output", type=click.Path(), help="Calibration file to write (YAML).")
 @click.option("--force", is_flag=True, help="Overwrite an existing calibration file.")
+@click.option("--accept-poor", is_flag=True,
+              help="Write the result even when it is implausible (reprojection RMS above 5 px, or the navigation "
+                   "camera more than 1 m from the gimbal); it is refused otherwise.")
 @click.option("--report", "report_dir", type=click.Path(), metavar="DIR",
               help="Write PNGs of rejected and a few accepted samples (detected and reprojected corners).")
 @click.option("--nav-topic", help="rosbag2: navigation image topic (Image or CompressedImage).")
@@ -87,7 +90,7 @@ def _with_target_options(f):
 @click.option("--steady-tol", "steady_tol_deg", type=float, default=0.1, show_default=True,
               help="rosbag2: how much the gimbal reading may wander while holding still, degrees.")
 @click.pass_context
-def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, output, force, report_dir,
+def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, output, force, accept_poor, report_dir,
               nav_topic, ins_topic, gimbal_topic, vehicle_topic, placement_topic, gimbal_reference, gimbal_unit,
               vehicle_frame, slop_s, steady_s, steady_tol_deg):
     """Calibrate G_T_N (and the inspection camera's mounting) from target samples.
@@ -109,7 +112,13 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
     if missing:
         raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth, refine)")
     from microinspect.calibration.tool import BagOptions, looks_like_bag, run_calibration, summary_lines
+    from microinspect.io.run_folder import check_writable_file
 
+    check_writable_file(output, option="-o/--output")  # before minutes of detection, not after
+    if report_dir:
+        from microinspect.io.run_folder import check_dir_creatable
+
+        check_dir_creatable(report_dir, option="--report")
     target = _target(marker, charuco)
     bag_topics = None
     if looks_like_bag(samples_path):
@@ -126,6 +135,7 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
         samples_path, nav_info, ins_info, target, output=output, method=method, force=force,
         report_dir=report_dir, bag_topics=bag_topics,
         bag_options=BagOptions(slop_s=slop_s, steady_s=steady_s, steady_tol_deg=steady_tol_deg), progress=True,
+        accept_poor=accept_poor,
     )
     for line in summary_lines(tool):
         click.echo(line)
@@ -240,7 +250,9 @@ def refine(run_dir, calibration_path, output, force, mounting):
     cal_path = Path(calibration_path) if calibration_path else run / "calibration.yaml"
     if not cal_path.is_file():
         raise CalibrationError(f"calibration file not found: {cal_path}; pass the one the run used with --calibration")
-    out = Path(output)
+    from microinspect.io.run_folder import check_writable_file
+
+    out = check_writable_file(output, option="-o/--out")
     if out.exists() and not force:
         raise CalibrationError(f"{out} exists; pass --force to overwrite it or choose another output path")
     model, doc = load_calibration(cal_path)

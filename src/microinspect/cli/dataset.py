@@ -39,6 +39,9 @@ def dataset(scene, frames, out_dir, seed, val_fraction, kind, imgsz_nav, frames_
     kinds = KINDS if kind == "both" else (kind,)
     spec = DatasetSpec(scene=scene, frames=frames, seed=seed, val_fraction=val_fraction, kinds=kinds,
                        imgsz_nav=imgsz_nav, frames_per_layout=frames_per_layout)
+    from microinspect.io.run_folder import check_dir_creatable
+
+    check_dir_creatable(out_dir)
     res = export_dataset(spec, out_dir, force=force)
     for k in spec.kinds:
         c = res.counts[k]

@@ -286,5 +286,8 @@ def format_result(result: DemoResult) -> str:
               show_default=True, help="Coverage-complete partitioning or the paper's Algorithm 1.")
 def demo(out_dir: Path, order: str, overlap: float, occupancy: float, partitioner: str):
     """Partition a synthetic tree trunk and point the gimbal at every window."""
+    from microinspect.io.run_folder import check_dir_creatable
+
+    check_dir_creatable(out_dir)
     result = run_demo(out_dir, order=order, overlap=overlap, occupancy=occupancy, partitioner=partitioner)
     click.echo(format_result(result))

@@ -85,6 +85,9 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     from microinspect.evaluation.studies import StudyOptions
     from microinspect.evaluation.studies import evaluate as run_studies
 
+    from microinspect.io.run_folder import check_dir_creatable
+
+    check_dir_creatable(out_dir)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if executor is None:
         n = workers if workers is not None else (os.cpu_count() or 1)

@@ -75,7 +75,13 @@ def main(argv=None) -> int:
     except click.exceptions.Exit as e:
         return e.exit_code
     except MicroInspectError as e:
-        click.echo(f"error: {e}", err=True)
+        click.echo(f"error: {' '.join(str(e).splitlines())}", err=True)
+        return 1
+    except OSError as e:  # a file the command had to write or read: the system's reason, on one line
+        if e.filename is None:
+            raise
+        where = e.filename if e.filename2 is None else f"{e.filename} -> {e.filename2}"
+        click.echo(f"error: {where}: {e.strerror or e}; check the path and its permissions", err=True)
         return 1
     return 0
 

@@ -16,16 +16,32 @@ def _parse_disturbance(text: str, default_start: float):
     """``FX,FY,FZ[@START[:DURATION]][/FRAME]`` or ``paper[@START]`` -> DisturbanceConfig."""
     from microinspect.sim.env import DisturbanceConfig
 
+    from pydantic import ValidationError
+
+    form = "expected 'FX,FY,FZ[@START[:DURATION]][/FRAME]' or 'paper[@START]' (e.g. paper@8 or 0,-80,0@5:0.1/body)"
+    original = text
     frame = "nav"
     if "/" in text:
         text, frame = text.split("/", 1)
     start, duration = default_start, 0.004
+
+    def number(s: str, what: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise ConfigError(f"--disturbance {original!r}: {what} must be a number of seconds, got {s!r}; "
+                              f"{form}") from None
+        if not math.isfinite(v) or v < 0:
+            raise ConfigError(f"--disturbance {original!r}: {what} must be a finite number of seconds >= 0, "
+                              f"got {s!r}")
+        return v
+
     if "@" in text:
         text, when = text.split("@", 1)
         if ":" in when:
             when, dur = when.split(":", 1)
-            duration = float(dur)
-        start = float(when)
+            duration = number(dur, "the duration")
+        start = number(when, "the start")
     if text == "paper":
         force = (-50.0, -100.0, 0.0)
     else:
@@ -38,8 +54,10 @@ def _parse_disturbance(text: str, default_start: float):
                               f"got {text!r}")
     try:
         return DisturbanceConfig(force_N=force, frame=frame, start_s=start, duration_s=duration)
-    except Exception as e:  # pydantic's message names the field
-        raise ConfigError(f"--disturbance: {e}") from None
+    except ValidationError as e:  # one line naming the field, not pydantic's dump
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"]) or "value"
+        raise ConfigError(f"--disturbance {original!r}: {where}: {first['msg']}; {form}") from None
 
 
 @click.command("run")
@@ -156,6 +174,8 @@ def _with_components(cfg, components: dict):
     a checkpoint option alone sets the configured backend's checkpoint."""
     from microinspect.pipeline.config import ComponentConfig
 
+    from microinspect.pipeline import registry
+
     update = {}
     for kind, (name, ckpt) in components.items():
         if name is not None:
@@ -163,6 +183,8 @@ def _with_components(cfg, components: dict):
         elif ckpt is not None:
             old = getattr(cfg, kind)
             update[kind] = ComponentConfig(name=old.name, params={**old.params, "checkpoint": ckpt})
+        if kind in update:  # before the simulator starts: a checkpoint the backend cannot load, an unknown name
+            registry.check_params(kind, update[kind].name, update[kind].params)
     return cfg.model_copy(update=update) if update else cfg
 
 

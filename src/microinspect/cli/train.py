@@ -70,6 +70,9 @@ def train(data, task, out, epochs, imgsz, batch, model, seed, workers, device, t
                      frame_size=_frame_size(frame_size), opset=opset, name=name, overrides=_overrides(sets))
     command = " ".join(shlex.quote(a) for a in ["microinspect", *sys.argv[1:]]) if sys.argv[1:2] == ["train"] \
         else None
+    from microinspect.io.run_folder import check_dir_creatable
+
+    check_dir_creatable(out)
     res = run_training(spec, command=command, log=click.echo)
     click.echo("metrics: " + ", ".join(f"{k} {v:.4f}" for k, v in res.metrics.items()))
     if res.parity is not None and not res.parity.ok:

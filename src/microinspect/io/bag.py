@@ -683,7 +683,9 @@ class BagSource:
             self._reader = AnyReader([self.path], default_typestore=_rosbags_typestore())
             self._reader.open()
         except Exception as e:  # rosbags raises several types for damaged bags
-            raise InputError(f"cannot open rosbag2 {self.path}: {e}") from None
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise InputError(f"cannot open rosbag2 {self.path}: {first} (a damaged metadata.yaml can be rebuilt "
+                             "with 'ros2 bag reindex')") from None
         try:
             self._setup(nav_topic, depth_topic, ins_topic, nav_info_topic, ins_info_topic, body_topic, report_topic,
                         rate_topic, attitude_topic, setpoint_topic, windows_topic, events_topic, captures_topic,

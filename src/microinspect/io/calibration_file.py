@@ -37,6 +37,7 @@ from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.transforms import RigidTransform
 from microinspect.gimbal.correction import MAX_OFFSET_DEG, ZeroOffset
 from microinspect.io.camera_info import load_camera_info
+from microinspect.io.text import read_text
 
 FORMAT = "microinspect-calibration/1"
 
@@ -175,7 +176,7 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
     if not p.is_file():
         raise CalibrationError(f"calibration file not found: {p}; create one with 'microinspect calibrate'")
     try:
-        raw = yaml.safe_load(p.read_text())
+        raw = yaml.safe_load(read_text(p, "calibration file", CalibrationError))
     except yaml.YAMLError as e:
         raise CalibrationError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
@@ -192,9 +193,15 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
 def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path:
     """Write the calibration file; refuses to overwrite an existing file unless ``force``."""
     p = Path(path)
+    if p.is_dir():
+        raise CalibrationError(f"{p} is a folder; the calibration is one YAML file: give a file path such as "
+                               f"{p / 'calib.yaml'}")
     if p.exists() and not force:
         raise CalibrationError(f"{p} exists; pass --force to overwrite it or choose another output path")
-    p.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CalibrationError(f"{p}: cannot create its folder ({e.strerror or e}); choose a writable path") from None
     tmp = p.with_suffix(p.suffix + ".tmp")
     data = doc.model_dump(mode="json")
     if data.get("gimbal_zero_offset_deg", 0) is None:  # optional: absent rather than null

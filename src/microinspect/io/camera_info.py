@@ -24,6 +24,7 @@ import yaml
 
 from microinspect.errors import ConfigError, InputError
 from microinspect.geometry.camera import Intrinsics
+from microinspect.io.text import read_text
 
 _SUPPORTED_MODELS = {"plumb_bob", "rational_polynomial", "", "none"}
 
@@ -32,6 +33,9 @@ def _matrix(doc: dict, key: str, rows: int, cols: int, path: str) -> np.ndarray:
     block = doc.get(key)
     if not isinstance(block, dict) or "data" not in block:
         raise ConfigError(f"{path}: '{key}' must be a mapping with 'rows', 'cols' and 'data' (ROS camera_info format)")
+    for dim, want in (("rows", rows), ("cols", cols)):
+        if dim in block and block[dim] != want:
+            raise ConfigError(f"{path}: '{key}.{dim}' must be {want} (a {rows}x{cols} matrix), got {block[dim]!r}")
     data = block["data"]
     if not isinstance(data, list) or len(data) != rows * cols:
         raise ConfigError(f"{path}: '{key}.data' must hold {rows * cols} numbers, got {data!r}")
@@ -85,7 +89,7 @@ def load_camera_info(path) -> Intrinsics:
     if not p.is_file():
         raise ConfigError(f"camera_info file not found: {p}")
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yaml.safe_load(read_text(p, "camera_info file"))
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML ({e.__class__.__name__}: {str(e).splitlines()[0]})") from None
     return parse_camera_info(doc, str(p))

@@ -62,10 +62,16 @@ def read_yaml_mapping(path, what: str = "config file") -> dict:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{what} not found: {p}")
+    from microinspect.io.text import read_text
+
+    text = read_text(p, what)
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if data is None:
+        raise ConfigError(f"{p}: the {what} is empty; write the fields to change (print the defaults with "
+                          "microinspect.io.config.dump_config()) or leave the option out to use the defaults")
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of configuration fields")
     return data

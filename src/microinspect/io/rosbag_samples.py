@@ -264,7 +264,9 @@ def read_bag_samples(
         reader = AnyReader([bag], default_typestore=typestore)
         reader.open()
     except Exception as e:  # rosbags raises several types for damaged bags
-        raise CalibrationError(f"cannot open rosbag2 {bag}: {e}") from None
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CalibrationError(f"cannot open rosbag2 {bag}: {first} (a damaged metadata.yaml can be rebuilt "
+                               "with 'ros2 bag reindex')") from None
     try:
         return _read(reader, bag, topics, slop_s, steady_s, math.radians(steady_tol_deg))
     finally:

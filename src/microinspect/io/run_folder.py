@@ -70,6 +70,18 @@ def prepare_out_dir(path, *, force: bool = False, option: str = "--out") -> Path
             except OSError as e:
                 raise InputError(f"{option} {out}: cannot empty it ({child.name}: {e.strerror}); "
                                  "remove it by hand or choose another folder") from None
+    return writable_dir(out, option=option)
+
+
+def writable_dir(path, *, option: str = "--out") -> Path:
+    """Create ``path`` (and its parents) and check a file can be written in it, or say in one line why not.
+
+    Raises:
+        InputError: a file is in the way, or the folder cannot be created or written.
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{option} {out} is a file, not a folder; give a folder path")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".microinspect-write-test"
@@ -80,6 +92,22 @@ def prepare_out_dir(path, *, force: bool = False, option: str = "--out") -> Path
     return out
 
 
+def check_dir_creatable(path, *, option: str = "--out") -> Path:
+    """Say in one line, creating nothing, when the folder ``path`` could not be created and written (a file in
+    the way, no permission on the nearest folder that exists)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{option} {p} is a file, not a folder; give a folder path")
+    base = p
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"{option} {p}: cannot write there (a file is in the way: {base}); choose a writable folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {p}: cannot write there (permission denied in {base}); choose a writable folder")
+    return p
+
+
 def check_writable_file(path, *, option: str = "--out") -> Path:
     """Say in one line, before any work, when a file cannot be written at ``path`` (a folder there, no such
     parent, no permission)."""
@@ -88,6 +116,8 @@ def check_writable_file(path, *, option: str = "--out") -> Path:
         raise InputError(f"{option} {p} is a folder; give a file path (e.g. {p / 'calib.yaml'})")
     parent = p.parent if str(p.parent) else Path(".")
     try:
+        if parent.exists() and not parent.is_dir():
+            raise NotADirectoryError(20, "a file is in the way: " + str(parent))
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(f"{option} {p}: cannot create its folder ({e.strerror or e}); choose a writable path") \

@@ -270,6 +270,9 @@ def blob_detector(preset: str | None = None, **kwargs) -> BlobDetector:
     return BlobDetector(**kwargs) if preset is None else BlobDetector.with_preset(preset, **kwargs)
 
 
+blob_detector.forwards_to = BlobDetector  # the registry checks a configuration's parameters against it
+
+
 @register("detector", "yolo-onnx")
 class YoloOnnxDetector:
     """A YOLO v8/11 detection model exported to ONNX, run with ONNX Runtime (CPU); see :mod:`.yolo`.
@@ -295,6 +298,9 @@ class YoloOnnxDetector:
         if not 0.0 < iou <= 1.0:
             raise ConfigError(f"detector iou: expected 0 < iou <= 1, got {iou!r}")
         self.model = yolo.YoloOnnxModel(checkpoint, imgsz=imgsz, threads=threads, providers=providers)
+        self.model.require_task("detect", "yolo-onnx detector",
+                                "pass a detection checkpoint (e.g. models/yolo11n-microtargets.onnx); a segmentation "
+                                "model belongs to --segmentor yolo-onnx")
         self.conf, self.iou, self.max_det = float(conf), float(iou), int(max_det)
         self.class_ids = self.model.class_ids_for(classes)
 

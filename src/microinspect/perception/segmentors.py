@@ -270,6 +270,8 @@ class YoloOnnxSegmentor:
         if len(self.model.session.get_outputs()) < 2:
             raise ConfigError(f"YOLO checkpoint '{self.model.path}' has one output; a segmentation model has two "
                               "(boxes and mask prototypes). Is this a detection model? Use it as a detector.")
+        self.model.require_task("segment", "yolo-onnx segmentor",
+                                "pass a segmentation checkpoint (e.g. models/yolo11n-seg-surface.onnx)")
         self.conf, self.iou, self.select = float(conf), float(iou), select
         self.class_ids = self.model.class_ids_for(classes)
         self.mask_threshold = float(mask_threshold)

@@ -299,10 +299,12 @@ class StereoCalibration:
 def _load_yaml(p: Path) -> dict:
     import yaml
 
+    from microinspect.io.text import read_text
+
     if not p.is_file():
         raise ConfigError(f"camera_info file not found: {p}")
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yaml.safe_load(read_text(p, "stereo calibration file"))
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: not valid YAML ({e.__class__.__name__}: {str(e).splitlines()[0]})") from None
     if not isinstance(doc, dict):

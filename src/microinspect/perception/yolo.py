@@ -450,6 +450,23 @@ class YoloOnnxModel:
         self.names = _parse_names(meta)
         self.output_names = [o.name for o in self.session.get_outputs()]
 
+    @property
+    def task(self) -> str:
+        """What the network was trained for: "segment" (a second, 4-D output of mask prototypes), "detect", or the
+        task its export metadata names when that is neither (e.g. "pose", "classify", "obb")."""
+        recorded = str(self.metadata.get("task", "")).strip().lower()
+        if recorded and recorded not in ("detect", "segment"):
+            return recorded
+        outs = self.session.get_outputs()
+        return "segment" if len(outs) >= 2 and len(outs[1].shape) == 4 else "detect"
+
+    def require_task(self, task: str, role: str, hint: str) -> None:
+        """ConfigError unless the checkpoint's outputs are those of ``task`` (the backend's ``role`` named)."""
+        if self.task != task:
+            shapes = [tuple(o.shape) for o in self.session.get_outputs()]
+            raise ConfigError(f"YOLO checkpoint '{self.path}' is a {self.task} model (outputs {shapes}); the "
+                              f"{role} needs a {task} model: {hint}")
+
     def class_name(self, class_id: int) -> str:
         return self.names.get(int(class_id), str(int(class_id)))
 

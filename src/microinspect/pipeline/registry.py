@@ -56,17 +56,55 @@ def available(kind: str) -> list[str]:
     return sorted(_REGISTRY[kind])
 
 
-def create(kind: str, name: str, **kwargs):
-    """Build the backend ``name`` of ``kind`` with keyword arguments from the configuration.
+def _accepted(factory) -> set[str] | None:
+    """The keyword arguments ``factory`` takes (None: any, it has ``**kwargs`` or no readable signature). A factory
+    that passes ``**kwargs`` on names the receiver in its ``forwards_to`` attribute."""
+    import inspect
+
+    try:
+        params = inspect.signature(factory).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    named = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        target = getattr(factory, "forwards_to", None)
+        rest = None if target is None else _accepted(target)
+        return None if rest is None else named | rest
+    return named
+
+
+def check_params(kind: str, name: str, params) -> None:
+    """Refuse parameters the backend ``name`` of ``kind`` does not take, before anything is built.
 
     Raises:
-        ConfigError: unknown kind or name (the message lists the names there are).
+        ConfigError: unknown kind or name, or a parameter the backend has no use for (a checkpoint given to a
+            backend that loads none names the backends that do).
     """
     if kind not in _REGISTRY:
         raise ConfigError(f"unknown component kind '{kind}'; kinds are {', '.join(KINDS)}")
     _load(kind)
     if name not in _REGISTRY[kind]:
         raise ConfigError(f"unknown {kind} '{name}'; available: {', '.join(sorted(_REGISTRY[kind])) or 'none'}")
+    takes = _accepted(_REGISTRY[kind][name])
+    extra = sorted(set(params) - takes) if takes is not None else []
+    if not extra:
+        return
+    if "checkpoint" in extra:
+        loaders = [n for n, f in sorted(_REGISTRY[kind].items()) if "checkpoint" in (_accepted(f) or {"checkpoint"})]
+        raise ConfigError(f"the {kind} '{name}' loads no checkpoint; pick a backend that does "
+                          f"(--{kind} {' or '.join(loaders)}) or drop the checkpoint")
+    raise ConfigError(f"the {kind} '{name}' has no parameter {', '.join(repr(x) for x in extra)}; "
+                      f"it takes {', '.join(sorted(takes)) or 'none'}")
+
+
+def create(kind: str, name: str, **kwargs):
+    """Build the backend ``name`` of ``kind`` with keyword arguments from the configuration.
+
+    Raises:
+        ConfigError: unknown kind or name (the message lists the names there are), or a parameter the backend
+            does not take.
+    """
+    check_params(kind, name, kwargs)
     return _REGISTRY[kind][name](**kwargs)
 
 
@@ -109,6 +147,7 @@ def make_component(kind: str, component, scene=None):
     """Build one configured component; the ``blob`` detector without a preset is tuned for a simulated ``scene``
     (gated on the scene's surface colour)."""
     params = component_params(kind, component, scene)
+    check_params(kind, component.name, params)
     if kind == "detector" and component.name == "blob" and "preset" not in params and scene is not None:
         from microinspect.perception.detectors import BlobDetector
 

@@ -145,7 +145,15 @@ def bag_metadata(path) -> dict[str, str]:
     meta = Path(d) / "metadata.yaml"
     if not meta.is_file():
         return {}
-    doc = yaml.safe_load(meta.read_text()) or {}
+    from microinspect.io.text import read_text
+
+    try:
+        doc = yaml.safe_load(read_text(meta, "bag metadata", InputError)) or {}
+    except yaml.YAMLError as e:
+        raise InputError(f"{meta}: damaged bag metadata, not valid YAML ({str(e).splitlines()[0]}); rebuild it "
+                         "with 'ros2 bag reindex' or use another recording") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{meta}: damaged bag metadata (not a mapping); rebuild it with 'ros2 bag reindex'")
     return dict((doc.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
 
 

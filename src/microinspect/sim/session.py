@@ -388,7 +388,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             its ``signal_name``, when it has one, is recorded as ``"interrupted"``).
     """
     wall0 = time.perf_counter()
-    stream = None if out_dir is None else _FolderStream(out_dir, spec)
+    stream = None
     sim_extra = _sim_overrides(spec)
     sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
                               nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **sim_extra)
@@ -399,11 +399,13 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         obs = link.reset(spec.seed)
         if spec.calibration is not None:
             model = spec.calibration
+            _check_sizes(model, env)
         else:  # the true model of the power cycle before the zero reference drifted by spec.zero_offset_deg
             yaw, roll, pitch = env.gimbal_params.zero_offset_rad
             dp, dt = (math.radians(v) for v in spec.zero_offset_deg)
             model = env.true_model(zero_offset_rad=(yaw - dp, roll, pitch - dt))
         segmentor, tracker, detector = registry.make_components(spec.pipeline, env.scene)
+        stream = None if out_dir is None else _FolderStream(out_dir, spec)  # the inputs are good: start the folder
         start_offset = None
         if spec.calibration_zero_offset_deg is not None:
             from microinspect.gimbal.correction import ZeroOffset
@@ -471,6 +473,15 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         if stream is not None:
             stream.close()
         env.close()
+
+
+def _check_sizes(model: KinematicModel, env: SimEnv) -> None:
+    """A calibration made for other image sizes points the gimbal wrong by degrees: refuse it."""
+    for what, K, K_cam in (("navigation", model.K_nav, env.K_nav), ("inspection", model.K_ins, env.K_ins)):
+        if (K.width, K.height) != (K_cam.width, K_cam.height):
+            raise ConfigError(f"the calibration's {what} intrinsics are {K.width}x{K.height} but the {what} camera "
+                              f"delivers {K_cam.width}x{K_cam.height}; calibrate at the camera's resolution or "
+                              "give the calibration of this camera")
 
 
 def _sim_overrides(spec: RunSpec) -> dict:
