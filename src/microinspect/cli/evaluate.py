@@ -6,7 +6,11 @@ import logging
 
 import click
 
-from microinspect.errors import ConfigError
+from microinspect.errors import ConfigError, MicroInspectError
+
+
+class StudyFailed(MicroInspectError):
+    """Some runs of a study failed: the study was written, and the command exits non-zero."""
 
 
 def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
@@ -49,6 +53,9 @@ def format_table(rows: list[dict]) -> str:
 def format_verdicts(verdicts: list[dict]) -> str:
     out = []
     for v in verdicts:
+        if v.get("no_data"):  # the event the verdict is about never happened: say so rather than judge
+            out.append(f"[NO DATA] {v['name']}: {v['no_data']}")
+            continue
         mark = {True: "MET", False: "NOT MET", None: "n/a"}[v.get("met")]
         val = v.get("value")
         val = f"{val:.4g}" if isinstance(val, float) else val
@@ -75,20 +82,28 @@ def format_verdicts(verdicts: list[dict]) -> str:
 @click.option("--variants", help="bias study: comma-separated variants to run (default all; e.g. "
                                 "unbiased,biased,biased+refine)")
 @click.option("--no-zoom", is_flag=True, help="bias study: skip the zoomed (3.7 deg) variants")
-@click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--quiet", is_flag=True, help="no progress bar and no per-run lines: the tables, verdicts and warnings")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/eval", show_default=True)
 def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address, max_time_s, push_start_s,
              push_duration_s, run_folders, variants, no_zoom, quiet, out_dir):
-    """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl."""
+    """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl (runs recorded
+    with other options run again). Exit status 1 when a run failed; Ctrl-C or SIGTERM stops the workers too."""
     import os
+    import signal
 
     from microinspect.evaluation.studies import StudyOptions
     from microinspect.evaluation.studies import evaluate as run_studies
-
     from microinspect.io.run_folder import check_dir_creatable
 
     check_dir_creatable(out_dir)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    # The study's own lines (per-run outcomes, resume notes) at INFO; the pipeline's events only as warnings.
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("microinspect.evaluate").setLevel(logging.WARNING if quiet else logging.INFO)
+
+    def _terminate(signum, frame):  # SIGTERM unwinds like Ctrl-C: the process pool's workers are ended too
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     if executor is None:
         n = workers if workers is not None else (os.cpu_count() or 1)
         executor = "process" if n > 1 else "serial"
@@ -99,6 +114,7 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
                         push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet,
                         extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
                                "skip_zoom": no_zoom})
+    failed, total = 0, 0
     for res in run_studies(study, opts):
         click.echo(f"\n== {res.name} ==")
         click.echo(format_table(res.table))
@@ -106,3 +122,8 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
         for n in res.notes:
             click.echo(f"note: {n}")
         click.echo(f"study folder: {opts.study_dir(res.name)}")
+        failed += sum(1 for r in res.rows if r.error)
+        total += len(res.rows)
+    if failed:
+        raise StudyFailed(f"{failed} of {total} runs failed (the reasons are in the notes above and in "
+                          "results.csv); fix the cause and rerun the command: the runs that succeeded are kept")

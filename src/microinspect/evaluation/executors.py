@@ -180,6 +180,34 @@ def _serial(jobs: list[Job]) -> Iterator[RunRow]:
         yield run_job(job)
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: end this worker when the study's process ends, however it ends (a SIGKILL included).
+
+    Linux delivers SIGTERM on the parent's death (prctl PR_SET_PDEATHSIG); elsewhere, and as a fallback, a daemon
+    thread notices the parent is gone (the worker is re-parented) within a second.
+    """
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:  # the parent died before the prctl took effect
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -187,16 +215,34 @@ def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
     # spawn: a forked child would inherit the parent's OpenGL/EGL context state (MuJoCo renderers), which is
     # not fork-safe; each spawned worker makes its own.
     n = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"), initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
+    finished = False
+    try:
         futures = {pool.submit(run_job, job): job for job in jobs}
         for fut in as_completed(futures):
             job = futures[fut]
             try:
-                yield fut.result()
+                row = fut.result()
             except Exception as e:  # the worker itself died (run_job catches the run's own errors)
-                yield RunRow(job.key, job.study, job.scene, int(job.seed), float(job.gps_noise_m),
+                row = RunRow(job.key, job.study, job.scene, int(job.seed), float(job.gps_noise_m),
                              bool(job.feedback), _row_params(job), None, [], None,
                              f"seed {job.seed}: worker failed: {type(e).__name__}: {e}", 0.0)
+            yield row
+        finished = True
+    finally:
+        if finished:
+            pool.shutdown(wait=True)
+        else:  # interrupted (Ctrl-C, SIGTERM, an error in the caller): no run outlives the study
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(timeout=5)
+                if p.is_alive():
+                    p.kill()
 
 
 def _ray(jobs: list[Job], address: str | None, workers: int | None) -> Iterator[RunRow]:
@@ -257,6 +303,16 @@ def load_rows(path) -> dict[str, RunRow]:
     return rows
 
 
+def changed_params(row: RunRow, job: Job) -> str:
+    """How the options a recorded row was run with differ from the job's ('' when they do not), e.g.
+    ``max_time_s 240.0 -> 10.0``."""
+    want = json.loads(json.dumps(_row_params(job), default=str))
+    have = json.loads(json.dumps(row.params, default=str))
+    # an option the row does not record (a row written by hand or by an older version) is not held against it
+    diffs = [f"{k} {have[k]!r} -> {v!r}" for k, v in want.items() if k in have and have[k] != v]
+    return ", ".join(diffs)
+
+
 def outcome_line(row: RunRow) -> str:
     """One line per finished run for the progress log."""
     if row.error:
@@ -287,6 +343,14 @@ def run_jobs(jobs: Iterable[Job], study_dir, executor: str = "serial", *, worker
     study_dir.mkdir(parents=True, exist_ok=True)
     rows_path = study_dir / "rows.jsonl"
     done = {k: r for k, r in load_rows(rows_path).items() if r.error is None}
+    by_key = {j.key: j for j in jobs}
+    changed = {k: diff for k in list(done) if k in by_key and (diff := changed_params(done[k], by_key[k]))}
+    if changed:  # recorded with other options: those rows are not this study's; run them again
+        first = next(iter(changed.values()))
+        log.warning("%s: %d recorded run(s) used other options (%s); running them again with the new ones",
+                    study_dir.name, len(changed), first)
+        for k in changed:
+            del done[k]
     todo = [j for j in jobs if j.key not in done]
     if len(todo) < len(jobs):
         log.info("%s: %d of %d runs already recorded, %d to run", study_dir.name, len(jobs) - len(todo), len(jobs),

@@ -103,6 +103,8 @@ def _verdict_table(verdicts: list[dict], study_name: str | None = None, wrap: bo
         if "value" not in v and "detail" in v:
             v = {**v, "value": v["detail"]}
         cls, word = ("met", "met") if met is True else (("missed", "missed") if met is False else ("", "n/a"))
+        if v.get("no_data"):  # the event never happened: no verdict, and why
+            v, word = {**v, "value": v["no_data"]}, "no data"
         study_cell = f"<td>{_E(str(study_name))}</td>" if study_name is not None else ""
         body.append(f"<tr>{study_cell}<td>{_E(_fmt(v.get('name')))}</td><td>{_E(_fmt(v.get('goal')))}</td>"
                     f"<td class=\"num\">{_E(_fmt(v.get('value')))}</td><td class=\"{cls}\">{word}</td></tr>")

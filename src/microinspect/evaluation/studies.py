@@ -89,6 +89,13 @@ class StudyOptions:
         self.out_dir = Path(self.out_dir)
         if self.seeds < 1:
             raise InputError(f"seeds must be >= 1, got {self.seeds}")
+        if self.scenes is not None:
+            from microinspect.sim.scenes import SCENES
+
+            unknown = [s for s in self.scenes if s not in SCENES]
+            if unknown or not self.scenes:
+                raise InputError(f"scenes: unknown {', '.join(map(repr, unknown)) or '(none given)'}; expected "
+                                 f"some of {', '.join(SCENES)}")
         if self.sigmas is not None and any((not math.isfinite(s)) or s < 0 for s in self.sigmas):
             raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
         if self.max_time_s is not None and not self.max_time_s > 0:
@@ -394,8 +401,16 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
     rows = opts.run(name, jobs)
     study_dir = opts.study_dir(name)
     per_run = []
+    missed: dict[str, list[float]] = {}  # scene -> end times of runs that ended before their push
     for r in rows:
-        if not r.ok or not r.traces_file:
+        if not r.ok:
+            continue
+        end_s = float(r.summary.get("sim_time_s") or 0.0)
+        if end_s <= r.params["push_start_s"]:  # the run was over before the push: nothing to score
+            missed.setdefault(r.scene, []).append(end_s)
+            r.params["recovery"] = None
+            continue
+        if not r.traces_file:
             continue
         with np.load(study_dir / r.traces_file) as z:
             z = dict(z)
@@ -422,10 +437,23 @@ def disturbance_study(opts: StudyOptions) -> StudyResult:
                 "captured_mean": _stats(r.summary["captured_coverage"] for r, _ in sel)["mean"],
                 "collisions": int(sum(r.summary.get("collisions", 0) for r, _ in sel)),
             })
+    for t in table:
+        t["push_after_end"] = sum(1 for r in rows if r.ok and r.scene == t["scene"] and r.feedback == t["feedback"]
+                                  and r.params.get("recovery", 0) is None)
     verdicts = []
     for scene in scenes:
         on = next((t for t in table if t["scene"] == scene and t["feedback"]), None)
         off = next((t for t in table if t["scene"] == scene and not t["feedback"]), None)
+        starts = sorted({r.params["push_start_s"] for r in rows if r.scene == scene})
+        if on and off and (not on["n"] or not off["n"]) and missed.get(scene):
+            ends = missed[scene]
+            why = (f"the push at {', '.join(f'{s:g}' for s in starts)} s came after {len(ends)} run(s) had ended "
+                   f"(at {min(ends):.1f}-{max(ends):.1f} s sim): no push happened to recover from; set "
+                   f"--push-start below {min(ends):.1f}")
+            for what in ("feedback recovers from the push", "captures back on target sooner with feedback"):
+                verdicts.append({"name": f"{scene}: {what}", "goal": "a push during the sweep", "value": None,
+                                 "met": None, "no_data": why})
+            continue
         if on and off:
             a, b = on["recovery_s_mean"], off["recovery_s_mean"]
             met = None
