@@ -83,8 +83,10 @@ def _stats(values) -> dict[str, float | None]:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
 
 
-def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets: int = 200) -> dict:
-    """Both parts of the benchmark; returns the JSON-able summary."""
+def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets: int = 200,
+        progress=None) -> dict:
+    """Both parts of the benchmark; returns the JSON-able summary. ``progress`` is called with (trials done,
+    trials in all) after each trial."""
     K_nav, K_ins = rig_cameras()
     targets = {"marker": MarkerTarget(), "charuco": CharucoTarget()}
     acc = {t: {m: {"rot_deg": [], "trans_mm": [], "rejected": 0, "failed": 0, "seconds": 0.0}
@@ -93,6 +95,8 @@ def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets
            for t in targets}
     for ti, (tname, target) in enumerate(targets.items()):
         for trial in range(trials):
+            if progress is not None:
+                progress(ti * trials + trial, len(targets) * trials)
             # Part 1: ideal truth (the paper's assumptions hold), the rig's G_T_N.
             rng = np.random.default_rng([seed, ti, trial, 1])
             sc = make_scenario(rng, target, K_nav, K_ins)
@@ -213,8 +217,19 @@ def format_table(out: dict) -> str:
               help="Corner noise (standard deviation per axis, pixels).")
 def cli(trials: int, seed: int, noise_px: float):
     """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye) and pointing error."""
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
-    out = run(trials=trials, seed=seed, noise_px=noise_px)
+    bar = tqdm(total=None, unit="trial", desc="calibration bench", leave=False, mininterval=0.5)
+
+    def progress(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        out = run(trials=trials, seed=seed, noise_px=noise_px, progress=progress)
+    finally:
+        bar.close()
     out["seconds"] = round(time.perf_counter() - t0, 1)
     click.echo(format_table(out))
     click.echo(json.dumps(out, sort_keys=False))

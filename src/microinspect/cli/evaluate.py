@@ -82,10 +82,15 @@ def format_verdicts(verdicts: list[dict]) -> str:
 @click.option("--variants", help="bias study: comma-separated variants to run (default all; e.g. "
                                 "unbiased,biased,biased+refine)")
 @click.option("--no-zoom", is_flag=True, help="bias study: skip the zoomed (3.7 deg) variants")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="pipeline configuration YAML every run starts from (default: the defaults)")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="calibration file every run flies with (default: the simulator's true calibration; the "
+                   "calibration study makes its own)")
 @click.option("--quiet", is_flag=True, help="no progress bar and no per-run lines: the tables, verdicts and warnings")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/eval", show_default=True)
 def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address, max_time_s, push_start_s,
-             push_duration_s, run_folders, variants, no_zoom, quiet, out_dir):
+             push_duration_s, run_folders, variants, no_zoom, config_path, calibration_path, quiet, out_dir):
     """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl (runs recorded
     with other options run again). Exit status 1 when a run failed; Ctrl-C or SIGTERM stops the workers too."""
     import os
@@ -96,6 +101,18 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     from microinspect.io.run_folder import check_dir_creatable
 
     check_dir_creatable(out_dir)
+    pipeline = {}
+    if config_path:
+        from microinspect.io.config import load_config
+
+        pipeline = load_config(config_path).model_dump(mode="json")
+    if calibration_path:
+        from pathlib import Path
+
+        from microinspect.io.calibration_file import load_calibration
+
+        load_calibration(calibration_path)  # a bad file is refused here, not in every run
+        calibration_path = str(Path(calibration_path).resolve())
     # The study's own lines (per-run outcomes, resume notes) at INFO; the pipeline's events only as warnings.
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("microinspect.evaluate").setLevel(logging.WARNING if quiet else logging.INFO)
@@ -111,7 +128,8 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",")) if scenes else None,
                         seeds=seeds, sigmas=_floats(sigmas, "--sigmas"), feedback=fb, executor=executor,
                         workers=workers, address=address, max_time_s=max_time_s, push_start_s=push_start_s,
-                        push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet,
+                        push_duration_s=push_duration_s, run_folders=run_folders, pipeline=pipeline,
+                        calibration=calibration_path, progress=not quiet,
                         extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
                                "skip_zoom": no_zoom})
     failed, total = 0, 0

@@ -55,6 +55,9 @@ def fly(config_path, dry_run, sets, out_dir, force, check_only, verbose):
         from microinspect.io.run_folder import prepare_out_dir
 
         prepare_out_dir(cfg.out_dir, force=force, option="--out" if out_dir else "out_dir")
+    if dry_run:
+        click.echo("dry run: starting the simulator and its MAVLink gimbal on 127.0.0.1, then the readiness checks",
+                   err=True)
     try:
         rig, ready = prepare_dry_rig(cfg) if dry_run else prepare_rig(cfg)
     except NotReadyError as e:
@@ -67,8 +70,20 @@ def fly(config_path, dry_run, sets, out_dir, force, check_only, verbose):
         click.echo("ready (check only; gimbal released, nothing commanded)")
         return
     triggers = []
+    bar = None
+    if dry_run and rig.sim is not None:  # simulated seconds of the dry run, as `run` shows them
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(rig.sim.max_time_s), unit="sim s", mininterval=1.0, leave=False, desc="dry run",
+                   bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
     runner = FlyRunner(cfg, rig, cfg.out_dir, auto_start=dry_run, readiness=ready,
-                       max_inspections=1 if dry_run else None, echo=click.echo)
+                       max_inspections=1 if dry_run else None, echo=bar.write if bar is not None else click.echo)
+    if bar is not None:
+        def progress(t_s):
+            if int(t_s) > bar.n:
+                bar.update(min(int(t_s), bar.total) - bar.n)
+
+        runner.progress = progress
     if not dry_run:
         if cfg.trigger.key:
             key = KeyTrigger()
@@ -85,7 +100,11 @@ def fly(config_path, dry_run, sets, out_dir, force, check_only, verbose):
             rig.close(neutral=False)
             raise click.UsageError("no trigger available: enable trigger.key on a terminal or trigger.mavlink")
     runner.triggers = triggers
-    summary = runner.run()
+    try:
+        summary = runner.run()
+    finally:
+        if bar is not None:
+            bar.close()
     click.echo(json.dumps({k: summary[k] for k in ("dry_run", "stopped")} | {
         "inspections": len(summary["inspections"]),
         "captures": sum(s["captures"] for s in summary["inspections"]), "shutdown": summary["shutdown"]}))

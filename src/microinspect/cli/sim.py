@@ -33,6 +33,10 @@ def sim(scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal_mode
 
     if not seconds > 0 or seconds > 600:
         raise InputError(f"--seconds: expected 0 < S <= 600, got {seconds}")
+    import math
+
+    if not (math.isfinite(gps_noise) and 0.0 <= gps_noise <= 10.0):
+        raise InputError(f"--gps-noise: expected a GPS noise sigma of 0 to 10 m (a finite number), got {gps_noise}")
     if not nav_every > 0:
         raise InputError(f"--nav-every: expected > 0, got {nav_every}")
     cfg = SimConfig.build(scene=scene, gps_noise_m=gps_noise, seed=seed, scene_seed=scene_seed,

@@ -65,6 +65,10 @@ class StudyOptions:
         max_time_s: simulated seconds per run (default the RunSpec's 240 s).
         push_start_s, push_duration_s, push_force_N: the disturbance study's push.
         run_folders: also write each run's full folder (captures, overview) under ``<study>/runs``.
+        pipeline: the pipeline configuration every run starts from (a ``PipelineConfig`` as a JSON mapping, e.g.
+            from ``evaluate --config``); a study's own settings (feedback, the bias study's refinement) go on top.
+        calibration: a calibration file every run flies with (``evaluate --calibration``; None: the simulator's
+            true calibration). The calibration study makes its own and ignores it.
         progress: tqdm progress bar.
         extra: study-specific options (e.g. the calibration study's).
     """
@@ -82,6 +86,8 @@ class StudyOptions:
     push_duration_s: float = 0.004
     push_force_N: tuple[float, float, float] = PAPER_PUSH_N
     run_folders: bool = False
+    pipeline: dict = field(default_factory=dict)
+    calibration: str | None = None
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
@@ -110,6 +116,10 @@ class StudyOptions:
         kw = {"study_dir": str(self.study_dir(name)), "run_folder": self.run_folders}
         if self.max_time_s is not None:
             kw["max_time_s"] = float(self.max_time_s)
+        if self.pipeline:
+            kw["pipeline"] = dict(self.pipeline)
+        if self.calibration:
+            kw["calibration"] = str(self.calibration)
         return kw
 
     def run(self, name: str, jobs: list[Job]) -> list[RunRow]:
@@ -118,7 +128,9 @@ class StudyOptions:
 
     def dump(self) -> dict:
         d = {k: getattr(self, k) for k in ("scenes", "seeds", "sigmas", "feedback", "executor", "workers",
-                                            "max_time_s", "push_start_s", "push_duration_s", "push_force_N")}
+                                            "max_time_s", "push_start_s", "push_duration_s", "push_force_N",
+                                            "calibration")}
+        d["config"] = "given" if self.pipeline else "defaults"
         d["out_dir"] = str(self.out_dir)
         d["extra"] = self.extra
         return jsonable(d)
@@ -220,8 +232,9 @@ def finish_study(result: StudyResult, study_dir) -> StudyResult:
 def _base_params(opts: StudyOptions, **kw) -> dict:
     from microinspect.pipeline.config import PipelineConfig
 
-    return {"version": __version__, "options": opts.dump(), "pipeline_config": PipelineConfig().model_dump(mode="json"),
-            **jsonable(kw)}
+    cfg = PipelineConfig.model_validate(opts.pipeline) if opts.pipeline else PipelineConfig()
+    return {"version": __version__, "options": opts.dump(), "pipeline_config": cfg.model_dump(mode="json"),
+            "calibration": opts.calibration or "simulator truth", **jsonable(kw)}
 
 
 # --- noise ----------------------------------------------------------------------------------------------------
@@ -544,6 +557,14 @@ PAPER_ZERO_OFFSET_DEG = (1.3, -1.0)
 PAPER_ZOOM_HFOV_DEG = 3.7
 
 
+def _merged(base: dict, top: dict) -> dict:
+    """``top`` over ``base``, nested mappings merged key by key."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def bias_study(opts: StudyOptions) -> StudyResult:
     """Online zero-offset refinement: an injected 1.3/-1.0 deg drift, with and without refinement, at the rig's
     12 deg and, registering at 12 deg first, at the paper's 10x zoom (3.7 deg); against the unbiased run."""
@@ -568,8 +589,10 @@ def bias_study(opts: StudyOptions) -> StudyResult:
     wanted = opts.extra.get("variants")
     if wanted:
         variants = [v for v in variants if v[0] in wanted]
-    jobs = [Job(name, scene, seed, gps_noise_m=sigma, feedback=True, label=label, run=run, pipeline=pipe,
-                params={"variant": label}, **opts.job_kw(name))
+    kw = opts.job_kw(name)
+    base = kw.pop("pipeline", {})
+    jobs = [Job(name, scene, seed, gps_noise_m=sigma, feedback=True, label=label, run=run,
+                pipeline=_merged(base, pipe), params={"variant": label}, **kw)
             for scene in scenes for label, run, pipe in variants for seed in range(opts.seeds)]
     rows = opts.run(name, jobs)
     table = []

@@ -564,6 +564,12 @@ class SimFrameSource:
         self.lost_reason: str | None = None
         self.roi_holder = None
 
+    @property
+    def finished(self) -> bool:
+        """The dry run is over (its simulated time is up, or the drone collided): the session ends, it does not
+        wait for frames that will never come."""
+        return self.lost_reason is not None
+
     def next_nav(self):
         obs = self.sim.pending
         self.sim.pending = None

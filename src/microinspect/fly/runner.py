@@ -220,6 +220,7 @@ class FlyRunner:
         self.readiness = readiness
         self.idle_sleep_s = float(idle_sleep_s)
         self.echo = echo or (lambda s: None)
+        self.progress = None  # called with each navigation frame's stamp (s), e.g. a progress bar's update
         self.link = _PausableLink(rig.link)
         self.session_events: list[dict] = []
         self.inspections: list[dict] = []
@@ -367,6 +368,8 @@ class FlyRunner:
 
     def _step(self, frame) -> None:
         ex, ins = self.ex, self._ins
+        if self.progress is not None:
+            self.progress(frame.stamp_s)
         out = ex.step(frame)
         ins["frames"] += 1
         if ins["first_rgb"] is None and ex.partitions:

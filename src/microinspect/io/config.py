@@ -77,5 +77,12 @@ def read_yaml_mapping(path, what: str = "config file") -> dict:
     return data
 
 
-def dump_config(cfg: PipelineConfig) -> str:
-    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+def dump_config(cfg: PipelineConfig | None = None) -> str:
+    """``cfg`` (default: the defaults) as the YAML a ``--config`` file holds; ``print(dump_config())`` shows the
+    defaults to start a configuration from.
+
+    >>> load_config_text = yaml.safe_load(dump_config())
+    >>> load_config_text["feedback"]
+    True
+    """
+    return yaml.safe_dump((cfg or PipelineConfig()).model_dump(mode="json"), sort_keys=False)

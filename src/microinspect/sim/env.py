@@ -136,7 +136,8 @@ class SimConfig(_Model):
     scene: str = Field("tree", description="scene name: tree, car or trap")
     scene_seed: int = Field(0, ge=0, description="seed of the scene's layout (fixed for the life of an env)")
     seed: int = Field(0, ge=0, description="seed of the noise (GPS, IMU, wind); reset(seed=...) overrides it")
-    gps_noise_m: float = Field(0.0, ge=0.0, le=10.0, description="GPS position noise sigma per axis, metres")
+    gps_noise_m: float = Field(0.0, ge=0.0, le=10.0, allow_inf_nan=False,
+                               description="GPS position noise sigma per axis, metres")
     gps_rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="GPS fix rate")
     height_source: Literal["gps", "baro"] = Field(
         "gps", description="height source of the estimator: 'gps' (the GPS noise acts per axis, in 3-D, as in the "

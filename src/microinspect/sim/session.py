@@ -103,6 +103,9 @@ class RunSpec:
             raise ConfigError(f"gimbal link: expected 'inproc' or 'mavlink', got {self.gimbal!r}")
         if not self.max_time_s > 0:
             raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+        if not (math.isfinite(self.gps_noise_m) and 0.0 <= self.gps_noise_m <= 10.0):
+            raise InputError(f"--gps-noise: expected a GPS noise sigma of 0 to 10 m (a finite number), got "
+                             f"{self.gps_noise_m}")
         if len(self.zero_offset_deg) != 2 or not all(abs(float(v)) <= 10 for v in self.zero_offset_deg):
             raise InputError(f"zero_offset_deg: expected (pan, tilt) of at most 10 deg each, got {self.zero_offset_deg}")
         for name in ("ins_hfov_deg", "register_hfov_deg"):
