@@ -16,7 +16,7 @@ from microinspect.cli.main import main  # noqa: E402
 @pytest.mark.parametrize("args, message", [
     (["--scene", "forest"], "unknown scene 'forest'"),
     (["--seconds", "-1"], "--seconds"),
-    (["--gps-noise", "-0.5"], "gps_noise_m"),
+    (["--gps-noise", "-0.5"], "--gps-noise"),
     (["--nav-every", "0"], "--nav-every"),
 ])
 def test_bad_arguments_give_one_line_errors(tmp_path, capsys, args, message):
