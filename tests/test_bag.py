@@ -98,8 +98,9 @@ def test_schema_uses_standard_types_and_known_frames():
     for topic in T.SCHEMA:
         assert topic.msgtype in ts.types, topic
         assert topic.name.startswith("/") and topic.meaning
-        assert topic.frame_id in T.FRAME_IDS or (topic.frame_id == "" and topic.msgtype == T.STRING), topic
-    assert {t.name for t in T.SCHEMA if t.latched} == {"/nav/camera_info", "/ins/camera_info"}
+        assert topic.frame_id in T.FRAME_IDS or (topic.frame_id == "" and topic.msgtype in (T.STRING, T.TF_MESSAGE)), \
+            topic
+    assert {t.name for t in T.SCHEMA if t.latched} == {"/nav/camera_info", "/ins/camera_info", "/tf_static"}
     with pytest.raises(InputError, match="not in the recording schema.*/nav/image"):
         T.topic("/nav/rgb")
 

@@ -94,6 +94,8 @@ def test_readme_record_replay_and_zoom_commands(tmp_path, capsys):
     assert main(["run", "--scene", "tree", "--zero-offset", "1.3,-1.0", "--register-hfov", "12", "--ins-hfov", "3.7",
                  *base, "--out", str(tmp_path / "zoom")]) == 0
     assert capsys.readouterr().out.count("run folder:") == 3
+    r = json.loads((rec / "summary.json").read_text())["recording"]
+    assert r["compression"] == "zstd chunks" and r["bytes_per_s"] > 0 and r["bytes"] > 0
     assert (tmp_path / "replay" / "angular_errors.csv").is_file()
 
 

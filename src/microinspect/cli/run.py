@@ -156,10 +156,19 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
             if recorder is not None:
                 recorder.close()
     s = result.summary
+    stats = getattr(recorder, "stats", None)
+    if callable(stats) and stats() is not None:  # the recording's size and rate, in the run's summary too
+        from microinspect.io.run_folder import write_json_atomic
+
+        s["recording"] = stats()
+        write_json_atomic(Path(out_dir) / "summary.json", s, indent=1, default=str)
     click.echo(format_summary(s))
     click.echo(f"run folder: {Path(out_dir)}")
     if recorder is not None:
-        click.echo(f"recording: {recorder.path}")
+        r = s.get("recording") or {}
+        rate = "" if not r.get("bytes_per_s") else (f" ({r['bytes'] / 1e6:.1f} MB, {r['bytes_per_s'] / 1e6:.2f} MB "
+                                                    f"per recorded second, {r['compression']})")
+        click.echo(f"recording: {recorder.path}{rate}")
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
                                              "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
                                              "micro_targets_found", "micro_targets_present")}))

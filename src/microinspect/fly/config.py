@@ -201,8 +201,8 @@ class FlyConfig(_Model):
     dry_run: DryRunConfig = Field(default_factory=DryRunConfig)
     out_dir: str = Field("runs/flight", description="session folder: one run folder per inspection, the bag")
     record: bool = Field(True, description="record the session as a ROS 2 bag (OUT/flight.mcap)")
-    record_compress: bool = Field(False, description="zstd-compress the bag's chunks and PNG the inspection images "
-                                                     "(raw frames at 15 Hz are ~30 MB/s; compression costs CPU)")
+    record_compress: bool = Field(True, description="zstd-compress the bag's chunks (lossless) and PNG the inspection "
+                                                    "images (raw frames at 15 Hz are ~30 MB/s; off saves CPU)")
     max_inspections: int | None = Field(None, ge=1, description="stop after this many inspections (None: on 'q')")
 
     def for_dry_run(self) -> FlyConfig:

@@ -269,7 +269,7 @@ class FlyRunner:
         compress = self.cfg.record_compress
         self.recorder = BagRecorder(self.out / "flight.mcap", nav_intrinsics=self.rig.model.K_nav,
                                     ins_intrinsics=self.rig.model.K_ins, custom_data=meta, compress=compress,
-                                    ins_compression="png" if compress else None)
+                                    ins_compression="png" if compress else None, model=self.rig.model)
 
     def _record(self, frame, out) -> None:
         if self.recorder is None:

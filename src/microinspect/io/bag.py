@@ -103,8 +103,12 @@ class BagRecorder:
         storage: "mcap" (default: Foxglove and the ROS 2 tools open it) or "sqlite3".
         nav_intrinsics, ins_intrinsics: the cameras, for /nav/camera_info and /ins/camera_info.
         overwrite: replace an existing bag at ``path`` (a directory that is not a bag is never deleted).
-        ins_compression: None (raw rgb8 on /ins/image) or "png" (CompressedImage on /ins/image/compressed).
-        compress: zstd-compress the MCAP chunks (smaller files, more CPU; MCAP only).
+        ins_compression: None (raw rgb8 on /ins/image) or "png" (lossless CompressedImage on
+            /ins/image/compressed).
+        compress: zstd-compress the MCAP chunks (lossless; the default for MCAP: rosbags, the ``mcap`` library,
+            Foxglove and the ROS 2 tools read it); None: on for MCAP, off for sqlite3.
+        model: the calibration (a ``KinematicModel``): with it the bag also carries /tf_static (the fixed
+            frames) and /tf (the vehicle attitude and the inspection camera, with each attitude and report).
         capture_images: a capture record (alone or in a step) with an image also writes that image on the
             inspection image topic at the record's stamp, unless the same image array was just written there.
         custom_data: extra ``key: value`` strings for the bag's metadata.yaml.
@@ -116,8 +120,8 @@ class BagRecorder:
 
     def __init__(self, path, *, storage: str = "mcap", nav_intrinsics: Intrinsics | None = None,
                  ins_intrinsics: Intrinsics | None = None, overwrite: bool = False,
-                 ins_compression: str | None = None, compress: bool = False, capture_images: bool = True,
-                 custom_data: dict[str, str] | None = None):
+                 ins_compression: str | None = None, compress: bool | None = None, capture_images: bool = True,
+                 custom_data: dict[str, str] | None = None, model=None):
         from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         if storage not in STORAGES:
@@ -126,6 +130,10 @@ class BagRecorder:
             raise InputError(f"ins_compression: expected None (raw rgb8) or 'png', got {ins_compression!r}")
         if compress and storage != "mcap":
             raise InputError("compress: chunk compression is an MCAP feature; use storage='mcap' or compress=False")
+        if compress is None:
+            compress = storage == "mcap"
+        self.compress = bool(compress)
+        self.model = model
         for name, cam in (("nav_intrinsics", nav_intrinsics), ("ins_intrinsics", ins_intrinsics)):
             if cam is not None and not isinstance(cam, Intrinsics):
                 raise InputError(f"{name}: expected Intrinsics or None, got {type(cam).__name__}")
@@ -223,9 +231,17 @@ class BagRecorder:
                 raise InputError(f"the recorder for {self.path} is closed; open a new one to record more")
             if not self._started:
                 self._started = True
+                self.first_ns = ns
                 for info_topic, cam in self._intrinsics.items():
                     if cam is not None:
                         self._w_camera_info(ns, cam, info_topic)
+                if self.model is not None:
+                    from microinspect.geometry.transforms import RigidTransform
+
+                    self._send(T.TF_STATIC, ns, self._tf_msg(ns, [
+                        (T.FRAME_BODY, T.FRAME_GIMBAL_BASE, RigidTransform.identity()),
+                        (T.FRAME_GIMBAL_BASE, T.FRAME_NAV, self.model.G_T_N)]))
+            self.last_ns = max(ns, getattr(self, "last_ns", ns))
             self._handlers[topic](ns, value, topic)
 
     def close(self) -> None:
@@ -288,6 +304,32 @@ class BagRecorder:
         x, y, z = (float(a) for a in v)
         return ts[T.VECTOR3_STAMPED](header=self._header(ns, frame_id),
                                      vector=ts["geometry_msgs/msg/Vector3"](x=x, y=y, z=z))
+
+    def _tf_msg(self, ns: int, links):
+        """A TFMessage of (parent frame, child frame, parent_T_child) links, at ``ns``."""
+        ts = self._ts.types
+        out = []
+        for parent, child, X in links:
+            R, t = (X.R, X.t) if hasattr(X, "R") else X
+            w, x, y, z = (float(v) for v in frames.quat_wxyz_from_rotation(np.asarray(R, float)))
+            tx, ty, tz = (float(v) for v in np.asarray(t, float).reshape(3))
+            out.append(ts["geometry_msgs/msg/TransformStamped"](
+                header=self._header(ns, parent), child_frame_id=child,
+                transform=ts["geometry_msgs/msg/Transform"](
+                    translation=ts["geometry_msgs/msg/Vector3"](x=tx, y=ty, z=tz),
+                    rotation=ts["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))))
+        return ts[T.TF_MESSAGE](transforms=out)
+
+    def stats(self) -> dict:
+        """What the recording holds so far: bytes on disk, the robot-clock span of its messages, and bytes per
+        second of that span (None before two distinct stamps)."""
+        size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file()) if self.path.exists() else 0
+        first, last = getattr(self, "first_ns", None), getattr(self, "last_ns", None)
+        span = None if first is None or last is None else (last - first) / 1e9
+        return {"path": str(self.path), "bytes": int(size), "seconds": None if span is None else round(span, 3),
+                "bytes_per_s": round(size / span) if span else None,
+                "compression": "zstd chunks" if self.compress else "none",
+                "messages": int(sum(self.counts.values()))}
 
     def _string_msg(self, text: str):
         return self._ts.types[T.STRING](data=text)
@@ -397,6 +439,8 @@ class BagRecorder:
             raise InputError(f"{topic}: expected a GimbalState or a finite (3, 3) G_R_Gt, got shape {R.shape}")
         self._send(T.GIMBAL_REPORT_BODY, ns,
                    self._quat_msg(ns, T.GIMBAL_REPORT_BODY.frame_id, frames.quat_wxyz_from_rotation(R)))
+        if self.model is not None:
+            self._send(T.TF, ns, self._tf_msg(ns, [(T.FRAME_GIMBAL_BASE, T.FRAME_INS, self.model.I_T_G(R).inverse())]))
         if rate is not None and rate.shape == (3,) and np.all(np.isfinite(rate)):
             self._send(T.GIMBAL_RATE, ns, self._vec_msg(ns, T.GIMBAL_RATE.frame_id, rate))
 
@@ -411,6 +455,12 @@ class BagRecorder:
             raise InputError(f"{topic}: expected a VehicleAttitude, got {type(value).__name__}")
         q = quat_wxyz_from_euler_zyx(value.roll_rad, value.pitch_rad, value.yaw_rad)
         self._send(T.VEHICLE_ATTITUDE, ns, self._quat_msg(ns, T.VEHICLE_ATTITUDE.frame_id, q))
+        if self.model is not None:
+            zero = np.zeros(3)
+            cy, sy = math.cos(value.yaw_rad), math.sin(value.yaw_rad)
+            self._send(T.TF, ns, self._tf_msg(ns, [
+                (T.FRAME_NED, T.FRAME_BODY, (frames.rotation_from_quat_wxyz(q), zero)),
+                (T.FRAME_NED, T.FRAME_HEADING, (np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]), zero))]))
 
     def _w_windows(self, ns: int, value, topic: str) -> None:
         self._send(T.PIPELINE_WINDOWS, ns, self._string_msg(T.dumps(T.windows_json(value))))

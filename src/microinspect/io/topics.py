@@ -96,6 +96,7 @@ CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 QUATERNION_STAMPED = "geometry_msgs/msg/QuaternionStamped"
 VECTOR3_STAMPED = "geometry_msgs/msg/Vector3Stamped"
 STRING = "std_msgs/msg/String"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 
 @dataclass(frozen=True)
@@ -162,11 +163,19 @@ PIPELINE_CAPTURES = Topic("/pipeline/captures", STRING, "",
                           "one capture record without its image (JSON); the image is on /ins/image at the same stamp")
 PIPELINE_STEPS = Topic("/pipeline/steps", STRING, "", "what one navigation frame did (JSON)")
 SIM_TRUTH = Topic("/sim/truth", STRING, "", "simulator ground truth for a frame (JSON), simulator runs only")
+TF_STATIC = Topic("/tf_static", TF_MESSAGE, "",
+                  "the fixed frames, once (with a calibration): base_link_frd -> gimbal_base (the axes coincide; the "
+                  "calibration does not hold the body-to-gimbal offset, written as zero) and gimbal_base -> "
+                  "nav_optical (G_T_N)", latched=True)
+TF = Topic("/tf", TF_MESSAGE, "",
+           "the moving frames: ned -> base_link_frd (E_R_B) and ned -> vehicle_heading (Rz(yaw)) with each "
+           "attitude (rotation only: no position is recorded), gimbal_base -> ins_optical (G_T_I from the "
+           "body-relative report and the calibration) with each gimbal report")
 
 SCHEMA: tuple[Topic, ...] = (
     NAV_IMAGE, NAV_DEPTH, NAV_CAMERA_INFO, INS_IMAGE, INS_IMAGE_COMPRESSED, INS_CAMERA_INFO,
     GIMBAL_SETPOINT, GIMBAL_SETPOINT_HORIZON, GIMBAL_REPORT, GIMBAL_REPORT_BODY, GIMBAL_RATE, VEHICLE_ATTITUDE,
-    PIPELINE_WINDOWS, PIPELINE_EVENTS, PIPELINE_CAPTURES, PIPELINE_STEPS, SIM_TRUTH,
+    PIPELINE_WINDOWS, PIPELINE_EVENTS, PIPELINE_CAPTURES, PIPELINE_STEPS, SIM_TRUTH, TF_STATIC, TF,
 )
 BY_NAME: dict[str, Topic] = {t.name: t for t in SCHEMA}
 

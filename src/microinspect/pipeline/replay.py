@@ -75,7 +75,7 @@ class BagRunRecorder:
     """
 
     def __init__(self, path, *, truth: bool = True, overwrite: bool = False, storage: str = "mcap",
-                 compress: bool = False):
+                 compress: bool | None = None):
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             # Fail before the (long) run starts, not after it.
@@ -99,7 +99,7 @@ class BagRunRecorder:
                                     "depth_range_m": scene.depth_range_m}),
         }
         self.recorder = BagRecorder(self.path, nav_intrinsics=ctx.env.K_nav, ins_intrinsics=ctx.env.K_ins,
-                                    custom_data=meta, **self._opts)
+                                    custom_data=meta, model=ctx.model, **self._opts)
 
     def __call__(self, step: StepOutput, obs) -> None:
         if self.recorder is None or obs.nav is None:
@@ -119,6 +119,10 @@ class BagRunRecorder:
     def close(self) -> None:
         if self.recorder is not None:
             self.recorder.close()
+
+    def stats(self) -> dict | None:
+        """The bag's size, span and bytes per second (:meth:`BagRecorder.stats`); None before it opened."""
+        return None if self.recorder is None else self.recorder.stats()
 
     def __enter__(self):
         return self
