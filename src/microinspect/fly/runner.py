@@ -377,26 +377,13 @@ class FlyRunner:
         if ex.partitions == 1 and out.center_uv is not None:
             ins["path_uv"].append(out.center_uv)
         self._record(frame, out)
-        if out.capture is not None and out.capture.image is not None:
-            self._write_capture_image(ex, out.capture, ins["index"])
+        if out.capture is not None:  # its image to disk now, out of memory (a long flight would hold them all)
+            from microinspect.pipeline.replay import stream_capture_image
+
+            stream_capture_image(self.out / f"inspection_{ins['index']:03d}", ex, out.capture)
         if ex.done:
             ins["t1"] = frame.stamp_s
             self._finish("done")
-
-    def _write_capture_image(self, ex: SweepExecutor, rec, index: int) -> None:
-        """The capture's image to ``inspection_NNN/captures/`` now, and out of memory (a long flight would
-        otherwise hold every image until the inspection ends); its JSON is written with the inspection."""
-        import dataclasses
-
-        import cv2
-
-        i = next((k for k in range(len(ex.captures) - 1, -1, -1) if ex.captures[k] is rec), None)
-        if i is None:
-            return
-        folder = self.out / f"inspection_{index:03d}" / "captures"
-        folder.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(folder / f"{i:04d}_w{rec.task:03d}.png"), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
-        ex.captures[i] = dataclasses.replace(rec, image=None)
 
     # --- the loop -----------------------------------------------------------------------------------------------
     def _poll_triggers(self) -> str | None:

@@ -222,6 +222,8 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         for frame in src:
             out = ex.step(frame)
             frames += 1
+            if out_dir is not None and out.capture is not None:
+                stream_capture_image(Path(out_dir), ex, out.capture)
             if first_rgb is None and ex.partitions:
                 first_rgb, t0 = frame.rgb, frame.stamp_s
             if ex.partitions == 1 and out.center_uv is not None:
@@ -313,6 +315,23 @@ def write_refinement_inputs(out: Path, model: KinematicModel, executors, *, meth
                                           "registration_quality", "reason"])
         w.writeheader()
         w.writerows(table)
+
+
+def stream_capture_image(out: Path, ex: SweepExecutor, rec) -> None:
+    """Write a capture's image to ``out/captures/NNNN_wTTT.png`` as soon as it is taken and drop it from the
+    executor's record (memory then does not grow with the captures); :func:`write_folder` adds its JSON."""
+    import dataclasses
+
+    import cv2
+
+    if rec.image is None:
+        return
+    i = next((k for k in range(len(ex.captures) - 1, -1, -1) if ex.captures[k] is rec), None)
+    if i is None:
+        return
+    (out / "captures").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "captures" / f"{i:04d}_w{rec.task:03d}.png"), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+    ex.captures[i] = dataclasses.replace(rec, image=None)
 
 
 def write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv, *, method: str) -> None:
