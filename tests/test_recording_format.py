@@ -111,3 +111,23 @@ def test_tf_carries_the_named_frames(tmp_path):
 def test_sqlite3_bags_stay_uncompressed_by_default(tmp_path):
     rec = _record(tmp_path / "s", storage="sqlite3")
     assert rec.stats()["compression"] == "none"
+
+
+@pytest.mark.slow
+def test_run_records_lossless_png_inspection_images_on_request(tmp_path, capsys):
+    import json
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    from microinspect.cli.main import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--scene", "trap", "--max-time", "2", "--quiet", "--record", "bag", "--record-images", "png",
+                 "--out", str(out)]) == 0
+    with AnyReader([out / "flight.mcap"], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
+        counts = {c.topic: c.msgcount for c in r.connections}
+    summary = json.loads((out / "summary.json").read_text())
+    assert counts.get(T.INS_IMAGE_COMPRESSED.name) == summary["captures"] > 0 and T.INS_IMAGE.name not in counts
+    assert counts[T.TF_STATIC.name] == 1 and counts[T.TF.name] > 0
+    assert "MB per recorded second, zstd chunks" in capsys.readouterr().out

@@ -81,6 +81,9 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--record", "record_kind", type=click.Choice(["bag", "rerun"]),
               help="record the run: a ROS 2 bag (OUT/flight.mcap) or a Rerun recording (OUT/flight.rrd, extra 'viz')")
 @click.option("--record-path", type=click.Path(), help="where to write the recording (default in the run folder)")
+@click.option("--record-images", type=click.Choice(["raw", "png"]), default="raw", show_default=True,
+              help="--record bag: inspection images as raw rgb8 (/ins/image) or lossless PNG (/ins/image/compressed); "
+                   "the bag's chunks are zstd-compressed either way")
 @click.option("--replay", "replay_path", type=click.Path(exists=True),
               help="run the pipeline on a recorded bag instead of the simulator (scene options are ignored)")
 @click.option("--zero-offset", "zero_offset", metavar="PAN,TILT",
@@ -100,8 +103,8 @@ def _parse_disturbance(text: str, default_start: float):
               "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
 @click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, calibration, seed, max_time_s,
-        nav_rate_hz, out_dir, force, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
-        register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
+        nav_rate_hz, out_dir, force, quiet, record_kind, record_path, record_images, replay_path, zero_offset, refine,
+        ins_hfov_deg, register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
     With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth).
@@ -138,7 +141,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, config_path, cali
                    gimbal=gimbal, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset)
-    recorder = _recorder(record_kind, record_path, out_dir, force)
+    recorder = _recorder(record_kind, record_path, out_dir, force, record_images)
     prepare_out_dir(out_dir, force=force)  # everything above checks the inputs; nothing is emptied before
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
                                   desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
@@ -207,7 +210,7 @@ def _parse_pair(text: str | None, option: str) -> tuple[float, float]:
     return (a, b)
 
 
-def _recorder(kind, path, out_dir, force=False):
+def _recorder(kind, path, out_dir, force=False, images="raw"):
     """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record
     (a recording inside ``out_dir`` goes with the folder that ``--force`` empties; one elsewhere is never
     overwritten). The recording opens with the run, once the folder is ready."""
@@ -220,7 +223,7 @@ def _recorder(kind, path, out_dir, force=False):
     if kind == "bag":
         from microinspect.pipeline.replay import BagRunRecorder
 
-        return BagRunRecorder(target, overwrite=force and inside)
+        return BagRunRecorder(target, overwrite=force and inside, ins_compression="png" if images == "png" else None)
     from microinspect.io.rerun_log import RerunRunRecorder
 
     return RerunRunRecorder(target, overwrite=force and inside)

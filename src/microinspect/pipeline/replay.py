@@ -71,18 +71,22 @@ class BagRunRecorder:
     Args:
         path: the bag directory to create (e.g. ``RUN/flight.mcap``).
         truth: also write /sim/truth each frame.
-        overwrite, storage, compress: passed to :class:`~microinspect.io.bag.BagRecorder`.
+        overwrite, storage, compress, ins_compression: passed to :class:`~microinspect.io.bag.BagRecorder`
+            (``ins_compression="png"``: the inspection images as lossless PNG).
     """
 
     def __init__(self, path, *, truth: bool = True, overwrite: bool = False, storage: str = "mcap",
-                 compress: bool | None = None):
+                 compress: bool | None = None, ins_compression: str | None = None):
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             # Fail before the (long) run starts, not after it.
             raise InputError(f"{self.path} exists; a recording is never overwritten silently: choose another "
                              "--record-path or remove it")
         self.truth = truth
-        self._opts = {"overwrite": overwrite, "storage": storage, "compress": compress}
+        if ins_compression not in (None, "png"):
+            raise InputError(f"ins_compression: expected None (raw rgb8) or 'png', got {ins_compression!r}")
+        self._opts = {"overwrite": overwrite, "storage": storage, "compress": compress,
+                      "ins_compression": ins_compression}
         self.recorder = None
         self._ctx = None
         self.frames = 0
