@@ -156,3 +156,36 @@ def test_sigterm_mid_run_leaves_a_complete_folder_and_a_closed_bag(tmp_path):
 
     with Reader(bag) as reader:
         assert reader.message_count > 0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/statm").is_file(), reason="reads the resident set size from /proc")
+def test_resident_memory_stays_flat_as_captures_pile_up(tmp_path):
+    """Bounded memory, measured: at a 4 deg zoom the tree needs hundreds of windows; the resident set size at
+    capture 100 is within 10 % of the one at capture 20 (before streaming it grew by ~2.8 MB a capture)."""
+    from microinspect.sim.session import RunSpec, run_inspection
+
+    def rss_mb():
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+    marks = {}
+
+    class Probe:
+        def bind(self, ctx):
+            self.ex = ctx.executor
+
+        def __call__(self, step, obs):
+            n = len(self.ex.captures)
+            if step.capture is not None and n in (20, 100):
+                marks[n] = rss_mb()
+            if n >= 100:
+                raise _Enough
+
+    with pytest.raises(_Enough):
+        run_inspection(RunSpec(scene="tree", ins_hfov_deg=4.0, max_time_s=120.0), tmp_path / "run", record=Probe())
+    assert set(marks) == {20, 100}
+    assert marks[100] < 1.10 * marks[20], marks
+
+
+class _Enough(Exception):
+    """Ends the memory test's run once it has its captures."""
