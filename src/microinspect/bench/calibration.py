@@ -159,8 +159,10 @@ def _stats(values) -> dict[str, float | None]:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95))}
 
 
-def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets: int = 200) -> dict:
-    """Both parts of the benchmark; returns the JSON-able summary."""
+def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets: int = 200,
+        progress=None) -> dict:
+    """Both parts of the benchmark; returns the JSON-able summary. ``progress`` is called with (trials done,
+    trials in all) after each trial."""
     K_nav, K_ins = rig_cameras()
     targets = {"marker": MarkerTarget(), "charuco": CharucoTarget()}
     acc = {t: {m: {"rot_deg": [], "trans_mm": [], "rejected": 0, "failed": 0, "seconds": 0.0}
@@ -169,6 +171,8 @@ def run(trials: int = 20, seed: int = 0, noise_px: float = 0.5, pointing_targets
            for t in targets}
     for ti, (tname, target) in enumerate(targets.items()):
         for trial in range(trials):
+            if progress is not None:
+                progress(ti * trials + trial, len(targets) * trials)
             # Part 1: ideal truth (the paper's assumptions hold), the rig's G_T_N.
             rng = np.random.default_rng([seed, ti, trial, 1])
             sc = make_scenario(rng, target, K_nav, K_ins)
@@ -287,17 +291,24 @@ def format_table(out: dict) -> str:
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed.")
 @click.option("--noise-px", default=0.5, show_default=True, type=click.FloatRange(min=0.0),
               help="Corner noise (standard deviation per axis, pixels).")
-@click.option("--part", type=click.Choice(["all", "accuracy", "protocol"]), default="all", show_default=True,
-              help="accuracy: parts 1-2 (simulation rig); protocol: part 3, the real rig beside the simulation rig.")
-@click.option("--protocol-trials", default=12, show_default=True, type=click.IntRange(min=1),
-              help="Trials per rig in part 3.")
 def cli(trials: int, seed: int, noise_px: float, part: str, protocol_trials: int):
     """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye), pointing error, and the fixed
     protocol on the real rig beside the simulation rig."""
+    from tqdm import tqdm
+
     t0 = time.perf_counter()
     out = {"benchmark": "calibration"}
     if part in ("all", "accuracy"):
-        out = run(trials=trials, seed=seed, noise_px=noise_px)
+        bar = tqdm(total=None, unit="trial", desc="calibration bench", leave=False, mininterval=0.5)
+
+        def progress(done, total):
+            bar.total = total
+            bar.update(done - bar.n)
+
+        try:
+            out = run(trials=trials, seed=seed, noise_px=noise_px, progress=progress)
+        finally:
+            bar.close()
         click.echo(format_table(out))
     if part in ("all", "protocol"):
         prot = run_protocol(trials=protocol_trials, seed=seed)

@@ -67,6 +67,9 @@ def _with_target_options(f):
                    "paper's averaging; opencv-handeye: OpenCV's robot-world hand-eye solver.")
 @click.option("-o", "--output", type=click.Path(), help="Calibration file to write (YAML).")
 @click.option("--force", is_flag=True, help="Overwrite an existing calibration file.")
+@click.option("--accept-poor", is_flag=True,
+              help="Write the result even when it is implausible (reprojection RMS above 5 px, or the navigation "
+                   "camera more than 1 m from the gimbal); it is refused otherwise.")
 @click.option("--report", "report_dir", type=click.Path(), metavar="DIR",
               help="Write PNGs of rejected and a few accepted samples (detected and reprojected corners).")
 @click.option("--nav-topic", help="rosbag2: navigation image topic (Image or CompressedImage).")
@@ -89,7 +92,7 @@ def _with_target_options(f):
 @click.option("--steady-tol", "steady_tol_deg", type=float, default=0.1, show_default=True,
               help="rosbag2: how much the gimbal reading may wander while holding still, degrees.")
 @click.pass_context
-def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, output, force, report_dir,
+def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, output, force, accept_poor, report_dir,
               nav_topic, ins_topic, gimbal_topic, vehicle_topic, placement_topic, gimbal_reference, gimbal_unit,
               vehicle_frame, slop_s, steady_s, steady_tol_deg):
     """Calibrate G_T_N (and the inspection camera's mounting) from target samples.
@@ -111,7 +114,13 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
     if missing:
         raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth, refine)")
     from microinspect.calibration.tool import BagOptions, looks_like_bag, run_calibration, summary_lines
+    from microinspect.io.run_folder import check_writable_file
 
+    check_writable_file(output, option="-o/--output")  # before minutes of detection, not after
+    if report_dir:
+        from microinspect.io.run_folder import check_dir_creatable
+
+        check_dir_creatable(report_dir, option="--report")
     target = _target(marker, charuco)
     bag_topics = None
     if looks_like_bag(samples_path):
@@ -128,6 +137,7 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
         samples_path, nav_info, ins_info, target, output=output, method=method, force=force,
         report_dir=report_dir, bag_topics=bag_topics,
         bag_options=BagOptions(slop_s=slop_s, steady_s=steady_s, steady_tol_deg=steady_tol_deg), progress=True,
+        accept_poor=accept_poor,
     )
     for line in summary_lines(tool):
         click.echo(line)
@@ -164,7 +174,7 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
 @click.option("--ins-info", type=click.Path(exists=True, dir_okay=False),
               help="Use this camera_info for the inspection camera instead.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
-@click.option("--force", is_flag=True, help="Overwrite samples already in --out.")
+@click.option("--force", is_flag=True, help="Empty --out first when it already holds files (else it is refused).")
 def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px, image_noise, blur_px,
           pan_offset_deg, tilt_offset_deg, mounting_roll_deg, vehicle_roll_deg, vehicle_pitch_deg, nav_hfov_deg,
           ins_hfov_deg, nav_info, ins_info, seed, force):
@@ -180,9 +190,12 @@ def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px
     from microinspect.geometry.camera import Intrinsics
     from microinspect.io.camera_info import load_camera_info
 
+    from microinspect.io.run_folder import prepare_out_dir
+
     target = _target(marker, charuco)
     K_nav = load_camera_info(nav_info) if nav_info else Intrinsics.from_hfov(640, 480, nav_hfov_deg)
     K_ins = load_camera_info(ins_info) if ins_info else Intrinsics.from_hfov(1280, 720, ins_hfov_deg)
+    prepare_out_dir(out_dir, force=force)
     res = write_synthetic_folder(
         out_dir, np.random.default_rng(seed), target, K_nav, K_ins, placements=placements,
         orientations=orientations, distance_m=_range(distance, "--distance-m"), corner_noise_px=noise_px,
@@ -239,7 +252,9 @@ def refine(run_dir, calibration_path, output, force, mounting):
     cal_path = Path(calibration_path) if calibration_path else run / "calibration.yaml"
     if not cal_path.is_file():
         raise CalibrationError(f"calibration file not found: {cal_path}; pass the one the run used with --calibration")
-    out = Path(output)
+    from microinspect.io.run_folder import check_writable_file
+
+    out = check_writable_file(output, option="-o/--out")
     if out.exists() and not force:
         raise CalibrationError(f"{out} exists; pass --force to overwrite it or choose another output path")
     model, doc = load_calibration(cal_path)

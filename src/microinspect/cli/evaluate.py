@@ -6,7 +6,11 @@ import logging
 
 import click
 
-from microinspect.errors import ConfigError
+from microinspect.errors import ConfigError, MicroInspectError
+
+
+class StudyFailed(MicroInspectError):
+    """Some runs of a study failed: the study was written, and the command exits non-zero."""
 
 
 def _floats(text: str | None, what: str) -> tuple[float, ...] | None:
@@ -49,6 +53,9 @@ def format_table(rows: list[dict]) -> str:
 def format_verdicts(verdicts: list[dict]) -> str:
     out = []
     for v in verdicts:
+        if v.get("no_data"):  # the event the verdict is about never happened: say so rather than judge
+            out.append(f"[NO DATA] {v['name']}: {v['no_data']}")
+            continue
         mark = {True: "MET", False: "NOT MET", None: "n/a"}[v.get("met")]
         val = v.get("value")
         val = f"{val:.4g}" if isinstance(val, float) else val
@@ -75,17 +82,45 @@ def format_verdicts(verdicts: list[dict]) -> str:
 @click.option("--variants", help="bias study: comma-separated variants to run (default all; e.g. "
                                 "unbiased,biased,biased+refine)")
 @click.option("--no-zoom", is_flag=True, help="bias study: skip the zoomed (3.7 deg) variants")
-@click.option("--quiet", is_flag=True, help="no progress bar")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="pipeline configuration YAML every run starts from (default: the defaults)")
+@click.option("--calibration", "calibration_path", type=click.Path(dir_okay=False),
+              help="calibration file every run flies with (default: the simulator's true calibration; the "
+                   "calibration study makes its own)")
+@click.option("--quiet", is_flag=True, help="no progress bar and no per-run lines: the tables, verdicts and warnings")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/eval", show_default=True)
 def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address, max_time_s, push_start_s,
-             push_duration_s, run_folders, variants, no_zoom, quiet, out_dir):
-    """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl."""
+             push_duration_s, run_folders, variants, no_zoom, config_path, calibration_path, quiet, out_dir):
+    """Run evaluation studies over many simulated inspections; resumes from DIR/<study>/rows.jsonl (runs recorded
+    with other options run again). Exit status 1 when a run failed; Ctrl-C or SIGTERM stops the workers too."""
     import os
+    import signal
 
     from microinspect.evaluation.studies import StudyOptions
     from microinspect.evaluation.studies import evaluate as run_studies
+    from microinspect.io.run_folder import check_dir_creatable
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    check_dir_creatable(out_dir)
+    pipeline = {}
+    if config_path:
+        from microinspect.io.config import load_config
+
+        pipeline = load_config(config_path).model_dump(mode="json")
+    if calibration_path:
+        from pathlib import Path
+
+        from microinspect.io.calibration_file import load_calibration
+
+        load_calibration(calibration_path)  # a bad file is refused here, not in every run
+        calibration_path = str(Path(calibration_path).resolve())
+    # The study's own lines (per-run outcomes, resume notes) at INFO; the pipeline's events only as warnings.
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    logging.getLogger("microinspect.evaluate").setLevel(logging.WARNING if quiet else logging.INFO)
+
+    def _terminate(signum, frame):  # SIGTERM unwinds like Ctrl-C: the process pool's workers are ended too
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     if executor is None:
         n = workers if workers is not None else (os.cpu_count() or 1)
         executor = "process" if n > 1 else "serial"
@@ -93,9 +128,11 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",")) if scenes else None,
                         seeds=seeds, sigmas=_floats(sigmas, "--sigmas"), feedback=fb, executor=executor,
                         workers=workers, address=address, max_time_s=max_time_s, push_start_s=push_start_s,
-                        push_duration_s=push_duration_s, run_folders=run_folders, progress=not quiet,
+                        push_duration_s=push_duration_s, run_folders=run_folders, pipeline=pipeline,
+                        calibration=calibration_path, progress=not quiet,
                         extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
                                "skip_zoom": no_zoom})
+    failed, total = 0, 0
     for res in run_studies(study, opts):
         click.echo(f"\n== {res.name} ==")
         click.echo(format_table(res.table))
@@ -103,3 +140,8 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
         for n in res.notes:
             click.echo(f"note: {n}")
         click.echo(f"study folder: {opts.study_dir(res.name)}")
+        failed += sum(1 for r in res.rows if r.error)
+        total += len(res.rows)
+    if failed:
+        raise StudyFailed(f"{failed} of {total} runs failed (the reasons are in the notes above and in "
+                          "results.csv); fix the cause and rerun the command: the runs that succeeded are kept")

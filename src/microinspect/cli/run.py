@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import click
@@ -15,16 +16,32 @@ def _parse_disturbance(text: str, default_start: float):
     """``FX,FY,FZ[@START[:DURATION]][/FRAME]`` or ``paper[@START]`` -> DisturbanceConfig."""
     from microinspect.sim.env import DisturbanceConfig
 
+    from pydantic import ValidationError
+
+    form = "expected 'FX,FY,FZ[@START[:DURATION]][/FRAME]' or 'paper[@START]' (e.g. paper@8 or 0,-80,0@5:0.1/body)"
+    original = text
     frame = "nav"
     if "/" in text:
         text, frame = text.split("/", 1)
     start, duration = default_start, 0.004
+
+    def number(s: str, what: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise ConfigError(f"--disturbance {original!r}: {what} must be a number of seconds, got {s!r}; "
+                              f"{form}") from None
+        if not math.isfinite(v) or v < 0:
+            raise ConfigError(f"--disturbance {original!r}: {what} must be a finite number of seconds >= 0, "
+                              f"got {s!r}")
+        return v
+
     if "@" in text:
         text, when = text.split("@", 1)
         if ":" in when:
             when, dur = when.split(":", 1)
-            duration = float(dur)
-        start = float(when)
+            duration = number(dur, "the duration")
+        start = number(when, "the start")
     if text == "paper":
         force = (-50.0, -100.0, 0.0)
     else:
@@ -37,8 +54,10 @@ def _parse_disturbance(text: str, default_start: float):
                               f"got {text!r}")
     try:
         return DisturbanceConfig(force_N=force, frame=frame, start_s=start, duration_s=duration)
-    except Exception as e:  # pydantic's message names the field
-        raise ConfigError(f"--disturbance: {e}") from None
+    except ValidationError as e:  # one line naming the field, not pydantic's dump
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"]) or "value"
+        raise ConfigError(f"--disturbance {original!r}: {where}: {first['msg']}; {form}") from None
 
 
 @click.command("run")
@@ -58,10 +77,15 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--max-time", "max_time_s", type=float, default=240.0, show_default=True, help="simulated seconds")
 @click.option("--nav-rate", "nav_rate_hz", type=float, default=15.0, show_default=True, help="navigation frame rate")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/run", show_default=True)
+@click.option("--force", is_flag=True, help="empty --out first when it already holds files (else a used folder "
+              "is refused)")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option("--record", "record_kind", type=click.Choice(["bag", "rerun"]),
               help="record the run: a ROS 2 bag (OUT/flight.mcap) or a Rerun recording (OUT/flight.rrd, extra 'viz')")
 @click.option("--record-path", type=click.Path(), help="where to write the recording (default in the run folder)")
+@click.option("--record-images", type=click.Choice(["raw", "png"]), default="raw", show_default=True,
+              help="--record bag: inspection images as raw rgb8 (/ins/image) or lossless PNG (/ins/image/compressed); "
+                   "the bag's chunks are zstd-compressed either way")
 @click.option("--replay", "replay_path", type=click.Path(exists=True),
               help="run the pipeline on a recorded bag instead of the simulator (scene options are ignored)")
 @click.option("--zero-offset", "zero_offset", metavar="PAN,TILT",
@@ -80,16 +104,20 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--detector", "detector_name", help="micro detector backend (blob, yolo-onnx); yolo-onnx without "
               "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
 @click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
-def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, config_path, calibration, seed, max_time_s,
-        nav_rate_hz, out_dir, quiet, record_kind, record_path, replay_path, zero_offset, refine, ins_hfov_deg,
-        register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name, detector_checkpoint):
+def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, config_path, calibration, seed,
+        max_time_s, nav_rate_hz, out_dir, force, quiet, record_kind, record_path, record_images, replay_path,
+        zero_offset, refine, ins_hfov_deg, register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name,
+        detector_checkpoint):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
-    With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth)."""
+    With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth).
+    Captures and events are written as they happen; Ctrl-C or SIGTERM ends the run early with its folder
+    complete (summary.json "finished": false, the recording closed) and exit status 130 / 143."""
     from tqdm import tqdm
 
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
+    from microinspect.io.run_folder import GracefulStop, prepare_out_dir
     from microinspect.sim.session import RunSpec, run_inspection
 
     overrides = {"feedback": False} if no_feedback else {}
@@ -99,7 +127,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     if replay_path is not None:
         if record_kind is not None:
             raise ConfigError("--record and --replay do not go together: a replay reads a recording")
-        _replay(replay_path, config_path, overrides, calibration, out_dir)
+        _replay(replay_path, config_path, overrides, calibration, out_dir, force)
         return
     cfg = _with_components(load_config(config_path, overrides), components)
     from microinspect.io.calibration_file import zero_offset_from_file
@@ -111,12 +139,13 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     if doc is not None and doc.gimbal_zero_offset_deg is not None:
         z = zero_offset_from_file(doc)
         start_offset = (z.pan_deg, z.tilt_deg)
-    recorder = _recorder(record_kind, record_path, out_dir)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
                    gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset)
+    recorder = _recorder(record_kind, record_path, out_dir, force, record_images)
+    prepare_out_dir(out_dir, force=force)  # everything above checks the inputs; nothing is emptied before
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
                                   desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
 
@@ -124,27 +153,43 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
         if bar is not None and int(t) > bar.n:
             bar.update(int(min(t, total)) - bar.n)
 
-    try:
-        result = run_inspection(spec, out_dir, progress=progress, record=recorder)
-    finally:
-        if bar is not None:
-            bar.close()
-        if recorder is not None:
-            recorder.close()
+    with GracefulStop() as stop:
+        try:
+            result = run_inspection(spec, out_dir, progress=progress, record=recorder, stop=stop)
+        finally:
+            if bar is not None:
+                bar.close()
+            if recorder is not None:
+                recorder.close()
     s = result.summary
+    stats = getattr(recorder, "stats", None)
+    if callable(stats) and stats() is not None:  # the recording's size and rate, in the run's summary too
+        from microinspect.io.run_folder import write_json_atomic
+
+        s["recording"] = stats()
+        write_json_atomic(Path(out_dir) / "summary.json", s, indent=1, default=str)
     click.echo(format_summary(s))
     click.echo(f"run folder: {Path(out_dir)}")
     if recorder is not None:
-        click.echo(f"recording: {recorder.path}")
+        r = s.get("recording") or {}
+        rate = "" if not r.get("bytes_per_s") else (f" ({r['bytes'] / 1e6:.1f} MB, {r['bytes_per_s'] / 1e6:.2f} MB "
+                                                    f"per recorded second, {r['compression']})")
+        click.echo(f"recording: {recorder.path}{rate}")
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "feedback", "captured_coverage",
                                              "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
                                              "micro_targets_found", "micro_targets_present")}))
+    if stop.signal_name is not None:
+        click.echo(f"stopped by {stop.signal_name}: the run folder is complete up to {s['sim_time_s']:.1f} s sim "
+                   "(summary.json \"finished\": false)", err=True)
+        sys.exit(stop.exit_code)
 
 
 def _with_components(cfg, components: dict):
     """``--segmentor/--detector NAME`` replace the configured backend whole (its parameters belong to it);
     a checkpoint option alone sets the configured backend's checkpoint."""
     from microinspect.pipeline.config import ComponentConfig
+
+    from microinspect.pipeline import registry
 
     update = {}
     for kind, (name, ckpt) in components.items():
@@ -153,6 +198,8 @@ def _with_components(cfg, components: dict):
         elif ckpt is not None:
             old = getattr(cfg, kind)
             update[kind] = ComponentConfig(name=old.name, params={**old.params, "checkpoint": ckpt})
+        if kind in update:  # before the simulator starts: a checkpoint the backend cannot load, an unknown name
+            registry.check_params(kind, update[kind].name, update[kind].params)
     return cfg.model_copy(update=update) if update else cfg
 
 
@@ -166,24 +213,29 @@ def _parse_pair(text: str | None, option: str) -> tuple[float, float]:
     return (a, b)
 
 
-def _recorder(kind, path, out_dir):
-    """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record."""
+def _recorder(kind, path, out_dir, force=False, images="raw"):
+    """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record
+    (a recording inside ``out_dir`` goes with the folder that ``--force`` empties; one elsewhere is never
+    overwritten). The recording opens with the run, once the folder is ready."""
     if kind is None:
         if path is not None:
             raise ConfigError("--record-path needs --record bag or --record rerun")
         return None
+    target = Path(path) if path else Path(out_dir) / ("flight.mcap" if kind == "bag" else "flight.rrd")
+    inside = Path(out_dir).resolve() in target.resolve().parents
     if kind == "bag":
         from microinspect.pipeline.replay import BagRunRecorder
 
-        return BagRunRecorder(Path(path) if path else Path(out_dir) / "flight.mcap")
+        return BagRunRecorder(target, overwrite=force and inside, ins_compression="png" if images == "png" else None)
     from microinspect.io.rerun_log import RerunRunRecorder
 
-    return RerunRunRecorder(Path(path) if path else Path(out_dir) / "flight.rrd")
+    return RerunRunRecorder(target, overwrite=force and inside)
 
 
-def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
+def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
+    from microinspect.io.run_folder import prepare_out_dir
     from microinspect.pipeline.replay import recorded_config, replay_bag
 
     cfg = load_config(config_path, overrides) if config_path else None
@@ -193,6 +245,9 @@ def _replay(bag, config_path, overrides, calibration, out_dir) -> None:
     model = load_calibration(calibration)[0] if calibration else None
     if model is None and config_path and cfg.calibration:
         model = load_calibration(cfg.calibration)[0]
+    if force and Path(out_dir).resolve() in (Path(bag).resolve(), *Path(bag).resolve().parents):
+        raise ConfigError(f"--out {out_dir} holds the recording {bag}: --force would delete it; choose another --out")
+    prepare_out_dir(out_dir, force=force)
     s = replay_bag(bag, out_dir, config=cfg, model=model)
     click.echo(format_replay_summary(s))
     click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))

@@ -16,6 +16,7 @@ import click
 @click.option("--gps-noise", "gps_noise", type=float, default=0.0, show_default=True,
               help="GPS noise sigma per axis, metres.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), help="Output folder (required without a command).")
+@click.option("--force", is_flag=True, help="Empty --out first when it already holds files (else it is refused).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Noise seed.")
 @click.option("--scene-seed", type=int, default=0, show_default=True, help="Scene layout seed.")
 @click.option("--gimbal-mode", type=click.Choice(["lock", "follow"]), default="lock", show_default=True,
@@ -24,7 +25,7 @@ import click
               help="Micro-targets to point the inspection camera at.")
 @click.option("--nav-every", type=float, default=0.5, show_default=True, help="Save a navigation frame every S s.")
 @click.pass_context
-def sim(ctx, scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, n_targets, nav_every):
+def sim(ctx, scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal_mode, n_targets, nav_every):
     """Fly the simulated drone for SECONDS at the scene's stand-off, point the gimbal at a few micro-targets, and
     write navigation/inspection PNGs, contact_sheet.png, calibration.yaml (the true rig) and summary.json.
 
@@ -40,10 +41,17 @@ def sim(ctx, scene, seconds, gps_noise, out_dir, seed, scene_seed, gimbal_mode, 
 
     if not seconds > 0 or seconds > 600:
         raise InputError(f"--seconds: expected 0 < S <= 600, got {seconds}")
+    import math
+
+    if not (math.isfinite(gps_noise) and 0.0 <= gps_noise <= 10.0):
+        raise InputError(f"--gps-noise: expected a GPS noise sigma of 0 to 10 m (a finite number), got {gps_noise}")
     if not nav_every > 0:
         raise InputError(f"--nav-every: expected > 0, got {nav_every}")
     cfg = SimConfig.build(scene=scene, gps_noise_m=gps_noise, seed=seed, scene_seed=scene_seed,
                           gimbal={"mode": gimbal_mode})
+    from microinspect.io.run_folder import prepare_out_dir
+
+    prepare_out_dir(out_dir, force=force)
     bar = tqdm(total=round(seconds, 2), unit="sim s", leave=False, disable=None)
 
     def progress(t, total):

@@ -222,6 +222,7 @@ class FlyRunner:
         self.readiness = readiness
         self.idle_sleep_s = float(idle_sleep_s)
         self.echo = echo or (lambda s: None)
+        self.progress = None  # called with each navigation frame's stamp (s), e.g. a progress bar's update
         self.link = _PausableLink(rig.link)
         self.session_events: list[dict] = []
         self.inspections: list[dict] = []
@@ -270,7 +271,7 @@ class FlyRunner:
         compress = self.cfg.record_compress
         self.recorder = BagRecorder(self.out / "flight.mcap", nav_intrinsics=self.rig.model.K_nav,
                                     ins_intrinsics=self.rig.model.K_ins, custom_data=meta, compress=compress,
-                                    ins_compression="png" if compress else None)
+                                    ins_compression="png" if compress else None, model=self.rig.model)
 
     def _record(self, frame, out) -> None:
         if self.recorder is None:
@@ -369,6 +370,8 @@ class FlyRunner:
 
     def _step(self, frame) -> None:
         ex, ins = self.ex, self._ins
+        if self.progress is not None:
+            self.progress(frame.stamp_s)
         out = ex.step(frame)
         ins["frames"] += 1
         if ins["first_rgb"] is None and ex.partitions:
@@ -376,6 +379,10 @@ class FlyRunner:
         if ex.partitions == 1 and out.center_uv is not None:
             ins["path_uv"].append(out.center_uv)
         self._record(frame, out)
+        if out.capture is not None:  # its image to disk now, out of memory (a long flight would hold them all)
+            from microinspect.pipeline.replay import stream_capture_image
+
+            stream_capture_image(self.out / f"inspection_{ins['index']:03d}", ex, out.capture)
         if ex.done:
             ins["t1"] = frame.stamp_s
             self._finish("done")

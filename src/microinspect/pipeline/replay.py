@@ -71,18 +71,22 @@ class BagRunRecorder:
     Args:
         path: the bag directory to create (e.g. ``RUN/flight.mcap``).
         truth: also write /sim/truth each frame.
-        overwrite, storage, compress: passed to :class:`~microinspect.io.bag.BagRecorder`.
+        overwrite, storage, compress, ins_compression: passed to :class:`~microinspect.io.bag.BagRecorder`
+            (``ins_compression="png"``: the inspection images as lossless PNG).
     """
 
     def __init__(self, path, *, truth: bool = True, overwrite: bool = False, storage: str = "mcap",
-                 compress: bool = False):
+                 compress: bool | None = None, ins_compression: str | None = None):
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             # Fail before the (long) run starts, not after it.
             raise InputError(f"{self.path} exists; a recording is never overwritten silently: choose another "
                              "--record-path or remove it")
         self.truth = truth
-        self._opts = {"overwrite": overwrite, "storage": storage, "compress": compress}
+        if ins_compression not in (None, "png"):
+            raise InputError(f"ins_compression: expected None (raw rgb8) or 'png', got {ins_compression!r}")
+        self._opts = {"overwrite": overwrite, "storage": storage, "compress": compress,
+                      "ins_compression": ins_compression}
         self.recorder = None
         self._ctx = None
         self.frames = 0
@@ -99,7 +103,7 @@ class BagRunRecorder:
                                     "depth_range_m": scene.depth_range_m}),
         }
         self.recorder = BagRecorder(self.path, nav_intrinsics=ctx.env.K_nav, ins_intrinsics=ctx.env.K_ins,
-                                    custom_data=meta, **self._opts)
+                                    custom_data=meta, model=ctx.model, **self._opts)
 
     def __call__(self, step: StepOutput, obs) -> None:
         if self.recorder is None or obs.nav is None:
@@ -119,6 +123,10 @@ class BagRunRecorder:
     def close(self) -> None:
         if self.recorder is not None:
             self.recorder.close()
+
+    def stats(self) -> dict | None:
+        """The bag's size, span and bytes per second (:meth:`BagRecorder.stats`); None before it opened."""
+        return None if self.recorder is None else self.recorder.stats()
 
     def __enter__(self):
         return self
@@ -145,7 +153,15 @@ def bag_metadata(path) -> dict[str, str]:
     meta = Path(d) / "metadata.yaml"
     if not meta.is_file():
         return {}
-    doc = yaml.safe_load(meta.read_text()) or {}
+    from microinspect.io.text import read_text
+
+    try:
+        doc = yaml.safe_load(read_text(meta, "bag metadata", InputError)) or {}
+    except yaml.YAMLError as e:
+        raise InputError(f"{meta}: damaged bag metadata, not valid YAML ({str(e).splitlines()[0]}); rebuild it "
+                         "with 'ros2 bag reindex' or use another recording") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{meta}: damaged bag metadata (not a mapping); rebuild it with 'ros2 bag reindex'")
     return dict((doc.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
 
 
@@ -210,6 +226,8 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         for frame in src:
             out = ex.step(frame)
             frames += 1
+            if out_dir is not None and out.capture is not None:
+                stream_capture_image(Path(out_dir), ex, out.capture)
             if first_rgb is None and ex.partitions:
                 first_rgb, t0 = frame.rgb, frame.stamp_s
             if ex.partitions == 1 and out.center_uv is not None:
@@ -301,6 +319,23 @@ def write_refinement_inputs(out: Path, model: KinematicModel, executors, *, meth
                                           "registration_quality", "reason"])
         w.writeheader()
         w.writerows(table)
+
+
+def stream_capture_image(out: Path, ex: SweepExecutor, rec) -> None:
+    """Write a capture's image to ``out/captures/NNNN_wTTT.png`` as soon as it is taken and drop it from the
+    executor's record (memory then does not grow with the captures); :func:`write_folder` adds its JSON."""
+    import dataclasses
+
+    import cv2
+
+    if rec.image is None:
+        return
+    i = next((k for k in range(len(ex.captures) - 1, -1, -1) if ex.captures[k] is rec), None)
+    if i is None:
+        return
+    (out / "captures").mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out / "captures" / f"{i:04d}_w{rec.task:03d}.png"), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+    ex.captures[i] = dataclasses.replace(rec, image=None)
 
 
 def write_folder(out: Path, summary: dict, ex: SweepExecutor, first_rgb, path_uv, *, method: str) -> None:
