@@ -291,6 +291,10 @@ def format_table(out: dict) -> str:
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed.")
 @click.option("--noise-px", default=0.5, show_default=True, type=click.FloatRange(min=0.0),
               help="Corner noise (standard deviation per axis, pixels).")
+@click.option("--part", type=click.Choice(["all", "accuracy", "protocol"]), default="all", show_default=True,
+              help="accuracy: parts 1-2 (simulation rig); protocol: part 3, the real rig beside the simulation rig.")
+@click.option("--protocol-trials", default=12, show_default=True, type=click.IntRange(min=1),
+              help="Trials per rig in part 3.")
 def cli(trials: int, seed: int, noise_px: float, part: str, protocol_trials: int):
     """Calibration accuracy (paper's method, joint refinement, OpenCV hand-eye), pointing error, and the fixed
     protocol on the real rig beside the simulation rig."""
