@@ -272,3 +272,112 @@ def refine(run_dir, calibration_path, output, force, mounting):
     for n in fit.notes:
         click.echo(f"note      {n}")
     click.echo(f"written   {written}")
+
+
+@calibrate.command("collect")
+@click.option("--out", "out_dir", type=click.Path(), required=True, help="Samples folder to write.")
+@click.option("--sim", "scene", metavar="SCENE", help="Collect in the simulator, hovering in SCENE (car, tree, "
+              "trap); the tool places the marker.")
+@click.option("--fly-config", type=click.Path(exists=True, dir_okay=False),
+              help="Collect on the drone with this fly configuration's gimbal link and cameras.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Also calibrate from the folder at the end and write this calibration file.")
+@click.option("--goal-deg", type=float, default=0.05, show_default=True,
+              help="Stop when the predicted pointing sigma over the navigation view reaches this.")
+@click.option("--max-placements", type=int, default=8, show_default=True, help="Placements at most.")
+@click.option("--min-placements", type=int, default=4, show_default=True,
+              help="Placements at least before the goal may stop the collection.")
+@click.option("--orientations", type=int, default=5, show_default=True, help="Gimbal orientations per placement "
+              "at most.")
+@click.option("--step-deg", type=float, default=1.0, show_default=True, help="Gimbal step around the aim.")
+@click.option("--rig", type=click.Choice(["sim", "real"]), default="sim", show_default=True,
+              help="--sim: camera numbers (sim: the simulator's; real: ZED 2 VGA 672x376 and Sony 1280x720 fx 8070).")
+@click.option("--gimbal", type=click.Choice(["inproc", "mavlink"]), default="inproc", show_default=True,
+              help="--sim: the gimbal link (mavlink: through the simulator's MAVLink endpoint on 127.0.0.1).")
+@click.option("--mount-deg", type=float, default=0.0, show_default=True,
+              help="--sim: true mounting misalignment of the inspection camera (about a random axis).")
+@click.option("--offset-mm", type=float, default=0.0, show_default=True,
+              help="--sim: true mounting offset (in a random direction).")
+@click.option("--zero-offset-deg", type=float, default=0.0, show_default=True,
+              help="--sim: true gimbal pan and tilt zero-offsets (random, up to this).")
+@click.option("--seed", type=int, default=0, show_default=True, help="--sim: seed of the truth and the noise.")
+@click.option("--force", is_flag=True, help="Overwrite samples already in --out (and the -o file).")
+def collect_cmd(out_dir, scene, fly_config, output, goal_deg, max_placements, min_placements, orientations, step_deg, rig, gimbal,
+                mount_deg, offset_mm, zero_offset_deg, seed, force):
+    """Drive the gimbal to the samples a calibration needs and write the samples folder.
+
+    The marker must be in view of both cameras; the tool picks each placement and gimbal orientation to lower the
+    predicted pointing sigma most, checks every sample (detected in both, sharp, still), shows which part of the
+    navigation view lacks a placement, and stops at the goal or says what to add. The gimbal goes to neutral and
+    control is released on every exit.
+
+    \b
+      microinspect calibrate collect --sim car --out calib-samples/ -o calib.yaml
+      microinspect calibrate collect --fly-config fly.yaml --out calib-samples/ -o calib.yaml
+    """
+    import numpy as np
+
+    from microinspect.calibration.collect import (
+        CollectSettings,
+        DroneCollectRig,
+        SimCollectRig,
+        collect,
+    )
+    from microinspect.calibration.protocol import pointing_errors_rad
+    from microinspect.calibration.tool import run_calibration, summary_lines
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+
+    if bool(scene) == bool(fly_config):
+        raise click.UsageError("give either --sim SCENE (the simulator) or --fly-config FILE (the drone)")
+    settings = CollectSettings(goal_deg=goal_deg, max_placements=max_placements, min_placements=min_placements,
+                               orientations=orientations,
+                               step_deg=step_deg)
+    if scene:
+        rng = np.random.default_rng(seed)
+
+        def unit():
+            v = rng.normal(size=3)
+            return v / np.linalg.norm(v)
+
+        gc = {}
+        if zero_offset_deg:
+            gc["zero_offset_deg"] = (float(rng.uniform(-1, 1) * zero_offset_deg), 0.0,
+                                     float(rng.uniform(-1, 1) * zero_offset_deg))
+        if mount_deg or offset_mm:
+            gc["mount_rotvec_deg"] = tuple(float(v) for v in mount_deg * unit())
+            gc["mount_offset_m"] = tuple(float(v) for v in offset_mm / 1000.0 * unit())
+        crig = SimCollectRig(scene, rig=rig, gimbal=gimbal, gimbal_config=gc, seed=seed)
+        truth = crig.truth()
+    else:
+        from microinspect.fly.config import load_fly_config
+        from microinspect.fly.readiness import prepare_rig
+
+        frig, ready = prepare_rig(load_fly_config(fly_config))
+        click.echo(ready.table())
+        crig, truth = DroneCollectRig(frig), None
+    rep = collect(crig, out_dir, settings=settings, echo=click.echo, force=force)
+    click.echo(f"wrote     {rep.samples} samples in {rep.placements} placements to {rep.folder}"
+               + (f" ({len(rep.skipped)} skipped)" if rep.skipped else ""))
+    click.echo(f"gimbal    {rep.closed}")
+    if rep.goal_reached:
+        click.echo(f"goal      reached: predicted pointing sigma {rep.sigma_deg[-1]:.4f} deg <= {goal_deg:g}")
+    else:
+        click.echo(f"goal      {rep.advice}")
+    if truth is not None:
+        save_calibration(file_from_model(truth, "simulator-truth", notes=["the simulator's true model for reported "
+                                                                          "gimbal angles"]),
+                         rep.folder / "truth.yaml", force=True)
+    if output and rep.samples:
+        tool = run_calibration(rep.folder, rep.folder / "nav.yaml", rep.folder / "ins.yaml", output=output,
+                               force=force)
+        for line in summary_lines(tool):
+            click.echo(line)
+        click.echo(f"wrote     {tool.output}")
+        if truth is not None:
+            prng = np.random.default_rng(seed + 7)
+            K = truth.K_nav
+            uv = np.stack([prng.uniform(0.1, 0.9, 50) * (K.width - 1), prng.uniform(0.1, 0.9, 50) * (K.height - 1)],
+                          axis=1)
+            err = pointing_errors_rad(tool.model, truth, 0.0, 0.0, uv, prng.uniform(1.5, 6.0, 50))
+            click.echo(f"sim truth mean pointing error {np.degrees(err.mean()):.4f} deg over 50 points at 1.5-6 m "
+                       "(aimed with the file, through the simulator's true chain)")

@@ -1,0 +1,156 @@
+"""``microinspect calibrate collect``: planning, live checks, the gimbal released on every exit, and end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from microinspect.calibration.collect import (
+    CollectSettings,
+    SimCollectRig,
+    check_sample,
+    collect,
+    coverage_lines,
+    marker_pose_N,
+    plan_placement,
+)
+from microinspect.calibration.folder import read_samples_csv
+from microinspect.calibration.protocol import rig_cameras
+from microinspect.calibration.render import render_target
+from microinspect.calibration.samples import CalibrationSample
+from microinspect.calibration.markers import detect
+from microinspect.calibration.targets import MarkerTarget
+from microinspect.cli.main import main
+from microinspect.errors import CalibrationError, InputError
+from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.transforms import RigidTransform, gimbal_rotation
+
+TARGET = MarkerTarget()
+
+
+def _real_model() -> KinematicModel:
+    K_nav, K_ins = rig_cameras("real")
+    from microinspect.calibration.synthetic import simulation_rig_G_T_N
+
+    return KinematicModel(K_nav, K_ins, simulation_rig_G_T_N())
+
+
+def test_plan_lowers_the_predicted_sigma_and_moves_on():
+    model = _real_model()
+    settings = CollectSettings()
+    first = plan_placement(model, [], TARGET, settings)
+    assert first is not None and 2 <= len(first.angles_rad) <= settings.orientations
+    # Samples of the first plan, noise-free, then the next plan: another cell, and it lowers the sigma.
+    X = TARGET.corner_points()
+    N_T_M = marker_pose_N(model.K_nav, first.uv_frac, first.range_m)
+    from microinspect.calibration.samples import MarkerObservation
+
+    samples = []
+    for j, (pan, tilt) in enumerate(first.angles_rad):
+        R = gimbal_rotation(pan, tilt)
+        nav = MarkerObservation(model.K_nav.project(N_T_M @ X), X, np.arange(4))
+        ins = MarkerObservation(model.K_ins.project(model.I_T_N(R) @ (N_T_M @ X)), X, np.arange(4))
+        samples.append(CalibrationSample(f"s{j}", 0, R, nav, ins))
+    second = plan_placement(model, samples, TARGET, settings, {first.cell: len(samples)})
+    assert second is not None and second.cell != first.cell
+    assert math.isfinite(second.sigma_after_deg) and second.sigma_after_deg < second.sigma_before_deg
+
+
+def test_live_checks_name_the_problem():
+    K_nav, K_ins = rig_cameras("real")
+    rng = np.random.default_rng(0)
+    N_T_M = marker_pose_N(K_nav, (0.5, 0.5), 4.5)
+    I_T_M = RigidTransform(np.eye(3), np.zeros(3))
+    I_T_M = RigidTransform(N_T_M.R, np.array([0.0, 0.0, 4.5]))
+    nav = render_target(TARGET, K_nav, N_T_M, rng=rng, background="texture", image_noise_sigma=2.0)
+    ins = render_target(TARGET, K_ins, I_T_M, rng=rng, background="texture", image_noise_sigma=2.0)
+    s = CollectSettings()
+    why, nav_obs = check_sample(nav, ins, TARGET, K_nav, K_ins, s)
+    assert why is None and nav_obs is not None
+    blurred = cv2.GaussianBlur(ins, (0, 0), 8.0)
+    assert detect(blurred, TARGET, K_ins) is not None  # still found, but not sharp
+    why, _ = check_sample(nav, blurred, TARGET, K_nav, K_ins, s)
+    assert why is not None and why.startswith("inspection image not sharp")
+    why, _ = check_sample(nav, np.full_like(ins, 128), TARGET, K_nav, K_ins, s)
+    assert why == "marker not detected in the inspection image"
+    moved = render_target(TARGET, K_nav, marker_pose_N(K_nav, (0.52, 0.5), 4.5), rng=rng, background="texture")
+    why, _ = check_sample(moved, ins, TARGET, K_nav, K_ins, s, nav_ref=nav_obs)
+    assert why is not None and "moved" in why
+
+
+def test_coverage_names_the_empty_cells():
+    lines = coverage_lines({(0, 0): 5, (2, 2): 4})
+    assert "[ 5]" in lines[1] and "[ 4]" in lines[3]
+    assert lines[-1].endswith("top centre, top right, middle left, centre, middle right, bottom left, "
+                              "bottom centre")
+
+
+def test_bad_settings_and_usage():
+    with pytest.raises(InputError, match="goal_deg"):
+        CollectSettings(goal_deg=0.0)
+    with pytest.raises(InputError, match="min_placements"):
+        CollectSettings(min_placements=9, max_placements=8)
+    assert main(["calibrate", "collect", "--out", "x"]) != 0
+
+
+class _Boom(Exception):
+    pass
+
+
+@pytest.mark.parametrize("gimbal", ["inproc", "mavlink"])
+def test_gimbal_neutral_and_released_on_an_error(tmp_path, gimbal):
+    """An exception in the middle of a placement: the gimbal still goes to neutral and control is released."""
+    rig = SimCollectRig("car", rig="real", gimbal=gimbal, gimbal_config={"zero_offset_deg": (1.0, 0.0, -1.0)})
+    calls = {"n": 0}
+    images = rig.images
+
+    def failing_images():
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise _Boom("camera unplugged")
+        return images()
+
+    rig.images = failing_images
+    with pytest.raises(_Boom):
+        collect(rig, tmp_path / "s", settings=CollectSettings(max_placements=2, min_placements=2), echo=lambda _: None)
+    info = rig.closed_info
+    assert rig.commands > 0 and info["neutral"] is True, info
+    assert max(abs(v) for v in info["end_joint_angles_deg"]) < 0.1, info
+    if gimbal == "mavlink":
+        assert info["release_sent"] is True and info["primary_control"][0] in (0, -1), info
+
+
+def test_existing_folder_needs_force_and_closes(tmp_path):
+    (tmp_path / "samples.csv").write_text("x\n")
+    rig = SimCollectRig("car")
+    with pytest.raises(CalibrationError, match="--force"):
+        collect(rig, tmp_path, echo=lambda _: None)
+    assert rig.closed_info["neutral"] is True
+
+
+def _run_error(capsys, *args) -> float:
+    assert main([str(a) for a in args]) == 0
+    out = capsys.readouterr().out
+    return json.loads(out.strip().splitlines()[-1])["true_error_mean_deg"]
+
+
+@pytest.mark.slow
+def test_collect_sim_end_to_end_then_fly_the_car(tmp_path, capsys):
+    """collect --sim writes a folder calibrate reads and a file whose open-loop pointing on the car is within
+    0.05 deg of the true calibration's (about 55 s)."""
+    out, cal = tmp_path / "samples", tmp_path / "calib.yaml"
+    assert main(["calibrate", "collect", "--sim", "car", "--out", str(out), "-o", str(cal)]) == 0
+    text = capsys.readouterr().out
+    assert "goal      reached" in text and "'neutral': True" in text
+    raws = read_samples_csv(out)
+    assert len(raws) >= 8 and len({r.placement for r in raws}) >= 4
+    with_file = _run_error(capsys, "run", "--scene", "car", "--no-feedback", "--calibration", cal, "--quiet",
+                           "--out", tmp_path / "run_file")
+    true_cal = _run_error(capsys, "run", "--scene", "car", "--no-feedback", "--quiet", "--out", tmp_path / "run_true")
+    print(f"true pointing error on the car: {with_file:.4f} deg with the collected file, {true_cal:.4f} deg with "
+          "the true calibration")
+    assert abs(with_file - true_cal) <= 0.05
