@@ -121,7 +121,7 @@ def test_gimbal_neutral_and_released_on_an_error(tmp_path, gimbal):
     assert rig.commands > 0 and info["neutral"] is True, info
     assert max(abs(v) for v in info["end_joint_angles_deg"]) < 0.1, info
     if gimbal == "mavlink":
-        assert info["release_sent"] is True and info["primary_control"][0] in (0, -1), info
+        assert info["release_sent"] is True and info["primary_control"] == [0, 0], info  # nobody holds it
 
 
 def test_existing_folder_needs_force_and_closes(tmp_path):
