@@ -154,3 +154,67 @@ def test_collect_sim_end_to_end_then_fly_the_car(tmp_path, capsys):
     print(f"true pointing error on the car: {with_file:.4f} deg with the collected file, {true_cal:.4f} deg with "
           "the true calibration")
     assert abs(with_file - true_cal) <= 0.05
+
+
+def test_drone_rig_uses_fly_link_and_cameras_and_closes_on_interrupt(tmp_path):
+    """The drone path is the same loop with fly's rig: its link commanded, its cameras read, the operator asked
+    where to put the marker; Ctrl-C while waiting for the operator still closes it with neutral."""
+    from microinspect.calibration.collect import DroneCollectRig
+    from microinspect.pipeline.protocols import GimbalState
+
+    class Link:
+        def __init__(self):
+            self.sent = []
+
+        def command(self, pan, tilt, stamp):
+            self.sent.append((pan, tilt))
+
+        def state_at(self, stamp):
+            return GimbalState(stamp, gimbal_rotation(*self.sent[-1]) if self.sent else np.eye(3))
+
+    class FlyRig:
+        def __init__(self):
+            self.link, self.model, self.source = Link(), _real_model(), None
+            self.closed_with = None
+
+        def close(self, *, neutral=True):
+            self.closed_with = neutral
+            return {"neutral": neutral, "release_sent": True}
+
+    asked = []
+
+    def operator(prompt):
+        asked.append(prompt)
+        raise KeyboardInterrupt
+
+    fly = FlyRig()
+    rig = DroneCollectRig(fly, confirm=operator, clock=lambda: 0.0)
+    rig._sleep = lambda s: None
+    with pytest.raises(KeyboardInterrupt):
+        collect(rig, tmp_path / "s", echo=lambda _: None)
+    assert fly.closed_with is True
+    assert asked and asked[0].startswith("place the marker at the ") and " m from the navigation camera" in asked[0]
+
+
+@pytest.mark.slow
+def test_collect_on_the_real_rig_numbers_meets_the_pointing_goal(tmp_path):
+    """The real rig's cameras, a 0.3 deg / 1 cm mounting error and 1.3 deg zero-offsets the tool does not know:
+    the file it collects points within 0.05 deg through the true chain (about 35 s)."""
+    from microinspect.calibration.protocol import pointing_errors_rad
+    from microinspect.calibration.tool import run_calibration
+
+    gc = {"zero_offset_deg": (1.3, 0.0, -1.1), "mount_rotvec_deg": (0.17, -0.2, 0.14),
+          "mount_offset_m": (0.006, -0.005, 0.006)}
+    rig = SimCollectRig("car", rig="real", gimbal_config=gc, seed=3)
+    truth = rig.truth()
+    rep = collect(rig, tmp_path / "s", echo=lambda _: None)
+    assert rep.goal_reached and rep.placements >= 4 and rep.closed["neutral"]
+    tool = run_calibration(rep.folder, rep.folder / "nav.yaml", rep.folder / "ins.yaml")
+    rng = np.random.default_rng(11)
+    K = truth.K_nav
+    uv = np.stack([rng.uniform(0.1, 0.9, 50) * (K.width - 1), rng.uniform(0.1, 0.9, 50) * (K.height - 1)], axis=1)
+    err = np.degrees(pointing_errors_rad(tool.model, truth, 0.0, 0.0, uv, rng.uniform(1.5, 6.0, 50)))
+    prior_err = np.degrees(pointing_errors_rad(rig.prior, truth, 0.0, 0.0, uv, rng.uniform(1.5, 6.0, 50)))
+    print(f"true pointing error {err.mean():.4f} deg (the design geometry it started from: {prior_err.mean():.3f})")
+    assert prior_err.mean() > 0.5  # the tool had something to find
+    assert err.mean() <= 0.05

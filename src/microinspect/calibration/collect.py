@@ -435,7 +435,10 @@ def collect(rig, folder, target: MarkerTarget | None = None, settings: CollectSe
                                 load_ins=lambda im=ins_img: im, stamp=t, meta={})
                 samples.append(observe_raw_sample(raw, target, K_nav, K_ins))
                 got += 1
-            _write_csv(folder, rows)
+            _write_csv(folder, rows)  # after every placement: an interrupted collection leaves a usable folder
+            if rows and not (folder / "nav.yaml").exists():
+                save_camera_info(K_nav, folder / "nav.yaml", "nav")
+                save_camera_info(K_ins, folder / "ins.yaml", "ins")
             if got:
                 report.placements += 1
                 report.cells[plan.cell] = report.cells.get(plan.cell, 0) + got
@@ -459,9 +462,6 @@ def collect(rig, folder, target: MarkerTarget | None = None, settings: CollectSe
                 report.goal_reached = True
                 break
         report.samples = len(rows)
-        if rows:
-            save_camera_info(K_nav, folder / "nav.yaml", "nav")
-            save_camera_info(K_ins, folder / "ins.yaml", "ins")
         if not report.goal_reached and not report.advice:
             nxt = plan_placement(model, samples, target, settings, report.cells)
             last = report.sigma_deg[-1] if report.sigma_deg else math.inf
