@@ -19,10 +19,10 @@ from microinspect.calibration.collect import (
     plan_placement,
 )
 from microinspect.calibration.folder import read_samples_csv
+from microinspect.calibration.markers import detect
 from microinspect.calibration.protocol import rig_cameras
 from microinspect.calibration.render import render_target
 from microinspect.calibration.samples import CalibrationSample
-from microinspect.calibration.markers import detect
 from microinspect.calibration.targets import MarkerTarget
 from microinspect.cli.main import main
 from microinspect.errors import CalibrationError, InputError
@@ -64,7 +64,6 @@ def test_live_checks_name_the_problem():
     K_nav, K_ins = rig_cameras("real")
     rng = np.random.default_rng(0)
     N_T_M = marker_pose_N(K_nav, (0.5, 0.5), 4.5)
-    I_T_M = RigidTransform(np.eye(3), np.zeros(3))
     I_T_M = RigidTransform(N_T_M.R, np.array([0.0, 0.0, 4.5]))
     nav = render_target(TARGET, K_nav, N_T_M, rng=rng, background="texture", image_noise_sigma=2.0)
     ins = render_target(TARGET, K_ins, I_T_M, rng=rng, background="texture", image_noise_sigma=2.0)

@@ -190,4 +190,4 @@ def test_calibrate_group_still_lists_and_checks_its_other_commands():
     res = invoke("calibrate", "--help")
     assert res.exit_code == 0 and "refine" in res.output and "synth" in res.output
     res = invoke("calibrate", "--samples", "x")
-    assert res.exit_code == 2 and "or use a subcommand: synth, refine" in res.output
+    assert res.exit_code == 2 and "or use a subcommand: collect, synth, refine" in res.output

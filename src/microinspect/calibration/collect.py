@@ -61,7 +61,11 @@ from microinspect.errors import CalibrationError, InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.pointing import point_at
-from microinspect.geometry.transforms import RigidTransform, gimbal_rotation, pan_tilt_roll_from_rotation
+from microinspect.geometry.transforms import (
+    RigidTransform,
+    gimbal_rotation,
+    pan_tilt_roll_from_rotation,
+)
 from microinspect.io.camera_info import save_camera_info
 
 #: Candidate placements: fractions of the navigation view (u, v).
@@ -578,7 +582,7 @@ class SimCollectRig:
             raise CalibrationError("no marker placed yet")
         gt = self.env.ground_truth(segmentation=False)
         target = MarkerTarget()
-        kw = dict(rng=self.rng, background="texture", image_noise_sigma=self.noise)
+        kw = {"rng": self.rng, "background": "texture", "image_noise_sigma": self.noise}
         nav = render_target(target, self.K_nav, gt.W_T_N.inverse() @ self.W_T_M, **kw)
         ins = render_target(target, self.K_ins, gt.W_T_I.inverse() @ self.W_T_M, **kw)
         return nav, ins

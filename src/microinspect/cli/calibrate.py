@@ -109,8 +109,13 @@ def calibrate(ctx, samples_path, nav_info, ins_info, marker, charuco, method, ou
     missing = [flag for flag, v in (("--samples", samples_path), ("--nav-info", nav_info),
                                     ("--ins-info", ins_info), ("-o/--output", output)) if not v]
     if missing:
-        raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: synth, refine)")
-    from microinspect.calibration.tool import BagOptions, looks_like_bag, run_calibration, summary_lines
+        raise click.UsageError(f"missing {', '.join(missing)} (or use a subcommand: collect, synth, refine)")
+    from microinspect.calibration.tool import (
+        BagOptions,
+        looks_like_bag,
+        run_calibration,
+        summary_lines,
+    )
 
     target = _target(marker, charuco)
     bag_topics = None
@@ -364,8 +369,8 @@ def collect_cmd(out_dir, scene, fly_config, output, goal_deg, max_placements, mi
     else:
         click.echo(f"goal      {rep.advice}")
     if truth is not None:
-        save_calibration(file_from_model(truth, "simulator-truth", notes=["the simulator's true model for reported "
-                                                                          "gimbal angles"]),
+        save_calibration(file_from_model(truth, "simulator-truth", notes=[
+            "the simulator's true model for reported gimbal angles"]),
                          rep.folder / "truth.yaml", force=True)
     if output and rep.samples:
         tool = run_calibration(rep.folder, rep.folder / "nav.yaml", rep.folder / "ins.yaml", output=output,
