@@ -217,3 +217,14 @@ def test_collect_on_the_real_rig_numbers_meets_the_pointing_goal(tmp_path):
     print(f"true pointing error {err.mean():.4f} deg (the design geometry it started from: {prior_err.mean():.3f})")
     assert prior_err.mean() > 0.5  # the tool had something to find
     assert err.mean() <= 0.05
+
+
+def test_says_what_to_add_when_the_goal_is_not_reached(tmp_path):
+    rig = SimCollectRig("car")
+    lines = []
+    rep = collect(rig, tmp_path / "s", settings=CollectSettings(goal_deg=0.001, max_placements=2, min_placements=2,
+                                                                 orientations=3), echo=lines.append)
+    assert not rep.goal_reached and rep.placements == 2 and rep.closed["neutral"]
+    assert rep.advice.startswith("goal 0.001 deg not reached") and "add a placement at the " in rep.advice
+    assert any(line.startswith("  still without a placement: ") for line in lines)
+    assert len(read_samples_csv(rep.folder)) == rep.samples == 6
