@@ -228,3 +228,47 @@ def test_says_what_to_add_when_the_goal_is_not_reached(tmp_path):
     assert rep.advice.startswith("goal 0.001 deg not reached") and "add a placement at the " in rep.advice
     assert any(line.startswith("  still without a placement: ") for line in lines)
     assert len(read_samples_csv(rep.folder)) == rep.samples == 6
+
+
+def test_drone_rig_against_the_simulators_mavlink_endpoint(tmp_path):
+    """The drone path with fly's own Rig (its close: neutral, release) around the simulator's MAVLink link and
+    cameras standing in for the drone's: samples collected, then nobody holds the gimbal and it sits at neutral."""
+    from types import SimpleNamespace
+
+    from microinspect.calibration.collect import DroneCollectRig
+    from microinspect.fly.readiness import Rig
+
+    sim = SimCollectRig("car", gimbal="mavlink", gimbal_config={"zero_offset_deg": (0.8, 0.0, -0.6)})
+
+    class Cameras:  # both images of one instant, as the drone's frame source delivers them
+        pair = None
+
+        def next_nav(self):
+            self.pair = sim.images()
+            return SimpleNamespace(rgb=self.pair[0])
+
+        def capture_inspection(self):
+            return SimpleNamespace(rgb=self.pair[1])
+
+        def close(self):
+            pass
+
+    fly = Rig(source=Cameras(), link=sim.link, model=sim.prior, segmentor=None, tracker=None, detector=None,
+              pump=sim._sim.endpoint.pump)
+
+    class Operator(DroneCollectRig):
+        def place(self, uv_frac, range_m):
+            sim.place(uv_frac, range_m)  # the operator puts the marker where asked
+            return super().place(uv_frac, range_m)
+
+    rig = Operator(fly, confirm=lambda prompt: None, clock=sim._now)
+    rig._sleep = sim.wait
+    try:
+        rep = collect(rig, tmp_path / "s", settings=CollectSettings(goal_deg=0.001, max_placements=2,
+                                                                     min_placements=2, orientations=3),
+                      echo=lambda _: None)
+    finally:
+        end = sim.close()  # steps the simulator on: where the gimbal went after fly's rig closed the link
+    assert rep.samples == 6 and not rep.skipped
+    assert rep.closed["neutral"] is True and rep.closed["release_sent"] is True
+    assert end["primary_control"] == [0, 0] and max(abs(v) for v in end["end_joint_angles_deg"]) < 0.1, end
