@@ -398,8 +398,8 @@ def collect(rig, folder, target: MarkerTarget | None = None, settings: CollectSe
                 break
             report.planned_sigma_deg.append(plan.sigma_after_deg)
             where = rig.place(plan.uv_frac, plan.range_m)
-            echo(f"placement {k}: {where}; {len(plan.angles_rad)} gimbal orientations "
-                 f"(predicted pointing sigma {plan.sigma_before_deg:.4f} -> {plan.sigma_after_deg:.4f} deg)")
+            echo(f"placement {k}: {where}; {len(plan.angles_rad)} gimbal orientations (predicted pointing sigma "
+                 f"{_fmt(plan.sigma_before_deg)} -> {_fmt(plan.sigma_after_deg)})")
             nav_ref, got = None, 0
             corr = centre_marker(rig, plan.aim_rad, target, settings)
             if corr is None:
@@ -482,6 +482,10 @@ def collect(rig, folder, target: MarkerTarget | None = None, settings: CollectSe
         return report
     finally:
         report.closed = rig.close()
+
+
+def _fmt(sigma_deg: float) -> str:
+    return f"{sigma_deg:.4f} deg" if math.isfinite(sigma_deg) else "not determined yet"
 
 
 def _write_csv(folder: Path, rows: list[dict]) -> None:
