@@ -26,7 +26,8 @@ COVERED = {"run": "test_readme_run_commands, test_readme_record_replay_and_zoom_
            "calibrate": "test_readme_sim_calibrate_demo_dataset", "demo": "test_readme_sim_calibrate_demo_dataset",
            "evaluate": "test_readme_evaluate", "dataset": "test_readme_sim_calibrate_demo_dataset",
            "train": "test_models_training.py::test_train_refuses_without_the_training_stack", "bench": "test_readme_bench",
-           "fly": "test_readme_fly"}
+           "fly": "test_readme_fly", "report": "test_report.py", "compare": "test_report.py::test_compare*",
+           "ros2": "test_ros2.py (the node against ros2 sim under rclpy)"}
 
 
 def test_every_readme_command_is_covered():
