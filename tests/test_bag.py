@@ -442,7 +442,7 @@ class _Segmentor:
 
 
 class _StillTracker:
-    def init(self, rgb, bbox):
+    def init(self, rgb, bbox, mask=None):
         self.bbox = bbox
 
     def update(self, rgb):

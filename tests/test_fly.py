@@ -226,7 +226,7 @@ class RecLink:
         self.lost_reason = None
         self.last_setpoint = None
 
-    def command(self, pan_rad, tilt_rad, stamp_s):
+    def command(self, pan_rad, tilt_rad, stamp_s, rate_rad_s=None):
         self.commands.append((pan_rad, tilt_rad))
 
     def state_at(self, stamp_s):

@@ -74,7 +74,7 @@ class _Recorder:
         self.extra = "delegated"
         self.state = GimbalState(1.0, gimbal_rotation(0.3, 0.1), raw={"source": "test"})
 
-    def command(self, pan_rad, tilt_rad, stamp_s):
+    def command(self, pan_rad, tilt_rad, stamp_s, rate_rad_s=None):
         self.commands.append((pan_rad, tilt_rad, stamp_s))
 
     def state_at(self, stamp_s):

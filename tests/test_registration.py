@@ -282,3 +282,54 @@ def test_depth_edge_is_masked_or_refused_never_wrong(real_model, rng):
     assert not reg.ok and "depth edge" in reg.reason
     with pytest.raises(InputError, match="nav_depth_m"):
         register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth[:10])
+
+
+def _trap_corner_scene(model, rng, parallax_px=8.0, corner_offset_px=(9.0, -5.0)):
+    """A sticky trap's corner: a fine grid (3 nav px, nothing a texture match can lock onto) on a board whose
+    top-right corner lies in the footprint; beyond its border a textured background further away, seen shifted
+    by ``parallax_px`` between the cameras. Returns the views, the nav depth and the board's inspection mask."""
+    nav, ins, G_R, depth_I, true_c = _scene(model, "grid", rng, *np.radians(SILHOUETTE_BIAS_DEG), grid_period_px=3.0)
+    cu, cv_ = true_c + np.asarray(corner_offset_px)
+    v, u = np.mgrid[0:nav.shape[0], 0:nav.shape[1]].astype(np.float32)
+    board_N = (u < cu) & (v > cv_)
+    bg = cv2.GaussianBlur(rng.standard_normal(nav.shape[:2]).astype(np.float32), (0, 0), 2.0)
+    bg = np.clip(0.35 + bg / (6 * bg.std()), 0, 1)
+
+    def background(shift):
+        img = cv2.warpAffine(bg, np.float32([[1, 0, shift], [0, 1, 0]]), bg.shape[::-1], flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT)
+        return np.repeat((img * 255).astype(np.uint8)[..., None], 3, axis=2)
+
+    nav[~board_N] = background(0.0)[~board_N]
+    depth = np.where(board_N, DEPTH_N_M, 2.5 * DEPTH_N_M).astype(np.float32)
+    # The inspection view: board pixels through the true footprint's homography, the background with parallax.
+    G_R_true = _true_rotation(model)
+    pp = np.array([model.K_ins.cx, model.K_ins.cy])
+    o, dirs = model.ins_rays_in_N(pp[None], G_R_true)
+    H_true, _ = predicted_homography(model, G_R_true, (DEPTH_N_M - o[2]) / dirs[0, 2])
+    w, h = model.K_ins.width, model.K_ins.height
+    to_ins = np.linalg.inv(H_true)
+    # The board's silhouette in I from the exact border lines, not from a resampled nav mask.
+    vi, ui = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = H_true @ np.stack([ui.ravel(), vi.ravel(), np.ones(ui.size)])
+    un, vn = (p[:2] / p[2]).reshape(2, h, w)
+    board_I = (un < cu - 0.5 + 0.5) & (vn > cv_ - 0.5 + 0.5)  # pixel centres: nav pixel k spans k-0.5..k+0.5
+    back_I = cv2.warpPerspective(background(parallax_px), to_ins, (w, h), flags=cv2.INTER_LINEAR)
+    ins[~board_I] = back_I[~board_I]
+    return nav, ins, G_R, depth_I, true_c, depth, board_I
+
+
+def test_trap_border_is_registered_with_the_background_masked(real_model, rng):
+    """A gridded board gives the texture match nothing; its border, with the off-plane background blacked out
+    in both views, measures the footprint (a corner fixes both axes) to a fraction of a pixel."""
+    nav, ins, G_R, depth_I, true_c, depth, board_I = _trap_corner_scene(real_model, rng)
+    texture_only = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth)
+    assert not texture_only.ok or np.linalg.norm(texture_only.measured_center_uv - true_c) > 1.0
+    reg = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I)
+    assert reg.ok, reg.reason
+    assert reg.mode == "border"
+    assert np.linalg.norm(reg.measured_center_uv - true_c) < 0.35
+    # The border needs both: no navigation depth, no border measurement.
+    assert register_capture(nav, ins, real_model, G_R, depth_I, ins_mask=board_I).mode == "texture"
+    with pytest.raises(InputError, match="ins_mask"):
+        register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I[:10])

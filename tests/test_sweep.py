@@ -37,7 +37,7 @@ class FakeTracker:
         self.inits = 0
         self.n = 0
 
-    def init(self, rgb, bbox):
+    def init(self, rgb, bbox, mask=None):
         self.inits += 1
         self.n = 0
         self.bbox = bbox
@@ -56,10 +56,12 @@ class FakeLink:
     def __init__(self, lag=1):
         self.lag = lag
         self.commands = []
+        self.rates = []
         self.lost_reason = None
 
-    def command(self, pan, tilt, stamp):
+    def command(self, pan, tilt, stamp, rate_rad_s=None):
         self.commands.append((stamp, pan, tilt))
+        self.rates.append(rate_rad_s)
 
     def state_at(self, stamp):
         if len(self.commands) < self.lag:
@@ -103,7 +105,7 @@ def _run(ex, n, **kw):
 
 def test_one_sweep_visits_every_window_once(ideal_model):
     seg = FakeSegmentor(_mask())
-    cfg = PipelineConfig(max_sweeps=1)
+    cfg = PipelineConfig(max_sweeps=1, tracking={"drift_check": False})  # the segmentor at partitioning only
     ex = SweepExecutor(ideal_model, cfg, seg, FakeTracker(), FakeLink(lag=1), _capture)
     _run(ex, 2000)
     assert ex.done and seg.calls == 1 and ex.partitions == 1
@@ -116,8 +118,9 @@ def test_one_sweep_visits_every_window_once(ideal_model):
 
 
 def test_windows_follow_the_tracker_offset(ideal_model):
-    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), FakeSegmentor(_mask()),
-                       FakeTracker(drift=(0.5, -0.25)), FakeLink(), _capture)
+    # (the fake surface does not move with the fake tracker: the drift check would re-anchor the windows)
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1, tracking={"drift_check": False}),
+                       FakeSegmentor(_mask()), FakeTracker(drift=(0.5, -0.25)), FakeLink(), _capture)
     outs = _run(ex, 2000)
     for o in outs:
         if o.capture is not None:
@@ -158,7 +161,8 @@ def test_dwell_runs_on_the_robot_clock_and_failed_windows_are_revisited(ideal_mo
 def test_repartition_only_after_a_sweep_or_a_lost_track(ideal_model):
     seg = FakeSegmentor(_mask())
     tracker = FakeTracker(lose_at=10)
-    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), seg, tracker, FakeLink(), _capture)
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1, tracking={"drift_check": False}), seg, tracker,
+                       FakeLink(), _capture)
     outs = _run(ex, 15)
     kinds = [e.kind for o in outs for e in o.events]
     assert kinds.count("partition") == 2 and "track_lost" in kinds
@@ -248,3 +252,49 @@ def test_open_loop_runs_one_sweep(ideal_model):
                        FakeLink(), _capture)
     _run(ex, 5000)
     assert ex.done and ex.sweeps_done == 1 and ex.partitions == 1
+
+
+def test_a_drifting_track_is_held_on_the_surface_outline(ideal_model):
+    """The tracker slides off a surface that stands still (as flow features do on a plain sticky trap); the
+    surface's outline, compact and wholly in view, keeps the windows on it and the drift is reported."""
+    drift = (0.3, -0.2)  # px per frame: 9 px after 30 frames
+    cfg = PipelineConfig(max_sweeps=1)
+    ex = SweepExecutor(ideal_model, cfg, FakeSegmentor(_mask()), FakeTracker(drift=drift), FakeLink(), _capture)
+    outs = _run(ex, 2000)
+    assert ex.done and ex.captures
+    for c in ex.captures:  # the surface did not move: every window is captured where it was partitioned
+        assert np.linalg.norm(np.subtract(c.center_uv, c.window.center_uv)) < cfg.tracking.drift_tol_px
+    assert any(e.kind == "track_drift" for o in outs for e in o.events)
+    assert ex.reanchors >= 1 and ex.drift_px < cfg.tracking.drift_tol_px
+    # Without the check the windows follow the drifting tracker off the surface.
+    off = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1, tracking={"drift_check": False}),
+                        FakeSegmentor(_mask()), FakeTracker(drift=drift), FakeLink(), _capture)
+    _run(off, 2000)
+    worst = max(np.linalg.norm(np.subtract(c.center_uv, c.window.center_uv)) for c in off.captures)
+    assert worst > 3 * cfg.tracking.drift_tol_px
+
+
+def test_an_outline_cut_by_the_image_border_is_no_anchor(ideal_model):
+    """A surface that leaves the image (a trunk, a car seen close) is no anchor: the track is left alone."""
+    mask = _mask(box=(250, 0, 390, 480))  # top to bottom of the image, like a trunk
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), FakeSegmentor(mask),
+                       FakeTracker(drift=(0.3, 0.0)), FakeLink(), _capture)
+    outs = _run(ex, 60)
+    assert ex._anchor0 is None
+    assert not any(e.kind == "track_drift" for o in outs for e in o.events)
+
+
+def test_commands_carry_the_setpoint_rate(ideal_model):
+    """Every command carries the tracked window's (pan, tilt) rate: unknown (NaN) on a window's first frame,
+    then the finite difference of its setpoints, with the sign of the tracked motion."""
+    link = FakeLink(lag=5)  # a slow gimbal: each window is held for several frames
+    cfg = PipelineConfig(max_sweeps=1, tracking={"drift_check": False})
+    ex = SweepExecutor(ideal_model, cfg, FakeSegmentor(_mask()), FakeTracker(drift=(0.5, 0.0)), link, _capture)
+    _run(ex, 40)
+    rates = [r for r in link.rates]
+    assert len(rates) == len(link.commands) and all(r is not None for r in rates)
+    assert math.isnan(rates[0][0])
+    finite = [r for r in rates if np.all(np.isfinite(r))]
+    assert finite and all(r[0] > 0 for r in finite)  # the window moves right in the image: pan increases
+    # 0.5 px/frame at 15 Hz through the ideal nav camera: about 7.5 / fx rad/s of pan
+    assert np.median([r[0] for r in finite]) == pytest.approx(7.5 / ideal_model.K_nav.fx, rel=0.3)

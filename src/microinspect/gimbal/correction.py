@@ -168,12 +168,14 @@ class CorrectedGimbalLink:
         self._offset = offset
 
     # --- the GimbalLink protocol -------------------------------------------------------------------------------
-    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float) -> None:
-        """Point the camera's true axis at body-relative ``pan_rad``/``tilt_rad`` (see the class docstring)."""
+    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
+                rate_rad_s: tuple[float, float] | None = None) -> None:
+        """Point the camera's true axis at body-relative ``pan_rad``/``tilt_rad`` (see the class docstring);
+        ``rate_rad_s``, the setpoint's (pan, tilt) rate, passes through unchanged (a constant offset has none)."""
         pan = _finite(pan_rad, "pan_rad")
         tilt = _finite(tilt_rad, "tilt_rad")
         off = self._offset
-        self._inner.command(pan - off.pan_rad, tilt - off.tilt_rad, stamp_s)
+        self._inner.command(pan - off.pan_rad, tilt - off.tilt_rad, stamp_s, rate_rad_s=rate_rad_s)
 
     def state_at(self, stamp_s: float) -> GimbalState | None:
         """The inner state at ``stamp_s`` with the true (corrected) ``G_R_Gt``, or None as the inner link says."""

@@ -1209,8 +1209,10 @@ class ReplayGimbalLink:
         return k - 1, k, (stamp_s - t[k - 1]) / gap
 
     # --- GimbalLink -------------------------------------------------------------------------------------------
-    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float) -> None:
-        """Keep the command (for comparison with the recorded setpoints); the recording is not changed by it."""
+    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
+                rate_rad_s: tuple[float, float] | None = None) -> None:
+        """Keep the command (for comparison with the recorded setpoints); the recording is not changed by it (nor
+        by the setpoint's rate ``rate_rad_s``)."""
         pan, tilt = _finite_pair(pan_rad, tilt_rad, "command")
         t = float(stamp_s)
         if not math.isfinite(t):

@@ -25,7 +25,7 @@ Pixels are undistorted (undistort the images first with :mod:`microinspect.perce
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -59,6 +59,8 @@ class Registration:
             small for a repetitive texture. NaN where the search did not run.
         footprint_uv: (4, 2) navigation pixels, the predicted footprint corners (inspection corners in the order
             top-left, top-right, bottom-right, bottom-left).
+        mode: what was matched: "texture" (the images as they are) or "border" (the surface's silhouette, the
+            background blacked out; see ``ins_mask`` of :func:`register_capture`).
     """
 
     ok: bool
@@ -70,6 +72,7 @@ class Registration:
     texture: float
     distinctness: float = float("nan")
     footprint_uv: np.ndarray | None = None
+    mode: str = "texture"
 
 
 def predicted_homography(model: KinematicModel, G_R_Gt, depth_I_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,7 +155,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
                      method: str = "ecc", margin: float = 1.0, min_texture: float = 0.01,
                      min_ncc: float = 0.8, min_distinctness: float = 0.15, min_quality: float | None = None,
                      iterations: int = 15, max_disagreement_px: float = 0.5, nav_depth_m=None,
-                     plane_tol: float = 0.15, min_on_plane: float = 0.6) -> Registration:
+                     plane_tol: float = 0.15, min_on_plane: float = 0.6, ins_mask=None) -> Registration:
     """Measure the inspection footprint in the navigation image of the same instant.
 
     Args:
@@ -181,6 +184,12 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
             simulator, unmasked, such captures were registered 1-18 px off.
         plane_tol: a navigation pixel is on the plane when its depth is within this fraction of the plane's.
         min_on_plane: the least share of the matched template on the plane.
+        ins_mask: (h, w) bool, the surface's pixels in the inspection image (e.g. its colour segmentation), or
+            None. With it and ``nav_depth_m``, a capture the texture cannot register (a plain or finely gridded
+            board such as a sticky trap) is registered on the surface's border: in both images everything off the
+            surface (off the window's plane in the navigation depth, outside ``ins_mask`` in the inspection image)
+            is set to black, which removes the background and its parallax but keeps the border's step, whose
+            position is the measurement (a corner in the footprint fixes both axes).
 
     Returns:
         A :class:`Registration`; ``ok=False`` with a reason when the capture gives no trustworthy measurement.
@@ -215,15 +224,45 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         raise InputError(f"margin: expected > 0 and iterations >= 1, got margin={margin}, iterations={iterations}")
     if min_quality is None:
         min_quality = 0.3 if method == "phase" else 0.8
-
-    H, center = predicted_homography(model, R, depth)
-    if not np.all(np.isfinite(H)):
-        return _no("the inspection rays do not reach the window plane", center)
     depth_N = None
     if nav_depth_m is not None:
         depth_N = np.asarray(nav_depth_m, dtype=np.float32)
         if depth_N.shape != nav.shape:
             raise InputError(f"nav_depth_m: expected shape {nav.shape} like nav_rgb, got {depth_N.shape}")
+    mask_I = None
+    if ins_mask is not None:
+        mask_I = np.asarray(ins_mask, dtype=bool)
+        if mask_I.shape != ins.shape:
+            raise InputError(f"ins_mask: expected shape {ins.shape} like ins_rgb, got {mask_I.shape}")
+    kw = dict(method=method, margin=margin, min_texture=min_texture, min_ncc=min_ncc,
+              min_distinctness=min_distinctness, min_quality=min_quality, iterations=iterations,
+              max_disagreement_px=max_disagreement_px, plane_tol=plane_tol, min_on_plane=min_on_plane)
+    reg = _measure(nav, ins, model, R, depth, depth_N, **kw)
+    if reg.ok or mask_I is None or depth_N is None:
+        return reg
+    # The texture gave nothing: try the surface's border, with the background blacked out in both images.
+    plane_m = _plane_depth(model, R, depth)
+    with np.errstate(invalid="ignore"):
+        on_plane = np.isfinite(depth_N) & (depth_N > 0) & (np.abs(depth_N - plane_m) <= plane_tol * plane_m)
+    if on_plane.all() or not mask_I.any() or mask_I.all():
+        return reg  # no border in view
+    # Holes in the inspection mask (insects stuck on a trap, specks) are surface too: close them.
+    k = max(3, int(round(min(ins.shape) / 40)) | 1)
+    mask_I = cv2.morphologyEx(mask_I.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
+    border = _measure(np.where(on_plane, nav, 0.0).astype(np.float32), np.where(mask_I, ins, 0.0).astype(np.float32),
+                      model, R, depth, None, **kw)
+    if border.ok:
+        return replace(border, mode="border")
+    return replace(reg, reason=f"{reg.reason}; on the surface's border: {border.reason.split(': ', 1)[-1]}")
+
+
+def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, method, margin, min_texture, min_ncc,
+             min_distinctness, min_quality, iterations, max_disagreement_px, plane_tol,
+             min_on_plane) -> Registration:
+    """:func:`register_capture` on grey float32 images (0..1) already checked."""
+    H, center = predicted_homography(model, R, depth)
+    if not np.all(np.isfinite(H)):
+        return _no("the inspection rays do not reach the window plane", center)
     w, h = model.K_ins.width, model.K_ins.height
     corners_I = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
     corners_N = cv2.perspectiveTransform(corners_I[None], H)[0]

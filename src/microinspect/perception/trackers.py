@@ -45,6 +45,7 @@ the box back to full resolution: cost drops roughly with f^2, precision with f.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -141,6 +142,7 @@ class _BoxTracker:
         self._box: tuple[float, float, float, float] | None = None
         self._thumb: np.ndarray | None = None
         self._lost: str | None = None
+        self._mask0: np.ndarray | None = None  # the surface at init (working resolution), or None
 
     # --- backend hooks (boxes in the tracker's working resolution) -------------------------------------------
     def _init_backend(self, img: np.ndarray, box) -> None:
@@ -175,9 +177,19 @@ class _BoxTracker:
     def _work_scale(self, img, gray) -> tuple[float, float]:
         return img.shape[1] / gray.shape[1], img.shape[0] / gray.shape[0]
 
-    def init(self, rgb: np.ndarray, bbox_xywh: tuple[float, float, float, float]) -> None:
-        """Start tracking the box (x, y, w, h) (pixels, top-left corner and size) in ``rgb`` (H, W, 3) uint8."""
+    def init(self, rgb: np.ndarray, bbox_xywh: tuple[float, float, float, float], mask=None) -> None:
+        """Start tracking the box (x, y, w, h) (pixels, top-left corner and size) in ``rgb`` (H, W, 3) uint8.
+
+        ``mask`` (H, W) bool, optional: the surface's pixels in this frame (the segmentation the box came from).
+        Backends that pick features (``flow``) then take them on the surface only: features on the background
+        beside or behind it move differently by parallax and pull the track off the surface.
+        """
         gray, img = self._prepare(rgb)
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != gray.shape:
+                raise InputError(f"{self.name} tracker init: expected a mask of shape {gray.shape} like the image, "
+                                 f"got {mask.shape}")
         try:
             x, y, w, h = (float(v) for v in bbox_xywh)
         except (TypeError, ValueError):
@@ -191,6 +203,12 @@ class _BoxTracker:
         self._box0 = self._box = (x, y, w, h)
         self._thumb = _thumb(gray, self._box)
         self._lost = None
+        self._mask0 = None
+        if mask is not None and mask.any():
+            if (sx, sy) != (1.0, 1.0):
+                mask = cv2.resize(mask.astype(np.uint8), (img.shape[1], img.shape[0]),
+                                  interpolation=cv2.INTER_NEAREST).astype(bool)
+            self._mask0 = mask
         try:
             self._init_backend(img, (x * sx, y * sy, w * sx, h * sy))
         except cv2.error as e:
@@ -360,6 +378,8 @@ class FlowTracker(_BoxTracker):
         max_corners, quality_level, min_distance_px: feature seeding (goodFeaturesToTrack).
         seed_margin_px: when the box holds too few features, they are seeded in the box grown by this margin (a
             plain surface, e.g. a sticky trap seen from afar, has its only corners on the box's corners).
+        mask_margin_px: with a surface mask at init, features are taken only where the mask grown by this many
+            pixels lies (mapped back to the initial frame through the current similarity, for top-ups too).
         win_px, max_level: Lucas-Kanade window size and pyramid levels.
         fb_max_px: forward-backward error limit, pixels (working resolution).
         ransac_px: RANSAC inlier threshold, pixels.
@@ -373,8 +393,13 @@ class FlowTracker(_BoxTracker):
 
     def __init__(self, max_corners: int = 40, quality_level: float = 0.01, min_distance_px: float = 10.0,
                  win_px: int = 15, max_level: int = 2, fb_max_px: float = 1.0, ransac_px: float = 1.5,
-                 min_inliers: int = 6, reseed_below: int = 20, seed_margin_px: float = 8.0, **checks):
+                 min_inliers: int = 6, reseed_below: int = 20, seed_margin_px: float = 8.0,
+                 mask_margin_px: float = 1.5, **checks):
         super().__init__(**checks)
+        if not (isinstance(mask_margin_px, int | float) and 0 <= mask_margin_px <= 20):
+            raise ConfigError(f"flow tracker mask_margin_px: expected 0..20 pixels, got {mask_margin_px!r}")
+        self.mask_margin_px = float(mask_margin_px)
+        self._mask_seed: np.ndarray | None = None
         if min_inliers < 3:
             raise ConfigError(f"flow tracker min_inliers: expected >= 3 (a similarity needs 2 points plus "
                               f"support), got {min_inliers!r}")
@@ -399,14 +424,30 @@ class FlowTracker(_BoxTracker):
                                     blockSize=5)
         return np.zeros((0, 1, 2), np.float32) if p is None else (p + np.float32([x0, y0])).astype(np.float32)
 
+    def _on_surface(self, p: np.ndarray, k: complex, t: complex) -> np.ndarray:
+        """Which features (N, 1, 2), mapped back to the initial frame through ``z -> k z + t``, fall on the
+        surface mask given at init (grown by ``mask_margin_px``: the surface's own corners lie on its outline);
+        all of them when there is no mask."""
+        if self._mask_seed is None or len(p) == 0:
+            return np.ones(len(p), bool)
+        q = p.reshape(-1, 2).astype(np.float64)
+        z = (q[:, 0] + 1j * q[:, 1] - t) / k
+        H, W = self._mask_seed.shape
+        iu = np.clip(np.round(z.real).astype(int), 0, W - 1)
+        iv = np.clip(np.round(z.imag).astype(int), 0, H - 1)
+        inside = (z.real > -0.5) & (z.real < W - 0.5) & (z.imag > -0.5) & (z.imag < H - 0.5)
+        return inside & self._mask_seed[iv, iu]
+
     def _seed(self, gray, box, keep: np.ndarray | None = None) -> np.ndarray:
         """Features in the box, added to ``keep`` (N, 1, 2) at least ``min_distance_px`` from them. When the box
         itself has fewer than ``reseed_below``, the box grown by ``seed_margin_px`` is searched instead: a plain
         surface has its only corners on its box's corners (growing it always would add background features,
-        which move differently by parallax)."""
+        which move differently by parallax). With a surface mask at init, only features on it are taken."""
         p = self._features(gray, box, 0.0)
+        p = p[self._on_surface(p, self._k, self._t)]
         if len(p) < self.reseed_below and self.seed_margin_px > 0:
             p = self._features(gray, box, self.seed_margin_px)
+            p = p[self._on_surface(p, self._k, self._t)]
         if keep is None or len(keep) == 0:
             return p
         if len(p):
@@ -417,6 +458,14 @@ class FlowTracker(_BoxTracker):
     def _init_backend(self, img, box):
         self._prev = img
         self._wbox0 = self._wbox = tuple(box)
+        self._k, self._t = 1.0 + 0.0j, 0.0 + 0.0j
+        self._mask_seed = None
+        if self._mask0 is not None:
+            m = self._mask0.astype(np.uint8)
+            if self.mask_margin_px > 0:
+                r = int(math.ceil(self.mask_margin_px))
+                m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+            self._mask_seed = m.astype(bool)
         self._pts = self._seed(img, box)
         # each point's position in the initial frame: the similarity is fitted from these anchors to the current
         # positions, so per-frame estimation noise does not accumulate as it would by chaining frame-to-frame fits
@@ -492,3 +541,83 @@ class FlowTracker(_BoxTracker):
             z = (new[:, 0] + 1j * new[:, 1] - t) / k  # back to the initial frame
             self._anchors = np.concatenate([anchors, np.stack([z.real, z.imag], 1)])
         return True, box, None
+
+
+# --- an absolute check of the tracked similarity: the surface's outline --------------------------------------------
+
+#: Least share of a mask's pixels in its largest connected part for the mask to serve as an anchor.
+ANCHOR_MIN_MAIN_PART = 0.97
+#: Least fill of its minimum-area rectangle (a board is about 1; a trunk's or a car's outline much less).
+ANCHOR_MIN_FILL = 0.85
+#: Least ratio of the principal axes' lengths for the mask's orientation to be defined (a square has none).
+ANCHOR_MIN_ELONGATION = 1.3
+
+
+@dataclass(frozen=True)
+class SurfaceAnchor:
+    """Where a compact surface lies in one navigation image, from its segmentation mask alone.
+
+    Attributes:
+        center_uv: (2,) the mask's centroid, pixels.
+        area_px: its area, pixels.
+        angle_rad: the direction of its long principal axis, radians from +u towards +v, in (-pi/2, pi/2];
+            NaN when the mask is too round for an orientation.
+    """
+
+    center_uv: tuple[float, float]
+    area_px: float
+    angle_rad: float
+
+
+def surface_anchor(mask) -> tuple[SurfaceAnchor | None, str | None]:
+    """The anchor of a surface mask (H, W) bool, or (None, why) when its outline cannot serve as one.
+
+    A mask anchors the track when the whole surface is in view (it does not touch the image border), is one
+    piece (``ANCHOR_MIN_MAIN_PART``) and fills its minimum-area rectangle (``ANCHOR_MIN_FILL``): a sticky trap,
+    a panel or a sign, whose outline moves rigidly with the surface. Its centroid is then good to about 0.2 px
+    (each straight edge is quantised to a pixel, which averages out along the outline), far better than the drift
+    of features tracked on a plain board. A tree trunk cut by the image border or a car's irregular outline is
+    not an anchor: their masks change shape as the drone moves.
+    """
+    m = np.asarray(mask, dtype=bool)
+    if m.ndim != 2:
+        raise InputError(f"surface_anchor: expected an (H, W) mask, got shape {m.shape}")
+    H, W = m.shape
+    n = int(m.sum())
+    if n < 50:
+        return None, f"surface of {n} px too small"
+    if m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any():
+        return None, "surface touches the image border"
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    main = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[main, cv2.CC_STAT_AREA] < ANCHOR_MIN_MAIN_PART * n:
+        return None, "surface in several pieces"
+    part = (labels == main).astype(np.uint8)
+    contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    (_, _), (rw, rh), _ = cv2.minAreaRect(max(contours, key=len))
+    fill = stats[main, cv2.CC_STAT_AREA] / max(rw * rh, 1.0)
+    if fill < ANCHOR_MIN_FILL:
+        return None, f"surface outline not compact (fills {fill:.0%} of its rectangle)"
+    mo = cv2.moments(part, binaryImage=True)
+    cu, cv_ = mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]
+    mu20, mu02, mu11 = mo["mu20"] / mo["m00"], mo["mu02"] / mo["m00"], mo["mu11"] / mo["m00"]
+    common = math.sqrt(4.0 * mu11 ** 2 + (mu20 - mu02) ** 2)
+    l1, l2 = (mu20 + mu02 + common) / 2.0, (mu20 + mu02 - common) / 2.0
+    angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02) if l2 > 0 and math.sqrt(l1 / l2) >= ANCHOR_MIN_ELONGATION \
+        else math.nan
+    return SurfaceAnchor((float(cu), float(cv_)), float(mo["m00"]), float(angle)), None
+
+
+def anchor_similarity(a0: SurfaceAnchor, a1: SurfaceAnchor, rotation_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The similarity ``uv1 = A @ uv0 + b`` that takes anchor ``a0`` onto ``a1``: (A (2, 2), b (2,)).
+
+    Scale from the areas, rotation from the principal axes (``rotation_rad``, e.g. the tracker's, where either
+    mask has no orientation), translation from the centroids.
+    """
+    s = math.sqrt(a1.area_px / a0.area_px)
+    rot = rotation_rad
+    if math.isfinite(a0.angle_rad) and math.isfinite(a1.angle_rad):
+        rot = (a1.angle_rad - a0.angle_rad + math.pi / 2) % math.pi - math.pi / 2  # axes have no sign
+    c, si = math.cos(rot), math.sin(rot)
+    A = s * np.array([[c, -si], [si, c]])
+    return A, np.asarray(a1.center_uv, float) - A @ np.asarray(a0.center_uv, float)

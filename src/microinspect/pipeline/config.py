@@ -38,6 +38,10 @@ class SettleConfig(_Model):
         1.0, gt=0.0, description="... and the gimbal turns slower than this: at 1 deg/s a 10 ms exposure smears 1 px at 12 deg HFOV"
     )
     hold_s: float = Field(0.0, ge=0.0, description="settled for at least this long before capturing")
+    relative: bool = Field(
+        True, description="judge the rate relative to the moving setpoint (the gimbal's turn rate minus the tracked "
+                          "window's, both relative to the body): at close range a window the drone drifts past moves "
+                          "several deg/s and a gimbal following it is settled on it")
     max_smear_px: float | None = Field(
         1.0, gt=0.0, description="... and slower than smears this many inspection pixels in one exposure: the rate "
                                  "tolerance follows the zoom (0.94 deg/s at 12 deg HFOV, 0.29 deg/s at 3.7 deg); "
@@ -48,6 +52,12 @@ class SettleConfig(_Model):
 class TrackingConfig(_Model):
     max_jump_frac: float = Field(0.5, gt=0, description="a centre jump above this fraction of the box size is a lost track")
     max_scale_step: float = Field(0.2, gt=0, description="a per-frame scale change above this is a lost track")
+    drift_check: bool = Field(
+        True, description="check the tracked similarity against the surface's outline every frame where the "
+                          "segmented surface is compact and wholly in view (a sticky trap, a panel); a drift beyond "
+                          "drift_tol_px re-anchors the track on the outline, with an event")
+    drift_tol_px: float = Field(1.5, gt=0, description="largest disagreement, navigation pixels at the windows, "
+                                                       "between the tracked similarity and the outline's")
 
 
 class RegistrationConfig(_Model):

@@ -148,7 +148,9 @@ class SurfaceSegmentor(Protocol):
 class SurfaceTracker(Protocol):
     """Follows the surface between partitionings; its offsets move every window centre."""
 
-    def init(self, rgb: np.ndarray, bbox_xywh: tuple[float, float, float, float]) -> None: ...
+    def init(self, rgb: np.ndarray, bbox_xywh: tuple[float, float, float, float], mask=None) -> None:
+        """Start on the box (x, y, w, h); ``mask`` (H, W) bool, when given, is the surface's segmentation in
+        this frame (a backend may use it to keep to the surface, or ignore it)."""
 
     def update(self, rgb: np.ndarray) -> TrackResult: ...
 
@@ -170,7 +172,10 @@ class GimbalLink(Protocol):
     link is lost (``lost_reason`` says why).
     """
 
-    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float) -> None: ...
+    def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
+                rate_rad_s: tuple[float, float] | None = None) -> None:
+        """Point at body-relative pan/tilt; ``rate_rad_s`` is the setpoint's own (pan, tilt) rate in G, rad/s
+        (NaN components unknown), for a gimbal that can feed it forward."""
 
     def state_at(self, stamp_s: float) -> GimbalState | None: ...
 

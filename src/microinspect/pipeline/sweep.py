@@ -40,7 +40,10 @@ from microinspect.geometry.metrics import angle_between, angular_error_rad
 from microinspect.geometry.pointing import GimbalAngles, point_at
 from microinspect.geometry.transforms import gimbal_rotation
 from microinspect.gimbal.correction import CorrectedGimbalLink, ZeroOffset
+from microinspect.gimbal.frames import rotation_from_quat_wxyz
 from microinspect.perception.detectors import back_project, depth_along_ins_axis
+from microinspect.perception.segmentors import ColorSegmentor
+from microinspect.perception.trackers import SurfaceAnchor, anchor_similarity, surface_anchor
 from microinspect.perception.registration import (
     Registration,
     angular_error_from_registration,
@@ -68,6 +71,12 @@ from microinspect.planning.partition import (
 )
 
 log = logging.getLogger("microinspect.sweep")
+
+#: Weight of the newest finite difference in the smoothed setpoint rate (exponential smoothing per frame).
+SETPOINT_RATE_SMOOTHING = 0.5
+#: Share of the disagreement with the surface's outline taken out of the tracked similarity every frame (the
+#: outline is noisier frame to frame than the tracker, but does not drift); beyond the tolerance, all of it.
+ANCHOR_GAIN = 0.2
 
 
 class Phase(str, Enum):
@@ -228,7 +237,24 @@ class SweepExecutor:
         self._mask0: np.ndarray | None = None
         self._box0: tuple[float, float, float, float] | None = None
         self._covered0: np.ndarray | None = None
-        self._offset = (0.0, 0.0, 1.0, 0.0)  # du, dv, scale, rotation of the tracked surface since partitioning
+        self._offset = (0.0, 0.0, 1.0, 0.0)  # du, dv, scale, rotation of the tracked surface since the tracker's init
+        # The tracker is (re-)initialised on the box _track_box0 of the frame it was last anchored in; _base is the
+        # similarity from the partition frame to that frame (identity until the outline re-anchors the track).
+        self._track_box0: tuple[float, float, float, float] | None = None
+        self._base = (np.eye(2), np.zeros(2))
+        self._anchor0: SurfaceAnchor | None = None  # the surface's outline at partitioning (None: no anchor)
+        self._anchor_why: str | None = None
+        self.drift_px: float = math.nan  # the last disagreement between the track and the outline, nav pixels
+        self.reanchors = 0
+        # The setpoint's motion: the last command of the current window (stamp, pan, tilt), the smoothed
+        # body-relative (pan, tilt) rate, rad/s (NaN: unknown).
+        self._sp_prev: tuple[float, float, float, int] | None = None  # stamp, pan, tilt, task
+        self._sp_rate = (math.nan, math.nan)
+        self._sp_before: tuple[float, float, float, int] | None = None  # the command before the last, same window
+        # The setpoint's direction in V at the last report (stamp, unit vector, task) and its smoothed rate (3,).
+        self._los_prev: tuple[float, np.ndarray, int] | None = None
+        self._los_rate: np.ndarray | None = None
+        self._rel_rate_rad_s = math.nan
         self._last_setpoint: GimbalAngles | None = None
         self._last_depth: float | None = None
         self._partition_seq: int | None = None
@@ -247,11 +273,18 @@ class SweepExecutor:
     def _similarity(self) -> tuple[np.ndarray, np.ndarray]:
         """The tracked similarity from the partition frame to the current one: ``uv = A @ uv0 + b``.
 
-        ``uv = c0 + (du, dv) + scale R(rotation) (uv0 - c0)`` with ``c0`` the tracked box's centre at partitioning
-        (the tracker's convention, :class:`~microinspect.pipeline.protocols.TrackResult`).
+        The tracker's part is ``uv = c0 + (du, dv) + scale R(rotation) (uv' - c0)`` with ``c0`` the tracked box's
+        centre at the tracker's init (the tracker's convention, :class:`~microinspect.pipeline.protocols.TrackResult`),
+        applied after the base similarity from the partition frame to that init frame (``uv' = A_b uv0 + b_b``).
         """
+        A, b = self._tracker_similarity()
+        A_b, b_b = self._base
+        return A @ A_b, A @ b_b + b
+
+    def _tracker_similarity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tracker's own similarity, from the frame it was initialised in to the current one."""
         du, dv, s, rot = self._offset
-        x, y, w, h = self._box0
+        x, y, w, h = self._track_box0 if self._track_box0 is not None else self._box0
         c0 = np.array([x + w / 2.0, y + h / 2.0])
         c, si = math.cos(rot), math.sin(rot)
         A = s * np.array([[c, -si], [si, c]])
@@ -324,12 +357,18 @@ class SweepExecutor:
         self.tasks = [WindowTask(self._next_index + i, sweep, w) for i, w in enumerate(windows)]
         self._next_index += len(windows)
         self.queue = deque(self.tasks)
-        self._mask0 = mask
-        self._box0 = _box_xywh(seg.bbox)
-        self._offset = (0.0, 0.0, 1.0, 0.0)
+        # The covered map is carried with the similarity of the previous partition, before it is replaced.
         self._covered0 = self._carry_covered(mask.shape) if self._covered0 is not None else np.zeros(mask.shape, bool)
+        self._mask0 = mask
+        self._box0 = self._track_box0 = _box_xywh(seg.bbox)
+        self._offset = (0.0, 0.0, 1.0, 0.0)
+        self._base = (np.eye(2), np.zeros(2))
+        self._anchor0, self._anchor_why = None, "drift check off"
+        if self.tracker is not None and self.config.tracking.drift_check:
+            self._anchor0, self._anchor_why = surface_anchor(mask)
+        self._forget_motion()
         if self.tracker is not None:
-            self.tracker.init(frame.rgb, self._box0)
+            self.tracker.init(frame.rgb, self._box0, mask=mask)
         else:
             for t in self.tasks:  # open loop: fix each window's depth and angles now
                 t.fixed_depth_m, t.fixed_angles = self._aim(frame, t.window.center_uv, t.window, out)
@@ -387,9 +426,75 @@ class SweepExecutor:
                 self._lost_track()
                 return
             self._offset = (tr.du, tr.dv, tr.scale, getattr(tr, "rotation_rad", 0.0))
+            if self._anchor0 is not None:
+                self._check_drift(frame, out)
         if self._work_on_task(frame, out):
             # The window was captured or given up: start on the next one in this same frame.
             self._work_on_task(frame, out)
+
+    def _check_drift(self, frame: NavFrame, out: StepOutput) -> None:
+        """Compare the tracked similarity with the surface's outline in this frame; re-anchor beyond the tolerance.
+
+        The outline (:func:`~microinspect.perception.trackers.surface_anchor`) is an absolute measurement of where
+        the surface is, free of the drift that features tracked on a plain board accumulate. The disagreement is
+        measured where it matters, at the centres of the windows still to visit. The outline is noisier from
+        frame to frame than the tracker (its edges are quantised to a pixel) but does not drift: every frame
+        ``ANCHOR_GAIN`` of the disagreement is taken out of the tracked similarity, and beyond the tolerance
+        (a track that jumped or slid) all of it, with an event.
+        """
+        seg = self.segmentor.segment(frame)
+        if seg is None:
+            return
+        anchor, _ = surface_anchor(np.asarray(seg.mask, dtype=bool))
+        if anchor is None:
+            return
+        A_t, b_t = self._similarity()
+        A_m, b_m = anchor_similarity(self._anchor0, anchor, math.atan2(A_t[1, 0], A_t[0, 0]))
+        x, y, w, h = self._box0
+        pts = [t.window.center_uv for t in self.queue] or [(x + w / 2.0, y + h / 2.0)]
+        pts = np.asarray(pts, dtype=float)
+        drift = float(np.max(np.linalg.norm(pts @ (A_t - A_m).T + (b_t - b_m), axis=1)))
+        self.drift_px = drift
+        tol = self.config.tracking.drift_tol_px
+        gain = ANCHOR_GAIN
+        if drift > tol:
+            self._event(out, "track_drift", f"tracked surface {drift:.2f} px off its outline (tolerance {tol:g} px); "
+                                            "re-anchored on the outline")
+            self.reanchors += 1
+            gain = 1.0
+            self._forget_motion()  # the setpoint jumps: its rate is unknown
+        # The blended similarity S' = S + gain (M - S), kept as the base under the tracker's own: B' = T^-1 S'.
+        A_s, b_s = A_t + gain * (A_m - A_t), b_t + gain * (b_m - b_t)
+        A_k, b_k = self._tracker_similarity()
+        A_inv = np.linalg.inv(A_k)
+        self._base = (A_inv @ A_s, A_inv @ (b_s - b_k))
+
+    def _forget_motion(self) -> None:
+        """The setpoint's motion is unknown from here (a new window, a re-partition, a re-anchored track)."""
+        self._sp_prev, self._sp_rate, self._sp_before = None, (math.nan, math.nan), None
+        self._los_prev, self._los_rate = None, None
+
+    def _setpoint_rate(self, task: WindowTask, angles: GimbalAngles, stamp_s: float) -> tuple[float, float]:
+        """The body-relative (pan, tilt) rate of the current window's setpoint, rad/s; NaN where unknown.
+
+        A finite difference of successive setpoints of the same window over their frame stamps, smoothed
+        exponentially (the window's depth and the tracked offset carry frame-to-frame noise); unknown on a new
+        window, after a (re-)partition or a re-anchor, and over a gap of more than half a second.
+        """
+        prev = self._sp_prev
+        self._sp_prev = (stamp_s, angles.pan_rad, angles.tilt_rad, task.index)
+        self._sp_before = prev if prev is not None and prev[3] == task.index else None
+        if prev is None or prev[3] != task.index or not 0.0 < stamp_s - prev[0] <= 0.5:
+            self._sp_rate = (math.nan, math.nan)
+            return self._sp_rate
+        dt = stamp_s - prev[0]
+        dpan = math.remainder(angles.pan_rad - prev[1], math.tau) / dt
+        dtilt = (angles.tilt_rad - prev[2]) / dt
+        a = SETPOINT_RATE_SMOOTHING
+        rp, rt = self._sp_rate
+        self._sp_rate = (dpan if not math.isfinite(rp) else a * dpan + (1 - a) * rp,
+                         dtilt if not math.isfinite(rt) else a * dtilt + (1 - a) * rt)
+        return self._sp_rate
 
     def _work_on_task(self, frame: NavFrame, out: StepOutput) -> bool:
         """Aim at, command and maybe capture the current window; True when it is finished (captured or given up)."""
@@ -410,11 +515,18 @@ class SweepExecutor:
         else:
             center = tuple(self._to_current(task.window.center_uv).tolist())
             depth, angles = self._aim(frame, center, task.window, out)
-        if angles is None:  # no depth / no solution this frame: hold the last setpoint
+        held = angles is None
+        if held:  # no depth / no solution this frame: hold the last setpoint
             angles, depth = self._last_setpoint, self._last_depth
         out.center_uv, out.depth_m, out.setpoint = center, depth, angles
         if angles is not None:
-            self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s)
+            if self.tracker is None:
+                rate = (0.0, 0.0)  # open loop: the setpoint stands still relative to the body
+            elif held:
+                rate = self._sp_rate
+            else:
+                rate = self._setpoint_rate(task, angles, frame.stamp_s)
+            self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate)
             self._last_setpoint, self._last_depth = angles, depth
             state = self.link.state_at(frame.stamp_s)
             if state is None:
@@ -434,15 +546,72 @@ class SweepExecutor:
             return True
         return False
 
+    def _relative_rate(self, state: GimbalState, angles: GimbalAngles, task: WindowTask) -> float:
+        """The turn rate of the inspection axis relative to the moving setpoint, rad/s; NaN when not known.
+
+        In the vehicle frame V, where the gimbal reports its angular velocity: the setpoint's direction is taken
+        into V with the rotation ``V_R_G = V_R_Gt G_R_Gt^T`` of the same report (its quaternion in V and its
+        body-relative rotation), and its rate is the smoothed finite difference over successive frames of the
+        same window. That rate is the line of sight's (the drone drifting past a window at close range), which
+        varies slowly, unlike the body-relative setpoint, which carries the vehicle's wobble. Only components
+        across the axis count: a turn about the axis does not move the footprint's centre. NaN for a link whose
+        reports carry no V attitude (then the absolute rate is judged).
+        """
+        raw = state.raw if isinstance(state.raw, dict) else {}
+        q = raw.get("quat_wxyz_V")
+        if q is None:
+            return math.nan
+        reported = np.asarray(raw.get("reported_G_R_Gt", state.G_R_Gt), dtype=float)
+        V_R_G = rotation_from_quat_wxyz(q) @ reported.T
+        d = V_R_G @ gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
+        prev, self._los_prev = self._los_prev, (state.stamp_s, d, task.index)
+        if prev is None or prev[2] != task.index or not 0.0 < state.stamp_s - prev[0] <= 0.5:
+            self._los_rate = None
+            return math.nan
+        w = np.cross(prev[1], d) / (state.stamp_s - prev[0])
+        a = SETPOINT_RATE_SMOOTHING
+        self._los_rate = w if self._los_rate is None else a * w + (1 - a) * self._los_rate
+        axis = V_R_G @ np.asarray(state.G_R_Gt, dtype=float)[:, 0]
+        w_g = np.asarray(state.angular_velocity_rad_s, dtype=float)
+        if not np.all(np.isfinite(w_g)):
+            return math.nan
+        rel = w_g - self._los_rate
+        self._rel_rate_rad_s = float(np.linalg.norm(rel - np.dot(rel, axis) * axis))
+        return self._rel_rate_rad_s
+
     def _settled(self, state: GimbalState, angles: GimbalAngles, stamp_s: float) -> bool:
+        """Whether the gimbal has settled on the (moving) setpoint; sets ``_why_not`` when not.
+
+        Absolute: the axis within ``angle_tol_deg`` of the setpoint and turning slower than the rate tolerance.
+        Relative to the moving setpoint (``settle.relative``, with a tracked window whose motion is known): a
+        gimbal that follows a setpoint moving at ``w`` is, at a frame's stamp, still on the previous command
+        (the new one has not reached it yet) unless the link feeds the rate forward. It is settled when it is
+        within the tolerance of the previous command and no further from the current one than that tolerance
+        plus one frame of the setpoint's motion, and when it turns either slowly or with the setpoint (the
+        footprint then stays on the surface during the exposure). The capture's estimated error, measured
+        against the current window centre, keeps the lag honest.
+        """
+        axis = state.G_R_Gt[:, 0]
         want = gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
-        err = float(angle_between(state.G_R_Gt[:, 0], want))
+        err = float(angle_between(axis, want))
         rate = float(np.linalg.norm(state.angular_velocity_rad_s))
-        ok = err <= math.radians(self.config.settle.angle_tol_deg) and rate <= self._rate_tol_rad_s
+        tol = math.radians(self.config.settle.angle_tol_deg)
+        what = "rate"
+        if self.config.settle.relative and self.tracker is not None:
+            rel = self._relative_rate(state, angles, self.queue[0])
+            if math.isfinite(rel) and rel < rate:
+                rate, what = rel, "rate relative to the setpoint"
+            before = self._sp_before
+            if err > tol and before is not None and self._los_rate is not None:
+                step = float(np.linalg.norm(self._los_rate)) * max(0.0, self._sp_prev[0] - before[0])
+                err_before = float(angle_between(axis, gimbal_rotation(before[1], before[2])[:, 0]))
+                if err_before <= tol and err <= tol + step:
+                    err = err_before
+        ok = err <= tol and rate <= self._rate_tol_rad_s
         if not ok:
             self._why_not = (f"gimbal not settled: pointing error {math.degrees(err):.3f} deg (tolerance "
-                             f"{self.config.settle.angle_tol_deg:g}), rate {math.degrees(rate):.3f} deg/s (tolerance "
-                             f"{math.degrees(self._rate_tol_rad_s):.3f})")
+                             f"{self.config.settle.angle_tol_deg:g}), {what} {math.degrees(rate):.3f} deg/s "
+                             f"(tolerance {math.degrees(self._rate_tol_rad_s):.3f})")
             self._settled_since = None
             return False
         if self._settled_since is None:
@@ -498,9 +667,13 @@ class SweepExecutor:
             return None, math.nan, None
         if not depth_I > 0:
             return None, math.nan, None
+        ins_mask = None
+        if isinstance(self.segmentor, ColorSegmentor) and np.shape(insp.rgb)[-1:] == (3,):
+            # The surface's colour in the inspection image: lets a plain board be registered on its border.
+            ins_mask = self.segmentor.color_mask(np.ascontiguousarray(insp.rgb)) > 0
         try:
             reg = register_capture(frame.rgb, insp.rgb, self.model, state.G_R_Gt, depth_I, method=rc.method,
-                                  nav_depth_m=frame.depth_m)
+                                  nav_depth_m=frame.depth_m, ins_mask=ins_mask)
         except InputError as e:  # e.g. images that do not match the calibration's sizes: say so, keep flying
             self._event(out, "no_registration", str(e), logging.WARNING)
             return None, math.nan, None
@@ -569,5 +742,6 @@ class SweepExecutor:
                 t.status = "replanned"
         self.queue.clear()
         self._covered0 = None
+        self._forget_motion()
         self._task_start = None
         self.phase = Phase.ACQUIRE
