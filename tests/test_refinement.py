@@ -384,3 +384,34 @@ def test_estimate_from_simulated_captures_corrects_the_simulated_gimbal():
                                                                                              abs=0.03)
     finally:
         link.close()
+
+
+def test_border_measurements_count_across_the_border_only(real_model, rng):
+    """A straight border measures one component of the centre: the other, however wrong, moves nothing, and
+    borders in two directions (a trap's top and side edges) recover both offsets, in the EKF and the batch fit."""
+    ms = synth(real_model, rng, 8)
+    one_d = []
+    for k, m in enumerate(ms):
+        n = np.array([0.0, 1.0]) if k % 2 == 0 else np.array([1.0, 0.0])
+        t = np.array([-n[1], n[0]])
+        # the unmeasured component is garbage (a registration along a straight border cannot know it)
+        uv = m.measured_center_uv + rng.uniform(-20, 20) * t
+        one_d.append(BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, uv, m.sigma_px, m.quality, m.task,
+                                     direction_uv=n))
+    est = BiasEstimator(real_model)
+    for m in one_d:
+        assert est.update(m).accepted
+    assert abs(est.offset.pan_deg - TRUE.pan_deg) < 0.1 and abs(est.offset.tilt_deg - TRUE.tilt_deg) < 0.1
+    fit = fit_offsets(real_model, one_d)
+    assert abs(fit.offset.pan_deg - TRUE.pan_deg) < 0.1 and abs(fit.offset.tilt_deg - TRUE.tilt_deg) < 0.1
+    # Taken as 2-D measurements, the same centres pull the estimate off.
+    est2 = BiasEstimator(real_model, gate_chi2=1e9)
+    for m in one_d:
+        est2.update(BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, m.measured_center_uv, m.sigma_px,
+                                    m.quality, m.task))
+    assert max(abs(est2.offset.pan_deg - TRUE.pan_deg), abs(est2.offset.tilt_deg - TRUE.tilt_deg)) > 0.3
+    rec = measurement_record(task=0, stamp_s=0.0, reported_G_R_Gt=np.eye(3), depth_I_m=2.0, sigma_px=0.3, ok=True,
+                             measured_center_uv=(1.0, 2.0), quality=0.9, direction_uv=(0.0, 2.0))
+    assert rec["direction_uv"] == [0.0, 2.0]
+    with pytest.raises(InputError, match="direction_uv"):
+        BiasMeasurement(0.0, np.eye(3), 2.0, (1.0, 2.0), 0.3, direction_uv=(0.0, 0.0))

@@ -333,3 +333,16 @@ def test_trap_border_is_registered_with_the_background_masked(real_model, rng):
     assert register_capture(nav, ins, real_model, G_R, depth_I, ins_mask=board_I).mode == "texture"
     with pytest.raises(InputError, match="ins_mask"):
         register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I[:10])
+
+
+def test_a_straight_trap_border_measures_across_it_only(real_model, rng):
+    """Only the board's top edge in the footprint: the border gives the residual across it (and says so with
+    ``direction_uv``), never a made-up component along it."""
+    nav, ins, G_R, depth_I, true_c, depth, board_I = _trap_corner_scene(real_model, rng, corner_offset_px=(80.0, -4.0))
+    assert not register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth).ok
+    reg = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I)
+    assert reg.ok and reg.mode == "border", reg.reason
+    n = reg.direction_uv
+    assert n is not None and abs(abs(n[1]) - 1.0) < 0.02  # across a horizontal edge
+    assert abs((reg.measured_center_uv - true_c) @ n) < 0.3
+    assert abs(reg.residual_px @ np.array([-n[1], n[0]])) < 1e-9  # nothing claimed along the border

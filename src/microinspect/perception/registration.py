@@ -61,6 +61,8 @@ class Registration:
             top-left, top-right, bottom-right, bottom-left).
         mode: what was matched: "texture" (the images as they are) or "border" (the surface's silhouette, the
             background blacked out; see ``ins_mask`` of :func:`register_capture`).
+        direction_uv: (2,) unit vector, navigation pixels, when only the residual's component along it was
+            measured (a straight border: across it, not along it); the residual is then along it. None: both.
     """
 
     ok: bool
@@ -73,6 +75,7 @@ class Registration:
     distinctness: float = float("nan")
     footprint_uv: np.ndarray | None = None
     mode: str = "texture"
+    direction_uv: np.ndarray | None = None
 
 
 def predicted_homography(model: KinematicModel, G_R_Gt, depth_I_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -253,7 +256,93 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
                       model, R, depth, None, **kw)
     if border.ok:
         return replace(border, mode="border")
-    return replace(reg, reason=f"{reg.reason}; on the surface's border: {border.reason.split(': ', 1)[-1]}")
+    edge = _measure_straight_border(on_plane, mask_I, model, R, depth, margin=margin, min_ncc=min_ncc)
+    if edge.ok:
+        return edge
+    return replace(reg, reason=f"{reg.reason}; on the surface's border: {edge.reason.split(': ', 1)[-1]}")
+
+
+#: Least ratio of the smaller to the larger eigenvalue of the silhouette's structure tensor for a corner (both
+#: axes measurable); below it the border is straight and only its normal is measured.
+CORNER_MIN_EIGEN_RATIO = 0.15
+#: Step of the line search across a straight border, navigation pixels.
+EDGE_SEARCH_STEP_PX = 0.05
+#: Largest offset sought across a straight border, navigation pixels (2.5 deg on the simulation rig).
+EDGE_GROW_PX = 8.0
+
+
+def _measure_straight_border(on_plane: np.ndarray, mask_I: np.ndarray, model: KinematicModel, R, depth: float, *,
+                             margin: float, min_ncc: float) -> Registration:
+    """The residual across a straight border of the surface: the inspection silhouette (``mask_I``, warped to
+    navigation scale, soft at its edge) slid along the border's normal over the navigation silhouette (the
+    window plane's pixels in the navigation depth) to the best normalised cross-correlation. The component along
+    the border is not measured (``direction_uv`` says which one was)."""
+    H, center = predicted_homography(model, R, depth)
+    w, h = model.K_ins.width, model.K_ins.height
+    corners_N = cv2.perspectiveTransform(np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float), H)[0]
+    lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
+    size = hi - lo
+    x0, y0 = np.floor(lo - margin * size).astype(int)
+    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, on_plane.shape[1]), min(y1, on_plane.shape[0])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return _no("the predicted footprint lies outside the navigation image", center, footprint=corners_N)
+    nav_s = on_plane[y0:y1, x0:x1].astype(np.float32)
+    pw, ph = x1 - x0, y1 - y0
+    J = _jacobian(H, np.array([(w - 1) / 2, (h - 1) / 2]))
+    scale = float(np.sqrt(abs(np.linalg.det(J))))
+    sw, sh = max(round(w * min(scale, 1.0)), 2), max(round(h * min(scale, 1.0)), 2)
+    small = cv2.resize(mask_I.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+    S = np.array([[sw / w, 0, 0.5 * sw / w - 0.5], [0, sh / h, 0.5 * sh / h - 0.5], [0, 0, 1]])
+    patch_H_small = np.array([[1.0, 0, -x0], [0, 1, -y0], [0, 0, 1]]) @ H @ np.linalg.inv(S)
+    # Compared over the footprint's box grown by the largest offset sought: the border may lie just outside the
+    # predicted footprint. The silhouette beyond the inspection image is its border row or column replicated,
+    # which continues a straight border correctly.
+    grow = EDGE_GROW_PX
+    rx0, ry0 = max(int(np.floor(lo[0] - grow)) - x0, 0), max(int(np.floor(lo[1] - grow)) - y0, 0)
+    rx1, ry1 = min(int(np.ceil(hi[0] + grow)) - x0 + 1, pw), min(int(np.ceil(hi[1] + grow)) - y0 + 1, ph)
+    if rx1 - rx0 < 6 or ry1 - ry0 < 6:
+        return _no("the predicted footprint is too small or cut by the image border", center, footprint=corners_N)
+
+    def template(t_uv) -> np.ndarray:
+        T = np.array([[1.0, 0, t_uv[0]], [0, 1, t_uv[1]], [0, 0, 1]])
+        return cv2.warpPerspective(small, T @ patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+
+    t0 = template((0.0, 0.0))[ry0:ry1, rx0:rx1]
+    gx = cv2.Sobel(t0, cv2.CV_32F, 1, 0, ksize=3)[1:-1, 1:-1]
+    gy = cv2.Sobel(t0, cv2.CV_32F, 0, 1, ksize=3)[1:-1, 1:-1]
+    st = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]], float)
+    evals, evecs = np.linalg.eigh(st)
+    if not evals[1] > 1e-6:
+        return _no("no border in the footprint", center, footprint=corners_N)
+    if evals[0] / evals[1] >= CORNER_MIN_EIGEN_RATIO:
+        return _no("a corner of the border that did not register", center, footprint=corners_N)
+    n = evecs[:, 1] / np.linalg.norm(evecs[:, 1])
+    reach = min(float(margin * abs(size @ n)), EDGE_GROW_PX)
+    ts = np.arange(-reach, reach + EDGE_SEARCH_STEP_PX / 2, EDGE_SEARCH_STEP_PX)
+    best_t, best, scores = 0.0, -2.0, []
+    for t in ts:
+        tmpl = template(t * n)[ry0:ry1, rx0:rx1]
+        a = tmpl - tmpl.mean()
+        b = nav_s[ry0:ry1, rx0:rx1] - nav_s[ry0:ry1, rx0:rx1].mean()
+        den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
+        c = float(np.sum(a * b) / den) if den > 1e-9 else -1.0
+        scores.append(c)
+        if c > best:
+            best, best_t = c, float(t)
+    scores = np.asarray(scores)
+    i = int(np.argmax(scores))
+    if best < min_ncc:
+        return _no(f"weak correlation across the border ({best:.2f} < {min_ncc})", center, quality=best,
+                   footprint=corners_N)
+    if i in (0, len(ts) - 1):
+        return _no("border match on the search limit (offset beyond the margin)", center, quality=best,
+                   footprint=corners_N)
+    shift = best_t * n
+    return Registration(True, None, np.asarray(center, float), center + shift, shift, float(best), float("nan"),
+                        float("nan"), corners_N, mode="border", direction_uv=n)
 
 
 def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, method, margin, min_texture, min_ncc,

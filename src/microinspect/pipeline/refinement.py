@@ -60,7 +60,9 @@ PARAMETERS = ("pan", "tilt", "mount_roll", "mount_pitch", "mount_yaw")
 OBSERVABILITY_RATIO = 1e-3
 _JAC_STEP_RAD = 1e-6
 _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measured_center_uv", "predicted_center_uv",
-                     "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)")
+                     "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)")
+#: Standard deviation given to the component of a centre that was not measured (``direction_uv``), pixels.
+UNMEASURED_SIGMA_PX = 1.0e3
 _DEPTH_STEP_M = 1e-3
 
 
@@ -163,6 +165,9 @@ class BiasMeasurement:
         depth_sigma_m: standard deviation of ``depth_I_m``, metres (0: exact). The inspection and navigation
             cameras are apart (0.14 m on the simulation rig), so a range error moves the predicted centre (there
             about 3 px per metre at 3 m, 7 at 2 m); the estimators add that to the measurement's covariance.
+        direction_uv: (2,) unit vector when only the centre's component along it was measured (a registration on
+            a straight border of the surface: across it); the estimators give the other component a variance of
+            ``UNMEASURED_SIGMA_PX`` squared, so it carries no weight. None: both components measured.
     """
 
     stamp_s: float
@@ -173,6 +178,7 @@ class BiasMeasurement:
     quality: float = float("nan")
     task: int = -1
     depth_sigma_m: float = 0.0
+    direction_uv: np.ndarray | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "stamp_s", _num(self.stamp_s, "stamp_s"))
@@ -196,6 +202,20 @@ class BiasMeasurement:
         if ds < 0:
             raise InputError(f"depth_sigma_m: expected >= 0 metres, got {ds}")
         object.__setattr__(self, "depth_sigma_m", ds)
+        if self.direction_uv is not None:
+            n = np.array(self.direction_uv, dtype=float).reshape(-1)
+            if n.shape != (2,) or not np.all(np.isfinite(n)) or not np.linalg.norm(n) > 1e-9:
+                raise InputError(f"direction_uv: expected a non-zero finite (2,) vector or None, got {self.direction_uv!r}")
+            n = n / np.linalg.norm(n)
+            n.setflags(write=False)
+            object.__setattr__(self, "direction_uv", n)
+
+    def unmeasured_cov(self) -> np.ndarray:
+        """(2, 2) the covariance added along the component that was not measured (zeros when both were)."""
+        if self.direction_uv is None:
+            return np.zeros((2, 2))
+        t = np.array([-self.direction_uv[1], self.direction_uv[0]])
+        return UNMEASURED_SIGMA_PX ** 2 * np.outer(t, t)
 
     @classmethod
     def from_registration(cls, registration, *, stamp_s: float, G_R_Gt_reported, depth_I_m: float,
@@ -206,13 +226,13 @@ class BiasMeasurement:
         if not getattr(registration, "ok", False):
             return None
         return cls(stamp_s, G_R_Gt_reported, depth_I_m, registration.measured_center_uv, sigma_px,
-                   registration.quality, task, depth_sigma_m)
+                   registration.quality, task, depth_sigma_m, getattr(registration, "direction_uv", None))
 
 
 def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m: float, sigma_px: float,
                        registration=None, ok: bool | None = None, measured_center_uv=None,
                        predicted_center_uv=None, quality=None, reason: str | None = None,
-                       depth_sigma_m: float | None = None) -> dict:
+                       depth_sigma_m: float | None = None, direction_uv=None) -> dict:
     """One line of ``measurements.jsonl`` (plain JSON values), from a Registration or from the values themselves.
 
     With ``registration`` its ``ok``, ``reason``, ``measured_center_uv``, ``predicted_center_uv`` and ``quality``
@@ -224,6 +244,7 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
         measured_center_uv = registration.measured_center_uv
         predicted_center_uv = registration.predicted_center_uv
         quality = registration.quality
+        direction_uv = getattr(registration, "direction_uv", None)
 
     def vec(v):
         if v is None:
@@ -243,6 +264,8 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
     }
     if depth_sigma_m is not None:
         rec["depth_sigma_m"] = float(depth_sigma_m)
+    if direction_uv is not None:
+        rec["direction_uv"] = vec(direction_uv)
     return rec
 
 
@@ -262,7 +285,7 @@ def _parse_record(obj, where: str) -> BiasMeasurement | None:
     try:
         return BiasMeasurement(obj["stamp_s"], obj["reported_G_R_Gt"], obj["depth_I_m"], obj["measured_center_uv"],
                                obj["sigma_px"], obj.get("quality"), obj.get("task", -1),
-                               obj.get("depth_sigma_m") or 0.0)
+                               obj.get("depth_sigma_m") or 0.0, obj.get("direction_uv"))
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{where}: {e}") from None
 
@@ -445,7 +468,7 @@ class BiasEstimator:
     def _measurement_cov(self, m: BiasMeasurement, x: np.ndarray) -> np.ndarray:
         """(2, 2) covariance of a measurement: pixel noise (at least the floor) plus the range error's effect."""
         sigma = max(m.sigma_px, self.sigma_floor_px)
-        Rm = np.eye(2) * sigma * sigma
+        Rm = np.eye(2) * sigma * sigma + m.unmeasured_cov()
         if m.depth_sigma_m > 0:
             R = _correct(m.G_R_Gt_reported[None], x[0], x[1])
             g = _depth_gradient(self._rig, R, np.array([m.depth_I_m]))[0]
@@ -640,7 +663,7 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
 
     # Whitening W_i (N, 2, 2) with W_i^T W_i = inverse of the measurement covariance: isotropic pixel noise plus
     # the range error along the direction it moves the prediction (fixed at the start; it hardly changes).
-    cov = np.eye(2)[None] * (sigma ** 2)[:, None, None]
+    cov = np.eye(2)[None] * (sigma ** 2)[:, None, None] + np.array([m.unmeasured_cov() for m in ms])
     if np.any(depth_sigma > 0):
         g = _depth_gradient(rig, _correct(R_rep, p0[0], p0[1]), depth)
         cov = cov + (depth_sigma ** 2)[:, None, None] * np.einsum("ni,nj->nij", g, g)

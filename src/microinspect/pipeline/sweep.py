@@ -686,7 +686,8 @@ class SweepExecutor:
 
             m = BiasMeasurement(stamp_s=frame.stamp_s, G_R_Gt_reported=np.asarray(reported, dtype=float),
                                 depth_I_m=depth_I, measured_center_uv=np.asarray(reg.measured_center_uv, float),
-                                sigma_px=rc.sigma_px, quality=float(reg.quality), task=self.queue[0].index)
+                                sigma_px=rc.sigma_px, quality=float(reg.quality), task=self.queue[0].index,
+                                direction_uv=reg.direction_uv)
             update = self.estimator.update(m)
             if update.accepted:
                 self.link.set_offset(self.estimator.offset)

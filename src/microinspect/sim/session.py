@@ -575,8 +575,12 @@ def _registration_summary(ex: SweepExecutor, ct: list[CaptureTruth]) -> dict:
     tried = [r for r in regs if r is not None]
     ok = [(c, t) for c, t in zip(ex.captures, ct) if c.registration is not None and c.registration.ok]
     measured = np.array([c.measured_error_rad for c, _ in ok], dtype=float)
-    err_px = np.array([np.linalg.norm(np.asarray(c.registration.measured_center_uv) - t.true_center_uv)
-                       for c, t in ok], dtype=float)
+    def err(reg, true_uv) -> float:  # a border registration measures the component across the border only
+        e = np.asarray(reg.measured_center_uv) - true_uv
+        n = getattr(reg, "direction_uv", None)
+        return float(abs(e @ n)) if n is not None else float(np.linalg.norm(e))
+
+    err_px = np.array([err(c.registration, t.true_center_uv) for c, t in ok], dtype=float)
     err_px = err_px[np.isfinite(err_px)]
     reasons = Counter(_reason_kind(r.reason) for r in tried if not r.ok)
     return {
@@ -588,6 +592,7 @@ def _registration_summary(ex: SweepExecutor, ct: list[CaptureTruth]) -> dict:
             "error_max_px": round(float(err_px.max()), 4) if err_px.size else None,
             "wrong": int(np.sum(err_px > 1.0)),
             "no_measurement": dict(reasons),
+            "border": sum(getattr(c.registration, "mode", "texture") == "border" for c, _ in ok),
         },
         "measured_error_mean_deg": _deg(measured.mean()) if measured.size else None,
         "measured_error_median_deg": _deg(float(np.median(measured))) if measured.size else None,
