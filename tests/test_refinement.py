@@ -415,3 +415,17 @@ def test_border_measurements_count_across_the_border_only(real_model, rng):
     assert rec["direction_uv"] == [0.0, 2.0]
     with pytest.raises(InputError, match="direction_uv"):
         BiasMeasurement(0.0, np.eye(3), 2.0, (1.0, 2.0), 0.3, direction_uv=(0.0, 0.0))
+
+
+def test_a_horizontal_border_updates_tilt_only(real_model, rng):
+    """Horizontal edges (a trap's top and bottom) measure tilt; their sub-pixel errors do not leak into pan, which
+    they hardly see, however the windows are turned."""
+    truth = ZeroOffset.from_deg(0.0, -1.0)
+    ms = synth(real_model, rng, 6, offset=truth, noise_px=0.3)
+    est = BiasEstimator(real_model)
+    for m in ms:
+        u = est.update(BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, m.measured_center_uv, 0.3,
+                                       m.quality, m.task, direction_uv=(0.0, 1.0)))
+        assert u.accepted
+    assert est.offset.pan_deg == 0.0 and est.sigma_deg[0] == pytest.approx(2.0, abs=0.01)
+    assert abs(est.offset.tilt_deg - truth.tilt_deg) < 0.1

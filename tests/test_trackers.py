@@ -257,3 +257,24 @@ def test_registry_and_protocol():
     assert {"medianflow", "kcf", "csrt", "flow"} <= set(available("tracker"))
     for name in ("medianflow", "kcf", "csrt", "flow"):
         assert isinstance(create("tracker", name), SurfaceTracker)
+
+
+
+def test_flow_takes_features_on_the_surface_mask_only():
+    """Given the surface's mask at init, flow seeds its features on the surface (grown by mask_margin_px), not
+    on the background beside it that the grown box would reach."""
+    rng = np.random.default_rng(3)
+    img = np.dstack([texture(rng, H, W, 1.5)] * 3)
+    mask = np.zeros((H, W), bool)
+    x, y, w, h = (int(v) for v in BOX)
+    mask[y:y + h, x:x + w // 2] = True  # the surface is the box's left half
+    tr = FlowTracker(mask_margin_px=0.0)
+    tr.init(img, BOX, mask=mask)
+    p = tr._pts.reshape(-1, 2)
+    assert len(p) > 0
+    assert np.all(p[:, 0] <= x + w // 2 + 0.5)
+    free = FlowTracker()
+    free.init(img, BOX)
+    assert np.any(free._pts.reshape(-1, 2)[:, 0] > x + w // 2 + 0.5)
+    with pytest.raises(InputError, match="mask"):
+        FlowTracker().init(img, BOX, mask=mask[:10])

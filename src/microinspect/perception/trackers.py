@@ -32,6 +32,11 @@ Lost track: every backend shares the same checks, each with a reason in ``TrackR
   three times that. A box that was already that plain (a uniform sticky trap seen from afar) is not judged: its NCC
   would be noise. Shrinking makes the check blind to sub-pixel motion and cheap (~0.05 ms).
 
+``init`` may be given the surface's segmentation mask: ``flow`` then takes features on the surface only (on a plain
+board the grown box would otherwise reach the background, whose features move differently by parallax). Beside
+the trackers, :func:`surface_anchor` and :func:`anchor_similarity` measure a compact surface's outline, an
+absolute check of the tracked similarity that the sweep executor uses against drift.
+
 Once lost, a tracker stays lost (``update`` keeps returning ``ok=False``) until the next ``init``: OpenCV's
 trackers are in an undefined state after a failure. Bad input (not an image, a box outside the image at init)
 raises :class:`~microinspect.errors.InputError`; a blank or featureless frame is a lost track, never an exception.

@@ -63,6 +63,9 @@ _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measure
                      "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)")
 #: Standard deviation given to the component of a centre that was not measured (``direction_uv``), pixels.
 UNMEASURED_SIGMA_PX = 1.0e3
+#: A border measurement updates an offset only if it moves the measured component by at least this share of
+#: what the most sensitive offset does (see ``BiasEstimator._updated_states``).
+BORDER_MIN_SENSITIVITY = 0.3
 _DEPTH_STEP_M = 1e-3
 
 
@@ -475,6 +478,18 @@ class BiasEstimator:
             Rm = Rm + m.depth_sigma_m ** 2 * np.outer(g, g)
         return Rm
 
+    @staticmethod
+    def _updated_states(m: BiasMeasurement, H: np.ndarray) -> np.ndarray:
+        """Which of (pan, tilt) a measurement may update: both for a full centre; for one measured across a
+        straight border, those it moves by at least ``BORDER_MIN_SENSITIVITY`` of the most (a horizontal edge
+        measures tilt, a vertical one pan). The other is held: the border's sub-pixel errors (its edge is
+        quantised to a navigation pixel) would otherwise leak into an offset the edge hardly sees, by the weak
+        geometric coupling between them (a 0.3 px tilt residual once moved pan by 0.8 deg)."""
+        if m.direction_uv is None:
+            return np.ones(2)
+        sens = np.abs(m.direction_uv @ H)
+        return (sens >= BORDER_MIN_SENSITIVITY * sens.max()).astype(float)
+
     def _h_and_jacobian(self, m: BiasMeasurement, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = _JAC_STEP_RAD
         X = np.array([x, x + (e, 0), x - (e, 0), x + (0, e), x - (0, e)])
@@ -528,10 +543,11 @@ class BiasEstimator:
             return self._reject(m, f"innovation gated: Mahalanobis {d2:.1f} > {self.gate_chi2:g}", y0, d2)
         # Iterated EKF: relinearise at the updated state; converges in two or three steps for a degree or so.
         x = x0.copy()
+        keep = self._updated_states(m, H)
         for _ in range(4):
             uv, Hi = (uv0, H) if x is x0 else self._h_and_jacobian(m, x)
             S = Hi @ P @ Hi.T + Rm
-            K = P @ Hi.T @ np.linalg.inv(S)
+            K = (P @ Hi.T @ np.linalg.inv(S)) * keep[:, None]
             x_new = x0 + K @ (m.measured_center_uv - uv - Hi @ (x0 - x))
             done = np.max(np.abs(x_new - x)) < 1e-9
             x, H = x_new, Hi
@@ -539,8 +555,8 @@ class BiasEstimator:
                 break
         _, H = self._h_and_jacobian(m, x)
         S = H @ P @ H.T + Rm
-        K = P @ H.T @ np.linalg.inv(S)
-        A = np.eye(2) - K @ H
+        K = (P @ H.T @ np.linalg.inv(S)) * keep[:, None]
+        A = np.eye(2) - K @ H  # Joseph form: a valid covariance for any gain, the restricted one included
         self._P = A @ P @ A.T + K @ Rm @ K.T
         self._x = x
         self._n_accepted += 1

@@ -9,9 +9,23 @@ robot's clock; the inspection frame is captured as soon as the gimbal has settle
 dwell early. A window whose capture failed is revisited at the end of the sweep, and the executor keeps a map of
 what its captures covered on the tracked surface, so the next sweep partitions only the gaps left by wobble.
 
+Tracking that knows when it drifts: where the segmented surface is compact and wholly in view (a sticky trap, a
+panel), its outline (:func:`~microinspect.perception.trackers.surface_anchor`) is an absolute measurement of where
+the surface is. Every frame the tracked similarity is pulled towards it (``ANCHOR_GAIN``); a disagreement beyond
+``tracking.drift_tol_px`` at the windows still to visit re-anchors the track on the outline with a
+``track_drift`` event. (Flow features on a plain board are few; topped up from the background beside it they
+follow the background, which moves differently by parallax: at 1.5 m that put the trap's windows 4-14 px off.)
+
+Every command carries the window setpoint's body-relative (pan, tilt) rate (``rate_rad_s``: the smoothed finite
+difference of successive setpoints of the same window, NaN on a new window, a re-partition or a re-anchor), for a
+gimbal that feeds it forward. With ``settle.relative`` the settle test is relative to the moving setpoint
+(:meth:`SweepExecutor._settled`): at close range a window the drone drifts past moves several deg/s.
+
 Each capture is registered against the navigation frame of the same instant
 (:mod:`microinspect.perception.registration`): the measured footprint centre against the window centre is the
-paper's angular error, measured automatically. With ``config.refine.enabled`` a recursive estimator
+paper's angular error, measured automatically. With the colour segmentor, the inspection image's surface colour
+lets a plain board be registered on its border (``ins_mask`` of
+:func:`~microinspect.perception.registration.register_capture`). With ``config.refine.enabled`` a recursive estimator
 (:mod:`microinspect.pipeline.refinement`) turns those measurements into the gimbal's zero-offset, and the link's
 correction (:class:`~microinspect.gimbal.correction.CorrectedGimbalLink`) applies it to the following windows.
 
