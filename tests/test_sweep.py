@@ -298,3 +298,16 @@ def test_commands_carry_the_setpoint_rate(ideal_model):
     assert finite and all(r[0] > 0 for r in finite)  # the window moves right in the image: pan increases
     # 0.5 px/frame at 15 Hz through the ideal nav camera: about 7.5 / fx rad/s of pan
     assert np.median([r[0] for r in finite]) == pytest.approx(7.5 / ideal_model.K_nav.fx, rel=0.3)
+
+
+def test_a_lost_track_is_re_anchored_on_the_outline_not_re_partitioned(ideal_model):
+    """With the surface's outline in view, a lost track (a spurious content check on a plain board) is taken up
+    again from the outline: no re-partition, the sweep's windows are all captured."""
+    seg = FakeSegmentor(_mask())
+    tracker = FakeTracker(lose_at=10)
+    ex = SweepExecutor(ideal_model, PipelineConfig(max_sweeps=1), seg, tracker, FakeLink(lag=3), _capture)
+    outs = _run(ex, 2000)
+    kinds = [e.kind for o in outs for e in o.events]
+    assert "track_reanchored" in kinds and "track_lost" not in kinds
+    assert kinds.count("partition") == 1 and tracker.inits >= 2
+    assert ex.done and all(t.status == "captured" for t in ex.tasks)

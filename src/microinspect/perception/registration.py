@@ -256,6 +256,10 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
                       model, R, depth, None, **kw)
     if border.ok:
         return replace(border, mode="border")
+    # A corner on a gridded board: the silhouettes alone (no grid to be ambiguous about) fix both axes.
+    corner = _measure(on_plane.astype(np.float32), mask_I.astype(np.float32), model, R, depth, None, **kw)
+    if corner.ok:
+        return replace(corner, mode="border")
     edge = _measure_straight_border(on_plane, mask_I, model, R, depth, margin=margin, min_ncc=min_ncc)
     if edge.ok:
         return edge

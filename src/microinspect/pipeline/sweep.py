@@ -435,13 +435,16 @@ class SweepExecutor:
     def _visit(self, frame: NavFrame, out: StepOutput) -> None:
         if self.tracker is not None and frame.seq != self._partition_seq:  # the partition frame has zero offset
             tr = self.tracker.update(frame.rgb)
-            if not tr.ok:
+            if not tr.ok and self._anchor0 is not None and self._recover(frame, out, tr.reason):
+                pass  # re-anchored on the outline: the windows and the coverage map carry on
+            elif not tr.ok:
                 self._event(out, "track_lost", f"{tr.reason or 'tracker failed'}; re-partitioning", logging.WARNING)
                 self._lost_track()
                 return
-            self._offset = (tr.du, tr.dv, tr.scale, getattr(tr, "rotation_rad", 0.0))
-            if self._anchor0 is not None:
-                self._check_drift(frame, out)
+            else:
+                self._offset = (tr.du, tr.dv, tr.scale, getattr(tr, "rotation_rad", 0.0))
+                if self._anchor0 is not None:
+                    self._check_drift(frame, out)
         if self._work_on_task(frame, out):
             # The window was captured or given up: start on the next one in this same frame.
             self._work_on_task(frame, out)
@@ -474,14 +477,36 @@ class SweepExecutor:
         if drift > tol:
             self._event(out, "track_drift", f"tracked surface {drift:.2f} px off its outline (tolerance {tol:g} px); "
                                             "re-anchored on the outline")
-            self.reanchors += 1
-            gain = 1.0
-            self._forget_motion()  # the setpoint jumps: its rate is unknown
+            self._reanchor(frame, seg, A_m, b_m)
+            return
         # The blended similarity S' = S + gain (M - S), kept as the base under the tracker's own: B' = T^-1 S'.
         A_s, b_s = A_t + gain * (A_m - A_t), b_t + gain * (b_m - b_t)
         A_k, b_k = self._tracker_similarity()
         A_inv = np.linalg.inv(A_k)
         self._base = (A_inv @ A_s, A_inv @ (b_s - b_k))
+
+    def _reanchor(self, frame: NavFrame, seg: SurfaceMask, A_m: np.ndarray, b_m: np.ndarray) -> None:
+        """Put the track on the outline: the similarity becomes the outline's, the tracker starts afresh on it."""
+        self.reanchors += 1
+        self._base = (A_m, b_m)
+        self._track_box0 = _box_xywh(seg.bbox)
+        self._offset = (0.0, 0.0, 1.0, 0.0)
+        self.tracker.init(frame.rgb, self._track_box0, mask=np.asarray(seg.mask, dtype=bool))
+        self._forget_motion()  # the setpoint jumps: its rate is unknown
+
+    def _recover(self, frame: NavFrame, out: StepOutput, reason: str | None) -> bool:
+        """After a lost track, re-anchor on the surface's outline when it is in view (True), instead of
+        re-partitioning: the windows still to visit and the coverage map are kept."""
+        seg = self.segmentor.segment(frame)
+        anchor = surface_anchor(np.asarray(seg.mask, dtype=bool))[0] if seg is not None else None
+        if anchor is None:
+            return False
+        A_t, _ = self._similarity()
+        A_m, b_m = anchor_similarity(self._anchor0, anchor, math.atan2(A_t[1, 0], A_t[0, 0]))
+        self._event(out, "track_reanchored", f"{reason or 'tracker failed'}; re-anchored on the surface's outline",
+                    logging.WARNING)
+        self._reanchor(frame, seg, A_m, b_m)
+        return True
 
     def _forget_motion(self) -> None:
         """The setpoint's motion is unknown from here (a new window, a re-partition, a re-anchored track)."""
