@@ -382,7 +382,9 @@ class SweepExecutor:
             self._anchor0, self._anchor_why = surface_anchor(mask)
         self._forget_motion()
         if self.tracker is not None:
-            self.tracker.init(frame.rgb, self._box0, mask=mask)
+            # The mask keeps flow's features on a compact surface whose box reaches the background (a board); a
+            # trunk's colour mask has holes at its bark's crevices, its best features, and is not given.
+            self.tracker.init(frame.rgb, self._box0, mask=mask if self._anchor0 is not None else None)
         else:
             for t in self.tasks:  # open loop: fix each window's depth and angles now
                 t.fixed_depth_m, t.fixed_angles = self._aim(frame, t.window.center_uv, t.window, out)
