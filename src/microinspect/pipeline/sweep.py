@@ -573,7 +573,7 @@ class SweepExecutor:
             if state is None:
                 self._why_not = "no gimbal report"
                 self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
-            elif self._settled(state, angles, frame.stamp_s):
+            elif self._settled(state, angles, frame.stamp_s, depth):
                 if self._capture(frame, task, center, depth, angles, state, out):
                     return True
             else:
@@ -620,7 +620,7 @@ class SweepExecutor:
         self._rel_rate_rad_s = float(np.linalg.norm(rel - np.dot(rel, axis) * axis))
         return self._rel_rate_rad_s
 
-    def _settled(self, state: GimbalState, angles: GimbalAngles, stamp_s: float) -> bool:
+    def _settled(self, state: GimbalState, angles: GimbalAngles, stamp_s: float, depth_m: float | None = None) -> bool:
         """Whether the gimbal has settled on the (moving) setpoint; sets ``_why_not`` when not.
 
         Absolute: the axis within ``angle_tol_deg`` of the setpoint and turning slower than the rate tolerance.
@@ -630,7 +630,8 @@ class SweepExecutor:
         within the tolerance of the previous command and no further from the current one than that tolerance
         plus one frame of the setpoint's motion, and when it turns either slowly or with the setpoint (the
         footprint then stays on the surface during the exposure). The capture's estimated error, measured
-        against the current window centre, keeps the lag honest.
+        against the current window centre, keeps the lag honest. Only for windows nearer than
+        ``settle.relative_within_m`` (``depth_m``), where the line of sight moves fast.
         """
         axis = state.G_R_Gt[:, 0]
         want = gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
@@ -638,7 +639,8 @@ class SweepExecutor:
         rate = float(np.linalg.norm(state.angular_velocity_rad_s))
         tol = math.radians(self.config.settle.angle_tol_deg)
         what = "rate"
-        if self.config.settle.relative and self.tracker is not None:
+        near = depth_m is not None and depth_m <= self.config.settle.relative_within_m
+        if self.config.settle.relative and self.tracker is not None and near:
             rel = self._relative_rate(state, angles, self.queue[0])
             if math.isfinite(rel) and rel < rate:
                 rate, what = rel, "rate relative to the setpoint"
@@ -709,8 +711,10 @@ class SweepExecutor:
         if not depth_I > 0:
             return None, math.nan, None
         ins_mask = None
-        if isinstance(self.segmentor, ColorSegmentor) and np.shape(insp.rgb)[-1:] == (3,):
-            # The surface's colour in the inspection image: lets a plain board be registered on its border.
+        if self._anchor0 is not None and isinstance(self.segmentor, ColorSegmentor) and np.shape(insp.rgb)[-1:] == (3,):
+            # The surface's colour in the inspection image: lets a plain board (compact, wholly in view: the
+            # outline anchors it) be registered on its border. An irregular outline (a car's roof line against
+            # reflections, a trunk) is left to its texture.
             ins_mask = self.segmentor.color_mask(np.ascontiguousarray(insp.rgb)) > 0
         try:
             reg = register_capture(frame.rgb, insp.rgb, self.model, state.G_R_Gt, depth_I, method=rc.method,
