@@ -18,8 +18,9 @@ follow the background, which moves differently by parallax: at 1.5 m that put th
 
 Every command carries the window setpoint's body-relative (pan, tilt) rate (``rate_rad_s``: the smoothed finite
 difference of successive setpoints of the same window, NaN on a new window, a re-partition or a re-anchor), for a
-gimbal that feeds it forward. With ``settle.relative`` the settle test is relative to the moving setpoint
-(:meth:`SweepExecutor._settled`): at close range a window the drone drifts past moves several deg/s.
+gimbal that feeds it forward. With ``settle.relative`` the settle test is relative to the moving setpoint for
+windows nearer than ``settle.relative_within_m`` (:meth:`SweepExecutor._settled`): at close range a window the
+drone drifts past moves several deg/s.
 
 Each capture is registered against the navigation frame of the same instant
 (:mod:`microinspect.perception.registration`): the measured footprint centre against the window centre is the
