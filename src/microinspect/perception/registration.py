@@ -25,7 +25,7 @@ Pixels are undistorted (undistort the images first with :mod:`microinspect.perce
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -59,6 +59,10 @@ class Registration:
             small for a repetitive texture. NaN where the search did not run.
         footprint_uv: (4, 2) navigation pixels, the predicted footprint corners (inspection corners in the order
             top-left, top-right, bottom-right, bottom-left).
+        mode: what was matched: "texture" (the images as they are) or "border" (the surface's silhouette, the
+            background blacked out; see ``ins_mask`` of :func:`register_capture`).
+        direction_uv: (2,) unit vector, navigation pixels, when only the residual's component along it was
+            measured (a straight border: across it, not along it); the residual is then along it. None: both.
     """
 
     ok: bool
@@ -70,6 +74,8 @@ class Registration:
     texture: float
     distinctness: float = float("nan")
     footprint_uv: np.ndarray | None = None
+    mode: str = "texture"
+    direction_uv: np.ndarray | None = None
 
 
 def predicted_homography(model: KinematicModel, G_R_Gt, depth_I_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,7 +158,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
                      method: str = "ecc", margin: float = 1.0, min_texture: float = 0.01,
                      min_ncc: float = 0.8, min_distinctness: float = 0.15, min_quality: float | None = None,
                      iterations: int = 15, max_disagreement_px: float = 0.5, nav_depth_m=None,
-                     plane_tol: float = 0.15, min_on_plane: float = 0.6) -> Registration:
+                     plane_tol: float = 0.15, min_on_plane: float = 0.6, ins_mask=None) -> Registration:
     """Measure the inspection footprint in the navigation image of the same instant.
 
     Args:
@@ -181,6 +187,12 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
             simulator, unmasked, such captures were registered 1-18 px off.
         plane_tol: a navigation pixel is on the plane when its depth is within this fraction of the plane's.
         min_on_plane: the least share of the matched template on the plane.
+        ins_mask: (h, w) bool, the surface's pixels in the inspection image (e.g. its colour segmentation), or
+            None. With it and ``nav_depth_m``, a capture the texture cannot register (a plain or finely gridded
+            board such as a sticky trap) is registered on the surface's border: in both images everything off the
+            surface (off the window's plane in the navigation depth, outside ``ins_mask`` in the inspection image)
+            is set to black, which removes the background and its parallax but keeps the border's step, whose
+            position is the measurement (a corner in the footprint fixes both axes).
 
     Returns:
         A :class:`Registration`; ``ok=False`` with a reason when the capture gives no trustworthy measurement.
@@ -215,15 +227,135 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
         raise InputError(f"margin: expected > 0 and iterations >= 1, got margin={margin}, iterations={iterations}")
     if min_quality is None:
         min_quality = 0.3 if method == "phase" else 0.8
-
-    H, center = predicted_homography(model, R, depth)
-    if not np.all(np.isfinite(H)):
-        return _no("the inspection rays do not reach the window plane", center)
     depth_N = None
     if nav_depth_m is not None:
         depth_N = np.asarray(nav_depth_m, dtype=np.float32)
         if depth_N.shape != nav.shape:
             raise InputError(f"nav_depth_m: expected shape {nav.shape} like nav_rgb, got {depth_N.shape}")
+    mask_I = None
+    if ins_mask is not None:
+        mask_I = np.asarray(ins_mask, dtype=bool)
+        if mask_I.shape != ins.shape:
+            raise InputError(f"ins_mask: expected shape {ins.shape} like ins_rgb, got {mask_I.shape}")
+    kw = dict(method=method, margin=margin, min_texture=min_texture, min_ncc=min_ncc,
+              min_distinctness=min_distinctness, min_quality=min_quality, iterations=iterations,
+              max_disagreement_px=max_disagreement_px, plane_tol=plane_tol, min_on_plane=min_on_plane)
+    reg = _measure(nav, ins, model, R, depth, depth_N, **kw)
+    if reg.ok or mask_I is None or depth_N is None:
+        return reg
+    # The texture gave nothing: try the surface's border, with the background blacked out in both images.
+    plane_m = _plane_depth(model, R, depth)
+    with np.errstate(invalid="ignore"):
+        on_plane = np.isfinite(depth_N) & (depth_N > 0) & (np.abs(depth_N - plane_m) <= plane_tol * plane_m)
+    if on_plane.all() or not mask_I.any() or mask_I.all():
+        return reg  # no border in view
+    # Holes in the inspection mask (insects stuck on a trap, specks) are surface too: close them.
+    k = max(3, int(round(min(ins.shape) / 40)) | 1)
+    mask_I = cv2.morphologyEx(mask_I.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
+    border = _measure(np.where(on_plane, nav, 0.0).astype(np.float32), np.where(mask_I, ins, 0.0).astype(np.float32),
+                      model, R, depth, None, **kw)
+    if border.ok:
+        return replace(border, mode="border")
+    # A corner on a gridded board: the silhouettes alone (no grid to be ambiguous about) fix both axes.
+    corner = _measure(on_plane.astype(np.float32), mask_I.astype(np.float32), model, R, depth, None, **kw)
+    if corner.ok:
+        return replace(corner, mode="border")
+    edge = _measure_straight_border(on_plane, mask_I, model, R, depth, margin=margin, min_ncc=min_ncc)
+    if edge.ok:
+        return edge
+    return replace(reg, reason=f"{reg.reason}; on the surface's border: {edge.reason.split(': ', 1)[-1]}")
+
+
+#: Least ratio of the smaller to the larger eigenvalue of the silhouette's structure tensor for a corner (both
+#: axes measurable); below it the border is straight and only its normal is measured.
+CORNER_MIN_EIGEN_RATIO = 0.15
+#: Step of the line search across a straight border, navigation pixels.
+EDGE_SEARCH_STEP_PX = 0.05
+#: Largest offset sought across a straight border, navigation pixels (2.5 deg on the simulation rig).
+EDGE_GROW_PX = 8.0
+
+
+def _measure_straight_border(on_plane: np.ndarray, mask_I: np.ndarray, model: KinematicModel, R, depth: float, *,
+                             margin: float, min_ncc: float) -> Registration:
+    """The residual across a straight border of the surface: the inspection silhouette (``mask_I``, warped to
+    navigation scale, soft at its edge) slid along the border's normal over the navigation silhouette (the
+    window plane's pixels in the navigation depth) to the best normalised cross-correlation. The component along
+    the border is not measured (``direction_uv`` says which one was)."""
+    H, center = predicted_homography(model, R, depth)
+    w, h = model.K_ins.width, model.K_ins.height
+    corners_N = cv2.perspectiveTransform(np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float), H)[0]
+    lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
+    size = hi - lo
+    x0, y0 = np.floor(lo - margin * size).astype(int)
+    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, on_plane.shape[1]), min(y1, on_plane.shape[0])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return _no("the predicted footprint lies outside the navigation image", center, footprint=corners_N)
+    nav_s = on_plane[y0:y1, x0:x1].astype(np.float32)
+    pw, ph = x1 - x0, y1 - y0
+    J = _jacobian(H, np.array([(w - 1) / 2, (h - 1) / 2]))
+    scale = float(np.sqrt(abs(np.linalg.det(J))))
+    sw, sh = max(round(w * min(scale, 1.0)), 2), max(round(h * min(scale, 1.0)), 2)
+    small = cv2.resize(mask_I.astype(np.float32), (sw, sh), interpolation=cv2.INTER_AREA)
+    S = np.array([[sw / w, 0, 0.5 * sw / w - 0.5], [0, sh / h, 0.5 * sh / h - 0.5], [0, 0, 1]])
+    patch_H_small = np.array([[1.0, 0, -x0], [0, 1, -y0], [0, 0, 1]]) @ H @ np.linalg.inv(S)
+    # Compared over the footprint's box grown by the largest offset sought: the border may lie just outside the
+    # predicted footprint. The silhouette beyond the inspection image is its border row or column replicated,
+    # which continues a straight border correctly.
+    grow = EDGE_GROW_PX
+    rx0, ry0 = max(int(np.floor(lo[0] - grow)) - x0, 0), max(int(np.floor(lo[1] - grow)) - y0, 0)
+    rx1, ry1 = min(int(np.ceil(hi[0] + grow)) - x0 + 1, pw), min(int(np.ceil(hi[1] + grow)) - y0 + 1, ph)
+    if rx1 - rx0 < 6 or ry1 - ry0 < 6:
+        return _no("the predicted footprint is too small or cut by the image border", center, footprint=corners_N)
+
+    def template(t_uv) -> np.ndarray:
+        T = np.array([[1.0, 0, t_uv[0]], [0, 1, t_uv[1]], [0, 0, 1]])
+        return cv2.warpPerspective(small, T @ patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+
+    t0 = template((0.0, 0.0))[ry0:ry1, rx0:rx1]
+    gx = cv2.Sobel(t0, cv2.CV_32F, 1, 0, ksize=3)[1:-1, 1:-1]
+    gy = cv2.Sobel(t0, cv2.CV_32F, 0, 1, ksize=3)[1:-1, 1:-1]
+    st = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]], float)
+    evals, evecs = np.linalg.eigh(st)
+    if not evals[1] > 1e-6:
+        return _no("no border in the footprint", center, footprint=corners_N)
+    if evals[0] / evals[1] >= CORNER_MIN_EIGEN_RATIO:
+        return _no("a corner of the border that did not register", center, footprint=corners_N)
+    n = evecs[:, 1] / np.linalg.norm(evecs[:, 1])
+    reach = min(float(margin * abs(size @ n)), EDGE_GROW_PX)
+    ts = np.arange(-reach, reach + EDGE_SEARCH_STEP_PX / 2, EDGE_SEARCH_STEP_PX)
+    best_t, best, scores = 0.0, -2.0, []
+    for t in ts:
+        tmpl = template(t * n)[ry0:ry1, rx0:rx1]
+        a = tmpl - tmpl.mean()
+        b = nav_s[ry0:ry1, rx0:rx1] - nav_s[ry0:ry1, rx0:rx1].mean()
+        den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
+        c = float(np.sum(a * b) / den) if den > 1e-9 else -1.0
+        scores.append(c)
+        if c > best:
+            best, best_t = c, float(t)
+    scores = np.asarray(scores)
+    i = int(np.argmax(scores))
+    if best < min_ncc:
+        return _no(f"weak correlation across the border ({best:.2f} < {min_ncc})", center, quality=best,
+                   footprint=corners_N)
+    if i in (0, len(ts) - 1):
+        return _no("border match on the search limit (offset beyond the margin)", center, quality=best,
+                   footprint=corners_N)
+    shift = best_t * n
+    return Registration(True, None, np.asarray(center, float), center + shift, shift, float(best), float("nan"),
+                        float("nan"), corners_N, mode="border", direction_uv=n)
+
+
+def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, method, margin, min_texture, min_ncc,
+             min_distinctness, min_quality, iterations, max_disagreement_px, plane_tol,
+             min_on_plane) -> Registration:
+    """:func:`register_capture` on grey float32 images (0..1) already checked."""
+    H, center = predicted_homography(model, R, depth)
+    if not np.all(np.isfinite(H)):
+        return _no("the inspection rays do not reach the window plane", center)
     w, h = model.K_ins.width, model.K_ins.height
     corners_I = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
     corners_N = cv2.perspectiveTransform(corners_I[None], H)[0]
