@@ -169,16 +169,16 @@ class CorrectedGimbalLink:
 
     # --- the GimbalLink protocol -------------------------------------------------------------------------------
     def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
-                rate_rad_s: tuple[float, float] | None = None) -> None:
+                rate_rad_s: tuple[float, float] | None = None,
+                horizon_rate_rad_s: tuple[float, float] | None = None) -> None:
         """Point the camera's true axis at body-relative ``pan_rad``/``tilt_rad`` (see the class docstring); a
         constant offset leaves the setpoint's rate as it is."""
         pan = _finite(pan_rad, "pan_rad")
         tilt = _finite(tilt_rad, "tilt_rad")
         off = self._offset
-        if rate_rad_s is None:  # a link without the feed-forward keeps working
-            self._inner.command(pan - off.pan_rad, tilt - off.tilt_rad, stamp_s)
-        else:
-            self._inner.command(pan - off.pan_rad, tilt - off.tilt_rad, stamp_s, rate_rad_s=rate_rad_s)
+        rates = {k: v for k, v in (("rate_rad_s", rate_rad_s), ("horizon_rate_rad_s", horizon_rate_rad_s))
+                 if v is not None}  # a link without the feed-forward keeps working
+        self._inner.command(pan - off.pan_rad, tilt - off.tilt_rad, stamp_s, **rates)
 
     def state_at(self, stamp_s: float) -> GimbalState | None:
         """The inner state at ``stamp_s`` with the true (corrected) ``G_R_Gt``, or None as the inner link says."""

@@ -292,11 +292,16 @@ class TimelineGimbalLink:
 
     # --- the GimbalLink protocol ---------------------------------------------------------------------------
     def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
-                rate_rad_s: tuple[float, float] | None = None) -> None:
+                rate_rad_s: tuple[float, float] | None = None,
+                horizon_rate_rad_s: tuple[float, float] | None = None) -> None:
         """Point the camera at a body-relative pan/tilt (the kinematic model's G frame), at the frame's stamp.
 
         ``rate_rad_s`` is the setpoint's own body-relative (pan, tilt) rate, rad/s, when the caller knows it (the
-        tracked window's motion): the rate feed-forward. A NaN component is unknown.
+        tracked window's motion), kept on :attr:`last_setpoint`. ``horizon_rate_rad_s``, the (pitch, yaw) rate
+        relative to the horizon and heading (the window's line-of-sight motion in the vehicle frame), is the rate
+        feed-forward sent with the setpoint. The body-relative rate is not turned into one: it carries the
+        vehicle's wobble, which a stabilised gimbal removes already (measured: fed forward it cut the car's
+        coverage at GPS 1 m from 0.97 to 0.46-0.73). A NaN component is unknown.
 
         The direction is converted to the horizon-relative setpoint with the vehicle's roll and pitch interpolated
         to ``stamp_s`` (:func:`microinspect.gimbal.frames.horizon_pitch_yaw_from_body`). Without an attitude at that
@@ -322,37 +327,15 @@ class TimelineGimbalLink:
                 else:
                     pitch, yaw = lk.value
                     pitch, yaw, clipped = self.limits.clip(pitch, yaw)
-                    h_rate = None if rate is None or clipped else self._horizon_rate(pan, tilt, stamp, rate,
-                                                                                      (pitch, yaw))
+                    h_rate = None
+                    if horizon_rate_rad_s is not None and not clipped:
+                        h_rate = (float(horizon_rate_rad_s[0]), float(horizon_rate_rad_s[1]))
                     sent = self._send_setpoint(pitch, yaw, rate_rad_s=h_rate)
                     sp = Setpoint(stamp, pan, tilt, pitch, yaw, sent, None if sent else "transport not ready", clipped,
                                   rate)
             self._last_setpoint = sp
             if not sp.sent:
                 self._last_reason = sp.reason
-
-    #: Step of the finite difference that turns a body-relative setpoint rate into the horizon-relative one.
-    RATE_STEP_S = 0.05
-
-    def _horizon_rate(self, pan: float, tilt: float, stamp: float, rate: tuple[float, float],
-                      setpoint: tuple[float, float]) -> tuple[float, float] | None:
-        """The (pitch, yaw) rate of the horizon setpoint when the body-relative one moves at ``rate``.
-
-        The horizon setpoint depends on the body angles and on the vehicle's roll and pitch; both move, so it is
-        differenced against the setpoint one step back along the body rate, with the attitude of that instant
-        (interpolated, never extrapolated into the future). NaN body rates count as 0; None when the attitude of
-        that instant is not known.
-        """
-        rp = rate[0] if math.isfinite(rate[0]) else 0.0
-        rt = rate[1] if math.isfinite(rate[1]) else 0.0
-        if rp == 0.0 and rt == 0.0 and not (math.isfinite(rate[0]) or math.isfinite(rate[1])):
-            return None
-        h = self.RATE_STEP_S
-        back = self.timeline.horizon_setpoint(pan - rp * h, tilt - rt * h, stamp - h)
-        if not back.ok:
-            return None
-        p0, y0 = back.value
-        return ((setpoint[0] - p0) / h, frames.wrap_angle(setpoint[1] - y0) / h)
 
     def state_at(self, stamp_s: float) -> GimbalState | None:
         """The body-relative gimbal state at ``stamp_s`` (reports and attitude interpolated to it), or None.

@@ -1262,9 +1262,10 @@ class ReplayGimbalLink:
 
     # --- GimbalLink -------------------------------------------------------------------------------------------
     def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
-                rate_rad_s: tuple[float, float] | None = None) -> None:
+                rate_rad_s: tuple[float, float] | None = None,
+                horizon_rate_rad_s: tuple[float, float] | None = None) -> None:
         """Keep the command (for comparison with the recorded setpoints); the recording is not changed by it (nor
-        by the setpoint's rate ``rate_rad_s``)."""
+        by the setpoint's rates)."""
         pan, tilt = _finite_pair(pan_rad, tilt_rad, "command")
         t = float(stamp_s)
         if not math.isfinite(t):

@@ -173,9 +173,11 @@ class GimbalLink(Protocol):
     """
 
     def command(self, pan_rad: float, tilt_rad: float, stamp_s: float, *,
-                rate_rad_s: tuple[float, float] | None = None) -> None:
+                rate_rad_s: tuple[float, float] | None = None,
+                horizon_rate_rad_s: tuple[float, float] | None = None) -> None:
         """Point at body-relative pan/tilt; ``rate_rad_s`` is the setpoint's own (pan, tilt) rate in G, rad/s
-        (NaN components unknown), for a gimbal that can feed it forward."""
+        (NaN components unknown), ``horizon_rate_rad_s`` its (pitch, yaw) rate as a stabilised gimbal holds it
+        (relative to the horizon and the heading), for a gimbal that can feed it forward."""
 
     def state_at(self, stamp_s: float) -> GimbalState | None: ...
 

@@ -568,9 +568,19 @@ class SweepExecutor:
                 rate = self._sp_rate
             else:
                 rate = self._setpoint_rate(task, angles, frame.stamp_s)
-            self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate)
+            if not self.config.feedforward:
+                self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s)
+            else:
+                h_rate = self._horizon_rate(task, angles) if not held else None
+                if h_rate is not None:
+                    self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate,
+                                      horizon_rate_rad_s=h_rate)
+                else:
+                    self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate)
             self._last_setpoint, self._last_depth = angles, depth
             state = self.link.state_at(frame.stamp_s)
+            if state is not None and self.tracker is not None and self.config.feedforward:
+                self._relative_rate(state, angles, task)  # the line of sight's rate, for the next feed-forward
             if state is None:
                 self._why_not = "no gimbal report"
                 self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
@@ -588,6 +598,22 @@ class SweepExecutor:
             return True
         return False
 
+    def _horizon_rate(self, task: WindowTask, angles: GimbalAngles) -> tuple[float, float] | None:
+        """The window's (pitch, yaw) rate as a horizon-stabilised gimbal holds it, rad/s: the smoothed
+        line-of-sight rate in the vehicle frame (:meth:`_relative_rate`) at the setpoint's direction, or None while
+        it is not known (a new window, no report carrying a V attitude)."""
+        if self._los_rate is None or self._los_prev is None or self._los_prev[2] != task.index:
+            return None
+        d = self._los_prev[1]
+        h = 0.01
+        d1 = d + np.cross(self._los_rate, d) * h
+
+        def pitch_yaw(v):
+            return math.atan2(-v[2], math.hypot(v[0], v[1])), math.atan2(v[1], v[0])
+
+        (p0, y0), (p1, y1) = pitch_yaw(d), pitch_yaw(d1)
+        return (p1 - p0) / h, math.remainder(y1 - y0, math.tau) / h
+
     def _relative_rate(self, state: GimbalState, angles: GimbalAngles, task: WindowTask) -> float:
         """The turn rate of the inspection axis relative to the moving setpoint, rad/s; NaN when not known.
 
@@ -599,6 +625,10 @@ class SweepExecutor:
         across the axis count: a turn about the axis does not move the footprint's centre. NaN for a link whose
         reports carry no V attitude (then the absolute rate is judged).
         """
+        lp = self._los_prev
+        if lp is not None and lp[0] == state.stamp_s and lp[2] == task.index:  # this report is counted already
+            return self._rel_rate_rad_s
+        self._rel_rate_rad_s = math.nan
         raw = state.raw if isinstance(state.raw, dict) else {}
         q = raw.get("quat_wxyz_V")
         if q is None:
