@@ -476,17 +476,23 @@ class SimMavlinkEndpoint:
     def _send_information(self) -> None:
         ms = self._ms()
         lim = self.backend.limits
-        lock = self.env.gimbal_params.mode == "lock"
-        cap = (_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_NEUTRAL | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_AXIS
-               | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_AXIS
-               | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW | _M.GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_INFINITE_YAW
-               | ((_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_LOCK | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK) if lock
-                  else (_M.GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_FOLLOW | _M.GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_FOLLOW)))
+        cap = self._cap_flags("GIMBAL_MANAGER_CAP_FLAGS")
         self._ap.gimbal_manager_information_send(ms, cap | _M.GIMBAL_MANAGER_CAP_FLAGS_CAN_POINT_LOCATION_GLOBAL,
                                                  self.manager_device_id, lim.roll_min_rad, lim.roll_max_rad,
                                                  lim.pitch_min_rad, lim.pitch_max_rad, lim.yaw_min_rad,
                                                  lim.yaw_max_rad)
         self._log_sent(ms, "GIMBAL_MANAGER_INFORMATION", self.manager_component)
+
+    def _cap_flags(self, enum: str) -> int:
+        """The gimbal's capabilities as GIMBAL_MANAGER_CAP_FLAGS or GIMBAL_DEVICE_CAP_FLAGS (the same low bits)."""
+        lock = self.env.gimbal_params.mode == "lock"
+        names = ["HAS_NEUTRAL", "HAS_ROLL_AXIS", "HAS_PITCH_AXIS", "HAS_YAW_AXIS", "HAS_YAW_FOLLOW",
+                 "SUPPORTS_INFINITE_YAW"] + (["HAS_ROLL_LOCK", "HAS_PITCH_LOCK"] if lock
+                                             else ["HAS_ROLL_FOLLOW", "HAS_PITCH_FOLLOW"])
+        cap = 0
+        for n in names:
+            cap |= getattr(_M, f"{enum}_{n}")
+        return cap
 
     @property
     def manager_device_id(self) -> int:
@@ -498,12 +504,7 @@ class SimMavlinkEndpoint:
         """GIMBAL_DEVICE_INFORMATION from the device component (what MAVSDK asks for to find the gimbal)."""
         ms = self._ms()
         lim = self.backend.limits
-        lock = self.env.gimbal_params.mode == "lock"
-        cap = (_M.GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_ROLL_AXIS
-               | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_AXIS | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_YAW_AXIS
-               | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_YAW_FOLLOW | _M.GIMBAL_DEVICE_CAP_FLAGS_SUPPORTS_INFINITE_YAW
-               | ((_M.GIMBAL_DEVICE_CAP_FLAGS_HAS_ROLL_LOCK | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_LOCK) if lock
-                  else (_M.GIMBAL_DEVICE_CAP_FLAGS_HAS_ROLL_FOLLOW | _M.GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_FOLLOW)))
+        cap = self._cap_flags("GIMBAL_DEVICE_CAP_FLAGS")
         self._gimbal.gimbal_device_information_send(
             ms, b"microinspect", b"simulated gimbal", b"", 1, 1, 0x6D69000000000001, cap, 0,
             lim.roll_min_rad, lim.roll_max_rad, lim.pitch_min_rad, lim.pitch_max_rad, lim.yaw_min_rad,
