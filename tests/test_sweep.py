@@ -288,7 +288,7 @@ def test_commands_carry_the_setpoint_rate(ideal_model):
     """Every command carries the tracked window's (pan, tilt) rate: unknown (NaN) on a window's first frame,
     then the finite difference of its setpoints, with the sign of the tracked motion."""
     link = FakeLink(lag=5)  # a slow gimbal: each window is held for several frames
-    cfg = PipelineConfig(max_sweeps=1, tracking={"drift_check": False})
+    cfg = PipelineConfig(max_sweeps=1, tracking={"drift_check": False}, feedforward=True)
     ex = SweepExecutor(ideal_model, cfg, FakeSegmentor(_mask()), FakeTracker(drift=(0.5, 0.0)), link, _capture)
     _run(ex, 40)
     rates = [r for r in link.rates]

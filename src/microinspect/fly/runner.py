@@ -471,6 +471,8 @@ class FlyRunner:
         in_main = threading.current_thread() is threading.main_thread()
         # SIGTERM (systemd's stop, a kill) shuts down like Ctrl-C.
         old_term = signal.signal(signal.SIGTERM, _terminate) if in_main else None
+        # Ctrl-C raises KeyboardInterrupt whatever the process inherited (an ignored SIGINT would run to the end).
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler) if in_main else None
         try:
             self._open_recorder()
             self._event("ready", "waiting for a trigger" if not self.auto_start else "starting (dry run)")
@@ -488,6 +490,8 @@ class FlyRunner:
             finally:
                 if old_term is not None:
                     signal.signal(signal.SIGTERM, old_term)
+                if old_int is not None:
+                    signal.signal(signal.SIGINT, old_int)
         if error is not None:
             raise error
         return self.summary()
