@@ -44,3 +44,16 @@ def real_model(K_nav, K_ins, G_T_N) -> KinematicModel:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers_as_found():
+    """Every test leaves SIGINT and SIGTERM as it found them (a handler left behind would change how later tests,
+    and the subprocesses they start, react to Ctrl-C)."""
+    import signal
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in before.items():
+        if signal.getsignal(s) is not h and h is not None:
+            signal.signal(s, h)
