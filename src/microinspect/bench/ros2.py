@@ -58,22 +58,6 @@ class Ros2BenchResult:
                     ("driver_publish", self.publish_ms))}}
 
 
-def _frames(n: int, seed: int):
-    from microinspect.sim.env import SimConfig, SimEnv
-
-    env = SimEnv(SimConfig(scene="tree", gps_noise_m=0.5, seed=seed, nav_rate_hz=15.0))
-    try:
-        obs = env.reset(seed=seed)
-        frames = [obs.nav]
-        while len(frames) < n:
-            obs = env.step()
-            if obs.nav is not None:
-                frames.append(obs.nav)
-        return frames, env.true_model(), env.scene
-    finally:
-        env.close()
-
-
 def _executor(model, scene):
     from microinspect.gimbal.links import FakeGimbal
     from microinspect.pipeline import registry
@@ -154,6 +138,8 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
     from microinspect.ros2.source import RosFrameSource
 
     cv2.setNumThreads(1)
+    from microinspect.bench.pipeline import _frames  # the same tree frames as the in-process bench
+
     frames, model, scene = _frames(n_frames, seed)
     step = _executor(model, scene)
     inproc = []
