@@ -148,6 +148,20 @@ def _second_peak(score: np.ndarray, best_xy: tuple[int, int]) -> float:
     return float(score[peaks].max()) if peaks.any() else -1.0
 
 
+
+def _neighbourhood(corners_N, margin: float, shape) -> tuple[int, int, int, int] | None:
+    """The footprint's bounding box (corners (4, 2) in N) grown by ``margin`` footprint sizes and clipped to an
+    image of ``shape``: (x0, y0, x1, y1), or None when less than 8 px of it is left on either axis."""
+    lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
+    size = hi - lo
+    x0, y0 = np.floor(lo - margin * size).astype(int)
+    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
+    x0, y0 = max(int(x0), 0), max(int(y0), 0)
+    x1, y1 = min(int(x1), shape[1]), min(int(y1), shape[0])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    return x0, y0, x1, y1
+
 def _no(reason: str, center, quality=np.nan, texture=np.nan, distinctness=np.nan, footprint=None) -> Registration:
     nan2 = np.full(2, np.nan)
     return Registration(False, f"no measurement: {reason}", np.asarray(center, float), nan2, nan2.copy(),
@@ -286,12 +300,10 @@ def _measure_straight_border(on_plane: np.ndarray, mask_I: np.ndarray, model: Ki
     corners_N = cv2.perspectiveTransform(np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float), H)[0]
     lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
     size = hi - lo
-    x0, y0 = np.floor(lo - margin * size).astype(int)
-    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, on_plane.shape[1]), min(y1, on_plane.shape[0])
-    if x1 - x0 < 8 or y1 - y0 < 8:
+    box = _neighbourhood(corners_N, margin, on_plane.shape)
+    if box is None:
         return _no("the predicted footprint lies outside the navigation image", center, footprint=corners_N)
+    x0, y0, x1, y1 = box
     nav_s = on_plane[y0:y1, x0:x1].astype(np.float32)
     pw, ph = x1 - x0, y1 - y0
     J = _jacobian(H, np.array([(w - 1) / 2, (h - 1) / 2]))
@@ -361,14 +373,10 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
     corners_N = cv2.perspectiveTransform(corners_I[None], H)[0]
 
     # The neighbourhood: the footprint's bounding box grown by `margin` footprint sizes, clipped to the image.
-    lo, hi = corners_N.min(axis=0), corners_N.max(axis=0)
-    size = hi - lo
-    x0, y0 = np.floor(lo - margin * size).astype(int)
-    x1, y1 = np.ceil(hi + margin * size).astype(int) + 1
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, nav.shape[1]), min(y1, nav.shape[0])
-    if x1 - x0 < 8 or y1 - y0 < 8:
+    box = _neighbourhood(corners_N, margin, nav.shape)
+    if box is None:
         return _no("the predicted footprint lies outside the navigation image", center, footprint=corners_N)
+    x0, y0, x1, y1 = box
     patch_N = nav[y0:y1, x0:x1]
     pw, ph = x1 - x0, y1 - y0
 
