@@ -88,7 +88,7 @@ def test_pymavlink_loses_valid_frames_after_a_partial_frame_and_the_reader_does_
             break
         if m.get_type() == "ATTITUDE":
             seen += 1
-    assert seen < 20  # the behaviour the reader exists for (pymavlink 2.4: 12 of 20 here)
+    assert seen < 20  # the behaviour the reader exists for (seen here: 0 of 20, the loop stops at the first None)
     reader = MavlinkReader(pair.conn)
     reader.read()  # whatever is left
     pair.send(partial_frame(), *frames)
