@@ -119,3 +119,22 @@ def test_the_run_record_writes_the_folder_as_it_goes(ideal_model, tmp_path):
     assert [e["kind"] for e in events] == [e.kind for e in ex.events]
     for name in ("overview.png", "calibration.yaml", "measurements.jsonl", "angular_errors.csv"):
         assert (tmp_path / name).is_file(), name
+
+
+def test_a_gap_in_the_navigation_frames_is_reported_once_and_a_slow_steady_stream_is_not(ideal_model):
+    from microinspect.interfaces import NavFrame
+
+    frames = list(_frames(40))
+    ex = _executor(ideal_model)
+    for f in frames[:3]:
+        ex.step(f)
+    late = [NavFrame(f.rgb, f.depth_m, f.stamp_s + 2.5, f.seq) for f in frames[3:]]  # a 2.5 s stall, then 15 Hz
+    for f in late:
+        ex.step(f)
+    assert ex.done  # the sweep went on after the gap
+    gaps = [e for e in ex.events if e.kind == "nav_gap"]
+    assert len(gaps) == 1 and "2.57 s" in gaps[0].message and gaps[0].stamp_s == late[0].stamp_s
+    slow = _executor(ideal_model)  # a 1 Hz navigation camera: every interval is the typical one after the first
+    for f in _frames(6, dt=1.0):
+        slow.step(f)
+    assert not [e for e in slow.events if e.kind == "nav_gap"]

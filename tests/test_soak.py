@@ -6,19 +6,21 @@ import json
 from microinspect.evaluation.soak import check_run_folder, judge_flat, run_soak, summarise_jsonl
 
 
-def test_a_tiny_soak_injects_both_faults_sees_them_and_checks_every_folder(tmp_path):
+def test_a_tiny_soak_injects_every_fault_sees_them_and_checks_every_folder(tmp_path):
     lines = []
-    f = run_soak(tmp_path, sim_hours=8.0 / 3600, max_time_s=8.0, link_drop_every_s=3.0, stall_every_s=3.0,
-                 scenes=("car",), warmup=0, keep=True, echo=lines.append)
+    f = run_soak(tmp_path, sim_hours=16.0 / 3600, max_time_s=16.0, link_drop_every_s=8.0, stall_every_s=3.0,
+                 nav_stall_every_s=6.0, scenes=("car",), warmup=0, keep=True, echo=lines.append)
     rows = [json.loads(x) for x in (tmp_path / "soak.jsonl").read_text().splitlines()]
     assert f["inspections"] == len(rows) == len(lines) == 1
     row = rows[0]
-    assert row["sim_s"] >= 7.9 and row["rss_kb"] > 0 and row["fds"] > 0 and row["threads"] >= 1
+    assert row["sim_s"] >= 15.9 and row["rss_kb"] > 0 and row["fds"] > 0 and row["threads"] >= 1
     assert 0 < row["rss_live_kb"] <= row["rss_kb"] and f["trimmed"]  # freed memory handed back, then sampled
-    # Each fault kind was injected and the run's own events show it: the link lost, frames refused.
-    assert f["faults_injected"]["link_drop"] >= 1 and f["faults_injected"]["camera_stall"] >= 1
-    assert f["faults_observed"]["link_drop"] >= 1 and f["faults_observed"]["camera_stall"] >= 1
-    assert row["events"]["paused"] >= 1 and row["events"]["no_inspection_frame"] >= 1
+    # Each fault kind was injected and the run's own events show it: the link lost, frames refused, a gap in the
+    # navigation frames.
+    for kind in ("link_drop", "camera_stall", "nav_stall"):
+        assert f["faults_injected"][kind] >= 1 and f["faults_observed"][kind] >= 1, kind
+    assert f["faults_never_observed"] == []
+    assert row["events"]["paused"] >= 1 and row["events"]["no_inspection_frame"] >= 1 and row["events"]["nav_gap"] >= 1
     assert f["stalled_frames_refused"] >= row["events"]["no_inspection_frame"]
     assert f["spurious_link_losses"] == 0 and f["failed_runs"] == []
     assert row["folder_complete"] and f["incomplete_folders"] == []

@@ -10,12 +10,15 @@ one process, cycling the scenes (tree, car, trap) and the seeds, until the inspe
   silent both ways for 2-4 s (``SimMavlinkEndpoint.pause``);
 * camera stalls: every ``--stall-every`` simulated seconds, the inspection camera delivers no frame for 2-4 s
   from the next time the executor asks for one (its capture function returns None, as a camera that stopped
-  answering does).
+  answering does);
+* navigation-camera stalls: every ``--nav-stall-every`` simulated seconds, the navigation camera delivers no frame
+  for 2-4 s while the simulation goes on (``SimFrameSource.stall_nav``).
 
 Faults are due on the soak's clock (the summed simulated time) and fire at the first navigation frame of a
 running sweep at or after their time, never during another fault, so each one meets an inspection in progress.
 Each run's own events prove that it happened: a link drop is *observed* when the executor reports the link lost
-(``paused``) after it, a stall when the executor reports ``no_inspection_frame`` during it. A fault that was
+(``paused``) after it, an inspection-camera stall when the executor reports ``no_inspection_frame`` during it, a
+navigation-camera stall when the executor reports the gap in its frames (``nav_gap``) when they come back. A fault that was
 injected but never observed is counted as such (``unobserved``); a kind that was never observed at all fails the
 soak.
 
@@ -33,13 +36,10 @@ failed or a fault kind never fired.
 
 from __future__ import annotations
 
-import gc
 import json
 import math
-import os
 import shutil
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,58 +48,14 @@ import click
 import numpy as np
 
 from microinspect.errors import InputError
+from microinspect.io.process import release_freed_memory, sample_process
 
 SCENES = ("tree", "car", "trap")
-FAULT_KINDS = ("link_drop", "camera_stall")
+FAULT_KINDS = ("link_drop", "camera_stall", "nav_stall")
+#: The run events the soak counts per inspection (what shows a fault's effect).
+EVENT_KINDS = ("paused", "resumed", "no_inspection_frame", "nav_gap")
 
 
-# --- process figures ------------------------------------------------------------------------------------------
-
-def _status_fields() -> dict:
-    out = {}
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key in ("VmRSS", "VmHWM", "Threads"):
-                    out[key] = int(value.split()[0])
-    except OSError:
-        pass
-    return out
-
-
-def release_freed_memory() -> bool:
-    """Hand the heap's freed pages back to the system (glibc ``malloc_trim(0)``); False where there is no glibc.
-
-    Without it a long-lived process's RSS climbs to the allocator's high-water mark: an inspection frees its
-    images, renders and arrays, but glibc keeps the freed pages mapped (a soak without it went 451 -> 599 MiB in
-    six inspections while the memory in use after a trim stayed at 275-282 MiB). A loop that runs inspection after
-    inspection calls this between them."""
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name or "libc.so.6")
-        trim = libc.malloc_trim
-    except (OSError, AttributeError):
-        return False
-    trim.argtypes = [ctypes.c_size_t]
-    trim(0)
-    return True
-
-
-def sample_process() -> dict:
-    """Resident memory (kB, ``VmRSS`` and its peak ``VmHWM``), open file descriptors and threads (Python's and the
-    kernel's count) of this process now, after a garbage collection."""
-    gc.collect()
-    st = _status_fields()
-    try:
-        fds = len(os.listdir("/proc/self/fd"))
-    except OSError:
-        fds = None
-    return {"rss_kb": st.get("VmRSS"), "hwm_kb": st.get("VmHWM"), "fds": fds,
-            "threads": threading.active_count(), "os_threads": st.get("Threads")}
 
 
 # --- the run folder -------------------------------------------------------------------------------------------
@@ -178,19 +134,22 @@ class FaultInjector:
     clock and watches the run's events for their effect (see the module docstring).
 
     Args:
-        link_drop_every_s, stall_every_s: soak seconds between one fault of the kind and the next one's due time.
+        link_drop_every_s, stall_every_s, nav_stall_every_s: soak seconds between one fault of the kind and the
+            next one's due time (link drops, inspection-camera stalls, navigation-camera stalls).
         rng: draws each fault's duration (2-4 s).
     """
 
     link_drop_every_s: float
     stall_every_s: float
     rng: np.random.Generator
+    nav_stall_every_s: float = 210.0
     faults: list[Fault] = field(default_factory=list)
     spurious_link_losses: int = 0
     refused_frames: int = 0
 
     def __post_init__(self):
-        self.next_due = {"link_drop": self.link_drop_every_s / 3.0, "camera_stall": 2.0 * self.stall_every_s / 3.0}
+        self.next_due = {"link_drop": self.link_drop_every_s / 3.0, "camera_stall": 2.0 * self.stall_every_s / 3.0,
+                         "nav_stall": self.nav_stall_every_s / 2.0}
         self.soak_t0 = 0.0
         self.run = -1
 
@@ -201,7 +160,8 @@ class FaultInjector:
         if ctx.endpoint is None:
             raise InputError("the soak injects link drops through the simulator's MAVLink endpoint: run with "
                              "gimbal='mavlink'")
-        self.ex, self.endpoint = ctx.executor, ctx.endpoint
+        self.ex, self.endpoint, self.source = ctx.executor, ctx.endpoint, ctx.source
+        self._nav_stall: Fault | None = None
         self._busy_until = -math.inf  # run time until which a fault is under way (plus a second)
         self._stall_until = -math.inf
         self._stall: Fault | None = None
@@ -240,6 +200,8 @@ class FaultInjector:
                 self._drop.resumed = True
             elif e.kind == "no_inspection_frame" and self._stall is not None and t <= self._stall_until + 0.5:
                 self._stall.observed = True
+            elif e.kind == "nav_gap" and self._nav_stall is not None and not self._nav_stall.observed:
+                self._nav_stall.observed = True
         self._seen = len(self.ex.events)
         if self.ex.partitions == 0 or self.ex.done or t < self._busy_until or self._armed:
             return
@@ -251,11 +213,17 @@ class FaultInjector:
                 self._armed = True  # fired (and recorded) by the capture function: see bind
                 break
             duration = float(self.rng.uniform(2.0, 4.0))
-            self._drop = Fault(kind, round(soak_t, 3), self.run, round(t, 3), round(duration, 3))
-            self.faults.append(self._drop)
-            self.endpoint.pause(duration)
+            fault = Fault(kind, round(soak_t, 3), self.run, round(t, 3), round(duration, 3))
+            self.faults.append(fault)
+            if kind == "nav_stall":
+                self._nav_stall = fault
+                self.source.stall_nav(duration)
+                self.next_due[kind] = soak_t + self.nav_stall_every_s
+            else:
+                self._drop = fault
+                self.endpoint.pause(duration)
+                self.next_due[kind] = soak_t + self.link_drop_every_s
             self._busy_until = t + duration + 1.0
-            self.next_due[kind] = soak_t + self.link_drop_every_s
             break  # one fault at a time
 
 
@@ -318,14 +286,14 @@ def _spec(i: int, rng: np.random.Generator, max_time_s: float, nav_rate_hz: floa
 
 
 def check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup, scenes, nav_rate_hz=15.0,
-                  seed=0) -> tuple[str, ...]:
+                  seed=0, nav_stall_every_s=210.0) -> tuple[str, ...]:
     """The soak's options, checked (one line naming the option on a bad one); the scenes as a tuple."""
     if not (math.isfinite(nav_rate_hz) and 0 < nav_rate_hz <= 120):
         raise InputError(f"--nav-rate: expected a frame rate of more than 0 and at most 120 Hz, got {nav_rate_hz}")
     if seed < 0:
         raise InputError(f"--seed: expected a seed >= 0, got {seed}")
     for name, v in (("--sim-hours", sim_hours), ("--max-time", max_time_s), ("--link-drop-every", link_drop_every_s),
-                    ("--stall-every", stall_every_s)):
+                    ("--stall-every", stall_every_s), ("--nav-stall-every", nav_stall_every_s)):
         if not (math.isfinite(v) and v > 0):
             raise InputError(f"{name}: expected a positive number, got {v}")
     scenes = tuple(scenes)
@@ -337,7 +305,8 @@ def check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmu
 
 
 def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_rate_hz: float = 15.0,
-             link_drop_every_s: float = 90.0, stall_every_s: float = 150.0, warmup: int = 3, keep: bool = False,
+             link_drop_every_s: float = 90.0, stall_every_s: float = 150.0, nav_stall_every_s: float = 210.0,
+             warmup: int = 3, keep: bool = False,
              seed: int = 0, scenes=SCENES, trim: bool = True, stop=None, echo=None) -> dict:
     """Run the soak into ``out_dir`` (an empty folder) and return its figures (see the module docstring).
 
@@ -349,12 +318,13 @@ def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_
     """
     from microinspect.sim.session import run_inspection
 
-    scenes = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup, scenes, nav_rate_hz, seed)
+    scenes = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup, scenes, nav_rate_hz, seed,
+                           nav_stall_every_s)
     out = Path(out_dir)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    faults = FaultInjector(link_drop_every_s, stall_every_s, np.random.default_rng(seed + 1))
+    faults = FaultInjector(link_drop_every_s, stall_every_s, np.random.default_rng(seed + 1), nav_stall_every_s)
     budget_s = sim_hours * 3600.0
     rows: list[dict] = []
     if trim:
@@ -397,7 +367,7 @@ def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_
                 "observed": {k: sum(f.kind == k and f.observed for f in mine) for k in FAULT_KINDS},
                 "link_drops_resumed": sum(f.kind == "link_drop" and f.resumed for f in mine),
                 "spurious_link_losses": spurious, "stalled_frames_refused": refused,
-                "events": {k: int(events.get(k, 0)) for k in ("paused", "resumed", "no_inspection_frame")},
+                "events": {k: int(events.get(k, 0)) for k in EVENT_KINDS},
                 "folder_complete": not problems, "folder_problems": problems,
                 **sample_process(),
             }
@@ -424,15 +394,15 @@ def summarise(rows: list[dict], *, first: dict, wall_s: float, budget_s: float, 
               stopped: bool = False) -> dict:
     """The soak's figures and verdict from its rows (those of ``soak.jsonl``)."""
     judged = judge_flat(rows, warmup=warmup)
-    fired = {k: sum(r["faults"][k] for r in rows) for k in FAULT_KINDS}
-    observed = {k: sum(r["observed"][k] for r in rows) for k in FAULT_KINDS}
+    fired = {k: sum(r["faults"].get(k, 0) for r in rows) for k in FAULT_KINDS}
+    observed = {k: sum(r["observed"].get(k, 0) for r in rows) for k in FAULT_KINDS}
     incomplete = [r["inspection"] for r in rows if not r["folder_complete"]]
     failed = [r["inspection"] for r in rows if r["error"]]
     never = [k for k in FAULT_KINDS if observed[k] == 0]
     ref = rows[warmup - 1] if 0 < warmup <= len(rows) else (rows[0] if rows else {})
 
     def total(key):
-        return sum(r["events"][key] for r in rows)
+        return sum(r["events"].get(key, 0) for r in rows)
 
     sim_s = sum(r["sim_s"] for r in rows)
     trimmed = bool(rows) and all(r.get("rss_live_kb") is not None for r in rows)
@@ -444,8 +414,7 @@ def summarise(rows: list[dict], *, first: dict, wall_s: float, budget_s: float, 
         "scenes": {sc: sum(r["scene"] == sc for r in rows) for sc in SCENES},
         "faults_injected": fired, "faults_observed": observed,
         **{key: _total(rows, key) for key in ("link_drops_resumed", "spurious_link_losses", "stalled_frames_refused")},
-        "events": {"paused": total("paused"), "resumed": total("resumed"),
-                   "no_inspection_frame": total("no_inspection_frame")},
+        "events": {k: total(k) for k in EVENT_KINDS},
         "captures": sum(r["captures"] or 0 for r in rows),
         "cut_at_max_time": sum(bool(r["cut_at_max_time"]) for r in rows),
         "collisions": sum(r["collisions"] or 0 for r in rows),
@@ -512,6 +481,8 @@ def format_table(f: dict) -> str:
                                           f"{f['faults_observed']['camera_stall']} "
                                           f"({_dash(f['stalled_frames_refused'])} "
                                           "frames refused)"),
+        ("navigation stalls injected / seen", f"{f['faults_injected']['nav_stall']} / "
+                                              f"{f['faults_observed']['nav_stall']}"),
         ("link losses not injected", _dash(f["spurious_link_losses"])),
         ("captures / cut at max-time / collisions", f"{f['captures']} / {f['cut_at_max_time']} / {f['collisions']}"),
         ("RSS first / after warm-up / last / max",
@@ -540,6 +511,8 @@ def format_table(f: dict) -> str:
               help="simulated seconds of the soak between MAVLink link drops (2-4 s each)")
 @click.option("--stall-every", "stall_every_s", type=float, default=150.0, show_default=True,
               help="simulated seconds of the soak between inspection-camera stalls (2-4 s each)")
+@click.option("--nav-stall-every", "nav_stall_every_s", type=float, default=210.0, show_default=True,
+              help="simulated seconds of the soak between navigation-camera stalls (2-4 s each)")
 @click.option("--scenes", default=",".join(SCENES), show_default=True, help="scenes to cycle, comma-separated")
 @click.option("--warmup", type=int, help="inspections before the memory reference [default: 3; with --from-jsonl, "
               "the soak's own]")
@@ -553,7 +526,7 @@ def format_table(f: dict) -> str:
 @click.option("--quiet", is_flag=True, help="no line per inspection")
 @click.option("--from-jsonl", "from_jsonl", type=click.Path(dir_okay=False),
               help="run nothing: the figures of a soak's soak.jsonl so far (one still running, or stopped)")
-def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, scenes, warmup, seed, out_dir, force,
+def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, nav_stall_every_s, scenes, warmup, seed, out_dir, force,
         keep, no_trim, quiet, from_jsonl):
     """Soak: inspections in one process under GPS noise, wind, link drops and camera stalls until --sim-hours of
     simulated time; memory, open files and threads must stay flat and every run folder complete.
@@ -574,12 +547,14 @@ def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, sc
     logging.getLogger("microinspect").setLevel(logging.ERROR)  # link losses are the point: no warning per loss
     warmup = 3 if warmup is None else warmup
     scene_list = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup,
-                               tuple(s.strip() for s in scenes.split(",") if s.strip()), nav_rate_hz, seed)
+                               tuple(s.strip() for s in scenes.split(",") if s.strip()), nav_rate_hz, seed,
+                               nav_stall_every_s)
     prepare_out_dir(out_dir, force=force)  # the options are good: empty the folder
     echo = None if quiet else (lambda line: click.echo(line, err=True))
     with GracefulStop() as stop:
         figures = run_soak(out_dir, sim_hours=sim_hours, max_time_s=max_time_s, nav_rate_hz=nav_rate_hz,
-                           link_drop_every_s=link_drop_every_s, stall_every_s=stall_every_s, warmup=warmup,
+                           link_drop_every_s=link_drop_every_s, stall_every_s=stall_every_s,
+                           nav_stall_every_s=nav_stall_every_s, warmup=warmup,
                            keep=keep, seed=seed, scenes=scene_list, trim=not no_trim, stop=stop, echo=echo)
     write_json_atomic(Path(out_dir) / "soak.json", figures, indent=1)
     click.echo(format_table(figures))

@@ -46,6 +46,7 @@ from microinspect.errors import LinkError
 from microinspect.fly.config import TRIGGER_COMMAND, FlyConfig
 from microinspect.gimbal.mavlink import MavlinkGimbalLink, mavlink
 from microinspect.interfaces import registry
+from microinspect.io.process import release_freed_memory
 from microinspect.pipeline.record import RunRecord, record_step
 from microinspect.pipeline.run import Ended, RunObserver, RunOutcome, run
 from microinspect.pipeline.sweep import Event, Phase, SweepExecutor, build_executor
@@ -371,6 +372,11 @@ class FlyRunner:
         self.inspections.append(doc)
         self._event("inspection_end", f"inspection {ins['index']} {status}: {summary.captures} captures, "
                                       f"{summary.windows_planned} windows, folder {folder.out}")
+        # The inspection's frames, images and arrays are garbage now: hand the freed heap back before the next one
+        # (a drone flies inspection after inspection in one process; glibc would keep the pages).
+        self._ins = {}
+        del ex, ins, folder
+        release_freed_memory()
 
     # --- the loop -----------------------------------------------------------------------------------------------
     def _poll_triggers(self) -> str | None:

@@ -102,6 +102,9 @@ LOS_RATE_SMOOTHING = 1.0
 #: With the feed-forward, the line of sight's rate counts as known only while its frame-to-frame change stays
 #: below this share of the settle rate tolerance.
 LOS_STEADY_FRACTION = 1.0
+#: A navigation frame that comes more than this long after the previous one (and more than four typical frame
+#: intervals) is reported as a gap in the navigation stream (``nav_gap``): a stalled camera or dropped frames.
+NAV_GAP_S = 0.5
 
 
 class Phase(StrEnum):
@@ -288,6 +291,7 @@ class SweepExecutor:
         self._task_start: float | None = None
         self._settled_since: float | None = None
         self._last_stamp: float | None = None
+        self._frame_dt = 0.0  # the typical interval between navigation frames (smoothed), for the gap report
         self._paused_reason: str | None = None
         # Partition-time reference: the surface mask and the tracked box, and the map of what captures covered,
         # all in the navigation pixels of the frame the current partition was made in.
@@ -366,6 +370,11 @@ class SweepExecutor:
         self._last_stamp = frame.stamp_s
         if self.phase is Phase.DONE:
             return out
+        if self._frame_dt > 0.0 and dt > max(NAV_GAP_S, 4.0 * self._frame_dt):
+            self._event(out, "nav_gap", f"no navigation frame for {dt:.2f} s (a stalled camera or dropped frames)",
+                        logging.WARNING)
+        elif dt > 0.0:  # the first interval sets the typical one
+            self._frame_dt = dt if self._frame_dt == 0.0 else 0.9 * self._frame_dt + 0.1 * dt
 
         reason = self.link.lost_reason
         if reason is not None:

@@ -136,7 +136,8 @@ class RecordContext:
     gimbal through ``link`` (``state_at(stamp_s)``, ``attitude_at(stamp_s)``, ``last_setpoint``): those are what
     the pipeline used at that frame. ``env`` is the simulator, for ground truth only (the pipeline never sees it).
     ``endpoint`` is the simulator's MAVLink endpoint with ``gimbal="mavlink"`` (None in-process), for fault
-    injection (``endpoint.pause(seconds)``: a link outage).
+    injection (``endpoint.pause(seconds)``: a link outage); ``source`` the run's frame source, for the same
+    (``source.stall_nav(seconds)``: a navigation camera that delivers nothing).
     """
 
     spec: RunSpec
@@ -145,6 +146,7 @@ class RecordContext:
     link: object
     model: KinematicModel
     endpoint: object = None
+    source: SimFrameSource | None = None
 
 
 def free_udp_port() -> int:
@@ -228,6 +230,8 @@ class SimFrameSource:
         self._pending = first_obs
         self.collided = False
         self._finished = False
+        self._stall_until_s = -math.inf
+        self.stalled_nav_frames = 0
 
     @property
     def finished(self) -> bool:
@@ -242,6 +246,11 @@ class SimFrameSource:
         phase ended on)."""
         self._pending = self.last_obs
         self._finished = self.collided
+
+    def stall_nav(self, duration_s: float) -> None:
+        """From now, for ``duration_s`` simulated seconds, deliver no navigation frame (the simulation goes on and
+        ``next_nav`` returns None where a frame was due, as a stalled camera driver does)."""
+        self._stall_until_s = self.env.t_s + float(duration_s)
 
     def next_nav(self) -> NavFrame | None:
         while True:
@@ -260,6 +269,9 @@ class SimFrameSource:
                 self._finished = True
                 return None
             if obs.nav is not None:
+                if self.env.t_s < self._stall_until_s:
+                    self.stalled_nav_frames += 1
+                    return None
                 return obs.nav
 
     def capture_inspection(self) -> InspectionFrame:
@@ -371,7 +383,8 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
                     raw_link = getattr(ex.link, "inner", ex.link)  # as the gimbal reported, before the correction
                     observers.append(_RecordHook(record, source, RecordContext(spec=spec, env=env, executor=ex,
                                                                                link=raw_link, model=model,
-                                                                               endpoint=link.endpoint)))
+                                                                               endpoint=link.endpoint,
+                                                                               source=source)))
                 observers.append(folder)
             until = None if phase.until is None else (lambda ex=ex, phase=phase: phase.until(ex))
             if not source.finished and not (stop is not None and stop()):
