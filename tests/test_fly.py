@@ -363,13 +363,18 @@ def test_an_exception_shuts_down_cleanly_and_is_raised(tmp_path, ideal_model):
     assert "error" in kinds
 
 
-def test_end_of_frames_ends_the_inspection_cleanly(tmp_path, ideal_model):
+def test_end_of_frames_ends_the_inspection_cleanly(tmp_path, ideal_model, monkeypatch):
+    import microinspect.fly.runner as fly_runner
+
+    handed_back = []  # the freed heap goes back to the system after every inspection (a long flight stays flat)
+    monkeypatch.setattr(fly_runner, "release_freed_memory", lambda: handed_back.append(runner.ex) or True)
     src = ScriptedSource(n_frames=10)
     runner, rig = _runner(tmp_path, ideal_model, src, auto_start=True)
     summary = runner.run()
     _assert_clean(rig, tmp_path / "session", "source ended")
     assert summary["inspections"][0]["frames"] == 10
     assert rig.link.commands == []  # no surface: nothing was pointed at
+    assert handed_back == [None]  # once, after the inspection's executor was let go
 
 
 # --- the real camera module, on image folders ---------------------------------------------------------------------
