@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test lint install bench soak clean
+.PHONY: demo test lint install install-train bench soak clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,15 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 install: $(STAMP)
+
+# The train extra (ultralytics, torch): ultralytics pulls opencv-python, which would shadow the contrib build
+# (cv2.legacy, cv2.aruco); put contrib back and check it.
+install-train: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[train]'
+	$(BIN)/python -m pip uninstall --quiet -y opencv-python opencv-python-headless 2>/dev/null || true
+	$(BIN)/python -m pip install --quiet --force-reinstall --no-deps \
+		"opencv-contrib-python-headless==$$($(BIN)/python -c 'import importlib.metadata as m; print(m.version("opencv-contrib-python-headless"))')"
+	$(BIN)/python -c "import cv2; cv2.legacy.TrackerMedianFlow_create(); cv2.aruco.getPredefinedDictionary(0); print('OpenCV', cv2.__version__, 'with contrib')"
 
 demo: $(STAMP)
 	$(BIN)/microinspect run --scene tree --out runs/demo --force
