@@ -68,6 +68,27 @@ def test_the_flatness_verdict_fails_on_growth_and_passes_a_flat_series():
     assert out["verdict"] == "flat" and "RSS grew" in out["notes"][0]
 
 
+def test_each_scene_is_judged_against_itself_after_two_cycles():
+    def cycle_rows(levels):  # levels: per cycle, the RSS in use after tree, car, trap (MiB)
+        rows = []
+        for cyc in levels:
+            for scene, live in zip(("tree", "car", "trap"), cyc):
+                rows.append({"scene": scene, "rss_kb": 500 * 1024, "rss_live_kb": int(live * 1024), "fds": 7,
+                             "threads": 1, "os_threads": 7})
+        return rows
+
+    # Steady levels that differ by scene (the tree's 12 % over the trap's) are flat; a single reference would not be.
+    steady = cycle_rows([(300, 297, 313), (337, 304, 319)] + [(348, 312, 325)] * 6)
+    out = judge_flat(steady)  # default warm-up: two cycles
+    assert out["verdict"] == "flat", out["reasons"]
+    assert out["per_scene"]["tree"]["reference_kb"] == 337 * 1024 and out["per_scene"]["trap"]["max_kb"] == 325 * 1024
+    assert judge_flat(steady, warmup=3)["verdict"] == "growing"  # the first cycle had not settled
+    # One scene growing cycle after cycle is caught, and named.
+    leak = cycle_rows([(300, 297, 313), (337, 304, 319)] + [(345, 304 + 8 * k, 320) for k in range(1, 7)])
+    out = judge_flat(leak)
+    assert out["verdict"] == "growing" and len(out["reasons"]) == 1 and "after car" in out["reasons"][0]
+
+
 def test_bad_soak_options_are_one_line_and_a_used_folder_is_refused(tmp_path, capsys):
     from microinspect.cli.main import main
 

@@ -28,9 +28,9 @@ After every inspection the process's resident memory (``VmRSS``), open file desc
 again (the memory in use, ``rss_live_kb``). The run folder is checked (:func:`check_run_folder`); one JSON row per
 inspection is appended to ``OUT/soak.jsonl`` as it goes (a partial soak keeps its figures). The folder is deleted
 after the check unless ``--keep``. At the end a table and one JSON line (also ``OUT/soak.json``) give the figures,
-and the verdict (:func:`judge_flat`): after a warm-up of the first ``--warmup`` inspections, the RSS in use (the
-RSS with ``--no-trim``) stays within 10 % of its value after the warm-up, and the descriptors and threads end
-no higher than after the warm-up. The exit status is 1 when the soak is not flat, a folder is incomplete, a run
+and the verdict (:func:`judge_flat`): after a warm-up of the first ``--warmup`` inspections (two cycles of the scenes),
+each scene's RSS in use (the RSS with ``--no-trim``) stays within 10 % of that scene's value at the end of the
+warm-up, and the descriptors and threads end no higher than after the warm-up. The exit status is 1 when the soak is not flat, a folder is incomplete, a run
 failed or a fault kind never fired.
 """
 
@@ -229,17 +229,23 @@ class FaultInjector:
 
 # --- the verdict ----------------------------------------------------------------------------------------------
 
-def judge_flat(rows: list[dict], *, warmup: int = 3, rss_tolerance: float = 0.10) -> dict:
+def judge_flat(rows: list[dict], *, warmup: int = 6, rss_tolerance: float = 0.10) -> dict:
     """Whether memory, descriptors and threads stayed flat over the inspections' samples.
 
-    After the first ``warmup`` inspections, the RSS after inspection ``warmup`` is the reference: every later
-    RSS must lie within ``rss_tolerance`` of it, and the last descriptor and thread counts must not exceed their
-    values there. Where the rows carry the RSS in use (``rss_live_kb``, sampled once the freed heap went back to the
-    system), that is the RSS judged, and the RSS before (``rss_kb``, which follows the largest recent inspection's
-    peak) is only noted. Fewer than ``warmup + 1`` samples cannot show a trend: the verdict is then "too short".
+    The RSS after an inspection depends on the inspection just run: the scenes differ in what their simulator,
+    renders and captures leave in the allocator's pages (an hour-long soak held tree / car / trap at about 345 /
+    310 / 325 MiB in use, each flat), so each scene is judged against itself. After the first ``warmup``
+    inspections (by default two cycles of the scenes: the first soak's RSS in use rose over two cycles, then held),
+    each scene's reference is its RSS at its last warm-up inspection (its first inspection after the warm-up where
+    the warm-up had none of it), and every later RSS of that scene must lie within ``rss_tolerance`` of it. Rows
+    without a scene are one group. Where the rows carry the RSS in use (``rss_live_kb``, sampled once the freed heap
+    went back to the system), that is the RSS judged, and the RSS before (``rss_kb``, which follows the largest
+    recent inspection's peak) is only noted. The last descriptor and thread counts must not exceed their values at
+    the end of the warm-up. Fewer than ``warmup + 1`` samples cannot show a trend: the verdict is then "too short".
 
     Returns:
-        ``{"verdict": "flat" | "growing" | "too short", "reasons": [...], "rss_warmup_kb", ...}``.
+        ``{"verdict": "flat" | "growing" | "too short", "reasons": [...], "notes": [...], "rss_warmup_kb",
+        "rss_max_after_warmup_kb", "per_scene": {scene: {"reference_kb", "max_kb", "last_kb", "key"}}}``.
     """
     samples = [r for r in rows if r.get("rss_kb") is not None]
     if len(samples) < warmup + 1:
@@ -247,28 +253,41 @@ def judge_flat(rows: list[dict], *, warmup: int = 3, rss_tolerance: float = 0.10
                                                     f"after a warm-up of {warmup}"]}
     ref = samples[warmup - 1] if warmup > 0 else samples[0]
     after = samples[warmup:]
-    rss_ref = ref["rss_kb"]
-    rss_max = max(r["rss_kb"] for r in after)
-    reasons, notes = [], []
-    live = ref.get("rss_live_kb") is not None and all(r.get("rss_live_kb") is not None for r in after)
+    live = all(r.get("rss_live_kb") is not None for r in samples)
+    reasons, notes, per_scene = [], [], {}
     for key, what in (("rss_kb", "RSS"), ("rss_live_kb", "RSS in use (after returning freed memory)")):
-        if ref.get(key) is None or any(r.get(key) is None for r in after):
+        if any(r.get(key) is None for r in samples):
             continue
         # With the RSS in use sampled, it is the one judged: the RSS before the freed pages go back follows the
         # largest recent inspection's peak (the allocator keeps its freed pages), which is no leak; it is noted.
-        out = notes if key == "rss_kb" and live else reasons
-        top, low = max(r[key] for r in after), min(r[key] for r in after)
-        if top > ref[key] * (1 + rss_tolerance):
-            out.append(f"{what} grew to {top / 1024:.1f} MiB, {100 * (top / ref[key] - 1):.1f} % over its "
-                       f"{ref[key] / 1024:.1f} MiB after the warm-up (tolerance {100 * rss_tolerance:g} %)")
-        if low < ref[key] * (1 - rss_tolerance):
-            out.append(f"{what} fell to {low / 1024:.1f} MiB, more than {100 * rss_tolerance:g} % under its "
-                       f"{ref[key] / 1024:.1f} MiB after the warm-up (the warm-up did not settle)")
+        noted = key == "rss_kb" and live
+        out = notes if noted else reasons
+        groups = [None] if noted else list(dict.fromkeys(r.get("scene") for r in samples))
+        for scene in groups:  # the noted RSS as one series; the judged one per scene
+            before = [r for r in samples[:warmup] if noted or r.get("scene") == scene]
+            later = [r for r in after if noted or r.get("scene") == scene]
+            if not before:
+                before, later = later[:1], later[1:]
+            if not later:
+                continue
+            base = before[-1][key]
+            top, low = max(r[key] for r in later), min(r[key] for r in later)
+            label = f"{what}{'' if scene is None else ' after ' + scene}"
+            if key == ("rss_live_kb" if live else "rss_kb"):
+                per_scene[scene or "all"] = {"key": key, "reference_kb": base, "max_kb": top,
+                                             "last_kb": later[-1][key]}
+            if top > base * (1 + rss_tolerance):
+                out.append(f"{label} grew to {top / 1024:.1f} MiB, {100 * (top / base - 1):.1f} % over its "
+                           f"{base / 1024:.1f} MiB after the warm-up (tolerance {100 * rss_tolerance:g} %)")
+            if low < base * (1 - rss_tolerance):
+                out.append(f"{label} fell to {low / 1024:.1f} MiB, more than {100 * rss_tolerance:g} % under its "
+                           f"{base / 1024:.1f} MiB after the warm-up (the warm-up did not settle)")
     for key, what in (("fds", "open file descriptors"), ("threads", "threads"), ("os_threads", "OS threads")):
         if ref.get(key) is not None and after[-1].get(key) is not None and after[-1][key] > ref[key]:
             reasons.append(f"{what} grew from {ref[key]} after the warm-up to {after[-1][key]}")
     return {"verdict": "growing" if reasons else "flat", "reasons": reasons, "notes": notes,
-            "rss_warmup_kb": rss_ref, "rss_max_after_warmup_kb": rss_max}
+            "rss_warmup_kb": ref["rss_kb"], "rss_max_after_warmup_kb": max(r["rss_kb"] for r in after),
+            "per_scene": per_scene}
 
 
 # --- the soak -------------------------------------------------------------------------------------------------
@@ -299,14 +318,14 @@ def check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmu
     scenes = tuple(scenes)
     if not scenes or any(sc not in SCENES for sc in scenes):
         raise InputError(f"--scenes: expected a comma-separated list of {', '.join(SCENES)}, got {','.join(scenes)!r}")
-    if warmup < 0:
+    if warmup is not None and warmup < 0:
         raise InputError(f"--warmup: expected a number of inspections >= 0, got {warmup}")
     return scenes
 
 
 def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_rate_hz: float = 15.0,
              link_drop_every_s: float = 90.0, stall_every_s: float = 150.0, nav_stall_every_s: float = 210.0,
-             warmup: int = 3, keep: bool = False,
+             warmup: int | None = None, keep: bool = False,
              seed: int = 0, scenes=SCENES, trim: bool = True, stop=None, echo=None) -> dict:
     """Run the soak into ``out_dir`` (an empty folder) and return its figures (see the module docstring).
 
@@ -318,6 +337,7 @@ def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_
     """
     from microinspect.sim.session import run_inspection
 
+    warmup = 2 * len(tuple(scenes)) if warmup is None else warmup
     scenes = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup, scenes, nav_rate_hz, seed,
                            nav_stall_every_s)
     out = Path(out_dir)
@@ -432,6 +452,9 @@ def summarise(rows: list[dict], *, first: dict, wall_s: float, budget_s: float, 
         "os_threads": {"first": first.get("os_threads"), "after_warmup": ref.get("os_threads"),
                        "last": rows[-1]["os_threads"] if rows else None},
         "incomplete_folders": incomplete, "failed_runs": failed, "faults_never_observed": never,
+        "per_scene_rss_mib": {sc: {"after_warmup": _mib(v["reference_kb"]), "max": _mib(v["max_kb"]),
+                                   "last": _mib(v["last_kb"]), "judged": v["key"]}
+                              for sc, v in judged.get("per_scene", {}).items()},
         "warmup": warmup, "verdict": verdict, "reasons": judged["reasons"], "notes": judged.get("notes", []),
         "ok": ok,
     }
@@ -455,7 +478,7 @@ def summarise_jsonl(path, *, warmup: int | None = None) -> dict:
         start = json.loads((path.parent / "soak_start.json").read_text())
     except (OSError, ValueError):
         start = {}
-    w = start.get("warmup", 3) if warmup is None else warmup
+    w = start.get("warmup", 6) if warmup is None else warmup
     return summarise(rows, first=start.get("first", {}), wall_s=sum(r["wall_s"] for r in rows),
                      budget_s=start.get("sim_budget_s", 3600.0), warmup=w)
 
@@ -489,6 +512,9 @@ def format_table(f: dict) -> str:
          " / ".join("-" if v is None else f"{v:.1f}" for v in f["rss_mib"].values()) + " MiB"),
         ("RSS in use (freed memory returned)",
          " / ".join("-" if v is None else f"{v:.1f}" for v in f["rss_live_mib"].values()) + " MiB"),
+        ("per scene: after warm-up / max / last",
+         "; ".join(f"{sc} {v['after_warmup']:.1f} / {v['max']:.1f} / {v['last']:.1f}"
+                   for sc, v in f.get("per_scene_rss_mib", {}).items()) + " MiB" if f.get("per_scene_rss_mib") else "-"),
         ("fds first / after warm-up / last", " / ".join(_dash(v) for v in f["fds"].values())),
         ("threads first / after warm-up / last", " / ".join(_dash(v) for v in f["threads"].values())
          + f" (OS: {' / '.join(_dash(v) for v in f['os_threads'].values())})"),
@@ -514,8 +540,8 @@ def format_table(f: dict) -> str:
 @click.option("--nav-stall-every", "nav_stall_every_s", type=float, default=210.0, show_default=True,
               help="simulated seconds of the soak between navigation-camera stalls (2-4 s each)")
 @click.option("--scenes", default=",".join(SCENES), show_default=True, help="scenes to cycle, comma-separated")
-@click.option("--warmup", type=int, help="inspections before the memory reference [default: 3; with --from-jsonl, "
-              "the soak's own]")
+@click.option("--warmup", type=int, help="inspections before the memory references [default: two cycles of the "
+              "scenes; with --from-jsonl, the soak's own]")
 @click.option("--seed", type=int, default=0, show_default=True, help="seed of the faults, noise and wind draws")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/soak", show_default=True)
 @click.option("--force", is_flag=True, help="empty --out first when it already holds files")
@@ -545,7 +571,6 @@ def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, na
         click.echo(json.dumps(figures))
         return
     logging.getLogger("microinspect").setLevel(logging.ERROR)  # link losses are the point: no warning per loss
-    warmup = 3 if warmup is None else warmup
     scene_list = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup,
                                tuple(s.strip() for s in scenes.split(",") if s.strip()), nav_rate_hz, seed,
                                nav_stall_every_s)
