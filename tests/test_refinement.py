@@ -432,3 +432,45 @@ def test_a_horizontal_border_updates_tilt_only(real_model, rng):
         assert u.accepted
     assert est.offset.pan_deg == 0.0 and est.sigma_deg[0] == pytest.approx(2.0, abs=0.01)
     assert abs(est.offset.tilt_deg - truth.tilt_deg) < 0.1
+
+
+def test_a_quantised_border_is_an_interval_not_an_offset(real_model, rng):
+    """A border measured on silhouettes is known only to +-0.5 nav px, and every capture of the same edge shares
+    the error (a trap's bottom edge read 0.30 px low on all of them): inside that tolerance it moves nothing, in
+    the EKF or the batch fit; taken as plain measurements the same centres become a 0.09 deg tilt offset."""
+    truth = ZeroOffset()
+    ms = synth(real_model, rng, 6, offset=truth, noise_px=1e-6, pan_deg=(-15.0, 15.0), tilt_deg=(-5.0, 5.0),
+               depth_m=(1.3, 1.4))
+    edge = [BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, m.measured_center_uv + (0.0, 0.3), 0.3,
+                            m.quality, m.task, direction_uv=(0.0, 1.0), tolerance_px=0.5) for m in ms]
+    est = BiasEstimator(real_model)
+    for m in edge:
+        u = est.update(m)
+        assert not u.accepted and "quantisation" in u.reason
+    assert est.offset.pan_deg == 0.0 and est.offset.tilt_deg == 0.0
+    plain = BiasEstimator(real_model)
+    for m in edge:
+        plain.update(BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, m.measured_center_uv, 0.3,
+                                     m.quality, m.task, direction_uv=(0.0, 1.0)))
+    assert abs(plain.offset.tilt_deg) > 0.05
+    # Beyond the tolerance only the excess counts: a 1 deg tilt seen 0.3 px low ends within the interval.
+    truth = ZeroOffset.from_deg(0.0, -1.0)
+    ms = synth(real_model, rng, 6, offset=truth, noise_px=1e-6, pan_deg=(-15.0, 15.0), tilt_deg=(-5.0, 5.0),
+               depth_m=(1.3, 1.4))
+    edge = [BiasMeasurement(m.stamp_s, m.G_R_Gt_reported, m.depth_I_m, m.measured_center_uv + (0.0, 0.3), 0.3,
+                            m.quality, m.task, direction_uv=(0.0, 1.0), tolerance_px=0.5) for m in ms]
+    est = BiasEstimator(real_model)
+    assert est.update(edge[0]).accepted
+    for m in edge[1:]:
+        est.update(m)
+    for m in edge:
+        r = m.measured_center_uv - est.predict_center_uv(m)
+        assert abs(r[1]) <= 0.5 + 0.1
+    assert abs(est.offset.tilt_deg - truth.tilt_deg) < 0.2
+    fit = fit_offsets(real_model, edge, initial=ZeroOffset())
+    assert abs(fit.offset.tilt_deg - truth.tilt_deg) < 0.2
+    rec = measurement_record(task=0, stamp_s=0.0, reported_G_R_Gt=np.eye(3), depth_I_m=2.0, sigma_px=0.3, ok=True,
+                             measured_center_uv=(1.0, 2.0), quality=0.9, direction_uv=(0.0, 1.0), tolerance_px=0.5)
+    assert rec["tolerance_px"] == 0.5
+    with pytest.raises(InputError, match="tolerance_px"):
+        BiasMeasurement(0.0, np.eye(3), 2.0, (1.0, 2.0), 0.3, tolerance_px=-1.0)

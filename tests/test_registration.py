@@ -346,3 +346,4 @@ def test_a_straight_trap_border_measures_across_it_only(real_model, rng):
     assert n is not None and abs(abs(n[1]) - 1.0) < 0.02  # across a horizontal edge
     assert abs((reg.measured_center_uv - true_c) @ n) < 0.3
     assert abs(reg.residual_px @ np.array([-n[1], n[0]])) < 1e-9  # nothing claimed along the border
+    assert reg.tolerance_px == 0.5  # its silhouette in the navigation depth is one bit per pixel

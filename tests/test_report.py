@@ -158,3 +158,25 @@ def test_a_writer_never_fails_for_its_report(tmp_path, caplog):
     (tmp_path / "run").mkdir()
     assert attach_report(tmp_path / "run") is None  # no calibration.yaml: logged, not raised
     assert "report.html not written" in caplog.text and "calibration.yaml" in caplog.text
+
+
+def test_a_quantised_border_places_a_capture_within_its_tolerance_only(tmp_path):
+    """Every capture registered on a straight border 0.3 nav px off across it, within the border's 0.5 px
+    quantisation: the placement keeps the prediction (the measurement cannot tell them apart); 0.7 px off, the
+    capture moves by the 0.2 px beyond the tolerance."""
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=3, refused=())
+    paths = sorted((run.path / "captures").glob("*.json"))
+
+    def offset_all(dv: float, tolerance) -> np.ndarray:
+        for p in paths:
+            doc = json.loads(p.read_text())
+            reg = doc["registration"]
+            reg["measured_center_uv"] = (np.array(reg["predicted_center_uv"]) + [0.0, dv]).tolist()
+            reg.update(residual_px=[0.0, dv], mode="border", direction_uv=[0.0, 1.0], tolerance_px=tolerance)
+            p.write_text(json.dumps(doc))
+        layout = layout_mosaic(load_run_folder(run.path), refine=False)
+        return layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv
+
+    assert np.abs(offset_all(0.3, 0.5)).max() < 0.01
+    assert np.allclose(offset_all(0.3, None)[:, 1], 0.3, atol=0.01)  # a plain measurement is taken as it is
+    assert np.allclose(offset_all(0.7, 0.5)[:, 1], 0.2, atol=0.01)

@@ -30,3 +30,20 @@ def angular_error_rad(uv_observed, uv_reference, K_nav: Intrinsics) -> np.ndarra
     0.0
     """
     return angle_between(K_nav.rays(uv_observed), K_nav.rays(uv_reference))
+
+
+def residual_beyond_tolerance(residual_px, direction_uv=None, tolerance_px: float = 0.0) -> np.ndarray:
+    """The part (2,) of a registration's residual (measured minus predicted centre, navigation pixels) that lies
+    beyond its quantisation: zero when the prediction is within ``tolerance_px`` of the measurement (along
+    ``direction_uv`` when given, else on each axis), else the residual shortened by the tolerance. With no
+    tolerance, the residual itself."""
+    r = np.asarray(residual_px, dtype=float).reshape(2)
+    tol = float(tolerance_px or 0.0)
+    if not tol > 0:
+        return r.copy()
+    if direction_uv is None:
+        return r - np.clip(r, -tol, tol)
+    n = np.asarray(direction_uv, dtype=float).reshape(2)
+    n = n / np.linalg.norm(n)
+    rn = float(r @ n)
+    return n * (rn - float(np.clip(rn, -tol, tol)))

@@ -63,6 +63,12 @@ class Registration:
             background blacked out; see ``ins_mask`` of :func:`register_capture`).
         direction_uv: (2,) unit vector, navigation pixels, when only the residual's component along it was
             measured (a straight border: across it, not along it); the residual is then along it. None: both.
+        tolerance_px: half-width, navigation pixels, of the interval the measurement cannot resolve (along
+            ``direction_uv``, else on each axis); 0 for a texture match. A border measured on silhouettes alone
+            is quantised: the navigation silhouette is the window plane's pixels in the depth, one bit per pixel,
+            so its edge is known only to +-0.5 px, and every capture of the same edge from the same pose shares
+            that error (it does not average out). Consumers take the measurement as an interval
+            (:func:`~microinspect.geometry.metrics.residual_beyond_tolerance`).
     """
 
     ok: bool
@@ -76,6 +82,11 @@ class Registration:
     footprint_uv: np.ndarray | None = None
     mode: str = "texture"
     direction_uv: np.ndarray | None = None
+    tolerance_px: float = 0.0
+
+
+#: The quantisation of a border measured on silhouettes alone (see ``Registration.tolerance_px``), nav pixels.
+SILHOUETTE_TOLERANCE_PX = 0.5
 
 
 def predicted_homography(model: KinematicModel, G_R_Gt, depth_I_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -273,7 +284,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
     # A corner on a gridded board: the silhouettes alone (no grid to be ambiguous about) fix both axes.
     corner = _measure(on_plane.astype(np.float32), mask_I.astype(np.float32), model, R, depth, None, **kw)
     if corner.ok:
-        return replace(corner, mode="border")
+        return replace(corner, mode="border", tolerance_px=SILHOUETTE_TOLERANCE_PX)
     edge = _measure_straight_border(on_plane, mask_I, model, R, depth, margin=margin, min_ncc=min_ncc)
     if edge.ok:
         return edge
@@ -358,7 +369,7 @@ def _measure_straight_border(on_plane: np.ndarray, mask_I: np.ndarray, model: Ki
                    footprint=corners_N)
     shift = best_t * n
     return Registration(True, None, np.asarray(center, float), center + shift, shift, float(best), float("nan"),
-                        float("nan"), corners_N, mode="border", direction_uv=n)
+                        float("nan"), corners_N, mode="border", direction_uv=n, tolerance_px=SILHOUETTE_TOLERANCE_PX)
 
 
 def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, method, margin, min_texture, min_ncc,

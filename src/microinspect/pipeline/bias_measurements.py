@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from microinspect.errors import InputError
+from microinspect.geometry.metrics import residual_beyond_tolerance
 
 _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measured_center_uv", "predicted_center_uv",
-                     "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)")
+                     "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)",
+                     "tolerance_px (optional)")
 #: Standard deviation given to the component of a centre that was not measured (``direction_uv``), pixels.
 UNMEASURED_SIGMA_PX = 1.0e3
 
@@ -49,6 +51,10 @@ class BiasMeasurement:
         direction_uv: (2,) unit vector when only the centre's component along it was measured (a registration on
             a straight border of the surface: across it); the estimators give the other component a variance of
             ``UNMEASURED_SIGMA_PX`` squared, so it carries no weight. None: both components measured.
+        tolerance_px: half-width of the interval the measurement cannot resolve, navigation pixels (along
+            ``direction_uv``, else on each axis): a border measured on silhouettes is quantised to +-0.5 px, the
+            same for every capture of that edge from one pose, so the estimators take it as an interval (only
+            what lies beyond it is a residual: :meth:`residual_beyond_tolerance`). 0: a plain measurement.
     """
 
     stamp_s: float
@@ -60,6 +66,7 @@ class BiasMeasurement:
     task: int = -1
     depth_sigma_m: float = 0.0
     direction_uv: np.ndarray | None = None
+    tolerance_px: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "stamp_s", _num(self.stamp_s, "stamp_s"))
@@ -90,6 +97,15 @@ class BiasMeasurement:
             n = n / np.linalg.norm(n)
             n.setflags(write=False)
             object.__setattr__(self, "direction_uv", n)
+        tol = _num(self.tolerance_px or 0.0, "tolerance_px")
+        if tol < 0:
+            raise InputError(f"tolerance_px: expected >= 0 navigation pixels, got {tol}")
+        object.__setattr__(self, "tolerance_px", tol)
+
+    def residual_beyond_tolerance(self, predicted_uv) -> np.ndarray:
+        """(2,) the measured minus the ``predicted_uv`` centre, less the measurement's tolerance (zero inside it)."""
+        return residual_beyond_tolerance(self.measured_center_uv - np.asarray(predicted_uv, dtype=float),
+                                         self.direction_uv, self.tolerance_px)
 
     def unmeasured_cov(self) -> np.ndarray:
         """(2, 2) the covariance added along the component that was not measured (zeros when both were)."""
@@ -107,13 +123,14 @@ class BiasMeasurement:
         if not getattr(registration, "ok", False):
             return None
         return cls(stamp_s, G_R_Gt_reported, depth_I_m, registration.measured_center_uv, sigma_px,
-                   registration.quality, task, depth_sigma_m, getattr(registration, "direction_uv", None))
+                   registration.quality, task, depth_sigma_m, getattr(registration, "direction_uv", None),
+                   getattr(registration, "tolerance_px", 0.0))
 
 
 def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m: float, sigma_px: float,
                        registration=None, ok: bool | None = None, measured_center_uv=None,
                        predicted_center_uv=None, quality=None, reason: str | None = None,
-                       depth_sigma_m: float | None = None, direction_uv=None) -> dict:
+                       depth_sigma_m: float | None = None, direction_uv=None, tolerance_px: float = 0.0) -> dict:
     """One line of ``measurements.jsonl`` (plain JSON values), from a Registration or from the values themselves.
 
     With ``registration`` its ``ok``, ``reason``, ``measured_center_uv``, ``predicted_center_uv`` and ``quality``
@@ -126,6 +143,7 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
         predicted_center_uv = registration.predicted_center_uv
         quality = registration.quality
         direction_uv = getattr(registration, "direction_uv", None)
+        tolerance_px = getattr(registration, "tolerance_px", 0.0)
 
     def vec(v):
         if v is None:
@@ -147,6 +165,8 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
         rec["depth_sigma_m"] = float(depth_sigma_m)
     if direction_uv is not None:
         rec["direction_uv"] = vec(direction_uv)
+    if tolerance_px:
+        rec["tolerance_px"] = float(tolerance_px)
     return rec
 
 
@@ -166,7 +186,8 @@ def _parse_record(obj, where: str) -> BiasMeasurement | None:
     try:
         return BiasMeasurement(obj["stamp_s"], obj["reported_G_R_Gt"], obj["depth_I_m"], obj["measured_center_uv"],
                                obj["sigma_px"], obj.get("quality"), obj.get("task", -1),
-                               obj.get("depth_sigma_m") or 0.0, obj.get("direction_uv"))
+                               obj.get("depth_sigma_m") or 0.0, obj.get("direction_uv"),
+                               obj.get("tolerance_px") or 0.0)
     except (InputError, TypeError, ValueError) as e:
         raise InputError(f"{where}: {e}") from None
 

@@ -123,7 +123,7 @@ class CaptureProcessor:
         m = BiasMeasurement(stamp_s=frame.stamp_s, G_R_Gt_reported=np.asarray(state.reported, dtype=float),
                             depth_I_m=depth_I, measured_center_uv=np.asarray(reg.measured_center_uv, float),
                             sigma_px=rc.sigma_px, quality=float(reg.quality), task=task,
-                            direction_uv=reg.direction_uv)
+                            direction_uv=reg.direction_uv, tolerance_px=reg.tolerance_px)
         update = self.estimator.update(m)
         if update.accepted:
             self.link.set_offset(self.estimator.offset)

@@ -105,6 +105,17 @@ _WHY_FIXED = {
 }
 
 
+def _within(r: np.ndarray, tol: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(N, 2) the part of residuals r (N, 2) inside each one's tolerance (along n (N, 2) where it is finite, else
+    on each axis); zero where the tolerance is 0."""
+    along = ~np.isnan(n[:, 0])
+    out = np.clip(r, -tol[:, None], tol[:, None])
+    if along.any():
+        rn = np.einsum("ni,ni->n", r[along], n[along])
+        out[along] = n[along] * np.clip(rn, -tol[along], tol[along])[:, None]
+    return out
+
+
 def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], *,
                 initial: ZeroOffset | None = None, estimate_mounting: bool = False, loss: str = "huber",
                 gate_chi2: float = GATE_CHI2_2DOF, sigma_floor_px: float = 0.15,
@@ -141,6 +152,9 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
     uv_meas = np.array([m.measured_center_uv for m in ms])
     sigma = np.maximum(np.array([m.sigma_px for m in ms]), float(sigma_floor_px))
     depth_sigma = np.array([m.depth_sigma_m for m in ms])
+    tol = np.array([m.tolerance_px for m in ms])
+    band_dir = np.array([np.full(2, np.nan) if m.direction_uv is None else m.direction_uv for m in ms])
+    banded = tol > 0
     C_R0 = model.C_T_Gt.R
     names = PARAMETERS if estimate_mounting else PARAMETERS[:2]
     p0 = np.zeros(len(names))
@@ -149,7 +163,10 @@ def fit_offsets(model: KinematicModel, measurements: Sequence[BiasMeasurement], 
     def residual_px(p_full: np.ndarray, rows=slice(None)) -> np.ndarray:
         C_R = C_R0 if len(p_full) == 2 else Rotation.from_rotvec(p_full[2:5]).as_matrix() @ C_R0
         R = _correct(R_rep[rows], p_full[0], p_full[1])
-        return uv_meas[rows] - rig.predict(R, depth[rows], C_R)
+        r = uv_meas[rows] - rig.predict(R, depth[rows], C_R)
+        if banded.any():  # intervals (quantised borders): only what lies beyond the tolerance is a residual
+            r = r - _within(r, tol[rows], band_dir[rows])
+        return r
 
     # Whitening W_i (N, 2, 2) with W_i^T W_i = inverse of the measurement covariance: isotropic pixel noise plus
     # the range error along the direction it moves the prediction (fixed at the start; it hardly changes).

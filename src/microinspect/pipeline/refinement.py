@@ -15,7 +15,7 @@ Math only: numpy and scipy, no OpenCV (registration is done elsewhere).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -227,6 +227,15 @@ class BiasEstimator:
             return self._reject(m, "no prediction: the window point is behind the navigation camera")
         Rm = self._measurement_cov(m, x0)
         y0 = m.measured_center_uv - uv0
+        if m.tolerance_px > 0:
+            # An interval (a border quantised to the navigation pixel, the same error for every capture of that
+            # edge): a prediction inside it is all it can say, and only what lies beyond it is an innovation.
+            y0 = m.residual_beyond_tolerance(uv0)
+            if not np.any(y0):
+                r = float(np.linalg.norm(m.measured_center_uv - uv0))
+                return self._reject(m, f"within the border's quantisation (residual {r:.2f} px <= "
+                                       f"{m.tolerance_px:g} px)", y0, 0.0)
+            m = replace(m, measured_center_uv=uv0 + y0)
         S = H @ P @ H.T + Rm
         d2 = float(y0 @ np.linalg.solve(S, y0))
         if not d2 <= self.gate_chi2:

@@ -48,6 +48,9 @@ class CaptureDoc:
         micro_targets_found: simulator truth: indices of the scene's micro-targets in the frame.
         predicted_center_uv: (2,) the registration's predicted footprint centre, capture nav frame (or None).
         measured_center_uv: (2,) the registration's measured footprint centre, capture nav frame (None: none).
+        direction_uv: (2,) the one direction the registration measured (a straight border), None: both.
+        tolerance_px: the registration's quantisation, navigation pixels (0: none; a border measured on
+            silhouettes: 0.5, see :class:`~microinspect.perception.registration.Registration`).
     """
 
     index: int
@@ -69,6 +72,8 @@ class CaptureDoc:
     micro_targets_found: list = field(default_factory=list)
     predicted_center_uv: np.ndarray | None = None
     measured_center_uv: np.ndarray | None = None
+    direction_uv: np.ndarray | None = None
+    tolerance_px: float = 0.0
 
     @property
     def window_center_uv(self) -> np.ndarray:
@@ -159,6 +164,8 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         ok, residual, reason = None, np.full(2, np.nan), None
     pred = _vec(reg.get("predicted_center_uv"), 2) if isinstance(reg, dict) else None
     meas = _vec(reg.get("measured_center_uv"), 2) if isinstance(reg, dict) and ok else None
+    direction = _vec(reg.get("direction_uv"), 2) if isinstance(reg, dict) and reg.get("direction_uv") else None
+    tolerance = _float(reg.get("tolerance_px") or 0.0) if isinstance(reg, dict) else 0.0
     dets = []
     for d in doc.get("detections") or []:
         bbox = _vec(d.get("bbox"), 4)
@@ -177,6 +184,8 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         micro_targets_found=list(doc.get("micro_targets_found") or []),
         predicted_center_uv=pred if pred is not None and np.all(np.isfinite(pred)) else None,
         measured_center_uv=meas if meas is not None and np.all(np.isfinite(meas)) else None,
+        direction_uv=direction if direction is not None and np.all(np.isfinite(direction)) else None,
+        tolerance_px=tolerance if math.isfinite(tolerance) and tolerance > 0 else 0.0,
     )
 
 

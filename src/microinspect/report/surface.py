@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.metrics import residual_beyond_tolerance
 from microinspect.report.folder import CaptureDoc
 
 
@@ -95,8 +96,14 @@ def partition_shift(c: CaptureDoc) -> np.ndarray:
 
 
 def centre_anchor(c: CaptureDoc, use_registration: bool = True) -> np.ndarray | None:
-    """(2,) where the principal point lies in the capture's nav frame: measured, else predicted, else None."""
+    """(2,) where the principal point lies in the capture's nav frame: measured, else predicted, else None.
+
+    A measurement with a tolerance (a border quantised to the navigation pixel) is an interval: the prediction
+    where it lies inside it, else the interval's nearest point."""
     if use_registration and c.measured_center_uv is not None:
+        if c.tolerance_px > 0 and c.predicted_center_uv is not None:
+            return c.predicted_center_uv + residual_beyond_tolerance(
+                c.measured_center_uv - c.predicted_center_uv, c.direction_uv, c.tolerance_px)
         return c.measured_center_uv
     return c.predicted_center_uv
 
