@@ -180,3 +180,25 @@ def test_a_quantised_border_places_a_capture_within_its_tolerance_only(tmp_path)
     assert np.abs(offset_all(0.3, 0.5)).max() < 0.01
     assert np.allclose(offset_all(0.3, None)[:, 1], 0.3, atol=0.01)  # a plain measurement is taken as it is
     assert np.allclose(offset_all(0.7, 0.5)[:, 1], 0.2, atol=0.01)
+
+
+def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
+    """Every capture's tracked centre 0.2 nav px off (a tracker's slow drift, the same for all): the pairs see
+    nothing, the placement keeps it; registered once more against the partition frame in plan/, each capture is
+    placed on P itself."""
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(6), rows=2, cols=3, refused=(), plan=True)
+    for p in sorted((run.path / "captures").glob("*.json")):
+        doc = json.loads(p.read_text())
+        doc["center_uv"] = (np.array(doc["center_uv"]) + [0.0, 0.2]).tolist()
+        p.write_text(json.dumps(doc))
+    folder = load_run_folder(run.path)
+
+    def err(layout):
+        return np.linalg.norm(layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv, axis=1)
+
+    assert np.all(np.abs(err(layout_mosaic(folder, refine=False)) - 0.2) < 0.01)
+    anchored = layout_mosaic(folder)
+    assert all(p.anchor_nav is not None for p in anchored.placed)
+    assert err(anchored).max() < 0.05
+    shutil.rmtree(run.path / "plan")  # no partition frame kept: the drift stays
+    assert err(layout_mosaic(load_run_folder(run.path))).min() > 0.15

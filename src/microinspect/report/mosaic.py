@@ -14,6 +14,13 @@ one least-squares problem for a translation per capture: the pairs tie neighbour
 placement is a prior with the accuracy of what placed it (registered or not). A capture whose registration
 refused keeps its outline drawn on the mosaic (a seam that shows); one that no pair tied either is flagged.
 
+What anchors the whole mosaic: a placement goes through the capture's own navigation frame and the tracked
+shift from it to P, and the tracker drifts slowly over a sweep (on the tree, 0.03 navigation px at the first
+window to 0.1 px at the last: 1-3 inspection px, the same sign for every capture), which the pairs cannot see.
+So a capture that registered on its texture is registered once more, directly against the partition frame P
+kept in ``plan/`` (its inspection image at navigation scale through its placement, ECC translation on the
+surface's mask): that anchors it to P itself, with the registration's accuracy and no tracker in between.
+
 Rendering is tile by tile: each output tile warps only the captures that cover it, from a small cache of decoded
 images, so memory stays at a few captures plus one tile whatever the surface's size.
 """
@@ -41,6 +48,21 @@ TILE_PX = 512
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
+#: Prior accuracy of a capture registered directly against the partition frame, navigation pixels (the
+#: registration's: 0.05 px median against the truth on the tree).
+PRIOR_SIGMA_PARTITION_NAV_PX = 0.05
+#: Gates of that registration: the least ECC correlation and template texture (the capture registration's
+#: defaults), and the largest correction it may make, twice a registered placement's accuracy (beyond that the
+#: two registrations of one capture disagree, and neither is trusted over the other: on the car's paint, whose
+#: registrations are themselves 0.1-0.2 px off, it moved captures 0.27 and 0.46 px the wrong way).
+PARTITION_MIN_QUALITY = 0.8
+PARTITION_MIN_TEXTURE = 0.01
+PARTITION_MAX_SHIFT_NAV_PX = 2 * PRIOR_SIGMA_REGISTERED_NAV_PX
+#: Anchors are used only where the surface registers: on at least this many captures and this share of them
+#: (what they measure, the tracker's drift, is common to the sweep; one anchor on the car's paint was 0.4 px
+#: off and, tied to every capture by the pairs, moved the whole mosaic).
+PARTITION_MIN_ANCHORS = 3
+PARTITION_MIN_ANCHORED_SHARE = 0.25
 #: Accuracy of a pairwise shift at inspection resolution, mosaic pixels.
 PAIR_SIGMA_PX = 0.3
 #: Search margin of the pairwise match, mosaic pixels (the placement's error is well inside it).
@@ -64,6 +86,8 @@ class PlacedCapture:
         M_H_I: (3, 3) inspection pixels -> mosaic pixels (placement, then the refinement's translation).
         shift_px: (2,) the refinement's translation, mosaic pixels.
         tied: how many overlapping neighbours the refinement matched it with.
+        anchor_nav: (2,) its placement's error measured against the partition frame (navigation pixels to add),
+            or None where it was not registered against it.
     """
 
     capture: CaptureDoc
@@ -72,6 +96,7 @@ class PlacedCapture:
     M_H_I: np.ndarray
     shift_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
     tied: int = 0
+    anchor_nav: np.ndarray | None = None
 
     @property
     def refused(self) -> bool:
@@ -170,8 +195,89 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
         p.M_H_I = S @ p.P_H_I
     layout = MosaicLayout(scale, origin, int(size[0]), int(size[1]), (w, h), placed, skipped)
     if refine and len(placed) > 1:
-        _refine(layout, images or ImageCache())
+        images = images or ImageCache()
+        frame = _partition_frame(run)
+        if frame is not None:
+            for p in placed:
+                if not p.capture.tolerance_px > 0:
+                    p.anchor_nav = anchor_to_partition(images.get(p.capture.image_path), p.P_H_I, *frame)
+            anchored = sum(p.anchor_nav is not None for p in placed)
+            if anchored < max(PARTITION_MIN_ANCHORS, PARTITION_MIN_ANCHORED_SHARE * len(placed)):
+                for p in placed:  # a surface that hardly registers: a lone anchor would move every capture
+                    p.anchor_nav = None
+        _refine(layout, images)
     return layout
+
+
+def _partition_frame(run: RunFolder) -> tuple[np.ndarray, np.ndarray] | None:
+    """The partition frame P (grey, 0..1) and its surface mask from ``plan/``, or None (none kept, or not the
+    navigation camera's size)."""
+    d = run.path / "plan"
+    if not ((d / "nav.png").is_file() and (d / "mask.png").is_file()):
+        return None
+    img = cv2.imread(str(d / "nav.png"), cv2.IMREAD_GRAYSCALE)
+    mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    K = run.model.K_nav
+    if img is None or mask is None or img.shape != (K.height, K.width) or mask.shape != img.shape:
+        return None
+    return img.astype(np.float32) / 255.0, mask > 0
+
+
+def anchor_to_partition(img_rgb: np.ndarray, P_H_I: np.ndarray, nav: np.ndarray, mask: np.ndarray,
+                        margin_px: int = 3, passes: int = 4) -> np.ndarray | None:
+    """The translation (2,), partition navigation pixels, that moves a placement ``P_H_I`` onto the partition
+    frame ``nav`` (grey 0..1): the inspection image low-passed to navigation scale, warped through the placement
+    and matched by ECC (translation) on the surface's pixels (``mask``, eroded). A pass re-warps the template at
+    the placement corrected so far (a single ECC step from a template warped 0.2 px off overshot by 10-20 % on
+    synthetic pairs; three passes left 0.01 px). None where it does not pass the gates (texture, correlation, a
+    correction larger than a placement can be wrong by) or the footprint is cut by the frame."""
+    h, w = img_rgb.shape[:2]
+    pp = np.array([(w - 1) / 2, (h - 1) / 2])
+    m = cv2.perspectiveTransform(np.array([[pp, pp + [1, 0], pp + [0, 1]]], float), P_H_I)[0]
+    s = math.sqrt(abs(np.linalg.det(np.column_stack([m[1] - m[0], m[2] - m[0]]))))
+    if not (np.isfinite(s) and 0 < s < 1):
+        return None
+    sw, sh = max(round(w * s), 2), max(round(h * s), 2)
+    gray = cv2.cvtColor(img_rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+    small = cv2.resize(gray, (sw, sh), interpolation=cv2.INTER_AREA)
+    S = np.array([[sw / w, 0, 0.5 * sw / w - 0.5], [0, sh / h, 0.5 * sh / h - 0.5], [0, 0, 1]])  # pixel centres
+    c = cv2.perspectiveTransform(np.array([[[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]], float), P_H_I)[0]
+    x0, y0 = (np.floor(c.min(axis=0)).astype(int) - margin_px).tolist()
+    x1, y1 = (np.ceil(c.max(axis=0)).astype(int) + margin_px + 1).tolist()
+    if x0 < 0 or y0 < 0 or x1 > nav.shape[1] or y1 > nav.shape[0]:
+        return None
+    size = (x1 - x0, y1 - y0)
+    crop = nav[y0:y1, x0:x1]
+    k = np.ones((5, 5), np.uint8)
+    surface = cv2.erode(mask[y0:y1, x0:x1].astype(np.uint8), k)
+    total = np.zeros(2)
+    for _ in range(passes):
+        T = _translate(-x0 + total[0], -y0 + total[1]) @ P_H_I @ np.linalg.inv(S)
+        tmpl = cv2.warpPerspective(small, T, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        valid = cv2.warpPerspective(np.ones_like(small), T, size, flags=cv2.INTER_LINEAR) > 0.999
+        use = cv2.erode(valid.astype(np.uint8), k) & surface
+        inner = cv2.erode(use, np.ones((3, 3), np.uint8)) > 0
+        if inner.sum() < 64:
+            return None
+        gx = cv2.Sobel(tmpl, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(tmpl, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        if float(np.sqrt(np.mean((gx ** 2 + gy ** 2)[inner]))) < PARTITION_MIN_TEXTURE:
+            return None
+        warp = np.eye(2, 3, dtype=np.float32)
+        try:
+            q, warp = cv2.findTransformECC(tmpl, crop, warp, cv2.MOTION_TRANSLATION,
+                                           (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), use, 1)
+        except cv2.error:
+            return None
+        d = warp[:, 2].astype(float)
+        if not (q >= PARTITION_MIN_QUALITY and np.all(np.isfinite(d))):
+            return None
+        total = total + d
+        if np.abs(total).max() > PARTITION_MAX_SHIFT_NAV_PX:
+            return None
+        if np.abs(d).max() < 0.005:
+            break
+    return total
 
 
 class ImageCache:
@@ -382,12 +488,16 @@ def _solve(placed, links, centres, scale: float) -> np.ndarray:
     rows, rhs = [], []
     for k, p in enumerate(placed):
         sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
+        target = np.zeros(6)
+        if p.anchor_nav is not None:  # registered against P itself: that, not the placement, is the prior
+            sig = PRIOR_SIGMA_PARTITION_NAV_PX
+            target[:2] = p.anchor_nav * scale
         P = np.zeros((6, 6 * n))
         P[:, 6 * k:6 * k + 6] = np.eye(6)
         P[:2] /= sig * scale
         P[2:] /= PRIOR_SIGMA_AFFINE
         rows.append(P)
-        rhs.append(np.zeros(6))
+        rhs.append(target / np.r_[sig * scale, sig * scale, [PRIOR_SIGMA_AFFINE] * 4])
     for i, j, X, off, _ in links:
         R = (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) / PAIR_SIGMA_PX
         rows.append(R)

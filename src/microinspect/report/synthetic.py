@@ -44,7 +44,7 @@ class SyntheticRun:
 def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, cols: int = 3, depth_m: float = 3.0,
                         ins_size: tuple[int, int] = (320, 180), refused: tuple[int, ...] = (1,),
                         target_mm: float = 12.0, step: float = 0.8, offset_uv: tuple[float, float] = (0.0, 0.0),
-                        targets_N_m: np.ndarray | None = None) -> SyntheticRun:
+                        targets_N_m: np.ndarray | None = None, plan: bool = False) -> SyntheticRun:
     """Write the synthetic run folder (module docstring) and return its truth.
 
     Args:
@@ -58,6 +58,7 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
         offset_uv: the window grid moved by this many navigation pixels over the same textured plane (another
             day's flight that framed the surface differently); the texture stays where it is.
         targets_N_m: (T, 3) the targets to draw instead of the generated ones (their z is the plane's depth).
+        plan: also write ``plan/`` (the partition frame: the navigation view of the plane, and its mask).
     """
     from microinspect.io.calibration_file import file_from_model, save_calibration
 
@@ -80,7 +81,11 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
     noise = rng.random((size[1] // 8 + 2, size[0] // 8 + 2)).astype(np.float32)
     tex = cv2.resize(noise, (size[0], size[1]), interpolation=cv2.INTER_CUBIC)
     fine = cv2.GaussianBlur(rng.random((size[1], size[0])).astype(np.float32), (0, 0), 2.0)
-    tex = np.clip(60 + 120 * tex + 60 * (fine - 0.5) * 4, 0, 255)
+    tex = 60 + 120 * tex + 60 * (fine - 0.5) * 4
+    if plan:  # texture the navigation camera resolves too (a few navigation pixels across: ~100 texels)
+        coarse = rng.random((size[1] // 96 + 2, size[0] // 96 + 2)).astype(np.float32)
+        tex = 0.6 * tex + 100 * (cv2.resize(coarse, (size[0], size[1]), interpolation=cv2.INTER_CUBIC) - 0.2)
+    tex = np.clip(tex, 0, 255)
     tex = np.dstack([tex * 0.9, tex * 0.75, tex * 0.5]).astype(np.uint8)
     # Targets: between neighbouring captures, so that most are seen twice.
     targets = []
@@ -157,4 +162,17 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
     (out / "events.jsonl").write_text(json.dumps({"t": 0.0, "kind": "partition", "message": "synthetic"}) + "\n")
     ov = np.full((240, 320, 3), 90, np.uint8)
     cv2.imwrite(str(out / "overview.png"), ov)
+    if plan:
+        # The navigation view: the texture box-filtered to about a navigation pixel, then the plane's homography.
+        f = depth_m / K_nav.fx * 1000 / mm_px  # texels per navigation pixel
+        small = cv2.resize(tex, (max(round(size[0] / f), 2), max(round(size[1] / f), 2)), interpolation=cv2.INTER_AREA)
+        sx, sy = small.shape[1] / size[0], small.shape[0] / size[1]
+        g = np.array([[u, v] for u in (0.0, K_nav.width - 1.0) for v in (0.0, K_nav.height - 1.0)])
+        t = (K_nav.backproject(g, depth_m)[:, :2] - lo_m) * 1000 / mm_px
+        ts = np.column_stack([(t[:, 0] + 0.5) * sx - 0.5, (t[:, 1] + 0.5) * sy - 0.5])
+        M, _ = cv2.findHomography(g, ts, 0)
+        nav = cv2.warpPerspective(small, M, (K_nav.width, K_nav.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        (out / "plan").mkdir(exist_ok=True)
+        cv2.imwrite(str(out / "plan" / "nav.png"), cv2.cvtColor(nav, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(out / "plan" / "mask.png"), np.full((K_nav.height, K_nav.width), 255, np.uint8))
     return SyntheticRun(out, model, targets, target_mm, np.array(true_centres))
