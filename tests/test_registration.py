@@ -327,7 +327,7 @@ def test_trap_border_is_registered_with_the_background_masked(real_model, rng):
     assert not texture_only.ok or np.linalg.norm(texture_only.measured_center_uv - true_c) > 1.0
     reg = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I)
     assert reg.ok, reg.reason
-    assert reg.mode == "border"
+    assert reg.mode == "border" and reg.tolerance_px == 0.5
     assert np.linalg.norm(reg.measured_center_uv - true_c) < 0.35
     # The border needs both: no navigation depth, no border measurement.
     assert register_capture(nav, ins, real_model, G_R, depth_I, ins_mask=board_I).mode == "texture"

@@ -64,10 +64,10 @@ class Registration:
         direction_uv: (2,) unit vector, navigation pixels, when only the residual's component along it was
             measured (a straight border: across it, not along it); the residual is then along it. None: both.
         tolerance_px: half-width, navigation pixels, of the interval the measurement cannot resolve (along
-            ``direction_uv``, else on each axis); 0 for a texture match. A border measured on silhouettes alone
-            is quantised: the navigation silhouette is the window plane's pixels in the depth, one bit per pixel,
-            so its edge is known only to +-0.5 px, and every capture of the same edge from the same pose shares
-            that error (it does not average out). Consumers take the measurement as an interval
+            ``direction_uv``, else on each axis); 0 for a texture match. A border (mode "border": the
+            background blacked out, or the silhouettes alone) is quantised: the navigation silhouette is the
+            window plane's pixels in the depth, one bit per pixel, so its edge is known only to +-0.5 px, and
+            every capture of the same edge from the same pose shares that error (it does not average out). Consumers take the measurement as an interval
             (:func:`~microinspect.geometry.metrics.residual_beyond_tolerance`).
     """
 
@@ -279,8 +279,8 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
     mask_I = cv2.morphologyEx(mask_I.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)).astype(bool)
     border = _measure(np.where(on_plane, nav, 0.0).astype(np.float32), np.where(mask_I, ins, 0.0).astype(np.float32),
                       model, R, depth, None, **kw)
-    if border.ok:
-        return replace(border, mode="border")
+    if border.ok:  # the step at the border leads the match, and it is as quantised as the silhouette
+        return replace(border, mode="border", tolerance_px=SILHOUETTE_TOLERANCE_PX)
     # A corner on a gridded board: the silhouettes alone (no grid to be ambiguous about) fix both axes.
     corner = _measure(on_plane.astype(np.float32), mask_I.astype(np.float32), model, R, depth, None, **kw)
     if corner.ok:
