@@ -462,11 +462,10 @@ def _refine(layout: MosaicLayout, images: ImageCache) -> None:
 
 #: The affine part of a capture's correction is solved per this many pixels (conditioning), with this prior.
 AFFINE_UNIT_PX = 1000.0
-#: (0.1 %: at 0.5 % the linear parts soaked up what the pairs said about the captures' positions, and the trap's
-#: placement, 0.2 % too narrow across its columns from the tracker, stayed half so; set on the day-1 flights of
-#: bench report --days, not the day-0 runs its mosaic table reports: trap 1.66 -> 0.79 px, tree 0.91 -> 0.81,
-#: car 3.45 -> 2.57.)
-PRIOR_SIGMA_AFFINE = 1.0  # pixels per AFFINE_UNIT_PX: a 0.1 % scale or shear, a 0.06 deg rotation
+#: (0.1 % was tried, set on the day-1 flights of bench report --days: trap 1.66 -> 0.79 px, tree 0.91 -> 0.81,
+#: car 3.45 -> 2.57 there; on the day-0 runs the bench's mosaic table reports it gave trap 1.04 -> 0.72 but tree
+#: 0.87 -> 1.15 and car 4.61 -> 5.17, so it did not carry over and 0.5 % stays.)
+PRIOR_SIGMA_AFFINE = 5.0  # pixels per AFFINE_UNIT_PX: a 0.5 % scale or shear, a 0.3 deg rotation
 
 
 def _corr_rows(k: int, X: np.ndarray, c: np.ndarray, n: int, sign: float) -> np.ndarray:
