@@ -327,7 +327,7 @@ def test_trap_border_is_registered_with_the_background_masked(real_model, rng):
     assert not texture_only.ok or np.linalg.norm(texture_only.measured_center_uv - true_c) > 1.0
     reg = register_capture(nav, ins, real_model, G_R, depth_I, nav_depth_m=depth, ins_mask=board_I)
     assert reg.ok, reg.reason
-    assert reg.mode == "border"
+    assert reg.mode == "border" and reg.tolerance_px == 0.5
     assert np.linalg.norm(reg.measured_center_uv - true_c) < 0.35
     # The border needs both: no navigation depth, no border measurement.
     assert register_capture(nav, ins, real_model, G_R, depth_I, ins_mask=board_I).mode == "texture"
@@ -346,3 +346,4 @@ def test_a_straight_trap_border_measures_across_it_only(real_model, rng):
     assert n is not None and abs(abs(n[1]) - 1.0) < 0.02  # across a horizontal edge
     assert abs((reg.measured_center_uv - true_c) @ n) < 0.3
     assert abs(reg.residual_px @ np.array([-n[1], n[0]])) < 1e-9  # nothing claimed along the border
+    assert reg.tolerance_px == 0.5  # its silhouette in the navigation depth is one bit per pixel
