@@ -15,7 +15,7 @@ pytest.importorskip("mujoco")
 from microinspect.errors import ConfigError, InputError, SimError  # noqa: E402
 from microinspect.geometry.frames import body_from_horizon  # noqa: E402
 from microinspect.sim.config import SimConfig
-from microinspect.sim.env import SimEnv
+from microinspect.sim.env import SimEnv, _ned_attitude
 from microinspect.sim.gimbal import GimbalCommand  # noqa: E402
 from microinspect.sim.observation import Command
 from microinspect.sim.world import probe_scene  # noqa: E402
@@ -230,3 +230,64 @@ def test_gimbal_angular_velocity_is_reported_in_the_vehicle_frame():
     for _ in range(30):
         obs = env.step()
     assert np.linalg.norm(obs.gimbal.angular_velocity_rad_s) < 1e-3  # settled
+
+
+def _reference_step(env: SimEnv, command=None):
+    """One step as the environment took it before its float path: each component through its public API and
+    the contact check after every control step. For the comparison below."""
+    w, d = env.world, env.world.data
+    a, va = w.qadr_free, w.vadr_free
+    if command is not None:
+        if command.position_W is not None:
+            env._sp_pos = np.asarray(command.position_W, dtype=float)
+        if command.gimbal is not None:
+            roll, pitch, _ = _ned_attitude(d.qpos[a + 3:a + 7].tolist())
+            env._servo.command(command.gimbal, roll, pitch)
+    dt, steps = env.control_dt_s, 0
+    ff = env.servo_params.kv_Nms_per_rad / env.servo_params.kp_Nm_per_rad / dt
+    for _ in range(env.controls_per_step):
+        state = env._est.vehicle_state(d.qpos[a + 3:a + 7], d.qvel[va + 3:va + 6])
+        d.ctrl[w.ctrl_rotor] = env._controller.update(state, env._sp_pos, env._sp_yaw, dt)
+        roll, pitch, _ = _ned_attitude(d.qpos[a + 3:a + 7].tolist())
+        target = env._servo.update(dt, roll, pitch, d.qpos[w.qadr_gimbal])
+        last, env._last_target = env._last_target, target
+        d.ctrl[w.ctrl_gimbal] = [target[i] + (target[i] - last[i]) * ff for i in range(3)]
+        vel0 = d.qvel[va:va + 3].copy()
+        w._mujoco.mj_step(w.model, d, env.config.control_decimation)
+        steps += env.config.control_decimation
+        env._k += 1
+        vel1 = d.qvel[va:va + 3]
+        env._est.step(env._k * dt, dt, d.qpos[a:a + 3], vel1, (vel1 - vel0) / dt)
+        env._wobble.add(d.qpos[a:a + 3])
+        contacts = w.check_contacts()
+        if contacts:
+            env._contacts, env._collided, env._terminated = contacts, True, True
+            break
+    return env._observe(physics_steps=steps)
+
+
+@pytest.mark.parametrize("gps_noise", [0.0, 0.6])
+def test_step_gives_the_numbers_of_the_component_apis_bit_for_bit(gps_noise):
+    """The float path of step (and its skipped contact checks while the drone is provably clear) changes no
+    number: the same states, reports and collision as stepping each component through its API, to the bit."""
+    fast, ref = _env(gps_noise_m=gps_noise, seed=5, vel_limit_mps=2.0), _env(gps_noise_m=gps_noise, seed=5, vel_limit_mps=2.0)
+    fast.reset(), ref.reset()
+    skipped = []
+    check = fast.world.check_contacts
+    fast.world.check_contacts = lambda: skipped.append(fast._k) or check()
+    for k in range(200):
+        cmd = None
+        if k == 0:
+            cmd = Command(position_W=(0.5, 0.3, 2.2), gimbal=GimbalCommand.body(0.3, -0.2))
+        if k == 40:  # then straight through the wall 3 m ahead
+            cmd = Command(position_W=(5.0, 0.0, 2.0))
+        a, b = fast.step(cmd), _reference_step(ref, cmd)
+        for arr in ("qpos", "qvel", "ctrl"):
+            assert getattr(fast.world.data, arr).tobytes() == getattr(ref.world.data, arr).tobytes(), (k, arr)
+        assert a.gimbal.quat_wxyz.tobytes() == b.gimbal.quat_wxyz.tobytes() and a.attitude == b.attitude
+        assert fast._est.pos_W.tobytes() == ref._est.pos_W.tobytes()
+        if b.terminated:
+            break
+    assert a.terminated and b.terminated and a.info["contacts"] == b.info["contacts"]
+    assert repr(fast.estimator_stats()) == repr(ref.estimator_stats())  # repr: NaN correlation times
+    assert 0 < len(skipped) < 0.5 * fast._k  # most checks were skipped, and the last ones ran

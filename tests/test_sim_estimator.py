@@ -200,3 +200,61 @@ def test_closed_loop_wobble_follows_the_estimate_error():
         assert 0.8 * err < wob < 2.0 * err
         assert wob > prev
         prev = wob
+
+
+def _reference_filter_run(est: GpsImuEstimator, steps: int, dt: float, truth) -> np.ndarray:
+    """The filter written on numpy vectors (3 axes at once), as it was before the float path: the estimate
+    after each step, for a truth sequence ``truth(k) -> (pos, vel, acc)``."""
+    rng = np.random.default_rng()
+    rng.bit_generator.state = est.rng.bit_generator.state
+    x, P, bias = np.array(est._xs), est._P.copy(), np.array(est._bias_W)
+    F, Q = est._matrices(dt)
+    gains, frozen, next_gps, t, out = {}, False, est._next_gps, 0.0, []
+    for k in range(1, steps + 1):
+        t = k * dt
+        pos, vel, acc = truth(k)
+        w = rng.standard_normal(6)
+        bias = bias + est.imu.accel_bias_random_walk * math.sqrt(dt) * w[3:]
+        a = acc + bias + (est.imu.accel_noise_density / math.sqrt(dt)) * w[:3] - x[:, 2]
+        x[:, 0] += x[:, 1] * dt + 0.5 * a * dt * dt
+        x[:, 1] += a * dt
+        if not frozen:
+            P = F @ P @ F.T + Q
+        if t >= next_gps - 1e-9:
+            while t >= next_gps - 1e-9:
+                next_gps += 1.0 / est.gps_rate_hz
+            fix = pos + est.gps_sigma_m * rng.standard_normal(3)
+            same = 0
+            for i in range(3):
+                if frozen:
+                    K = gains[i]
+                else:
+                    K = P[i][:, 0] / (P[i][0, 0] + est.gps_sigma_m**2)
+                    P[i] = P[i] - np.outer(K, P[i][0, :])
+                    same += i in gains and np.allclose(K, gains[i], rtol=1e-9, atol=1e-12)
+                    gains[i] = K
+                x[i] += K * (fix[i] - x[i, 0])
+            frozen = frozen or same == 3
+        out.append(x[:, 0].copy())
+    return np.array(out)
+
+
+def test_float_path_matches_the_vectorised_filter_bit_for_bit():
+    """The estimator's per-step float arithmetic gives the numbers of the numpy version, exactly (also across
+    the switch to the frozen gains)."""
+    dt, steps = 1.0 / 120.0, 1500
+
+    def truth(k):
+        t = k * dt
+        return (np.array([math.sin(t), math.cos(2 * t), 1.0 + 0.1 * t]),
+                np.array([math.cos(t), -2 * math.sin(2 * t), 0.1]), np.array([-math.sin(t), -4 * math.cos(2 * t), 0.0]))
+
+    est = GpsImuEstimator(0.7, np.random.default_rng(21))
+    est.reset(truth(0)[0], dt=dt)
+    ref = _reference_filter_run(est, steps, dt, truth)
+    got = []
+    for k in range(1, steps + 1):
+        est.step(k * dt, dt, *truth(k))
+        got.append(est.pos_W)
+    assert est._frozen
+    np.testing.assert_array_equal(np.array(got), ref)

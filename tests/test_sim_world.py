@@ -229,3 +229,31 @@ def test_gimbal_values_are_validated():
 def test_optical_frame_constant():
     # I_R_C re-axes FRD camera body axes into optical axes; the nav default looks ahead.
     assert np.allclose(RigGeometry().B_R_N, I_R_C.T)
+
+
+@pytest.mark.parametrize("scene", ["probe", "car"])
+def test_contact_clearance_bounds_the_collision_check(scene):
+    """A positive clearance means MuJoCo finds no drone contact at any pose within it (any gimbal angle); the
+    bound is not vacuous: poses touching the scene have none, poses far off have one."""
+    from microinspect.sim.config import SimConfig
+    from microinspect.sim.env import SimEnv
+
+    env = SimEnv(SimConfig(scene=scene, render={"nav": False}))
+    env.reset()
+    w, m, d = env.world, env.world.model, env.world.data
+    rng = np.random.default_rng(3)
+    start = np.array(env.scene.start_position_W, dtype=float)
+    seen = {"contact": 0, "clear": 0}
+    for _ in range(600):
+        p = start + rng.uniform([-1.0, -1.0, -2.5], [4.0, 1.0, 1.0]) * (4.0 if scene == "car" else 1.0)
+        d.qpos[w.qadr_free:w.qadr_free + 3] = p
+        q = rng.normal(size=4)
+        d.qpos[w.qadr_free + 3:w.qadr_free + 7] = q / np.linalg.norm(q)
+        d.qpos[w.qadr_gimbal] = rng.uniform([-3.0, -0.7, -2.3], [3.0, 0.7, 0.7])
+        mujoco.mj_kinematics(m, d)
+        c = w.contact_clearance_m(d.xpos[w.drone_body])
+        touching = bool(w.check_contacts())
+        assert not (touching and c > 0), (p, c)
+        seen["contact"] += touching
+        seen["clear"] += c > 0.05
+    assert seen["contact"] > 10 and seen["clear"] > 100, seen

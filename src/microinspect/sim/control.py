@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from microinspect.errors import InputError
-from microinspect.sim.vehicle import AllocationResult, QuadParams, _allocate
+from microinspect.sim.vehicle import AllocationResult, QuadParams, _allocate_floats
 
 
 @dataclass(frozen=True)
@@ -314,6 +314,7 @@ class PositionController:
         self.vel_limit_z_mps = float(vel_limit_z_mps)
         self.smooth_setpoint = bool(smooth_setpoint)
         self._yaw_w = min(max(gains.att_yaw_p / gains.att_rp_p, 0.0), 1.0)
+        self._consts = None
         self._last = None
         self.reset()
 
@@ -336,7 +337,11 @@ class PositionController:
         """Intermediate setpoints of the last update (None before the first)."""
         if self._last is None:
             return None
-        vel_sp, acc_sat, thrust, qd, rate_sp, wrench, alloc, ref_p, ref_v = self._last
+        vel_sp, acc_sat, thrust, qd, rate_sp, wrench, (f, c, rp_scale, yaw_scale), ref_p, ref_v = self._last
+        A = self.params._A_rows
+        produced = np.array([A[r][0] * f[0] + A[r][1] * f[1] + A[r][2] * f[2] + A[r][3] * f[3] for r in range(4)])
+        saturated = rp_scale < 1.0 or yaw_scale < 1.0 or abs(c * 4.0 - wrench[0]) > 1e-9
+        alloc = AllocationResult(np.array(f), produced, saturated, rp_scale, yaw_scale)
         return ControlDebug(
             vel_sp_W=np.array(vel_sp), acc_sp_W=np.array(acc_sat), thrust_W=np.array(thrust),
             quat_sp_wxyz=np.array(qd), rate_sp_B=np.array(rate_sp), wrench_B=np.array(wrench), allocation=alloc,
@@ -364,15 +369,42 @@ class PositionController:
             sp.tolist(), float(setpoint_yaw_rad), float(dt),
         )
 
-    # The body of the loop, on floats.
+    def _constants(self, dt: float) -> tuple:
+        """The gains, limits and filter factors ``_update`` uses, as plain floats, for the step ``dt`` (cached:
+        each is the same expression the loop evaluated every step, so the numbers do not change)."""
+        if self._consts is not None and self._consts[0] == dt:
+            return self._consts
+        g, p = self.gains, self.params
+        t_max = 4.0 * p.max_rotor_thrust_N
+        kp = (g.vel_xy_p, g.vel_xy_p, g.vel_z_p)
+        self._consts = (
+            dt, _lowpass_alpha(g.vel_d_cutoff_hz, dt), _lowpass_alpha(g.rate_d_cutoff_hz, dt),
+            g.min_collective_frac * t_max, g.max_collective_frac * t_max, math.tan(self.tilt_limit_rad),
+            g.ref_acc_xy_mps2 * dt, g.ref_acc_z_mps2 * dt, g.ref_filter_radps * g.ref_filter_radps,
+            2.0 * g.ref_filter_radps, tuple((2.0 / k if k > 0 else 0.0) for k in kp),
+        )
+        return self._consts
+
+    # The body of the loop, on floats. Every expression keeps the operand order of the plain version it
+    # replaced (IEEE arithmetic then gives the same bits); clamps are written out as comparisons with the
+    # semantics of min(max(x, lo), hi).
     def _update(self, pos, vel, q, omega, sp, yaw_sp, dt) -> np.ndarray:
+        return np.array(self._update_floats(pos, vel, q, omega, sp, yaw_sp, dt))
+
+    def _update_floats(self, pos, vel, q, omega, sp, yaw_sp, dt) -> list:
         g = self.gains
         p = self.params
         m, grav = p.mass_kg, p.gravity_mps2
+        _, a_lp_v, a_lp_r, fz_min, fz_max, tan_tilt, acc_xy_dt, acc_z_dt, w2, tw, aw_gain = self._constants(dt)
+        vl, vlz = self.vel_limit_mps, self.vel_limit_z_mps
+        p0, p1, p2 = pos
+        v0, v1, v2 = vel
 
         # --- setpoint smoothing: a reference that moves within the speed and acceleration limits ---
         if not self.smooth_setpoint:
-            ref_p, ref_v, ref_a = sp, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+            r0, r1, r2 = sp
+            rv0 = rv1 = rv2 = 0.0
+            ra0 = ra1 = ra2 = 0.0
         else:
             if self._ref_p is None:
                 self._ref_p, self._ref_v = list(pos), list(vel)
@@ -380,141 +412,213 @@ class PositionController:
             ref_p, rv = self._ref_p, self._ref_v
             ex, ey, ez_ = sp[0] - ref_p[0], sp[1] - ref_p[1], sp[2] - ref_p[2]
             d = math.hypot(ex, ey)
-            k = min(g.ref_p, self.vel_limit_mps / d) if d > 1e-12 else 0.0
+            if d > 1e-12:
+                k = vl / d
+                if not (k < g.ref_p):  # min(g.ref_p, k)
+                    k = g.ref_p
+            else:
+                k = 0.0
             dvx, dvy = k * ex - rv[0], k * ey - rv[1]
             dvn = math.hypot(dvx, dvy)
-            if dvn > g.ref_acc_xy_mps2 * dt:
+            if dvn > acc_xy_dt:
                 dvx, dvy = dvx * g.ref_acc_xy_mps2 * dt / dvn, dvy * g.ref_acc_xy_mps2 * dt / dvn
-            dvz = min(max(g.ref_p * ez_, -self.vel_limit_z_mps), self.vel_limit_z_mps) - rv[2]
-            dvz = min(max(dvz, -g.ref_acc_z_mps2 * dt), g.ref_acc_z_mps2 * dt)
-            ref_v = (rv[0] + dvx, rv[1] + dvy, rv[2] + dvz)
-            ref_p = (ref_p[0] + ref_v[0] * dt, ref_p[1] + ref_v[1] * dt, ref_p[2] + ref_v[2] * dt)
-            self._ref_p, self._ref_v = list(ref_p), list(ref_v)
+            dvz = g.ref_p * ez_
+            if -vlz > dvz:
+                dvz = -vlz
+            if vlz < dvz:
+                dvz = vlz
+            dvz = dvz - rv[2]
+            lo = -g.ref_acc_z_mps2 * dt
+            if lo > dvz:
+                dvz = lo
+            if acc_z_dt < dvz:
+                dvz = acc_z_dt
+            rv0, rv1, rv2 = rv[0] + dvx, rv[1] + dvy, rv[2] + dvz
+            ref_p[0] = ref_p[0] + rv0 * dt
+            ref_p[1] = ref_p[1] + rv1 * dt
+            ref_p[2] = ref_p[2] + rv2 * dt
+            rv[0], rv[1], rv[2] = rv0, rv1, rv2
             # A critically damped second-order filter on the trapezoidal reference makes its acceleration
             # continuous (bounded jerk), which the attitude loop can follow; its kernel is positive with unit
             # integral, so the filtered speed never exceeds the limit either.
-            w = g.ref_filter_radps
             fp, fv = self._flt_p, self._flt_v
-            a_f = tuple(w * w * (ref_p[i] - fp[i]) - 2.0 * w * fv[i] for i in range(3))
-            for i in range(3):
-                fv[i] += a_f[i] * dt
-                fp[i] += fv[i] * dt
+            af0 = w2 * (ref_p[0] - fp[0]) - tw * fv[0]
+            af1 = w2 * (ref_p[1] - fp[1]) - tw * fv[1]
+            af2 = w2 * (ref_p[2] - fp[2]) - tw * fv[2]
+            f0 = fv[0] + af0 * dt
+            f1 = fv[1] + af1 * dt
+            f2 = fv[2] + af2 * dt
+            fv[0], fv[1], fv[2] = f0, f1, f2
+            r0, r1, r2 = fp[0] + f0 * dt, fp[1] + f1 * dt, fp[2] + f2 * dt
+            fp[0], fp[1], fp[2] = r0, r1, r2
             # Jerk feedforward: the acceleration reaches the airframe through the attitude loop, about
             # lag_s late; leading the feedforward by that much keeps the vehicle on the reference.
             lag = g.ff_lag_s
-            ref_a = tuple(a_f[i] + lag * (w * w * (ref_v[i] - fv[i]) - 2.0 * w * a_f[i]) for i in range(3))
-            ref_p, ref_v = tuple(fp), tuple(fv)
+            ra0 = af0 + lag * (w2 * (rv0 - f0) - tw * af0)
+            ra1 = af1 + lag * (w2 * (rv1 - f1) - tw * af1)
+            ra2 = af2 + lag * (w2 * (rv2 - f2) - tw * af2)
+            rv0, rv1, rv2 = f0, f1, f2
 
         # --- position P (+ reference velocity) -> velocity setpoint (limited) ---
-        vx = ref_v[0] + g.pos_xy_p * (ref_p[0] - pos[0])
-        vy = ref_v[1] + g.pos_xy_p * (ref_p[1] - pos[1])
-        vz = ref_v[2] + g.pos_z_p * (ref_p[2] - pos[2])
+        vx = rv0 + g.pos_xy_p * (r0 - p0)
+        vy = rv1 + g.pos_xy_p * (r1 - p1)
+        vz = rv2 + g.pos_z_p * (r2 - p2)
         vxy = math.hypot(vx, vy)
-        xy_limited = vxy > self.vel_limit_mps
+        xy_limited = vxy > vl
         if xy_limited:
-            vx, vy = vx * self.vel_limit_mps / vxy, vy * self.vel_limit_mps / vxy
-        z_limited = abs(vz) > self.vel_limit_z_mps
+            vx, vy = vx * vl / vxy, vy * vl / vxy
+        z_limited = abs(vz) > vlz
         if z_limited:
-            vz = math.copysign(self.vel_limit_z_mps, vz)
-        vel_sp = (vx, vy, vz)
+            vz = math.copysign(vlz, vz)
 
         # --- velocity PID -> acceleration setpoint ---
-        a_lp = _lowpass_alpha(g.vel_d_cutoff_hz, dt)
-        if self._vel_prev is not None:
-            for i in range(3):
-                self._vel_dot[i] += a_lp * ((vel[i] - self._vel_prev[i]) / dt - self._vel_dot[i])
-        self._vel_prev = list(vel)
-        kp = (g.vel_xy_p, g.vel_xy_p, g.vel_z_p)
-        ki = (g.vel_xy_i, g.vel_xy_i, g.vel_z_i)
-        kd = (g.vel_xy_d, g.vel_xy_d, g.vel_z_d)
-        err_v = [vel_sp[i] - vel[i] for i in range(3)]
-        acc = [ref_a[i] + kp[i] * err_v[i] + self._vel_int[i] + kd[i] * (ref_a[i] - self._vel_dot[i]) for i in range(3)]
+        vd = self._vel_dot
+        prev = self._vel_prev
+        if prev is not None:
+            vd[0] += a_lp_v * ((v0 - prev[0]) / dt - vd[0])
+            vd[1] += a_lp_v * ((v1 - prev[1]) / dt - vd[1])
+            vd[2] += a_lp_v * ((v2 - prev[2]) / dt - vd[2])
+        self._vel_prev = [v0, v1, v2]
+        kpxy, kpz = g.vel_xy_p, g.vel_z_p
+        kdxy, kdz = g.vel_xy_d, g.vel_z_d
+        vi = self._vel_int
+        e0, e1, e2 = vx - v0, vy - v1, vz - v2
+        acc0 = ra0 + kpxy * e0 + vi[0] + kdxy * (ra0 - vd[0])
+        acc1 = ra1 + kpxy * e1 + vi[1] + kdxy * (ra1 - vd[1])
+        acc2 = ra2 + kpz * e2 + vi[2] + kdz * (ra2 - vd[2])
 
         # --- thrust vector with vertical priority, tilt limit and total-thrust limit ---
-        t_max = 4.0 * p.max_rotor_thrust_N
-        fz_min, fz_max = g.min_collective_frac * t_max, g.max_collective_frac * t_max
-        fz = min(max(m * (acc[2] + grav), fz_min), fz_max)
-        fx, fy = m * acc[0], m * acc[1]
+        fz = m * (acc2 + grav)
+        if fz_min > fz:
+            fz = fz_min
+        if fz_max < fz:
+            fz = fz_max
+        fx, fy = m * acc0, m * acc1
         fxy = math.hypot(fx, fy)
-        fxy_max = min(fz * math.tan(self.tilt_limit_rad), math.sqrt(max(fz_max * fz_max - fz * fz, 0.0)))
+        dz = fz_max * fz_max - fz * fz
+        fxy_max = math.sqrt(dz if not (0.0 > dz) else 0.0)
+        a_tilt = fz * tan_tilt
+        if not (fxy_max < a_tilt):
+            fxy_max = a_tilt
         if fxy > fxy_max:
             fx, fy = fx * fxy_max / fxy, fy * fxy_max / fxy
-        acc_sat = (fx / m, fy / m, fz / m - grav)
+        as0, as1, as2 = fx / m, fy / m, fz / m - grav
 
         # Integrate with back-calculation anti-windup (PX4 uses the same idea with gain 2/Kp): what the limits
         # removed from the acceleration is taken out of the error the integrator sees. While the velocity setpoint
         # itself is limited the integrator holds: charging it during a long limited leg only causes overshoot.
-        for i in range(3):
-            if (xy_limited and i < 2) or (z_limited and i == 2):
-                continue
-            err_aw = err_v[i] - (acc[i] - acc_sat[i]) * (2.0 / kp[i] if kp[i] > 0 else 0.0)
-            v = self._vel_int[i] + ki[i] * err_aw * dt
-            self._vel_int[i] = min(max(v, -g.vel_int_limit_mps2), g.vel_int_limit_mps2)
+        lim = g.vel_int_limit_mps2
+        if not xy_limited:
+            v = vi[0] + g.vel_xy_i * (e0 - (acc0 - as0) * aw_gain[0]) * dt
+            vi[0] = -lim if -lim > v else (lim if lim < v else v)
+            v = vi[1] + g.vel_xy_i * (e1 - (acc1 - as1) * aw_gain[1]) * dt
+            vi[1] = -lim if -lim > v else (lim if lim < v else v)
+        if not z_limited:
+            v = vi[2] + g.vel_z_i * (e2 - (acc2 - as2) * aw_gain[2]) * dt
+            vi[2] = -lim if -lim > v else (lim if lim < v else v)
 
         # --- desired attitude: body z along the thrust, heading yaw_sp (PX4 bodyzToAttitude) ---
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
-        zd = (fx / fn, fy / fn, fz / fn)
+        zd0, zd1, zd2 = fx / fn, fy / fn, fz / fn
         # y_C is the horizontal left axis of the heading; x_d = y_C x z_d keeps the heading as the tilt grows.
         ycx, ycy = -math.sin(yaw_sp), math.cos(yaw_sp)
-        xdx, xdy, xdz = ycy * zd[2], -ycx * zd[2], ycx * zd[1] - ycy * zd[0]
+        xdx, xdy, xdz = ycy * zd2, -ycx * zd2, ycx * zd1 - ycy * zd0
         n = math.sqrt(xdx * xdx + xdy * xdy + xdz * xdz)
         xdx, xdy, xdz = xdx / n, xdy / n, xdz / n
-        ydx = zd[1] * xdz - zd[2] * xdy
-        ydy = zd[2] * xdx - zd[0] * xdz
-        ydz = zd[0] * xdy - zd[1] * xdx
-        qd = _quat_from_matrix(((xdx, ydx, zd[0]), (xdy, ydy, zd[1]), (xdz, ydz, zd[2])))
+        ydx = zd1 * xdz - zd2 * xdy
+        ydy = zd2 * xdx - zd0 * xdz
+        ydz = zd0 * xdy - zd1 * xdx
+        qd = _quat_from_matrix(((xdx, ydx, zd0), (xdy, ydy, zd1), (xdz, ydz, zd2)))
 
         # Collective: the thrust vector's component along the current body z (less lift while still tilting).
         qw, qx, qy, qz = q
-        ez = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
-        collective = max(fx * ez[0] + fy * ez[1] + fz * ez[2], 0.0)
+        ez0, ez1, ez2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        collective = fx * ez0 + fy * ez1 + fz * ez2
+        if 0.0 > collective:
+            collective = 0.0
 
         # --- attitude P on the quaternion error, tilt first then a fraction of yaw (PX4 AttitudeControl) ---
-        qd_red = _quat_between(ez, zd)
-        if abs(qd_red[1]) > 1 - 1e-5 or abs(qd_red[2]) > 1 - 1e-5:
-            qd_red = qd  # 180 deg apart: the reduced attitude is undefined, go straight for the full one
+        # qd_red = the shortest rotation taking ez onto zd (_quat_between), then applied after q.
+        cx = ez1 * zd2 - ez2 * zd1
+        cy = ez2 * zd0 - ez0 * zd2
+        cz = ez0 * zd1 - ez1 * zd0
+        w = 1.0 + ez0 * zd0 + ez1 * zd1 + ez2 * zd2
+        nb = math.sqrt(w * w + cx * cx + cy * cy + cz * cz)
+        bw, bx, by, bz = w / nb, cx / nb, cy / nb, cz / nb
+        if abs(bx) > 1 - 1e-5 or abs(by) > 1 - 1e-5:
+            rw, rx, ry, rz = qd  # 180 deg apart: the reduced attitude is undefined, go straight for the full one
         else:
-            qd_red = _qmul(qd_red, q)
-        q_mix = _qmul(_qconj(qd_red), qd)
-        if q_mix[0] < 0.0:
-            q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
-        mw = math.cos(self._yaw_w * math.acos(max(-1.0, min(1.0, q_mix[0]))))
-        mz = math.sin(self._yaw_w * math.asin(max(-1.0, min(1.0, q_mix[3]))))
-        qd_att = _qmul(qd_red, (mw, 0.0, 0.0, mz))
-        qe = _qmul(_qconj(q), qd_att)
-        s = 2.0 if qe[0] >= 0.0 else -2.0
-        rate_sp = [
-            min(max(g.att_rp_p * s * qe[1], -g.max_rate_rp_radps), g.max_rate_rp_radps),
-            min(max(g.att_rp_p * s * qe[2], -g.max_rate_rp_radps), g.max_rate_rp_radps),
-            min(max(g.att_rp_p * s * qe[3], -g.max_rate_yaw_radps), g.max_rate_yaw_radps),
-        ]
+            rw = bw * qw - bx * qx - by * qy - bz * qz
+            rx = bw * qx + bx * qw + by * qz - bz * qy
+            ry = bw * qy - bx * qz + by * qw + bz * qx
+            rz = bw * qz + bx * qy - by * qx + bz * qw
+        dw, dx, dy, dzq = qd
+        # q_mix = conj(qd_red) * qd; only its w and z are needed.
+        mxw = rw * dw - (-rx) * dx - (-ry) * dy - (-rz) * dzq
+        mxz = rw * dzq + (-rx) * dy - (-ry) * dx + (-rz) * dw
+        if mxw < 0.0:
+            mxw, mxz = -mxw, -mxz
+        yw_ = self._yaw_w
+        mw = math.cos(yw_ * math.acos(-1.0 if -1.0 > mxw else (1.0 if 1.0 < mxw else mxw)))
+        mz = math.sin(yw_ * math.asin(-1.0 if -1.0 > mxz else (1.0 if 1.0 < mxz else mxz)))
+        # qd_att = qd_red * (mw, 0, 0, mz), the zero terms kept (they decide the sign of an exact zero)
+        aw_ = rw * mw - rx * 0.0 - ry * 0.0 - rz * mz
+        ax_ = rw * 0.0 + rx * mw + ry * mz - rz * 0.0
+        ay_ = rw * 0.0 - rx * mz + ry * mw + rz * 0.0
+        az_ = rw * mz + rx * 0.0 - ry * 0.0 + rz * mw
+        # qe = conj(q) * qd_att (w and the vector part)
+        nqx, nqy, nqz = -qx, -qy, -qz
+        qew = qw * aw_ - nqx * ax_ - nqy * ay_ - nqz * az_
+        qex = qw * ax_ + nqx * aw_ + nqy * az_ - nqz * ay_
+        qey = qw * ay_ - nqx * az_ + nqy * aw_ + nqz * ax_
+        qez = qw * az_ + nqx * ay_ - nqy * ax_ + nqz * aw_
+        s = 2.0 if qew >= 0.0 else -2.0
+        mr, my = g.max_rate_rp_radps, g.max_rate_yaw_radps
+        kpa = g.att_rp_p
+        u = kpa * s * qex
+        rs0 = -mr if -mr > u else (mr if mr < u else u)
+        u = kpa * s * qey
+        rs1 = -mr if -mr > u else (mr if mr < u else u)
+        u = kpa * s * qez
+        rs2 = -my if -my > u else (my if my < u else u)
 
         # --- body-rate PID -> angular acceleration -> torque ---
-        a_lp = _lowpass_alpha(g.rate_d_cutoff_hz, dt)
-        if self._omega_prev is not None:
-            for i in range(3):
-                self._omega_dot[i] += a_lp * ((omega[i] - self._omega_prev[i]) / dt - self._omega_dot[i])
-        self._omega_prev = list(omega)
-        rkp = (g.rate_rp_p, g.rate_rp_p, g.rate_yaw_p)
-        rki = (g.rate_rp_i, g.rate_rp_i, g.rate_yaw_i)
-        rkd = (g.rate_rp_d, g.rate_rp_d, 0.0)
-        alpha = [0.0, 0.0, 0.0]
+        o0, o1, o2 = omega
+        od = self._omega_dot
+        oprev = self._omega_prev
+        if oprev is not None:
+            od[0] += a_lp_r * ((o0 - oprev[0]) / dt - od[0])
+            od[1] += a_lp_r * ((o1 - oprev[1]) / dt - od[1])
+            od[2] += a_lp_r * ((o2 - oprev[2]) / dt - od[2])
+        self._omega_prev = [o0, o1, o2]
+        ri = self._rate_int
         lim = g.rate_int_limit_radps2
-        for i in range(3):
-            e = rate_sp[i] - omega[i]
-            alpha[i] = rkp[i] * e + self._rate_int[i] - rkd[i] * self._omega_dot[i]
-            # Freeze an integrator while the mixer could not deliver its axis (PX4's saturation flags).
-            if not (self._rp_saturated if i < 2 else self._yaw_saturated):
-                self._rate_int[i] = min(max(self._rate_int[i] + rki[i] * e * dt, -lim), lim)
-        J = p.inertia_diag_kgm2
-        Jw = (J[0] * omega[0], J[1] * omega[1], J[2] * omega[2])
+        rkp, rki, rkd = g.rate_rp_p, g.rate_rp_i, g.rate_rp_d
+        e = rs0 - o0
+        al0 = rkp * e + ri[0] - rkd * od[0]
+        if not self._rp_saturated:
+            u = ri[0] + rki * e * dt
+            ri[0] = -lim if -lim > u else (lim if lim < u else u)
+        e = rs1 - o1
+        al1 = rkp * e + ri[1] - rkd * od[1]
+        if not self._rp_saturated:
+            u = ri[1] + rki * e * dt
+            ri[1] = -lim if -lim > u else (lim if lim < u else u)
+        e = rs2 - o2
+        al2 = g.rate_yaw_p * e + ri[2] - 0.0 * od[2]
+        if not self._yaw_saturated:
+            u = ri[2] + g.rate_yaw_i * e * dt
+            ri[2] = -lim if -lim > u else (lim if lim < u else u)
+        J0, J1, J2 = p.inertia_diag_kgm2
+        Jw0, Jw1, Jw2 = J0 * o0, J1 * o1, J2 * o2
         # tau = J alpha + omega x J omega: cancel the gyroscopic coupling so that each axis sees alpha.
-        tx = J[0] * alpha[0] + omega[1] * Jw[2] - omega[2] * Jw[1]
-        ty = J[1] * alpha[1] + omega[2] * Jw[0] - omega[0] * Jw[2]
-        tz = J[2] * alpha[2] + omega[0] * Jw[1] - omega[1] * Jw[0]
+        tx = J0 * al0 + o1 * Jw2 - o2 * Jw1
+        ty = J1 * al1 + o2 * Jw0 - o0 * Jw2
+        tz = J2 * al2 + o0 * Jw1 - o1 * Jw0
 
-        alloc = _allocate(p, collective, tx, ty, tz)
-        self._rp_saturated = alloc.roll_pitch_scale < 1.0
-        self._yaw_saturated = alloc.yaw_scale < 1.0
-        self._last = (vel_sp, acc_sat, (fx, fy, fz), qd, rate_sp, (collective, tx, ty, tz), alloc, ref_p, ref_v)
-        return alloc.thrusts_N
+        f, c, rp_scale, yaw_scale = _allocate_floats(p, collective, tx, ty, tz)
+        self._rp_saturated = rp_scale < 1.0
+        self._yaw_saturated = yaw_scale < 1.0
+        self._last = ((vx, vy, vz), (as0, as1, as2), (fx, fy, fz), qd, [rs0, rs1, rs2], (collective, tx, ty, tz),
+                      (f, c, rp_scale, yaw_scale), (r0, r1, r2), (rv0, rv1, rv2))
+        return f

@@ -178,7 +178,24 @@ class SimEnv:
         self._last_seg = None
         self._reset_done = True
         self._wobble = _Welford()
+        self._clear_ref = [0.0, 0.0, 0.0]
+        self._clear2 = 0.0  # squared distance the drone may move from _clear_ref unchecked (0: check every step)
+        self._clear_next_k = 0
         return self._observe(physics_steps=0)
+
+    #: Below this clearance (m) the contact check runs every step and the bound is renewed only every
+    #: ``_CLEAR_RETRY_STEPS`` control steps (renewing costs about as much as two checks).
+    _CLEAR_MIN_M = 0.05
+    _CLEAR_RETRY_STEPS = 12
+
+    def _update_clearance(self, xp: list) -> None:
+        c = self.world.contact_clearance_m(xp)
+        if c > self._CLEAR_MIN_M:
+            self._clear_ref = xp
+            self._clear2 = c * c
+        else:
+            self._clear2 = 0.0
+            self._clear_next_k = self._k + self._CLEAR_RETRY_STEPS
 
     def close(self) -> None:
         """Free the renderers (call from the thread that rendered)."""
@@ -241,19 +258,38 @@ class SimEnv:
         sp, sp_yaw = self._sp_pos, self._sp_yaw
         have_dist = len(dist) > 0
         steps = 0
+        qpos, qvel, ctrl_arr = d.qpos, d.qvel, d.ctrl
+        q_view = qpos[a + 3:a + 7]
+        qg0 = int(qg[0])
+        sp_list = sp.tolist()
+        r0, r1 = ctrl_rotor.start, ctrl_gimbal.start
+        # The loop runs on plain floats read from MuJoCo's arrays (see the components' float paths); a state the
+        # estimator would noise goes through vehicle_state as before.
+        floats = est._state_floats() is not None
+        xpos_drone = d.xpos[body]
+        qp, qv = qpos.tolist(), qvel.tolist()
         for _ in range(self.controls_per_step):
             t = self._k * dt
-            q = d.qpos[a + 3:a + 7]
-            omega = d.qvel[va + 3:va + 6]
-            state = est.vehicle_state(q, omega)
-            d.ctrl[ctrl_rotor] = ctrl.update(state, sp, sp_yaw, dt)
-            roll, pitch, _ = _ned_attitude(q.tolist())
-            target = servo.update(dt, roll, pitch, d.qpos[qg])
+            q = qp[a + 3:a + 7]
+            if floats:
+                est_pos, est_vel = est._state_floats()
+                qn = math.sqrt(float(q_view @ q_view))
+                if not (qn > 1e-6 and math.isfinite(qn)):
+                    raise InputError(f"VehicleState.quat_wxyz must be a non-zero finite quaternion, got {q!r}")
+                f = ctrl._update_floats(est_pos, est_vel, [q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn],
+                                        qv[va + 3:va + 6], sp_list, sp_yaw, dt)
+            else:
+                state = est.vehicle_state(q_view, qvel[va + 3:va + 6])
+                f = ctrl._update_floats(state.pos_W.tolist(), state.vel_W.tolist(), state.quat_wxyz.tolist(),
+                                        state.omega_B.tolist(), sp_list, sp_yaw, dt)
+            ctrl_arr[r0:r0 + 4] = f
+            roll, pitch, _ = _ned_attitude(q)
+            target = servo.update(dt, roll, pitch, (qp[qg0],))
             # A position servo with damping lags a moving reference by kv/kp times its rate; leading the
             # setpoint by that much makes it a PD on the reference's position and velocity.
             last = self._last_target
             self._last_target = target
-            d.ctrl[ctrl_gimbal] = (target[0] + (target[0] - last[0]) * ff, target[1] + (target[1] - last[1]) * ff,
+            ctrl_arr[r1:r1 + 3] = (target[0] + (target[0] - last[0]) * ff, target[1] + (target[1] - last[1]) * ff,
                                    target[2] + (target[2] - last[2]) * ff)
             if have_dist or wind is not None:
                 F = np.zeros(3)
@@ -262,16 +298,30 @@ class SimEnv:
                     F += dist.force_W(t, W_R_F, W_R_F @ self._F_R_N, dt)
                 if wind is not None:
                     wind.step(dt)
-                    F += wind.force_W(d.qvel[va:va + 3])
+                    F += wind.force_W(qvel[va:va + 3])
                 d.xfrc_applied[body, :3] = F
-            vel0 = d.qvel[va:va + 3].copy()
+            vel0 = qv[va:va + 3]
             mujoco.mj_step(m, d, nsub)
             steps += nsub
             self._k += 1
-            vel1 = d.qvel[va:va + 3]
-            est.step(self._k * dt, dt, d.qpos[a:a + 3], vel1, (vel1 - vel0) / dt)
-            self._wobble.add(d.qpos[a:a + 3])
+            qp, qv = qpos.tolist(), qvel.tolist()
+            vel1 = qv[va:va + 3]
+            pos1 = qp[a:a + 3]
+            acc = [(vel1[0] - vel0[0]) / dt, (vel1[1] - vel0[1]) / dt, (vel1[2] - vel0[2]) / dt]
+            if not math.isfinite(pos1[0] + pos1[1] + pos1[2] + vel1[0] + vel1[1] + vel1[2]):
+                raise InputError("step expects finite arrays of shape (3,)")
+            est._step(self._k * dt, dt, pos1, vel1, acc)
+            self._wobble.add_floats(pos1)
+            # Collision detection runs on the poses of the last physics step's kinematics (xpos, as before);
+            # while the drone is provably clear of the scene it is skipped (World.contact_clearance_m).
+            xp = xpos_drone.tolist()
+            cr = self._clear_ref
+            ex, ey, ez = xp[0] - cr[0], xp[1] - cr[1], xp[2] - cr[2]
+            if ex * ex + ey * ey + ez * ez < self._clear2:
+                continue
             contacts = w.check_contacts()
+            if not contacts and self._k >= self._clear_next_k:
+                self._update_clearance(xp)
             if contacts:
                 self._contacts = contacts
                 self._collided = True
@@ -586,7 +636,9 @@ class _Welford:
         self._pts: list = []
 
     def add(self, p) -> None:
-        x = p.tolist()
+        self.add_floats(p.tolist())
+
+    def add_floats(self, x: list) -> None:
         self.n += 1
         n = self.n
         mean, m2 = self.mean, self.m2

@@ -164,7 +164,9 @@ class GpsImuEstimator:
         self._n_state = 3 if self.estimate_accel_bias else 2
         self._dt_cached = None
         self._initialised = False
-        self._x = np.zeros((3, self._n_state))
+        # The state, per axis [position, velocity(, bias)], as plain floats: the hot path (every control step)
+        # does its arithmetic on floats in the order numpy would, so the numbers are numpy's, bit for bit.
+        self._xs = [[0.0] * self._n_state for _ in range(3)]
         self._P = np.zeros((3, self._n_state, self._n_state))
 
     # --- filter matrices ---------------------------------------------------------------------------------------
@@ -237,21 +239,24 @@ class GpsImuEstimator:
         self._t = float(t)
         self._next_gps = self._t + 1.0 / self.gps_rate_hz
         self._next_baro = self._t + 1.0 / self.baro_rate_hz
-        self._truth_pos, self._truth_vel = pos.copy(), vel.copy()
+        self._truth_pos, self._truth_vel = pos.tolist(), vel.tolist()
         self._stats_reset()
         self._initialised = True
         self.gps_fixes = 0
         self._gains: dict = {}
+        self._gains_list: dict = {}
         self._converged: set = set()
         self._frozen = False
         self._n_meas = 3 + (3 if self.gps_vel_sigma_mps is not None else 0)
         if self.exact:
-            self._x = np.zeros((3, self._n_state))
-            self._x[:, 0], self._x[:, 1] = pos, vel
-            self._bias_W = np.zeros(3)
+            x = np.zeros((3, self._n_state))
+            x[:, 0], x[:, 1] = pos, vel
+            self._xs = x.tolist()
+            self._bias_W = [0.0, 0.0, 0.0]
             self._baro_drift = 0.0
             return
-        self._bias_W = self.imu.accel_bias_std_mps2 * self.rng.standard_normal(3)
+        bias = self.imu.accel_bias_std_mps2 * self.rng.standard_normal(3)
+        self._bias_W = bias.tolist()
         self._baro_drift = 0.0
         n = self._n_state
         if settled:
@@ -262,11 +267,12 @@ class GpsImuEstimator:
                 np.diag([self.gps_sigma_m**2, 0.1, self.imu.accel_bias_std_mps2**2 + 1e-8][:n]), (3, n, n)
             ).copy()
             err = np.zeros((3, n))
-        self._x = np.zeros((3, n))
-        self._x[:, 0] = pos + err[:, 0]
-        self._x[:, 1] = vel + err[:, 1]
+        x = np.zeros((3, n))
+        x[:, 0] = pos + err[:, 0]
+        x[:, 1] = vel + err[:, 1]
         if n == 3:
-            self._x[:, 2] = self._bias_W + err[:, 2]
+            x[:, 2] = bias + err[:, 2]
+        self._xs = x.tolist()
 
     def step(self, t: float, dt: float, true_pos_W, true_vel_W, true_acc_W) -> None:
         """Simulate the sensors over the last physics step and fuse them.
@@ -287,26 +293,39 @@ class GpsImuEstimator:
             raise InputError("step expects finite arrays of shape (3,)")
         if not self._initialised:
             self.reset(pos, vel, t=t - dt, dt=dt, settled=False)
-        self._t = float(t)
+        self._step(float(t), dt, pos.tolist(), vel.tolist(), acc.tolist())
+
+    def _step(self, t: float, dt: float, pos: list, vel: list, acc: list) -> None:
+        """:meth:`step` on plain floats (the caller has checked the inputs): the simulator's hot path."""
+        self._t = t
         self._truth_pos, self._truth_vel = pos, vel
+        xs = self._xs
         if self.exact:
-            self._x[:, 0], self._x[:, 1] = pos, vel
+            for i in range(3):
+                xi = xs[i]
+                xi[0], xi[1] = pos[i], vel[i]
             self._stats_add(pos, vel)
             return
         rng = self.rng
-        F, Q = self._matrices(dt)
         imu = self.imu
         # Sensor: bias random walk, then the measured acceleration (one draw of 6 normals per step).
-        w = rng.standard_normal(6)
+        w = rng.standard_normal(6).tolist()
+        b = self._bias_W
         if imu.accel_bias_random_walk > 0.0:
-            self._bias_W = self._bias_W + imu.accel_bias_random_walk * math.sqrt(dt) * w[3:]
-        acc_meas = acc + self._bias_W + (imu.accel_noise_density / math.sqrt(dt)) * w[:3]
-        # Predict.
-        x = self._x
-        a = acc_meas - x[:, 2] if self._n_state == 3 else acc_meas
-        x[:, 0] += x[:, 1] * dt + 0.5 * a * dt * dt
-        x[:, 1] += a * dt
+            c = imu.accel_bias_random_walk * math.sqrt(dt)
+            b = self._bias_W = [b[0] + c * w[3], b[1] + c * w[4], b[2] + c * w[5]]
+        c = imu.accel_noise_density / math.sqrt(dt)
+        # Predict (each line is the numpy expression it replaced, element by element, in the same order).
+        has_bias = self._n_state == 3
+        for i in range(3):
+            xi = xs[i]
+            a = (acc[i] + b[i]) + c * w[i]
+            if has_bias:
+                a = a - xi[2]
+            xi[0] += xi[1] * dt + 0.5 * a * dt * dt
+            xi[1] += a * dt
         if not self._frozen:
+            F, Q = self._matrices(dt)
             self._P = F @ self._P @ F.T + Q
         # Baro.
         if self.height_source == "baro":
@@ -321,57 +340,69 @@ class GpsImuEstimator:
             while self._t >= self._next_gps - 1e-9:
                 self._next_gps += 1.0 / self.gps_rate_hz
             self.gps_fixes += 1
-            fix = pos + self.gps_sigma_m * rng.standard_normal(3)
+            sigma = self.gps_sigma_m
+            n = rng.standard_normal(3).tolist()
             axes = 3 if self.height_source == "gps" else 2
             for i in range(axes):
-                self._update(i, 0, fix[i], self.gps_sigma_m**2)
+                self._update(i, 0, pos[i] + sigma * n[i], sigma**2)
             if self.gps_vel_sigma_mps is not None:
-                vfix = vel + self.gps_vel_sigma_mps * rng.standard_normal(3)
+                vn = rng.standard_normal(3).tolist()
                 for i in range(3):
-                    self._update(i, 1, vfix[i], self.gps_vel_sigma_mps**2)
-            self._series.append(x[:, 0] - pos)
+                    self._update(i, 1, vel[i] + self.gps_vel_sigma_mps * vn[i], self.gps_vel_sigma_mps**2)
+            self._series.append(np.array([xs[0][0] - pos[0], xs[1][0] - pos[1], xs[2][0] - pos[2]]))
         self._stats_add(pos, vel)
 
     def _update(self, axis: int, k: int, z: float, r: float) -> None:
         key = (axis, k)
         if self._frozen:
-            K = self._gains[key]
+            K = self._gains_list[key]
         else:
             P = self._P[axis]
-            K = P[:, k] / (P[k, k] + r)
-            self._P[axis] = P - np.outer(K, P[k, :])
+            Ka = P[:, k] / (P[k, k] + r)
+            self._P[axis] = P - np.outer(Ka, P[k, :])
             # Once the gain of every measurement repeats from one fix to the next, the filter has reached its
             # periodic steady state: keep those gains and stop propagating the covariance (the hot path gets
             # three times cheaper, the estimate is unchanged to ~1e-9).
             prev = self._gains.get(key)
-            if prev is not None and np.allclose(K, prev, rtol=1e-9, atol=1e-12):
+            if prev is not None and np.allclose(Ka, prev, rtol=1e-9, atol=1e-12):
                 self._converged.add(key)
             else:
                 self._converged.discard(key)
-            self._gains[key] = K
+            self._gains[key] = Ka
+            K = self._gains_list[key] = Ka.tolist()
             if len(self._converged) == self._n_meas:
                 self._frozen = True
-        self._x[axis] += K * (z - self._x[axis, k])
+        xa = self._xs[axis]
+        innovation = z - xa[k]
+        for j in range(len(xa)):
+            xa[j] += K[j] * innovation
+
+    @property
+    def _x(self) -> np.ndarray:
+        """The state (3, n) as an array (a copy): rows x, y, z; columns position, velocity(, bias)."""
+        return np.array(self._xs)
 
     @property
     def pos_W(self) -> np.ndarray:
         """Estimated position (3,) in W (m)."""
-        return self._x[:, 0].copy()
+        xs = self._xs
+        return np.array([xs[0][0], xs[1][0], xs[2][0]])
 
     @property
     def vel_W(self) -> np.ndarray:
         """Estimated velocity (3,) in W (m/s)."""
-        return self._x[:, 1].copy()
+        xs = self._xs
+        return np.array([xs[0][1], xs[1][1], xs[2][1]])
 
     @property
     def accel_bias_W(self) -> np.ndarray:
         """Estimated accelerometer bias (3,) in W (m/s^2); zeros without the bias state or when exact."""
-        return self._x[:, 2].copy() if self._n_state == 3 else np.zeros(3)
+        return self._x[:, 2] if self._n_state == 3 else np.zeros(3)
 
     @property
     def pos_error_W(self) -> np.ndarray:
         """Estimate minus truth (3,) (m) at the last step."""
-        return self._x[:, 0] - self._truth_pos
+        return self.pos_W - np.array(self._truth_pos)
 
     def vehicle_state(self, true_quat_wxyz, true_omega_B) -> VehicleState:
         """The state the controller sees: estimated position and velocity, attitude and rates (+ optional noise).
@@ -398,27 +429,38 @@ class GpsImuEstimator:
             w = w + self.gyro_noise_radps * self.rng.standard_normal(3)
         if q.shape != (4,) or w.shape != (3,):
             raise InputError(f"vehicle_state expects a (4,) quaternion and (3,) rates, got {q.shape} and {w.shape}")
-        return VehicleState._trusted(self._x[:, 0].copy(), self._x[:, 1].copy(), q, w.copy())
+        return VehicleState._trusted(self.pos_W, self.vel_W, q, w.copy())
+
+    def _state_floats(self) -> tuple[list, list] | None:
+        """The estimated position and velocity as float lists when :meth:`vehicle_state` adds no noise (the
+        simulator's hot path reads them so), else None."""
+        if not self.exact and (self.attitude_noise_rad > 0.0 or self.gyro_noise_radps > 0.0):
+            return None
+        xs = self._xs
+        x, y, z = xs
+        return [x[0], y[0], z[0]], [x[1], y[1], z[1]]
 
     # --- statistics --------------------------------------------------------------------------------------------
 
     def _stats_reset(self) -> None:
         self._n = 0
-        self._s_p = np.zeros(3)
-        self._s2_p = np.zeros(3)
-        self._s_v = np.zeros(3)
-        self._s2_v = np.zeros(3)
+        self._s_p = [0.0, 0.0, 0.0]
+        self._s2_p = [0.0, 0.0, 0.0]
+        self._s_v = [0.0, 0.0, 0.0]
+        self._s2_v = [0.0, 0.0, 0.0]
         self._series: list[np.ndarray] = []
 
-    def _stats_add(self, pos: np.ndarray, vel: np.ndarray) -> None:
+    def _stats_add(self, pos: list, vel: list) -> None:
         # Plain sums of the error and its square: the errors are centimetres to metres, far from cancellation.
         self._n += 1
-        ep = self._x[:, 0] - pos
-        ev = self._x[:, 1] - vel
-        self._s_p += ep
-        self._s2_p += ep * ep
-        self._s_v += ev
-        self._s2_v += ev * ev
+        s_p, s2_p, s_v, s2_v = self._s_p, self._s2_p, self._s_v, self._s2_v
+        for i, xi in enumerate(self._xs):
+            ep = xi[0] - pos[i]
+            ev = xi[1] - vel[i]
+            s_p[i] += ep
+            s2_p[i] += ep * ep
+            s_v[i] += ev
+            s2_v[i] += ev * ev
 
     def stats(self) -> dict:
         """Running spread of the estimate error since the last reset, for reports.
@@ -429,10 +471,10 @@ class GpsImuEstimator:
         [x, y, z] (1/e time of the error's autocorrelation, sampled at the GPS fixes; nan until enough fixes).
         """
         n = max(self._n, 1)
-        mean_p, mean_v = self._s_p / n, self._s_v / n
-        ms_p = self._s2_p / n
+        mean_p, mean_v = np.array(self._s_p) / n, np.array(self._s_v) / n
+        ms_p = np.array(self._s2_p) / n
         var_p = np.maximum(ms_p - mean_p**2, 0.0) * (n / max(n - 1, 1))
-        var_v = np.maximum(self._s2_v / n - mean_v**2, 0.0) * (n / max(n - 1, 1))
+        var_v = np.maximum(np.array(self._s2_v) / n - mean_v**2, 0.0) * (n / max(n - 1, 1))
         corr = [float("nan")] * 3
         if len(self._series) >= 20:
             s = np.array(self._series)

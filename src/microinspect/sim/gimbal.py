@@ -131,12 +131,17 @@ def _body_from_horizon_angles(yaw_h: float, pitch_h: float, roll_v: float, pitch
     H = ((ca * cp, -sa, ca * sp), (sa * cp, ca, sa * sp), (-sp, 0.0, cp))
     cr, sr = math.cos(roll_v), math.sin(roll_v)
     ct, st = math.cos(pitch_v), math.sin(pitch_v)
-    # VB = V_R_B = Ry(t) Rx(r); m(i, j) below is (V_R_B^T H)[i, j].
-    VB = ((ct, st * sr, st * cr), (0.0, cr, -sr), (-st, ct * sr, ct * cr))
-    def m(i, j):
-        return VB[0][i] * H[0][j] + VB[1][i] * H[1][j] + VB[2][i] * H[2][j]
-    r21 = max(-1.0, min(1.0, m(2, 1)))
-    return math.atan2(-m(0, 1), m(1, 1)), math.asin(r21), math.atan2(-m(2, 0), m(2, 2))
+    # VB = V_R_B = Ry(t) Rx(r) = ((ct, st sr, st cr), (0, cr, -sr), (-st, ct sr, ct cr)); m_ij below is
+    # (V_R_B^T H)[i, j] = VB[0][i] H[0][j] + VB[1][i] H[1][j] + VB[2][i] H[2][j], written out (zero terms kept).
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = H
+    b02, b12, b22 = st * cr, -sr, ct * cr
+    m21 = b02 * h01 + b12 * h11 + b22 * h21
+    m01 = ct * h01 + 0.0 * h11 + -st * h21
+    m11 = st * sr * h01 + cr * h11 + ct * sr * h21
+    m20 = b02 * h00 + b12 * h10 + b22 * h20
+    m22 = b02 * h02 + b12 * h12 + b22 * h22
+    r21 = max(-1.0, min(1.0, m21))
+    return math.atan2(-m01, m11), math.asin(r21), math.atan2(-m20, m22)
 
 
 @dataclass(frozen=True)

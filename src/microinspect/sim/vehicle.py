@@ -213,7 +213,16 @@ def allocate(params: QuadParams, wrench) -> AllocationResult:
 
 
 def _allocate(params: QuadParams, T: float, tx: float, ty: float, tz: float) -> AllocationResult:
-    # Hot path (called every physics step): plain floats, no numpy temporaries.
+    f, c, rp_scale, yaw_scale = _allocate_floats(params, T, tx, ty, tz)
+    A = params._A_rows
+    produced = np.array([A[r][0] * f[0] + A[r][1] * f[1] + A[r][2] * f[2] + A[r][3] * f[3] for r in range(4)])
+    saturated = rp_scale < 1.0 or yaw_scale < 1.0 or abs(c * 4.0 - T) > 1e-9
+    return AllocationResult(np.array(f), produced, saturated, rp_scale, yaw_scale)
+
+
+def _allocate_floats(params: QuadParams, T: float, tx: float, ty: float, tz: float):
+    """The mixer on plain floats (the hot path, every control step): rotor thrusts [4], the collective per rotor
+    and the roll/pitch and yaw scales (see :func:`allocate`)."""
     Ai = params._A_inv_rows
     lo, hi = params.min_rotor_thrust_N, params.max_rotor_thrust_N
     span = hi - lo
@@ -237,10 +246,7 @@ def _allocate(params: QuadParams, T: float, tx: float, ty: float, tz: float) -> 
             yaw_scale = min(yaw_scale, (lo - b) / y)
     yaw_scale = max(yaw_scale, 0.0)
     f = [min(max(b + yaw_scale * y, lo), hi) for b, y in zip(base, yw)]
-    A = params._A_rows
-    produced = np.array([A[r][0] * f[0] + A[r][1] * f[1] + A[r][2] * f[2] + A[r][3] * f[3] for r in range(4)])
-    saturated = rp_scale < 1.0 or yaw_scale < 1.0 or abs(c * 4.0 - T) > 1e-9
-    return AllocationResult(np.array(f), produced, saturated, rp_scale, yaw_scale)
+    return f, c, rp_scale, yaw_scale
 
 
 class RotorDynamics:

@@ -447,6 +447,8 @@ class World:
                 p = m.body_parentid[p]
             in_drone[b] = p == root
         self.drone_geom = in_drone[m.geom_bodyid].copy()
+        self._in_drone = in_drone
+        self._clearance = None  # contact_clearance_m's geometry, built on first use
         # Scene ground truth by geom id.
         self.geom_names = tuple(mujoco.mj_id2name(m, OBJ.mjOBJ_GEOM, g) or "" for g in range(m.ngeom))
         name_to_id = {n: g for g, n in enumerate(self.geom_names) if n}
@@ -523,6 +525,83 @@ class World:
         finally:
             m.opt.disableflags |= self._contact_bit
         return self.drone_contacts() if d.ncon else []
+
+    def contact_clearance_m(self, drone_pos_W) -> float:
+        """A lower bound (m) on how far the drone body's origin may move from ``drone_pos_W`` (3,) before any
+        drone geom, at any gimbal angle, can touch a scene geom it collides with; <= 0 when it may touch now.
+
+        The drone is bounded by a sphere about its body origin (every geom's bounding sphere, pushed out along
+        the kinematic chain by the largest reach of each joint); each scene geom by its box (``geom_aabb`` in its
+        frame) or, for a plane, its half-space. Scene geoms sit on the world body, so their poses are fixed; a
+        scene with a moving body has no bound (``-inf``: always run the collision check). The simulator skips
+        :meth:`check_contacts` while the drone stays within this distance of where it was bounded (it could not
+        have found a contact there: the figures do not change).
+        """
+        if self._clearance is None:
+            self._clearance = self._clearance_geometry()
+        if self._clearance is False:
+            return -math.inf
+        R, planes, boxes = self._clearance
+        p = np.asarray(drone_pos_W, dtype=float)
+        best = math.inf
+        if planes is not None:
+            n, c = planes
+            best = float(np.min(np.einsum("ij,ij->i", n, p - c)))
+        if boxes is not None:
+            Rt, c, h = boxes
+            local = np.abs(np.einsum("kji,kj->ki", Rt, p - c)) - h
+            best = min(best, float(np.sqrt(np.min(np.sum(np.maximum(local, 0.0) ** 2, axis=1)))))
+        return best - R
+
+    def _clearance_geometry(self):
+        """(drone radius, planes (normals, points) or None, boxes (rotations, centres, half sizes) or None) of
+        :meth:`contact_clearance_m`, or False when a collidable scene geom can move."""
+        m = self.model
+        drone = self.drone_geom
+        ct, ca = m.geom_contype, m.geom_conaffinity
+        dct = int(np.bitwise_or.reduce(ct[drone])) if drone.any() else 0
+        dca = int(np.bitwise_or.reduce(ca[drone])) if drone.any() else 0
+        scene = ~drone & (((ct & dca) != 0) | ((ca & dct) != 0))
+        if np.any(m.geom_bodyid[scene] != 0):
+            return False
+        # Reach of each drone body's frame from the drone's origin over all joint angles: a hinge turns its body
+        # about the anchor, so the child's origin stays within |anchor in the parent| + |anchor in the child|.
+        reach = np.zeros(m.nbody)
+        for b in range(m.nbody):
+            if not self._in_drone[b] or b == self.drone_body:
+                continue
+            parent = m.body_parentid[b]
+            js = range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b])
+            if any(int(m.jnt_type[j]) != int(self._mujoco.mjtJoint.mjJNT_HINGE) for j in js):
+                return False
+            step = float(np.linalg.norm(m.body_pos[b]))
+            for j in js:
+                anchor = np.zeros(3)
+                self._mujoco.mju_rotVecQuat(anchor, m.jnt_pos[j], m.body_quat[b])
+                step = max(step, float(np.linalg.norm(m.body_pos[b] + anchor) + np.linalg.norm(m.jnt_pos[j])))
+            reach[b] = reach[parent] + step
+        coll = drone & ((ct != 0) | (ca != 0))
+        gids = np.flatnonzero(coll)
+        R = max((reach[m.geom_bodyid[g]] + float(np.linalg.norm(m.geom_pos[g])) + float(m.geom_rbound[g])
+                 for g in gids), default=0.0)
+        R += 2.0 * float(np.max(m.geom_margin)) + 1e-6 if m.ngeom else 1e-6
+        sg = np.flatnonzero(scene)
+        # World-body geoms: their world pose is their pose in the model (no data needed, nothing recomputed).
+        xmat = np.zeros((m.ngeom, 9))
+        for g in sg:
+            self._mujoco.mju_quat2Mat(xmat[g], m.geom_quat[g])
+        xpos = m.geom_pos
+        is_plane = m.geom_type[sg] == int(self._mujoco.mjtGeom.mjGEOM_PLANE)
+        planes = boxes = None
+        pl = sg[is_plane]
+        if pl.size:
+            planes = (xmat[pl].reshape(-1, 3, 3)[:, :, 2].copy(), xpos[pl].copy())
+        bx = sg[~is_plane]
+        if bx.size:
+            Rw = xmat[bx].reshape(-1, 3, 3)
+            centre = xpos[bx] + np.einsum("kij,kj->ki", Rw, m.geom_aabb[bx, :3])
+            boxes = (Rw.copy(), centre, m.geom_aabb[bx, 3:].copy())
+        return R, planes, boxes
 
     def drone_contacts(self) -> list[tuple[str, str]]:
         """(drone geom, other geom) names of the contacts found by the last collision detection."""
