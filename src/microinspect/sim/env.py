@@ -272,7 +272,8 @@ class SimEnv:
             t = self._k * dt
             q = qp[a + 3:a + 7]
             if floats:
-                est_pos, est_vel = est._state_floats()
+                x, y, z = est._xs
+                est_pos, est_vel = [x[0], y[0], z[0]], [x[1], y[1], z[1]]
                 qn = math.sqrt(float(q_view @ q_view))
                 if not (qn > 1e-6 and math.isfinite(qn)):
                     raise InputError(f"VehicleState.quat_wxyz must be a non-zero finite quaternion, got {q!r}")
@@ -343,7 +344,12 @@ class SimEnv:
         info = {"steps": physics_steps}
         if self._collided:
             info["contacts"] = list(self._contacts)
-        return Observation(t_s=t, nav=nav, gimbal=self._gimbal_report(t), attitude=self._attitude(t),
+        # The attitude and body rates once, for both reports.
+        q_WF = d.qpos[w.qadr_free + 3:w.qadr_free + 7].tolist()
+        rpy = _ned_attitude(q_WF)
+        pqr = self._body_rates_frd().tolist()
+        return Observation(t_s=t, nav=nav, gimbal=self._gimbal_report(t, rpy, pqr),
+                           attitude=self._attitude(t, q_WF, rpy, pqr),
                            collision=self._collided, terminated=self._terminated, info=info)
 
     # --- reports ----------------------------------------------------------------------------------------------
@@ -351,30 +357,31 @@ class SimEnv:
         w = self.world
         return F_R_B @ w.data.qvel[w.vadr_free + 3:w.vadr_free + 6]
 
-    def _attitude(self, t: float) -> AttitudeReport:
+    def _attitude(self, t: float, q_WF=None, rpy=None, pqr=None) -> AttitudeReport:
         w = self.world
         a = w.qadr_free
-        q_WF = w.data.qpos[a + 3:a + 7].tolist()
-        roll, pitch, yaw = _ned_attitude(q_WF)
-        p, q, r = self._body_rates_frd().tolist()
+        if q_WF is None:
+            q_WF = w.data.qpos[a + 3:a + 7].tolist()
+        roll, pitch, yaw = _ned_attitude(q_WF) if rpy is None else rpy
+        p, q, r = self._body_rates_frd().tolist() if pqr is None else pqr
         quat = qmul(qmul(_Q_NED_W, q_WF), _Q_F_B)
         if quat[0] < 0:
             quat = tuple(-v for v in quat)
         return AttitudeReport(t, int(round(t * 1000)), roll, pitch, yaw, p, q, r, tuple(float(v) for v in quat))
 
-    def _gimbal_report(self, t: float) -> GimbalReport:
+    def _gimbal_report(self, t: float, rpy=None, pqr=None) -> GimbalReport:
         w = self.world
         d = w.data
-        roll, pitch, yaw = _ned_attitude(d.qpos[w.qadr_free + 3:w.qadr_free + 7].tolist())
-        p, q, r = self._body_rates_frd().tolist()
+        roll, pitch, yaw = _ned_attitude(d.qpos[w.qadr_free + 3:w.qadr_free + 7].tolist()) if rpy is None else rpy
+        p, q, r = self._body_rates_frd().tolist() if pqr is None else pqr
         cp = math.cos(pitch)
         yaw_rate = (q * math.sin(roll) + r * math.cos(roll)) / cp if abs(cp) > 1e-6 else 0.0
         # Angular velocity of G_t relative to V, in V: world rate -> NED -> V (Rz(yaw)^T), minus the heading rate.
         wx, wy, wz = d.cvel[w.gimbal_link_body, :3].tolist()
         nx, ny, nz = wy, wx, -wz  # NED_R_W
         cy, sy = math.cos(yaw), math.sin(yaw)
-        omega_V = np.array([cy * nx + sy * ny, -sy * nx + cy * ny, nz - yaw_rate])
-        return self._servo.report(t, w.gimbal_joint_angles(), roll, pitch, omega_V, yaw, yaw_rate)
+        omega_V = [cy * nx + sy * ny, -sy * nx + cy * ny, nz - yaw_rate]
+        return self._servo.report(t, d.qpos[w.qadr_gimbal].tolist(), roll, pitch, omega_V, yaw, yaw_rate)
 
     # --- rendering --------------------------------------------------------------------------------------------
     def _renderer(self, which: str):

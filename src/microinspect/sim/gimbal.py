@@ -391,7 +391,8 @@ class GimbalServo:
             omega_V_rad_s: (3,) angular velocity of G_t relative to V, in V.
             heading_ned_rad, heading_rate_rad_s: vehicle NED yaw and its rate.
         """
-        enc = self.believed_angles(q_true)
+        off = self.params.zero_offset_rad  # believed_angles on floats (the same differences)
+        enc = (float(q_true[0]) - off[0], float(q_true[1]) - off[1], float(q_true[2]) - off[2])
         q = horizon_quat(enc, vehicle_roll_rad, vehicle_pitch_rad)
         roll, pitch, yaw = euler_zyx_from_quat(q)
         flags = FLAG_YAW_IN_VEHICLE_FRAME

@@ -223,20 +223,25 @@ def _allocate(params: QuadParams, T: float, tx: float, ty: float, tz: float) -> 
 def _allocate_floats(params: QuadParams, T: float, tx: float, ty: float, tz: float):
     """The mixer on plain floats (the hot path, every control step): rotor thrusts [4], the collective per rotor
     and the roll/pitch and yaw scales (see :func:`allocate`)."""
-    Ai = params._A_inv_rows
+    # Unrolled over the four rotors; the clamps are min(max(x, lo), hi) written out (same results).
+    (_, a01, a02, a03), (_, a11, a12, a13), (_, a21, a22, a23), (_, a31, a32, a33) = params._A_inv_rows
     lo, hi = params.min_rotor_thrust_N, params.max_rotor_thrust_N
     span = hi - lo
-    rp = [Ai[i][1] * tx + Ai[i][2] * ty for i in range(4)]
-    yw = [Ai[i][3] * tz for i in range(4)]
+    r0, r1, r2, r3 = a01 * tx + a02 * ty, a11 * tx + a12 * ty, a21 * tx + a22 * ty, a31 * tx + a32 * ty
+    yw = (a03 * tz, a13 * tz, a23 * tz, a33 * tz)
     rp_scale = 1.0
-    rp_spread = max(rp) - min(rp)
+    rp_spread = max(r0, r1, r2, r3) - min(r0, r1, r2, r3)
     if rp_spread > span:
         rp_scale = span / rp_spread
-        rp = [v * rp_scale for v in rp]
+        r0, r1, r2, r3 = r0 * rp_scale, r1 * rp_scale, r2 * rp_scale, r3 * rp_scale
     # Collective per rotor, clipped so that the roll/pitch differential fits inside [lo, hi].
-    c_lo, c_hi = lo - min(rp), hi - max(rp)
-    c = min(max(T / 4.0, c_lo), c_hi)
-    base = [c + v for v in rp]
+    c_lo, c_hi = lo - min(r0, r1, r2, r3), hi - max(r0, r1, r2, r3)
+    c = T / 4.0
+    if c_lo > c:
+        c = c_lo
+    if c_hi < c:
+        c = c_hi
+    base = (c + r0, c + r1, c + r2, c + r3)
     # Largest yaw fraction s in [0, 1] keeping every rotor within bounds.
     yaw_scale = 1.0
     for b, y in zip(base, yw):
@@ -245,7 +250,14 @@ def _allocate_floats(params: QuadParams, T: float, tx: float, ty: float, tz: flo
         elif y < 0.0 and b + y < lo:
             yaw_scale = min(yaw_scale, (lo - b) / y)
     yaw_scale = max(yaw_scale, 0.0)
-    f = [min(max(b + yaw_scale * y, lo), hi) for b, y in zip(base, yw)]
+    f = []
+    for b, y in zip(base, yw):
+        v = b + yaw_scale * y
+        if lo > v:
+            v = lo
+        if hi < v:
+            v = hi
+        f.append(v)
     return f, c, rp_scale, yaw_scale
 
 
