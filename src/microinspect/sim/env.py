@@ -21,7 +21,13 @@ GIMBAL_DEVICE_ATTITUDE_STATUS (see :mod:`microinspect.sim.gimbal`). Ground truth
 
 Failures. A contact between any drone geom and the scene (or the ground) ends the run: the observation has
 ``collision=True`` and ``terminated=True``, ``info["contacts"]`` names the geoms, and further ``step`` calls
-raise :class:`SimError` until :meth:`SimEnv.reset`.
+raise :class:`SimError` until :meth:`SimEnv.reset`. Contacts are looked for after every control step, except while
+the drone stays within :meth:`World.contact_clearance_m` of where that bound was taken (no contact is possible
+there, so the run is the same).
+
+Speed. The control loop reads MuJoCo's arrays into floats and calls the components' float paths
+(``PositionController._update_floats``, ``GpsImuEstimator._step``); their arithmetic is the numpy version's,
+operation for operation, so the numbers are the same to the bit (tests/test_sim_env.py compares the two).
 
 Determinism: the same config and seed give the same run, bit for bit (one numpy Generator per noise source,
 spawned from the seed; MuJoCo is deterministic on one machine).
