@@ -187,21 +187,6 @@ def _quat_to_matrix(w, x, y, z):
     )
 
 
-def _qmul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def _qconj(q):
-    return (q[0], -q[1], -q[2], -q[3])
-
-
 def _quat_from_matrix(R):
     # Shepperd's method: pick the largest pivot for numerical stability.
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R
@@ -219,16 +204,6 @@ def _quat_from_matrix(R):
         s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
         q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
     return q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
-
-
-def _quat_between(a, b):
-    """Shortest rotation (w, x, y, z) taking unit vector a onto unit vector b (a, b not opposite)."""
-    cx = a[1] * b[2] - a[2] * b[1]
-    cy = a[2] * b[0] - a[0] * b[2]
-    cz = a[0] * b[1] - a[1] * b[0]
-    w = 1.0 + a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    n = math.sqrt(w * w + cx * cx + cy * cy + cz * cz)
-    return (w / n, cx / n, cy / n, cz / n)
 
 
 def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:
@@ -538,7 +513,7 @@ class PositionController:
             collective = 0.0
 
         # --- attitude P on the quaternion error, tilt first then a fraction of yaw (PX4 AttitudeControl) ---
-        # qd_red = the shortest rotation taking ez onto zd (_quat_between), then applied after q.
+        # qd_red = the shortest rotation taking ez onto zd, then applied after q (Hamilton products written out).
         cx = ez1 * zd2 - ez2 * zd1
         cy = ez2 * zd0 - ez0 * zd2
         cz = ez0 * zd1 - ez1 * zd0
