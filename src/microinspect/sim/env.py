@@ -316,7 +316,8 @@ class SimEnv:
             pos1 = qp[a:a + 3]
             acc = [(vel1[0] - vel0[0]) / dt, (vel1[1] - vel0[1]) / dt, (vel1[2] - vel0[2]) / dt]
             if not math.isfinite(pos1[0] + pos1[1] + pos1[2] + vel1[0] + vel1[1] + vel1[2]):
-                raise InputError("step expects finite arrays of shape (3,)")
+                raise InputError(f"the simulated state is not finite at t = {self._k * dt:.3f} s (the physics "
+                                 "diverged): check the scene's and the vehicle's configuration")
             est._step(self._k * dt, dt, pos1, vel1, acc)
             self._wobble.add_floats(pos1)
             # Collision detection runs on the poses of the last physics step's kinematics (xpos, as before);
