@@ -364,11 +364,15 @@ def test_settling_is_judged_relative_to_the_line_of_sight_at_a_cars_range(ideal_
 
 def test_with_feedforward_the_line_of_sight_rate_must_hold_steady(ideal_model):
     """A gimbal fed the rate follows the estimate, so the estimate must hold from one frame to the next: a rate
-    that jumped (3 to 6 deg/s) is no settle, a steady one is."""
+    that jumped (3 to 6 deg/s) is no settle, a steady one is. (With the feed-forward each frame's setpoint goes
+    through the line-of-sight filter first, as the visit does.)"""
     for rates, settled in (([3.0, 3.0], True), ([3.0, 6.0], False)):
         ex = _settle_executor(ideal_model, feedforward=True)
         states = _los_states(rates, gimbal_turns=True)
-        results = [ex._settled(s, a, t, 3.0) for s, a, t in states]
+        results = []
+        for s, a, t in states:
+            ex._los_observe(s, a, ex.queue[0], 3.0)
+            results.append(ex._settled(s, a, t, 3.0))
         assert results[-1] is settled, (rates, ex._why_not)
         if not settled:
             assert "change of the line of sight's rate" in ex._why_not

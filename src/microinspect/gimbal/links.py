@@ -146,6 +146,12 @@ class TimelineGimbalLink:
         self._last_latency_log: float | None = None
         self._closed = False
 
+    @property
+    def carries_rate(self) -> bool:
+        """Whether the setpoints sent carry the rate feed-forward (``horizon_rate_rad_s`` of :meth:`command`): the
+        executor's ``feedforward`` setting follows it when left unset."""
+        return True
+
     # --- subclass hooks ------------------------------------------------------------------------------------
     def _receive(self, now_s: float) -> int:
         raise NotImplementedError

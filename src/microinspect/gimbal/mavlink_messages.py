@@ -126,6 +126,12 @@ class MavlinkMessages:
             return self._setpoint_setting
         return "set_pitchyaw" if self.profile == "ardupilot" else "set_attitude"
 
+    @property
+    def carries_rate(self) -> bool:
+        """Whether the setpoints carry the rate feed-forward: SET_ATTITUDE or the command to PX4; ArduPilot drops a
+        setpoint with both angles and rates, and SET_PITCHYAW is sent with angles only."""
+        return self.profile != "ardupilot" and self.setpoint_message in ("set_attitude", "command")
+
     def _send_setpoint(self, pitch_rad: float, yaw_rad: float, *, neutral: bool = False,
                        rate_rad_s: tuple[float, float] | None = None) -> bool:
         if self.target_system is None:

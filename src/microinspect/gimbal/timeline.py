@@ -558,6 +558,8 @@ class GimbalTimeline:
             "flags": last.flags if last is not None else 0,
             "yaw_frame": last.yaw_frame if last is not None else "vehicle",
             "source": last.source if last is not None else "",
+            # the vehicle's heading rate as the newest report gives it (delta_yaw_velocity; NaN: not sent)
+            "heading_rate_rad_s": last.delta_yaw_velocity_rad_s if last is not None else float("nan"),
         }
         return Lookup(GimbalState(float(stamp_s), G_R_Gt, np.asarray(w_V, dtype=float), raw,
                                   quat_wxyz_V=tuple(float(v) for v in g.value.quat_wxyz)), None,

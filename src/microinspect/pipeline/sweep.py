@@ -76,6 +76,12 @@ from microinspect.perception.registration import Registration
 from microinspect.perception.segmentors import ColorSegmentor
 from microinspect.perception.trackers import SurfaceAnchor, anchor_similarity, surface_anchor
 from microinspect.pipeline.capture import CaptureProcessor
+from microinspect.pipeline.los_filter import (
+    LineOfSightFilter,
+    earth_from_vehicle_vector,
+    tilt_acceleration_V,
+    vehicle_from_earth_vector,
+)
 from microinspect.pipeline.refinement import BiasEstimator
 from microinspect.pipeline.similarity import Similarity
 from microinspect.planning.depth import window_depth
@@ -102,6 +108,20 @@ LOS_RATE_SMOOTHING = 1.0
 #: With the feed-forward, the line of sight's rate counts as known only while its frame-to-frame change stays
 #: below this share of the settle rate tolerance.
 LOS_STEADY_FRACTION = 1.0
+#: With the feed-forward, the line of sight is filtered (:class:`~microinspect.pipeline.los_filter.LineOfSightFilter`):
+#: the jitter of one measured setpoint direction (deg) and the process noise of the filter (rad^2/s^3).
+LOS_MEAS_SIGMA_DEG = 0.05
+LOS_ACCEL_NOISE = 1e-3
+#: ... the setpoint sent is the filtered direction (a raw setpoint's jitter steps the gimbal's goal every frame),
+#: and its rate the filtered rate this long ahead (the input held), seconds.
+LOS_FILTER_SETPOINT = True
+LOS_FF_AHEAD_S = 0.033
+#: ... and the settle test adds what smears the frame's corners but not its centre, weighted by how far the corners
+#: lie from the centre (``tan`` of half the diagonal field of view): the camera's turn about its axis
+#: (``LOS_GATE_AXIAL``) and the range's relative rate (``LOS_GATE_ZOOM``: a drone closing in at 1 m/s on a window 4 m
+#: away smears a 12 deg frame's corners by 1.8 px in 10 ms).
+LOS_GATE_AXIAL = True
+LOS_GATE_ZOOM = True
 
 
 class Phase(StrEnum):
@@ -270,6 +290,7 @@ class SweepExecutor:
         self._rate_tol_rad_s = math.radians(st.rate_tol_deg_s)
         if st.max_smear_px is not None:  # at a narrow zoom the same turn rate smears more inspection pixels
             self._rate_tol_rad_s = min(self._rate_tol_rad_s, st.max_smear_px / model.K_ins.fx / st.exposure_s)
+        self._corner_over_f = math.hypot(model.K_ins.width / 2.0, model.K_ins.height / 2.0) / model.K_ins.fx
         self._ins_footprint_px = np.array(
             [[-0.5, -0.5], [model.K_ins.width - 0.5, -0.5],
              [model.K_ins.width - 0.5, model.K_ins.height - 0.5], [-0.5, model.K_ins.height - 0.5],
@@ -313,6 +334,12 @@ class SweepExecutor:
         self._los_rate: np.ndarray | None = None
         self._rel_rate_rad_s = math.nan
         self._los_step_rad_s = math.nan  # how much the line of sight's rate changed over the last frame
+        # With the feed-forward: the filtered line of sight of the current window, the task it belongs to, the
+        # last frame's (stamp, heading, camera acceleration in E) and the rate to feed forward (V, (3,)).
+        self._los_filter = LineOfSightFilter(math.radians(LOS_MEAS_SIGMA_DEG), LOS_ACCEL_NOISE)
+        self._los_task: int | None = None
+        self._los_last: tuple[float, float, np.ndarray | None] | None = None
+        self._los_rate_ff: np.ndarray | None = None
         self._last_setpoint: GimbalAngles | None = None
         self._last_depth: float | None = None
         self._partition_seq: int | None = None
@@ -325,6 +352,13 @@ class SweepExecutor:
     @property
     def done(self) -> bool:
         return self.phase is Phase.DONE
+
+    @property
+    def _feedforward(self) -> bool:
+        """The rate feed-forward: the config's ``feedforward``, or where it is unset (null) whether the link's
+        setpoints carry a rate (in-process and PX4 yes, ArduPilot no: ``carries_rate``)."""
+        ff = self.config.feedforward
+        return bool(getattr(self.link, "carries_rate", False)) if ff is None else ff
 
     @property
     def estimator(self) -> BiasEstimator | None:
@@ -568,6 +602,8 @@ class SweepExecutor:
         """The setpoint's motion is unknown from here (a new window, a re-partition, a re-anchored track)."""
         self._sp_prev, self._sp_rate, self._sp_before = None, (math.nan, math.nan), None
         self._los_prev, self._los_rate = None, None
+        self._los_task, self._los_rate_ff = None, None
+        self._los_filter.reset()
 
     def _setpoint_rate(self, task: WindowTask, angles: GimbalAngles, stamp_s: float) -> tuple[float, float]:
         """The body-relative (pan, tilt) rate of the current window's setpoint, rad/s; NaN where unknown.
@@ -613,6 +649,11 @@ class SweepExecutor:
         held = angles is None
         if held:  # no depth / no solution this frame: hold the last setpoint
             angles, depth = self._last_setpoint, self._last_depth
+        elif self._feedforward and self.tracker is not None:
+            st = self.link.state_at(frame.stamp_s)
+            filtered = self._los_observe(st, angles, task, depth) if st is not None else None
+            if filtered is not None and LOS_FILTER_SETPOINT:
+                angles = filtered
         out.center_uv, out.depth_m, out.setpoint = center, depth, angles
         if angles is not None:
             if self.tracker is None:
@@ -621,7 +662,7 @@ class SweepExecutor:
                 rate = self._sp_rate
             else:
                 rate = self._setpoint_rate(task, angles, frame.stamp_s)
-            if not self.config.feedforward:
+            if not self._feedforward:
                 self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s)
             else:
                 h_rate = self._horizon_rate(task, angles) if not held else None
@@ -632,8 +673,6 @@ class SweepExecutor:
                     self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate)
             self._last_setpoint, self._last_depth = angles, depth
             state = self.link.state_at(frame.stamp_s)
-            if state is not None and self.tracker is not None and self.config.feedforward:
-                self._relative_rate(state, angles, task)  # the line of sight's rate, for the next feed-forward
             if state is None:
                 self._why_not = "no gimbal report"
                 self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
@@ -655,11 +694,12 @@ class SweepExecutor:
         """The window's (pitch, yaw) rate as a horizon-stabilised gimbal holds it, rad/s: the smoothed
         line-of-sight rate in the vehicle frame (:meth:`_relative_rate`) at the setpoint's direction, or None while
         it is not known (a new window, no report carrying a V attitude)."""
-        if self._los_rate is None or self._los_prev is None or self._los_prev[2] != task.index:
+        w = self._los_rate_ff
+        if w is None or self._los_prev is None or self._los_prev[2] != task.index:
             return None
         d = self._los_prev[1]
         h = 0.01
-        d1 = d + np.cross(self._los_rate, d) * h
+        d1 = d + np.cross(w, d) * h
 
         def pitch_yaw(v):
             return math.atan2(-v[2], math.hypot(v[0], v[1])), math.atan2(v[1], v[0])
@@ -678,6 +718,8 @@ class SweepExecutor:
         across the axis count: a turn about the axis does not move the footprint's centre. NaN for a link whose
         reports carry no V attitude (then the absolute rate is judged).
         """
+        if self._feedforward:
+            return self._filtered_relative_rate(state, task)
         lp = self._los_prev
         if lp is not None and lp[0] == state.stamp_s and lp[2] == task.index:  # this report is counted already
             return self._rel_rate_rad_s
@@ -701,6 +743,76 @@ class SweepExecutor:
         rel = w_g - self._los_rate
         self._rel_rate_rad_s = float(np.linalg.norm(rel - np.dot(rel, axis) * axis))
         return self._rel_rate_rad_s
+
+    def _los_observe(self, state: GimbalState, angles: GimbalAngles, task: WindowTask,
+                     depth_m: float | None) -> GimbalAngles | None:
+        """With the feed-forward: add this frame's setpoint direction to the window's line-of-sight filter; the
+        filtered setpoint (body-relative), or None for a link whose reports carry no V attitude.
+
+        The direction is taken into V as in :meth:`_relative_rate`, then into E with the vehicle's heading; the
+        filter's input is the camera's acceleration that the vehicle's tilt gives (the mean of this frame's and the
+        last one's). The rate is taken back into V with the heading rate the gimbal reports (its
+        ``delta_yaw_velocity``; else the heading's change since the last frame): the rate relative to V that the
+        gimbal must turn at. Sets ``_los_rate`` (now), ``_los_rate_ff`` (``LOS_FF_AHEAD_S`` ahead), ``_los_step_rad_s``
+        and ``_los_prev`` (the filtered direction in V).
+        """
+        if state.quat_wxyz_V is None:
+            return None
+        raw = state.raw or {}
+        V_R_G = rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
+        d_V = V_R_G @ gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
+        yaw = float(raw.get("vehicle_yaw_rad", math.nan))
+        roll, pitch = float(raw.get("vehicle_roll_rad", math.nan)), float(raw.get("vehicle_pitch_rad", math.nan))
+        if not math.isfinite(yaw):
+            yaw = 0.0  # no heading: the filter runs in V
+        acc = earth_from_vehicle_vector(tilt_acceleration_V(roll, pitch), yaw) \
+            if math.isfinite(roll) and math.isfinite(pitch) else None
+        last, self._los_last = self._los_last, (state.stamp_s, yaw, acc)
+        gap_ok = last is not None and 0.0 < state.stamp_s - last[0] <= 0.5
+        if self._los_task != task.index or not gap_ok:
+            self._los_filter.reset()
+            self._los_task = task.index
+            self._los_rate = self._los_rate_ff = None
+        acc_in = None
+        if acc is not None and gap_ok and last[2] is not None:
+            acc_in = 0.5 * (acc + last[2])
+        self._los_filter.update(state.stamp_s, earth_from_vehicle_vector(d_V, yaw), acc_in,
+                                float(depth_m) if depth_m is not None else math.nan)
+        hr = float(raw.get("heading_rate_rad_s", math.nan))
+        if not math.isfinite(hr):
+            hr = math.remainder(yaw - last[1], math.tau) / (state.stamp_s - last[0]) if gap_ok else 0.0
+        z = np.array([0.0, 0.0, hr])
+        d_f = vehicle_from_earth_vector(self._los_filter.direction, yaw)
+        self._los_prev = (state.stamp_s, d_f, task.index)
+        w_E, w_ff = self._los_filter.rate(), self._los_filter.rate(LOS_FF_AHEAD_S)
+        before = self._los_rate
+        self._los_rate = None if w_E is None else vehicle_from_earth_vector(w_E, yaw) - z
+        self._los_rate_ff = None if w_ff is None else vehicle_from_earth_vector(w_ff, yaw) - z
+        self._los_step_rad_s = math.nan if before is None or self._los_rate is None else \
+            float(np.linalg.norm(self._los_rate - before))
+        d_G = V_R_G.T @ d_f
+        return GimbalAngles(math.atan2(d_G[1], d_G[0]), math.atan2(-d_G[2], math.hypot(d_G[0], d_G[1])))
+
+    def _filtered_relative_rate(self, state: GimbalState, task: WindowTask) -> float:
+        """:meth:`_relative_rate` from the filtered line of sight (:meth:`_los_observe`); NaN when not known."""
+        lp = self._los_prev
+        if self._los_rate is None or lp is None or lp[2] != task.index or state.quat_wxyz_V is None:
+            return math.nan
+        V_R_G = rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
+        axis = V_R_G @ np.asarray(state.G_R_Gt, dtype=float)[:, 0]
+        w_g = np.asarray(state.angular_velocity_rad_s, dtype=float)
+        if not np.all(np.isfinite(w_g)):
+            return math.nan
+        rel = w_g - self._los_rate
+        across = float(np.linalg.norm(rel - np.dot(rel, axis) * axis))
+        corner = 0.0
+        if LOS_GATE_AXIAL:
+            hr = float((state.raw or {}).get("heading_rate_rad_s", math.nan))
+            corner += abs(float(np.dot(w_g, axis)) + (hr * axis[2] if math.isfinite(hr) else 0.0))  # absolute
+        f = self._los_filter
+        if LOS_GATE_ZOOM and math.isfinite(f.range_rate):
+            corner += abs(f.range_rate) / f.range_m
+        return across + self._corner_over_f * corner
 
     def _settled(self, state: GimbalState, angles: GimbalAngles, stamp_s: float, depth_m: float | None = None) -> bool:
         """Whether the gimbal has settled on the (moving) setpoint; sets ``_why_not`` when not.
@@ -730,7 +842,7 @@ class SweepExecutor:
             rel = self._relative_rate(state, angles, self.queue[0])
             if math.isfinite(rel):  # what smears the capture: the turn relative to the line of sight
                 rate, what = rel, "rate relative to the line of sight"
-                if self.config.feedforward:
+                if self._feedforward:
                     # A gimbal fed the rate follows the estimate, so rel cannot see the estimate's own error; the
                     # rate is trusted only while it holds steady from one frame to the next (not within a change
                     # of the drift or a swing of the heading, where the next frame's motion is not this one's).
