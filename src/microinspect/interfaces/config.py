@@ -106,11 +106,12 @@ class PipelineConfig(ConfigModel):
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     feedback: bool = Field(True, description="surface-tracking feedback; false = the paper's open-loop baseline")
-    feedforward: bool | None = Field(False, description="send the window's line-of-sight rate with every setpoint as "
-                                                        "the gimbal's rate feed-forward (PX4 forwards it to the "
-                                                        "device); null: where the link's setpoints carry a rate "
-                                                        "(in-process and PX4; not ArduPilot, which drops a setpoint "
-                                                        "with both angles and rates). docs/flying.md")
+    feedforward: bool | None = Field(None, description="send the window's line-of-sight rate with every setpoint as "
+                                                       "the gimbal's rate feed-forward (PX4 forwards it to the "
+                                                       "device) and settle on the filtered line of sight; null (the "
+                                                       "default): wherever the link's setpoints carry a rate "
+                                                       "(in-process and PX4; not ArduPilot, which drops a setpoint "
+                                                       "with both angles and rates). docs/flying.md")
     dwell_s: float = Field(2.0, gt=0.0, description="longest time spent on one window (robot clock)")
     depth_range_m: tuple[float, float] = Field((0.2, 19.0), description="valid navigation depth range, metres")
     max_attempts: int = Field(2, ge=1, description="visits per window before it is given up (1 = no revisit)")
