@@ -21,6 +21,10 @@ difference of successive setpoints of the same window, NaN on a new window, a re
 gimbal that feeds it forward. With ``settle.relative`` the settle test is relative to the moving setpoint's
 line of sight wherever its motion is known (:meth:`SweepExecutor._settled`): a window the drone drifts past moves
 (several deg/s at close range), and what smears a capture is the target's image moving, not the gimbal turning.
+With the feed-forward (``feedforward``; by default wherever the link's setpoints carry a rate) the window's line
+of sight is filtered in the earth frame with the vehicle's tilt as the filter's input
+(:mod:`microinspect.pipeline.los_filter`): the filtered direction is the setpoint, its rate the feed-forward, and
+the settle test judges the smear predicted from them, the corners' included (:meth:`SweepExecutor._los_observe`).
 
 Each capture is registered against the navigation frame of the same instant
 (:mod:`microinspect.perception.registration`): the measured footprint centre against the window centre is the
@@ -691,9 +695,9 @@ class SweepExecutor:
         return False
 
     def _horizon_rate(self, task: WindowTask, angles: GimbalAngles) -> tuple[float, float] | None:
-        """The window's (pitch, yaw) rate as a horizon-stabilised gimbal holds it, rad/s: the smoothed
-        line-of-sight rate in the vehicle frame (:meth:`_relative_rate`) at the setpoint's direction, or None while
-        it is not known (a new window, no report carrying a V attitude)."""
+        """The window's (pitch, yaw) rate as a horizon-stabilised gimbal holds it, rad/s: the filtered
+        line-of-sight rate in the vehicle frame, ``LOS_FF_AHEAD_S`` ahead (:meth:`_los_observe`), at the setpoint's
+        direction, or None while it is not known (a new window, no report carrying a V attitude)."""
         w = self._los_rate_ff
         if w is None or self._los_prev is None or self._los_prev[2] != task.index:
             return None
