@@ -124,6 +124,7 @@ def write_crops(findings: list[Finding], layout: MosaicLayout, folder: Path, rel
     images = images or ImageCache()
     folder.mkdir(parents=True, exist_ok=True)
     by_index = {p.capture.index: p for p in layout.placed}
+    images.plan(by_index[f.best_capture].capture.image_path for f in findings)
     for f in findings:
         p = by_index[f.best_capture]
         img = images.get(p.capture.image_path)

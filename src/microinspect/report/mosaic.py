@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -197,15 +197,14 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     if refine and len(placed) > 1:
         images = images or ImageCache()
         frame = _partition_frame(run)
+        pairs = _overlapping_pairs(placed, w, h)
+        matches = _measure(layout, pairs, frame, images)
         if frame is not None:
-            for p in placed:
-                if not p.capture.tolerance_px > 0:
-                    p.anchor_nav = anchor_to_partition(images.get(p.capture.image_path), p.P_H_I, *frame)
             anchored = sum(p.anchor_nav is not None for p in placed)
             if anchored < max(PARTITION_MIN_ANCHORS, PARTITION_MIN_ANCHORED_SHARE * len(placed)):
                 for p in placed:  # a surface that hardly registers: a lone anchor would move every capture
                     p.anchor_nav = None
-        _refine(layout, images)
+        _refine(layout, [(i, j, X, off, q) for i, j in pairs for X, off, q in matches[i, j]])
     return layout
 
 
@@ -281,13 +280,39 @@ def anchor_to_partition(img_rgb: np.ndarray, P_H_I: np.ndarray, nav: np.ndarray,
 
 
 class ImageCache:
-    """A few decoded captures (RGB uint8), least recently used dropped first: what bounds the memory."""
+    """A few decoded captures (RGB uint8): what bounds the memory.
+
+    A caller that knows the order it will ask for images in hands it to :meth:`plan`; the cache then drops the
+    image needed farthest ahead (Belady's rule, the fewest decodes any cache of this size can do), so a pass over
+    the mosaic decodes each capture about once instead of once per tile or pair. Without a plan (or for a request
+    off the plan) the least recently used image goes first. A plan changes which images are decoded again, never
+    what :meth:`get` returns.
+    """
 
     def __init__(self, capacity: int = 10):
         self.capacity = capacity
+        self.decodes = 0
         self._d: OrderedDict[Path, np.ndarray] = OrderedDict()
+        self._pos = 0
+        self._next: dict[Path, deque] = {}
+
+    def plan(self, paths) -> None:
+        """The order of the coming :meth:`get` calls (replaces any plan not yet used up)."""
+        self._pos = 0
+        self._next = {}
+        for k, q in enumerate(paths):
+            self._next.setdefault(q, deque()).append(k)
+
+    def _next_use(self, path: Path) -> float:
+        q = self._next.get(path)
+        while q and q[0] < self._pos:  # planned requests that never came
+            q.popleft()
+        return q[0] if q else math.inf
 
     def get(self, path: Path) -> np.ndarray:
+        q = self._next.get(path)
+        if q:
+            self._pos = q.popleft()
         if path in self._d:
             self._d.move_to_end(path)
             return self._d[path]
@@ -297,9 +322,12 @@ class ImageCache:
 
             raise InputError(f"{path}: not a readable image; the run folder is damaged, rerun the inspection")
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        self.decodes += 1
+        if len(self._d) >= self.capacity:
+            # The one needed farthest ahead (never again: infinitely far; ties: least recently used first).
+            far = max(self._d, key=self._next_use)
+            del self._d[far]
         self._d[path] = img
-        if len(self._d) > self.capacity:
-            self._d.popitem(last=False)
         return img
 
 
@@ -311,17 +339,17 @@ def _gray_warp(img: np.ndarray, M: np.ndarray, x0: int, y0: int, w: int, h: int)
     T = _translate(-x0, -y0) @ M
     g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
     out = cv2.warpPerspective(g, T, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
-    valid = cv2.warpPerspective(np.ones_like(g), T, (w, h), flags=cv2.INTER_NEAREST,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0.5
+    valid = cv2.warpPerspective(np.ones(g.shape, np.uint8), T, (w, h), flags=cv2.INTER_NEAREST,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
     return out, valid
 
 
 def _inner_rect(valid: np.ndarray) -> tuple[int, int, int, int] | None:
     """A rectangle (x0, y0, x1, y1) with every pixel valid, shrunk from the valid pixels' bounding box."""
-    ys, xs = np.nonzero(valid)
+    xs, ys = np.flatnonzero(valid.any(axis=0)), np.flatnonzero(valid.any(axis=1))
     if len(xs) == 0:
         return None
-    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    x0, x1, y0, y1 = xs[0], xs[-1] + 1, ys[0], ys[-1] + 1
     ii = cv2.integral(valid.astype(np.uint8))
     for _ in range(200):
         if x1 - x0 < 8 or y1 - y0 < 8:
@@ -425,19 +453,54 @@ def _match_block(gi, vi, gj, x0, y0, x1, y1, sp):
     return centre, off, float(peak)
 
 
-def _refine(layout: MosaicLayout, images: ImageCache) -> None:
-    placed = layout.placed
+def _overlapping_pairs(placed: list[PlacedCapture], w: int, h: int) -> list[tuple[int, int]]:
+    """(i, j), i < j, of the captures whose bounding boxes in the mosaic meet, in row-major order."""
     n = len(placed)
-    w, h = layout.ins_size
-    links = []  # (i, j, X_j (2,), offset (2,), ncc)
-    for i in range(n):
-        for j in range(i + 1, n):
-            ci, cj = placed[i].corners_M(w, h), placed[j].corners_M(w, h)
-            if (ci.max(0) < cj.min(0)).any() or (cj.max(0) < ci.min(0)).any():
-                continue
-            for X, off, q in match_pair(images.get(placed[i].capture.image_path), placed[i].M_H_I,
-                                        images.get(placed[j].capture.image_path), placed[j].M_H_I, layout.ins_size):
-                links.append((i, j, X, off, q))
+    corners = np.array([p.corners_M(w, h) for p in placed]).reshape(n, 4, 2)
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    apart = ((hi[:, None] < lo[None]) | (hi[None] < lo[:, None])).any(axis=2)
+    return [(i, j) for i in range(n) for j in range(i + 1, n) if not apart[i, j]]
+
+
+def _measure(layout: MosaicLayout, pairs: list[tuple[int, int]], frame, images: ImageCache) -> dict:
+    """Each capture's anchor to the partition frame (``frame``, or None: none; sets ``anchor_nav``) and each
+    pair's :func:`match_pair`, keyed (i, j).
+
+    Both are measured front to back along the mosaic's long side (its far end first), a capture's anchor and then its pairs with
+    those before it, and the cache is told that order: the captures near the front stay decoded, so each is
+    read about once (in run order a serpentine sweep pairs a capture with one a whole line of windows away).
+    The order changes nothing measured: each measurement sees only its own one or two images."""
+    placed = layout.placed
+    axis = int(layout.height > layout.width)
+    along = layout.centers_M()[:, axis]
+    # From the far end: the front then ends where the tiles begin (render_pyramid), with those captures decoded.
+    order = sorted(range(len(placed)), key=lambda k: (-along[k], k))
+    rank = {k: r for r, k in enumerate(order)}
+    later: dict[int, list[tuple[int, int]]] = {k: [] for k in order}
+    for i, j in pairs:
+        later[max(i, j, key=rank.get)].append((i, j))
+    jobs = []
+    for k in order:
+        if frame is not None and not placed[k].capture.tolerance_px > 0:
+            jobs.append((k,))
+        # The nearest partners first: they are the likeliest still decoded.
+        jobs += sorted(later[k], key=lambda ij: -min(rank[ij[0]], rank[ij[1]]))
+    images.plan(placed[k].capture.image_path for job in jobs for k in job)
+    matches = {}
+    for job in jobs:
+        if len(job) == 1:
+            p = placed[job[0]]
+            p.anchor_nav = anchor_to_partition(images.get(p.capture.image_path), p.P_H_I, *frame)
+            continue
+        i, j = job
+        matches[i, j] = match_pair(images.get(placed[i].capture.image_path), placed[i].M_H_I,
+                                   images.get(placed[j].capture.image_path), placed[j].M_H_I, layout.ins_size)
+    return matches
+
+
+def _refine(layout: MosaicLayout, links: list) -> None:
+    """The joint solution over ``links`` (i, j, X_j (2,), offset (2,), ncc): each capture's correction."""
+    placed = layout.placed
     centres = layout.centers_M()
     # Robust: solve, drop the links that disagree with the solution by more than PAIR_OUTLIER_PX, solve again.
     for _ in range(4):
@@ -543,48 +606,63 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
     w, h = layout.ins_size
     feather = _feather(w, h)
     params = [cv2.IMWRITE_JPEG_QUALITY, quality] if ext == "jpg" else []
-    boxes = []
+    boxes, reach = [], []
+    edge = np.array([[[-1, -1], [w, -1], [w, h], [-1, h]]], float)
     for p in layout.placed:
         c = p.corners_M(w, h)
         boxes.append((c.min(0), c.max(0)))
+        # Where its warp can be non-zero: bilinear sampling reaches one source pixel past the frame.
+        e = cv2.perspectiveTransform(edge, p.M_H_I)[0]
+        reach.append((np.floor(e.min(0)).astype(int) - 2, np.ceil(e.max(0)).astype(int) + 3))
     cols, rows = math.ceil(layout.width / tile_px), math.ceil(layout.height / tile_px)
     levels = []
     written = []
     (out / "0").mkdir(exist_ok=True)
-    # Row-major over tiles, captures in run order: neighbouring tiles reuse the cached neighbouring captures.
+    # Row-major over tiles, captures in run order; the cache is told the whole order of requests, so it keeps the
+    # captures the next tiles need and decodes each about once.
+    cover = []
     for ty in range(rows):
         for tx in range(cols):
             x0, y0 = tx * tile_px, ty * tile_px
-            acc = np.zeros((tile_px, tile_px, 3), np.float32)
-            wsum = np.zeros((tile_px, tile_px), np.float32)
-            hit = False
-            for p, (lo, hi) in zip(layout.placed, boxes):
-                if hi[0] < x0 or hi[1] < y0 or lo[0] >= x0 + tile_px or lo[1] >= y0 + tile_px:
-                    continue
-                T = _translate(-x0, -y0) @ p.M_H_I
-                img = images.get(p.capture.image_path)
-                wi = cv2.warpPerspective(feather, T, (tile_px, tile_px), flags=cv2.INTER_LINEAR)
-                if p.capture.sharp is False:
-                    wi *= 0.05  # a blurred frame only fills what no sharp one covers
-                if not wi.any():
-                    continue
-                im = cv2.warpPerspective(img, T, (tile_px, tile_px), flags=cv2.INTER_LINEAR)
-                acc += im.astype(np.float32) * wi[..., None]
-                wsum += wi
-                hit = True
-            if not hit:
+            cover.append((tx, ty, [k for k, (lo, hi) in enumerate(boxes) if not (
+                hi[0] < x0 or hi[1] < y0 or lo[0] >= x0 + tile_px or lo[1] >= y0 + tile_px)]))
+    images.plan(layout.placed[k].capture.image_path for _, _, ks in cover for k in ks)
+    seams = [(p.corners_M(w, h), SEAM_REFUSED_RGB if p.refused else SEAM_UNTIED_RGB) for p in layout.placed
+             if p.refused or p.tied == 0]
+    for tx, ty, ks in cover:
+        x0, y0 = tx * tile_px, ty * tile_px
+        acc = np.zeros((tile_px, tile_px, 3), np.float32)
+        wsum = np.zeros((tile_px, tile_px), np.float32)
+        hit = False
+        for k in ks:
+            p = layout.placed[k]
+            img = images.get(p.capture.image_path)
+            # Only the part of the tile the capture can reach is warped and blended (the same pixels as the
+            # whole tile's warp: outside that part it is zero).
+            (a0, b0), (a1, b1) = reach[k] - np.array([x0, y0])
+            a0, b0, a1, b1 = int(max(a0, 0)), int(max(b0, 0)), int(min(a1, tile_px)), int(min(b1, tile_px))
+            if a1 <= a0 or b1 <= b0:
                 continue
-            tile = np.empty((tile_px, tile_px, 3), np.uint8)
-            tile[:] = BACKGROUND_RGB
-            ok = wsum > 1e-6
-            tile[ok] = np.clip(acc[ok] / wsum[ok, None] + 0.5, 0, 255).astype(np.uint8)
-            for p in layout.placed:
-                colour = SEAM_REFUSED_RGB if p.refused else SEAM_UNTIED_RGB if p.tied == 0 else None
-                if colour is not None:
-                    poly = p.corners_M(w, h) - np.array([x0, y0])
-                    cv2.polylines(tile, [np.round(poly * 4).astype(np.int32)], True, colour, 3, cv2.LINE_AA, 2)
-            cv2.imwrite(str(out / "0" / f"{tx}_{ty}.{ext}"), cv2.cvtColor(tile, cv2.COLOR_RGB2BGR), params)
-            written.append((tx, ty))
+            T = _translate(-x0 - a0, -y0 - b0) @ p.M_H_I
+            wi = cv2.warpPerspective(feather, T, (a1 - a0, b1 - b0), flags=cv2.INTER_LINEAR)
+            if p.capture.sharp is False:
+                wi *= 0.05  # a blurred frame only fills what no sharp one covers
+            if not wi.any():
+                continue
+            im = cv2.warpPerspective(img, T, (a1 - a0, b1 - b0), flags=cv2.INTER_LINEAR)
+            acc[b0:b1, a0:a1] += np.multiply(im, wi[..., None], dtype=np.float32)
+            wsum[b0:b1, a0:a1] += wi
+            hit = True
+        if not hit:
+            continue
+        ok = (wsum > 1e-6)[..., None]
+        mean = np.divide(acc, wsum[..., None], out=np.zeros_like(acc), where=ok)
+        tile = np.where(ok, np.clip(mean + 0.5, 0, 255).astype(np.uint8), np.array(BACKGROUND_RGB, np.uint8))
+        for poly, colour in seams:
+            cv2.polylines(tile, [np.round((poly - np.array([x0, y0])) * 4).astype(np.int32)], True, colour, 3,
+                          cv2.LINE_AA, 2)
+        cv2.imwrite(str(out / "0" / f"{tx}_{ty}.{ext}"), cv2.cvtColor(tile, cv2.COLOR_RGB2BGR), params)
+        written.append((tx, ty))
     levels.append((layout.width, layout.height, cols, rows, written))
     k = 0
     while levels[-1][0] > tile_px or levels[-1][1] > tile_px:
