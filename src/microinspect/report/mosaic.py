@@ -655,9 +655,12 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
             hit = True
         if not hit:
             continue
-        ok = (wsum > 1e-6)[..., None]
-        mean = np.divide(acc, wsum[..., None], out=np.zeros_like(acc), where=ok)
-        tile = np.where(ok, np.clip(mean + 0.5, 0, 255).astype(np.uint8), np.array(BACKGROUND_RGB, np.uint8))
+        ok = wsum > 1e-6
+        mean = acc / np.where(ok, wsum, np.float32(1))[..., None]
+        mean += 0.5
+        np.clip(mean, 0, 255, out=mean)
+        tile = mean.astype(np.uint8)
+        tile[~ok] = BACKGROUND_RGB
         for poly, colour in seams:
             cv2.polylines(tile, [np.round((poly - np.array([x0, y0])) * 4).astype(np.int32)], True, colour, 3,
                           cv2.LINE_AA, 2)
