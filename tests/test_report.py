@@ -202,3 +202,36 @@ def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
     assert err(anchored).max() < 0.05
     shutil.rmtree(run.path / "plan")  # no partition frame kept: the drift stays
     assert err(layout_mosaic(load_run_folder(run.path))).min() > 0.15
+
+
+class _ArrayMosaic:
+    """A mosaic stand-in for compare's image look-ups: ``region`` of an in-memory grey image."""
+
+    def __init__(self, img):
+        self.img = img
+
+    def region(self, x0, y0, x1, y1):
+        out = np.full((y1 - y0, x1 - x0), 38, np.uint8)
+        h, w = self.img.shape
+        ax0, ay0, ax1, ay1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        out[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = self.img[ay0:ay1, ax0:ax1]
+        return out
+
+
+def test_an_object_gone_from_a_patterned_background_is_not_unchanged():
+    """A small blob on a strong grid: without it the grid still correlates above SAME_NCC, but its core differs
+    far more than its surroundings, so the look again calls it changed; the same image twice is unchanged."""
+    from microinspect.report import compare as C
+
+    yy, xx = np.mgrid[0:200, 0:200]
+    rng = np.random.default_rng(0)
+    grid = 120 + 70 * ((xx % 12 < 3) | (yy % 12 < 3)) + rng.normal(0, 2, (200, 200))
+    blob = np.hypot(xx - 100.5, yy - 100.5) <= 2.5
+    with_blob = np.clip(np.where(blob, 60, grid), 0, 255).astype(np.uint8)
+    without = np.clip(grid + rng.normal(0, 2, (200, 200)), 0, 255).astype(np.uint8)
+    a, b = _ArrayMosaic(with_blob), _ArrayMosaic(without)
+    r, covered, q = C.look_again(a, b, (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    assert covered == 1.0 and r >= C.SAME_NCC  # the old test alone: unchanged
+    assert q > C.CORE_RATIO_MAX and not C._unchanged(r, q)
+    r2, _, q2 = C.look_again(a, _ArrayMosaic(with_blob), (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    assert C._unchanged(r2, q2)

@@ -47,6 +47,10 @@ CONTEXTS_MM = ((25.0, 12.0), (80.0, 30.0))
 CONTEXT_MIN_NCC = 0.5
 #: An unpaired finding whose object the other run's image still shows (correlation at least this) is unchanged.
 SAME_NCC = 0.92
+#: ... and its core differs from the other image's no more than this many times its surroundings do.
+CORE_RATIO_MAX = 3.0
+CORE_MIN_MM = 1.5
+CORE_CONTEXT_MM = 3.0
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
 
 
@@ -331,11 +335,18 @@ def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: floa
     return out
 
 
-def _best_look(src, dst, x, Hs, size_mm, gsd_mm) -> float:
-    """:func:`look_again` through each of the alignments ``Hs``: the best correlation (NaN where none can tell)."""
-    rs = [look_again(src, dst, x, Hk, size_mm, gsd_mm)[0] for Hk in Hs]
-    rs = [r for r in rs if np.isfinite(r)]
-    return max(rs) if rs else math.nan
+def _best_look(src, dst, x, Hs, size_mm, gsd_mm) -> tuple[float, float]:
+    """:func:`look_again` through each of the alignments ``Hs``: the best correlation and that look's core ratio
+    (NaN where none can tell)."""
+    looks = [look_again(src, dst, x, Hk, size_mm, gsd_mm) for Hk in Hs]
+    looks = [(r, q) for r, _, q in looks if np.isfinite(r)]
+    return max(looks, key=lambda rq: rq[0]) if looks else (math.nan, math.nan)
+
+
+def _unchanged(r: float, q: float) -> bool:
+    """The other run's image still shows the object: it correlates (``SAME_NCC``) and its core differs no more
+    than ``CORE_RATIO_MAX`` times its surroundings (a ratio that cannot be told does not count against it)."""
+    return r >= SAME_NCC and not (np.isfinite(q) and q > CORE_RATIO_MAX)
 
 
 def _shifted(H: np.ndarray, o) -> np.ndarray:
@@ -373,28 +384,53 @@ def neighbour_drift(xa: np.ndarray, xb_in_a: np.ndarray, fa: list[dict], fb: lis
     return off_a, off_b
 
 
+def _core_ratio(tmpl: np.ndarray, match: np.ndarray, core: np.ndarray) -> float:
+    """How much more ``match`` differs from ``tmpl`` on the object's ``core`` than around it: the RMS residual
+    of ``match ~ gain x tmpl + offset`` (fitted on the surroundings) on the core over that on the surroundings."""
+    t, m = tmpl.astype(float), match.astype(float)
+    ring = ~core
+    A = np.c_[t[ring], np.ones(int(ring.sum()))]
+    coef = np.linalg.lstsq(A, m[ring], rcond=None)[0]
+    e = m - (coef[0] * t + coef[1])
+    return float(np.sqrt(np.mean(e[core] ** 2)) / max(np.sqrt(np.mean(e[ring] ** 2)), 1e-6))
+
+
 def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm: float, gsd_mm: float):
     """Is the object a finding of ``src`` shows at ``x_src`` (src mosaic pixels) still in ``dst``'s image?
 
     First the neighbourhood is matched, by normalised cross-correlation, in ``dst``'s mosaic warped into
     ``src``'s pixels (:func:`local_offset`: the alignment's local error);
     then the object itself (``max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE x size)`` on each side) is searched there,
-    ``VERIFY_SEARCH_MM`` each way (a target's move). Returns (the object's best correlation, the share of the
-    search region ``dst`` covers); NaN correlation where either mosaic covers too little to tell.
+    ``VERIFY_SEARCH_MM`` each way (a target's move). Where it matches best, the object's core (a disc of half its
+    size, at least ``CORE_MIN_MM`` across) is compared with its surroundings (``max(CORE_CONTEXT_MM, size)`` on
+    each side): an object gone from a patterned or textured background leaves the pattern matching (a high
+    correlation) but a residual on the core well above the surroundings' (:func:`_core_ratio`).
+    Returns (the object's best correlation, the share of the search region ``dst`` covers, that core ratio);
+    NaN correlation (and ratio) where either mosaic covers too little to tell.
     """
     if not np.isfinite(gsd_mm) or gsd_mm <= 0:
-        return math.nan, 0.0
+        return math.nan, 0.0, math.nan
     cx, cy = (float(v) for v in x_src)
     ix, iy = int(round(cx)), int(round(cy))
     offset = local_offset(src, dst, x_src, H_src_dst, gsd_mm)
     ho = int(math.ceil(max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE * size_mm) / gsd_mm))
+    hr = max(ho, int(math.ceil(max(CORE_CONTEXT_MM, size_mm) / gsd_mm)))
     mo = int(math.ceil(VERIFY_SEARCH_MM / gsd_mm))
     tmpl = src.region(ix - ho, iy - ho, ix + ho + 1, iy + ho + 1)
-    search = _warped(dst, H_src_dst, cx + offset[0], cy + offset[1], ho + mo)
+    wide = _warped(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo)
+    search = wide[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1]
     covered = float(1.0 - _background(search).mean())
     if covered < VERIFY_MIN_COVERED or _background(tmpl).mean() > 1.0 - VERIFY_MIN_COVERED:
-        return math.nan, covered
-    return _best(search, tmpl)[0], covered
+        return math.nan, covered, math.nan
+    r, off = _best(search, tmpl)
+    di, dj = int(round(off[0])), int(round(off[1]))
+    around = src.region(ix - hr, iy - hr, ix + hr + 1, iy + hr + 1)
+    match = wide[mo + dj:mo + dj + 2 * hr + 1, mo + di:mo + di + 2 * hr + 1]
+    yy, xx = np.mgrid[-hr:hr + 1, -hr:hr + 1]
+    core = np.hypot(xx, yy) <= max(0.5 * size_mm, 0.5 * CORE_MIN_MM) / gsd_mm
+    if match.shape != around.shape or _background(around).mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
+        return r, covered, math.nan
+    return r, covered, _core_ratio(around, match, core)
 
 
 def _gsd_at(doc: dict, f: dict) -> float:
@@ -482,15 +518,15 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
-            r = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f))
-            looked[("A", f["id"])] = r
-            (unseen_a if not np.isfinite(r) else unchanged_a if r >= SAME_NCC else gone).append(f["id"])
+            r, q = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f))
+            looked[("A", f["id"])] = r, q
+            (unseen_a if not np.isfinite(r) else unchanged_a if _unchanged(r, q) else gone).append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
-            r = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
-                           _gsd_at(doc_b, f))
-            looked[("B", f["id"])] = r
-            (unseen_b if not np.isfinite(r) else unchanged_b if r >= SAME_NCC else new).append(f["id"])
+            r, q = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
+                              _gsd_at(doc_b, f))
+            looked[("B", f["id"])] = r, q
+            (unseen_b if not np.isfinite(r) else unchanged_b if _unchanged(r, q) else new).append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 
@@ -522,14 +558,15 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
     res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
 
-    def ncc(i, j):
+    def ncc(i, j, k=0):
         r = looked.get(("A", i) if i else ("B", j))
-        return None if r is None or not np.isfinite(r) else round(r, 3)
+        return None if r is None or not np.isfinite(r[k]) else round(r[k], 3)
 
     doc = {"run_a": str(root_a), "run_b": str(root_b), **res.counts(), "alignment": how,
            "A_H_B": np.round(H, 8).tolist(),
-           "match_mm": match_mm, "same_ncc": SAME_NCC, "truth": truth,
-           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d, "ncc": None if s == "persisting" else ncc(i, j)}
+           "match_mm": match_mm, "same_ncc": SAME_NCC, "core_ratio_max": CORE_RATIO_MAX, "truth": truth,
+           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d, "ncc": None if s == "persisting" else ncc(i, j),
+                      "core_ratio": None if s == "persisting" else ncc(i, j, 1)}
                      for s, _, _, i, j, d in rows]}
     (tmp / "compare.json").write_text(json.dumps(doc, indent=1))
     esc = html.escape
