@@ -235,3 +235,60 @@ def test_an_object_gone_from_a_patterned_background_is_not_unchanged():
     assert q > C.CORE_RATIO_MAX and not C._unchanged(r, q)
     r2, _, q2 = C.look_again(a, _ArrayMosaic(with_blob), (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
     assert C._unchanged(r2, q2)
+
+
+def test_two_flights_of_a_curved_surface_are_carried_through_their_relative_pose():
+    """Findings on a cylinder (a car's side, curving away at its ends) seen from two poses 0.45 m and 6 deg
+    apart: a homography that holds the middle leaves the ends centimetres out; the relative pose fitted
+    to the findings puts every B finding onto its A partner within a millimetre."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    ang = np.linspace(-0.9, 0.9, 14)
+    P = np.c_[1.6 * np.sin(ang), np.linspace(-0.2, 0.2, 14), 3.0 + 1.6 * (1 - np.cos(ang))]  # in A's N, metres
+    c, s = np.cos(np.radians(6)), np.sin(np.radians(6))
+    R_ab = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # B's N -> A's N
+    t_ab = np.array([0.45, 0.05, 0.1])
+    Pb = (P - t_ab) @ R_ab  # the same points in B's N
+    cam, scale = np.array([500.0, 320.0, 500.0, 240.0]), 20.0
+
+    def doc(Q):
+        uv = np.c_[cam[0] * Q[:, 0] / Q[:, 2] + cam[1], cam[2] * Q[:, 1] / Q[:, 2] + cam[3]]
+        fs = [{"id": f"F{k}", "label": "target", "mosaic_xy": list(scale * u), "nav_uv": list(u), "p_N_m": list(q),
+               "size_mm": 10.0} for k, (u, q) in enumerate(zip(uv, Q))]
+        return {"findings": fs, "mosaic": {"scale": scale, "origin_uv": [0.0, 0.0]}}
+
+    da, db = doc(P), doc(Pb)
+    xa = np.array([f["mosaic_xy"] for f in da["findings"]])
+    xb = np.array([f["mosaic_xy"] for f in db["findings"]])
+    H = cv2.findHomography(xb[4:10], xa[4:10], 0)[0]  # a registration the middle of the surface dominates
+    gsd = 3.0 / 500 * 1000 / scale  # mm per mosaic px at 3 m
+    err_h = np.linalg.norm(cv2.perspectiveTransform(xb[None], H)[0] - xa, axis=1) * gsd
+    assert err_h.max() > 10.0  # the parallax the homography cannot hold
+    off_a, off_b, n = C.rigid_offsets(H, da, db, gsd)
+    assert n == len(P)
+    err_r = np.linalg.norm(cv2.perspectiveTransform(xb[None], H)[0] + off_b - xa, axis=1) * gsd
+    assert err_r.max() < 1.0
+    back = np.linalg.norm(off_a - (xa - cv2.perspectiveTransform(xb[None], H)[0]), axis=1) * gsd
+    assert back.max() < 1.0
+
+
+def test_a_texture_seen_coarser_by_the_other_run_is_unchanged():
+    """A fine texture the other run captured at 0.32 instead of 0.24 mm/px: compared as it is, it correlates
+    below SAME_NCC (a false change); brought to the coarser resolution first, it is unchanged."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    rng = np.random.default_rng(1)
+    fine = cv2.GaussianBlur(rng.normal(128, 40, (200, 200)), (0, 0), 0.7)
+    fine = np.clip(fine, 0, 255).astype(np.uint8)
+    k = 0.24 / 0.32
+    coarse = cv2.resize(cv2.resize(fine, None, fx=k, fy=k, interpolation=cv2.INTER_AREA), (200, 200),
+                        interpolation=cv2.INTER_LINEAR)
+    a, b = _ArrayMosaic(fine), _ArrayMosaic(coarse)
+    r_raw, _, q_raw = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24)
+    r, _, q = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24, gsd_dst_mm=0.32)
+    assert not C._unchanged(r_raw, q_raw)
+    assert C._unchanged(r, q) and r > r_raw

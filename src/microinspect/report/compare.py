@@ -37,6 +37,10 @@ REFINE_MIN_PAIRS = 4
 DRIFT_RADIUS_MM = 40.0
 DRIFT_NEIGHBOURS = 4
 PART_SIZE_SHARE = 0.75
+RIGID_RADIUS_MM = 60.0
+RIGID_TOL_MM = 3.0
+RIGID_MIN_PAIRS = 5
+RIGID_ITERS = 400
 MATCH_MM = 5.0
 VERIFY_MIN_MM = 1.5
 VERIFY_SIZE_SHARE = 0.6
@@ -51,6 +55,8 @@ SAME_NCC = 0.92
 CORE_RATIO_MAX = 3.0
 CORE_MIN_MM = 1.5
 CORE_CONTEXT_MM = 3.0
+#: A pixel footprint's Gaussian sigma, in pixels (the resolutions of two runs are equalised with it).
+PIXEL_SIGMA = 0.5
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
 
 
@@ -317,6 +323,89 @@ def refine_by_findings(H: np.ndarray, fa: list[dict], fb: list[dict], gsd_mm: fl
     return np.vstack([A, [0.0, 0.0, 1.0]]) @ H, n
 
 
+def _pinhole(doc: dict) -> np.ndarray | None:
+    """The navigation camera's (fx, cx, fy, cy) fitted to a report's findings (their navigation pixels against
+    their positions in N); None with fewer than 3 findings."""
+    fs = [f for f in doc["findings"] if f.get("p_N_m") and f.get("nav_uv") and f["p_N_m"][2] > 0]
+    if len(fs) < 3:
+        return None
+    P = np.array([f["p_N_m"] for f in fs], float)
+    uv = np.array([f["nav_uv"] for f in fs], float)
+    out = []
+    for k in (0, 1):
+        A = np.c_[P[:, k] / P[:, 2], np.ones(len(P))]
+        out.extend(np.linalg.lstsq(A, uv[:, k], rcond=None)[0])
+    return np.array(out)
+
+
+def _to_mosaic(doc: dict, cam: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(n, 3) points of N -> (n, 2) mosaic pixels of the report (its navigation pixels, scaled from its origin)."""
+    m = doc["mosaic"]
+    k, (u0, v0) = float(m["scale"]), m["origin_uv"]
+    z = np.maximum(P[:, 2], 1e-6)
+    uv = np.c_[cam[0] * P[:, 0] / z + cam[1], cam[2] * P[:, 1] / z + cam[3]]
+    return k * (uv - [u0, v0])
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and translation taking the (n, 3) ``src`` onto ``dst`` in least squares."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def rigid_offsets(H: np.ndarray, doc_a: dict, doc_b: dict, gsd_mm: float):
+    """The alignment's local error near each finding from the two flights' relative pose, in A's mosaic pixels:
+    ((len(fa), 2), (len(fb), 2)), or None where it cannot be fitted.
+
+    Two flights a few decimetres apart see a curved surface (a car's ends) with parallax no homography between
+    their mosaics holds. Each finding has a position in its run's partition frame N, so the pose from B's N to
+    A's is fitted (RANSAC over triples, then least squares on the inliers) to the findings of one class within
+    ``RIGID_RADIUS_MM`` through ``H``; an inlier lands within ``RIGID_TOL_MM`` of its partner in A's image. Each
+    finding is then carried through that pose into the other run's camera, and its offset is where it lands
+    there against where ``H`` puts it. Needs ``RIGID_MIN_PAIRS`` inliers."""
+    fa, fb = doc_a["findings"], doc_b["findings"]
+    cam_a, cam_b = _pinhole(doc_a), _pinhole(doc_b)
+    if cam_a is None or cam_b is None or not np.isfinite(gsd_mm) or gsd_mm <= 0:
+        return None
+    xa = np.array([f["mosaic_xy"] for f in fa], float)
+    xb = np.array([f["mosaic_xy"] for f in fb], float)
+    pa = np.array([f["p_N_m"] for f in fa], float)
+    pb = np.array([f["p_N_m"] for f in fb], float)
+    xb_a = cv2.perspectiveTransform(xb[None], H)[0]
+    pairs = [(i, j) for i in range(len(fa)) for j in range(len(fb)) if fa[i]["label"] == fb[j]["label"]
+             and np.linalg.norm(xb_a[j] - xa[i]) * gsd_mm <= RIGID_RADIUS_MM]
+    if len(pairs) < RIGID_MIN_PAIRS:
+        return None
+    ia, jb = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+    def inliers(R, t):
+        e = np.linalg.norm(_to_mosaic(doc_a, cam_a, pb[jb] @ R.T + t) - xa[ia], axis=1) * gsd_mm
+        return e <= RIGID_TOL_MM
+
+    rng = np.random.default_rng(0)
+    best = np.zeros(len(pairs), bool)
+    for _ in range(RIGID_ITERS):
+        k = rng.choice(len(pairs), 3, replace=False)
+        if len(set(ia[k])) < 3 or len(set(jb[k])) < 3 or \
+                np.linalg.norm(np.cross(pa[ia[k[1]]] - pa[ia[k[0]]], pa[ia[k[2]]] - pa[ia[k[0]]])) < 1e-4:
+            continue
+        ok = inliers(*_kabsch(pb[jb[k]], pa[ia[k]]))
+        if ok.sum() > best.sum():
+            best = ok
+    if best.sum() < RIGID_MIN_PAIRS:
+        return None
+    R, t = _kabsch(pb[jb[best]], pa[ia[best]])
+    if inliers(R, t).sum() < RIGID_MIN_PAIRS:
+        return None
+    off_b = _to_mosaic(doc_a, cam_a, pb @ R.T + t) - xb_a
+    xa_b = _to_mosaic(doc_b, cam_b, (pa - t) @ R)  # A's findings in B's mosaic
+    off_a = xa - cv2.perspectiveTransform(xa_b[None], H)[0]
+    return off_a, off_b, int(best.sum())
+
+
 def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: float) -> set[int]:
     """Indices of unpaired findings within ``max(match_mm, PART_SIZE_SHARE x the larger size)`` of a paired one
     of the same class in the same run."""
@@ -335,10 +424,10 @@ def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: floa
     return out
 
 
-def _best_look(src, dst, x, Hs, size_mm, gsd_mm) -> tuple[float, float]:
+def _best_look(src, dst, x, Hs, size_mm, gsd_mm, gsd_dst_mm=math.nan) -> tuple[float, float]:
     """:func:`look_again` through each of the alignments ``Hs``: the best correlation and that look's core ratio
     (NaN where none can tell)."""
-    looks = [look_again(src, dst, x, Hk, size_mm, gsd_mm) for Hk in Hs]
+    looks = [look_again(src, dst, x, Hk, size_mm, gsd_mm, gsd_dst_mm) for Hk in Hs]
     looks = [(r, q) for r, _, q in looks if np.isfinite(r)]
     return max(looks, key=lambda rq: rq[0]) if looks else (math.nan, math.nan)
 
@@ -395,7 +484,22 @@ def _core_ratio(tmpl: np.ndarray, match: np.ndarray, core: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e[core] ** 2)) / max(np.sqrt(np.mean(e[ring] ** 2)), 1e-6))
 
 
-def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm: float, gsd_mm: float):
+def _soften(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    return img if sigma_px <= 0.05 else cv2.GaussianBlur(img, (0, 0), sigma_px)
+
+
+def _equalise(gsd_src: float, gsd_dst: float) -> tuple[float, float]:
+    """Gaussian sigmas (src mosaic px) for src's and dst's patches that bring both to the coarser run's
+    resolution: a capture of ``g`` mm/px is about a ``g``-wide pixel footprint (sigma ``PIXEL_SIGMA`` of it), so
+    the finer one gains the difference in quadrature. (0, 0) where either is unknown."""
+    if not (np.isfinite(gsd_src) and np.isfinite(gsd_dst)) or gsd_src <= 0 or gsd_dst <= 0:
+        return 0.0, 0.0
+    extra = PIXEL_SIGMA * math.sqrt(abs(gsd_dst ** 2 - gsd_src ** 2)) / gsd_src
+    return (extra, 0.0) if gsd_dst > gsd_src else (0.0, extra)
+
+
+def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm: float, gsd_mm: float,
+               gsd_dst_mm: float = math.nan):
     """Is the object a finding of ``src`` shows at ``x_src`` (src mosaic pixels) still in ``dst``'s image?
 
     First the neighbourhood is matched, by normalised cross-correlation, in ``dst``'s mosaic warped into
@@ -405,6 +509,8 @@ def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm
     size, at least ``CORE_MIN_MM`` across) is compared with its surroundings (``max(CORE_CONTEXT_MM, size)`` on
     each side): an object gone from a patterned or textured background leaves the pattern matching (a high
     correlation) but a residual on the core well above the surroundings' (:func:`_core_ratio`).
+    Where ``dst`` was captured coarser (``gsd_dst_mm``) or finer, both are first brought to the coarser
+    resolution (:func:`_equalise`): a texture the finer run resolved is no change.
     Returns (the object's best correlation, the share of the search region ``dst`` covers, that core ratio);
     NaN correlation (and ratio) where either mosaic covers too little to tell.
     """
@@ -416,21 +522,30 @@ def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm
     ho = int(math.ceil(max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE * size_mm) / gsd_mm))
     hr = max(ho, int(math.ceil(max(CORE_CONTEXT_MM, size_mm) / gsd_mm)))
     mo = int(math.ceil(VERIFY_SEARCH_MM / gsd_mm))
-    tmpl = src.region(ix - ho, iy - ho, ix + ho + 1, iy + ho + 1)
-    wide = _warped(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo)
+    s_src, s_dst = _equalise(gsd_mm, gsd_dst_mm)
+    pad = int(math.ceil(3 * s_src))
+    around = _soften(src.region(ix - hr - pad, iy - hr - pad, ix + hr + pad + 1, iy + hr + pad + 1), s_src)
+    around = around[pad:pad + 2 * hr + 1, pad:pad + 2 * hr + 1]
+    tmpl = around[hr - ho:hr + ho + 1, hr - ho:hr + ho + 1]
+    wide = _soften(_warped(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo), s_dst)
     search = wide[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1]
     covered = float(1.0 - _background(search).mean())
     if covered < VERIFY_MIN_COVERED or _background(tmpl).mean() > 1.0 - VERIFY_MIN_COVERED:
         return math.nan, covered, math.nan
     r, off = _best(search, tmpl)
     di, dj = int(round(off[0])), int(round(off[1]))
-    around = src.region(ix - hr, iy - hr, ix + hr + 1, iy + hr + 1)
     match = wide[mo + dj:mo + dj + 2 * hr + 1, mo + di:mo + di + 2 * hr + 1]
     yy, xx = np.mgrid[-hr:hr + 1, -hr:hr + 1]
     core = np.hypot(xx, yy) <= max(0.5 * size_mm, 0.5 * CORE_MIN_MM) / gsd_mm
     if match.shape != around.shape or _background(around).mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
         return r, covered, math.nan
     return r, covered, _core_ratio(around, match, core)
+
+
+def _run_gsd(doc: dict) -> float:
+    """A run's median capture GSD, mm/px (NaN without one)."""
+    g = [float(c["gsd_normal_mm"]) for c in doc["captures"] if c.get("gsd_normal_mm")]
+    return float(np.median(g)) if g else math.nan
 
 
 def _gsd_at(doc: dict, f: dict) -> float:
@@ -490,6 +605,12 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         how += f"; affine fit to {n_fit} finding pairs"
     alts_b = [[H] * len(fb), [H_fit] * len(fb), H_b]
     alts_a = [[H] * len(fa), [H_fit] * len(fa), H_a]
+    rigid = rigid_offsets(H, doc_a, doc_b, gsd) if len(fa) and len(fb) else None
+    if rigid is not None:  # through the flights' relative pose: the parallax of a curved surface
+        ra, rb, n_rigid = rigid
+        alts_b.insert(2, [_shifted(H, o) for o in rb])
+        alts_a.insert(2, [_shifted(H, o) for o in ra])
+        how += f"; relative pose from {n_rigid} finding pairs"
     xb_in_a = [np.array([through(Hj, x, f) for x, f, Hj in zip(xb, fb, Hs)]).reshape(-1, 2) for Hs in alts_b]
     cand = []
     for i, a in enumerate(fa):
@@ -518,13 +639,14 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
-            r, q = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f))
+            r, q = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f),
+                              _run_gsd(doc_b))
             looked[("A", f["id"])] = r, q
             (unseen_a if not np.isfinite(r) else unchanged_a if _unchanged(r, q) else gone).append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
             r, q = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
-                              _gsd_at(doc_b, f))
+                              _gsd_at(doc_b, f), _run_gsd(doc_a))
             looked[("B", f["id"])] = r, q
             (unseen_b if not np.isfinite(r) else unchanged_b if _unchanged(r, q) else new).append(f["id"])
     truth = None
