@@ -230,10 +230,10 @@ def test_an_object_gone_from_a_patterned_background_is_not_unchanged():
     with_blob = np.clip(np.where(blob, 60, grid), 0, 255).astype(np.uint8)
     without = np.clip(grid + rng.normal(0, 2, (200, 200)), 0, 255).astype(np.uint8)
     a, b = _ArrayMosaic(with_blob), _ArrayMosaic(without)
-    r, covered, q = C.look_again(a, b, (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    r, covered, q, *_ = C.look_again(a, b, (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
     assert covered == 1.0 and r >= C.SAME_NCC  # the old test alone: unchanged
     assert q > C.CORE_RATIO_MAX and not C._unchanged(r, q)
-    r2, _, q2 = C.look_again(a, _ArrayMosaic(with_blob), (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    r2, _, q2, *_ = C.look_again(a, _ArrayMosaic(with_blob), (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
     assert C._unchanged(r2, q2)
 
 
@@ -288,7 +288,7 @@ def test_a_texture_seen_coarser_by_the_other_run_is_unchanged():
     coarse = cv2.resize(cv2.resize(fine, None, fx=k, fy=k, interpolation=cv2.INTER_AREA), (200, 200),
                         interpolation=cv2.INTER_LINEAR)
     a, b = _ArrayMosaic(fine), _ArrayMosaic(coarse)
-    r_raw, _, q_raw = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24)
-    r, _, q = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24, gsd_dst_mm=0.32)
+    r_raw, _, q_raw, *_ = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24)
+    r, _, q, *_ = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24, gsd_dst_mm=0.32)
     assert not C._unchanged(r_raw, q_raw)
     assert C._unchanged(r, q) and r > r_raw

@@ -21,6 +21,7 @@ import math
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -52,11 +53,14 @@ CONTEXT_MIN_NCC = 0.5
 #: An unpaired finding whose object the other run's image still shows (correlation at least this) is unchanged.
 SAME_NCC = 0.92
 #: ... and its core differs from the other image's no more than this many times its surroundings do.
-CORE_RATIO_MAX = 3.0
+CORE_RATIO_MAX = 2.0
 CORE_MIN_MM = 1.5
 CORE_CONTEXT_MM = 3.0
 #: A pixel footprint's Gaussian sigma, in pixels (the resolutions of two runs are equalised with it).
 PIXEL_SIGMA = 0.5
+#: compare.json's names for what the look again saw (:class:`Look`'s fields).
+_LOOK_KEYS = (("ncc", "r"), ("core_ratio", "core_ratio"), ("context_ncc", "context_r"),
+              ("context_spread", "context_spread"))
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
 
 
@@ -215,24 +219,34 @@ def _best(search: np.ndarray, tmpl: np.ndarray) -> tuple[float, np.ndarray]:
     return float(ncc[j, i]), np.array([i - (ncc.shape[1] - 1) / 2.0, j - (ncc.shape[0] - 1) / 2.0])
 
 
-def local_offset(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float) -> np.ndarray:
-    """Where ``dst``'s image of the neighbourhood of ``x_src`` lies against the alignment, in ``src`` pixels (2,):
+def context_match(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float):
+    """Where ``dst``'s image of the neighbourhood of ``x_src`` lies against the alignment, in ``src`` pixels:
     the neighbourhood (``CONTEXTS_MM``: half side, then search each way; a wider one where the first does not
-    match) matched by normalised cross-correlation in ``dst``'s mosaic warped into ``src``'s pixels (zero where
-    none matches well enough)."""
+    match) matched by normalised cross-correlation in ``dst``'s mosaic warped into ``src``'s pixels. Returns
+    (the offset (2,), zero where none matches at ``CONTEXT_MIN_NCC``; the best correlation of any neighbourhood
+    tried, NaN where none could be; the grey-level spread of the first neighbourhood)."""
     if not np.isfinite(gsd_mm) or gsd_mm <= 0:
-        return np.zeros(2)
+        return np.zeros(2), math.nan, math.nan
     cx, cy = (float(v) for v in x_src)
     ix, iy = int(round(cx)), int(round(cy))
+    best, spread = math.nan, math.nan
     for ctx_mm, search_mm in CONTEXTS_MM:  # a wider neighbourhood where a smooth one tells nothing
         hc, mc = (int(math.ceil(v / gsd_mm)) for v in (ctx_mm, search_mm))
         ctx = src.region(ix - hc, iy - hc, ix + hc + 1, iy + hc + 1)
+        if not np.isfinite(spread):
+            spread = float(ctx[~_background(ctx)].std()) if (~_background(ctx)).any() else math.nan
         search = _warped(dst, H_src_dst, cx, cy, hc + mc)
         if _background(search).mean() < 1.0 - VERIFY_MIN_COVERED and _background(ctx).mean() < 0.5:
             r, off = _best(search, ctx)
+            best = r if not np.isfinite(best) else max(best, r)
             if r >= CONTEXT_MIN_NCC:
-                return off
-    return np.zeros(2)
+                return off, best, spread
+    return np.zeros(2), best, spread
+
+
+def local_offset(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float) -> np.ndarray:
+    """The offset of :func:`context_match` alone."""
+    return context_match(src, dst, x_src, H_src_dst, gsd_mm)[0]
 
 
 def align_by_partition_frames(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict):
@@ -424,18 +438,25 @@ def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: floa
     return out
 
 
-def _best_look(src, dst, x, Hs, size_mm, gsd_mm, gsd_dst_mm=math.nan) -> tuple[float, float]:
-    """:func:`look_again` through each of the alignments ``Hs``: the best correlation and that look's core ratio
-    (NaN where none can tell)."""
+def _best_look(src, dst, x, Hs, size_mm, gsd_mm, gsd_dst_mm=math.nan):
+    """:func:`look_again` through each of the alignments ``Hs``: the look whose object correlates best (None
+    where none can tell)."""
     looks = [look_again(src, dst, x, Hk, size_mm, gsd_mm, gsd_dst_mm) for Hk in Hs]
-    looks = [(r, q) for r, _, q in looks if np.isfinite(r)]
-    return max(looks, key=lambda rq: rq[0]) if looks else (math.nan, math.nan)
+    looks = [lk for lk in looks if np.isfinite(lk.r)]
+    return max(looks, key=lambda lk: lk.r) if looks else None
 
 
 def _unchanged(r: float, q: float) -> bool:
     """The other run's image still shows the object: it correlates (``SAME_NCC``) and its core differs no more
     than ``CORE_RATIO_MAX`` times its surroundings (a ratio that cannot be told does not count against it)."""
     return r >= SAME_NCC and not (np.isfinite(q) and q > CORE_RATIO_MAX)
+
+
+def _verdict(look) -> str:
+    """``unseen`` (nothing to tell from), ``unchanged`` or ``changed`` for an unpaired finding's look again."""
+    if look is None:
+        return "unseen"
+    return "unchanged" if _unchanged(look.r, look.core_ratio) else "changed"
 
 
 def _shifted(H: np.ndarray, o) -> np.ndarray:
@@ -471,6 +492,18 @@ def neighbour_drift(xa: np.ndarray, xb_in_a: np.ndarray, fa: list[dict], fb: lis
     for j in range(len(fb)):
         off_b[j] = drift(xb_in_a[j], {p for p in pairs if p[1] == j})
     return off_a, off_b
+
+
+class Look(NamedTuple):
+    """What :func:`look_again` saw: the object's best correlation ``r``, the share of the search region the
+    other mosaic ``covered``, the ``core_ratio`` there, and the neighbourhood's best correlation ``context_r``
+    and grey-level ``context_spread`` (:func:`context_match`)."""
+
+    r: float
+    covered: float
+    core_ratio: float
+    context_r: float
+    context_spread: float
 
 
 def _core_ratio(tmpl: np.ndarray, match: np.ndarray, core: np.ndarray) -> float:
@@ -511,14 +544,13 @@ def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm
     correlation) but a residual on the core well above the surroundings' (:func:`_core_ratio`).
     Where ``dst`` was captured coarser (``gsd_dst_mm``) or finer, both are first brought to the coarser
     resolution (:func:`_equalise`): a texture the finer run resolved is no change.
-    Returns (the object's best correlation, the share of the search region ``dst`` covers, that core ratio);
-    NaN correlation (and ratio) where either mosaic covers too little to tell.
+    Returns a :class:`Look`; NaN correlation (and ratio) where either mosaic covers too little to tell.
     """
     if not np.isfinite(gsd_mm) or gsd_mm <= 0:
-        return math.nan, 0.0, math.nan
+        return Look(math.nan, 0.0, math.nan, math.nan, math.nan)
     cx, cy = (float(v) for v in x_src)
     ix, iy = int(round(cx)), int(round(cy))
-    offset = local_offset(src, dst, x_src, H_src_dst, gsd_mm)
+    offset, r_ctx, spread = context_match(src, dst, x_src, H_src_dst, gsd_mm)
     ho = int(math.ceil(max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE * size_mm) / gsd_mm))
     hr = max(ho, int(math.ceil(max(CORE_CONTEXT_MM, size_mm) / gsd_mm)))
     mo = int(math.ceil(VERIFY_SEARCH_MM / gsd_mm))
@@ -531,15 +563,15 @@ def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm
     search = wide[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1]
     covered = float(1.0 - _background(search).mean())
     if covered < VERIFY_MIN_COVERED or _background(tmpl).mean() > 1.0 - VERIFY_MIN_COVERED:
-        return math.nan, covered, math.nan
+        return Look(math.nan, covered, math.nan, r_ctx, spread)
     r, off = _best(search, tmpl)
     di, dj = int(round(off[0])), int(round(off[1]))
     match = wide[mo + dj:mo + dj + 2 * hr + 1, mo + di:mo + di + 2 * hr + 1]
     yy, xx = np.mgrid[-hr:hr + 1, -hr:hr + 1]
     core = np.hypot(xx, yy) <= max(0.5 * size_mm, 0.5 * CORE_MIN_MM) / gsd_mm
     if match.shape != around.shape or _background(around).mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
-        return r, covered, math.nan
-    return r, covered, _core_ratio(around, match, core)
+        return Look(r, covered, math.nan, r_ctx, spread)
+    return Look(r, covered, _core_ratio(around, match, core), r_ctx, spread)
 
 
 def _run_gsd(doc: dict) -> float:
@@ -611,7 +643,11 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         alts_b.insert(2, [_shifted(H, o) for o in rb])
         alts_a.insert(2, [_shifted(H, o) for o in ra])
         how += f"; relative pose from {n_rigid} finding pairs"
-    xb_in_a = [np.array([through(Hj, x, f) for x, f, Hj in zip(xb, fb, Hs)]).reshape(-1, 2) for Hs in alts_b]
+    # Each also without the neighbourhood's image match: on a repeating grid (a sticky trap's) that match can lock
+    # one period off, and the mapping alone was right.
+    xb_in_a = [np.array([cv2.perspectiveTransform(x[None, None], Hj)[0, 0] for x, Hj in zip(xb, Hs)]).reshape(-1, 2)
+               for Hs in alts_b[:-1]]
+    xb_in_a += [np.array([through(Hj, x, f) for x, f, Hj in zip(xb, fb, Hs)]).reshape(-1, 2) for Hs in alts_b]
     cand = []
     for i, a in enumerate(fa):
         g = _gsd_at(doc_a, a)
@@ -639,16 +675,16 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
-            r, q = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f),
-                              _run_gsd(doc_b))
-            looked[("A", f["id"])] = r, q
-            (unseen_a if not np.isfinite(r) else unchanged_a if _unchanged(r, q) else gone).append(f["id"])
+            lk = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f),
+                            _run_gsd(doc_b))
+            looked[("A", f["id"])] = lk
+            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[_verdict(lk)].append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
-            r, q = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
-                              _gsd_at(doc_b, f), _run_gsd(doc_a))
-            looked[("B", f["id"])] = r, q
-            (unseen_b if not np.isfinite(r) else unchanged_b if _unchanged(r, q) else new).append(f["id"])
+            lk = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
+                            _gsd_at(doc_b, f), _run_gsd(doc_a))
+            looked[("B", f["id"])] = lk
+            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[_verdict(lk)].append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 
@@ -680,15 +716,16 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
     res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
 
-    def ncc(i, j, k=0):
-        r = looked.get(("A", i) if i else ("B", j))
-        return None if r is None or not np.isfinite(r[k]) else round(r[k], 3)
+    def ncc(i, j, k="r"):
+        lk = looked.get(("A", i) if i else ("B", j))
+        v = math.nan if lk is None else getattr(lk, k)
+        return None if not np.isfinite(v) else round(float(v), 3)
 
     doc = {"run_a": str(root_a), "run_b": str(root_b), **res.counts(), "alignment": how,
            "A_H_B": np.round(H, 8).tolist(),
            "match_mm": match_mm, "same_ncc": SAME_NCC, "core_ratio_max": CORE_RATIO_MAX, "truth": truth,
-           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d, "ncc": None if s == "persisting" else ncc(i, j),
-                      "core_ratio": None if s == "persisting" else ncc(i, j, 1)}
+           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d,
+                      **({} if s == "persisting" else {key: ncc(i, j, k) for key, k in _LOOK_KEYS})}
                      for s, _, _, i, j, d in rows]}
     (tmp / "compare.json").write_text(json.dumps(doc, indent=1))
     esc = html.escape
