@@ -292,3 +292,52 @@ def test_a_texture_seen_coarser_by_the_other_run_is_unchanged():
     r, _, q, *_ = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24, gsd_dst_mm=0.32)
     assert not C._unchanged(r_raw, q_raw)
     assert C._unchanged(r, q) and r > r_raw
+
+
+def test_dark_paint_at_the_background_grey_is_still_covered():
+    """A car's dark paint is the mosaic's background grey: coverage comes from the captures' footprints, so a
+    rust spot gone from it is looked at (and found changed), not 'unseen'."""
+    from microinspect.report import compare as C
+
+    class Covered(_ArrayMosaic):
+        def covered(self, x0, y0, x1, y1):
+            return np.ones((y1 - y0, x1 - x0), bool)
+
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:200, 0:200]
+    paint = np.clip(38 + rng.normal(0, 0.6, (200, 200)), 0, 255).astype(np.uint8)
+    spot = paint.copy()
+    spot[np.hypot(xx - 100, yy - 100) <= 8] = 90
+    old = C.look_again(_ArrayMosaic(spot), _ArrayMosaic(paint), (100.0, 100.0), np.eye(3), 8.0, 0.5)
+    assert not np.isfinite(old.r)  # the grey-level test: nothing covered, unseen
+    lk = C.look_again(Covered(spot), Covered(paint), (100.0, 100.0), np.eye(3), 8.0, 0.5)
+    assert lk.covered == 1.0 and C._verdict(lk) == "changed"
+
+
+def test_the_seam_outlines_drawn_on_the_mosaic_are_not_read_as_surface(tmp_path):
+    """The report draws a refused capture's outline over its tiles; compare reads the tiles with that line filled
+    in from the image beside it."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    rng = np.random.default_rng(3)
+    clean = np.clip(cv2.GaussianBlur(rng.normal(50, 30, (128, 128)), (0, 0), 3.0), 0, 255).astype(np.uint8)
+    poly = np.array([[20.0, 20.0], [100.0, 22.0], [98.0, 100.0], [22.0, 98.0]])
+    drawn = cv2.cvtColor(clean, cv2.COLOR_GRAY2BGR)
+    cv2.polylines(drawn, [np.round(poly * 4).astype(np.int32)], True, (255, 0, 255), 3, cv2.LINE_AA, 2)
+    (tmp_path / "tiles" / "0").mkdir(parents=True)
+    for c in (0, 1):
+        for r in (0, 1):
+            cv2.imwrite(str(tmp_path / "tiles" / "0" / f"{c}_{r}.png"), drawn[r * 64:(r + 1) * 64, c * 64:(c + 1) * 64])
+    doc = {"pyramid": {"tile": 64, "ext": "png", "levels": [{"width": 128, "height": 128,
+                                                            "tiles": [[0, 0], [1, 0], [0, 1], [1, 1]]}]},
+           "tiles_dir": "tiles", "captures": [{"corners_M": poly.tolist(), "registration": "refused: low texture",
+                                               "tied": 1}]}
+    line = np.zeros((128, 128), np.uint8)
+    cv2.polylines(line, [np.round(poly).astype(np.int32)], True, 1, 3)
+    raw = cv2.cvtColor(drawn, cv2.COLOR_BGR2GRAY).astype(int)
+    read = C._Mosaic(tmp_path, doc).region(0, 0, 128, 128).astype(int)
+    on = line.astype(bool)
+    assert np.abs(raw - clean)[on].mean() > 20  # the drawn line as the tiles hold it
+    assert np.abs(read - clean)[on].mean() < 0.3 * np.abs(raw - clean)[on].mean()

@@ -61,6 +61,8 @@ PIXEL_SIGMA = 0.5
 #: compare.json's names for what the look again saw (:class:`Look`'s fields).
 _LOOK_KEYS = (("ncc", "r"), ("core_ratio", "core_ratio"), ("context_ncc", "context_r"),
               ("context_spread", "context_spread"))
+#: How wide a seam outline drawn over the mosaic is masked (its 3 px line, anti-aliasing and JPEG ringing).
+SEAM_MASK_PX = 7
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
 
 
@@ -152,8 +154,17 @@ def align_mosaics(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict) -> tuple
     return Sa @ H @ np.linalg.inv(Sb), score, n_in
 
 
+def _seam_outlines(doc: dict) -> list[np.ndarray]:
+    """The outlines the mosaic draws over its tiles (a capture whose registration refused, or that no pair tied:
+    :func:`~microinspect.report.mosaic.render_pyramid`), as (4, 2) mosaic pixels."""
+    return [np.asarray(c["corners_M"], float) for c in doc.get("captures") or []
+            if c.get("corners_M") and (str(c.get("registration", "")).startswith("refused") or c.get("tied") == 0)]
+
+
 class _Mosaic:
-    """Full-resolution regions of a report's mosaic, read from its level-0 tiles (cached)."""
+    """Full-resolution regions of a report's mosaic, read from its level-0 tiles (cached), with the seam
+    outlines the report draws over them filled in from the image beside them (``SEAM_MASK_PX`` wide): a drawn
+    line is no surface, and two runs draw theirs in different places."""
 
     def __init__(self, root: Path, doc: dict):
         self.root, self.doc = root, doc
@@ -161,7 +172,22 @@ class _Mosaic:
         lv = doc["pyramid"]["levels"][0]
         self.width, self.height = lv["width"], lv["height"]
         self.have = {tuple(t) for t in lv["tiles"]}
+        self.seams = _seam_outlines(doc)
+        self.footprints = [np.asarray(c["corners_M"], float) for c in doc.get("captures") or [] if c.get("corners_M")]
         self._tiles: dict = {}
+
+    def covered(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Bool (y1 - y0, x1 - x0): which of those mosaic pixels a capture covers (its placed footprint). Not the
+        grey level: a car's dark paint is the mosaic's background grey."""
+        out = np.zeros((max(y1 - y0, 1), max(x1 - x0, 1)), np.uint8)
+        if not self.footprints:
+            return ~_background(self.region(x0, y0, x1, y1))
+        for poly in self.footprints:
+            lo, hi = poly.min(axis=0), poly.max(axis=0)
+            if hi[0] < x0 or hi[1] < y0 or lo[0] >= x1 or lo[1] >= y1:
+                continue
+            cv2.fillPoly(out, [np.round((poly - [x0, y0]) * 4).astype(np.int32)], 1, cv2.LINE_8, 2)
+        return out.astype(bool)
 
     def _tile(self, c: int, r: int) -> np.ndarray | None:
         if (c, r) not in self._tiles:
@@ -169,6 +195,13 @@ class _Mosaic:
             if (c, r) in self.have:
                 t = cv2.imread(str(self.root / self.doc["tiles_dir"] / "0" / f"{c}_{r}.{self.ext}"),
                                cv2.IMREAD_GRAYSCALE)
+            if t is not None and self.seams:
+                mask = np.zeros(t.shape, np.uint8)
+                for poly in self.seams:
+                    q = np.round(poly - [c * self.T, r * self.T]).astype(np.int32)
+                    cv2.polylines(mask, [q], True, 255, SEAM_MASK_PX)
+                if mask.any():
+                    t = cv2.inpaint(t, mask, 3, cv2.INPAINT_TELEA)
             self._tiles[(c, r)] = t
         return self._tiles[(c, r)]
 
@@ -211,6 +244,30 @@ def _warped(dst: _Mosaic, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -
     return cv2.warpPerspective(patch, M, (side, side), flags=cv2.INTER_LINEAR, borderValue=_BG)
 
 
+def _uncovered(m, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """Bool: the pixels of ``m.region(x0, y0, x1, y1)`` no capture covers."""
+    cov = getattr(m, "covered", None)
+    return ~cov(x0, y0, x1, y1) if cov is not None else _background(m.region(x0, y0, x1, y1))
+
+
+def _warped_uncovered(dst, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -> np.ndarray:
+    """Bool: the pixels of :func:`_warped` no capture of ``dst`` covers."""
+    if getattr(dst, "covered", None) is None:
+        return _background(_warped(dst, H_src_dst, cx, cy, R))
+    x0, y0 = int(round(cx)) - R, int(round(cy)) - R
+    side = 2 * R + 1
+    corners = np.array([[[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]]], float)
+    cd = cv2.perspectiveTransform(corners, np.linalg.inv(H_src_dst))[0]
+    bx0, by0 = (int(v) for v in np.floor(cd.min(axis=0)) - 2)
+    bx1, by1 = (int(v) for v in np.ceil(cd.max(axis=0)) + 3)
+    if (bx1 - bx0) * (by1 - by0) > 16e6:
+        return np.ones((side, side), bool)
+    cov = dst.covered(bx0, by0, bx1, by1).astype(np.uint8)
+    M = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H_src_dst @ \
+        np.array([[1.0, 0, bx0], [0, 1.0, by0], [0, 0, 1.0]])
+    return cv2.warpPerspective(cov, M, (side, side), flags=cv2.INTER_NEAREST, borderValue=0) == 0
+
+
 def _best(search: np.ndarray, tmpl: np.ndarray) -> tuple[float, np.ndarray]:
     """Best normalised cross-correlation of ``tmpl`` in ``search`` and its offset from the centre (2,)."""
     ncc = cv2.matchTemplate(search.astype(np.float32), tmpl.astype(np.float32), cv2.TM_CCOEFF_NORMED)
@@ -233,10 +290,12 @@ def context_match(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_
     for ctx_mm, search_mm in CONTEXTS_MM:  # a wider neighbourhood where a smooth one tells nothing
         hc, mc = (int(math.ceil(v / gsd_mm)) for v in (ctx_mm, search_mm))
         ctx = src.region(ix - hc, iy - hc, ix + hc + 1, iy + hc + 1)
+        ctx_out = _uncovered(src, ix - hc, iy - hc, ix + hc + 1, iy + hc + 1)
         if not np.isfinite(spread):
-            spread = float(ctx[~_background(ctx)].std()) if (~_background(ctx)).any() else math.nan
+            spread = float(ctx[~ctx_out].std()) if (~ctx_out).any() else math.nan
         search = _warped(dst, H_src_dst, cx, cy, hc + mc)
-        if _background(search).mean() < 1.0 - VERIFY_MIN_COVERED and _background(ctx).mean() < 0.5:
+        if _warped_uncovered(dst, H_src_dst, cx, cy, hc + mc).mean() < 1.0 - VERIFY_MIN_COVERED and \
+                ctx_out.mean() < 0.5:
             r, off = _best(search, ctx)
             best = r if not np.isfinite(best) else max(best, r)
             if r >= CONTEXT_MIN_NCC:
@@ -561,15 +620,18 @@ def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm
     tmpl = around[hr - ho:hr + ho + 1, hr - ho:hr + ho + 1]
     wide = _soften(_warped(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo), s_dst)
     search = wide[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1]
-    covered = float(1.0 - _background(search).mean())
-    if covered < VERIFY_MIN_COVERED or _background(tmpl).mean() > 1.0 - VERIFY_MIN_COVERED:
+    wide_out = _warped_uncovered(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo)
+    covered = float(1.0 - wide_out[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1].mean())
+    around_out = _uncovered(src, ix - hr, iy - hr, ix + hr + 1, iy + hr + 1)
+    if covered < VERIFY_MIN_COVERED or \
+            around_out[hr - ho:hr + ho + 1, hr - ho:hr + ho + 1].mean() > 1.0 - VERIFY_MIN_COVERED:
         return Look(math.nan, covered, math.nan, r_ctx, spread)
     r, off = _best(search, tmpl)
     di, dj = int(round(off[0])), int(round(off[1]))
     match = wide[mo + dj:mo + dj + 2 * hr + 1, mo + di:mo + di + 2 * hr + 1]
     yy, xx = np.mgrid[-hr:hr + 1, -hr:hr + 1]
     core = np.hypot(xx, yy) <= max(0.5 * size_mm, 0.5 * CORE_MIN_MM) / gsd_mm
-    if match.shape != around.shape or _background(around).mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
+    if match.shape != around.shape or around_out.mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
         return Look(r, covered, math.nan, r_ctx, spread)
     return Look(r, covered, _core_ratio(around, match, core), r_ctx, spread)
 
