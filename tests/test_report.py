@@ -341,3 +341,24 @@ def test_the_seam_outlines_drawn_on_the_mosaic_are_not_read_as_surface(tmp_path)
     on = line.astype(bool)
     assert np.abs(raw - clean)[on].mean() > 20  # the drawn line as the tiles hold it
     assert np.abs(read - clean)[on].mean() < 0.3 * np.abs(raw - clean)[on].mean()
+
+
+def test_features_for_aligning_mosaics_skip_the_drawn_seams():
+    """Two runs of one plan draw their refused captures' outlines at the same places of their own mosaics:
+    features on those lines would align the outlines. The feature mask leaves them out (and what no capture
+    covers), keeping the surface inside the footprints (the guided refinement leaves dark paint out too)."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    img = np.full((200, 200), 90, np.uint8)
+    img[:, :60] = 38  # dark paint
+    poly = np.array([[30.0, 30.0], [170.0, 30.0], [170.0, 170.0], [30.0, 170.0]])
+    cv2.polylines(img, [np.round(poly).astype(np.int32)], True, 160, 3)
+    doc = {"captures": [{"corners_M": poly.tolist(), "registration": "refused: low texture", "tied": 0}]}
+    _, mask = C._feature_mask(doc, img, 0)
+    assert mask[100, 100] == 255 and mask[100, 50] == 255  # the surface inside the footprint, dark or not
+    assert mask[30, 100] == 0 and mask[100, 170] == 0  # on the drawn outline
+    assert mask[5, 100] == 0  # outside every capture
+    _, guided = C._feature_mask(doc, img, 0, dark=False)
+    assert guided[100, 100] == 255 and guided[100, 50] == 0

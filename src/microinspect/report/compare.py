@@ -129,14 +129,42 @@ def _level_image(root: Path, doc: dict) -> tuple[np.ndarray, int]:
     return img, k
 
 
+def _feature_mask(doc: dict, img: np.ndarray, k: int, *, dark: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A pyramid level's image with the seam outlines the report drew over it filled in, and the mask (uint8,
+    255) where features may be taken: inside the captures' footprints (not on their edges) and off those
+    outlines; with ``dark=False`` also brighter than the background grey (the guided refinement: the few
+    features of dark smooth paint match poorly). Two runs of one plan draw their outlines in the same places of
+    their own mosaics, so features on them align the outlines, not the surface."""
+    f = 2.0 ** -k
+    lines = np.zeros(img.shape, np.uint8)
+    for poly in _seam_outlines(doc):
+        cv2.polylines(lines, [np.round(poly * f).astype(np.int32)], True, 255, max(3, int(round(SEAM_MASK_PX * f)) + 2))
+    if lines.any():
+        img = cv2.inpaint(img, lines, 3, cv2.INPAINT_TELEA)
+    feet = [np.asarray(c["corners_M"], float) for c in doc.get("captures") or [] if c.get("corners_M")]
+    if feet:
+        mask = np.zeros(img.shape, np.uint8)
+        for poly in feet:
+            cv2.fillPoly(mask, [np.round(poly * f * 4).astype(np.int32)], 255, cv2.LINE_8, 2)
+        mask = cv2.erode(mask, np.ones((5, 5), np.uint8))  # the footprint's own edge is no feature either
+    else:
+        mask = (img > 45).astype(np.uint8) * 255
+    if not dark:
+        mask[img <= 45] = 0
+    mask[cv2.dilate(lines, np.ones((5, 5), np.uint8)) > 0] = 0
+    return img, mask
+
+
 def align_mosaics(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict) -> tuple[np.ndarray | None, float, int]:
     """``A_H_B`` (3, 3) at full resolution (None when no alignment), the score and the inlier count."""
     ia, ka = _level_image(root_a, doc_a)
     ib, kb = _level_image(root_b, doc_b)
     sift = cv2.SIFT_create(nfeatures=4000)
-    # Only the mosaic itself: the background colour outside the captures has no features worth matching.
-    kpa, da = sift.detectAndCompute(ia, (ia > 45).astype(np.uint8) * 255)
-    kpb, db = sift.detectAndCompute(ib, (ib > 45).astype(np.uint8) * 255)
+    # Only the mosaic itself: not the background outside the captures, nor the seam outlines drawn over it.
+    ia, mask_a = _feature_mask(doc_a, ia, ka)
+    ib, mask_b = _feature_mask(doc_b, ib, kb)
+    kpa, da = sift.detectAndCompute(ia, mask_a)
+    kpb, db = sift.detectAndCompute(ib, mask_b)
     if da is None or db is None or len(kpa) < MIN_INLIERS or len(kpb) < MIN_INLIERS:
         return None, 0.0, 0
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(db, da, k=2)
@@ -340,8 +368,10 @@ def refine_guided(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict, H_prior:
     Sa, Sb = np.diag([2.0 ** ka, 2.0 ** ka, 1.0]), np.diag([2.0 ** kb, 2.0 ** kb, 1.0])
     Hl = np.linalg.inv(Sa) @ H_prior @ Sb  # B level pixels -> A level pixels
     sift = cv2.SIFT_create(nfeatures=6000, contrastThreshold=0.01)
-    kpa, da = sift.detectAndCompute(ia, (ia > 45).astype(np.uint8) * 255)
-    kpb, db = sift.detectAndCompute(ib, (ib > 45).astype(np.uint8) * 255)
+    ia, mask_a = _feature_mask(doc_a, ia, ka, dark=False)
+    ib, mask_b = _feature_mask(doc_b, ib, kb, dark=False)
+    kpa, da = sift.detectAndCompute(ia, mask_a)
+    kpb, db = sift.detectAndCompute(ib, mask_b)
     if da is None or db is None or len(kpa) < MIN_INLIERS or len(kpb) < MIN_INLIERS:
         return None, 0.0, 0
     pa = np.float32([k.pt for k in kpa])
