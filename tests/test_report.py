@@ -362,3 +362,21 @@ def test_features_for_aligning_mosaics_skip_the_drawn_seams():
     assert mask[5, 100] == 0  # outside every capture
     _, guided = C._feature_mask(doc, img, 0, dark=False)
     assert guided[100, 100] == 255 and guided[100, 50] == 0
+
+
+def test_a_finding_pairs_through_the_alignment_alone_where_the_image_match_locks_a_period_off():
+    """On a repeating grid the neighbourhood's image match can land one period off; the landings still hold
+    the alignment's own, so a persisting whitefly is paired, not called gone and new."""
+    from microinspect.report import compare as C
+
+    xb = np.array([[100.0, 100.0]])
+    H = np.eye(3)
+    period = 40.0
+
+    def period_off(Hj, x, j):  # what a context match locked on the grid's next cell gives
+        return np.asarray(x, float) + [period, 0.0]
+
+    got = C.landings(xb, [[H], [H], [H]], period_off)
+    assert len(got) == 2 + 3
+    assert min(np.linalg.norm(g[0] - xb[0]) for g in got) < 1e-9  # the alignment's own landing is there
+    assert np.allclose(got[-1][0], xb[0] + [period, 0.0])  # the neighbours' drift, refined, last

@@ -678,6 +678,18 @@ def _gsd_at(doc: dict, f: dict) -> float:
     return float(c["gsd_normal_mm"]) if c and c.get("gsd_normal_mm") else float("nan")
 
 
+def landings(xb: np.ndarray, alts: list, refined) -> list[np.ndarray]:
+    """Where B's findings ``xb`` (n, 2) may lie in A's mosaic: through each alignment of ``alts`` (lists of one
+    (3, 3) per finding) as it maps them, but the last (the neighbours' drift), and through every one of them
+    with ``refined(H, x, j)`` (the neighbourhood's image match). On a repeating grid (a sticky trap's) the image
+    match can lock one period off where the mapping alone was right, so both count. Returns (n, 2) arrays,
+    the neighbours' drift refined last."""
+    raw = [np.array([cv2.perspectiveTransform(np.asarray(x, float)[None, None], Hj)[0, 0]
+                     for x, Hj in zip(xb, Hs)]).reshape(-1, 2) for Hs in alts[:-1]]
+    return raw + [np.array([refined(Hj, x, j) for j, (x, Hj) in enumerate(zip(xb, Hs))]).reshape(-1, 2)
+                  for Hs in alts]
+
+
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
     """Align run B's mosaic to run A's and sort the findings into persisting, gone and new (module docstring).
 
@@ -735,11 +747,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         alts_b.insert(2, [_shifted(H, o) for o in rb])
         alts_a.insert(2, [_shifted(H, o) for o in ra])
         how += f"; relative pose from {n_rigid} finding pairs"
-    # Each also without the neighbourhood's image match: on a repeating grid (a sticky trap's) that match can lock
-    # one period off, and the mapping alone was right.
-    xb_in_a = [np.array([cv2.perspectiveTransform(x[None, None], Hj)[0, 0] for x, Hj in zip(xb, Hs)]).reshape(-1, 2)
-               for Hs in alts_b[:-1]]
-    xb_in_a += [np.array([through(Hj, x, f) for x, f, Hj in zip(xb, fb, Hs)]).reshape(-1, 2) for Hs in alts_b]
+    xb_in_a = landings(xb, alts_b, lambda Hj, x, j: through(Hj, x, fb[j]))
     cand = []
     for i, a in enumerate(fa):
         g = _gsd_at(doc_a, a)
