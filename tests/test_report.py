@@ -380,3 +380,20 @@ def test_a_finding_pairs_through_the_alignment_alone_where_the_image_match_locks
     assert len(got) == 2 + 3
     assert min(np.linalg.norm(g[0] - xb[0]) for g in got) < 1e-9  # the alignment's own landing is there
     assert np.allclose(got[-1][0], xb[0] + [period, 0.0])  # the neighbours' drift, refined, last
+
+
+def test_two_alignments_a_grid_cell_apart_disagree():
+    """Mosaic features on a repeating grid can align a few cells off; against the partition frames' alignment
+    that reads as a disagreement beyond ALIGN_AGREE_MM, while the partition frames' own few-centimetre error
+    does not."""
+    from microinspect.report import compare as C
+
+    doc_b = {"mosaic": {"width": 4000, "height": 2000}}
+    H = np.eye(3)
+    off = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    off[0, 2] = 2000.0  # 0.5 m at 0.25 mm/px
+    assert C._disagree_mm(H, off, doc_b, 0.25) == pytest.approx(500.0)
+    assert C._disagree_mm(H, off, doc_b, 0.25) > C.ALIGN_AGREE_MM
+    near = np.eye(3)
+    near[0, 2] = 120.0  # 30 mm
+    assert C._disagree_mm(H, near, doc_b, 0.25) < C.ALIGN_AGREE_MM

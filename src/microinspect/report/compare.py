@@ -31,6 +31,10 @@ from microinspect.errors import InputError
 ALIGN_SIDE_PX = 1200
 MIN_INLIERS = 25
 MIN_SCORE = 0.3
+#: Mosaic features that put B's mosaic farther than this from where the partition frames put it are a
+#: repeating pattern's false alignment (set on the trap's day 2 vs day 3: 0.5 m apart; the partition frames' own
+#: error on a curved surface is 20-40 mm).
+ALIGN_AGREE_MM = 100.0
 GUIDED_RADIUS_PX = 24
 REFINE_RADIUS_MM = 30.0
 REFINE_TOL_MM = 2.5
@@ -690,6 +694,15 @@ def landings(xb: np.ndarray, alts: list, refined) -> list[np.ndarray]:
                   for Hs in alts]
 
 
+def _disagree_mm(H1: np.ndarray, H2: np.ndarray, doc_b: dict, gsd_mm: float) -> float:
+    """How far apart two alignments put B's mosaic in A's: the median over a 3 x 3 grid of B's mosaic, in A's
+    mosaic pixels times ``gsd_mm``."""
+    w, h = doc_b["mosaic"]["width"], doc_b["mosaic"]["height"]
+    pts = np.array([[[w * a, h * b] for a in (0.25, 0.5, 0.75) for b in (0.25, 0.5, 0.75)]], float)
+    d = np.linalg.norm(cv2.perspectiveTransform(pts, H1)[0] - cv2.perspectiveTransform(pts, H2)[0], axis=1)
+    return float(np.median(d) * gsd_mm) if np.isfinite(gsd_mm) else 0.0
+
+
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
     """Align run B's mosaic to run A's and sort the findings into persisting, gone and new (module docstring).
 
@@ -704,20 +717,30 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         check_version(doc.get("summary") or {}, root)  # the run's version, then the report's
         check_version({"microinspect_version": doc.get("version")}, root / "report")
     H, score, n_in = align_mosaics(root_a, doc_a, root_b, doc_b)
-    how = "mosaic features"
+    Hp, reg = align_by_partition_frames(root_a, doc_a, root_b, doc_b)
+    if H is not None and n_in >= MIN_INLIERS and score >= MIN_SCORE and Hp is not None and \
+            _disagree_mm(H, Hp, doc_b, _run_gsd(doc_a)) > ALIGN_AGREE_MM:
+        # A repeating pattern (a trap's printed grid) can align its mosaics a few cells off with many inliers;
+        # the partition frames register the whole surface's outline and cannot.
+        how = f"mosaic features ({n_in} inliers) disagreed with the partition frames by " \
+              f"{_disagree_mm(H, Hp, doc_b, _run_gsd(doc_a)):.0f} mm; "
+        H = None
+    else:
+        how = ""
     if H is None or n_in < MIN_INLIERS or score < MIN_SCORE:
-        Hp, reg = align_by_partition_frames(root_a, doc_a, root_b, doc_b)
         if Hp is None:
             why = reg if isinstance(reg, str) else reg.reason
             raise InputError(f"cannot align {root_b} to {root_a}: mosaic alignment score {score:.2f} with {n_in} "
                              f"inliers (needs >= {MIN_SCORE} and {MIN_INLIERS}), and the partition frames: {why}; "
                              "are they inspections of the same surface?")
         H, score, n_in = Hp, reg.overlap, 0
-        how = f"partition frames ({reg.start}, surface overlap {reg.overlap:.2f})"
+        how += f"partition frames ({reg.start}, surface overlap {reg.overlap:.2f})"
         Hg, share, n_g = refine_guided(root_a, doc_a, root_b, doc_b, Hp)
         if Hg is not None and share >= MIN_SCORE:
             H, score, n_in = Hg, share, n_g
             how += f", refined by {n_g} guided feature matches"
+    if not how:
+        how = "mosaic features"
     fa, fb = doc_a["findings"], doc_b["findings"]
     gsd_a = np.array([_gsd_at(doc_a, f) for f in fa], float)
     gsd = float(np.nanmedian(gsd_a)) if np.isfinite(gsd_a).any() else math.nan
