@@ -3,13 +3,18 @@
 The two reports' mosaics are aligned on a pyramid level of about ``ALIGN_SIDE_PX`` on its longer side: SIFT
 features, Lowe's ratio test, a RANSAC homography from B's mosaic to A's. The *alignment score* is the share of
 the ratio-test matches that RANSAC kept; with fewer than ``MIN_INLIERS`` inliers or a score under ``MIN_SCORE``
-the runs are refused as not the same surface (or not alignable), and nothing is written. Each of B's findings is
-then mapped into A's mosaic and matched, one to one and nearest first, to A's findings of the same class within
-``MATCH_MM`` on the surface (mosaic pixels times A's GSD there): matched pairs persist. A finding left without
-a partner is looked for again in the other run's *image* (:func:`look_again`: the neighbourhood aligned, then
-the object searched a few millimetres each way): where the other mosaic still shows it (correlation at least
-``SAME_NCC``) it is *unchanged* (the detector missed it or found a texture there once); where the other run did
-not cover it, *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
+the runs are refused as not the same surface (or not alignable), and nothing is written; features are taken
+inside the captures' footprints and off the seam outlines the report draws (:func:`_feature_mask`), and an
+alignment that disagrees with the partition frames' by over ``ALIGN_AGREE_MM`` (a repeating grid) gives way to
+them. Each of B's findings is then mapped into A's mosaic (through the alignment, an affine fit to the finding
+pairs, the flights' relative pose fitted in N (:func:`rigid_offsets`) and the neighbours' drift, each with and
+without the neighbourhood's image match: :func:`landings`) and matched, one to one and nearest first, to A's
+findings of the same class within ``MATCH_MM`` on the surface (mosaic pixels times A's GSD there): matched pairs
+persist. A finding left without a partner is looked for again in the other run's *image* (:func:`look_again`:
+the neighbourhood aligned, both at the coarser resolution, then the object searched a few millimetres each way):
+where the other mosaic still shows it (correlation at least ``SAME_NCC`` and its core differing no more than
+``CORE_RATIO_MAX`` times its surroundings) it is *unchanged* (the detector missed it or found a texture there
+once); where the other run's captures did not cover it, *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
 folders the change claims are scored (:mod:`microinspect.report.compare_truth`: ``precision``, ``recall``).
 """
 
