@@ -202,3 +202,198 @@ def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
     assert err(anchored).max() < 0.05
     shutil.rmtree(run.path / "plan")  # no partition frame kept: the drift stays
     assert err(layout_mosaic(load_run_folder(run.path))).min() > 0.15
+
+
+class _ArrayMosaic:
+    """A mosaic stand-in for compare's image look-ups: ``region`` of an in-memory grey image."""
+
+    def __init__(self, img):
+        self.img = img
+
+    def region(self, x0, y0, x1, y1):
+        out = np.full((y1 - y0, x1 - x0), 38, np.uint8)
+        h, w = self.img.shape
+        ax0, ay0, ax1, ay1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        out[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = self.img[ay0:ay1, ax0:ax1]
+        return out
+
+
+def test_an_object_gone_from_a_patterned_background_is_not_unchanged():
+    """A small blob on a strong grid: without it the grid still correlates above SAME_NCC, but its core differs
+    far more than its surroundings, so the look again calls it changed; the same image twice is unchanged."""
+    from microinspect.report import compare as C
+
+    yy, xx = np.mgrid[0:200, 0:200]
+    rng = np.random.default_rng(0)
+    grid = 120 + 70 * ((xx % 12 < 3) | (yy % 12 < 3)) + rng.normal(0, 2, (200, 200))
+    blob = np.hypot(xx - 100.5, yy - 100.5) <= 2.5
+    with_blob = np.clip(np.where(blob, 60, grid), 0, 255).astype(np.uint8)
+    without = np.clip(grid + rng.normal(0, 2, (200, 200)), 0, 255).astype(np.uint8)
+    a, b = _ArrayMosaic(with_blob), _ArrayMosaic(without)
+    r, covered, q, *_ = C.look_again(a, b, (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    assert covered == 1.0 and r >= C.SAME_NCC  # the old test alone: unchanged
+    assert q > C.CORE_RATIO_MAX and not C._unchanged(r, q)
+    r2, _, q2, *_ = C.look_again(a, _ArrayMosaic(with_blob), (100.5, 100.5), np.eye(3), size_mm=1.2, gsd_mm=0.25)
+    assert C._unchanged(r2, q2)
+
+
+def test_two_flights_of_a_curved_surface_are_carried_through_their_relative_pose():
+    """Findings on a cylinder (a car's side, curving away at its ends) seen from two poses 0.45 m and 6 deg
+    apart: a homography that holds the middle leaves the ends centimetres out; the relative pose fitted
+    to the findings puts every B finding onto its A partner within a millimetre."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    ang = np.linspace(-0.9, 0.9, 14)
+    P = np.c_[1.6 * np.sin(ang), np.linspace(-0.2, 0.2, 14), 3.0 + 1.6 * (1 - np.cos(ang))]  # in A's N, metres
+    c, s = np.cos(np.radians(6)), np.sin(np.radians(6))
+    R_ab = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # B's N -> A's N
+    t_ab = np.array([0.45, 0.05, 0.1])
+    Pb = (P - t_ab) @ R_ab  # the same points in B's N
+    cam, scale = np.array([500.0, 320.0, 500.0, 240.0]), 20.0
+
+    def doc(Q):
+        uv = np.c_[cam[0] * Q[:, 0] / Q[:, 2] + cam[1], cam[2] * Q[:, 1] / Q[:, 2] + cam[3]]
+        fs = [{"id": f"F{k}", "label": "target", "mosaic_xy": list(scale * u), "nav_uv": list(u), "p_N_m": list(q),
+               "size_mm": 10.0} for k, (u, q) in enumerate(zip(uv, Q))]
+        return {"findings": fs, "mosaic": {"scale": scale, "origin_uv": [0.0, 0.0]}}
+
+    da, db = doc(P), doc(Pb)
+    xa = np.array([f["mosaic_xy"] for f in da["findings"]])
+    xb = np.array([f["mosaic_xy"] for f in db["findings"]])
+    H = cv2.findHomography(xb[4:10], xa[4:10], 0)[0]  # a registration the middle of the surface dominates
+    gsd = 3.0 / 500 * 1000 / scale  # mm per mosaic px at 3 m
+    err_h = np.linalg.norm(cv2.perspectiveTransform(xb[None], H)[0] - xa, axis=1) * gsd
+    assert err_h.max() > 10.0  # the parallax the homography cannot hold
+    off_a, off_b, n = C.rigid_offsets(H, da, db, gsd)
+    assert n == len(P)
+    err_r = np.linalg.norm(cv2.perspectiveTransform(xb[None], H)[0] + off_b - xa, axis=1) * gsd
+    assert err_r.max() < 1.0
+    back = np.linalg.norm(off_a - (xa - cv2.perspectiveTransform(xb[None], H)[0]), axis=1) * gsd
+    assert back.max() < 1.0
+
+
+def test_a_texture_seen_coarser_by_the_other_run_is_unchanged():
+    """A fine texture the other run captured at 0.32 instead of 0.24 mm/px: compared as it is, it correlates
+    below SAME_NCC (a false change); brought to the coarser resolution first, it is unchanged."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    rng = np.random.default_rng(1)
+    fine = cv2.GaussianBlur(rng.normal(128, 40, (200, 200)), (0, 0), 0.7)
+    fine = np.clip(fine, 0, 255).astype(np.uint8)
+    k = 0.24 / 0.32
+    coarse = cv2.resize(cv2.resize(fine, None, fx=k, fy=k, interpolation=cv2.INTER_AREA), (200, 200),
+                        interpolation=cv2.INTER_LINEAR)
+    a, b = _ArrayMosaic(fine), _ArrayMosaic(coarse)
+    r_raw, _, q_raw, *_ = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24)
+    r, _, q, *_ = C.look_again(a, b, (100.0, 100.0), np.eye(3), size_mm=1.2, gsd_mm=0.24, gsd_dst_mm=0.32)
+    assert not C._unchanged(r_raw, q_raw)
+    assert C._unchanged(r, q) and r > r_raw
+
+
+def test_dark_paint_at_the_background_grey_is_still_covered():
+    """A car's dark paint is the mosaic's background grey: coverage comes from the captures' footprints, so a
+    rust spot gone from it is looked at (and found changed), not 'unseen'."""
+    from microinspect.report import compare as C
+
+    class Covered(_ArrayMosaic):
+        def covered(self, x0, y0, x1, y1):
+            return np.ones((y1 - y0, x1 - x0), bool)
+
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:200, 0:200]
+    paint = np.clip(38 + rng.normal(0, 0.6, (200, 200)), 0, 255).astype(np.uint8)
+    spot = paint.copy()
+    spot[np.hypot(xx - 100, yy - 100) <= 8] = 90
+    old = C.look_again(_ArrayMosaic(spot), _ArrayMosaic(paint), (100.0, 100.0), np.eye(3), 8.0, 0.5)
+    assert not np.isfinite(old.r)  # the grey-level test: nothing covered, unseen
+    lk = C.look_again(Covered(spot), Covered(paint), (100.0, 100.0), np.eye(3), 8.0, 0.5)
+    assert lk.covered == 1.0 and C._verdict(lk) == "changed"
+
+
+def test_the_seam_outlines_drawn_on_the_mosaic_are_not_read_as_surface(tmp_path):
+    """The report draws a refused capture's outline over its tiles; compare reads the tiles with that line filled
+    in from the image beside it."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    rng = np.random.default_rng(3)
+    clean = np.clip(cv2.GaussianBlur(rng.normal(50, 30, (128, 128)), (0, 0), 3.0), 0, 255).astype(np.uint8)
+    poly = np.array([[20.0, 20.0], [100.0, 22.0], [98.0, 100.0], [22.0, 98.0]])
+    drawn = cv2.cvtColor(clean, cv2.COLOR_GRAY2BGR)
+    cv2.polylines(drawn, [np.round(poly * 4).astype(np.int32)], True, (255, 0, 255), 3, cv2.LINE_AA, 2)
+    (tmp_path / "tiles" / "0").mkdir(parents=True)
+    for c in (0, 1):
+        for r in (0, 1):
+            cv2.imwrite(str(tmp_path / "tiles" / "0" / f"{c}_{r}.png"), drawn[r * 64:(r + 1) * 64, c * 64:(c + 1) * 64])
+    doc = {"pyramid": {"tile": 64, "ext": "png", "levels": [{"width": 128, "height": 128,
+                                                            "tiles": [[0, 0], [1, 0], [0, 1], [1, 1]]}]},
+           "tiles_dir": "tiles", "captures": [{"corners_M": poly.tolist(), "registration": "refused: low texture",
+                                               "tied": 1}]}
+    line = np.zeros((128, 128), np.uint8)
+    cv2.polylines(line, [np.round(poly).astype(np.int32)], True, 1, 3)
+    raw = cv2.cvtColor(drawn, cv2.COLOR_BGR2GRAY).astype(int)
+    read = C._Mosaic(tmp_path, doc).region(0, 0, 128, 128).astype(int)
+    on = line.astype(bool)
+    assert np.abs(raw - clean)[on].mean() > 20  # the drawn line as the tiles hold it
+    assert np.abs(read - clean)[on].mean() < 0.3 * np.abs(raw - clean)[on].mean()
+
+
+def test_features_for_aligning_mosaics_skip_the_drawn_seams():
+    """Two runs of one plan draw their refused captures' outlines at the same places of their own mosaics:
+    features on those lines would align the outlines. The feature mask leaves them out (and what no capture
+    covers), keeping the surface inside the footprints (the guided refinement leaves dark paint out too)."""
+    import cv2
+
+    from microinspect.report import compare as C
+
+    img = np.full((200, 200), 90, np.uint8)
+    img[:, :60] = 38  # dark paint
+    poly = np.array([[30.0, 30.0], [170.0, 30.0], [170.0, 170.0], [30.0, 170.0]])
+    cv2.polylines(img, [np.round(poly).astype(np.int32)], True, 160, 3)
+    doc = {"captures": [{"corners_M": poly.tolist(), "registration": "refused: low texture", "tied": 0}]}
+    _, mask = C._feature_mask(doc, img, 0)
+    assert mask[100, 100] == 255 and mask[100, 50] == 255  # the surface inside the footprint, dark or not
+    assert mask[30, 100] == 0 and mask[100, 170] == 0  # on the drawn outline
+    assert mask[5, 100] == 0  # outside every capture
+    _, guided = C._feature_mask(doc, img, 0, dark=False)
+    assert guided[100, 100] == 255 and guided[100, 50] == 0
+
+
+def test_a_finding_pairs_through_the_alignment_alone_where_the_image_match_locks_a_period_off():
+    """On a repeating grid the neighbourhood's image match can land one period off; the landings still hold
+    the alignment's own, so a persisting whitefly is paired, not called gone and new."""
+    from microinspect.report import compare as C
+
+    xb = np.array([[100.0, 100.0]])
+    H = np.eye(3)
+    period = 40.0
+
+    def period_off(Hj, x, j):  # what a context match locked on the grid's next cell gives
+        return np.asarray(x, float) + [period, 0.0]
+
+    got = C.landings(xb, [[H], [H], [H]], period_off)
+    assert len(got) == 2 + 3
+    assert min(np.linalg.norm(g[0] - xb[0]) for g in got) < 1e-9  # the alignment's own landing is there
+    assert np.allclose(got[-1][0], xb[0] + [period, 0.0])  # the neighbours' drift, refined, last
+
+
+def test_two_alignments_a_grid_cell_apart_disagree():
+    """Mosaic features on a repeating grid can align a few cells off; against the partition frames' alignment
+    that reads as a disagreement beyond ALIGN_AGREE_MM, while the partition frames' own few-centimetre error
+    does not."""
+    from microinspect.report import compare as C
+
+    doc_b = {"mosaic": {"width": 4000, "height": 2000}}
+    H = np.eye(3)
+    off = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    off[0, 2] = 2000.0  # 0.5 m at 0.25 mm/px
+    assert C._disagree_mm(H, off, doc_b, 0.25) == pytest.approx(500.0)
+    assert C._disagree_mm(H, off, doc_b, 0.25) > C.ALIGN_AGREE_MM
+    near = np.eye(3)
+    near[0, 2] = 120.0  # 30 mm
+    assert C._disagree_mm(H, near, doc_b, 0.25) < C.ALIGN_AGREE_MM

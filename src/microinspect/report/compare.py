@@ -3,13 +3,18 @@
 The two reports' mosaics are aligned on a pyramid level of about ``ALIGN_SIDE_PX`` on its longer side: SIFT
 features, Lowe's ratio test, a RANSAC homography from B's mosaic to A's. The *alignment score* is the share of
 the ratio-test matches that RANSAC kept; with fewer than ``MIN_INLIERS`` inliers or a score under ``MIN_SCORE``
-the runs are refused as not the same surface (or not alignable), and nothing is written. Each of B's findings is
-then mapped into A's mosaic and matched, one to one and nearest first, to A's findings of the same class within
-``MATCH_MM`` on the surface (mosaic pixels times A's GSD there): matched pairs persist. A finding left without
-a partner is looked for again in the other run's *image* (:func:`look_again`: the neighbourhood aligned, then
-the object searched a few millimetres each way): where the other mosaic still shows it (correlation at least
-``SAME_NCC``) it is *unchanged* (the detector missed it or found a texture there once); where the other run did
-not cover it, *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
+the runs are refused as not the same surface (or not alignable), and nothing is written; features are taken
+inside the captures' footprints and off the seam outlines the report draws (:func:`_feature_mask`), and an
+alignment that disagrees with the partition frames' by over ``ALIGN_AGREE_MM`` (a repeating grid) gives way to
+them. Each of B's findings is then mapped into A's mosaic (through the alignment, an affine fit to the finding
+pairs, the flights' relative pose fitted in N (:func:`rigid_offsets`) and the neighbours' drift, each with and
+without the neighbourhood's image match: :func:`landings`) and matched, one to one and nearest first, to A's
+findings of the same class within ``MATCH_MM`` on the surface (mosaic pixels times A's GSD there): matched pairs
+persist. A finding left without a partner is looked for again in the other run's *image* (:func:`look_again`:
+the neighbourhood aligned, both at the coarser resolution, then the object searched a few millimetres each way):
+where the other mosaic still shows it (correlation at least ``SAME_NCC`` and its core differing no more than
+``CORE_RATIO_MAX`` times its surroundings) it is *unchanged* (the detector missed it or found a texture there
+once); where the other run's captures did not cover it, *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
 folders the change claims are scored (:mod:`microinspect.report.compare_truth`: ``precision``, ``recall``).
 """
 
@@ -21,6 +26,7 @@ import math
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -30,6 +36,10 @@ from microinspect.errors import InputError
 ALIGN_SIDE_PX = 1200
 MIN_INLIERS = 25
 MIN_SCORE = 0.3
+#: Mosaic features that put B's mosaic farther than this from where the partition frames put it are a
+#: repeating pattern's false alignment (set on the trap's day 2 vs day 3: 0.5 m apart; the partition frames' own
+#: error on a curved surface is 20-40 mm).
+ALIGN_AGREE_MM = 100.0
 GUIDED_RADIUS_PX = 24
 REFINE_RADIUS_MM = 30.0
 REFINE_TOL_MM = 2.5
@@ -37,6 +47,10 @@ REFINE_MIN_PAIRS = 4
 DRIFT_RADIUS_MM = 40.0
 DRIFT_NEIGHBOURS = 4
 PART_SIZE_SHARE = 0.75
+RIGID_RADIUS_MM = 60.0
+RIGID_TOL_MM = 3.0
+RIGID_MIN_PAIRS = 5
+RIGID_ITERS = 400
 MATCH_MM = 5.0
 VERIFY_MIN_MM = 1.5
 VERIFY_SIZE_SHARE = 0.6
@@ -47,6 +61,17 @@ CONTEXTS_MM = ((25.0, 12.0), (80.0, 30.0))
 CONTEXT_MIN_NCC = 0.5
 #: An unpaired finding whose object the other run's image still shows (correlation at least this) is unchanged.
 SAME_NCC = 0.92
+#: ... and its core differs from the other image's no more than this many times its surroundings do.
+CORE_RATIO_MAX = 2.0
+CORE_MIN_MM = 1.5
+CORE_CONTEXT_MM = 3.0
+#: A pixel footprint's Gaussian sigma, in pixels (the resolutions of two runs are equalised with it).
+PIXEL_SIGMA = 0.5
+#: compare.json's names for what the look again saw (:class:`Look`'s fields).
+_LOOK_KEYS = (("ncc", "r"), ("core_ratio", "core_ratio"), ("context_ncc", "context_r"),
+              ("context_spread", "context_spread"))
+#: How wide a seam outline drawn over the mosaic is masked (its 3 px line, anti-aliasing and JPEG ringing).
+SEAM_MASK_PX = 7
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
 
 
@@ -113,14 +138,42 @@ def _level_image(root: Path, doc: dict) -> tuple[np.ndarray, int]:
     return img, k
 
 
+def _feature_mask(doc: dict, img: np.ndarray, k: int, *, dark: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A pyramid level's image with the seam outlines the report drew over it filled in, and the mask (uint8,
+    255) where features may be taken: inside the captures' footprints (not on their edges) and off those
+    outlines; with ``dark=False`` also brighter than the background grey (the guided refinement: the few
+    features of dark smooth paint match poorly). Two runs of one plan draw their outlines in the same places of
+    their own mosaics, so features on them align the outlines, not the surface."""
+    f = 2.0 ** -k
+    lines = np.zeros(img.shape, np.uint8)
+    for poly in _seam_outlines(doc):
+        cv2.polylines(lines, [np.round(poly * f).astype(np.int32)], True, 255, max(3, int(round(SEAM_MASK_PX * f)) + 2))
+    if lines.any():
+        img = cv2.inpaint(img, lines, 3, cv2.INPAINT_TELEA)
+    feet = [np.asarray(c["corners_M"], float) for c in doc.get("captures") or [] if c.get("corners_M")]
+    if feet:
+        mask = np.zeros(img.shape, np.uint8)
+        for poly in feet:
+            cv2.fillPoly(mask, [np.round(poly * f * 4).astype(np.int32)], 255, cv2.LINE_8, 2)
+        mask = cv2.erode(mask, np.ones((5, 5), np.uint8))  # the footprint's own edge is no feature either
+    else:
+        mask = (img > 45).astype(np.uint8) * 255
+    if not dark:
+        mask[img <= 45] = 0
+    mask[cv2.dilate(lines, np.ones((5, 5), np.uint8)) > 0] = 0
+    return img, mask
+
+
 def align_mosaics(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict) -> tuple[np.ndarray | None, float, int]:
     """``A_H_B`` (3, 3) at full resolution (None when no alignment), the score and the inlier count."""
     ia, ka = _level_image(root_a, doc_a)
     ib, kb = _level_image(root_b, doc_b)
     sift = cv2.SIFT_create(nfeatures=4000)
-    # Only the mosaic itself: the background colour outside the captures has no features worth matching.
-    kpa, da = sift.detectAndCompute(ia, (ia > 45).astype(np.uint8) * 255)
-    kpb, db = sift.detectAndCompute(ib, (ib > 45).astype(np.uint8) * 255)
+    # Only the mosaic itself: not the background outside the captures, nor the seam outlines drawn over it.
+    ia, mask_a = _feature_mask(doc_a, ia, ka)
+    ib, mask_b = _feature_mask(doc_b, ib, kb)
+    kpa, da = sift.detectAndCompute(ia, mask_a)
+    kpb, db = sift.detectAndCompute(ib, mask_b)
     if da is None or db is None or len(kpa) < MIN_INLIERS or len(kpb) < MIN_INLIERS:
         return None, 0.0, 0
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(db, da, k=2)
@@ -138,8 +191,17 @@ def align_mosaics(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict) -> tuple
     return Sa @ H @ np.linalg.inv(Sb), score, n_in
 
 
+def _seam_outlines(doc: dict) -> list[np.ndarray]:
+    """The outlines the mosaic draws over its tiles (a capture whose registration refused, or that no pair tied:
+    :func:`~microinspect.report.mosaic.render_pyramid`), as (4, 2) mosaic pixels."""
+    return [np.asarray(c["corners_M"], float) for c in doc.get("captures") or []
+            if c.get("corners_M") and (str(c.get("registration", "")).startswith("refused") or c.get("tied") == 0)]
+
+
 class _Mosaic:
-    """Full-resolution regions of a report's mosaic, read from its level-0 tiles (cached)."""
+    """Full-resolution regions of a report's mosaic, read from its level-0 tiles (cached), with the seam
+    outlines the report draws over them filled in from the image beside them (``SEAM_MASK_PX`` wide): a drawn
+    line is no surface, and two runs draw theirs in different places."""
 
     def __init__(self, root: Path, doc: dict):
         self.root, self.doc = root, doc
@@ -147,7 +209,22 @@ class _Mosaic:
         lv = doc["pyramid"]["levels"][0]
         self.width, self.height = lv["width"], lv["height"]
         self.have = {tuple(t) for t in lv["tiles"]}
+        self.seams = _seam_outlines(doc)
+        self.footprints = [np.asarray(c["corners_M"], float) for c in doc.get("captures") or [] if c.get("corners_M")]
         self._tiles: dict = {}
+
+    def covered(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Bool (y1 - y0, x1 - x0): which of those mosaic pixels a capture covers (its placed footprint). Not the
+        grey level: a car's dark paint is the mosaic's background grey."""
+        out = np.zeros((max(y1 - y0, 1), max(x1 - x0, 1)), np.uint8)
+        if not self.footprints:
+            return ~_background(self.region(x0, y0, x1, y1))
+        for poly in self.footprints:
+            lo, hi = poly.min(axis=0), poly.max(axis=0)
+            if hi[0] < x0 or hi[1] < y0 or lo[0] >= x1 or lo[1] >= y1:
+                continue
+            cv2.fillPoly(out, [np.round((poly - [x0, y0]) * 4).astype(np.int32)], 1, cv2.LINE_8, 2)
+        return out.astype(bool)
 
     def _tile(self, c: int, r: int) -> np.ndarray | None:
         if (c, r) not in self._tiles:
@@ -155,6 +232,13 @@ class _Mosaic:
             if (c, r) in self.have:
                 t = cv2.imread(str(self.root / self.doc["tiles_dir"] / "0" / f"{c}_{r}.{self.ext}"),
                                cv2.IMREAD_GRAYSCALE)
+            if t is not None and self.seams:
+                mask = np.zeros(t.shape, np.uint8)
+                for poly in self.seams:
+                    q = np.round(poly - [c * self.T, r * self.T]).astype(np.int32)
+                    cv2.polylines(mask, [q], True, 255, SEAM_MASK_PX)
+                if mask.any():
+                    t = cv2.inpaint(t, mask, 3, cv2.INPAINT_TELEA)
             self._tiles[(c, r)] = t
         return self._tiles[(c, r)]
 
@@ -197,6 +281,30 @@ def _warped(dst: _Mosaic, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -
     return cv2.warpPerspective(patch, M, (side, side), flags=cv2.INTER_LINEAR, borderValue=_BG)
 
 
+def _uncovered(m, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """Bool: the pixels of ``m.region(x0, y0, x1, y1)`` no capture covers."""
+    cov = getattr(m, "covered", None)
+    return ~cov(x0, y0, x1, y1) if cov is not None else _background(m.region(x0, y0, x1, y1))
+
+
+def _warped_uncovered(dst, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -> np.ndarray:
+    """Bool: the pixels of :func:`_warped` no capture of ``dst`` covers."""
+    if getattr(dst, "covered", None) is None:
+        return _background(_warped(dst, H_src_dst, cx, cy, R))
+    x0, y0 = int(round(cx)) - R, int(round(cy)) - R
+    side = 2 * R + 1
+    corners = np.array([[[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]]], float)
+    cd = cv2.perspectiveTransform(corners, np.linalg.inv(H_src_dst))[0]
+    bx0, by0 = (int(v) for v in np.floor(cd.min(axis=0)) - 2)
+    bx1, by1 = (int(v) for v in np.ceil(cd.max(axis=0)) + 3)
+    if (bx1 - bx0) * (by1 - by0) > 16e6:
+        return np.ones((side, side), bool)
+    cov = dst.covered(bx0, by0, bx1, by1).astype(np.uint8)
+    M = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H_src_dst @ \
+        np.array([[1.0, 0, bx0], [0, 1.0, by0], [0, 0, 1.0]])
+    return cv2.warpPerspective(cov, M, (side, side), flags=cv2.INTER_NEAREST, borderValue=0) == 0
+
+
 def _best(search: np.ndarray, tmpl: np.ndarray) -> tuple[float, np.ndarray]:
     """Best normalised cross-correlation of ``tmpl`` in ``search`` and its offset from the centre (2,)."""
     ncc = cv2.matchTemplate(search.astype(np.float32), tmpl.astype(np.float32), cv2.TM_CCOEFF_NORMED)
@@ -205,24 +313,36 @@ def _best(search: np.ndarray, tmpl: np.ndarray) -> tuple[float, np.ndarray]:
     return float(ncc[j, i]), np.array([i - (ncc.shape[1] - 1) / 2.0, j - (ncc.shape[0] - 1) / 2.0])
 
 
-def local_offset(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float) -> np.ndarray:
-    """Where ``dst``'s image of the neighbourhood of ``x_src`` lies against the alignment, in ``src`` pixels (2,):
+def context_match(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float):
+    """Where ``dst``'s image of the neighbourhood of ``x_src`` lies against the alignment, in ``src`` pixels:
     the neighbourhood (``CONTEXTS_MM``: half side, then search each way; a wider one where the first does not
-    match) matched by normalised cross-correlation in ``dst``'s mosaic warped into ``src``'s pixels (zero where
-    none matches well enough)."""
+    match) matched by normalised cross-correlation in ``dst``'s mosaic warped into ``src``'s pixels. Returns
+    (the offset (2,), zero where none matches at ``CONTEXT_MIN_NCC``; the best correlation of any neighbourhood
+    tried, NaN where none could be; the grey-level spread of the first neighbourhood)."""
     if not np.isfinite(gsd_mm) or gsd_mm <= 0:
-        return np.zeros(2)
+        return np.zeros(2), math.nan, math.nan
     cx, cy = (float(v) for v in x_src)
     ix, iy = int(round(cx)), int(round(cy))
+    best, spread = math.nan, math.nan
     for ctx_mm, search_mm in CONTEXTS_MM:  # a wider neighbourhood where a smooth one tells nothing
         hc, mc = (int(math.ceil(v / gsd_mm)) for v in (ctx_mm, search_mm))
         ctx = src.region(ix - hc, iy - hc, ix + hc + 1, iy + hc + 1)
+        ctx_out = _uncovered(src, ix - hc, iy - hc, ix + hc + 1, iy + hc + 1)
+        if not np.isfinite(spread):
+            spread = float(ctx[~ctx_out].std()) if (~ctx_out).any() else math.nan
         search = _warped(dst, H_src_dst, cx, cy, hc + mc)
-        if _background(search).mean() < 1.0 - VERIFY_MIN_COVERED and _background(ctx).mean() < 0.5:
+        if _warped_uncovered(dst, H_src_dst, cx, cy, hc + mc).mean() < 1.0 - VERIFY_MIN_COVERED and \
+                ctx_out.mean() < 0.5:
             r, off = _best(search, ctx)
+            best = r if not np.isfinite(best) else max(best, r)
             if r >= CONTEXT_MIN_NCC:
-                return off
-    return np.zeros(2)
+                return off, best, spread
+    return np.zeros(2), best, spread
+
+
+def local_offset(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, gsd_mm: float) -> np.ndarray:
+    """The offset of :func:`context_match` alone."""
+    return context_match(src, dst, x_src, H_src_dst, gsd_mm)[0]
 
 
 def align_by_partition_frames(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict):
@@ -257,8 +377,10 @@ def refine_guided(root_a: Path, doc_a: dict, root_b: Path, doc_b: dict, H_prior:
     Sa, Sb = np.diag([2.0 ** ka, 2.0 ** ka, 1.0]), np.diag([2.0 ** kb, 2.0 ** kb, 1.0])
     Hl = np.linalg.inv(Sa) @ H_prior @ Sb  # B level pixels -> A level pixels
     sift = cv2.SIFT_create(nfeatures=6000, contrastThreshold=0.01)
-    kpa, da = sift.detectAndCompute(ia, (ia > 45).astype(np.uint8) * 255)
-    kpb, db = sift.detectAndCompute(ib, (ib > 45).astype(np.uint8) * 255)
+    ia, mask_a = _feature_mask(doc_a, ia, ka, dark=False)
+    ib, mask_b = _feature_mask(doc_b, ib, kb, dark=False)
+    kpa, da = sift.detectAndCompute(ia, mask_a)
+    kpb, db = sift.detectAndCompute(ib, mask_b)
     if da is None or db is None or len(kpa) < MIN_INLIERS or len(kpb) < MIN_INLIERS:
         return None, 0.0, 0
     pa = np.float32([k.pt for k in kpa])
@@ -313,6 +435,89 @@ def refine_by_findings(H: np.ndarray, fa: list[dict], fb: list[dict], gsd_mm: fl
     return np.vstack([A, [0.0, 0.0, 1.0]]) @ H, n
 
 
+def _pinhole(doc: dict) -> np.ndarray | None:
+    """The navigation camera's (fx, cx, fy, cy) fitted to a report's findings (their navigation pixels against
+    their positions in N); None with fewer than 3 findings."""
+    fs = [f for f in doc["findings"] if f.get("p_N_m") and f.get("nav_uv") and f["p_N_m"][2] > 0]
+    if len(fs) < 3:
+        return None
+    P = np.array([f["p_N_m"] for f in fs], float)
+    uv = np.array([f["nav_uv"] for f in fs], float)
+    out = []
+    for k in (0, 1):
+        A = np.c_[P[:, k] / P[:, 2], np.ones(len(P))]
+        out.extend(np.linalg.lstsq(A, uv[:, k], rcond=None)[0])
+    return np.array(out)
+
+
+def _to_mosaic(doc: dict, cam: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(n, 3) points of N -> (n, 2) mosaic pixels of the report (its navigation pixels, scaled from its origin)."""
+    m = doc["mosaic"]
+    k, (u0, v0) = float(m["scale"]), m["origin_uv"]
+    z = np.maximum(P[:, 2], 1e-6)
+    uv = np.c_[cam[0] * P[:, 0] / z + cam[1], cam[2] * P[:, 1] / z + cam[3]]
+    return k * (uv - [u0, v0])
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and translation taking the (n, 3) ``src`` onto ``dst`` in least squares."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def rigid_offsets(H: np.ndarray, doc_a: dict, doc_b: dict, gsd_mm: float):
+    """The alignment's local error near each finding from the two flights' relative pose, in A's mosaic pixels:
+    ((len(fa), 2), (len(fb), 2)), or None where it cannot be fitted.
+
+    Two flights a few decimetres apart see a curved surface (a car's ends) with parallax no homography between
+    their mosaics holds. Each finding has a position in its run's partition frame N, so the pose from B's N to
+    A's is fitted (RANSAC over triples, then least squares on the inliers) to the findings of one class within
+    ``RIGID_RADIUS_MM`` through ``H``; an inlier lands within ``RIGID_TOL_MM`` of its partner in A's image. Each
+    finding is then carried through that pose into the other run's camera, and its offset is where it lands
+    there against where ``H`` puts it. Needs ``RIGID_MIN_PAIRS`` inliers."""
+    fa, fb = doc_a["findings"], doc_b["findings"]
+    cam_a, cam_b = _pinhole(doc_a), _pinhole(doc_b)
+    if cam_a is None or cam_b is None or not np.isfinite(gsd_mm) or gsd_mm <= 0:
+        return None
+    xa = np.array([f["mosaic_xy"] for f in fa], float)
+    xb = np.array([f["mosaic_xy"] for f in fb], float)
+    pa = np.array([f["p_N_m"] for f in fa], float)
+    pb = np.array([f["p_N_m"] for f in fb], float)
+    xb_a = cv2.perspectiveTransform(xb[None], H)[0]
+    pairs = [(i, j) for i in range(len(fa)) for j in range(len(fb)) if fa[i]["label"] == fb[j]["label"]
+             and np.linalg.norm(xb_a[j] - xa[i]) * gsd_mm <= RIGID_RADIUS_MM]
+    if len(pairs) < RIGID_MIN_PAIRS:
+        return None
+    ia, jb = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+
+    def inliers(R, t):
+        e = np.linalg.norm(_to_mosaic(doc_a, cam_a, pb[jb] @ R.T + t) - xa[ia], axis=1) * gsd_mm
+        return e <= RIGID_TOL_MM
+
+    rng = np.random.default_rng(0)
+    best = np.zeros(len(pairs), bool)
+    for _ in range(RIGID_ITERS):
+        k = rng.choice(len(pairs), 3, replace=False)
+        if len(set(ia[k])) < 3 or len(set(jb[k])) < 3 or \
+                np.linalg.norm(np.cross(pa[ia[k[1]]] - pa[ia[k[0]]], pa[ia[k[2]]] - pa[ia[k[0]]])) < 1e-4:
+            continue
+        ok = inliers(*_kabsch(pb[jb[k]], pa[ia[k]]))
+        if ok.sum() > best.sum():
+            best = ok
+    if best.sum() < RIGID_MIN_PAIRS:
+        return None
+    R, t = _kabsch(pb[jb[best]], pa[ia[best]])
+    if inliers(R, t).sum() < RIGID_MIN_PAIRS:
+        return None
+    off_b = _to_mosaic(doc_a, cam_a, pb @ R.T + t) - xb_a
+    xa_b = _to_mosaic(doc_b, cam_b, (pa - t) @ R)  # A's findings in B's mosaic
+    off_a = xa - cv2.perspectiveTransform(xa_b[None], H)[0]
+    return off_a, off_b, int(best.sum())
+
+
 def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: float) -> set[int]:
     """Indices of unpaired findings within ``max(match_mm, PART_SIZE_SHARE x the larger size)`` of a paired one
     of the same class in the same run."""
@@ -331,11 +536,25 @@ def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: floa
     return out
 
 
-def _best_look(src, dst, x, Hs, size_mm, gsd_mm) -> float:
-    """:func:`look_again` through each of the alignments ``Hs``: the best correlation (NaN where none can tell)."""
-    rs = [look_again(src, dst, x, Hk, size_mm, gsd_mm)[0] for Hk in Hs]
-    rs = [r for r in rs if np.isfinite(r)]
-    return max(rs) if rs else math.nan
+def _best_look(src, dst, x, Hs, size_mm, gsd_mm, gsd_dst_mm=math.nan):
+    """:func:`look_again` through each of the alignments ``Hs``: the look whose object correlates best (None
+    where none can tell)."""
+    looks = [look_again(src, dst, x, Hk, size_mm, gsd_mm, gsd_dst_mm) for Hk in Hs]
+    looks = [lk for lk in looks if np.isfinite(lk.r)]
+    return max(looks, key=lambda lk: lk.r) if looks else None
+
+
+def _unchanged(r: float, q: float) -> bool:
+    """The other run's image still shows the object: it correlates (``SAME_NCC``) and its core differs no more
+    than ``CORE_RATIO_MAX`` times its surroundings (a ratio that cannot be told does not count against it)."""
+    return r >= SAME_NCC and not (np.isfinite(q) and q > CORE_RATIO_MAX)
+
+
+def _verdict(look) -> str:
+    """``unseen`` (nothing to tell from), ``unchanged`` or ``changed`` for an unpaired finding's look again."""
+    if look is None:
+        return "unseen"
+    return "unchanged" if _unchanged(look.r, look.core_ratio) else "changed"
 
 
 def _shifted(H: np.ndarray, o) -> np.ndarray:
@@ -373,34 +592,120 @@ def neighbour_drift(xa: np.ndarray, xb_in_a: np.ndarray, fa: list[dict], fb: lis
     return off_a, off_b
 
 
-def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm: float, gsd_mm: float):
+class Look(NamedTuple):
+    """What :func:`look_again` saw: the object's best correlation ``r``, the share of the search region the
+    other mosaic ``covered``, the ``core_ratio`` there, and the neighbourhood's best correlation ``context_r``
+    and grey-level ``context_spread`` (:func:`context_match`)."""
+
+    r: float
+    covered: float
+    core_ratio: float
+    context_r: float
+    context_spread: float
+
+
+def _core_ratio(tmpl: np.ndarray, match: np.ndarray, core: np.ndarray) -> float:
+    """How much more ``match`` differs from ``tmpl`` on the object's ``core`` than around it: the RMS residual
+    of ``match ~ gain x tmpl + offset`` (fitted on the surroundings) on the core over that on the surroundings."""
+    t, m = tmpl.astype(float), match.astype(float)
+    ring = ~core
+    A = np.c_[t[ring], np.ones(int(ring.sum()))]
+    coef = np.linalg.lstsq(A, m[ring], rcond=None)[0]
+    e = m - (coef[0] * t + coef[1])
+    return float(np.sqrt(np.mean(e[core] ** 2)) / max(np.sqrt(np.mean(e[ring] ** 2)), 1e-6))
+
+
+def _soften(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    return img if sigma_px <= 0.05 else cv2.GaussianBlur(img, (0, 0), sigma_px)
+
+
+def _equalise(gsd_src: float, gsd_dst: float) -> tuple[float, float]:
+    """Gaussian sigmas (src mosaic px) for src's and dst's patches that bring both to the coarser run's
+    resolution: a capture of ``g`` mm/px is about a ``g``-wide pixel footprint (sigma ``PIXEL_SIGMA`` of it), so
+    the finer one gains the difference in quadrature. (0, 0) where either is unknown."""
+    if not (np.isfinite(gsd_src) and np.isfinite(gsd_dst)) or gsd_src <= 0 or gsd_dst <= 0:
+        return 0.0, 0.0
+    extra = PIXEL_SIGMA * math.sqrt(abs(gsd_dst ** 2 - gsd_src ** 2)) / gsd_src
+    return (extra, 0.0) if gsd_dst > gsd_src else (0.0, extra)
+
+
+def look_again(src: _Mosaic, dst: _Mosaic, x_src, H_src_dst: np.ndarray, size_mm: float, gsd_mm: float,
+               gsd_dst_mm: float = math.nan):
     """Is the object a finding of ``src`` shows at ``x_src`` (src mosaic pixels) still in ``dst``'s image?
 
     First the neighbourhood is matched, by normalised cross-correlation, in ``dst``'s mosaic warped into
     ``src``'s pixels (:func:`local_offset`: the alignment's local error);
     then the object itself (``max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE x size)`` on each side) is searched there,
-    ``VERIFY_SEARCH_MM`` each way (a target's move). Returns (the object's best correlation, the share of the
-    search region ``dst`` covers); NaN correlation where either mosaic covers too little to tell.
+    ``VERIFY_SEARCH_MM`` each way (a target's move). Where it matches best, the object's core (a disc of half its
+    size, at least ``CORE_MIN_MM`` across) is compared with its surroundings (``max(CORE_CONTEXT_MM, size)`` on
+    each side): an object gone from a patterned or textured background leaves the pattern matching (a high
+    correlation) but a residual on the core well above the surroundings' (:func:`_core_ratio`).
+    Where ``dst`` was captured coarser (``gsd_dst_mm``) or finer, both are first brought to the coarser
+    resolution (:func:`_equalise`): a texture the finer run resolved is no change.
+    Returns a :class:`Look`; NaN correlation (and ratio) where either mosaic covers too little to tell.
     """
     if not np.isfinite(gsd_mm) or gsd_mm <= 0:
-        return math.nan, 0.0
+        return Look(math.nan, 0.0, math.nan, math.nan, math.nan)
     cx, cy = (float(v) for v in x_src)
     ix, iy = int(round(cx)), int(round(cy))
-    offset = local_offset(src, dst, x_src, H_src_dst, gsd_mm)
+    offset, r_ctx, spread = context_match(src, dst, x_src, H_src_dst, gsd_mm)
     ho = int(math.ceil(max(VERIFY_MIN_MM, VERIFY_SIZE_SHARE * size_mm) / gsd_mm))
+    hr = max(ho, int(math.ceil(max(CORE_CONTEXT_MM, size_mm) / gsd_mm)))
     mo = int(math.ceil(VERIFY_SEARCH_MM / gsd_mm))
-    tmpl = src.region(ix - ho, iy - ho, ix + ho + 1, iy + ho + 1)
-    search = _warped(dst, H_src_dst, cx + offset[0], cy + offset[1], ho + mo)
-    covered = float(1.0 - _background(search).mean())
-    if covered < VERIFY_MIN_COVERED or _background(tmpl).mean() > 1.0 - VERIFY_MIN_COVERED:
-        return math.nan, covered
-    return _best(search, tmpl)[0], covered
+    s_src, s_dst = _equalise(gsd_mm, gsd_dst_mm)
+    pad = int(math.ceil(3 * s_src))
+    around = _soften(src.region(ix - hr - pad, iy - hr - pad, ix + hr + pad + 1, iy + hr + pad + 1), s_src)
+    around = around[pad:pad + 2 * hr + 1, pad:pad + 2 * hr + 1]
+    tmpl = around[hr - ho:hr + ho + 1, hr - ho:hr + ho + 1]
+    wide = _soften(_warped(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo), s_dst)
+    search = wide[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1]
+    wide_out = _warped_uncovered(dst, H_src_dst, cx + offset[0], cy + offset[1], hr + mo)
+    covered = float(1.0 - wide_out[hr - ho:hr + ho + 2 * mo + 1, hr - ho:hr + ho + 2 * mo + 1].mean())
+    around_out = _uncovered(src, ix - hr, iy - hr, ix + hr + 1, iy + hr + 1)
+    if covered < VERIFY_MIN_COVERED or \
+            around_out[hr - ho:hr + ho + 1, hr - ho:hr + ho + 1].mean() > 1.0 - VERIFY_MIN_COVERED:
+        return Look(math.nan, covered, math.nan, r_ctx, spread)
+    r, off = _best(search, tmpl)
+    di, dj = int(round(off[0])), int(round(off[1]))
+    match = wide[mo + dj:mo + dj + 2 * hr + 1, mo + di:mo + di + 2 * hr + 1]
+    yy, xx = np.mgrid[-hr:hr + 1, -hr:hr + 1]
+    core = np.hypot(xx, yy) <= max(0.5 * size_mm, 0.5 * CORE_MIN_MM) / gsd_mm
+    if match.shape != around.shape or around_out.mean() > 1.0 - VERIFY_MIN_COVERED or core.all():
+        return Look(r, covered, math.nan, r_ctx, spread)
+    return Look(r, covered, _core_ratio(around, match, core), r_ctx, spread)
+
+
+def _run_gsd(doc: dict) -> float:
+    """A run's median capture GSD, mm/px (NaN without one)."""
+    g = [float(c["gsd_normal_mm"]) for c in doc["captures"] if c.get("gsd_normal_mm")]
+    return float(np.median(g)) if g else math.nan
 
 
 def _gsd_at(doc: dict, f: dict) -> float:
     by = {c["index"]: c for c in doc["captures"]}
     c = by.get(f["best_capture"])
     return float(c["gsd_normal_mm"]) if c and c.get("gsd_normal_mm") else float("nan")
+
+
+def landings(xb: np.ndarray, alts: list, refined) -> list[np.ndarray]:
+    """Where B's findings ``xb`` (n, 2) may lie in A's mosaic: through each alignment of ``alts`` (lists of one
+    (3, 3) per finding) as it maps them, but the last (the neighbours' drift), and through every one of them
+    with ``refined(H, x, j)`` (the neighbourhood's image match). On a repeating grid (a sticky trap's) the image
+    match can lock one period off where the mapping alone was right, so both count. Returns (n, 2) arrays,
+    the neighbours' drift refined last."""
+    raw = [np.array([cv2.perspectiveTransform(np.asarray(x, float)[None, None], Hj)[0, 0]
+                     for x, Hj in zip(xb, Hs)]).reshape(-1, 2) for Hs in alts[:-1]]
+    return raw + [np.array([refined(Hj, x, j) for j, (x, Hj) in enumerate(zip(xb, Hs))]).reshape(-1, 2)
+                  for Hs in alts]
+
+
+def _disagree_mm(H1: np.ndarray, H2: np.ndarray, doc_b: dict, gsd_mm: float) -> float:
+    """How far apart two alignments put B's mosaic in A's: the median over a 3 x 3 grid of B's mosaic, in A's
+    mosaic pixels times ``gsd_mm``."""
+    w, h = doc_b["mosaic"]["width"], doc_b["mosaic"]["height"]
+    pts = np.array([[[w * a, h * b] for a in (0.25, 0.5, 0.75) for b in (0.25, 0.5, 0.75)]], float)
+    d = np.linalg.norm(cv2.perspectiveTransform(pts, H1)[0] - cv2.perspectiveTransform(pts, H2)[0], axis=1)
+    return float(np.median(d) * gsd_mm) if np.isfinite(gsd_mm) else 0.0
 
 
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
@@ -417,20 +722,30 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         check_version(doc.get("summary") or {}, root)  # the run's version, then the report's
         check_version({"microinspect_version": doc.get("version")}, root / "report")
     H, score, n_in = align_mosaics(root_a, doc_a, root_b, doc_b)
-    how = "mosaic features"
+    Hp, reg = align_by_partition_frames(root_a, doc_a, root_b, doc_b)
+    if H is not None and n_in >= MIN_INLIERS and score >= MIN_SCORE and Hp is not None and \
+            _disagree_mm(H, Hp, doc_b, _run_gsd(doc_a)) > ALIGN_AGREE_MM:
+        # A repeating pattern (a trap's printed grid) can align its mosaics a few cells off with many inliers;
+        # the partition frames register the whole surface's outline and cannot.
+        how = f"mosaic features ({n_in} inliers) disagreed with the partition frames by " \
+              f"{_disagree_mm(H, Hp, doc_b, _run_gsd(doc_a)):.0f} mm; "
+        H = None
+    else:
+        how = ""
     if H is None or n_in < MIN_INLIERS or score < MIN_SCORE:
-        Hp, reg = align_by_partition_frames(root_a, doc_a, root_b, doc_b)
         if Hp is None:
             why = reg if isinstance(reg, str) else reg.reason
             raise InputError(f"cannot align {root_b} to {root_a}: mosaic alignment score {score:.2f} with {n_in} "
                              f"inliers (needs >= {MIN_SCORE} and {MIN_INLIERS}), and the partition frames: {why}; "
                              "are they inspections of the same surface?")
         H, score, n_in = Hp, reg.overlap, 0
-        how = f"partition frames ({reg.start}, surface overlap {reg.overlap:.2f})"
+        how += f"partition frames ({reg.start}, surface overlap {reg.overlap:.2f})"
         Hg, share, n_g = refine_guided(root_a, doc_a, root_b, doc_b, Hp)
         if Hg is not None and share >= MIN_SCORE:
             H, score, n_in = Hg, share, n_g
             how += f", refined by {n_g} guided feature matches"
+    if not how:
+        how = "mosaic features"
     fa, fb = doc_a["findings"], doc_b["findings"]
     gsd_a = np.array([_gsd_at(doc_a, f) for f in fa], float)
     gsd = float(np.nanmedian(gsd_a)) if np.isfinite(gsd_a).any() else math.nan
@@ -454,7 +769,13 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         how += f"; affine fit to {n_fit} finding pairs"
     alts_b = [[H] * len(fb), [H_fit] * len(fb), H_b]
     alts_a = [[H] * len(fa), [H_fit] * len(fa), H_a]
-    xb_in_a = [np.array([through(Hj, x, f) for x, f, Hj in zip(xb, fb, Hs)]).reshape(-1, 2) for Hs in alts_b]
+    rigid = rigid_offsets(H, doc_a, doc_b, gsd) if len(fa) and len(fb) else None
+    if rigid is not None:  # through the flights' relative pose: the parallax of a curved surface
+        ra, rb, n_rigid = rigid
+        alts_b.insert(2, [_shifted(H, o) for o in rb])
+        alts_a.insert(2, [_shifted(H, o) for o in ra])
+        how += f"; relative pose from {n_rigid} finding pairs"
+    xb_in_a = landings(xb, alts_b, lambda Hj, x, j: through(Hj, x, fb[j]))
     cand = []
     for i, a in enumerate(fa):
         g = _gsd_at(doc_a, a)
@@ -482,15 +803,16 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
-            r = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f))
-            looked[("A", f["id"])] = r
-            (unseen_a if not np.isfinite(r) else unchanged_a if r >= SAME_NCC else gone).append(f["id"])
+            lk = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f),
+                            _run_gsd(doc_b))
+            looked[("A", f["id"])] = lk
+            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[_verdict(lk)].append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
-            r = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
-                           _gsd_at(doc_b, f))
-            looked[("B", f["id"])] = r
-            (unseen_b if not np.isfinite(r) else unchanged_b if r >= SAME_NCC else new).append(f["id"])
+            lk = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
+                            _gsd_at(doc_b, f), _run_gsd(doc_a))
+            looked[("B", f["id"])] = lk
+            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[_verdict(lk)].append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 
@@ -522,14 +844,16 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
     res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
 
-    def ncc(i, j):
-        r = looked.get(("A", i) if i else ("B", j))
-        return None if r is None or not np.isfinite(r) else round(r, 3)
+    def ncc(i, j, k="r"):
+        lk = looked.get(("A", i) if i else ("B", j))
+        v = math.nan if lk is None else getattr(lk, k)
+        return None if not np.isfinite(v) else round(float(v), 3)
 
     doc = {"run_a": str(root_a), "run_b": str(root_b), **res.counts(), "alignment": how,
            "A_H_B": np.round(H, 8).tolist(),
-           "match_mm": match_mm, "same_ncc": SAME_NCC, "truth": truth,
-           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d, "ncc": None if s == "persisting" else ncc(i, j)}
+           "match_mm": match_mm, "same_ncc": SAME_NCC, "core_ratio_max": CORE_RATIO_MAX, "truth": truth,
+           "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d,
+                      **({} if s == "persisting" else {key: ncc(i, j, k) for key, k in _LOOK_KEYS})}
                      for s, _, _, i, j, d in rows]}
     (tmp / "compare.json").write_text(json.dumps(doc, indent=1))
     esc = html.escape
