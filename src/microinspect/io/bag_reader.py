@@ -182,6 +182,7 @@ class BagSource:
                      "gimbal angular velocity"),
             "attitude": (attitude_topic or T.VEHICLE_ATTITUDE.name, attitude_topic is not None, ATTITUDE_TYPES,
                          "vehicle attitude"),
+            "heading_rate": (T.VEHICLE_HEADING_RATE.name, False, (T.VECTOR3_STAMPED,), "vehicle heading rate"),
             "setpoint": (setpoint_topic or T.GIMBAL_SETPOINT.name, setpoint_topic is not None, (T.VECTOR3_STAMPED,),
                          "gimbal setpoint"),
             "windows": (windows_topic or T.PIPELINE_WINDOWS.name, windows_topic is not None, (T.STRING,), "windows"),
@@ -339,6 +340,8 @@ class BagSource:
                         else np.zeros((0, 4)))
         self._body_q[self._body_q[:, 0] < 0] *= -1
         self._report_V = v_q or {}
+        # The heading rate the gimbal reported with each state (what the feed-forward's filter read), by stamp.
+        self._heading_rate = {int(ns): float(m.vector.z) for ns, (_, m) in self._small.get("heading_rate", [])}
 
         # Rates: recorded at the body stamps, else estimated from the neighbouring attitudes (NaN at gaps).
         rates = {ns: np.array([m.vector.x, m.vector.y, m.vector.z], dtype=float)

@@ -136,6 +136,7 @@ class BagRecorder:
             T.GIMBAL_REPORT.name: self._w_report,
             T.GIMBAL_REPORT_BODY.name: self._w_report_body,
             T.GIMBAL_RATE.name: self._w_rate,
+            T.VEHICLE_HEADING_RATE.name: self._w_heading_rate,
             T.VEHICLE_ATTITUDE.name: self._w_attitude,
             T.PIPELINE_WINDOWS.name: self._w_windows,
             T.PIPELINE_EVENTS.name: self._w_events,
@@ -397,6 +398,15 @@ class BagRecorder:
             self._send(T.TF, ns, self._tf_msg(ns, [(T.FRAME_GIMBAL_BASE, T.FRAME_INS, self.model.I_T_G(R).inverse())]))
         if rate is not None and rate.shape == (3,) and np.all(np.isfinite(rate)):
             self._send(T.GIMBAL_RATE, ns, self._vec_msg(ns, T.GIMBAL_RATE.frame_id, rate))
+        hr = float((value.raw or {}).get("heading_rate_rad_s", math.nan)) if isinstance(value, GimbalState) else math.nan
+        if math.isfinite(hr):
+            self._send(T.VEHICLE_HEADING_RATE, ns, self._vec_msg(ns, T.VEHICLE_HEADING_RATE.frame_id, (0.0, 0.0, hr)))
+
+    def _w_heading_rate(self, ns: int, value, topic: str) -> None:
+        hr = float(value)
+        if not math.isfinite(hr):
+            raise InputError(f"{topic}: expected a finite heading rate in rad/s, got {value!r}")
+        self._send(T.VEHICLE_HEADING_RATE, ns, self._vec_msg(ns, T.VEHICLE_HEADING_RATE.frame_id, (0.0, 0.0, hr)))
 
     def _w_rate(self, ns: int, value, topic: str) -> None:
         w = np.asarray(value, dtype=float).reshape(-1)

@@ -124,7 +124,29 @@ class ReplayGimbalLink:
         w = w0 if i0 == i1 else w0 + s * (w1 - w0)
         w = np.where(np.isfinite(w), w, 0.0)
         raw = {"source": "replay", "quat_wxyz_G": q.tolist(), "rate_recorded": bool(src._rate_recorded[i0])}
-        return GimbalState(t, frames.rotation_from_quat_wxyz(q), np.asarray(w, dtype=float), raw)
+        G_R_Gt = frames.rotation_from_quat_wxyz(q)
+        quat_V = None
+        if len(self._t["attitude"]):  # what a live link gave beside G_R_Gt: V_R_Gt, the vehicle's attitude
+            reason = self.last_reason
+            att = self.attitude_at(t)
+            self.last_reason = reason
+            if att is not None:
+                ns = int(src._body_t[i0]) if s == 0.0 else None  # at a recorded stamp: the recorded report
+                q_V = src._report_V.get(ns) if ns is not None else None
+                if q_V is None:
+                    q_V = frames.quat_wxyz_from_rotation(frames.horizon_from_body(G_R_Gt, att.roll_rad,
+                                                                                  att.pitch_rad))
+                quat_V = tuple(float(v) for v in q_V)
+                raw.update(vehicle_roll_rad=att.roll_rad, vehicle_pitch_rad=att.pitch_rad,
+                           vehicle_yaw_rad=att.yaw_rad,
+                           heading_rate_rad_s=src._heading_rate.get(int(src._body_t[i0]), math.nan))
+        return GimbalState(t, G_R_Gt, np.asarray(w, dtype=float), raw, quat_wxyz_V=quat_V)
+
+    @property
+    def carries_rate(self) -> bool:
+        """A replay runs the pipeline as it ran on a link whose setpoints carry a rate (in-process, PX4: the
+        feed-forward on by default); set ``feedforward: false`` to replay a flight flown without it (ArduPilot)."""
+        return True
 
     def attitude_at(self, stamp_s: float) -> VehicleAttitude | None:
         """The recorded vehicle attitude interpolated to ``stamp_s``, or None (:attr:`last_reason`)."""

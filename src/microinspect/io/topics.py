@@ -159,6 +159,11 @@ GIMBAL_REPORT_BODY = Topic("/gimbal/report_body", QUATERNION_STAMPED, FRAME_GIMB
 GIMBAL_RATE = Topic("/gimbal/angular_velocity", VECTOR3_STAMPED, FRAME_HEADING,
                     "the gimbal's angular velocity, rad/s, in V (x roll right, y pitch up, z yaw right), as "
                     "GimbalState carries it; stamped like /gimbal/report_body")
+VEHICLE_HEADING_RATE = Topic("/vehicle/heading_rate", VECTOR3_STAMPED, FRAME_HEADING,
+                             "the vehicle's heading rate as the gimbal reported it with the state the pipeline used "
+                             "(GIMBAL_DEVICE_ATTITUDE_STATUS delta_yaw_velocity), rad/s, in z (x and y are 0); "
+                             "stamped like /gimbal/report_body, only where the report had it (the feed-forward's "
+                             "line-of-sight filter reads it, so a replay needs it to decide as the flight did)")
 VEHICLE_ATTITUDE = Topic("/vehicle/attitude", QUATERNION_STAMPED, FRAME_NED,
                          "the vehicle attitude E_R_B: the FRD body (base_link_frd) in NED, the rotation of MAVLink "
                          "ATTITUDE's roll/pitch/yaw (ZYX: Rz(yaw) Ry(pitch) Rx(roll))")
@@ -181,6 +186,7 @@ TF = Topic("/tf", TF_MESSAGE, "",
 SCHEMA: tuple[Topic, ...] = (
     NAV_IMAGE, NAV_DEPTH, NAV_CAMERA_INFO, INS_IMAGE, INS_IMAGE_COMPRESSED, INS_CAMERA_INFO,
     GIMBAL_SETPOINT, GIMBAL_SETPOINT_HORIZON, GIMBAL_REPORT, GIMBAL_REPORT_BODY, GIMBAL_RATE, VEHICLE_ATTITUDE,
+    VEHICLE_HEADING_RATE,
     PIPELINE_WINDOWS, PIPELINE_EVENTS, PIPELINE_CAPTURES, PIPELINE_STEPS, SIM_TRUTH, TF_STATIC, TF,
 )
 BY_NAME: dict[str, Topic] = {t.name: t for t in SCHEMA}
