@@ -7,6 +7,7 @@ renders and arrays, but glibc keeps the freed pages mapped.
 
 from __future__ import annotations
 
+import functools
 import gc
 import os
 import threading
@@ -32,18 +33,26 @@ def release_freed_memory() -> bool:
     images, renders and arrays, but glibc keeps the freed pages mapped (a soak without it went 451 -> 599 MiB in
     six inspections while the memory in use after a trim stayed at 275-282 MiB). A loop that runs inspection after
     inspection calls this between them."""
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+@functools.cache
+def _malloc_trim():
+    """glibc's ``malloc_trim``, looked up once (``find_library`` runs a subprocess), or None without glibc."""
     import ctypes
     import ctypes.util
 
     name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name or "libc.so.6")
-        trim = libc.malloc_trim
+        trim = ctypes.CDLL(name or "libc.so.6").malloc_trim
     except (OSError, AttributeError):
-        return False
+        return None
     trim.argtypes = [ctypes.c_size_t]
-    trim(0)
-    return True
+    return trim
 
 
 def sample_process() -> dict:

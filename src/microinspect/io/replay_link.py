@@ -131,15 +131,15 @@ class ReplayGimbalLink:
             att = self.attitude_at(t)
             self.last_reason = reason
             if att is not None:
-                ns = int(src._body_t[i0]) if s == 0.0 else None  # at a recorded stamp: the recorded report
-                q_V = src._report_V.get(ns) if ns is not None else None
+                ns = int(src._body_t[i0])  # the report at or before the stamp
+                q_V = src._report_V.get(ns) if s == 0.0 else None  # at a recorded stamp: the recorded report
                 if q_V is None:
                     q_V = frames.quat_wxyz_from_rotation(frames.horizon_from_body(G_R_Gt, att.roll_rad,
                                                                                   att.pitch_rad))
                 quat_V = tuple(float(v) for v in q_V)
                 raw.update(vehicle_roll_rad=att.roll_rad, vehicle_pitch_rad=att.pitch_rad,
                            vehicle_yaw_rad=att.yaw_rad,
-                           heading_rate_rad_s=src._heading_rate.get(int(src._body_t[i0]), math.nan))
+                           heading_rate_rad_s=src._heading_rate.get(ns, math.nan))
         return GimbalState(t, G_R_Gt, np.asarray(w, dtype=float), raw, quat_wxyz_V=quat_V)
 
     @property

@@ -120,15 +120,17 @@ NAV_GAP_S = 0.5
 LOS_MEAS_SIGMA_DEG = 0.05
 LOS_ACCEL_NOISE = 1e-3
 #: ... the setpoint sent is the filtered direction (a raw setpoint's jitter steps the gimbal's goal every frame),
-#: and its rate the filtered rate this long ahead (the input held), seconds.
-LOS_FILTER_SETPOINT = True
+#: and its rate the filtered rate this long ahead (the input held), seconds. The settle test then adds what smears
+#: the frame's corners but not its centre, weighted by how far the corners lie from the centre (``tan`` of half the
+#: diagonal field of view): the camera's turn about its axis and the range's relative rate (a drone closing in at
+#: 1 m/s on a window 4 m away smears a 12 deg frame's corners by 1.8 px in 10 ms).
 LOS_FF_AHEAD_S = 0.033
-#: ... and the settle test adds what smears the frame's corners but not its centre, weighted by how far the corners
-#: lie from the centre (``tan`` of half the diagonal field of view): the camera's turn about its axis
-#: (``LOS_GATE_AXIAL``) and the range's relative rate (``LOS_GATE_ZOOM``: a drone closing in at 1 m/s on a window 4 m
-#: away smears a 12 deg frame's corners by 1.8 px in 10 ms).
-LOS_GATE_AXIAL = True
-LOS_GATE_ZOOM = True
+
+
+def _vehicle_from_gimbal_base(state: GimbalState) -> np.ndarray:
+    """``V_R_G = V_R_Gt G_R_Gt^T`` of one report (its quaternion in V and its body-relative rotation); the state
+    must carry ``quat_wxyz_V``."""
+    return rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
 
 
 class Phase(StrEnum):
@@ -665,7 +667,7 @@ class SweepExecutor:
         elif self._feedforward and self.tracker is not None:
             st = self.link.state_at(frame.stamp_s)
             filtered = self._los_observe(st, angles, task, depth) if st is not None else None
-            if filtered is not None and LOS_FILTER_SETPOINT:
+            if filtered is not None:
                 angles = filtered
         out.center_uv, out.depth_m, out.setpoint = center, depth, angles
         if angles is not None:
@@ -739,7 +741,7 @@ class SweepExecutor:
         self._rel_rate_rad_s = math.nan
         if state.quat_wxyz_V is None:
             return math.nan
-        V_R_G = rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
+        V_R_G = _vehicle_from_gimbal_base(state)
         d = V_R_G @ gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
         prev, self._los_prev = self._los_prev, (state.stamp_s, d, task.index)
         if prev is None or prev[2] != task.index or not 0.0 < state.stamp_s - prev[0] <= 0.5:
@@ -772,7 +774,7 @@ class SweepExecutor:
         if state.quat_wxyz_V is None:
             return None
         raw = state.raw or {}
-        V_R_G = rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
+        V_R_G = _vehicle_from_gimbal_base(state)
         d_V = V_R_G @ gimbal_rotation(angles.pan_rad, angles.tilt_rad)[:, 0]
         yaw = float(raw.get("vehicle_yaw_rad", math.nan))
         roll, pitch = float(raw.get("vehicle_roll_rad", math.nan)), float(raw.get("vehicle_pitch_rad", math.nan))
@@ -811,19 +813,17 @@ class SweepExecutor:
         lp = self._los_prev
         if self._los_rate is None or lp is None or lp[2] != task.index or state.quat_wxyz_V is None:
             return math.nan
-        V_R_G = rotation_from_quat_wxyz(state.quat_wxyz_V) @ np.asarray(state.reported, dtype=float).T
+        V_R_G = _vehicle_from_gimbal_base(state)
         axis = V_R_G @ np.asarray(state.G_R_Gt, dtype=float)[:, 0]
         w_g = np.asarray(state.angular_velocity_rad_s, dtype=float)
         if not np.all(np.isfinite(w_g)):
             return math.nan
         rel = w_g - self._los_rate
         across = float(np.linalg.norm(rel - np.dot(rel, axis) * axis))
-        corner = 0.0
-        if LOS_GATE_AXIAL:
-            hr = float((state.raw or {}).get("heading_rate_rad_s", math.nan))
-            corner += abs(float(np.dot(w_g, axis)) + (hr * axis[2] if math.isfinite(hr) else 0.0))  # absolute
+        hr = float((state.raw or {}).get("heading_rate_rad_s", math.nan))
+        corner = abs(float(np.dot(w_g, axis)) + (hr * axis[2] if math.isfinite(hr) else 0.0))  # about the axis
         f = self._los_filter
-        if LOS_GATE_ZOOM and math.isfinite(f.range_rate):
+        if math.isfinite(f.range_rate):
             corner += abs(f.range_rate) / f.range_m
         return across + self._corner_over_f * corner
 

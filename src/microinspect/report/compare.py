@@ -265,8 +265,10 @@ def _background(img: np.ndarray) -> np.ndarray:
     return np.abs(img.astype(int) - _BG) <= 2
 
 
-def _warped(dst: _Mosaic, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -> np.ndarray:
-    """``dst``'s mosaic in ``src``'s pixels over the square [cx - R, cx + R] x [cy - R, cy + R] (grey)."""
+def _warp_window(H_src_dst: np.ndarray, cx: float, cy: float, R: int):
+    """Where the square [cx - R, cx + R] x [cy - R, cy + R] of ``src``'s pixels lies in ``dst``: its side, the box
+    of ``dst`` to read (x0, y0, x1, y1) and the homography from that box to the square; box and homography None
+    when the box is implausibly large (over 16 Mpx: a degenerate alignment)."""
     x0, y0 = int(round(cx)) - R, int(round(cy)) - R
     side = 2 * R + 1
     corners = np.array([[[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]]], float)
@@ -274,11 +276,18 @@ def _warped(dst: _Mosaic, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -
     bx0, by0 = (int(v) for v in np.floor(cd.min(axis=0)) - 2)
     bx1, by1 = (int(v) for v in np.ceil(cd.max(axis=0)) + 3)
     if (bx1 - bx0) * (by1 - by0) > 16e6:
-        return np.full((side, side), _BG, np.uint8)
-    patch = dst.region(bx0, by0, bx1, by1)
+        return side, None, None
     M = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H_src_dst @ \
         np.array([[1.0, 0, bx0], [0, 1.0, by0], [0, 0, 1.0]])
-    return cv2.warpPerspective(patch, M, (side, side), flags=cv2.INTER_LINEAR, borderValue=_BG)
+    return side, (bx0, by0, bx1, by1), M
+
+
+def _warped(dst: _Mosaic, H_src_dst: np.ndarray, cx: float, cy: float, R: int) -> np.ndarray:
+    """``dst``'s mosaic in ``src``'s pixels over the square [cx - R, cx + R] x [cy - R, cy + R] (grey)."""
+    side, box, M = _warp_window(H_src_dst, cx, cy, R)
+    if box is None:
+        return np.full((side, side), _BG, np.uint8)
+    return cv2.warpPerspective(dst.region(*box), M, (side, side), flags=cv2.INTER_LINEAR, borderValue=_BG)
 
 
 def _uncovered(m, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
@@ -291,17 +300,10 @@ def _warped_uncovered(dst, H_src_dst: np.ndarray, cx: float, cy: float, R: int) 
     """Bool: the pixels of :func:`_warped` no capture of ``dst`` covers."""
     if getattr(dst, "covered", None) is None:
         return _background(_warped(dst, H_src_dst, cx, cy, R))
-    x0, y0 = int(round(cx)) - R, int(round(cy)) - R
-    side = 2 * R + 1
-    corners = np.array([[[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]]], float)
-    cd = cv2.perspectiveTransform(corners, np.linalg.inv(H_src_dst))[0]
-    bx0, by0 = (int(v) for v in np.floor(cd.min(axis=0)) - 2)
-    bx1, by1 = (int(v) for v in np.ceil(cd.max(axis=0)) + 3)
-    if (bx1 - bx0) * (by1 - by0) > 16e6:
+    side, box, M = _warp_window(H_src_dst, cx, cy, R)
+    if box is None:
         return np.ones((side, side), bool)
-    cov = dst.covered(bx0, by0, bx1, by1).astype(np.uint8)
-    M = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H_src_dst @ \
-        np.array([[1.0, 0, bx0], [0, 1.0, by0], [0, 0, 1.0]])
+    cov = dst.covered(*box).astype(np.uint8)
     return cv2.warpPerspective(cov, M, (side, side), flags=cv2.INTER_NEAREST, borderValue=0) == 0
 
 
