@@ -394,6 +394,18 @@ class _Listener:
             time.sleep(0.1)
         raise AssertionError(f"timed out waiting for {what}; states seen: {self.states()[-8:]}")
 
+    def settle(self, quiet_s: float = 1.0, timeout_s: float = 20.0) -> None:
+        """Return once nothing new has come for ``quiet_s`` (at most ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        last, since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            n = sum(len(v) for v in self.got.values())
+            if n != last:
+                last, since = n, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                return
+            time.sleep(0.05)
+
     def call(self, srv_name: str, timeout_s: float = 20.0):
         from std_srvs.srv import Trigger
 
@@ -430,7 +442,7 @@ def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
     try:
         assert pair.node.wait(timeout=400) == 0, pair.logs()
         assert pair.sim.wait(timeout=60) == 0, pair.logs()
-        time.sleep(0.5)
+        listener.settle()  # a busy listener may still be taking what the node sent before it went
     finally:
         pair.close()
         listener.close()

@@ -337,6 +337,23 @@ class MicroinspectNode(Node):
     def _publish_step(self, rec: dict) -> None:
         self.pub_step.publish(String(data=json.dumps(rec, default=_jsonable)))
 
+    def wait_for_delivery(self, timeout_s: float) -> bool:
+        """Wait (at most ``timeout_s`` wall in all) until every matched subscriber has acknowledged every message
+        sent: a node that exits at once loses its last step and status records to a subscriber that is slow to
+        take them (a bag recorder, a busy test listener). False if some were not acknowledged in time."""
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + timeout_s
+        ok = True
+        for pub in (self.pub_step, self.pub_status, self.pub_capture_info, self.pub_capture, self.pub_detections,
+                    self.pub_gimbal, self.pub_overlay):
+            left = max(0.0, deadline - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                log.warning("%s: not every subscriber acknowledged the last messages within %g s", pub.topic_name,
+                            timeout_s)
+                ok = False
+        return ok
+
     def _publish_capture(self, cap, ins: dict) -> dict:
         src = self.source
         t_exp = src.last_exposure_s if src is not None and src.last_exposure_s is not None else cap.stamp_s
@@ -531,7 +548,7 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
         node.publish_status(event="ready")
         summary = runner.run()
         node.publish_status(event=f"stopped: {summary['stopped']}")
-        time.sleep(0.1)  # let the last status and step records leave
+        node.wait_for_delivery(ACK_WAIT_S)
         return summary
     finally:
         if tmp is not None:
@@ -544,6 +561,9 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
             rclpy.shutdown(context=context)
         if thread is not None:
             thread.join(timeout=2.0)
+
+
+ACK_WAIT_S = 3.0  # at the end, how long the node waits for its subscribers to acknowledge what it sent
 
 
 def _spin(executor, context) -> None:
