@@ -397,3 +397,32 @@ def test_two_alignments_a_grid_cell_apart_disagree():
     near = np.eye(3)
     near[0, 2] = 120.0  # 30 mm
     assert C._disagree_mm(H, near, doc_b, 0.25) < C.ALIGN_AGREE_MM
+
+
+def test_the_bench_measures_a_capture_on_the_surface_not_at_the_background_its_centre_sees(tmp_path):
+    """The bench's mosaic error (``bench report``): a capture whose principal point looks past the surface's
+    edge is measured at the grid pixel nearest it whose true ray meets the surface (here 0.5 nav px off: 1 mosaic
+    px at scale 2), not at the background its centre sees (whose parallax between the cameras puts it 30 nav px
+    away from where the capture's plane places it)."""
+    from microinspect.bench.report import _capture_key, placement_errors
+    from microinspect.geometry.transforms import RigidTransform
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(8), rows=1, cols=2, refused=())
+    folder = load_run_folder(run.path)
+    layout = layout_mosaic(folder, refine=False)
+    layout.scale, K = 2.0, folder.model.K_nav
+    w, h = layout.ins_size
+    gu, gv = np.meshgrid(np.linspace(0, w - 1, 3), np.linspace(0, h - 1, 3))
+    uv = np.column_stack([gu.ravel(), gv.ravel()])
+    hits = {}
+    for k, p in enumerate(layout.placed):
+        true_uv = layout.mosaic_to_nav(p.to_mosaic(uv)) + [0.5, 0.0]
+        hit = np.array([K.backproject(q, 3.0) for q in true_uv])
+        on = np.ones(len(uv), bool)
+        if k == 0:  # the centre sees the background 10 m away, 30 nav px off the plane's point
+            hit[4], on[4] = K.backproject(true_uv[4] + [30.0, 0.0], 10.0), False
+        hits[_capture_key(p.capture.stamp_s, p.capture.task)] = (uv, hit, on)
+    v, foot, off_axis = placement_errors(layout, hits, RigidTransform(), K)
+    assert off_axis == 1
+    assert np.allclose(v, [[-1.0, 0.0], [-1.0, 0.0]], atol=1e-6)
+    assert np.allclose(foot, 1.0, atol=1e-6)

@@ -3,11 +3,16 @@
 For each scene (default: tree, the ``make demo`` run: 39 captures at 12 deg), one simulated inspection is run
 and written; then:
 
-* **mosaic registration error**: each capture's principal point in the mosaic against where the true inspection
-  axis met the scene (the simulator's trace, projected into the partition's navigation view and scaled to mosaic
-  pixels = inspection resolution). Reported for the placement alone (model + plane + registration + tracked
-  shift) and after the pairwise refinement, as the median and 95th percentile; also the error of the relative
-  placement of each pair the refinement tied (what a seam shows). Goal: median <= 1 inspection px.
+* **mosaic registration error**: each capture's principal point in the mosaic against where its true ray met the
+  surface (projected into the partition's navigation view with its true pose and scaled to mosaic pixels =
+  inspection resolution). Where the principal point looks past the surface's edge (the car's ends: the ray meets
+  the background metres behind, and the parallax between the two cameras puts that point 150 px away from any
+  surface point) the capture is measured at the nearest of a 9 x 9 grid of its pixels whose true ray meets the
+  surface ("off axis"); one that sees no surface is not measured. Reported for the placement alone (model +
+  plane + registration + tracked shift) and after the pairwise refinement, as the median and 95th percentile;
+  also per capture the median over its grid points on the surface (the "footprint": how its whole frame lies,
+  curvature and tilt included), and the error of the relative placement of each pair the refinement tied (what a
+  seam shows). Goal: median <= 1 inspection px.
 * **finding localisation error**: each finding's metric position (partition N) against the nearest true
   micro-target centre (the scene's, moved into N with the partition's camera pose, recovered from the trace's
   exact 3D-2D pairs by PnP), for findings within 30 mm of one; findings farther are counted as unmatched (the
@@ -45,6 +50,10 @@ class ReportBenchRow:
     mosaic_err_placement_p95_px: float
     mosaic_err_median_px: float
     mosaic_err_p95_px: float
+    footprint_err_median_px: float
+    footprint_err_p95_px: float
+    measured: int
+    measured_off_axis: int
     pair_err_median_px: float
     pair_err_p95_px: float
     pairs: int
@@ -62,16 +71,89 @@ class ReportBenchRow:
 
 
 class _Grab:
-    """A recorder that keeps the simulator's scene (ground truth only)."""
+    """A recorder that keeps the simulator's scene and, per capture, where a grid of its inspection pixels truly
+    meets the scene (ground truth only): the measure of the mosaic (:func:`surface_truth`)."""
 
     def __init__(self):
         self.scene = None
+        self.env = None
+        self.executor = None
+        self.W_T_N0 = None  # the true navigation pose at the first partition (frame P)
+        self.hits: dict[tuple[float, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def bind(self, ctx):
+        self.env, self.executor = ctx.env, ctx.executor
         self.scene = ctx.env.scene
 
     def __call__(self, step, obs):
-        pass
+        if self.W_T_N0 is None and self.executor is not None and self.executor.partitions >= 1:
+            self.W_T_N0 = self.env.ground_truth(segmentation=False).W_T_N
+        for rec in step.captures:
+            self.hits[_capture_key(rec.stamp_s, rec.task)] = surface_truth(self.env)
+
+
+def _capture_key(stamp_s: float, task: int) -> tuple[float, int]:
+    return round(float(stamp_s), 6), int(task)
+
+
+#: The grid of inspection pixels whose true ray hits measure a capture's placement (odd: its middle is the
+#: principal point).
+TRUTH_GRID = 9
+
+
+def surface_truth(env, grid: int = TRUTH_GRID) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where a ``grid`` x ``grid`` lattice of inspection pixels (corners to corners) truly meets the scene now:
+    (uv_I (G, 2), hit_W (G, 3) NaN where no hit, on_surface (G,) bool: the hit is on the target surface or a
+    micro-target on it). A capture whose principal point looks past the surface's edge (the car's ends) is
+    measured where it does see the surface, never at the background behind (its parallax between the cameras
+    is no error of the mosaic)."""
+    from microinspect.sim.render import import_mujoco
+
+    mj = import_mujoco()
+    K = env.K_ins
+    W_T_I = env.ground_truth(segmentation=False).W_T_I
+    gu, gv = np.meshgrid(np.linspace(0, K.width - 1, grid), np.linspace(0, K.height - 1, grid))
+    uv = np.column_stack([gu.ravel(), gv.ravel()])
+    d_I = np.column_stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(uv))])
+    d_W = d_I @ W_T_I.R.T
+    d_W /= np.linalg.norm(d_W, axis=1, keepdims=True)
+    w = env.world
+    o = np.ascontiguousarray(W_T_I.t, dtype=np.float64)
+    groups = np.array([1, 1, 1, 0, 0, 0], dtype=np.uint8)  # the scene's groups, never the drone
+    gid = np.zeros(1, dtype=np.int32)
+    hit = np.full((len(uv), 3), np.nan)
+    on = np.zeros(len(uv), bool)
+    for k, d in enumerate(d_W):
+        dist = mj.mj_ray(w.model, w.data, o, np.ascontiguousarray(d), groups, 1, -1, gid)
+        if dist >= 0:
+            hit[k] = o + dist * d
+            g = int(gid[0])
+            on[k] = g >= 0 and bool(w.target_geom[g] or w.micro_index[g] >= 0)
+    return uv, hit, on
+
+
+def placement_errors(layout, hits: dict, W_T_N0, K_nav) -> tuple[np.ndarray, np.ndarray, int]:
+    """Each placed capture's error against the truth, mosaic pixels: at its principal point where that looks at
+    the surface, else at the surface point of the truth grid nearest it (K, 2: placed minus true), NaN where no
+    grid point meets the surface; and the median over its grid points on the surface (K,) (how its whole footprint lies). Also how
+    many were measured off their principal point."""
+    N_T_W = W_T_N0.inverse()
+    centre, foot, moved = [], [], 0
+    for p in layout.placed:
+        h = hits.get(_capture_key(p.capture.stamp_s, p.capture.task))
+        if h is None or not h[2].any():
+            centre.append(np.full(2, np.nan))
+            foot.append(np.nan)
+            continue
+        uv, hit_W, on = h
+        true_M = layout.nav_to_mosaic(K_nav.project(N_T_W.apply(hit_W[on])))
+        v = p.to_mosaic(uv[on]) - true_M
+        mid = len(uv) // 2
+        k = int(np.argmin(np.linalg.norm(uv[on] - uv[mid], axis=1)))
+        moved += int(not on[mid])
+        centre.append(v[k])
+        foot.append(float(np.median(np.linalg.norm(v, axis=1))))
+    return np.array(centre).reshape(-1, 2), np.array(foot), moved
 
 
 def _N_T_W(traces: dict, K_nav) -> tuple[np.ndarray, np.ndarray]:
@@ -94,20 +176,16 @@ def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
     build_s = time.perf_counter() - t0
     run = load_run_folder(out_dir)
     tr = run.traces
-    t = np.array(tr["t"])
-    ax = np.array(tr["axis_uv0"], float)
 
-    def centre_errors(layout):
-        est = layout.centers_M()
-        true = np.array([layout.nav_to_mosaic(ax[np.argmin(abs(t - p.capture.stamp_s))][None])[0]
-                         for p in layout.placed])
-        return est, true, np.linalg.norm(est - true, axis=1)
+    def by_truth(layout):
+        return placement_errors(layout, grab.hits, grab.W_T_N0, run.model.K_nav)
 
-    _, _, e0 = centre_errors(layout_mosaic(run, refine=False))
+    v0, f0, _ = by_truth(layout_mosaic(run, refine=False))
     layout = layout_mosaic(run)
-    est, true, e1 = centre_errors(layout)
+    v1, f1, off_axis = by_truth(layout)
+    e0, e1 = (np.linalg.norm(v, axis=1) for v in (v0, v1))
     pairs = sorted({(i, j) for i, j, _, _ in layout.pairs})
-    rel = np.array([np.linalg.norm((est[j] - est[i]) - (true[j] - true[i])) for i, j in pairs])
+    rel = np.array([np.linalg.norm(v1[j] - v1[i]) for i, j in pairs])
     # Findings against the true micro-targets, in the partition's N.
     R, tv = _N_T_W(tr, run.model.K_nav)
     targets_N = np.array([R @ m.position_W + tv for m in grab.scene.micro_targets]).reshape(-1, 3)
@@ -128,12 +206,16 @@ def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
     errs = np.array(errs)
 
     def q(a, p):
+        a = np.asarray(a, float)
+        a = a[np.isfinite(a)]
         return round(float(np.percentile(a, p)), 3) if len(a) else float("nan")
 
     return ReportBenchRow(
         scene=scene, captures=rep.captures, placed=rep.placed,
         mosaic_err_placement_median_px=q(e0, 50), mosaic_err_placement_p95_px=q(e0, 95),
         mosaic_err_median_px=q(e1, 50), mosaic_err_p95_px=q(e1, 95),
+        footprint_err_median_px=q(f1, 50), footprint_err_p95_px=q(f1, 95),
+        measured=int(np.isfinite(e1).sum()), measured_off_axis=off_axis,
         pair_err_median_px=q(rel, 50), pair_err_p95_px=q(rel, 95), pairs=len(pairs),
         findings=rep.findings, findings_matched=len(errs), targets_present=len(targets_N),
         targets_located=len(located), loc_err_median_mm=q(errs, 50), loc_err_p95_mm=q(errs, 95),
@@ -225,7 +307,7 @@ def cli(scenes, seed, out_dir, days):
     names = [s.strip() for s in scenes.split(",") if s.strip()]
     rows = [bench_scene(s, Path(out_dir) / s, seed) for s in names]
     hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
-           f"{'refined med/p95':>15} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
+           f"{'refined med/p95':>15} | {'footprint med/p95':>17} | {'measured (off axis)':>19} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
            f"{'targets located':>15} | {'loc err mm med/p95':>18} | {'on surface / range':>18} | "
            f"{'cov@res (budget)':>16} | {'build s':>7}")
     click.echo(hdr)
@@ -234,6 +316,8 @@ def cli(scenes, seed, out_dir, days):
         click.echo(f"{r.scene:6} {r.captures:>4} {r.placed:>6} | "
                    f"{r.mosaic_err_placement_median_px:>15.2f} / {r.mosaic_err_placement_p95_px:<15.2f} | "
                    f"{r.mosaic_err_median_px:>6.2f} / {r.mosaic_err_p95_px:<6.2f} | "
+                   f"{r.footprint_err_median_px:>7.2f} / {r.footprint_err_p95_px:<7.2f} | "
+                   f"{r.measured:>10} ({r.measured_off_axis:>2})     | "
                    f"{r.pair_err_median_px:>5.2f} / {r.pair_err_p95_px:<5.2f} ({r.pairs:>3}) | "
                    f"{r.findings_matched:>9} / {r.findings:<8} | {r.targets_located:>6} / {r.targets_present:<6} | "
                    f"{r.loc_err_median_mm:>7.2f} / {r.loc_err_p95_mm:<8.2f} | "
