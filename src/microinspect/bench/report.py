@@ -99,12 +99,14 @@ def _capture_key(stamp_s: float, task: int) -> tuple[float, int]:
 #: The grid of inspection pixels whose true ray hits measure a capture's placement (odd: its middle is the
 #: principal point).
 TRUTH_GRID = 9
+#: How far in front of the target surface a part may stand and still count as drawn on it, metres.
+SURFACE_LAYER_M = 0.03
 
 
 def surface_truth(env, grid: int = TRUTH_GRID) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where a ``grid`` x ``grid`` lattice of inspection pixels (corners to corners) truly meets the scene now:
-    (uv_I (G, 2), hit_W (G, 3) NaN where no hit, on_surface (G,) bool: the hit is on the target surface or a
-    micro-target on it). A capture whose principal point looks past the surface's edge (the car's ends) is
+    (uv_I (G, 2), hit_W (G, 3) NaN where no hit, on_surface (G,) bool: the hit is on the target surface, a
+    micro-target on it, or a part within :data:`SURFACE_LAYER_M` in front of it). A capture whose principal point looks past the surface's edge (the car's ends) is
     measured where it does see the surface, never at the background behind (its parallax between the cameras
     is no error of the mosaic)."""
     from microinspect.sim.render import import_mujoco
@@ -123,12 +125,28 @@ def surface_truth(env, grid: int = TRUTH_GRID) -> tuple[np.ndarray, np.ndarray, 
     gid = np.zeros(1, dtype=np.int32)
     hit = np.full((len(uv), 3), np.nan)
     on = np.zeros(len(uv), bool)
+    def target(g: int) -> bool:
+        return g >= 0 and bool(w.target_geom[g] or w.micro_index[g] >= 0)
+
     for k, d in enumerate(d_W):
-        dist = mj.mj_ray(w.model, w.data, o, np.ascontiguousarray(d), groups, 1, -1, gid)
-        if dist >= 0:
-            hit[k] = o + dist * d
-            g = int(gid[0])
-            on[k] = g >= 0 and bool(w.target_geom[g] or w.micro_index[g] >= 0)
+        d = np.ascontiguousarray(d)
+        dist = mj.mj_ray(w.model, w.data, o, d, groups, 1, -1, gid)
+        if dist < 0:
+            continue
+        hit[k] = o + dist * d
+        on[k] = target(int(gid[0]))
+        # A thin part lying on the surface (a window pane, a door seam, a handle, a wheel arch: not the target
+        # geoms, but drawn where the surface is) counts as the surface when the target lies just behind it.
+        p = hit[k]
+        for _ in range(3):
+            if on[k]:
+                break
+            p = p + 1e-4 * d
+            more = mj.mj_ray(w.model, w.data, p, d, groups, 1, -1, gid)
+            if more < 0 or np.linalg.norm(p + more * d - hit[k]) > SURFACE_LAYER_M:
+                break
+            p = p + more * d
+            on[k] = target(int(gid[0]))
     return uv, hit, on
 
 
