@@ -426,3 +426,32 @@ def test_the_bench_measures_a_capture_on_the_surface_not_at_the_background_its_c
     assert off_axis == 1
     assert np.allclose(v, [[-1.0, 0.0], [-1.0, 0.0]], atol=1e-6)
     assert np.allclose(foot, 1.0, atol=1e-6)
+
+
+def test_the_refinement_moves_placements_not_what_the_planes_draw_off(tmp_path, monkeypatch):
+    """Every capture's plane tilted 15 deg about the rows' axis, as a plane fitted across a step of the surface
+    is (the car's body below its cabin): each capture draws its frame's edges off by the parallax of the plane's
+    depth error there, and the pairs between the rows are that much off (1.5 mosaic px here, 4-14 px on the
+    car). The refinement takes that parallax out of each pair (the surface between two windows at their measured
+    depths): the principal points stay where they truly are, where the raw pairs moved them."""
+    import math
+
+    import microinspect.report.mosaic as mosaic
+    from microinspect.report.surface import Plane
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(9), rows=2, cols=3, refused=tuple(range(6)))
+
+    def tilted(model, c, pts, **kw):
+        n = np.array([0.0, math.sin(math.radians(15.0)), -math.cos(math.radians(15.0))])
+        return Plane(n=n, offset=float(n.dot(model.K_nav.backproject(c.center_uv, c.depth_m))))
+
+    monkeypatch.setattr(mosaic, "local_plane", tilted)
+    folder = load_run_folder(run.path)
+
+    def err(layout):
+        return layout.scale * np.linalg.norm(layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv, axis=1)
+
+    assert err(layout_mosaic(folder, refine=False)).max() < 0.01
+    refined = layout_mosaic(folder)
+    assert len(refined.pairs) >= 7
+    assert err(refined).max() < 0.2
