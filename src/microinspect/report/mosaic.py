@@ -11,7 +11,9 @@ A navigation pixel is some 30 inspection pixels, so the placement alone leaves s
 the shift between every pair of overlapping captures directly at inspection resolution (normalised
 cross-correlation of the two warps over their common rectangle, with a sub-pixel parabola on the peak) and solves
 one least-squares problem for a translation per capture: the pairs tie neighbours together, and each capture's
-placement is a prior with the accuracy of what placed it (registered or not). A capture whose registration
+placement is a prior with the accuracy of what placed it (registered or not). Before that, each pair's offset has
+the parallax of the two captures' planes taken out (:func:`link_parallax`): a plane wrong at the overlap draws
+the content there off, which no translation of the placement explains. A capture whose registration
 refused keeps its outline drawn on the mosaic (a seam that shows); one that no pair tied either is flagged.
 
 What anchors the whole mosaic: a placement goes through the capture's own navigation frame and the tracked
