@@ -159,6 +159,40 @@ def test_dwell_runs_on_the_robot_clock_and_failed_windows_are_revisited(ideal_mo
     assert outs[-1].stamp_s == pytest.approx(n * 2 * 0.5 + 0.1, abs=0.25)
 
 
+def test_a_gap_sweep_that_leaves_a_window_failed_earns_another(ideal_model):
+    # The gimbal does not report during the first two sweeps: every window of both fails. The default config
+    # flies one more sweep over the gaps (failed_retry_sweeps), which captures them; with 0 the run ends there.
+    class Blackout(FakeLink):
+        def state_at(self, stamp):
+            return None if self.ex.sweeps_done < 2 else super().state_at(stamp)
+
+    def run(**cfg):
+        link = Blackout()
+        ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}, **cfg),
+                            FakeSegmentor(_mask()), FakeTracker(), link, _capture)
+        link.ex = ex
+        _run(ex, 100000, dt=0.1)
+        return ex
+
+    ex = run()
+    kinds = [e.kind for e in ex.events]
+    assert PipelineConfig().max_sweeps == 2 and PipelineConfig().failed_retry_sweeps == 1
+    assert ex.done and kinds.count("partition") == 3 and kinds.count("retry_sweep") == 1
+    assert ex.sweeps_done == 3 and ex.captures and all(t.status == "captured" for t in ex.tasks)
+    assert {c.sweep for c in ex.captures} == {2}
+    retry = next(e.message for e in ex.events if e.kind == "retry_sweep")
+    assert "sweep 1 left window(s)" in retry and "1 of at most 1 beyond max_sweeps" in retry
+
+    ex = run(failed_retry_sweeps=0)
+    assert ex.done and ex.sweeps_done == 2 and not ex.captures and "retry_sweep" not in [e.kind for e in ex.events]
+    # more retries allowed, but the third sweep left nothing failed: no fourth
+    ex = run(failed_retry_sweeps=3)
+    assert ex.done and ex.sweeps_done == 3 and all(t.status == "captured" for t in ex.tasks)
+    # one sweep asked for (no gap sweeps): no retry either
+    ex = run(max_sweeps=1)
+    assert ex.done and ex.sweeps_done == 1 and not ex.captures
+
+
 def test_repartition_only_after_a_sweep_or_a_lost_track(ideal_model):
     seg = FakeSegmentor(_mask())
     tracker = FakeTracker(lose_at=10)

@@ -959,7 +959,17 @@ class SweepExecutor:
             self._event(out, "complete", "open loop: one sweep (no tracked coverage map for a gap sweep)")
             self.phase = Phase.DONE
             return
-        self.phase = Phase.DONE if self.sweeps_done >= self.config.max_sweeps else Phase.ACQUIRE
+        failed = [t.index for t in self.tasks if t.status is WindowStatus.FAILED]
+        if self.sweeps_done < self.config.max_sweeps:
+            self.phase = Phase.ACQUIRE
+        elif failed and self.config.max_sweeps >= 2 and \
+                self.sweeps_done < self.config.max_sweeps + self.config.failed_retry_sweeps:
+            self.phase = Phase.ACQUIRE
+            self._event(out, "retry_sweep", f"sweep {self.sweeps_done - 1} left window(s) {failed} failed: one more "
+                                            f"sweep over the gaps ({self.sweeps_done + 1 - self.config.max_sweeps} "
+                                            f"of at most {self.config.failed_retry_sweeps} beyond max_sweeps)")
+        else:
+            self.phase = Phase.DONE
 
     def _lost_track(self) -> None:
         # The pending windows are dropped; the coverage map cannot be carried without the tracked offset, so the
