@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 
+import cv2
 import numpy as np
 import pytest
 
@@ -455,3 +456,46 @@ def test_the_refinement_moves_placements_not_what_the_planes_draw_off(tmp_path, 
     refined = layout_mosaic(folder)
     assert len(refined.pairs) >= 7
     assert err(refined).max() < 0.2
+
+
+def test_each_capture_is_linked_to_the_partition_frame_by_its_own_navigation_frame(tmp_path):
+    """The drone moved (0.13, -0.08) nav px between the partition frame and every capture, and the tracker saw
+    that motion 0.2 px off (what pairs of captures cannot see when it is common to them): placed by the tracked
+    shift every capture is 0.2 px off; linked by its own navigation frame (nav/, matched against plan/'s), within
+    0.03 px. Without nav/ the tracked shift stands; a run whose captures register on their texture keeps it too."""
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(7), rows=2, cols=3, refused=tuple(range(6)),
+                              plan=True)
+    m = np.array([0.13, -0.08])  # a partition pixel uv lies at uv - m in each capture's navigation frame
+    nav = cv2.cvtColor(cv2.imread(str(run.path / "plan" / "nav.png")), cv2.COLOR_BGR2GRAY)
+    moved = cv2.warpAffine(nav, np.float32([[1, 0, -m[0]], [0, 1, -m[1]]]), nav.shape[::-1], flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    (run.path / "nav").mkdir()
+    paths = sorted((run.path / "captures").glob("*.json"))
+    for p in paths:
+        doc = json.loads(p.read_text())
+        reg = doc["registration"]
+        reg["predicted_center_uv"] = (np.array(reg["predicted_center_uv"]) - m).tolist()
+        doc["center_uv"] = (np.array(doc["center_uv"]) - m + [0.0, 0.2]).tolist()
+        p.write_text(json.dumps(doc))
+        cv2.imwrite(str(run.path / "nav" / p.with_suffix(".png").name), moved)
+
+    def err(layout):
+        return np.linalg.norm(layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv, axis=1)
+
+    linked = layout_mosaic(load_run_folder(run.path), refine=False)
+    assert all(p.linked for p in linked.placed) and err(linked).max() < 0.03
+    assert np.allclose([p.link_nav for p in linked.placed], m, atol=0.03)
+    for p in paths:  # registered on their texture: the tracked shift
+        doc = json.loads(p.read_text())
+        doc["registration"].update(ok=True, measured_center_uv=doc["registration"]["predicted_center_uv"],
+                                   residual_px=[0.0, 0.0], reason=None)
+        p.write_text(json.dumps(doc))
+    textured = layout_mosaic(load_run_folder(run.path), refine=False)
+    assert not any(p.linked for p in textured.placed) and np.all(np.abs(err(textured) - 0.2) < 0.01)
+    shutil.rmtree(run.path / "nav")
+    for p in paths:
+        doc = json.loads(p.read_text())
+        doc["registration"].update(ok=False, measured_center_uv=None, residual_px=None)
+        p.write_text(json.dumps(doc))
+    tracked = layout_mosaic(load_run_folder(run.path), refine=False)
+    assert not any(p.linked for p in tracked.placed) and np.all(np.abs(err(tracked) - 0.2) < 0.01)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 
 from microinspect.interfaces.config import PipelineConfig
@@ -113,6 +114,11 @@ def test_the_run_record_writes_the_folder_as_it_goes(ideal_model, tmp_path):
     assert doc["sweep_time_s"] == record.sweep_time_s() and doc["windows_planned"] == len(ex.tasks)
     caps = sorted((tmp_path / "captures").glob("*.json"))
     assert len(caps) == len(ex.captures)
+    # The navigation frame of each capture, grey (the mosaic links it to plan/'s partition frame).
+    navs = sorted((tmp_path / "nav").glob("*.png"))
+    assert [p.name for p in navs] == [c.with_suffix(".png").name for c in caps]
+    grey = cv2.imread(str(navs[0]), cv2.IMREAD_UNCHANGED)
+    assert grey.ndim == 2 and grey.shape == cv2.imread(str(tmp_path / "plan" / "nav.png")).shape[:2]
     first = json.loads(caps[0].read_text())
     assert first["extra"] == ex.captures[0].task and np.shape(first["G_R_Gt"]) == (3, 3)
     events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]

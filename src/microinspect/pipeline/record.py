@@ -4,6 +4,8 @@ Every driver (the simulator, a replay, ``fly``'s inspections, the ROS 2 node thr
 with :class:`RunRecord`, an observer of the run loop (:mod:`microinspect.pipeline.run`):
 
     captures/NNNN_wTTT.png + .json   each capture as it is taken (its image then leaves memory)
+    nav/NNNN_wTTT.png                the navigation frame each capture was taken in (grey): the report links it
+                                     to the partition frame in ``plan/`` directly (the mosaic)
     events.jsonl                     each event as it happens (flushed)
     summary.json                     provisional (``"finished": false, "running": true``) until the end, then
                                      the run's :class:`RunSummary`
@@ -160,7 +162,7 @@ class RunRecord(RunObserver):
         if not self.write_captures:
             return
         for rec in out.captures:
-            self._write_capture(rec)
+            self._write_capture(rec, frame)
         if out.captures:
             self._provisional()
         self._write_events()
@@ -179,12 +181,17 @@ class RunRecord(RunObserver):
             "last_stamp_s": None if self.last_stamp_s is None else round(self.last_stamp_s, 3)},
             indent=1, default=json_default)
 
-    def _write_capture(self, rec: CaptureRecord) -> None:
-        """``captures/NNNN_wTTT.png`` and ``.json``; the executor's record drops its image at the next step
-        (bounded memory)."""
+    def _write_capture(self, rec: CaptureRecord, frame=None) -> None:
+        """``captures/NNNN_wTTT.png`` and ``.json``, and ``nav/NNNN_wTTT.png`` (the navigation frame ``frame`` it
+        was taken in, grey); the executor's record drops its image at the next step (bounded memory)."""
         stem = self.out / "captures" / f"{self.n_captures:04d}_w{rec.task:03d}"
         if rec.image is not None:
             cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+        rgb = getattr(frame, "rgb", None)
+        if rec.image is not None and rgb is not None and np.ndim(rgb) == 3 and np.shape(rgb)[2] == 3:
+            (self.out / "nav").mkdir(exist_ok=True)
+            grey = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
+            cv2.imwrite(str(self.out / "nav" / stem.with_suffix(".png").name), grey)
         doc = T.capture_json(rec)
         # The paper's angular errors in degrees beside the record's radians, for a person reading the folder.
         doc.update({"est_error_deg": deg_or_none(rec.est_error_rad), "measured_error_deg": deg_or_none(rec.measured_error_rad),

@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 
 from microinspect.report.mosaic import ImageCache, MosaicLayout, PlacedCapture
-from microinspect.report.surface import partition_shift
 
 MERGE_MM = 5.0
 
@@ -68,10 +67,10 @@ def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndar
     """(N, 3) inspection pixels of a placed capture on the window's plane, in the partition frame N (metres).
 
     The mosaic position (with the refinement) is taken back to the partition's navigation pixels and that
-    navigation ray is met with the window's plane moved by the tracked shift (the plane was fitted around the
+    navigation ray is met with the window's plane moved by the capture's link to P (the plane was fitted around the
     capture's own point)."""
     uv_P = layout.mosaic_to_nav(p.to_mosaic(uv_I))
-    uv_N = uv_P - partition_shift(p.capture)  # the same surface point in the capture's navigation frame
+    uv_N = uv_P - p.link_nav  # the same surface point in the capture's navigation frame
     d = model.K_nav.rays(uv_N)
     s = p.plane.intersect(np.zeros(3), d)
     pts_cap = s[:, None] * d

@@ -43,6 +43,7 @@ class CaptureDoc:
         sharp: the simulator's sharpness verdict (None outside the simulator: taken as sharp).
         detections: list of dicts with ``bbox`` (x0, y0, x1, y1 inspection pixels), ``score``, ``label``.
         image_path: the capture's PNG (None when the run kept no images).
+        nav_path: the navigation frame it was taken in, grey (``nav/NNNN_wTTT.png``; None: not kept).
         true_center_uv: (2,) simulator truth: where the true inspection axis met the scene in the capture's nav
             frame (None outside the simulator).
         micro_targets_found: simulator truth: indices of the scene's micro-targets in the frame.
@@ -74,6 +75,7 @@ class CaptureDoc:
     measured_center_uv: np.ndarray | None = None
     direction_uv: np.ndarray | None = None
     tolerance_px: float = 0.0
+    nav_path: Path | None = None
 
     @property
     def window_center_uv(self) -> np.ndarray:
@@ -172,6 +174,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         if np.all(np.isfinite(bbox)):
             dets.append({"bbox": bbox, "score": _float(d.get("score")), "label": str(d.get("label", "target"))})
     png = json_path.with_suffix(".png")
+    nav = json_path.parent.parent / "nav" / png.name
     true_c = doc.get("true_center_uv")
     return CaptureDoc(
         index=index, task=int(doc.get("task", -1)), sweep=int(doc.get("sweep", 0)), stamp_s=_float(doc.get("stamp_s")),
@@ -186,6 +189,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         measured_center_uv=meas if meas is not None and np.all(np.isfinite(meas)) else None,
         direction_uv=direction if direction is not None and np.all(np.isfinite(direction)) else None,
         tolerance_px=tolerance if math.isfinite(tolerance) and tolerance > 0 else 0.0,
+        nav_path=nav if nav.is_file() else None,
     )
 
 

@@ -22,6 +22,10 @@ window to 0.1 px at the last: 1-3 inspection px, the same sign for every capture
 So a capture that registered on its texture is registered once more, directly against the partition frame P
 kept in ``plan/`` (its inspection image at navigation scale through its placement, ECC translation on the
 surface's mask): that anchors it to P itself, with the registration's accuracy and no tracker in between.
+Where the captures were placed by geometry (the model, or a registration on a board's outline: the trap, whose
+aliased grid and hard edges leave nothing to register its inspection images on at navigation scale), the
+tracked shift itself is replaced: the capture's own navigation frame (``nav/`` in the run folder) is matched
+against P's, the same camera a fraction of a pixel apart (:func:`link_to_partition`).
 
 Rendering is tile by tile: each output tile warps only the captures that cover it, from a small cache of decoded
 images, so memory stays at a few captures plus one tile whatever the surface's size.
@@ -43,6 +47,7 @@ from microinspect.report.surface import (
     Plane,
     capture_homography,
     local_plane,
+    partition_shift,
     window_points_N,
 )
 
@@ -72,6 +77,19 @@ PAIR_SEARCH_PX = 24
 PAIR_MIN_NCC = 0.6
 #: A pairwise shift farther than this from the joint solution is an outlier, mosaic pixels.
 PAIR_OUTLIER_PX = 2.0
+#: The link from a capture's navigation frame to the partition frame, measured between the two navigation images
+#: (:func:`link_to_partition`): the surface's mask grown by this many pixels (its outline and what lies just
+#: around it: at navigation scale a board's grid is aliased and its edges are hard, so its outline against its
+#: surroundings carries most of the sub-pixel signal), both images blurred by this sigma, pixels. Set on the
+#: trap's day-1 flight: the link's error against the truth, rms over its 9 captures, grown by 8 / 20 / 40 / 60 /
+#: 100 px: 0.18 / 0.08 / 0.04 / 0.06 / 0.10 nav px (the tracked shift: 0.12); only the window's box and 40 px
+#: around it instead of the whole surface: 0.06.
+LINK_GROW_PX = 40
+LINK_BLUR_PX = 1.0
+#: Gates of the link: the least ECC correlation, and the largest difference from the tracked shift (beyond it the
+#: match locked onto something else and the tracked shift stands), navigation pixels.
+LINK_MIN_QUALITY = 0.9
+LINK_MAX_DIFF_NAV_PX = 1.0
 BACKGROUND_RGB = (38, 38, 38)
 SEAM_REFUSED_RGB = (255, 0, 255)
 SEAM_UNTIED_RGB = (255, 140, 0)
@@ -90,6 +108,9 @@ class PlacedCapture:
         tied: how many overlapping neighbours the refinement matched it with.
         anchor_nav: (2,) its placement's error measured against the partition frame (navigation pixels to add),
             or None where it was not registered against it.
+        link_nav: (2,) the shift from the capture's navigation frame to P its placement used, navigation pixels:
+            measured between the two navigation images, else the tracked shift.
+        linked: whether ``link_nav`` was measured (False: the tracked shift).
     """
 
     capture: CaptureDoc
@@ -99,6 +120,8 @@ class PlacedCapture:
     shift_px: np.ndarray = field(default_factory=lambda: np.zeros(2))
     tied: int = 0
     anchor_nav: np.ndarray | None = None
+    link_nav: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    linked: bool = False
 
     @property
     def refused(self) -> bool:
@@ -165,6 +188,14 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     w, h = model.K_ins.width, model.K_ins.height
     placed: list[PlacedCapture] = []
     scales = []
+    frame = _partition_frame(run)
+    # The nav-to-nav link goes with placements made by geometry (the model, or a registration on the surface's
+    # outline: a board). A registration on the surface's texture reads the capture's navigation image as the
+    # tracker does, and their errors cancel along the chain: on the car's paint (0.1-0.2 px off) the link, though
+    # nearer the truth (0.053 px rms against the tracker's 0.089 on the day-1 flight), moved the mosaic from 2.65
+    # to 5.06 px; so such a run keeps the tracked shift.
+    linking = use_registration and frame is not None and not any(
+        c.registration_ok and not c.tolerance_px > 0 for c in caps)
     for c in caps:
         if c.image_path is None:
             skipped.append((c.index, "no image kept"))
@@ -173,7 +204,12 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
             skipped.append((c.index, "no depth"))
             continue
         plane = local_plane(model, c, pts)
-        H = capture_homography(model, c, plane, use_registration)
+        link = None
+        if linking and c.nav_path is not None:
+            nav = cv2.imread(str(c.nav_path), cv2.IMREAD_GRAYSCALE)
+            if nav is not None and nav.shape == frame[0].shape:
+                link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, partition_shift(c))
+        H = capture_homography(model, c, plane, use_registration, shift_nav=link)
         if H is None:
             skipped.append((c.index, "the inspection rays miss the window's plane"))
             continue
@@ -183,7 +219,8 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
         m = cv2.perspectiveTransform(d[None], H)[0]
         J = np.column_stack([m[1] - m[0], m[2] - m[0]])
         scales.append(1.0 / math.sqrt(abs(np.linalg.det(J))))
-        placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy()))
+        placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy(),
+                                    link_nav=partition_shift(c) if link is None else link, linked=link is not None))
     if not placed:
         return MosaicLayout(1.0, np.zeros(2), 0, 0, (w, h), [], skipped)
     scale = round(float(np.median(scales)), 2)
@@ -198,7 +235,6 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     layout = MosaicLayout(scale, origin, int(size[0]), int(size[1]), (w, h), placed, skipped)
     if refine and len(placed) > 1:
         images = images or ImageCache()
-        frame = _partition_frame(run)
         pairs = _overlapping_pairs(placed, w, h)
         matches = _measure(layout, pairs, frame, images)
         if frame is not None:
@@ -260,6 +296,38 @@ def _partition_frame(run: RunFolder) -> tuple[np.ndarray, np.ndarray] | None:
     if img is None or mask is None or img.shape != (K.height, K.width) or mask.shape != img.shape:
         return None
     return img.astype(np.float32) / 255.0, mask > 0
+
+
+def link_to_partition(nav: np.ndarray, frame: np.ndarray, mask: np.ndarray, tracked: np.ndarray,
+                      grow_px: int = LINK_GROW_PX, blur_px: float = LINK_BLUR_PX) -> np.ndarray | None:
+    """(2,) navigation pixels added to a pixel of the capture's navigation frame ``nav`` (grey 0..1) to land in
+    the partition frame ``frame`` (grey 0..1, surface ``mask``): the two images matched by ECC (translation)
+    over the surface and what lies around it, started from the tracked shift ``tracked``. Both come from the same
+    camera a moment apart, so they differ by a fraction of a pixel; the tracker's shift is off by 0.05-0.2 px
+    there (its similarity, known at capture only as this translation), which the pairs of the mosaic cannot see
+    when it is common to the captures. None where the match does not pass its gates (correlation, a result far
+    from the tracked shift): the tracked shift stands."""
+    tracked = np.asarray(tracked, float)
+    if not np.all(np.isfinite(tracked)) or nav.shape != frame.shape or mask.shape != frame.shape:
+        return None
+    k = 2 * grow_px + 1
+    use = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8))
+    if int(use.sum()) < 64:
+        return None
+    a = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else frame.astype(np.float32)
+    b = cv2.GaussianBlur(nav.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else nav.astype(np.float32)
+    warp = np.eye(2, 3, dtype=np.float32)
+    warp[:, 2] = -tracked  # frame pixel x lies at x - shift in nav
+    try:
+        q, warp = cv2.findTransformECC(a, b, warp, cv2.MOTION_TRANSLATION,
+                                       (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 300, 1e-8), use, 1)
+    except cv2.error:
+        return None
+    link = -warp[:, 2].astype(float)
+    if not (q >= LINK_MIN_QUALITY and np.all(np.isfinite(link))
+            and np.abs(link - tracked).max() <= LINK_MAX_DIFF_NAV_PX):
+        return None
+    return link
 
 
 def anchor_to_partition(img_rgb: np.ndarray, P_H_I: np.ndarray, nav: np.ndarray, mask: np.ndarray,

@@ -12,7 +12,8 @@ cut from). The chain, for an inspection pixel ``uv_I``:
    registration measured it (where it predicted it, without a measurement: the registration's prediction sets
    the depth of the point the parallax between the cameras acts on), then by the tracked shift from the
    capture's frame back to P (window centre in P minus the tracked centre at capture: the tracker's similarity
-   is known there only as this translation).
+   is known there only as this translation), or by that shift measured between the two navigation images
+   where the mosaic has it (:func:`microinspect.report.mosaic.link_to_partition`).
 
 The result is exactly a homography for a plane, so it is computed from a 3 x 3 grid of pixels and fitted.
 """
@@ -108,8 +109,10 @@ def centre_anchor(c: CaptureDoc, use_registration: bool = True) -> np.ndarray | 
     return c.predicted_center_uv
 
 
-def capture_homography(model: KinematicModel, c: CaptureDoc, plane: Plane, use_registration: bool = True):
-    """``P_H_I`` (3, 3): inspection pixels -> partition navigation pixels; None where the rays miss the plane."""
+def capture_homography(model: KinematicModel, c: CaptureDoc, plane: Plane, use_registration: bool = True,
+                       shift_nav: np.ndarray | None = None):
+    """``P_H_I`` (3, 3): inspection pixels -> partition navigation pixels; None where the rays miss the plane.
+    ``shift_nav`` (2,) replaces the tracked shift of step 3 (a link measured between the two navigation frames)."""
     w, h = model.K_ins.width, model.K_ins.height
     gu, gv = np.meshgrid([0.0, (w - 1) / 2, w - 1.0], [0.0, (h - 1) / 2, h - 1.0])
     uv_I = np.column_stack([gu.ravel(), gv.ravel()])
@@ -119,7 +122,7 @@ def capture_homography(model: KinematicModel, c: CaptureDoc, plane: Plane, use_r
     anchor = centre_anchor(c, use_registration)
     if anchor is not None:
         uv_N = uv_N + (anchor - uv_N[4])  # grid point 4 is the principal point
-    uv_P = uv_N + partition_shift(c)
+    uv_P = uv_N + (partition_shift(c) if shift_nav is None else np.asarray(shift_nav, float))
     H, _ = cv2.findHomography(uv_I, uv_P, 0)
     return H
 
