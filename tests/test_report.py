@@ -499,3 +499,26 @@ def test_each_capture_is_linked_to_the_partition_frame_by_its_own_navigation_fra
         p.write_text(json.dumps(doc))
     tracked = layout_mosaic(load_run_folder(run.path), refine=False)
     assert not any(p.linked for p in tracked.placed) and np.all(np.abs(err(tracked) - 0.2) < 0.01)
+
+
+def test_a_border_registration_counts_with_the_spread_of_its_tolerance(tmp_path, monkeypatch):
+    """Two overlapping captures that disagree by 0.2 nav px: one registered on texture (0.15 px), one on a border
+    quantised to +-0.5 px (anywhere inside alike: 0.29 px). The refinement moves the border capture by
+    0.29^2 / (0.29^2 + 0.15^2) = 0.79 of the disagreement, not half of it as two equal priors would."""
+    import microinspect.report.mosaic as mosaic
+
+    monkeypatch.setattr(mosaic, "PRIOR_SIGMA_AFFINE", 1e-3)  # translations only: the split is the priors' alone
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(10), rows=1, cols=2, refused=())
+    p0, p1 = sorted((run.path / "captures").glob("*.json"))
+    doc = json.loads(p0.read_text())
+    doc["registration"].update(mode="border", direction_uv=[0.0, 1.0], tolerance_px=0.5)
+    p0.write_text(json.dumps(doc))
+    doc = json.loads(p1.read_text())
+    doc["center_uv"] = (np.array(doc["center_uv"]) + [0.0, 0.2]).tolist()  # its tracked shift 0.2 px off
+    p1.write_text(json.dumps(doc))
+    folder = load_run_folder(run.path)
+    before = layout_mosaic(folder, refine=False).centers_M()
+    after = layout_mosaic(folder).centers_M()
+    moved = (after - before)[:, 1]
+    share = moved[0] / (moved[0] - moved[1])
+    assert share == pytest.approx(0.29 ** 2 / (0.29 ** 2 + 0.15 ** 2), abs=0.05)

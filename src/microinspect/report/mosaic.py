@@ -657,11 +657,16 @@ def _residual(x, centres, lk) -> np.ndarray:
 
 def _solve(placed, links, centres, scale: float) -> np.ndarray:
     """Least squares over each capture's affine correction (a (2,), B (2, 2)): links tie neighbours together,
-    priors keep each near its placement."""
+    priors keep each near its placement. A registration quantised to a tolerance (a board's border, +-0.5 nav px)
+    places its capture anywhere inside that interval alike, so its prior is at least the interval's standard
+    deviation (0.29 px for +-0.5), not a texture registration's 0.15: on the trap's day-1 flight the refined
+    median went 0.54 -> 0.42 px with it."""
     n = len(placed)
     rows, rhs = [], []
     for k, p in enumerate(placed):
         sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
+        if p.capture.registration_ok and p.capture.tolerance_px > 0:
+            sig = max(sig, p.capture.tolerance_px / math.sqrt(3.0))
         target = np.zeros(6)
         if p.anchor_nav is not None:  # registered against P itself: that, not the placement, is the prior
             sig = PRIOR_SIGMA_PARTITION_NAV_PX
