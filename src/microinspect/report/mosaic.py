@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import math
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -55,9 +55,6 @@ TILE_PX = 512
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
-#: A registered centre's standard deviation in the fit of the rig's zero-offset (:func:`rig_offset_captures`),
-#: navigation pixels: the pipeline's ``registration.sigma_px`` default, as in measurements.jsonl.
-RIG_FIT_SIGMA_PX = 0.3
 #: Prior accuracy of a capture registered directly against the partition frame, navigation pixels (the
 #: registration's: 0.05 px median against the truth on the tree).
 PRIOR_SIGMA_PARTITION_NAV_PX = 0.05
@@ -180,55 +177,11 @@ def _scale_M(scale: float, origin: np.ndarray) -> np.ndarray:
     return np.array([[scale, 0, -scale * origin[0]], [0, scale, -scale * origin[1]], [0, 0, 1.0]])
 
 
-def rig_offset_captures(run: RunFolder, caps: list[CaptureDoc]) -> list[CaptureDoc]:
-    """``caps`` as the gimbal's zero-offset fitted over all of the run's registrations would point them: each
-    registration taken as the interval its quantisation or its template halves' spread says
-    (:func:`~microinspect.pipeline.offset_fit.fit_offsets`, from the offset the run started with), each capture's
-    attitude and predicted centre moved from the online estimate it was pointed with to that fit. The online
-    filter takes every texture match as a point (its pointing under GPS noise is better for it), so on the car's
-    paint it had read the aliasing of the navigation frame as an offset (0.35, -0.43 mrad on day 0, the truth 0),
-    and the captures placed by the model alone carried it. Unchanged where fewer than 3 captures registered, an
-    attitude or offset was not recorded, or a registration has no interval (a folder from before the spread)."""
-    from microinspect.errors import CalibrationError
-    from microinspect.gimbal.correction import corrected_rotation
-    from microinspect.interfaces.values import ZeroOffset
-    from microinspect.pipeline.bias_measurements import BiasMeasurement
-    from microinspect.pipeline.bias_model import predicted_center_uv
-    from microinspect.pipeline.offset_fit import fit_offsets
-
-    every = sorted(run.captures, key=lambda c: c.stamp_s)
-    if not every or any(c.reported_G_R_Gt is None or c.zero_offset_rad is None for c in every):
-        return caps
-    reg = [c for c in every if c.registration_ok and c.measured_center_uv is not None and c.depth_I_m > 0]
-    if any(not c.interval_px > 0 for c in reg):
-        return caps  # a point measurement (a folder written before the spread was recorded): as flown
-    ms = [BiasMeasurement(c.stamp_s, c.reported_G_R_Gt, c.depth_I_m, c.measured_center_uv, RIG_FIT_SIGMA_PX,
-                          task=c.task, direction_uv=c.direction_uv, tolerance_px=c.interval_px) for c in reg]
-    try:
-        fit = fit_offsets(run.model, ms, initial=ZeroOffset(*every[0].zero_offset_rad))
-    except CalibrationError:
-        return caps
-    out = []
-    for c in caps:
-        R = corrected_rotation(c.reported_G_R_Gt, fit.offset)
-        pred = c.predicted_center_uv
-        if pred is not None and c.depth_I_m > 0:
-            pred = pred + (predicted_center_uv(run.model, R, c.depth_I_m)
-                           - predicted_center_uv(run.model, c.G_R_Gt, c.depth_I_m))
-            if not np.all(np.isfinite(pred)):
-                out.append(c)
-                continue
-        out.append(replace(c, G_R_Gt=R, predicted_center_uv=pred))
-    return out
-
-
 def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool = True,
                   images: ImageCache | None = None) -> MosaicLayout:
     """Place every capture of the run's first partition in one mosaic frame (module docstring)."""
     model = run.model
     caps = [c for c in run.captures if run.partition_of(c) == 0]
-    if use_registration:
-        caps = rig_offset_captures(run, caps)
     skipped = [(c.index, "a later partition (its windows are in another navigation view)")
                for c in run.captures if run.partition_of(c) != 0]
     pts = window_points_N(model, caps)
@@ -707,14 +660,13 @@ def _solve(placed, links, centres, scale: float) -> np.ndarray:
     priors keep each near its placement. A registration quantised to a tolerance (a board's border, +-0.5 nav px)
     places its capture anywhere inside that interval alike, so its prior is at least the interval's standard
     deviation (0.29 px for +-0.5), not a texture registration's 0.15: on the trap's day-1 flight the refined
-    median went 0.54 -> 0.42 px with it. So is a texture registration whose template halves disagree (its
-    ``spread_px``: the car's paint, 0.1-0.6 px)."""
+    median went 0.54 -> 0.42 px with it."""
     n = len(placed)
     rows, rhs = [], []
     for k, p in enumerate(placed):
         sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
-        if p.capture.registration_ok and p.capture.interval_px > 0:
-            sig = max(sig, p.capture.interval_px / math.sqrt(3.0))
+        if p.capture.registration_ok and p.capture.tolerance_px > 0:
+            sig = max(sig, p.capture.tolerance_px / math.sqrt(3.0))
         target = np.zeros(6)
         if p.anchor_nav is not None:  # registered against P itself: that, not the placement, is the prior
             sig = PRIOR_SIGMA_PARTITION_NAV_PX
