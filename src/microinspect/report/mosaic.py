@@ -204,12 +204,14 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
             skipped.append((c.index, "no depth"))
             continue
         plane = local_plane(model, c, pts)
+        tracked = partition_shift(c)
         link = None
         if linking and c.nav_path is not None:
             nav = cv2.imread(str(c.nav_path), cv2.IMREAD_GRAYSCALE)
             if nav is not None and nav.shape == frame[0].shape:
-                link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, partition_shift(c))
-        H = capture_homography(model, c, plane, use_registration, shift_nav=link)
+                link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, tracked)
+        link_nav = tracked if link is None else link
+        H = capture_homography(model, c, plane, use_registration, shift_nav=link_nav)
         if H is None:
             skipped.append((c.index, "the inspection rays miss the window's plane"))
             continue
@@ -219,8 +221,8 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
         m = cv2.perspectiveTransform(d[None], H)[0]
         J = np.column_stack([m[1] - m[0], m[2] - m[0]])
         scales.append(1.0 / math.sqrt(abs(np.linalg.det(J))))
-        placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy(),
-                                    link_nav=partition_shift(c) if link is None else link, linked=link is not None))
+        placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy(), link_nav=link_nav,
+                                    linked=link is not None))
     if not placed:
         return MosaicLayout(1.0, np.zeros(2), 0, 0, (w, h), [], skipped)
     scale = round(float(np.median(scales)), 2)
@@ -276,11 +278,11 @@ def link_parallax(layout: MosaicLayout, model, i: int, j: int, X, off) -> np.nda
     and this parallax predicted each of them to within 0.2 px.) A plane tilted alike in both captures cancels."""
     pi, pj = layout.placed[i], layout.placed[j]
     wi, wj = pi.capture.window_center_uv, pj.capture.window_center_uv
-    uv = layout.mosaic_to_nav(np.asarray(X, float)[None])[0]
+    X = np.asarray(X, float)
+    uv = layout.mosaic_to_nav(X[None])[0]
     d = wj - wi
     t = float(np.clip((uv - wi) @ d / max(float(d @ d), 1e-9), 0.0, 1.0))
     z = (1 - t) * pi.capture.depth_m + t * pj.capture.depth_m
-    X = np.asarray(X, float)
     return _parallax_M(layout, model, pi, X + np.asarray(off, float), z) - _parallax_M(layout, model, pj, X, z)
 
 

@@ -50,6 +50,10 @@ from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402 (after the 
 
 log = logging.getLogger("microinspect.ros2")
 
+#: At the end of a run, how long (wall seconds, in all) the node waits for its subscribers to acknowledge what it
+#: sent (:meth:`MicroinspectNode.wait_for_delivery`).
+ACK_WAIT_S = 3.0
+
 #: Fields read once at start-up (the subscriptions, the link): changing them needs a restart.
 STARTUP_ONLY = ("topics.", "mavlink.", "qos", "calibration", "out_dir", "record", "status_rate_hz", "nav_input")
 
@@ -338,9 +342,11 @@ class MicroinspectNode(Node):
         self.pub_step.publish(String(data=json.dumps(rec, default=_jsonable)))
 
     def wait_for_delivery(self, timeout_s: float) -> bool:
-        """Wait (at most ``timeout_s`` wall in all) until every matched subscriber has acknowledged every message
-        sent: a node that exits at once loses its last step and status records to a subscriber that is slow to
-        take them (a bag recorder, a busy test listener). False if some were not acknowledged in time."""
+        """Wait (at most ``timeout_s`` wall in all) until every matched subscriber of the node's data topics (step,
+        status, captures and their info, detections, gimbal, overlay) has acknowledged every message sent: a node
+        that exits at once loses its last step and status records to a subscriber that is slow to take them (a bag
+        recorder, a busy test listener). The latched transforms reach a late subscriber anyway, and a capture
+        request means nothing once the run is over. False if some were not acknowledged in time."""
         from rclpy.duration import Duration
 
         deadline = time.monotonic() + timeout_s
@@ -561,9 +567,6 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
             rclpy.shutdown(context=context)
         if thread is not None:
             thread.join(timeout=2.0)
-
-
-ACK_WAIT_S = 3.0  # at the end, how long the node waits for its subscribers to acknowledge what it sent
 
 
 def _spin(executor, context) -> None:
