@@ -346,6 +346,11 @@ def build_mjcf(scene, params: QuadParams, rig: RigGeometry, servo: ServoParams, 
     shadow = "true" if render.shadows else "false"
     shadowsize = 2048 if render.shadows else 0
     ground = 4.0 * ext + 20.0
+    # The ground's rendering grid (the plane's third size): MuJoCo draws a plane as one quad per grid square, and
+    # the software renderer pays for every vertex of it in every camera's every frame, on screen or not. At 0.1 m
+    # the grid was 40 % of a navigation frame's time; at 2 m the images differ in a few dozen edge pixels
+    # (flat material, directional light: a plane shades the same whatever its grid).
+    ground_grid = 2.0
     offw = max(K_nav.width, K_ins.width, 1280)
     offh = max(K_nav.height, K_ins.height, 720)
     return f"""<mujoco model="microinspect_{scene.name}">
@@ -365,7 +370,7 @@ def build_mjcf(scene, params: QuadParams, rig: RigGeometry, servo: ServoParams, 
 </asset>
 <worldbody>
   <light name="world_sun" directional="true" castshadow="{shadow}" pos="0 0 20" dir="0.35 0.25 -1" diffuse="0.6 0.6 0.58" specular="0.1 0.1 0.1"/>
-  <geom name="world_ground" type="plane" size="{_fmt(ground)} {_fmt(ground)} 0.1" material="world_ground_mat" group="2"/>
+  <geom name="world_ground" type="plane" size="{_fmt(ground)} {_fmt(ground)} {_fmt(ground_grid)}" material="world_ground_mat" group="2"/>
   <camera name="{OVERVIEW_CAMERA}" pos="{_fmt(eye)}" mode="targetbody" target="{DRONE_BODY}" fovy="55"/>
 {scene.worldbody_xml}
 {drone}
