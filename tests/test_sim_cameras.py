@@ -288,8 +288,10 @@ def test_zoom_changes_the_inspection_intrinsics_and_the_render_follows(sphere_en
     assert math.isclose(env.K_ins.fx, 6089.19, abs_tol=0.01)
 
 
-def test_sky_painting_matches_the_per_pixel_formula():
-    """The sky painter (gather/scatter on the sky pixels' flat indices) gives the bytes of the masked formula."""
+@pytest.mark.parametrize("rows", [None, (5, 21)])
+def test_sky_painting_matches_the_per_pixel_formula(rows):
+    """The sky painter (row block by row block, masked copies) gives the bytes of the masked per-pixel formula,
+    with sky everywhere or in a band of rows only (the ground below, as a navigation frame has it)."""
     from types import SimpleNamespace
 
     from microinspect.sim.render import CameraRenderer
@@ -300,6 +302,9 @@ def test_sky_painting_matches_the_per_pixel_formula():
     fake = SimpleNamespace(_ray_flat=tuple(p.ravel() for p in planes))
     R = gimbal_rotation(0.3, -0.4).astype(np.float32)  # any rotation
     sky = np.flipud(rng.random((h, w)) < 0.4)  # a flipped view, as render() passes it
+    if rows is not None:
+        sky[:rows[0]] = False
+        sky[rows[1]:] = False
     rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
     expected = rgb.copy()
     up = np.clip(R[2, 0] * planes[0][sky] + R[2, 1] * planes[1][sky] + R[2, 2] * planes[2][sky], 0.0, 1.0)[:, None]

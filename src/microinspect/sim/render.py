@@ -257,17 +257,21 @@ class CameraRenderer:
 
     def _paint_sky(self, rgb: np.ndarray, sky: np.ndarray, W_R_mjcam_flat) -> None:
         """Fill the sky pixels of ``rgb`` (contiguous (H, W, 3)) with a gradient from a pale horizon to a blue
-        zenith, by the elevation of each pixel's ray. On the sky pixels' flat indices (one gather per plane, one
-        scatter per channel): the float32 arithmetic of a per-pixel formula, a third of the time of masking."""
+        zenith, by the elevation of each pixel's ray. Over the rows that hold sky, whole rows at a time (no gather
+        or scatter by index: half the time of indexing the sky pixels), in the float32 arithmetic of the per-pixel
+        formula, so every painted value is the formula's."""
         R = np.asarray(W_R_mjcam_flat, dtype=np.float32).reshape(3, 3)
-        X, Y, Z = self._ray_flat
-        idx = np.flatnonzero(sky)
-        up = R[2, 0] * X.take(idx) + R[2, 1] * Y.take(idx) + R[2, 2] * Z.take(idx)
+        rows = np.flatnonzero(sky.any(axis=1))
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        w = sky.shape[1]
+        X, Y, Z = (a[r0 * w:r1 * w] for a in self._ray_flat)
+        up = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * Z
         np.clip(up, 0.0, 1.0, out=up)
         np.sqrt(up, out=up)
-        flat = rgb.reshape(-1, 3)
+        where = sky[r0:r1].ravel()
+        block = rgb[r0:r1].reshape(-1, 3)
         for c in range(3):
-            flat[idx, c] = (_HORIZON[c] + (_ZENITH[c] - _HORIZON[c]) * up).astype(np.uint8)
+            np.copyto(block[:, c], (_HORIZON[c] + (_ZENITH[c] - _HORIZON[c]) * up).astype(np.uint8), where=where)
 
     def segmentation(self, data) -> np.ndarray:
         """(H, W) int32 geom id at each pixel of the camera's view of ``data``, -1 where no geom was hit."""
