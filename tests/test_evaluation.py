@@ -53,6 +53,17 @@ def test_job_keys_are_stable_and_distinct():
         run_jobs([Job("noise", "car", 0), Job("noise", "car", 0)], "/tmp/never_written", progress=False)
 
 
+
+def test_pool_starts_the_likely_longest_jobs_first():
+    """More GPS noise first, then the longer time limit; equal jobs keep their order (the study's own)."""
+    jobs = [Job("noise", "car", s, gps_noise_m=g, feedback=fb) for g in (0.0, 1.5, 0.5) for fb in (True, False)
+            for s in (0, 1)] + [Job("noise", "car", 9, gps_noise_m=0.5, max_time_s=600.0)]
+    order = ex.longest_first(jobs)
+    assert sorted(j.key for j in order) == sorted(j.key for j in jobs)
+    assert [j.gps_noise_m for j in order] == [1.5] * 4 + [0.5] * 5 + [0.0] * 4
+    assert order[4].seed == 9  # the longer limit among the 0.5 m jobs
+    assert [j.key for j in order[:4]] == [j.key for j in jobs if j.gps_noise_m == 1.5]
+
 def test_resume_skips_recorded_keys_and_reruns_failed(tmp_path, monkeypatch):
     calls = []
 

@@ -250,6 +250,13 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+def longest_first(jobs: list[Job]) -> list[Job]:
+    """The jobs in the order a pool should start them: the likely longest first (most GPS noise, then the longest
+    time limit; ties keep their order), so that no worker is left running a long job alone at the end while the
+    others wait. Rows are keyed, so the order they finish in changes nothing in the study."""
+    return sorted(jobs, key=lambda j: (-float(j.gps_noise_m), -float(j.max_time_s)))
+
+
 def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -261,7 +268,7 @@ def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
                                initargs=(os.getpid(),))
     finished = False
     try:
-        futures = {pool.submit(run_job, job): job for job in jobs}
+        futures = {pool.submit(run_job, job): job for job in longest_first(jobs)}
         for fut in as_completed(futures):
             job = futures[fut]
             try:
