@@ -175,7 +175,9 @@ def test_sigterm_stops_the_cli_cleanly():
         assert any(x.startswith("serving scene car (px4)") for x in seen), seen
         time.sleep(0.5)
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=10)
+        # The loop stops at once; the interpreter's exit (GL contexts, modules) takes 0.5 s on a quiet machine and
+        # took over 10 s on one loaded three times over: a hang still fails within 30 s.
+        proc.wait(timeout=30)
         out, err = proc.stdout.read(), "".join(seen)
     finally:
         if proc.poll() is None:
