@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -522,3 +523,42 @@ def test_a_border_registration_counts_with_the_spread_of_its_tolerance(tmp_path,
     moved = (after - before)[:, 1]
     share = moved[0] / (moved[0] - moved[1])
     assert share == pytest.approx(0.29 ** 2 / (0.29 ** 2 + 0.15 ** 2), abs=0.05)
+
+
+def test_the_parts_of_one_object_join_into_one_finding_with_their_union():
+    """A caterpillar boxed in three segments 1-2 px apart is one object spanning their union; two 6 px insects
+    4 px apart (over half a box's side) stay two, and so do touching boxes of different labels."""
+    from microinspect.report.findings import box_gap, join_parts
+
+    def det(x0, y0, x1, y1, label="target", score=0.7):
+        return {"det": {"label": label, "score": score}, "box": np.array([x0, y0, x1, y1], float)}
+
+    segments = [[det(0, 0, 20, 8)], [det(22, 2, 40, 10)], [det(41, 4, 60, 14, score=0.9)]]
+    insects = [[det(100, 100, 106, 106)], [det(110, 100, 116, 106)]]
+    other = [[det(200, 0, 210, 10)], [det(211, 0, 221, 10, label="dent")]]
+    objs = join_parts(segments + insects + other)
+    assert sorted(len(o) for o in objs) == [1, 1, 1, 1, 3]
+    cat = next(o for o in objs if len(o) == 3)
+    boxes = np.array([d["box"] for g in cat for d in g])
+    assert np.allclose([boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()], [0, 0, 60, 14])
+    assert box_gap([0, 0, 10, 10], [5, 5, 20, 20]) == 0.0 and box_gap([0, 0, 1, 1], [4, 5, 6, 6]) == 5.0
+
+
+def test_a_weak_finding_is_claimed_changed_only_on_strong_evidence():
+    """A finding the blob detector barely passed, whose place the other image still shows at 0.7 correlation,
+    is unchanged; at 0.3 it is changed, and so is a strong finding at 0.7. A neighbourhood across the surface's
+    outline that was not found again is unseen."""
+    from microinspect.report import compare as C
+
+    look = C.Look(r=0.7, covered=1.0, core_ratio=0.8, context_r=0.95, context_spread=20.0)
+    assert C._verdict(look, weak=True) == "unchanged"
+    assert C._verdict(look, weak=False) == "changed"
+    assert C._verdict(look._replace(r=0.3), weak=True) == "changed"
+    assert C._verdict(look._replace(core_ratio=3.0), weak=True) == "changed"
+    edge = look._replace(context_spread=C.OUTLINE_SPREAD + 10, context_r=0.2)
+    assert C._verdict(edge) == "unseen" and C._verdict(edge._replace(context_r=math.nan)) == "unseen"
+    assert C._verdict(edge._replace(context_r=0.9)) == "changed"
+    blob = {"summary": {"components": {"detector": {"name": "blob", "params": {}}}}}
+    yolo = {"summary": {"components": {"detector": {"name": "yolo-onnx", "params": {}}}}}
+    assert C._weak(blob, {"score": 0.55}) and not C._weak(blob, {"score": 0.8})
+    assert not C._weak(yolo, {"score": 0.55})

@@ -73,9 +73,10 @@ def _in_hsv(rgb_colours: np.ndarray, rng: HsvRange) -> np.ndarray:
 #: surface colour range as ``surface_hsv`` except for the scenes in :data:`NO_SURFACE_GATE`.
 BLOB_PRESETS: dict[str, dict] = {
     # pale egg clusters and caterpillars on brown bark with dark fissures, dark knots and grey lichen patches:
-    # bright only, low saturation, lichen is larger than any target
+    # bright only, low saturation, lichen is larger than any target; caterpillars are 2-4 cm long, ~9:1, and a
+    # curved one lying diagonally fills 0.087 of its box (the tree's day-0 caterpillar00, missed at 0.1)
     "tree": {"polarity": "bright", "target_hsv": ((0, 0, 60), (179, 70, 255)), "min_contrast": 60.0,
-             "max_area_px": 1500, "max_aspect": 12.0, "min_fill": 0.1},  # caterpillars: 2-4 cm long, ~9:1
+             "max_area_px": 1500, "max_aspect": 12.0, "min_fill": 0.05},
     # pale thin scratches (aspect up to ~10), orange rust spots and dark dents on blue paint
     "car": {"polarity": "both", "background_px": 81, "min_contrast": 55.0, "min_area_px": 20, "max_area_px": 1500,
             "max_aspect": 12.0, "min_fill": 0.05},

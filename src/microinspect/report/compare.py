@@ -14,7 +14,9 @@ persist. A finding left without a partner is looked for again in the other run's
 the neighbourhood aligned, both at the coarser resolution, then the object searched a few millimetres each way):
 where the other mosaic still shows it (correlation at least ``SAME_NCC`` and its core differing no more than
 ``CORE_RATIO_MAX`` times its surroundings) it is *unchanged* (the detector missed it or found a texture there
-once); where the other run's captures did not cover it, *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
+once), and so is a finding the detector barely passed (``WEAK_SCORE``) that the image does not contradict
+strongly (``WEAK_NCC``); where the other run's captures did not cover it, or its neighbourhood straddles the
+surface's outline and was not found again (``OUTLINE_SPREAD``), *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
 folders the change claims are scored (:mod:`microinspect.report.compare_truth`: ``precision``, ``recall``).
 """
 
@@ -63,6 +65,19 @@ CONTEXT_MIN_NCC = 0.5
 SAME_NCC = 0.92
 #: ... and its core differs from the other image's no more than this many times its surroundings do.
 CORE_RATIO_MAX = 2.0
+#: A finding the detector barely passed (the blob detector's score ``peak / (peak + threshold)`` under this: a
+#: peak contrast under 1.5 times its threshold) is claimed changed only where the other image contradicts it
+#: strongly: its object correlating under ``WEAK_NCC``, or its core over ``CORE_RATIO_MAX``. Measured on the
+#: day pairs (0, 2) and (0, 3) of the tree and (0, 2) of the car and the trap: the wrong claims of findings this
+#: weak correlated at 0.67-0.90, the right ones at 0.00-0.55.
+WEAK_SCORE = 0.6
+WEAK_NCC = 0.6
+#: Detectors whose score is 0.5 at their own threshold (the only ones whose score tells how weak a finding is).
+WEAK_SCORE_DETECTORS = frozenset({"blob"})
+#: A neighbourhood whose grey levels spread more than this straddles the surface's outline (bark against the sky
+#: or the ground: 52-76 on the tree's study pairs, against 12-39 on the surface of every scene); where the other
+#: run's image of it does not match (``CONTEXT_MIN_NCC``) the parallax there leaves nothing to tell: unseen.
+OUTLINE_SPREAD = 45.0
 CORE_MIN_MM = 1.5
 CORE_CONTEXT_MM = 3.0
 #: A pixel footprint's Gaussian sigma, in pixels (the resolutions of two runs are equalised with it).
@@ -552,11 +567,26 @@ def _unchanged(r: float, q: float) -> bool:
     return r >= SAME_NCC and not (np.isfinite(q) and q > CORE_RATIO_MAX)
 
 
-def _verdict(look) -> str:
-    """``unseen`` (nothing to tell from), ``unchanged`` or ``changed`` for an unpaired finding's look again."""
+def _verdict(look, weak: bool = False) -> str:
+    """``unseen`` (nothing to tell from), ``unchanged`` or ``changed`` for an unpaired finding's look again.
+
+    Unseen also where the neighbourhood straddles the surface's outline (``OUTLINE_SPREAD``) and was not found
+    again; a ``weak`` finding (``WEAK_SCORE``) is unchanged unless the look contradicts it strongly."""
     if look is None:
         return "unseen"
-    return "unchanged" if _unchanged(look.r, look.core_ratio) else "changed"
+    if look.context_spread > OUTLINE_SPREAD and not look.context_r >= CONTEXT_MIN_NCC:
+        return "unseen"
+    if _unchanged(look.r, look.core_ratio):
+        return "unchanged"
+    if weak and look.r >= WEAK_NCC and not (np.isfinite(look.core_ratio) and look.core_ratio > CORE_RATIO_MAX):
+        return "unchanged"
+    return "changed"
+
+
+def _weak(doc: dict, f: dict) -> bool:
+    """Whether a finding's score is under ``WEAK_SCORE`` from a detector of ``WEAK_SCORE_DETECTORS``."""
+    det = ((doc.get("summary") or {}).get("components") or {}).get("detector") or {}
+    return det.get("name") in WEAK_SCORE_DETECTORS and float(f.get("score", 1.0)) < WEAK_SCORE
 
 
 def _shifted(H: np.ndarray, o) -> np.ndarray:
@@ -808,13 +838,15 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             lk = _best_look(ma, mb, f["mosaic_xy"], [alt[i] for alt in alts_a], f["size_mm"], _gsd_at(doc_a, f),
                             _run_gsd(doc_b))
             looked[("A", f["id"])] = lk
-            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[_verdict(lk)].append(f["id"])
+            verdict = _verdict(lk, _weak(doc_a, f))
+            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[verdict].append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
             lk = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
                             _gsd_at(doc_b, f), _run_gsd(doc_a))
             looked[("B", f["id"])] = lk
-            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[_verdict(lk)].append(f["id"])
+            verdict = _verdict(lk, _weak(doc_b, f))
+            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[verdict].append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 

@@ -5,7 +5,11 @@ navigation view, and through the window's plane to a metric position in the navi
 a size (the box's larger side on the plane, millimetres). Detections of one label closer than
 ``max(merge_mm, 3/4 of the larger one's size)`` on the surface are one finding (views of one object
 disagree by the placement's error, and a sub-part of an egg cluster is boxed on its own); it keeps the highest score and
-the crop of the capture that saw it best (highest score).
+the crop of the capture that saw it best (highest score). Then the parts of one object are joined: a caterpillar
+boxed in segments, an egg cluster in patches. Two findings of one label whose boxes on the mosaic lie closer than
+``PART_GAP_SHARE`` times the larger box's longer side are one finding. It spans the union of their boxes: position
+at the union's centre, size its longer side, and ``parts`` the number joined. The share is scale-free, so a 1.5 mm
+insect joins one within 0.75 mm only.
 """
 
 from __future__ import annotations
@@ -19,6 +23,9 @@ import numpy as np
 from microinspect.report.mosaic import ImageCache, MosaicLayout, PlacedCapture
 
 MERGE_MM = 5.0
+#: Parts of one object: boxes closer than this share of the larger one's longer side (set on the tree's day 0 / 2
+#: and 0 / 3 flights, where the day's caterpillars and egg clusters came in 2-4 parts 0-3 mm apart).
+PART_GAP_SHARE = 0.5
 
 
 @dataclass
@@ -90,7 +97,9 @@ def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, siz
             if not np.all(np.isfinite(P)):
                 continue
             size = 1000.0 * max(np.linalg.norm(P[2] - P[1]), np.linalg.norm(P[3] - P[1]))
-            dets.append({"p": p, "det": d, "M": p.to_mosaic(uv[:1])[0], "P": P[0], "size": size})
+            box = p.to_mosaic(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float))
+            dets.append({"p": p, "det": d, "M": p.to_mosaic(uv[:1])[0], "P": P[0], "size": size,
+                         "box": np.r_[box.min(axis=0), box.max(axis=0)]})
     # Greedy clustering by score: the best detection founds a finding; the others within reach join it.
     order = sorted(range(len(dets)), key=lambda k: -dets[k]["det"]["score"])
     groups: list[list[int]] = []
@@ -104,17 +113,65 @@ def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, siz
                 break
         else:
             groups.append([k])
+    objects = join_parts([[dets[k] for k in g] for g in groups])
     out = []
-    for n, g in enumerate(sorted(groups, key=lambda g: (dets[g[0]]["M"][1], dets[g[0]]["M"][0]))):
-        best = dets[g[0]]
-        P = np.mean([dets[k]["P"] for k in g], axis=0)
-        M = np.mean([dets[k]["M"] for k in g], axis=0)
+    for n, parts in enumerate(sorted(objects, key=lambda o: (o[0][0]["M"][1], o[0][0]["M"][0]))):
+        g = [d for part in parts for d in part]
+        best = max(g, key=lambda d: d["det"]["score"])
+        P = np.mean([d["P"] for d in g], axis=0)
+        M = np.mean([d["M"] for d in g], axis=0)
+        size = float(best["size"])
+        extra = {}
+        if len(parts) > 1:  # the union of the parts' boxes; the range is the parts' mean
+            box = _union([d["box"] for d in g])
+            side = max(best["box"][2] - best["box"][0], best["box"][3] - best["box"][1])
+            M = 0.5 * (box[:2] + box[2:])
+            size *= max(box[2] - box[0], box[3] - box[1]) / max(side, 1e-9)
+            uv = layout.mosaic_to_nav(M[None])[0]
+            ray = model.K_nav.rays(uv[None])[0]
+            P = ray * np.mean([np.linalg.norm(d["P"]) for d in g]) / np.linalg.norm(ray)
+            extra = {"parts": len(parts)}
         out.append(Finding(
             id=f"F{n + 1:03d}", label=best["det"]["label"], score=float(best["det"]["score"]), mosaic_xy=M,
-            nav_uv=layout.mosaic_to_nav(M[None])[0], p_N_m=P, size_mm=float(best["size"]), views=len(g),
-            captures=sorted({dets[k]["p"].capture.index for k in g}), best_capture=best["p"].capture.index,
-            bbox_I=np.asarray(best["det"]["bbox"], float)))
+            nav_uv=layout.mosaic_to_nav(M[None])[0], p_N_m=P, size_mm=size, views=len(g),
+            captures=sorted({d["p"].capture.index for d in g}), best_capture=best["p"].capture.index,
+            bbox_I=np.asarray(best["det"]["bbox"], float), extra=extra))
     return out
+
+
+def _union(boxes) -> np.ndarray:
+    b = np.asarray(boxes, float).reshape(-1, 4)
+    return np.r_[b[:, :2].min(axis=0), b[:, 2:].max(axis=0)]
+
+
+def box_gap(a, b) -> float:
+    """The distance between two boxes (x0, y0, x1, y1); 0 where they overlap or touch."""
+    dx = max(0.0, max(a[0], b[0]) - min(a[2], b[2]))
+    dy = max(0.0, max(a[1], b[1]) - min(a[3], b[3]))
+    return float(np.hypot(dx, dy))
+
+
+def join_parts(groups: list[list[dict]], share: float = PART_GAP_SHARE) -> list[list[list[dict]]]:
+    """The groups of detections (each one object's views, the first its best) joined into objects: two of one
+    label whose union boxes (``"box"``, mosaic pixels) lie within ``share`` x the larger's longer side, again
+    until none is (a chain of segments joins whole). Returns each object's list of groups, best group first."""
+    objs = [[g] for g in groups]
+    boxes = [_union([d["box"] for d in g]) for g in groups]
+    joined = True
+    while joined:
+        joined = False
+        for i in range(len(objs)):
+            for j in range(i + 1, len(objs)):
+                a, b = boxes[i], boxes[j]
+                reach = share * max(a[2] - a[0], a[3] - a[1], b[2] - b[0], b[3] - b[1])
+                if objs[i][0][0]["det"]["label"] == objs[j][0][0]["det"]["label"] and box_gap(a, b) <= reach:
+                    objs[i] += objs.pop(j)
+                    boxes[i] = _union([a, boxes.pop(j)])
+                    joined = True
+                    break
+            if joined:
+                break
+    return objs
 
 
 def write_crops(findings: list[Finding], layout: MosaicLayout, folder: Path, rel_to: Path,
