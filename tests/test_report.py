@@ -527,7 +527,8 @@ def test_a_border_registration_counts_with_the_spread_of_its_tolerance(tmp_path,
 
 def test_the_parts_of_one_object_join_into_one_finding_with_their_union():
     """A caterpillar boxed in three segments 1-2 px apart is one object spanning their union; two 6 px insects
-    4 px apart (over half a box's side) stay two, and so do touching boxes of different labels."""
+    4 px apart (over half a box's side) stay two, and so do touching boxes of different labels, and a small box
+    10 px from a large one (its reach is the small one's)."""
     from microinspect.report.findings import box_gap, join_parts
 
     def det(x0, y0, x1, y1, label="target", score=0.7):
@@ -536,8 +537,9 @@ def test_the_parts_of_one_object_join_into_one_finding_with_their_union():
     segments = [[det(0, 0, 20, 8)], [det(22, 2, 40, 10)], [det(41, 4, 60, 14, score=0.9)]]
     insects = [[det(100, 100, 106, 106)], [det(110, 100, 116, 106)]]
     other = [[det(200, 0, 210, 10)], [det(211, 0, 221, 10, label="dent")]]
-    objs = join_parts(segments + insects + other)
-    assert sorted(len(o) for o in objs) == [1, 1, 1, 1, 3]
+    big = [[det(300, 0, 500, 200)], [det(510, 0, 518, 8)]]
+    objs = join_parts(segments + insects + other + big)
+    assert sorted(len(o) for o in objs) == [1, 1, 1, 1, 1, 1, 3]
     cat = next(o for o in objs if len(o) == 3)
     boxes = np.array([d["box"] for g in cat for d in g])
     assert np.allclose([boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()], [0, 0, 60, 14])

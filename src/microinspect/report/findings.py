@@ -7,7 +7,8 @@ a size (the box's larger side on the plane, millimetres). Detections of one labe
 disagree by the placement's error, and a sub-part of an egg cluster is boxed on its own); it keeps the highest score and
 the crop of the capture that saw it best (highest score). Then the parts of one object are joined: a caterpillar
 boxed in segments, an egg cluster in patches. Two findings of one label whose boxes on the mosaic lie closer than
-``PART_GAP_SHARE`` times the larger box's longer side are one finding. It spans the union of their boxes: position
+``PART_GAP_SHARE`` times the smaller box's longer side are one finding (the smaller's: a large false box on a
+car's body line would otherwise reach over its neighbours). It spans the union of their boxes: position
 at the union's centre, size its longer side, and ``parts`` the number joined. The share is scale-free, so a 1.5 mm
 insect joins one within 0.75 mm only.
 """
@@ -23,8 +24,8 @@ import numpy as np
 from microinspect.report.mosaic import ImageCache, MosaicLayout, PlacedCapture
 
 MERGE_MM = 5.0
-#: Parts of one object: boxes closer than this share of the larger one's longer side (set on the tree's day 0 / 2
-#: and 0 / 3 flights, where the day's caterpillars and egg clusters came in 2-4 parts 0-3 mm apart).
+#: Parts of one object: boxes closer than this share of the smaller one's longer side (on the tree's study flights
+#: the parts of its caterpillars and egg clusters overlapped or lay 1.7 px apart, their boxes 9-30 px long).
 PART_GAP_SHARE = 0.5
 
 
@@ -153,7 +154,7 @@ def box_gap(a, b) -> float:
 
 def join_parts(groups: list[list[dict]], share: float = PART_GAP_SHARE) -> list[list[list[dict]]]:
     """The groups of detections (each one object's views, the first its best) joined into objects: two of one
-    label whose union boxes (``"box"``, mosaic pixels) lie within ``share`` x the larger's longer side, again
+    label whose union boxes (``"box"``, mosaic pixels) lie within ``share`` x the smaller's longer side, again
     until none is (a chain of segments joins whole). Returns each object's list of groups, best group first."""
     objs = [[g] for g in groups]
     boxes = [_union([d["box"] for d in g]) for g in groups]
@@ -163,7 +164,7 @@ def join_parts(groups: list[list[dict]], share: float = PART_GAP_SHARE) -> list[
         for i in range(len(objs)):
             for j in range(i + 1, len(objs)):
                 a, b = boxes[i], boxes[j]
-                reach = share * max(a[2] - a[0], a[3] - a[1], b[2] - b[0], b[3] - b[1])
+                reach = share * min(max(a[2] - a[0], a[3] - a[1]), max(b[2] - b[0], b[3] - b[1]))
                 if objs[i][0][0]["det"]["label"] == objs[j][0][0]["det"]["label"] and box_gap(a, b) <= reach:
                     objs[i] += objs.pop(j)
                     boxes[i] = _union([a, boxes.pop(j)])
