@@ -570,22 +570,27 @@ def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, na
         click.echo(format_table(figures))
         click.echo(json.dumps(figures))
         return
-    logging.getLogger("microinspect").setLevel(logging.ERROR)  # link losses are the point: no warning per loss
-    scene_list = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup,
-                               tuple(s.strip() for s in scenes.split(",") if s.strip()), nav_rate_hz, seed,
-                               nav_stall_every_s)
-    prepare_out_dir(out_dir, force=force)  # the options are good: empty the folder
-    echo = None if quiet else (lambda line: click.echo(line, err=True))
-    with GracefulStop() as stop:
-        figures = run_soak(out_dir, sim_hours=sim_hours, max_time_s=max_time_s, nav_rate_hz=nav_rate_hz,
-                           link_drop_every_s=link_drop_every_s, stall_every_s=stall_every_s,
-                           nav_stall_every_s=nav_stall_every_s, warmup=warmup,
-                           keep=keep, seed=seed, scenes=scene_list, trim=not no_trim, stop=stop, echo=echo)
-    write_json_atomic(Path(out_dir) / "soak.json", figures, indent=1)
-    click.echo(format_table(figures))
-    click.echo(json.dumps(figures))
-    if stop.signal_name is not None:
-        click.echo(f"stopped by {stop.signal_name} after {figures['inspections']} inspections (partial)", err=True)
-        sys.exit(stop.exit_code)
-    if not figures["ok"]:
-        sys.exit(1)
+    pkg_log = logging.getLogger("microinspect")
+    level = pkg_log.level
+    pkg_log.setLevel(logging.ERROR)  # link losses are the point: no warning per loss (restored on return)
+    try:
+        scene_list = check_options(sim_hours, max_time_s, link_drop_every_s, stall_every_s, warmup,
+                                   tuple(s.strip() for s in scenes.split(",") if s.strip()), nav_rate_hz, seed,
+                                   nav_stall_every_s)
+        prepare_out_dir(out_dir, force=force)  # the options are good: empty the folder
+        echo = None if quiet else (lambda line: click.echo(line, err=True))
+        with GracefulStop() as stop:
+            figures = run_soak(out_dir, sim_hours=sim_hours, max_time_s=max_time_s, nav_rate_hz=nav_rate_hz,
+                               link_drop_every_s=link_drop_every_s, stall_every_s=stall_every_s,
+                               nav_stall_every_s=nav_stall_every_s, warmup=warmup,
+                               keep=keep, seed=seed, scenes=scene_list, trim=not no_trim, stop=stop, echo=echo)
+        write_json_atomic(Path(out_dir) / "soak.json", figures, indent=1)
+        click.echo(format_table(figures))
+        click.echo(json.dumps(figures))
+        if stop.signal_name is not None:
+            click.echo(f"stopped by {stop.signal_name} after {figures['inspections']} inspections (partial)", err=True)
+            sys.exit(stop.exit_code)
+        if not figures["ok"]:
+            sys.exit(1)
+    finally:
+        pkg_log.setLevel(level)
