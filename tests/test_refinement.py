@@ -474,3 +474,50 @@ def test_a_quantised_border_is_an_interval_not_an_offset(real_model, rng):
     assert rec["tolerance_px"] == 0.5
     with pytest.raises(InputError, match="tolerance_px"):
         BiasMeasurement(0.0, np.eye(3), 2.0, (1.0, 2.0), 0.3, tolerance_px=-1.0)
+
+
+def test_a_texture_match_whose_halves_disagree_is_an_interval_not_an_offset(real_model, rng):
+    """The car's first capture on day 1: predicted 0.01 nav px from the truth (no offset yet, none to find), its
+    texture match 0.41 px off with the template's halves 0.57 px apart. The measurement carries the spread as
+    its tolerance: inside it the estimate stays at zero; a plain reading of the same centres (the old code)
+    becomes an offset. Beyond it the excess counts, so a real offset is still found."""
+    truth = ZeroOffset()
+    ms = synth(real_model, rng, 5, offset=truth, noise_px=1e-6)
+
+    class Reg:
+        ok, reason, quality, tolerance_px, direction_uv = True, None, 0.98, 0.0, None
+
+    def reg(m, du, dv, spread):
+        r = Reg()
+        r.measured_center_uv, r.spread_px = m.measured_center_uv + (du, dv), spread
+        r.predicted_center_uv = m.measured_center_uv
+        return BiasMeasurement.from_registration(r, stamp_s=m.stamp_s, G_R_Gt_reported=m.G_R_Gt_reported,
+                                                 depth_I_m=m.depth_I_m, sigma_px=0.3, task=m.task)
+
+    est, plain = BiasEstimator(real_model), BiasEstimator(real_model)
+    for m in ms:
+        a = reg(m, 0.18, -0.37, 0.57)
+        assert a.tolerance_px == 0.57
+        u = est.update(a)
+        assert not u.accepted and "spread" in u.reason
+        plain.update(reg(m, 0.18, -0.37, float("nan")))
+    assert est.offset.pan_deg == 0.0 and est.offset.tilt_deg == 0.0
+    assert math.hypot(plain.offset.pan_deg, plain.offset.tilt_deg) > 0.05
+    rec = measurement_record(task=0, stamp_s=0.0, reported_G_R_Gt=np.eye(3), depth_I_m=2.0, sigma_px=0.3,
+                             registration=_as_reg(ms[0], 0.57))
+    assert rec["tolerance_px"] == 0.57  # calibrate refine --from DIR reads it as the batch fit's interval
+    truth = ZeroOffset.from_deg(0.5, -0.4)
+    ms = synth(real_model, rng, 6, offset=truth, noise_px=1e-6)
+    est = BiasEstimator(real_model)
+    for m in ms:
+        est.update(reg(m, 0.0, 0.0, 0.3))
+    assert abs(est.offset.pan_deg - 0.5) < 0.15 and abs(est.offset.tilt_deg + 0.4) < 0.15
+
+
+def _as_reg(m, spread):
+    class R:
+        ok, reason, quality, tolerance_px, direction_uv = True, None, 0.98, 0.0, None
+    r = R()
+    r.measured_center_uv = r.predicted_center_uv = m.measured_center_uv
+    r.spread_px = spread
+    return r

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -347,3 +349,72 @@ def test_a_straight_trap_border_measures_across_it_only(real_model, rng):
     assert abs((reg.measured_center_uv - true_c) @ n) < 0.3
     assert abs(reg.residual_px @ np.array([-n[1], n[0]])) < 1e-9  # nothing claimed along the border
     assert reg.tolerance_px == 0.5  # its silhouette in the navigation depth is one bit per pixel
+
+
+def _specks_scene(model, rng, aliased: bool):
+    """A plain surface (faint smooth noise) with a few dark specks of 1-3 navigation pixels, hard-edged (a car's
+    scratches, dents and trim). ``aliased``: the navigation view point-sampled, as a renderer without
+    anti-aliasing draws it (each speck's edges land on pixel boundaries); else averaged over each pixel."""
+    angles = point_at(model, WINDOW_UV, DEPTH_N_M)
+    G_R = gimbal_rotation(angles.pan_rad, angles.tilt_rad)
+    p_N = model.K_nav.backproject(WINDOW_UV, DEPTH_N_M)
+    _, A = _plane("flat", rng, half_extent_m=(0.6, 0.4), center_xy=(p_N[0], p_N[1]))
+    ht, wt = int(2 * 0.4 / TEX_RES_M), int(2 * 0.6 / TEX_RES_M)
+    tex = 0.55 + 0.01 * cv2.GaussianBlur(rng.standard_normal((ht, wt)).astype(np.float32), (0, 0), 3)
+    for _ in range(40):
+        w, h = rng.integers(3, 14, 2)
+        x, y = rng.integers(0, wt - w), rng.integers(0, ht - h)
+        tex[y:y + h, x:x + w] = rng.uniform(0.05, 0.3)
+    rgb = np.clip(np.dstack([tex, 0.9 * tex + 0.05, 0.8 * tex + 0.1]) * 255, 0, 255).astype(np.uint8)
+    K, d = model.K_nav, DEPTH_N_M
+    nav_H_tex = K.K @ np.diag([1.0, 1.0, d]) @ A
+    if aliased:
+        nav = cv2.warpPerspective(rgb, nav_H_tex, (K.width, K.height), flags=cv2.INTER_NEAREST)
+    else:
+        s = 4
+        S = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1.0]])
+        big = cv2.warpPerspective(rgb, S @ nav_H_tex, (K.width * s, K.height * s), flags=cv2.INTER_LINEAR)
+        nav = cv2.resize(big, (K.width, K.height), interpolation=cv2.INTER_AREA)
+    I_T_N = model.I_T_N(G_R)
+    M = np.column_stack([I_T_N.R[:, 0], I_T_N.R[:, 1], I_T_N.R[:, 2] * d + I_T_N.t])
+    ins = cv2.warpPerspective(rgb, model.K_ins.K @ M @ A, (model.K_ins.width, model.K_ins.height),
+                              flags=cv2.INTER_LINEAR)
+    pp = np.array([model.K_ins.cx, model.K_ins.cy])
+    true_c = model.ins_to_nav_at_depth(pp[None], d, G_R)[0]
+    o, dirs = model.ins_rays_in_N(pp[None], G_R)
+    return nav, ins, G_R, (d - o[2]) / dirs[0, 2], true_c
+
+
+def test_the_halves_spread_follows_the_error_of_a_point_sampled_navigation_frame(ideal_model):
+    """Small hard-edged specks on a plain surface, the navigation frame point-sampled (the simulator draws it
+    without anti-aliasing): each speck reads up to half a pixel off, the match is off by some 0.1 px with a
+    quality that says nothing, and the template's halves disagree by about as much. Averaged over each pixel,
+    the same scenes register closer and the halves agree."""
+    res = {}
+    for aliased in (True, False):
+        err, spread = [], []
+        for seed in range(12):
+            nav, ins, G_R, depth_I, true_c = _specks_scene(ideal_model, np.random.default_rng(seed), aliased)
+            reg = register_capture(nav, ins, ideal_model, G_R, depth_I)
+            if reg.ok:
+                assert reg.quality > 0.8 and np.isfinite(reg.spread_px)
+                err.append(np.linalg.norm(reg.measured_center_uv - true_c))
+                spread.append(reg.spread_px)
+        assert len(err) >= 8
+        res[aliased] = float(np.sqrt(np.mean(np.square(err)))), float(np.sqrt(np.mean(np.square(spread))))
+    (e_a, s_a), (e_s, s_s) = res[True], res[False]
+    assert e_a > 0.08 and 0.6 * e_a < s_a < 1.6 * e_a, res
+    assert s_a > 2.0 * s_s, res
+
+
+def test_the_spread_is_the_measurement_tolerance_where_it_exceeds_the_quantisation(real_model, rng):
+    from microinspect.perception.registration import measurement_tolerance_px
+
+    nav, ins, G_R, depth_I, _ = _scene(real_model, "random", rng)
+    reg = register_capture(nav, ins, real_model, G_R, depth_I)
+    assert reg.ok and 0.0 < reg.spread_px < 0.15  # a smooth texture's halves agree
+    assert measurement_tolerance_px(reg) == reg.spread_px
+    assert measurement_tolerance_px(replace(reg, tolerance_px=0.5)) == 0.5
+    assert measurement_tolerance_px(replace(reg, spread_px=float("nan"))) == 0.0
+    phase = register_capture(nav, ins, real_model, G_R, depth_I, method="phase")
+    assert phase.ok and np.isnan(phase.spread_px)  # not measured by phase correlation

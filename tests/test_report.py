@@ -184,6 +184,33 @@ def test_a_quantised_border_places_a_capture_within_its_tolerance_only(tmp_path)
     assert np.allclose(offset_all(0.7, 0.5)[:, 1], 0.2, atol=0.01)
 
 
+def test_a_texture_match_whose_halves_disagree_places_a_capture_within_its_spread_only(tmp_path):
+    """Every capture's texture match 0.3 nav px off the prediction with its template's halves 0.4 px apart
+    (``spread_px``: the car's paint, drawn without anti-aliasing): the placement keeps the prediction, and its
+    prior is as wide as the spread; 0.6 px off, the capture moves by the 0.2 px beyond it. A run folder written
+    before the spread was recorded reads as before (a plain measurement)."""
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=3, refused=())
+    paths = sorted((run.path / "captures").glob("*.json"))
+
+    def offset_all(dv: float, spread) -> np.ndarray:
+        for p in paths:
+            doc = json.loads(p.read_text())
+            reg = doc["registration"]
+            reg["measured_center_uv"] = (np.array(reg["predicted_center_uv"]) + [0.0, dv]).tolist()
+            reg.update(residual_px=[0.0, dv], mode="texture", spread_px=spread)
+            if spread is None:
+                del reg["spread_px"]
+            p.write_text(json.dumps(doc))
+        folder = load_run_folder(run.path)
+        assert all(c.spread_px == (spread or 0.0) and c.tolerance_px == 0.0 for c in folder.captures)
+        layout = layout_mosaic(folder, refine=False)
+        return layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv
+
+    assert np.abs(offset_all(0.3, 0.4)).max() < 0.01
+    assert np.allclose(offset_all(0.3, None)[:, 1], 0.3, atol=0.01)
+    assert np.allclose(offset_all(0.6, 0.4)[:, 1], 0.2, atol=0.01)
+
+
 def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
     """Every capture's tracked centre 0.2 nav px off (a tracker's slow drift, the same for all): the pairs see
     nothing, the placement keeps it; registered once more against the partition frame in plan/, each capture is

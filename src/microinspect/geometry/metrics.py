@@ -6,6 +6,8 @@ image, the error is the angle between their back-projected rays ``d = K_nav^-1 [
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from microinspect.geometry._validate import as_points
@@ -30,6 +32,17 @@ def angular_error_rad(uv_observed, uv_reference, K_nav: Intrinsics) -> np.ndarra
     0.0
     """
     return angle_between(K_nav.rays(uv_observed), K_nav.rays(uv_reference))
+
+
+def measurement_tolerance_px(reg) -> float:
+    """The half-width (navigation pixels) within which a registration (a
+    :class:`~microinspect.perception.registration.Registration`) cannot tell its centre from another: its
+    quantisation (``tolerance_px``) or its halves' ``spread_px``, the larger. The zero-offset filter and the
+    batch fit take only the part of a residual beyond it (an error shared by every capture of the same
+    features: it would otherwise be read as an offset)."""
+    tol = float(getattr(reg, "tolerance_px", 0.0) or 0.0)
+    spread = float(getattr(reg, "spread_px", float("nan")))
+    return max(tol, spread) if math.isfinite(spread) else tol
 
 
 def residual_beyond_tolerance(residual_px, direction_uv=None, tolerance_px: float = 0.0) -> np.ndarray:

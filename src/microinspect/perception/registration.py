@@ -33,7 +33,7 @@ import numpy as np
 from microinspect.errors import InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
-from microinspect.geometry.metrics import angular_error_rad
+from microinspect.geometry.metrics import angular_error_rad, measurement_tolerance_px  # noqa: F401 (re-exported)
 
 METHODS = ("phase", "ecc")
 #: The step taken on each phase-correlation pass, as a fraction of the measured residual.
@@ -69,6 +69,15 @@ class Registration:
             window plane's pixels in the depth, one bit per pixel, so its edge is known only to +-0.5 px, and
             every capture of the same edge from the same pose shares that error (it does not average out). Consumers take the measurement as an interval
             (:func:`~microinspect.geometry.metrics.residual_beyond_tolerance`).
+        spread_px: how far apart the template's halves register (left against right, top against bottom, each
+            by ECC from the whole template's answer): the RMS over both splits of half their distance, navigation
+            pixels; NaN where not measured (phase correlation, a half under 6 px). A match led by a few small
+            hard-edged features (the car's scratches, seams and trim, drawn into the navigation frame without
+            anti-aliasing, so their edges sit on pixel boundaries) reads each feature up to half a pixel off, the
+            halves disagree, and the spread follows the error: on the car's day-1 flight the 7 texture
+            registrations were 0.29 nav px rms off the truth with a spread of 0.33 rms (correlation 0.71), where
+            the quality (ECC 0.92-0.99) said nothing. Like ``tolerance_px``, captures of the same features from
+            the same pose share that error, so it does not average out (:func:`~microinspect.geometry.metrics.measurement_tolerance_px`).
     """
 
     ok: bool
@@ -83,7 +92,11 @@ class Registration:
     mode: str = "texture"
     direction_uv: np.ndarray | None = None
     tolerance_px: float = 0.0
+    spread_px: float = float("nan")
 
+
+#: The least side (navigation pixels) of a template half in the split check (``Registration.spread_px``).
+SPLIT_MIN_SIDE_PX = 6
 
 #: The quantisation of a border measured on silhouettes alone (see ``Registration.tolerance_px``), nav pixels.
 SILHOUETTE_TOLERANCE_PX = 0.5
@@ -498,6 +511,7 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
     shift_ncc = shift + [_parabola(score[bj, bi - 1:bi + 2]), _parabola(score[bj - 1:bj + 2, bi])]
 
     # 2. Sub-pixel refinement on the template-sized window of the navigation image.
+    spread = float("nan")
     if method == "phase":
         if min(tw, th) < PHASE_MIN_SIDE_PX:
             # A Hanning window over fewer rows leaves too little signal: on synthetic pairs the phase estimate
@@ -540,6 +554,7 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
             return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
                        footprint=corners_N)
         shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
+        spread = _split_spread(template, patch_N, rx0, ry0, shift, criteria, ecc_mask)
     if np.any(np.abs(shift - shift_ncc) > max_disagreement_px) or not np.all(np.isfinite(shift)):
         return _no(f"{method} refinement disagrees with the correlation peak", center, quality=quality,
                    texture=texture, distinctness=distinct, footprint=corners_N)
@@ -547,7 +562,32 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
         return _no(f"low quality ({quality:.2f} < {min_quality})", center, quality=quality, texture=texture,
                    distinctness=distinct, footprint=corners_N)
     return Registration(True, None, np.asarray(center, float), center + shift, shift, float(quality), texture,
-                        float(distinct), corners_N)
+                        float(distinct), corners_N, spread_px=spread)
+
+
+def _split_spread(template, patch_N, rx0: int, ry0: int, shift, criteria, ecc_mask) -> float:
+    """How far apart the two halves of the template register (left against right, top against bottom), each
+    by ECC from the whole template's answer: the RMS over both splits of half their distance, navigation pixels
+    (NaN where a half cannot be registered). See ``Registration.spread_px``."""
+    th, tw = template.shape
+    d2 = []
+    for axis in (1, 0):
+        n = template.shape[axis]
+        if n < 2 * SPLIT_MIN_SIDE_PX:
+            return float("nan")
+        est = []
+        for a, b in ((0, n // 2), (n // 2, n)):
+            part = template[:, a:b] if axis == 1 else template[a:b, :]
+            ox, oy = (a, 0) if axis == 1 else (0, a)
+            m = np.array([[1, 0, rx0 + ox + shift[0]], [0, 1, ry0 + oy + shift[1]]], np.float32)
+            try:
+                _, m = cv2.findTransformECC(np.ascontiguousarray(part), patch_N, m, cv2.MOTION_TRANSLATION,
+                                            criteria, ecc_mask, 1)
+            except cv2.error:
+                return float("nan")
+            est.append(np.array([m[0, 2] - rx0 - ox, m[1, 2] - ry0 - oy], float))
+        d2.append(float(np.sum((est[0] - est[1]) ** 2)) / 4.0)
+    return float(np.sqrt(np.mean(d2)))
 
 
 def _plane_depth(model: KinematicModel, G_R_Gt, depth_I_m: float) -> float:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from microinspect.errors import InputError
-from microinspect.geometry.metrics import residual_beyond_tolerance
+from microinspect.geometry.metrics import measurement_tolerance_px, residual_beyond_tolerance
 
 _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measured_center_uv", "predicted_center_uv",
                      "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)",
@@ -54,7 +54,9 @@ class BiasMeasurement:
         tolerance_px: half-width of the interval the measurement cannot resolve, navigation pixels (along
             ``direction_uv``, else on each axis): a border measured on silhouettes is quantised to +-0.5 px, the
             same for every capture of that edge from one pose, so the estimators take it as an interval (only
-            what lies beyond it is a residual: :meth:`residual_beyond_tolerance`). 0: a plain measurement.
+            what lies beyond it is a residual: :meth:`residual_beyond_tolerance`); so is a texture match whose
+            template halves disagree (its ``spread_px``: :func:`~microinspect.geometry.metrics.measurement_tolerance_px`).
+            0: a plain measurement.
     """
 
     stamp_s: float
@@ -124,7 +126,7 @@ class BiasMeasurement:
             return None
         return cls(stamp_s, G_R_Gt_reported, depth_I_m, registration.measured_center_uv, sigma_px,
                    registration.quality, task, depth_sigma_m, getattr(registration, "direction_uv", None),
-                   getattr(registration, "tolerance_px", 0.0))
+                   measurement_tolerance_px(registration))
 
 
 def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m: float, sigma_px: float,
@@ -143,7 +145,7 @@ def measurement_record(*, task: int, stamp_s: float, reported_G_R_Gt, depth_I_m:
         predicted_center_uv = registration.predicted_center_uv
         quality = registration.quality
         direction_uv = getattr(registration, "direction_uv", None)
-        tolerance_px = getattr(registration, "tolerance_px", 0.0)
+        tolerance_px = measurement_tolerance_px(registration)
 
     def vec(v):
         if v is None:

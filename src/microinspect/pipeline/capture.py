@@ -27,7 +27,12 @@ from microinspect.geometry.pointing import depth_along_ins_axis, ins_pixels_to_n
 from microinspect.gimbal.correction import CorrectedGimbalLink
 from microinspect.interfaces import Detection, GimbalState, InspectionFrame, MicroDetector, NavFrame
 from microinspect.interfaces.config import PipelineConfig
-from microinspect.perception.registration import Registration, angular_error_from_registration, register_capture
+from microinspect.perception.registration import (
+    Registration,
+    angular_error_from_registration,
+    measurement_tolerance_px,
+    register_capture,
+)
 from microinspect.pipeline.bias_measurements import BiasMeasurement
 from microinspect.pipeline.refinement import BiasEstimator, BiasUpdate
 
@@ -123,7 +128,7 @@ class CaptureProcessor:
         m = BiasMeasurement(stamp_s=frame.stamp_s, G_R_Gt_reported=np.asarray(state.reported, dtype=float),
                             depth_I_m=depth_I, measured_center_uv=np.asarray(reg.measured_center_uv, float),
                             sigma_px=rc.sigma_px, quality=float(reg.quality), task=task,
-                            direction_uv=reg.direction_uv, tolerance_px=reg.tolerance_px)
+                            direction_uv=reg.direction_uv, tolerance_px=measurement_tolerance_px(reg))
         update = self.estimator.update(m)
         if update.accepted:
             self.link.set_offset(self.estimator.offset)

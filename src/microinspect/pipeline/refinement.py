@@ -228,13 +228,14 @@ class BiasEstimator:
         Rm = self._measurement_cov(m, x0)
         y0 = m.measured_center_uv - uv0
         if m.tolerance_px > 0:
-            # An interval (a border quantised to the navigation pixel, the same error for every capture of that
-            # edge): a prediction inside it is all it can say, and only what lies beyond it is an innovation.
+            # An interval (a border quantised to the navigation pixel, or a texture match whose halves disagree:
+            # the same error for every capture of those features): a prediction inside it is all it can say, and
+            # only what lies beyond it is an innovation.
             y0 = m.residual_beyond_tolerance(uv0)
             if not np.any(y0):
                 r = float(np.linalg.norm(m.measured_center_uv - uv0))
-                return self._reject(m, f"within the border's quantisation (residual {r:.2f} px <= "
-                                       f"{m.tolerance_px:g} px)", y0, 0.0)
+                return self._reject(m, f"within the measurement's quantisation or spread (residual {r:.2f} px <= "
+                                       f"{m.tolerance_px:.2f} px)", y0, 0.0)
             m = replace(m, measured_center_uv=uv0 + y0)
         S = H @ P @ H.T + Rm
         d2 = float(y0 @ np.linalg.solve(S, y0))

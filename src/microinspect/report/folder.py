@@ -52,6 +52,8 @@ class CaptureDoc:
         direction_uv: (2,) the one direction the registration measured (a straight border), None: both.
         tolerance_px: the registration's quantisation, navigation pixels (0: none; a border measured on
             silhouettes: 0.5, see :class:`~microinspect.perception.registration.Registration`).
+        spread_px: how far apart the halves of the registration's template registered, navigation pixels (0: not
+            measured; ``Registration.spread_px``).
     """
 
     index: int
@@ -75,6 +77,7 @@ class CaptureDoc:
     measured_center_uv: np.ndarray | None = None
     direction_uv: np.ndarray | None = None
     tolerance_px: float = 0.0
+    spread_px: float = 0.0
     nav_path: Path | None = None
 
     @property
@@ -82,6 +85,12 @@ class CaptureDoc:
         """(2,) the window centre in partition navigation pixels (OpenCV's pixel-centre convention)."""
         x0, y0, x1, y1 = self.window_uv
         return np.array([(x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0])
+
+    @property
+    def interval_px(self) -> float:
+        """The half-width, navigation pixels, within which the registration cannot tell its centre from another:
+        its quantisation or its halves' spread, the larger (0: a point measurement)."""
+        return max(self.tolerance_px, self.spread_px)
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,6 +177,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
     meas = _vec(reg.get("measured_center_uv"), 2) if isinstance(reg, dict) and ok else None
     direction = _vec(reg.get("direction_uv"), 2) if isinstance(reg, dict) and reg.get("direction_uv") else None
     tolerance = _float(reg.get("tolerance_px") or 0.0) if isinstance(reg, dict) else 0.0
+    spread = _float(reg.get("spread_px")) if isinstance(reg, dict) and reg.get("spread_px") is not None else math.nan
     dets = []
     for d in doc.get("detections") or []:
         bbox = _vec(d.get("bbox"), 4)
@@ -189,6 +199,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         measured_center_uv=meas if meas is not None and np.all(np.isfinite(meas)) else None,
         direction_uv=direction if direction is not None and np.all(np.isfinite(direction)) else None,
         tolerance_px=tolerance if math.isfinite(tolerance) and tolerance > 0 else 0.0,
+        spread_px=spread if math.isfinite(spread) and spread > 0 else 0.0,
         nav_path=nav if nav.is_file() else None,
     )
 

@@ -662,13 +662,14 @@ def _solve(placed, links, centres, scale: float) -> np.ndarray:
     priors keep each near its placement. A registration quantised to a tolerance (a board's border, +-0.5 nav px)
     places its capture anywhere inside that interval alike, so its prior is at least the interval's standard
     deviation (0.29 px for +-0.5), not a texture registration's 0.15: on the trap's day-1 flight the refined
-    median went 0.54 -> 0.42 px with it."""
+    median went 0.54 -> 0.42 px with it. So is a texture registration whose template halves disagree (its
+    ``spread_px``: the car's paint, 0.1-0.6 px)."""
     n = len(placed)
     rows, rhs = [], []
     for k, p in enumerate(placed):
         sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
-        if p.capture.registration_ok and p.capture.tolerance_px > 0:
-            sig = max(sig, p.capture.tolerance_px / math.sqrt(3.0))
+        if p.capture.registration_ok and p.capture.interval_px > 0:
+            sig = max(sig, p.capture.interval_px / math.sqrt(3.0))
         target = np.zeros(6)
         if p.anchor_nav is not None:  # registered against P itself: that, not the placement, is the prior
             sig = PRIOR_SIGMA_PARTITION_NAV_PX

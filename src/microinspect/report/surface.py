@@ -100,11 +100,12 @@ def centre_anchor(c: CaptureDoc, use_registration: bool = True) -> np.ndarray | 
     """(2,) where the principal point lies in the capture's nav frame: measured, else predicted, else None.
 
     A measurement with a tolerance (a border quantised to the navigation pixel) is an interval: the prediction
-    where it lies inside it, else the interval's nearest point."""
+    where it lies inside it, else the interval's nearest point. So is a texture match whose halves disagree
+    (``CaptureDoc.interval_px``)."""
     if use_registration and c.measured_center_uv is not None:
-        if c.tolerance_px > 0 and c.predicted_center_uv is not None:
+        if c.interval_px > 0 and c.predicted_center_uv is not None:
             return c.predicted_center_uv + residual_beyond_tolerance(
-                c.measured_center_uv - c.predicted_center_uv, c.direction_uv, c.tolerance_px)
+                c.measured_center_uv - c.predicted_center_uv, c.direction_uv, c.interval_px)
         return c.measured_center_uv
     return c.predicted_center_uv
 
