@@ -27,12 +27,7 @@ from microinspect.geometry.pointing import depth_along_ins_axis, ins_pixels_to_n
 from microinspect.gimbal.correction import CorrectedGimbalLink
 from microinspect.interfaces import Detection, GimbalState, InspectionFrame, MicroDetector, NavFrame
 from microinspect.interfaces.config import PipelineConfig
-from microinspect.perception.registration import (
-    Registration,
-    angular_error_from_registration,
-    measurement_tolerance_px,
-    register_capture,
-)
+from microinspect.perception.registration import Registration, angular_error_from_registration, register_capture
 from microinspect.pipeline.bias_measurements import BiasMeasurement
 from microinspect.pipeline.refinement import BiasEstimator, BiasUpdate
 
@@ -125,10 +120,13 @@ class CaptureProcessor:
         measured = float(angular_error_from_registration(reg, center_uv, self.model.K_nav))
         if self.estimator is None:
             return reg, measured, None
+        # A texture match goes in as a point, its template halves' spread not as an interval (as it does into
+        # measurements.jsonl, the batch fit and the mosaic): taken as intervals in flight, the car's GPS-noise
+        # runs pointed worse (seeds 4 and 6 at 1.0 m: true error 0.31 -> 0.37 and 0.17 -> 0.25 deg).
         m = BiasMeasurement(stamp_s=frame.stamp_s, G_R_Gt_reported=np.asarray(state.reported, dtype=float),
                             depth_I_m=depth_I, measured_center_uv=np.asarray(reg.measured_center_uv, float),
                             sigma_px=rc.sigma_px, quality=float(reg.quality), task=task,
-                            direction_uv=reg.direction_uv, tolerance_px=measurement_tolerance_px(reg))
+                            direction_uv=reg.direction_uv, tolerance_px=reg.tolerance_px)
         update = self.estimator.update(m)
         if update.accepted:
             self.link.set_offset(self.estimator.offset)
