@@ -211,6 +211,47 @@ def test_a_texture_match_whose_halves_disagree_places_a_capture_within_its_sprea
     assert np.allclose(offset_all(0.6, 0.4)[:, 1], 0.2, atol=0.01)
 
 
+def test_the_mosaic_places_captures_with_the_rigs_offset_fitted_over_the_intervals(tmp_path):
+    """The online filter took each texture match as a point and, from the second capture on, pointed with a
+    0.06 deg pan offset it had read from the matches' errors (the truth: none). Every match is 0.1 px off the
+    truth with its halves 0.3 px apart. The mosaic fits the offset again over all the matches taken as
+    intervals, from the offset the run started with: every capture lands on the truth, not on the online
+    prediction (0.2 px off) nor on the matches."""
+    from microinspect.gimbal.correction import corrected_rotation
+    from microinspect.interfaces.values import ZeroOffset
+    from microinspect.pipeline.bias_model import predicted_center_uv
+    from microinspect.report.mosaic import rig_offset_captures
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=3, refused=())
+    model = load_run_folder(run.path).model
+    bogus = ZeroOffset.from_deg(0.06, 0.0)
+    for k, p in enumerate(sorted((run.path / "captures").glob("*.json"))):
+        doc = json.loads(p.read_text())
+        R = np.array(doc["reported_G_R_Gt"])
+        off = ZeroOffset() if k == 0 else bogus
+        doc["zero_offset_deg"] = {"pan_deg": off.pan_deg, "tilt_deg": off.tilt_deg}
+        pred = predicted_center_uv(model, corrected_rotation(R, off), doc["depth_I_m"])
+        meas = np.array(doc["true_center_uv"]) + [0.0, 0.1]
+        doc["registration"].update(predicted_center_uv=pred.tolist(), measured_center_uv=meas.tolist(),
+                                   residual_px=(meas - pred).tolist(), mode="texture", spread_px=0.3)
+        p.write_text(json.dumps(doc))
+    folder = load_run_folder(run.path)
+    online = np.array([c.predicted_center_uv for c in folder.captures]) - run.centers_uv
+    assert np.linalg.norm(online[1:], axis=1).min() > 0.15
+    caps = rig_offset_captures(folder, list(folder.captures))
+    assert np.abs(np.array([c.predicted_center_uv for c in caps]) - run.centers_uv).max() < 0.01
+    layout = layout_mosaic(folder, refine=False)
+    assert np.abs(layout.mosaic_to_nav(layout.centers_M()) - run.centers_uv).max() < 0.01
+    # A folder from before the spread was recorded: the matches are points, the captures stay as flown.
+    for p in sorted((run.path / "captures").glob("*.json")):
+        doc = json.loads(p.read_text())
+        del doc["registration"]["spread_px"]
+        p.write_text(json.dumps(doc))
+    old = load_run_folder(run.path)
+    assert [c.predicted_center_uv.tolist() for c in rig_offset_captures(old, list(old.captures))] == [
+        c.predicted_center_uv.tolist() for c in old.captures]
+
+
 def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
     """Every capture's tracked centre 0.2 nav px off (a tracker's slow drift, the same for all): the pairs see
     nothing, the placement keeps it; registered once more against the partition frame in plan/, each capture is

@@ -54,6 +54,10 @@ class CaptureDoc:
             silhouettes: 0.5, see :class:`~microinspect.perception.registration.Registration`).
         spread_px: how far apart the halves of the registration's template registered, navigation pixels (0: not
             measured; ``Registration.spread_px``).
+        reported_G_R_Gt: (3, 3) the gimbal's own attitude report, before the zero-offset correction (None: not
+            recorded); ``G_R_Gt`` is the corrected one the capture was pointed with.
+        zero_offset_rad: (2,) pan, tilt: the zero-offset correction the capture was pointed with (None: not
+            recorded).
     """
 
     index: int
@@ -79,6 +83,8 @@ class CaptureDoc:
     tolerance_px: float = 0.0
     spread_px: float = 0.0
     nav_path: Path | None = None
+    reported_G_R_Gt: np.ndarray | None = None
+    zero_offset_rad: np.ndarray | None = None
 
     @property
     def window_center_uv(self) -> np.ndarray:
@@ -134,6 +140,28 @@ def _vec(v, n: int) -> np.ndarray:
 
 def _float(v) -> float:
     return math.nan if v is None else float(v)
+
+
+def _matrix(v) -> np.ndarray | None:
+    try:
+        a = np.asarray(v, dtype=float).reshape(3, 3)
+    except (TypeError, ValueError):
+        return None
+    return a if np.all(np.isfinite(a)) else None
+
+
+def _offset(doc: dict) -> np.ndarray | None:
+    z, zd = doc.get("zero_offset"), doc.get("zero_offset_deg")
+    try:
+        if isinstance(z, dict):
+            a = np.array([float(z["pan_rad"]), float(z["tilt_rad"])])
+        elif isinstance(zd, dict):
+            a = np.radians([float(zd["pan_deg"]), float(zd["tilt_deg"])])
+        else:
+            return None
+    except (KeyError, TypeError, ValueError):
+        return None
+    return a if np.all(np.isfinite(a)) else None
 
 
 def _attitude(doc: dict, where: str) -> np.ndarray:
@@ -201,6 +229,8 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         tolerance_px=tolerance if math.isfinite(tolerance) and tolerance > 0 else 0.0,
         spread_px=spread if math.isfinite(spread) and spread > 0 else 0.0,
         nav_path=nav if nav.is_file() else None,
+        reported_G_R_Gt=_matrix(doc.get("reported_G_R_Gt")),
+        zero_offset_rad=_offset(doc),
     )
 
 

@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import math
 from collections import OrderedDict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -55,6 +55,9 @@ TILE_PX = 512
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
+#: A registered centre's standard deviation in the fit of the rig's zero-offset (:func:`rig_offset_captures`),
+#: navigation pixels: the pipeline's ``registration.sigma_px`` default, as in measurements.jsonl.
+RIG_FIT_SIGMA_PX = 0.3
 #: Prior accuracy of a capture registered directly against the partition frame, navigation pixels (the
 #: registration's: 0.05 px median against the truth on the tree).
 PRIOR_SIGMA_PARTITION_NAV_PX = 0.05
@@ -177,11 +180,55 @@ def _scale_M(scale: float, origin: np.ndarray) -> np.ndarray:
     return np.array([[scale, 0, -scale * origin[0]], [0, scale, -scale * origin[1]], [0, 0, 1.0]])
 
 
+def rig_offset_captures(run: RunFolder, caps: list[CaptureDoc]) -> list[CaptureDoc]:
+    """``caps`` as the gimbal's zero-offset fitted over all of the run's registrations would point them: each
+    registration taken as the interval its quantisation or its template halves' spread says
+    (:func:`~microinspect.pipeline.offset_fit.fit_offsets`, from the offset the run started with), each capture's
+    attitude and predicted centre moved from the online estimate it was pointed with to that fit. The online
+    filter takes every texture match as a point (its pointing under GPS noise is better for it), so on the car's
+    paint it had read the aliasing of the navigation frame as an offset (0.35, -0.43 mrad on day 0, the truth 0),
+    and the captures placed by the model alone carried it. Unchanged where fewer than 3 captures registered, an
+    attitude or offset was not recorded, or a registration has no interval (a folder from before the spread)."""
+    from microinspect.errors import CalibrationError
+    from microinspect.gimbal.correction import corrected_rotation
+    from microinspect.interfaces.values import ZeroOffset
+    from microinspect.pipeline.bias_measurements import BiasMeasurement
+    from microinspect.pipeline.bias_model import predicted_center_uv
+    from microinspect.pipeline.offset_fit import fit_offsets
+
+    every = sorted(run.captures, key=lambda c: c.stamp_s)
+    if not every or any(c.reported_G_R_Gt is None or c.zero_offset_rad is None for c in every):
+        return caps
+    reg = [c for c in every if c.registration_ok and c.measured_center_uv is not None and c.depth_I_m > 0]
+    if any(not c.interval_px > 0 for c in reg):
+        return caps  # a point measurement (a folder written before the spread was recorded): as flown
+    ms = [BiasMeasurement(c.stamp_s, c.reported_G_R_Gt, c.depth_I_m, c.measured_center_uv, RIG_FIT_SIGMA_PX,
+                          task=c.task, direction_uv=c.direction_uv, tolerance_px=c.interval_px) for c in reg]
+    try:
+        fit = fit_offsets(run.model, ms, initial=ZeroOffset(*every[0].zero_offset_rad))
+    except CalibrationError:
+        return caps
+    out = []
+    for c in caps:
+        R = corrected_rotation(c.reported_G_R_Gt, fit.offset)
+        pred = c.predicted_center_uv
+        if pred is not None and c.depth_I_m > 0:
+            pred = pred + (predicted_center_uv(run.model, R, c.depth_I_m)
+                           - predicted_center_uv(run.model, c.G_R_Gt, c.depth_I_m))
+            if not np.all(np.isfinite(pred)):
+                out.append(c)
+                continue
+        out.append(replace(c, G_R_Gt=R, predicted_center_uv=pred))
+    return out
+
+
 def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool = True,
                   images: ImageCache | None = None) -> MosaicLayout:
     """Place every capture of the run's first partition in one mosaic frame (module docstring)."""
     model = run.model
     caps = [c for c in run.captures if run.partition_of(c) == 0]
+    if use_registration:
+        caps = rig_offset_captures(run, caps)
     skipped = [(c.index, "a later partition (its windows are in another navigation view)")
                for c in run.captures if run.partition_of(c) != 0]
     pts = window_points_N(model, caps)
