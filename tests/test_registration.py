@@ -404,7 +404,7 @@ def test_the_halves_spread_follows_the_error_of_a_point_sampled_navigation_frame
         res[aliased] = float(np.sqrt(np.mean(np.square(err)))), float(np.sqrt(np.mean(np.square(spread))))
     (e_a, s_a), (e_s, s_s) = res[True], res[False]
     assert e_a > 0.08 and 0.6 * e_a < s_a < 1.6 * e_a, res
-    assert s_a > 2.0 * s_s, res
+    assert s_a > 2.0 * s_s and e_s < e_a, res
 
 
 def test_the_spread_is_the_measurement_tolerance_where_it_exceeds_the_quantisation(real_model, rng):
