@@ -37,9 +37,10 @@ def angular_error_rad(uv_observed, uv_reference, K_nav: Intrinsics) -> np.ndarra
 def measurement_tolerance_px(reg) -> float:
     """The half-width (navigation pixels) within which a registration (a
     :class:`~microinspect.perception.registration.Registration`) cannot tell its centre from another: its
-    quantisation (``tolerance_px``) or its halves' ``spread_px``, the larger. The zero-offset filter and the
-    batch fit take only the part of a residual beyond it (an error shared by every capture of the same
-    features: it would otherwise be read as an offset)."""
+    quantisation (``tolerance_px``) or its halves' ``spread_px``, the larger. The batch fit (measurements.jsonl,
+    ``calibrate refine``) and the mosaic take only the part of a residual beyond it (an error shared by every
+    capture of the same features: it would otherwise be read as an offset); the online filter in flight takes
+    a texture match as a point (:mod:`microinspect.pipeline.capture`)."""
     tol = float(getattr(reg, "tolerance_px", 0.0) or 0.0)
     spread = float(getattr(reg, "spread_px", float("nan")))
     return max(tol, spread) if math.isfinite(spread) else tol
