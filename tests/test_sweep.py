@@ -147,7 +147,7 @@ def test_dwell_runs_on_the_robot_clock_and_failed_windows_are_revisited(ideal_mo
         def state_at(self, stamp):
             return None
 
-    cfg = PipelineConfig(max_sweeps=1, dwell_s=0.5, max_attempts=2)
+    cfg = PipelineConfig(max_sweeps=1, dwell_s=0.5, max_attempts=2, failed_refly=0)
     ex = build_executor(ideal_model, cfg, FakeSegmentor(_mask()), FakeTracker(), NoState(), _capture)
     outs = _run(ex, 100000, dt=0.1)
     n = len(ex.tasks)
@@ -191,6 +191,59 @@ def test_a_gap_sweep_that_leaves_a_window_failed_earns_another(ideal_model):
     # one sweep asked for (no gap sweeps): no retry either
     ex = run(max_sweeps=1)
     assert ex.done and ex.sweeps_done == 1 and not ex.captures
+
+
+def test_a_failed_window_is_flown_again_once_even_where_the_map_holds_it_covered(ideal_model):
+    # Window 2 gets no gimbal report for its first `dark` visits. Every capture marks the whole coverage map, as a
+    # neighbour's footprint may hold a failed window's area: no gap sweep would ever fly it again.
+    class DarkOn(FakeLink):
+        def state_at(self, stamp):
+            q = self.ex.queue
+            if q and q[0].index == 2 and q[0].attempts <= self.dark:
+                return None
+            return super().state_at(stamp)
+
+    def run(dark, **cfg):
+        link = DarkOn()
+        link.dark = dark
+        ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}, **cfg),
+                            FakeSegmentor(_mask()), FakeTracker(), link, _capture)
+        link.ex = ex
+        ex._mark_covered = lambda footprint: ex._covered0.fill(True)
+        _run(ex, 100000, dt=0.1)
+        kinds = [e.kind for e in ex.events]
+        return ex, kinds, {t.index: t for t in ex.tasks}
+
+    assert PipelineConfig().failed_refly == 1 and PipelineConfig().max_attempts == 2
+    # Without the re-flight: the window fails, the map says nothing is left, and the run ends without it.
+    ex, kinds, tasks = run(dark=2, failed_refly=0)
+    assert ex.done and tasks[2].status == "failed" and kinds.count("window_failed") == 1
+    assert "refly" not in kinds and "window_missed" not in kinds and ex.sweeps_done == 1
+    assert 2 not in {c.task for c in ex.captures}
+    # With it (the default): flown again in the same sweep and captured on its third visit.
+    ex, kinds, tasks = run(dark=2)
+    assert ex.done and ex.sweeps_done == 1 and all(t.status == "captured" for t in ex.tasks)
+    assert kinds.count("window_missed") == 1 and kinds.count("refly") == 1 and "window_failed" not in kinds
+    cap = next(c for c in ex.captures if c.task == 2)
+    assert cap.sweep == 0 and cap.attempt == 3 and ex.captures[-1] is cap
+    refly = next(e.message for e in ex.events if e.kind == "refly")
+    assert "window(s) [2] failed" in refly and "re-flight 1 of at most 1" in refly
+    # Never reported: flown again once (2 + 2 visits), then given up for good; the run still ends.
+    ex, kinds, tasks = run(dark=100)
+    assert ex.done and tasks[2].status == "failed" and tasks[2].attempts == 4 and tasks[2].reflown == 1
+    assert kinds.count("refly") == 1 and kinds.count("window_missed") == 1 and kinds.count("window_failed") == 1
+    # At most failed_refly times: 3 re-flights, 8 visits, then given up.
+    ex, kinds, tasks = run(dark=100, failed_refly=3)
+    assert ex.done and tasks[2].attempts == 8 and kinds.count("refly") == 3 and kinds.count("window_failed") == 1
+    # Open loop has no track to fly it again by: given up at once.
+    link = DarkOn()
+    link.dark = 100
+    ex = build_executor(ideal_model, PipelineConfig(feedback=False, max_sweeps=1, dwell_s=0.3), FakeSegmentor(_mask()),
+                        None, link, _capture)
+    link.ex = ex
+    _run(ex, 100000, dt=0.1)
+    kinds = [e.kind for e in ex.events]
+    assert ex.done and "refly" not in kinds and kinds.count("window_failed") == 1
 
 
 def test_repartition_only_after_a_sweep_or_a_lost_track(ideal_model):

@@ -116,11 +116,16 @@ class PipelineConfig(ConfigModel):
     depth_range_m: tuple[float, float] = Field((0.2, 19.0), description="valid navigation depth range, metres")
     max_attempts: int = Field(2, ge=1, description="visits per window before it is given up (1 = no revisit)")
     max_sweeps: int = Field(2, ge=1, description="sweeps per run: the first, then passes over the gaps left")
+    failed_refly: int = Field(
+        1, ge=0, description="with feedback: times a window that failed (not captured after max_attempts visits) "
+                             "is flown again, max_attempts visits each, at the end of its sweep, before any gap "
+                             "sweep and whether or not the coverage map holds its area covered (a 'refly' event); "
+                             "0: a failed window is given up at once")
     failed_retry_sweeps: int = Field(
         1, ge=0, description="... and, where gap sweeps are flown (max_sweeps >= 2), up to this many more while "
-                             "the sweep before left a window failed (not captured after max_attempts visits): a "
-                             "failed window of the last sweep is a whole window of surface lost, and the drone's "
-                             "motion that kept it from settling passes")
+                             "the sweep before left a window failed (not captured after max_attempts visits and "
+                             "its failed_refly re-flights): a failed window of the last sweep is a whole window of "
+                             "surface lost, and the drone's motion that kept it from settling passes")
     gap_min_pixels: int = Field(
         40, ge=1, description="a later sweep runs only when at least this many surface pixels are left uncovered"
     )

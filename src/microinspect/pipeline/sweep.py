@@ -144,7 +144,7 @@ class WindowStatus(StrEnum):
 
     PENDING = "pending"  # still to visit (or to revisit)
     CAPTURED = "captured"
-    FAILED = "failed"  # not captured after ``max_attempts`` visits
+    FAILED = "failed"  # not captured after ``max_attempts`` visits (and each of its re-flights)
     REPLANNED = "replanned"  # dropped by a lost track; the re-partition covers it again
 
 
@@ -159,6 +159,7 @@ class WindowTask:
     status: WindowStatus = WindowStatus.PENDING
     fixed_angles: GimbalAngles | None = None  # open loop: angles computed at partition time
     fixed_depth_m: float | None = None
+    reflown: int = 0  # times flown again after failing (``failed_refly``), max_attempts visits each
 
 
 @dataclass(frozen=True, eq=False)
@@ -645,7 +646,8 @@ class SweepExecutor:
     def _work_on_task(self, frame: NavFrame, out: StepOutput) -> bool:
         """Aim at, command and maybe capture the current window; True when it is finished (captured or given up)."""
         if not self.queue:
-            self._finish_sweep(out)
+            if not self._refly(out):
+                self._finish_sweep(out)
             return False
         task = self.queue[0]
         if self._task_start is None:
@@ -934,16 +936,46 @@ class SweepExecutor:
 
     def _give_up(self, task: WindowTask, out: StepOutput) -> None:
         self.queue.popleft()
-        if task.attempts < self.config.max_attempts:
+        if task.attempts < self.config.max_attempts * (1 + task.reflown):
             self.queue.append(task)  # revisit at the end of the sweep
             self.revisits += 1
             self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s "
                                         f"(last: {self._why_not}); queued for another visit")
+        elif self.tracker is not None and task.reflown < self.config.failed_refly:
+            task.status = WindowStatus.FAILED  # until the re-flight at the end of the sweep (:meth:`_refly`)
+            self._event(out, "window_missed", f"window {task.index} not captured after {task.attempts} visits "
+                                              f"(last: {self._why_not}); flown again at the end of the sweep",
+                        logging.WARNING)
         else:
             task.status = WindowStatus.FAILED
             self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits "
                                               f"(last: {self._why_not})", logging.WARNING)
         self._task_start = None
+
+    def _refly(self, out: StepOutput) -> bool:
+        """At the end of a sweep's visits, queue its failed windows once more (True), ``max_attempts`` visits
+        each, at most ``failed_refly`` times per window; False when none is due (the sweep then finishes).
+
+        The windows themselves are flown again, in the same partition and tracked view, whatever the coverage map
+        says: a neighbour's footprint may cover most of a failed window's area in the map while the surface it
+        held (its far edge, a ledge seen from another angle) was never inspected. Open loop has no track to fly
+        them by (their angles are fixed at partition time) and gives them up at once.
+        """
+        if self.tracker is None:
+            return False
+        due = [t for t in self.tasks if t.status is WindowStatus.FAILED and t.reflown < self.config.failed_refly]
+        if not due:
+            return False
+        for t in due:
+            t.status = WindowStatus.PENDING
+            t.reflown += 1
+            self.queue.append(t)
+        self._task_start = None
+        self._event(out, "refly", f"sweep {self.sweeps_done}: window(s) {[t.index for t in due]} failed; flown again "
+                                  f"({self.config.max_attempts} visits each, re-flight "
+                                  f"{max(t.reflown for t in due)} of at most {self.config.failed_refly}), whatever "
+                                  "the coverage map holds of their area")
+        return True
 
     def _next_task(self) -> None:
         self.queue.popleft()
