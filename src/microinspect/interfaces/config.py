@@ -118,9 +118,9 @@ class PipelineConfig(ConfigModel):
     max_sweeps: int = Field(2, ge=1, description="sweeps per run: the first, then passes over the gaps left")
     failed_refly: int = Field(
         1, ge=0, description="with feedback: times a window that failed (not captured after max_attempts visits) "
-                             "is flown again, max_attempts visits each, at the end of its sweep, before any gap "
-                             "sweep and whether or not the coverage map holds its area covered (a 'refly' event); "
-                             "0: a failed window is given up at once")
+                             "is flown again, max_attempts visits each, at the end of its sweep (a 'refly' "
+                             "event), where no later sweep would reach it: the coverage map holds its area covered, "
+                             "or no further sweep is to fly; 0: a failed window is given up at once")
     failed_retry_sweeps: int = Field(
         1, ge=0, description="... and, where gap sweeps are flown (max_sweeps >= 2), up to this many more while "
                              "the sweep before left a window failed (not captured after max_attempts visits and "

@@ -160,6 +160,7 @@ class WindowTask:
     fixed_angles: GimbalAngles | None = None  # open loop: angles computed at partition time
     fixed_depth_m: float | None = None
     reflown: int = 0  # times flown again after failing (``failed_refly``), max_attempts visits each
+    given_up: bool = False  # failed for good in its sweep (its ``window_failed`` event is out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -942,12 +943,12 @@ class SweepExecutor:
             self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s "
                                         f"(last: {self._why_not}); queued for another visit")
         elif self.tracker is not None and task.reflown < self.config.failed_refly:
-            task.status = WindowStatus.FAILED  # until the re-flight at the end of the sweep (:meth:`_refly`)
+            task.status = WindowStatus.FAILED  # until the sweep's end decides (:meth:`_refly`)
             self._event(out, "window_missed", f"window {task.index} not captured after {task.attempts} visits "
-                                              f"(last: {self._why_not}); flown again at the end of the sweep",
-                        logging.WARNING)
+                                              f"(last: {self._why_not}); flown again at the end of the sweep "
+                                              "unless a later sweep reaches it", logging.WARNING)
         else:
-            task.status = WindowStatus.FAILED
+            task.status, task.given_up = WindowStatus.FAILED, True
             self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits "
                                               f"(last: {self._why_not})", logging.WARNING)
         self._task_start = None
@@ -956,14 +957,29 @@ class SweepExecutor:
         """At the end of a sweep's visits, queue its failed windows once more (True), ``max_attempts`` visits
         each, at most ``failed_refly`` times per window; False when none is due (the sweep then finishes).
 
-        The windows themselves are flown again, in the same partition and tracked view, whatever the coverage map
-        says: a neighbour's footprint may cover most of a failed window's area in the map while the surface it
-        held (its far edge, a ledge seen from another angle) was never inspected. Open loop has no track to fly
-        them by (their angles are fixed at partition time) and gives them up at once.
+        A failed window is flown again here where no later sweep would reach it: where the coverage map holds its
+        area covered (fewer than ``gap_min_pixels`` of its surface uncovered: a neighbour's footprint may hold it
+        while the surface it was planned for was never inspected), or where no further sweep is to fly. Where its
+        area is a gap and a gap sweep (or a retry sweep) follows, that sweep flies it, partitioned afresh in the
+        view of then. The windows themselves are flown, in the same partition and tracked view. Open loop has no
+        track to fly them by (their angles are fixed at partition time) and gives them up at once.
         """
         if self.tracker is None:
             return False
-        due = [t for t in self.tasks if t.status is WindowStatus.FAILED and t.reflown < self.config.failed_refly]
+        c = self.config
+        later = self.sweeps_done + 1 < c.max_sweeps + (c.failed_retry_sweeps if c.max_sweeps >= 2 else 0)
+        due = []
+        for t in self.tasks:
+            if t.status is not WindowStatus.FAILED or t.given_up:
+                continue
+            left = self._uncovered_px(t.window)
+            if not later or left < c.gap_min_pixels:
+                due.append(t)
+            else:
+                t.given_up = True
+                self._event(out, "window_failed", f"window {t.index} not captured after {t.attempts} visits; "
+                                                  f"{left} px of its surface are a gap: left to the next sweep",
+                            logging.WARNING)
         if not due:
             return False
         for t in due:
@@ -971,11 +987,21 @@ class SweepExecutor:
             t.reflown += 1
             self.queue.append(t)
         self._task_start = None
-        self._event(out, "refly", f"sweep {self.sweeps_done}: window(s) {[t.index for t in due]} failed; flown again "
-                                  f"({self.config.max_attempts} visits each, re-flight "
-                                  f"{max(t.reflown for t in due)} of at most {self.config.failed_refly}), whatever "
-                                  "the coverage map holds of their area")
+        why = "no later sweep is to fly" if not later else "the coverage map holds their area covered"
+        self._event(out, "refly", f"sweep {self.sweeps_done}: window(s) {[t.index for t in due]} failed and {why}: "
+                                  f"flown again ({c.max_attempts} visits each, re-flight "
+                                  f"{max(t.reflown for t in due)} of at most {c.failed_refly})")
         return True
+
+    def _uncovered_px(self, window: Window) -> int:
+        """Surface pixels of a window (partition frame) that the coverage map does not hold covered."""
+        if self._mask0 is None or self._covered0 is None:
+            return 0
+        h, w = self._mask0.shape
+        x0, y0, x1, y1 = max(window.x0, 0), max(window.y0, 0), min(window.x1, w), min(window.y1, h)
+        if x1 <= x0 or y1 <= y0:
+            return 0
+        return int((self._mask0[y0:y1, x0:x1] & ~self._covered0[y0:y1, x0:x1]).sum())
 
     def _next_task(self) -> None:
         self.queue.popleft()
