@@ -227,7 +227,7 @@ def test_a_failed_window_is_flown_again_once_even_where_the_map_holds_it_covered
     cap = next(c for c in ex.captures if c.task == 2)
     assert cap.sweep == 0 and cap.attempt == 3 and ex.captures[-1] is cap
     refly = next(e.message for e in ex.events if e.kind == "refly")
-    assert "window(s) [2] failed and the coverage map holds their area covered" in refly
+    assert "window(s) [2] failed and no later sweep would fly them" in refly  # the gap check would find no gap
     assert "re-flight 1 of at most 1" in refly
     # Never reported: flown again once (2 + 2 visits), then given up for good; the run still ends.
     ex, kinds, tasks = run(dark=100)
@@ -263,19 +263,18 @@ def test_a_failed_window_left_as_a_gap_is_flown_by_the_gap_sweep_or_again_where_
                             FakeSegmentor(_mask()), FakeTracker(), link, _capture)
         link.ex = ex
         left = []
-        refly = ex._refly
-        ex._refly = lambda out: (left.append(ex._uncovered_px(ex.tasks[2].window)) if ex.sweeps_done == 0 else None,
-                                 refly(out))[1]
+        gap_px = ex._gap_px
+        ex._gap_px = lambda gaps, window: left.append(gap_px(gaps, window)) or left[-1]
         _run(ex, 100000, dt=0.1)
         return ex, [e.kind for e in ex.events], left
 
     ex, kinds, left = run()
-    assert left[0] >= PipelineConfig().gap_min_pixels  # the map holds it uncovered at the end of sweep 0
+    assert left[0] >= PipelineConfig().gap_min_pixels  # the next sweep's gap check would find it uncovered
     assert ex.done and "refly" not in kinds and kinds.count("window_failed") == 1 and kinds.count("partition") == 2
     assert {c.sweep for c in ex.captures} == {0, 1} and 2 not in {c.task for c in ex.captures}
     ex, kinds, left = run(max_sweeps=1)
     assert ex.done and kinds.count("refly") == 1 and "window_failed" not in kinds and kinds.count("partition") == 1
-    assert "no later sweep is to fly" in next(e.message for e in ex.events if e.kind == "refly")
+    assert "no later sweep would fly them" in next(e.message for e in ex.events if e.kind == "refly")
     assert next(c for c in ex.captures if c.task == 2).attempt == 3
 
 

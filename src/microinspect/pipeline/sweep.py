@@ -647,7 +647,7 @@ class SweepExecutor:
     def _work_on_task(self, frame: NavFrame, out: StepOutput) -> bool:
         """Aim at, command and maybe capture the current window; True when it is finished (captured or given up)."""
         if not self.queue:
-            if not self._refly(out):
+            if not self._refly(frame, out):
                 self._finish_sweep(out)
             return False
         task = self.queue[0]
@@ -953,26 +953,34 @@ class SweepExecutor:
                                               f"(last: {self._why_not})", logging.WARNING)
         self._task_start = None
 
-    def _refly(self, out: StepOutput) -> bool:
+    def _refly(self, frame: NavFrame, out: StepOutput) -> bool:
         """At the end of a sweep's visits, queue its failed windows once more (True), ``max_attempts`` visits
         each, at most ``failed_refly`` times per window; False when none is due (the sweep then finishes).
 
-        A failed window is flown again here where no later sweep would reach it: where the coverage map holds its
-        area covered (fewer than ``gap_min_pixels`` of its surface uncovered: a neighbour's footprint may hold it
-        while the surface it was planned for was never inspected), or where no further sweep is to fly. Where its
-        area is a gap and a gap sweep (or a retry sweep) follows, that sweep flies it, partitioned afresh in the
-        view of then. The windows themselves are flown, in the same partition and tracked view. Open loop has no
+        A failed window is flown again here where no later sweep would reach it: where the coverage map, carried
+        into this frame as the next sweep's gap check carries it, holds its area covered (fewer than
+        ``gap_min_pixels`` of the surface under it uncovered: a neighbour's footprint may hold it while the surface
+        it was planned for was never inspected, or the view has moved), where that check would find no gap sweep
+        to fly, or where no further sweep is to fly. Where its area is a gap and a gap sweep (or a retry sweep)
+        follows, that sweep flies it, partitioned afresh. The windows themselves are flown, in the same partition and tracked view. Open loop has no
         track to fly them by (their angles are fixed at partition time) and gives them up at once.
         """
         if self.tracker is None:
             return False
         c = self.config
+        waiting = [t for t in self.tasks if t.status is WindowStatus.FAILED and not t.given_up]
+        if not waiting:
+            return False
         later = self.sweeps_done + 1 < c.max_sweeps + (c.failed_retry_sweeps if c.max_sweeps >= 2 else 0)
+        gaps = None
+        if later:  # the gaps as the next sweep's check will see them
+            seg = self.segmentor.segment(frame)
+            if seg is not None:
+                gaps = np.asarray(seg.mask, dtype=bool) & ~self._carry_covered(np.shape(seg.mask))
+            later = gaps is not None and int(gaps.sum()) >= c.gap_min_pixels
         due = []
-        for t in self.tasks:
-            if t.status is not WindowStatus.FAILED or t.given_up:
-                continue
-            left = self._uncovered_px(t.window)
+        for t in waiting:
+            left = self._gap_px(gaps, t.window) if later else 0
             if not later or left < c.gap_min_pixels:
                 due.append(t)
             else:
@@ -987,21 +995,20 @@ class SweepExecutor:
             t.reflown += 1
             self.queue.append(t)
         self._task_start = None
-        why = "no later sweep is to fly" if not later else "the coverage map holds their area covered"
+        why = "no later sweep would fly them" if not later else "the coverage map holds their area covered"
         self._event(out, "refly", f"sweep {self.sweeps_done}: window(s) {[t.index for t in due]} failed and {why}: "
                                   f"flown again ({c.max_attempts} visits each, re-flight "
                                   f"{max(t.reflown for t in due)} of at most {c.failed_refly})")
         return True
 
-    def _uncovered_px(self, window: Window) -> int:
-        """Surface pixels of a window (partition frame) that the coverage map does not hold covered."""
-        if self._mask0 is None or self._covered0 is None:
-            return 0
-        h, w = self._mask0.shape
-        x0, y0, x1, y1 = max(window.x0, 0), max(window.y0, 0), min(window.x1, w), min(window.y1, h)
-        if x1 <= x0 or y1 <= y0:
-            return 0
-        return int((self._mask0[y0:y1, x0:x1] & ~self._covered0[y0:y1, x0:x1]).sum())
+    def _gap_px(self, gaps: np.ndarray, window: Window) -> int:
+        """Gap pixels (current frame) under a window of the partition frame, placed where it is now."""
+        cu, cv_ = self._to_current(window.center_uv)
+        hw, hh = (window.x1 - window.x0) / 2.0, (window.y1 - window.y0) / 2.0
+        h, w = gaps.shape
+        x0, y0 = max(int(round(cu - hw)), 0), max(int(round(cv_ - hh)), 0)
+        x1, y1 = min(int(round(cu + hw)), w), min(int(round(cv_ + hh)), h)
+        return int(gaps[y0:y1, x0:x1].sum()) if x1 > x0 and y1 > y0 else 0
 
     def _next_task(self) -> None:
         self.queue.popleft()
