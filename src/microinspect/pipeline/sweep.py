@@ -144,7 +144,7 @@ class WindowStatus(StrEnum):
 
     PENDING = "pending"  # still to visit (or to revisit)
     CAPTURED = "captured"
-    FAILED = "failed"  # not captured after ``max_attempts`` visits
+    FAILED = "failed"  # not captured after ``max_attempts`` visits (and each of its re-flights)
     REPLANNED = "replanned"  # dropped by a lost track; the re-partition covers it again
 
 
@@ -159,6 +159,8 @@ class WindowTask:
     status: WindowStatus = WindowStatus.PENDING
     fixed_angles: GimbalAngles | None = None  # open loop: angles computed at partition time
     fixed_depth_m: float | None = None
+    reflown: int = 0  # times flown again after failing (``failed_refly``), max_attempts visits each
+    given_up: bool = False  # failed for good in its sweep (its ``window_failed`` event is out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -645,7 +647,8 @@ class SweepExecutor:
     def _work_on_task(self, frame: NavFrame, out: StepOutput) -> bool:
         """Aim at, command and maybe capture the current window; True when it is finished (captured or given up)."""
         if not self.queue:
-            self._finish_sweep(out)
+            if not self._refly(frame, out):
+                self._finish_sweep(out)
             return False
         task = self.queue[0]
         if self._task_start is None:
@@ -934,16 +937,78 @@ class SweepExecutor:
 
     def _give_up(self, task: WindowTask, out: StepOutput) -> None:
         self.queue.popleft()
-        if task.attempts < self.config.max_attempts:
+        if task.attempts < self.config.max_attempts * (1 + task.reflown):
             self.queue.append(task)  # revisit at the end of the sweep
             self.revisits += 1
             self._event(out, "revisit", f"window {task.index} not captured within {self.config.dwell_s:g} s "
                                         f"(last: {self._why_not}); queued for another visit")
+        elif self.tracker is not None and task.reflown < self.config.failed_refly:
+            task.status = WindowStatus.FAILED  # until the sweep's end decides (:meth:`_refly`)
+            self._event(out, "window_missed", f"window {task.index} not captured after {task.attempts} visits "
+                                              f"(last: {self._why_not}); flown again at the end of the sweep "
+                                              "unless a later sweep reaches it", logging.WARNING)
         else:
-            task.status = WindowStatus.FAILED
+            task.status, task.given_up = WindowStatus.FAILED, True
             self._event(out, "window_failed", f"window {task.index} not captured after {task.attempts} visits "
                                               f"(last: {self._why_not})", logging.WARNING)
         self._task_start = None
+
+    def _refly(self, frame: NavFrame, out: StepOutput) -> bool:
+        """At the end of a sweep's visits, queue its failed windows once more (True), ``max_attempts`` visits
+        each, at most ``failed_refly`` times per window; False when none is due (the sweep then finishes).
+
+        A failed window is flown again here where no later sweep would reach it: where the coverage map, carried
+        into this frame as the next sweep's gap check carries it, holds its area covered (fewer than
+        ``gap_min_pixels`` of the surface under it uncovered: a neighbour's footprint may hold it while the surface
+        it was planned for was never inspected, or the view has moved), where that check would find no gap sweep
+        to fly, or where no further sweep is to fly. Where its area is a gap and a gap sweep (or a retry sweep)
+        follows, that sweep flies it, partitioned afresh. The windows themselves are flown, in the same partition and tracked view. Open loop has no
+        track to fly them by (their angles are fixed at partition time) and gives them up at once.
+        """
+        if self.tracker is None:
+            return False
+        c = self.config
+        waiting = [t for t in self.tasks if t.status is WindowStatus.FAILED and not t.given_up]
+        if not waiting:
+            return False
+        later = self.sweeps_done + 1 < c.max_sweeps + (c.failed_retry_sweeps if c.max_sweeps >= 2 else 0)
+        gaps = None
+        if later:  # the gaps as the next sweep's check will see them
+            seg = self.segmentor.segment(frame)
+            if seg is not None:
+                gaps = np.asarray(seg.mask, dtype=bool) & ~self._carry_covered(np.shape(seg.mask))
+            later = gaps is not None and int(gaps.sum()) >= c.gap_min_pixels
+        due = []
+        for t in waiting:
+            left = self._gap_px(gaps, t.window) if later else 0
+            if not later or left < c.gap_min_pixels:
+                due.append(t)
+            else:
+                t.given_up = True
+                self._event(out, "window_failed", f"window {t.index} not captured after {t.attempts} visits; "
+                                                  f"{left} px of its surface are a gap: left to the next sweep",
+                            logging.WARNING)
+        if not due:
+            return False
+        for t in due:
+            t.status = WindowStatus.PENDING
+            t.reflown += 1
+            self.queue.append(t)
+        self._task_start = None
+        why = "no later sweep would fly them" if not later else "the coverage map holds their area covered"
+        self._event(out, "refly", f"sweep {self.sweeps_done}: window(s) {[t.index for t in due]} failed and {why}: "
+                                  f"flown again ({c.max_attempts} visits each, re-flight "
+                                  f"{max(t.reflown for t in due)} of at most {c.failed_refly})")
+        return True
+
+    def _gap_px(self, gaps: np.ndarray, window: Window) -> int:
+        """Gap pixels (current frame) under a window of the partition frame, placed where it is now."""
+        cu, cv_ = self._to_current(window.center_uv)
+        hw, hh = (window.x1 - window.x0) / 2.0, (window.y1 - window.y0) / 2.0
+        h, w = gaps.shape
+        x0, y0 = max(int(round(cu - hw)), 0), max(int(round(cv_ - hh)), 0)
+        x1, y1 = min(int(round(cu + hw)), w), min(int(round(cv_ + hh)), h)
+        return int(gaps[y0:y1, x0:x1].sum()) if x1 > x0 and y1 > y0 else 0
 
     def _next_task(self) -> None:
         self.queue.popleft()
