@@ -278,6 +278,43 @@ def test_a_failed_window_left_as_a_gap_is_flown_by_the_gap_sweep_or_again_where_
     assert next(c for c in ex.captures if c.task == 2).attempt == 3
 
 
+def test_a_failed_window_held_covered_is_flown_again_though_a_gap_sweep_follows_elsewhere(ideal_model):
+    # Window 2 gets no report for its first two visits; every capture marks the whole map but for a 10 x 10 px
+    # corner of the surface far from window 2: the gap sweep will fly that corner, not window 2's area, so the
+    # window itself is flown again in its own sweep first.
+    class DarkOn(FakeLink):
+        def state_at(self, stamp):
+            q = self.ex.queue
+            if q and q[0].sweep == 0 and q[0].index == 2 and q[0].attempts <= 2:
+                return None
+            return super().state_at(stamp)
+
+    link = DarkOn()
+    ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}),
+                        FakeSegmentor(_mask()), FakeTracker(), link, _capture)
+    link.ex = ex
+
+    corner = []
+
+    def mark(footprint):
+        if not corner:  # chosen in the first sweep's partition, where window 2 is
+            cx, cy = ex.tasks[2].window.center_uv
+            corner.append(max([(250, 150), (380, 150), (250, 320), (380, 320)],
+                              key=lambda c: (c[0] - cx) ** 2 + (c[1] - cy) ** 2))
+        ex._covered0.fill(True)
+        x, y = corner[0]
+        ex._covered0[y:y + 10, x:x + 10] = False
+
+    ex._mark_covered = mark
+    _run(ex, 100000, dt=0.1)
+    kinds = [e.kind for e in ex.events]
+    assert ex.done and kinds.count("refly") == 1 and kinds.count("window_missed") == 1 and "window_failed" not in kinds
+    assert "the coverage map holds their area covered" in next(e.message for e in ex.events if e.kind == "refly")
+    cap = next(c for c in ex.captures if c.task == 2 and c.sweep == 0)
+    assert cap.attempt == 3
+    assert kinds.count("partition") == 2 and {c.sweep for c in ex.captures} == {0, 1}  # the corner's gap sweep
+
+
 def test_repartition_only_after_a_sweep_or_a_lost_track(ideal_model):
     seg = FakeSegmentor(_mask())
     tracker = FakeTracker(lose_at=10)
