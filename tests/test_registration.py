@@ -408,7 +408,7 @@ def test_the_halves_spread_follows_the_error_of_a_point_sampled_navigation_frame
 
 
 def test_the_spread_is_the_measurement_tolerance_where_it_exceeds_the_quantisation(real_model, rng):
-    from microinspect.perception.registration import measurement_tolerance_px
+    from microinspect.geometry.metrics import measurement_tolerance_px
 
     nav, ins, G_R, depth_I, _ = _scene(real_model, "random", rng)
     reg = register_capture(nav, ins, real_model, G_R, depth_I)

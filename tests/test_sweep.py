@@ -193,19 +193,26 @@ def test_a_gap_sweep_that_leaves_a_window_failed_earns_another(ideal_model):
     assert ex.done and ex.sweeps_done == 1 and not ex.captures
 
 
+class DarkWindowLink(FakeLink):
+    """A :class:`FakeLink` that gives no report while window ``index`` is on one of its first ``dark`` visits (in
+    sweep ``sweep`` only, or any sweep when None); ``ex`` is the executor, set once it is built."""
+
+    def __init__(self, dark, index=2, sweep=None):
+        super().__init__()
+        self.dark, self.index, self.sweep, self.ex = dark, index, sweep, None
+
+    def state_at(self, stamp):
+        q = self.ex.queue
+        if q and q[0].index == self.index and q[0].attempts <= self.dark and self.sweep in (None, q[0].sweep):
+            return None
+        return super().state_at(stamp)
+
+
 def test_a_failed_window_is_flown_again_once_even_where_the_map_holds_it_covered(ideal_model):
     # Window 2 gets no gimbal report for its first `dark` visits. Every capture marks the whole coverage map, as a
     # neighbour's footprint may hold a failed window's area: no gap sweep would ever fly it again.
-    class DarkOn(FakeLink):
-        def state_at(self, stamp):
-            q = self.ex.queue
-            if q and q[0].index == 2 and q[0].attempts <= self.dark:
-                return None
-            return super().state_at(stamp)
-
     def run(dark, **cfg):
-        link = DarkOn()
-        link.dark = dark
+        link = DarkWindowLink(dark)
         ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}, **cfg),
                             FakeSegmentor(_mask()), FakeTracker(), link, _capture)
         link.ex = ex
@@ -237,8 +244,7 @@ def test_a_failed_window_is_flown_again_once_even_where_the_map_holds_it_covered
     ex, kinds, tasks = run(dark=100, failed_refly=3)
     assert ex.done and tasks[2].attempts == 8 and kinds.count("refly") == 3 and kinds.count("window_failed") == 1
     # Open loop has no track to fly it again by: given up at once.
-    link = DarkOn()
-    link.dark = 100
+    link = DarkWindowLink(100)
     ex = build_executor(ideal_model, PipelineConfig(feedback=False, max_sweeps=1, dwell_s=0.3), FakeSegmentor(_mask()),
                         None, link, _capture)
     link.ex = ex
@@ -250,15 +256,8 @@ def test_a_failed_window_is_flown_again_once_even_where_the_map_holds_it_covered
 def test_a_failed_window_left_as_a_gap_is_flown_by_the_gap_sweep_or_again_where_none_follows(ideal_model):
     # Window 2 gets no report for its first two visits; captures mark their true footprints, so its area is
     # (mostly) a gap in the map: the gap sweep flies it, partitioned afresh; with no gap sweep it is flown again.
-    class DarkOn(FakeLink):
-        def state_at(self, stamp):
-            q = self.ex.queue
-            if q and q[0].sweep == 0 and q[0].index == 2 and q[0].attempts <= 2:
-                return None
-            return super().state_at(stamp)
-
     def run(**cfg):
-        link = DarkOn()
+        link = DarkWindowLink(2, sweep=0)
         ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}, **cfg),
                             FakeSegmentor(_mask()), FakeTracker(), link, _capture)
         link.ex = ex
@@ -282,14 +281,7 @@ def test_a_failed_window_held_covered_is_flown_again_though_a_gap_sweep_follows_
     # Window 2 gets no report for its first two visits; every capture marks the whole map but for a 10 x 10 px
     # corner of the surface far from window 2: the gap sweep will fly that corner, not window 2's area, so the
     # window itself is flown again in its own sweep first.
-    class DarkOn(FakeLink):
-        def state_at(self, stamp):
-            q = self.ex.queue
-            if q and q[0].sweep == 0 and q[0].index == 2 and q[0].attempts <= 2:
-                return None
-            return super().state_at(stamp)
-
-    link = DarkOn()
+    link = DarkWindowLink(2, sweep=0)
     ex = build_executor(ideal_model, PipelineConfig(dwell_s=0.3, tracking={"drift_check": False}),
                         FakeSegmentor(_mask()), FakeTracker(), link, _capture)
     link.ex = ex

@@ -33,7 +33,7 @@ import numpy as np
 from microinspect.errors import InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
-from microinspect.geometry.metrics import angular_error_rad, measurement_tolerance_px  # noqa: F401 (re-exported)
+from microinspect.geometry.metrics import angular_error_rad
 
 METHODS = ("phase", "ecc")
 #: The step taken on each phase-correlation pass, as a fraction of the measured residual.
@@ -569,7 +569,6 @@ def _split_spread(template, patch_N, rx0: int, ry0: int, shift, criteria, ecc_ma
     """How far apart the two halves of the template register (left against right, top against bottom), each
     by ECC from the whole template's answer: the RMS over both splits of half their distance, navigation pixels
     (NaN where a half cannot be registered). See ``Registration.spread_px``."""
-    th, tw = template.shape
     d2 = []
     for axis in (1, 0):
         n = template.shape[axis]

@@ -971,7 +971,7 @@ class SweepExecutor:
         waiting = [t for t in self.tasks if t.status is WindowStatus.FAILED and not t.given_up]
         if not waiting:
             return False
-        later = self.sweeps_done + 1 < c.max_sweeps + (c.failed_retry_sweeps if c.max_sweeps >= 2 else 0)
+        later = self.sweeps_done + 1 < self._sweep_limit()
         gaps = None
         if later:  # the gaps as the next sweep's check will see them
             seg = self.segmentor.segment(frame)
@@ -1010,6 +1010,12 @@ class SweepExecutor:
         x1, y1 = min(int(round(cu + hw)), w), min(int(round(cv_ + hh)), h)
         return int(gaps[y0:y1, x0:x1].sum()) if x1 > x0 and y1 > y0 else 0
 
+    def _sweep_limit(self) -> int:
+        """The most sweeps a run may fly: ``max_sweeps``, and where gap sweeps are flown (``max_sweeps`` >= 2) the
+        retry sweeps a failed window earns (``failed_retry_sweeps``)."""
+        c = self.config
+        return c.max_sweeps + (c.failed_retry_sweeps if c.max_sweeps >= 2 else 0)
+
     def _next_task(self) -> None:
         self.queue.popleft()
         self._task_start = None
@@ -1027,8 +1033,7 @@ class SweepExecutor:
         failed = [t.index for t in self.tasks if t.status is WindowStatus.FAILED]
         if self.sweeps_done < self.config.max_sweeps:
             self.phase = Phase.ACQUIRE
-        elif failed and self.config.max_sweeps >= 2 and \
-                self.sweeps_done < self.config.max_sweeps + self.config.failed_retry_sweeps:
+        elif failed and self.sweeps_done < self._sweep_limit():
             self.phase = Phase.ACQUIRE
             self._event(out, "retry_sweep", f"sweep {self.sweeps_done - 1} left window(s) {failed} failed: one more "
                                             f"sweep over the gaps ({self.sweeps_done + 1 - self.config.max_sweeps} "

@@ -18,6 +18,7 @@ import numpy as np
 
 from microinspect.errors import InputError
 from microinspect.geometry.kinematics import KinematicModel
+from microinspect.geometry.metrics import measurement_tolerance_px
 
 #: Run folders written by these microinspect versions can be reported on (the capture JSON fields read here).
 SUPPORTED_VERSIONS = ("0.1",)
@@ -95,8 +96,9 @@ class CaptureDoc:
     @property
     def interval_px(self) -> float:
         """The half-width, navigation pixels, within which the registration cannot tell its centre from another:
-        its quantisation or its halves' spread, the larger (0: a point measurement)."""
-        return max(self.tolerance_px, self.spread_px)
+        its quantisation or its halves' spread, the larger (0: a point measurement): the registration's own rule,
+        :func:`~microinspect.geometry.metrics.measurement_tolerance_px`."""
+        return measurement_tolerance_px(self)
 
 
 @dataclass(frozen=True, eq=False)
