@@ -549,7 +549,10 @@ def test_node_on_a_stereo_pair_aims_with_depth_close_to_the_rgbd_path(tmp_path):
 @pytest.mark.slow
 def test_start_stop_services_and_a_camera_gap_pauses_and_resumes_the_sweep(tmp_path):
     listener = _Listener()
-    pair = _Pair(tmp_path, ["--scene", "car", "--camera-gap", "2.0:2.0", "--max-time", "30", "--keep-running"],
+    # The gap at 5 s of simulated time: while the node is idle the simulator steps in lockstep with its idle
+    # records, and a gap at 2 s once began before the start service was called (camera_lost before
+    # inspection_start). The car's sweep from the start at 1-3 s runs past 7 s, so the gap still falls inside it.
+    pair = _Pair(tmp_path, ["--scene", "car", "--camera-gap", "5.0:2.0", "--max-time", "30", "--keep-running"],
                  {"scene": "car", "stale_after_s": "0.3", "out_dir": str(tmp_path / "out")})
     try:
         listener.wait_for(lambda: any(s == "idle" for s, _ in listener.states()), 90, "the node to be idle")
