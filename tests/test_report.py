@@ -62,8 +62,15 @@ def test_resolution_budget_and_coverage(synthetic, built):
     worst = max(c["gsd_mm"] for c in doc["captures"])
     loose = build_report(synthetic.path, target_mm=6 * worst * 1.01)  # every capture within the budget
     assert loose.coverage_at_resolution > 0.95
+    assert json.loads((loose.folder / "report.json").read_text())["resolution"]["advice"] is None
     tight = build_report(synthetic.path, target_mm=1.5)  # 0.25 mm/px: a 2 mm/px camera certifies nothing
     assert tight.coverage_at_resolution == 0.0
+    # ...and says how close it would have to fly: the range at which the coarsest capture meets 0.25 mm/px.
+    t = json.loads((tight.folder / "report.json").read_text())["resolution"]
+    need = min(c["range_m"] * 0.25 / c["gsd_mm"] for c in doc["captures"])
+    assert t["range_for_budget_m"] == pytest.approx(need, rel=1e-6) and 0.3 < need < 0.5
+    assert t["over_budget"] == len(doc["captures"]) and f"fly at <= {need:.2f} m" in t["advice"]
+    assert f"fly at &lt;= {need:.2f} m" in tight.html.read_text()  # the page says it too
     build_report(synthetic.path, target_mm=12.0)
 
 

@@ -70,3 +70,20 @@ def test_tree_run_with_the_shipped_yolo_models(tmp_path, capsys):
     assert seg["params"]["checkpoint"].endswith("yolo11n-seg-surface.onnx") and seg["params"]["box_margin"] == 0.5
     assert det["params"]["checkpoint"].endswith("yolo11n-microtargets.onnx") and det["params"]["conf"] == 0.40
     assert "yolo-onnx (yolo11n-seg-surface.onnx) / yolo-onnx (yolo11n-microtargets.onnx)" in capsys.readouterr().out
+
+
+def test_scene_seed_flies_another_scene_of_the_same_kind(tmp_path):
+    """--scene-seed changes the layout (where the insects sit), --seed only the noise; both are recorded."""
+    def truth(*args):
+        out = tmp_path / "-".join(args)
+        assert main(["run", "--scene", "trap", "--max-time", "0.5", "--quiet", "--out", str(out), *args]) == 0
+        doc = json.loads((out / "truth.json").read_text())
+        return doc, json.loads((out / "summary.json").read_text())
+
+    t0, s0 = truth("--seed", "3")
+    t1, s1 = truth("--scene-seed", "2")
+    assert (t0["scene_seed"], s0["scene_seed"], s0["seed"]) == (0, 0, 3)
+    assert (t1["scene_seed"], s1["scene_seed"], s1["seed"]) == (2, 2, 0)
+    where = [{m["name"]: m["position_W"] for m in t["micro_targets"]} for t in (t0, t1)]
+    assert where[0] != where[1]
+    assert main(["run", "--scene", "trap", "--scene-seed", "-1", "--out", str(tmp_path / "bad")]) == 2  # click's usage error

@@ -182,13 +182,19 @@ def _N_T_W(traces: dict, K_nav) -> tuple[np.ndarray, np.ndarray]:
     return cv2.Rodrigues(rvec)[0], tvec.ravel()
 
 
-def bench_scene(scene: str, out_dir, seed: int = 0) -> ReportBenchRow:
+def _spec(scene: str, seed: int, scene_seed: int, **kw):
+    from microinspect.sim.session import RunSpec
+
+    return RunSpec(scene=scene, seed=seed, sim={"scene_seed": scene_seed} if scene_seed else {}, **kw)
+
+
+def bench_scene(scene: str, out_dir, seed: int = 0, scene_seed: int = 0) -> ReportBenchRow:
     from microinspect.report import build_report, load_run_folder
     from microinspect.report.mosaic import layout_mosaic
-    from microinspect.sim.session import RunSpec, run_inspection
+    from microinspect.sim.session import run_inspection
 
     grab = _Grab()
-    run_inspection(RunSpec(scene=scene, seed=seed), out_dir, record=grab)
+    run_inspection(_spec(scene, seed, scene_seed), out_dir, record=grab)
     t0 = time.perf_counter()
     rep = build_report(out_dir)
     build_s = time.perf_counter() - t0
@@ -263,18 +269,18 @@ class DaysBenchRow:
     compare_s: float
 
 
-def bench_days(scene: str, day0_dir, out_dir, seed: int = 0) -> DaysBenchRow:
+def bench_days(scene: str, day0_dir, out_dir, seed: int = 0, scene_seed: int = 0) -> DaysBenchRow:
     """Day 1 of ``scene`` flown with ``--plan-from`` the day-0 run folder, then compared with it against the
     simulator's truth (:mod:`microinspect.report.compare_truth`)."""
     import re
     from pathlib import Path
 
     from microinspect.report.compare import compare_runs
-    from microinspect.sim.session import RunSpec, run_inspection
+    from microinspect.sim.session import run_inspection
 
     out = Path(out_dir)
     day1 = out / f"{scene}-day1"
-    res = run_inspection(RunSpec(scene=scene, seed=seed, day=1, plan_from=str(day0_dir)), day1)
+    res = run_inspection(_spec(scene, seed, scene_seed, day=1, plan_from=str(day0_dir)), day1)
     ev = next((e for e in res.events if e.kind in ("plan_from", "plan_from_failed")), None)
     m = re.match(r"(\d+)/\d+ windows", ev.message) if ev is not None and ev.kind == "plan_from" else None
     t0 = time.perf_counter()
@@ -312,18 +318,20 @@ def _print_days(rows: list[DaysBenchRow]) -> None:
 
 @click.command()
 @click.option("--scenes", default="tree", show_default=True, help="Comma-separated scenes (tree, car, trap).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="noise seed")
+@click.option("--scene-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="seed of the scenes' layout (another tree, car or trap of the same kind)")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/bench-report", show_default=True,
               help="Where the run folders go (one per scene).")
 @click.option("--days", is_flag=True, help="Also fly day 1 of each scene with --plan-from its day-0 run and "
               "compare the two: change detection precision and recall against the simulator's truth.")
-def cli(scenes, seed, out_dir, days):
+def cli(scenes, seed, scene_seed, out_dir, days):
     """Mosaic registration error (inspection px) and finding localisation error (mm) against the simulator's
     truth, and the time to build the report; with --days, change detection between day 0 and day 1."""
     from pathlib import Path
 
     names = [s.strip() for s in scenes.split(",") if s.strip()]
-    rows = [bench_scene(s, Path(out_dir) / s, seed) for s in names]
+    rows = [bench_scene(s, Path(out_dir) / s, seed, scene_seed) for s in names]
     hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
            f"{'refined med/p95':>15} | {'footprint med/p95':>17} | {'measured (off axis)':>19} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
            f"{'targets located':>15} | {'loc err mm med/p95':>18} | {'on surface / range':>18} | "
@@ -344,4 +352,4 @@ def cli(scenes, seed, out_dir, days):
     click.echo(f"goal: mosaic error median <= {GOAL_MOSAIC_PX} inspection px at 12 deg")
     click.echo(json.dumps({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))
     if days:
-        _print_days([bench_days(s, Path(out_dir) / s, out_dir, seed) for s in names])
+        _print_days([bench_days(s, Path(out_dir) / s, out_dir, seed, scene_seed) for s in names])

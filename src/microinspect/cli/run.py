@@ -73,7 +73,10 @@ def _parse_disturbance(text: str, default_start: float):
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="pipeline configuration YAML")
 @click.option("--calibration", type=click.Path(dir_okay=False),
               help="calibration file to fly with (default: the simulator's true calibration)")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="noise seed (GPS, wind, sensors)")
+@click.option("--scene-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="seed of the scene's layout: where the micro-targets sit, the trunk's shape, the car's paint "
+                   "(another seed is another tree, car or trap of the same kind)")
 @click.option("--max-time", "max_time_s", type=float, default=240.0, show_default=True, help="simulated seconds")
 @click.option("--nav-rate", "nav_rate_hz", type=float, default=15.0, show_default=True, help="navigation frame rate")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="runs/run", show_default=True)
@@ -113,7 +116,7 @@ def _parse_disturbance(text: str, default_start: float):
 def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, config_path, calibration, seed,
         max_time_s, nav_rate_hz, out_dir, force, quiet, record_kind, record_path, record_images, replay_path,
         zero_offset, refine, ins_hfov_deg, register_hfov_deg, segmentor_name, segmentor_checkpoint, detector_name,
-        detector_checkpoint, day, plan_from):
+        detector_checkpoint, day, plan_from, scene_seed):
     """Inspect a simulated scene: segment, partition, track, point, capture, detect; score against truth.
 
     With --replay BAG, run the pipeline on a recorded flight instead (no simulator, no ground truth).
@@ -151,7 +154,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
                    gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset, day=day,
-                   plan_from=plan_from)
+                   plan_from=plan_from, sim={"scene_seed": scene_seed} if scene_seed else {})
     from microinspect.sim.render import import_mujoco
 
     import_mujoco()  # the simulator's extra, before anything is started or emptied

@@ -7,6 +7,10 @@ the larger side of its central pixel on the window's plane (range / f / cos inci
 it varies by well under 1 %, so each capture's footprint carries its central value. The surface is the union
 of the partition's windows (the segmented surface the windows were cut from); a cell counts when a sharp
 capture covers its centre, and takes the best (smallest) GSD among them.
+
+Where the budget is missed the map also says what would meet it: GSD grows with range (at a fixed focal length
+and incidence), so a capture at range ``r`` and GSD ``g`` meets a budget ``b`` from ``r * b / g``; the smallest of
+these over the sharp captures is the range (about the stand-off) at which the whole plan would meet the budget.
 """
 
 from __future__ import annotations
@@ -54,6 +58,9 @@ class ResolutionMap:
         surface: (rows, cols) bool, the cells on the surface.
         coverage_at_resolution: share of surface cells with gsd_mm <= budget.
         coverage_sharp: share of surface cells captured sharp at any GSD.
+        range_m: (min, max) range of the sharp captures, metres (NaN: none).
+        range_for_budget_m: the range at which every sharp capture would meet the budget, metres (NaN: none).
+        over_budget: the number of sharp captures coarser than the budget.
     """
 
     budget_mm: float
@@ -68,6 +75,19 @@ class ResolutionMap:
     surface: np.ndarray
     coverage_at_resolution: float
     coverage_sharp: float
+    range_m: tuple[float, float] = (math.nan, math.nan)
+    range_for_budget_m: float = math.nan
+    over_budget: int = 0
+
+    def advice(self) -> str | None:
+        """One line for a user whose captures miss the budget: how many, and the range that would meet it; None
+        when every sharp capture meets it (or none was taken)."""
+        if self.over_budget == 0 or not math.isfinite(self.range_for_budget_m):
+            return None
+        return (f"{self.over_budget} sharp capture(s) resolve coarser than {self.budget_mm:.4f} mm/px "
+                f"({self.px_across:g} px across {self.target_mm:.2f} mm); they were taken at "
+                f"{self.range_m[0]:.2f}-{self.range_m[1]:.2f} m: fly at <= {self.range_for_budget_m:.2f} m "
+                "(or zoom in) to meet it")
 
 
 def resolution_map(run: RunFolder, layout: MosaicLayout, *, target_mm: float | None = None,
@@ -118,8 +138,13 @@ def resolution_map(run: RunFolder, layout: MosaicLayout, *, target_mm: float | N
     n = max(int(surf.sum()), 1)
     cov_res = float(((gsd <= budget) & surf).sum()) / n
     cov_sharp = float((np.isfinite(gsd) & surf).sum()) / n
+    sharp = [s for p, s in ((p, per[p.capture.index]) for p in layout.placed)
+             if p.capture.sharp is not False and np.isfinite(s.gsd_mm) and np.isfinite(s.range_m)]
+    ranges = (min(s.range_m for s in sharp), max(s.range_m for s in sharp)) if sharp else (math.nan, math.nan)
+    reach = min((s.range_m * budget / s.gsd_mm for s in sharp), default=math.nan)
+    over = sum(s.gsd_mm > budget for s in sharp)
     return ResolutionMap(budget, target_mm, px_across, source, per, cell_nav_px, lo, gsd, inc, surf,
-                         cov_res, cov_sharp)
+                         cov_res, cov_sharp, ranges, reach, over)
 
 
 def map_image(r: ResolutionMap, px_per_cell: int = 6) -> np.ndarray:

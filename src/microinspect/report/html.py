@@ -12,6 +12,7 @@ _CSS = """
 body{font-family:system-ui,sans-serif;margin:0;color:#222;background:#fafafa}
 header{background:#263238;color:#fff;padding:10px 18px}
 header h1{font-size:19px;margin:0}
+.warn{color:#8a4b00;background:#fff4e0;border-left:4px solid #e6aa1e;padding:4px 8px}
 header p{margin:4px 0 0;font-size:13px;opacity:.85}
 section{padding:8px 18px}
 h2{font-size:16px;border-bottom:1px solid #ccc;padding-bottom:3px}
@@ -218,6 +219,7 @@ Wheel to zoom, drag to pan, click a finding.</p>
 <p>Coverage at resolution: <b>{_fmt(cov, 3)}</b> of the surface captured sharp at &le; {r['budget_mm']:.3f} mm/px;
 captured sharp at any GSD: {_fmt(r['coverage_sharp'], 3)}. GSD per capture: median {_fmt(r['gsd_median_mm'])} mm/px
 (range {_fmt(r['gsd_min_mm'])} to {_fmt(r['gsd_max_mm'])}).</p>
+{f'<p class="warn">{_esc(r["advice"])}.</p>' if r.get("advice") else ''}
 <p class="legend"><span style="background:#28b446"></span>&le; budget <span style="background:#e6aa1e"></span>&le; 2&times; budget
 <span style="background:#d23228"></span>&gt; 2&times; budget <span style="background:#787878"></span>not captured sharp</p>
 {f'<img src="{_esc(doc["gsd_map"])}" alt="GSD map" style="max-width:100%;image-rendering:pixelated">' if doc.get("gsd_map") else '<p>No surface cells (no windows).</p>'}

@@ -435,7 +435,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
 
 def _header(spec: RunSpec, env: SimEnv, tuned: PipelineConfig) -> dict:
     """What a simulated run is: the first keys of its summary (provisional and final)."""
-    return {"scene": spec.scene, "seed": spec.seed, "gps_noise_m": spec.gps_noise_m,
+    return {"scene": spec.scene, "scene_seed": env.config.scene_seed, "seed": spec.seed, "gps_noise_m": spec.gps_noise_m,
             "smallest_target": env.scene.smallest_target(), "feedback": spec.pipeline.feedback,
             "gimbal_link": spec.gimbal, "components": registry.components_summary(tuned),
             "disturbances": [d.model_dump(mode="json") for d in spec.disturbances],

@@ -2,13 +2,16 @@
 
 Layout (W: z up, z = 0 is the greenhouse floor): the board (1.0 m wide along y, 0.5 m tall, 4 mm thick) stands
 in the plane x = 0 with its centre at about 1.35 m height, its sticky face towards -x. A grey steel post behind it
-carries it. The drone starts 1.5 m in front of the board (x = -1.5), looking along +x, in an aisle kept free of
+carries it. The drone starts 1.25 m in front of the board (x = -1.25), looking along +x, in an aisle kept free of
 benches (|y| < 0.9 m ahead of the board). Benches with potted plants stand behind the board and along both sides
 of the aisle; the plants are green and the flowers pink, red or white, never yellow, so the board owns the yellow
 hue band in the navigation view.
 
-At 1.5 m the 12 deg inspection camera (fx 6089 px) resolves 0.25 mm per pixel: a 1.4 mm whitefly spans ~6 px.
-The navigation camera (fx 184.75 px) sees the board as ~123 x 62 px, about 3 x 3 windows of 38 x 21 px.
+The stand-off is chosen from the resolution the insects need: the report's default budget is 6 px across the
+smallest micro-target, and the smallest thrips here is about 1.35 mm long, so <= 0.225 mm/px. The 12 deg
+inspection camera (fx 6089 px) resolves 0.205 mm per pixel at 1.25 m on the board's axis and about 0.22 at its
+ends (at 1.5 m it was 0.23-0.25 and no capture met that budget). The navigation camera (fx 184.75 px) sees the
+board as ~148 x 74 px, 5 x 5 windows.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ BOARD_WIDTH_M = 1.0  # along y
 BOARD_HEIGHT_M = 0.5  # along z
 BOARD_THICKNESS_M = 0.004
 GRID_M = 0.025  # printed grid pitch of commercial sticky traps
+STAND_OFF_M = 1.25  # from the board's face (module docstring: the resolution budget sets it)
 #: Yellow board in OpenCV HSV: H ~27, S ~245, V >= ~150 once lit. Leaves sit at H >= 40, pots at H <= 12.
 HSV_RANGE = ((20, 150, 90), (34, 255, 255))
 
@@ -221,7 +225,7 @@ def build(rng: np.random.Generator) -> Scene:
         w.geom(f"frame_pillar{i}", "box", [0.04, 0.04, 1.6], [1.8, y, 1.6], material=mats["bench"],
                group=GROUP_CLUTTER)
 
-    start = np.array([-1.5, 0.0, board_z])
+    start = np.array([-STAND_OFF_M, 0.0, board_z])
     return w.scene(
         NAME, target_geoms=(board,), micro_targets=targets, start_position_W=start, facing_W=centre,
         target_center_W=np.array([front_x, 0.0, board_z]),
@@ -229,8 +233,8 @@ def build(rng: np.random.Generator) -> Scene:
         description=(
             "Greenhouse: a 1.0 x 0.5 m yellow sticky trap on a steel post with "
             f"{counts['whitefly']} whiteflies, {counts['thrips']} thrips and {counts['fungus_gnat']} fungus gnats "
-            "(1-3 mm) stuck to its front, benches with potted plants around; stand-off 1.5 m."
+            "(1-3 mm) stuck to its front, benches with potted plants around; stand-off 1.25 m."
         ),
         hsv_range=HSV_RANGE,
-        depth_range_m=(0.9, 2.2),
+        depth_range_m=(0.5, 2.2),  # a later day may start up to 0.5 m nearer (sim.days)
     )
