@@ -259,6 +259,43 @@ def test_the_mosaic_places_captures_with_the_rigs_offset_fitted_over_the_interva
         c.predicted_center_uv.tolist() for c in old.captures]
 
 
+def test_a_match_whose_halves_could_not_be_registered_is_left_out_of_the_rigs_fit(tmp_path):
+    """As above, four captures, and the last match's halves could not be registered (``spread_px`` null: no
+    interval) with the match 0.5 px off: the fit runs over the three intervals and leaves that one out, so every
+    capture's prediction lands on the truth (the online one is 0.2 px off); the match itself still places its
+    own capture, as a point."""
+    from microinspect.gimbal.correction import corrected_rotation
+    from microinspect.interfaces.values import ZeroOffset
+    from microinspect.pipeline.bias_model import predicted_center_uv
+    from microinspect.report.mosaic import rig_offset_captures
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=4, refused=())
+    model = load_run_folder(run.path).model
+    bogus = ZeroOffset.from_deg(0.06, 0.0)
+    paths = sorted((run.path / "captures").glob("*.json"))
+    for k, p in enumerate(paths):
+        doc = json.loads(p.read_text())
+        R = np.array(doc["reported_G_R_Gt"])
+        off = ZeroOffset() if k == 0 else bogus
+        doc["zero_offset_deg"] = {"pan_deg": off.pan_deg, "tilt_deg": off.tilt_deg}
+        pred = predicted_center_uv(model, corrected_rotation(R, off), doc["depth_I_m"])
+        last = k == len(paths) - 1
+        meas = np.array(doc["true_center_uv"]) + [0.0, 0.5 if last else 0.1]
+        doc["registration"].update(predicted_center_uv=pred.tolist(), measured_center_uv=meas.tolist(),
+                                   residual_px=(meas - pred).tolist(), mode="texture",
+                                   spread_px=None if last else 0.3)
+        p.write_text(json.dumps(doc))
+    folder = load_run_folder(run.path)
+    assert folder.captures[-1].interval_px == 0.0 and all(c.interval_px == 0.3 for c in folder.captures[:-1])
+    online = np.array([c.predicted_center_uv for c in folder.captures]) - run.centers_uv
+    assert np.linalg.norm(online[1:], axis=1).min() > 0.15
+    caps = rig_offset_captures(folder, list(folder.captures))
+    assert np.abs(np.array([c.predicted_center_uv for c in caps]) - run.centers_uv).max() < 0.01
+    err = layout_mosaic(folder, refine=False)
+    err = err.mosaic_to_nav(err.centers_M()) - run.centers_uv
+    assert np.abs(err[:-1]).max() < 0.01 and abs(err[-1, 1] - 0.5) < 0.01
+
+
 def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
     """Every capture's tracked centre 0.2 nav px off (a tracker's slow drift, the same for all): the pairs see
     nothing, the placement keeps it; registered once more against the partition frame in plan/, each capture is

@@ -184,24 +184,32 @@ def rig_offset_captures(run: RunFolder, caps: list[CaptureDoc]) -> list[CaptureD
     """``caps`` as the gimbal's zero-offset fitted over all of the run's registrations would point them: each
     registration taken as the interval its quantisation or its template halves' spread says
     (:func:`~microinspect.pipeline.offset_fit.fit_offsets`, from the offset the run started with), each capture's
-    attitude and predicted centre moved from the online estimate it was pointed with to that fit. The online
-    filter takes every texture match as a point (its pointing under GPS noise is better for it), so on the car's
-    paint it had read the aliasing of the navigation frame as an offset (0.35, -0.43 mrad on day 0, the truth 0),
-    and the captures placed by the model alone carried it. Unchanged where fewer than 3 captures registered, an
-    attitude or offset was not recorded, or a registration has no interval (a folder from before the spread)."""
+    attitude and predicted centre moved from the online estimate it was pointed with to that fit; a registration
+    with no interval (its halves could not be registered) is left out of it. The online filter takes every
+    texture match as a point (its pointing under GPS noise is better for it), so on the car's paint it had read
+    the aliasing of the navigation frame as an offset (0.35, -0.43 mrad on day 0, the truth 0), and the captures
+    placed by the model alone carried it. Unchanged where fewer registrations than the batch fit's least
+    (:data:`~microinspect.pipeline.offset_fit.MIN_MEASUREMENTS`) have an interval (a folder written before the
+    spread was recorded has none) or an attitude or offset was not recorded."""
     from microinspect.errors import CalibrationError
     from microinspect.gimbal.correction import corrected_rotation
     from microinspect.interfaces.values import ZeroOffset
     from microinspect.pipeline.bias_measurements import BiasMeasurement
     from microinspect.pipeline.bias_model import predicted_center_uv
-    from microinspect.pipeline.offset_fit import fit_offsets
+    from microinspect.pipeline.offset_fit import MIN_MEASUREMENTS, fit_offsets
 
     every = sorted(run.captures, key=lambda c: c.stamp_s)
     if not every or any(c.reported_G_R_Gt is None or c.zero_offset_rad is None for c in every):
         return caps
     reg = [c for c in every if c.registration_ok and c.measured_center_uv is not None and c.depth_I_m > 0]
-    if any(not c.interval_px > 0 for c in reg):
-        return caps  # a point measurement (a folder written before the spread was recorded): as flown
+    # A texture match whose halves could not be registered (a template too small to split, a half ECC refused)
+    # has no interval: its error is unknown, and taken as a point it pulls the fit as the online filter was
+    # pulled. On the car's day-2 and day-3 flights one such match each (0.51 and 0.49 nav px off the truth) had
+    # kept the refit from running at all; left out, the placement's median went 5.59 -> 2.93 and 8.35 -> 6.59
+    # px. A folder in which none has an interval was written before the spread was recorded: as flown.
+    reg = [c for c in reg if c.interval_px > 0]
+    if len(reg) < MIN_MEASUREMENTS:
+        return caps
     ms = [BiasMeasurement(c.stamp_s, c.reported_G_R_Gt, c.depth_I_m, c.measured_center_uv, RIG_FIT_SIGMA_PX,
                           task=c.task, direction_uv=c.direction_uv, tolerance_px=c.interval_px) for c in reg]
     try:
