@@ -676,3 +676,41 @@ def test_a_weak_finding_is_claimed_changed_only_on_strong_evidence():
     yolo = {"summary": {"components": {"detector": {"name": "yolo-onnx", "params": {}}}}}
     assert C._weak(blob, {"score": 0.55}) and not C._weak(blob, {"score": 0.8})
     assert not C._weak(yolo, {"score": 0.55})
+
+
+def test_findings_lie_on_the_partitions_depth_where_it_is_kept(tmp_path):
+    """With plan/depth.png a finding's position is where its navigation ray meets the depth around it, not the
+    window's plane: the depth written 40 mm deeper than the plane the captures were placed on moves every finding
+    40 mm along the optical axis; a hole in the depth (or no depth file: an older folder) leaves the window's plane."""
+    from microinspect.pipeline.plan_from import depth_from_png, depth_to_png
+    from microinspect.report.findings import locate_findings, partition_depth
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(6), rows=2, cols=3, refused=(), plan=True)
+    folder = load_run_folder(run.path)
+    layout = layout_mosaic(folder)
+    depth = partition_depth(folder)
+    assert depth is not None and np.nanmax(np.abs(depth - 3.0)) < 1e-6
+    on_depth = locate_findings(layout, folder.model, depth=depth)
+    on_planes = locate_findings(layout, folder.model)
+    assert len(on_depth) == len(on_planes) == len(run.targets_N_m)
+    for a, b in zip(on_depth, on_planes, strict=True):
+        assert 1000 * np.linalg.norm(a.p_N_m - b.p_N_m) < 0.5  # the same flat surface either way
+        assert 1000 * np.min(np.linalg.norm(run.targets_N_m - a.p_N_m, axis=1)) < 1.0
+
+    deeper = depth + 0.040
+    hole = on_depth[0].nav_uv
+    deeper[int(round(hole[1])) - 3:int(round(hole[1])) + 4, int(round(hole[0])) - 3:int(round(hole[0])) + 4] = np.nan
+    moved = locate_findings(layout, folder.model, depth=deeper)
+    assert 1000 * np.linalg.norm(moved[0].p_N_m - on_planes[0].p_N_m) < 0.5  # no depth there: the window's plane
+    for a, b in zip(moved[1:], on_planes[1:], strict=True):
+        assert 1000 * (a.p_N_m[2] - b.p_N_m[2]) == pytest.approx(40.0, abs=0.5)
+        ray = b.p_N_m / b.p_N_m[2]
+        assert np.allclose(a.p_N_m, ray * a.p_N_m[2], atol=1e-6)  # on the same navigation ray
+    # The file round-trips millimetres, unknown as 0, and the report reads it (not the planes) when it is there.
+    png = depth_to_png(np.array([[3.0, np.nan], [0.0, 70.0]]))
+    assert png.dtype == np.uint16 and png.tolist() == [[3000, 0], [0, 0]]
+    assert np.isnan(depth_from_png(png)[0, 1]) and depth_from_png(png)[0, 0] == pytest.approx(3.0)
+    cv2.imwrite(str(run.path / "plan" / "depth.png"), depth_to_png(np.nan_to_num(deeper, nan=0.0)))
+    doc = json.loads((build_report(run.path).folder / "report.json").read_text())
+    got = {f["id"]: f["p_N_m"][2] for f in doc["findings"]}
+    assert sorted(got.values())[-1] - max(f.p_N_m[2] for f in on_planes) == pytest.approx(0.040, abs=1e-3)

@@ -1,7 +1,8 @@
 """Fly the windows of an earlier inspection again: ``run``/``fly --plan-from RUN_DIR``.
 
 Every run folder keeps its first partition in ``plan/``: the navigation frame it was made in (``nav.png``), the
-segmented surface (``mask.png``) and the windows in visit order (``plan.json``). A later inspection of the same
+segmented surface (``mask.png``), its navigation depth (``depth.png``: the report locates findings on it) and the
+windows in visit order (``plan.json``). A later inspection of the same
 surface starts from another pose, so its navigation view shows the surface elsewhere. At its first partition the
 executor asks the planner made here instead of partitioning: the current frame is registered against the stored
 one and the stored windows are mapped through that registration (each window keeps its size, the inspection
@@ -32,6 +33,23 @@ from microinspect.errors import InputError
 from microinspect.planning.partition import Window
 
 PLAN_DIR = "plan"
+#: The partition frame's navigation depth: 16-bit PNG, millimetres along the optical axis, 0 where unknown.
+DEPTH_FILE = "depth.png"
+
+
+def depth_to_png(depth_m: np.ndarray) -> np.ndarray:
+    """(H, W) depth in metres (NaN, inf or <= 0: unknown) as ``DEPTH_FILE`` stores it: uint16 millimetres, 0 for
+    unknown and for anything beyond 65.5 m."""
+    d = np.asarray(depth_m, np.float64) * 1000.0
+    ok = np.isfinite(d) & (d > 0.5) & (d < 65535.0)
+    return np.where(ok, np.round(np.where(ok, d, 0.0)), 0).astype(np.uint16)
+
+
+def depth_from_png(img: np.ndarray) -> np.ndarray:
+    """``DEPTH_FILE``'s pixels back to metres, float32, NaN where unknown."""
+    d = np.asarray(img, np.float32) / 1000.0
+    d[d <= 0] = np.nan
+    return d
 MIN_MATCHES = 12
 MIN_CORRELATION = 0.6
 MIN_OVERLAP = 0.6
@@ -84,6 +102,8 @@ def write_plan(out_dir, executor) -> Path | None:
     d.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(d / "nav.png"), cv2.cvtColor(np.asarray(fp["rgb"], np.uint8), cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(d / "mask.png"), np.asarray(fp["mask"], bool).astype(np.uint8) * 255)
+    if fp.get("depth_m") is not None:
+        cv2.imwrite(str(d / DEPTH_FILE), depth_to_png(fp["depth_m"]))
     doc = {"microinspect_version": __version__, "planned_from_earlier_run": bool(fp.get("planned")),
            "windows": [{"x0": int(w.x0), "y0": int(w.y0), "x1": int(w.x1), "y1": int(w.y1), "row": int(w.row),
                         "col": int(w.col), "occupancy": round(float(w.occupancy), 5)} for w in fp["windows"]]}

@@ -465,7 +465,8 @@ class SweepExecutor:
             return
         windows = planned if planned is not None else visit_order(windows, p.order)
         if self.first_plan is None:
-            self.first_plan = {"rgb": frame.rgb, "mask": mask, "windows": list(windows), "planned": planned is not None}
+            self.first_plan = {"rgb": frame.rgb, "depth_m": frame.depth_m, "mask": mask, "windows": list(windows),
+                               "planned": planned is not None}
         sweep = self.sweeps_done
         self.tasks = [WindowTask(self._next_index + i, sweep, w) for i, w in enumerate(windows)]
         self._next_index += len(windows)

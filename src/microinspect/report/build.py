@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microinspect.report.findings import locate_findings, write_crops
+from microinspect.report.findings import locate_findings, partition_depth, write_crops
 from microinspect.report.folder import RunFolder, load_run_folder
 from microinspect.report.gsd import DEFAULT_PX_ACROSS, map_image, resolution_map
 from microinspect.report.html import render_html
@@ -87,7 +87,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     images = ImageCache()
     layout = layout_mosaic(run, images=images)
     pyr = render_pyramid(layout, tmp / "tiles", images=images) if layout.placed else None
-    findings = locate_findings(layout, run.model)
+    findings = locate_findings(layout, run.model, depth=partition_depth(run))
     write_crops(findings, layout, tmp / "findings", tmp, images)
     res = resolution_map(run, layout, target_mm=target_mm, px_across=px_across)
     if res.advice():

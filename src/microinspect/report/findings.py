@@ -1,8 +1,13 @@
 """Findings: every detection located on the surface, the same object seen in several captures counted once.
 
 A detection's box (inspection pixels) goes through its capture's placement to the mosaic and the partition's
-navigation view, and through the window's plane to a metric position in the navigation frame N (metres) and
-a size (the box's larger side on the plane, millimetres). Detections of one label closer than
+navigation view, and through the surface to a metric position in the navigation frame N (metres) and a size (the
+box's larger side on the surface, millimetres). The surface there is the navigation depth of the partition frame
+(``plan/depth.png``) around the detection: a plane fitted to the surface pixels within ``DEPTH_RADIUS_PX`` of it,
+which its ray meets. A window's plane, which the placement uses, is flat across the whole window: on a trunk of
+some 0.2 m radius it misses the bark at a detection off the window's centre by centimetres (16.7 mm along the
+ray, median, on the simulated tree). Where the depth is not kept (an older folder) or too few surface pixels
+around the detection have one (the surface's outline), the window's plane stands in. Detections of one label closer than
 ``max(merge_mm, 3/4 of the larger one's size)`` on the surface are one finding (views of one object
 disagree by the placement's error, and a sub-part of an egg cluster is boxed on its own); it keeps the highest score and
 the crop of the capture that saw it best (highest score). Then the parts of one object are joined: a caterpillar
@@ -22,8 +27,14 @@ import cv2
 import numpy as np
 
 from microinspect.report.mosaic import ImageCache, MosaicLayout, PlacedCapture
+from microinspect.report.surface import Plane
 
 MERGE_MM = 5.0
+#: The navigation depth around a detection that its local plane is fitted to: the surface pixels within this
+#: radius, at least ``DEPTH_MIN_PIXELS`` of them (a disc of radius 2 holds 13). 2 px at 3 m is 3 cm: on a 0.2 m
+#: trunk the plane's chord is then 1-2 mm off the bark at the centre, where a whole window's plane is centimetres off.
+DEPTH_RADIUS_PX = 2.0
+DEPTH_MIN_PIXELS = 8
 #: Parts of one object: boxes closer than this share of the smaller one's longer side (on the tree's study flights
 #: the parts of its caterpillars and egg clusters overlapped or lay 1.7 px apart, their boxes 9-30 px long).
 PART_GAP_SHARE = 0.5
@@ -71,30 +82,84 @@ class Finding:
                 "bbox_I": [round(float(v), 1) for v in self.bbox_I], "crop": self.crop, **self.extra}
 
 
-def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndarray) -> np.ndarray:
-    """(N, 3) inspection pixels of a placed capture on the window's plane, in the partition frame N (metres).
+def partition_depth(run) -> np.ndarray | None:
+    """The partition frame's navigation depth (metres, float32, NaN where unknown or off the surface's mask) from
+    ``plan/``, or None (not kept, damaged, or not the navigation camera's size)."""
+    from microinspect.pipeline.plan_from import DEPTH_FILE, PLAN_DIR, depth_from_png
 
-    The mosaic position (with the refinement) is taken back to the partition's navigation pixels and that
-    navigation ray is met with the window's plane moved by the capture's link to P (the plane was fitted around the
-    capture's own point)."""
+    d = run.path / PLAN_DIR
+    img = cv2.imread(str(d / DEPTH_FILE), cv2.IMREAD_UNCHANGED) if (d / DEPTH_FILE).is_file() else None
+    K = run.model.K_nav
+    if img is None or img.dtype != np.uint16 or img.shape != (K.height, K.width):
+        return None
+    depth = depth_from_png(img)
+    mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE) if (d / "mask.png").is_file() else None
+    if mask is not None and mask.shape == depth.shape:
+        depth[mask == 0] = np.nan
+    return depth
+
+
+def depth_plane(model, depth: np.ndarray, uv_P, radius_px: float = DEPTH_RADIUS_PX,
+                min_pixels: int = DEPTH_MIN_PIXELS) -> Plane | None:
+    """The plane of the navigation depth's surface pixels within ``radius_px`` of partition pixel ``uv_P`` (2,),
+    fitted in least squares, normal towards the camera; None with fewer than ``min_pixels`` of them."""
+    h, w = depth.shape
+    u, v = float(uv_P[0]), float(uv_P[1])
+    if not (np.isfinite(u) and np.isfinite(v)):
+        return None
+    r = int(np.ceil(radius_px))
+    x0, x1 = max(int(round(u)) - r, 0), min(int(round(u)) + r + 1, w)
+    y0, y1 = max(int(round(v)) - r, 0), min(int(round(v)) + r + 1, h)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    z = depth[y0:y1, x0:x1]
+    ok = np.isfinite(z) & ((gx - u) ** 2 + (gy - v) ** 2 <= radius_px ** 2)
+    if ok.sum() < min_pixels:
+        return None
+    P = model.K_nav.backproject(np.column_stack([gx[ok], gy[ok]]).astype(float), z[ok].astype(float))
+    ctr = P.mean(axis=0)
+    _, sv, vt = np.linalg.svd(P - ctr)
+    if sv[1] < 1e-6:  # collinear (a one-pixel line of surface): no plane
+        return None
+    n = vt[2] / np.linalg.norm(vt[2])
+    if n @ ctr > 0:
+        n = -n
+    return Plane(n=n, offset=float(n @ ctr))
+
+
+def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndarray,
+                    depth: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) inspection pixels of a placed capture on the surface, in the partition frame N (metres).
+
+    The mosaic position (with the refinement) is taken back to the partition's navigation pixels. With the
+    partition's depth, the navigation ray there meets the depth's local plane around the first pixel (the
+    module docstring); else it meets the window's plane moved by the capture's link to P (the plane was fitted
+    around the capture's own point)."""
     uv_P = layout.mosaic_to_nav(p.to_mosaic(uv_I))
+    d_P = model.K_nav.rays(uv_P)
+    local = depth_plane(model, depth, uv_P[0]) if depth is not None else None
+    if local is not None:
+        s = local.intersect(np.zeros(3), d_P)
+        return s[:, None] * d_P
     uv_N = uv_P - p.link_nav  # the same surface point in the capture's navigation frame
     d = model.K_nav.rays(uv_N)
     s = p.plane.intersect(np.zeros(3), d)
     pts_cap = s[:, None] * d
     # Back to the partition frame: the ray through the partition pixel, at the range the point has.
-    d_P = model.K_nav.rays(uv_P)
     return d_P * (np.linalg.norm(pts_cap, axis=1) / np.linalg.norm(d_P, axis=1))[:, None]
 
 
-def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, size_share: float = 0.75) -> list[Finding]:
-    """Every detection of the placed captures on the surface, deduplicated (module docstring)."""
+def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, size_share: float = 0.75,
+                    depth: np.ndarray | None = None) -> list[Finding]:
+    """Every detection of the placed captures on the surface, deduplicated (module docstring); ``depth``: the
+    partition frame's navigation depth (:func:`partition_depth`), None for the windows' planes alone."""
     dets = []
     for p in layout.placed:
         for d in p.capture.detections:
             x0, y0, x1, y1 = d["bbox"]
             uv = np.array([[(x0 + x1) / 2, (y0 + y1) / 2], [x0, y0], [x1, y0], [x0, y1]], float)
-            P = _surface_points(layout, model, p, uv)
+            P = _surface_points(layout, model, p, uv, depth)
             if not np.all(np.isfinite(P)):
                 continue
             size = 1000.0 * max(np.linalg.norm(P[2] - P[1]), np.linalg.norm(P[3] - P[1]))

@@ -175,4 +175,7 @@ def write_synthetic_run(out_dir, rng: np.random.Generator, *, rows: int = 2, col
         (out / "plan").mkdir(exist_ok=True)
         cv2.imwrite(str(out / "plan" / "nav.png"), cv2.cvtColor(nav, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(out / "plan" / "mask.png"), np.full((K_nav.height, K_nav.width), 255, np.uint8))
+        from microinspect.pipeline.plan_from import DEPTH_FILE, depth_to_png
+
+        cv2.imwrite(str(out / "plan" / DEPTH_FILE), depth_to_png(np.full((K_nav.height, K_nav.width), depth_m)))
     return SyntheticRun(out, model, targets, target_mm, np.array(true_centres))
