@@ -671,7 +671,8 @@ def test_a_weak_finding_is_claimed_changed_only_on_strong_evidence():
     assert C._verdict(look._replace(core_ratio=3.0), weak=True) == "changed"
     edge = look._replace(context_spread=C.OUTLINE_SPREAD + 10, context_r=0.2)
     assert C._verdict(edge) == "unseen" and C._verdict(edge._replace(context_r=math.nan)) == "unseen"
-    assert C._verdict(edge._replace(context_r=0.9)) == "changed"
+    # Found again or not: across the outline the background behind the surface moves with the stand-off.
+    assert C._verdict(edge._replace(context_r=0.9)) == "unseen"
     blob = {"summary": {"components": {"detector": {"name": "blob", "params": {}}}}}
     yolo = {"summary": {"components": {"detector": {"name": "yolo-onnx", "params": {}}}}}
     assert C._weak(blob, {"score": 0.55}) and not C._weak(blob, {"score": 0.8})
@@ -714,3 +715,34 @@ def test_findings_lie_on_the_partitions_depth_where_it_is_kept(tmp_path):
     doc = json.loads((build_report(run.path).folder / "report.json").read_text())
     got = {f["id"]: f["p_N_m"][2] for f in doc["findings"]}
     assert sorted(got.values())[-1] - max(f.p_N_m[2] for f in on_planes) == pytest.approx(0.040, abs=1e-3)
+
+
+def test_on_smooth_paint_a_place_that_still_correlates_is_unchanged():
+    """On a smooth surface (the neighbourhood's grey levels spread under SMOOTH_SPREAD) the core ratio measures
+    pixel noise: a finding whose place still correlates at SMOOTH_NCC is unchanged even with its core over
+    CORE_RATIO_MAX; one that does not correlate is changed, and on bark the core ratio still decides."""
+    from microinspect.report import compare as C
+
+    paint = C.Look(r=0.9, covered=1.0, core_ratio=3.0, context_r=0.95, context_spread=C.SMOOTH_SPREAD - 5)
+    assert C._verdict(paint) == "unchanged"
+    assert C._verdict(paint._replace(r=C.SMOOTH_NCC - 0.3)) == "changed"
+    assert C._verdict(paint._replace(context_spread=C.SMOOTH_SPREAD + 10)) == "changed"
+
+
+def test_a_detection_its_own_run_did_not_repeat_is_unconfirmed():
+    """looked_at counts the sharp captures whose footprint holds the object away from its edge: seen once where
+    two looked is unrepeated; seen twice, or where the second capture only grazes it or was blurred, is not."""
+    from microinspect.report import compare as C
+
+    def cap(i, x0, sharp=True):
+        return {"index": i, "gsd_normal_mm": 0.5, "sharp": sharp,
+                "corners_M": [[x0, 0.0], [x0 + 100.0, 0.0], [x0 + 100.0, 100.0], [x0, 100.0]]}
+
+    doc = {"captures": [cap(0, 0.0), cap(1, 40.0)]}
+    f = {"mosaic_xy": [70.0, 50.0], "size_mm": 5.0, "captures": [0], "best_capture": 0}  # 5 mm: 10 px across
+    assert C.looked_at(doc, f) == (1, 2) and C._unrepeated(doc, f)
+    assert not C._unrepeated(doc, {**f, "captures": [0, 1]})
+    near_edge = {**f, "mosaic_xy": [44.0, 50.0]}  # 4 px inside capture 1: under half the object plus the margin
+    assert C.looked_at(doc, near_edge) == (1, 1) and not C._unrepeated(doc, near_edge)
+    blurred = {"captures": [cap(0, 0.0), cap(1, 40.0, sharp=False)]}
+    assert C.looked_at(blurred, f) == (1, 1) and not C._unrepeated(blurred, f)

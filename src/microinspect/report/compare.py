@@ -15,8 +15,11 @@ the neighbourhood aligned, both at the coarser resolution, then the object searc
 where the other mosaic still shows it (correlation at least ``SAME_NCC`` and its core differing no more than
 ``CORE_RATIO_MAX`` times its surroundings) it is *unchanged* (the detector missed it or found a texture there
 once), and so is a finding the detector barely passed (``WEAK_SCORE``) that the image does not contradict
-strongly (``WEAK_NCC``); where the other run's captures did not cover it, or its neighbourhood straddles the
-surface's outline and was not found again (``OUTLINE_SPREAD``), *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
+strongly (``WEAK_NCC``), and one on a smooth surface whose place still correlates (``SMOOTH_SPREAD``); a finding on
+an object the other run found (within ``PART_SIZE_SHARE`` of the larger size: one run boxed a part) persists with
+it; where the other run's captures did not cover it, or its neighbourhood straddles the surface's outline
+(``OUTLINE_SPREAD``), *unseen*; a detection its own run did not repeat (one capture saw it where two or more
+looked: :func:`looked_at`) is *unconfirmed*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
 folders the change claims are scored (:mod:`microinspect.report.compare_truth`: ``precision``, ``recall``).
 """
 
@@ -75,9 +78,22 @@ WEAK_NCC = 0.6
 #: Detectors whose score is 0.5 at their own threshold (the only ones whose score tells how weak a finding is).
 WEAK_SCORE_DETECTORS = frozenset({"blob"})
 #: A neighbourhood whose grey levels spread more than this straddles the surface's outline (bark against the sky
-#: or the ground: 52-76 on the tree's study pairs, against 12-39 on the surface of every scene); where the other
-#: run's image of it does not match (``CONTEXT_MIN_NCC``) the parallax there leaves nothing to tell: unseen.
+#: or the ground: 52-76 on the tree's study pairs, against 12-39 on the surface of every scene): the parallax there
+#: leaves nothing to tell, found again or not (the outline's wrong claims of the day-pair study matched their
+#: neighbourhood at 0.56-0.70, docs/report.md): unseen.
 OUTLINE_SPREAD = 45.0
+#: A neighbourhood whose grey levels spread less than this is smooth (a car's paint: 2.3-11.9 on the study pairs,
+#: bark and a trap's board 10.0 or more): the core ratio there measures pixel noise, so a finding whose place still
+#: correlates at ``SMOOTH_NCC`` is unchanged (the car's right claims correlated at 0.47 or less, its wrong ones at
+#: 0.69-0.99 with core ratios of 1.2-3.4).
+SMOOTH_SPREAD = 10.0
+SMOOTH_NCC = 0.6
+#: A capture "looked at" a finding where its placed footprint holds the object's centre half its size plus this
+#: far inside the edge (:func:`looked_at`); a detection seen once where two looked is not repeated, and no claim.
+REPEAT_EDGE_PX = 2.0
+#: An unpaired finding within ``PART_SIZE_SHARE`` times the larger size of a finding of the other run (at most
+#: this far; only where that reach exceeds the match's) lies on an object the other run found: no change.
+PART_ACROSS_MAX_MM = 30.0
 CORE_MIN_MM = 1.5
 CORE_CONTEXT_MM = 3.0
 #: A pixel footprint's Gaussian sigma, in pixels (the resolutions of two runs are equalised with it).
@@ -114,11 +130,14 @@ class Comparison:
     unseen_a: list[str] = ()
     unseen_b: list[str] = ()
     truth: dict | None = None
+    unconfirmed_a: list[str] = ()
+    unconfirmed_b: list[str] = ()
 
     def counts(self) -> dict:
         out = {"persisting": len(self.persisting), "gone": len(self.gone), "new": len(self.new),
                "unchanged": len(self.unchanged_a) + len(self.unchanged_b),
                "unseen": len(self.unseen_a) + len(self.unseen_b),
+               "unconfirmed": len(self.unconfirmed_a) + len(self.unconfirmed_b),
                "alignment_score": round(self.score, 4), "inliers": self.inliers}
         if self.truth is not None:
             out.update({"precision": self.truth["precision"], "recall": self.truth["recall"]})
@@ -570,17 +589,41 @@ def _unchanged(r: float, q: float) -> bool:
 def _verdict(look, weak: bool = False) -> str:
     """``unseen`` (nothing to tell from), ``unchanged`` or ``changed`` for an unpaired finding's look again.
 
-    Unseen also where the neighbourhood straddles the surface's outline (``OUTLINE_SPREAD``) and was not found
-    again; a ``weak`` finding (``WEAK_SCORE``) is unchanged unless the look contradicts it strongly."""
+    Unseen also where the neighbourhood straddles the surface's outline (``OUTLINE_SPREAD``), found again or
+    not; a ``weak`` finding (``WEAK_SCORE``) is unchanged unless the look contradicts it strongly, and so is one on
+    a smooth surface (``SMOOTH_SPREAD``) whose place still correlates at ``SMOOTH_NCC``."""
     if look is None:
         return "unseen"
-    if look.context_spread > OUTLINE_SPREAD and not look.context_r >= CONTEXT_MIN_NCC:
+    if look.context_spread > OUTLINE_SPREAD:
         return "unseen"
     if _unchanged(look.r, look.core_ratio):
         return "unchanged"
     if weak and look.r >= WEAK_NCC and not (np.isfinite(look.core_ratio) and look.core_ratio > CORE_RATIO_MAX):
         return "unchanged"
+    if look.context_spread < SMOOTH_SPREAD and look.r >= SMOOTH_NCC:
+        return "unchanged"
     return "changed"
+
+
+def looked_at(doc: dict, f: dict) -> tuple[int, int]:
+    """How many of its run's captures saw a finding, and how many looked at it: sharp captures whose placed
+    footprint holds the object (its centre at least half its size, plus ``REPEAT_EDGE_PX``, inside the edge)."""
+    g = _gsd_at(doc, f)
+    margin = REPEAT_EDGE_PX + (0.5 * float(f["size_mm"]) / g if np.isfinite(g) and g > 0 else 0.0)
+    x = (float(f["mosaic_xy"][0]), float(f["mosaic_xy"][1]))
+    looked = 0
+    for c in doc.get("captures") or []:
+        if not c.get("corners_M") or c.get("sharp") is False:
+            continue
+        poly = np.asarray(c["corners_M"], np.float32).reshape(-1, 1, 2)
+        looked += cv2.pointPolygonTest(poly, x, True) >= margin
+    return len(f.get("captures") or []), looked
+
+
+def _unrepeated(doc: dict, f: dict) -> bool:
+    """A detection its own run did not repeat: seen by one capture where at least two looked at it."""
+    seen, looked = looked_at(doc, f)
+    return seen == 1 and looked >= 2
 
 
 def _weak(doc: dict, f: dict) -> bool:
@@ -808,7 +851,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         alts_a.insert(2, [_shifted(H, o) for o in ra])
         how += f"; relative pose from {n_rigid} finding pairs"
     xb_in_a = landings(xb, alts_b, lambda Hj, x, j: through(Hj, x, fb[j]))
-    cand = []
+    cand, within = [], []
     for i, a in enumerate(fa):
         g = _gsd_at(doc_a, a)
         for j, b in enumerate(fb):
@@ -817,6 +860,9 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             ds = [float(np.linalg.norm(np.array(a["mosaic_xy"]) - x[j])) * g for x in xb_in_a]
             if min(ds) <= match_mm:  # the distance said is the one the neighbours' drift leaves (its own move)
                 cand.append((min(ds), ds[-1], i, j))
+            reach = min(PART_SIZE_SHARE * max(a["size_mm"], b["size_mm"]), PART_ACROSS_MAX_MM)
+            if match_mm < reach and min(ds) <= reach:  # objects larger than a match's reach
+                within.append((i, j))
     used_a, used_b, persisting = set(), set(), []
     for _, d_mm, i, j in sorted(cand):
         if i in used_a or j in used_b:
@@ -830,8 +876,13 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     part_b = _parts_of_paired(fb, used_b, doc_b, match_mm)
     used_a |= part_a
     used_b |= part_b
+    # ... and so is one that lies on an object the other run found (one run boxed a caterpillar's or an egg
+    # cluster's part, the other the whole or another part): no change there.
+    used_a |= {i for i, _ in within}
+    used_b |= {j for _, j in within}
     # A finding with no partner is a change only when the other run's image shows it changed there.
     gone, new, unchanged_a, unchanged_b, unseen_a, unseen_b = [], [], [], [], [], []
+    unconfirmed_a, unconfirmed_b = [], []
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
@@ -839,14 +890,18 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
                             _run_gsd(doc_b))
             looked[("A", f["id"])] = lk
             verdict = _verdict(lk, _weak(doc_a, f))
-            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[verdict].append(f["id"])
+            if verdict == "changed" and _unrepeated(doc_a, f):
+                verdict = "unconfirmed"
+            {"unconfirmed": unconfirmed_a, "unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[verdict].append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
             lk = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
                             _gsd_at(doc_b, f), _run_gsd(doc_a))
             looked[("B", f["id"])] = lk
             verdict = _verdict(lk, _weak(doc_b, f))
-            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[verdict].append(f["id"])
+            if verdict == "changed" and _unrepeated(doc_b, f):
+                verdict = "unconfirmed"
+            {"unconfirmed": unconfirmed_b, "unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[verdict].append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 
@@ -875,8 +930,11 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("unchanged (A only)", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unchanged_a]
             + [("unchanged (B only)", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unchanged_b]
             + [("not seen in B", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unseen_a]
-            + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
-    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
+            + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b]
+            + [("unconfirmed (A only)", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unconfirmed_a]
+            + [("unconfirmed (B only)", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unconfirmed_b])
+    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth,
+                     unconfirmed_a, unconfirmed_b)
 
     def ncc(i, j, k="r"):
         lk = looked.get(("A", i) if i else ("B", j))
@@ -903,7 +961,8 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         f"<h1>Compare</h1><p>A: {esc(str(root_a))}<br>B: {esc(str(root_b))}</p>"
         f"<p>alignment score {score:.2f} ({n_in} inliers); persisting {len(persisting)}, gone {len(gone)}, "
         f"new {len(new)} (matched within {match_mm:g} mm); unchanged in the other run's image "
-        f"{len(unchanged_a) + len(unchanged_b)}, not seen by the other run {len(unseen_a) + len(unseen_b)}</p>"
+        f"{len(unchanged_a) + len(unchanged_b)}, not seen by the other run {len(unseen_a) + len(unseen_b)}, "
+        f"not repeated by its own run's captures {len(unconfirmed_a) + len(unconfirmed_b)}</p>"
         + ("" if truth is None else f"<p>against the simulator's truth: precision {truth['precision']}, recall "
                                     f"{truth['recall']} ({truth['claims_right']}/{truth['claims']} claims right, "
                                     f"{truth['changes_caught']}/{truth['true_changes']} changes caught)</p>") +
