@@ -729,20 +729,11 @@ def test_on_smooth_paint_a_place_that_still_correlates_is_unchanged():
     assert C._verdict(paint._replace(context_spread=C.SMOOTH_SPREAD + 10)) == "changed"
 
 
-def test_a_detection_its_own_run_did_not_repeat_is_unconfirmed():
-    """looked_at counts the sharp captures whose footprint holds the object away from its edge: seen once where
-    two looked is unrepeated; seen twice, or where the second capture only grazes it or was blurred, is not."""
+def test_a_part_of_an_object_the_other_run_found_reaches_as_far_as_the_object():
+    """An egg cluster's 5 mm patch beside the other day's 17 mm cluster is on it within 0.75 x 17 mm; two insects
+    are matched one to one only (no reach beyond the match's); a huge false box reaches PART_ACROSS_MAX_MM."""
     from microinspect.report import compare as C
 
-    def cap(i, x0, sharp=True):
-        return {"index": i, "gsd_normal_mm": 0.5, "sharp": sharp,
-                "corners_M": [[x0, 0.0], [x0 + 100.0, 0.0], [x0 + 100.0, 100.0], [x0, 100.0]]}
-
-    doc = {"captures": [cap(0, 0.0), cap(1, 40.0)]}
-    f = {"mosaic_xy": [70.0, 50.0], "size_mm": 5.0, "captures": [0], "best_capture": 0}  # 5 mm: 10 px across
-    assert C.looked_at(doc, f) == (1, 2) and C._unrepeated(doc, f)
-    assert not C._unrepeated(doc, {**f, "captures": [0, 1]})
-    near_edge = {**f, "mosaic_xy": [44.0, 50.0]}  # 4 px inside capture 1: under half the object plus the margin
-    assert C.looked_at(doc, near_edge) == (1, 1) and not C._unrepeated(doc, near_edge)
-    blurred = {"captures": [cap(0, 0.0), cap(1, 40.0, sharp=False)]}
-    assert C.looked_at(blurred, f) == (1, 1) and not C._unrepeated(blurred, f)
+    assert C.part_reach_mm(5.0, 17.0) == pytest.approx(C.PART_SIZE_SHARE * 17.0)
+    assert C.part_reach_mm(1.5, 1.4) == 0.0 and C.part_reach_mm(6.0, 6.0) == 0.0
+    assert C.part_reach_mm(162.0, 20.0) == C.PART_ACROSS_MAX_MM

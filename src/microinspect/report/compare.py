@@ -18,8 +18,7 @@ once), and so is a finding the detector barely passed (``WEAK_SCORE``) that the 
 strongly (``WEAK_NCC``), and one on a smooth surface whose place still correlates (``SMOOTH_SPREAD``); a finding on
 an object the other run found (within ``PART_SIZE_SHARE`` of the larger size: one run boxed a part) persists with
 it; where the other run's captures did not cover it, or its neighbourhood straddles the surface's outline
-(``OUTLINE_SPREAD``), *unseen*; a detection its own run did not repeat (one capture saw it where two or more
-looked: :func:`looked_at`) is *unconfirmed*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
+(``OUTLINE_SPREAD``), *unseen*; otherwise A's are *gone* and B's *new*. With the simulator's ``truth.json`` in both
 folders the change claims are scored (:mod:`microinspect.report.compare_truth`: ``precision``, ``recall``).
 """
 
@@ -88,9 +87,6 @@ OUTLINE_SPREAD = 45.0
 #: 0.69-0.99 with core ratios of 1.2-3.4).
 SMOOTH_SPREAD = 10.0
 SMOOTH_NCC = 0.6
-#: A capture "looked at" a finding where its placed footprint holds the object's centre half its size plus this
-#: far inside the edge (:func:`looked_at`); a detection seen once where two looked is not repeated, and no claim.
-REPEAT_EDGE_PX = 2.0
 #: An unpaired finding within ``PART_SIZE_SHARE`` times the larger size of a finding of the other run (at most
 #: this far; only where that reach exceeds the match's) lies on an object the other run found: no change.
 PART_ACROSS_MAX_MM = 30.0
@@ -130,14 +126,11 @@ class Comparison:
     unseen_a: list[str] = ()
     unseen_b: list[str] = ()
     truth: dict | None = None
-    unconfirmed_a: list[str] = ()
-    unconfirmed_b: list[str] = ()
 
     def counts(self) -> dict:
         out = {"persisting": len(self.persisting), "gone": len(self.gone), "new": len(self.new),
                "unchanged": len(self.unchanged_a) + len(self.unchanged_b),
                "unseen": len(self.unseen_a) + len(self.unseen_b),
-               "unconfirmed": len(self.unconfirmed_a) + len(self.unconfirmed_b),
                "alignment_score": round(self.score, 4), "inliers": self.inliers}
         if self.truth is not None:
             out.update({"precision": self.truth["precision"], "recall": self.truth["recall"]})
@@ -572,6 +565,14 @@ def _parts_of_paired(fs: list[dict], paired: set[int], doc: dict, match_mm: floa
     return out
 
 
+def part_reach_mm(size_a: float, size_b: float, match_mm: float = MATCH_MM) -> float:
+    """How far from a finding of the other run an unpaired one still lies on that object: ``PART_SIZE_SHARE``
+    times the larger size, at most ``PART_ACROSS_MAX_MM``; 0 where that is no farther than a match reaches (small
+    objects are matched one to one, or not at all)."""
+    reach = min(PART_SIZE_SHARE * max(float(size_a), float(size_b)), PART_ACROSS_MAX_MM)
+    return reach if reach > match_mm else 0.0
+
+
 def _best_look(src, dst, x, Hs, size_mm, gsd_mm, gsd_dst_mm=math.nan):
     """:func:`look_again` through each of the alignments ``Hs``: the look whose object correlates best (None
     where none can tell)."""
@@ -603,27 +604,6 @@ def _verdict(look, weak: bool = False) -> str:
     if look.context_spread < SMOOTH_SPREAD and look.r >= SMOOTH_NCC:
         return "unchanged"
     return "changed"
-
-
-def looked_at(doc: dict, f: dict) -> tuple[int, int]:
-    """How many of its run's captures saw a finding, and how many looked at it: sharp captures whose placed
-    footprint holds the object (its centre at least half its size, plus ``REPEAT_EDGE_PX``, inside the edge)."""
-    g = _gsd_at(doc, f)
-    margin = REPEAT_EDGE_PX + (0.5 * float(f["size_mm"]) / g if np.isfinite(g) and g > 0 else 0.0)
-    x = (float(f["mosaic_xy"][0]), float(f["mosaic_xy"][1]))
-    looked = 0
-    for c in doc.get("captures") or []:
-        if not c.get("corners_M") or c.get("sharp") is False:
-            continue
-        poly = np.asarray(c["corners_M"], np.float32).reshape(-1, 1, 2)
-        looked += cv2.pointPolygonTest(poly, x, True) >= margin
-    return len(f.get("captures") or []), looked
-
-
-def _unrepeated(doc: dict, f: dict) -> bool:
-    """A detection its own run did not repeat: seen by one capture where at least two looked at it."""
-    seen, looked = looked_at(doc, f)
-    return seen == 1 and looked >= 2
 
 
 def _weak(doc: dict, f: dict) -> bool:
@@ -860,8 +840,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             ds = [float(np.linalg.norm(np.array(a["mosaic_xy"]) - x[j])) * g for x in xb_in_a]
             if min(ds) <= match_mm:  # the distance said is the one the neighbours' drift leaves (its own move)
                 cand.append((min(ds), ds[-1], i, j))
-            reach = min(PART_SIZE_SHARE * max(a["size_mm"], b["size_mm"]), PART_ACROSS_MAX_MM)
-            if match_mm < reach and min(ds) <= reach:  # objects larger than a match's reach
+            if min(ds) <= part_reach_mm(a["size_mm"], b["size_mm"], match_mm):
                 within.append((i, j))
     used_a, used_b, persisting = set(), set(), []
     for _, d_mm, i, j in sorted(cand):
@@ -882,7 +861,6 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     used_b |= {j for _, j in within}
     # A finding with no partner is a change only when the other run's image shows it changed there.
     gone, new, unchanged_a, unchanged_b, unseen_a, unseen_b = [], [], [], [], [], []
-    unconfirmed_a, unconfirmed_b = [], []
     looked = {}
     for i, f in enumerate(fa):
         if i not in used_a:
@@ -890,18 +868,14 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
                             _run_gsd(doc_b))
             looked[("A", f["id"])] = lk
             verdict = _verdict(lk, _weak(doc_a, f))
-            if verdict == "changed" and _unrepeated(doc_a, f):
-                verdict = "unconfirmed"
-            {"unconfirmed": unconfirmed_a, "unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[verdict].append(f["id"])
+            {"unseen": unseen_a, "unchanged": unchanged_a, "changed": gone}[verdict].append(f["id"])
     for j, f in enumerate(fb):
         if j not in used_b:
             lk = _best_look(mb, ma, f["mosaic_xy"], [np.linalg.inv(alt[j]) for alt in alts_b], f["size_mm"],
                             _gsd_at(doc_b, f), _run_gsd(doc_a))
             looked[("B", f["id"])] = lk
             verdict = _verdict(lk, _weak(doc_b, f))
-            if verdict == "changed" and _unrepeated(doc_b, f):
-                verdict = "unconfirmed"
-            {"unconfirmed": unconfirmed_b, "unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[verdict].append(f["id"])
+            {"unseen": unseen_b, "unchanged": unchanged_b, "changed": new}[verdict].append(f["id"])
     truth = None
     from microinspect.report.compare_truth import read_truth
 
@@ -930,11 +904,8 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("unchanged (A only)", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unchanged_a]
             + [("unchanged (B only)", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unchanged_b]
             + [("not seen in B", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unseen_a]
-            + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b]
-            + [("unconfirmed (A only)", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unconfirmed_a]
-            + [("unconfirmed (B only)", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unconfirmed_b])
-    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth,
-                     unconfirmed_a, unconfirmed_b)
+            + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
+    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
 
     def ncc(i, j, k="r"):
         lk = looked.get(("A", i) if i else ("B", j))
@@ -961,8 +932,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         f"<h1>Compare</h1><p>A: {esc(str(root_a))}<br>B: {esc(str(root_b))}</p>"
         f"<p>alignment score {score:.2f} ({n_in} inliers); persisting {len(persisting)}, gone {len(gone)}, "
         f"new {len(new)} (matched within {match_mm:g} mm); unchanged in the other run's image "
-        f"{len(unchanged_a) + len(unchanged_b)}, not seen by the other run {len(unseen_a) + len(unseen_b)}, "
-        f"not repeated by its own run's captures {len(unconfirmed_a) + len(unconfirmed_b)}</p>"
+        f"{len(unchanged_a) + len(unchanged_b)}, not seen by the other run {len(unseen_a) + len(unseen_b)}</p>"
         + ("" if truth is None else f"<p>against the simulator's truth: precision {truth['precision']}, recall "
                                     f"{truth['recall']} ({truth['claims_right']}/{truth['claims']} claims right, "
                                     f"{truth['changes_caught']}/{truth['true_changes']} changes caught)</p>") +
