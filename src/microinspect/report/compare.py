@@ -78,13 +78,13 @@ WEAK_NCC = 0.6
 WEAK_SCORE_DETECTORS = frozenset({"blob"})
 #: A neighbourhood whose grey levels spread more than this straddles the surface's outline (bark against the sky
 #: or the ground: 52-76 on the tree's study pairs, against 12-39 on the surface of every scene): the parallax there
-#: leaves nothing to tell, found again or not (the outline's wrong claims of the day-pair study matched their
-#: neighbourhood at 0.56-0.70, docs/report.md): unseen.
+#: leaves nothing to tell, found again or not (the 13 outline false detections of the scene-seed study, spreading
+#: 62-90, matched their neighbourhood at 0.52-0.80; no right claim spread over 33.7: docs/report.md): unseen.
 OUTLINE_SPREAD = 45.0
-#: A neighbourhood whose grey levels spread less than this is smooth (a car's paint: 2.3-11.9 on the study pairs,
-#: bark and a trap's board 10.0 or more): the core ratio there measures pixel noise, so a finding whose place still
-#: correlates at ``SMOOTH_NCC`` is unchanged (the car's right claims correlated at 0.47 or less, its wrong ones at
-#: 0.69-0.99 with core ratios of 1.2-3.4).
+#: A neighbourhood whose grey levels spread less than this is smooth (a car's paint: 3.0-15.5 on the study pairs,
+#: bark 10.5 and a trap's board 10.0 or more): the core ratio there measures pixel noise, so a finding whose place
+#: still correlates at ``SMOOTH_NCC`` is unchanged (under 10 the car's right claims correlated at 0.53 or less,
+#: 9 of its 11 wrong ones at 0.69-0.99).
 SMOOTH_SPREAD = 10.0
 SMOOTH_NCC = 0.6
 #: An unpaired finding within ``PART_SIZE_SHARE`` times the larger size of a finding of the other run (at most
