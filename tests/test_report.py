@@ -262,8 +262,8 @@ def test_the_mosaic_places_captures_with_the_rigs_offset_fitted_over_the_interva
 def test_a_match_whose_halves_could_not_be_registered_is_left_out_of_the_rigs_fit(tmp_path):
     """As above, four captures, and the last match's halves could not be registered (``spread_px`` null: no
     interval) with the match 0.5 px off: the fit runs over the three intervals and leaves that one out, so every
-    capture's prediction lands on the truth (the online one is 0.2 px off); the match itself still places its
-    own capture, as a point."""
+    capture's prediction lands on the truth (the online one is 0.2 px off); the match, of unknown accuracy, no
+    longer places its own capture either: the model does."""
     from microinspect.gimbal.correction import corrected_rotation
     from microinspect.interfaces.values import ZeroOffset
     from microinspect.pipeline.bias_model import predicted_center_uv
@@ -293,7 +293,7 @@ def test_a_match_whose_halves_could_not_be_registered_is_left_out_of_the_rigs_fi
     assert np.abs(np.array([c.predicted_center_uv for c in caps]) - run.centers_uv).max() < 0.01
     err = layout_mosaic(folder, refine=False)
     err = err.mosaic_to_nav(err.centers_M()) - run.centers_uv
-    assert np.abs(err[:-1]).max() < 0.01 and abs(err[-1, 1] - 0.5) < 0.01
+    assert np.abs(err).max() < 0.01
 
 
 def test_a_tracker_drift_is_anchored_on_the_partition_frame(tmp_path):
@@ -737,3 +737,42 @@ def test_a_part_of_an_object_the_other_run_found_reaches_as_far_as_the_object():
     assert C.part_reach_mm(5.0, 17.0) == pytest.approx(C.PART_SIZE_SHARE * 17.0)
     assert C.part_reach_mm(1.5, 1.4) == 0.0 and C.part_reach_mm(6.0, 6.0) == 0.0
     assert C.part_reach_mm(162.0, 20.0) == C.PART_ACROSS_MAX_MM
+
+
+def _spread(run_path, spread: dict) -> None:
+    """Sets ``registration.spread_px`` of the synthetic run's captures (index -> value, None: not registered)."""
+    for p in sorted((run_path / "captures").glob("*.json")):
+        k = int(p.name[:4])
+        if k in spread:
+            doc = json.loads(p.read_text())
+            doc["registration"]["spread_px"] = spread[k]
+            p.write_text(json.dumps(doc))
+
+
+def test_a_texture_match_of_unknown_accuracy_is_placed_by_the_model(tmp_path):
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(4), rows=1, cols=4, refused=())
+    p = sorted((run.path / "captures").glob("0002_*.json"))[0]
+    doc = json.loads(p.read_text())
+    doc["registration"]["measured_center_uv"] = (np.array(doc["registration"]["measured_center_uv"])
+                                                 + [0.6, -0.4]).tolist()
+    p.write_text(json.dumps(doc))
+    # The run recorded its matches' spread; capture 2's halves could not be registered (None).
+    _spread(run.path, {0: 0.05, 1: 0.05, 2: None, 3: 0.05})
+    layout = layout_mosaic(load_run_folder(run.path), refine=False)
+    c = layout.mosaic_to_nav(layout.centers_M()) * layout.scale
+    t = run.centers_uv * layout.scale
+    assert [p.measured for p in layout.placed] == [True, True, False, True]
+    assert max(float(np.linalg.norm((c[j] - c[i]) - (t[j] - t[i]))) for i, j in ((1, 2), (2, 3))) < 1.0
+
+
+def test_a_pair_link_far_beyond_the_priors_is_refused(tmp_path):
+    from microinspect.report import mosaic as M
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(4), rows=1, cols=4, refused=())
+    layout = layout_mosaic(load_run_folder(run.path), refine=False)
+    c = layout.centers_M()
+    links = [(i, i + 1, (c[i] + c[i + 1]) / 2, np.zeros(2), 0.99) for i in range(3)]
+    links += [(1, 2, (c[1] + c[2]) / 2 + [0, 10.0 * k], np.array([0.0, 120.0]), 0.99) for k in range(4)]
+    M._refine(layout, links)
+    assert max(float(np.linalg.norm(p.shift_px)) for p in layout.placed) < 0.5
+    assert len(layout.pairs) == 3

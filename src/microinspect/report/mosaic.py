@@ -80,6 +80,11 @@ PAIR_SEARCH_PX = 24
 PAIR_MIN_NCC = 0.6
 #: A pairwise shift farther than this from the joint solution is an outlier, mosaic pixels.
 PAIR_OUTLIER_PX = 2.0
+#: A pairwise shift is weighted by its agreement with the joint solution, 1 / (1 + (residual / this)^2), mosaic px.
+PAIR_ROBUST_PX = 1.0
+#: A pairwise shift whose residual at the placements exceeds this many times what the two placements and the
+#: match can be off by together (their priors' and PAIR_SIGMA_PX, in quadrature) is refused before the solve.
+PAIR_PRIOR_GATE = 6.0
 #: The link from a capture's navigation frame to the partition frame, measured between the two navigation images
 #: (:func:`link_to_partition`): the surface's mask grown by this many pixels (its outline and what lies just
 #: around it: at navigation scale a board's grid is aliased and its edges are hard, so its outline against its
@@ -114,6 +119,8 @@ class PlacedCapture:
         link_nav: (2,) the shift from the capture's navigation frame to P its placement used, navigation pixels:
             measured between the two navigation images, else the tracked shift.
         linked: whether ``link_nav`` was measured (False: the tracked shift).
+        measured: whether the placement stands on the capture's registration (False: the model's prediction; a
+            refused registration, or a texture match of unknown accuracy, :func:`_unknown_accuracy`).
     """
 
     capture: CaptureDoc
@@ -125,6 +132,7 @@ class PlacedCapture:
     anchor_nav: np.ndarray | None = None
     link_nav: np.ndarray = field(default_factory=lambda: np.zeros(2))
     linked: bool = False
+    measured: bool = False
 
     @property
     def refused(self) -> bool:
@@ -230,6 +238,19 @@ def rig_offset_captures(run: RunFolder, caps: list[CaptureDoc]) -> list[CaptureD
     return out
 
 
+def _unknown_accuracy(caps: list[CaptureDoc]) -> set[int]:
+    """The indices of the texture registrations whose accuracy is unknown: in a run that recorded its matches'
+    spread (some texture match has ``spread_px`` > 0), a match with none (its template's halves could not be
+    registered). The refit of the rig's offset leaves them out (:func:`rig_offset_captures`); the mosaic places
+    them by the model's prediction, as a capture that did not register. On the car's scene seed 1 one such match
+    was 0.28 nav px off the truth (8.3 inspection px), trusted as a registered prior it held three of its
+    neighbours 4-5 px off where the model had them within 2-4."""
+    texture = [c for c in caps if c.registration_ok and not c.tolerance_px > 0]
+    if not any(c.spread_px > 0 for c in texture):
+        return set()
+    return {c.index for c in texture if not c.spread_px > 0}
+
+
 def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool = True,
                   images: ImageCache | None = None) -> MosaicLayout:
     """Place every capture of the run's first partition in one mosaic frame (module docstring)."""
@@ -251,6 +272,7 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     # to 5.06 px; so such a run keeps the tracked shift.
     linking = use_registration and frame is not None and not any(
         c.registration_ok and not c.tolerance_px > 0 for c in caps)
+    unknown = _unknown_accuracy(caps) if use_registration else set()
     for c in caps:
         if c.image_path is None:
             skipped.append((c.index, "no image kept"))
@@ -266,7 +288,7 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
             if nav is not None and nav.shape == frame[0].shape:
                 link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, tracked)
         link_nav = tracked if link is None else link
-        H = capture_homography(model, c, plane, use_registration, shift_nav=link_nav)
+        H = capture_homography(model, c, plane, use_registration and c.index not in unknown, shift_nav=link_nav)
         if H is None:
             skipped.append((c.index, "the inspection rays miss the window's plane"))
             continue
@@ -277,7 +299,8 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
         J = np.column_stack([m[1] - m[0], m[2] - m[0]])
         scales.append(1.0 / math.sqrt(abs(np.linalg.det(J))))
         placed.append(PlacedCapture(capture=c, plane=plane, P_H_I=H, M_H_I=H.copy(), link_nav=link_nav,
-                                    linked=link is not None))
+                                    linked=link is not None, measured=bool(use_registration and c.registration_ok
+                                                                           and c.index not in unknown)))
     if not placed:
         return MosaicLayout(1.0, np.zeros(2), 0, 0, (w, h), [], skipped)
     scale = round(float(np.median(scales)), 2)
@@ -667,14 +690,26 @@ def _refine(layout: MosaicLayout, links: list) -> None:
     """The joint solution over ``links`` (i, j, X_j (2,), offset (2,), ncc): each capture's correction."""
     placed = layout.placed
     centres = layout.centers_M()
-    # Robust: solve, drop the links that disagree with the solution by more than PAIR_OUTLIER_PX, solve again.
-    for _ in range(4):
-        x = _solve(placed, links, centres, layout.scale)
-        res = [np.linalg.norm(_residual(x, centres, lk)) for lk in links]
-        keep = [lk for lk, r in zip(links, res) if r <= PAIR_OUTLIER_PX]
-        if len(keep) == len(links):
+    # A link must agree with the priors first: its residual at the placements (no correction) within
+    # PAIR_PRIOR_GATE of what the two placements and the match can be off by together: a link beyond that says
+    # a placement is wrong by far more than it can be, and a block matched on a repeated feature is the likelier
+    # explanation. (A guard: on the study flights, car and trap scene seeds 1 and 2, tree 1, no link reached it.)
+    sig_M = np.array([_prior_sigma_nav(p) * layout.scale for p in placed])
+    zero = np.zeros(6 * len(placed))
+    links = [lk for lk in links if np.linalg.norm(_residual(zero, centres, lk)) <= PAIR_PRIOR_GATE * math.sqrt(
+        sig_M[lk[0]] ** 2 + sig_M[lk[1]] ** 2 + PAIR_SIGMA_PX ** 2)]
+    # Robust: solve with each link weighted by how well it agreed with the last solution (Cauchy, scale
+    # PAIR_ROBUST_PX), drop the links that disagree with it by more than PAIR_OUTLIER_PX, solve again.
+    weights = np.ones(len(links))
+    for _ in range(6):
+        x = _solve(placed, links, centres, layout.scale, weights)
+        res = np.array([np.linalg.norm(_residual(x, centres, lk)) for lk in links]).reshape(-1)
+        keep = res <= PAIR_OUTLIER_PX
+        new_w = 1.0 / (1.0 + (res[keep] / PAIR_ROBUST_PX) ** 2)
+        if keep.all() and np.allclose(new_w, weights, atol=0.01):
             break
-        links = keep
+        links = [lk for lk, k in zip(links, keep) if k]
+        weights = new_w
     layout.pairs = [(i, j, off, q) for i, j, _, off, q in links]
     for i, j in {(lk[0], lk[1]) for lk in links}:
         placed[i].tied += 1
@@ -712,7 +747,17 @@ def _residual(x, centres, lk) -> np.ndarray:
     return (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) @ x + off
 
 
-def _solve(placed, links, centres, scale: float) -> np.ndarray:
+def _prior_sigma_nav(p: PlacedCapture) -> float:
+    """The accuracy of a capture's placement as a prior, navigation pixels (:func:`_solve`)."""
+    sig = PRIOR_SIGMA_REGISTERED_NAV_PX if p.measured else PRIOR_SIGMA_UNREGISTERED_NAV_PX
+    if p.measured and p.capture.interval_px > 0:
+        sig = max(sig, p.capture.interval_px / math.sqrt(3.0))
+    if p.anchor_nav is not None:
+        sig = PRIOR_SIGMA_PARTITION_NAV_PX
+    return sig
+
+
+def _solve(placed, links, centres, scale: float, weights=None) -> np.ndarray:
     """Least squares over each capture's affine correction (a (2,), B (2, 2)): links tie neighbours together,
     priors keep each near its placement. A registration quantised to a tolerance (a board's border, +-0.5 nav px)
     places its capture anywhere inside that interval alike, so its prior is at least the interval's standard
@@ -722,12 +767,9 @@ def _solve(placed, links, centres, scale: float) -> np.ndarray:
     n = len(placed)
     rows, rhs = [], []
     for k, p in enumerate(placed):
-        sig = (PRIOR_SIGMA_REGISTERED_NAV_PX if p.capture.registration_ok else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
-        if p.capture.registration_ok and p.capture.interval_px > 0:
-            sig = max(sig, p.capture.interval_px / math.sqrt(3.0))
+        sig = _prior_sigma_nav(p)
         target = np.zeros(6)
         if p.anchor_nav is not None:  # registered against P itself: that, not the placement, is the prior
-            sig = PRIOR_SIGMA_PARTITION_NAV_PX
             target[:2] = p.anchor_nav * scale
         P = np.zeros((6, 6 * n))
         P[:, 6 * k:6 * k + 6] = np.eye(6)
@@ -735,10 +777,11 @@ def _solve(placed, links, centres, scale: float) -> np.ndarray:
         P[2:] /= PRIOR_SIGMA_AFFINE
         rows.append(P)
         rhs.append(target / np.r_[sig * scale, sig * scale, [PRIOR_SIGMA_AFFINE] * 4])
-    for i, j, X, off, _ in links:
-        R = (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) / PAIR_SIGMA_PX
+    for k, (i, j, X, off, _) in enumerate(links):
+        wk = 1.0 if weights is None else math.sqrt(float(weights[k]))
+        R = (_corr_rows(i, X + off, centres[i], n, 1.0) - _corr_rows(j, X, centres[j], n, 1.0)) * (wk / PAIR_SIGMA_PX)
         rows.append(R)
-        rhs.append(-off / PAIR_SIGMA_PX)
+        rhs.append(-off * (wk / PAIR_SIGMA_PX))
     A = np.vstack(rows)
     b = np.concatenate(rhs)
     return np.linalg.lstsq(A, b, rcond=None)[0]
