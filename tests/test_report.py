@@ -575,7 +575,8 @@ def test_each_capture_is_linked_to_the_partition_frame_by_its_own_navigation_fra
     """The drone moved (0.13, -0.08) nav px between the partition frame and every capture, and the tracker saw
     that motion 0.2 px off (what pairs of captures cannot see when it is common to them): placed by the tracked
     shift every capture is 0.2 px off; linked by its own navigation frame (nav/, matched against plan/'s), within
-    0.03 px. Without nav/ the tracked shift stands; a run whose captures register on their texture keeps it too."""
+    0.03 px, a run whose captures register on their texture too (linked near each window). Without nav/ the
+    tracked shift stands."""
     run = write_synthetic_run(tmp_path / "run", np.random.default_rng(7), rows=2, cols=3, refused=tuple(range(6)),
                               plan=True)
     m = np.array([0.13, -0.08])  # a partition pixel uv lies at uv - m in each capture's navigation frame
@@ -598,13 +599,13 @@ def test_each_capture_is_linked_to_the_partition_frame_by_its_own_navigation_fra
     linked = layout_mosaic(load_run_folder(run.path), refine=False)
     assert all(p.linked for p in linked.placed) and err(linked).max() < 0.03
     assert np.allclose([p.link_nav for p in linked.placed], m, atol=0.03)
-    for p in paths:  # registered on their texture: the tracked shift
+    for p in paths:  # registered on their texture: linked near each window
         doc = json.loads(p.read_text())
         doc["registration"].update(ok=True, measured_center_uv=doc["registration"]["predicted_center_uv"],
                                    residual_px=[0.0, 0.0], reason=None)
         p.write_text(json.dumps(doc))
     textured = layout_mosaic(load_run_folder(run.path), refine=False)
-    assert not any(p.linked for p in textured.placed) and np.all(np.abs(err(textured) - 0.2) < 0.01)
+    assert all(p.linked for p in textured.placed) and err(textured).max() < 0.03
     shutil.rmtree(run.path / "nav")
     for p in paths:
         doc = json.loads(p.read_text())

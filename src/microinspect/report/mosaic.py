@@ -22,10 +22,10 @@ window to 0.1 px at the last: 1-3 inspection px, the same sign for every capture
 So a capture that registered on its texture is registered once more, directly against the partition frame P
 kept in ``plan/`` (its inspection image at navigation scale through its placement, ECC translation on the
 surface's mask): that anchors it to P itself, with the registration's accuracy and no tracker in between.
-Where the captures were placed by geometry (the model, or a registration on a board's outline: the trap, whose
-aliased grid and hard edges leave nothing to register its inspection images on at navigation scale), the
-tracked shift itself is replaced: the capture's own navigation frame (``nav/`` in the run folder) is matched
-against P's, the same camera a fraction of a pixel apart (:func:`link_to_partition`).
+The tracked shift itself is replaced: the capture's own navigation frame (``nav/`` in the run folder) is matched
+against P's, the same camera a fraction of a pixel apart (:func:`link_to_partition`): over the whole surface
+where it registered on a board's outline (the trap, whose aliased grid and hard edges leave nothing to register
+its inspection images on at navigation scale), near the capture's window where it registered on texture.
 
 Rendering is tile by tile: each output tile warps only the captures that cover it, from a small cache of decoded
 images, so memory stays at a few captures plus one tile whatever the surface's size.
@@ -55,6 +55,11 @@ TILE_PX = 512
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
+#: ... and placed by the model with the shift to P measured between the navigation images (:func:`link_to_partition`):
+#: the refitted prediction and the link, each some hundredths of a pixel. (Set on the study flights of scene seeds
+#: 1, 2, 4, 5 (car) and 1, 2 (trap): refined car 1.87 / 3.07 / 1.80 / 3.32 -> 1.45 / 2.17 / 1.74 / 2.95 px, trap
+#: 1.71 / 0.36 -> 1.66 / 0.31 against 1.0.)
+PRIOR_SIGMA_LINKED_NAV_PX = 0.3
 #: A registered centre's standard deviation in the fit of the rig's zero-offset (:func:`rig_offset_captures`),
 #: navigation pixels: the pipeline's ``registration.sigma_px`` default, as in measurements.jsonl.
 RIG_FIT_SIGMA_PX = 0.3
@@ -81,7 +86,7 @@ PAIR_MIN_NCC = 0.6
 #: A pairwise shift farther than this from the joint solution is an outlier, mosaic pixels.
 PAIR_OUTLIER_PX = 2.0
 #: A pairwise shift is weighted by its agreement with the joint solution, 1 / (1 + (residual / this)^2), mosaic px.
-PAIR_ROBUST_PX = 1.0
+PAIR_ROBUST_PX = 0.5
 #: A pairwise shift whose residual at the placements exceeds this many times what the two placements and the
 #: match can be off by together (their priors' and PAIR_SIGMA_PX, in quadrature) is refused before the solve.
 PAIR_PRIOR_GATE = 6.0
@@ -94,6 +99,13 @@ PAIR_PRIOR_GATE = 6.0
 #: around it instead of the whole surface: 0.06.
 LINK_GROW_PX = 40
 LINK_BLUR_PX = 1.0
+#: Where the surface registers on its texture, the link is measured near the capture's window only: its box grown
+#: by this many pixels (and within the grown mask). A surface in depth seen from a drone that moved between the
+#: two frames (the car: 3 m away, its body curving and stepping) does not shift as one translation; over the
+#: whole surface the link was 2.0-3.4 inspection px off the truth on the car's scene seeds 1, 2, 4, 5 (median,
+#: the tracked shift 2.6-4.3), over its window's neighbourhood 1.2-2.5 (grown by 20 / 40 / 60 / 80 / 120 px:
+#: 60 best on three of four). A board registered on its outline keeps the whole surface, its outline the signal.
+LINK_BOX_GROW_PX = 60
 #: Gates of the link: the least ECC correlation, and the largest difference from the tracked shift (beyond it the
 #: match locked onto something else and the tracked shift stands), navigation pixels.
 LINK_MIN_QUALITY = 0.9
@@ -265,13 +277,15 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     placed: list[PlacedCapture] = []
     scales = []
     frame = _partition_frame(run)
-    # The nav-to-nav link goes with placements made by geometry (the model, or a registration on the surface's
-    # outline: a board). A registration on the surface's texture reads the capture's navigation image as the
-    # tracker does, and their errors cancel along the chain: on the car's paint (0.1-0.2 px off) the link, though
-    # nearer the truth (0.053 px rms against the tracker's 0.089 on the day-1 flight), moved the mosaic from 2.65
-    # to 5.06 px; so such a run keeps the tracked shift.
-    linking = use_registration and frame is not None and not any(
-        c.registration_ok and not c.tolerance_px > 0 for c in caps)
+    # The nav-to-nav link replaces the tracked shift for every capture. (It once went only with placements made
+    # by geometry: a registration on the texture reads the navigation image as the tracker does, and before the
+    # rig's refit their errors cancelled along the chain, the link moving the car's mosaic 2.65 -> 5.06 px. Since
+    # the refit the car's placements stand on the model's prediction, 0.003-0.02 nav px off at its registered
+    # captures against their matches' 0.06-0.3, and the tracked shift is what is left: with the link measured
+    # near the window (LINK_BOX_GROW_PX) the car's placement went 4.20 / 3.71 / 2.82 / 3.51 -> 1.45 / 1.48 /
+    # 2.10 / 3.05 px on scene seeds 1, 2, 4, 5, the tree's 1.01 -> 0.84.)
+    textured = any(c.registration_ok and not c.tolerance_px > 0 for c in caps)
+    linking = use_registration and frame is not None
     unknown = _unknown_accuracy(caps) if use_registration else set()
     for c in caps:
         if c.image_path is None:
@@ -286,7 +300,8 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
         if linking and c.nav_path is not None:
             nav = cv2.imread(str(c.nav_path), cv2.IMREAD_GRAYSCALE)
             if nav is not None and nav.shape == frame[0].shape:
-                link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, tracked)
+                link = link_to_partition(nav.astype(np.float32) / 255.0, *frame, tracked,
+                                         box=c.window_uv if textured else None)
         link_nav = tracked if link is None else link
         H = capture_homography(model, c, plane, use_registration and c.index not in unknown, shift_nav=link_nav)
         if H is None:
@@ -379,19 +394,26 @@ def _partition_frame(run: RunFolder) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def link_to_partition(nav: np.ndarray, frame: np.ndarray, mask: np.ndarray, tracked: np.ndarray,
-                      grow_px: int = LINK_GROW_PX, blur_px: float = LINK_BLUR_PX) -> np.ndarray | None:
+                      grow_px: int = LINK_GROW_PX, blur_px: float = LINK_BLUR_PX, box=None,
+                      box_grow_px: int = LINK_BOX_GROW_PX) -> np.ndarray | None:
     """(2,) navigation pixels added to a pixel of the capture's navigation frame ``nav`` (grey 0..1) to land in
     the partition frame ``frame`` (grey 0..1, surface ``mask``): the two images matched by ECC (translation)
     over the surface and what lies around it, started from the tracked shift ``tracked``. Both come from the same
     camera a moment apart, so they differ by a fraction of a pixel; the tracker's shift is off by 0.05-0.2 px
     there (its similarity, known at capture only as this translation), which the pairs of the mosaic cannot see
-    when it is common to the captures. None where the match does not pass its gates (correlation, a result far
-    from the tracked shift): the tracked shift stands."""
+    when it is common to the captures. With ``box`` (x0, y0, x1, y1 in P) the match is made only near it (grown
+    by ``box_grow_px``): the capture's window, on a surface in depth. None where the match does not pass its
+    gates (correlation, a result far from the tracked shift): the tracked shift stands."""
     tracked = np.asarray(tracked, float)
     if not np.all(np.isfinite(tracked)) or nav.shape != frame.shape or mask.shape != frame.shape:
         return None
     k = 2 * grow_px + 1
     use = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8))
+    if box is not None:
+        x0, y0, x1, y1 = (int(round(float(v))) for v in box)
+        near = np.zeros_like(use)
+        near[max(0, y0 - box_grow_px):max(0, y1 + box_grow_px), max(0, x0 - box_grow_px):max(0, x1 + box_grow_px)] = 1
+        use &= near
     if int(use.sum()) < 64:
         return None
     a = cv2.GaussianBlur(frame.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else frame.astype(np.float32)
@@ -749,7 +771,8 @@ def _residual(x, centres, lk) -> np.ndarray:
 
 def _prior_sigma_nav(p: PlacedCapture) -> float:
     """The accuracy of a capture's placement as a prior, navigation pixels (:func:`_solve`)."""
-    sig = PRIOR_SIGMA_REGISTERED_NAV_PX if p.measured else PRIOR_SIGMA_UNREGISTERED_NAV_PX
+    sig = PRIOR_SIGMA_REGISTERED_NAV_PX if p.measured else (
+        PRIOR_SIGMA_LINKED_NAV_PX if p.linked else PRIOR_SIGMA_UNREGISTERED_NAV_PX)
     if p.measured and p.capture.interval_px > 0:
         sig = max(sig, p.capture.interval_px / math.sqrt(3.0))
     if p.anchor_nav is not None:
