@@ -103,8 +103,9 @@ LINK_BLUR_PX = 1.0
 #: by this many pixels (and within the grown mask). A surface in depth seen from a drone that moved between the
 #: two frames (the car: 3 m away, its body curving and stepping) does not shift as one translation; over the
 #: whole surface the link was 2.0-3.4 inspection px off the truth on the car's scene seeds 1, 2, 4, 5 (median,
-#: the tracked shift 2.6-4.3), over its window's neighbourhood 1.2-2.5 (grown by 20 / 40 / 60 / 80 / 120 px:
-#: 60 best on three of four). A board registered on its outline keeps the whole surface, its outline the signal.
+#: the tracked shift 2.6-4.3), over its window's neighbourhood 1.19 / 1.34 / 1.20 / 2.48 (grown by 40 px
+#: instead: 1.84 / 1.52 / 1.56 / 2.16, by 80: 0.97 / 1.48 / 1.21 / 2.36). A board registered on its outline
+#: keeps the whole surface, its outline the signal (window-local on the trap: 1.38 / 0.80 -> 1.50 / 0.75).
 LINK_BOX_GROW_PX = 60
 #: Gates of the link: the least ECC correlation, and the largest difference from the tracked shift (beyond it the
 #: match locked onto something else and the tracked shift stands), navigation pixels.
@@ -280,7 +281,7 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     # The nav-to-nav link replaces the tracked shift for every capture. (It once went only with placements made
     # by geometry: a registration on the texture reads the navigation image as the tracker does, and before the
     # rig's refit their errors cancelled along the chain, the link moving the car's mosaic 2.65 -> 5.06 px. Since
-    # the refit the car's placements stand on the model's prediction, 0.003-0.02 nav px off at its registered
+    # the refit the car's placements stand on the model's prediction, 0.00-0.04 nav px off at its registered
     # captures against their matches' 0.06-0.3, and the tracked shift is what is left: with the link measured
     # near the window (LINK_BOX_GROW_PX) the car's placement went 4.20 / 3.71 / 2.82 / 3.51 -> 1.45 / 1.48 /
     # 2.10 / 3.05 px on scene seeds 1, 2, 4, 5, the tree's 1.01 -> 0.84.)
