@@ -24,7 +24,7 @@ from microinspect.sim.scenes.base import GROUP_CLUTTER, GROUP_MICRO, GROUP_TARGE
 K_NAV = Intrinsics.from_hfov(640, 480, 120.0)
 K_INS = Intrinsics.from_hfov(1280, 720, 12.0)
 WINDOW_PX = (K_NAV.fx / K_INS.fx * 1280, K_NAV.fy / K_INS.fy * 720)  # (38.8, 21.8): the paper's window
-STAND_OFF_M = {"tree": 3.0, "car": 3.0, "trap": 1.25}
+STAND_OFF_M = {"tree": 3.0, "car": 3.0, "trap": 1.5}
 #: Minimum extent of the target in the navigation view, in windows (across, tall).
 MIN_WINDOWS = {"tree": (1.9, 6.0), "car": (5.0, 2.5), "trap": (2.5, 2.5)}
 

@@ -2,16 +2,17 @@
 
 Layout (W: z up, z = 0 is the greenhouse floor): the board (1.0 m wide along y, 0.5 m tall, 4 mm thick) stands
 in the plane x = 0 with its centre at about 1.35 m height, its sticky face towards -x. A grey steel post behind it
-carries it. The drone starts 1.25 m in front of the board (x = -1.25), looking along +x, in an aisle kept free of
+carries it. The drone starts 1.5 m in front of the board (x = -1.5), looking along +x, in an aisle kept free of
 benches (|y| < 0.9 m ahead of the board). Benches with potted plants stand behind the board and along both sides
 of the aisle; the plants are green and the flowers pink, red or white, never yellow, so the board owns the yellow
 hue band in the navigation view.
 
-The stand-off is chosen from the resolution the insects need: the report's default budget is 6 px across the
-smallest micro-target, and the smallest thrips here is about 1.35 mm long, so <= 0.225 mm/px. The 12 deg
-inspection camera (fx 6089 px) resolves 0.205 mm per pixel at 1.25 m on the board's axis and about 0.22 at its
-ends (at 1.5 m it was 0.23-0.25 and no capture met that budget). The navigation camera (fx 184.75 px) sees the
-board as ~148 x 74 px, 5 x 5 windows.
+At 1.5 m the 12 deg inspection camera (fx 6089 px) resolves 0.23-0.25 mm per pixel: a 1.5 mm whitefly spans ~6 px,
+but the smallest thrips (about 1.35 mm) asks for 0.226 mm/px, which the report says would need <= 1.31 m. The
+stand-off stays at 1.5 m: flown from 1.25 m (0.19-0.22 mm/px, 5 x 5 windows) the mosaic's error went 0.31 / 0.44
+/ 0.39 / 0.42 -> 0.43 / 1.66 / 1.61 / 1.78 inspection px on scene seeds 0 / 1 / 20 / 21 (docs/report.md,
+"Resolution certified"). The navigation camera (fx 184.75 px) sees the board as ~123 x 62 px, about 3 x 3
+windows of 38 x 21 px.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ BOARD_WIDTH_M = 1.0  # along y
 BOARD_HEIGHT_M = 0.5  # along z
 BOARD_THICKNESS_M = 0.004
 GRID_M = 0.025  # printed grid pitch of commercial sticky traps
-STAND_OFF_M = 1.25  # from the board's face (module docstring: the resolution budget sets it)
+STAND_OFF_M = 1.5  # from the board's face (module docstring)
 #: Yellow board in OpenCV HSV: H ~27, S ~245, V >= ~150 once lit. Leaves sit at H >= 40, pots at H <= 12.
 HSV_RANGE = ((20, 150, 90), (34, 255, 255))
 
@@ -233,8 +234,8 @@ def build(rng: np.random.Generator) -> Scene:
         description=(
             "Greenhouse: a 1.0 x 0.5 m yellow sticky trap on a steel post with "
             f"{counts['whitefly']} whiteflies, {counts['thrips']} thrips and {counts['fungus_gnat']} fungus gnats "
-            "(1-3 mm) stuck to its front, benches with potted plants around; stand-off 1.25 m."
+            "(1-3 mm) stuck to its front, benches with potted plants around; stand-off 1.5 m."
         ),
         hsv_range=HSV_RANGE,
-        depth_range_m=(0.5, 2.2),  # a later day may start up to 0.5 m nearer (sim.days)
+        depth_range_m=(0.9, 2.2),
     )
