@@ -152,6 +152,39 @@ def test_plan_from_without_a_usable_registration_partitions_afresh_and_says_why(
     assert "no usable registration" in message and "partitioning afresh" in message and "overlap" in message
 
 
+def _smooth_body(rng):
+    """A frame with a car-like outline (no similarity of a moved view of it) over a fine texture."""
+    tex = cv2.normalize(cv2.GaussianBlur((rng.random((480, 640)) * 255).astype(np.uint8), (0, 0), 3.0), None,
+                        60, 200, cv2.NORM_MINMAX)
+    mask = np.zeros((480, 640), np.uint8)
+    cv2.fillPoly(mask, [np.array([[180, 200], [300, 150], [420, 160], [470, 230], [470, 320], [180, 320]])], 255)
+    return np.dstack([np.where(mask > 0, tex, 90).astype(np.uint8)] * 3), mask > 0
+
+
+def test_plan_from_registers_a_view_the_outlines_similarity_leaves_short_from_their_shape(monkeypatch):
+    """A view 10 deg rolled, in perspective and moved, whose features do not match (a car's smooth paint): from
+    the outlines' similarity ECC settles at correlation 0.2, from their shape registration it registers; a
+    surface of the same outline but another texture is still refused."""
+    from microinspect.pipeline import plan_from
+
+    monkeypatch.setattr(plan_from, "_feature_start", lambda *a: (None, 0))
+    rgb0, m0 = _smooth_body(np.random.default_rng(1))
+    c, s = math.cos(math.radians(10)), math.sin(math.radians(10))
+    T = np.array([[1.0, 0, -320], [0, 1, -240], [0, 0, 1]])
+    H = np.array([[1.0, 0, 25], [0, 1, -15], [0, 0, 1]]) @ np.linalg.inv(T) @ np.array(
+        [[1.0, 0, 0], [0, 1, 0], [1.5e-3, 0, 1]]) @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T
+    rgb1 = cv2.warpPerspective(rgb0, H, (640, 480), borderValue=(90, 90, 90))
+    m1 = cv2.warpPerspective(m0.astype(np.uint8), H, (640, 480), flags=cv2.INTER_NEAREST) > 0
+    assert not plan_from._register(rgb0, m0, rgb1, m1).ok  # the outlines' similarity alone
+    reg = plan_from.register_frames(rgb0, m0, rgb1, m1)
+    assert reg.ok and reg.start == "outline shape" and reg.correlation > 0.9, reg
+    pts = np.array([[[250.0, 200.0], [440.0, 300.0], [320.0, 240.0]]])
+    assert np.abs(cv2.perspectiveTransform(pts, reg.H) - cv2.perspectiveTransform(pts, H)).max() < 1.0
+    other, _ = _smooth_body(np.random.default_rng(7))
+    refused = plan_from.register_frames(other, m0, rgb1, m1)
+    assert not refused.ok and "from the outlines' shape: correlation" in refused.reason
+
+
 def test_plan_from_a_folder_without_a_plan_names_its_version(tmp_path):
     from microinspect.pipeline.plan_from import load_plan
 

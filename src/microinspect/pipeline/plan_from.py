@@ -15,7 +15,9 @@ images over the current surface (OpenCV's ``findTransformECC``, homography), and
 ECC correlation reaches ``MIN_CORRELATION`` and the stored surface, mapped, overlaps the current one by
 ``MIN_OVERLAP`` (intersection over union). Where ECC does not converge from the outlines' start (a surface
 with little texture at navigation resolution) the outlines' similarity is kept when they overlap by
-``MIN_OUTLINE_OVERLAP``. Otherwise the executor is told so and partitions afresh (a
+``MIN_OUTLINE_OVERLAP``. Where none of that is accepted, ECC is started once more from the outlines' shape
+registration (the masks themselves registered: a car seen 10 deg of yaw away is no similarity of itself) and
+accepted on the same correlation and overlap. Otherwise the executor is told so and partitions afresh (a
 ``plan_from_failed`` event with the reason).
 """
 
@@ -54,6 +56,9 @@ MIN_MATCHES = 12
 MIN_CORRELATION = 0.6
 MIN_OVERLAP = 0.6
 MIN_OUTLINE_OVERLAP = 0.9
+#: The masks' blur (px) for registering the outlines' shapes: the start where the outlines' similarity leaves ECC
+#: short (a car seen 10 deg of yaw and 0.5 m away: its near end larger, the outline no similarity of the other).
+SHAPE_BLUR_PX = 4.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,16 +198,51 @@ def _overlap(H: np.ndarray, m0: np.ndarray, m1: np.ndarray) -> float:
     return float(np.logical_and(w, m1).sum() / union) if union else 0.0
 
 
+def _shape_start(m0: np.ndarray, m1: np.ndarray, H: np.ndarray) -> np.ndarray | None:
+    """The outlines' similarity ``H`` refined on the two masks themselves (blurred ``SHAPE_BLUR_PX``): ECC
+    affine, then homography; None where it does not converge. A start, never a registration: the masks of two
+    different surfaces can be warped onto each other too, only the grey images tell them apart."""
+    b0 = cv2.GaussianBlur(m0.astype(np.float32) * 255.0, (0, 0), SHAPE_BLUR_PX)
+    b1 = cv2.GaussianBlur(m1.astype(np.float32) * 255.0, (0, 0), SHAPE_BLUR_PX)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 200, 1e-6)
+    try:
+        _, w = cv2.findTransformECC(b0, b1, (H / H[2, 2])[:2].astype(np.float32), cv2.MOTION_AFFINE, crit, None, 5)
+        _, w = cv2.findTransformECC(b0, b1, np.vstack([w, [0.0, 0.0, 1.0]]).astype(np.float32),
+                                    cv2.MOTION_HOMOGRAPHY, crit, None, 5)
+    except cv2.error:
+        return None
+    return w.astype(float)
+
+
 def register_frames(rgb0, mask0, rgb1, mask1) -> FrameRegistration:
-    """Register the stored partition frame (rgb0, mask0) to the current one (module docstring)."""
+    """Register the stored partition frame (rgb0, mask0) to the current one (module docstring); where that is
+    not accepted, once more from the outlines' shape registration
+    (:func:`_shape_start`), accepted on the same correlation and overlap."""
+    reg = _register(rgb0, mask0, rgb1, mask1)
+    m0, m1 = np.asarray(mask0, bool), np.asarray(mask1, bool)
+    H0 = None if reg.ok or m0.shape != m1.shape else _outline_start(m0, m1)
+    H0 = None if H0 is None else _shape_start(m0, m1, H0)
+    if H0 is None:
+        return reg
+    again = _register(rgb0, mask0, rgb1, mask1, start=(H0, "outline shape"))
+    if again.ok:
+        return again
+    return FrameRegistration(None, reg.correlation, reg.overlap, reg.matches, reg.start,
+                             f"{reg.reason}; from the outlines' shape: {again.reason.rsplit(' from the ', 1)[0]}")
+
+
+def _register(rgb0, mask0, rgb1, mask1, start=None) -> FrameRegistration:
     m0, m1 = np.asarray(mask0, bool), np.asarray(mask1, bool)
     if m0.shape != m1.shape:
         return FrameRegistration(None, math.nan, 0.0, 0, "none",
                                  f"the stored frame is {m0.shape[1]}x{m0.shape[0]} px, this one "
                                  f"{m1.shape[1]}x{m1.shape[0]} px (another camera?)")
     g0, g1 = _grey(rgb0), _grey(rgb1)
-    H, n = _feature_start(g0, m0, g1, m1)
-    start = "features"
+    if start is not None:
+        (H, start), n = start, 0
+    else:
+        H, n = _feature_start(g0, m0, g1, m1)
+        start = "features"
     if H is None:
         H, start = _outline_start(m0, m1), "outline"
         if H is None:
