@@ -139,14 +139,20 @@ def test_compare_two_days_new_gone_persisting_and_a_different_surface_refused(tm
     assert not (tmp_path / "cmp2").exists()
 
 
-def test_refinement_closes_a_seam_the_registration_left(tmp_path):
+def _row_with_capture_2_off(tmp_path):
+    """Four captures in a row; capture 2's registration off by (0.6, -0.4) navigation px (about 6 inspection px
+    at this scale)."""
     run = write_synthetic_run(tmp_path / "run", np.random.default_rng(4), rows=1, cols=4, refused=())
-    # Capture 2's registration off by (0.6, -0.4) navigation px: about 6 inspection px at this scale.
     p = sorted((run.path / "captures").glob("0002_*.json"))[0]
     doc = json.loads(p.read_text())
     doc["registration"]["measured_center_uv"] = (np.array(doc["registration"]["measured_center_uv"])
                                                  + [0.6, -0.4]).tolist()
     p.write_text(json.dumps(doc))
+    return run
+
+
+def test_refinement_closes_a_seam_the_registration_left(tmp_path):
+    run = _row_with_capture_2_off(tmp_path)
     folder = load_run_folder(run.path)
 
     def seams(layout):
@@ -751,12 +757,7 @@ def _spread(run_path, spread: dict) -> None:
 
 
 def test_a_texture_match_of_unknown_accuracy_is_placed_by_the_model(tmp_path):
-    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(4), rows=1, cols=4, refused=())
-    p = sorted((run.path / "captures").glob("0002_*.json"))[0]
-    doc = json.loads(p.read_text())
-    doc["registration"]["measured_center_uv"] = (np.array(doc["registration"]["measured_center_uv"])
-                                                 + [0.6, -0.4]).tolist()
-    p.write_text(json.dumps(doc))
+    run = _row_with_capture_2_off(tmp_path)
     # The run recorded its matches' spread; capture 2's halves could not be registered (None).
     _spread(run.path, {0: 0.05, 1: 0.05, 2: None, 3: 0.05})
     layout = layout_mosaic(load_run_folder(run.path), refine=False)
