@@ -365,7 +365,7 @@ class _Listener:
                 ("capture_info", String, T.CAPTURE_INFO, T.reliable_qos(50)),
                 ("detections", MarkerArray, T.DETECTIONS, T.reliable_qos(50)),
                 ("transforms", TransformStamped, T.TRANSFORMS, T.latched_qos(10)),
-                ("step", String, T.STEP, T.reliable_qos(50)),
+                ("step", String, T.STEP, T.reliable_qos(T.STEP_HISTORY)),
                 ("gimbal", TransformStamped, T.GIMBAL, T.reliable_qos(50))]
         for key, typ, topic, qos in subs:
             self.node.create_subscription(typ, topic, lambda m, k=key: self.got[k].append(m), qos)

@@ -128,7 +128,9 @@ class MicroinspectNode(Node):
         self.pub_capture = self.create_publisher(Image, T.CAPTURE, rel(10))
         self.pub_capture_info = self.create_publisher(String, T.CAPTURE_INFO, rel(50))
         self.pub_detections = self.create_publisher(MarkerArray, T.DETECTIONS, rel(10))
-        self.pub_step = self.create_publisher(String, T.STEP, rel(50))
+        # One small record per navigation frame: a history of STEP_HISTORY (over a minute at 15 Hz) so that a
+        # subscriber busy with the capture images does not lose records (at 50 a loaded machine lost 5 of 221).
+        self.pub_step = self.create_publisher(String, T.STEP, rel(T.STEP_HISTORY))
         self.pub_capture_request = self.create_publisher(Header, T.CAPTURE_REQUEST, rel(5))
         self.pub_tf = self.create_publisher(TransformStamped, T.TRANSFORMS, T.latched_qos(10))
         self.pub_gimbal = self.create_publisher(TransformStamped, T.GIMBAL, rel(10))

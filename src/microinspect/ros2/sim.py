@@ -154,7 +154,7 @@ class SimRos:
         self.steps: dict[float, dict] = {}
         self.node_state: str | None = None
         self._cv = threading.Condition()
-        self.node.create_subscription(String, T.STEP, self._on_step, T.reliable_qos(50))
+        self.node.create_subscription(String, T.STEP, self._on_step, T.reliable_qos(T.STEP_HISTORY))
         self.node.create_subscription(DiagnosticArray, T.STATUS, self._on_status, T.reliable_qos(10))
         self.capture_requested = False
         self.node.create_subscription(Header, T.CAPTURE_REQUEST, self._on_request, T.reliable_qos(5))

@@ -52,6 +52,10 @@ def sensor_qos():
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+#: History depth of the step records (reliable, keep last): a subscriber that wants every one asks for as many.
+STEP_HISTORY = 1000
+
+
 def reliable_qos(depth: int = 10):
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
