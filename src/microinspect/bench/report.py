@@ -185,7 +185,7 @@ def _N_T_W(traces: dict, K_nav) -> tuple[np.ndarray, np.ndarray]:
 def _spec(scene: str, seed: int, scene_seed: int, **kw):
     from microinspect.sim.session import RunSpec
 
-    return RunSpec(scene=scene, seed=seed, sim={"scene_seed": scene_seed} if scene_seed else {}, **kw)
+    return RunSpec(scene=scene, seed=seed, sim={"scene_seed": scene_seed}, **kw)
 
 
 def bench_scene(scene: str, out_dir, seed: int = 0, scene_seed: int = 0) -> ReportBenchRow:

@@ -154,7 +154,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
                    gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset, day=day,
-                   plan_from=plan_from, sim={"scene_seed": scene_seed} if scene_seed else {})
+                   plan_from=plan_from, sim={"scene_seed": scene_seed})
     from microinspect.sim.render import import_mujoco
 
     import_mujoco()  # the simulator's extra, before anything is started or emptied

@@ -44,7 +44,7 @@ def depth_to_png(depth_m: np.ndarray) -> np.ndarray:
     unknown and for anything beyond 65.5 m."""
     d = np.asarray(depth_m, np.float64) * 1000.0
     ok = np.isfinite(d) & (d > 0.5) & (d < 65535.0)
-    return np.where(ok, np.round(np.where(ok, d, 0.0)), 0).astype(np.uint16)
+    return np.round(np.where(ok, d, 0.0)).astype(np.uint16)
 
 
 def depth_from_png(img: np.ndarray) -> np.ndarray:

@@ -90,8 +90,9 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     findings = locate_findings(layout, run.model, depth=partition_depth(run))
     write_crops(findings, layout, tmp / "findings", tmp, images)
     res = resolution_map(run, layout, target_mm=target_mm, px_across=px_across)
-    if res.advice():
-        log.warning("%s: coverage at resolution %.3f: %s", root, res.coverage_at_resolution, res.advice())
+    advice = res.advice()
+    if advice:
+        log.warning("%s: coverage at resolution %.3f: %s", root, res.coverage_at_resolution, advice)
     if res.gsd_mm.size:
         cv2.imwrite(str(tmp / "gsd_map.png"), cv2.cvtColor(map_image(res), cv2.COLOR_RGB2BGR))
     per = res.per_capture
@@ -132,7 +133,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
                        "gsd_median_mm": _num(np.median(gsds)) if gsds else None,
                        "gsd_min_mm": _num(min(gsds)) if gsds else None, "gsd_max_mm": _num(max(gsds)) if gsds else None,
                        "range_m": [_num(x) for x in res.range_m], "range_for_budget_m": _num(res.range_for_budget_m),
-                       "over_budget": res.over_budget, "advice": res.advice()},
+                       "over_budget": res.over_budget, "advice": advice},
         "gsd_map": f"{REPORT_DIR}/gsd_map.png" if (out / "gsd_map.png").is_file() else None,
         "captures": caps, "figures": figures,
     }

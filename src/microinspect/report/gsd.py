@@ -138,8 +138,8 @@ def resolution_map(run: RunFolder, layout: MosaicLayout, *, target_mm: float | N
     n = max(int(surf.sum()), 1)
     cov_res = float(((gsd <= budget) & surf).sum()) / n
     cov_sharp = float((np.isfinite(gsd) & surf).sum()) / n
-    sharp = [s for p, s in ((p, per[p.capture.index]) for p in layout.placed)
-             if p.capture.sharp is not False and np.isfinite(s.gsd_mm) and np.isfinite(s.range_m)]
+    sharp = [per[p.capture.index] for p in layout.placed if p.capture.sharp is not False]
+    sharp = [s for s in sharp if np.isfinite(s.gsd_mm) and np.isfinite(s.range_m)]
     ranges = (min(s.range_m for s in sharp), max(s.range_m for s in sharp)) if sharp else (math.nan, math.nan)
     reach = min((s.range_m * budget / s.gsd_mm for s in sharp), default=math.nan)
     over = sum(s.gsd_mm > budget for s in sharp)

@@ -413,7 +413,7 @@ def link_to_partition(nav: np.ndarray, frame: np.ndarray, mask: np.ndarray, trac
     if box is not None:
         x0, y0, x1, y1 = (int(round(float(v))) for v in box)
         near = np.zeros_like(use)
-        near[max(0, y0 - box_grow_px):max(0, y1 + box_grow_px), max(0, x0 - box_grow_px):max(0, x1 + box_grow_px)] = 1
+        near[max(0, y0 - box_grow_px):y1 + box_grow_px, max(0, x0 - box_grow_px):x1 + box_grow_px] = 1
         use &= near
     if int(use.sum()) < 64:
         return None
