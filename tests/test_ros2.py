@@ -432,14 +432,21 @@ class _Listener:
 @needs_rclpy
 @pytest.mark.slow
 def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
-    """The car at GPS sigma 1.0 m: the sweep finishes with captured coverage within 1 point of ``run``."""
+    """The car at GPS sigma 1.0 m: the sweep finishes with captured coverage within 1 point of ``run``.
+
+    The sweep is started by the start service once the listener hears the idle node: started by ``auto_start``
+    it publishes its first step records while discovery may still be matching the listener's subscriptions, and
+    a fresh clone lost 5-8 of 221 that way."""
     from microinspect.ros2 import topics as T
     from microinspect.sim.session import RunSpec, run_inspection
 
     listener = _Listener()
     pair = _Pair(tmp_path, ["--scene", "car", "--gps-noise", "1.0", "--seed", "0"],
-                 {"scene": "car", "auto_start": "true", "max_inspections": "1", "out_dir": str(tmp_path / "out")})
+                 {"scene": "car", "max_inspections": "1", "out_dir": str(tmp_path / "out")})
     try:
+        listener.wait_for(lambda: any(s == "idle" for s, _ in listener.states()), 90, "the node to be idle")
+        r = listener.call("/microinspect/start")
+        assert r.success, r.message
         assert pair.node.wait(timeout=400) == 0, pair.logs()
         assert pair.sim.wait(timeout=60) == 0, pair.logs()
         listener.settle()  # a busy listener may still be taking what the node sent before it went
