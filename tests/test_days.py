@@ -234,6 +234,8 @@ def test_compare_scores_precision_and_recall_against_the_truth(tmp_path):
     assert c.truth["persisting_right"] == len(T) - 1
     doc = json.loads((tmp_path / "cmp" / "compare.json").read_text())
     assert doc["precision"] == 1.0 and doc["recall"] == 1.0
+    assert doc["resolution"]["note"] is None  # the same rig at the same range: nothing to say
+    assert doc["resolution"]["a"]["gsd_median_mm"] == pytest.approx(doc["resolution"]["b"]["gsd_median_mm"], rel=0.2)
     # A wrong claim counts: calling a persisting finding gone halves the precision, misses nothing.
     da = json.loads((a.path / "report" / "report.json").read_text())
     db = json.loads((b.path / "report" / "report.json").read_text())
@@ -244,6 +246,25 @@ def test_compare_scores_precision_and_recall_against_the_truth(tmp_path):
     tb["scene"] = "other"
     with pytest.raises(InputError, match="different surfaces"):
         score_changes(da, db, ta, tb, pairs, c.gone, c.new)
+
+
+def test_compare_says_when_one_run_resolves_less_and_at_what_range_it_would_not():
+    from microinspect.report.compare import RESOLUTION_RATIO_MAX, resolution_note
+
+    def doc(gsd, rng):
+        return {"captures": [{"gsd_normal_mm": g} for g in (gsd * 0.98, gsd, gsd * 1.02)],
+                "resolution": {"range_m": rng, "budget_mm": 0.2257, "px_across": 6.0, "coverage_at_resolution": 0.0}}
+
+    a, b = doc(0.236, [1.40, 1.47]), doc(0.3075, [1.84, 1.94])  # a revisit flown 0.4 m farther
+    r = resolution_note(a, b)
+    assert (r["a"]["gsd_median_mm"], r["b"]["range_m"]) == (0.236, [1.84, 1.94])
+    k = 0.236 / 0.3075
+    assert r["note"].startswith("run B resolves 0.307 mm/px against A's 0.236 (x1.30)")
+    assert f"flown at {1.84 * k:.2f}-{1.94 * k:.2f} m it would match A" in r["note"]
+    assert f"under {6 * 0.3075:.2f} mm (6 px) that B did not find" in r["note"]
+    assert resolution_note(b, a)["note"].startswith("run A resolves 0.307")  # whichever is coarser
+    assert resolution_note(a, doc(0.236 * RESOLUTION_RATIO_MAX * 0.99, [1.7, 1.8]))["note"] is None
+    assert resolution_note(a, {"captures": [], "resolution": {}})["note"] is None  # an old report: no GSD
 
 
 def test_compare_refuses_a_run_folder_of_an_older_version(tmp_path):

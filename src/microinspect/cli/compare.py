@@ -28,4 +28,6 @@ def compare(run_a, run_b, out_dir, match_mm):
         click.echo(f"against the simulator's truth (day {t['day_a']} -> {t['day_b']}): precision {t['precision']} "
                    f"({t['claims_right']}/{t['claims']} change claims right), recall {t['recall']} "
                    f"({t['changes_caught']}/{t['true_changes']} changes caught)")
+    if r.resolution and r.resolution["note"]:
+        click.echo(f"warning: {r.resolution['note']}")
     click.echo(json.dumps({"compare": str(r.out), **r.counts()}))

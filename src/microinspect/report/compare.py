@@ -97,6 +97,9 @@ PIXEL_SIGMA = 0.5
 #: compare.json's names for what the look again saw (:class:`Look`'s fields).
 _LOOK_KEYS = (("ncc", "r"), ("core_ratio", "core_ratio"), ("context_ncc", "context_r"),
               ("context_spread", "context_spread"))
+#: Two runs whose median capture GSDs differ by more than this factor are said to see different detail: a
+#: revisit flown from farther away resolves less, and a small target it missed is no evidence it went.
+RESOLUTION_RATIO_MAX = 1.2
 #: How wide a seam outline drawn over the mosaic is masked (its 3 px line, anti-aliasing and JPEG ringing).
 SEAM_MASK_PX = 7
 _BG = 38  # the mosaic's background grey (mosaic.BACKGROUND_RGB)
@@ -126,6 +129,7 @@ class Comparison:
     unseen_a: list[str] = ()
     unseen_b: list[str] = ()
     truth: dict | None = None
+    resolution: dict | None = None
 
     def counts(self) -> dict:
         out = {"persisting": len(self.persisting), "gone": len(self.gone), "new": len(self.new),
@@ -736,6 +740,40 @@ def _run_gsd(doc: dict) -> float:
     return float(np.median(g)) if g else math.nan
 
 
+def _run_resolution(doc: dict) -> dict:
+    """One run's resolution as its report certified it: median GSD, capture range, the budget and its coverage."""
+    r = doc.get("resolution") or {}
+    rng = r.get("range_m") or [math.nan, math.nan]
+    return {"gsd_median_mm": _round(_run_gsd(doc)), "range_m": [_round(v, 3) for v in rng],
+            "budget_mm": _round(r.get("budget_mm")), "coverage_at_resolution": r.get("coverage_at_resolution"),
+            "px_across": r.get("px_across")}
+
+
+def _round(v, nd: int = 4):
+    return None if v is None or not np.isfinite(v) else round(float(v), nd)
+
+
+def resolution_note(doc_a: dict, doc_b: dict) -> dict:
+    """Both runs' resolution and, when their median GSDs differ by more than ``RESOLUTION_RATIO_MAX``, a sentence
+    saying which run resolves less, the smallest target both resolve at the report's pixels across, and the
+    range at which the coarser run would match the finer (its range scaled by the GSDs' ratio)."""
+    a, b = _run_resolution(doc_a), _run_resolution(doc_b)
+    out = {"a": a, "b": b, "note": None}
+    ga, gb = a["gsd_median_mm"], b["gsd_median_mm"]
+    if ga is None or gb is None or max(ga, gb) <= RESOLUTION_RATIO_MAX * min(ga, gb):
+        return out
+    coarse, fine, cn, fn = (b, a, "B", "A") if gb > ga else (a, b, "A", "B")
+    px = float(coarse.get("px_across") or fine.get("px_across") or 6.0)
+    lo, hi = coarse["range_m"]
+    k = fine["gsd_median_mm"] / coarse["gsd_median_mm"]
+    where = "" if lo is None or hi is None else (
+        f" at {lo:.2f}-{hi:.2f} m; flown at {lo * k:.2f}-{hi * k:.2f} m it would match {fn}")
+    out["note"] = (f"run {cn} resolves {coarse['gsd_median_mm']:.3f} mm/px against {fn}'s "
+                   f"{fine['gsd_median_mm']:.3f} (x{1 / k:.2f}){where}: a target under "
+                   f"{px * coarse['gsd_median_mm']:.2f} mm ({px:g} px) that {cn} did not find may be there all the same")
+    return out
+
+
 def _gsd_at(doc: dict, f: dict) -> float:
     by = {c["index"]: c for c in doc["captures"]}
     c = by.get(f["best_capture"])
@@ -761,6 +799,16 @@ def _disagree_mm(H1: np.ndarray, H2: np.ndarray, doc_b: dict, gsd_mm: float) -> 
     pts = np.array([[[w * a, h * b] for a in (0.25, 0.5, 0.75) for b in (0.25, 0.5, 0.75)]], float)
     d = np.linalg.norm(cv2.perspectiveTransform(pts, H1)[0] - cv2.perspectiveTransform(pts, H2)[0], axis=1)
     return float(np.median(d) * gsd_mm) if np.isfinite(gsd_mm) else 0.0
+
+
+def _resolution_html(res: dict) -> str:
+    def one(tag, r):
+        g, (lo, hi) = r["gsd_median_mm"], r["range_m"]
+        gs = "-" if g is None else f"{g:.3f} mm/px"
+        rs = "" if lo is None or hi is None else f" at {lo:.2f}-{hi:.2f} m"
+        return f"{tag}: median GSD {gs}{rs}"
+    note = "" if not res["note"] else f"<br><b>{html.escape(res['note'])}</b>"
+    return f"<p>resolution: {one('A', res['a'])}; {one('B', res['b'])}{note}</p>"
 
 
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
@@ -905,7 +953,8 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
             + [("unchanged (B only)", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unchanged_b]
             + [("not seen in B", crop(root_a, by_a[i], "A"), None, i, None, None) for i in unseen_a]
             + [("not seen in A", None, crop(root_b, by_b[j], "B"), None, j, None) for j in unseen_b])
-    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth)
+    res = Comparison(H, score, n_in, persisting, gone, new, out, unchanged_a, unchanged_b, unseen_a, unseen_b, truth,
+                     resolution_note(doc_a, doc_b))
 
     def ncc(i, j, k="r"):
         lk = looked.get(("A", i) if i else ("B", j))
@@ -915,6 +964,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     doc = {"run_a": str(root_a), "run_b": str(root_b), **res.counts(), "alignment": how,
            "A_H_B": np.round(H, 8).tolist(),
            "match_mm": match_mm, "same_ncc": SAME_NCC, "core_ratio_max": CORE_RATIO_MAX, "truth": truth,
+           "resolution": res.resolution,
            "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d,
                       **({} if s == "persisting" else {key: ncc(i, j, k) for key, k in _LOOK_KEYS})}
                      for s, _, _, i, j, d in rows]}
@@ -936,6 +986,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         + ("" if truth is None else f"<p>against the simulator's truth: precision {truth['precision']}, recall "
                                     f"{truth['recall']} ({truth['claims_right']}/{truth['claims']} claims right, "
                                     f"{truth['changes_caught']}/{truth['true_changes']} changes caught)</p>") +
+        _resolution_html(res.resolution) +
         "<table><tr><th>status</th><th>A</th><th>B</th><th>distance (mm)</th><th>A crop</th><th>B crop</th></tr>"
         f"{trs}</table></body></html>")
     if out.exists():
