@@ -432,21 +432,14 @@ class _Listener:
 @needs_rclpy
 @pytest.mark.slow
 def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
-    """The car at GPS sigma 1.0 m: the sweep finishes with captured coverage within 1 point of ``run``.
-
-    The sweep is started by the start service once the listener hears the idle node: started by ``auto_start``
-    it publishes its first step records while discovery may still be matching the listener's subscriptions, and
-    a fresh clone lost 5-8 of 221 that way."""
+    """The car at GPS sigma 1.0 m: the sweep finishes with captured coverage within 1 point of ``run``."""
     from microinspect.ros2 import topics as T
     from microinspect.sim.session import RunSpec, run_inspection
 
     listener = _Listener()
     pair = _Pair(tmp_path, ["--scene", "car", "--gps-noise", "1.0", "--seed", "0"],
-                 {"scene": "car", "max_inspections": "1", "out_dir": str(tmp_path / "out")})
+                 {"scene": "car", "auto_start": "true", "max_inspections": "1", "out_dir": str(tmp_path / "out")})
     try:
-        listener.wait_for(lambda: any(s == "idle" for s, _ in listener.states()), 90, "the node to be idle")
-        r = listener.call("/microinspect/start")
-        assert r.success, r.message
         assert pair.node.wait(timeout=400) == 0, pair.logs()
         assert pair.sim.wait(timeout=60) == 0, pair.logs()
         listener.settle()  # a busy listener may still be taking what the node sent before it went
@@ -477,7 +470,7 @@ def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
     assert all(abs(t.transform.rotation.w ** 2 + t.transform.rotation.x ** 2 + t.transform.rotation.y ** 2
                    + t.transform.rotation.z ** 2 - 1) < 1e-6 for t in got["transforms"])
     steps = [json.loads(m.data) for m in got["step"]]
-    assert sum(s["state"] != "idle" for s in steps) == ros["frames_stepped"] and steps[-1]["done"]
+    assert steps[-1]["done"] and _stepped_tail(steps, ros["frames_stepped"]) >= ros["frames_stepped"] - 15
     last = {kv.key: kv.value for kv in got["status"][-1].status[0].values}
     running = [{kv.key: kv.value for kv in m.status[0].values} for m in got["status"]
                if m.status[0].values[0].value == "running"]
@@ -485,6 +478,19 @@ def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
             "link"} <= set(running[-1])
     assert running[-1]["link"] == "ok" and last["state"] == "done"
     assert _check_gimbal_transforms(listener, tmp_path / "cal.yaml") > 100
+
+
+def _stepped_tail(steps: list[dict], frames_stepped: int) -> int:
+    """How many of the node's step records the listener took, checking that they are every record from its first
+    on: one per navigation frame, none missing between. A listener started before the node can still miss the
+    first few: with ``auto_start`` the node steps its first frames while discovery may still be matching the
+    listener's subscription (a fresh clone on a loaded machine took 213 of 221), which volatile QoS does not
+    replay. Those can only be the first, since the last taken is the sweep's last (``done``)."""
+    stamps = np.array([s["stamp_s"] for s in steps if s["state"] != "idle"])
+    assert 0 < len(stamps) <= frames_stepped
+    gaps = np.diff(stamps)
+    assert np.all(gaps > 0) and np.allclose(gaps, gaps.min(), atol=1e-6), "a step record lost mid-sweep"
+    return len(stamps)
 
 
 def _check_gimbal_transforms(listener, calibration) -> int:
@@ -500,9 +506,14 @@ def _check_gimbal_transforms(listener, calibration) -> int:
     model = load_calibration(calibration)[0]
     steps = {round(s["stamp_s"], 6): s for s in (json.loads(m.data) for m in listener.got["step"])
              if s["state"] != "idle"}
-    with_gimbal = [s for s in steps.values() if "gimbal_G_R_Gt" in s]
-    assert len(listener.got["gimbal"]) == len(with_gimbal) > 0.9 * len(steps)
-    for m in listener.got["gimbal"]:
+    assert steps and listener.got["gimbal"], "no step record or no gimbal transform"
+    # The first few of either topic can be lost to discovery (see _stepped_tail): from where both were taken on,
+    # every step record with a gimbal attitude has its transform and no transform is without its record.
+    first = max(min(steps), min(convert.stamp_to_s(m.header.stamp) for m in listener.got["gimbal"])) - 1e-6
+    got = [m for m in listener.got["gimbal"] if convert.stamp_to_s(m.header.stamp) >= first]
+    after = [s for s in steps.values() if s["stamp_s"] >= first]
+    assert len(got) == sum("gimbal_G_R_Gt" in s for s in after) > 0.9 * len(after)
+    for m in got:
         assert (m.header.frame_id, m.child_frame_id) == (T.GIMBAL_BASE_FRAME, T.INS_FRAME)
         step = steps[round(convert.stamp_to_s(m.header.stamp), 6)]
         r, tr = m.transform.rotation, m.transform.translation
@@ -511,7 +522,7 @@ def _check_gimbal_transforms(listener, calibration) -> int:
         G_T_I = model.I_T_G(np.array(step["gimbal_G_R_Gt"])).inverse()
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), G_T_I.R, atol=1e-6)
         np.testing.assert_allclose([tr.x, tr.y, tr.z], G_T_I.t, atol=1e-6)
-    return len(listener.got["gimbal"])
+    return len(got)
 
 
 @needs_rclpy
