@@ -108,7 +108,7 @@ def _parse_disturbance(text: str, default_start: float):
               "--detector-checkpoint uses the shipped models/yolo11n-microtargets.onnx")
 @click.option("--detector-checkpoint", type=click.Path(dir_okay=False), help="the detector's checkpoint")
 @click.option("--day", type=int, default=0, show_default=True,
-              help="the scene N days later: about 20%% of its micro-targets gone, 20%% new, half the rest moved "
+              help="the scene N days later: about 20% of its micro-targets gone, 20% new, half the rest moved "
                    "1-3 mm, the drone starting up to 0.5 m and 10 deg away (seeded; truth in truth.json)")
 @click.option("--plan-from", "plan_from", type=click.Path(file_okay=False),
               help="fly the windows of an earlier run folder again, re-found by registration against its "
