@@ -4,9 +4,12 @@ nothing lost (no folder emptied, deleted or left half made)."""
 from __future__ import annotations
 
 import click
+import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from microinspect.cli.main import cli
+from microinspect.report.synthetic import write_synthetic_run
 
 
 def _all_commands():
@@ -32,3 +35,29 @@ def test_every_help_prints_a_percent_sign_as_one():
         seen += 1
     assert seen > 20
     assert "about 20% of its" in runner.invoke(cli, ["run", "--help"]).output
+
+
+def _one_line_error(capsys, argv) -> str:
+    """Run ``microinspect argv``; it must exit 1 with one ``error:`` line. Returns that line."""
+    from microinspect.cli.main import main
+
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert code == 1, err
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    """Two small synthetic run folders of one surface (no simulator)."""
+    d = tmp_path_factory.mktemp("runs")
+    return tuple(write_synthetic_run(d / name, np.random.default_rng(5), rows=1, cols=3).path for name in "ab")
+
+
+@pytest.mark.parametrize("match_mm", ["0", "-1", "nan"])
+def test_compare_refuses_a_match_distance_that_is_not_positive(two_runs, tmp_path, capsys, match_mm):
+    a, b = two_runs
+    err = _one_line_error(capsys, ["compare", a, b, "--out", tmp_path / "cmp", "--match-mm", match_mm])
+    assert "--match-mm" in err and "> 0 mm" in err
+    assert not (tmp_path / "cmp").exists()

@@ -811,12 +811,19 @@ def _resolution_html(res: dict) -> str:
     return f"<p>resolution: {one('A', res['a'])}; {one('B', res['b'])}{note}</p>"
 
 
+def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
+    """What can be refused before any report is built or any image read (each in one line, nothing written)."""
+    if not (math.isfinite(match_mm) and match_mm > 0):
+        raise InputError(f"--match-mm: expected a distance on the surface > 0 mm, got {match_mm:g}")
+
+
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
     """Align run B's mosaic to run A's and sort the findings into persisting, gone and new (module docstring).
 
     Raises:
         InputError: a run without a report that can be built, or two mosaics that do not align (with the score).
     """
+    _check_inputs(run_a, run_b, out_dir, match_mm)
     root_a, doc_a = _load(run_a)
     root_b, doc_b = _load(run_b)
     for doc, root in ((doc_a, root_a), (doc_b, root_b)):
