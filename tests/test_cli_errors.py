@@ -61,3 +61,10 @@ def test_compare_refuses_a_match_distance_that_is_not_positive(two_runs, tmp_pat
     err = _one_line_error(capsys, ["compare", a, b, "--out", tmp_path / "cmp", "--match-mm", match_mm])
     assert "--match-mm" in err and "> 0 mm" in err
     assert not (tmp_path / "cmp").exists()
+
+
+def test_compare_refuses_a_folder_against_itself(two_runs, tmp_path, capsys):
+    a, _ = two_runs
+    err = _one_line_error(capsys, ["compare", a, a / ".", "--out", tmp_path / "cmp"])
+    assert "are the same run folder" in err
+    assert not (tmp_path / "cmp").exists()

@@ -815,6 +815,9 @@ def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
     """What can be refused before any report is built or any image read (each in one line, nothing written)."""
     if not (math.isfinite(match_mm) and match_mm > 0):
         raise InputError(f"--match-mm: expected a distance on the surface > 0 mm, got {match_mm:g}")
+    if Path(run_a).resolve() == Path(run_b).resolve():
+        raise InputError(f"{run_a} and {run_b} are the same run folder; compare two inspections of one surface "
+                         "(e.g. day 0 and a later revisit)")
 
 
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
