@@ -68,3 +68,26 @@ def test_compare_refuses_a_folder_against_itself(two_runs, tmp_path, capsys):
     err = _one_line_error(capsys, ["compare", a, a / ".", "--out", tmp_path / "cmp"])
     assert "are the same run folder" in err
     assert not (tmp_path / "cmp").exists()
+
+
+def test_compare_never_deletes_a_run_folder_or_other_files_at_out(two_runs, tmp_path, capsys):
+    """``--out`` used to be replaced whole: RUN_A itself, or any folder, was deleted for the comparison."""
+    a, b = two_runs
+    before = sorted(p.name for p in a.iterdir())
+    err = _one_line_error(capsys, ["compare", a, b, "--out", a])
+    assert "holds the run folder" in err and "choose another --out" in err
+    assert sorted(p.name for p in a.iterdir()) == before
+    err = _one_line_error(capsys, ["compare", a, b, "--out", a.parent])  # the folder above both runs
+    assert "holds the run folder" in err and a.is_dir() and b.is_dir()
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "flight_log.txt").write_text("keep me")
+    err = _one_line_error(capsys, ["compare", a, b, "--out", other])
+    assert "not an earlier comparison" in err
+    assert (other / "flight_log.txt").read_text() == "keep me"
+    from microinspect.cli.main import main
+
+    cmp = tmp_path / "cmp"
+    assert main(["compare", str(a), str(b), "--out", str(cmp)]) == 0
+    assert main(["compare", str(a), str(b), "--out", str(cmp)]) == 0  # an earlier comparison is replaced
+    assert (cmp / "compare.json").is_file()

@@ -818,6 +818,14 @@ def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
     if Path(run_a).resolve() == Path(run_b).resolve():
         raise InputError(f"{run_a} and {run_b} are the same run folder; compare two inspections of one surface "
                          "(e.g. day 0 and a later revisit)")
+    out = Path(out_dir).resolve()
+    for run in (run_a, run_b):
+        if out == Path(run).resolve() or out in Path(run).resolve().parents:
+            raise InputError(f"--out {out_dir} holds the run folder {run}: writing the comparison there would "
+                             "delete it; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not (out / "compare.json").is_file():
+        raise InputError(f"--out {out_dir} already holds files and is not an earlier comparison (no compare.json); "
+                         "choose a new folder")
 
 
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
