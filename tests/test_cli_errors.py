@@ -91,3 +91,18 @@ def test_compare_never_deletes_a_run_folder_or_other_files_at_out(two_runs, tmp_
     assert main(["compare", str(a), str(b), "--out", str(cmp)]) == 0
     assert main(["compare", str(a), str(b), "--out", str(cmp)]) == 0  # an earlier comparison is replaced
     assert (cmp / "compare.json").is_file()
+
+
+def test_compare_of_two_scenes_names_them_before_aligning(tmp_path, capsys):
+    """A trap run against a car run failed the mosaic alignment with its scores and a question; the simulator's
+    truth in both folders says at once which scenes they are."""
+    import json
+
+    a = write_synthetic_run(tmp_path / "trap", np.random.default_rng(5), rows=1, cols=3).path
+    b = write_synthetic_run(tmp_path / "car", np.random.default_rng(99), rows=1, cols=3).path
+    for run, scene in ((a, "trap"), (b, "car")):
+        (run / "truth.json").write_text(json.dumps({"scene": scene, "scene_seed": 0, "day": 0, "micro_targets": []}))
+    err = _one_line_error(capsys, ["compare", a, b, "--out", tmp_path / "cmp"])
+    assert "simulator's trap (scene seed 0)" in err and "its car (scene seed 0)" in err and "not one surface" in err
+    assert "alignment score" not in err
+    assert not (tmp_path / "cmp").exists() and not (a / "report").exists()  # refused before anything was built

@@ -828,6 +828,20 @@ def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
                          "choose a new folder")
 
 
+def _check_same_scene(run_a, run_b) -> None:
+    """Two simulated runs of different scenes (or scene seeds) are not one surface: say so before aligning."""
+    from microinspect.report.compare_truth import read_truth
+
+    ta, tb = (read_truth(r) if Path(r).is_dir() else None for r in (run_a, run_b))
+    if ta is None or tb is None:
+        return
+    sa, sb = ((t.get("scene"), t.get("scene_seed", 0)) for t in (ta, tb))
+    if sa != sb:
+        raise InputError(f"{run_a} is the simulator's {sa[0]} (scene seed {sa[1]}) and {run_b} its {sb[0]} (scene "
+                         f"seed {sb[1]}): not one surface; compare two runs of the same --scene and --scene-seed "
+                         "(e.g. --day 0 and --day 1)")
+
+
 def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Comparison:
     """Align run B's mosaic to run A's and sort the findings into persisting, gone and new (module docstring).
 
@@ -835,6 +849,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
         InputError: a run without a report that can be built, or two mosaics that do not align (with the score).
     """
     _check_inputs(run_a, run_b, out_dir, match_mm)
+    _check_same_scene(run_a, run_b)
     root_a, doc_a = _load(run_a)
     root_b, doc_b = _load(run_b)
     for doc, root in ((doc_a, root_a), (doc_b, root_b)):
