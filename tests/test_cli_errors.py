@@ -106,3 +106,23 @@ def test_compare_of_two_scenes_names_them_before_aligning(tmp_path, capsys):
     assert "simulator's trap (scene seed 0)" in err and "its car (scene seed 0)" in err and "not one surface" in err
     assert "alignment score" not in err
     assert not (tmp_path / "cmp").exists() and not (a / "report").exists()  # refused before anything was built
+
+
+def test_compare_refuses_a_run_whose_summary_is_of_an_older_version(two_runs, tmp_path, capsys):
+    """The version was read from the report's copy of the summary only: a folder whose summary.json says
+    0.0.3 was compared as long as its report.json had been built."""
+    import json
+    import shutil
+
+    from microinspect.cli.main import main
+
+    a, b = two_runs
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "cmp0")]) == 0  # both reports built
+    old = tmp_path / "old"
+    shutil.copytree(b, old)
+    s = json.loads((old / "summary.json").read_text())
+    s["microinspect_version"] = "0.0.3"
+    (old / "summary.json").write_text(json.dumps(s))
+    err = _one_line_error(capsys, ["compare", a, old, "--out", tmp_path / "cmp"])
+    assert "microinspect 0.0.3" in err and str(old) in err
+    assert not (tmp_path / "cmp").exists()

@@ -828,6 +828,19 @@ def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
                          "choose a new folder")
 
 
+def _check_summary_version(root: Path) -> None:
+    from microinspect.report.folder import check_version
+
+    p = root / "summary.json"
+    if p.is_file():
+        try:
+            summary = json.loads(p.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return  # the report's reader says what is wrong with it
+        if isinstance(summary, dict):
+            check_version(summary, root)
+
+
 def _check_same_scene(run_a, run_b) -> None:
     """Two simulated runs of different scenes (or scene seeds) are not one surface: say so before aligning."""
     from microinspect.report.compare_truth import read_truth
@@ -850,6 +863,8 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     """
     _check_inputs(run_a, run_b, out_dir, match_mm)
     _check_same_scene(run_a, run_b)
+    for run in (run_a, run_b):  # the folder's own summary: its report may have been built before it was changed
+        _check_summary_version(Path(run))
     root_a, doc_a = _load(run_a)
     root_b, doc_b = _load(run_b)
     for doc, root in ((doc_a, root_a), (doc_b, root_b)):
