@@ -126,3 +126,8 @@ def test_compare_refuses_a_run_whose_summary_is_of_an_older_version(two_runs, tm
     err = _one_line_error(capsys, ["compare", a, old, "--out", tmp_path / "cmp"])
     assert "microinspect 0.0.3" in err and str(old) in err
     assert not (tmp_path / "cmp").exists()
+
+
+def test_unknown_scene_is_said_without_pydantic_words(capsys, tmp_path):
+    err = _one_line_error(capsys, ["sim", "--scene", "forest", "--seconds", "1", "--out", tmp_path / "s"])
+    assert err == "error: simulator config: scene: unknown scene 'forest'; expected one of: tree, car, trap"

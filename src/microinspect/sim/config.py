@@ -142,4 +142,4 @@ class SimConfig(ConfigModel):
         except ValidationError as e:
             first = e.errors()[0]
             where = ".".join(str(x) for x in first["loc"]) or "config"
-            raise ConfigError(f"simulator config: {where}: {first['msg']}") from None
+            raise ConfigError(f"simulator config: {where}: {first['msg'].removeprefix('Value error, ')}") from None
