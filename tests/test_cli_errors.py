@@ -131,3 +131,19 @@ def test_compare_refuses_a_run_whose_summary_is_of_an_older_version(two_runs, tm
 def test_unknown_scene_is_said_without_pydantic_words(capsys, tmp_path):
     err = _one_line_error(capsys, ["sim", "--scene", "forest", "--seconds", "1", "--out", tmp_path / "s"])
     assert err == "error: simulator config: scene: unknown scene 'forest'; expected one of: tree, car, trap"
+
+
+@pytest.mark.parametrize("bad", [["--scene", "forest"], ["--seed", "-1"], ["--nav-rate", "0"]],
+                         ids=["scene", "seed", "nav-rate"])
+def test_run_refuses_a_bad_simulator_value_before_touching_out(tmp_path, capsys, bad):
+    """These were checked once the simulator was built, after --out was made (an empty folder left) or, with
+    --force, emptied: a typo in --scene lost the earlier run."""
+    fresh = tmp_path / "fresh"
+    err = _one_line_error(capsys, ["run", *bad, "--max-time", "1", "--quiet", "--out", fresh])
+    assert "simulator config:" in err
+    assert not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "summary.json").write_text("{}")
+    _one_line_error(capsys, ["run", *bad, "--max-time", "1", "--quiet", "--out", used, "--force"])
+    assert (used / "summary.json").read_text() == "{}"

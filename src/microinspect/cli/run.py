@@ -127,7 +127,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
     from microinspect.io.run_folder import GracefulStop, prepare_out_dir
-    from microinspect.sim.session import RunSpec, run_inspection
+    from microinspect.sim.session import RunSpec, run_inspection, sim_config
 
     overrides = {"feedback": False} if no_feedback else {}
     if refine is not None or register_hfov_deg is not None:
@@ -155,6 +155,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
                    register_hfov_deg=register_hfov_deg, calibration_zero_offset_deg=start_offset, day=day,
                    plan_from=plan_from, sim={"scene_seed": scene_seed})
+    sim_config(spec)  # an unknown scene, a negative seed or a rate out of range: refused before the folder is touched
     from microinspect.sim.render import import_mujoco
 
     import_mujoco()  # the simulator's extra, before anything is started or emptied

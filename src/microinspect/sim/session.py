@@ -334,9 +334,7 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
             ``"finished": false`` (a :class:`~microinspect.io.run_folder.GracefulStop` after SIGINT/SIGTERM;
             its ``signal_name``, when it has one, is recorded as ``"interrupted"``).
     """
-    sim_cfg = SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
-                              nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **_sim_overrides(spec))
-    env = SimEnv(sim_cfg)
+    env = SimEnv(sim_config(spec))
     link = None
     folder = None
     try:
@@ -449,6 +447,17 @@ def _check_sizes(model: KinematicModel, env: SimEnv) -> None:
             raise ConfigError(f"the calibration's {what} intrinsics are {K.width}x{K.height} but the {what} camera "
                               f"delivers {K_cam.width}x{K_cam.height}; calibrate at the camera's resolution or "
                               "give the calibration of this camera")
+
+
+def sim_config(spec: RunSpec) -> SimConfig:
+    """The simulator configuration a run of ``spec`` is built with.
+
+    Raises:
+        ConfigError: a value the simulator refuses (an unknown scene, a negative seed, a rate out of range),
+            naming the field: call it before a run folder is created or emptied.
+    """
+    return SimConfig.build(scene=spec.scene, gps_noise_m=spec.gps_noise_m, seed=spec.seed,
+                           nav_rate_hz=spec.nav_rate_hz, disturbances=spec.disturbances, **_sim_overrides(spec))
 
 
 def _sim_overrides(spec: RunSpec) -> dict:
