@@ -3,6 +3,8 @@ nothing lost (no folder emptied, deleted or left half made)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 import numpy as np
 import pytest
@@ -146,4 +148,34 @@ def test_run_refuses_a_bad_simulator_value_before_touching_out(tmp_path, capsys,
     used.mkdir()
     (used / "summary.json").write_text("{}")
     _one_line_error(capsys, ["run", *bad, "--max-time", "1", "--quiet", "--out", used, "--force"])
+    assert (used / "summary.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("case", ["calibration-sizes", "checkpoint-kind"])
+def test_run_refused_after_the_simulator_starts_leaves_out_as_it_was(tmp_path, capsys, case):
+    """The inputs checked once the simulator is up (a calibration of another camera size, a segmentation model
+    given as the detector) are refused before --out is made, or emptied with --force."""
+    import yaml
+
+    from microinspect.calibration.tool import write_synthetic_folder
+
+    if case == "calibration-sizes":
+        synth = write_synthetic_folder(tmp_path / "synth", np.random.default_rng(0), placements=1, orientations=1,
+                                       check_detection=False)
+        doc = yaml.safe_load((synth.folder / "truth.yaml").read_text())
+        doc["nav_intrinsics"].update(width=1280, height=720)
+        (tmp_path / "calib_1280.yaml").write_text(yaml.safe_dump(doc))
+        bad, said = ["--calibration", tmp_path / "calib_1280.yaml"], "intrinsics are 1280x720"
+    else:
+        seg = Path(__file__).resolve().parents[1] / "models" / "yolo11n-seg-surface.onnx"
+        bad, said = ["--detector", "yolo-onnx", "--detector-checkpoint", seg], "is a segment model"
+    fresh = tmp_path / "fresh"
+    assert said in _one_line_error(capsys, ["run", "--scene", "trap", *bad, "--max-time", "1", "--quiet",
+                                            "--out", fresh])
+    assert not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "summary.json").write_text("{}")
+    assert said in _one_line_error(capsys, ["run", "--scene", "trap", *bad, "--max-time", "1", "--quiet",
+                                            "--out", used, "--force"])
     assert (used / "summary.json").read_text() == "{}"

@@ -126,7 +126,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
 
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
-    from microinspect.io.run_folder import GracefulStop, prepare_out_dir
+    from microinspect.io.run_folder import GracefulStop, check_dir_creatable, prepare_out_dir
     from microinspect.sim.session import RunSpec, run_inspection, sim_config
 
     overrides = {"feedback": False} if no_feedback else {}
@@ -159,8 +159,10 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     from microinspect.sim.render import import_mujoco
 
     import_mujoco()  # the simulator's extra, before anything is started or emptied
+    check_dir_creatable(out_dir)  # creating nothing: a file in the way, no permission
+    if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
+        prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
     recorder = _recorder(record_kind, record_path, out_dir, force, record_images)
-    prepare_out_dir(out_dir, force=force)  # everything above checks the inputs; nothing is emptied before
     bar = None if quiet else tqdm(total=int(max_time_s), unit="sim s", mininterval=1.0, leave=False,
                                   desc=f"{scene} run", bar_format="{desc}: {n_fmt}/{total_fmt} sim s [{elapsed}]")
 
@@ -170,7 +172,9 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
 
     with GracefulStop() as stop:
         try:
-            result = run_inspection(spec, out_dir, progress=progress, record=recorder, stop=stop)
+            # the folder is made or emptied once the run has checked every input (calibration, components, plan)
+            result = run_inspection(spec, out_dir, progress=progress, record=recorder, stop=stop,
+                                    prepare=lambda: prepare_out_dir(out_dir, force=force))
         finally:
             if bar is not None:
                 bar.close()

@@ -320,7 +320,8 @@ def run_phases(spec: RunSpec) -> list[Phase]:
 
 def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, float], None] | None = None,
                    record: Callable[[StepOutput, object], None] | None = None,
-                   stop: Callable[[], bool] | None = None) -> RunResult:
+                   stop: Callable[[], bool] | None = None,
+                   prepare: Callable[[], None] | None = None) -> RunResult:
     """Run one inspection in the simulator and score it against ground truth.
 
     Args:
@@ -333,6 +334,8 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         stop: polled before every frame; when it returns true the run ends there and its folder is finished with
             ``"finished": false`` (a :class:`~microinspect.io.run_folder.GracefulStop` after SIGINT/SIGTERM;
             its ``signal_name``, when it has one, is recorded as ``"interrupted"``).
+        prepare: called once every input has been checked (the calibration against the cameras, the components,
+            the plan), before ``out_dir`` is first written: a CLI makes or empties its folder there.
     """
     env = SimEnv(sim_config(spec))
     link = None
@@ -361,6 +364,8 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         phases = run_phases(spec)
         executors: list[SweepExecutor] = []
         truths: list[GroundTruth] = []
+        if prepare is not None:
+            prepare()
         folder = RunRecord(out_dir, header=header, capture_extra=lambda rec: truths[-1].capture_doc(rec))
         registration = None
         for k, phase in enumerate(phases):
