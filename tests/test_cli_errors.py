@@ -179,3 +179,16 @@ def test_run_refused_after_the_simulator_starts_leaves_out_as_it_was(tmp_path, c
     assert said in _one_line_error(capsys, ["run", "--scene", "trap", *bad, "--max-time", "1", "--quiet",
                                             "--out", used, "--force"])
     assert (used / "summary.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("bad", [["--placements", "0"], ["--orientations", "-2"], ["--distance-m", "3:2"]],
+                         ids=["placements", "orientations", "distance"])
+def test_calibrate_synth_refuses_bad_counts_before_touching_out(tmp_path, capsys, bad):
+    fresh = tmp_path / "fresh"
+    _one_line_error(capsys, ["calibrate", "synth", *bad, "--out", fresh])
+    assert not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "samples.csv").write_text("nav_image,ins_image,placement,pan_deg,tilt_deg\n")
+    _one_line_error(capsys, ["calibrate", "synth", *bad, "--out", used, "--force"])
+    assert (used / "samples.csv").is_file()

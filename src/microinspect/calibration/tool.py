@@ -556,6 +556,7 @@ def write_synthetic_folder(
     force: bool = False,
     check_detection: bool = True,
     progress: bool = False,
+    prepare=None,
 ) -> SynthResult:
     """Render a synthetic calibration sample folder with a known truth.
 
@@ -571,6 +572,8 @@ def write_synthetic_folder(
     Writes ``nav_pK_oJ.png``, ``ins_pK_oJ.png``, ``samples.csv``, ``nav.yaml``, ``ins.yaml`` (ROS camera_info) and
     ``truth.yaml`` (the identifiable truth as a calibration file). Defaults: the simulation rig's cameras and the
     paper's marker.
+    ``prepare`` (no arguments) is called once the scenario is drawn, before anything is written: a CLI makes or
+    empties its folder there, so that arguments the scenario refuses leave it as it was.
 
     Raises:
         CalibrationError: ``out_dir`` already holds a samples.csv and ``force`` is not set.
@@ -593,6 +596,8 @@ def write_synthetic_folder(
     scenario = make_scenario(rng, target, K_nav, K_ins, placements=placements, orientations=orientations,
                              distance_m=distance_m, pan_offset_deg=pan_offset_deg, tilt_offset_deg=tilt_offset_deg,
                              mounting_rotvec_deg=(-mounting_roll_deg, 0.0, 0.0))
+    if prepare is not None:
+        prepare()
     folder.mkdir(parents=True, exist_ok=True)
     horizon = vehicle_roll_deg != 0.0 or vehicle_pitch_deg != 0.0
     v_roll, v_pitch = math.radians(vehicle_roll_deg), math.radians(vehicle_pitch_deg)

@@ -184,23 +184,28 @@ def synth(out_dir, marker, charuco, placements, orientations, distance, noise_px
     Then:  microinspect calibrate --samples OUT --nav-info OUT/nav.yaml --ins-info OUT/ins.yaml -o calib.yaml
     and compare calib.yaml with OUT/truth.yaml.
     """
+    from pathlib import Path
+
     import numpy as np
 
     from microinspect.calibration.tool import nav_attitude_deg, write_synthetic_folder
     from microinspect.geometry.camera import Intrinsics
     from microinspect.io.camera_info import load_camera_info
-    from microinspect.io.run_folder import prepare_out_dir
+    from microinspect.io.run_folder import check_dir_creatable, prepare_out_dir
 
     target = _target(marker, charuco)
     K_nav = load_camera_info(nav_info) if nav_info else Intrinsics.from_hfov(640, 480, nav_hfov_deg)
     K_ins = load_camera_info(ins_info) if ins_info else Intrinsics.from_hfov(1280, 720, ins_hfov_deg)
-    prepare_out_dir(out_dir, force=force)
+    check_dir_creatable(out_dir)  # creating nothing: a file in the way, no permission
+    if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
+        prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
     res = write_synthetic_folder(
         out_dir, np.random.default_rng(seed), target, K_nav, K_ins, placements=placements,
         orientations=orientations, distance_m=_range(distance, "--distance-m"), corner_noise_px=noise_px,
         image_noise_sigma=image_noise, blur_sigma_px=blur_px, pan_offset_deg=pan_offset_deg,
         tilt_offset_deg=tilt_offset_deg, mounting_roll_deg=mounting_roll_deg, vehicle_roll_deg=vehicle_roll_deg,
         vehicle_pitch_deg=vehicle_pitch_deg, force=force, progress=True,
+        prepare=lambda: prepare_out_dir(out_dir, force=force),  # once the scenario has checked the arguments
     )
     att = nav_attitude_deg(res.truth.G_T_N)
     t_mm = res.truth.G_T_N.t * 1000.0
