@@ -192,3 +192,11 @@ def test_calibrate_synth_refuses_bad_counts_before_touching_out(tmp_path, capsys
     (used / "samples.csv").write_text("nav_image,ins_image,placement,pan_deg,tilt_deg\n")
     _one_line_error(capsys, ["calibrate", "synth", *bad, "--out", used, "--force"])
     assert (used / "samples.csv").is_file()
+
+
+def test_evaluate_refuses_zero_workers_before_the_study_folder(tmp_path, capsys):
+    """It drew the progress bar, made OUT/noise/rows.jsonl, then said 'workers must be >= 1'."""
+    out = tmp_path / "eval"
+    err = _one_line_error(capsys, ["evaluate", "--study", "noise", "--seeds", "1", "--workers", "0", "--out", out])
+    assert "--workers" in err and "got 0" in err
+    assert not out.exists()

@@ -108,6 +108,8 @@ class StudyOptions:
             raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
         if not self.push_duration_s > 0:
             raise InputError(f"push_duration_s must be > 0, got {self.push_duration_s}")
+        if self.workers is not None and self.workers < 1:  # (before the study folder is made)
+            raise InputError(f"--workers: expected at least 1 worker process, got {self.workers}")
 
     def study_dir(self, name: str) -> Path:
         return self.out_dir / name
