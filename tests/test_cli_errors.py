@@ -200,3 +200,27 @@ def test_evaluate_refuses_zero_workers_before_the_study_folder(tmp_path, capsys)
     err = _one_line_error(capsys, ["evaluate", "--study", "noise", "--seeds", "1", "--workers", "0", "--out", out])
     assert "--workers" in err and "got 0" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("text, says", [
+    ("feedbak: true\n", "feedbak: unknown field (did you mean 'feedback'?); correct its name or remove it"),
+    ("partition:\n  ovrlap: 0.2\n", "partition.ovrlap: unknown field (did you mean 'overlap'?)"),
+    ("partition:\n  zzz: 1\n", "partition.zzz: unknown field (the fields here: overlap, occupancy, variant, order)"),
+    ("segmentor:\n  nme: color\n", "segmentor.nme: unknown field (did you mean 'name'?)"),  # not 'name: required'
+], ids=["top", "nested", "no-close-name", "meant-field-missing"])
+def test_a_typo_in_a_config_key_names_the_key_meant(tmp_path, capsys, text, says):
+    """pydantic's 'Extra inputs are not permitted' named the key but not the fix."""
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(text)
+    err = _one_line_error(capsys, ["run", "--config", cfg, "--max-time", "1", "--quiet", "--out", tmp_path / "o"])
+    assert says in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_typo_in_the_drone_config_names_the_key_meant(tmp_path, capsys):
+    drone = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
+    text = drone.read_text()
+    assert "  baud: " in text
+    (tmp_path / "drone.yaml").write_text(text.replace("  baud: ", "  buad: ", 1))
+    err = _one_line_error(capsys, ["fly", "--config", tmp_path / "drone.yaml", "--check-only"])
+    assert "mavlink.buad: unknown field (did you mean 'baud'?)" in err

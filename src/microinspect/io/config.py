@@ -41,11 +41,39 @@ def validated(model, data: dict | None, overrides: dict[str, Any] | None = None,
     try:
         return model.model_validate(doc)
     except ValidationError as e:
-        first = e.errors()[0]
+        # a typo'd key also makes the field it was meant for missing: the unknown key is the one to name
+        first = next((x for x in e.errors() if x["type"] == "extra_forbidden"), e.errors()[0])
         where = ".".join(str(x) for x in first["loc"]) or "(root)"
         msg = first["msg"].removeprefix("Value error, ")
+        if first["type"] == "extra_forbidden":  # a typo'd key: say so, and which name was meant
+            msg = _unknown_field(model, first["loc"])
         more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
         raise ConfigError(f"{source}: {where}: {msg}{more}") from None
+
+
+def _unknown_field(model, loc: tuple) -> str:
+    """The message for an unknown key at ``loc``: the closest known name at that level, else the known names."""
+    import difflib
+    from typing import get_args
+
+    from pydantic import BaseModel
+
+    names = None
+    node = model
+    for part in loc[:-1]:  # down the nested models to the mapping that holds the key
+        field = getattr(node, "model_fields", {}).get(part)
+        kinds = () if field is None else (field.annotation, *get_args(field.annotation))
+        node = next((k for k in kinds if isinstance(k, type) and issubclass(k, BaseModel)), None)
+        if node is None:
+            break
+    else:
+        names = list(node.model_fields)
+    msg = "unknown field"
+    if names:
+        close = difflib.get_close_matches(str(loc[-1]), names, n=1, cutoff=0.6)
+        msg += (f" (did you mean '{close[0]}'?)" if close else
+                f" (the fields here: {', '.join(names)})" if len(names) <= 12 else "")
+    return msg + "; correct its name or remove it"
 
 
 def build_config(data: dict | None = None, overrides: dict[str, Any] | None = None, source: str = "config") -> PipelineConfig:
