@@ -224,3 +224,14 @@ def test_a_typo_in_the_drone_config_names_the_key_meant(tmp_path, capsys):
     (tmp_path / "drone.yaml").write_text(text.replace("  baud: ", "  buad: ", 1))
     err = _one_line_error(capsys, ["fly", "--config", tmp_path / "drone.yaml", "--check-only"])
     assert "mavlink.buad: unknown field (did you mean 'baud'?)" in err
+
+
+def test_a_command_line_that_does_not_parse_gets_the_usage_message_and_2_as_the_readme_says(tmp_path, capsys):
+    from microinspect.cli.main import main
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "three-line usage message and exit status 2" in readme
+    (tmp_path / "afile").write_text("")
+    assert main(["run", "--out", str(tmp_path / "afile")]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 3 and err[0].startswith("Usage: microinspect run") and "is a file" in err[-1]
