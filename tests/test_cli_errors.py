@@ -235,3 +235,27 @@ def test_a_command_line_that_does_not_parse_gets_the_usage_message_and_2_as_the_
     assert main(["run", "--out", str(tmp_path / "afile")]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 3 and err[0].startswith("Usage: microinspect run") and "is a file" in err[-1]
+
+
+def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys):
+    """A fly session folder (this version) was said to be 'written by microinspect 0.1.0; rerun that inspection
+    with this version', and an empty folder 'written by a microinspect version that did not store it'."""
+    import json
+
+    from microinspect import __version__
+
+    session = tmp_path / "session"
+    (session / "inspection_000" / "plan").mkdir(parents=True)
+    (session / "inspection_000" / "plan" / "plan.json").write_text("{}")
+    (session / "summary.json").write_text(json.dumps({"microinspect_version": __version__, "dry_run": True}))
+    argv = ["run", "--day", "1", "--max-time", "1", "--quiet", "--out", tmp_path / "o", "--plan-from"]
+    err = _one_line_error(capsys, [*argv, session])
+    assert "is a 'fly' session folder" in err and str(session / "inspection_000") in err
+    (tmp_path / "empty").mkdir()
+    err = _one_line_error(capsys, [*argv, tmp_path / "empty"])
+    assert "not a run folder (no summary.json, no plan/)" in err
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "summary.json").write_text(json.dumps({"microinspect_version": "0.0.3"}))
+    assert "written by microinspect 0.0.3" in _one_line_error(capsys, [*argv, old])  # as before
+    assert not (tmp_path / "o").exists()
