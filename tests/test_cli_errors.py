@@ -259,3 +259,25 @@ def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys
     (old / "summary.json").write_text(json.dumps({"microinspect_version": "0.0.3"}))
     assert "written by microinspect 0.0.3" in _one_line_error(capsys, [*argv, old])  # as before
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["run", "--max-time", "0"], "--max-time"),
+    (["run", "--ins-hfov", "0"], "--ins-hfov"),
+    (["run", "--register-hfov", "200"], "--register-hfov"),
+    (["evaluate", "--study", "noise", "--seeds", "0"], "--seeds"),
+    (["evaluate", "--study", "noise", "--max-time", "-1"], "--max-time"),
+    (["evaluate", "--study", "disturbance", "--push-duration", "0"], "--push-duration"),
+], ids=["run-max-time", "run-ins-hfov", "run-register-hfov", "evaluate-seeds", "evaluate-max-time",
+        "evaluate-push-duration"])
+def test_a_number_out_of_range_names_the_option_to_change(tmp_path, capsys, argv, option):
+    """They named the library's parameter only ('max_time_s must be > 0'), not the option the user typed."""
+    err = _one_line_error(capsys, [*argv, "--out", tmp_path / "o"])
+    assert f"({option}): expected" in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("option", ["--target-mm", "--px-across"])
+def test_report_numbers_out_of_range_name_the_option(two_runs, capsys, option):
+    err = _one_line_error(capsys, ["report", two_runs[0], option, "-1"])
+    assert f"({option}): expected" in err

@@ -94,7 +94,7 @@ class StudyOptions:
     def __post_init__(self):
         self.out_dir = Path(self.out_dir)
         if self.seeds < 1:
-            raise InputError(f"seeds must be >= 1, got {self.seeds}")
+            raise InputError(f"seeds (--seeds): expected at least 1 seed, got {self.seeds}")
         if self.scenes is not None:
             from microinspect.sim.scenes import SCENES
 
@@ -105,9 +105,9 @@ class StudyOptions:
         if self.sigmas is not None and any((not math.isfinite(s)) or s < 0 for s in self.sigmas):
             raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
         if self.max_time_s is not None and not self.max_time_s > 0:
-            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+            raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if not self.push_duration_s > 0:
-            raise InputError(f"push_duration_s must be > 0, got {self.push_duration_s}")
+            raise InputError(f"push_duration_s (--push-duration): expected seconds > 0, got {self.push_duration_s}")
         if self.workers is not None and self.workers < 1:  # (before the study folder is made)
             raise InputError(f"--workers: expected at least 1 worker process, got {self.workers}")
 

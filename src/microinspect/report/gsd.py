@@ -96,12 +96,12 @@ def resolution_map(run: RunFolder, layout: MosaicLayout, *, target_mm: float | N
     from microinspect.errors import InputError
 
     if not px_across > 0:
-        raise InputError(f"px_across must be > 0, got {px_across}")
+        raise InputError(f"px_across (--px-across): expected pixels > 0, got {px_across}")
     if target_mm is None:
         target_mm, source = smallest_target_mm(run.summary)
     else:
         if not target_mm > 0:
-            raise InputError(f"target_mm must be > 0, got {target_mm}")
+            raise InputError(f"target_mm (--target-mm): expected a size > 0 mm, got {target_mm}")
         source = "given"
     budget = target_mm / px_across
     model = run.model

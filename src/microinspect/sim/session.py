@@ -100,16 +100,16 @@ class RunSpec:
         if self.mavlink_profile not in ("px4", "ardupilot"):
             raise ConfigError(f"mavlink profile: expected 'px4' or 'ardupilot', got {self.mavlink_profile!r}")
         if not self.max_time_s > 0:
-            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+            raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if not (math.isfinite(self.gps_noise_m) and 0.0 <= self.gps_noise_m <= 10.0):
             raise InputError(f"--gps-noise: expected a GPS noise sigma of 0 to 10 m (a finite number), got "
                              f"{self.gps_noise_m}")
         if len(self.zero_offset_deg) != 2 or not all(abs(float(v)) <= 10 for v in self.zero_offset_deg):
             raise InputError(f"zero_offset_deg: expected (pan, tilt) of at most 10 deg each, got {self.zero_offset_deg}")
-        for name in ("ins_hfov_deg", "register_hfov_deg"):
+        for name, option in (("ins_hfov_deg", "--ins-hfov"), ("register_hfov_deg", "--register-hfov")):
             v = getattr(self, name)
             if v is not None and not 1.0 <= float(v) <= 90.0:
-                raise InputError(f"{name}: expected 1..90 degrees, got {v}")
+                raise InputError(f"{name} ({option}): expected 1..90 degrees, got {v}")
         if self.register_hfov_deg is not None and not self.pipeline.refine.enabled:
             raise ConfigError("register_hfov_deg needs refinement: set pipeline refine.enabled true "
                               "(or drop the registration zoom)")
