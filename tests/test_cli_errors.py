@@ -281,3 +281,21 @@ def test_a_number_out_of_range_names_the_option_to_change(tmp_path, capsys, argv
 def test_report_numbers_out_of_range_name_the_option(two_runs, capsys, option):
     err = _one_line_error(capsys, ["report", two_runs[0], option, "-1"])
     assert f"({option}): expected" in err
+
+
+def test_report_and_compare_of_a_fly_session_folder_name_its_inspections(two_runs, tmp_path, capsys):
+    """They said 'no calibration.yaml; the report needs the kinematic model flown (run folders written by
+    'microinspect run' or 'fly' keep it)' of the folder 'fly' wrote."""
+    import json
+    import shutil
+
+    from microinspect import __version__
+
+    session = tmp_path / "session"
+    session.mkdir()
+    (session / "summary.json").write_text(json.dumps({"microinspect_version": __version__, "dry_run": True}))
+    shutil.copytree(two_runs[0], session / "inspection_000")
+    err = _one_line_error(capsys, ["report", session])
+    assert "is a 'fly' session folder" in err and str(session / "inspection_000") in err
+    err = _one_line_error(capsys, ["compare", session, two_runs[1], "--out", tmp_path / "cmp"])
+    assert "is a 'fly' session folder" in err
