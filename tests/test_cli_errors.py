@@ -299,3 +299,16 @@ def test_report_and_compare_of_a_fly_session_folder_name_its_inspections(two_run
     assert "is a 'fly' session folder" in err and str(session / "inspection_000") in err
     err = _one_line_error(capsys, ["compare", session, two_runs[1], "--out", tmp_path / "cmp"])
     assert "is a 'fly' session folder" in err
+
+
+def test_calibrate_refine_from_a_fly_session_folder_names_its_inspections(two_runs, tmp_path, capsys):
+    """It said 'calibration file not found: SESSION/calibration.yaml; pass the one the run used'."""
+    import shutil
+
+    session = tmp_path / "session"
+    session.mkdir()
+    (session / "summary.json").write_text("{}")
+    shutil.copytree(two_runs[0], session / "inspection_000")
+    (session / "inspection_000" / "measurements.jsonl").write_text("")
+    err = _one_line_error(capsys, ["calibrate", "refine", "--from", session, "--out", tmp_path / "c.yaml"])
+    assert "--from " in err and "is a 'fly' session folder" in err and str(session / "inspection_000") in err

@@ -254,6 +254,9 @@ def refine(run_dir, calibration_path, output, force, mounting):
     run = Path(run_dir)
     if not run.is_dir():
         raise InputError(f"run folder not found: {run}")
+    from microinspect.io.run_folder import refuse_fly_session
+
+    refuse_fly_session(run, needs="measurements.jsonl", what="--from ")  # its inspections are the run folders
     cal_path = Path(calibration_path) if calibration_path else run / "calibration.yaml"
     if not cal_path.is_file():
         raise CalibrationError(f"calibration file not found: {cal_path}; pass the one the run used with --calibration")

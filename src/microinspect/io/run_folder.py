@@ -73,6 +73,18 @@ def prepare_out_dir(path, *, force: bool = False, option: str = "--out") -> Path
     return writable_dir(out, option=option)
 
 
+def refuse_fly_session(path, *, needs: str, what: str = "") -> None:
+    """Say in one line that ``path`` is a ``fly`` session folder (it lacks ``needs``; its ``inspection_NNN/``
+    folders hold it) and name the run folders to pass instead; nothing when it is not one."""
+    p = Path(path)
+    if (p / needs).exists():
+        return
+    inspections = sorted(q.relative_to(p).parts[0] for q in p.glob(f"inspection_*/{needs}"))
+    if inspections:
+        raise InputError(f"{what}{p} is a 'fly' session folder; pass one of its inspections "
+                         f"({', '.join(str(p / n) for n in inspections[:3])}{', ...' if len(inspections) > 3 else ''})")
+
+
 def writable_dir(path, *, option: str = "--out") -> Path:
     """Create ``path`` (and its parents) and check a file can be written in it, or say in one line why not.
 

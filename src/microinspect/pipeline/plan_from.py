@@ -129,11 +129,9 @@ def load_plan(run_dir) -> Plan:
                          "'microinspect run' or 'fly'")
     d = root / PLAN_DIR
     if not (d / "plan.json").is_file():
-        inspections = sorted(p.parent.parent.name for p in root.glob(f"inspection_*/{PLAN_DIR}/plan.json"))
-        if inspections:  # a fly session folder: its inspections are the run folders
-            raise InputError(f"--plan-from {root} is a 'fly' session folder; pass one of its inspections "
-                             f"({', '.join(str(root / n) for n in inspections[:3])}"
-                             f"{', ...' if len(inspections) > 3 else ''})")
+        from microinspect.io.run_folder import refuse_fly_session
+
+        refuse_fly_session(root, needs=f"{PLAN_DIR}/plan.json", what="--plan-from ")  # its inspections are runs
         if not (root / "summary.json").is_file():
             raise InputError(f"--plan-from {root}: not a run folder (no summary.json, no plan/); pass the --out "
                              "folder of an earlier 'microinspect run' or an inspection_NNN/ of 'fly'")

@@ -264,11 +264,9 @@ def load_run_folder(path) -> RunFolder:
         except json.JSONDecodeError as e:
             raise InputError(f"{p / 'summary.json'}: not valid JSON ({e}); rerun the inspection") from None
     check_version(summary, p)
-    inspections = [] if (p / "calibration.yaml").is_file() else sorted(
-        q.parent.name for q in p.glob("inspection_*/calibration.yaml"))
-    if inspections:  # a fly session folder: each of its inspections is a run folder
-        raise InputError(f"{p} is a 'fly' session folder; pass one of its inspections "
-                         f"({', '.join(str(p / n) for n in inspections[:3])}{', ...' if len(inspections) > 3 else ''})")
+    from microinspect.io.run_folder import refuse_fly_session
+
+    refuse_fly_session(p, needs="calibration.yaml")  # each of its inspections is a run folder
     if not (p / "calibration.yaml").is_file():
         raise InputError(f"{p}: no calibration.yaml; the report needs the kinematic model flown (run folders "
                          "written by 'microinspect run' or 'fly' keep it)")
