@@ -312,3 +312,39 @@ def test_calibrate_refine_from_a_fly_session_folder_names_its_inspections(two_ru
     (session / "inspection_000" / "measurements.jsonl").write_text("")
     err = _one_line_error(capsys, ["calibrate", "refine", "--from", session, "--out", tmp_path / "c.yaml"])
     assert "--from " in err and "is a 'fly' session folder" in err and str(session / "inspection_000") in err
+
+
+def test_ctrl_c_during_sim_leaves_a_complete_folder(tmp_path):
+    """SIGINT mid-flight printed 'aborted' and left navigation PNGs only: no contact sheet, no calibration.yaml,
+    no summary.json."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sim"
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = {**os.environ, "PYTHONPATH": str(src), "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", "sim", "--scene", "trap", "--seconds",
+                             "60", "--nav-every", "0.2", "--out", str(out)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "nav_0002.png").exists():
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        assert (out / "nav_0002.png").exists(), "no navigation frame on disk within 60 s"
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, stderr
+    assert "stopped by SIGINT" in stderr and "Traceback" not in stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] is False and s["interrupted"] == "SIGINT" and 0 < s["seconds"] < 60
+    assert (out / "contact_sheet.png").is_file() and (out / "calibration.yaml").is_file()
+    assert [f"nav_{k:04d}.png" for k in range(len(s["nav_frames"]))] == s["nav_frames"]

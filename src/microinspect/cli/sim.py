@@ -28,6 +28,8 @@ import click
 def sim(ctx, scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal_mode, n_targets, nav_every):
     """Fly the simulated drone for SECONDS at the scene's stand-off, point the gimbal at a few micro-targets, and
     write navigation/inspection PNGs, contact_sheet.png, calibration.yaml (the true rig) and summary.json.
+    Ctrl-C or SIGTERM ends the flight early with the folder complete (summary.json "finished": false) and exit
+    status 130 / 143.
 
     With the command ``serve``: serve the simulator over MAVLink in real time (see ``sim serve --help``)."""
     if ctx.invoked_subcommand is not None:
@@ -61,10 +63,14 @@ def sim(ctx, scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal
         bar.n = round(min(t, total), 2)
         bar.refresh()
 
-    try:
-        result = record_preview(cfg, seconds, out_dir, n_targets=n_targets, nav_every_s=nav_every, progress=progress)
-    finally:
-        bar.close()
+    from microinspect.io.run_folder import GracefulStop
+
+    with GracefulStop() as stop:
+        try:
+            result = record_preview(cfg, seconds, out_dir, n_targets=n_targets, nav_every_s=nav_every,
+                                    progress=progress, stop=stop)
+        finally:
+            bar.close()
     s = result.summary
     est = s["estimator"]
     click.echo(f"scene {s['scene']}: {s['seconds']:.2f} s simulated, GPS sigma {s['gps_noise_m']} m, "
@@ -75,6 +81,12 @@ def sim(ctx, scene, seconds, gps_noise, out_dir, force, seed, scene_seed, gimbal
                    f"{c['true_pointing_error_deg']:.3f} deg")
     click.echo(f"wrote {len(result.nav_frames)} navigation and {len(result.inspections)} inspection frames, "
                f"{result.contact_sheet}, {result.calibration}")
+    if stop.signal_name is not None:
+        import sys
+
+        click.echo(f"stopped by {stop.signal_name}: the folder is complete up to {s['seconds']:.1f} s sim "
+                   "(summary.json \"finished\": false)", err=True)
+        sys.exit(stop.exit_code)
 
 
 @sim.command("serve", context_settings={"max_content_width": 110})

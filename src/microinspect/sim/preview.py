@@ -105,7 +105,7 @@ def _tile(img: np.ndarray, label: str, size=(640, 480)) -> np.ndarray:
 
 
 def record_preview(config: SimConfig, seconds: float, out_dir, *, n_targets: int = 4, nav_every_s: float = 0.5,
-                   scene=None, progress=None) -> PreviewResult:
+                   scene=None, progress=None, stop=None) -> PreviewResult:
     """Fly ``seconds`` at the stand-off, point the gimbal (with the true model) at a few visible micro-targets in
     turn, and write navigation and inspection PNGs, a contact sheet, the true calibration and a summary.
 
@@ -117,6 +117,9 @@ def record_preview(config: SimConfig, seconds: float, out_dir, *, n_targets: int
         nav_every_s: save a navigation frame this often.
         scene: a scene object to use instead of ``config.scene``.
         progress: optional callable(t_s, seconds) for a progress bar.
+        stop: polled every step; when it returns true the flight ends there and the folder is finished as it
+            stands (contact sheet, calibration, summary with ``"finished": false`` and, from a
+            :class:`~microinspect.io.run_folder.GracefulStop`, ``"interrupted"``: the signal's name).
     """
     import json
     from pathlib import Path
@@ -152,7 +155,8 @@ def record_preview(config: SimConfig, seconds: float, out_dir, *, n_targets: int
                 cv2.imwrite(str(p), obs.nav.rgb[..., ::-1])
                 nav_paths.append(p)
                 next_save += nav_every_s
-            if obs.terminated or obs.t_s >= t_start + seconds - 1e-9:
+            stopped = stop is not None and stop()
+            if obs.terminated or obs.t_s >= t_start + seconds - 1e-9 or stopped:
                 break
             cmd = None
             if targets:
@@ -222,6 +226,8 @@ def record_preview(config: SimConfig, seconds: float, out_dir, *, n_targets: int
             "contacts": [list(c) for c in obs.info.get("contacts", [])],
             "estimator": env.estimator_stats(), "captures": captures,
             "nav_frames": [p.name for p in nav_paths], "contact_sheet": sheet_path.name,
+            "finished": not stopped,
+            "interrupted": (getattr(stop, "signal_name", None) or "stopped") if stopped else None,
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
         return PreviewResult(out, tuple(nav_paths), tuple(ins_paths), sheet_path, cal_path, summary)
