@@ -348,3 +348,52 @@ def test_ctrl_c_during_sim_leaves_a_complete_folder(tmp_path):
     assert s["finished"] is False and s["interrupted"] == "SIGINT" and 0 < s["seconds"] < 60
     assert (out / "contact_sheet.png").is_file() and (out / "calibration.yaml").is_file()
     assert [f"nav_{k:04d}.png" for k in range(len(s["nav_frames"]))] == s["nav_frames"]
+
+
+def _interrupt_once(argv, ready, sig=None, timeout_s=60.0):
+    """Start ``microinspect argv``, wait until ``ready()`` is true, send ``sig`` (SIGINT); (exit status, stderr)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = {**os.environ, "PYTHONPATH": str(src), "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", *map(str, argv)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not ready():
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        assert ready(), f"not ready within {timeout_s} s"
+        proc.send_signal(sig or signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, stderr
+
+
+def test_ctrl_c_during_dataset_says_what_is_kept_and_how_to_resume(tmp_path):
+    """It printed 'aborted' only."""
+    out = tmp_path / "ds"
+    code, err = _interrupt_once(["dataset", "--scene", "trap", "--frames", "400", "--kind", "nav", "--out", out],
+                                lambda: len(list((out / "nav" / "labels").glob("*/*.txt"))) >= 2)
+    assert code == 130, err
+    assert "interrupted: the frames written so far are kept" in err and "rerun the same command to resume" in err
+    assert "Traceback" not in err and (out / "nav" / "data.yaml").is_file()
+
+
+def test_ctrl_c_during_evaluate_says_what_is_kept_and_how_to_resume(tmp_path):
+    out = tmp_path / "ev"
+    rows = out / "noise" / "rows.jsonl"
+    code, err = _interrupt_once(["evaluate", "--study", "noise", "--scenes", "trap", "--seeds", "1", "--sigmas",
+                                 "0,0.5,1,1.5", "--feedback", "on", "--max-time", "1", "--workers", "1", "--quiet",
+                                 "--out", out],
+                                lambda: rows.is_file() and rows.read_text().count("\n") >= 1)
+    assert code == 130, err
+    assert "stopped by SIGINT: the runs finished so far are kept" in err and "to resume" in err
+    assert "Traceback" not in err and rows.read_text().strip()

@@ -41,7 +41,14 @@ def dataset(scene, frames, out_dir, seed, val_fraction, kind, imgsz_nav, frames_
     from microinspect.io.run_folder import check_dir_creatable
 
     check_dir_creatable(out_dir)
-    res = export_dataset(spec, out_dir, force=force)
+    try:
+        res = export_dataset(spec, out_dir, force=force)
+    except KeyboardInterrupt:  # every frame on disk is a complete pair: say so, and how to go on
+        import sys
+
+        click.echo(f"\ninterrupted: the frames written so far are kept in {out_dir}; rerun the same command to "
+                   "resume (they are skipped)", err=True)
+        sys.exit(130)
     for k in spec.kinds:
         c = res.counts[k]
         labels = "polygons" if k == "nav" else "boxes"

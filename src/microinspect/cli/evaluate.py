@@ -117,7 +117,10 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     logging.getLogger("microinspect.evaluate").setLevel(logging.WARNING if quiet else logging.INFO)
 
+    terminated = []
+
     def _terminate(signum, frame):  # SIGTERM unwinds like Ctrl-C: the process pool's workers are ended too
+        terminated.append(signum)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _terminate)
@@ -133,15 +136,23 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
                         extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
                                "skip_zoom": no_zoom})
     failed, total = 0, 0
-    for res in run_studies(study, opts):
-        click.echo(f"\n== {res.name} ==")
-        click.echo(format_table(res.table))
-        click.echo(format_verdicts(res.verdicts))
-        for n in res.notes:
-            click.echo(f"note: {n}")
-        click.echo(f"study folder: {opts.study_dir(res.name)}")
-        failed += sum(1 for r in res.rows if r.error)
-        total += len(res.rows)
+    try:
+        for res in run_studies(study, opts):
+            click.echo(f"\n== {res.name} ==")
+            click.echo(format_table(res.table))
+            click.echo(format_verdicts(res.verdicts))
+            for n in res.notes:
+                click.echo(f"note: {n}")
+            click.echo(f"study folder: {opts.study_dir(res.name)}")
+            failed += sum(1 for r in res.rows if r.error)
+            total += len(res.rows)
+    except KeyboardInterrupt:  # the workers are ended; every finished run is a line of its study's rows.jsonl
+        import sys
+
+        name = "SIGTERM" if terminated else "SIGINT"
+        click.echo(f"\nstopped by {name}: the runs finished so far are kept in {out_dir}/<study>/rows.jsonl; rerun "
+                   "the same command to resume (they are skipped)", err=True)
+        sys.exit(143 if terminated else 130)
     if failed:
         raise StudyFailed(f"{failed} of {total} runs failed (the reasons are in the notes above and in "
                           "results.csv); fix the cause and rerun the command: the runs that succeeded are kept")
