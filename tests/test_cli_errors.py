@@ -397,3 +397,33 @@ def test_ctrl_c_during_evaluate_says_what_is_kept_and_how_to_resume(tmp_path):
     assert code == 130, err
     assert "stopped by SIGINT: the runs finished so far are kept" in err and "to resume" in err
     assert "Traceback" not in err and rows.read_text().strip()
+
+
+def test_a_misspelt_calibration_field_is_refused_not_kept_unused(tmp_path, capsys):
+    """The calibration file keeps extra fields, so 'gimbal_zero_offst_deg' was kept and the offset never applied
+    (exit 0), and 'G_TN' was said to be 'G_T_N: Field required' without the key that was meant."""
+    import yaml
+
+    from microinspect.calibration.tool import write_synthetic_folder
+    from microinspect.io.calibration_file import load_calibration
+
+    synth = write_synthetic_folder(tmp_path / "synth", np.random.default_rng(0), placements=1, orientations=1,
+                                   check_detection=False)
+    doc = yaml.safe_load((synth.folder / "truth.yaml").read_text())
+    doc["gimbal_zero_offst_deg"] = {"pan": 1.3, "tilt": -1.0}
+    doc["site"] = "orchard 4"  # an extra field of the user's own is kept, as before
+    (tmp_path / "zo.yaml").write_text(yaml.safe_dump(doc))
+    err = _one_line_error(capsys, ["run", "--scene", "trap", "--calibration", tmp_path / "zo.yaml", "--max-time", "1",
+                                   "--quiet", "--out", tmp_path / "o"])
+    assert "unknown field 'gimbal_zero_offst_deg' (did you mean 'gimbal_zero_offset_deg'?)" in err
+    doc["gimbal_zero_offset_deg"] = doc.pop("gimbal_zero_offst_deg")
+    doc["G_TN"] = doc.pop("G_T_N")
+    (tmp_path / "gtn.yaml").write_text(yaml.safe_dump(doc))
+    err = _one_line_error(capsys, ["run", "--scene", "trap", "--calibration", tmp_path / "gtn.yaml", "--max-time",
+                                   "1", "--quiet", "--out", tmp_path / "o"])
+    assert "unknown field 'G_TN' (did you mean 'G_T_N'?)" in err
+    doc["G_T_N"] = doc.pop("G_TN")
+    (tmp_path / "ok.yaml").write_text(yaml.safe_dump(doc))
+    _, loaded = load_calibration(tmp_path / "ok.yaml")
+    assert loaded.gimbal_zero_offset_deg is not None and loaded.model_extra["site"] == "orchard 4"
+    assert not (tmp_path / "o").exists()

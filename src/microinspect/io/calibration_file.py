@@ -177,6 +177,7 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
     raw = read_yaml_mapping(p, "calibration file", error=CalibrationError,
                             missing_hint="; create one with 'microinspect calibrate'",
                             empty_hint="write it with 'microinspect calibrate' or give another file")
+    _refuse_misspelt_fields(raw, p)
     try:
         doc = CalibrationFile.model_validate(raw)
     except ValidationError as e:
@@ -184,6 +185,21 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
         where = ".".join(str(x) for x in first["loc"])
         raise CalibrationError(f"{p}: field '{where}': {first['msg']}") from None
     return model_from_file(doc, p.parent), doc
+
+
+def _refuse_misspelt_fields(raw: dict, p: Path) -> None:
+    """The file keeps extra fields (the tool's target, sources, uncertainty ...), so a misspelt one would be kept
+    too and its value never used (a ``gimbal_zero_offst_deg`` flies without the offset): refuse a key that is not
+    a field but nearly one that the file lacks."""
+    import difflib
+
+    fields = list(CalibrationFile.model_fields)
+    for key in raw:
+        if key in fields:
+            continue
+        close = difflib.get_close_matches(str(key), fields, n=1, cutoff=0.8)
+        if close and close[0] not in raw:
+            raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close[0]}'?); correct its name")
 
 
 def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path:
