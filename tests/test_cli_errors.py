@@ -217,13 +217,17 @@ def test_a_typo_in_a_config_key_names_the_key_meant(tmp_path, capsys, text, says
     assert not (tmp_path / "o").exists()
 
 
-def test_a_typo_in_the_drone_config_names_the_key_meant(tmp_path, capsys):
+@pytest.mark.parametrize("key, typo, says", [
+    ("  baud: ", "  buad: ", "mavlink.buad: unknown field (did you mean 'baud'?)"),
+    ("    fourcc: YUYV", "    forcc: YUYV", "cameras.nav: forcc: unknown field (did you mean 'fourcc'?)"),  # CameraSpec
+], ids=["mavlink", "camera"])
+def test_a_typo_in_the_drone_config_names_the_key_meant(tmp_path, capsys, key, typo, says):
     drone = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
     text = drone.read_text()
-    assert "  baud: " in text
-    (tmp_path / "drone.yaml").write_text(text.replace("  baud: ", "  buad: ", 1))
+    assert key in text
+    (tmp_path / "drone.yaml").write_text(text.replace(key, typo, 1))
     err = _one_line_error(capsys, ["fly", "--config", tmp_path / "drone.yaml", "--check-only"])
-    assert "mavlink.buad: unknown field (did you mean 'baud'?)" in err
+    assert says in err
 
 
 def test_a_command_line_that_does_not_parse_gets_the_usage_message_and_2_as_the_readme_says(tmp_path, capsys):

@@ -42,9 +42,13 @@ def _camera_spec(data: dict, where: str):
     try:
         return CameraSpec.model_validate(data)
     except ValidationError as e:
-        first = e.errors()[0]
+        first = next((x for x in e.errors() if x["type"] == "extra_forbidden"), e.errors()[0])
         loc = ".".join(str(x) for x in [where, *first["loc"]] if x != "")
         msg = first["msg"].removeprefix("Value error, ")
+        if first["type"] == "extra_forbidden":  # a typo'd camera key: which one was meant
+            from microinspect.io.config import _unknown_field
+
+            msg = _unknown_field(CameraSpec, first["loc"])
         raise ValueError(f"{loc}: {msg}" if loc else msg) from None
 
 
