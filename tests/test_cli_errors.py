@@ -267,12 +267,14 @@ def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys
 
 @pytest.mark.parametrize("argv, option", [
     (["run", "--max-time", "0"], "--max-time"),
+    (["run", "--max-time", "inf"], "--max-time"),  # a traceback from the progress bar (int(inf)) before
     (["run", "--ins-hfov", "0"], "--ins-hfov"),
     (["run", "--register-hfov", "200"], "--register-hfov"),
     (["evaluate", "--study", "noise", "--seeds", "0"], "--seeds"),
     (["evaluate", "--study", "noise", "--max-time", "-1"], "--max-time"),
+    (["evaluate", "--study", "noise", "--max-time", "inf"], "--max-time"),  # every run failed with it
     (["evaluate", "--study", "disturbance", "--push-duration", "0"], "--push-duration"),
-], ids=["run-max-time", "run-ins-hfov", "run-register-hfov", "evaluate-seeds", "evaluate-max-time",
+], ids=["run-max-time", "run-max-time-inf", "run-ins-hfov", "run-register-hfov", "evaluate-seeds", "evaluate-max-time", "evaluate-max-time-inf",
         "evaluate-push-duration"])
 def test_a_number_out_of_range_names_the_option_to_change(tmp_path, capsys, argv, option):
     """They named the library's parameter only ('max_time_s must be > 0'), not the option the user typed."""

@@ -104,7 +104,7 @@ class StudyOptions:
                                  f"some of {', '.join(SCENES)}")
         if self.sigmas is not None and any((not math.isfinite(s)) or s < 0 for s in self.sigmas):
             raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
-        if self.max_time_s is not None and not self.max_time_s > 0:
+        if self.max_time_s is not None and not (math.isfinite(self.max_time_s) and self.max_time_s > 0):
             raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if not self.push_duration_s > 0:
             raise InputError(f"push_duration_s (--push-duration): expected seconds > 0, got {self.push_duration_s}")

@@ -99,7 +99,7 @@ class RunSpec:
             raise ConfigError(f"gimbal link: expected 'inproc' or 'mavlink', got {self.gimbal!r}")
         if self.mavlink_profile not in ("px4", "ardupilot"):
             raise ConfigError(f"mavlink profile: expected 'px4' or 'ardupilot', got {self.mavlink_profile!r}")
-        if not self.max_time_s > 0:
+        if not (math.isfinite(self.max_time_s) and self.max_time_s > 0):  # (inf: the progress bar's total)
             raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if not (math.isfinite(self.gps_noise_m) and 0.0 <= self.gps_noise_m <= 10.0):
             raise InputError(f"--gps-noise: expected a GPS noise sigma of 0 to 10 m (a finite number), got "
