@@ -433,3 +433,14 @@ def test_a_misspelt_calibration_field_is_refused_not_kept_unused(tmp_path, capsy
     _, loaded = load_calibration(tmp_path / "ok.yaml")
     assert loaded.gimbal_zero_offset_deg is not None and loaded.model_extra["site"] == "orchard 4"
     assert not (tmp_path / "o").exists()
+
+
+def test_fly_dry_run_refuses_an_endless_max_time(tmp_path, capsys):
+    """--set dry_run.max_time_s=inf died in the progress bar with OverflowError's traceback, an empty session
+    folder left."""
+    drone = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
+    out = tmp_path / "session"
+    err = _one_line_error(capsys, ["fly", "--config", drone, "--dry-run", "--out", out, "--set",
+                                   "dry_run.max_time_s=inf"])
+    assert "dry_run.max_time_s: Input should be a finite number" in err
+    assert not out.exists()

@@ -179,8 +179,9 @@ class DryRunConfig(ConfigModel):
                             "sim-stereo when cameras.nav.kind is stereo, else sim; 'config': the configured "
                             "cameras (video files)")
     seed: int = Field(0, description="simulator seed")
-    max_time_s: float = Field(120.0, gt=0, description="simulated seconds after which the dry run stops")
-    settle_s: float = Field(1.0, ge=0, description="simulated seconds run after shutdown to watch the gimbal "
+    max_time_s: float = Field(120.0, gt=0, allow_inf_nan=False,
+                              description="simulated seconds after which the dry run stops")
+    settle_s: float = Field(1.0, ge=0, allow_inf_nan=False, description="simulated seconds run after shutdown to watch the gimbal "
                                                    "reach neutral")
     pipeline: dict[str, Any] = Field(
         default_factory=lambda: {"segmentor": {"name": "color", "params": {}},
