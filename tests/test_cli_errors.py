@@ -444,3 +444,28 @@ def test_fly_dry_run_refuses_an_endless_max_time(tmp_path, capsys):
                                    "dry_run.max_time_s=inf"])
     assert "dry_run.max_time_s: Input should be a finite number" in err
     assert not out.exists()
+
+
+def test_fly_refused_by_the_rig_leaves_the_session_folder_as_it_was(tmp_path, capsys):
+    """The session folder was made (or emptied with --force) before the dry-run rig was built: an unknown
+    dry_run.scene left an empty folder, or an emptied earlier session."""
+    from microinspect.cli.main import main
+
+    def refused(argv) -> str:  # the dry run's notice, then the one error line
+        code = main([str(a) for a in argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 1 and err[-1].startswith("error: ") and len(err) <= 2, err
+        return err[-1]
+
+    drone = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
+    bad = ["--set", "dry_run.scene=forest"]
+    fresh = tmp_path / "fresh"
+    err = refused(["fly", "--config", drone, "--dry-run", "--out", fresh, *bad])
+    assert "unknown scene 'forest'" in err and not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "session.jsonl").write_text("{}\n")
+    refused(["fly", "--config", drone, "--dry-run", "--out", used, "--force", *bad])
+    assert (used / "session.jsonl").read_text() == "{}\n"
+    err = _one_line_error(capsys, ["fly", "--config", drone, "--dry-run", "--out", used])  # no --force: at once
+    assert "already holds files" in err

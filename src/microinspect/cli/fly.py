@@ -61,10 +61,15 @@ def fly(config_path, dry_run, sets, out_dir, force, plan_from, check_only, verbo
         from microinspect.pipeline.plan_from import load_plan
 
         plan = load_plan(plan_from)
+    option = "--out" if out_dir else "out_dir"
     if not check_only:  # a check writes nothing; a session refuses a used folder before it takes the gimbal
-        from microinspect.io.run_folder import prepare_out_dir
+        from pathlib import Path
 
-        prepare_out_dir(cfg.out_dir, force=force, option="--out" if out_dir else "out_dir")
+        from microinspect.io.run_folder import check_dir_creatable, prepare_out_dir
+
+        check_dir_creatable(cfg.out_dir, option=option)  # creating nothing yet: the rig may still be refused
+        if not force and Path(cfg.out_dir).is_dir() and any(Path(cfg.out_dir).iterdir()):
+            prepare_out_dir(cfg.out_dir, option=option)  # refuses a used folder (without --force it empties nothing)
     if dry_run:
         click.echo("dry run: starting the simulator and its MAVLink gimbal on 127.0.0.1, then the readiness checks",
                    err=True)
@@ -79,6 +84,11 @@ def fly(config_path, dry_run, sets, out_dir, force, plan_from, check_only, verbo
         rig.close(neutral=False)
         click.echo("ready (check only; gimbal released, nothing commanded)")
         return
+    try:  # the rig is ready: now the session folder is made, or emptied with --force
+        prepare_out_dir(cfg.out_dir, force=force, option=option)
+    except BaseException:
+        rig.close(neutral=False)
+        raise
     triggers = []
     bar = None
     if dry_run and rig.sim is not None:  # simulated seconds of the dry run, as `run` shows them
