@@ -469,3 +469,10 @@ def test_fly_refused_by_the_rig_leaves_the_session_folder_as_it_was(tmp_path, ca
     assert (used / "session.jsonl").read_text() == "{}\n"
     err = _one_line_error(capsys, ["fly", "--config", drone, "--dry-run", "--out", used])  # no --force: at once
     assert "already holds files" in err
+
+
+@pytest.mark.parametrize("bench", ["run", "models"])
+def test_a_bench_over_no_scene_is_a_usage_error(bench):
+    """'bench run --scenes ""' printed an empty table and exit 0."""
+    res = CliRunner().invoke(cli, ["bench", bench, "--scenes", " , "])
+    assert res.exit_code == 2 and "--scenes" in res.output, res.output

@@ -562,8 +562,8 @@ def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_c
     """Shipped YOLO checkpoints vs colour segmentor and blob detector on held-out frames (table + JSON line)."""
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
     bad = [s for s in names if s not in SCENES]
-    if bad:
-        raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {SCENES}")
+    if bad or not names:
+        raise click.BadParameter(f"unknown scene(s) {bad}; expected some of {SCENES}", param_hint="--scenes")
     res = run_models_bench(data=data, scenes=names, frames=frames, seed=seed, seg_checkpoint=seg_checkpoint,
                            det_checkpoint=det_checkpoint, det_conf=det_conf, seg_conf=seg_conf,
                            seg_mask_threshold=seg_mask_threshold, seg_box_margin=seg_box_margin, threads=threads,

@@ -349,6 +349,8 @@ def format_table(r: RunBenchResult) -> str:
 def cli(scenes, max_time_s, seed, gps_noise, ref_seconds):
     """Profile whole simulated runs: wall time per section (physics, render passes, perception, writing)."""
     names = tuple(s.strip() for s in scenes.split(",") if s.strip())
+    if not names:  # (an empty table and exit 0 before)
+        raise click.BadParameter("give at least one scene, e.g. tree,car,trap", param_hint="--scenes")
     r = run_bench(names, max_time_s=max_time_s, seed=seed, gps_noise_m=gps_noise, ref_seconds=ref_seconds)
     click.echo(f"whole-run profile, max {max_time_s:g} s simulated, seed {seed}, GPS sigma {gps_noise} m, {r.cpus} "
                f"CPUs, load average before {r.load_before[0]:.2f} / after {r.load_after[0]:.2f}")
