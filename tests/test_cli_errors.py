@@ -476,3 +476,24 @@ def test_a_bench_over_no_scene_is_a_usage_error(bench):
     """'bench run --scenes ""' printed an empty table and exit 0."""
     res = CliRunner().invoke(cli, ["bench", bench, "--scenes", " , "])
     assert res.exit_code == 2 and "--scenes" in res.output, res.output
+
+
+def test_replay_of_a_bag_whose_recorded_config_does_not_load_says_how_to_replay_it(tmp_path, capsys):
+    """A recorded configuration this version refuses (a bag from another version) gave pydantic's traceback."""
+    import json
+
+    import yaml
+
+    from microinspect.interfaces.config import PipelineConfig
+
+    bag = tmp_path / "old.mcap"
+    bag.mkdir()
+    (bag / "old.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    recorded = PipelineConfig().model_dump(mode="json")
+    recorded["feedbak"] = recorded.pop("feedback")  # a field this version does not know
+    meta = {"rosbag2_bagfile_information": {"version": 8, "storage_identifier": "mcap",
+                                            "custom_data": {"microinspect.config": json.dumps(recorded)}}}
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", tmp_path / "o"])
+    assert "the pipeline configuration it was recorded with does not load in this version (feedbak:" in err
+    assert "--config FILE" in err and not (tmp_path / "o").exists()

@@ -61,8 +61,25 @@ def bag_metadata(path) -> dict[str, str]:
 
 def recorded_config(path) -> PipelineConfig | None:
     """The pipeline configuration a bag was recorded with (None for a bag that does not carry one)."""
-    text = bag_metadata(path).get(META_CONFIG)
-    return None if text is None else PipelineConfig.model_validate_json(text)
+    return _config_of(bag_metadata(path), path)
+
+
+def _config_of(meta: dict, bag) -> PipelineConfig | None:
+    """The recorded configuration in ``meta``; one that does not load in this version (a bag from another
+    version, its metadata edited) is refused in one line that says how to replay it all the same."""
+    from pydantic import ValidationError
+
+    text = meta.get(META_CONFIG)
+    if text is None:
+        return None
+    try:
+        return PipelineConfig.model_validate_json(text)
+    except ValidationError as e:
+        first = next((x for x in e.errors() if x["type"] == "extra_forbidden"), e.errors()[0])
+        where = ".".join(str(x) for x in first["loc"]) or "(root)"
+        raise ConfigError(f"bag {bag}: the pipeline configuration it was recorded with does not load in this "
+                          f"version ({where}: {first['msg']}); replay it with --config FILE (the defaults: "
+                          "microinspect.io.config.dump_config())") from None
 
 
 
@@ -93,7 +110,7 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
 
     meta = bag_metadata(bag)
     if config is None:
-        config = PipelineConfig.model_validate_json(meta[META_CONFIG]) if META_CONFIG in meta else PipelineConfig()
+        config = _config_of(meta, bag) or PipelineConfig()
     if model is None:
         if META_CALIBRATION not in meta:
             raise ConfigError(f"bag {bag} carries no calibration: pass one (--calibration FILE, or calibration: in "
