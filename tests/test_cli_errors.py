@@ -497,3 +497,26 @@ def test_replay_of_a_bag_whose_recorded_config_does_not_load_says_how_to_replay_
     err = _one_line_error(capsys, ["run", "--replay", bag, "--out", tmp_path / "o"])
     assert "the pipeline configuration it was recorded with does not load in this version (feedbak:" in err
     assert "--config FILE" in err and not (tmp_path / "o").exists()
+
+
+def test_replay_of_a_bag_whose_recorded_calibration_does_not_load_leaves_out_as_it_was(tmp_path, capsys):
+    """It said 'kinematic model: missing key 'G_T_N'' after --out was made (or emptied with --force)."""
+    import json
+
+    import yaml
+
+    bag = tmp_path / "cal.mcap"
+    bag.mkdir()
+    (bag / "cal.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    meta = {"rosbag2_bagfile_information": {"version": 8, "storage_identifier": "mcap", "custom_data": {
+        "microinspect.calibration": json.dumps({"K_nav": {}, "K_ins": {}})}}}
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    fresh = tmp_path / "fresh"
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", fresh])
+    assert "the calibration it was recorded with does not load" in err and "--calibration FILE" in err
+    assert not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "summary.json").write_text("{}")
+    _one_line_error(capsys, ["run", "--replay", bag, "--out", used, "--force"])
+    assert (used / "summary.json").read_text() == "{}"

@@ -268,7 +268,7 @@ def _recorder(kind, path, out_dir, force=False, images="raw"):
 def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
-    from microinspect.io.run_folder import prepare_out_dir
+    from microinspect.io.run_folder import check_dir_creatable, prepare_out_dir
     from microinspect.pipeline.replay import recorded_config, replay_bag
 
     cfg = load_config(config_path, overrides) if config_path else None
@@ -280,10 +280,13 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
         model = load_calibration(cfg.calibration)[0]
     if force and Path(out_dir).resolve() in (Path(bag).resolve(), *Path(bag).resolve().parents):
         raise ConfigError(f"--out {out_dir} holds the recording {bag}: --force would delete it; choose another --out")
-    prepare_out_dir(out_dir, force=force)
+    check_dir_creatable(out_dir)  # creating nothing yet: what the bag records is checked first
+    if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
+        prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
     from microinspect.report import attach_report
 
-    s = replay_bag(bag, out_dir, config=cfg, model=model, on_written=attach_report)
+    s = replay_bag(bag, out_dir, config=cfg, model=model, on_written=attach_report,
+                   prepare=lambda: prepare_out_dir(out_dir, force=force))
     click.echo(format_replay_summary(s))
     click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))
     click.echo(f"run folder: {Path(out_dir)}")

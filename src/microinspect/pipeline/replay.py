@@ -84,7 +84,7 @@ def _config_of(meta: dict, bag) -> PipelineConfig | None:
 
 
 def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model: KinematicModel | None = None,
-               source_options: dict | None = None, on_written=None) -> dict:
+               source_options: dict | None = None, on_written=None, prepare=None) -> dict:
     """Run the pipeline over a recorded bag, without the simulator, and summarise it.
 
     Args:
@@ -96,6 +96,8 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         source_options: keyword arguments for :class:`~microinspect.io.bag_reader.BagSource` (a drone's topic names).
         on_written: called with the run folder once it is written (``microinspect run --replay`` builds the
             report there).
+        prepare: called once what the bag records has been read and checked, before ``out_dir`` is first
+            written: a CLI makes or empties its folder there.
 
     Returns:
         The summary: captures, windows planned/failed, revisits, partitions, sweeps, track losses, detections on
@@ -115,7 +117,11 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         if META_CALIBRATION not in meta:
             raise ConfigError(f"bag {bag} carries no calibration: pass one (--calibration FILE, or calibration: in "
                               "the config)")
-        model = KinematicModel.from_dict(json.loads(meta[META_CALIBRATION]))
+        try:
+            model = KinematicModel.from_dict(json.loads(meta[META_CALIBRATION]))
+        except (InputError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"bag {bag}: the calibration it was recorded with does not load ({e}); replay it "
+                              "with --calibration FILE") from None
     scene = None
     if META_SCENE in meta:
         s = json.loads(meta[META_SCENE])
@@ -125,6 +131,8 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
     header = {"source": str(bag), "scene": None if scene is None else scene.name,
               "smallest_target": None if scene is None else scene.smallest_target,
               "feedback": config.feedback, "components": registry.components_summary(config)}
+    if prepare is not None:
+        prepare()
     folder = RunRecord(out_dir, header=header)
     try:
         with BagSource(bag, **(source_options or {})) as src:
