@@ -520,3 +520,25 @@ def test_replay_of_a_bag_whose_recorded_calibration_does_not_load_leaves_out_as_
     (used / "summary.json").write_text("{}")
     _one_line_error(capsys, ["run", "--replay", bag, "--out", used, "--force"])
     assert (used / "summary.json").read_text() == "{}"
+
+
+def test_replay_of_a_bag_whose_scene_record_does_not_load_is_one_line(tmp_path, capsys):
+    """A scene record without a field this version reads gave a KeyError traceback."""
+    import json
+
+    import yaml
+
+    bag = tmp_path / "scene.mcap"
+    bag.mkdir()
+    (bag / "scene.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    from microinspect.geometry import I_R_C, Intrinsics, KinematicModel, RigidTransform
+
+    model = KinematicModel(Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0),
+                           RigidTransform(I_R_C.T, [0.10, 0.0, -0.25]))
+    meta = {"rosbag2_bagfile_information": {"version": 8, "storage_identifier": "mcap", "custom_data": {
+        "microinspect.calibration": json.dumps(model.to_dict()),
+        "microinspect.scene": json.dumps({"name": "trap", "depth_range_m": [0.9, 2.2]})}}}
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", tmp_path / "o"])
+    assert "the simulated scene's record in its metadata does not load (KeyError: 'hsv_range')" in err
+    assert not (tmp_path / "o").exists()

@@ -124,9 +124,13 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
                               "with --calibration FILE") from None
     scene = None
     if META_SCENE in meta:
-        s = json.loads(meta[META_SCENE])
-        scene = SimpleNamespace(name=s["name"], hsv_range=tuple(tuple(x) for x in s["hsv_range"]),
-                                depth_range_m=tuple(s["depth_range_m"]), smallest_target=s.get("smallest_target"))
+        try:
+            s = json.loads(meta[META_SCENE])
+            scene = SimpleNamespace(name=s["name"], hsv_range=tuple(tuple(x) for x in s["hsv_range"]),
+                                    depth_range_m=tuple(s["depth_range_m"]), smallest_target=s.get("smallest_target"))
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(f"bag {bag}: the simulated scene's record in its metadata does not load "
+                             f"({type(e).__name__}: {e}); use a recording made by this version") from None
     config = tuned_for_scene(config, scene)
     header = {"source": str(bag), "scene": None if scene is None else scene.name,
               "smallest_target": None if scene is None else scene.smallest_target,
