@@ -542,3 +542,17 @@ def test_replay_of_a_bag_whose_scene_record_does_not_load_is_one_line(tmp_path, 
     err = _one_line_error(capsys, ["run", "--replay", bag, "--out", tmp_path / "o"])
     assert "the simulated scene's record in its metadata does not load (KeyError: 'hsv_range')" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_path):
+    """It printed 'aborted' only, though the folder holds the finished placements' samples."""
+    import csv
+
+    out = tmp_path / "samples"
+    code, err = _interrupt_once(["calibrate", "collect", "--sim", "car", "--out", out],
+                                lambda: (out / "samples.csv").is_file())
+    assert code == 130, err
+    assert "interrupted: the samples of the finished placements are kept" in err
+    assert f"microinspect calibrate --samples {out} --nav-info {out}/nav.yaml" in err and "Traceback" not in err
+    with (out / "samples.csv").open() as f:
+        assert len(list(csv.DictReader(f))) >= 1

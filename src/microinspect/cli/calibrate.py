@@ -378,7 +378,15 @@ def collect_cmd(out_dir, scene, fly_config, output, goal_deg, max_placements, mi
         frig, ready = prepare_rig(load_fly_config(fly_config))
         click.echo(ready.table())
         crig, truth = DroneCollectRig(frig), None
-    rep = collect(crig, out_dir, settings=settings, echo=click.echo, force=force)
+    try:
+        rep = collect(crig, out_dir, settings=settings, echo=click.echo, force=force)
+    except KeyboardInterrupt:  # the gimbal is at neutral and released; samples.csv holds every finished placement
+        import sys
+
+        click.echo(f"\ninterrupted: the samples of the finished placements are kept in {out_dir}; calibrate from "
+                   f"them with 'microinspect calibrate --samples {out_dir} --nav-info {out_dir}/nav.yaml --ins-info "
+                   f"{out_dir}/ins.yaml -o calib.yaml', or rerun with --force to collect afresh", err=True)
+        sys.exit(130)
     click.echo(f"wrote     {rep.samples} samples in {rep.placements} placements to {rep.folder}"
                + (f" ({len(rep.skipped)} skipped)" if rep.skipped else ""))
     click.echo(f"gimbal    {rep.closed}")
