@@ -274,11 +274,13 @@ def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys
     (["evaluate", "--study", "noise", "--max-time", "-1"], "--max-time"),
     (["evaluate", "--study", "noise", "--max-time", "inf"], "--max-time"),  # every run failed with it
     (["evaluate", "--study", "disturbance", "--push-duration", "0"], "--push-duration"),
+    (["ros2", "sim", "--scene", "car", "--max-time", "-1"], "--max-time"),
 ], ids=["run-max-time", "run-max-time-inf", "run-ins-hfov", "run-register-hfov", "evaluate-seeds", "evaluate-max-time", "evaluate-max-time-inf",
-        "evaluate-push-duration"])
+        "evaluate-push-duration", "ros2-sim-max-time"])
 def test_a_number_out_of_range_names_the_option_to_change(tmp_path, capsys, argv, option):
     """They named the library's parameter only ('max_time_s must be > 0'), not the option the user typed."""
-    err = _one_line_error(capsys, [*argv, "--out", tmp_path / "o"])
+    out = [] if argv[0] == "ros2" else ["--out", tmp_path / "o"]  # (ros2 sim writes no folder)
+    err = _one_line_error(capsys, [*argv, *out])
     assert f"({option}): expected" in err
     assert not (tmp_path / "o").exists()
 

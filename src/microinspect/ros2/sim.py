@@ -86,7 +86,7 @@ class Ros2SimSpec:
         if not 0 < int(self.mavlink_port) < 65536:
             raise InputError(f"mavlink port: expected 1..65535, got {self.mavlink_port}")
         if not self.max_time_s > 0:
-            raise InputError(f"max_time_s must be > 0, got {self.max_time_s}")
+            raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if self.camera_gap is not None:
             start, dur = self.camera_gap
             if not (start >= 0 and dur > 0):
