@@ -159,3 +159,138 @@ def test_readme_fly(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "dry run: starting the simulator" in p.stderr and "sim s" in p.stderr
     assert json.loads((tmp_path / "fly" / "summary.json").read_text())["dry_run"] is True
+
+
+# --- every command line the docs show parses against the real CLI ---------------------------------------------
+
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _doc_commands(text: str):
+    """(line, argv) of every ``microinspect ...`` command in a page: in fenced blocks (continuation lines joined,
+    a pipe or ``&&`` ends a command, a ``#`` comment is dropped), in inline code, and in a launch file's
+    ``cmd=[...]`` list."""
+    import ast
+    import shlex
+
+    for m in re.finditer(r"```[a-z]*\n(.*?)```", text, flags=re.S):
+        first = text[:m.start()].count("\n") + 2
+        for i, line in enumerate(m.group(1).replace("\\\n", " ").splitlines()):
+            for part in re.split(r"&&|\|\||;|\s\|\s|\s&\s*$|\s&$", line):
+                j = part.find("microinspect ")
+                if j >= 0 and (j == 0 or part[j - 1] in " $/("):
+                    yield first + i, shlex.split(part[j:].split(" #")[0])
+    for m in re.finditer(r"`(microinspect [^`]+)`", text):
+        yield text[:m.start()].count("\n") + 1, shlex.split(m.group(1))
+    for m in re.finditer(r"cmd=(\[[^\]]*\])", text):
+        argv = ast.literal_eval(m.group(1))
+        if argv and argv[0] == "microinspect":
+            yield text[:m.start()].count("\n") + 1, argv
+
+
+def _placeholder(token: str) -> bool:
+    """A value the page leaves to the reader (FILE, DIR, tree|car|trap, ..., $VAR, <x>)."""
+    return token == "" or "..." in token or bool(re.search(r"[A-Z|$<>]", token))
+
+
+def _node_parameters() -> set[str]:
+    from microinspect.ros2.config import Ros2NodeConfig, flat_leaves
+
+    return set(flat_leaves(Ros2NodeConfig())) | {"use_sim_time"}
+
+
+def _fly_key_known(key: str) -> bool:
+    """Whether a dotted key names a field of the drone configuration (``fly --set KEY=VALUE``); below a mapping
+    field (a component's params, ``mavlink.options``, a camera) any key is taken."""
+    from pydantic import BaseModel
+
+    from microinspect.fly.config import FlyConfig
+
+    model = FlyConfig
+    for part in key.split("."):
+        f = model.model_fields.get(part) if model is not None else None
+        if f is None:
+            return model is None or model.model_config.get("extra") == "allow"
+        ann = f.annotation
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return True
+
+
+def _problems(argv: list[str]) -> list[str]:
+    """What in one command line does not parse: an unknown subcommand or option, a value a choice lacks, a ROS
+    parameter the node does not declare, a ``fly --set`` key the drone configuration lacks."""
+    import click
+
+    from microinspect.cli.main import cli
+
+    toks = [t.strip("[]") for t in argv[1:]]
+    toks = [t for t in toks if t and t != "..."]
+    cmd, ctx, path = cli, click.Context(cli), ["microinspect"]
+    while isinstance(cmd, click.Group) and toks and not toks[0].startswith("-"):
+        sub = cmd.get_command(ctx, toks[0])
+        if sub is None:
+            return [] if _placeholder(toks[0]) else [f"{' '.join(path)} has no subcommand {toks[0]!r}"]
+        path.append(toks.pop(0))
+        cmd = sub
+    where = " ".join(path)
+    if isinstance(cmd, click.Group):
+        return []
+    params = {o: p for p in cmd.params if isinstance(p, click.Option) for o in (*p.opts, *p.secondary_opts)}
+    out, i = [], 0
+    while i < len(toks):
+        t = toks[i]
+        i += 1
+        if t == "--ros-args":
+            rest = toks[i:]
+            for flag, value in zip(rest, rest[1:]):
+                if flag == "-p" and ":=" in value and value.split(":=")[0] not in _node_parameters():
+                    out.append(f"{where}: the node has no parameter {value.split(':=')[0]!r}")
+            break
+        if not re.fullmatch(r"--?[A-Za-z][\w-]*(=.*)?", t):
+            continue  # an argument
+        name, _, inline = t.partition("=")
+        if name in ("-h", "--help"):
+            continue
+        p = params.get(name)
+        if p is None:
+            out.append(f"{where} has no option {name}")
+            continue
+        if p.is_flag or p.count:
+            continue
+        value = inline if inline else (toks[i] if i < len(toks) else "")
+        i += 0 if inline else 1
+        if isinstance(p.type, click.Choice) and not _placeholder(value) and value not in p.type.choices:
+            out.append(f"{where} {name}: {value!r} is not one of {list(p.type.choices)}")
+        if where == "microinspect fly" and name == "--set" and "=" in value:
+            key = value.split("=")[0]
+            if not _placeholder(key) and not _fly_key_known(key):
+                out.append(f"{where} --set: the drone configuration has no field {key!r}")
+    return out
+
+
+def test_every_command_in_the_docs_parses():
+    """A renamed subcommand, option or choice, a node parameter or a drone-config key the docs still name fails
+    here, with the page and line."""
+    found, bad = 0, []
+    for page in DOCS:
+        for line, argv in _doc_commands(page.read_text()):
+            found += 1
+            bad += [f"{page.relative_to(ROOT)}:{line}: {p}" for p in _problems(argv)]
+    assert found > 100, found  # the pages' commands were found at all
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("argv, problem", [
+    ("microinspect runn --scene car", "no subcommand 'runn'"),
+    ("microinspect run --scenes car", "no option --scenes"),
+    ("microinspect run --scene tree --gimbal mavlinkk", "'mavlinkk' is not one of"),
+    ("microinspect ros2 node --ros-args -p auto_starts:=true", "no parameter 'auto_starts'"),
+    ("microinspect fly --config d.yaml --set mavlink.bauds=57600", "no field 'mavlink.bauds'"),
+])
+def test_a_wrong_command_in_the_docs_is_caught(argv, problem):
+    import shlex
+
+    got = _problems(shlex.split(argv))
+    assert any(problem in p for p in got), got
+    assert _problems(shlex.split(argv.replace("runn", "run").replace("scenes", "scene").replace("mavlinkk", "mavlink")
+                                 .replace("auto_starts", "auto_start").replace("bauds", "baud"))) == []
