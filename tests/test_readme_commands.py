@@ -193,6 +193,12 @@ def _placeholder(token: str) -> bool:
     return token == "" or "..." in token or bool(re.search(r"[A-Z|$<>]", token))
 
 
+def _alternatives(token: str) -> list[str]:
+    """The choices a page offers in one token (``tree|car|trap``), or [] when it offers none."""
+    parts = token.split("|")
+    return parts if len(parts) > 1 and all(re.fullmatch(r"[a-z0-9-]+", p) for p in parts) else []
+
+
 def _node_parameters() -> set[str]:
     from microinspect.ros2.config import Ros2NodeConfig, flat_leaves
 
@@ -227,6 +233,9 @@ def _problems(argv: list[str]) -> list[str]:
     toks = [t for t in toks if t and t != "..."]
     cmd, ctx, path = cli, click.Context(cli), ["microinspect"]
     while isinstance(cmd, click.Group) and toks and not toks[0].startswith("-"):
+        names = _alternatives(toks[0])
+        if len(names) > 1:  # 'bench partition|calibration|...': every one must be a subcommand
+            return [f"{' '.join(path)} has no subcommand {n!r}" for n in names if cmd.get_command(ctx, n) is None]
         sub = cmd.get_command(ctx, toks[0])
         if sub is None:
             return [] if _placeholder(toks[0]) else [f"{' '.join(path)} has no subcommand {toks[0]!r}"]
@@ -259,8 +268,10 @@ def _problems(argv: list[str]) -> list[str]:
             continue
         value = inline if inline else (toks[i] if i < len(toks) else "")
         i += 0 if inline else 1
-        if isinstance(p.type, click.Choice) and not _placeholder(value) and value not in p.type.choices:
-            out.append(f"{where} {name}: {value!r} is not one of {list(p.type.choices)}")
+        if isinstance(p.type, click.Choice):
+            values = _alternatives(value) or ([] if _placeholder(value) else [value])
+            out += [f"{where} {name}: {v!r} is not one of {list(p.type.choices)}" for v in values
+                    if v not in p.type.choices]
         if where == "microinspect fly" and name == "--set" and "=" in value:
             key = value.split("=")[0]
             if not _placeholder(key) and not _fly_key_known(key):
@@ -284,6 +295,8 @@ def test_every_command_in_the_docs_parses():
     ("microinspect runn --scene car", "no subcommand 'runn'"),
     ("microinspect run --scenes car", "no option --scenes"),
     ("microinspect run --scene tree --gimbal mavlinkk", "'mavlinkk' is not one of"),
+    ("microinspect run --scene tree --gimbal inproc|mavlinkk", "'mavlinkk' is not one of"),
+    ("microinspect bench partition|runn", "no subcommand 'runn'"),
     ("microinspect ros2 node --ros-args -p auto_starts:=true", "no parameter 'auto_starts'"),
     ("microinspect fly --config d.yaml --set mavlink.bauds=57600", "no field 'mavlink.bauds'"),
 ])
