@@ -307,3 +307,49 @@ def test_a_wrong_command_in_the_docs_is_caught(argv, problem):
     assert any(problem in p for p in got), got
     assert _problems(shlex.split(argv.replace("runn", "run").replace("scenes", "scene").replace("mavlinkk", "mavlink")
                                  .replace("auto_starts", "auto_start").replace("bauds", "baud"))) == []
+
+
+#: Dotted names in the docs that are not configuration keys: the sections of a simulated MAVLink run's
+#: summary.json (``mavlink.client``, ``mavlink.endpoint``).
+_NOT_CONFIG_KEYS = {"mavlink.client", "mavlink.endpoint"}
+
+
+def _unknown_config_keys(text: str) -> list[tuple[int, str]]:
+    """(line, key) of every configuration key a page names in inline code (``mavlink.baud``, ``topics.nav_rgb``,
+    ``settle.relative_within_m``, ``pipeline.feedforward: null``) that the drone configuration, the node
+    configuration or the pipeline configuration lacks. Module paths (``pipeline.run.run``) and file names
+    (``readiness.json``) are not keys."""
+    from microinspect.ros2.config import Ros2NodeConfig, flat_leaves
+
+    node = set(flat_leaves(Ros2NodeConfig()))
+    fly_roots = {"mavlink", "dry_run", "cameras", "trigger", "readiness", "intrinsics", "pipeline"}
+    pipeline_roots = {"settle", "partition", "tracking", "registration", "refine", "segmentor", "detector", "tracker"}
+    out = []
+    for m in re.finditer(r"`([a-z_]+(?:\.[a-z_*]+)+)(?::[^`]*)?`", text):
+        key = m.group(1)
+        parts = key.split(".")
+        if key in _NOT_CONFIG_KEYS or key.endswith("*") or parts[-1] in ("json", "yaml", "csv", "md", "py") \
+                or (SRC / "microinspect" / parts[0] / f"{parts[1]}.py").is_file():
+            continue
+        if parts[0] == "topics":
+            known = key in node
+        elif parts[0] in fly_roots:
+            known = _fly_key_known(key)
+        elif parts[0] in pipeline_roots:
+            known = _fly_key_known("pipeline." + key)
+        else:
+            continue
+        if not known:
+            out.append((text[:m.start()].count("\n") + 1, key))
+    return out
+
+
+def test_every_config_key_in_the_docs_exists():
+    """A renamed or moved configuration field that a page still names fails here (``mavlink.profile`` is
+    refused: the link's profile is ``mavlink.options``)."""
+    bad = [f"{page.relative_to(ROOT)}:{line}: no configuration field {key!r}"
+           for page in DOCS for line, key in _unknown_config_keys(page.read_text())]
+    assert not bad, "\n".join(bad)
+    assert _unknown_config_keys("`mavlink.profile: auto`, `topics.nav_rgbb`, `settle.hold`") == [
+        (1, "mavlink.profile"), (1, "topics.nav_rgbb"), (1, "settle.hold")]
+    assert _unknown_config_keys("`mavlink.options`, `topics.nav_rgb`, `settle.hold_s`, `pipeline.run.run`") == []
