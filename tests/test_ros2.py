@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -213,6 +214,34 @@ def test_parameters_map_onto_the_config_and_bad_values_are_refused_with_the_fiel
     try:
         with pytest.raises(ConfigError, match=r"pipeline\.dwell_s: Input should be greater than 0"):
             MicroinspectNode(context=ctx)
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+@needs_rclpy
+def test_a_running_node_refuses_what_it_read_at_start_up_and_keeps_the_scenes_tuning():
+    """Once the rig is prepared, a parameter read only at start-up is refused (it was accepted and never applied),
+    and an accepted change keeps the scene's tuning of the components (it rebuilt the pipeline from the YAML)."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from microinspect.ros2.node import MicroinspectNode, with_scene_tuning
+
+    ctx = rclpy.Context()
+    rclpy.init(args=["t", "--ros-args", "-p", "scene:=car"], context=ctx)
+    try:
+        node = MicroinspectNode(context=ctx)
+        node.cfg, node._scene_tuned = with_scene_tuning(node.cfg), True  # what prepare() does with a scene
+        tuned = node.cfg.pipeline.segmentor.params
+        assert tuned and tuned != MicroinspectNode(context=ctx).cfg.pipeline.segmentor.params
+        node.runner = SimpleNamespace(cfg=node.cfg)  # prepared: the source, the runner and the components are built
+        for name, value in (("auto_start", True), ("max_inspections", 2), ("stale_after_s", 2.0),
+                            ("scene", "tree"), ("pipeline.tracker.name", "kcf")):
+            res = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not res.successful and res.reason == f"{name}: read at start-up only; restart the node to change it"
+        assert node.set_parameters([Parameter("pipeline.max_attempts", value=3)])[0].successful
+        assert node.cfg.pipeline.max_attempts == 3 and node.cfg.pipeline.segmentor.params == tuned
+        node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
 

@@ -8,12 +8,12 @@ at ``w0`` at initialisation (box centre ``c0``) is at ``c0 + (du, dv) + scale R(
 
 Backends:
 
-* ``medianflow`` (default, :class:`MedianFlowTracker`): OpenCV contrib's Median Flow (``cv2.legacy``), the
+* ``medianflow`` (:class:`MedianFlowTracker`): OpenCV contrib's Median Flow (``cv2.legacy``), the
   paper's tracker. It estimates translation and scale.
 * ``kcf`` (:class:`KcfTracker`): kernelized correlation filter; fixed-scale, so ``scale`` is always 1.
 * ``csrt`` (:class:`CsrtTracker`): discriminative correlation filter with channel and spatial reliability;
   estimates scale.
-* ``flow`` (:class:`FlowTracker`): sparse Lucas-Kanade optical flow with a forward-backward check and a RANSAC
+* ``flow`` (default, :class:`FlowTracker`): sparse Lucas-Kanade optical flow with a forward-backward check and a RANSAC
   similarity (``cv2.estimateAffinePartial2D``) for translation, scale and rotation.
 
 ``scale`` is the geometric mean of the per-axis size ratios, ``sqrt(w h / (w0 h0))``: for a tracker that scales

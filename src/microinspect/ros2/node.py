@@ -54,8 +54,11 @@ log = logging.getLogger("microinspect.ros2")
 #: sent (:meth:`MicroinspectNode.wait_for_delivery`).
 ACK_WAIT_S = 3.0
 
-#: Fields read once at start-up (the subscriptions, the link): changing them needs a restart.
-STARTUP_ONLY = ("topics.", "mavlink.", "qos", "calibration", "out_dir", "record", "status_rate_hz", "nav_input")
+#: Fields read once at start-up (the subscriptions, the link, the frame source's timing, the runner's start and
+#: count, the scene's tuning, the components built): changing them needs a restart.
+STARTUP_ONLY = ("topics.", "mavlink.", "qos", "calibration", "out_dir", "record", "status_rate_hz", "nav_input",
+                "max_sync_skew_s", "stale_after_s", "capture_timeout_s", "auto_start", "max_inspections", "scene",
+                "pipeline.segmentor.name", "pipeline.tracker.name", "pipeline.detector.name")
 
 
 class ServiceTrigger:
@@ -111,6 +114,7 @@ class MicroinspectNode(Node):
         overrides = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in overrides.items()}
         self._base = base
         self.cfg = build_node_config(base.model_dump(), overrides, "parameter")
+        self._scene_tuned = False
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.runner: RosRunner | None = None
         self.trigger = ServiceTrigger()
@@ -166,6 +170,8 @@ class MicroinspectNode(Node):
             new = build_node_config(self._base.model_dump(), current, "parameter")
         except ConfigError as e:
             return SetParametersResult(successful=False, reason=str(e).removeprefix("parameter: "))
+        if self._scene_tuned:  # rebuilt from the YAML: the scene's tuning again, as prepare() wrote it
+            new = with_scene_tuning(new)
         self.cfg = new
         if self.runner is not None:
             self.runner.cfg = new  # FlyRunner reads cfg.pipeline when the next inspection starts
@@ -493,6 +499,7 @@ def prepare(node: MicroinspectNode):
                                    f"K_ins {model.K_ins.width}x{model.K_ins.height}")
     if cfg.scene:
         cfg = node.cfg = with_scene_tuning(cfg)
+        node._scene_tuned = True
     comps = check_components(ready, cfg)
     source = RosFrameSource(node.now_s, model.K_nav, model.K_ins, max_sync_skew_s=cfg.max_sync_skew_s,
                             stale_after_s=cfg.stale_after_s, capture_timeout_s=cfg.capture_timeout_s,
