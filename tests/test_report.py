@@ -548,6 +548,44 @@ def test_the_bench_measures_a_capture_on_the_surface_not_at_the_background_its_c
     assert np.allclose(foot, 1.0, atol=1e-6)
 
 
+def test_the_bench_splits_a_placement_error_into_the_captures_own_frame_and_its_link_to_the_partition(tmp_path):
+    """``bench report``'s split of the mosaic error (:func:`placement_parts`): capture 0's navigation frame is
+    the partition's and its true point lies 0.5 nav px beside where it is placed: all of it is its own frame's
+    (the model's prediction, the registration, the plane). Capture 1's navigation frame is turned 0.1 deg from
+    the partition's and its true point lies exactly where the placement draws it in that frame: all of its error
+    is the link's (the shift it took to P is not the true one)."""
+    from scipy.spatial.transform import Rotation
+
+    from microinspect.bench.report import _capture_key, placement_errors, placement_parts
+    from microinspect.geometry.transforms import RigidTransform
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(8), rows=1, cols=2, refused=())
+    folder = load_run_folder(run.path)
+    layout = layout_mosaic(folder, refine=False)
+    K = folder.model.K_nav
+    w, h = layout.ins_size
+    gu, gv = np.meshgrid(np.linspace(0, w - 1, 3), np.linspace(0, h - 1, 3))
+    uv = np.column_stack([gu.ravel(), gv.ravel()])
+    turned = RigidTransform(Rotation.from_euler("y", 0.1, degrees=True).as_matrix(), np.zeros(3))
+    hits, navs = {}, {}
+    for k, p in enumerate(layout.placed):
+        key = _capture_key(p.capture.stamp_s, p.capture.task)
+        own_uv = layout.mosaic_to_nav(p.to_mosaic(uv)) - p.link_nav  # where it is drawn in its own frame
+        if k == 0:
+            navs[key] = RigidTransform()
+            hit = np.array([K.backproject(q, 3.0) for q in own_uv + p.link_nav + [0.5, 0.0]])
+        else:
+            navs[key] = turned
+            hit = turned.apply(np.array([K.backproject(q, 3.0) for q in own_uv]))
+        hits[key] = (uv, hit, np.ones(len(uv), bool))
+    v, _, _ = placement_errors(layout, hits, RigidTransform(), K)
+    own, link = placement_parts(layout, hits, navs, RigidTransform(), K)
+    assert np.allclose(own + link, v, atol=1e-6)
+    assert np.allclose(own[0], v[0], atol=1e-6) and np.allclose(own[0], [-0.5 * layout.scale, 0.0], atol=1e-6)
+    assert np.allclose(link[1], v[1], atol=1e-6) and np.allclose(own[1], 0.0, atol=1e-6)
+    assert np.linalg.norm(v[1]) > 0.25 * layout.scale  # 0.1 deg is about 0.3 nav px
+
+
 def test_the_refinement_moves_placements_not_what_the_planes_draw_off(tmp_path, monkeypatch):
     """Every capture's plane tilted 15 deg about the rows' axis, as a plane fitted across a step of the surface
     is (the car's body below its cabin): each capture draws its frame's edges off by the parallax of the plane's

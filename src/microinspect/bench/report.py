@@ -12,7 +12,12 @@ and written; then:
   plane + registration + tracked shift) and after the pairwise refinement, as the median and 95th percentile;
   also per capture the median over its grid points on the surface (the "footprint": how its whole frame lies,
   curvature and tilt included), and the error of the relative placement of each pair the refinement tied (what a
-  seam shows). Goal: median <= 1 inspection px.
+  seam shows). Goal: median <= 1 inspection px. The error after the refinement is also split
+  (:func:`placement_parts`, a second table): what the whole mosaic shares (the median error vector over the
+  captures: a shift no pair can see) against what is left per capture, and the placement's two parts, the
+  capture's footprint in its own navigation frame (the kinematic model's prediction or the registration) and the
+  link from that frame to the partition's (the navigation images matched, or the tracked shift), each against
+  the navigation camera's true pose at the capture.
 * **finding localisation error**: each finding's metric position (partition N) against the nearest true
   micro-target centre (the scene's, moved into N with the partition's camera pose, recovered from the trace's
   exact 3D-2D pairs by PnP), for findings within 30 mm of one; findings farther are counted as unmatched (the
@@ -57,6 +62,11 @@ class ReportBenchRow:
     pair_err_median_px: float
     pair_err_p95_px: float
     pairs: int
+    common_err_px: float
+    residual_err_median_px: float
+    own_err_median_px: float
+    link_err_median_px: float
+    untied: int
     findings: int
     findings_matched: int
     targets_present: int
@@ -80,6 +90,7 @@ class _Grab:
         self.executor = None
         self.W_T_N0 = None  # the true navigation pose at the first partition (frame P)
         self.hits: dict[tuple[float, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.navs: dict = {}  # the true navigation pose at each capture (the frame it was taken in)
 
     def bind(self, ctx):
         self.env, self.executor = ctx.env, ctx.executor
@@ -90,6 +101,7 @@ class _Grab:
             self.W_T_N0 = self.env.ground_truth(segmentation=False).W_T_N
         for rec in step.captures:
             self.hits[_capture_key(rec.stamp_s, rec.task)] = surface_truth(self.env)
+            self.navs[_capture_key(rec.stamp_s, rec.task)] = self.env.ground_truth(segmentation=False).W_T_N
 
 
 def _capture_key(stamp_s: float, task: int) -> tuple[float, int]:
@@ -174,6 +186,33 @@ def placement_errors(layout, hits: dict, W_T_N0, K_nav) -> tuple[np.ndarray, np.
     return np.array(centre).reshape(-1, 2), np.array(foot), moved
 
 
+def placement_parts(layout, hits: dict, navs: dict, W_T_N0, K_nav) -> tuple[np.ndarray, np.ndarray]:
+    """Each placed capture's placement error (before the refinement; at the point :func:`placement_errors`
+    measures) in its two parts, mosaic pixels (K, 2 each, NaN where not measured; they add up to that error):
+    *own*, where the placement draws the point in the capture's own navigation frame (the model's prediction or
+    the registration, through the window's plane) minus where the true ray lies in that frame; *link*, the
+    shift the placement took from that frame to P (``PlacedCapture.link_nav``) minus the true one at the point
+    (``navs``: the true navigation pose at each capture, keyed as ``hits``)."""
+    N0_T_W = W_T_N0.inverse()
+    own = np.full((len(layout.placed), 2), np.nan)
+    link = np.full((len(layout.placed), 2), np.nan)
+    for k, p in enumerate(layout.placed):
+        key = _capture_key(p.capture.stamp_s, p.capture.task)
+        h, W_T_N = hits.get(key), navs.get(key)
+        if h is None or W_T_N is None or not h[2].any():
+            continue
+        uv, hit_W, on = h
+        mid = len(uv) // 2
+        g = np.flatnonzero(on)[int(np.argmin(np.linalg.norm(uv[on] - uv[mid], axis=1)))]
+        true_N = K_nav.project(W_T_N.inverse().apply(hit_W[g]))
+        true_P = K_nav.project(N0_T_W.apply(hit_W[g]))
+        placed_P = cv2.perspectiveTransform(uv[g].reshape(1, 1, 2).astype(float), p.P_H_I)[0, 0]
+        shift = np.asarray(p.link_nav, float)
+        own[k] = layout.scale * (placed_P - shift - true_N)
+        link[k] = layout.scale * (shift - (true_P - true_N))
+    return own, link
+
+
 def _N_T_W(traces: dict, K_nav) -> tuple[np.ndarray, np.ndarray]:
     P = np.array(traces["axis_W"], float)
     uv = np.array(traces["axis_uv0"], float)
@@ -210,6 +249,9 @@ def bench_scene(scene: str, out_dir, seed: int = 0, scene_seed: int = 0) -> Repo
     e0, e1 = (np.linalg.norm(v, axis=1) for v in (v0, v1))
     pairs = sorted({(i, j) for i, j, _, _ in layout.pairs})
     rel = np.array([np.linalg.norm(v1[j] - v1[i]) for i, j in pairs])
+    own, link = placement_parts(layout, grab.hits, grab.navs, grab.W_T_N0, run.model.K_nav)
+    ok = np.isfinite(v1).all(axis=1)
+    common = np.median(v1[ok], axis=0) if ok.any() else np.full(2, np.nan)
     # Findings against the true micro-targets, in the partition's N.
     R, tv = _N_T_W(tr, run.model.K_nav)
     targets_N = np.array([R @ m.position_W + tv for m in grab.scene.micro_targets]).reshape(-1, 3)
@@ -241,6 +283,10 @@ def bench_scene(scene: str, out_dir, seed: int = 0, scene_seed: int = 0) -> Repo
         footprint_err_median_px=q(f1, 50), footprint_err_p95_px=q(f1, 95),
         measured=int(np.isfinite(e1).sum()), measured_off_axis=off_axis,
         pair_err_median_px=q(rel, 50), pair_err_p95_px=q(rel, 95), pairs=len(pairs),
+        common_err_px=round(float(np.linalg.norm(common)), 3),
+        residual_err_median_px=q(np.linalg.norm(v1 - common, axis=1), 50),
+        own_err_median_px=q(np.linalg.norm(own, axis=1), 50), link_err_median_px=q(np.linalg.norm(link, axis=1), 50),
+        untied=sum(p.tied == 0 for p in layout.placed),
         findings=rep.findings, findings_matched=len(errs), targets_present=len(targets_N),
         targets_located=len(located), loc_err_median_mm=q(errs, 50), loc_err_p95_mm=q(errs, 95),
         loc_err_surface_median_mm=q(np.array(across), 50), loc_err_range_median_mm=q(np.array(along), 50),
@@ -350,6 +396,10 @@ def cli(scenes, seed, scene_seed, out_dir, days):
                    f"{r.loc_err_surface_median_mm:>7.2f} / {r.loc_err_range_median_mm:<8.2f} | "
                    f"{r.coverage_at_resolution:>6.3f} ({r.budget_mm:.2f} mm) | {r.build_s:>7.2f}")
     click.echo(f"goal: mosaic error median <= {GOAL_MOSAIC_PX} inspection px at 12 deg")
+    click.echo(f"{'scene':6} | {'refined: common / rest med':>26} | {'placement: own / link med':>25} | {'untied':>6}")
+    for r in rows:
+        click.echo(f"{r.scene:6} | {r.common_err_px:>12.2f} / {r.residual_err_median_px:<11.2f} | "
+                   f"{r.own_err_median_px:>11.2f} / {r.link_err_median_px:<11.2f} | {r.untied:>6}")
     click.echo(json.dumps({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))
     if days:
         _print_days([bench_days(s, Path(out_dir) / s, out_dir, seed, scene_seed) for s in names])
