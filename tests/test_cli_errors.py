@@ -230,15 +230,14 @@ def test_a_typo_in_the_drone_config_names_the_key_meant(tmp_path, capsys, key, t
     assert says in err
 
 
-def test_a_command_line_that_does_not_parse_gets_the_usage_message_and_2_as_the_readme_says(tmp_path, capsys):
-    from microinspect.cli.main import main
-
+def test_a_command_line_that_does_not_parse_is_one_line_and_exit_1_as_the_readme_says(tmp_path, capsys):
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert "three-line usage message and exit status 2" in readme
+    assert "so does a command line that does not parse" in readme
     (tmp_path / "afile").write_text("")
-    assert main(["run", "--out", str(tmp_path / "afile")]) == 2
-    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert len(err) == 3 and err[0].startswith("Usage: microinspect run") and "is a file" in err[-1]
+    err = _one_line_error(capsys, ["run", "--out", tmp_path / "afile"])
+    assert "is a file" in err and err.endswith("; see 'microinspect run --help'")
+    err = _one_line_error(capsys, ["run", "--foo"])
+    assert "No such option '--foo'" in err and "--force" in err  # click's suggestion kept
 
 
 def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys):

@@ -15,9 +15,15 @@ def test_help_lists_commands(capsys):
         assert name in out
 
 
-def test_unknown_command_is_a_usage_error(capsys):
-    assert main(["no-such-command"]) == 2
-    assert "No such command" in capsys.readouterr().err
+def test_unknown_command_is_a_usage_error_in_one_line(capsys):
+    assert main(["no-such-command"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "error: No such command 'no-such-command'; see 'microinspect --help'"
+
+
+def test_a_group_without_its_command_prints_its_help(capsys):
+    assert main([]) == 0 and "Commands:" in capsys.readouterr().out
+    assert main(["bench"]) == 0 and "report" in capsys.readouterr().out
 
 
 def test_help_does_not_import_mujoco():

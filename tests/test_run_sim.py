@@ -86,4 +86,4 @@ def test_scene_seed_flies_another_scene_of_the_same_kind(tmp_path):
     assert (t1["scene_seed"], s1["scene_seed"], s1["seed"]) == (2, 2, 0)
     where = [{m["name"]: m["position_W"] for m in t["micro_targets"]} for t in (t0, t1)]
     assert where[0] != where[1]
-    assert main(["run", "--scene", "trap", "--scene-seed", "-1", "--out", str(tmp_path / "bad")]) == 2  # click's usage error
+    assert main(["run", "--scene", "trap", "--scene-seed", "-1", "--out", str(tmp_path / "bad")]) == 1  # a usage error

@@ -151,7 +151,7 @@ def test_cli_bad_url_is_one_line_and_exit_1(capsys):
 
 
 def test_cli_sim_without_a_command_still_needs_out(capsys):
-    assert main(["sim", "--scene", "car"]) == 2
+    assert main(["sim", "--scene", "car"]) == 1
     assert "--out" in capsys.readouterr().err
 
 

@@ -72,6 +72,14 @@ def main(argv=None) -> int:
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         return 130
+    except click.exceptions.NoArgsIsHelpError as e:  # a command group without its command: its help
+        click.echo(e.ctx.get_help())
+        return 0
+    except click.UsageError as e:  # a command line that does not parse: one line, as every other error
+        msg = " ".join(e.format_message().split()).rstrip(".")
+        hint = f"; see '{e.ctx.command_path} --help'" if e.ctx is not None else ""
+        click.echo(f"error: {msg}{hint}", err=True)
+        return 1
     except click.ClickException as e:
         e.show()
         return e.exit_code
