@@ -557,3 +557,28 @@ def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_p
     assert f"microinspect calibrate --samples {out} --nav-info {out}/nav.yaml" in err and "Traceback" not in err
     with (out / "samples.csv").open() as f:
         assert len(list(csv.DictReader(f))) >= 1
+
+
+def test_a_set_override_that_is_wrong_is_named_as_the_set_not_as_the_file(capsys):
+    drone = Path(__file__).resolve().parents[1] / "examples" / "drone.yaml"
+    err = _one_line_error(capsys, ["fly", "--config", drone, "--set", "nosuch=3", "--check-only"])
+    assert err.startswith("error: --set nosuch: unknown field") and "drone.yaml" not in err
+    err = _one_line_error(capsys, ["fly", "--config", drone, "--set", "pipeline.dwell_s=-1", "--check-only"])
+    assert err == "error: --set pipeline.dwell_s: Input should be greater than 0"
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["run", "--nav-rate", "nan"], "nav_rate_hz: Input should be a finite number"),
+    (["run", "--disturbance", "1,2,nan"], "force_N.2: Input should be a finite number"),
+])
+def test_a_nan_in_a_configuration_is_refused_as_not_finite(tmp_path, capsys, argv, says):
+    """NaN fails every comparison, so a range check alone named the wrong bound ('less than or equal to 120')."""
+    err = _one_line_error(capsys, [*argv, "--out", tmp_path / "run"])
+    assert says in err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("argv", [["--min-time", "-1"], ["--overlap", "1"], ["--occupancy", "0"], ["--repeats", "0"]])
+def test_bench_partition_refuses_numbers_out_of_range(capsys, argv):
+    err = _one_line_error(capsys, ["bench", "partition", *argv])
+    assert f"Invalid value for '{argv[0]}'" in err

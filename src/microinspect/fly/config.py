@@ -273,7 +273,13 @@ def build_fly_config(data: dict, overrides: dict[str, Any] | None = None, source
     doc = _merge(data, _dotted(overrides or {}))
     if base is not None:
         doc = _resolve_paths(doc, base)
-    return validated(FlyConfig, doc, None, source)
+    try:
+        return validated(FlyConfig, doc, None, source)
+    except ConfigError as e:  # a field the command line set: name the --set, not the file that lacks it
+        for key in overrides or {}:
+            if str(e).startswith(f"{source}: {key}: "):
+                raise ConfigError(f"--set {key}: {str(e).removeprefix(f'{source}: {key}: ')}") from None
+        raise
 
 
 def load_fly_config(path, overrides: dict[str, Any] | None = None) -> FlyConfig:

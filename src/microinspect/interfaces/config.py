@@ -14,9 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 class ConfigModel(BaseModel):
     """The base of every configuration model (pipeline, simulator, flight, ROS 2 node): frozen, and an unknown
-    field is refused rather than ignored."""
+    field is refused rather than ignored, and so is a NaN or infinite number ("Input should be a finite number").
+    """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ComponentConfig(ConfigModel):
