@@ -167,15 +167,15 @@ def test_bag_without_the_named_topics_lists_its_topics(synth_folder, tmp_path, c
     assert not out.exists()
     code, _, err = _run(capsys, "calibrate", "--samples", bag, "--nav-info", synth_folder / "nav.yaml",
                         "--ins-info", synth_folder / "ins.yaml", "-o", out)
-    assert code == 2 and "name its topics (--nav-topic, --ins-topic, --gimbal-topic)" in err
+    assert code == 1 and "name its topics (--nav-topic, --ins-topic, --gimbal-topic)" in err
 
 
 def test_usage_errors(tmp_path, capsys):
     code, _, err = _run(capsys, "calibrate", "--samples", tmp_path)
-    assert code == 2 and "missing --nav-info, --ins-info, -o/--output" in err
+    assert code == 1 and "missing --nav-info, --ins-info, -o/--output" in err
     code, _, err = _run(capsys, "calibrate", "--samples", tmp_path, "--nav-info", "a", "--ins-info", "b", "-o", "c",
                         "--marker", "DICT_4X4_50:23:0.185", "--charuco", CHARUCO)
-    assert code == 2 and "either --marker or --charuco" in err
+    assert code == 1 and "either --marker or --charuco" in err
     code, _, err = _run(capsys, "calibrate", "--samples", tmp_path, "--nav-info", "a", "--ins-info", "b", "-o", "c",
                         "--marker", "DICT_4X4_50:23")
     assert code == 1 and "expected DICT:ID:SIDE_M" in err
