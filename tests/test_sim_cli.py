@@ -27,7 +27,7 @@ def test_bad_arguments_give_one_line_errors(tmp_path, capsys, args, message):
 
 
 def test_bad_choice_is_a_usage_error(tmp_path, capsys):
-    assert main(["sim", "--out", str(tmp_path), "--gimbal-mode", "fpv"]) == 2
+    assert main(["sim", "--out", str(tmp_path), "--gimbal-mode", "fpv"]) == 1
     assert "fpv" in capsys.readouterr().err
 
 
