@@ -1,0 +1,234 @@
+"""Hostile frames through the one run loop: a frame with no surface, no valid depth or a lost track is a normal
+event with a reason in the log, never a crash.
+
+A :class:`~microinspect.pipeline.sweep.SweepExecutor` built as every driver builds it
+(:func:`~microinspect.pipeline.sweep.build_executor` with the default components: the colour segmentor, the flow
+tracker, the blob detector; the in-process gimbal link on a :class:`~microinspect.gimbal.links.FakeGimbal`) is run by
+:func:`microinspect.pipeline.run.run` over scripted navigation frames of a textured green panel, into which
+hypothesis mixes hostile ones: depth all NaN, zero, inf, negative or valid at a few pixels only; the surface's
+colour nowhere, everywhere or at one pixel; an image all black, saturated or noise; a stamp that repeats or goes
+back; an inspection capture that never comes or comes at the wrong size; and the surface vanishing for several
+frames and coming back. Every frame must give a step output, every abnormal one an event that says why, the
+events must be JSON as the run record writes them, and the sweep must go on (or end with a reason) once the
+frames are normal again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from microinspect.gimbal.links import FakeGimbal, InprocGimbalLink
+from microinspect.interfaces import InspectionFrame, NavFrame, registry
+from microinspect.interfaces.config import PipelineConfig
+from microinspect.pipeline.run import Ended, RunObserver, run
+from microinspect.pipeline.sweep import Phase, build_executor
+
+W, H = 640, 480  # the conftest navigation camera
+INS = (720, 1280)  # the conftest inspection camera (rows, columns)
+DT = 1 / 15
+PANEL = (250, 150, 390, 330)  # x0, y0, x1, y1 of the green panel
+HSV_RANGE = ((50, 100, 50), (70, 255, 255))
+
+_rng = np.random.default_rng(2026)
+_TEXTURE = _rng.integers(90, 256, (H, W), dtype=np.uint8)
+_BACKGROUND = _rng.integers(60, 200, (H, W), dtype=np.uint8)
+_INSPECTION = _rng.integers(0, 256, (*INS, 3), dtype=np.uint8)
+
+
+def _hsv_image(green: np.ndarray) -> np.ndarray:
+    """RGB: grey-ish noise, textured green where ``green`` is set."""
+    hsv = np.zeros((H, W, 3), np.uint8)
+    hsv[..., 1], hsv[..., 2] = 20, _BACKGROUND
+    hsv[green, 0], hsv[green, 1], hsv[green, 2] = 60, 200, _TEXTURE[green]
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+
+def _panel_mask() -> np.ndarray:
+    m = np.zeros((H, W), bool)
+    x0, y0, x1, y1 = PANEL
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+_MASK = _panel_mask()
+_RGB = _hsv_image(_MASK)
+_DEPTH = np.where(_MASK, 3.0, 6.0).astype(np.float32)
+_ONE = np.zeros((H, W), bool)
+_ONE[240, 320] = True
+_SPARSE = np.full((H, W), np.nan, np.float32)
+_SPARSE.flat[_rng.choice(H * W, 12, replace=False)] = 3.0
+
+#: What each kind of frame is: its RGB and depth (None: the normal one), and the reasons it may be given.
+DEPTHS = {"depth_nan": np.full((H, W), np.nan, np.float32), "depth_zero": np.zeros((H, W), np.float32),
+          "depth_inf": np.full((H, W), np.inf, np.float32), "depth_negative": np.full((H, W), -3.0, np.float32),
+          "depth_sparse": _SPARSE}
+IMAGES = {"mask_empty": _hsv_image(np.zeros((H, W), bool)), "mask_full": _hsv_image(np.ones((H, W), bool)),
+          "mask_pixel": _hsv_image(_ONE), "rgb_black": np.zeros((H, W, 3), np.uint8),
+          "rgb_saturated": np.full((H, W, 3), 255, np.uint8),
+          "rgb_noise": _rng.integers(0, 256, (H, W, 3), dtype=np.uint8)}
+STAMPS = ("stamp_repeat", "stamp_back")
+CAPTURES = ("capture_none", "capture_wrong_size")
+KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES)
+
+#: The surface is not where it was: the events that may say so, by the phase the frame met.
+_NO_SURFACE = {Phase.ACQUIRE: {"no_surface", "no_windows"},
+               Phase.VISIT: {"track_lost", "track_reanchored", "track_drift", "no_surface"}}
+#: The window's depth is not valid.
+_NO_DEPTH = {Phase.ACQUIRE: {"no_surface", "no_windows"}, Phase.VISIT: {"no_depth"}}
+#: A frame met in a visit may first lose (or re-anchor) the track: that is its reason then.
+_TRACK = {"track_lost", "track_reanchored", "track_drift"}
+#: Events that end or turn a sweep (a frame may finish a sweep before it meets what is wrong with it).
+_TURNS = {"sweep_done", "complete", "refly", "retry_sweep", "revisit", "window_missed", "window_failed", "capture"}
+_END_REASONS = {"complete", "sweep_done", "no_windows"}
+
+
+def _wanted(kind: str, phase: Phase) -> set[str] | None:
+    """The event kinds of which a frame of ``kind`` met in ``phase`` must give one; None: none needed."""
+    if phase is Phase.DONE:
+        return None
+    if kind in ("mask_empty", "mask_pixel", "rgb_black", "rgb_saturated", "rgb_noise"):
+        return _NO_SURFACE[phase]
+    if kind in ("depth_nan", "depth_zero", "depth_inf", "depth_negative"):
+        return _NO_DEPTH[phase]
+    return None
+
+
+class Script:
+    """A FrameSource of scripted frames; the fake gimbal moves on to each frame's stamp (lockstep)."""
+
+    def __init__(self, kinds, fake: FakeGimbal):
+        self.kinds, self.fake = list(kinds), fake
+        self.i, self.t = 0, 0.0
+        self.frames: list[tuple[str, NavFrame]] = []
+        self.current = "normal"
+        self.captured: list[int] = []  # the frames (seq) the executor asked for a capture on
+
+    lost_reason = None
+
+    @property
+    def finished(self):
+        return self.i >= len(self.kinds)
+
+    def next_nav(self):
+        if self.finished:
+            return None
+        kind = self.kinds[self.i]
+        if kind == "stamp_back" and self.frames:
+            stamp = self.t - 2.5 * DT
+        elif kind == "stamp_repeat" and self.frames:
+            stamp = self.t
+        else:
+            self.t = self.t + DT if self.frames else 0.0
+            stamp = self.t
+        self.fake.step_to(stamp)
+        rgb = IMAGES.get(kind, _RGB)
+        depth = DEPTHS.get(kind, _DEPTH)
+        frame = NavFrame(rgb, depth, stamp, self.i)
+        self.frames.append((kind, frame))
+        self.current = kind
+        self.i += 1
+        return frame
+
+    def capture_inspection(self):
+        self.captured.append(self.i - 1)
+        if self.current == "capture_none":
+            return None
+        if self.current == "capture_wrong_size":
+            return InspectionFrame(_INSPECTION[: INS[0] // 2, : INS[1] // 3], self.fake.now_s())
+        return InspectionFrame(_INSPECTION, self.fake.now_s())
+
+    def close(self):
+        pass
+
+
+class Watch(RunObserver):
+    """Every step as the run record sees it: the phase the frame met, its output, its events as JSON lines."""
+
+    def __init__(self, ex):
+        self.ex = ex
+        self.steps = []
+        self.lines = []
+
+    def before_step(self, frame):
+        self.phase = self.ex.phase
+
+    def on_step(self, frame, out):
+        self.steps.append((frame, self.phase, out))
+        for e in out.events:  # as pipeline.record.RunRecord writes events.jsonl, but strict about NaN
+            self.lines.append(json.dumps({"t": round(e.stamp_s, 4), "kind": e.kind, "message": e.message},
+                                         allow_nan=False))
+
+
+def _executor(ideal_model, **cfg):
+    config = PipelineConfig(**{"dwell_s": 0.4, "max_attempts": 1, **cfg})
+    seg = registry.create("segmentor", "color", hsv_range=HSV_RANGE)
+    tracker = registry.create("tracker", "flow")
+    detector = registry.create("detector", "blob")
+    fake = FakeGimbal(tau_s=0.03)
+    link = InprocGimbalLink(fake, latency_log_interval_s=0)
+    return fake, link, lambda capture: build_executor(ideal_model, config, seg, tracker, link, capture, detector)
+
+
+def drive(ideal_model, kinds, tail=0, **cfg):
+    """Run the script ``kinds`` (then ``tail`` normal frames) through the run loop; (script, watch, outcome)."""
+    fake, link, make = _executor(ideal_model, **cfg)
+    script = Script(list(kinds) + ["normal"] * tail, fake)
+    ex = make(script.capture_inspection)
+    watch = Watch(ex)
+    outcome = run(script, ex, [watch])
+    return ex, script, watch, outcome
+
+
+def check_hostile(ex, script, watch, outcome, tail):
+    """The properties (module docstring)."""
+    # Every frame given was stepped and gave its own output.
+    assert outcome.ended in (Ended.DONE, Ended.SOURCE_ENDED)
+    assert len(watch.steps) == outcome.frames == len(script.frames)
+    for (kind, frame), (stepped, phase, out) in zip(script.frames, watch.steps, strict=True):
+        assert stepped is frame and out is not None and out.stamp_s == frame.stamp_s
+        for e in out.events:
+            assert re.fullmatch(r"[a-z_]+", e.kind) and isinstance(e.message, str) and e.message.strip(), e
+            assert math.isfinite(e.stamp_s)
+        kinds = {e.kind for e in out.events}
+        wanted = _wanted(kind, phase)
+        if wanted is not None and phase is Phase.VISIT:
+            wanted = wanted | _TRACK
+        if wanted is not None and not kinds & wanted and not (phase is Phase.VISIT and kinds & _TURNS):
+            pytest.fail(f"frame {frame.seq} ({kind}, met in {phase}) gave no reason: events {sorted(kinds)} "
+                        f"(wanted one of {sorted(wanted)}); script {[k for k, _ in script.frames]}")
+    # A capture that did not come (or came at the wrong size) is said on its frame.
+    for (kind, frame), (_, _, out) in zip(script.frames, watch.steps, strict=True):
+        kinds = [e.kind for e in out.events]
+        if kind == "capture_none" and frame.seq in script.captured:
+            assert "no_inspection_frame" in kinds and not out.captures, (frame.seq, kinds)
+        if kind == "capture_wrong_size" and out.captures:
+            assert "no_registration" in kinds, (frame.seq, kinds)
+    assert len(watch.lines) == len(ex.events)
+    # After the hostile part, normal frames: the sweep goes on, or has ended with a reason.
+    if ex.done:
+        end = next(out for _, _, out in watch.steps if out.phase is Phase.DONE)
+        assert {e.kind for e in end.events} & _END_REASONS, [e.kind for e in end.events]
+    elif tail:
+        tail_events = [e.kind for _, _, out in watch.steps[-tail:] for e in out.events]
+        assert {"capture", "partition", "track_reanchored"} & set(tail_events), tail_events
+
+
+_segment = st.tuples(st.sampled_from(KINDS), st.integers(1, 4))
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3))
+def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead):
+    kinds = ["normal"] * lead + [k for k, n in segments for _ in range(n)]
+    tail = 12
+    ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail)
+    check_hostile(ex, script, watch, outcome, tail)
