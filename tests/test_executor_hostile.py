@@ -74,7 +74,7 @@ IMAGES = {"mask_empty": _hsv_image(np.zeros((H, W), bool)), "mask_full": _hsv_im
           "mask_pixel": _hsv_image(_ONE), "rgb_black": np.zeros((H, W, 3), np.uint8),
           "rgb_saturated": np.full((H, W, 3), 255, np.uint8),
           "rgb_noise": _rng.integers(0, 256, (H, W, 3), dtype=np.uint8)}
-STAMPS = ("stamp_repeat", "stamp_back")
+STAMPS = ("stamp_repeat", "stamp_back", "stamp_nan")
 CAPTURES = ("capture_none", "capture_wrong_size")
 KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES)
 
@@ -98,6 +98,8 @@ def _wanted(kind: str, phase: Phase) -> set[str] | None:
         return _NO_SURFACE[phase]
     if kind in ("depth_nan", "depth_zero", "depth_inf", "depth_negative"):
         return _NO_DEPTH[phase]
+    if kind in STAMPS:
+        return {"nav_stamp"}
     return None
 
 
@@ -121,14 +123,18 @@ class Script:
         if self.finished:
             return None
         kind = self.kinds[self.i]
-        if kind == "stamp_back" and self.frames:
+        if kind == "stamp_nan":
+            stamp = math.nan
+        elif kind == "stamp_back" and self.frames:
             stamp = self.t - 2.5 * DT
         elif kind == "stamp_repeat" and self.frames:
             stamp = self.t
         else:
+            kind = "normal" if kind in STAMPS else kind  # a first frame has no stamp to repeat or go back from
             self.t = self.t + DT if self.frames else 0.0
             stamp = self.t
-        self.fake.step_to(stamp)
+        if math.isfinite(stamp):
+            self.fake.step_to(stamp)
         rgb = IMAGES.get(kind, _RGB)
         depth = DEPTHS.get(kind, _DEPTH)
         frame = NavFrame(rgb, depth, stamp, self.i)
@@ -193,7 +199,8 @@ def check_hostile(ex, script, watch, outcome, tail):
     assert outcome.ended in (Ended.DONE, Ended.SOURCE_ENDED)
     assert len(watch.steps) == outcome.frames == len(script.frames)
     for (kind, frame), (stepped, phase, out) in zip(script.frames, watch.steps, strict=True):
-        assert stepped is frame and out is not None and out.stamp_s == frame.stamp_s
+        assert stepped is frame and out is not None
+        assert out.stamp_s == frame.stamp_s or math.isnan(out.stamp_s) and math.isnan(frame.stamp_s)
         for e in out.events:
             assert re.fullmatch(r"[a-z_]+", e.kind) and isinstance(e.message, str) and e.message.strip(), e
             assert math.isfinite(e.stamp_s)
@@ -232,3 +239,25 @@ def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead):
     tail = 12
     ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail)
     check_hostile(ex, script, watch, outcome, tail)
+
+
+def _kinds_of(watch, seq):
+    return [e.kind for e in watch.steps[seq][2].events]
+
+
+def test_a_repeated_earlier_or_nan_stamp_is_a_nav_stamp_event_and_the_frame_is_skipped(ideal_model):
+    # Found by the property test: a repeated or earlier stamp was stepped without a word (its dwell and settle
+    # clocks ran backwards, the gimbal was commanded at a stamp older than the last command), and a NaN stamp
+    # raised InputError out of the gimbal link's command ('stamp_s: expected a finite number, got nan').
+    kinds = ["normal"] * 6 + ["stamp_repeat", "stamp_back", "stamp_nan"] + ["normal"] * 12
+    ex, script, watch, outcome = drive(ideal_model, kinds)
+    assert outcome.ended is Ended.SOURCE_ENDED and outcome.frames == len(kinds)
+    for seq, what in ((6, "repeats the previous frame's"), (7, "0.167 s before the previous frame's"),
+                      (8, "stamp nan is not a time")):
+        (event,) = watch.steps[seq][2].events
+        assert event.kind == "nav_stamp" and what in event.message and "frame skipped" in event.message
+        stamp = script.frames[seq][1].stamp_s
+        assert event.stamp_s == (stamp if seq < 8 else script.frames[5][1].stamp_s)  # NaN: the last good stamp
+    assert "nav_gap" not in [e.kind for e in ex.events]  # the next frame's interval is from the last good one
+    assert any("capture" in _kinds_of(watch, seq) for seq in range(9, len(kinds)))  # the sweep went on
+    check_hostile(ex, script, watch, outcome, 12)

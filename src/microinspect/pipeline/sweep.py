@@ -38,7 +38,8 @@ correction (:class:`~microinspect.gimbal.correction.CorrectedGimbalLink`) applie
 partition time.
 
 Everything abnormal that can happen in flight (no surface, no valid depth, a lost track, no gimbal report, a lost
-link) is an event with a reason in the log, never an exception.
+link, a frame stamped out of order: ``nav_stamp``, the frame skipped) is an event with a reason in the log, never an
+exception.
 
 The module stays whole although it is over 700 lines: about 580 of them are the one state machine of
 :class:`SweepExecutor`, whose acquire, visit and capture steps share its state, and the rest are the values it emits.
@@ -377,11 +378,11 @@ class SweepExecutor:
         """The zero-offset estimator (refinement on), else None."""
         return self.processor.estimator
 
-    def _event(self, out: StepOutput, kind: str, message: str, level=logging.INFO) -> None:
-        ev = Event(out.stamp_s, kind, message)
+    def _event(self, out: StepOutput, kind: str, message: str, level=logging.INFO, stamp_s: float | None = None) -> None:
+        ev = Event(out.stamp_s if stamp_s is None else stamp_s, kind, message)
         out.events.append(ev)
         self.events.append(ev)
-        log.log(level, "t=%.3f %s: %s", out.stamp_s, kind, message)
+        log.log(level, "t=%.3f %s: %s", ev.stamp_s, kind, message)
 
     def _similarity(self) -> Similarity:
         """The tracked similarity from the partition frame to the current one.
@@ -408,6 +409,8 @@ class SweepExecutor:
     def step(self, frame: NavFrame) -> StepOutput:
         """Advance the executor by one navigation frame."""
         out = StepOutput(frame.stamp_s, self.phase)
+        if self.phase is not Phase.DONE and not self._stamp_in_order(frame, out):
+            return out
         dt = 0.0 if self._last_stamp is None else max(0.0, frame.stamp_s - self._last_stamp)
         self._last_stamp = frame.stamp_s
         if self.phase is Phase.DONE:
@@ -436,6 +439,24 @@ class SweepExecutor:
             self._visit(frame, out)
         out.phase = self.phase
         return out
+
+    def _stamp_in_order(self, frame: NavFrame, out: StepOutput) -> bool:
+        """Whether the frame's stamp is a finite time after the last frame's; else a ``nav_stamp`` event (the frame
+        is skipped: the dwell, the settle hold and the setpoint rates run on the frame clock, and the gimbal has
+        been commanded at the later stamp already)."""
+        stamp, last = frame.stamp_s, self._last_stamp
+        if math.isfinite(stamp) and (last is None or stamp > last):
+            return True
+        at = None
+        if not math.isfinite(stamp):
+            why = f"frame {frame.seq}: stamp {stamp} is not a time"
+            at = last if last is not None else 0.0  # the event's stamp: the run's log (JSON) has no NaN
+        elif stamp == last:
+            why = f"frame {frame.seq}: stamp {stamp:.3f} s repeats the previous frame's"
+        else:
+            why = f"frame {frame.seq}: stamp {stamp:.3f} s is {last - stamp:.3f} s before the previous frame's"
+        self._event(out, "nav_stamp", f"{why}; frame skipped", logging.WARNING, stamp_s=at)
+        return False
 
     # --- acquire and partition ----------------------------------------------------------------------------------
     def _acquire(self, frame: NavFrame, out: StepOutput) -> None:
