@@ -217,7 +217,7 @@ def check_hostile(ex, script, watch, outcome, tail):
         if kind == "capture_none" and frame.seq in script.captured:
             assert "no_inspection_frame" in kinds and not out.captures, (frame.seq, kinds)
         if kind == "capture_wrong_size" and out.captures:
-            assert "no_registration" in kinds, (frame.seq, kinds)
+            assert "inspection_size" in kinds and all(c.registration is None for c in out.captures), (frame.seq, kinds)
     assert len(watch.lines) == len(ex.events)
     # After the hostile part, normal frames: the sweep goes on, or has ended with a reason.
     if ex.done:
@@ -233,11 +233,11 @@ _segment = st.tuples(st.sampled_from(KINDS), st.integers(1, 4))
 
 @settings(max_examples=30, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3))
-def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead):
+@given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3), register=st.booleans())
+def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead, register):
     kinds = ["normal"] * lead + [k for k, n in segments for _ in range(n)]
     tail = 12
-    ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail)
+    ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail, registration={"enabled": register})
     check_hostile(ex, script, watch, outcome, tail)
 
 
@@ -261,3 +261,18 @@ def test_a_repeated_earlier_or_nan_stamp_is_a_nav_stamp_event_and_the_frame_is_s
     assert "nav_gap" not in [e.kind for e in ex.events]  # the next frame's interval is from the last good one
     assert any("capture" in _kinds_of(watch, seq) for seq in range(9, len(kinds)))  # the sweep went on
     check_hostile(ex, script, watch, outcome, 12)
+
+
+@pytest.mark.parametrize("register", [True, False])
+def test_an_inspection_frame_of_the_wrong_size_is_an_inspection_size_event(ideal_model, register):
+    # Found by the property test: with registration off a capture of another size than the calibration's K_ins
+    # was recorded without a word (its detections back-projected through intrinsics they are not in); with it on
+    # only the registration said so.
+    kinds = ["normal"] * 3 + ["capture_wrong_size"] * 4
+    ex, script, watch, outcome = drive(ideal_model, kinds, registration={"enabled": register})
+    (frame, _, out), = [s for s in watch.steps if s[2].captures]
+    assert script.frames[frame.seq][0] == "capture_wrong_size"
+    (event,) = [e for e in out.events if e.kind == "inspection_size"]
+    assert "inspection frame is 426x360 px but the calibration's inspection camera is 1280x720" in event.message
+    assert "no_registration" not in [e.kind for e in out.events]
+    assert out.capture.registration is None and all(d.p_N is None for d in out.capture.detections)

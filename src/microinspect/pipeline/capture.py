@@ -95,11 +95,21 @@ class CaptureProcessor:
         # The window's range along the inspection axis: the plane through the window's target point.
         p_N = self.model.K_nav.backproject(center_uv, depth_m)
         depth_I = float(depth_along_ins_axis(self.model, state.G_R_Gt, p_N))
+        K = self.model.K_ins
+        h, w = np.shape(insp.rgb)[:2]
+        sized = (h, w) == (K.height, K.width)
+        if not sized:  # its pixels are not the calibration's: nothing can be placed through K_ins
+            event("inspection_size", f"inspection frame is {w}x{h} px but the calibration's inspection camera is "
+                                     f"{K.width}x{K.height}: its detections are not placed on the surface and it is "
+                                     "not registered; capture at the calibrated resolution or calibrate at this one",
+                  logging.WARNING)
         detections: list[Detection] = []
         if self.detector is not None and self.config.detect:
             detections = self.detector.detect(insp.rgb)
-            if detections and depth_I > 0:
+            if detections and depth_I > 0 and sized:
                 detections = back_project(detections, self.model, state.G_R_Gt, depth_I)
+        if not sized:
+            return ProcessedCapture(detections, depth_I, None, math.nan, None)
         reg, measured, update = self._register(frame, insp, state, center_uv, depth_I, task, event, ins_mask)
         return ProcessedCapture(detections, depth_I, reg, measured, update)
 
