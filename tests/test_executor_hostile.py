@@ -26,7 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from microinspect.gimbal.links import FakeGimbal, InprocGimbalLink
-from microinspect.interfaces import InspectionFrame, NavFrame, registry
+from microinspect.interfaces import InspectionFrame, NavFrame, SurfaceMask, registry
 from microinspect.interfaces.config import PipelineConfig
 from microinspect.pipeline.run import Ended, RunObserver, run
 from microinspect.pipeline.sweep import Phase, build_executor
@@ -75,8 +75,11 @@ IMAGES = {"mask_empty": _hsv_image(np.zeros((H, W), bool)), "mask_full": _hsv_im
           "rgb_saturated": np.full((H, W, 3), 255, np.uint8),
           "rgb_noise": _rng.integers(0, 256, (H, W, 3), dtype=np.uint8)}
 STAMPS = ("stamp_repeat", "stamp_back", "stamp_nan")
+#: Masks as a segmentor backend may give them (a YOLO one with min_area_px 0, a plug-in): the frame is normal.
+_EMPTY = np.zeros((H, W), bool)
+SEG_MASKS = {"seg_empty": _EMPTY, "seg_full": np.ones((H, W), bool), "seg_pixel": _ONE}
 CAPTURES = ("capture_none", "capture_wrong_size")
-KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES)
+KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES, *SEG_MASKS)
 
 #: The surface is not where it was: the events that may say so, by the phase the frame met.
 _NO_SURFACE = {Phase.ACQUIRE: {"no_surface", "no_windows"},
@@ -100,6 +103,8 @@ def _wanted(kind: str, phase: Phase) -> set[str] | None:
         return _NO_DEPTH[phase]
     if kind in STAMPS:
         return {"nav_stamp"}
+    if kind in ("seg_empty", "seg_pixel") and phase is Phase.ACQUIRE:
+        return {"no_surface", "no_windows"}
     return None
 
 
@@ -155,6 +160,25 @@ class Script:
         pass
 
 
+class HostileMasks:
+    """The colour segmentor, but on a ``seg_*`` frame of the script the mask of :data:`SEG_MASKS` as it is."""
+
+    def __init__(self, segmentor, script: Script):
+        self.segmentor, self.script = segmentor, script
+
+    @property
+    def last_reason(self):
+        return self.segmentor.last_reason
+
+    def segment(self, frame):
+        mask = SEG_MASKS.get(self.script.current)
+        if mask is None:
+            return self.segmentor.segment(frame)
+        ys, xs = np.nonzero(mask)
+        box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1) if len(xs) else (0, 0, 0, 0)
+        return SurfaceMask(mask, box)
+
+
 class Watch(RunObserver):
     """Every step as the run record sees it: the phase the frame met, its output, its events as JSON lines."""
 
@@ -180,14 +204,15 @@ def _executor(ideal_model, **cfg):
     detector = registry.create("detector", "blob")
     fake = FakeGimbal(tau_s=0.03)
     link = InprocGimbalLink(fake, latency_log_interval_s=0)
-    return fake, link, lambda capture: build_executor(ideal_model, config, seg, tracker, link, capture, detector)
+    return fake, lambda script: build_executor(ideal_model, config, HostileMasks(seg, script), tracker, link,
+                                               script.capture_inspection, detector)
 
 
 def drive(ideal_model, kinds, tail=0, **cfg):
     """Run the script ``kinds`` (then ``tail`` normal frames) through the run loop; (script, watch, outcome)."""
-    fake, link, make = _executor(ideal_model, **cfg)
+    fake, make = _executor(ideal_model, **cfg)
     script = Script(list(kinds) + ["normal"] * tail, fake)
-    ex = make(script.capture_inspection)
+    ex = make(script)
     watch = Watch(ex)
     outcome = run(script, ex, [watch])
     return ex, script, watch, outcome
@@ -276,3 +301,16 @@ def test_an_inspection_frame_of_the_wrong_size_is_an_inspection_size_event(ideal
     assert "inspection frame is 426x360 px but the calibration's inspection camera is 1280x720" in event.message
     assert "no_registration" not in [e.kind for e in out.events]
     assert out.capture.registration is None and all(d.p_N is None for d in out.capture.detections)
+
+
+def test_a_surface_the_tracker_cannot_start_on_is_no_surface(ideal_model):
+    # Found by the property test: a one-pixel mask (a segmentor backend with min_area_px 0) partitioned, then the
+    # flow tracker's init raised InputError out of the run ('expected a finite box at least 2x2 px').
+    kinds = ["seg_pixel"] * 2 + ["normal"] * 6
+    ex, script, watch, outcome = drive(ideal_model, kinds)
+    for seq in (0, 1):
+        (event,) = watch.steps[seq][2].events
+        assert event.kind == "no_surface" and "the tracker cannot start on the segmented surface" in event.message
+        assert "at least 2x2 px" in event.message and watch.steps[seq][2].phase is Phase.ACQUIRE
+    assert ex.partitions == 1 and "partition" in _kinds_of(watch, 2) and ex.tasks[0].attempts >= 1
+    check_hostile(ex, script, watch, outcome, 0)

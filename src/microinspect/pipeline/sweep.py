@@ -485,6 +485,18 @@ class SweepExecutor:
                 self.phase = Phase.DONE
             return
         windows = planned if planned is not None else visit_order(windows, p.order)
+        anchor, anchor_why = None, "drift check off"
+        if self.tracker is not None and self.config.tracking.drift_check:
+            anchor, anchor_why = surface_anchor(mask)
+        if self.tracker is not None:
+            # The mask keeps flow's features on a compact surface whose box reaches the background (a board); a
+            # trunk's colour mask has holes at its bark's crevices, its best features, and is not given.
+            try:
+                self.tracker.init(frame.rgb, _box_xywh(seg.bbox), mask=mask if anchor is not None else None)
+            except InputError as e:  # a surface it cannot start on (a box of a pixel, mostly outside the image)
+                self._event(out, "no_surface", f"the tracker cannot start on the segmented surface: {e}",
+                            logging.WARNING)
+                return
         if self.first_plan is None:
             self.first_plan = {"rgb": frame.rgb, "depth_m": frame.depth_m, "mask": mask, "windows": list(windows),
                                "planned": planned is not None}
@@ -498,15 +510,9 @@ class SweepExecutor:
         self._box0 = self._track_box0 = _box_xywh(seg.bbox)
         self._offset = (0.0, 0.0, 1.0, 0.0)
         self._base = Similarity()
-        self._anchor0, self._anchor_why = None, "drift check off"
-        if self.tracker is not None and self.config.tracking.drift_check:
-            self._anchor0, self._anchor_why = surface_anchor(mask)
+        self._anchor0, self._anchor_why = anchor, anchor_why
         self._forget_motion()
-        if self.tracker is not None:
-            # The mask keeps flow's features on a compact surface whose box reaches the background (a board); a
-            # trunk's colour mask has holes at its bark's crevices, its best features, and is not given.
-            self.tracker.init(frame.rgb, self._box0, mask=mask if self._anchor0 is not None else None)
-        else:
+        if self.tracker is None:
             for t in self.tasks:  # open loop: fix each window's depth and angles now
                 t.fixed_depth_m, t.fixed_angles = self._aim(frame, t.window.center_uv, t.window, out)
         self.partitions += 1
