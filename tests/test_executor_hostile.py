@@ -93,16 +93,18 @@ _TURNS = {"sweep_done", "complete", "refly", "retry_sweep", "revisit", "window_m
 _END_REASONS = {"complete", "sweep_done", "no_windows"}
 
 
-def _wanted(kind: str, phase: Phase) -> set[str] | None:
+def _wanted(kind: str, phase: Phase, open_loop: bool = False) -> set[str] | None:
     """The event kinds of which a frame of ``kind`` met in ``phase`` must give one; None: none needed."""
     if phase is Phase.DONE:
         return None
+    if kind in STAMPS:
+        return {"nav_stamp"}
+    if open_loop and phase is Phase.VISIT:
+        return None  # open loop looks at no frame between partitions: its angles were fixed then
     if kind in ("mask_empty", "mask_pixel", "rgb_black", "rgb_saturated", "rgb_noise"):
         return _NO_SURFACE[phase]
     if kind in ("depth_nan", "depth_zero", "depth_inf", "depth_negative"):
         return _NO_DEPTH[phase]
-    if kind in STAMPS:
-        return {"nav_stamp"}
     if kind in ("seg_empty", "seg_pixel") and phase is Phase.ACQUIRE:
         return {"no_surface", "no_windows"}
     return None
@@ -204,6 +206,7 @@ def _executor(ideal_model, **cfg):
     detector = registry.create("detector", "blob")
     fake = FakeGimbal(tau_s=0.03)
     link = InprocGimbalLink(fake, latency_log_interval_s=0)
+    tracker = tracker if config.feedback else None
     return fake, lambda script: build_executor(ideal_model, config, HostileMasks(seg, script), tracker, link,
                                                script.capture_inspection, detector)
 
@@ -230,7 +233,7 @@ def check_hostile(ex, script, watch, outcome, tail):
             assert re.fullmatch(r"[a-z_]+", e.kind) and isinstance(e.message, str) and e.message.strip(), e
             assert math.isfinite(e.stamp_s)
         kinds = {e.kind for e in out.events}
-        wanted = _wanted(kind, phase)
+        wanted = _wanted(kind, phase, open_loop=ex.tracker is None)
         if wanted is not None and phase is Phase.VISIT:
             wanted = wanted | _TRACK
         if wanted is not None and not kinds & wanted and not (phase is Phase.VISIT and kinds & _TURNS):
@@ -243,6 +246,10 @@ def check_hostile(ex, script, watch, outcome, tail):
             assert "no_inspection_frame" in kinds and not out.captures, (frame.seq, kinds)
         if kind == "capture_wrong_size" and out.captures:
             assert "inspection_size" in kinds and all(c.registration is None for c in out.captures), (frame.seq, kinds)
+    # A capture is of its own window: the gimbal pointed at it (a setpoint held from the window before is not).
+    tol = math.radians(PipelineConfig().settle.angle_tol_deg) + math.radians(0.5)
+    for c in ex.captures:
+        assert c.est_error_rad < tol, (c.task, math.degrees(c.est_error_rad), [k for k, _ in script.frames])
     assert len(watch.lines) == len(ex.events)
     # After the hostile part, normal frames: the sweep goes on, or has ended with a reason.
     if ex.done:
@@ -258,11 +265,13 @@ _segment = st.tuples(st.sampled_from(KINDS), st.integers(1, 4))
 
 @settings(max_examples=30, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3), register=st.booleans())
-def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead, register):
+@given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3), register=st.booleans(),
+       feedback=st.booleans())
+def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead, register, feedback):
     kinds = ["normal"] * lead + [k for k, n in segments for _ in range(n)]
     tail = 12
-    ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail, registration={"enabled": register})
+    ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail, registration={"enabled": register},
+                                       feedback=feedback)
     check_hostile(ex, script, watch, outcome, tail)
 
 
@@ -314,3 +323,17 @@ def test_a_surface_the_tracker_cannot_start_on_is_no_surface(ideal_model):
         assert "at least 2x2 px" in event.message and watch.steps[seq][2].phase is Phase.ACQUIRE
     assert ex.partitions == 1 and "partition" in _kinds_of(watch, 2) and ex.tasks[0].attempts >= 1
     check_hostile(ex, script, watch, outcome, 0)
+
+
+def test_a_window_without_an_aim_is_not_captured_at_the_window_before(ideal_model):
+    # Found by the property test: on frames without valid depth each new window held the setpoint of the window
+    # before, and the gimbal, settled there, "captured" it (est. error 9-34 deg): every window of the sweep marked
+    # captured in eight frames, none of them where it was.
+    kinds = ["normal"] * 4 + ["depth_nan"] * 8 + ["normal"] * 8
+    ex, script, watch, outcome = drive(ideal_model, kinds)
+    blind = [c.task for c in ex.captures if script.frames[4][1].stamp_s <= c.stamp_s <= script.frames[11][1].stamp_s]
+    assert blind == [0]  # the window aimed at before the depth went, on the setpoint it was aimed with
+    assert all(c.est_error_rad < math.radians(0.5) for c in ex.captures), [c.est_error_rad for c in ex.captures]
+    missed = [e.message for e in ex.events if e.kind == "window_missed"]
+    assert missed and "window 1 not captured after 1 visits (last: no depth at the window (no valid depth" in missed[0]
+    check_hostile(ex, script, watch, outcome, 8)

@@ -355,6 +355,7 @@ class SweepExecutor:
         self._los_rate_ff: np.ndarray | None = None
         self._last_setpoint: GimbalAngles | None = None
         self._last_depth: float | None = None
+        self._aimed_task: int | None = None  # the window the last setpoint was aimed at (a held one stays its)
         self._partition_seq: int | None = None
         # The first sweep's windows from a plan instead of a fresh partition: planner(frame, mask, size) ->
         # (windows in visit order or None to partition, event kind, message); see microinspect.pipeline.plan_from.
@@ -718,10 +719,14 @@ class SweepExecutor:
                 else:
                     self.link.command(angles.pan_rad, angles.tilt_rad, frame.stamp_s, rate_rad_s=rate)
             self._last_setpoint, self._last_depth = angles, depth
+            if not held:
+                self._aimed_task = task.index
             state = self.link.state_at(frame.stamp_s)
             if state is None:
                 self._why_not = "no gimbal report"
                 self._event(out, "no_gimbal_state", "no gimbal report for this frame yet")
+            elif held and self._aimed_task != task.index:
+                pass  # the setpoint held is another window's: no capture of this one (``_aim`` said why)
             elif self._settled(state, angles, frame.stamp_s, depth):
                 if self._capture(frame, task, center, depth, angles, state, out):
                     return True
