@@ -337,3 +337,33 @@ def test_a_window_without_an_aim_is_not_captured_at_the_window_before(ideal_mode
     missed = [e.message for e in ex.events if e.kind == "window_missed"]
     assert missed and "window 1 not captured after 1 visits (last: no depth at the window (no valid depth" in missed[0]
     check_hostile(ex, script, watch, outcome, 8)
+
+
+def _strict_json(text: str):
+    def refuse(name):
+        raise ValueError(f"{name} in JSON")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_the_run_record_of_hostile_frames_is_strict_json(ideal_model, tmp_path):
+    # A run whose last frames were stamped back in time or NaN (skipped by the executor: nav_stamp) wrote its
+    # summary with "sweep_time_s": NaN (not JSON; the provisional one's "last_stamp_s" too), or a sweep time that
+    # ended before its last frame.
+    from microinspect.pipeline.record import RunRecord
+
+    kinds = ["normal"] * 5 + ["capture_none", "depth_nan", "rgb_black", "mask_empty", "stamp_repeat", "normal",
+                              "stamp_back", "stamp_nan"]
+    fake, make = _executor(ideal_model)
+    script = Script(kinds, fake)
+    ex = make(script)
+    record = RunRecord(tmp_path, header={"source": "hostile"})
+    watch = Watch(ex)
+    outcome = run(script, ex, [record, watch])
+    record.finish(record.summary(), model=ex.model)
+    last_good = script.frames[10][1].stamp_s
+    summary = _strict_json((tmp_path / "summary.json").read_text())
+    assert summary["sweep_time_s"] == round(last_good - script.frames[0][1].stamp_s, 3)
+    events = [_strict_json(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert [e["kind"] for e in events] == [e.kind for e in ex.events] and len(events) == len(watch.lines)
+    assert [e["kind"] for e in events].count("nav_stamp") == 3 and events[-1]["t"] == round(last_good, 4)
+    assert record.last_stamp_s == last_good and outcome.frames == len(kinds)

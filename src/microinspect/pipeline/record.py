@@ -154,7 +154,9 @@ class RunRecord(RunObserver):
     def on_step(self, frame, out: StepOutput) -> None:
         ex = self.ex
         self.frames += 1
-        self.last_stamp_s = frame.stamp_s
+        stamp = frame.stamp_s
+        if math.isfinite(stamp) and (self.last_stamp_s is None or stamp > self.last_stamp_s):
+            self.last_stamp_s = stamp  # one stamped NaN or out of order is skipped by the executor (nav_stamp)
         if self.first_rgb is None and ex.partitions:
             self.first_rgb, self.sweep_start_s = frame.rgb, frame.stamp_s
         if ex.partitions == 1 and out.center_uv is not None:
@@ -169,7 +171,7 @@ class RunRecord(RunObserver):
 
     def on_end(self, outcome: RunOutcome) -> None:
         self._drop_image()
-        if outcome.done_stamp_s is not None:
+        if outcome.done_stamp_s is not None and math.isfinite(outcome.done_stamp_s):
             self.sweep_end_s = outcome.done_stamp_s
         self._write_events()
 
