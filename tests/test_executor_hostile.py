@@ -7,10 +7,12 @@ tracker, the blob detector; the in-process gimbal link on a :class:`~microinspec
 :func:`microinspect.pipeline.run.run` over scripted navigation frames of a textured green panel, into which
 hypothesis mixes hostile ones: depth all NaN, zero, inf, negative or valid at a few pixels only; the surface's
 colour nowhere, everywhere or at one pixel; an image all black, saturated or noise; a stamp that repeats or goes
-back; an inspection capture that never comes or comes at the wrong size; and the surface vanishing for several
-frames and coming back. Every frame must give a step output, every abnormal one an event that says why, the
-events must be JSON as the run record writes them, and the sweep must go on (or end with a reason) once the
-frames are normal again.
+back or is NaN; an inspection capture that never comes or comes at the wrong size; masks as a segmentor backend
+may give them (empty, the whole image, one pixel); the gimbal link silent; and the surface vanishing for several
+frames and coming back; closed and open loop, registration on and off, one to three sweeps. Every frame must give
+a step output, every abnormal one an event that says why, the events must be JSON as the run record writes them,
+every capture must be of its own window, and the sweep must go on (or end with a reason) once the frames are normal
+again.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ STAMPS = ("stamp_repeat", "stamp_back", "stamp_nan")
 _EMPTY = np.zeros((H, W), bool)
 SEG_MASKS = {"seg_empty": _EMPTY, "seg_full": np.ones((H, W), bool), "seg_pixel": _ONE}
 CAPTURES = ("capture_none", "capture_wrong_size")
-KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES, *SEG_MASKS)
+LINK = ("link_silent",)  # the gimbal and the vehicle say nothing (a link dropping out)
+KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES, *SEG_MASKS, *LINK)
 
 #: The surface is not where it was: the events that may say so, by the phase the frame met.
 _NO_SURFACE = {Phase.ACQUIRE: {"no_surface", "no_windows"},
@@ -105,8 +108,10 @@ def _wanted(kind: str, phase: Phase, open_loop: bool = False) -> set[str] | None
         return _NO_SURFACE[phase]
     if kind in ("depth_nan", "depth_zero", "depth_inf", "depth_negative"):
         return _NO_DEPTH[phase]
-    if kind in ("seg_empty", "seg_pixel") and phase is Phase.ACQUIRE:
+    if kind == "seg_empty" and phase is Phase.ACQUIRE:
         return {"no_surface", "no_windows"}
+    if kind == "seg_pixel" and phase is Phase.ACQUIRE and not open_loop:
+        return {"no_surface", "no_windows"}  # (open loop flies the window the partition puts on it)
     return None
 
 
@@ -141,7 +146,9 @@ class Script:
             self.t = self.t + DT if self.frames else 0.0
             stamp = self.t
         if math.isfinite(stamp):
+            self.fake.online = True
             self.fake.step_to(stamp)
+        self.fake.online = kind not in LINK
         rgb = IMAGES.get(kind, _RGB)
         depth = DEPTHS.get(kind, _DEPTH)
         frame = NavFrame(rgb, depth, stamp, self.i)
@@ -226,6 +233,7 @@ def check_hostile(ex, script, watch, outcome, tail):
     # Every frame given was stepped and gave its own output.
     assert outcome.ended in (Ended.DONE, Ended.SOURCE_ENDED)
     assert len(watch.steps) == outcome.frames == len(script.frames)
+    partitioned_on = None  # the kind of frame the current partition was made on
     for (kind, frame), (stepped, phase, out) in zip(script.frames, watch.steps, strict=True):
         assert stepped is frame and out is not None
         assert out.stamp_s == frame.stamp_s or math.isnan(out.stamp_s) and math.isnan(frame.stamp_s)
@@ -234,6 +242,10 @@ def check_hostile(ex, script, watch, outcome, tail):
             assert math.isfinite(e.stamp_s)
         kinds = {e.kind for e in out.events}
         wanted = _wanted(kind, phase, open_loop=ex.tracker is None)
+        if partitioned_on == "seg_full" and phase is Phase.VISIT and kind in IMAGES:
+            wanted = None  # the whole image was called surface (its background tracks on): nothing vanished from it
+        if "partition" in kinds:
+            partitioned_on = kind
         if wanted is not None and phase is Phase.VISIT:
             wanted = wanted | _TRACK
         if wanted is not None and not kinds & wanted and not (phase is Phase.VISIT and kinds & _TURNS):
@@ -263,15 +275,15 @@ def check_hostile(ex, script, watch, outcome, tail):
 _segment = st.tuples(st.sampled_from(KINDS), st.integers(1, 4))
 
 
-@settings(max_examples=30, deadline=None, derandomize=True, database=None,
+@settings(max_examples=45, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(segments=st.lists(_segment, min_size=1, max_size=6), lead=st.integers(0, 3), register=st.booleans(),
-       feedback=st.booleans())
-def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead, register, feedback):
+       feedback=st.booleans(), hold_s=st.sampled_from([0.0, 0.1]), max_sweeps=st.integers(1, 3))
+def test_hostile_frames_are_events_never_crashes(ideal_model, segments, lead, register, feedback, hold_s, max_sweeps):
     kinds = ["normal"] * lead + [k for k, n in segments for _ in range(n)]
     tail = 12
     ex, script, watch, outcome = drive(ideal_model, kinds, tail=tail, registration={"enabled": register},
-                                       feedback=feedback)
+                                       feedback=feedback, settle={"hold_s": hold_s}, max_sweeps=max_sweeps)
     check_hostile(ex, script, watch, outcome, tail)
 
 
