@@ -81,8 +81,10 @@ STAMPS = ("stamp_repeat", "stamp_back", "stamp_nan")
 _EMPTY = np.zeros((H, W), bool)
 SEG_MASKS = {"seg_empty": _EMPTY, "seg_full": np.ones((H, W), bool), "seg_pixel": _ONE}
 CAPTURES = ("capture_none", "capture_wrong_size")
+#: A frame of another size than the calibration's (a camera left at another resolution, a depth not registered).
+NAV_SIZES = {"nav_half": (_RGB[::2, ::2], _DEPTH[::2, ::2]), "nav_depth_half": (_RGB, _DEPTH[::2, ::2])}
 LINK = ("link_silent",)  # the gimbal and the vehicle say nothing (a link dropping out)
-KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES, *SEG_MASKS, *LINK)
+KINDS = ("normal", *DEPTHS, *IMAGES, *STAMPS, *CAPTURES, *SEG_MASKS, *NAV_SIZES, *LINK)
 
 #: The surface is not where it was: the events that may say so, by the phase the frame met.
 _NO_SURFACE = {Phase.ACQUIRE: {"no_surface", "no_windows"},
@@ -102,6 +104,8 @@ def _wanted(kind: str, phase: Phase, open_loop: bool = False) -> set[str] | None
         return None
     if kind in STAMPS:
         return {"nav_stamp"}
+    if kind in NAV_SIZES:
+        return {"nav_size"}
     if open_loop and phase is Phase.VISIT:
         return None  # open loop looks at no frame between partitions: its angles were fixed then
     if kind in ("mask_empty", "mask_pixel", "rgb_black", "rgb_saturated", "rgb_noise"):
@@ -149,8 +153,7 @@ class Script:
             self.fake.online = True
             self.fake.step_to(stamp)
         self.fake.online = kind not in LINK
-        rgb = IMAGES.get(kind, _RGB)
-        depth = DEPTHS.get(kind, _DEPTH)
+        rgb, depth = NAV_SIZES.get(kind, (IMAGES.get(kind, _RGB), DEPTHS.get(kind, _DEPTH)))
         frame = NavFrame(rgb, depth, stamp, self.i)
         self.frames.append((kind, frame))
         self.current = kind
@@ -348,6 +351,21 @@ def test_a_window_without_an_aim_is_not_captured_at_the_window_before(ideal_mode
     assert all(c.est_error_rad < math.radians(0.5) for c in ex.captures), [c.est_error_rad for c in ex.captures]
     missed = [e.message for e in ex.events if e.kind == "window_missed"]
     assert missed and "window 1 not captured after 1 visits (last: no depth at the window (no valid depth" in missed[0]
+    check_hostile(ex, script, watch, outcome, 8)
+
+
+def test_a_navigation_frame_of_another_size_is_a_nav_size_event_and_skipped(ideal_model):
+    # Found by probing beside the property test: a half-size frame mid-visit re-anchored the track on an outline in
+    # other pixels without a word, and a depth image of another size than the colour one raised InputError out of
+    # the colour segmentor ('NavFrame.depth_m: expected shape (480, 640) (as the RGB image), got (240, 320)').
+    kinds = ["normal"] * 2 + ["nav_half", "nav_depth_half"] + ["normal"] * 8
+    ex, script, watch, outcome = drive(ideal_model, kinds)
+    for seq, shapes in ((2, "image (240, 320, 3) and depth (240, 320)"), (3, "image (480, 640, 3) and depth (240, 320)")):
+        (event,) = watch.steps[seq][2].events
+        assert event.kind == "nav_size" and shapes in event.message and "frame skipped" in event.message
+        assert "the calibration's navigation camera is 640x480" in event.message
+    assert ex.partitions == 1 and not [e for e in ex.events if e.kind.startswith("track_")]
+    assert any(out.captures for _, _, out in watch.steps[4:])  # the sweep went on
     check_hostile(ex, script, watch, outcome, 8)
 
 

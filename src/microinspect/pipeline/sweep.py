@@ -38,8 +38,8 @@ correction (:class:`~microinspect.gimbal.correction.CorrectedGimbalLink`) applie
 partition time.
 
 Everything abnormal that can happen in flight (no surface, no valid depth, a lost track, no gimbal report, a lost
-link, a frame stamped out of order: ``nav_stamp``, the frame skipped) is an event with a reason in the log, never an
-exception.
+link, a frame stamped out of order or of another size than the calibration's: ``nav_stamp``, ``nav_size``, the
+frame skipped) is an event with a reason in the log, never an exception.
 
 The module stays whole although it is over 700 lines: about 580 of them are the one state machine of
 :class:`SweepExecutor`, whose acquire, visit and capture steps share its state, and the rest are the values it emits.
@@ -410,7 +410,7 @@ class SweepExecutor:
     def step(self, frame: NavFrame) -> StepOutput:
         """Advance the executor by one navigation frame."""
         out = StepOutput(frame.stamp_s, self.phase)
-        if self.phase is not Phase.DONE and not self._stamp_in_order(frame, out):
+        if self.phase is not Phase.DONE and not (self._stamp_in_order(frame, out) and self._sized(frame, out)):
             return out
         dt = 0.0 if self._last_stamp is None else max(0.0, frame.stamp_s - self._last_stamp)
         self._last_stamp = frame.stamp_s
@@ -457,6 +457,18 @@ class SweepExecutor:
         else:
             why = f"frame {frame.seq}: stamp {stamp:.3f} s is {last - stamp:.3f} s before the previous frame's"
         self._event(out, "nav_stamp", f"{why}; frame skipped", logging.WARNING, stamp_s=at)
+        return False
+
+    def _sized(self, frame: NavFrame, out: StepOutput) -> bool:
+        """Whether the frame's image and depth are the calibration's navigation size; else a ``nav_size`` event (the
+        frame is skipped: its pixels are not the ones the windows, the track and the pointing are in)."""
+        K = self.model.K_nav
+        rgb, depth = np.shape(frame.rgb), np.shape(frame.depth_m)
+        if rgb == (K.height, K.width, 3) and depth == (K.height, K.width):
+            return True
+        self._event(out, "nav_size", f"frame {frame.seq}: image {rgb} and depth {depth}, the calibration's navigation "
+                                     f"camera is {K.width}x{K.height} (expected ({K.height}, {K.width}, 3) and "
+                                     f"({K.height}, {K.width})); frame skipped", logging.WARNING)
         return False
 
     # --- acquire and partition ----------------------------------------------------------------------------------
