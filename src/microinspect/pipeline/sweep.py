@@ -410,11 +410,11 @@ class SweepExecutor:
     def step(self, frame: NavFrame) -> StepOutput:
         """Advance the executor by one navigation frame."""
         out = StepOutput(frame.stamp_s, self.phase)
-        if self.phase is not Phase.DONE and not (self._stamp_in_order(frame, out) and self._sized(frame, out)):
+        if self.phase is not Phase.DONE and not self._stamp_in_order(frame, out):
             return out
         dt = 0.0 if self._last_stamp is None else max(0.0, frame.stamp_s - self._last_stamp)
         self._last_stamp = frame.stamp_s
-        if self.phase is Phase.DONE:
+        if self.phase is Phase.DONE or not self._sized(frame, out):
             return out
         if self._frame_dt > 0.0 and dt > max(NAV_GAP_S, 4.0 * self._frame_dt):
             self._event(out, "nav_gap", f"no navigation frame for {dt:.2f} s (a stalled camera or dropped frames)",
