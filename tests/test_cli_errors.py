@@ -545,6 +545,39 @@ def test_replay_of_a_bag_whose_scene_record_does_not_load_is_one_line(tmp_path, 
     assert not (tmp_path / "o").exists()
 
 
+def _bag_with_calibration(tmp_path, name: str, custom: dict | None = None):
+    """A bag folder whose metadata.yaml carries a calibration (and ``custom``) and whose MCAP is cut short."""
+    import json
+
+    import yaml
+
+    from microinspect.geometry import I_R_C, Intrinsics, KinematicModel, RigidTransform
+
+    bag = tmp_path / f"{name}.mcap"
+    bag.mkdir()
+    (bag / f"{name}.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    model = KinematicModel(Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0),
+                           RigidTransform(I_R_C.T, [0.10, 0.0, -0.25]))
+    meta = {"rosbag2_bagfile_information": {"version": 8, "storage_identifier": "mcap", "custom_data": {
+        "microinspect.calibration": json.dumps(model.to_dict()), **(custom or {})}}}
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    return bag
+
+
+def test_replay_of_a_cut_short_bag_leaves_out_as_it_was(tmp_path, capsys):
+    """A bag whose MCAP file does not open (cut in half) was refused only after --out was made (or emptied with
+    --force): a folder with summary.json "running": true was left."""
+    bag = _bag_with_calibration(tmp_path, "cut")
+    fresh = tmp_path / "fresh"
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", fresh])
+    assert "cannot open rosbag2" in err and not fresh.exists()
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "summary.json").write_text("{}")
+    _one_line_error(capsys, ["run", "--replay", bag, "--out", used, "--force"])
+    assert (used / "summary.json").read_text() == "{}"
+
+
 def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_path):
     """It printed 'aborted' only, though the folder holds the finished placements' samples."""
     import csv

@@ -135,11 +135,16 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
     header = {"source": str(bag), "scene": None if scene is None else scene.name,
               "smallest_target": None if scene is None else scene.smallest_target,
               "feedback": config.feedback, "components": registry.components_summary(config)}
-    if prepare is not None:
-        prepare()
-    folder = RunRecord(out_dir, header=header)
+    src = BagSource(bag, **(source_options or {}))  # a bag that does not open is refused before out_dir is touched
     try:
-        with BagSource(bag, **(source_options or {})) as src:
+        if prepare is not None:
+            prepare()
+        folder = RunRecord(out_dir, header=header)
+    except BaseException:
+        src.close()
+        raise
+    try:
+        with src:
             infos = src.camera_info()
             if infos.nav is not None and infos.ins is not None:
                 model = dataclasses.replace(model, K_nav=infos.nav, K_ins=infos.ins)
