@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from microinspect.cli.main import cli
+from microinspect.errors import InputError
 from microinspect.report.synthetic import write_synthetic_run
 
 
@@ -576,6 +577,20 @@ def test_replay_of_a_cut_short_bag_leaves_out_as_it_was(tmp_path, capsys):
     (used / "summary.json").write_text("{}")
     _one_line_error(capsys, ["run", "--replay", bag, "--out", used, "--force"])
     assert (used / "summary.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("version, how", [("2", "upgrade microinspect"), ("0", "the microinspect release that"),
+                                          ("one", "not a number")])
+def test_replay_of_a_bag_of_another_topic_schema_is_one_line(tmp_path, capsys, version, how):
+    """The recorder writes microinspect.schema_version, but nothing read it: a bag of another schema was replayed
+    as if it were this one's."""
+    from microinspect.io.bag_reader import BagSource
+
+    bag = _bag_with_calibration(tmp_path, "other", {"microinspect.schema_version": version})
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", tmp_path / "o"])
+    assert "schema" in err and how in err and not (tmp_path / "o").exists()
+    with pytest.raises(InputError, match=how):
+        BagSource(bag)
 
 
 def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_path):

@@ -54,6 +54,35 @@ class _Entry:
     key: tuple[int, int, int]
 
 
+def bag_custom_data(path) -> dict[str, str]:
+    """The ``custom_data`` of a rosbag2's ``metadata.yaml`` ({} when there is none); a bag that microinspect wrote
+    with another topic schema is refused (:func:`microinspect.io.topics.check_schema_version`)."""
+    from pathlib import Path
+
+    import yaml
+
+    from microinspect.io.ros_messages import bag_directory
+    from microinspect.io.text import read_text
+
+    try:
+        d = bag_directory(path)
+    except CalibrationError as e:  # the sample reader's error: here it is an input problem
+        raise InputError(str(e)) from None
+    meta = Path(d) / "metadata.yaml"
+    if not meta.is_file():
+        return {}
+    try:
+        doc = yaml.safe_load(read_text(meta, "bag metadata", InputError)) or {}
+    except yaml.YAMLError as e:
+        raise InputError(f"{meta}: damaged bag metadata, not valid YAML ({str(e).splitlines()[0]}); rebuild it "
+                         "with 'ros2 bag reindex' or use another recording") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{meta}: damaged bag metadata (not a mapping); rebuild it with 'ros2 bag reindex'")
+    custom = dict((doc.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
+    T.check_schema_version(custom, path)
+    return custom
+
+
 class BagSource:
     """A recorded flight as a ``FrameSource``, with its gimbal, attitude and pipeline streams.
 
@@ -131,6 +160,7 @@ class BagSource:
         self.gimbal_reference = gimbal_reference
         self.gimbal_angles_unit = gimbal_angles_unit
         self.vehicle_frame = vehicle_frame
+        bag_custom_data(self.path)  # a bag of another topic schema is refused before it is read
         try:
             self._reader = AnyReader([self.path], default_typestore=_rosbags_typestore())
             self._reader.open()

@@ -111,7 +111,7 @@ class BagRecorder:
         self._writer = Writer(p, version=BAG_VERSION, storage_plugin=plugin)
         if compress:
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
-        self._writer.set_custom_data("microinspect.schema_version", str(T.SCHEMA_VERSION))
+        self._writer.set_custom_data(T.META_SCHEMA, str(T.SCHEMA_VERSION))
         for k, v in (custom_data or {}).items():
             self._writer.set_custom_data(str(k), str(v))
         self._writer.open()

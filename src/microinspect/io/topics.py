@@ -70,11 +70,33 @@ import numpy as np
 from microinspect.errors import InputError
 
 SCHEMA_VERSION = 1  # written into a bag's metadata (custom_data "microinspect.schema_version")
+META_SCHEMA = "microinspect.schema_version"
 
 # What a bag's metadata (custom_data) carries for a replay to rebuild the same pipeline.
 META_CONFIG = "microinspect.config"  # the PipelineConfig as JSON
 META_CALIBRATION = "microinspect.calibration"  # the kinematic model flown, as JSON
 META_SCENE = "microinspect.scene"  # a simulated scene's record (name, colour and depth ranges, smallest target)
+
+
+
+def check_schema_version(custom_data: Mapping, bag) -> None:
+    """Refuse, in one line, a bag that microinspect wrote with another topic schema than :data:`SCHEMA_VERSION`
+    (``custom_data`` is its metadata's); a bag without one (a drone's own recording) is read by its topic names."""
+    v = custom_data.get(META_SCHEMA)
+    if v is None:
+        return
+    try:
+        n = int(str(v).strip())
+    except ValueError:
+        raise InputError(f"bag {bag}: its metadata's {META_SCHEMA} is {v!r}, not a number; this version reads "
+                         f"schema {SCHEMA_VERSION}: use a recording made by microinspect") from None
+    if n == SCHEMA_VERSION:
+        return
+    how = ("upgrade microinspect to replay it" if n > SCHEMA_VERSION
+           else "replay it with the microinspect release that recorded it")
+    raise InputError(f"bag {bag} was recorded with microinspect's topic schema {n}; this version reads schema "
+                     f"{SCHEMA_VERSION} only: {how}")
+
 
 # --- frame ids ------------------------------------------------------------------------------------------------
 

@@ -16,10 +16,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from pathlib import Path
 from types import SimpleNamespace
 
-from microinspect.errors import CalibrationError, ConfigError, InputError
+from microinspect.errors import ConfigError, InputError
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.interfaces import registry
 from microinspect.interfaces.config import PipelineConfig
@@ -35,28 +34,11 @@ log = logging.getLogger("microinspect.replay")
 
 
 def bag_metadata(path) -> dict[str, str]:
-    """The ``custom_data`` of a rosbag2's ``metadata.yaml`` ({} when there is none)."""
-    import yaml
+    """The ``custom_data`` of a rosbag2's ``metadata.yaml`` ({} when there is none); a bag of another topic schema
+    is refused (:func:`microinspect.io.bag_reader.bag_custom_data`)."""
+    from microinspect.io.bag_reader import bag_custom_data
 
-    from microinspect.io.ros_messages import bag_directory
-
-    try:
-        d = bag_directory(path)
-    except CalibrationError as e:  # the sample reader's error: here it is an input problem
-        raise InputError(str(e)) from None
-    meta = Path(d) / "metadata.yaml"
-    if not meta.is_file():
-        return {}
-    from microinspect.io.text import read_text
-
-    try:
-        doc = yaml.safe_load(read_text(meta, "bag metadata", InputError)) or {}
-    except yaml.YAMLError as e:
-        raise InputError(f"{meta}: damaged bag metadata, not valid YAML ({str(e).splitlines()[0]}); rebuild it "
-                         "with 'ros2 bag reindex' or use another recording") from None
-    if not isinstance(doc, dict):
-        raise InputError(f"{meta}: damaged bag metadata (not a mapping); rebuild it with 'ros2 bag reindex'")
-    return dict((doc.get("rosbag2_bagfile_information") or {}).get("custom_data") or {})
+    return bag_custom_data(path)
 
 
 def recorded_config(path) -> PipelineConfig | None:
