@@ -228,3 +228,38 @@ def test_a_recording_is_not_overwritten_and_options_are_checked(tmp_path):
     assert isinstance(r.exception, ConfigError) and "--record" in str(r.exception)
     with pytest.raises(InputError):
         replay_bag(tmp_path / "flight.mcap")  # an empty directory is not a bag
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_replay_stopped_by_a_signal_leaves_a_complete_folder(recorded, tmp_path, sig):
+    """Ctrl-C mid-replay printed 'aborted' and left captures/ with summary.json "running": true (no
+    calibration.yaml, so 'microinspect report' refused the folder)."""
+    import os
+    import signal
+    import subprocess
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "r"
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = {**os.environ, "PYTHONPATH": str(src), "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", "run", "--replay", str(recorded.bag),
+                             "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any((out / "captures").glob("*.json")):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + getattr(signal, sig), err
+    assert f"stopped by {sig}: the run folder is complete" in err and "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["finished"] is False and s["interrupted"] == sig and "running" not in s
+    assert s["captures"] < len(recorded.result.captures)
+    assert (out / "calibration.yaml").is_file() and (out / "report.html").is_file()

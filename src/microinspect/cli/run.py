@@ -285,13 +285,20 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
         prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
     from microinspect.report import attach_report
 
-    s = replay_bag(bag, out_dir, config=cfg, model=model, on_written=attach_report,
-                   prepare=lambda: prepare_out_dir(out_dir, force=force))
+    from microinspect.io.run_folder import GracefulStop
+
+    with GracefulStop() as stop:  # Ctrl-C or SIGTERM ends the replay with its folder complete
+        s = replay_bag(bag, out_dir, config=cfg, model=model, on_written=attach_report,
+                       prepare=lambda: prepare_out_dir(out_dir, force=force), stop=stop)
     click.echo(format_replay_summary(s))
     click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))
     click.echo(f"run folder: {Path(out_dir)}")
     click.echo(json.dumps({k: s[k] for k in ("source", "captures", "windows_planned", "revisits",
                                              "est_error_mean_deg", "same_captures_as_recorded")}))
+    if stop.signal_name is not None:
+        click.echo(f"stopped by {stop.signal_name}: the run folder is complete after {s.get('frames', 0)} of the "
+                   "bag's navigation frames (summary.json \"finished\": false)", err=True)
+        sys.exit(stop.exit_code)
 
 
 def format_angular_error_table(csv_path: Path, limit: int = 40) -> str:

@@ -66,7 +66,7 @@ def _config_of(meta: dict, bag) -> PipelineConfig | None:
 
 
 def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model: KinematicModel | None = None,
-               source_options: dict | None = None, on_written=None, prepare=None) -> dict:
+               source_options: dict | None = None, on_written=None, prepare=None, stop=None) -> dict:
     """Run the pipeline over a recorded bag, without the simulator, and summarise it.
 
     Args:
@@ -80,6 +80,9 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
             report there).
         prepare: called once what the bag records has been read and checked, before ``out_dir`` is first
             written: a CLI makes or empties its folder there.
+        stop: polled before every frame (a :class:`~microinspect.io.run_folder.GracefulStop`): once it is true the
+            replay ends there with its folder complete, ``"finished": false`` and ``"interrupted"`` the signal's
+            name in the summary.
 
     Returns:
         The summary: captures, windows planned/failed, revisits, partitions, sweeps, track losses, detections on
@@ -133,13 +136,16 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
             segmentor, tracker, detector = registry.make_components(config)
             ex = build_executor(model, config, segmentor, tracker, src.replay_link(), src.capture_inspection,
                                detector)
-            run(src, ex, [folder])
+            run(src, ex, [folder], stop=stop)
             recorded = [(c.value["task"], round(float(c.value["stamp_s"]), 6)) for c in src.captures()]
             unpaired = src.unpaired_images
         replayed = [(c.task, round(c.stamp_s, 6)) for c in ex.captures]
         summary = folder.summary(extra={"frames": folder.frames, "unpaired_images": unpaired,
                                         "recorded_captures": len(recorded),
                                         "same_captures_as_recorded": bool(recorded) and replayed == recorded})
+        if stop is not None and stop():
+            summary.finished = False
+            summary.extra["interrupted"] = getattr(stop, "signal_name", None) or "stopped"
         doc = summary.to_json()
         folder.finish(doc, model=model, method="recorded", on_written=[on_written] if on_written else [])
     finally:
