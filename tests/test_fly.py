@@ -348,6 +348,11 @@ def test_ctrl_c_and_sigterm_shut_down_cleanly(tmp_path, ideal_model, signum):
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before  # restored
     _assert_clean(rig, tmp_path / "session", "interrupted")
     assert summary["inspections"][0]["status"] == "interrupted"
+    # SIGTERM was told as 'Ctrl-C: shutting down' and exit status 130: the signal is named, 128 + its number
+    name = signal.Signals(signum).name
+    assert summary["interrupted"] == name and runner.exit_code == 128 + signum
+    said = {"SIGINT": "Ctrl-C: shutting down", "SIGTERM": "SIGTERM: shutting down"}[name]
+    assert said in (tmp_path / "session" / "session.jsonl").read_text()
 
 
 def test_an_exception_shuts_down_cleanly_and_is_raised(tmp_path, ideal_model):

@@ -1,7 +1,7 @@
 """``microinspect fly --config drone.yaml``: readiness table, sweeps on a trigger, clean shutdown.
 
-Exit status: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after Ctrl-C or
-SIGTERM (the shutdown still ran), 1 for another known error.
+Exit status: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after Ctrl-C, 143
+after SIGTERM (the shutdown still ran), 1 for another known error.
 """
 
 from __future__ import annotations
@@ -131,4 +131,4 @@ def fly(config_path, dry_run, sets, out_dir, force, plan_from, check_only, verbo
         "captures": sum(s["captures"] for s in summary["inspections"]), "shutdown": summary["shutdown"]}))
     click.echo(f"session folder: {cfg.out_dir}")
     if summary["stopped"] == "interrupted":
-        sys.exit(130)
+        sys.exit(runner.exit_code or 130)

@@ -1,7 +1,7 @@
 """``microinspect ros2 node|sim``: the pipeline as a ROS 2 node, and the simulator on ROS 2 topics (extra ros2).
 
 Exit status of ``node``: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after
-Ctrl-C or SIGTERM, 1 for another known error (a bad parameter names its field).
+Ctrl-C, 143 after SIGTERM, 1 for another known error (a bad parameter names its field).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def node(config_path, verbose, ros_args):
                            "captures": sum(s["captures"] for s in summary["inspections"]),
                            "shutdown": summary["shutdown"]}, default=str))
     if summary["stopped"] == "interrupted":
-        sys.exit(130)
+        sys.exit(143 if summary.get("interrupted") == "SIGTERM" else 130)
 
 
 def _gap(text):

@@ -219,10 +219,6 @@ class _FlightObserver(RunObserver):
             time.sleep(0.002)
 
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt
-
-
 
 
 class FlyRunner:
@@ -260,6 +256,7 @@ class FlyRunner:
         self.ex: SweepExecutor | None = None
         self.recorder = None
         self.stopped: str | None = None
+        self.signal_name: str | None = None  # "SIGINT" or "SIGTERM" once one of them stopped the session
         self.shutdown_info: dict = {}
         self._camera_lost: str | None = None
         self._resume_pending = False
@@ -468,7 +465,7 @@ class FlyRunner:
         error = None
         in_main = threading.current_thread() is threading.main_thread()
         # SIGTERM (systemd's stop, a kill) shuts down like Ctrl-C.
-        old_term = signal.signal(signal.SIGTERM, _terminate) if in_main else None
+        old_term = signal.signal(signal.SIGTERM, self._terminate) if in_main else None
         # Ctrl-C raises KeyboardInterrupt whatever the process inherited (an ignored SIGINT would run to the end).
         old_int = signal.signal(signal.SIGINT, signal.default_int_handler) if in_main else None
         try:
@@ -477,7 +474,9 @@ class FlyRunner:
             self._loop()
         except KeyboardInterrupt:
             self.stopped = "interrupted"
-            self._event("interrupted", "Ctrl-C: shutting down", logging.WARNING)
+            self.signal_name = self.signal_name or "SIGINT"
+            self._event("interrupted", f"{'Ctrl-C' if self.signal_name == 'SIGINT' else self.signal_name}: "
+                        "shutting down", logging.WARNING)
         except BaseException as e:  # noqa: BLE001 - shut down on anything, then re-raise it
             self.stopped = "error"
             error = e
@@ -493,6 +492,15 @@ class FlyRunner:
         if error is not None:
             raise error
         return self.summary()
+
+    def _terminate(self, signum, frame):
+        self.signal_name = signal.Signals(signum).name
+        raise KeyboardInterrupt
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's 128 + signal number for the signal that stopped the session (0 when none did)."""
+        return 0 if self.signal_name is None else 128 + int(getattr(signal, self.signal_name))
 
     def _shutdown(self) -> None:
         """Write the running inspection, neutral + release the gimbal, close cameras, flush the bag."""
@@ -521,6 +529,7 @@ class FlyRunner:
     def summary(self) -> dict:
         return {
             "microinspect_version": __version__, "dry_run": self.rig.sim is not None, "stopped": self.stopped,
+            "interrupted": self.signal_name,
             "inspections": [{k: v for k, v in s.items() if k != "events"} for s in self.inspections],
             "shutdown": self.shutdown_info,
             "bag": str(self.recorder.path) if self.recorder is not None else None,
