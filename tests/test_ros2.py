@@ -632,3 +632,30 @@ def test_start_stop_services_and_a_camera_gap_pauses_and_resumes_the_sweep(tmp_p
         < kinds.index("inspection_end")
     msgs = [m for _, m in listener.states()]
     assert any(m.startswith("sweep paused: navigation camera: no colour/depth pair") for m in msgs), msgs
+
+
+@needs_rclpy
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ros2_sim_stopped_by_a_signal_exits_128_plus_it(tmp_path, sig):
+    """Ctrl-C or SIGTERM printed the run so far and exited 0, as if the run had ended (sim, run, evaluate exit
+    130 / 143)."""
+    log = tmp_path / "sim.log"
+    with log.open("w") as f:
+        p = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", "ros2", "sim", "--scene", "car",
+                              "--mavlink-port", str(_free_port()), "--summary-out", str(tmp_path / "s.json")],
+                             stdout=f, stderr=subprocess.STDOUT, env=_env())
+        try:
+            deadline = time.monotonic() + 60
+            while "waiting for the node" not in log.read_text() and time.monotonic() < deadline:
+                assert p.poll() is None, log.read_text()
+                time.sleep(0.1)
+            p.send_signal(sig)
+            p.wait(timeout=30)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    name = signal.Signals(sig).name
+    assert p.returncode == 128 + sig, log.read_text()
+    assert f"stopped by {name}" in log.read_text() and "Traceback" not in log.read_text()
+    assert json.loads((tmp_path / "s.json").read_text())["interrupted"] == name

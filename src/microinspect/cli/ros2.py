@@ -1,7 +1,8 @@
 """``microinspect ros2 node|sim``: the pipeline as a ROS 2 node, and the simulator on ROS 2 topics (extra ros2).
 
 Exit status of ``node``: 0 after a normal end, 2 when a readiness check failed (nothing was commanded), 130 after
-Ctrl-C, 143 after SIGTERM, 1 for another known error (a bad parameter names its field).
+Ctrl-C, 143 after SIGTERM, 1 for another known error (a bad parameter names its field). ``sim`` exits
+0 after a run, 130 / 143 when Ctrl-C / SIGTERM stopped it (the scored summary of the run so far printed first).
 """
 
 from __future__ import annotations
@@ -121,3 +122,7 @@ def sim(scene, gps_noise_m, seed, max_time_s, nav_rate_hz, mavlink_port, calibra
         click.echo(f"{k:<{width}}  {v}")
     click.echo(json.dumps({k: s[k] for k in ("scene", "seed", "gps_noise_m", "stopped", "finished",
                                               "captured_coverage", "footprint_coverage", "captures")}))
+    if s.get("interrupted"):
+        click.echo(f"stopped by {s['interrupted']} at {s['sim_time_s']:.1f} s sim: the summary above is the run so far",
+                   err=True)
+        sys.exit(143 if s["interrupted"] == "SIGTERM" else 130)

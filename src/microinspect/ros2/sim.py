@@ -237,6 +237,7 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
     in_main = threading.current_thread() is threading.main_thread()
     old_term = signal.signal(signal.SIGTERM, _terminate) if in_main else None
     stopped = "done"
+    signal_name = None
     score = None
     try:
         endpoint = SimMavlinkEndpoint(SimGimbalBackend(env), f"udpout:127.0.0.1:{int(spec.mavlink_port)}")
@@ -289,8 +290,9 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
                 break
         else:
             stopped = "max_time"
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         stopped = "interrupted"
+        signal_name = "SIGTERM" if isinstance(e, _Terminated) else "SIGINT"
     finally:
         try:
             if ros is not None and endpoint is not None:
@@ -306,6 +308,7 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
             if endpoint is not None:
                 endpoint.close()
     summary = _summary(spec, env, score, stopped, time.perf_counter() - wall0, received)
+    summary["interrupted"] = signal_name
     env.close()
     if spec.summary_out:
         p = Path(spec.summary_out)
@@ -314,8 +317,12 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
     return summary
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, stopping the simulation as Ctrl-C does (and told apart from it)."""
+
+
 def _terminate(signum, frame):
-    raise KeyboardInterrupt
+    raise _Terminated
 
 
 def _in_gap(spec: Ros2SimSpec, t: float) -> bool:
