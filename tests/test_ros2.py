@@ -219,6 +219,31 @@ def test_parameters_map_onto_the_config_and_bad_values_are_refused_with_the_fiel
 
 
 @needs_rclpy
+@pytest.mark.parametrize("arg, said", [
+    ("pipeline.dwel_s:=1.5", "parameter pipeline.dwel_s: unknown (did you mean 'pipeline.dwell_s'?)"),
+    ("microinspect:nosuch:=1", "parameter nosuch: unknown (the parameters are the configuration's scalar fields"),
+    ("pipeline.partition:=3", "parameter pipeline.partition: a section, not a parameter; set its fields "
+                              "(pipeline.partition.overlap"),
+])
+def test_a_parameter_the_node_does_not_have_is_refused(arg, said):
+    """A -p NAME:=VALUE naming no parameter was kept undeclared by ROS and the node ran without it."""
+    import rclpy
+
+    from microinspect.errors import ConfigError
+    from microinspect.ros2.node import MicroinspectNode
+
+    ctx = rclpy.Context()
+    rclpy.init(args=["t", "--ros-args", "-p", "use_sim_time:=true", "-p", "other_node:foo:=1", "-p", arg],
+               context=ctx)
+    try:
+        with pytest.raises(ConfigError) as e:
+            MicroinspectNode(context=ctx)
+        assert str(e.value).startswith(said), str(e.value)
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+@needs_rclpy
 def test_a_running_node_refuses_what_it_read_at_start_up_and_keeps_the_scenes_tuning():
     """Once the rig is prepared, a parameter read only at start-up is refused (it was accepted and never applied),
     and an accepted change keeps the scene's tuning of the components (it rebuilt the pipeline from the YAML)."""

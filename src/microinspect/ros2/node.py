@@ -110,6 +110,7 @@ class MicroinspectNode(Node):
         desc = ParameterDescriptor(dynamic_typing=True)
         for name, default in self._leaves.items():
             self.declare_parameter(name, default, desc)
+        self._refuse_unknown_overrides()
         overrides = {name: self.get_parameter(name).value for name in self._leaves}
         overrides = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in overrides.items()}
         self._base = base
@@ -144,6 +145,25 @@ class MicroinspectNode(Node):
 
         self._status_timer = self.create_timer(1.0 / self.cfg.status_rate_hz, self.publish_status,
                                                clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _refuse_unknown_overrides(self) -> None:
+        """A ``-p NAME:=VALUE`` (or a params file's entry) for this node that names no parameter is refused: ROS
+        keeps it undeclared and the node would run without it (a typo'd ``pipeline.dwel_s`` was never applied)."""
+        import difflib
+
+        given = getattr(self, "_parameter_overrides", None) or {}
+        unknown = [n for n in given if not self.has_parameter(n) and not n.startswith("qos_overrides.")]
+        if not unknown:
+            return
+        name = sorted(unknown)[0]
+        inside = [leaf for leaf in self._leaves if leaf.startswith(name + ".")]
+        if inside:
+            raise ConfigError(f"parameter {name}: a section, not a parameter; set its fields ({', '.join(inside[:4])}"
+                              f"{', ...' if len(inside) > 4 else ''}) or set it in --config")
+        close = difflib.get_close_matches(name, list(self._leaves), n=1, cutoff=0.6)
+        hint = (f" (did you mean '{close[0]}'?)" if close
+                else " (the parameters are the configuration's scalar fields by dotted name, examples/ros2_node.yaml)")
+        raise ConfigError(f"parameter {name}: unknown{hint}; correct its name or remove it")
 
     # --- time ---------------------------------------------------------------------------------------------------
     def now_s(self) -> float:
