@@ -282,6 +282,30 @@ def test_node_command_refuses_a_bad_parameter_in_one_line():
 
 
 @needs_rclpy
+@pytest.mark.parametrize("params, said", [
+    (["out_dir:=FILE"], "error: out_dir FILE is a file, not a folder; give a folder path"),
+    (["record:=true"], "error: record: true needs out_dir (the bag goes to OUT/flight.mcap)"),
+])
+def test_node_refuses_an_out_dir_it_cannot_use_before_the_gimbal(tmp_path, params, said):
+    """Both were refused after the readiness had taken the gimbal's control (and left it taken): out_dir a file
+    said 'File exists; check the path and its permissions'."""
+    from microinspect.geometry import I_R_C, Intrinsics, KinematicModel, RigidTransform
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+
+    model = KinematicModel(Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0),
+                           RigidTransform(I_R_C.T, [0.10, 0.0, -0.25]))
+    cal = save_calibration(file_from_model(model, method="test"), tmp_path / "cal.yaml")
+    (tmp_path / "afile").write_text("x")
+    ros = [a for p in params for a in ("-p", p.replace("FILE", str(tmp_path / "afile")))]
+    p = subprocess.run([sys.executable, "-m", "microinspect.cli.main", "ros2", "node", "--ros-args", "-p",
+                        f"calibration:={cal}", "-p", f"mavlink.url:=udpin:127.0.0.1:{_free_port()}", *ros],
+                       capture_output=True, text=True, timeout=60, check=False, env=_env())
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert p.stderr.strip().splitlines()[-1] == said.replace("FILE", str(tmp_path / "afile"))
+    assert "gimbal" not in p.stdout  # refused before the readiness table
+
+
+@needs_rclpy
 def test_gimbal_joint_is_published_per_frame_as_a_transform_of_the_attitude():
     """/microinspect/gimbal: gimbal_base -> inspection_optical_frame at the given attitude, with the frame's stamp;
     the optical axis is the gimbal's forward axis and the origin the calibration's induced translation."""

@@ -569,6 +569,7 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
         executor.add_node(node)
         thread = threading.Thread(target=_spin, args=(executor, context), name="rclpy", daemon=True)
         thread.start()
+        _check_out_dir(node.cfg)  # before the rig takes the gimbal: an error after it left control taken
         rig, ready = prepare(node)
         (echo or (lambda s: None))(ready.table())
         out_dir = node.cfg.out_dir
@@ -577,8 +578,6 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
             out_dir = tmp.name
         runner = RosRunner(node.cfg, rig, out_dir, node, triggers=[node.trigger], auto_start=node.cfg.auto_start,
                            max_inspections=node.cfg.max_inspections, echo=echo, idle_sleep_s=0.005)
-        if node.cfg.record and node.cfg.out_dir is None:
-            raise ConfigError("record: true needs out_dir (the bag goes to OUT/flight.mcap)")
         node.runner = runner
         node.publish_status(event="ready")
         summary = runner.run()
@@ -596,6 +595,16 @@ def run_node(cfg: Ros2NodeConfig | None, ros_args: list[str] | None = None, echo
             rclpy.shutdown(context=context)
         if thread is not None:
             thread.join(timeout=2.0)
+
+
+def _check_out_dir(cfg: Ros2NodeConfig) -> None:
+    """``out_dir`` can be made and written, and is given when ``record`` is on (the bag goes there)."""
+    from microinspect.io.run_folder import check_dir_creatable
+
+    if cfg.record and cfg.out_dir is None:
+        raise ConfigError("record: true needs out_dir (the bag goes to OUT/flight.mcap)")
+    if cfg.out_dir is not None:
+        check_dir_creatable(cfg.out_dir, option="out_dir")
 
 
 def _spin(executor, context) -> None:
