@@ -306,6 +306,24 @@ def test_node_refuses_an_out_dir_it_cannot_use_before_the_gimbal(tmp_path, param
 
 
 @needs_rclpy
+def test_the_readiness_table_says_when_no_one_publishes_the_camera_topics(tmp_path):
+    """The camera topics' row said ok with the topics' names only, whether or not a camera published them."""
+    from microinspect.geometry import I_R_C, Intrinsics, KinematicModel, RigidTransform
+    from microinspect.io.calibration_file import file_from_model, save_calibration
+
+    model = KinematicModel(Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0),
+                           RigidTransform(I_R_C.T, [0.10, 0.0, -0.25]))
+    cal = save_calibration(file_from_model(model, method="test"), tmp_path / "cal.yaml")
+    p = subprocess.run([sys.executable, "-m", "microinspect.cli.main", "ros2", "node", "--ros-args", "-p",
+                        f"calibration:={cal}", "-p", f"mavlink.url:=udpin:127.0.0.1:{_free_port()}", "-p",
+                        "mavlink.connect_timeout_s:=1.0", "-p", "topics.nav_rgb:=/qa/nobody/rgb"],
+                       capture_output=True, text=True, timeout=60, check=False, env=_env())
+    assert p.returncode == 2, p.stdout + p.stderr  # the gimbal did not answer
+    row = next(line for line in p.stdout.splitlines() if line.startswith("camera topics"))
+    assert "ok" in row and row.endswith("; no publisher yet on any of them (the sweep waits for their frames)"), row
+
+
+@needs_rclpy
 def test_gimbal_joint_is_published_per_frame_as_a_transform_of_the_attitude():
     """/microinspect/gimbal: gimbal_base -> inspection_optical_frame at the given attitude, with the frame's stamp;
     the optical axis is the gimbal's forward axis and the origin the calibration's induced translation."""

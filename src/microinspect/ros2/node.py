@@ -17,6 +17,7 @@ messages, answer services and publish the status).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -495,6 +496,9 @@ def with_scene_tuning(cfg: Ros2NodeConfig) -> Ros2NodeConfig:
     return cfg.model_copy(update={"pipeline": tuned_for_scene(cfg.pipeline, scene)})
 
 
+PUBLISHER_WAIT_S = 2.0  # how long the readiness waits to discover the camera topics' publishers (wall seconds)
+
+
 def prepare(node: MicroinspectNode):
     """The rig of the node: calibration, components, the topic frame source, the gimbal link (checked as ``fly``
     checks them). Returns (Rig, Readiness); raises NotReadyError on a failed check."""
@@ -529,13 +533,29 @@ def prepare(node: MicroinspectNode):
     t = cfg.topics
     nav = (f"{t.nav_left}, {t.nav_right} (stereo: depth by StereoDepth)" if cfg.nav_input == "stereo"
            else f"{t.nav_rgb}, {t.nav_depth}")
-    ready.add("camera topics", True, f"{nav}, {t.ins_image}{'/compressed' if t.ins_compressed else ''} ({cfg.qos})")
+    ins = f"{t.ins_image}{'/compressed' if t.ins_compressed else ''}"
+    ready.add("camera topics", True, f"{nav}, {ins} ({cfg.qos})")
+    row = len(ready.rows) - 1
     link = None
     if ready.ok:
         sim_time = node.sim_time
         link = check_gimbal(ready, cfg, url=cfg.mavlink.url, clock=node.now_s,
                             link_factory=lambda c, url, clock, pump: _link_factory(c, url=url, clock=clock,
                                                                                     pump=pump, sim_time=sim_time))
+    # Subscribed is all the row can say ok to (a camera driver may start later); the table says which topics no
+    # one publishes yet, after the gimbal's wait has given discovery its time.
+    topics = [t.nav_left, t.nav_right] if cfg.nav_input == "stereo" else [t.nav_rgb, t.nav_depth]
+    deadline = time.monotonic() + PUBLISHER_WAIT_S  # discovery of a running camera takes a moment
+    while True:
+        quiet = [x for x in (*topics, ins) if node.count_publishers(x) == 0]
+        if not quiet or time.monotonic() >= deadline:
+            break
+        time.sleep(0.05)
+    if quiet:
+        r = ready.rows[row]
+        which = "any of them" if len(quiet) == len(topics) + 1 else ", ".join(quiet)
+        ready.rows[row] = dataclasses.replace(r, detail=f"{r.detail}; no publisher yet on {which} (the sweep waits "
+                                                        "for their frames)")
     if not ready.ok:
         source.close()
         if link is not None:
