@@ -556,11 +556,15 @@ def _bag_with_calibration(tmp_path, name: str, custom: dict | None = None):
 
     bag = tmp_path / f"{name}.mcap"
     bag.mkdir()
-    (bag / f"{name}.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    (bag / f"{name}.mcap_0.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(100))
     model = KinematicModel(Intrinsics.from_hfov(640, 480, 120.0), Intrinsics.from_hfov(1280, 720, 12.0),
                            RigidTransform(I_R_C.T, [0.10, 0.0, -0.25]))
-    meta = {"rosbag2_bagfile_information": {"version": 8, "storage_identifier": "mcap", "custom_data": {
-        "microinspect.calibration": json.dumps(model.to_dict()), **(custom or {})}}}
+    meta = {"rosbag2_bagfile_information": {
+        "version": 8, "storage_identifier": "mcap", "relative_file_paths": [f"{name}.mcap_0.mcap"],
+        "duration": {"nanoseconds": 0}, "starting_time": {"nanoseconds_since_epoch": 0}, "message_count": 0,
+        "topics_with_message_count": [], "compression_format": "", "compression_mode": "", "files": [],
+        "ros_distro": "rosbags", "custom_data": {"microinspect.calibration": json.dumps(model.to_dict()),
+                                                 **(custom or {})}}}
     (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
     return bag
 
@@ -572,6 +576,11 @@ def test_replay_of_a_cut_short_bag_leaves_out_as_it_was(tmp_path, capsys):
     fresh = tmp_path / "fresh"
     err = _one_line_error(capsys, ["run", "--replay", bag, "--out", fresh])
     assert "cannot open rosbag2" in err and not fresh.exists()
+    # the storage file is what is damaged, not the metadata.yaml that 'ros2 bag reindex' would rebuild
+    assert "its storage file is cut short or damaged" in err and "reindex" not in err
+    (bag / "cut.mcap_0.mcap").unlink()
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--out", fresh])
+    assert "a file its metadata.yaml names is not there: copy the whole bag folder" in err
     used = tmp_path / "used"
     used.mkdir()
     (used / "summary.json").write_text("{}")

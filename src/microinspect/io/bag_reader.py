@@ -166,8 +166,14 @@ class BagSource:
             self._reader.open()
         except Exception as e:  # rosbags raises several types for damaged bags
             first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise InputError(f"cannot open rosbag2 {self.path}: {first} (a damaged metadata.yaml can be rebuilt "
-                             "with 'ros2 bag reindex')") from None
+            if "metadata" in first.lower():
+                hint = "a damaged metadata.yaml can be rebuilt with 'ros2 bag reindex'"
+            elif "files are missing" in first:
+                hint = "a file its metadata.yaml names is not there: copy the whole bag folder"
+            else:  # what rosbags says of the storage file itself (an MCAP without its end: never closed)
+                hint = ("its storage file is cut short or damaged: a recording whose writer never closed it (killed, "
+                        "a full disk) has no index to read it by; use another recording")
+            raise InputError(f"cannot open rosbag2 {self.path}: {first} ({hint})") from None
         try:
             self._setup(nav_topic, depth_topic, ins_topic, nav_info_topic, ins_info_topic, body_topic, report_topic,
                         rate_topic, attitude_topic, setpoint_topic, windows_topic, events_topic, captures_topic,
