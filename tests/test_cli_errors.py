@@ -602,6 +602,18 @@ def test_replay_of_a_bag_of_another_topic_schema_is_one_line(tmp_path, capsys, v
         BagSource(bag)
 
 
+def test_a_recording_killed_before_it_was_closed_is_named_as_such(tmp_path, capsys):
+    """A run killed (SIGKILL) mid-way leaves an MCAP without metadata.yaml: it was said to be 'not a rosbag2
+    recording'."""
+    bag = tmp_path / "run" / "flight.mcap"
+    bag.mkdir(parents=True)
+    (bag / "flight.mcap.mcap").write_bytes(b"\x89MCAP0\r\n" + bytes(100))
+    for target in (bag, bag / "flight.mcap.mcap"):
+        err = _one_line_error(capsys, ["run", "--replay", target, "--out", tmp_path / "o"])
+        assert err == (f"error: {bag} holds a recording's storage file but no metadata.yaml: its writer never "
+                       "closed it (the process was killed, the disk filled); use another recording")
+
+
 def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_path):
     """It printed 'aborted' only, though the folder holds the finished placements' samples."""
     import csv
