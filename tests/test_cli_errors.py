@@ -614,6 +614,17 @@ def test_a_recording_killed_before_it_was_closed_is_named_as_such(tmp_path, caps
                        "closed it (the process was killed, the disk filled); use another recording")
 
 
+def test_report_on_a_killed_run_says_it_did_not_end(tmp_path, capsys):
+    """A run folder with summary.json "running": true (killed) was said to lack what 'run' folders keep."""
+    from microinspect import __version__
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text(
+        f'{{"microinspect_version": "{__version__}", "finished": false, "running": true, "captures": 3}}')
+    err = _one_line_error(capsys, ["report", tmp_path / "run"])
+    assert 'the run has not ended (summary.json "running": true)' in err and "rerun the inspection" in err
+
+
 def test_ctrl_c_during_calibrate_collect_says_what_is_kept_and_what_to_run(tmp_path):
     """It printed 'aborted' only, though the folder holds the finished placements' samples."""
     import csv

@@ -267,6 +267,9 @@ def load_run_folder(path) -> RunFolder:
     from microinspect.io.run_folder import refuse_fly_session
 
     refuse_fly_session(p, needs="calibration.yaml")  # each of its inspections is a run folder
+    if not (p / "calibration.yaml").is_file() and summary.get("running") is True:
+        raise InputError(f"{p}: the run has not ended (summary.json \"running\": true): it is still running, or it "
+                         "was killed before it wrote calibration.yaml; wait for its end or rerun the inspection")
     if not (p / "calibration.yaml").is_file():
         raise InputError(f"{p}: no calibration.yaml; the report needs the kinematic model flown (run folders "
                          "written by 'microinspect run' or 'fly' keep it)")
