@@ -612,6 +612,12 @@ def test_a_recording_killed_before_it_was_closed_is_named_as_such(tmp_path, caps
         err = _one_line_error(capsys, ["run", "--replay", target, "--out", tmp_path / "o"])
         assert err == (f"error: {bag} holds a recording's storage file but no metadata.yaml: its writer never "
                        "closed it (the process was killed, the disk filled); use another recording")
+    # the run folder that holds the bag folder is not such a recording, nor is a file beside it
+    (tmp_path / "run" / "summary.json").write_text("{}")
+    for target in (tmp_path / "run", tmp_path / "run" / "summary.json"):
+        err = _one_line_error(capsys, ["run", "--replay", target, "--out", tmp_path / "o"])
+        assert err.endswith("is not a rosbag2 recording: expected a directory with metadata.yaml (and .db3 or .mcap "
+                            "files)"), err
 
 
 def test_report_on_a_killed_run_says_it_did_not_end(tmp_path, capsys):

@@ -34,8 +34,8 @@ def bag_directory(path) -> Path:
         return p.parent
     if p.is_dir() and (p / "metadata.yaml").is_file():
         return p
-    d = p if p.is_dir() else p.parent
-    if d.is_dir() and (any(d.glob("*.mcap")) or any(d.glob("*.db3"))):
+    d = p if p.is_dir() else p.parent if p.suffix in (".db3", ".mcap") else None
+    if d is not None and d.is_dir() and any(f.is_file() for f in (*d.glob("*.mcap"), *d.glob("*.db3"))):
         raise CalibrationError(f"{d} holds a recording's storage file but no metadata.yaml: its writer never closed "
                                "it (the process was killed, the disk filled); use another recording")
     raise CalibrationError(
