@@ -602,6 +602,17 @@ def test_replay_of_a_bag_of_another_topic_schema_is_one_line(tmp_path, capsys, v
         BagSource(bag)
 
 
+def test_replay_takes_the_segmentor_and_detector_options(tmp_path, capsys):
+    """--segmentor/--detector (and their checkpoints) were silently ignored with --replay: the bag's recorded
+    components ran instead."""
+    bag = _bag_with_calibration(tmp_path, "comp")
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--detector", "nosuch", "--out", tmp_path / "o"])
+    assert err == "error: unknown detector 'nosuch'; available: blob, yolo-onnx" and not (tmp_path / "o").exists()
+    err = _one_line_error(capsys, ["run", "--replay", bag, "--segmentor-checkpoint", tmp_path / "none.onnx",
+                                   "--out", tmp_path / "o"])
+    assert "the segmentor 'color' loads no checkpoint" in err and not (tmp_path / "o").exists()
+
+
 def test_a_recording_killed_before_it_was_closed_is_named_as_such(tmp_path, capsys):
     """A run killed (SIGKILL) mid-way leaves an MCAP without metadata.yaml: it was said to be 'not a rosbag2
     recording'."""

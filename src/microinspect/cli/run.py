@@ -136,7 +136,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     if replay_path is not None:
         if record_kind is not None:
             raise ConfigError("--record and --replay do not go together: a replay reads a recording")
-        _replay(replay_path, config_path, overrides, calibration, out_dir, force)
+        _replay(replay_path, config_path, overrides, calibration, out_dir, force, components)
         return
     cfg = _with_components(load_config(config_path, overrides), components)
     from microinspect.io.calibration_file import zero_offset_from_file
@@ -265,7 +265,7 @@ def _recorder(kind, path, out_dir, force=False, images="raw"):
     return RerunRunRecorder(target, overwrite=force and inside)
 
 
-def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
+def _replay(bag, config_path, overrides, calibration, out_dir, force, components=None) -> None:
     from microinspect.io.calibration_file import load_calibration
     from microinspect.io.config import load_config
     from microinspect.io.run_folder import check_dir_creatable, prepare_out_dir
@@ -275,6 +275,7 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force) -> None:
     if cfg is None:  # the configuration the bag was recorded with, else the defaults
         rec = recorded_config(bag)
         cfg = load_config(None, overrides) if rec is None else rec.model_copy(update=overrides)
+    cfg = _with_components(cfg, components or {})  # --segmentor/--detector apply to a replay too
     model = load_calibration(calibration)[0] if calibration else None
     if model is None and config_path and cfg.calibration:
         model = load_calibration(cfg.calibration)[0]
