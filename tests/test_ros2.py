@@ -726,3 +726,19 @@ def test_ros2_sim_stopped_by_a_signal_exits_128_plus_it(tmp_path, sig):
     assert p.returncode == 128 + sig, log.read_text()
     assert f"stopped by {name}" in log.read_text() and "Traceback" not in log.read_text()
     assert json.loads((tmp_path / "s.json").read_text())["interrupted"] == name
+
+
+@needs_rclpy
+@pytest.mark.parametrize("args, said", [
+    (["--wait", "-1"], "error: wait_timeout_s (--wait): expected finite wall seconds > 0, got -1.0"),
+    (["--mavlink-port", "0"], "error: mavlink_port (--mavlink-port): expected a UDP port 1..65535, got 0"),
+    (["--camera-gap", "-1:2"], "error: camera_gap (--camera-gap): expected START:DURATION with START >= 0"),
+])
+def test_ros2_sim_refuses_a_bad_number_naming_its_option(args, said, capsys):
+    """--wait -1 was taken (and the sim said 'no microinspect node within -1 s'); the port and the gap were
+    refused without the option's name."""
+    from microinspect.cli.main import main
+
+    assert main(["ros2", "sim", *args]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(said), err

@@ -84,14 +84,18 @@ class Ros2SimSpec:
         if self.nav_input not in ("rgbd", "stereo"):
             raise InputError(f"nav input: expected rgbd or stereo, got {self.nav_input!r}")
         if not 0 < int(self.mavlink_port) < 65536:
-            raise InputError(f"mavlink port: expected 1..65535, got {self.mavlink_port}")
+            raise InputError(f"mavlink_port (--mavlink-port): expected a UDP port 1..65535, got {self.mavlink_port}")
+        for name, option, v in (("wait_timeout_s", "--wait", self.wait_timeout_s),
+                                ("step_timeout_s", None, self.step_timeout_s)):
+            if not (v > 0 and math.isfinite(v)):
+                raise InputError(f"{name}{f' ({option})' if option else ''}: expected finite wall seconds > 0, got {v}")
         if not self.max_time_s > 0:
             raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
         if self.camera_gap is not None:
             start, dur = self.camera_gap
             if not (start >= 0 and dur > 0):
-                raise InputError(f"camera gap: expected START:DURATION with START >= 0 and DURATION > 0 seconds, "
-                                 f"got {self.camera_gap}")
+                raise InputError(f"camera_gap (--camera-gap): expected START:DURATION with START >= 0 and DURATION > 0 "
+                                 f"seconds, got {self.camera_gap}")
 
 
 @dataclass
