@@ -631,6 +631,21 @@ def test_a_recording_killed_before_it_was_closed_is_named_as_such(tmp_path, caps
                             "files)"), err
 
 
+def test_report_leaves_out_a_capture_image_cut_short(tmp_path, capsys):
+    """A capture PNG cut short (a copy interrupted, a full disk) ended the whole report ('not a readable image;
+    the run folder is damaged'), while a deleted one is left out of the mosaic."""
+    import json
+
+    from microinspect.cli.main import main
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=3).path
+    pngs = sorted((run / "captures").glob("*.png"))
+    pngs[1].write_bytes(pngs[1].read_bytes()[:2000])
+    assert main(["report", str(run)]) == 0, capsys.readouterr().err
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["captures"] == len(pngs) and last["placed"] == len(pngs) - 1
+
+
 def test_report_on_a_killed_run_says_it_did_not_end(tmp_path, capsys):
     """A run folder with summary.json "running": true (killed) was said to lack what 'run' folders keep."""
     from microinspect import __version__

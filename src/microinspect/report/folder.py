@@ -189,6 +189,22 @@ def _window(w, where: str) -> np.ndarray:
     raise InputError(f"{where}: 'window' must hold x0, y0, x1, y1; is this a microinspect run folder?")
 
 
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # a PNG's last chunk: without it the file was cut short
+
+
+def _whole_png(path: Path) -> bool:
+    """``path`` is a PNG that ends as one does: one cut short (a copy interrupted, a full disk) is left out like a
+    capture whose image was not kept, not the end of the whole report."""
+    try:
+        with path.open("rb") as f:
+            if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                return path.is_file()  # another format: left to the decoder
+            f.seek(-len(_PNG_END), 2)
+            return f.read() == _PNG_END
+    except OSError:
+        return False
+
+
 def read_capture(json_path: Path, index: int) -> CaptureDoc:
     """One ``captures/NNNN_wTTT.json`` (and its PNG beside it) as a :class:`CaptureDoc`."""
     where = str(json_path)
@@ -222,7 +238,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         depth_m=_float(doc.get("depth_m")), depth_I_m=_float(doc.get("depth_I_m")), G_R_Gt=_attitude(doc, where),
         registration_ok=ok, registration_reason=reason, residual_px=residual,
         sharp=None if doc.get("sharp") is None else bool(doc["sharp"]), detections=dets,
-        image_path=png if png.is_file() else None,
+        image_path=png if _whole_png(png) else None,
         true_center_uv=None if true_c is None else _vec(true_c, 2),
         micro_targets_found=list(doc.get("micro_targets_found") or []),
         predicted_center_uv=pred if pred is not None and np.all(np.isfinite(pred)) else None,
@@ -230,7 +246,7 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
         direction_uv=direction if direction is not None and np.all(np.isfinite(direction)) else None,
         tolerance_px=tolerance if math.isfinite(tolerance) and tolerance > 0 else 0.0,
         spread_px=spread if math.isfinite(spread) and spread > 0 else 0.0,
-        nav_path=nav if nav.is_file() else None,
+        nav_path=nav if _whole_png(nav) else None,
         reported_G_R_Gt=_matrix(doc.get("reported_G_R_Gt")),
         zero_offset_rad=_offset(doc),
     )
