@@ -244,6 +244,43 @@ def test_a_parameter_the_node_does_not_have_is_refused(arg, said):
 
 
 @needs_rclpy
+def test_ros2_param_set_of_a_name_the_node_does_not_have_says_which_was_meant():
+    """'ros2 param set /microinspect pipeline.dwel_s 1.5' was answered 'Invalid access to undeclared
+    parameter(s): []'."""
+    import rclpy
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from microinspect.ros2.node import MicroinspectNode
+
+    ctx = rclpy.Context()
+    rclpy.init(args=["t"], context=ctx)
+    try:
+        node = MicroinspectNode(context=ctx)
+        client_node = rclpy.create_node("qa_param_client", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        ex.add_node(client_node)
+        cli = client_node.create_client(SetParameters, "/microinspect/set_parameters")
+        reasons = []
+        for name, value in (("pipeline.dwel_s", 1.5), ("pipeline.dwell_s", 1.5)):
+            req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+            fut = cli.call_async(req)
+            ex.spin_until_future_complete(fut, timeout_sec=10)
+            res = fut.result().results[0]
+            reasons.append((res.successful, res.reason))
+        assert reasons[0] == (False, "pipeline.dwel_s: unknown (did you mean 'pipeline.dwell_s'?); correct its name "
+                                     "or remove it")
+        assert reasons[1][0] and node.cfg.pipeline.dwell_s == 1.5
+        ex.shutdown()
+        node.destroy_node()
+        client_node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+@needs_rclpy
 def test_a_running_node_refuses_what_it_read_at_start_up_and_keeps_the_scenes_tuning():
     """Once the rig is prepared, a parameter read only at start-up is refused (it was accepted and never applied),
     and an accepted change keeps the scene's tuning of the components (it rebuilt the pipeline from the YAML)."""

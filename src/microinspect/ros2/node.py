@@ -150,21 +150,32 @@ class MicroinspectNode(Node):
     def _refuse_unknown_overrides(self) -> None:
         """A ``-p NAME:=VALUE`` (or a params file's entry) for this node that names no parameter is refused: ROS
         keeps it undeclared and the node would run without it (a typo'd ``pipeline.dwel_s`` was never applied)."""
-        import difflib
-
         given = getattr(self, "_parameter_overrides", None) or {}
         unknown = [n for n in given if not self.has_parameter(n) and not n.startswith("qos_overrides.")]
         if not unknown:
             return
-        name = sorted(unknown)[0]
+        raise ConfigError(f"parameter {self._unknown(sorted(unknown)[0])}")
+
+    def _unknown(self, name: str) -> str:
+        """What is wrong with ``name``, a parameter the node does not have, and the fix."""
+        import difflib
+
         inside = [leaf for leaf in self._leaves if leaf.startswith(name + ".")]
         if inside:
-            raise ConfigError(f"parameter {name}: a section, not a parameter; set its fields ({', '.join(inside[:4])}"
-                              f"{', ...' if len(inside) > 4 else ''}) or set it in --config")
+            return (f"{name}: a section, not a parameter; set its fields ({', '.join(inside[:4])}"
+                    f"{', ...' if len(inside) > 4 else ''}) or set it in --config")
         close = difflib.get_close_matches(name, list(self._leaves), n=1, cutoff=0.6)
         hint = (f" (did you mean '{close[0]}'?)" if close
                 else " (the parameters are the configuration's scalar fields by dotted name, examples/ros2_node.yaml)")
-        raise ConfigError(f"parameter {name}: unknown{hint}; correct its name or remove it")
+        return f"{name}: unknown{hint}; correct its name or remove it"
+
+    def set_parameters_atomically(self, parameter_list):
+        """As rclpy's (what ``ros2 param set`` reaches), with a name the node does not have refused by name (rclpy
+        said 'Invalid access to undeclared parameter(s): []')."""
+        unknown = [p.name for p in parameter_list if not self.has_parameter(p.name)]
+        if unknown:
+            return SetParametersResult(successful=False, reason=self._unknown(unknown[0]))
+        return super().set_parameters_atomically(parameter_list)
 
     # --- time ---------------------------------------------------------------------------------------------------
     def now_s(self) -> float:
