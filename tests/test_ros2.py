@@ -779,3 +779,23 @@ def test_ros2_sim_refuses_a_bad_number_naming_its_option(args, said, capsys):
     assert main(["ros2", "sim", *args]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(said), err
+
+
+@needs_rclpy
+@pytest.mark.slow
+def test_ros2_sim_ends_soon_after_the_node_goes(tmp_path):
+    """After the node's Ctrl-C the simulator waited out its 30 s step timeout before it saw the node gone."""
+    out = tmp_path / "out"
+    pair = _Pair(tmp_path, ["--scene", "car"], {"scene": "car", "auto_start": "true", "max_inspections": "1",
+                                                  "out_dir": str(out)})
+    try:
+        deadline = time.monotonic() + 120
+        while not any(out.glob("inspection_000/captures/*.json")) and time.monotonic() < deadline:
+            assert pair.node.poll() is None, pair.logs()
+            time.sleep(0.2)
+        pair.node.send_signal(signal.SIGINT)
+        assert pair.node.wait(timeout=60) == 130, pair.logs()
+        assert pair.sim.wait(timeout=10) == 0, pair.logs()
+    finally:
+        pair.close()
+    assert json.loads(pair.summary.read_text())["stopped"] == "node gone"

@@ -98,6 +98,9 @@ class Ros2SimSpec:
                                  f"seconds, got {self.camera_gap}")
 
 
+NODE_LOOK_S = 0.5  # while waiting for a step record, how often to look whether the node is still subscribed (s)
+
+
 @dataclass
 class _Scoring:
     truth: object
@@ -192,6 +195,7 @@ class SimRos:
         serving capture requests with ``on_request()`` meanwhile."""
         key = round(float(t_s), 6)
         deadline = time.monotonic() + timeout_s
+        look = time.monotonic() + NODE_LOOK_S
         while True:
             if self.capture_requested and on_request is not None:
                 self.capture_requested = False
@@ -204,6 +208,10 @@ class SimRos:
                 return rec
             if time.monotonic() >= deadline:
                 return None
+            if time.monotonic() >= look:  # a node that went away (Ctrl-C, a crash) ends the wait, not the timeout
+                if self.pub_nav.get_subscription_count() == 0:
+                    return None
+                look = time.monotonic() + NODE_LOOK_S
             self.spin(0.002)
 
     def close(self) -> None:
