@@ -284,9 +284,8 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
     check_dir_creatable(out_dir)  # creating nothing yet: what the bag records is checked first
     if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
         prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
-    from microinspect.report import attach_report
-
     from microinspect.io.run_folder import GracefulStop
+    from microinspect.report import attach_report
 
     with GracefulStop() as stop:  # Ctrl-C or SIGTERM ends the replay with its folder complete
         s = replay_bag(bag, out_dir, config=cfg, model=model, on_written=attach_report,
