@@ -428,9 +428,17 @@ def _env() -> dict:
 
 
 def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free UDP port for MAVLink, outside the block DDS takes for this domain's participants (7400 + 250 x
+    domain, 250 ports: RTPS's well-known ports). With the test's domains (150-209) that block lies in the
+    ephemeral range, and a participant of the sim, the node or the listener could bind the port picked before
+    the node's MAVLink did ("Address already in use")."""
+    base = 7400 + 250 * int(os.environ["ROS_DOMAIN_ID"])
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if not base <= port < base + 250:
+            return port
 
 
 class _Pair:
