@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from interrupting import interrupt_when
 from microinspect.cli.main import cli
 from microinspect.errors import InputError
 from microinspect.report.synthetic import write_synthetic_run
@@ -330,7 +331,6 @@ def test_ctrl_c_during_sim_leaves_a_complete_folder(tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
     out = tmp_path / "sim"
     src = Path(__file__).resolve().parents[1] / "src"
@@ -338,18 +338,7 @@ def test_ctrl_c_during_sim_leaves_a_complete_folder(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", "sim", "--scene", "trap", "--seconds",
                              "60", "--nav-every", "0.2", "--out", str(out)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (out / "nav_0002.png").exists():
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        assert (out / "nav_0002.png").exists(), "no navigation frame on disk within 60 s"
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    _, stderr = interrupt_when(proc, (out / "nav_0002.png").exists, signal.SIGINT, "navigation frame on disk")
     assert proc.returncode == 130, stderr
     assert "stopped by SIGINT" in stderr and "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())
@@ -364,24 +353,12 @@ def _interrupt_once(argv, ready, sig=None, timeout_s=60.0):
     import signal
     import subprocess
     import sys
-    import time
 
     src = Path(__file__).resolve().parents[1] / "src"
     env = {**os.environ, "PYTHONPATH": str(src), "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", *map(str, argv)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and not ready():
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        assert ready(), f"not ready within {timeout_s} s"
-        proc.send_signal(sig or signal.SIGINT)
-        _, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    _, stderr = interrupt_when(proc, ready, sig or signal.SIGINT, "sign of progress", timeout_s=timeout_s)
     return proc.returncode, stderr
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from interrupting import interrupt_when
 from microinspect.cli.main import main
 from microinspect.errors import InputError
 from microinspect.io.run_folder import GracefulStop, prepare_out_dir
@@ -128,20 +129,13 @@ def test_sigterm_mid_run_leaves_a_complete_folder_and_a_closed_bag(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "microinspect.cli.main", "run", "--scene", "tree",
                              "--max-time", "60", "--quiet", "--record", "bag", "--out", str(out)],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not list((out / "captures").glob("*.png")):
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.1)
-        assert list((out / "captures").glob("*.png")), "no capture on disk within 60 s"
+
+    def provisional():  # the summary mid-run
         s0 = json.loads((out / "summary.json").read_text())
-        assert s0["finished"] is False and s0["running"] is True  # the provisional summary, mid-run
-        proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        assert s0["finished"] is False and s0["running"] is True
+
+    _, stderr = interrupt_when(proc, lambda: bool(list((out / "captures").glob("*.png"))), signal.SIGTERM,
+                               "capture on disk", check=provisional)
     assert proc.returncode == 143, stderr
     assert "stopped by SIGTERM" in stderr and "Traceback" not in stderr
     s = json.loads((out / "summary.json").read_text())
