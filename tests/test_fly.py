@@ -314,6 +314,29 @@ def _assert_clean(rig, session: Path, stopped: str):
     return summary, kinds, ins
 
 
+def test_writing_an_inspections_folder_is_announced_and_the_runner_says_so_meanwhile(tmp_path, ideal_model,
+                                                                                     monkeypatch):
+    """Writing a folder takes seconds: an ``inspection_writing`` event comes first, ``runner.writing`` names the
+    inspection while it lasts (what the ROS 2 node's status says: its lockstep simulator waits on it), and it is
+    None again once the folder is written."""
+    from microinspect.pipeline.record import RunRecord
+
+    src = ScriptedSource(n_frames=1000)
+    runner, rig = _runner(tmp_path, ideal_model, src, auto_start=True, triggers=[QuitAfter(20)])
+    seen = []
+    finish = RunRecord.finish
+
+    def spy(self, *a, **kw):
+        seen.append(runner.writing)
+        return finish(self, *a, **kw)
+
+    monkeypatch.setattr(RunRecord, "finish", spy)
+    runner.run()
+    _, kinds, _ = _assert_clean(rig, tmp_path / "session", "quit")
+    assert seen == [0] and runner.writing is None
+    assert kinds.index("inspection_writing") < kinds.index("inspection_end")
+
+
 @pytest.mark.parametrize("compress", [False, True])
 def test_quit_after_a_camera_outage_pauses_and_shuts_down_cleanly(tmp_path, ideal_model, compress):
     src = ScriptedSource(n_frames=1000, lost=range(5, 9))

@@ -734,7 +734,10 @@ def test_start_stop_services_and_a_camera_gap_pauses_and_resumes_the_sweep(tmp_p
         # idle once the run folder is written (the status counts the inspections done)
         listener.wait_for(lambda: any({kv.key: kv.value for kv in m.status[0].values}.get("inspections_done") == "1"
                                       for m in list(listener.got["status"])), 60, "the stopped inspection's folder")
-        assert listener.states()[-1][0] == "idle"
+        states = [st for st, _ in listener.states()]
+        # while the folder was written the node said so (ros2 sim waits on it, not counting the frame lost)
+        assert "writing" in states and states[-1] == "idle"
+        assert states.index("running") < len(states) - 1 - states[::-1].index("writing")
     finally:
         pair.close()
         listener.close()

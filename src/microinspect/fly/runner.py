@@ -256,6 +256,7 @@ class FlyRunner:
         self.ex: SweepExecutor | None = None
         self.recorder = None
         self.stopped: str | None = None
+        self.writing: int | None = None  # the index of the inspection whose folder is being written
         self.signal_name: str | None = None  # "SIGINT" or "SIGTERM" once one of them stopped the session
         self.shutdown_info: dict = {}
         self._camera_lost: str | None = None
@@ -359,12 +360,19 @@ class FlyRunner:
         if ex.estimator is not None and ex.estimator.n_accepted:
             self.zero_offset = ex.estimator.offset
         folder: RunRecord = ins["record"]
-        folder.on_end(RunOutcome())
-        summary = folder.summary(extra={"status": status, "frames": folder.frames, "zero_offset_deg": None
-                                        if self.zero_offset is None else self.zero_offset.to_dict()},
-                                 now_s=self._stamp)
-        doc = summary.to_json()
-        folder.finish(doc, model=self.rig.model, method="flown", on_written=[attach_report])
+        # Writing the folder (captures, mosaic, report) takes seconds, tens of them on a busy computer: said
+        # first, so that whoever waits on the session (a ROS 2 status listener, the lockstep simulator) knows.
+        self.writing = ins["index"]
+        self._event("inspection_writing", f"inspection {ins['index']} {status}: writing its folder {folder.out}")
+        try:
+            folder.on_end(RunOutcome())
+            summary = folder.summary(extra={"status": status, "frames": folder.frames, "zero_offset_deg": None
+                                            if self.zero_offset is None else self.zero_offset.to_dict()},
+                                     now_s=self._stamp)
+            doc = summary.to_json()
+            folder.finish(doc, model=self.rig.model, method="flown", on_written=[attach_report])
+        finally:
+            self.writing = None
         doc["folder"] = str(folder.out)
         self.inspections.append(doc)
         self._event("inspection_end", f"inspection {ins['index']} {status}: {summary.captures} captures, "

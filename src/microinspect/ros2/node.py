@@ -291,10 +291,13 @@ class MicroinspectNode(Node):
         self.publish_status(event=f"{kind}: {message}")
 
     def state(self) -> tuple[str, str]:
-        """(state, message): idle, running, paused (camera or link lost), or done."""
+        """(state, message): idle, running, paused (camera or link lost), writing (an inspection's folder), or
+        done."""
         r = self.runner
         if r is None:
             return "starting", "preparing the rig"
+        if r.writing is not None:
+            return "writing", f"writing inspection {r.writing}'s folder (no frames stepped meanwhile)"
         if r.ex is None:
             if r.stopped:
                 return "done", f"stopped: {r.stopped}"

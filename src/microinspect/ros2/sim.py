@@ -192,11 +192,15 @@ class SimRos:
 
     def wait_step(self, t_s: float, timeout_s: float, on_request=None) -> dict | None:
         """Spin until the node's step record for the frame at ``t_s`` comes (None after ``timeout_s`` wall),
-        serving capture requests with ``on_request()`` meanwhile."""
+        serving capture requests with ``on_request()`` meanwhile. While the node says it is writing an
+        inspection's folder (it steps no frame then, for as long as the writing takes) the timeout starts again:
+        the wait ends with the record, or with the node gone."""
         key = round(float(t_s), 6)
         deadline = time.monotonic() + timeout_s
         look = time.monotonic() + NODE_LOOK_S
         while True:
+            if self.node_state == "writing":
+                deadline = time.monotonic() + timeout_s
             if self.capture_requested and on_request is not None:
                 self.capture_requested = False
                 on_request()
