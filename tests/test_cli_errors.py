@@ -623,6 +623,33 @@ def test_report_leaves_out_a_capture_image_cut_short(tmp_path, capsys):
     assert last["captures"] == len(pngs) and last["placed"] == len(pngs) - 1
 
 
+def test_report_leaves_out_a_capture_whose_json_is_damaged_and_says_which(tmp_path, capsys, caplog):
+    """A capture JSON cut short (or without a capture's fields) refused the whole report ('not readable JSON;
+    the run folder is damaged'): it is left out, named in the page's list of captures not placed and in a
+    warning, and the others are placed; a folder whose every capture is damaged is still refused in one line."""
+    import json
+
+    from microinspect.cli.main import main
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=1, cols=3).path
+    docs = sorted((run / "captures").glob("*.json"))
+    docs[1].write_text(docs[1].read_text()[:40])
+    assert main(["report", str(run)]) == 0, capsys.readouterr().err
+    out, err = capsys.readouterr()
+    last = json.loads(out.strip().splitlines()[-1])
+    assert last["captures"] == len(docs) and last["placed"] == len(docs) - 1
+    assert f"capture 1 left out of the report: {docs[1].name}: not readable JSON" in caplog.text
+    page = (run / "report.html").read_text()
+    assert f"capture 1: {docs[1].name}: not readable JSON" in page
+    skipped = json.loads((run / "report" / "report.json").read_text())["mosaic"]["skipped"]
+    assert [i for i, _ in skipped] == [1]
+    for d in docs:
+        d.write_text("{}")
+    assert main(["report", str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "window" in err[0], err
+
+
 def test_report_on_a_killed_run_says_it_did_not_end(tmp_path, capsys):
     """A run folder with summary.json "running": true (killed) was said to lack what 'run' folders keep."""
     from microinspect import __version__

@@ -79,6 +79,8 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     t0 = time.perf_counter()
     run = run or load_run_folder(run_dir)
     root = run.path
+    for i, why in run.unreadable:
+        log.warning("%s: capture %d left out of the report: %s", root, i, why)
     out = root / REPORT_DIR
     tmp = root / (REPORT_DIR + ".partial")
     if tmp.exists():
@@ -145,7 +147,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     part.write_text(render_html(doc))
     part.replace(html_path)
     tiles = sum(len(lv["tiles"]) for lv in doc["pyramid"]["levels"])
-    return ReportResult(html=html_path, folder=out, captures=len(run.captures), placed=len(layout.placed),
+    return ReportResult(html=html_path, folder=out, captures=len(run.captures) + len(run.unreadable), placed=len(layout.placed),
                         findings=len(findings), detections=doc["detections"], mosaic_px=(layout.width, layout.height),
                         tiles=tiles, coverage_at_resolution=res.coverage_at_resolution, budget_mm=res.budget_mm,
                         build_s=build_s)

@@ -114,6 +114,8 @@ class RunFolder:
         traces: ``traces.json`` (simulator ground truth) or None.
         partition_stamps_s: start time of each partition (from the ``partition`` events); captures after the k-th
             belong to partition k.
+        unreadable: (index, why) of each capture whose JSON could not be read (cut short, not a capture's
+            fields): left out of the report, which says so, as a capture whose image was not kept.
     """
 
     path: Path
@@ -123,6 +125,7 @@ class RunFolder:
     events: list[dict]
     traces: dict | None
     partition_stamps_s: list[float]
+    unreadable: list[tuple[int, str]] = field(default_factory=list)
 
     def partition_of(self, c: CaptureDoc) -> int:
         """Which partition (0-based) a capture's window belongs to."""
@@ -266,7 +269,8 @@ def load_run_folder(path) -> RunFolder:
     """Read a finished run folder (see the module docstring).
 
     Raises:
-        InputError: not a run folder, no captures, a damaged file, or a folder from an unsupported version.
+        InputError: not a run folder, a damaged summary, every capture damaged, or a folder from an
+            unsupported version. A damaged capture among readable ones is left out (``RunFolder.unreadable``).
     """
     from microinspect.io.calibration_file import load_calibration
 
@@ -291,7 +295,15 @@ def load_run_folder(path) -> RunFolder:
                          "written by 'microinspect run' or 'fly' keep it)")
     model, _ = load_calibration(p / "calibration.yaml")
     files = sorted((p / "captures").glob("*.json")) if (p / "captures").is_dir() else []
-    captures = [read_capture(f, i) for i, f in enumerate(files)]
+    captures, unreadable, first_error = [], [], None
+    for i, f in enumerate(files):
+        try:
+            captures.append(read_capture(f, i))
+        except InputError as e:  # one damaged capture (a copy cut short) is no reason to lose the others
+            first_error = first_error or e
+            unreadable.append((i, f"{f.name}: {str(e).removeprefix(str(f) + ': ').split(';')[0]}"))
+    if unreadable and not captures:
+        raise first_error
     events = []
     if (p / "events.jsonl").is_file():
         for line in (p / "events.jsonl").read_text().splitlines():
@@ -308,4 +320,4 @@ def load_run_folder(path) -> RunFolder:
             traces = None
     stamps = [float(e.get("t", 0.0)) for e in events if e.get("kind") == "partition"] or [0.0]
     return RunFolder(path=p, model=model, captures=captures, summary=summary, events=events, traces=traces,
-                     partition_stamps_s=stamps)
+                     partition_stamps_s=stamps, unreadable=unreadable)

@@ -271,8 +271,8 @@ def layout_mosaic(run: RunFolder, *, refine: bool = True, use_registration: bool
     caps = [c for c in run.captures if run.partition_of(c) == 0]
     if use_registration:
         caps = rig_offset_captures(run, caps)
-    skipped = [(c.index, "a later partition (its windows are in another navigation view)")
-               for c in run.captures if run.partition_of(c) != 0]
+    skipped = [*run.unreadable] + [(c.index, "a later partition (its windows are in another navigation view)")
+                                   for c in run.captures if run.partition_of(c) != 0]
     pts = window_points_N(model, caps)
     w, h = model.K_ins.width, model.K_ins.height
     placed: list[PlacedCapture] = []
