@@ -122,6 +122,47 @@ def test_frame_source_pairs_by_stamp_keeps_the_newest_and_sees_a_lost_camera():
 
 
 @needs_rclpy
+def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost_camera(monkeypatch):
+    """Under use_sim_time a simulator (or bag player) that stops stops node time too: no gap in it could show the
+    lost camera, and the node waited silently. The loop waiting clock_stall_s wall seconds with /clock standing
+    still is a lost camera; the clock moving again, or a pair, ends it; with the wall clock (None) it is not
+    checked."""
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.ros2 import convert
+    from microinspect.ros2 import source as S
+
+    wall = {"t": 100.0}
+    monkeypatch.setattr(S.time, "monotonic", lambda: wall["t"])
+    K = Intrinsics.from_hfov(64, 48, 120.0)
+    now = {"t": 1.0}
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    depth = np.ones((48, 64), np.float32)
+
+    def send(src, t):
+        src.on_rgb(convert.image_msg(rgb, "rgb8", t, "n"))
+        src.on_depth(convert.image_msg(depth, "32FC1", t, "n"))
+
+    src = S.RosFrameSource(lambda: now["t"], K, K, stale_after_s=0.5, clock_stall_s=10.0)
+    send(src, 1.0)
+    assert src.next_nav() is not None and src.next_nav() is None  # the loop waits from wall 100 s
+    wall["t"] = 109.0
+    assert src.lost_reason is None
+    wall["t"] = 111.0
+    assert "/clock standing at 1.000 s for 11 s of wall time" in src.lost_reason
+    now["t"] = 1.05  # the simulator runs again (its frame still on its way)
+    assert src.lost_reason is None
+    wall["t"] = 125.0  # ... and stops again: the stall counts from when the clock last moved
+    assert "/clock standing at 1.050 s for 14 s of wall time" in src.lost_reason
+    send(src, 1.1)
+    assert src.next_nav() is not None and src.lost_reason is None
+    wall_clock = S.RosFrameSource(lambda: now["t"], K, K, stale_after_s=0.5)
+    send(wall_clock, 1.1)
+    assert wall_clock.next_nav() is not None and wall_clock.next_nav() is None
+    wall["t"] = 500.0
+    assert wall_clock.lost_reason is None
+
+
+@needs_rclpy
 def test_frame_source_on_a_rectified_stereo_pair_computes_the_depth_and_refuses_bad_camera_infos():
     import cv2
 

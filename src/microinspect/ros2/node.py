@@ -54,6 +54,10 @@ log = logging.getLogger("microinspect.ros2")
 #: At the end of a run, how long (wall seconds, in all) the node waits for its subscribers to acknowledge what it
 #: sent (:meth:`MicroinspectNode.wait_for_delivery`).
 ACK_WAIT_S = 3.0
+#: Under use_sim_time, how long (wall seconds) the sweep waits for a navigation pair with /clock standing still
+#: before it pauses as on a lost camera: the simulator or bag player has stopped. The lockstep simulator answers
+#: a step record with its next frame in well under a second (a loaded 2-core machine: a few seconds).
+CLOCK_STALL_S = 10.0
 
 #: Fields read once at start-up (the subscriptions, the link, the frame source's timing, the runner's start and
 #: count, the scene's tuning, the components built): changing them needs a restart.
@@ -542,7 +546,8 @@ def prepare(node: MicroinspectNode):
     source = RosFrameSource(node.now_s, model.K_nav, model.K_ins, max_sync_skew_s=cfg.max_sync_skew_s,
                             stale_after_s=cfg.stale_after_s, capture_timeout_s=cfg.capture_timeout_s,
                             on_pair=node.on_pair, on_capture_request=node.request_capture,
-                            nav_input=cfg.nav_input, depth_range_m=cfg.pipeline.depth_range_m)
+                            nav_input=cfg.nav_input, depth_range_m=cfg.pipeline.depth_range_m,
+                            clock_stall_s=CLOCK_STALL_S if node.sim_time else None)
     node.subscribe_cameras(source)
     t = cfg.topics
     nav = (f"{t.nav_left}, {t.nav_right} (stereo: depth by StereoDepth)" if cfg.nav_input == "stereo"

@@ -5,7 +5,9 @@ Colour and depth are paired by equal stamps (within ``max_sync_skew_s``); only t
 slow step never builds a queue (newest-frame semantics): a pair replaced before it was taken counts as dropped,
 a colour image whose depth never came (or the reverse) as unpaired, and a pair older than the one already taken
 as stale. A camera is lost when no navigation pair has arrived for ``stale_after_s`` of node time (the simulator's
-clock under ``use_sim_time``).
+clock under ``use_sim_time``). Under ``use_sim_time`` (``clock_stall_s``) it is lost too when the run loop has
+waited that many wall seconds for a pair while ``/clock`` stood still: the simulator or bag player stopped, and
+node time with it, so no node-time gap could ever show it.
 
 Stereo input (``nav_input: stereo``): the pair is a rectified left and right image, paired by stamps the same way;
 the run loop computes the depth of the left image with :class:`~microinspect.perception.stereo.StereoDepth`
@@ -61,19 +63,23 @@ class RosFrameSource:
         nav_input: "rgbd" (:meth:`on_rgb` + :meth:`on_depth`) or "stereo" (:meth:`on_left` + :meth:`on_right`,
             :meth:`on_left_info` + :meth:`on_right_info`).
         depth_range_m: the stereo matcher's (min, max) depth, metres (the pipeline's ``depth_range_m``).
+        clock_stall_s: under ``use_sim_time``, wall seconds the run loop may wait for a pair with the node's
+            clock standing still before the camera counts as lost (None: the node's clock is the wall clock).
     """
 
     def __init__(self, clock: Callable[[], float], K_nav: Intrinsics, K_ins: Intrinsics, *,
                  max_sync_skew_s: float = 0.005, stale_after_s: float = 0.5, capture_timeout_s: float = 1.0,
                  on_pair: Callable[[float], None] | None = None,
                  on_capture_request: Callable[[float], None] | None = None, nav_input: str = "rgbd",
-                 depth_range_m: tuple[float, float] = (0.2, 19.0)):
+                 depth_range_m: tuple[float, float] = (0.2, 19.0), clock_stall_s: float | None = None):
         if nav_input not in ("rgbd", "stereo"):
             raise InputError(f"nav_input: expected 'rgbd' or 'stereo', got {nav_input!r}")
         self.clock = clock
         self.K_nav, self.K_ins = K_nav, K_ins
         self.max_sync_skew_s = float(max_sync_skew_s)
         self.stale_after_s = float(stale_after_s)
+        self.clock_stall_s = None if clock_stall_s is None else float(clock_stall_s)
+        self._waiting: tuple[float, float] | None = None  # (wall, node clock) when the loop began to wait
         self.capture_timeout_s = float(capture_timeout_s)
         self.on_pair = on_pair
         self.on_capture_request = on_capture_request
@@ -204,8 +210,11 @@ class RosFrameSource:
             if pair is not None:
                 self._last_taken_s = pair[0]
         if pair is None:
+            if self._waiting is None:
+                self._waiting = (time.monotonic(), self.clock())
             self.last_reason = self.lost_reason or "no new navigation frame"
             return None
+        self._waiting = None
         t, rgb_msg, depth_msg = pair
         if self.nav_input == "stereo":
             got = self._stereo_frame(rgb_msg, depth_msg)
@@ -307,10 +316,19 @@ class RosFrameSource:
         last = self._last_pair_s
         if last is None:
             return None
-        gap = self.clock() - last
+        now = self.clock()
+        what = "left/right" if self.nav_input == "stereo" else "colour/depth"
+        gap = now - last
         if gap > self.stale_after_s:
-            what = "left/right" if self.nav_input == "stereo" else "colour/depth"
             return f"navigation camera: no {what} pair for {gap:.1f} s"
+        waiting = self._waiting
+        if waiting is not None and now != waiting[1]:  # the clock moved: a stall would count from here
+            self._waiting = waiting = (time.monotonic(), now)
+        if self.clock_stall_s is not None and waiting is not None:
+            wall = time.monotonic() - waiting[0]
+            if wall > self.clock_stall_s:
+                return (f"navigation camera: no {what} pair and /clock standing at {now:.3f} s for {wall:.0f} s "
+                        "of wall time (use_sim_time: has the simulator or bag player stopped?)")
         return None
 
     def close(self) -> None:
