@@ -851,3 +851,25 @@ def test_ros2_sim_ends_soon_after_the_node_goes(tmp_path):
     finally:
         pair.close()
     assert json.loads(pair.summary.read_text())["stopped"] == "node gone"
+
+
+@needs_rclpy
+@pytest.mark.slow
+def test_node_under_sim_time_pauses_when_the_simulator_dies(tmp_path):
+    """A simulator killed mid-sweep stopped /clock and with it the node's time: the node waited silently,
+    'running', for ever. It pauses with the reason once it has waited 10 s of wall time with the clock still."""
+    listener = _Listener()
+    pair = _Pair(tmp_path, ["--scene", "car"], {"scene": "car", "auto_start": "true", "max_inspections": "1"})
+    try:
+        listener.wait_for(lambda: sum(json.loads(m.data)["state"] == "stepped" for m in list(listener.got["step"]))
+                          > 5, 120, "the sweep to step frames")
+        pair.sim.kill()
+        pair.sim.wait(timeout=10)
+        listener.wait_for(lambda: any(st == "paused" and "/clock standing at" in msg
+                                      for st, msg in listener.states()), 60, "the node to pause on the still clock")
+        assert pair.node.poll() is None, pair.logs()
+    finally:
+        pair.close()
+        listener.close()
+    msgs = [msg for st, msg in listener.states() if st == "paused" and "/clock" in msg]
+    assert "has the simulator or bag player stopped?" in msgs[0], msgs
