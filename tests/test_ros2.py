@@ -836,7 +836,9 @@ def test_ros2_sim_refuses_a_bad_number_naming_its_option(args, said, capsys):
 @needs_rclpy
 @pytest.mark.slow
 def test_ros2_sim_ends_soon_after_the_node_goes(tmp_path):
-    """After the node's Ctrl-C the simulator waited out its 30 s step timeout before it saw the node gone."""
+    """After the node's Ctrl-C the simulator waited out its 30 s step timeout before it saw the node gone; and
+    while the node wrote its folder and shut down the simulator answered no MAVLink ('gimbal control release
+    not acknowledged')."""
     out = tmp_path / "out"
     pair = _Pair(tmp_path, ["--scene", "car"], {"scene": "car", "auto_start": "true", "max_inspections": "1",
                                                   "out_dir": str(out)})
@@ -851,6 +853,8 @@ def test_ros2_sim_ends_soon_after_the_node_goes(tmp_path):
     finally:
         pair.close()
     assert json.loads(pair.summary.read_text())["stopped"] == "node gone"
+    node_log = (tmp_path / "node.log").read_text()
+    assert "control released" in node_log and "release not acknowledged" not in node_log, node_log
 
 
 @needs_rclpy

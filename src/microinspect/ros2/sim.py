@@ -190,17 +190,21 @@ class SimRos:
     def clock(self, t_s: float) -> None:
         self.pub_clock.publish(self._Clock(clock=convert.s_to_stamp(t_s)))
 
-    def wait_step(self, t_s: float, timeout_s: float, on_request=None) -> dict | None:
+    def wait_step(self, t_s: float, timeout_s: float, on_request=None, serve=None) -> dict | None:
         """Spin until the node's step record for the frame at ``t_s`` comes (None after ``timeout_s`` wall),
         serving capture requests with ``on_request()`` meanwhile. While the node says it is writing an
         inspection's folder (it steps no frame then, for as long as the writing takes) the timeout starts again:
-        the wait ends with the record, or with the node gone."""
+        the wait ends with the record, or with the node gone. While it writes or is done, ``serve()`` (the
+        MAVLink endpoint's pump) answers its commands without moving time: its release of the gimbal's control
+        at shutdown is acknowledged."""
         key = round(float(t_s), 6)
         deadline = time.monotonic() + timeout_s
         look = time.monotonic() + NODE_LOOK_S
         while True:
             if self.node_state == "writing":
                 deadline = time.monotonic() + timeout_s
+            if serve is not None and self.node_state in ("writing", "done"):
+                serve()
             if self.capture_requested and on_request is not None:
                 self.capture_requested = False
                 on_request()
@@ -286,7 +290,8 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
                     st = _publish_stereo(ros, env, obs.nav, model) if stereo else _publish_frames(ros, obs.nav,
                                                                                                    model)
                     rec = ros.wait_step(obs.nav.stamp_s, spec.step_timeout_s,
-                                        on_request=lambda: _publish_inspection(ros, env, model))
+                                        on_request=lambda: _publish_inspection(ros, env, model),
+                                        serve=endpoint.pump)
                     if rec is None and ros.pub_nav.get_subscription_count() == 0:
                         stopped = "node gone"
                         break
