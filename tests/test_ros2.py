@@ -855,6 +855,7 @@ def test_ros2_sim_ends_soon_after_the_node_goes(tmp_path):
     assert json.loads(pair.summary.read_text())["stopped"] == "node gone"
     node_log = (tmp_path / "node.log").read_text()
     assert "control released" in node_log and "release not acknowledged" not in node_log, node_log
+    assert "not every subscriber acknowledged" not in node_log, node_log
 
 
 @needs_rclpy
