@@ -57,7 +57,7 @@ def test_held_out_sets_reads_a_folder_of_exports(tmp_path):
     (tmp_path / "car" / "ins").mkdir(parents=True)
     sets = bm.held_out_sets(tmp_path, bm.SCENES, 1, 0, tmp_path / "w")
     assert sets == {"tree": tmp_path / "tree", "car": tmp_path / "car"}
-    with pytest.raises(Exception, match="expected <scene>/nav"):
+    with pytest.raises(Exception, match=r"neither a YOLO-format set \(a data.yaml, or images/ and labels/\) nor an export"):
         bm.held_out_sets(tmp_path / "car" / "ins", bm.SCENES, 1, 0, tmp_path / "w")
 
 

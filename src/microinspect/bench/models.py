@@ -117,7 +117,8 @@ def held_out_sets(data: Path | None, scenes, frames: int, seed: int, work: Path,
                                   "tree/, car/, trap/ exports")
             out = {name: data}
         if not out:
-            raise ConfigError(f"--data {data}: expected <scene>/nav and <scene>/ins folders (microinspect dataset)")
+            raise ConfigError(f"--data {data}: neither a YOLO-format set (a data.yaml, or images/ and labels/) nor "
+                              "an export of 'microinspect dataset' (<scene>/nav and <scene>/ins folders)")
         return out
     try:
         from microinspect.learning.dataset import DatasetSpec, export_dataset
