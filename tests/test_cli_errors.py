@@ -650,6 +650,19 @@ def test_report_leaves_out_a_capture_whose_json_is_damaged_and_says_which(tmp_pa
     assert len(err) == 1 and "window" in err[0], err
 
 
+def test_report_names_a_comparison_folder_given_as_a_run(tmp_path, capsys):
+    """A compare --out folder passed where a run folder goes was said to lack calibration.yaml."""
+    from microinspect.cli.main import main
+
+    cmp_dir = tmp_path / "cmp"
+    cmp_dir.mkdir()
+    (cmp_dir / "compare.json").write_text("{}")
+    (cmp_dir / "compare.html").write_text("<html></html>")
+    assert main(["report", str(cmp_dir)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a comparison folder of 'microinspect compare' (open its compare.html)" in err[0], err
+
+
 def test_report_on_a_killed_run_says_it_did_not_end(tmp_path, capsys):
     """A run folder with summary.json "running": true (killed) was said to lack what 'run' folders keep."""
     from microinspect import __version__

@@ -287,6 +287,9 @@ def load_run_folder(path) -> RunFolder:
     from microinspect.io.run_folder import refuse_fly_session
 
     refuse_fly_session(p, needs="calibration.yaml")  # each of its inspections is a run folder
+    if not (p / "calibration.yaml").is_file() and (p / "compare.json").is_file():
+        raise InputError(f"{p}: a comparison folder of 'microinspect compare' (open its compare.html); pass a run "
+                         "folder, the --out of 'microinspect run' or 'fly'")
     if not (p / "calibration.yaml").is_file() and summary.get("running") is True:
         raise InputError(f"{p}: the run has not ended (summary.json \"running\": true): it is still running, or it "
                          "was killed before it wrote calibration.yaml; wait for its end or rerun the inspection")
