@@ -209,7 +209,12 @@ def test_evaluate_refuses_zero_workers_before_the_study_folder(tmp_path, capsys)
     ("partition:\n  ovrlap: 0.2\n", "partition.ovrlap: unknown field (did you mean 'overlap'?)"),
     ("partition:\n  zzz: 1\n", "partition.zzz: unknown field (the fields here: overlap, occupancy, variant, order)"),
     ("segmentor:\n  nme: color\n", "segmentor.nme: unknown field (did you mean 'name'?)"),  # not 'name: required'
-], ids=["top", "nested", "no-close-name", "meant-field-missing"])
+    # a drone or node file's pipeline: section given whole to run --config
+    ("pipeline:\n  dwell_s: 0.5\n  feedback: true\n", "pipeline: unknown field, but what it holds (dwell_s, "
+     "feedback) are fields of this configuration's top level: write them there, without 'pipeline:'"),
+    # two errors: the second is named too ('(and 1 more)' said nothing of it)
+    ("feedbak: true\npartition:\n  overlap: 7\n", "(and 1 more: partition.overlap: Input should be less than"),
+], ids=["top", "nested", "no-close-name", "meant-field-missing", "a-whole-section", "the-next-error"])
 def test_a_typo_in_a_config_key_names_the_key_meant(tmp_path, capsys, text, says):
     """pydantic's 'Extra inputs are not permitted' named the key but not the fix."""
     cfg = tmp_path / "c.yaml"

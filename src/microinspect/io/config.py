@@ -42,12 +42,23 @@ def validated(model, data: dict | None, overrides: dict[str, Any] | None = None,
         return model.model_validate(doc)
     except ValidationError as e:
         # a typo'd key also makes the field it was meant for missing: the unknown key is the one to name
-        first = next((x for x in e.errors() if x["type"] == "extra_forbidden"), e.errors()[0])
+        errs = e.errors()
+        first = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
         where = ".".join(str(x) for x in first["loc"]) or "(root)"
         msg = first["msg"].removeprefix("Value error, ")
         if first["type"] == "extra_forbidden":  # a typo'd key: say so, and which name was meant
             msg = _unknown_field(model, first["loc"])
-        more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+            inner = doc.get(first["loc"][0]) if len(first["loc"]) == 1 else None
+            if isinstance(inner, dict) and inner and set(inner) <= set(model.model_fields):
+                # a section of another configuration (a drone or node file's pipeline:) given whole
+                msg = (f"unknown field, but what it holds ({', '.join(map(str, inner))}) are fields of this "
+                       f"configuration's top level: write them there, without '{where}:'")
+        others = [x for x in errs if x is not first]
+        more = ""
+        if others:  # the next one named too: a user fixing one at a time should not have to rerun to learn it
+            nxt = others[0]
+            what = f"{'.'.join(str(x) for x in nxt['loc']) or '(root)'}: {nxt['msg'].removeprefix('Value error, ')}"
+            more = f" (and {len(others)} more: {what}{', ...' if len(others) > 1 else ''})"
         raise ConfigError(f"{source}: {where}: {msg}{more}") from None
 
 
