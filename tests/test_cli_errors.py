@@ -271,6 +271,36 @@ def test_plan_from_says_what_the_folder_is_when_it_is_not_a_run(tmp_path, capsys
     assert not (tmp_path / "o").exists()
 
 
+def test_plan_from_a_run_of_another_simulated_surface_is_refused_and_the_summary_says_what_became_of_it(
+        tmp_path, capsys):
+    """A plan from the car flown on the tree could not be re-found: the run said so only in its events and
+    partitioned afresh. Now another scene or scene seed is refused before the folder is touched, and the run's
+    summary has a 'plan from' row: the windows re-found, or NOT RE-FOUND with the reason."""
+    import json
+
+    from microinspect.cli.main import main
+    from microinspect.cli.run import format_summary
+
+    car = tmp_path / "car"
+    assert main(["run", "--scene", "car", "--max-time", "1", "--quiet", "--out", str(car)]) == 0
+    capsys.readouterr()
+    for argv, said in ((["--scene", "tree"], "a run of the simulator's car (scene seed 0), not of the tree (scene "
+                                            "seed 0)"),
+                       (["--scene", "car", "--scene-seed", "3"], "not of the car (scene seed 3)")):
+        err = _one_line_error(capsys, ["run", *argv, "--day", "1", "--max-time", "1", "--quiet", "--plan-from", car,
+                                       "--out", tmp_path / "o"])
+        assert said in err and "fly --scene car --scene-seed 0, or plan afresh without --plan-from" in err, err
+        assert not (tmp_path / "o").exists()
+    assert main(["run", "--scene", "car", "--day", "1", "--max-time", "1", "--plan-from", str(car),
+                 "--out", str(tmp_path / "day1")]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith("plan from"))
+    assert "windows of" in row and "re-found by registration" in row, row
+    base = json.loads((tmp_path / "day1" / "summary.json").read_text())
+    failed = {**base, "plan_from_result": {"kind": "plan_from_failed", "message": "no usable registration"}}
+    assert "plan from" in format_summary(failed) and "NOT RE-FOUND: no usable registration" in format_summary(failed)
+
+
 @pytest.mark.parametrize("argv, option", [
     (["run", "--max-time", "0"], "--max-time"),
     (["run", "--max-time", "inf"], "--max-time"),  # a traceback from the progress bar (int(inf)) before

@@ -149,7 +149,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
         z = zero_offset_from_file(doc)
         start_offset = (z.pan_deg, z.tilt_deg)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
-    _check_day_and_plan(day, plan_from, out_dir)
+    _check_day_and_plan(day, plan_from, out_dir, scene, scene_seed)
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
                    gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
@@ -203,8 +203,10 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
         sys.exit(stop.exit_code)
 
 
-def _check_day_and_plan(day: int, plan_from, out_dir) -> None:
-    """``--day`` in range and a ``--plan-from`` folder that holds a plan and is not the folder to be written."""
+def _check_day_and_plan(day: int, plan_from, out_dir, scene: str | None = None, scene_seed: int = 0) -> None:
+    """``--day`` in range and a ``--plan-from`` folder that holds a plan, is not the folder to be written and, when
+    the simulator flew it, is of the same scene and scene seed (another surface's plan cannot be re-found: the
+    run would say so only in its events and partition afresh)."""
     from microinspect.sim.days import MAX_DAY
 
     if not 0 <= day <= MAX_DAY:
@@ -216,6 +218,15 @@ def _check_day_and_plan(day: int, plan_from, out_dir) -> None:
     from microinspect.pipeline.plan_from import load_plan
 
     load_plan(plan_from)  # before the simulator starts: a folder without a plan is refused with its version
+    from microinspect.report.compare_truth import read_truth
+
+    truth = read_truth(plan_from)
+    if truth is not None and scene is not None:
+        was = (truth.get("scene"), int(truth.get("scene_seed", 0)))
+        if was != (scene, int(scene_seed)):
+            raise ConfigError(f"--plan-from {plan_from} is a run of the simulator's {was[0]} (scene seed {was[1]}), "
+                              f"not of the {scene} (scene seed {scene_seed}): its windows are on another surface; "
+                              f"fly --scene {was[0]} --scene-seed {was[1]}, or plan afresh without --plan-from")
 
 
 def _with_components(cfg, components: dict):
@@ -387,6 +398,13 @@ def _components_text(s: dict) -> str:
     return f"{one('segmentor')} / {one('detector')}"
 
 
+def _plan_from_text(s: dict) -> str:
+    r = s.get("plan_from_result")
+    if r is None:
+        return "not used (the run ended before it partitioned)"
+    return r["message"] if r["kind"] == "plan_from" else f"NOT RE-FOUND: {r['message']}"
+
+
 def format_summary(s: dict) -> str:
     def pct(x):
         return "-" if x is None else f"{100 * x:.1f}%"
@@ -404,6 +422,7 @@ def format_summary(s: dict) -> str:
         ("captures (sharp)", f"{s['captures']} ({s['sharp_captures']})"),
         ("windows / failed / revisits", f"{s['windows_planned']} / {s['windows_failed']} / {s['revisits']}"),
         ("partitions / sweeps / track losses", f"{s['partitions']} / {s['sweeps']} / {s['track_losses']}"),
+        *([("plan from", _plan_from_text(s))] if s.get("plan_from") else []),
         ("true pointing error mean / max", f"{deg(s['true_error_mean_deg'])} / {deg(s['true_error_max_deg'])}"),
         ("estimated error mean / max", f"{deg(s['est_error_mean_deg'])} / {deg(s['est_error_max_deg'])}"),
         ("measured error mean (registered)", _measured(s)),

@@ -412,6 +412,10 @@ def run_inspection(spec: RunSpec, out_dir=None, *, progress: Callable[[float, fl
         if spec.day or spec.plan_from:  # (absent otherwise: a day-0 run's summary is what it always was)
             extra["day"] = spec.day
             extra["plan_from"] = None if spec.plan_from is None else str(spec.plan_from)
+            if spec.plan_from is not None:  # what became of it: the windows re-found, or a fresh partition
+                ev = next((e for x in executors for e in x.events if e.kind in ("plan_from", "plan_from_failed")),
+                          None)
+                extra["plan_from_result"] = None if ev is None else {"kind": ev.kind, "message": ev.message}
         folder.ex = folder.ex or ex  # (a run stopped before its last phase began)
         summary = folder.summary(extra=extra, now_s=env.t_s)
         if interrupted:
