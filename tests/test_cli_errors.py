@@ -134,7 +134,7 @@ def test_compare_refuses_a_run_whose_summary_is_of_an_older_version(two_runs, tm
 
 def test_unknown_scene_is_said_without_pydantic_words(capsys, tmp_path):
     err = _one_line_error(capsys, ["sim", "--scene", "forest", "--seconds", "1", "--out", tmp_path / "s"])
-    assert err == "error: simulator config: scene: unknown scene 'forest'; expected one of: tree, car, trap"
+    assert err == "error: simulator config: scene (--scene): unknown scene 'forest'; expected one of: tree, car, trap"
 
 
 @pytest.mark.parametrize("bad", [["--scene", "forest"], ["--seed", "-1"], ["--nav-rate", "0"]],
@@ -144,7 +144,7 @@ def test_run_refuses_a_bad_simulator_value_before_touching_out(tmp_path, capsys,
     --force, emptied: a typo in --scene lost the earlier run."""
     fresh = tmp_path / "fresh"
     err = _one_line_error(capsys, ["run", *bad, "--max-time", "1", "--quiet", "--out", fresh])
-    assert "simulator config:" in err
+    assert "simulator config:" in err and f"({bad[0]})" in err  # the option named, as for --max-time
     assert not fresh.exists()
     used = tmp_path / "used"
     used.mkdir()
@@ -485,11 +485,17 @@ def test_fly_refused_by_the_rig_leaves_the_session_folder_as_it_was(tmp_path, ca
     assert "already holds files" in err
 
 
-@pytest.mark.parametrize("bench", ["run", "models"])
+@pytest.mark.parametrize("bench", ["run", "models", "report"])
 def test_a_bench_over_no_scene_is_a_usage_error(bench):
     """'bench run --scenes ""' printed an empty table and exit 0."""
     res = CliRunner().invoke(cli, ["bench", bench, "--scenes", " , "])
     assert res.exit_code == 2 and "--scenes" in res.output, res.output
+
+
+def test_bench_report_refuses_an_unknown_scene_before_flying_the_others(capsys):
+    """'bench report --scenes tree,nope' flew the tree for a minute, then failed naming '--scene'."""
+    err = _one_line_error(capsys, ["bench", "report", "--scenes", "tree,nope"])
+    assert "--scenes" in err and "unknown scene(s) nope; expected some of tree, car, trap" in err, err
 
 
 def test_replay_of_a_bag_whose_recorded_config_does_not_load_says_how_to_replay_it(tmp_path, capsys):
@@ -732,7 +738,7 @@ def test_a_set_override_that_is_wrong_is_named_as_the_set_not_as_the_file(capsys
 
 
 @pytest.mark.parametrize("argv, says", [
-    (["run", "--nav-rate", "nan"], "nav_rate_hz: Input should be a finite number"),
+    (["run", "--nav-rate", "nan"], "nav_rate_hz (--nav-rate): Input should be a finite number"),
     (["run", "--disturbance", "1,2,nan"], "force_N.2: Input should be a finite number"),
 ])
 def test_a_nan_in_a_configuration_is_refused_as_not_finite(tmp_path, capsys, argv, says):

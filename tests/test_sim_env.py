@@ -189,9 +189,9 @@ def test_true_parameters_and_model():
 def test_configuration_errors_are_clear():
     with pytest.raises(ValidationError, match="unknown scene 'forest'"):
         SimConfig(scene="forest")
-    with pytest.raises(ConfigError, match="scene: .*tree, car, trap"):
+    with pytest.raises(ConfigError, match=r"scene \(--scene\): .*tree, car, trap"):
         SimConfig.build(scene="forest")
-    with pytest.raises(ConfigError, match="gps_noise_m"):
+    with pytest.raises(ConfigError, match=r"gps_noise_m \(--gps-noise\)"):  # the option that sets it named
         SimConfig.build(gps_noise_m=-0.1)
     with pytest.raises(ConfigError, match="physics_dt_s"):
         SimConfig.build(physics_dt_s=0.01)

@@ -376,7 +376,13 @@ def cli(scenes, seed, scene_seed, out_dir, days):
     truth, and the time to build the report; with --days, change detection between day 0 and day 1."""
     from pathlib import Path
 
+    from microinspect.sim.scenes import SCENES
+
     names = [s.strip() for s in scenes.split(",") if s.strip()]
+    bad = [s for s in names if s not in SCENES]
+    if bad or not names:  # before the first scene flies: a typo in the last one cost the minutes of the others
+        raise click.BadParameter(f"unknown scene(s) {', '.join(bad)}; expected some of {', '.join(SCENES)}" if bad
+                                 else "give at least one scene, e.g. tree,car,trap", param_hint="--scenes")
     rows = [bench_scene(s, Path(out_dir) / s, seed, scene_seed) for s in names]
     hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
            f"{'refined med/p95':>15} | {'footprint med/p95':>17} | {'measured (off axis)':>19} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "

@@ -142,4 +142,11 @@ class SimConfig(ConfigModel):
         except ValidationError as e:
             first = e.errors()[0]
             where = ".".join(str(x) for x in first["loc"]) or "config"
+            opt = _OPTION_OF.get(where)
+            where = f"{where} ({opt})" if opt else where
             raise ConfigError(f"simulator config: {where}: {first['msg'].removeprefix('Value error, ')}") from None
+
+
+#: The command-line option that sets a simulator field (run, sim, ros2 sim, evaluate), named in its error.
+_OPTION_OF = {"scene": "--scene", "seed": "--seed", "gps_noise_m": "--gps-noise", "nav_rate_hz": "--nav-rate",
+              "scene_seed": "--scene-seed"}
