@@ -42,6 +42,22 @@ def test_a_bad_address_is_refused_before_any_connection(tmp_path):
         run_jobs([Job("noise", "trap", 0, max_time_s=1.0)], tmp_path, "ray", address="nowhere", progress=False)
 
 
+def test_an_address_where_no_cluster_answers_is_one_line_at_once_and_no_study_folder(tmp_path, capsys):
+    """'evaluate --executor ray --address 127.0.0.1:PORT' with nothing there drew its progress bar and waited
+    on Ray for over two minutes (stopped by hand then)."""
+    pytest.importorskip("ray")
+    from microinspect.cli.main import main
+
+    port = _free_ports(1)[0]  # free a moment ago: nothing listens there
+    t0 = time.monotonic()
+    code = main(["evaluate", "--study", "noise", "--executor", "ray", "--address", f"127.0.0.1:{port}",
+                 "--seeds", "1", "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and time.monotonic() - t0 < 30
+    assert len(err) == 1 and f"no Ray cluster answers at 127.0.0.1:{port}" in err[0], err
+    assert not (tmp_path / "ev").exists()
+
+
 # --- a cluster started and stopped by the test ---------------------------------------------------------------
 def _free_ports(n: int) -> list[int]:
     socks = []

@@ -135,6 +135,10 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
                         calibration=calibration_path, progress=not quiet,
                         extra={"variants": [v.strip() for v in variants.split(",")] if variants else None,
                                "skip_zoom": no_zoom})
+    if executor == "ray" and address:  # before the study folder and the progress bar
+        from microinspect.evaluation.executors import check_ray_address
+
+        check_ray_address(address)
     failed, total = 0, 0
     try:
         for res in run_studies(study, opts):

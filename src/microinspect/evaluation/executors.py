@@ -48,6 +48,7 @@ __all__ = ["EXECUTORS", "RAY_MAX_RETRIES", "Job", "execute", "load_rows", "outco
 EXECUTORS = ("serial", "process", "ray")
 #: Times Ray runs a task again when the node or worker running it dies (a run's own errors are rows, not retried).
 RAY_MAX_RETRIES = 3
+RAY_CONNECT_TIMEOUT_S = 5.0  # how long to wait for the head's port to answer before saying no cluster is there (s)
 
 
 @dataclass(frozen=True)
@@ -294,15 +295,36 @@ def _process(jobs: list[Job], workers: int | None) -> Iterator[RunRow]:
                     p.kill()
 
 
+def check_ray_address(address: str) -> None:
+    """``--address`` is a Ray head's HOST:PORT (or ``auto``) and something answers there: Ray itself waits a minute
+    or more for a head that is not there before it says so.
+
+    Raises:
+        ConfigError: not HOST:PORT, or nothing answers at it within ``RAY_CONNECT_TIMEOUT_S``.
+    """
+    if address == "auto":
+        return
+    host, sep, port = address.rpartition(":")
+    if not (sep and host and port.isdigit()):
+        raise ConfigError(f"--address: expected the Ray head's HOST:PORT (e.g. 127.0.0.1:6379), got {address!r}")
+    import socket
+
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        raise ConfigError(
+            f"no Ray cluster answers at {address} ({e.strerror or type(e).__name__}); start its head with "
+            "'ray start --head --port=PORT' (and --node-ip-address where other machines must reach it), then "
+            "pass the head's HOST:PORT") from None
+
+
 def _ray_init(ray, address: str | None, workers: int | None) -> None:
     if ray.is_initialized():
         return
     if not address:
         ray.init(ignore_reinit_error=True, log_to_driver=False, num_cpus=workers or os.cpu_count())
         return
-    host, sep, port = address.rpartition(":")
-    if not (sep and host and port.isdigit()) and address != "auto":
-        raise ConfigError(f"--address: expected the Ray head's HOST:PORT (e.g. 127.0.0.1:6379), got {address!r}")
+    check_ray_address(address)
     try:
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     except Exception as e:  # Ray raises ConnectionError, RuntimeError or its own auth errors
