@@ -265,6 +265,10 @@ def test_compare_says_when_one_run_resolves_less_and_at_what_range_it_would_not(
     assert resolution_note(b, a)["note"].startswith("run A resolves 0.307")  # whichever is coarser
     assert resolution_note(a, doc(0.236 * RESOLUTION_RATIO_MAX * 0.99, [1.7, 1.8]))["note"] is None
     assert resolution_note(a, {"captures": [], "resolution": {}})["note"] is None  # an old report: no GSD
+    stopped = {"captures": [], "resolution": {}, "mosaic": {"placed": 0}}  # a run stopped before its first capture
+    assert resolution_note(stopped, {**a, "mosaic": {"placed": 3}})["note"].startswith(
+        "run A placed no capture in its mosaic: the other's findings can be neither paired nor told gone or new")
+    assert resolution_note(a, stopped)["note"].startswith("run B placed no capture")
 
 
 def test_compare_refuses_a_run_folder_of_an_older_version(tmp_path):

@@ -760,6 +760,11 @@ def resolution_note(doc_a: dict, doc_b: dict) -> dict:
     a, b = _run_resolution(doc_a), _run_resolution(doc_b)
     out = {"a": a, "b": b, "note": None}
     ga, gb = a["gsd_median_mm"], b["gsd_median_mm"]
+    empty = [n for n, d in (("A", doc_a), ("B", doc_b)) if "mosaic" in d and not d["mosaic"].get("placed")]
+    if empty:  # (a run stopped before its first capture): every finding of the other is unseen, none gone or new
+        out["note"] = (f"run {' and run '.join(empty)} placed no capture in its mosaic: the other's findings can "
+                       "be neither paired nor told gone or new there (unseen); fly it again")
+        return out
     if ga is None or gb is None or max(ga, gb) <= RESOLUTION_RATIO_MAX * min(ga, gb):
         return out
     coarse, fine, cn, fn = (b, a, "B", "A") if gb > ga else (a, b, "A", "B")
