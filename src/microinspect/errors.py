@@ -41,3 +41,11 @@ class MissingDependencyError(MicroInspectError, ImportError):
         )
         self.package = package
         self.extra = extra
+
+
+def closest_name(name: str, names, cutoff: float = 0.6) -> str | None:
+    """The known name ``name`` was most likely meant to be (a typo's "did you mean"), or None."""
+    import difflib
+
+    close = difflib.get_close_matches(str(name), list(names), n=1, cutoff=cutoff)
+    return close[0] if close else None

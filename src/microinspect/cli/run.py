@@ -218,11 +218,10 @@ def _check_day_and_plan(day: int, plan_from, out_dir, scene: str | None = None, 
     from microinspect.pipeline.plan_from import load_plan
 
     load_plan(plan_from)  # before the simulator starts: a folder without a plan is refused with its version
-    from microinspect.report.compare_truth import read_truth
+    from microinspect.report.compare_truth import simulated_surface
 
-    truth = read_truth(plan_from)
-    if truth is not None and scene is not None:
-        was = (truth.get("scene"), int(truth.get("scene_seed", 0)))
+    was = simulated_surface(plan_from)
+    if was is not None and scene is not None:
         if was != (scene, int(scene_seed)):
             raise ConfigError(f"--plan-from {plan_from} is a run of the simulator's {was[0]} (scene seed {was[1]}), "
                               f"not of the {scene} (scene seed {scene_seed}): its windows are on another surface; "

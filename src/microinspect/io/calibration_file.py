@@ -191,15 +191,15 @@ def _refuse_misspelt_fields(raw: dict, p: Path) -> None:
     """The file keeps extra fields (the tool's target, sources, uncertainty ...), so a misspelt one would be kept
     too and its value never used (a ``gimbal_zero_offst_deg`` flies without the offset): refuse a key that is not
     a field but nearly one that the file lacks."""
-    import difflib
+    from microinspect.errors import closest_name
 
     fields = list(CalibrationFile.model_fields)
     for key in raw:
         if key in fields:
             continue
-        close = difflib.get_close_matches(str(key), fields, n=1, cutoff=0.8)
-        if close and close[0] not in raw:
-            raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close[0]}'?); correct its name")
+        close = closest_name(key, fields, cutoff=0.8)
+        if close and close not in raw:
+            raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close}'?); correct its name")
 
 
 def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path:

@@ -11,7 +11,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-from microinspect.errors import ConfigError
+from microinspect.errors import ConfigError, closest_name
 from microinspect.interfaces.config import PipelineConfig
 
 
@@ -64,7 +64,6 @@ def validated(model, data: dict | None, overrides: dict[str, Any] | None = None,
 
 def _unknown_field(model, loc: tuple) -> str:
     """The message for an unknown key at ``loc``: the closest known name at that level, else the known names."""
-    import difflib
     from typing import get_args
 
     from pydantic import BaseModel
@@ -81,8 +80,8 @@ def _unknown_field(model, loc: tuple) -> str:
         names = list(node.model_fields)
     msg = "unknown field"
     if names:
-        close = difflib.get_close_matches(str(loc[-1]), names, n=1, cutoff=0.6)
-        msg += (f" (did you mean '{close[0]}'?)" if close else
+        close = closest_name(loc[-1], names)
+        msg += (f" (did you mean '{close}'?)" if close else
                 f" (the fields here: {', '.join(names)})" if len(names) <= 12 else "")
     return msg + "; correct its name or remove it"
 

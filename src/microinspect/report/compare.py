@@ -848,12 +848,11 @@ def _check_summary_version(root: Path) -> None:
 
 def _check_same_scene(run_a, run_b) -> None:
     """Two simulated runs of different scenes (or scene seeds) are not one surface: say so before aligning."""
-    from microinspect.report.compare_truth import read_truth
+    from microinspect.report.compare_truth import simulated_surface
 
-    ta, tb = (read_truth(r) if Path(r).is_dir() else None for r in (run_a, run_b))
-    if ta is None or tb is None:
+    sa, sb = (simulated_surface(r) if Path(r).is_dir() else None for r in (run_a, run_b))
+    if sa is None or sb is None:
         return
-    sa, sb = ((t.get("scene"), t.get("scene_seed", 0)) for t in (ta, tb))
     if sa != sb:
         raise InputError(f"{run_a} is the simulator's {sa[0]} (scene seed {sa[1]}) and {run_b} its {sb[0]} (scene "
                          f"seed {sb[1]}): not one surface; compare two runs of the same --scene and --scene-seed "

@@ -47,6 +47,13 @@ def read_truth(run_dir) -> dict | None:
         raise InputError(f"{p}: not valid JSON ({e}); rerun the inspection") from None
 
 
+def simulated_surface(run_dir) -> tuple[str, int] | None:
+    """(scene, scene seed) of a simulated run folder, from its ``truth.json``: two runs are of one surface when
+    these agree (None: not simulated, or an older run)."""
+    truth = read_truth(run_dir)
+    return None if truth is None else (truth.get("scene"), int(truth.get("scene_seed", 0)))
+
+
 def _targets_of(truth: dict) -> tuple[list[str], np.ndarray, np.ndarray, set[str]]:
     ts = truth.get("micro_targets") or []
     names = [t["name"] for t in ts]

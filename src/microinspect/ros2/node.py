@@ -162,14 +162,14 @@ class MicroinspectNode(Node):
 
     def _unknown(self, name: str) -> str:
         """What is wrong with ``name``, a parameter the node does not have, and the fix."""
-        import difflib
+        from microinspect.errors import closest_name
 
         inside = [leaf for leaf in self._leaves if leaf.startswith(name + ".")]
         if inside:
             return (f"{name}: a section, not a parameter; set its fields ({', '.join(inside[:4])}"
                     f"{', ...' if len(inside) > 4 else ''}) or set it in --config")
-        close = difflib.get_close_matches(name, list(self._leaves), n=1, cutoff=0.6)
-        hint = (f" (did you mean '{close[0]}'?)" if close
+        close = closest_name(name, self._leaves)
+        hint = (f" (did you mean '{close}'?)" if close
                 else " (the parameters are the configuration's scalar fields by dotted name, examples/ros2_node.yaml)")
         return f"{name}: unknown{hint}; correct its name or remove it"
 
