@@ -762,6 +762,32 @@ def test_findings_lie_on_the_partitions_depth_where_it_is_kept(tmp_path):
     assert sorted(got.values())[-1] - max(f.p_N_m[2] for f in on_planes) == pytest.approx(0.040, abs=1e-3)
 
 
+def test_a_detection_off_the_partitions_surface_mask_is_listed_apart_not_as_a_finding(tmp_path):
+    """A detection whose centre lies outside plan/mask.png (the background at the surface's outline) is not a
+    finding: the report lists it under off_surface with its capture and navigation pixel, and the page says so;
+    a mask of another size than the navigation camera's (a damaged folder) is not read."""
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(6), rows=2, cols=3, refused=(), plan=True)
+    before = json.loads((build_report(run.path).folder / "report.json").read_text())
+    assert before["off_surface"] == [] and len(before["findings"]) == len(run.targets_N_m)
+    gone = before["findings"][0]
+    u, v = (int(round(x)) for x in gone["nav_uv"])
+    mask = cv2.imread(str(run.path / "plan" / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    mask[v - 3:v + 4, u - 3:u + 4] = 0
+    cv2.imwrite(str(run.path / "plan" / "mask.png"), mask)
+    res = build_report(run.path)
+    doc = json.loads((res.folder / "report.json").read_text())
+    assert len(doc["findings"]) == len(before["findings"]) - 1 and res.off_surface == len(doc["off_surface"]) >= 1
+    assert all(np.hypot(f["nav_uv"][0] - u, f["nav_uv"][1] - v) > 3 for f in doc["findings"])
+    assert {o["capture"] for o in doc["off_surface"]} == set(gone["captures"])
+    for o in doc["off_surface"]:
+        assert np.hypot(o["nav_uv"][0] - gone["nav_uv"][0], o["nav_uv"][1] - gone["nav_uv"][1]) < 1.0
+    html = (run.path / "report.html").read_text()
+    assert "off the surface" in html and "not counted as findings" in html
+    cv2.imwrite(str(run.path / "plan" / "mask.png"), mask[:100, :100])
+    assert len(json.loads((build_report(run.path).folder / "report.json").read_text())["findings"]) == len(
+        before["findings"])
+
+
 def test_on_smooth_paint_a_place_that_still_correlates_is_unchanged():
     """On a smooth surface (the neighbourhood's grey levels spread under SMOOTH_SPREAD) the core ratio measures
     pixel noise: a finding whose place still correlates at SMOOTH_NCC is unchanged even with its core over

@@ -21,10 +21,12 @@ def report(run_dir, target_mm, px_across):
 
     r = build_report(run_dir, target_mm=target_mm, px_across=px_across)
     click.echo(f"{r.html}: {r.placed}/{r.captures} captures placed, mosaic {r.mosaic_px[0]} x {r.mosaic_px[1]} px "
-               f"({r.tiles} tiles), {r.findings} findings from {r.detections} detections, coverage at resolution "
+               f"({r.tiles} tiles), {r.findings} findings from {r.detections} detections"
+               f"{f' ({r.off_surface} off the surface)' if r.off_surface else ''}, coverage at resolution "
                f"{r.coverage_at_resolution:.3f} (<= {r.budget_mm:.3f} mm/px), {r.build_s:.1f} s")
     click.echo(json.dumps({"report": str(r.html), "captures": r.captures, "placed": r.placed,
-                           "findings": r.findings, "detections": r.detections, "tiles": r.tiles,
+                           "findings": r.findings, "detections": r.detections, "off_surface": r.off_surface,
+                           "tiles": r.tiles,
                            "coverage_at_resolution": (round(r.coverage_at_resolution, 4)
                                                       if r.coverage_at_resolution == r.coverage_at_resolution else None),
                            "budget_mm": round(r.budget_mm, 4), "build_s": round(r.build_s, 2)}))

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microinspect.report.findings import locate_findings, partition_depth, write_crops
+from microinspect.report.findings import locate_findings, partition_depth, partition_mask, write_crops
 from microinspect.report.folder import RunFolder, load_run_folder
 from microinspect.report.gsd import DEFAULT_PX_ACROSS, map_image, resolution_map
 from microinspect.report.html import render_html
@@ -33,7 +33,8 @@ class ReportResult:
         html: the ``report.html`` path.
         folder: the ``report/`` folder (tiles, crops, maps, report.json).
         captures, placed: captures in the run and placed in the mosaic.
-        findings: findings after deduplication (detections: before).
+        findings: findings after deduplication (detections: before, ``off_surface`` of them off the surface's
+            mask and not findings).
         mosaic_px: (width, height) of the mosaic at full resolution.
         tiles: tiles written over all levels.
         coverage_at_resolution: share of the surface captured sharp at or below ``budget_mm``.
@@ -52,6 +53,7 @@ class ReportResult:
     coverage_at_resolution: float
     budget_mm: float
     build_s: float
+    off_surface: int = 0
 
 
 def _num(v):
@@ -89,7 +91,9 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     images = ImageCache()
     layout = layout_mosaic(run, images=images)
     pyr = render_pyramid(layout, tmp / "tiles", images=images) if layout.placed else None
-    findings = locate_findings(layout, run.model, depth=partition_depth(run))
+    off_surface: list[dict] = []
+    findings = locate_findings(layout, run.model, depth=partition_depth(run), mask=partition_mask(run),
+                               off_surface=off_surface)
     write_crops(findings, layout, tmp / "findings", tmp, images)
     res = resolution_map(run, layout, target_mm=target_mm, px_across=px_across)
     advice = res.advice()
@@ -129,6 +133,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
         "tiles_dir": f"{REPORT_DIR}/tiles",
         "findings": [f.to_json() | {"crop": f"{REPORT_DIR}/{f.crop}" if f.crop else None} for f in findings],
         "detections": sum(len(p.capture.detections) for p in layout.placed),
+        "off_surface": off_surface,
         "resolution": {"budget_mm": res.budget_mm, "target_mm": res.target_mm, "px_across": res.px_across,
                        "target_source": res.target_source, "coverage_at_resolution": _num(res.coverage_at_resolution),
                        "coverage_sharp": _num(res.coverage_sharp), "cell_nav_px": res.cell_nav_px,
@@ -150,7 +155,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     return ReportResult(html=html_path, folder=out, captures=len(run.captures) + len(run.unreadable), placed=len(layout.placed),
                         findings=len(findings), detections=doc["detections"], mosaic_px=(layout.width, layout.height),
                         tiles=tiles, coverage_at_resolution=res.coverage_at_resolution, budget_mm=res.budget_mm,
-                        build_s=build_s)
+                        build_s=build_s, off_surface=len(off_surface))
 
 
 def _jsonable(x):

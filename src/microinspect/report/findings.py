@@ -16,6 +16,12 @@ boxed in segments, an egg cluster in patches. Two findings of one label whose bo
 car's body line would otherwise reach over its neighbours). It spans the union of their boxes: position
 at the union's centre, size its longer side, and ``parts`` the number joined. The share is scale-free, so a 1.5 mm
 insect joins one within 0.75 mm only.
+
+A detection whose centre lies off the surface the partition segmented (``plan/mask.png``: outside the mask, or
+outside the frame) is not a finding: the blob detector boxes the bright background at the tree's outline (on
+the simulated tree's study flights 2-4 detections per flight, 1.0-2.2 navigation px outside the mask, none
+within 30 mm of a micro-target; the car's and the trap's flights had none). The report lists them apart
+(``off_surface`` in ``report.json``), so that nothing a detector said is dropped unseen.
 """
 
 from __future__ import annotations
@@ -99,6 +105,28 @@ def partition_depth(run) -> np.ndarray | None:
     return depth
 
 
+def partition_mask(run) -> np.ndarray | None:
+    """The partition frame's surface mask (bool, the navigation camera's size) from ``plan/mask.png``, or None
+    (not kept, damaged, or not the navigation camera's size: every detection then counts as on the surface)."""
+    from microinspect.pipeline.plan_from import PLAN_DIR
+
+    path = run.path / PLAN_DIR / "mask.png"
+    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+    K = run.model.K_nav
+    if mask is None or mask.shape != (K.height, K.width):
+        return None
+    return mask > 0
+
+
+def on_mask(mask: np.ndarray, uv_P) -> bool:
+    """Whether partition pixel ``uv_P`` (2,) (rounded) lies on the mask; False outside the frame or not finite."""
+    u, v = float(uv_P[0]), float(uv_P[1])
+    if not (np.isfinite(u) and np.isfinite(v)):
+        return False
+    x, y = int(round(u)), int(round(v))
+    return 0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and bool(mask[y, x])
+
+
 def depth_plane(model, depth: np.ndarray, uv_P, radius_px: float = DEPTH_RADIUS_PX,
                 min_pixels: int = DEPTH_MIN_PIXELS) -> Plane | None:
     """The plane of the navigation depth's surface pixels within ``radius_px`` of partition pixel ``uv_P`` (2,),
@@ -151,14 +179,28 @@ def _surface_points(layout: MosaicLayout, model, p: PlacedCapture, uv_I: np.ndar
 
 
 def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, size_share: float = 0.75,
-                    depth: np.ndarray | None = None) -> list[Finding]:
+                    depth: np.ndarray | None = None, mask: np.ndarray | None = None,
+                    off_surface: list | None = None) -> list[Finding]:
     """Every detection of the placed captures on the surface, deduplicated (module docstring); ``depth``: the
-    partition frame's navigation depth (:func:`partition_depth`), None for the windows' planes alone."""
+    partition frame's navigation depth (:func:`partition_depth`), None for the windows' planes alone; ``mask``:
+    its surface mask (:func:`partition_mask`): a detection whose centre lies off it is left out, and appended to
+    ``off_surface`` when that is a list (capture, label, score, box, navigation and mosaic pixels)."""
     dets = []
     for p in layout.placed:
         for d in p.capture.detections:
             x0, y0, x1, y1 = d["bbox"]
             uv = np.array([[(x0 + x1) / 2, (y0 + y1) / 2], [x0, y0], [x1, y0], [x0, y1]], float)
+            if mask is not None:
+                M0 = p.to_mosaic(uv[:1])
+                uv_P = layout.mosaic_to_nav(M0)[0]
+                if not on_mask(mask, uv_P):
+                    if off_surface is not None:
+                        off_surface.append({
+                            "capture": p.capture.index, "label": d["label"], "score": round(float(d["score"]), 4),
+                            "bbox_I": [round(float(v), 1) for v in d["bbox"]],
+                            "nav_uv": [round(float(v), 3) for v in uv_P],
+                            "mosaic_xy": [round(float(v), 1) for v in M0[0]]})
+                    continue
             P = _surface_points(layout, model, p, uv, depth)
             if not np.all(np.isfinite(P)):
                 continue

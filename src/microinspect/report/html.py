@@ -187,7 +187,17 @@ def render_html(doc: dict) -> str:
             f'<td>{p[0]:+.3f}, {p[1]:+.3f}, {p[2]:.3f}</td><td>{f["views"]}</td><td>{crop}</td></tr>')
     head = ("<table><tr><th>id</th><th>class</th><th>score</th><th>size (mm)</th><th>mosaic px</th>"
             "<th>nav px</th><th>p_N (m)</th><th>views</th><th>crop</th></tr>")
-    findings_table = (head + "".join(frows) + "</table>") if frows else "<p>No detections.</p>"
+    off = doc.get("off_surface") or []
+    findings_table = ((head + "".join(frows) + "</table>") if frows
+                      else "<p>No findings.</p>" if off else "<p>No detections.</p>")
+    if off:  # what a detector said off the surface is said, not dropped unseen
+        findings_table += (f'<p>{len(off)} detection{"s" if len(off) != 1 else ""} lay off the surface (outside the '
+                           f'partition frame\'s surface mask: the background at its outline) and '
+                           f'{"are" if len(off) != 1 else "is"} not counted as findings: capture '
+                           + ", ".join(f'{o["capture"]} at navigation px {o["nav_uv"][0]:.0f}, {o["nav_uv"][1]:.0f}'
+                                       for o in off[:20])
+                           + (f", and {len(off) - 20} more" if len(off) > 20 else "")
+                           + ' (<code>off_surface</code> in report/report.json).</p>')
     crows = "".join(
         f"<tr><td>{c['index']}</td><td>{c['task']}</td><td>{_fmt(c['gsd_mm'])}</td><td>{_fmt(c['incidence_deg'], 1)}</td>"
         f"<td>{_fmt(c['range_m'], 2)}</td><td>{_esc(c['registration'])}</td><td>{c['tied']}</td>"
