@@ -91,7 +91,9 @@ def test_fly_refuses_a_used_session_folder_before_readiness(tmp_path, capsys):
 
 def test_images_are_on_disk_as_captured_and_not_held(tmp_path):
     """Bounded memory: at every frame at most the newest capture still holds its image in the executor, and
-    every capture taken so far is already in the run folder (PNG + JSON), as is every event."""
+    every capture taken so far but the few the folder's writer thread holds (one being written, at most
+    WRITE_PENDING waiting) is already in the run folder (PNG + JSON); at the end all are, as is every event."""
+    from microinspect.pipeline.record import WRITE_PENDING
     from microinspect.sim.session import RunSpec, run_inspection
 
     out = tmp_path / "run"
@@ -107,8 +109,8 @@ def test_images_are_on_disk_as_captured_and_not_held(tmp_path):
             seen["max_held"] = max(seen["max_held"], held)
             seen["max_captures"] = max(seen["max_captures"], len(caps))
             on_disk = len(list((out / "captures").glob("*.json")))
-            # this frame's capture is written after the recorders have seen it
-            assert on_disk >= len(caps) - len(step.captures)
+            # this frame's capture is handed to the writer after the recorders have seen it
+            assert on_disk >= len(caps) - len(step.captures) - WRITE_PENDING - 1
             seen["frames"] += 1
 
     r = run_inspection(RunSpec(scene="tree", max_time_s=3.0), out, record=Probe())

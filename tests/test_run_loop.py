@@ -6,6 +6,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from microinspect.interfaces.config import PipelineConfig
 from microinspect.pipeline.record import RunRecord, RunSummary
@@ -88,13 +89,75 @@ def test_the_loop_ends_on_stop_until_and_the_end_of_the_source(ideal_model):
     assert out.ended is Ended.SOURCE_ENDED and out.frames == 4 and out.done_stamp_s is None
 
 
+def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_back(ideal_model, tmp_path,
+                                                                                     monkeypatch):
+    """A slow disk (each PNG 0.2 s) does not hold up the run loop: its step returns while the writer thread
+    encodes, up to the writer's bound on waiting captures (then the loop waits: the memory stays bounded); at
+    every moment the provisional summary counts only captures whose files are all there; finish waits for them
+    and its summary is the last word. A write that fails is raised by finish (and logged, not
+    raised, by close after an exception)."""
+    import threading
+    import time as _time
+
+    from microinspect.pipeline import record as R
+
+    real = R.cv2.imwrite
+
+    def slow(path, img, *a):
+        _time.sleep(0.2)
+        return real(path, img, *a)
+
+    monkeypatch.setattr(R.cv2, "imwrite", slow)
+    ex = _executor(ideal_model)
+    record = RunRecord(tmp_path, header={"source": "test"})
+    steps, checks = [], []
+
+    class Watch(RunObserver):
+        def on_step(self, frame, out):
+            t = _time.perf_counter()
+            if out.captures:
+                steps.append((t, len(ex.captures)))
+            s = json.loads((tmp_path / "summary.json").read_text())
+            for i in range(s["captures"]):  # what the provisional summary counts is on disk
+                names = {p.stem.split("_")[0] for p in (tmp_path / "captures").glob(f"{i:04d}_*")}
+                checks.append(names == {f"{i:04d}"} and len(list((tmp_path / "captures").glob(f"{i:04d}_*"))) == 2)
+
+    run(Frames(3000), ex, [record, Watch()], until=lambda: len(ex.captures) >= 12)
+    n = len(ex.captures)
+    assert n >= 12 and all(checks) and checks
+    # Written in the loop, two PNGs at 0.2 s each would take 0.4 s a capture: the first ones came far faster.
+    gaps = np.diff([t for t, k in steps if k < record._writer.max_pending])
+    assert len(gaps) >= 2 and gaps.max() < 0.2, gaps
+    assert len(list((tmp_path / "captures").glob("*.png"))) < n  # the writer is still at it
+    record.finish(record.summary(), model=ex.model, method="given")
+    assert len(list((tmp_path / "captures").glob("*.png"))) == n and len(list((tmp_path / "nav").glob("*.png"))) == n
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    assert doc.get("running") is None and doc["captures"] == n
+    assert not any(t.name == "microinspect-folder-writer" for t in threading.enumerate())
+
+    # A write that fails is raised on the loop's thread (by the next capture's hand-over, or by finish); close,
+    # in the driver's clean-up after it, waits for the rest and logs their errors instead of raising over it.
+    def broken(path, img, *a):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(R.cv2, "imwrite", broken)
+    ex = _executor(ideal_model)
+    rec = RunRecord(tmp_path / "full", header={"source": "test"})
+    with pytest.raises(OSError, match="No space left"):
+        run(Frames(3000), ex, [rec], until=lambda: len(ex.captures) >= 3)
+        rec.finish(rec.summary(), model=ex.model, method="given")
+    rec.close()
+    assert not any(t.name == "microinspect-folder-writer" for t in threading.enumerate())
+
+
 def test_the_run_record_writes_the_folder_as_it_goes(ideal_model, tmp_path):
     ex = _executor(ideal_model)
     seen = []
 
-    class Midway(RunObserver):  # what a reader of the folder sees during the run
+    class Midway(RunObserver):  # what a reader of the folder sees during the run, once the writer has caught up
         def on_step(self, frame, out):
             if out.captures and not seen:
+                record.flush()
                 seen.append((json.loads((tmp_path / "summary.json").read_text()),
                              sorted(p.name for p in (tmp_path / "captures").iterdir()), list(out.captures)))
 

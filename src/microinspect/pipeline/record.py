@@ -3,7 +3,9 @@
 Every driver (the simulator, a replay, ``fly``'s inspections, the ROS 2 node through ``fly``) writes its folder
 with :class:`RunRecord`, an observer of the run loop (:mod:`microinspect.pipeline.run`):
 
-    captures/NNNN_wTTT.png + .json   each capture as it is taken (its image then leaves memory)
+    captures/NNNN_wTTT.png + .json   each capture as it is taken (its image then leaves memory), written off the
+                                     run loop's thread (:class:`FolderWriter`) so that a PNG's encoding never
+                                     holds up the next frame; on disk when :meth:`RunRecord.finish` returns
     nav/NNNN_wTTT.png                the navigation frame each capture was taken in (grey): the report links it
                                      to the partition frame in ``plan/`` directly (the mosaic)
     events.jsonl                     each event as it happens (flushed)
@@ -24,9 +26,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import math
+import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,6 +113,68 @@ class RunSummary:
                 "events": self.events, "wall_time_s": self.wall_time_s}
 
 
+log = logging.getLogger(__name__)
+#: The most captures waiting for the folder's writer thread (each holds its images: about 3 MB at 1280x720).
+WRITE_PENDING = 8
+
+
+class FolderWriter:
+    """Writes a run folder's files off the run loop's thread: jobs run in the order given, by one worker thread at
+    a time, at most ``max_pending`` waiting (a caller beyond that waits: the memory they hold stays bounded). The
+    worker ends when nothing is waiting (no thread outlives the run); an interpreter exiting waits for it. A job's
+    exception is raised by the next :meth:`submit` or :meth:`flush` (the jobs after it still run)."""
+
+    def __init__(self, max_pending: int = WRITE_PENDING):
+        self.max_pending = int(max_pending)
+        self._cv = threading.Condition()
+        self._jobs: deque[Callable[[], object]] = deque()
+        self._busy = False
+        self._error: BaseException | None = None
+
+    def submit(self, job: Callable[[], object]) -> None:
+        with self._cv:
+            self._raise()
+            while len(self._jobs) >= self.max_pending:
+                self._cv.wait()
+            self._jobs.append(job)
+            if not self._busy:
+                self._busy = True
+                threading.Thread(target=self._work, name="microinspect-folder-writer").start()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                if not self._jobs:
+                    self._busy = False
+                    self._cv.notify_all()
+                    return
+                job = self._jobs.popleft()
+                self._cv.notify_all()
+            try:
+                job()
+            except BaseException as e:  # raised on the run loop's thread, at its next call
+                with self._cv:
+                    if self._error is None:
+                        self._error = e
+
+    def flush(self, *, raise_error: bool = True) -> None:
+        """Wait until every job given so far has run; then raise the first error of one (``raise_error``), else
+        log it."""
+        with self._cv:
+            while self._busy:
+                self._cv.wait()
+            if raise_error:
+                self._raise()
+            elif self._error is not None:
+                log.error("writing the run folder failed: %s", self._error)
+                self._error = None
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise e
+
+
 class RunRecord(RunObserver):
     """The run folder of one run, written as it goes (see the module docstring); ``out_dir`` None writes nothing
     but still keeps the bookkeeping (first partition frame, window-centre path, sweep start and end).
@@ -139,6 +205,7 @@ class RunRecord(RunObserver):
         self.n_events = 0
         self._events = None
         self._drop: list[CaptureRecord] = []
+        self._writer = FolderWriter()
         if self.write_captures:
             (self.out / "captures").mkdir(parents=True, exist_ok=True)
             self._events = (self.out / "events.jsonl").open("w")
@@ -165,8 +232,6 @@ class RunRecord(RunObserver):
             return
         for rec in out.captures:
             self._write_capture(rec, frame)
-        if out.captures:
-            self._provisional()
         self._write_events()
 
     def on_end(self, outcome: RunOutcome) -> None:
@@ -176,33 +241,51 @@ class RunRecord(RunObserver):
         self._write_events()
 
     # --- writing --------------------------------------------------------------------------------------------------
+    def _provisional_doc(self) -> dict:
+        return {"microinspect_version": __version__, **self.header, "finished": False, "running": True,
+                "captures": self.n_captures, "events_written": self.n_events,
+                "last_stamp_s": None if self.last_stamp_s is None else round(self.last_stamp_s, 3)}
+
     def _provisional(self) -> None:
-        write_json_atomic(self.out / "summary.json", {
-            "microinspect_version": __version__, **self.header, "finished": False, "running": True,
-            "captures": self.n_captures, "events_written": self.n_events,
-            "last_stamp_s": None if self.last_stamp_s is None else round(self.last_stamp_s, 3)},
-            indent=1, default=json_default)
+        write_json_atomic(self.out / "summary.json", self._provisional_doc(), indent=1, default=json_default)
 
     def _write_capture(self, rec: CaptureRecord, frame=None) -> None:
-        """``captures/NNNN_wTTT.png`` and ``.json``, and ``nav/NNNN_wTTT.png`` (the navigation frame ``frame`` it
-        was taken in, grey); the executor's record drops its image at the next step (bounded memory)."""
+        """``captures/NNNN_wTTT.png`` and ``.json``, ``nav/NNNN_wTTT.png`` (the navigation frame ``frame`` it was
+        taken in, grey), then the provisional summary counting it, handed to the folder's writer thread: what it
+        writes is made here (the images converted, so copies: the job never reads a buffer the camera may reuse),
+        the encoding and the disk are the thread's. The executor's record drops its image at the next step."""
         stem = self.out / "captures" / f"{self.n_captures:04d}_w{rec.task:03d}"
+        pngs = []
         if rec.image is not None:
-            cv2.imwrite(str(stem.with_suffix(".png")), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR))
+            pngs.append((stem.with_suffix(".png"), cv2.cvtColor(rec.image, cv2.COLOR_RGB2BGR)))
         rgb = getattr(frame, "rgb", None)
         if rec.image is not None and rgb is not None and np.ndim(rgb) == 3 and np.shape(rgb)[2] == 3:
             (self.out / "nav").mkdir(exist_ok=True)
             grey = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
-            cv2.imwrite(str(self.out / "nav" / stem.with_suffix(".png").name), grey)
+            pngs.append((self.out / "nav" / stem.with_suffix(".png").name, grey))
         doc = T.capture_json(rec)
         # The paper's angular errors in degrees beside the record's radians, for a person reading the folder.
         doc.update({"est_error_deg": deg_or_none(rec.est_error_rad), "measured_error_deg": deg_or_none(rec.measured_error_rad),
                     "setpoint_deg": {"pan": rec.setpoint.pan_deg, "tilt": rec.setpoint.tilt_deg}})
         if self.capture_extra is not None:
             doc.update(T.jsonable(self.capture_extra(rec)))
-        stem.with_suffix(".json").write_text(json.dumps(doc, indent=1))
+        text = json.dumps(doc, indent=1)
         self.n_captures += 1
+        provisional = self._provisional_doc()  # never counts a capture before its files are there
+        summary = self.out / "summary.json"
+
+        def job():
+            for path, img in pngs:
+                cv2.imwrite(str(path), img)
+            stem.with_suffix(".json").write_text(text)
+            write_json_atomic(summary, provisional, indent=1, default=json_default)
+
+        self._writer.submit(job)
         self._drop.append(rec)  # its image leaves memory before the next step (observers after this one read it)
+
+    def flush(self) -> None:
+        """Wait until the captures handed to the writer so far are on disk (raising a write's error)."""
+        self._writer.flush()
 
     def _drop_image(self) -> None:
         drop, self._drop = {id(r) for r in self._drop}, []
@@ -246,6 +329,7 @@ class RunRecord(RunObserver):
         ``overview`` replaces the default overview image; ``files`` are extra JSON files by name."""
         if self.out is None:
             return None
+        self._writer.flush()  # the captures on disk, and no provisional summary after the final one
         self.out.mkdir(parents=True, exist_ok=True)
         self._write_events()
         if self._events is not None:
@@ -267,7 +351,9 @@ class RunRecord(RunObserver):
         return self.out
 
     def close(self) -> None:
-        """Close the events file (a run that ended in an exception); idempotent."""
+        """Finish the captures' writes and close the events file (a run that ended in an exception: a write's error
+        is logged, not raised over it); idempotent."""
+        self._writer.flush(raise_error=False)
         if self._events is not None and not self._events.closed:
             self._events.close()
 
