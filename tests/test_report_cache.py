@@ -76,3 +76,20 @@ def test_the_mosaic_decodes_each_capture_once_and_renders_as_one_whole_canvas_wo
         diff.append(np.abs(t[:r.shape[0], :r.shape[1]].astype(int) - r).ravel())
     diff = np.concatenate(diff)
     assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3  # a warp's sub-pixel rounding at most
+
+
+def test_the_tiles_are_the_same_bytes_whatever_the_worker_threads(tmp_path, monkeypatch):
+    """The full-resolution tiles blended by one thread or by three (each its own cache and part of the tiles):
+    the same files, byte for byte, and the same pyramid.json (the tiles listed in the same order)."""
+    from microinspect.report import mosaic as M
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(7), rows=3, cols=3, refused=(1,), plan=True)
+    layout = layout_mosaic(load_run_folder(run.path))
+    got = {}
+    for threads in (1, 3):
+        monkeypatch.setattr(M, "PYRAMID_THREADS", threads)
+        monkeypatch.setattr(M.os, "sched_getaffinity", lambda pid: set(range(4)), raising=False)
+        out = tmp_path / f"tiles{threads}"
+        render_pyramid(layout, out, tile_px=96, ext="png")
+        got[threads] = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert len(got[1]) > 10 and got[1] == got[3]

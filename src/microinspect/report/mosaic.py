@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections import OrderedDict, deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -52,6 +54,8 @@ from microinspect.report.surface import (
 )
 
 TILE_PX = 512
+#: Worker threads blending the mosaic's full-resolution tiles (at most the CPUs this process may use).
+PYRAMID_THREADS = 2
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
@@ -854,7 +858,6 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
         reach.append((np.floor(e.min(0)).astype(int) - 2, np.ceil(e.max(0)).astype(int) + 3))
     cols, rows = math.ceil(layout.width / tile_px), math.ceil(layout.height / tile_px)
     levels = []
-    written = []
     (out / "0").mkdir(exist_ok=True)
     # Row-major over tiles, captures in run order; the cache is told the whole order of requests, so it keeps the
     # captures the next tiles need and decodes each about once.
@@ -864,10 +867,10 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
             x0, y0 = tx * tile_px, ty * tile_px
             cover.append((tx, ty, [k for k, (lo, hi) in enumerate(boxes) if not (
                 hi[0] < x0 or hi[1] < y0 or lo[0] >= x0 + tile_px or lo[1] >= y0 + tile_px)]))
-    images.plan(layout.placed[k].capture.image_path for _, _, ks in cover for k in ks)
     seams = [(p.corners_M(w, h), SEAM_REFUSED_RGB if p.refused else SEAM_UNTIED_RGB) for p in layout.placed
              if p.refused or p.tied == 0]
-    for tx, ty, ks in cover:
+
+    def blend_tile(tx: int, ty: int, ks: list[int], images: ImageCache) -> bool:
         x0, y0 = tx * tile_px, ty * tile_px
         acc = np.zeros((tile_px, tile_px, 3), np.float32)
         wsum = np.zeros((tile_px, tile_px), np.float32)
@@ -892,7 +895,7 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
             wsum[b0:b1, a0:a1] += wi
             hit = True
         if not hit:
-            continue
+            return False
         ok = wsum > 1e-6
         mean = acc / np.where(ok, wsum, np.float32(1))[..., None]
         mean += 0.5
@@ -903,7 +906,23 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
             cv2.polylines(tile, [np.round((poly - np.array([x0, y0])) * 4).astype(np.int32)], True, colour, 3,
                           cv2.LINE_AA, 2)
         cv2.imwrite(str(out / "0" / f"{tx}_{ty}.{ext}"), cv2.cvtColor(tile, cv2.COLOR_RGB2BGR), params)
-        written.append((tx, ty))
+        return True
+
+    def run_part(part: list, images: ImageCache) -> list[tuple[int, int]]:
+        images.plan(layout.placed[k].capture.image_path for _, _, ks in part for k in ks)
+        return [(tx, ty) for tx, ty, ks in part if blend_tile(tx, ty, ks, images)]
+
+    # The tiles in contiguous parts, one per worker thread with its own cache (the warps, the blend's arithmetic
+    # and the encoding leave Python's lock): each tile is what it is alone, so the tiles are the same bytes.
+    n = max(1, min(PYRAMID_THREADS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1,
+                   len(cover)))
+    parts = [cover[len(cover) * i // n: len(cover) * (i + 1) // n] for i in range(n)]
+    if n == 1:
+        written = run_part(cover, images)
+    else:
+        caches = [images] + [ImageCache(images.capacity) for _ in range(n - 1)]
+        with ThreadPoolExecutor(n, thread_name_prefix="microinspect-tiles") as pool:
+            written = [t for got in pool.map(run_part, parts, caches) for t in got]
     levels.append((layout.width, layout.height, cols, rows, written))
     k = 0
     while levels[-1][0] > tile_px or levels[-1][1] > tile_px:
