@@ -43,7 +43,10 @@ def test_requests_off_the_plan_are_still_served(tmp_path):
     assert cache.decodes == 3
 
 
-def test_the_mosaic_decodes_each_capture_once_and_renders_as_one_whole_canvas_would(tmp_path):
+def test_the_mosaic_decodes_each_capture_once_and_renders_as_one_whole_canvas_would(tmp_path, monkeypatch):
+    from microinspect.report import mosaic as M
+
+    monkeypatch.setattr(M, "REPORT_THREADS", 1)  # one cache sees every request (each worker thread has its own)
     run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=4, cols=2, refused=(), plan=True)
     cache = ImageCache(capacity=4)
     layout = layout_mosaic(load_run_folder(run.path), images=cache)
@@ -79,17 +82,21 @@ def test_the_mosaic_decodes_each_capture_once_and_renders_as_one_whole_canvas_wo
 
 
 def test_the_tiles_are_the_same_bytes_whatever_the_worker_threads(tmp_path, monkeypatch):
-    """The full-resolution tiles blended by one thread or by three (each its own cache and part of the tiles):
-    the same files, byte for byte, and the same pyramid.json (the tiles listed in the same order)."""
+    """The mosaic's links measured and its full-resolution tiles blended by one thread or by three (each its own
+    cache and part of the work): the same placements, the same files, byte for byte, and the same pyramid.json
+    (the tiles listed in the same order)."""
     from microinspect.report import mosaic as M
 
     run = write_synthetic_run(tmp_path / "run", np.random.default_rng(7), rows=3, cols=3, refused=(1,), plan=True)
-    layout = layout_mosaic(load_run_folder(run.path))
-    got = {}
+    got, placed = {}, {}
+    monkeypatch.setattr(M.os, "sched_getaffinity", lambda pid: set(range(4)), raising=False)
     for threads in (1, 3):
-        monkeypatch.setattr(M, "PYRAMID_THREADS", threads)
-        monkeypatch.setattr(M.os, "sched_getaffinity", lambda pid: set(range(4)), raising=False)
+        monkeypatch.setattr(M, "REPORT_THREADS", threads)
+        layout = layout_mosaic(load_run_folder(run.path))
+        placed[threads] = [(p.M_H_I.tobytes(), p.tied, None if p.anchor_nav is None else p.anchor_nav.tobytes())
+                           for p in layout.placed]
         out = tmp_path / f"tiles{threads}"
         render_pyramid(layout, out, tile_px=96, ext="png")
         got[threads] = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert placed[1] == placed[3] and sum(t for _, t, _ in placed[1]) > 0
     assert len(got[1]) > 10 and got[1] == got[3]

@@ -54,8 +54,9 @@ from microinspect.report.surface import (
 )
 
 TILE_PX = 512
-#: Worker threads blending the mosaic's full-resolution tiles (at most the CPUs this process may use).
-PYRAMID_THREADS = 2
+#: Worker threads measuring the mosaic's links and blending its full-resolution tiles (at most the CPUs this
+#: process may use).
+REPORT_THREADS = 2
 #: Prior accuracy of a capture's placement, in navigation pixels: registered, and model-only.
 PRIOR_SIGMA_REGISTERED_NAV_PX = 0.15
 PRIOR_SIGMA_UNREGISTERED_NAV_PX = 1.0
@@ -677,6 +678,21 @@ def _overlapping_pairs(placed: list[PlacedCapture], w: int, h: int) -> list[tupl
     return [(i, j) for i in range(n) for j in range(i + 1, n) if not apart[i, j]]
 
 
+def _in_parts(items: list, fn, images: ImageCache) -> list:
+    """``fn(part, cache)`` (a list back) over contiguous parts of ``items``, one worker thread per part with its
+    own image cache (the first gets ``images``), up to :data:`REPORT_THREADS` and the CPUs this process may use;
+    the results joined in the items' order. OpenCV's work and numpy's arithmetic leave Python's lock, so two
+    threads take some 30 % off on two CPUs; what one item gives must not depend on another."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    n = max(1, min(REPORT_THREADS, cpus, len(items)))
+    if n == 1:
+        return fn(items, images)
+    parts = [items[len(items) * i // n: len(items) * (i + 1) // n] for i in range(n)]
+    caches = [images] + [ImageCache(images.capacity) for _ in range(n - 1)]
+    with ThreadPoolExecutor(n, thread_name_prefix="microinspect-report") as pool:
+        return [r for got in pool.map(fn, parts, caches) for r in got]
+
+
 def _measure(layout: MosaicLayout, pairs: list[tuple[int, int]], frame, images: ImageCache) -> dict:
     """Each capture's anchor to the partition frame (``frame``, or None: none; sets ``anchor_nav``) and each
     pair's :func:`match_pair`, keyed (i, j).
@@ -700,16 +716,26 @@ def _measure(layout: MosaicLayout, pairs: list[tuple[int, int]], frame, images: 
             jobs.append((k,))
         # The nearest partners first: they are the likeliest still decoded.
         jobs += sorted(later[k], key=lambda ij: -min(rank[ij[0]], rank[ij[1]]))
-    images.plan(placed[k].capture.image_path for job in jobs for k in job)
+
+    def run_part(part: list, images: ImageCache) -> list:
+        images.plan(placed[k].capture.image_path for job in part for k in job)
+        got = []
+        for job in part:
+            if len(job) == 1:
+                p = placed[job[0]]
+                got.append((job, anchor_to_partition(images.get(p.capture.image_path), p.P_H_I, *frame)))
+                continue
+            i, j = job
+            got.append((job, match_pair(images.get(placed[i].capture.image_path), placed[i].M_H_I,
+                                        images.get(placed[j].capture.image_path), placed[j].M_H_I, layout.ins_size)))
+        return got
+
     matches = {}
-    for job in jobs:
+    for job, value in _in_parts(jobs, run_part, images):
         if len(job) == 1:
-            p = placed[job[0]]
-            p.anchor_nav = anchor_to_partition(images.get(p.capture.image_path), p.P_H_I, *frame)
-            continue
-        i, j = job
-        matches[i, j] = match_pair(images.get(placed[i].capture.image_path), placed[i].M_H_I,
-                                   images.get(placed[j].capture.image_path), placed[j].M_H_I, layout.ins_size)
+            placed[job[0]].anchor_nav = value
+        else:
+            matches[job] = value
     return matches
 
 
@@ -912,17 +938,8 @@ def render_pyramid(layout: MosaicLayout, out_dir, *, images: ImageCache | None =
         images.plan(layout.placed[k].capture.image_path for _, _, ks in part for k in ks)
         return [(tx, ty) for tx, ty, ks in part if blend_tile(tx, ty, ks, images)]
 
-    # The tiles in contiguous parts, one per worker thread with its own cache (the warps, the blend's arithmetic
-    # and the encoding leave Python's lock): each tile is what it is alone, so the tiles are the same bytes.
-    n = max(1, min(PYRAMID_THREADS, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1,
-                   len(cover)))
-    parts = [cover[len(cover) * i // n: len(cover) * (i + 1) // n] for i in range(n)]
-    if n == 1:
-        written = run_part(cover, images)
-    else:
-        caches = [images] + [ImageCache(images.capacity) for _ in range(n - 1)]
-        with ThreadPoolExecutor(n, thread_name_prefix="microinspect-tiles") as pool:
-            written = [t for got in pool.map(run_part, parts, caches) for t in got]
+    # Each tile is what it is alone, so the tiles are the same bytes whatever the threads.
+    written = _in_parts(cover, run_part, images)
     levels.append((layout.width, layout.height, cols, rows, written))
     k = 0
     while levels[-1][0] > tile_px or levels[-1][1] > tile_px:
