@@ -139,6 +139,26 @@ def test_compare_two_days_new_gone_persisting_and_a_different_surface_refused(tm
     assert not (tmp_path / "cmp2").exists()
 
 
+def test_compare_builds_again_a_report_an_older_microinspect_built(tmp_path):
+    """A report.json of an older format (no "format": the findings before detections off the surface were
+    listed apart) is not read as it is: compare builds the report again; a damaged one too. The current one is
+    read as it is."""
+    from microinspect.report.build import REPORT_FORMAT
+    from microinspect.report.compare import _load
+
+    run = write_synthetic_run(tmp_path / "run", np.random.default_rng(5), rows=2, cols=2)
+    path = build_report(run.path).folder / "report.json"
+    doc = json.loads(path.read_text())
+    assert doc["format"] == REPORT_FORMAT and _load(run.path)[1] == doc
+    old = dict(doc, findings=doc["findings"] + [dict(doc["findings"][0], id="F999")])
+    del old["format"]
+    path.write_text(json.dumps(old))
+    again = _load(run.path)[1]
+    assert again["format"] == REPORT_FORMAT and len(again["findings"]) == len(doc["findings"])
+    path.write_text("{ cut")
+    assert _load(run.path)[1]["format"] == REPORT_FORMAT
+
+
 def _row_with_capture_2_off(tmp_path):
     """Four captures in a row; capture 2's registration off by (0.6, -0.4) navigation px (about 6 inspection px
     at this scale)."""

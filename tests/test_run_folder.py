@@ -113,8 +113,9 @@ def test_images_are_on_disk_as_captured_and_not_held(tmp_path):
             assert on_disk >= len(caps) - len(step.captures) - WRITE_PENDING - 1
             seen["frames"] += 1
 
-    r = run_inspection(RunSpec(scene="tree", max_time_s=3.0), out, record=Probe())
-    assert seen["max_captures"] >= 5 and seen["max_held"] <= 1
+    r = run_inspection(RunSpec(scene="tree", max_time_s=6.0), out, record=Probe())
+    # (more captures than the writer may hold: a folder written only at the end would fail the check above)
+    assert seen["max_captures"] >= WRITE_PENDING + 4 and seen["max_held"] <= 1
     assert all(c.image is None for c in r.captures)
     assert len(list((out / "captures").glob("*.png"))) == r.summary["captures"]
     events = (out / "events.jsonl").read_text().splitlines()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import cv2
 import numpy as np
@@ -90,7 +91,7 @@ def test_the_loop_ends_on_stop_until_and_the_end_of_the_source(ideal_model):
 
 
 def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_back(ideal_model, tmp_path,
-                                                                                     monkeypatch):
+                                                                                     monkeypatch, caplog):
     """A slow disk (each PNG 0.2 s) does not hold up the run loop: its step returns while the writer thread
     encodes, up to the writer's bound on waiting captures (then the loop waits: the memory stays bounded); at
     every moment the provisional summary counts only captures whose files are all there; finish waits for them
@@ -135,8 +136,8 @@ def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_ba
     assert doc.get("running") is None and doc["captures"] == n
     assert not any(t.name == "microinspect-folder-writer" for t in threading.enumerate())
 
-    # A write that fails is raised on the loop's thread (by the next capture's hand-over, or by finish); close,
-    # in the driver's clean-up after it, waits for the rest and logs their errors instead of raising over it.
+    # A write that fails is raised on the loop's thread by the next capture's hand-over (its own job queued
+    # first) or by finish; close, in the driver's clean-up after it, waits for the rest and logs their errors.
     def broken(path, img, *a):
         raise OSError(28, "No space left on device")
 
@@ -146,8 +147,48 @@ def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_ba
     with pytest.raises(OSError, match="No space left"):
         run(Frames(3000), ex, [rec], until=lambda: len(ex.captures) >= 3)
         rec.finish(rec.summary(), model=ex.model, method="given")
-    rec.close()
+    with caplog.at_level(logging.ERROR, logger="microinspect.pipeline.record"):
+        rec.close()
+    assert "writing the run folder failed" in caplog.text and "No space left" in caplog.text
     assert not any(t.name == "microinspect-folder-writer" for t in threading.enumerate())
+
+
+def test_the_folder_writer_keeps_every_job_through_interrupts_and_a_thread_that_cannot_start(monkeypatch):
+    """An interrupt while the caller waits for room still queues its job; where no thread can be started the
+    hand-over raises that, and flush writes what waits on the caller's own thread (it never hangs)."""
+    import signal
+    import threading
+
+    from microinspect.pipeline.record import FolderWriter
+
+    done = []
+    gate = threading.Event()
+    w = FolderWriter(max_pending=1)
+    w.submit(lambda: (gate.wait(5), done.append(0)))
+    w.submit(lambda: done.append(1))  # waits in the queue: it is full now
+    threading.Timer(0.5, gate.set).start()
+    main = threading.main_thread().ident
+    threading.Timer(0.05, lambda: signal.pthread_kill(main, signal.SIGINT)).start()  # Ctrl-C, to this thread
+    interrupted = False
+    try:
+        w.submit(lambda: done.append(2))  # interrupted while it waits for room
+    except KeyboardInterrupt:
+        interrupted = True
+    assert interrupted and not gate.is_set()  # (before the first job could end)
+    w.flush()
+    assert done == [0, 1, 2]
+
+    def no_thread(self):
+        raise RuntimeError("can't start new thread")
+
+    monkeypatch.setattr(threading.Thread, "start", no_thread)
+    w = FolderWriter()
+    with pytest.raises(RuntimeError, match="can't start"):
+        w.submit(lambda: done.append(3))
+    with pytest.raises(RuntimeError, match="can't start"):
+        w.submit(lambda: done.append(4))
+    w.flush()
+    assert done == [0, 1, 2, 3, 4]
 
 
 def test_the_run_record_writes_the_folder_as_it_goes(ideal_model, tmp_path):

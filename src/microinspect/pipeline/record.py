@@ -121,25 +121,48 @@ WRITE_PENDING = 8
 class FolderWriter:
     """Writes a run folder's files off the run loop's thread: jobs run in the order given, by one worker thread at
     a time, at most ``max_pending`` waiting (a caller beyond that waits: the memory they hold stays bounded). The
-    worker ends when nothing is waiting (no thread outlives the run); an interpreter exiting waits for it. A job's
-    exception is raised by the next :meth:`submit` or :meth:`flush` (the jobs after it still run)."""
+    worker ends when nothing is waiting (no thread outlives the run); an interpreter exiting waits for it. A job
+    is always queued, also when an interrupt (Ctrl-C, SIGTERM) lands while its caller waits for room; a job's
+    exception is raised by the next :meth:`submit` (once its own job is queued) or by :meth:`flush`, and the
+    jobs after it still run. Where no thread can be started, :meth:`flush` runs what waits on its own thread."""
 
     def __init__(self, max_pending: int = WRITE_PENDING):
         self.max_pending = int(max_pending)
         self._cv = threading.Condition()
         self._jobs: deque[Callable[[], object]] = deque()
-        self._busy = False
+        self._busy = False  # a worker thread is running
+        self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
 
     def submit(self, job: Callable[[], object]) -> None:
         with self._cv:
+            try:
+                while len(self._jobs) >= self.max_pending and self._busy:
+                    self._cv.wait()
+            finally:
+                self._jobs.append(job)
+                self._start()
             self._raise()
-            while len(self._jobs) >= self.max_pending:
-                self._cv.wait()
-            self._jobs.append(job)
-            if not self._busy:
-                self._busy = True
-                threading.Thread(target=self._work, name="microinspect-folder-writer").start()
+
+    def _start(self) -> None:  # (holding the lock)
+        if self._busy:
+            return
+        t = threading.Thread(target=self._work, name="microinspect-folder-writer")
+        self._busy = True
+        try:
+            t.start()
+        except BaseException:
+            self._busy = False  # the jobs stay queued: flush runs them
+            raise
+        self._thread = t
+
+    def _run(self, job: Callable[[], object]) -> None:
+        try:
+            job()
+        except BaseException as e:  # raised on the run loop's thread, at its next call
+            with self._cv:
+                if self._error is None:
+                    self._error = e
 
     def _work(self) -> None:
         while True:
@@ -150,12 +173,7 @@ class FolderWriter:
                     return
                 job = self._jobs.popleft()
                 self._cv.notify_all()
-            try:
-                job()
-            except BaseException as e:  # raised on the run loop's thread, at its next call
-                with self._cv:
-                    if self._error is None:
-                        self._error = e
+            self._run(job)
 
     def flush(self, *, raise_error: bool = True) -> None:
         """Wait until every job given so far has run; then raise the first error of one (``raise_error``), else
@@ -163,6 +181,13 @@ class FolderWriter:
         with self._cv:
             while self._busy:
                 self._cv.wait()
+            leftover, self._jobs = list(self._jobs), deque()
+        for job in leftover:  # no worker could be started for them
+            self._run(job)
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        with self._cv:
             if raise_error:
                 self._raise()
             elif self._error is not None:
@@ -280,8 +305,8 @@ class RunRecord(RunObserver):
             stem.with_suffix(".json").write_text(text)
             write_json_atomic(summary, provisional, indent=1, default=json_default)
 
-        self._writer.submit(job)
         self._drop.append(rec)  # its image leaves memory before the next step (observers after this one read it)
+        self._writer.submit(job)
 
     def flush(self) -> None:
         """Wait until the captures handed to the writer so far are on disk (raising a write's error)."""

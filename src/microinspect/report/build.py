@@ -23,6 +23,9 @@ from microinspect.report.mosaic import ImageCache, layout_mosaic, render_pyramid
 log = logging.getLogger(__name__)
 
 REPORT_DIR = "report"
+#: What report.json holds, numbered: 2 since detections off the surface's mask are listed apart (``off_surface``),
+#: not findings. ``compare`` rebuilds a report of an older format rather than read its findings.
+REPORT_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     figures = [n for n in ("overview.png",) if (root / n).is_file()]
     doc = {
         "title": f"{run.summary.get('scene', root.name)} ({root.name})", "version": __version__,
+        "format": REPORT_FORMAT,
         "summary": run.summary, "build_s": None,
         "mosaic": {"width": layout.width, "height": layout.height, "scale": layout.scale,
                    "origin_uv": np.round(layout.origin_uv, 3).tolist(), "placed": len(layout.placed),

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import html
 import json
+import logging
 import math
 import shutil
 from dataclasses import dataclass
@@ -36,6 +37,8 @@ import cv2
 import numpy as np
 
 from microinspect.errors import InputError
+
+log = logging.getLogger(__name__)
 
 ALIGN_SIDE_PX = 1200
 MIN_INLIERS = 25
@@ -142,13 +145,25 @@ class Comparison:
 
 
 def _load(run_dir) -> tuple[Path, dict]:
+    """The run folder and its report.json, the report built first where there is none or where an older
+    microinspect built it (another format: its findings follow older rules)."""
+    from microinspect.report.build import REPORT_FORMAT, build_report
+
     root = Path(run_dir)
     doc_path = root / "report" / "report.json"
-    if not doc_path.is_file():
-        from microinspect.report.build import build_report
-
+    doc = None
+    if doc_path.is_file():
+        try:
+            doc = json.loads(doc_path.read_text())
+        except ValueError:
+            doc = None  # a damaged report is built again, as a missing one
+        if doc is not None and doc.get("format", 1) != REPORT_FORMAT:
+            log.info("%s: its report is of format %s, this microinspect writes %d: built again", root,
+                     doc.get("format", 1), REPORT_FORMAT)
+            doc = None
+    if doc is None:
         build_report(root)
-    doc = json.loads(doc_path.read_text())
+        doc = json.loads(doc_path.read_text())
     return root, doc
 
 

@@ -193,6 +193,8 @@ def locate_findings(layout: MosaicLayout, model, merge_mm: float = MERGE_MM, siz
             if mask is not None:
                 M0 = p.to_mosaic(uv[:1])
                 uv_P = layout.mosaic_to_nav(M0)[0]
+                if not np.all(np.isfinite(uv_P)):
+                    continue  # (as every detection that cannot be located)
                 if not on_mask(mask, uv_P):
                     if off_surface is not None:
                         off_surface.append({
