@@ -47,16 +47,17 @@ def test_profiled_puts_everything_back():
 
     from microinspect.interfaces import registry
     from microinspect.pipeline import sweep
-    from microinspect.pipeline.record import RunRecord
+    from microinspect.pipeline.record import FolderWriter, RunRecord
     from microinspect.sim.env import SimEnv
     from microinspect.sim.render import CameraRenderer
 
     before = (mujoco.mj_step, SimEnv.__dict__["step"], SimEnv.__dict__["_renderer"], CameraRenderer.__dict__["render"],
-              registry.make_components, sweep.partition_fast, RunRecord.__dict__["finish"])
+              registry.make_components, sweep.partition_fast, RunRecord.__dict__["finish"], FolderWriter.__dict__["_run"])
     with profiled(SectionTimer()):
         assert mujoco.mj_step is not before[0] and SimEnv.__dict__["step"] is not before[1]
+        assert FolderWriter.__dict__["_run"] is not before[-1]
     after = (mujoco.mj_step, SimEnv.__dict__["step"], SimEnv.__dict__["_renderer"], CameraRenderer.__dict__["render"],
-             registry.make_components, sweep.partition_fast, RunRecord.__dict__["finish"])
+             registry.make_components, sweep.partition_fast, RunRecord.__dict__["finish"], FolderWriter.__dict__["_run"])
     assert all(a is b for a, b in zip(before, after))
 
 
@@ -80,6 +81,8 @@ def test_bench_run_cli_sections_add_up_and_the_run_is_unchanged():
     assert run["sim_s"] == pytest.approx(2.0, abs=0.05)
     assert sum(run["seconds"].values()) + run["other_s"] == pytest.approx(run["wall_s"], rel=0.01, abs=0.01)
     assert run["calls"]["render nav rgb+depth"] == run["nav_frames"] > 0
+    # The folder's writer thread beside the loop: timed apart, one job per capture, not in the sums above.
+    assert run["captures"] > 0 and run["beside_loop_s"]["writer thread"] > 0 and "(writer thread)" in res.output
     # The timers change nothing: the same run, profiled or not, gives the same summary.
     spec = RunSpec(scene="tree", max_time_s=2.0)
     plain = run_inspection(spec).summary

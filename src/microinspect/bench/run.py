@@ -16,8 +16,11 @@ Sections:
   other camera by its size; ``set-up``: building the world, the renderers' contexts and the components.
 * perception: ``segmentation``, ``tracking``, ``detection``; ``partition``; ``registration``.
 * ``pipeline step (rest)``: :meth:`SweepExecutor.step` less the above; ``ground truth``: the scoring beside the
-  pipeline (coverage, pointing truth); ``writing``: the run folder; ``other``: the rest (the gimbal link, the
-  loop that drives the run).
+  pipeline (coverage, pointing truth); ``writing``: the run folder on the loop's thread (handing each capture
+  to the folder's writer thread, then the folder's finish and its report); ``other``: the rest (the gimbal link,
+  the loop that drives the run).
+* beside the loop, in parentheses under the table and not in its sums: ``(writer thread)``, the wall time the
+  folder's writer thread spent encoding and writing the captures while the loop went on.
 
 A reference case in the same process gives the navigation-only real-time factor at the run's frame rate (the
 ``nav15`` case of ``microinspect bench sim``), timed half before and half after the run so that both see the
@@ -33,6 +36,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
@@ -71,6 +75,26 @@ class SectionTimer:
         self.seconds: dict[str, float] = defaultdict(float)
         self.calls: Counter = Counter()
         self._stack: list[list] = []  # [section, seconds spent in timed callees]
+        #: wall seconds and calls of work done on other threads beside the timed one (not in ``seconds``)
+        self.beside: dict[str, float] = defaultdict(float)
+        self.beside_calls: Counter = Counter()
+        self._lock = threading.Lock()
+
+    def wrap_beside(self, fn: Callable, section: str) -> Callable:
+        """``fn``, called on another thread, timed under ``section`` of :attr:`beside`."""
+        beside, calls, lock, clock = self.beside, self.beside_calls, self._lock, time.perf_counter
+
+        def timed(*args, **kwargs):
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                with lock:
+                    beside[section] += clock() - t0
+                    calls[section] += 1
+
+        timed.__wrapped__ = fn
+        return timed
 
     def wrap(self, fn: Callable, section: str | Callable[..., str]) -> Callable:
         """``fn`` timed under ``section`` (a name, or a function of the call's arguments giving one)."""
@@ -131,7 +155,7 @@ def profiled(timer: SectionTimer) -> Iterator[None]:
     from microinspect.interfaces import registry
     from microinspect.pipeline import sweep
     from microinspect.pipeline.capture import CaptureProcessor
-    from microinspect.pipeline.record import RunRecord
+    from microinspect.pipeline.record import FolderWriter, RunRecord
     from microinspect.sim.control import PositionController
     from microinspect.sim.env import SimEnv
     from microinspect.sim.estimator import GpsImuEstimator
@@ -188,6 +212,7 @@ def profiled(timer: SectionTimer) -> Iterator[None]:
         (GroundTruth, "on_capture", w(GroundTruth.on_capture, "ground truth")),
         (RunRecord, "_write_capture", w(RunRecord._write_capture, "writing")),
         (RunRecord, "finish", w(RunRecord.finish, "writing")),
+        (FolderWriter, "_run", timer.wrap_beside(FolderWriter._run, "writer thread")),
     ]
     with _patched(patches):
         yield
@@ -208,6 +233,7 @@ class RunProfile:
     cpu_s: float = float("nan")
     ref_rtf: float = float("nan")
     ref_rtf_cpu: float = float("nan")
+    beside: dict = field(default_factory=dict)  # section -> (seconds, calls) on threads beside the loop
 
     @property
     def rtf(self) -> float:
@@ -233,7 +259,8 @@ class RunProfile:
                 "captures": self.captures, "nav_frames": self.nav_frames,
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()}, "other_s": round(self.other_s, 4),
                 "calls": dict(self.calls),
-                "groups_s": {g: round(self.group_s(g), 4) for g in GROUPS}}
+                "groups_s": {g: round(self.group_s(g), 4) for g in GROUPS},
+                "beside_loop_s": {k: round(v[0], 4) for k, v in self.beside.items()}}
 
 
 @dataclass(frozen=True)
@@ -296,7 +323,8 @@ def profile_run(scene: str = "tree", *, max_time_s: float = 20.0, seed: int = 0,
     return RunProfile(scene=scene, sim_s=float(s["sim_time_s"]), wall_s=wall, seconds=dict(timer.seconds),
                       calls=dict(timer.calls), captures=int(s["captures"]), nav_frames=int(frames), cpu_s=cpu,
                       ref_rtf=ref_sim / ref_wall if refs else math.nan,
-                      ref_rtf_cpu=ref_sim / ref_cpu if refs else math.nan)
+                      ref_rtf_cpu=ref_sim / ref_cpu if refs else math.nan,
+                      beside={k: (v, timer.beside_calls[k]) for k, v in timer.beside.items()})
 
 
 def run_bench(scenes=SCENES, *, max_time_s: float = 20.0, seed: int = 0, gps_noise_m: float = 0.0,
@@ -334,6 +362,8 @@ def format_table(r: RunBenchResult) -> str:
     for g in GROUPS:
         lines.append(row(f"= {g}", [(run.group_s(g), "") for run in r.runs]))
     lines.append(row("= wall", [(run.wall_s, "") for run in r.runs]))
+    for k in sorted({k for run in r.runs for k in run.beside}):  # beside the loop, inside its wall time
+        lines.append(row(f"({k})", [run.beside.get(k, (0.0, 0)) for run in r.runs]))
     return "\n".join(lines)
 
 
