@@ -119,9 +119,8 @@ def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_ba
             if out.captures:
                 steps.append((t, len(ex.captures)))
             s = json.loads((tmp_path / "summary.json").read_text())
-            for i in range(s["captures"]):  # what the provisional summary counts is on disk
-                names = {p.stem.split("_")[0] for p in (tmp_path / "captures").glob(f"{i:04d}_*")}
-                checks.append(names == {f"{i:04d}"} and len(list((tmp_path / "captures").glob(f"{i:04d}_*"))) == 2)
+            for i in range(s["captures"]):  # what the provisional summary counts is on disk: its PNG and JSON
+                checks.append(len(list((tmp_path / "captures").glob(f"{i:04d}_*"))) == 2)
 
     run(Frames(3000), ex, [record, Watch()], until=lambda: len(ex.captures) >= 12)
     n = len(ex.captures)

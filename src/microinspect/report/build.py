@@ -95,7 +95,8 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     layout = layout_mosaic(run, images=images)
     pyr = render_pyramid(layout, tmp / "tiles", images=images) if layout.placed else None
     off_surface: list[dict] = []
-    findings = locate_findings(layout, run.model, depth=partition_depth(run), mask=partition_mask(run),
+    mask = partition_mask(run)
+    findings = locate_findings(layout, run.model, depth=partition_depth(run, mask), mask=mask,
                                off_surface=off_surface)
     write_crops(findings, layout, tmp / "findings", tmp, images)
     res = resolution_map(run, layout, target_mm=target_mm, px_across=px_across)

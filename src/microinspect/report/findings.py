@@ -88,23 +88,6 @@ class Finding:
                 "bbox_I": [round(float(v), 1) for v in self.bbox_I], "crop": self.crop, **self.extra}
 
 
-def partition_depth(run) -> np.ndarray | None:
-    """The partition frame's navigation depth (metres, float32, NaN where unknown or off the surface's mask) from
-    ``plan/``, or None (not kept, damaged, or not the navigation camera's size)."""
-    from microinspect.pipeline.plan_from import DEPTH_FILE, PLAN_DIR, depth_from_png
-
-    d = run.path / PLAN_DIR
-    img = cv2.imread(str(d / DEPTH_FILE), cv2.IMREAD_UNCHANGED) if (d / DEPTH_FILE).is_file() else None
-    K = run.model.K_nav
-    if img is None or img.dtype != np.uint16 or img.shape != (K.height, K.width):
-        return None
-    depth = depth_from_png(img)
-    mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE) if (d / "mask.png").is_file() else None
-    if mask is not None and mask.shape == depth.shape:
-        depth[mask == 0] = np.nan
-    return depth
-
-
 def partition_mask(run) -> np.ndarray | None:
     """The partition frame's surface mask (bool, the navigation camera's size) from ``plan/mask.png``, or None
     (not kept, damaged, or not the navigation camera's size: every detection then counts as on the surface)."""
@@ -118,12 +101,27 @@ def partition_mask(run) -> np.ndarray | None:
     return mask > 0
 
 
+def partition_depth(run, mask: np.ndarray | None = None) -> np.ndarray | None:
+    """The partition frame's navigation depth (metres, float32, NaN where unknown or off the surface's mask) from
+    ``plan/``, or None (not kept, damaged, or not the navigation camera's size); ``mask``: the
+    :func:`partition_mask` the caller read already (else it is read here)."""
+    from microinspect.pipeline.plan_from import DEPTH_FILE, PLAN_DIR, depth_from_png
+
+    d = run.path / PLAN_DIR
+    img = cv2.imread(str(d / DEPTH_FILE), cv2.IMREAD_UNCHANGED) if (d / DEPTH_FILE).is_file() else None
+    K = run.model.K_nav
+    if img is None or img.dtype != np.uint16 or img.shape != (K.height, K.width):
+        return None
+    depth = depth_from_png(img)
+    mask = partition_mask(run) if mask is None else mask
+    if mask is not None:
+        depth[~mask] = np.nan
+    return depth
+
+
 def on_mask(mask: np.ndarray, uv_P) -> bool:
-    """Whether partition pixel ``uv_P`` (2,) (rounded) lies on the mask; False outside the frame or not finite."""
-    u, v = float(uv_P[0]), float(uv_P[1])
-    if not (np.isfinite(u) and np.isfinite(v)):
-        return False
-    x, y = int(round(u)), int(round(v))
+    """Whether partition pixel ``uv_P`` (2,), finite, rounded, lies on the mask; False outside the frame."""
+    x, y = int(round(float(uv_P[0]))), int(round(float(uv_P[1])))
     return 0 <= y < mask.shape[0] and 0 <= x < mask.shape[1] and bool(mask[y, x])
 
 
