@@ -178,7 +178,9 @@ def test_frame_source_on_a_rectified_stereo_pair_computes_the_depth_and_refuses_
     tex = np.clip((tex - tex.mean()) * 4 + 128, 0, 255).astype(np.uint8)
     left = np.repeat(tex[:, :320, None], 3, axis=2)   # x_right = x_left - d: the right eye sees it shifted left
     right = np.repeat(tex[:, d_px:, None], 3, axis=2)
-    src = RosFrameSource(lambda: 0.0, K, K, nav_input="stereo", depth_range_m=(1.0, 19.0))
+    skipped = []  # every pair taken but not used is handed back with its reason (the node acknowledges it)
+    src = RosFrameSource(lambda: 0.0, K, K, nav_input="stereo", depth_range_m=(1.0, 19.0),
+                         on_skipped=lambda t, why: skipped.append((round(t, 6), why)))
 
     def send(t, left_info, right_info):
         src.on_left_info(left_info)
@@ -189,6 +191,7 @@ def test_frame_source_on_a_rectified_stereo_pair_computes_the_depth_and_refuses_
     src.on_left(convert.image_msg(left, "rgb8", 0.1, "l"))
     src.on_right(convert.image_msg(right, "rgb8", 0.1, "r"))
     assert src.next_nav() is None and "waiting for the camera_info of both eyes" in src.last_reason
+    assert skipped == [(0.1, src.last_reason)]
     # Swapped topics: the 'left' info carries the baseline.
     send(0.2, convert.camera_info_msg(K, 0.2, "r", baseline_m=B), convert.camera_info_msg(K, 0.2, "l"))
     assert src.next_nav() is None and "swapped" in src.last_reason
@@ -209,6 +212,8 @@ def test_frame_source_on_a_rectified_stereo_pair_computes_the_depth_and_refuses_
     f = src.next_nav()
     assert np.isfinite(f.depth_m[80:160, 100:200]).mean() > 0.9 and not np.isfinite(f.depth_m[:60]).any()
     assert (src.stats.nav_pairs, src.stats.taken, src.stats.bad_messages) == (5, 2, 2)
+    assert [t for t, _ in skipped] == [0.1, 0.2, 0.3] and "baseline" in skipped[2][1]
+    assert src.next_nav() is None and len(skipped) == 3  # no pair waiting is not a skipped one
 
 
 def test_the_example_node_configurations_validate():
@@ -735,7 +740,12 @@ def test_node_on_a_stereo_pair_aims_with_depth_close_to_the_rgbd_path(tmp_path):
     sim = json.loads(pair.summary.read_text())
     check = sim["stereo_depth_check"]
     print("stereo depth check", check, "captures", sim["captures"])
-    assert sim["nav_input"] == "stereo" and sim["unacknowledged_frames"] == 0
+    # Every frame is answered (a pair the node takes but cannot use, as one before both camera_infos came, is
+    # acknowledged as skipped: it had been left unanswered, and the simulator waited 30 s for it), and the gimbal's
+    # release at the node's shutdown is acknowledged.
+    assert sim["nav_input"] == "stereo" and sim["unacknowledged_frames"] == 0, pair.logs()
+    assert sim["skipped_frames"] <= 1, pair.logs()
+    assert "release not acknowledged" not in pair.logs(), pair.logs()
     assert check["frames"] >= 25 and check["median_rel"] <= 0.03 and check["median_abs_m"] <= 0.1
     assert sim["captures"] >= 2 and sim["true_error_mean_deg"] < 1.0
     status = {kv.key: kv.value for kv in listener.got["status"][-1].status[0].values}

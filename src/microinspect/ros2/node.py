@@ -272,6 +272,11 @@ class MicroinspectNode(Node):
         if self.source is not None and self.source.discard(stamp_s):
             self._publish_step({"stamp_s": stamp_s, "state": "idle"})
 
+    def on_skipped(self, stamp_s: float, reason: str) -> None:
+        """The run loop took a pair it could not use (no camera_info yet, a bad image): acknowledged as skipped
+        with the reason, so that a lockstep simulator or player goes on at once instead of waiting for its step."""
+        self._publish_step({"stamp_s": stamp_s, "state": "skipped", "reason": reason})
+
     # --- the rig's frames ---------------------------------------------------------------------------------------
     def publish_transforms(self, model) -> None:
         """The static frames as geometry_msgs/TransformStamped on /microinspect/transforms (transient local):
@@ -545,7 +550,8 @@ def prepare(node: MicroinspectNode):
     comps = check_components(ready, cfg)
     source = RosFrameSource(node.now_s, model.K_nav, model.K_ins, max_sync_skew_s=cfg.max_sync_skew_s,
                             stale_after_s=cfg.stale_after_s, capture_timeout_s=cfg.capture_timeout_s,
-                            on_pair=node.on_pair, on_capture_request=node.request_capture,
+                            on_pair=node.on_pair, on_skipped=node.on_skipped,
+                            on_capture_request=node.request_capture,
                             nav_input=cfg.nav_input, depth_range_m=cfg.pipeline.depth_range_m,
                             clock_stall_s=CLOCK_STALL_S if node.sim_time else None)
     node.subscribe_cameras(source)

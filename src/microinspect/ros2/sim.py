@@ -112,6 +112,7 @@ class _Scoring:
     frames_stepped: int = 0
     paused_frames: int = 0
     unacknowledged: int = 0
+    skipped: int = 0  # frames the node took but could not use (acknowledged with the reason)
     done: bool = False
     # stereo: (node's stereo depth, RGB-D path's depth) of the window aimed at, per stepped frame
     depth_pairs: list = field(default_factory=list)
@@ -194,16 +195,16 @@ class SimRos:
         """Spin until the node's step record for the frame at ``t_s`` comes (None after ``timeout_s`` wall),
         serving capture requests with ``on_request()`` meanwhile. While the node says it is writing an
         inspection's folder (it steps no frame then, for as long as the writing takes) the timeout starts again:
-        the wait ends with the record, or with the node gone. While it writes or is done, ``serve()`` (the
-        MAVLink endpoint's pump) answers its commands without moving time: its release of the gimbal's control
-        at shutdown is acknowledged."""
+        the wait ends with the record, or with the node gone. While no sweep runs (idle, writing, done),
+        ``serve()`` (the MAVLink endpoint's pump) answers its commands without moving time: its release of the
+        gimbal's control at shutdown is acknowledged (the status it sent last may still say idle then)."""
         key = round(float(t_s), 6)
         deadline = time.monotonic() + timeout_s
         look = time.monotonic() + NODE_LOOK_S
         while True:
             if self.node_state == "writing":
                 deadline = time.monotonic() + timeout_s
-            if serve is not None and self.node_state in ("writing", "done"):
+            if serve is not None and self.node_state in ("idle", "writing", "done"):
                 serve()
             if self.capture_requested and on_request is not None:
                 self.capture_requested = False
@@ -298,6 +299,9 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
                     if rec is None:
                         score.unacknowledged += 1
                         log.warning("no step record for t=%.3f s within %g s", t, spec.step_timeout_s)
+                    elif rec.get("state") == "skipped":
+                        score.skipped += 1
+                        log.info("frame t=%.3f s skipped by the node: %s", t, rec.get("reason"))
                     elif rec.get("state") != "idle":
                         if stereo:
                             _check_stereo_depth(score, rec, st, env)
@@ -502,6 +506,7 @@ def _summary(spec: Ros2SimSpec, env, score: _Scoring | None, stopped: str, wall_
         "frames_stepped": score.frames_stepped if score else 0,
         "paused_frames": score.paused_frames if score else 0,
         "unacknowledged_frames": score.unacknowledged if score else 0,
+        "skipped_frames": score.skipped if score else 0,
         "camera_gap": list(spec.camera_gap) if spec.camera_gap else None,
         "nav_input": spec.nav_input,
         "stereo_depth_check": _depth_check(score.depth_pairs) if score and spec.nav_input == "stereo" else None,

@@ -58,6 +58,8 @@ class RosFrameSource:
         capture_timeout_s: wall seconds :meth:`capture_inspection` waits for a frame exposed after the request.
         on_pair: called with each new pair's stamp in the callback thread (the node acknowledges frames the run
             loop will not take while it is idle).
+        on_skipped: called with a taken pair's stamp and the reason when it could not be made a frame (no
+            camera_info yet, a bad image): the node acknowledges it, as a lockstep simulator waits for every frame.
         on_capture_request: called with the request time when a capture is wanted (the node publishes it on
             /microinspect/capture_request for a triggered camera; a free-running one ignores it).
         nav_input: "rgbd" (:meth:`on_rgb` + :meth:`on_depth`) or "stereo" (:meth:`on_left` + :meth:`on_right`,
@@ -70,6 +72,7 @@ class RosFrameSource:
     def __init__(self, clock: Callable[[], float], K_nav: Intrinsics, K_ins: Intrinsics, *,
                  max_sync_skew_s: float = 0.005, stale_after_s: float = 0.5, capture_timeout_s: float = 1.0,
                  on_pair: Callable[[float], None] | None = None,
+                 on_skipped: Callable[[float, str], None] | None = None,
                  on_capture_request: Callable[[float], None] | None = None, nav_input: str = "rgbd",
                  depth_range_m: tuple[float, float] = (0.2, 19.0), clock_stall_s: float | None = None):
         if nav_input not in ("rgbd", "stereo"):
@@ -82,6 +85,7 @@ class RosFrameSource:
         self._waiting: tuple[float, float] | None = None  # (wall, node clock) when the loop began to wait
         self.capture_timeout_s = float(capture_timeout_s)
         self.on_pair = on_pair
+        self.on_skipped = on_skipped
         self.on_capture_request = on_capture_request
         self.stats = SourceStats()
         self.last_reason: str | None = None
@@ -216,27 +220,33 @@ class RosFrameSource:
             return None
         self._waiting = None
         t, rgb_msg, depth_msg = pair
-        if self.nav_input == "stereo":
-            got = self._stereo_frame(rgb_msg, depth_msg)
-            if got is None:
-                return None
-            rgb, depth = got
-        else:
-            try:
-                rgb = convert.image_array(rgb_msg)
-                depth = convert.depth_m(convert.image_array(depth_msg), depth_msg.encoding)
-            except InputError as e:
-                return self._bad(str(e))
-            K = self.K_nav
-            if rgb.shape[:2] != (K.height, K.width) or depth.shape != rgb.shape[:2]:
-                return self._bad(f"navigation colour {rgb.shape[1]}x{rgb.shape[0]} / depth {depth.shape[1]}x"
-                                 f"{depth.shape[0]} but the calibration's K_nav is {K.width}x{K.height}: publish "
-                                 "depth registered to the colour image at the calibrated size")
+        got = self._frame_arrays(rgb_msg, depth_msg)
+        if got is None:
+            if self.on_skipped is not None:
+                self.on_skipped(t, self.last_reason or "unusable pair")
+            return None
+        rgb, depth = got
         self.stats.taken += 1
         seq = self._seq
         self._seq += 1
         self.last_reason = None
         return NavFrame(rgb=rgb, depth_m=depth, stamp_s=t, seq=seq)
+
+    def _frame_arrays(self, rgb_msg, depth_msg):
+        """(rgb, depth in metres) of a taken pair, or None (``last_reason`` says why)."""
+        if self.nav_input == "stereo":
+            return self._stereo_frame(rgb_msg, depth_msg)
+        try:
+            rgb = convert.image_array(rgb_msg)
+            depth = convert.depth_m(convert.image_array(depth_msg), depth_msg.encoding)
+        except InputError as e:
+            return self._bad(str(e))
+        K = self.K_nav
+        if rgb.shape[:2] != (K.height, K.width) or depth.shape != rgb.shape[:2]:
+            return self._bad(f"navigation colour {rgb.shape[1]}x{rgb.shape[0]} / depth {depth.shape[1]}x"
+                             f"{depth.shape[0]} but the calibration's K_nav is {K.width}x{K.height}: publish "
+                             "depth registered to the colour image at the calibrated size")
+        return rgb, depth
 
     def _bad(self, why: str) -> None:
         """Count a frame that could not be used; ``last_reason`` and ``errors`` say why (callers return this)."""
