@@ -162,6 +162,36 @@ def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost
     assert wall_clock.lost_reason is None
 
 
+def test_the_lockstep_simulator_sends_a_frame_again_that_no_step_record_answers(monkeypatch):
+    """The camera topics are best effort: a frame the node never got is published again after RESEND_S (not
+    while the node writes its folder), and the wait ends with the record the copy brought."""
+    from types import SimpleNamespace
+
+    from microinspect.ros2 import sim
+
+    monkeypatch.setattr(sim, "RESEND_S", 0.05)
+    sent = []
+    ros = SimpleNamespace(node_state="running", capture_requested=False, steps={}, resent=0,
+                          pub_nav=SimpleNamespace(get_subscription_count=lambda: 1), spin=lambda s: time.sleep(s))
+
+    def resend():
+        sent.append(time.monotonic())
+        if len(sent) == 2:  # the second copy gets through
+            ros.steps[1.25] = {"stamp_s": 1.25, "state": "stepped"}
+
+    t0 = time.monotonic()
+    rec = sim.SimRos.wait_step(ros, 1.25, 5.0, resend=resend)
+    assert rec == {"stamp_s": 1.25, "state": "stepped"} and ros.resent == 2 and len(sent) == 2
+    assert sent[0] - t0 >= 0.05 and sent[1] - sent[0] >= 0.05
+    # While the node writes an inspection's folder it steps nothing: no copies, and the timeout waits too.
+    ros.node_state, sent[:] = "writing", []
+    threading.Timer(0.3, lambda: ros.steps.__setitem__(2.5, {"stamp_s": 2.5, "state": "idle"})).start()
+    assert sim.SimRos.wait_step(ros, 2.5, 0.2, resend=resend)["state"] == "idle" and sent == []
+    # No record at all: None after the timeout, the frame sent every RESEND_S meanwhile.
+    ros.node_state = "running"
+    assert sim.SimRos.wait_step(ros, 3.75, 0.3, resend=lambda: sent.append(0)) is None and 3 <= len(sent) <= 6
+
+
 @needs_rclpy
 def test_frame_source_on_a_rectified_stereo_pair_computes_the_depth_and_refuses_bad_camera_infos():
     import cv2

@@ -110,8 +110,9 @@ def sim(scene, gps_noise_m, seed, max_time_s, nav_rate_hz, mavlink_port, calibra
             ("captures (sharp)", f"{s['captures']} ({s['sharp_captures']})"),
             ("true pointing error mean / max", f"{s['true_error_mean_deg']} deg / {s['true_error_max_deg']} deg"),
             ("micro-targets found / present", f"{s['micro_targets_found']} / {s['micro_targets_present']}"),
-            ("frames stepped / paused / skipped / unacknowledged",
-             f"{s['frames_stepped']} / {s['paused_frames']} / {s['skipped_frames']} / {s['unacknowledged_frames']}"),
+            ("frames stepped / paused / skipped / sent again / unacknowledged",
+             f"{s['frames_stepped']} / {s['paused_frames']} / {s['skipped_frames']} / {s['resent_frames']} / "
+             f"{s['unacknowledged_frames']}"),
             ("sim / wall time", f"{s['sim_time_s']} s / {s['wall_time_s']} s")]
     dc = s.get("stereo_depth_check")
     if dc and dc.get("frames"):

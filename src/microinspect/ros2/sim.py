@@ -99,6 +99,10 @@ class Ros2SimSpec:
 
 
 NODE_LOOK_S = 0.5  # while waiting for a step record, how often to look whether the node is still subscribed (s)
+#: Wall seconds without a step record (the node not writing) after which a navigation frame is published again:
+#: the camera topics are best effort and a loaded machine can lose a message; a node steps a frame in well under
+#: a second (a capture on a loaded 2-core machine: a few seconds; a copy of a frame it has taken is stale to it).
+RESEND_S = 5.0
 
 
 @dataclass
@@ -161,6 +165,7 @@ class SimRos:
         self.pub_ins_info = self.node.create_publisher(CameraInfo, T.INS_INFO, q)
         self.steps: dict[float, dict] = {}
         self.node_state: str | None = None
+        self.resent = 0  # navigation frames sent again (no step record came within RESEND_S)
         self._cv = threading.Condition()
         self.node.create_subscription(String, T.STEP, self._on_step, T.reliable_qos(T.STEP_HISTORY))
         self.node.create_subscription(DiagnosticArray, T.STATUS, self._on_status, T.reliable_qos(10))
@@ -191,19 +196,29 @@ class SimRos:
     def clock(self, t_s: float) -> None:
         self.pub_clock.publish(self._Clock(clock=convert.s_to_stamp(t_s)))
 
-    def wait_step(self, t_s: float, timeout_s: float, on_request=None, serve=None) -> dict | None:
+    def wait_step(self, t_s: float, timeout_s: float, on_request=None, serve=None, resend=None) -> dict | None:
         """Spin until the node's step record for the frame at ``t_s`` comes (None after ``timeout_s`` wall),
         serving capture requests with ``on_request()`` meanwhile. While the node says it is writing an
         inspection's folder (it steps no frame then, for as long as the writing takes) the timeout starts again:
         the wait ends with the record, or with the node gone. While no sweep runs (idle, writing, done),
         ``serve()`` (the MAVLink endpoint's pump) answers its commands without moving time: its release of the
-        gimbal's control at shutdown is acknowledged (the status it sent last may still say idle then)."""
+        gimbal's control at shutdown is acknowledged (the status it sent last may still say idle then). The
+        camera topics are best effort, as a camera driver's: every ``RESEND_S`` without a record (and without
+        the node writing) ``resend()`` publishes the frame again; a node that has it already takes the copy for
+        a stale one."""
         key = round(float(t_s), 6)
         deadline = time.monotonic() + timeout_s
         look = time.monotonic() + NODE_LOOK_S
+        again = time.monotonic() + RESEND_S
         while True:
             if self.node_state == "writing":
                 deadline = time.monotonic() + timeout_s
+                again = time.monotonic() + RESEND_S
+            elif resend is not None and time.monotonic() >= again:
+                self.resent += 1
+                log.info("no step record for t=%.3f s after %g s: the frame is sent again", t_s, RESEND_S)
+                resend()
+                again = time.monotonic() + RESEND_S
             if serve is not None and self.node_state in ("idle", "writing", "done"):
                 serve()
             if self.capture_requested and on_request is not None:
@@ -288,11 +303,12 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
                     ros.spin(0.0)
                     time.sleep(period)  # real time, so that the node sees the clock run without frames
                 else:
-                    st = _publish_stereo(ros, env, obs.nav, model) if stereo else _publish_frames(ros, obs.nav,
-                                                                                                   model)
+                    st, msgs = _stereo_messages(ros, env, obs.nav, model) if stereo else \
+                        (None, _frame_messages(ros, obs.nav, model))
+                    _publish(msgs)
                     rec = ros.wait_step(obs.nav.stamp_s, spec.step_timeout_s,
                                         on_request=lambda: _publish_inspection(ros, env, model),
-                                        serve=endpoint.pump)
+                                        serve=endpoint.pump, resend=lambda m=msgs: _publish(m))
                     if rec is None and ros.pub_nav.get_subscription_count() == 0:
                         stopped = "node gone"
                         break
@@ -334,6 +350,7 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
                 endpoint.close()
     summary = _summary(spec, env, score, stopped, time.perf_counter() - wall0, received)
     summary["interrupted"] = signal_name
+    summary["resent_frames"] = ros.resent if ros is not None else 0
     env.close()
     if spec.summary_out:
         p = Path(spec.summary_out)
@@ -370,26 +387,31 @@ def _wait_for_node(ros: SimRos, endpoint, spec: Ros2SimSpec) -> None:
                    f"{spec.nav_input} (same ROS_DOMAIN_ID)")
 
 
-def _publish_frames(ros: SimRos, nav, model) -> None:
+def _publish(messages: list) -> None:
+    for pub, msg in messages:
+        pub.publish(msg)
+
+
+def _frame_messages(ros: SimRos, nav, model) -> list:
+    """(publisher, message) of the RGB-D navigation frame and the camera_infos, in the order they are sent."""
     t = nav.stamp_s
-    ros.pub_nav_info.publish(convert.camera_info_msg(model.K_nav, t, T.NAV_FRAME))
-    ros.pub_ins_info.publish(convert.camera_info_msg(model.K_ins, t, T.INS_FRAME))
-    ros.pub_depth.publish(convert.image_msg(np.asarray(nav.depth_m, np.float32), "32FC1", t, T.NAV_FRAME))
-    ros.pub_rgb.publish(convert.image_msg(nav.rgb, "rgb8", t, T.NAV_FRAME))
+    return [(ros.pub_nav_info, convert.camera_info_msg(model.K_nav, t, T.NAV_FRAME)),
+            (ros.pub_ins_info, convert.camera_info_msg(model.K_ins, t, T.INS_FRAME)),
+            (ros.pub_depth, convert.image_msg(np.asarray(nav.depth_m, np.float32), "32FC1", t, T.NAV_FRAME)),
+            (ros.pub_rgb, convert.image_msg(nav.rgb, "rgb8", t, T.NAV_FRAME))]
 
 
-def _publish_stereo(ros: SimRos, env, nav, model):
+def _stereo_messages(ros: SimRos, env, nav, model):
     """The stereo navigation camera's pair at the navigation frame's time (rendered now: time stands still until
-    the frame is acknowledged), with both camera_infos; returns the StereoObservation (with the left eye's
-    segmentation, for the depth check)."""
+    the frame is acknowledged), with both camera_infos: the StereoObservation (with the left eye's segmentation,
+    for the depth check) and the (publisher, message) list."""
     t = nav.stamp_s
     st = env.render_stereo(segmentation=True)
-    ros.pub_left_info.publish(convert.camera_info_msg(st.K, t, T.NAV_FRAME))
-    ros.pub_right_info.publish(convert.camera_info_msg(st.K, t, T.NAV_RIGHT_FRAME, baseline_m=st.baseline_m))
-    ros.pub_ins_info.publish(convert.camera_info_msg(model.K_ins, t, T.INS_FRAME))
-    ros.pub_right.publish(convert.image_msg(st.right_rgb, "rgb8", t, T.NAV_RIGHT_FRAME))
-    ros.pub_left.publish(convert.image_msg(st.left_rgb, "rgb8", t, T.NAV_FRAME))
-    return st
+    return st, [(ros.pub_left_info, convert.camera_info_msg(st.K, t, T.NAV_FRAME)),
+                (ros.pub_right_info, convert.camera_info_msg(st.K, t, T.NAV_RIGHT_FRAME, baseline_m=st.baseline_m)),
+                (ros.pub_ins_info, convert.camera_info_msg(model.K_ins, t, T.INS_FRAME)),
+                (ros.pub_right, convert.image_msg(st.right_rgb, "rgb8", t, T.NAV_RIGHT_FRAME)),
+                (ros.pub_left, convert.image_msg(st.left_rgb, "rgb8", t, T.NAV_FRAME))]
 
 
 def _check_stereo_depth(score: _Scoring, rec: dict, st, env) -> None:
