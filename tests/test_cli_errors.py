@@ -752,3 +752,13 @@ def test_a_nan_in_a_configuration_is_refused_as_not_finite(tmp_path, capsys, arg
 def test_bench_partition_refuses_numbers_out_of_range(capsys, argv):
     err = _one_line_error(capsys, ["bench", "partition", *argv])
     assert f"Invalid value for '{argv[0]}'" in err
+
+
+def test_the_report_line_says_when_no_report_was_written_and_how_to_build_it(tmp_path):
+    from microinspect.cli.run import report_line
+
+    (tmp_path / "report").mkdir()
+    (tmp_path / "report" / "report.json").write_text("{not json")  # damaged, as a killed build leaves it
+    (tmp_path / "report.html").write_text("<html></html>")
+    assert report_line(tmp_path) == (f"report: none in {tmp_path} (a warning above says why, if the run wrote one); "
+                                     f"build it with 'microinspect report {tmp_path}'")

@@ -83,6 +83,11 @@ def test_readme_run_commands(tmp_path, capsys):
                  "--out", str(tmp_path / "yolo")]) == 0
     out = capsys.readouterr().out
     assert out.count("run folder:") == 2
+    # Where the report is and what it holds, beside the folder (what a user of make demo opens next).
+    lines = [ln for ln in out.splitlines() if ln.startswith("report: ")]
+    assert len(lines) == 2 and f"{tmp_path / 'a' / 'report.html'} (open it in a browser): " in lines[0], lines
+    doc = json.loads((tmp_path / "a" / "report" / "report.json").read_text())
+    assert f": {len(doc['findings'])} findings" in lines[0] and "coverage at resolution" in lines[0], lines
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert s["gimbal_link"] == "mavlink" and s["feedback"] is False and s["calibration"] == "given"
 
@@ -95,7 +100,9 @@ def test_readme_record_replay_and_zoom_commands(tmp_path, capsys):
     assert main(["run", "--replay", str(rec / "flight.mcap"), "--out", str(tmp_path / "replay")]) == 0
     assert main(["run", "--scene", "tree", "--zero-offset", "1.3,-1.0", "--register-hfov", "12", "--ins-hfov", "3.7",
                  *base, "--out", str(tmp_path / "zoom")]) == 0
-    assert capsys.readouterr().out.count("run folder:") == 3
+    out = capsys.readouterr().out
+    assert out.count("run folder:") == 3
+    assert f"report: {tmp_path / 'replay' / 'report.html'} (open it in a browser)" in out
     r = json.loads((rec / "summary.json").read_text())["recording"]
     assert r["compression"] == "zstd chunks" and r["bytes_per_s"] > 0 and r["bytes"] > 0
     assert (tmp_path / "replay" / "angular_errors.csv").is_file()

@@ -189,6 +189,7 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
         write_json_atomic(Path(out_dir) / "summary.json", s, indent=1, default=str)
     click.echo(format_summary(s))
     click.echo(f"run folder: {Path(out_dir)}")
+    click.echo(report_line(out_dir))
     if recorder is not None:
         r = s.get("recording") or {}
         rate = "" if not r.get("bytes_per_s") else (f" ({r['bytes'] / 1e6:.1f} MB, {r['bytes_per_s'] / 1e6:.2f} MB "
@@ -303,12 +304,30 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
     click.echo(format_replay_summary(s))
     click.echo(format_angular_error_table(Path(out_dir) / "angular_errors.csv"))
     click.echo(f"run folder: {Path(out_dir)}")
+    click.echo(report_line(out_dir))
     click.echo(json.dumps({k: s[k] for k in ("source", "captures", "windows_planned", "revisits",
                                              "est_error_mean_deg", "same_captures_as_recorded")}))
     if stop.signal_name is not None:
         click.echo(f"stopped by {stop.signal_name}: the run folder is complete after {s.get('frames', 0)} of the "
                    "bag's navigation frames (summary.json \"finished\": false)", err=True)
         sys.exit(stop.exit_code)
+
+
+def report_line(out_dir) -> str:
+    """Where the run's report is and what it found, in one line (or that none was written, and how to build it)."""
+    html = Path(out_dir) / "report.html"
+    try:
+        doc = json.loads((Path(out_dir) / "report" / "report.json").read_text())
+    except (OSError, ValueError):
+        doc = None
+    if not html.is_file() or not isinstance(doc, dict):
+        return f"report: none in {out_dir} (a warning above says why, if the run wrote one); build it with " \
+               f"'microinspect report {out_dir}'"
+    off = len(doc.get("off_surface") or [])
+    cov = (doc.get("resolution") or {}).get("coverage_at_resolution")
+    return (f"report: {html} (open it in a browser): {len(doc.get('findings') or [])} findings"
+            + (f" ({off} detections off the surface left out)" if off else "")
+            + ("" if cov is None else f", coverage at resolution {cov:.3f}"))
 
 
 def format_angular_error_table(csv_path: Path, limit: int = 40) -> str:
