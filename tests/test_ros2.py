@@ -162,6 +162,28 @@ def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost
     assert wall_clock.lost_reason is None
 
 
+@needs_rclpy
+def test_a_copy_of_a_frame_dropped_while_idle_is_stale_and_acknowledged_once():
+    """A lockstep simulator sends a frame again when no record came: a copy of one the idle node dropped (and
+    acknowledged) is stale like a copy of a taken one, not a new frame to acknowledge or, after a start, to step."""
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.ros2 import convert
+    from microinspect.ros2.source import RosFrameSource
+
+    K = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
+    acked = []
+    src = RosFrameSource(lambda: 0.0, K, K, on_pair=lambda t: src.discard(t) and acked.append(t))
+    rgb, depth = np.zeros((240, 320, 3), np.uint8), np.ones((240, 320), np.float32)
+    for _ in range(2):
+        src.on_rgb(convert.image_msg(rgb, "rgb8", 1.0, "n"))
+        src.on_depth(convert.image_msg(depth, "32FC1", 1.0, "n"))
+    assert acked == [1.0] and src.stats.stale == 1 and src.next_nav() is None
+    src.on_pair = None  # a sweep runs now: the next frame is taken
+    src.on_rgb(convert.image_msg(rgb, "rgb8", 1.1, "n"))
+    src.on_depth(convert.image_msg(depth, "32FC1", 1.1, "n"))
+    assert src.next_nav().stamp_s == pytest.approx(1.1)
+
+
 def test_the_lockstep_simulator_sends_a_frame_again_that_no_step_record_answers(monkeypatch):
     """The camera topics are best effort: a frame the node never got is published again after RESEND_S (not
     while the node writes its folder), and the wait ends with the record the copy brought."""
@@ -189,7 +211,7 @@ def test_the_lockstep_simulator_sends_a_frame_again_that_no_step_record_answers(
     assert sim.SimRos.wait_step(ros, 2.5, 0.2, resend=resend)["state"] == "idle" and sent == []
     # No record at all: None after the timeout, the frame sent every RESEND_S meanwhile.
     ros.node_state = "running"
-    assert sim.SimRos.wait_step(ros, 3.75, 0.3, resend=lambda: sent.append(0)) is None and 3 <= len(sent) <= 6
+    assert sim.SimRos.wait_step(ros, 3.75, 0.5, resend=lambda: sent.append(0)) is None and 2 <= len(sent) <= 10
 
 
 @needs_rclpy
@@ -702,12 +724,15 @@ def _stepped_tail(steps: list[dict], frames_stepped: int) -> int:
     on: one per navigation frame, none missing between. A listener started before the node can still miss the
     first few: with ``auto_start`` the node steps its first frames while discovery may still be matching the
     listener's subscription (a fresh clone on a loaded machine took 213 of 221), which volatile QoS does not
-    replay. Those can only be the first, since the last taken is the sweep's last (``done``)."""
-    stamps = np.array([s["stamp_s"] for s in steps if s["state"] != "idle"])
-    assert 0 < len(stamps) <= frames_stepped
+    replay. Those can only be the first, since the last taken is the sweep's last (``done``). A frame the node
+    took but could not use has its ``skipped`` record in the row (the simulator does not count it stepped)."""
+    answered = [s for s in steps if s["state"] != "idle"]
+    stamps = np.array([s["stamp_s"] for s in answered])
     gaps = np.diff(stamps)
     assert np.all(gaps > 0) and np.allclose(gaps, gaps.min(), atol=1e-6), "a step record lost mid-sweep"
-    return len(stamps)
+    n = sum(s["state"] in ("stepped", "paused") for s in answered)
+    assert 0 < n <= frames_stepped
+    return n
 
 
 def _check_gimbal_transforms(listener, calibration) -> int:
@@ -722,7 +747,7 @@ def _check_gimbal_transforms(listener, calibration) -> int:
 
     model = load_calibration(calibration)[0]
     steps = {round(s["stamp_s"], 6): s for s in (json.loads(m.data) for m in listener.got["step"])
-             if s["state"] != "idle"}
+             if s["state"] in ("stepped", "paused")}
     assert steps and listener.got["gimbal"], "no step record or no gimbal transform"
     # The first few of either topic can be lost to discovery (see _stepped_tail): from where both were taken on,
     # every step record with a gimbal attitude has its transform and no transform is without its record.

@@ -188,10 +188,12 @@ class RosFrameSource:
                                "resolution or set the camera to the calibrated one")
 
     def discard(self, stamp_s: float) -> bool:
-        """Drop the pending pair if it is the one stamped ``stamp_s`` (True), so that the run loop never takes it."""
+        """Drop the pending pair if it is the one stamped ``stamp_s`` (True), so that the run loop never takes it;
+        a copy of it that comes later (a lockstep simulator sends a frame again) is stale, as a taken one's."""
         with self._lock:
             if self._pair is not None and abs(self._pair[0] - stamp_s) < 1e-9:
                 self._pair = None
+                self._last_taken_s = max(stamp_s, self._last_taken_s if self._last_taken_s is not None else stamp_s)
                 return True
             return False
 
