@@ -122,6 +122,39 @@ def test_frame_source_pairs_by_stamp_keeps_the_newest_and_sees_a_lost_camera():
 
 
 @needs_rclpy
+def test_pairs_from_a_camera_clock_that_started_again_are_said_to_be_so():
+    """A simulator restarted (or a bag played again) under a node that stayed up: its frames are stamped before the
+    last one taken, all stale. The node waited silently ('running', no lost camera: its clock had gone back too);
+    it now says why and what to do, while a late copy a moment old stays an ordinary stale frame."""
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.ros2 import convert
+    from microinspect.ros2.source import STAMPS_BACK_S, RosFrameSource
+
+    K = Intrinsics.from_hfov(64, 48, 120.0)
+    now = {"t": 5.0}
+    src = RosFrameSource(lambda: now["t"], K, K, stale_after_s=0.5)
+    rgb, depth = np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32)
+
+    def send(t):
+        src.on_rgb(convert.image_msg(rgb, "rgb8", t, "n"))
+        src.on_depth(convert.image_msg(depth, "32FC1", t, "n"))
+
+    send(5.0)
+    assert src.next_nav().stamp_s == pytest.approx(5.0)
+    send(5.0 - 0.5 * STAMPS_BACK_S)  # a late copy
+    assert src.stats.stale == 1 and src.lost_reason is None
+    now["t"] = 0.2  # the restarted simulator's /clock
+    send(0.2)
+    assert src.stats.stale == 2 and src.next_nav() is None
+    reason = src.lost_reason
+    assert reason is not None and "stamped 0.200 s, 4.8 s before the last one taken" in reason, reason
+    assert "restart the node" in reason
+    now["t"] = 5.1
+    send(5.1)  # the same clock again (it had only jumped): frames are taken, nothing is lost
+    assert src.lost_reason is None and src.next_nav().stamp_s == pytest.approx(5.1)
+
+
+@needs_rclpy
 def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost_camera(monkeypatch):
     """Under use_sim_time a simulator (or bag player) that stops stops node time too: no gap in it could show the
     lost camera, and the node waited silently. The loop waiting clock_stall_s wall seconds with /clock standing

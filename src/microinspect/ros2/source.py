@@ -29,6 +29,10 @@ from microinspect.geometry.camera import Intrinsics
 from microinspect.interfaces import InspectionFrame, NavFrame
 from microinspect.ros2 import convert
 
+#: A navigation pair stamped this many seconds before the last one taken is no late copy (a lockstep simulator's
+#: resend, a reordered message) but a camera whose clock started again: the source says so (:attr:`lost_reason`).
+STAMPS_BACK_S = 1.0
+
 
 @dataclass
 class SourceStats:
@@ -102,6 +106,7 @@ class RosFrameSource:
         self._depth: deque = deque(maxlen=8)
         self._pair = None                     # (stamp, rgb msg, depth msg), not yet taken
         self._last_pair_s: float | None = None
+        self._stamps_back: tuple[float, float] | None = None  # (stamp, last taken) of pairs from a restarted clock
         self._last_taken_s: float | None = None
         self._ins = None                      # (stamp, msg, compressed)
         self._seq = 0
@@ -149,7 +154,10 @@ class RosFrameSource:
             mine.extend(mine_kept)
             if self._last_taken_s is not None and t <= self._last_taken_s:
                 self.stats.stale += 1
+                if self._last_taken_s - t > STAMPS_BACK_S:  # not a late copy: the camera's clock started again
+                    self._stamps_back = (t, self._last_taken_s)
                 return
+            self._stamps_back = None
             if self._pair is not None:
                 self.stats.dropped += 1
             rgb, depth = (msg, match) if colour else (match, msg)
@@ -328,8 +336,13 @@ class RosFrameSource:
         last = self._last_pair_s
         if last is None:
             return None
-        now = self.clock()
         what = "left/right" if self.nav_input == "stereo" else "colour/depth"
+        back = self._stamps_back
+        if back is not None:
+            return (f"navigation camera: {what} pairs stamped {back[0]:.3f} s, {back[1] - back[0]:.1f} s before the "
+                    "last one taken: their clock started again (a restarted simulator, a bag played again); "
+                    "restart the node")
+        now = self.clock()
         gap = now - last
         if gap > self.stale_after_s:
             return f"navigation camera: no {what} pair for {gap:.1f} s"
