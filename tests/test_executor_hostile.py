@@ -163,6 +163,7 @@ class Script:
     def capture_inspection(self):
         self.captured.append(self.i - 1)
         if self.current == "capture_none":
+            self.last_reason = "no frame exposed after the request within 1 s"  # what a frame source says
             return None
         if self.current == "capture_wrong_size":
             return InspectionFrame(_INSPECTION[: INS[0] // 2, : INS[1] // 3], self.fake.now_s())
@@ -259,6 +260,8 @@ def check_hostile(ex, script, watch, outcome, tail):
         kinds = [e.kind for e in out.events]
         if kind == "capture_none" and frame.seq in script.captured:
             assert "no_inspection_frame" in kinds and not out.captures, (frame.seq, kinds)
+            said = [e.message for e in out.events if e.kind == "no_inspection_frame"]
+            assert said[0] == "inspection camera delivered no frame: no frame exposed after the request within 1 s"
         if kind == "capture_wrong_size" and out.captures:
             assert "inspection_size" in kinds and all(c.registration is None for c in out.captures), (frame.seq, kinds)
     # A capture is of its own window: the gimbal pointed at it (a setpoint held from the window before is not).

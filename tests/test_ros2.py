@@ -155,6 +155,78 @@ def test_pairs_from_a_camera_clock_that_started_again_are_said_to_be_so():
 
 
 @needs_rclpy
+def test_a_camera_whose_frames_never_make_a_usable_pair_is_lost_with_why(monkeypatch):
+    """Images that never pair (one stream only, stamps 30 ms apart), pairs that cannot be used (a depth encoding
+    not read) and pairs on another clock (a bag played without --clock) had the node wait 'running' or say 'no
+    pair for 86400 s'; each is now a lost camera whose reason says what is wrong and what to do."""
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.ros2 import convert
+    from microinspect.ros2 import source as S
+
+    wall = {"t": 100.0}
+    monkeypatch.setattr(S.time, "monotonic", lambda: wall["t"])
+    K = Intrinsics.from_hfov(64, 48, 120.0)
+    rgb, depth = np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32)
+    colour = lambda t: convert.image_msg(rgb, "rgb8", t, "n")  # noqa: E731
+    def dep(t, enc="32FC1"):
+        if enc == "32FC1":
+            return convert.image_msg(depth, enc, t, "n")
+        m = convert.image_msg(depth.astype(np.uint16), "16UC1", t, "n")
+        m.encoding = enc  # a driver's encoding the node does not read
+        return m
+
+    # Colour only: after NEVER_PAIRED_S of wall time, which stream is missing.
+    now = {"t": 1.0}
+    src = S.RosFrameSource(lambda: now["t"], K, K)
+    src.on_rgb(colour(1.0))
+    assert src.lost_reason is None  # a moment: nothing yet is not lost
+    wall["t"] += S.NEVER_PAIRED_S + 0.1
+    assert src.lost_reason == ("navigation camera: colour images arrive but no depth image (is its topic right, "
+                               "is it published?)")
+    # Both streams, 30 ms apart (5 ms allowed).
+    src = S.RosFrameSource(lambda: now["t"], K, K, max_sync_skew_s=0.005)
+    for k in range(3):
+        src.on_rgb(colour(1.0 + 0.1 * k))
+        src.on_depth(dep(1.03 + 0.1 * k))
+    wall["t"] += S.NEVER_PAIRED_S + 0.1
+    assert "colour and depth images arrive but none pair (stamps 30.0 ms apart), max_sync_skew_s 5 ms" in \
+        src.lost_reason and "raise max_sync_skew_s" in src.lost_reason
+    # Pairs that cannot be used: SKIPS_LOST in a row is a lost camera with the last one's reason; a good one ends it.
+    skipped = []
+    src = S.RosFrameSource(lambda: now["t"], K, K, on_skipped=lambda t, why: skipped.append(why))
+    for k in range(S.SKIPS_LOST):
+        assert src.lost_reason is None
+        src.on_rgb(colour(2.0 + 0.1 * k))
+        src.on_depth(dep(2.0 + 0.1 * k, "mono16"))
+        assert src.next_nav() is None
+    assert len(skipped) == S.SKIPS_LOST and "mono16" in skipped[-1]
+    assert src.lost_reason.startswith(f"navigation camera: the last {S.SKIPS_LOST} colour/depth pairs could not be "
+                                      "used: ") and "mono16" in src.lost_reason
+    src.on_rgb(colour(3.0))
+    src.on_depth(dep(3.0))
+    assert src.next_nav() is not None and src.lost_reason is None
+    # Pairs that keep coming stamped a day behind the node's clock.
+    now["t"] = 86400.0 + 3.0
+    src.on_rgb(colour(3.1))
+    src.on_depth(dep(3.1))
+    assert src.next_nav() is not None
+    assert "pairs arrive stamped 86399.9 s behind the node's clock: play a bag with --clock" in src.lost_reason
+    # A camera that stops (its last colour image without its depth): the plain reason, once no image comes.
+    now["t"] = 4.0
+    src = S.RosFrameSource(lambda: now["t"], K, K, stale_after_s=0.5)
+    src.on_rgb(colour(4.0))
+    src.on_depth(dep(4.0))
+    assert src.next_nav() is not None
+    src.on_rgb(colour(4.1))
+    now["t"], wall["t"] = 4.7, wall["t"] + 0.7
+    assert src.lost_reason == "navigation camera: no colour/depth pair for 0.7 s"
+    # ... while depth that stopped alone, colour still coming, is said so.
+    src.on_rgb(colour(4.7))
+    assert src.lost_reason == ("navigation camera: no colour/depth pair for 0.7 s: colour images arrive but no depth "
+                               "image for 0.7 s of wall time (is its topic right, is it published?)")
+
+
+@needs_rclpy
 def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost_camera(monkeypatch):
     """Under use_sim_time a simulator (or bag player) that stops stops node time too: no gap in it could show the
     lost camera, and the node waited silently. The loop waiting clock_stall_s wall seconds with /clock standing

@@ -931,8 +931,11 @@ class SweepExecutor:
     def _capture(self, frame, task, center, depth, angles, state: GimbalState, out: StepOutput) -> bool:
         insp = self.capture_fn()
         if insp is None:
-            self._why_not = "the inspection camera delivered no frame"
-            self._event(out, "no_inspection_frame", "inspection camera delivered no frame")
+            # The frame source says why where it can (a timeout, an encoding it cannot read).
+            reason = getattr(getattr(self.capture_fn, "__self__", None), "last_reason", None)
+            why = "inspection camera delivered no frame" + (f": {reason}" if reason else "")
+            self._why_not = f"the {why}"
+            self._event(out, "no_inspection_frame", why)
             return False
         offset = self.link.offset if isinstance(self.link, CorrectedGimbalLink) else None
         pc = self.processor.process(frame, insp, state, center, depth, self.queue[0].index,

@@ -18,6 +18,7 @@ does with a stereo camera.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -29,9 +30,20 @@ from microinspect.geometry.camera import Intrinsics
 from microinspect.interfaces import InspectionFrame, NavFrame
 from microinspect.ros2 import convert
 
+log = logging.getLogger(__name__)
+
 #: A navigation pair stamped this many seconds before the last one taken is no late copy (a lockstep simulator's
 #: resend, a reordered message) but a camera whose clock started again: the source says so (:attr:`lost_reason`).
 STAMPS_BACK_S = 1.0
+#: Pairs that keep coming stamped this many seconds (or more) behind the node's clock are on another clock (a bag
+#: played without --clock, a driver's hardware clock): the source says so instead of 'no pair for 86400 s'.
+STAMPS_OFF_S = 5.0
+#: Wall seconds of navigation images arriving without ever making a pair before the camera counts as lost, with
+#: why (one stream missing, or stamps further apart than ``max_sync_skew_s``).
+NEVER_PAIRED_S = 2.0
+#: Pairs in a row that could not be used (a depth encoding not read, a size that is not the calibration's, no
+#: camera_info) before the camera counts as lost, with the last one's reason.
+SKIPS_LOST = 5
 
 
 @dataclass
@@ -107,9 +119,17 @@ class RosFrameSource:
         self._pair = None                     # (stamp, rgb msg, depth msg), not yet taken
         self._last_pair_s: float | None = None
         self._stamps_back: tuple[float, float] | None = None  # (stamp, last taken) of pairs from a restarted clock
+        self._pair_wall: float | None = None  # monotonic time the last pair was made (stale ones too)
+        self._image_wall: float | None = None  # ... the first navigation image that found no partner came
+        self._last_image_wall = 0.0  # ... the last navigation image came
+        self._skew_s: float | None = None  # the stamp difference to the other stream's nearest image, then
+        self._seen: dict = {}  # stream ("colour"/"depth" or "left"/"right") -> monotonic time of its last image
+        self._skips = 0  # taken pairs in a row that could not be used
         self._last_taken_s: float | None = None
         self._ins = None                      # (stamp, msg, compressed)
         self._seq = 0
+        self._streams = ("left", "right") if nav_input == "stereo" else ("colour", "depth")
+        self._skip_reason = ""
         self._info_checked = {"nav": False, "ins": False}
         self._closed = False
 
@@ -138,12 +158,18 @@ class RosFrameSource:
     def _add(self, mine: deque, other: deque, msg, colour: bool) -> None:
         t = convert.stamp_to_s(msg.header.stamp)
         with self._lock:
+            self._last_image_wall = self._seen[self._streams[0 if colour else 1]] = time.monotonic()
             match = next((m for s, m in other if abs(s - t) <= self.max_sync_skew_s), None)
             if match is None:
                 if len(mine) == mine.maxlen:
                     self.stats.unpaired += 1
                 mine.append((t, msg))
+                if self._image_wall is None:
+                    self._image_wall = time.monotonic()
+                self._skew_s = min((abs(s - t) for s, _ in other), default=None)
                 return
+            self._image_wall = None
+            self._pair_wall = time.monotonic()
             other_kept = [(s, m) for s, m in other if s > t + self.max_sync_skew_s]
             self.stats.unpaired += len(other) - len(other_kept) - 1
             other.clear()
@@ -188,12 +214,15 @@ class RosFrameSource:
             got = convert.intrinsics_of(msg)
         except InputError as e:
             self.errors.append(str(e))
+            log.warning("%s camera_info: %s", which, e)
             return
         if (got.width, got.height) != (K.width, K.height) or max(
                 abs(got.fx - K.fx), abs(got.fy - K.fy), abs(got.cx - K.cx), abs(got.cy - K.cy)) > 0.5:
-            self.errors.append(f"{which} camera_info ({got.width}x{got.height}, fx {got.fx:.2f}) does not match the "
-                               f"calibration's ({K.width}x{K.height}, fx {K.fx:.2f}): calibrate at the published "
-                               "resolution or set the camera to the calibrated one")
+            why = (f"{which} camera_info ({got.width}x{got.height}, fx {got.fx:.2f}) does not match the "
+                   f"calibration's ({K.width}x{K.height}, fx {K.fx:.2f}): calibrate at the published "
+                   "resolution or set the camera to the calibrated one")
+            self.errors.append(why)
+            log.warning("%s", why)
 
     def discard(self, stamp_s: float) -> bool:
         """Drop the pending pair if it is the one stamped ``stamp_s`` (True), so that the run loop never takes it;
@@ -232,9 +261,15 @@ class RosFrameSource:
         t, rgb_msg, depth_msg = pair
         got = self._frame_arrays(rgb_msg, depth_msg)
         if got is None:
+            self._skips += 1
+            self._skip_reason = self.last_reason or "unusable pair"
+            if self._skips == SKIPS_LOST:
+                log.warning("navigation camera: %d pairs in a row could not be used: %s", self._skips,
+                            self._skip_reason)
             if self.on_skipped is not None:
-                self.on_skipped(t, self.last_reason or "unusable pair")
+                self.on_skipped(t, self._skip_reason)
             return None
+        self._skips = 0
         rgb, depth = got
         self.stats.taken += 1
         seq = self._seq
@@ -332,11 +367,19 @@ class RosFrameSource:
 
     @property
     def lost_reason(self) -> str | None:
-        """'navigation camera: no frame for 1.2 s (topic ...)' once frames have come and stopped, else None."""
+        """Why no navigation frame can be had, or None: no pair for ``stale_after_s`` once pairs have come (and
+        why, where it can be told: images of one stream only, stamps too far apart, stamps on another clock), pairs
+        that could not be used (``SKIPS_LOST`` in a row), a clock that started again, a clock standing still;
+        images that have never paired in ``NEVER_PAIRED_S`` of wall time. Nothing yet is not a lost camera."""
+        what = "left/right" if self.nav_input == "stereo" else "colour/depth"
+        if self._skips >= SKIPS_LOST:
+            return f"navigation camera: the last {self._skips} {what} pairs could not be used: {self._skip_reason}"
         last = self._last_pair_s
         if last is None:
+            since = self._image_wall
+            if since is not None and time.monotonic() - since > NEVER_PAIRED_S:
+                return f"navigation camera: {self._why_unpaired()}"
             return None
-        what = "left/right" if self.nav_input == "stereo" else "colour/depth"
         back = self._stamps_back
         if back is not None:
             return (f"navigation camera: {what} pairs stamped {back[0]:.3f} s, {back[1] - back[0]:.1f} s before the "
@@ -345,6 +388,14 @@ class RosFrameSource:
         now = self.clock()
         gap = now - last
         if gap > self.stale_after_s:
+            made = self._pair_wall
+            if gap > STAMPS_OFF_S and made is not None and time.monotonic() - made < self.stale_after_s:
+                return (f"navigation camera: {what} pairs arrive stamped {gap:.1f} s behind the node's clock: play a "
+                        "bag with --clock and use_sim_time:=true, or synchronise the camera's clock with the "
+                        "computer's")
+            if self._image_wall is not None and time.monotonic() - self._last_image_wall < self.stale_after_s:
+                # images still come, and have made no pair since the last one
+                return f"navigation camera: no {what} pair for {gap:.1f} s: {self._why_unpaired()}"
             return f"navigation camera: no {what} pair for {gap:.1f} s"
         waiting = self._waiting
         if waiting is not None and now != waiting[1]:  # the clock moved: a stall would count from here
@@ -355,6 +406,21 @@ class RosFrameSource:
                 return (f"navigation camera: no {what} pair and /clock standing at {now:.3f} s for {wall:.0f} s "
                         "of wall time (use_sim_time: has the simulator or bag player stopped?)")
         return None
+
+    def _why_unpaired(self) -> str:
+        """Why the images that come make no pair: one stream only, or stamps further apart than the skew allowed."""
+        a, b = self._streams
+        now = time.monotonic()
+        never = [x for x in (a, b) if x not in self._seen]
+        quiet = never or [x for x in (a, b) if now - self._seen[x] > self.stale_after_s]
+        if len(quiet) == 1:
+            have = b if quiet == [a] else a
+            since = "" if never else f" for {now - self._seen[quiet[0]]:.1f} s of wall time"
+            return f"{have} images arrive but no {quiet[0]} image{since} (is its topic right, is it published?)"
+        skew = self._skew_s
+        apart = "" if skew is None else f" (stamps {1000 * skew:.1f} ms apart)"
+        return (f"{a} and {b} images arrive but none pair{apart}, max_sync_skew_s {1000 * self.max_sync_skew_s:g} "
+                "ms: raise max_sync_skew_s or synchronise the two streams")
 
     def close(self) -> None:
         with self._lock:
