@@ -223,6 +223,11 @@ class LockstepSource:
         return getattr(self.inner, "lost_reason", None)
 
     @property
+    def last_reason(self):
+        """The cameras' reason for the last frame they did not give (a capture's, said in its event)."""
+        return getattr(self.inner, "last_reason", None)
+
+    @property
     def finished(self) -> bool:
         return self.sim.env.t_s >= self.sim.max_time_s
 
