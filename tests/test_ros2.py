@@ -227,6 +227,27 @@ def test_a_camera_whose_frames_never_make_a_usable_pair_is_lost_with_why(monkeyp
 
 
 @needs_rclpy
+def test_depth_in_another_frame_than_colour_is_warned_of_once(caplog):
+    """A depth image in its own optical frame (a RealSense's depth/image_rect_raw, not aligned to colour) pairs at
+    the colour's size and was taken silently; the node now says, once, what it assumes and what to subscribe to."""
+    from microinspect.geometry.camera import Intrinsics
+    from microinspect.ros2 import convert
+    from microinspect.ros2.source import RosFrameSource
+
+    K = Intrinsics.from_hfov(64, 48, 120.0)
+    src = RosFrameSource(lambda: 1.0, K, K)
+    rgb, depth = np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32)
+    with caplog.at_level("WARNING", logger="microinspect.ros2.source"):
+        for t in (1.0, 1.1):
+            src.on_rgb(convert.image_msg(rgb, "rgb8", t, "camera_color_optical_frame"))
+            src.on_depth(convert.image_msg(depth, "32FC1", t, "camera_depth_optical_frame"))
+            assert src.next_nav() is not None
+    said = [r.getMessage() for r in caplog.records if "aligned_depth_to_color" in r.getMessage()]
+    assert len(said) == 1 and "depth in frame 'camera_depth_optical_frame', colour in 'camera_color_optical_frame'" \
+        in said[0]
+
+
+@needs_rclpy
 def test_under_sim_time_a_clock_that_stands_still_while_the_loop_waits_is_a_lost_camera(monkeypatch):
     """Under use_sim_time a simulator (or bag player) that stops stops node time too: no gap in it could show the
     lost camera, and the node waited silently. The loop waiting clock_stall_s wall seconds with /clock standing

@@ -130,6 +130,7 @@ class RosFrameSource:
         self._seq = 0
         self._streams = ("left", "right") if nav_input == "stereo" else ("colour", "depth")
         self._skip_reason = ""
+        self._frames_warned = False
         self._info_checked = {"nav": False, "ins": False}
         self._closed = False
 
@@ -281,6 +282,12 @@ class RosFrameSource:
         """(rgb, depth in metres) of a taken pair, or None (``last_reason`` says why)."""
         if self.nav_input == "stereo":
             return self._stereo_frame(rgb_msg, depth_msg)
+        a, b = rgb_msg.header.frame_id, depth_msg.header.frame_id
+        if a and b and a != b and not self._frames_warned:
+            self._frames_warned = True  # said once: a driver may name a registered depth's frame its own way
+            log.warning("navigation camera: depth in frame '%s', colour in '%s': the node takes depth as registered "
+                        "to the colour image; subscribe to the depth aligned to colour (RealSense: "
+                        "aligned_depth_to_color) if it is not", b, a)
         try:
             rgb = convert.image_array(rgb_msg)
             depth = convert.depth_m(convert.image_array(depth_msg), depth_msg.encoding)
