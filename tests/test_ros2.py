@@ -211,6 +211,23 @@ def test_a_camera_whose_frames_never_make_a_usable_pair_is_lost_with_why(monkeyp
     src.on_depth(dep(3.1))
     assert src.next_nav() is not None
     assert "pairs arrive stamped 86399.9 s behind the node's clock: play a bag with --clock" in src.lost_reason
+    # ... and ahead of a clock that reads 0: use_sim_time with no /clock.
+    now["t"] = 0.0
+    src.on_rgb(colour(1.7e9))
+    src.on_depth(dep(1.7e9))
+    assert src.next_nav() is not None
+    assert src.lost_reason is None  # a frame before the first /clock: not yet
+    wall["t"] += 0.3
+    src.on_rgb(colour(1.7e9 + 0.3))
+    src.on_depth(dep(1.7e9 + 0.3))
+    assert src.next_nav() is not None and src.lost_reason is None
+    wall["t"] += 0.3
+    src.on_rgb(colour(1.7e9 + 0.6))
+    src.on_depth(dep(1.7e9 + 0.6))
+    assert src.next_nav() is not None
+    assert src.lost_reason == ("navigation camera: colour/depth pairs arrive stamped 1700000000.6 s ahead of the "
+                               "node's clock (0.000 s): use_sim_time without /clock? play the bag with --clock, or "
+                               "set use_sim_time false")
     # A camera that stops (its last colour image without its depth): the plain reason, once no image comes.
     now["t"] = 4.0
     src = S.RosFrameSource(lambda: now["t"], K, K, stale_after_s=0.5)

@@ -131,6 +131,7 @@ class RosFrameSource:
         self._streams = ("left", "right") if nav_input == "stereo" else ("colour", "depth")
         self._skip_reason = ""
         self._frames_warned = False
+        self._ahead_since: float | None = None  # monotonic time pairs were first seen stamped ahead of the clock
         self._info_checked = {"nav": False, "ins": False}
         self._closed = False
 
@@ -394,8 +395,18 @@ class RosFrameSource:
                     "restart the node")
         now = self.clock()
         gap = now - last
+        made = self._pair_wall
+        ahead = -gap > STAMPS_OFF_S and made is not None and time.monotonic() - made < self.stale_after_s
+        if not ahead:
+            self._ahead_since = None
+        elif self._ahead_since is None:  # a frame may come before the first /clock: said once it lasts
+            self._ahead_since = time.monotonic()
+        if ahead and time.monotonic() - self._ahead_since >= self.stale_after_s:
+            hint = ("use_sim_time without /clock? play the bag with --clock, or set use_sim_time false" if now == 0.0
+                    else "synchronise the camera's clock with the computer's")
+            return (f"navigation camera: {what} pairs arrive stamped {-gap:.1f} s ahead of the node's clock "
+                    f"({now:.3f} s): {hint}")
         if gap > self.stale_after_s:
-            made = self._pair_wall
             if gap > STAMPS_OFF_S and made is not None and time.monotonic() - made < self.stale_after_s:
                 return (f"navigation camera: {what} pairs arrive stamped {gap:.1f} s behind the node's clock: play a "
                         "bag with --clock and use_sim_time:=true, or synchronise the camera's clock with the "
