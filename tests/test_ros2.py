@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import signal
 import socket
@@ -811,10 +812,15 @@ class _Listener:
         rclpy.shutdown(context=self.ctx)
 
 
+#: Captures a listener may miss at the start of a topic (discovery matched it after the node's first captures).
+CAPTURES_MISSED_MAX = 8
+
+
 @needs_rclpy
 @pytest.mark.slow
 def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
     """The car at GPS sigma 1.0 m: the sweep finishes with captured coverage within 1 point of ``run``."""
+    from microinspect.ros2 import convert
     from microinspect.ros2 import topics as T
     from microinspect.sim.session import RunSpec, run_inspection
 
@@ -837,14 +843,35 @@ def test_node_against_ros2_sim_matches_run_and_publishes_every_topic(tmp_path):
 
     got = listener.got
     n = ros["captures"]
-    assert n > 10 and len(got["capture"]) == len(got["capture_info"]) == len(got["detections"]) == n
+    # Every capture is published on the three topics; the listener can miss the first few of a topic whose
+    # endpoints discovery matched after the node's first captures (volatile QoS does not replay them: a fresh
+    # clone's CI run took 22 of 27 on each), never one after it has taken one.
+    assert n > 10 and all(n - CAPTURES_MISSED_MAX <= len(got[k]) <= n for k in ("capture", "capture_info",
+                                                                              "detections")), \
+        (n, {k: len(got[k]) for k in ("capture", "capture_info", "detections")})
     for img in got["capture"]:
         assert (img.width, img.height, img.encoding, img.header.frame_id) == (1280, 720, "rgb8", T.INS_FRAME)
         assert len(img.data) == img.step * img.height
     info = [json.loads(m.data) for m in got["capture_info"]]
     assert {"window", "setpoint_deg", "reported_G_R_Gt", "vehicle_attitude_rad", "est_error_deg",
             "measured_error_deg", "detections", "exposure_stamp_s"} <= set(info[0])
-    assert sum(len(i["detections"]) for i in info) == sum(len(m.markers) for m in got["detections"]) > 0
+    # The records taken are the last ones, none missing among them; each capture's markers (stamped with the
+    # capture's stamp) are its detections that have a position.
+    assert [i["capture"] for i in info] == list(range(n - len(info), n))
+    by_stamp = {round(i["stamp_s"], 6): i for i in info}
+    exposures = {round(i["exposure_stamp_s"], 6) for i in info}
+    assert sum(round(convert.stamp_to_s(img.header.stamp), 6) in exposures for img in got["capture"]) \
+        >= min(len(info), len(got["capture"])) - CAPTURES_MISSED_MAX
+    checked = 0
+    for arr in got["detections"]:
+        if not arr.markers:
+            continue
+        i = by_stamp.get(round(convert.stamp_to_s(arr.markers[0].header.stamp), 6))
+        if i is not None:
+            located = [d for d in i["detections"] if d["p_N"] is not None and all(map(math.isfinite, d["p_N"]))]
+            assert len(arr.markers) == len(located)
+            checked += 1
+    assert checked > 0
     assert all(mk.header.frame_id == T.NAV_FRAME for m in got["detections"] for mk in m.markers)
     ov = got["overlay"][-1]
     assert (ov.width, ov.height, ov.encoding) == (640, 480, "rgb8") and len(got["overlay"]) > 10
