@@ -348,9 +348,9 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
             received = dict(endpoint.counts) if endpoint is not None else {}
             if endpoint is not None:
                 endpoint.close()
-    summary = _summary(spec, env, score, stopped, time.perf_counter() - wall0, received)
+    summary = _summary(spec, env, score, stopped, time.perf_counter() - wall0, received,
+                       resent=ros.resent if ros is not None else 0)
     summary["interrupted"] = signal_name
-    summary["resent_frames"] = ros.resent if ros is not None else 0
     env.close()
     if spec.summary_out:
         p = Path(spec.summary_out)
@@ -505,7 +505,8 @@ def _depth_check(pairs: list) -> dict:
 
 
 
-def _summary(spec: Ros2SimSpec, env, score: _Scoring | None, stopped: str, wall_s: float, received: dict) -> dict:
+def _summary(spec: Ros2SimSpec, env, score: _Scoring | None, stopped: str, wall_s: float, received: dict,
+             resent: int = 0) -> dict:
     truth = score.truth if score is not None else None
     ct = score.capture_truth if score is not None else []
     true_err = np.array([c.true_error_rad for c in ct], float)
@@ -529,6 +530,7 @@ def _summary(spec: Ros2SimSpec, env, score: _Scoring | None, stopped: str, wall_
         "paused_frames": score.paused_frames if score else 0,
         "unacknowledged_frames": score.unacknowledged if score else 0,
         "skipped_frames": score.skipped if score else 0,
+        "resent_frames": int(resent),
         "camera_gap": list(spec.camera_gap) if spec.camera_gap else None,
         "nav_input": spec.nav_input,
         "stereo_depth_check": _depth_check(score.depth_pairs) if score and spec.nav_input == "stereo" else None,

@@ -121,7 +121,6 @@ class RosFrameSource:
         self._stamps_back: tuple[float, float] | None = None  # (stamp, last taken) of pairs from a restarted clock
         self._pair_wall: float | None = None  # monotonic time the last pair was made (stale ones too)
         self._image_wall: float | None = None  # ... the first navigation image that found no partner came
-        self._last_image_wall = 0.0  # ... the last navigation image came
         self._skew_s: float | None = None  # the stamp difference to the other stream's nearest image, then
         self._seen: dict = {}  # stream ("colour"/"depth" or "left"/"right") -> monotonic time of its last image
         self._skips = 0  # taken pairs in a row that could not be used
@@ -159,19 +158,20 @@ class RosFrameSource:
 
     def _add(self, mine: deque, other: deque, msg, colour: bool) -> None:
         t = convert.stamp_to_s(msg.header.stamp)
+        wall = time.monotonic()
         with self._lock:
-            self._last_image_wall = self._seen[self._streams[0 if colour else 1]] = time.monotonic()
+            self._seen[self._streams[0 if colour else 1]] = wall
             match = next((m for s, m in other if abs(s - t) <= self.max_sync_skew_s), None)
             if match is None:
                 if len(mine) == mine.maxlen:
                     self.stats.unpaired += 1
                 mine.append((t, msg))
                 if self._image_wall is None:
-                    self._image_wall = time.monotonic()
+                    self._image_wall = wall
                 self._skew_s = min((abs(s - t) for s, _ in other), default=None)
                 return
             self._image_wall = None
-            self._pair_wall = time.monotonic()
+            self._pair_wall = wall
             other_kept = [(s, m) for s, m in other if s > t + self.max_sync_skew_s]
             self.stats.unpaired += len(other) - len(other_kept) - 1
             other.clear()
@@ -232,7 +232,8 @@ class RosFrameSource:
         with self._lock:
             if self._pair is not None and abs(self._pair[0] - stamp_s) < 1e-9:
                 self._pair = None
-                self._last_taken_s = max(stamp_s, self._last_taken_s if self._last_taken_s is not None else stamp_s)
+                if self._last_taken_s is None or stamp_s > self._last_taken_s:
+                    self._last_taken_s = stamp_s
                 return True
             return False
 
@@ -411,7 +412,7 @@ class RosFrameSource:
                 return (f"navigation camera: {what} pairs arrive stamped {gap:.1f} s behind the node's clock: play a "
                         "bag with --clock and use_sim_time:=true, or synchronise the camera's clock with the "
                         "computer's")
-            if self._image_wall is not None and time.monotonic() - self._last_image_wall < self.stale_after_s:
+            if self._image_wall is not None and time.monotonic() - max(self._seen.values()) < self.stale_after_s:
                 # images still come, and have made no pair since the last one
                 return f"navigation camera: no {what} pair for {gap:.1f} s: {self._why_unpaired()}"
             return f"navigation camera: no {what} pair for {gap:.1f} s"
