@@ -92,32 +92,36 @@ def test_the_loop_ends_on_stop_until_and_the_end_of_the_source(ideal_model):
 
 def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_back(ideal_model, tmp_path,
                                                                                      monkeypatch, caplog):
-    """A slow disk (each PNG 0.2 s) does not hold up the run loop: its step returns while the writer thread
-    encodes, up to the writer's bound on waiting captures (then the loop waits: the memory stays bounded); at
-    every moment the provisional summary counts only captures whose files are all there; finish waits for them
-    and its summary is the last word. A write that fails is raised by finish (and logged, not
-    raised, by close after an exception)."""
+    """A disk that does not write (every PNG held back) does not hold up the run loop: it goes on capturing while
+    the writer thread waits, up to the writer's bound on waiting captures (then the loop waits: the memory stays
+    bounded); at every moment the provisional summary counts only captures whose files are all there; finish
+    waits for what is still held and its summary is the last word. A write that fails is raised by finish (and
+    logged, not raised, by close after an exception). (Ordered by events, not timed: no machine is too slow.)"""
     import threading
-    import time as _time
+    from pathlib import Path
 
     from microinspect.pipeline import record as R
 
     real = R.cv2.imwrite
+    disk = threading.Event()  # the disk writes nothing until the loop has handed over the writer's bound
+    late = threading.Event()  # ... and nothing of the captures from the 10th on until finish waits for them
 
-    def slow(path, img, *a):
-        _time.sleep(0.2)
+    def held(path, img, *a):
+        name = Path(path).name  # captures/ and nav/ NNNN_wTTT.png; the folder's other images pass
+        assert disk.wait(30) and (not name[:4].isdigit() or int(name[:4]) < 10 or late.wait(30))
         return real(path, img, *a)
 
-    monkeypatch.setattr(R.cv2, "imwrite", slow)
+    monkeypatch.setattr(R.cv2, "imwrite", held)
     ex = _executor(ideal_model)
     record = RunRecord(tmp_path, header={"source": "test"})
-    steps, checks = [], []
+    on_disk_at_bound, checks = [], []
+    bound = record._writer.max_pending
 
     class Watch(RunObserver):
         def on_step(self, frame, out):
-            t = _time.perf_counter()
-            if out.captures:
-                steps.append((t, len(ex.captures)))
+            if out.captures and len(ex.captures) == bound:  # the loop got here with nothing written yet
+                on_disk_at_bound.append(len(list((tmp_path / "captures").glob("*.png"))))
+                disk.set()
             s = json.loads((tmp_path / "summary.json").read_text())
             for i in range(s["captures"]):  # what the provisional summary counts is on disk: its PNG and JSON
                 checks.append(len(list((tmp_path / "captures").glob(f"{i:04d}_*"))) == 2)
@@ -125,10 +129,9 @@ def test_the_folders_writes_leave_the_run_loop_in_order_and_their_errors_come_ba
     run(Frames(3000), ex, [record, Watch()], until=lambda: len(ex.captures) >= 12)
     n = len(ex.captures)
     assert n >= 12 and all(checks) and checks
-    # Written in the loop, two PNGs at 0.2 s each would take 0.4 s a capture: the first ones came far faster.
-    gaps = np.diff([t for t, k in steps if k < record._writer.max_pending])
-    assert len(gaps) >= 2 and gaps.max() < 0.2, gaps
-    assert len(list((tmp_path / "captures").glob("*.png"))) < n  # the writer is still at it
+    assert on_disk_at_bound == [0]  # written in the loop, the first capture would have been on disk
+    assert len(list((tmp_path / "captures").glob("*.png"))) <= 10 < n  # the writer still holds the later ones
+    threading.Timer(0.3, late.set).start()
     record.finish(record.summary(), model=ex.model, method="given")
     assert len(list((tmp_path / "captures").glob("*.png"))) == n and len(list((tmp_path / "nav").glob("*.png"))) == n
     doc = json.loads((tmp_path / "summary.json").read_text())
