@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# Debian packages the tests need (chromium, libosmesa6, iproute2) install as root, or through passwordless sudo.
+APT    := $(shell command -v apt-get >/dev/null 2>&1 && { [ "$$(id -u)" = 0 ] && echo apt-get || \
+            { sudo -n true 2>/dev/null && echo "sudo -n apt-get"; }; })
 
 # Small linear-algebra problems run far slower with OpenBLAS threads fighting over 2 cores.
 export OPENBLAS_NUM_THREADS ?= 1
@@ -15,13 +18,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,ros2,sim,onnx,plots]'
 	@# The simulator renders headless with EGL; OSMesa (Debian: libosmesa6) is its fallback. Never fatal.
-	@ldconfig -p 2>/dev/null | grep -q libOSMesa || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
-		{ apt-get install -y -qq libosmesa6 >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && \
-		apt-get install -y -qq libosmesa6 >/dev/null 2>&1; }; } || echo "note: libosmesa6 not installed (needed only without EGL)"; }
+	@ldconfig -p 2>/dev/null | grep -q libOSMesa || { [ -n "$(APT)" ] && \
+		{ $(APT) install -y -qq libosmesa6 >/dev/null 2>&1 || { $(APT) update -qq >/dev/null 2>&1 && \
+		$(APT) install -y -qq libosmesa6 >/dev/null 2>&1; }; } || echo "note: libosmesa6 not installed (needed only without EGL)"; }
 	@# report.html is tested in headless Chromium (Debian: chromium); the test fails without it.
-	@command -v chromium >/dev/null 2>&1 || { command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
-		{ apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq >/dev/null 2>&1 && \
-		apt-get install -y -qq chromium >/dev/null 2>&1; }; } || echo "note: chromium not installed (tests/test_report.py needs it)"; }
+	@command -v chromium >/dev/null 2>&1 || { [ -n "$(APT)" ] && \
+		{ $(APT) install -y -qq chromium >/dev/null 2>&1 || { $(APT) update -qq >/dev/null 2>&1 && \
+		$(APT) install -y -qq chromium >/dev/null 2>&1; }; } || echo "note: chromium not installed (tests/test_report.py needs it)"; }
+	@# The Ray cluster test runs its nodes in a network namespace of their own (ip netns: iproute2, and root).
+	@command -v ip >/dev/null 2>&1 || { [ -n "$(APT)" ] && \
+		{ $(APT) install -y -qq iproute2 >/dev/null 2>&1 || { $(APT) update -qq >/dev/null 2>&1 && \
+		$(APT) install -y -qq iproute2 >/dev/null 2>&1; }; } || echo "note: iproute2 not installed (tests/test_ray_cluster.py needs it)"; }
 	@touch $(STAMP)
 
 install: $(STAMP)
