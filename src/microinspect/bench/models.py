@@ -557,7 +557,7 @@ def format_table(res: ModelsBenchResult) -> str:
                    "(default: guessed from the class names).")
 @click.option("--width", type=int, default=None, help="YOLO set: resize images to this width first.")
 @click.option("--threads", default=0, show_default=True, help="ONNX Runtime intra-op threads (0: its default).")
-@click.option("--max-frames", type=int, default=None, help="At most this many frames per set.")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None, help="At most this many frames per set.")
 def cli(data, split, frames, seed, scenes, seg_checkpoint, det_checkpoint, det_conf, seg_conf, seg_mask_threshold,
         seg_box_margin, det_tiling, seg_fill_holes, surface_classes, like, width, threads, max_frames):
     """Shipped YOLO checkpoints vs colour segmentor and blob detector on held-out frames (table + JSON line)."""

@@ -177,7 +177,7 @@ def format_result(r: PipelineBenchResult) -> str:
 
 
 @click.command("pipeline")
-@click.option("--frames", type=int, default=90, show_default=True)
+@click.option("--frames", type=click.IntRange(min=1), default=90, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 def cli(frames, seed):
     """Per-frame cost of the pipeline step: tracking + depth + kinematics + command (table + JSON line)."""

@@ -36,10 +36,13 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import click
 import cv2
 import numpy as np
+
+from microinspect.interfaces.values import json_text
 
 GOAL_MOSAIC_PX = 1.0
 GOAL_CHANGE = 0.9
@@ -319,7 +322,6 @@ def bench_days(scene: str, day0_dir, out_dir, seed: int = 0, scene_seed: int = 0
     """Day 1 of ``scene`` flown with ``--plan-from`` the day-0 run folder, then compared with it against the
     simulator's truth (:mod:`microinspect.report.compare_truth`)."""
     import re
-    from pathlib import Path
 
     from microinspect.report.compare import compare_runs
     from microinspect.sim.session import run_inspection
@@ -359,7 +361,26 @@ def _print_days(rows: list[DaysBenchRow]) -> None:
     for r in rows:
         click.echo(f"  {r.scene}: aligned by {r.alignment} (score {r.alignment_score:.2f})")
     click.echo(f"goal: change detection precision and recall >= {GOAL_CHANGE} each, day 0 vs day 1")
-    click.echo(json.dumps({"bench": "report-days", "goal": GOAL_CHANGE, "rows": [asdict(r) for r in rows]}))
+    click.echo(json_text({"bench": "report-days", "goal": GOAL_CHANGE, "rows": [asdict(r) for r in rows]}))
+
+
+def _prepare_folders(out: Path, names: list[str], days: bool, force: bool) -> None:
+    """Before the first scene flies: the run folders this bench writes under ``out`` (one per scene, with
+    ``days`` its day-1 run too) made empty, or one line saying why not (an earlier bench's folder without
+    ``--force``; ``out`` itself a run folder). The comparisons' folders are ``compare``'s own to replace."""
+    from microinspect.errors import InputError
+    from microinspect.io.run_folder import prepare_out_dir
+
+    if (out / "summary.json").is_file():
+        raise InputError(f"--out {out} is a run folder; give a folder to hold the bench's run folders "
+                         f"(e.g. runs/bench-report)")
+    folders = [out / s for s in names] + ([out / f"{s}-day1" for s in names] if days else [])
+    used = [f for f in folders if f.is_dir() and any(f.iterdir())]
+    if used and not force:
+        raise InputError(f"--out {out} already holds {', '.join(f.name for f in used)} (an earlier bench?); "
+                         f"choose a new folder, or pass --force to empty them first")
+    for f in folders:
+        prepare_out_dir(f, force=force)
 
 
 @click.command()
@@ -371,10 +392,10 @@ def _print_days(rows: list[DaysBenchRow]) -> None:
               help="Where the run folders go (one per scene).")
 @click.option("--days", is_flag=True, help="Also fly day 1 of each scene with --plan-from its day-0 run and "
               "compare the two: change detection precision and recall against the simulator's truth.")
-def cli(scenes, seed, scene_seed, out_dir, days):
+@click.option("--force", is_flag=True, help="Empty the run folders of an earlier bench under --out first.")
+def cli(scenes, seed, scene_seed, out_dir, days, force):
     """Mosaic registration error (inspection px) and finding localisation error (mm) against the simulator's
     truth, and the time to build the report; with --days, change detection between day 0 and day 1."""
-    from pathlib import Path
 
     from microinspect.sim.scenes import SCENES
 
@@ -383,6 +404,7 @@ def cli(scenes, seed, scene_seed, out_dir, days):
     if bad or not names:  # before the first scene flies: a typo in the last one cost the minutes of the others
         raise click.BadParameter(f"unknown scene(s) {', '.join(bad)}; expected some of {', '.join(SCENES)}" if bad
                                  else "give at least one scene, e.g. tree,car,trap", param_hint="--scenes")
+    _prepare_folders(Path(out_dir), names, days, force)
     rows = [bench_scene(s, Path(out_dir) / s, seed, scene_seed) for s in names]
     hdr = (f"{'scene':6} {'caps':>4} {'placed':>6} | {'mosaic err px: placement med/p95':>33} | "
            f"{'refined med/p95':>15} | {'footprint med/p95':>17} | {'measured (off axis)':>19} | {'pairs med/p95 (n)':>18} | {'findings matched/all':>20} | "
@@ -406,6 +428,6 @@ def cli(scenes, seed, scene_seed, out_dir, days):
     for r in rows:
         click.echo(f"{r.scene:6} | {r.common_err_px:>12.2f} / {r.residual_err_median_px:<11.2f} | "
                    f"{r.own_err_median_px:>11.2f} / {r.link_err_median_px:<11.2f} | {r.untied:>6}")
-    click.echo(json.dumps({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))
+    click.echo(json_text({"bench": "report", "goal_mosaic_px": GOAL_MOSAIC_PX, "rows": [asdict(r) for r in rows]}))
     if days:
         _print_days([bench_days(s, Path(out_dir) / s, out_dir, seed, scene_seed) for s in names])

@@ -216,7 +216,7 @@ def run_ros2_bench(n_frames: int = 60, seed: int = 0) -> Ros2BenchResult:
 
 
 @click.command("ros2")
-@click.option("--frames", "n_frames", type=int, default=60, show_default=True)
+@click.option("--frames", "n_frames", type=click.IntRange(min=1), default=60, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 def cli(n_frames, seed):
     """Latency the ROS 2 transport adds (image in -> gimbal setpoint out) against in-process (goal < 5 ms)."""

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
-
 import click
+
+from microinspect.interfaces.values import json_text
 
 
 @click.command()
@@ -30,4 +30,4 @@ def compare(run_a, run_b, out_dir, match_mm):
                    f"({t['changes_caught']}/{t['true_changes']} changes caught)")
     if r.resolution and r.resolution["note"]:
         click.echo(f"warning: {r.resolution['note']}")
-    click.echo(json.dumps({"compare": str(r.out), **r.counts()}))
+    click.echo(json_text({"compare": str(r.out), **r.counts()}))

@@ -69,8 +69,9 @@ def main(argv=None) -> int:
     """Console entry point: known errors become one line on stderr and exit status 1."""
     try:
         cli.main(args=argv, prog_name="microinspect", standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("aborted", err=True)
+    except click.exceptions.Abort:  # a second Ctrl-C (the first one stops a run and lets it finish its folder)
+        click.echo("aborted: what was written stays on disk; a run folder cut short of its report.html gets it "
+                   "with 'microinspect report RUN_DIR'", err=True)
         return 130
     except click.exceptions.NoArgsIsHelpError as e:  # a command group without its command: its help
         click.echo(e.ctx.get_help())

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
-
 import click
+
+from microinspect.interfaces.values import json_text
 
 
 @click.command()
@@ -24,7 +24,7 @@ def report(run_dir, target_mm, px_across):
                f"({r.tiles} tiles), {r.findings} findings from {r.detections} detections"
                f"{f' ({r.off_surface} off the surface)' if r.off_surface else ''}, coverage at resolution "
                f"{r.coverage_at_resolution:.3f} (<= {r.budget_mm:.3f} mm/px), {r.build_s:.1f} s")
-    click.echo(json.dumps({"report": str(r.html), "captures": r.captures, "placed": r.placed,
+    click.echo(json_text({"report": str(r.html), "captures": r.captures, "placed": r.placed,
                            "findings": r.findings, "detections": r.detections, "off_surface": r.off_surface,
                            "tiles": r.tiles,
                            "coverage_at_resolution": (round(r.coverage_at_resolution, 4)

@@ -106,8 +106,17 @@ class StudyOptions:
             raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
         if self.max_time_s is not None and not (math.isfinite(self.max_time_s) and self.max_time_s > 0):
             raise InputError(f"max_time_s (--max-time): expected simulated seconds > 0, got {self.max_time_s}")
-        if not self.push_duration_s > 0:
+        if not (math.isfinite(self.push_duration_s) and self.push_duration_s > 0):
             raise InputError(f"push_duration_s (--push-duration): expected seconds > 0, got {self.push_duration_s}")
+        if self.push_start_s is not None and not (math.isfinite(self.push_start_s) and self.push_start_s >= 0):
+            raise InputError(f"push_start_s (--push-start): expected simulated seconds >= 0, got {self.push_start_s}")
+        wanted = self.extra.get("variants") if self.extra else None
+        if wanted:
+            known = bias_variant_labels(self.extra)
+            unknown = [v for v in wanted if v not in known]
+            if unknown:
+                raise InputError(f"--variants: unknown {', '.join(map(repr, unknown))}; expected some of "
+                                 f"{', '.join(known)}")
         if self.workers is not None and self.workers < 1:  # (before the study folder is made)
             raise InputError(f"--workers: expected at least 1 worker process, got {self.workers}")
 
@@ -567,6 +576,32 @@ def _merged(base: dict, top: dict) -> dict:
     return out
 
 
+def _bias_variants(extra: dict) -> list[tuple[str, dict, dict]]:
+    """The bias study's variants (label, run fields, pipeline overrides) for its options ``extra``."""
+    offset = tuple(extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
+    zoom = float(extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
+    refine_on, refine_off = {"refine": {"enabled": True}}, {"refine": {"enabled": False}}
+    variants = [
+        ("unbiased", {}, refine_off),
+        ("biased", {"zero_offset_deg": offset}, refine_off),
+        ("biased+refine", {"zero_offset_deg": offset}, refine_on),
+    ]
+    if zoom and not extra.get("skip_zoom", False):
+        variants += [
+            (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, refine_off),
+            (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, refine_off),
+            (f"zoom{zoom:g}-biased+refine@12", {"ins_hfov_deg": zoom, "zero_offset_deg": offset,
+                                                "register_hfov_deg": 12.0}, refine_on),
+        ]
+    return variants
+
+
+def bias_variant_labels(extra: dict) -> list[str]:
+    """The labels ``--variants`` may name, with the bias study's options ``extra`` (``--no-zoom`` drops the
+    zoomed ones)."""
+    return [label for label, _, _ in _bias_variants(extra)]
+
+
 def bias_study(opts: StudyOptions) -> StudyResult:
     """Online zero-offset refinement: an injected 1.3/-1.0 deg drift, with and without refinement, at the rig's
     12 deg and, registering at 12 deg first, at the paper's 10x zoom (3.7 deg); against the unbiased run."""
@@ -575,19 +610,7 @@ def bias_study(opts: StudyOptions) -> StudyResult:
     sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
     offset = tuple(opts.extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
     zoom = float(opts.extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
-    refine_on, refine_off = {"refine": {"enabled": True}}, {"refine": {"enabled": False}}
-    variants = [  # label, run fields, pipeline overrides
-        ("unbiased", {}, refine_off),
-        ("biased", {"zero_offset_deg": offset}, refine_off),
-        ("biased+refine", {"zero_offset_deg": offset}, refine_on),
-    ]
-    if zoom and not opts.extra.get("skip_zoom", False):
-        variants += [
-            (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, refine_off),
-            (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, refine_off),
-            (f"zoom{zoom:g}-biased+refine@12", {"ins_hfov_deg": zoom, "zero_offset_deg": offset,
-                                                "register_hfov_deg": 12.0}, refine_on),
-        ]
+    variants = _bias_variants(opts.extra)
     wanted = opts.extra.get("variants")
     if wanted:
         variants = [v for v in variants if v[0] in wanted]

@@ -46,6 +46,7 @@ from microinspect.errors import LinkError
 from microinspect.fly.config import TRIGGER_COMMAND, FlyConfig
 from microinspect.gimbal.mavlink import MavlinkGimbalLink, mavlink
 from microinspect.interfaces import registry
+from microinspect.interfaces.values import json_text
 from microinspect.io.process import release_freed_memory
 from microinspect.pipeline.record import RunRecord, record_step
 from microinspect.pipeline.run import Ended, RunObserver, RunOutcome, run
@@ -550,6 +551,6 @@ class FlyRunner:
                     f.write(json.dumps(ev) + "\n")
             if self.readiness is not None:
                 (self.out / "readiness.json").write_text(json.dumps(self.readiness.to_json(), indent=1))
-            (self.out / "summary.json").write_text(json.dumps(self.summary(), indent=1, default=str))
+            (self.out / "summary.json").write_text(json_text(self.summary(), indent=1, default=str))
         except Exception as e:  # noqa: BLE001
             log.error("writing the session files: %s", e)

@@ -6,6 +6,7 @@ time or the capture clock on a drone), never the wall clock of the process.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -218,6 +219,16 @@ def json_default(x):
     if hasattr(x, "__fspath__"):
         return str(x)
     raise TypeError(type(x).__name__)
+
+
+def json_text(doc, *, default=json_default, **dump_kwargs) -> str:
+    """``doc`` as standard JSON (what jq, a browser's ``JSON.parse`` or pandas read): NaN and infinities as
+    ``null``, numpy values as plain ones, also inside what ``default`` returns for other objects."""
+
+    def convert(x):
+        return jsonable(default(x))
+
+    return json.dumps(jsonable(doc), default=convert, allow_nan=False, **dump_kwargs)
 
 
 #: The largest zero-offset accepted, degrees: a boot bias, not a re-mounted camera.

@@ -38,8 +38,11 @@ def bag_directory(path) -> Path:
     if d is not None and d.is_dir() and any(f.is_file() for f in (*d.glob("*.mcap"), *d.glob("*.db3"))):
         raise CalibrationError(f"{d} holds a recording's storage file but no metadata.yaml: its writer never closed "
                                "it (the process was killed, the disk filled); use another recording")
+    inside = sorted(q.parent for q in p.glob("*/metadata.yaml")) if p.is_dir() else []
+    hint = f"; it holds the recording {inside[0]}: give that" if len(inside) == 1 else (
+        f"; it holds the recordings {', '.join(map(str, inside))}: give one of them" if inside else "")
     raise CalibrationError(
-        f"{p} is not a rosbag2 recording: expected a directory with metadata.yaml (and .db3 or .mcap files)"
+        f"{p} is not a rosbag2 recording: expected a directory with metadata.yaml (and .db3 or .mcap files){hint}"
     )
 
 

@@ -10,7 +10,6 @@ and SIGINT/SIGTERM end a run early with its folder complete.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -140,10 +139,13 @@ def check_writable_file(path, *, option: str = "--out") -> Path:
 
 
 def write_json_atomic(path: Path, doc, **dump_kwargs) -> None:
-    """Write ``doc`` as JSON to ``path`` through a temporary file and a rename: readers see the old or the new."""
+    """Write ``doc`` as standard JSON (:func:`~microinspect.interfaces.values.json_text`: NaN as null) to
+    ``path`` through a temporary file and a rename: readers see the old or the new."""
+    from microinspect.interfaces.values import json_text
+
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, **dump_kwargs))
+    tmp.write_text(json_text(doc, **dump_kwargs))
     os.replace(tmp, path)
 
 

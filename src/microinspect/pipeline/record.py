@@ -40,7 +40,7 @@ import numpy as np
 
 from microinspect import __version__
 from microinspect.geometry.kinematics import KinematicModel
-from microinspect.interfaces.values import deg_or_none, json_default
+from microinspect.interfaces.values import deg_or_none, json_default, json_text
 from microinspect.io import topics as T
 from microinspect.io.run_folder import write_json_atomic
 from microinspect.pipeline.plan_from import write_plan
@@ -365,7 +365,7 @@ class RunRecord(RunObserver):
         if overview is not None:
             cv2.imwrite(str(self.out / "overview.png"), cv2.cvtColor(overview, cv2.COLOR_RGB2BGR))
         for name, value in (files or {}).items():
-            (self.out / name).write_text(json.dumps(value, default=json_default))
+            (self.out / name).write_text(json_text(value))
         write_json_atomic(self.out / "summary.json", doc, indent=1, default=json_default)
         if model is not None:
             write_refinement_inputs(self.out, model, list(executors) or [self.ex], method=method)

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import shutil
@@ -14,9 +13,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from microinspect.interfaces.values import json_text
 from microinspect.report.findings import locate_findings, partition_depth, partition_mask, write_crops
 from microinspect.report.folder import RunFolder, load_run_folder
-from microinspect.report.gsd import DEFAULT_PX_ACROSS, map_image, resolution_map
+from microinspect.report.gsd import DEFAULT_PX_ACROSS, check_budget, map_image, resolution_map
 from microinspect.report.html import render_html
 from microinspect.report.mosaic import ImageCache, layout_mosaic, render_pyramid
 
@@ -82,6 +82,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     from microinspect import __version__
 
     t0 = time.perf_counter()
+    check_budget(target_mm, px_across)  # before the mosaic's work
     run = run or load_run_folder(run_dir)
     root = run.path
     for i, why in run.unreadable:
@@ -151,7 +152,7 @@ def build_report(run_dir, *, target_mm: float | None = None, px_across: float = 
     }
     build_s = time.perf_counter() - t0
     doc["build_s"] = round(build_s, 2)
-    (out / "report.json").write_text(json.dumps(doc, indent=1, default=_jsonable))
+    (out / "report.json").write_text(json_text(doc, indent=1, default=_jsonable))
     html_path = root / "report.html"
     part = root / "report.html.partial"
     part.write_text(render_html(doc))

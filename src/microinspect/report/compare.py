@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from microinspect.errors import InputError
+from microinspect.interfaces.values import json_text
 
 log = logging.getLogger(__name__)
 
@@ -1035,7 +1036,7 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
            "pairs": [{"status": s, "a": i, "b": j, "distance_mm": d,
                       **({} if s == "persisting" else {key: ncc(i, j, k) for key, k in _LOOK_KEYS})}
                      for s, _, _, i, j, d in rows]}
-    (tmp / "compare.json").write_text(json.dumps(doc, indent=1))
+    (tmp / "compare.json").write_text(json_text(doc, indent=1))
     esc = html.escape
     trs = "".join(
         f"<tr><td>{esc(s)}</td><td>{esc(i or '-')}</td><td>{esc(j or '-')}</td><td>{'-' if d is None else d}</td>"

@@ -90,18 +90,24 @@ class ResolutionMap:
                 "(or zoom in) to meet it")
 
 
+def check_budget(target_mm: float | None, px_across: float) -> None:
+    """The resolution budget's numbers, or one line naming the one that is not a size (``--px-across`` from
+    0.1 to 1000 pixels, ``--target-mm`` above 0 and at most 10 m)."""
+    from microinspect.errors import InputError
+
+    if not (math.isfinite(px_across) and 0.1 <= px_across <= 1000.0):
+        raise InputError(f"px_across (--px-across): expected pixels > 0 (0.1 to 1000), got {px_across}")
+    if target_mm is not None and not (math.isfinite(target_mm) and 0 < target_mm <= 10000.0):
+        raise InputError(f"target_mm (--target-mm): expected a size > 0 mm (at most 10000), got {target_mm}")
+
+
 def resolution_map(run: RunFolder, layout: MosaicLayout, *, target_mm: float | None = None,
                    px_across: float = DEFAULT_PX_ACROSS, cell_nav_px: float = CELL_NAV_PX) -> ResolutionMap:
     """GSD and incidence per capture and per cell; coverage at resolution (module docstring)."""
-    from microinspect.errors import InputError
-
-    if not px_across > 0:
-        raise InputError(f"px_across (--px-across): expected pixels > 0, got {px_across}")
+    check_budget(target_mm, px_across)
     if target_mm is None:
         target_mm, source = smallest_target_mm(run.summary)
     else:
-        if not target_mm > 0:
-            raise InputError(f"target_mm (--target-mm): expected a size > 0 mm, got {target_mm}")
         source = "given"
     budget = target_mm / px_across
     model = run.model

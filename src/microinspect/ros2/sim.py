@@ -44,6 +44,7 @@ import numpy as np
 from microinspect import __version__
 from microinspect.errors import InputError, SimError
 from microinspect.interfaces.values import deg_or_none as _deg
+from microinspect.interfaces.values import json_text
 from microinspect.ros2 import convert, require_rclpy, use_shm_profile
 from microinspect.ros2 import topics as T
 
@@ -355,7 +356,7 @@ def run_sim(spec: Ros2SimSpec, echo=None) -> dict:
     if spec.summary_out:
         p = Path(spec.summary_out)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(summary, indent=1))
+        p.write_text(json_text(summary, indent=1))
     return summary
 
 

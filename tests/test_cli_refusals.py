@@ -1,0 +1,73 @@
+"""Command lines refuse what they would overwrite, cannot run or would ignore, before anything runs."""
+
+import json
+
+from microinspect.cli.main import main
+
+
+def _error(capsys, argv) -> str:
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and err[0].startswith("error: "), (code, err)
+    return err[0]
+
+
+def test_bench_report_refuses_to_write_over_an_earlier_bench_without_force(tmp_path, capsys):
+    """'bench report --out br' wrote the tree's run over br/tree (a car run and a user's notes there)."""
+    earlier = tmp_path / "br" / "tree"
+    earlier.mkdir(parents=True)
+    (earlier / "my_notes.txt").write_text("keep me")
+    err = _error(capsys, ["bench", "report", "--scenes", "tree", "--out", tmp_path / "br"])
+    assert "already holds tree" in err and "--force" in err
+    assert (earlier / "my_notes.txt").read_text() == "keep me"
+    day1 = tmp_path / "br" / "tree-day1"
+    day1.mkdir()
+    (day1 / "x").write_text("x")
+    err = _error(capsys, ["bench", "report", "--scenes", "tree", "--days", "--out", tmp_path / "br"])
+    assert "tree, tree-day1" in err
+
+
+def test_bench_report_refuses_a_run_folder_as_its_out(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text(json.dumps({"microinspect_version": "0"}))
+    err = _error(capsys, ["bench", "report", "--scenes", "trap", "--out", run])
+    assert "is a run folder" in err and not (run / "trap").exists()
+
+
+def test_sim_serve_refuses_a_mavlink_url_without_a_port_before_the_simulator_starts(capsys):
+    for url in ("udpout:127.0.0.1", "udpout:127.0.0.1:99999", "tcp::5760"):
+        err = _error(capsys, ["sim", "serve", "--seconds", "1", "--mavlink", url])
+        assert url in err and "HOST:PORT" in err
+
+
+def test_the_benchmarks_refuse_counts_that_measure_nothing(capsys):
+    for argv in (["bench", "partition", "--min-time", "nan"], ["bench", "partition", "--min-time", "inf"],
+                 ["bench", "models", "--max-frames", "0"], ["bench", "ros2", "--frames", "0"],
+                 ["bench", "pipeline", "--frames", "-5"]):
+        err = _error(capsys, argv)
+        assert argv[2] in err, err
+
+
+def test_evaluate_refuses_an_unknown_variant_and_a_push_start_that_is_not_a_time(tmp_path, capsys):
+    err = _error(capsys, ["evaluate", "--study", "bias", "--variants", "nosuch", "--out", tmp_path / "e"])
+    assert "'nosuch'" in err and "biased+refine" in err
+    for bad in ("nan", "-1"):
+        err = _error(capsys, ["evaluate", "--study", "disturbance", "--push-start", bad, "--out", tmp_path / "e"])
+        assert "--push-start" in err
+    assert not (tmp_path / "e").exists()
+
+
+def test_evaluate_refuses_an_empty_scene_list_and_an_address_without_ray(tmp_path, capsys):
+    assert "--scenes" in _error(capsys, ["evaluate", "--scenes", "", "--out", tmp_path / "e"])
+    assert "--address" in _error(capsys, ["evaluate", "--executor", "process", "--address", "127.0.0.1:1",
+                                          "--out", tmp_path / "e"])
+    assert not (tmp_path / "e").exists()
+
+
+def test_a_replay_of_a_run_folder_names_the_recording_inside_it(tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "flight.mcap").mkdir(parents=True)
+    (run / "flight.mcap" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    err = _error(capsys, ["run", "--replay", run, "--out", tmp_path / "o"])
+    assert "not a rosbag2 recording" in err and str(run / "flight.mcap") in err
