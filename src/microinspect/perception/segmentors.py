@@ -409,7 +409,7 @@ class UltralyticsSegmentor:
     """
 
     def __init__(self, checkpoint, conf: float = 0.27, iou: float = 0.3, classes=None, select: str = "score_area",
-                 min_area_px: int = 100, imgsz: int = 640, device: str = "cpu"):
+                 min_area_px: int = 100, imgsz: int = 640, device: str | int = "cpu"):
         _check_common(conf, iou, select, min_area_px)
         try:
             from ultralytics import YOLO

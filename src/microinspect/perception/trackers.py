@@ -50,6 +50,7 @@ the box back to full resolution: cost drops roughly with f^2, precision with f.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import cv2
@@ -60,6 +61,16 @@ from microinspect.interfaces import TrackResult
 from microinspect.interfaces.registry import register
 
 _NCC_SIZE = 32
+
+
+def _param(who: str, key: str, v, what: str, ok=lambda v: True, *, integer: bool = False) -> float | int:
+    """``v`` as a float (an int with ``integer``) when it is a finite number (not a bool), integral with
+    ``integer``, for which ``ok`` holds; else a ConfigError ``"<who> tracker <key>: expected <what>, got <v>"``."""
+    good = (isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) and math.isfinite(v)
+            and (not integer or float(v).is_integer()))
+    if not (good and ok(v)):
+        raise ConfigError(f"{who} tracker {key}: expected {what}, got {v!r}")
+    return int(v) if integer else float(v)
 
 
 def _similarity(a: np.ndarray, b: np.ndarray) -> tuple[complex, complex, np.ndarray]:
@@ -121,28 +132,21 @@ class _BoxTracker:
     def __init__(self, *, max_jump_frac: float = 0.25, max_scale_step: float = 0.15, min_scale: float = 0.25,
                  max_scale: float = 4.0, min_visible_frac: float = 0.5, min_ncc: float | None = 0.3,
                  min_texture: float = 3.0, downscale: float = 1.0):
-        checks = {"max_jump_frac": max_jump_frac, "max_scale_step": max_scale_step, "min_scale": min_scale,
-                  "max_scale": max_scale, "downscale": downscale}
-        for k, v in checks.items():
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{self.name} tracker {k}: expected a positive number, got {v!r}")
-        if not min_scale < 1.0 < max_scale:
-            raise ConfigError(f"{self.name} tracker: expected min_scale < 1 < max_scale, got {min_scale}, {max_scale}")
-        if not 0.0 <= min_visible_frac <= 1.0:
-            raise ConfigError(f"{self.name} tracker min_visible_frac: expected 0..1, got {min_visible_frac!r}")
-        if min_ncc is not None and not -1.0 <= min_ncc <= 1.0:
-            raise ConfigError(f"{self.name} tracker min_ncc: expected -1..1 or None, got {min_ncc!r}")
-        if downscale > 1.0:
-            raise ConfigError(f"{self.name} tracker downscale: expected 0 < f <= 1, got {downscale!r}")
-        self.max_jump_frac = float(max_jump_frac)
-        self.max_scale_step = float(max_scale_step)
-        self.min_scale, self.max_scale = float(min_scale), float(max_scale)
-        self.min_visible_frac = float(min_visible_frac)
-        self.min_ncc = None if min_ncc is None else float(min_ncc)
-        if not (isinstance(min_texture, int | float) and min_texture >= 0):
-            raise ConfigError(f"{self.name} tracker min_texture: expected a number >= 0, got {min_texture!r}")
-        self.min_texture = float(min_texture)
-        self.downscale = float(downscale)
+        who = self.name
+        positive = "a positive number"
+        self.max_jump_frac = _param(who, "max_jump_frac", max_jump_frac, positive + " (a fraction of the box size)",
+                                    lambda v: v > 0)
+        self.max_scale_step = _param(who, "max_scale_step", max_scale_step, positive + " (e.g. 0.15: 15 % a frame)",
+                                     lambda v: v > 0)
+        self.min_scale = _param(who, "min_scale", min_scale, "a number in (0, 1)", lambda v: 0 < v < 1)
+        self.max_scale = _param(who, "max_scale", max_scale, "a number above 1", lambda v: v > 1)
+        self.downscale = _param(who, "downscale", downscale, "0 < f <= 1 (1: full resolution)",
+                                lambda v: 0 < v <= 1)
+        self.min_visible_frac = _param(who, "min_visible_frac", min_visible_frac, "a fraction 0..1",
+                                       lambda v: 0 <= v <= 1)
+        self.min_ncc = None if min_ncc is None else _param(
+            who, "min_ncc", min_ncc, "a correlation -1..1, or null to disable the check", lambda v: -1 <= v <= 1)
+        self.min_texture = _param(who, "min_texture", min_texture, "a number >= 0 (grey levels)", lambda v: v >= 0)
         self._box0: tuple[float, float, float, float] | None = None
         self._box: tuple[float, float, float, float] | None = None
         self._thumb: np.ndarray | None = None
@@ -401,20 +405,31 @@ class FlowTracker(_BoxTracker):
                  min_inliers: int = 6, reseed_below: int = 20, seed_margin_px: float = 8.0,
                  mask_margin_px: float = 1.5, **checks):
         super().__init__(**checks)
-        if not (isinstance(mask_margin_px, int | float) and 0 <= mask_margin_px <= 20):
-            raise ConfigError(f"flow tracker mask_margin_px: expected 0..20 pixels, got {mask_margin_px!r}")
-        self.mask_margin_px = float(mask_margin_px)
+        p = _param
+        self.mask_margin_px = p("flow", "mask_margin_px", mask_margin_px, "0..20 pixels", lambda v: 0 <= v <= 20)
         self._mask_seed: np.ndarray | None = None
-        if min_inliers < 3:
-            raise ConfigError(f"flow tracker min_inliers: expected >= 3 (a similarity needs 2 points plus "
-                              f"support), got {min_inliers!r}")
-        self.max_corners, self.quality_level = int(max_corners), float(quality_level)
-        self.min_distance_px = float(min_distance_px)
-        self.win = (int(win_px), int(win_px))
-        self.max_level = int(max_level)
-        self.fb_max_px, self.ransac_px = float(fb_max_px), float(ransac_px)
-        self.min_inliers, self.reseed_below = int(min_inliers), int(reseed_below)
-        self.seed_margin_px = float(seed_margin_px)
+        self.min_inliers = p("flow", "min_inliers", min_inliers, "an integer >= 3 (a similarity needs 2 points plus "
+                             "support)", lambda v: v >= 3, integer=True)
+        self.max_corners = p("flow", "max_corners", max_corners, f"an integer >= min_inliers ({self.min_inliers}; "
+                             "fewer features lose every track at once)", lambda v: v >= self.min_inliers,
+                             integer=True)
+        self.quality_level = p("flow", "quality_level", quality_level, "a number in (0, 1) (a corner's least "
+                               "quality relative to the best one, e.g. 0.01)", lambda v: 0 < v < 1)
+        self.min_distance_px = p("flow", "min_distance_px", min_distance_px, "a number >= 0 (pixels)",
+                                 lambda v: v >= 0)
+        # cv2.calcOpticalFlowPyrLK asserts winSize > 2 and maxLevel >= 0
+        win_px = p("flow", "win_px", win_px, "an integer >= 3 (the Lucas-Kanade window, pixels; e.g. 15)",
+                   lambda v: v >= 3, integer=True)
+        self.win = (win_px, win_px)
+        self.max_level = p("flow", "max_level", max_level, "an integer >= 0 (pyramid levels above the image; 0: "
+                           "none)", lambda v: v >= 0, integer=True)
+        self.fb_max_px = p("flow", "fb_max_px", fb_max_px, "a positive number (pixels)", lambda v: v > 0)
+        self.ransac_px = p("flow", "ransac_px", ransac_px, "a positive number (pixels)", lambda v: v > 0)
+        self.reseed_below = p("flow", "reseed_below", reseed_below, "an integer >= 0 (0: never top up)",
+                              lambda v: v >= 0, integer=True)
+        self.seed_margin_px = p("flow", "seed_margin_px", seed_margin_px, "a number >= 0 (pixels)", lambda v: v >= 0)
+        # the similarity since init: defined before any init, so that a failed one is a lost track, not a crash
+        self._k, self._t, self._angle = 1.0 + 0.0j, 0.0 + 0.0j, 0.0
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
 
     def _features(self, gray, box, margin: float) -> np.ndarray:
