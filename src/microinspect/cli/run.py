@@ -133,9 +133,10 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     if refine is not None or register_hfov_deg is not None:
         overrides["refine.enabled"] = bool(refine or register_hfov_deg is not None)
     components = {"segmentor": (segmentor_name, segmentor_checkpoint), "detector": (detector_name, detector_checkpoint)}
+    images_given = click.get_current_context().get_parameter_source("record_images") is not \
+        click.core.ParameterSource.DEFAULT
+    _check_option_pairs(record_kind, record_path, images_given, replay_path, plan_from)
     if replay_path is not None:
-        if record_kind is not None:
-            raise ConfigError("--record and --replay do not go together: a replay reads a recording")
         _replay(replay_path, config_path, overrides, calibration, out_dir, force, components)
         return
     cfg = _with_components(load_config(config_path, overrides), components)
@@ -150,6 +151,8 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
         start_offset = (z.pan_deg, z.tilt_deg)
     pushes = tuple(_parse_disturbance(d, 10.0) for d in disturbances)
     _check_day_and_plan(day, plan_from, out_dir, scene, scene_seed)
+    if force:  # before anything is emptied: --force must not delete what the run reads
+        _refuse_inputs_in_out(out_dir, _inputs(cfg, config_path, calibration, plan_from=plan_from))
     spec = RunSpec(scene=scene, gps_noise_m=gps_noise_m, seed=seed, disturbances=pushes, pipeline=cfg,
                    gimbal=gimbal, mavlink_profile=mavlink_profile, calibration=model, nav_rate_hz=nav_rate_hz, max_time_s=max_time_s,
                    zero_offset_deg=_parse_pair(zero_offset, "--zero-offset"), ins_hfov_deg=ins_hfov_deg,
@@ -199,9 +202,108 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
                                              "footprint_coverage", "true_error_mean_deg", "measured_error_mean_deg",
                                              "micro_targets_found", "micro_targets_present")}))
     if stop.signal_name is not None:
-        click.echo(f"stopped by {stop.signal_name}: the run folder is complete up to {s['sim_time_s']:.1f} s sim "
-                   "(summary.json \"finished\": false)", err=True)
+        click.echo(stopped_line(stop.signal_name, s, f"up to {s['sim_time_s']:.1f} s sim"), err=True)
         sys.exit(stop.exit_code)
+
+
+def stopped_line(signal_name: str, summary: dict, progress: str) -> str:
+    """What the run says on stderr after SIGINT/SIGTERM, as its summary has it: stopped early (``progress``, e.g.
+    ``up to 10.7 s sim``), or, where the signal came after the run had ended (its summary says
+    ``"interrupted": null``), that the run had ended and its folder was finished all the same."""
+    if summary.get("interrupted") is None:
+        finished = "true" if summary.get("finished") else "false"
+        return (f"{signal_name} came after the run had ended: its folder was finished all the same (summary.json "
+                f"\"finished\": {finished}, \"interrupted\": null)")
+    return f"stopped by {signal_name}: the run folder is complete {progress} (summary.json \"finished\": false)"
+
+
+def _check_option_pairs(record_kind, record_path, images_given: bool, replay_path, plan_from) -> None:
+    """Refuse options that would be silently ignored with the others given."""
+    if replay_path is not None:
+        for given, option in ((record_kind is not None, "--record"), (record_path is not None, "--record-path"),
+                              (images_given, "--record-images")):
+            if given:
+                raise ConfigError(f"{option} and --replay do not go together: a replay reads a recording")
+        if plan_from is not None:
+            raise ConfigError(f"--plan-from {plan_from} and --replay do not go together: a replay runs on the "
+                              "recorded flight, which made its own partition; drop --plan-from (or fly the plan "
+                              "again with 'run --plan-from' on the simulator)")
+        return
+    if record_kind is None and record_path is not None:
+        raise ConfigError("--record-path needs --record bag or --record rerun")
+    if record_kind != "bag" and images_given:
+        raise ConfigError("--record-images needs --record bag (it sets how the bag stores the inspection images)"
+                          + ("" if record_kind is None else f", not --record {record_kind}"))
+
+
+def _inputs(cfg, config_path, calibration, *, plan_from=None, replay=False) -> list[tuple[str, str]]:
+    """(what, path) of every file or folder the run reads: the configuration, the calibration (given or the
+    configuration's), the components' checkpoints and the --plan-from folder."""
+    found = [("--config file", config_path), ("--calibration file", calibration), ("--plan-from folder", plan_from)]
+    if cfg is not None:
+        if cfg.calibration and (not replay or config_path):  # (a replay reads it from a --config only)
+            found.append(("calibration file of the configuration", cfg.calibration))
+        from microinspect.interfaces import registry
+
+        for kind, comp, needed in registry.component_slots(cfg):
+            ckpt = comp.params.get("checkpoint") if needed else None
+            if isinstance(ckpt, str | Path) and str(ckpt):
+                found.append((f"{kind} checkpoint", ckpt))
+    return [(what, str(p)) for what, p in found if p is not None]
+
+
+def _refuse_inputs_in_out(out_dir, inputs) -> None:
+    """With --force: refuse, before anything is emptied, an input that lies in the --out folder (the emptying
+    would delete it) or a --plan-from folder that holds --out (it would delete part of that run)."""
+    import os
+
+    out = Path(out_dir).resolve()
+    for what, path in inputs:
+        p = Path(path)
+        where = {p.resolve(), Path(os.path.abspath(p)).parent.resolve() / p.name}  # the file, and its entry (a link)
+        if any(out == q or out in q.parents for q in where):
+            raise ConfigError(f"--out {out_dir} holds the {what} {path}: --force would delete it; move it out of "
+                              f"{out_dir} or choose another --out")
+        if what == "--plan-from folder" and p.resolve() in out.parents:
+            raise ConfigError(f"--out {out_dir} lies in the --plan-from folder {path}: --force would delete part "
+                              "of that run; choose an --out outside it")
+
+
+def _check_recording_path(target: Path, out_dir) -> None:
+    """Say in one line, before the run folder is made, when the recording's folder cannot be made or written
+    (``--record-path /proc/nope/x``). A recording in the run folder is checked with it, creating nothing; one
+    elsewhere by making its missing folders and a probe file there, all removed again."""
+    import os
+
+    from microinspect.io.run_folder import check_dir_creatable
+
+    parent = Path(os.path.abspath(target)).parent
+    out = Path(out_dir).resolve()
+    if parent.resolve() == out or out in parent.resolve().parents:
+        check_dir_creatable(parent, option="--record-path")
+        return
+    made = []
+    try:
+        base = parent
+        while not base.exists() and base != base.parent:
+            made.append(base)
+            base = base.parent
+        if not base.is_dir():
+            raise NotADirectoryError(20, f"a file is in the way: {base}")
+        for d in reversed(made):
+            d.mkdir()
+        probe = parent / ".microinspect-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ConfigError(f"--record-path {target}: cannot write the recording in {parent} ({e.strerror or e}); "
+                          "choose a writable path") from None
+    finally:
+        for d in made:  # innermost first; only what this check made, and only while empty
+            try:
+                d.rmdir()
+            except OSError:
+                pass
 
 
 def _check_day_and_plan(day: int, plan_from, out_dir, scene: str | None = None, scene_seed: int = 0) -> None:
@@ -267,6 +369,7 @@ def _recorder(kind, path, out_dir, force=False, images="raw"):
         return None
     target = Path(path) if path else Path(out_dir) / ("flight.mcap" if kind == "bag" else "flight.rrd")
     inside = Path(out_dir).resolve() in target.resolve().parents
+    _check_recording_path(target, out_dir)  # before the run folder is made: the recording opens with the run
     if kind == "bag":
         from microinspect.sim.recording import BagRunRecorder
 
@@ -292,6 +395,11 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
         model = load_calibration(cfg.calibration)[0]
     if force and Path(out_dir).resolve() in (Path(bag).resolve(), *Path(bag).resolve().parents):
         raise ConfigError(f"--out {out_dir} holds the recording {bag}: --force would delete it; choose another --out")
+    if force:
+        _refuse_inputs_in_out(out_dir, _inputs(cfg, config_path, calibration, replay=True))
+    from microinspect.interfaces import registry
+
+    registry.make_components(cfg)  # before the folder is made: a backend its parameters cannot build is refused
     check_dir_creatable(out_dir)  # creating nothing yet: what the bag records is checked first
     if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
         prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)
@@ -308,8 +416,8 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
     click.echo(json.dumps({k: s[k] for k in ("source", "captures", "windows_planned", "revisits",
                                              "est_error_mean_deg", "same_captures_as_recorded")}))
     if stop.signal_name is not None:
-        click.echo(f"stopped by {stop.signal_name}: the run folder is complete after {s.get('frames', 0)} of the "
-                   "bag's navigation frames (summary.json \"finished\": false)", err=True)
+        click.echo(stopped_line(stop.signal_name, s, f"after {s.get('frames', 0)} of the bag's navigation frames"),
+                   err=True)
         sys.exit(stop.exit_code)
 
 

@@ -52,6 +52,11 @@ def depth_from_png(img: np.ndarray) -> np.ndarray:
     d = np.asarray(img, np.float32) / 1000.0
     d[d <= 0] = np.nan
     return d
+
+
+#: The versions whose run folders' ``plan/`` this reads (``X`` or ``X.*``; report.folder.SUPPORTED_VERSIONS is the
+#: report's): a folder of any other is refused with its version.
+SUPPORTED_VERSIONS = ("0.1",)
 MIN_MATCHES = 12
 MIN_CORRELATION = 0.6
 MIN_OVERLAP = 0.6
@@ -146,6 +151,10 @@ def load_plan(run_dir) -> Plan:
                          f"written by {who}); rerun that inspection with this version")
     try:
         doc = json.loads((d / "plan.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"--plan-from {d / 'plan.json'}: damaged ({e}); rerun that inspection") from None
+    _check_version(root, doc)  # (an InputError is a ValueError: not inside the try below)
+    try:
         windows = [Window(int(w["x0"]), int(w["y0"]), int(w["x1"]), int(w["y1"]), float(w["occupancy"]),
                           int(w["row"]), int(w["col"])) for w in doc["windows"]]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
@@ -157,6 +166,21 @@ def load_plan(run_dir) -> Plan:
     if not windows:
         raise InputError(f"--plan-from {d / 'plan.json'}: the stored plan has no windows; rerun that inspection")
     return Plan(root, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), mask > 127, windows)
+
+
+def _check_version(root: Path, plan_doc) -> None:
+    """Refuse a run folder whose summary or plan was written by a microinspect version this does not read (as
+    ``report`` and ``compare`` refuse one); a version not recorded is let through (the files are checked as read)."""
+    versions = [plan_doc.get("microinspect_version") if isinstance(plan_doc, dict) else None]
+    try:
+        summary = json.loads((root / "summary.json").read_text())
+        versions.insert(0, summary.get("microinspect_version") if isinstance(summary, dict) else None)
+    except (OSError, ValueError):
+        pass  # no summary (or a damaged one): the plan's own version decides
+    for v in versions:
+        if v is not None and not any(str(v) == x or str(v).startswith(x + ".") for x in SUPPORTED_VERSIONS):
+            raise InputError(f"--plan-from {root}: run folder written by microinspect {v}; --plan-from reads folders "
+                             f"from version {', '.join(SUPPORTED_VERSIONS)}.x: rerun that inspection with this version")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:
