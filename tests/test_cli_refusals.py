@@ -71,3 +71,13 @@ def test_a_replay_of_a_run_folder_names_the_recording_inside_it(tmp_path, capsys
     (run / "flight.mcap" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
     err = _error(capsys, ["run", "--replay", run, "--out", tmp_path / "o"])
     assert "not a rosbag2 recording" in err and str(run / "flight.mcap") in err
+
+
+def test_run_refuses_zoom_and_autopilot_options_it_would_ignore(tmp_path, capsys):
+    """--no-refine --register-hfov ran with the refinement on; --register-hfov narrower than --ins-hfov and
+    --mavlink-profile without --gimbal mavlink were taken and did nothing."""
+    out = ["--scene", "trap", "--out", tmp_path / "o"]
+    assert "--no-refine" in _error(capsys, ["run", "--no-refine", "--register-hfov", "20", *out])
+    assert "wider zoom" in _error(capsys, ["run", "--register-hfov", "5", "--ins-hfov", "12", *out])
+    assert "--gimbal mavlink" in _error(capsys, ["run", "--mavlink-profile", "ardupilot", *out])
+    assert not (tmp_path / "o").exists()

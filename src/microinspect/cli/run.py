@@ -129,12 +129,22 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     from microinspect.io.run_folder import GracefulStop, check_dir_creatable, prepare_out_dir
     from microinspect.sim.session import RunSpec, run_inspection, sim_config
 
+    given = click.get_current_context().get_parameter_source
+    if refine is False and register_hfov_deg is not None:
+        raise ConfigError("--register-hfov estimates the zero-offset at a wider zoom first: it needs the online "
+                          "refinement that --no-refine turns off; drop one of them")
+    if register_hfov_deg is not None and not register_hfov_deg > ins_hfov_deg:
+        raise ConfigError(f"--register-hfov {register_hfov_deg:g} deg: registration is done at a wider zoom than "
+                          f"--ins-hfov {ins_hfov_deg:g} deg (the paper registers at 12 deg, then zooms in); give "
+                          f"one above {ins_hfov_deg:g}")
+    if gimbal != "mavlink" and given("mavlink_profile") is not click.core.ParameterSource.DEFAULT:
+        raise ConfigError("--mavlink-profile sets the autopilot the simulator plays over MAVLink: it needs "
+                          "--gimbal mavlink")
     overrides = {"feedback": False} if no_feedback else {}
     if refine is not None or register_hfov_deg is not None:
         overrides["refine.enabled"] = bool(refine or register_hfov_deg is not None)
     components = {"segmentor": (segmentor_name, segmentor_checkpoint), "detector": (detector_name, detector_checkpoint)}
-    images_given = click.get_current_context().get_parameter_source("record_images") is not \
-        click.core.ParameterSource.DEFAULT
+    images_given = given("record_images") is not click.core.ParameterSource.DEFAULT
     _check_option_pairs(record_kind, record_path, images_given, replay_path, plan_from)
     if replay_path is not None:
         _replay(replay_path, config_path, overrides, calibration, out_dir, force, components)
