@@ -267,7 +267,10 @@ def refine(run_dir, calibration_path, output, force, mounting):
         raise CalibrationError(f"{out} exists; pass --force to overwrite it or choose another output path")
     model, doc = load_calibration(cal_path)
     before = zero_offset_from_file(doc)
-    measurements = load_measurements(run / "measurements.jsonl")
+    torn: list[str] = []  # a last line cut short (a killed run) is skipped: said, not silently
+    measurements = load_measurements(run / "measurements.jsonl", warnings=torn)
+    for w in torn:
+        click.echo(f"warning: {w}", err=True)
     fit = fit_offsets(model, measurements, initial=before, estimate_mounting=mounting)
     after = fit.offset
     note = (f"refined from {run}: {fit.n_measurements} measurements, {fit.n_inliers} inliers, rms "

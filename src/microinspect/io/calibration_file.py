@@ -24,6 +24,7 @@ measures it from a flight; absent means none. The file is never overwritten unle
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from microinspect.errors import CalibrationError, InputError
+from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.transforms import RigidTransform
@@ -42,11 +43,15 @@ FORMAT = "microinspect-calibration/1"
 
 
 class RejectedSample(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     sample: str
     reason: str
 
 
 class SampleCounts(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     used: int = 0
     rejected: list[RejectedSample] = Field(default_factory=list)
     skipped: list[RejectedSample] = Field(default_factory=list)
@@ -66,6 +71,82 @@ class GimbalZeroOffsetDeg(BaseModel):
         if not np.isfinite(v) or abs(v) > MAX_OFFSET_DEG:
             raise ValueError(f"expected a finite zero-offset of at most {MAX_OFFSET_DEG:g} deg, got {v}")
         return float(v)
+
+
+class _FieldError(ValueError):
+    """A validator's error about one key inside its field (``fx`` of ``nav_intrinsics``): the message names
+    ``field.key``, not the whole field."""
+
+    def __init__(self, key: str, msg: str):
+        super().__init__(msg)
+        self.key = key
+        self.msg = msg
+
+
+#: The keys of an intrinsics mapping (``Intrinsics.to_dict``): required, then optional.
+_INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+_INTRINSICS_OPTIONAL = ("dist",)
+_INTRINSICS_WHAT = {"fx": "a number > 0 (the focal length, pixels)", "fy": "a number > 0 (the focal length, pixels)",
+                    "cx": "a number (the principal point's x, pixels)",
+                    "cy": "a number (the principal point's y, pixels)",
+                    "width": "an integer > 0 (the image width, pixels)",
+                    "height": "an integer > 0 (the image height, pixels)"}
+
+
+def _number(v) -> float | None:
+    """``v`` as a finite number (a number, or a string holding one, as pydantic reads the other fields), else
+    None; a boolean is not a number."""
+    import numbers
+
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, numbers.Real | str):
+        try:
+            x = float(v)
+        except ValueError:
+            return None
+        return x if math.isfinite(x) else None
+    return None
+
+
+def _check_intrinsics(v):
+    """An intrinsics field: the path of a ROS camera_info YAML file, or the mapping ``Intrinsics.to_dict`` writes
+    (every key type-checked here, so that a wrong value is named, not a ``float()`` traceback)."""
+    if isinstance(v, str):
+        if not v.strip():
+            raise ValueError("expected the path of a ROS camera_info YAML file or a mapping of fx, fy, cx, cy, "
+                             "width, height (and dist), got an empty string")
+        return v
+    if not isinstance(v, dict):
+        raise ValueError(f"expected a mapping of fx, fy, cx, cy, width, height (and dist) or the path of a ROS "
+                         f"camera_info YAML file, got {v!r}")
+    from microinspect.errors import closest_name
+
+    known = (*_INTRINSICS_KEYS, *_INTRINSICS_OPTIONAL)
+    for key in v:
+        if key not in known:
+            close = closest_name(key, known)
+            raise _FieldError(str(key), "unknown field" + (f" (did you mean '{close}'?)" if close else
+                              f" (the fields here: {', '.join(known)})") + "; correct its name or remove it")
+    for key in _INTRINSICS_KEYS:
+        if key not in v:
+            raise _FieldError(key, f"missing; expected {_INTRINSICS_WHAT[key]}")
+    out = {}
+    for key in _INTRINSICS_KEYS:
+        x = _number(v[key])
+        integer = key in ("width", "height")
+        if x is None or (integer and x != int(x)) or (key in ("fx", "fy", "width", "height") and not x > 0):
+            raise _FieldError(key, f"expected {_INTRINSICS_WHAT[key]}, got {v[key]!r}")
+        out[key] = int(x) if integer else x
+    dist = v.get("dist")
+    dist = [] if dist is None else dist
+    if not isinstance(dist, list | tuple) or not all(_number(d) is not None for d in dist):
+        raise _FieldError("dist", f"expected a list of finite OpenCV distortion coefficients (k1, k2, p1, p2[, k3, "
+                          f"...]) or [] for none, got {dist!r}")
+    if len(dist) not in (0, 4, 5, 8, 12, 14):
+        raise _FieldError("dist", f"expected 0, 4, 5, 8, 12 or 14 OpenCV distortion coefficients, got {len(dist)}")
+    out["dist"] = [_number(d) for d in dist]
+    return out
 
 
 def _check_matrix4(v):
@@ -98,6 +179,17 @@ class CalibrationFile(BaseModel):
     def _v_transform(cls, v):
         return _check_matrix4(v)
 
+    @field_validator("nav_intrinsics", "ins_intrinsics", mode="before")
+    @classmethod
+    def _v_intrinsics(cls, v):
+        return _check_intrinsics(v)
+
+    @field_validator("created", mode="before")
+    @classmethod
+    def _v_created(cls, v):
+        # YAML reads an unquoted ISO timestamp (as the module docstring writes it) as a datetime
+        return v.isoformat() if isinstance(v, _dt.date) else v
+
     @field_validator("format")
     @classmethod
     def _v_format(cls, v):
@@ -106,22 +198,28 @@ class CalibrationFile(BaseModel):
         return v
 
 
-def _intrinsics(value, base: Path, field: str) -> Intrinsics:
+def _intrinsics(value, base: Path, field: str, source: str) -> Intrinsics:
     if isinstance(value, str):
         p = Path(value)
-        return load_camera_info(p if p.is_absolute() else base / p)
+        try:
+            return load_camera_info(p if p.is_absolute() else base / p)
+        except ConfigError as e:  # the camera_info file's own error names that file: name the field that gave it
+            raise CalibrationError(f"{source}: field '{field}' ({value}): {e}") from None
     try:
         return Intrinsics.from_dict(value)
     except InputError as e:
-        raise CalibrationError(f"calibration file: {field}: {e}") from None
+        raise CalibrationError(f"{source}: field '{field}': {str(e).removeprefix('intrinsics: ')}; correct it in "
+                               "the file or write the file again with 'microinspect calibrate'") from None
 
 
-def model_from_file(doc: CalibrationFile, base_dir=".") -> KinematicModel:
-    """The kinematic model a calibration file describes (offset carried in ``C_T_Gt``, ``Gt_t_G`` zero)."""
+def model_from_file(doc: CalibrationFile, base_dir=".", source=None) -> KinematicModel:
+    """The kinematic model a calibration file describes (offset carried in ``C_T_Gt``, ``Gt_t_G`` zero).
+    ``source`` (the file's path) names the file in an error; default: ``calibration file``."""
     base = Path(base_dir)
+    where = "calibration file" if source is None else str(source)
     return KinematicModel(
-        K_nav=_intrinsics(doc.nav_intrinsics, base, "nav_intrinsics"),
-        K_ins=_intrinsics(doc.ins_intrinsics, base, "ins_intrinsics"),
+        K_nav=_intrinsics(doc.nav_intrinsics, base, "nav_intrinsics", where),
+        K_ins=_intrinsics(doc.ins_intrinsics, base, "ins_intrinsics", where),
         G_T_N=RigidTransform.from_matrix(doc.G_T_N),
         C_T_Gt=RigidTransform.from_matrix(doc.C_T_Gt),
     )
@@ -181,25 +279,73 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
     try:
         doc = CalibrationFile.model_validate(raw)
     except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise CalibrationError(f"{p}: field '{where}': {first['msg']}") from None
-    return model_from_file(doc, p.parent), doc
+        raise CalibrationError(f"{p}: {_validation_text(e, raw)}") from None
+    return model_from_file(doc, p.parent, p), doc
+
+
+def _validation_text(e: ValidationError, raw: dict) -> str:
+    """The first error of a calibration file's validation as ``field 'a.b': what is wrong (got ...); the fix``."""
+    errs = e.errors()
+    first = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
+    loc = [str(x) for x in first["loc"]]
+    err = (first.get("ctx") or {}).get("error")
+    msg = first["msg"].removeprefix("Value error, ")
+    if isinstance(err, _FieldError):  # a key inside the field (nav_intrinsics.fx): name it
+        loc.append(err.key)
+        msg = err.msg
+    elif first["type"] == "extra_forbidden":
+        msg = _unknown_nested(first["loc"])
+    elif first["type"] == "missing":
+        msg = "missing; add it (write the file with 'microinspect calibrate')"
+    elif "input" in first and not isinstance(first["input"], dict | list) and first["type"] != "value_error":
+        shown = repr(first["input"])
+        msg += f", got {shown if len(shown) <= 60 else shown[:57] + '...'}"
+    where = ".".join(loc) or "(root)"
+    fix = "" if "; " in msg else "; correct it in the file or write the file again with 'microinspect calibrate'"
+    return f"field '{where}': {msg}{fix}"
+
+
+def _unknown_nested(loc: tuple) -> str:
+    """The message for an unknown key inside a field (samples.rejectd, gimbal_zero_offset_deg.pann)."""
+    from typing import get_args
+
+    from microinspect.errors import closest_name
+
+    node = CalibrationFile
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue  # an item of a list: the same model
+        field = getattr(node, "model_fields", {}).get(part)
+        kinds = () if field is None else (field.annotation, *get_args(field.annotation))
+        kinds = (*kinds, *(a for k in kinds for a in get_args(k)))  # list[RejectedSample], X | None
+        node = next((k for k in kinds if isinstance(k, type) and issubclass(k, BaseModel)), None)
+        if node is None:
+            return "unknown field; correct its name or remove it"
+    names = list(node.model_fields)
+    close = closest_name(str(loc[-1]), names)
+    return ("unknown field" + (f" (did you mean '{close}'?)" if close else f" (the fields here: {', '.join(names)})")
+            + "; correct its name or remove it")
+
+
+#: Fields ``microinspect calibrate`` writes beside the schema's (kept, for the record; the pipeline reads none).
+TOOL_FIELDS = ("target", "sources", "sample_rms_px", "uncertainty", "flagged", "model_selection", "synthetic")
 
 
 def _refuse_misspelt_fields(raw: dict, p: Path) -> None:
-    """The file keeps extra fields (the tool's target, sources, uncertainty ...), so a misspelt one would be kept
-    too and its value never used (a ``gimbal_zero_offst_deg`` flies without the offset): refuse a key that is not
-    a field but nearly one that the file lacks."""
+    """The file keeps extra fields (the tool's :data:`TOOL_FIELDS`, a user's own such as ``site``), so a misspelt
+    one would be kept too and its value never used (a ``gimbal_zero_offst_deg`` flies without the offset): refuse
+    a key that is not a field but nearly one, whether or not the file also holds the field it resembles."""
     from microinspect.errors import closest_name
 
-    fields = list(CalibrationFile.model_fields)
+    fields = [*CalibrationFile.model_fields, *TOOL_FIELDS]
     for key in raw:
         if key in fields:
             continue
         close = closest_name(key, fields, cutoff=0.8)
-        if close and close not in raw:
-            raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close}'?); correct its name")
+        if close:
+            also = f"; correct its name (the file also has '{close}': keep one)" if close in raw else \
+                "; correct its name"
+            raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close}'?){also}")
 
 
 def save_calibration(doc: CalibrationFile, path, *, force: bool = False) -> Path:

@@ -119,13 +119,33 @@ def read_yaml_mapping(path, what: str = "config file", *, error: type[Exception]
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise error(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        raise error(f"{p}: {yaml_error_text(e)}") from None
     if data is None:
         raise error(f"{p}: the {what} is empty; " + (empty_hint or "write the fields to change (print the defaults "
                     "with microinspect.io.config.dump_config()) or leave the option out to use the defaults"))
     if not isinstance(data, dict):
         raise error(f"{p}: expected a YAML mapping of the {what}'s fields, got {type(data).__name__}")
     return data
+
+
+def yaml_error_text(e: Exception) -> str:
+    """What a YAML parser's error says, as the rest of one line after the file's path: where (line and column,
+    1-based), what the parser found and the fix (``not valid YAML at line 3, column 1: ...; check ...``)."""
+    ctx, ctx_mark = getattr(e, "context", None), getattr(e, "context_mark", None)
+    problem, mark = getattr(e, "problem", None), getattr(e, "problem_mark", None)
+    at = ctx_mark if ctx_mark is not None else mark  # the construct left open is where the mistake is
+    if at is None:
+        first = (str(e).splitlines() or [type(e).__name__])[0]
+        return f"not valid YAML ({first}); check the file's indentation and quoting"
+    line, col = at.line + 1, at.column + 1
+    what = ", ".join(x for x in (ctx, problem) if x) or type(e).__name__
+    if ctx_mark is not None and mark is not None and (mark.line, mark.column) != (ctx_mark.line, ctx_mark.column):
+        what += f" (at line {mark.line + 1}, column {mark.column + 1})"
+    hint = ("indent with spaces, not tabs" if problem and "\\t" in problem else
+            "close the '[' or '{' opened there" if ctx and "flow" in ctx else
+            "close the quote opened there" if ctx and "quoted" in ctx else
+            "a 'key: value' needs ': ', a value holding ': ' or ' #' needs quotes")
+    return f"not valid YAML at line {line}, column {col}: {what}; check the indentation and quoting at line {line}: {hint}"
 
 
 def dump_config(cfg: PipelineConfig | None = None) -> str:

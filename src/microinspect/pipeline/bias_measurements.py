@@ -6,6 +6,7 @@ it), its JSON record (:func:`measurement_record`) and the run folder's ``measure
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -19,6 +20,8 @@ from microinspect.geometry.metrics import measurement_tolerance_px, residual_bey
 _MEASUREMENT_KEYS = ("task", "stamp_s", "reported_G_R_Gt", "depth_I_m", "measured_center_uv", "predicted_center_uv",
                      "quality", "sigma_px", "ok", "reason", "depth_sigma_m (optional)", "direction_uv (optional)",
                      "tolerance_px (optional)")
+log = logging.getLogger(__name__)
+
 #: Standard deviation given to the component of a centre that was not measured (``direction_uv``), pixels.
 UNMEASURED_SIGMA_PX = 1.0e3
 
@@ -194,8 +197,11 @@ def _parse_record(obj, where: str) -> BiasMeasurement | None:
         raise InputError(f"{where}: {e}") from None
 
 
-def load_measurements(path) -> list[BiasMeasurement]:
+def load_measurements(path, *, warnings: list[str] | None = None) -> list[BiasMeasurement]:
     """The usable measurements (``ok`` true) of a ``measurements.jsonl`` file, in file order.
+
+    A last line cut short (no line end, not JSON: what a run killed while writing it leaves) is skipped with a
+    warning, appended to ``warnings`` when given, else logged; the lines before it are used.
 
     Raises:
         InputError: a missing file, or a line that is not valid JSON or not a valid record (the line is named).
@@ -203,18 +209,34 @@ def load_measurements(path) -> list[BiasMeasurement]:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"measurements file not found: {p} (a run writes it when registration is on)")
+    try:
+        with p.open(encoding="utf-8") as f:
+            lines = f.readlines()
+    except UnicodeDecodeError as e:
+        raise InputError(f"{p}: not a text file of JSON lines (byte {e.start} is not UTF-8); give the run's "
+                         "measurements.jsonl, or rerun the inspection to write it again") from None
+    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
     out = []
-    with p.open() as f:
-        for i, line in enumerate(f, start=1):
-            if not line.strip():
-                continue
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise InputError(f"{p}, line {i}: not valid JSON ({e.msg} at column {e.colno})") from None
-            m = _parse_record(obj, f"{p}, line {i}")
-            if m is not None:
-                out.append(m)
+    for i, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as e:
+            if i - 1 == last and not line.endswith("\n"):  # torn: the write of the last line never finished
+                msg = (f"{p}, line {i}: the last line is cut short (not valid JSON: {e.msg} at column {e.colno}, "
+                       f"no line end), as a run killed while writing it leaves it: skipped; the "
+                       f"{sum(1 for x in lines[:i - 1] if x.strip())} line(s) before it are used")
+                if warnings is not None:
+                    warnings.append(msg)
+                else:
+                    log.warning("%s", msg)
+                break
+            raise InputError(f"{p}, line {i}: not valid JSON ({e.msg} at column {e.colno}); the file is damaged: "
+                             "correct or delete that line, or rerun the inspection to write it again") from None
+        m = _parse_record(obj, f"{p}, line {i}")
+        if m is not None:
+            out.append(m)
     return out
 
 

@@ -256,13 +256,57 @@ def read_capture(json_path: Path, index: int) -> CaptureDoc:
 
 
 def check_version(summary: dict, where: Path) -> None:
-    """Refuse a run folder from a microinspect version whose capture files the report cannot read."""
+    """Refuse a run folder from a microinspect version whose capture files the report cannot read (and a
+    ``summary.json`` that is not a JSON object, which no version writes)."""
+    if not isinstance(summary, dict):
+        raise InputError(f"{Path(where) / 'summary.json'}: not a JSON object (it holds a {_json_kind(summary)}); the "
+                         "run folder is damaged: rerun the inspection, or delete summary.json to report without it")
     v = summary.get("microinspect_version")
     if v is None:
         return  # a replay's or flight's summary need not carry it; the fields are checked as they are read
     if not any(str(v) == s or str(v).startswith(s + ".") for s in SUPPORTED_VERSIONS):
         raise InputError(f"{where}: run folder written by microinspect {v}; this report reads folders from "
                          f"version {', '.join(SUPPORTED_VERSIONS)}.x: rerun the inspection with this version")
+
+
+def _json_kind(v) -> str:
+    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean",
+            type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def _checked_summary(summary: dict, p: Path) -> dict:
+    """``summary`` with what the report reads from it checked: the smallest target (the GSD budget, and so the
+    coverage at resolution, is set from it). Missing or unreadable, the report falls back to its default: say so,
+    on one warning line that names what was wrong, what is assumed and how to give it, rather than report another
+    budget without a word. A damaged value is dropped (the fallback applies), not left to fail later."""
+    import logging
+
+    from microinspect.report.gsd import DEFAULT_TARGET_MM
+
+    log = logging.getLogger("microinspect.report")
+    assumed = (f"the resolution budget assumes a {DEFAULT_TARGET_MM:g} mm smallest target unless --target-mm is "
+               "given: pass --target-mm MM, the scene's smallest target")
+    f = p / "summary.json"
+    if not f.is_file():
+        log.warning("%s: no summary.json (the run's scene and smallest target): %s", p, assumed)
+        return summary
+    if "smallest_target" not in summary or summary["smallest_target"] is None:
+        return summary  # a flight's or replay's summary without a scene: the default is documented (--target-mm)
+    t = summary["smallest_target"]
+    mm = t.get("mm") if isinstance(t, dict) else None
+    try:
+        mm = math.nan if isinstance(mm, bool) else float(mm)
+    except (TypeError, ValueError):
+        mm = math.nan
+    if math.isfinite(mm) and mm > 0:
+        summary = {**summary, "smallest_target": {**t, "mm": mm}}
+    else:
+        shown = json.dumps(t)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        log.warning("%s: \"smallest_target\" is unreadable (%s; expected {\"mm\": size > 0, \"kind\": ...}): %s",
+                    f, shown, assumed)
+        summary = {k: v for k, v in summary.items() if k != "smallest_target"}
+    return summary
 
 
 def load_run_folder(path) -> RunFolder:
@@ -281,7 +325,7 @@ def load_run_folder(path) -> RunFolder:
     if (p / "summary.json").is_file():
         try:
             summary = json.loads((p / "summary.json").read_text())
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise InputError(f"{p / 'summary.json'}: not valid JSON ({e}); rerun the inspection") from None
     check_version(summary, p)
     from microinspect.io.run_folder import refuse_fly_session
@@ -297,6 +341,7 @@ def load_run_folder(path) -> RunFolder:
         raise InputError(f"{p}: no calibration.yaml; the report needs the kinematic model flown (run folders "
                          "written by 'microinspect run' or 'fly' keep it)")
     model, _ = load_calibration(p / "calibration.yaml")
+    summary = _checked_summary(summary, p)  # a fallback said once the folder is known to be one
     files = sorted((p / "captures").glob("*.json")) if (p / "captures").is_dir() else []
     captures, unreadable, first_error = [], [], None
     for i, f in enumerate(files):
