@@ -125,6 +125,20 @@ def _free_port() -> int:
 
 # --- refusals -------------------------------------------------------------------------------------------------------
 
+def test_a_damaged_calibration_is_named_once_in_the_readiness_table(tmp_path, ideal_model):
+    """The calibration loader names its file; the readiness row put the path in front of it again."""
+    doc = _rgbd_doc(tmp_path, ideal_model)
+    calib = Path(doc["calibration"])
+    calib.write_text(calib.read_text().replace("fx: ", "fx: abc #", 1))
+    cfg = build_fly_config(doc)
+    opener, _ = _opener({"nav": (640, 480), "nav depth": (640, 480), "ins": (1280, 720)})
+    with pytest.raises(NotReadyError) as e:
+        prepare_rig(cfg, camera_opener=opener, source_factory=lambda **kw: pytest.fail("no source when not ready"))
+    first = e.value.readiness.first_failure
+    assert first.check == "calibration" and "fx" in first.detail
+    assert first.detail.count(str(calib)) == 1, first.detail
+
+
 def test_calibration_whose_size_disagrees_with_the_camera_is_refused(tmp_path, ideal_model):
     # The camera delivers 320x240 where the config asks for it too, but the calibration's K_nav is 640x480.
     cfg = build_fly_config(_rgbd_doc(tmp_path, ideal_model, **{"cameras.nav.width": 320, "cameras.nav.height": 240}))
