@@ -81,3 +81,20 @@ def test_run_refuses_zoom_and_autopilot_options_it_would_ignore(tmp_path, capsys
     assert "wider zoom" in _error(capsys, ["run", "--register-hfov", "5", "--ins-hfov", "12", *out])
     assert "--gimbal mavlink" in _error(capsys, ["run", "--mavlink-profile", "ardupilot", *out])
     assert not (tmp_path / "o").exists()
+
+
+def test_a_compare_that_cannot_write_names_its_out_not_a_working_folder(tmp_path, capsys):
+    """It said '/proc/nope.partial: No such file or directory' (the folder it writes first, beside --out)."""
+    import numpy as np
+
+    from microinspect.report.synthetic import write_synthetic_run
+
+    a = write_synthetic_run(tmp_path / "a", np.random.default_rng(1), rows=1, cols=3).path
+    b = write_synthetic_run(tmp_path / "b", np.random.default_rng(1), rows=1, cols=3).path
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    err = _error(capsys, ["compare", a, b, "--out", blocker / "cmp"])
+    assert f"--out {blocker / 'cmp'}" in err and ".partial" not in err
+    # A folder the system refuses to create though nothing is in the way (root may write anywhere but /proc).
+    err = _error(capsys, ["compare", a, b, "--out", "/proc/microinspect-no-such/cmp"])
+    assert "--out /proc/microinspect-no-such/cmp: cannot write there" in err and ".partial" not in err

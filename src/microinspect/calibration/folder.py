@@ -86,7 +86,7 @@ def read_image(path) -> np.ndarray:
     """Load an image file as uint8 (grey or BGR as stored); CalibrationError naming the file when unreadable."""
     p = Path(path)
     if not p.is_file():
-        raise CalibrationError(f"image not found: {p}")
+        raise CalibrationError(f"image not found: {p}; put it back, or remove its row from the folder's samples.csv")
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CalibrationError(f"cannot read image {p}: not an image file OpenCV can decode, or damaged")

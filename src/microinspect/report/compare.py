@@ -1004,7 +1004,10 @@ def compare_runs(run_a, run_b, out_dir, *, match_mm: float = MATCH_MM) -> Compar
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
-    (tmp / "crops").mkdir(parents=True)
+    try:
+        (tmp / "crops").mkdir(parents=True)
+    except OSError as e:  # (the folder is written beside --out first: name --out, not that one)
+        raise InputError(f"--out {out}: cannot write there ({e.strerror or e}); choose a writable folder") from None
 
     def crop(root, f, tag):
         if not f.get("crop") or not (root / f["crop"]).is_file():
