@@ -98,3 +98,15 @@ def test_a_compare_that_cannot_write_names_its_out_not_a_working_folder(tmp_path
     # A folder the system refuses to create though nothing is in the way (root may write anywhere but /proc).
     err = _error(capsys, ["compare", a, b, "--out", "/proc/microinspect-no-such/cmp"])
     assert "--out /proc/microinspect-no-such/cmp: cannot write there" in err and ".partial" not in err
+
+
+def test_plan_from_a_run_of_this_version_that_never_partitioned_says_so(tmp_path, capsys):
+    """It said 'written by microinspect 0.1.0; rerun that inspection with this version' of this very version."""
+    from microinspect import __version__
+
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "summary.json").write_text(json.dumps({"microinspect_version": __version__, "finished": False}))
+    err = _error(capsys, ["run", "--scene", "car", "--plan-from", early, "--out", tmp_path / "new"])
+    assert "ended before its first partition" in err and "this version" not in err
+    assert not (tmp_path / "new").exists()

@@ -141,11 +141,18 @@ def load_plan(run_dir) -> Plan:
             raise InputError(f"--plan-from {root}: not a run folder (no summary.json, no plan/); pass the --out "
                              "folder of an earlier 'microinspect run' or an inspection_NNN/ of 'fly'")
         version = None
-        if (root / "summary.json").is_file():
-            try:
-                version = json.loads((root / "summary.json").read_text()).get("microinspect_version")
-            except json.JSONDecodeError:
-                version = None
+        try:
+            summary = json.loads((root / "summary.json").read_text())
+            version = summary.get("microinspect_version") if isinstance(summary, dict) else None
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            version = None
+        if version is not None and any(str(version) == x or str(version).startswith(x + ".")
+                                       for x in SUPPORTED_VERSIONS):
+            # This version writes plan/ at the first partition: the run ended before it (a crash, a stop, no
+            # surface found), so there is no plan to fly.
+            raise InputError(f"--plan-from {root}: the run folder has no plan/ (its partition frame and windows): "
+                             "that run ended before its first partition (see its events.jsonl); fly the plan of "
+                             "a run that partitioned")
         who = f"microinspect {version}" if version else "a microinspect version that did not store it"
         raise InputError(f"--plan-from {root}: the run folder has no plan/ (its partition frame and windows; "
                          f"written by {who}); rerun that inspection with this version")
