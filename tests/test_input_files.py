@@ -279,3 +279,16 @@ def test_a_summary_without_a_scene_target_keeps_the_documented_default_quietly(t
         folder = load_run_folder(run.path)
     assert "smallest_target" not in folder.summary and not caplog.records
 
+
+
+def test_a_users_own_key_beside_a_field_with_a_value_is_kept(tmp_path, calib_doc):
+    """A file 'calibrate' wrote stopped loading when the user added 'note:' beside its 'notes', 'source:' beside
+    the tool's 'sources' or 'created_by:' beside 'created' (each was taken for a misspelling)."""
+    doc = {**calib_doc, "notes": ["from the bench"], "sources": {"nav": "x"}, "note": "re-shimmed the camera",
+           "source": "bench rig 3", "created_by": "alice"}
+    model, _ = load_calibration(_write(tmp_path, doc))
+    assert model.K_nav.width == calib_doc["nav_intrinsics"]["width"]
+    # Beside an empty right spelling a near name is still a misspelling.
+    with pytest.raises(CalibrationError, match="gimbal_zero_offst_deg.*did you mean 'gimbal_zero_offset_deg'"):
+        load_calibration(_write(tmp_path, {**calib_doc, "gimbal_zero_offst_deg": {"pan": 1.0, "tilt": 0.0}},
+                                "c2.yaml"))

@@ -139,6 +139,8 @@ def test_replay_reaches_the_same_captures(recorded, tmp_path):
     res = recorded.result
     s = replay_bag(recorded.bag, tmp_path / "replay", on_written=attach_report)
     assert s["same_captures_as_recorded"]
+    # Not stopped: "interrupted" is null, as a simulated run's summary has it (what run says after a late signal).
+    assert s["finished"] is True and "interrupted" in s and s["interrupted"] is None
     assert s["captures"] == len(res.captures) and s["revisits"] == res.summary["revisits"]
     assert s["windows_planned"] == res.summary["windows_planned"]
     assert s["est_error_mean_deg"] == pytest.approx(res.summary["est_error_mean_deg"], abs=1e-4)

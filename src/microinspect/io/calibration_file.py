@@ -332,18 +332,20 @@ TOOL_FIELDS = ("target", "sources", "sample_rms_px", "uncertainty", "flagged", "
 
 
 def _refuse_misspelt_fields(raw: dict, p: Path) -> None:
-    """The file keeps extra fields (the tool's :data:`TOOL_FIELDS`, a user's own such as ``site``), so a misspelt
-    one would be kept too and its value never used (a ``gimbal_zero_offst_deg`` flies without the offset): refuse
-    a key that is not a field but nearly one, whether or not the file also holds the field it resembles."""
+    """The file keeps extra fields (the tool's :data:`TOOL_FIELDS`, a user's own such as ``site`` or ``note``), so
+    a misspelt one would be kept too and its value never used (a ``gimbal_zero_offst_deg`` flies without the
+    offset): refuse a key that is not a field but nearly one of the schema's, where that field is absent or empty
+    (``gimbal_zero_offset_deg:`` left null beside the misspelt one). Beside a field with a value a near name is the
+    user's own (``note`` beside ``notes``) and is kept."""
     from microinspect.errors import closest_name
 
-    fields = [*CalibrationFile.model_fields, *TOOL_FIELDS]
+    fields = list(CalibrationFile.model_fields)
     for key in raw:
-        if key in fields:
+        if key in fields or key in TOOL_FIELDS:
             continue
         close = closest_name(key, fields, cutoff=0.8)
-        if close:
-            also = f"; correct its name (the file also has '{close}': keep one)" if close in raw else \
+        if close and raw.get(close) in (None, {}, [], ""):
+            also = f"; correct its name (the file also has '{close}', empty: keep one)" if close in raw else \
                 "; correct its name"
             raise CalibrationError(f"{p}: unknown field '{key}' (did you mean '{close}'?){also}")
 

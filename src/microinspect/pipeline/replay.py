@@ -143,6 +143,7 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         summary = folder.summary(extra={"frames": folder.frames, "unpaired_images": unpaired,
                                         "recorded_captures": len(recorded),
                                         "same_captures_as_recorded": bool(recorded) and replayed == recorded})
+        summary.extra["interrupted"] = None  # as a simulated run's summary has it: null unless stopped
         if stop is not None and stop():
             summary.finished = False
             summary.extra["interrupted"] = getattr(stop, "signal_name", None) or "stopped"

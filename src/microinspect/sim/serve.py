@@ -116,9 +116,8 @@ def _check_net_url(url) -> None:
         return
     kind, _, rest = url.partition(":")
     host, _, port = rest.rpartition(":")
-    lo = 0 if kind == "udpin" else 1  # a listener may take any free port
-    if not host or not port.isdigit() or not lo <= int(port) < 65536:
-        raise InputError(f"--mavlink {url}: expected {kind}:HOST:PORT with a port from {lo} to 65535, e.g. "
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--mavlink {url}: expected {kind}:HOST:PORT with a port from 1 to 65535, e.g. "
                          f"{kind}:127.0.0.1:14540")
     try:
         socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM if kind != "tcp" else socket.SOCK_STREAM)
