@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from cli_checks import one_line_error as _one_line_error
 from interrupting import interrupt_when
 from microinspect.cli.main import cli
 from microinspect.errors import InputError
@@ -41,15 +42,6 @@ def test_every_help_prints_a_percent_sign_as_one():
     assert "about 20% of its" in runner.invoke(cli, ["run", "--help"]).output
 
 
-def _one_line_error(capsys, argv) -> str:
-    """Run ``microinspect argv``; it must exit 1 with one ``error:`` line. Returns that line."""
-    from microinspect.cli.main import main
-
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert code == 1, err
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
-    return err
 
 
 @pytest.fixture(scope="module")

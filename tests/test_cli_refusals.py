@@ -2,14 +2,7 @@
 
 import json
 
-from microinspect.cli.main import main
-
-
-def _error(capsys, argv) -> str:
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 1 and len(err) == 1 and err[0].startswith("error: "), (code, err)
-    return err[0]
+from cli_checks import one_line_error as _error
 
 
 def test_bench_report_refuses_to_write_over_an_earlier_bench_without_force(tmp_path, capsys):

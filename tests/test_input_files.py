@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
+from cli_checks import one_line_error as _one_line_error
 from microinspect.cli.main import main
 from microinspect.errors import CalibrationError, ConfigError, InputError
 from microinspect.geometry.transforms import gimbal_rotation
@@ -23,15 +24,6 @@ from microinspect.pipeline.bias_measurements import load_measurements, measureme
 from microinspect.pipeline.bias_model import predicted_center_uv
 from microinspect.report.folder import check_version, load_run_folder
 from microinspect.report.synthetic import write_synthetic_run
-
-
-def _one_line_error(capsys, argv) -> str:
-    """Run ``microinspect argv``; it must exit 1 with one ``error:`` line (no traceback). Returns that line."""
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert code == 1, err
-    assert len(err.splitlines()) == 1 and err.startswith("error: ") and "Traceback" not in err, err
-    return err
 
 
 @pytest.fixture

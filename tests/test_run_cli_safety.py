@@ -11,19 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cli_checks import one_line_error as _one_line_error
 from microinspect.errors import ConfigError
 from microinspect.report.synthetic import write_synthetic_run
-
-
-def _one_line_error(capsys, argv) -> str:
-    """Run ``microinspect argv``; it must exit 1 with one ``error:`` line. Returns that line."""
-    from microinspect.cli.main import main
-
-    code = main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert code == 1, err
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
-    return err
 
 
 def _tree(path: Path) -> dict:

@@ -373,9 +373,7 @@ def _recorder(kind, path, out_dir, force=False, images="raw"):
     """The ``record`` hook for ``--record`` (None without it); it fails before the run when it cannot record
     (a recording inside ``out_dir`` goes with the folder that ``--force`` empties; one elsewhere is never
     overwritten). The recording opens with the run, once the folder is ready."""
-    if kind is None:
-        if path is not None:
-            raise ConfigError("--record-path needs --record bag or --record rerun")
+    if kind is None:  # (--record-path alone is refused with the other option pairs)
         return None
     target = Path(path) if path else Path(out_dir) / ("flight.mcap" if kind == "bag" else "flight.rrd")
     inside = Path(out_dir).resolve() in target.resolve().parents
@@ -403,13 +401,13 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
     model = load_calibration(calibration)[0] if calibration else None
     if model is None and config_path and cfg.calibration:
         model = load_calibration(cfg.calibration)[0]
-    if force and Path(out_dir).resolve() in (Path(bag).resolve(), *Path(bag).resolve().parents):
-        raise ConfigError(f"--out {out_dir} holds the recording {bag}: --force would delete it; choose another --out")
     if force:
-        _refuse_inputs_in_out(out_dir, _inputs(cfg, config_path, calibration, replay=True))
+        _refuse_inputs_in_out(out_dir, [("recording", str(bag)), *_inputs(cfg, config_path, calibration, replay=True)])
     from microinspect.interfaces import registry
 
-    registry.make_components(cfg)  # before the folder is made: a backend its parameters cannot build is refused
+    # Built here once, before the bag is opened and the folder made, so that a backend its parameters cannot build
+    # is refused first; replay_bag builds them again from the configuration tuned to the bag's scene.
+    registry.make_components(cfg)
     check_dir_creatable(out_dir)  # creating nothing yet: what the bag records is checked first
     if not force and Path(out_dir).is_dir() and any(Path(out_dir).iterdir()):
         prepare_out_dir(out_dir)  # refuses a used folder at once (without --force it empties nothing)

@@ -18,6 +18,15 @@ from pathlib import Path
 
 from microinspect.errors import InputError
 
+#: The microinspect versions whose run folders this one reads (``X`` or ``X.*``): the report's, ``compare``'s and
+#: ``--plan-from``'s refusals of another version's folder.
+FOLDER_VERSIONS = ("0.1",)
+
+
+def reads_version(version) -> bool:
+    """Whether a run folder written by microinspect ``version`` is one this version reads."""
+    return any(str(version) == v or str(version).startswith(v + ".") for v in FOLDER_VERSIONS)
+
 
 def _refuse_to_empty(out: Path) -> str | None:
     """Why ``out`` must never be emptied by ``--force`` (None when it may be)."""

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from microinspect.errors import InputError
+from microinspect.io.run_folder import FOLDER_VERSIONS, reads_version
 from microinspect.planning.partition import Window
 
 PLAN_DIR = "plan"
@@ -53,10 +54,6 @@ def depth_from_png(img: np.ndarray) -> np.ndarray:
     d[d <= 0] = np.nan
     return d
 
-
-#: The versions whose run folders' ``plan/`` this reads (``X`` or ``X.*``; report.folder.SUPPORTED_VERSIONS is the
-#: report's): a folder of any other is refused with its version.
-SUPPORTED_VERSIONS = ("0.1",)
 MIN_MATCHES = 12
 MIN_CORRELATION = 0.6
 MIN_OVERLAP = 0.6
@@ -146,8 +143,7 @@ def load_plan(run_dir) -> Plan:
             version = summary.get("microinspect_version") if isinstance(summary, dict) else None
         except (json.JSONDecodeError, UnicodeDecodeError):
             version = None
-        if version is not None and any(str(version) == x or str(version).startswith(x + ".")
-                                       for x in SUPPORTED_VERSIONS):
+        if version is not None and reads_version(version):
             # This version writes plan/ at the first partition: the run ended before it (a crash, a stop, no
             # surface found), so there is no plan to fly.
             raise InputError(f"--plan-from {root}: the run folder has no plan/ (its partition frame and windows): "
@@ -185,9 +181,9 @@ def _check_version(root: Path, plan_doc) -> None:
     except (OSError, ValueError):
         pass  # no summary (or a damaged one): the plan's own version decides
     for v in versions:
-        if v is not None and not any(str(v) == x or str(v).startswith(x + ".") for x in SUPPORTED_VERSIONS):
+        if v is not None and not reads_version(v):
             raise InputError(f"--plan-from {root}: run folder written by microinspect {v}; --plan-from reads folders "
-                             f"from version {', '.join(SUPPORTED_VERSIONS)}.x: rerun that inspection with this version")
+                             f"from version {', '.join(FOLDER_VERSIONS)}.x: rerun that inspection with this version")
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:

@@ -19,9 +19,10 @@ import numpy as np
 from microinspect.errors import InputError
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.metrics import measurement_tolerance_px
+from microinspect.io.run_folder import FOLDER_VERSIONS, reads_version
 
 #: Run folders written by these microinspect versions can be reported on (the capture JSON fields read here).
-SUPPORTED_VERSIONS = ("0.1",)
+SUPPORTED_VERSIONS = FOLDER_VERSIONS
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,7 +265,7 @@ def check_version(summary: dict, where: Path) -> None:
     v = summary.get("microinspect_version")
     if v is None:
         return  # a replay's or flight's summary need not carry it; the fields are checked as they are read
-    if not any(str(v) == s or str(v).startswith(s + ".") for s in SUPPORTED_VERSIONS):
+    if not reads_version(v):
         raise InputError(f"{where}: run folder written by microinspect {v}; this report reads folders from "
                          f"version {', '.join(SUPPORTED_VERSIONS)}.x: rerun the inspection with this version")
 
