@@ -4,8 +4,10 @@ The kinematic model predicts the inspection footprint in the navigation image (t
 the window depth). That prediction implies a homography ``nav_H_ins`` (inspection pixels -> navigation pixels)
 for a surface fronto-parallel to N. The inspection image, low-passed to the navigation scale (f_nav / f_ins is
 about 0.03 on the simulation rig, so a 12 deg footprint is only about 38 x 21 navigation pixels), is warped with
-that homography into a neighbourhood of the predicted footprint, and the residual translation between the warped
-template and the navigation image is measured in two steps:
+that homography into a neighbourhood of the predicted footprint (given the navigation depth, pixel by pixel
+through the surface's own depth instead, so that relief off the plane is drawn where the navigation camera sees
+it: :func:`_surface_maps`), and the residual translation between the warped template and the navigation image is
+measured in two steps:
 
 1. an integer search by normalised cross-correlation over the neighbourhood (one footprint size of margin), whose
    second-best local maximum tells a repetitive texture from a unique one;
@@ -419,16 +421,33 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
         ins_small, S = ins, np.eye(3)
     T_patch = np.array([[1.0, 0, -x0], [0, 1, -y0], [0, 0, 1]])
     patch_H_small = T_patch @ H @ np.linalg.inv(S)
+    # Where each patch pixel's surface point lies in the (low-passed) inspection image: through the window's
+    # plane, or with the navigation depth through the surface itself (see _surface_maps).
+    maps = None if depth_N is None else _surface_maps(model, R, depth_N, (x0, y0, x1, y1), S,
+                                                     _plane_depth(model, R, depth), plane_tol)
+    # Inspection (scaled) pixels per navigation pixel about the footprint's centre.
+    J_ns = np.linalg.inv(_jacobian(patch_H_small, (S @ [(w - 1) / 2, (h - 1) / 2, 1.0])[:2]))
 
     def warp(shift_xy) -> np.ndarray:
-        T = np.array([[1.0, 0, shift_xy[0]], [0, 1, shift_xy[1]], [0, 0, 1]])
         # Replicated borders: the phase passes shift the template by up to a pixel, and black entering from
         # outside the footprint would make the estimate jump between passes (they then oscillate).
+        if maps is not None:
+            # The content moved by shift_xy navigation pixels: every pixel samples the inspection image that
+            # much (through the local scale) the other way, so that each keeps its own depth (a shift of the
+            # template itself would carry a part's depth edge along with it).
+            du, dv = J_ns @ np.asarray(shift_xy, float)
+            return cv2.remap(ins_small, maps[0] - np.float32(du), maps[1] - np.float32(dv), cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REPLICATE)
+        T = np.array([[1.0, 0, shift_xy[0]], [0, 1, shift_xy[1]], [0, 0, 1]])
         return cv2.warpPerspective(ins_small, T @ patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_REPLICATE)
 
-    ones = np.ones_like(ins_small)
-    valid = cv2.warpPerspective(ones, patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR) > 0.999
+    if maps is not None:
+        sh_, sw_ = ins_small.shape
+        valid = (maps[0] >= 0) & (maps[0] <= sw_ - 1) & (maps[1] >= 0) & (maps[1] <= sh_ - 1)
+    else:
+        ones = np.ones_like(ins_small)
+        valid = cv2.warpPerspective(ones, patch_H_small, (pw, ph), flags=cv2.INTER_LINEAR) > 0.999
     valid = cv2.erode(valid.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     rect = _inner_rect(valid, center - [x0, y0])
     if rect is None or rect[2] - rect[0] < 6 or rect[3] - rect[1] < 6:
@@ -554,7 +573,27 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
             return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
                        footprint=corners_N)
         shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
-        spread = _split_spread(template, patch_N, rx0, ry0, shift, criteria, ecc_mask)
+        last = template
+        if maps is not None:
+            # Through the depth, a template moved in one piece holds only where the surface is smooth over the
+            # shift; drawn again at the shift it holds everywhere, and ECC measures what is left of it.
+            rest = shift
+            for _ in range(4):
+                last = warp(shift)[ry0:ry1, rx0:rx1]
+                warp_m = np.array([[1, 0, rx0], [0, 1, ry0]], np.float32)
+                try:
+                    quality, warp_m = cv2.findTransformECC(last, patch_N, warp_m, cv2.MOTION_TRANSLATION,
+                                                           criteria, ecc_mask, 1)
+                except cv2.error:
+                    return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
+                               footprint=corners_N)
+                rest = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
+                shift = shift + rest
+                if np.all(np.abs(rest) < 1e-3):
+                    break
+            spread = _split_spread(last, patch_N, rx0, ry0, rest, criteria, ecc_mask)
+        else:
+            spread = _split_spread(template, patch_N, rx0, ry0, shift, criteria, ecc_mask)
     if np.any(np.abs(shift - shift_ncc) > max_disagreement_px) or not np.all(np.isfinite(shift)):
         return _no(f"{method} refinement disagrees with the correlation peak", center, quality=quality,
                    texture=texture, distinctness=distinct, footprint=corners_N)
@@ -563,6 +602,40 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
                    distinctness=distinct, footprint=corners_N)
     return Registration(True, None, np.asarray(center, float), center + shift, shift, float(quality), texture,
                         float(distinct), corners_N, spread_px=spread)
+
+
+def _surface_maps(model: KinematicModel, R, depth_N, box, S, plane_m: float, plane_tol: float):
+    """Per pixel of the navigation patch ``box`` (x0, y0, x1, y1), where its surface point appears in the
+    inspection image scaled by ``S`` (3, 3): remap coordinates (mx, my), float32 (h, w) each, -1 where the point is
+    not in front of the inspection camera.
+
+    A pixel on the surface (its depth within ``plane_tol`` of the window plane's ``plane_m``, the pixels the match
+    keeps) is placed at its own depth, every other one on the plane (as the homography places it). The window's
+    plane alone is not the surface: whatever stands off it (a car's door handle 2 cm proud, its wheel rims and
+    mirror; a trunk's curve) is seen from the two cameras' centres, 13 cm apart on the simulation rig, with a
+    parallax of ``f_nav * baseline * (1/z - 1/z_plane)`` navigation pixels, 0.065 px for the handle at 2.8 m
+    (2 inspection px). Warped through the plane, such a feature lands that far from where the navigation frame
+    shows it, and when it is the strongest texture in the footprint (a handle on a plain door) the match follows
+    it: on the car (scene seed 1) the two captures with a handle in view were 0.073 and 0.098 nav px low through
+    the plane, 0.038 and 0.051 through the depth. Through the depth each pixel is where the cameras see it.
+    """
+    x0, y0, x1, y1 = box
+    d = np.asarray(depth_N[y0:y1, x0:x1], np.float64)
+    with np.errstate(invalid="ignore"):
+        on = np.isfinite(d) & (d > 0) & (np.abs(d - plane_m) <= plane_tol * plane_m)
+    z = np.where(on, d, plane_m)
+    vv, uu = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+    p_N = model.K_nav.backproject(np.column_stack([uu.ravel(), vv.ravel()]), z.ravel())
+    p_I = model.I_T_N(R).apply(p_N)
+    uv = np.full((len(p_I), 2), -1.0)
+    front = p_I[:, 2] > 1e-6
+    if front.any():
+        uv[front] = model.K_ins.project(p_I[front])
+    mx = S[0, 0] * uv[:, 0] + S[0, 2]
+    my = S[1, 1] * uv[:, 1] + S[1, 2]
+    mx[~front] = my[~front] = -1.0
+    shape = d.shape
+    return mx.reshape(shape).astype(np.float32), my.reshape(shape).astype(np.float32)
 
 
 def _split_spread(template, patch_N, rx0: int, ry0: int, shift, criteria, ecc_mask) -> float:
