@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from cli_checks import one_line_error as _error
 
 
@@ -103,3 +105,14 @@ def test_plan_from_a_run_of_this_version_that_never_partitioned_says_so(tmp_path
     err = _error(capsys, ["run", "--scene", "car", "--plan-from", early, "--out", tmp_path / "new"])
     assert "ended before its first partition" in err and "this version" not in err
     assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize("option", [["--target-mm", "inf"], ["--target-mm", "nan"], ["--target-mm", "0"],
+                                    ["--px-across", "1e-300"], ["--px-across", "-6"],
+                                    ["--px-across", "inf"]])
+def test_report_refuses_a_budget_that_is_not_a_finite_positive_number(tmp_path, capsys, option):
+    from microinspect.cli.main import main
+
+    assert main(["report", str(tmp_path), *option]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"({option[0]}): expected" in err[0]

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from cli_checks import one_line_error
 from microinspect.errors import ConfigError
 from microinspect.interfaces import registry
 from microinspect.interfaces.config import ComponentConfig
@@ -179,13 +180,10 @@ def test_the_checks_are_the_registry_s_for_any_backend(monkeypatch):
 ], ids=["unknown", "out-of-range"])
 def test_run_refuses_a_bad_tracker_param_in_one_line(tmp_path, capsys, params, says):
     pytest.importorskip("mujoco")
-    from microinspect.cli.main import main
-
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"tracker: {{name: flow, params: {params}}}\n")
     out = tmp_path / "o"
-    code = main(["run", "--scene", "tree", "--config", str(cfg), "--max-time", "1", "--quiet", "--out", str(out)])
-    err = capsys.readouterr().err.strip()
-    assert code == 1, err
-    assert len(err.splitlines()) == 1 and err.startswith("error: ") and says in err, err
+    err = one_line_error(capsys, ["run", "--scene", "tree", "--config", cfg, "--max-time", "1", "--quiet",
+                                  "--out", out])
+    assert says in err, err
     assert not out.exists()

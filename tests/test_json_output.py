@@ -46,14 +46,3 @@ def test_a_summary_written_atomically_is_standard_json(tmp_path):
                       default=json_default)
     assert _strict(path.read_text()) == {"estimator": {"pos_err_corr_time_s": [None, None, 0.4]}}
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
-
-
-@pytest.mark.parametrize("option", [["--target-mm", "inf"], ["--target-mm", "nan"], ["--target-mm", "0"],
-                                    ["--px-across", "1e-300"], ["--px-across", "-6"],
-                                    ["--px-across", "inf"]])
-def test_report_refuses_a_budget_that_is_not_a_finite_positive_number(tmp_path, capsys, option):
-    from microinspect.cli.main import main
-
-    assert main(["report", str(tmp_path), *option]) == 1
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and f"({option[0]}): expected" in err[0]

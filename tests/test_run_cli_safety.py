@@ -117,11 +117,16 @@ def test_a_recording_path_that_cannot_be_written_is_refused_before_the_folder(tm
         assert not (tmp_path / "o").exists()
 
 
-def test_the_recording_path_check_leaves_nothing_behind(tmp_path):
+def test_the_recording_path_check_leaves_nothing_behind(tmp_path, monkeypatch):
     from microinspect.cli.run import _check_recording_path
 
+    probed = []  # what the check wrote: it must really have tried the folder, then removed it all
+    write_bytes = Path.write_bytes
+    monkeypatch.setattr(Path, "write_bytes", lambda self, data: (probed.append(self), write_bytes(self, data))[1])
     _check_recording_path(tmp_path / "a" / "b" / "flight.mcap", tmp_path / "out")  # elsewhere: probed, removed
+    assert probed == [tmp_path / "a" / "b" / ".microinspect-write-test"]
     _check_recording_path(tmp_path / "out" / "flight.mcap", tmp_path / "out")  # in the folder: creates nothing
+    assert len(probed) == 1
     assert list(tmp_path.iterdir()) == []
 
 

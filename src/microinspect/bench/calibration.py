@@ -33,6 +33,7 @@ import time
 import click
 import numpy as np
 
+from microinspect.bench import FiniteFloatRange
 from microinspect.calibration.joint import calibrate_joint
 from microinspect.calibration.protocol import make_trial, pointing_errors_rad
 from microinspect.calibration.protocol import rig_cameras as _rig_cameras
@@ -290,7 +291,7 @@ def format_table(out: dict) -> str:
 @click.command()
 @click.option("--trials", default=20, show_default=True, type=click.IntRange(min=1), help="Seeded trials per target.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Base seed.")
-@click.option("--noise-px", default=0.5, show_default=True, type=click.FloatRange(min=0.0),
+@click.option("--noise-px", default=0.5, show_default=True, type=FiniteFloatRange(min=0.0),
               help="Corner noise (standard deviation per axis, pixels).")
 @click.option("--part", type=click.Choice(["all", "accuracy", "protocol"]), default="all", show_default=True,
               help="accuracy: parts 1-2 (simulation rig); protocol: part 3, the real rig beside the simulation rig.")

@@ -28,6 +28,8 @@ import json
 import click
 import numpy as np
 
+from microinspect.bench import FiniteFloatRange
+
 CONDITIONS = ("crisp", "paper", "light", "blur", "motion", "sharpen", "gamma", "bayer", "noisy", "jpeg",
               "paper+light+gamma+jpeg", "sharpen+gamma+jpeg", "paper+light+sharpen+gamma+jpeg",
               "bayer+paper+light+sharpen+gamma+jpeg+noisy")
@@ -155,7 +157,7 @@ def _conditions(text: str) -> tuple[str, ...]:
               help="Comma-separated conditions; each is effects joined by '+'.")
 @click.option("--poses", type=click.IntRange(1, 200), default=24, show_default=True, help="Poses per condition.")
 @click.option("--seed", type=click.IntRange(min=0), default=7, show_default=True, help="Seed of poses and noise.")
-@click.option("--max-residual", type=click.FloatRange(0.0, 1.0), default=None,
+@click.option("--max-residual", type=FiniteFloatRange(0.0, 1.0), default=None,
               help="Trust limit of the fit (residual / contrast) instead of the shipped one, to see refused fits.")
 def cli(conditions, poses, seed, max_residual):
     """Small-marker corners under print and camera effects: OpenCV's corners against the photometric fit."""

@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 import click
 import numpy as np
 
+from microinspect.bench import FiniteFloatRange
 from microinspect.geometry.camera import Intrinsics
 from microinspect.planning.partition import (
     WindowSize,
@@ -166,15 +167,13 @@ def format_table(result: PartitionBenchResult) -> str:
 
 @click.command("partition")
 @click.option("--repeats", default=50, show_default=True, type=click.IntRange(min=1), help="Timed runs per partitioner and mask (median).")
-@click.option("--overlap", default=0.0, show_default=True, type=click.FloatRange(0.0, 1.0, max_open=True), help="Window overlap o in [0, 1).")
-@click.option("--occupancy", default=0.5, show_default=True, type=click.FloatRange(0.0, 1.0, min_open=True), help="Occupancy threshold tau in (0, 1].")
+@click.option("--overlap", default=0.0, show_default=True, type=FiniteFloatRange(0.0, 1.0, max_open=True), help="Window overlap o in [0, 1).")
+@click.option("--occupancy", default=0.5, show_default=True, type=FiniteFloatRange(0.0, 1.0, min_open=True), help="Occupancy threshold tau in (0, 1].")
 @click.option("--large", is_flag=True, help="Also time a 2560x1920 car mask.")
-@click.option("--min-time", "min_time_s", default=0.25, show_default=True, type=click.FloatRange(min=0.0, max=60.0),
+@click.option("--min-time", "min_time_s", default=0.25, show_default=True, type=FiniteFloatRange(min=0.0, max=60.0),
               help="Least seconds each timing spans (more calls for the fast partitioners; medians).")
 def cli(repeats: int, overlap: float, occupancy: float, large: bool, min_time_s: float):
     """Reference vs fast partitioner on the synthetic trunk and car masks (table + one JSON line)."""
-    if min_time_s != min_time_s:  # NaN passes a FloatRange
-        raise click.BadParameter("expected seconds from 0 to 60, got nan", param_hint="--min-time")
     result = run_partition_bench(repeats=repeats, overlap=overlap, occupancy=occupancy, large=large,
                                  min_time_s=min_time_s)
     click.echo(format_table(result))

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 
 import click
 
+from microinspect.bench import FiniteFloatRange
 from microinspect.errors import InputError
 
 SCENES = ("tree", "car", "trap")
@@ -369,12 +370,12 @@ def format_table(r: RunBenchResult) -> str:
 
 @click.command("run", context_settings={"max_content_width": 110})
 @click.option("--scenes", default=",".join(SCENES), show_default=True, help="comma-separated scenes")
-@click.option("--max-time", "max_time_s", type=click.FloatRange(min=1.0, max=600.0), default=20.0,
+@click.option("--max-time", "max_time_s", type=FiniteFloatRange(min=1.0, max=600.0), default=20.0,
               show_default=True, help="simulated seconds per run (a run stops earlier when its sweeps finish)")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--gps-noise", type=click.FloatRange(min=0.0, max=10.0), default=0.0, show_default=True,
+@click.option("--gps-noise", type=FiniteFloatRange(min=0.0, max=10.0), default=0.0, show_default=True,
               help="GPS noise sigma, metres")
-@click.option("--ref-seconds", type=click.FloatRange(min=0.0, max=120.0), default=4.0, show_default=True,
+@click.option("--ref-seconds", type=FiniteFloatRange(min=0.0, max=120.0), default=4.0, show_default=True,
               help="simulated seconds of the navigation-only reference case per scene (0: none)")
 def cli(scenes, max_time_s, seed, gps_noise, ref_seconds):
     """Profile whole simulated runs: wall time per section (physics, render passes, perception, writing)."""

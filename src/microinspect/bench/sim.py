@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import click
 
+from microinspect.bench import FiniteFloatRange
+
 GOALS = {"physics": 50.0, "nav15": 1.0}
 
 
@@ -147,9 +149,9 @@ def _time_env(env, seconds: float, name: str) -> SimBenchCase:
 
 @click.command("sim", context_settings={"max_content_width": 110})
 @click.option("--scene", default="tree", show_default=True, help="Scene to simulate (tree, car, trap, probe).")
-@click.option("--seconds", type=click.FloatRange(min=0.5, max=600), default=10.0, show_default=True,
+@click.option("--seconds", type=FiniteFloatRange(min=0.5, max=600), default=10.0, show_default=True,
               help="Simulated seconds per case.")
-@click.option("--gps-noise", type=click.FloatRange(min=0.0, max=10.0), default=0.5, show_default=True,
+@click.option("--gps-noise", type=FiniteFloatRange(min=0.0, max=10.0), default=0.5, show_default=True,
               help="GPS noise sigma, metres.")
 def cli(scene, seconds, gps_noise):
     """Real-time factor of the simulator: physics only, and with the navigation camera at 15 and 30 Hz."""

@@ -17,10 +17,7 @@ def compare(run_a, run_b, out_dir, match_mm):
     """Align RUN_B's mosaic to RUN_A's and sort the findings: persisting, gone (in A only), new (in B only).
 
     Writes DIR/compare.html (crops side by side) and DIR/compare.json; prints one JSON line of counts."""
-    from microinspect.io.run_folder import check_dir_creatable
     from microinspect.report.compare import compare_runs
-
-    check_dir_creatable(out_dir)  # a file in the way or no permission: before the two reports are aligned
 
     r = compare_runs(run_a, run_b, out_dir, match_mm=match_mm)
     click.echo(f"{r.out}/compare.html: persisting {len(r.persisting)}, gone {len(r.gone)}, new {len(r.new)}, "

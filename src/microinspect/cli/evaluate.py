@@ -100,9 +100,6 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
     from microinspect.evaluation.studies import evaluate as run_studies
     from microinspect.io.run_folder import check_dir_creatable
 
-    if scenes is not None and not scenes.strip(" ,"):
-        raise click.BadParameter("give at least one scene, e.g. tree,car,trap (or leave the option out for the "
-                                 "study's own)", param_hint="--scenes")
     if address and executor != "ray":
         raise click.BadParameter("a Ray cluster's address goes with --executor ray", param_hint="--address")
     check_dir_creatable(out_dir)
@@ -133,7 +130,8 @@ def evaluate(study, scenes, seeds, sigmas, feedback, executor, workers, address,
         n = workers if workers is not None else (os.cpu_count() or 1)
         executor = "process" if n > 1 else "serial"
     fb = {"both": (True, False), "on": (True,), "off": (False,)}[feedback]
-    opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",") if s.strip()) if scenes else None,
+    opts = StudyOptions(out_dir=out_dir, scenes=tuple(s.strip() for s in scenes.split(",") if s.strip())
+                        if scenes is not None else None,
                         seeds=seeds, sigmas=_floats(sigmas, "--sigmas"), feedback=fb, executor=executor,
                         workers=workers, address=address, max_time_s=max_time_s, push_start_s=push_start_s,
                         push_duration_s=push_duration_s, run_folders=run_folders, pipeline=pipeline,

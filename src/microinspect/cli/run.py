@@ -152,9 +152,8 @@ def run(scene, gps_noise_m, disturbances, no_feedback, gimbal, mavlink_profile, 
     cfg = _with_components(load_config(config_path, overrides), components)
     from microinspect.io.calibration_file import zero_offset_from_file
 
-    model, doc = load_calibration(calibration) if calibration else (None, None)
-    if model is None and cfg.calibration:
-        model, doc = load_calibration(cfg.calibration)
+    used = _calibration_read(cfg, config_path, calibration)
+    model, doc = load_calibration(used[1]) if used else (None, None)
     start_offset = None
     if doc is not None and doc.gimbal_zero_offset_deg is not None:
         z = zero_offset_from_file(doc)
@@ -246,13 +245,22 @@ def _check_option_pairs(record_kind, record_path, images_given: bool, replay_pat
                           + ("" if record_kind is None else f", not --record {record_kind}"))
 
 
+def _calibration_read(cfg, config_path, calibration, *, replay=False) -> tuple[str, str] | None:
+    """(what, path) of the calibration file the run reads: --calibration, else the configuration's (a replay
+    reads that from a --config only; without either it takes the bag's); None when it reads none."""
+    if calibration:
+        return "--calibration file", calibration
+    if cfg is not None and cfg.calibration and (not replay or config_path):
+        return "calibration file of the configuration", cfg.calibration
+    return None
+
+
 def _inputs(cfg, config_path, calibration, *, plan_from=None, replay=False) -> list[tuple[str, str]]:
-    """(what, path) of every file or folder the run reads: the configuration, the calibration (given or the
-    configuration's), the components' checkpoints and the --plan-from folder."""
-    found = [("--config file", config_path), ("--calibration file", calibration), ("--plan-from folder", plan_from)]
+    """(what, path) of every file or folder the run reads: the configuration, the calibration
+    (:func:`_calibration_read`), the components' checkpoints and the --plan-from folder."""
+    used = _calibration_read(cfg, config_path, calibration, replay=replay)
+    found = [("--config file", config_path), *([used] if used else []), ("--plan-from folder", plan_from)]
     if cfg is not None:
-        if cfg.calibration and (not replay or config_path):  # (a replay reads it from a --config only)
-            found.append(("calibration file of the configuration", cfg.calibration))
         from microinspect.interfaces import registry
 
         for kind, comp, needed in registry.component_slots(cfg):
@@ -398,9 +406,8 @@ def _replay(bag, config_path, overrides, calibration, out_dir, force, components
         rec = recorded_config(bag)
         cfg = load_config(None, overrides) if rec is None else rec.model_copy(update=overrides)
     cfg = _with_components(cfg, components or {})  # --segmentor/--detector apply to a replay too
-    model = load_calibration(calibration)[0] if calibration else None
-    if model is None and config_path and cfg.calibration:
-        model = load_calibration(cfg.calibration)[0]
+    used = _calibration_read(cfg, config_path, calibration, replay=True)
+    model = load_calibration(used[1])[0] if used else None
     if force:
         _refuse_inputs_in_out(out_dir, [("recording", str(bag)), *_inputs(cfg, config_path, calibration, replay=True)])
     from microinspect.interfaces import registry

@@ -44,14 +44,13 @@ ins.yaml, truth.yaml), ``calib_<method>.yaml``, ``calibration_rows.csv``, ``swee
 from __future__ import annotations
 
 import csv
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from microinspect.errors import CalibrationError, InputError
-from microinspect.interfaces.values import deg_or_none
+from microinspect.interfaces.values import deg_or_none, json_text
 
 
 def _deg(x) -> float | None:
@@ -364,7 +363,7 @@ def run_calibration_study(out_dir, *, seed: int = 0, target: str = "marker", pla
     _write_csv(out / "calibration_rows.csv", rows)
     if sweep_rows:
         _write_csv(out / "sweep_rows.csv", sweep_rows)
-    (out / "calibration_study.json").write_text(json.dumps(result, indent=2))
+    (out / "calibration_study.json").write_text(json_text(result, indent=2))
     # Not in the JSON (the run folders hold them): the sweeps' summaries and per-capture errors for reports.
     result["sweep_runs"] = sweep_captures
     return result

@@ -48,6 +48,7 @@ import click
 import numpy as np
 
 from microinspect.errors import InputError
+from microinspect.interfaces.values import json_text
 from microinspect.io.process import release_freed_memory, sample_process
 
 SCENES = ("tree", "car", "trap")
@@ -350,7 +351,7 @@ def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_
     if trim:
         release_freed_memory()
     first = sample_process()
-    (out / "soak_start.json").write_text(json.dumps({"first": first, "sim_budget_s": budget_s, "warmup": warmup}))
+    (out / "soak_start.json").write_text(json_text({"first": first, "sim_budget_s": budget_s, "warmup": warmup}))
     wall0 = time.perf_counter()
     sim_total = 0.0
     i = 0
@@ -395,7 +396,7 @@ def run_soak(out_dir, *, sim_hours: float = 1.0, max_time_s: float = 240.0, nav_
                 release_freed_memory()
                 row["rss_live_kb"] = sample_process()["rss_kb"]
             rows.append(row)
-            jsonl.write(json.dumps(row) + "\n")
+            jsonl.write(json_text(row) + "\n")
             jsonl.flush()
             if not keep:
                 shutil.rmtree(run_dir, ignore_errors=True)
@@ -568,7 +569,7 @@ def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, na
             raise InputError(f"--warmup: expected a number of inspections >= 0, got {warmup}")
         figures = summarise_jsonl(from_jsonl, warmup=warmup)
         click.echo(format_table(figures))
-        click.echo(json.dumps(figures))
+        click.echo(json_text(figures))
         return
     pkg_log = logging.getLogger("microinspect")
     level = pkg_log.level
@@ -586,7 +587,7 @@ def cli(sim_hours, max_time_s, nav_rate_hz, link_drop_every_s, stall_every_s, na
                                keep=keep, seed=seed, scenes=scene_list, trim=not no_trim, stop=stop, echo=echo)
         write_json_atomic(Path(out_dir) / "soak.json", figures, indent=1)
         click.echo(format_table(figures))
-        click.echo(json.dumps(figures))
+        click.echo(json_text(figures))
         if stop.signal_name is not None:
             click.echo(f"stopped by {stop.signal_name} after {figures['inspections']} inspections (partial)", err=True)
             sys.exit(stop.exit_code)

@@ -26,6 +26,7 @@ from microinspect import __version__
 from microinspect.errors import ConfigError, InputError
 from microinspect.evaluation.executors import Job, run_jobs
 from microinspect.evaluation.results import RunRow, StudyResult, jsonable
+from microinspect.io.run_folder import write_json_atomic
 
 log = logging.getLogger("microinspect.evaluate")
 
@@ -100,7 +101,7 @@ class StudyOptions:
 
             unknown = [s for s in self.scenes if s not in SCENES]
             if unknown or not self.scenes:
-                raise InputError(f"scenes: unknown {', '.join(map(repr, unknown)) or '(none given)'}; expected "
+                raise InputError(f"scenes (--scenes): unknown {', '.join(map(repr, unknown)) or '(none given)'}; expected "
                                  f"some of {', '.join(SCENES)}")
         if self.sigmas is not None and any((not math.isfinite(s)) or s < 0 for s in self.sigmas):
             raise InputError(f"sigmas must be finite and >= 0 metres, got {self.sigmas}")
@@ -225,7 +226,7 @@ def finish_study(result: StudyResult, study_dir) -> StudyResult:
         result.notes.append(f"{len(failed)} of {len(result.rows)} runs failed: "
                             + "; ".join(f"{r.key} ({r.error.splitlines()[0]})" for r in failed[:5]))
     write_results_csv(result.rows, study_dir / "results.csv")
-    (study_dir / "study.json").write_text(json.dumps(result.to_json(), indent=1))
+    write_json_atomic(study_dir / "study.json", result.to_json(), indent=1)
     try:
         from microinspect.evaluation.report import write_study_report
     except ImportError as e:
@@ -236,7 +237,7 @@ def finish_study(result: StudyResult, study_dir) -> StudyResult:
     except Exception as e:  # a broken figure must not lose the numbers already written
         log.warning("report for %s failed: %s: %s", result.name, type(e).__name__, e)
         result.notes.append(f"report failed: {type(e).__name__}: {e}")
-    (study_dir / "study.json").write_text(json.dumps(result.to_json(), indent=1))
+    write_json_atomic(study_dir / "study.json", result.to_json(), indent=1)
     return result
 
 
@@ -576,17 +577,23 @@ def _merged(base: dict, top: dict) -> dict:
     return out
 
 
-def _bias_variants(extra: dict) -> list[tuple[str, dict, dict]]:
-    """The bias study's variants (label, run fields, pipeline overrides) for its options ``extra``."""
+def _bias_offset_zoom(extra: dict) -> tuple[tuple, float]:
+    """The bias study's injected zero offset (pan, tilt degrees) and zoomed HFOV (degrees) from its options
+    ``extra`` (the paper's by default)."""
     offset = tuple(extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
-    zoom = float(extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
+    return offset, float(extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
+
+
+def _bias_variants(offset: tuple, zoom: float, skip_zoom: bool) -> list[tuple[str, dict, dict]]:
+    """The bias study's variants (label, run fields, pipeline overrides) for its zero offset and zoomed HFOV
+    (:func:`_bias_offset_zoom`); ``skip_zoom`` (``--no-zoom``) drops the zoomed ones."""
     refine_on, refine_off = {"refine": {"enabled": True}}, {"refine": {"enabled": False}}
     variants = [
         ("unbiased", {}, refine_off),
         ("biased", {"zero_offset_deg": offset}, refine_off),
         ("biased+refine", {"zero_offset_deg": offset}, refine_on),
     ]
-    if zoom and not extra.get("skip_zoom", False):
+    if zoom and not skip_zoom:
         variants += [
             (f"zoom{zoom:g}-unbiased", {"ins_hfov_deg": zoom}, refine_off),
             (f"zoom{zoom:g}-biased", {"ins_hfov_deg": zoom, "zero_offset_deg": offset}, refine_off),
@@ -599,7 +606,7 @@ def _bias_variants(extra: dict) -> list[tuple[str, dict, dict]]:
 def bias_variant_labels(extra: dict) -> list[str]:
     """The labels ``--variants`` may name, with the bias study's options ``extra`` (``--no-zoom`` drops the
     zoomed ones)."""
-    return [label for label, _, _ in _bias_variants(extra)]
+    return [label for label, _, _ in _bias_variants(*_bias_offset_zoom(extra), extra.get("skip_zoom", False))]
 
 
 def bias_study(opts: StudyOptions) -> StudyResult:
@@ -608,9 +615,8 @@ def bias_study(opts: StudyOptions) -> StudyResult:
     name = "bias"
     scenes = opts.scenes or ("tree", "car")
     sigma = float(opts.sigmas[0]) if opts.sigmas else 0.0
-    offset = tuple(opts.extra.get("zero_offset_deg", PAPER_ZERO_OFFSET_DEG))
-    zoom = float(opts.extra.get("zoom_hfov_deg", PAPER_ZOOM_HFOV_DEG))
-    variants = _bias_variants(opts.extra)
+    offset, zoom = _bias_offset_zoom(opts.extra)
+    variants = _bias_variants(offset, zoom, opts.extra.get("skip_zoom", False))
     wanted = opts.extra.get("variants")
     if wanted:
         variants = [v for v in variants if v[0] in wanted]

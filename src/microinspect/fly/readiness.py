@@ -320,8 +320,8 @@ def check_calibration(ready: Readiness, cfg: FlyConfig, nav_size, ins_size, *, s
     try:
         model = load_calibration(path)[0]
     except MicroInspectError as e:
-        why = str(e) if str(path) in str(e) else f"{path}: {e}"  # the loader names the file itself
-        ready.add("calibration", False, why, "point calibration: at the file 'microinspect calibrate' wrote")
+        # The loader names the file itself.
+        ready.add("calibration", False, str(e), "point calibration: at the file 'microinspect calibrate' wrote")
         return None, None
     sources = {"K_nav": f"{Path(path).name}", "K_ins": f"{Path(path).name}"}
     for key, p in (("K_nav", cfg.intrinsics.nav), ("K_ins", cfg.intrinsics.ins)):

@@ -46,8 +46,8 @@ from microinspect.errors import LinkError
 from microinspect.fly.config import TRIGGER_COMMAND, FlyConfig
 from microinspect.gimbal.mavlink import MavlinkGimbalLink, mavlink
 from microinspect.interfaces import registry
-from microinspect.interfaces.values import json_text
 from microinspect.io.process import release_freed_memory
+from microinspect.io.run_folder import write_json_atomic
 from microinspect.pipeline.record import RunRecord, record_step
 from microinspect.pipeline.run import Ended, RunObserver, RunOutcome, run
 from microinspect.pipeline.sweep import Event, Phase, SweepExecutor, build_executor
@@ -550,7 +550,7 @@ class FlyRunner:
                 for ev in self.session_events:
                     f.write(json.dumps(ev) + "\n")
             if self.readiness is not None:
-                (self.out / "readiness.json").write_text(json.dumps(self.readiness.to_json(), indent=1))
-            (self.out / "summary.json").write_text(json_text(self.summary(), indent=1, default=str))
+                write_json_atomic(self.out / "readiness.json", self.readiness.to_json(), indent=1)
+            write_json_atomic(self.out / "summary.json", self.summary(), indent=1, default=str)
         except Exception as e:  # noqa: BLE001
             log.error("writing the session files: %s", e)

@@ -81,69 +81,52 @@ def available(kind: str) -> list[str]:
     return sorted(_REGISTRY[kind])
 
 
-def _chain(factory, forwards_to=None) -> tuple[dict, bool]:
+def _chain(factory, forwards_to=None) -> tuple[dict, bool, list[str]]:
     """Every keyword parameter ``factory`` takes (``name -> inspect.Parameter``, the nearest definition first),
     following its ``**kwargs`` on to ``forwards_to`` when the entry names it or, for a class, to the base class
-    ``__init__`` that its ``super().__init__(**kwargs)`` reaches (the trackers' shared checks); and whether the
-    chain ends open (``**kwargs`` going nowhere known, or no readable signature: any name may be right)."""
+    ``__init__`` that its ``super().__init__(**kwargs)`` reaches (the trackers' shared checks); whether the
+    chain ends open (``**kwargs`` going nowhere known, or no readable signature: any name may be right); and the
+    parameters ``factory`` itself needs (no default; those of a class it forwards to are its business)."""
     import inspect
 
     keyword = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-
-    def first_init(cls):
-        return next((c for c in cls.__mro__ if "__init__" in vars(c)), object)
-
     out: dict = {}
-    func, drop_self = factory, False
-    cls = factory if isinstance(factory, type) else None
-    owner = first_init(cls) if cls is not None else None
-    for _ in range(16):  # no real chain is this deep; stop rather than loop
+    required: list[str] = []
+    func, drop_self = factory, False  # drop_self: func is a base class's __init__, its first parameter self
+    for step in range(16):  # no real chain is this deep; stop rather than loop
+        if not drop_self:  # a factory (the entry's or the one it forwards to): a class starts at its own __init__
+            cls = func if isinstance(func, type) else None
+            owner = None if cls is None else next((c for c in cls.__mro__ if "__init__" in vars(c)), object)
         try:
             params = list(inspect.signature(func).parameters.values())[1 if drop_self else 0:]
         except (TypeError, ValueError):
-            return out, True
+            return out, True, required
+        if step == 0:
+            required = [p.name for p in params if p.kind in keyword and p.default is inspect.Parameter.empty]
         for p in params:
             if p.kind in keyword:
                 out.setdefault(p.name, p)
         if not any(p.kind is p.VAR_KEYWORD for p in params):
-            return out, False
+            return out, False, required
         if forwards_to is not None:
             func, forwards_to, drop_self = forwards_to, None, False
-            cls = func if isinstance(func, type) else None
-            owner = first_init(cls) if cls is not None else None
             continue
         if cls is None or owner is object:
-            return out, True
+            return out, True, required
         mro = cls.__mro__
         base = next((c for c in mro[mro.index(owner) + 1:] if "__init__" in vars(c)), object)
         if base is object:
-            return out, True
+            return out, True, required
         func, owner, drop_self = base.__init__, base, True
-    return out, True
-
-
-def _accepted(factory, forwards_to=None) -> set[str] | None:
-    """The keyword arguments ``factory`` takes (None: any, it has ``**kwargs`` going nowhere known or no readable
-    signature); with ``**kwargs``, those of ``forwards_to`` too when the entry names it, and for a class those of
-    the base class ``__init__`` its ``super().__init__(**kwargs)`` reaches."""
-    params, open_ = _chain(factory, forwards_to)
-    return None if open_ else set(params)
+    return out, True, required
 
 
 def _takes(entry: Backend) -> set[str] | None:
-    return _accepted(entry.factory, entry.forwards_to)
-
-
-def _required(entry: Backend) -> list[str]:
-    """The parameters the factory itself needs (no default); those of a class it forwards to are its business."""
-    import inspect
-
-    try:
-        params = inspect.signature(entry.factory).parameters.values()
-    except (TypeError, ValueError):
-        return []
-    return [p.name for p in params
-            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.default is inspect.Parameter.empty]
+    """The keyword arguments the entry's factory takes (None: any, it has ``**kwargs`` going nowhere known or no
+    readable signature); with ``**kwargs``, those of ``forwards_to`` too when the entry names it, and for a class
+    those of the base class ``__init__`` its ``super().__init__(**kwargs)`` reaches."""
+    declared, open_, _ = _chain(entry.factory, entry.forwards_to)
+    return None if open_ else set(declared)
 
 
 #: The plain types a parameter's annotation may name for :func:`_check_types` (anything else is not checked here:
@@ -170,7 +153,9 @@ def _plain_types(annotation) -> list[str] | None:
 def _is(value, plain: str) -> bool:
     import numbers
 
-    is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's too
+    import numpy as np
+
+    is_bool = isinstance(value, bool | np.bool_)  # numpy's too, as the trackers' own checks have it
     if plain == "None":
         return value is None
     if plain == "bool":
@@ -209,7 +194,7 @@ def _entry(kind: str, name: str) -> Backend:
 
 def _check(kind: str, name: str, params, *, fill_defaults: bool) -> None:
     entry = _entry(kind, name)
-    declared, open_ = _chain(entry.factory, entry.forwards_to)
+    declared, open_, required = _chain(entry.factory, entry.forwards_to)
     takes = None if open_ else set(declared)
     extra = sorted(set(params) - takes) if takes is not None else []
     if "checkpoint" in extra:
@@ -224,7 +209,7 @@ def _check(kind: str, name: str, params, *, fill_defaults: bool) -> None:
         raise ConfigError(f"the {kind} '{name}' has no parameter {', '.join(repr(x) for x in extra)}{meant}; "
                           f"it takes {', '.join(sorted(takes)) or 'none'}")
     given = set(entry.defaults(dict(params)) if fill_defaults and entry.defaults is not None else params)
-    missing = [p for p in _required(entry) if p not in given]
+    missing = [p for p in required if p not in given]
     if missing:
         how = f"{kind}: {{name: {name}, params: {{{', '.join(f'{m}: ...' for m in missing)}}}}}"
         cli = (f", or on the run command line --{kind}-checkpoint FILE"

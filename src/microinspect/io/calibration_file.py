@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from microinspect.errors import CalibrationError, ConfigError, InputError
+from microinspect.errors import CalibrationError, ConfigError
 from microinspect.geometry.camera import Intrinsics
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.transforms import RigidTransform
@@ -120,14 +120,10 @@ def _check_intrinsics(v):
     if not isinstance(v, dict):
         raise ValueError(f"expected a mapping of fx, fy, cx, cy, width, height (and dist) or the path of a ROS "
                          f"camera_info YAML file, got {v!r}")
-    from microinspect.errors import closest_name
-
     known = (*_INTRINSICS_KEYS, *_INTRINSICS_OPTIONAL)
     for key in v:
         if key not in known:
-            close = closest_name(key, known)
-            raise _FieldError(str(key), "unknown field" + (f" (did you mean '{close}'?)" if close else
-                              f" (the fields here: {', '.join(known)})") + "; correct its name or remove it")
+            raise _FieldError(str(key), _unknown_field(str(key), known))
     for key in _INTRINSICS_KEYS:
         if key not in v:
             raise _FieldError(key, f"missing; expected {_INTRINSICS_WHAT[key]}")
@@ -205,11 +201,7 @@ def _intrinsics(value, base: Path, field: str, source: str) -> Intrinsics:
             return load_camera_info(p if p.is_absolute() else base / p)
         except ConfigError as e:  # the camera_info file's own error names that file: name the field that gave it
             raise CalibrationError(f"{source}: field '{field}' ({value}): {e}") from None
-    try:
-        return Intrinsics.from_dict(value)
-    except InputError as e:
-        raise CalibrationError(f"{source}: field '{field}': {str(e).removeprefix('intrinsics: ')}; correct it in "
-                               "the file or write the file again with 'microinspect calibrate'") from None
+    return Intrinsics.from_dict(value)  # every key checked by _check_intrinsics when the file was validated
 
 
 def model_from_file(doc: CalibrationFile, base_dir=".", source=None) -> KinematicModel:
@@ -279,11 +271,11 @@ def load_calibration(path) -> tuple[KinematicModel, CalibrationFile]:
     try:
         doc = CalibrationFile.model_validate(raw)
     except ValidationError as e:
-        raise CalibrationError(f"{p}: {_validation_text(e, raw)}") from None
+        raise CalibrationError(f"{p}: {_validation_text(e)}") from None
     return model_from_file(doc, p.parent, p), doc
 
 
-def _validation_text(e: ValidationError, raw: dict) -> str:
+def _validation_text(e: ValidationError) -> str:
     """The first error of a calibration file's validation as ``field 'a.b': what is wrong (got ...); the fix``."""
     errs = e.errors()
     first = next((x for x in errs if x["type"] == "extra_forbidden"), errs[0])
@@ -309,8 +301,6 @@ def _unknown_nested(loc: tuple) -> str:
     """The message for an unknown key inside a field (samples.rejectd, gimbal_zero_offset_deg.pann)."""
     from typing import get_args
 
-    from microinspect.errors import closest_name
-
     node = CalibrationFile
     for part in loc[:-1]:
         if isinstance(part, int):
@@ -321,8 +311,14 @@ def _unknown_nested(loc: tuple) -> str:
         node = next((k for k in kinds if isinstance(k, type) and issubclass(k, BaseModel)), None)
         if node is None:
             return "unknown field; correct its name or remove it"
-    names = list(node.model_fields)
-    close = closest_name(str(loc[-1]), names)
+    return _unknown_field(str(loc[-1]), list(node.model_fields))
+
+
+def _unknown_field(key: str, names) -> str:
+    """The message for a key that is none of ``names``: the nearest one, else all of them, and the fix."""
+    from microinspect.errors import closest_name
+
+    close = closest_name(key, names)
     return ("unknown field" + (f" (did you mean '{close}'?)" if close else f" (the fields here: {', '.join(names)})")
             + "; correct its name or remove it")
 

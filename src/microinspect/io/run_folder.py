@@ -28,6 +28,15 @@ def reads_version(version) -> bool:
     return any(str(version) == v or str(version).startswith(v + ".") for v in FOLDER_VERSIONS)
 
 
+def refuse_unread_version(version, where, reader: str, rerun: str) -> None:
+    """Refuse (InputError) a run folder ``where`` written by a microinspect ``version`` this one does not read;
+    ``reader`` names what reads it (``this report``), ``rerun`` what to do (``rerun the inspection``). A version
+    not recorded (None) is let through: the files are checked as they are read."""
+    if version is not None and not reads_version(version):
+        raise InputError(f"{where}: run folder written by microinspect {version}; {reader} reads folders from "
+                         f"version {', '.join(FOLDER_VERSIONS)}.x: {rerun} with this version")
+
+
 def _refuse_to_empty(out: Path) -> str | None:
     """Why ``out`` must never be emptied by ``--force`` (None when it may be)."""
     r = out.resolve()

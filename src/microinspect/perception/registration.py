@@ -284,9 +284,7 @@ def register_capture(nav_rgb, ins_rgb, model: KinematicModel, G_R_Gt, depth_I_m:
     if reg.ok or mask_I is None or depth_N is None:
         return reg
     # The texture gave nothing: try the surface's border, with the background blacked out in both images.
-    plane_m = _plane_depth(model, R, depth)
-    with np.errstate(invalid="ignore"):
-        on_plane = np.isfinite(depth_N) & (depth_N > 0) & (np.abs(depth_N - plane_m) <= plane_tol * plane_m)
+    on_plane = _on_plane(depth_N, _plane_depth(model, R, depth), plane_tol)
     if on_plane.all() or not mask_I.any() or mask_I.all():
         return reg  # no border in view
     # Holes in the inspection mask (insects stuck on a trap, specks) are surface too: close them.
@@ -423,10 +421,13 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
     patch_H_small = T_patch @ H @ np.linalg.inv(S)
     # Where each patch pixel's surface point lies in the (low-passed) inspection image: through the window's
     # plane, or with the navigation depth through the surface itself (see _surface_maps).
-    maps = None if depth_N is None else _surface_maps(model, R, depth_N, (x0, y0, x1, y1), S,
-                                                     _plane_depth(model, R, depth), plane_tol)
-    # Inspection (scaled) pixels per navigation pixel about the footprint's centre.
-    J_ns = np.linalg.inv(_jacobian(patch_H_small, (S @ [(w - 1) / 2, (h - 1) / 2, 1.0])[:2]))
+    maps = J_ns = plane_N = None
+    if depth_N is not None:
+        plane_m = _plane_depth(model, R, depth)
+        plane_N = _on_plane(depth_N[y0:y1, x0:x1], plane_m, plane_tol)
+        maps = _surface_maps(model, R, depth_N, (x0, y0, x1, y1), S, plane_m, plane_N)
+        # Inspection (scaled) pixels per navigation pixel about the footprint's centre.
+        J_ns = np.linalg.inv(_jacobian(patch_H_small, (S @ [(w - 1) / 2, (h - 1) / 2, 1.0])[:2]))
 
     def warp(shift_xy) -> np.ndarray:
         # Replicated borders: the phase passes shift the template by up to a pixel, and black entering from
@@ -485,10 +486,6 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
         # Only the window's plane obeys the homography: navigation pixels off it (background behind a silhouette,
         # seen shifted by the parallax between the cameras) must not steer the match. Mask them at the matched
         # place and search again; the match must stay where it was (else it was led by the background).
-        plane_m = _plane_depth(model, R, depth)
-        d = depth_N[y0:y1, x0:x1]
-        with np.errstate(invalid="ignore"):
-            plane_N = np.isfinite(d) & (d > 0) & (np.abs(d - plane_m) <= plane_tol * plane_m)
         plane_N = cv2.erode(plane_N.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         for _ in range(2):
             tm = plane_N[bj:bj + th, bi:bi + tw]
@@ -573,11 +570,10 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
             return _no("ECC did not converge", center, texture=texture, distinctness=distinct,
                        footprint=corners_N)
         shift = np.array([warp_m[0, 2] - rx0, warp_m[1, 2] - ry0], float)
-        last = template
+        last, rest = template, shift  # the template the answer came from, and its shift from it
         if maps is not None:
             # Through the depth, a template moved in one piece holds only where the surface is smooth over the
             # shift; drawn again at the shift it holds everywhere, and ECC measures what is left of it.
-            rest = shift
             for _ in range(4):
                 last = warp(shift)[ry0:ry1, rx0:rx1]
                 warp_m = np.array([[1, 0, rx0], [0, 1, ry0]], np.float32)
@@ -591,9 +587,7 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
                 shift = shift + rest
                 if np.all(np.abs(rest) < 1e-3):
                     break
-            spread = _split_spread(last, patch_N, rx0, ry0, rest, criteria, ecc_mask)
-        else:
-            spread = _split_spread(template, patch_N, rx0, ry0, shift, criteria, ecc_mask)
+        spread = _split_spread(last, patch_N, rx0, ry0, rest, criteria, ecc_mask)
     if np.any(np.abs(shift - shift_ncc) > max_disagreement_px) or not np.all(np.isfinite(shift)):
         return _no(f"{method} refinement disagrees with the correlation peak", center, quality=quality,
                    texture=texture, distinctness=distinct, footprint=corners_N)
@@ -604,13 +598,13 @@ def _measure(nav, ins, model: KinematicModel, R, depth: float, depth_N, *, metho
                         float(distinct), corners_N, spread_px=spread)
 
 
-def _surface_maps(model: KinematicModel, R, depth_N, box, S, plane_m: float, plane_tol: float):
+def _surface_maps(model: KinematicModel, R, depth_N, box, S, plane_m: float, on: np.ndarray):
     """Per pixel of the navigation patch ``box`` (x0, y0, x1, y1), where its surface point appears in the
     inspection image scaled by ``S`` (3, 3): remap coordinates (mx, my), float32 (h, w) each, -1 where the point is
     not in front of the inspection camera.
 
-    A pixel on the surface (its depth within ``plane_tol`` of the window plane's ``plane_m``, the pixels the match
-    keeps) is placed at its own depth, every other one on the plane (as the homography places it). The window's
+    A pixel on the surface (``on`` (h, w): its depth near the window plane's ``plane_m``, :func:`_on_plane`, the
+    pixels the match keeps) is placed at its own depth, every other one on the plane (as the homography places it). The window's
     plane alone is not the surface: whatever stands off it (a car's door handle 2 cm proud, its wheel rims and
     mirror; a trunk's curve) is seen from the two cameras' centres, 13 cm apart on the simulation rig, with a
     parallax of ``f_nav * baseline * (1/z - 1/z_plane)`` navigation pixels, 0.065 px for the handle at 2.8 m
@@ -621,8 +615,6 @@ def _surface_maps(model: KinematicModel, R, depth_N, box, S, plane_m: float, pla
     """
     x0, y0, x1, y1 = box
     d = np.asarray(depth_N[y0:y1, x0:x1], np.float64)
-    with np.errstate(invalid="ignore"):
-        on = np.isfinite(d) & (d > 0) & (np.abs(d - plane_m) <= plane_tol * plane_m)
     z = np.where(on, d, plane_m)
     vv, uu = np.mgrid[y0:y1, x0:x1].astype(np.float64)
     p_N = model.K_nav.backproject(np.column_stack([uu.ravel(), vv.ravel()]), z.ravel())
@@ -660,6 +652,13 @@ def _split_spread(template, patch_N, rx0: int, ry0: int, shift, criteria, ecc_ma
             est.append(np.array([m[0, 2] - rx0 - ox, m[1, 2] - ry0 - oy], float))
         d2.append(float(np.sum((est[0] - est[1]) ** 2)) / 4.0)
     return float(np.sqrt(np.mean(d2)))
+
+
+def _on_plane(depth_m: np.ndarray, plane_m: float, plane_tol: float) -> np.ndarray:
+    """Navigation pixels (bool, the shape of ``depth_m``) whose depth is valid and within ``plane_tol`` of the
+    window plane's ``plane_m``."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(depth_m) & (depth_m > 0) & (np.abs(depth_m - plane_m) <= plane_tol * plane_m)
 
 
 def _plane_depth(model: KinematicModel, G_R_Gt, depth_I_m: float) -> float:

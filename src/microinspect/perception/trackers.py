@@ -405,29 +405,30 @@ class FlowTracker(_BoxTracker):
                  min_inliers: int = 6, reseed_below: int = 20, seed_margin_px: float = 8.0,
                  mask_margin_px: float = 1.5, **checks):
         super().__init__(**checks)
-        p = _param
-        self.mask_margin_px = p("flow", "mask_margin_px", mask_margin_px, "0..20 pixels", lambda v: 0 <= v <= 20)
+        who = self.name
+        self.mask_margin_px = _param(who, "mask_margin_px", mask_margin_px, "0..20 pixels", lambda v: 0 <= v <= 20)
         self._mask_seed: np.ndarray | None = None
-        self.min_inliers = p("flow", "min_inliers", min_inliers, "an integer >= 3 (a similarity needs 2 points plus "
-                             "support)", lambda v: v >= 3, integer=True)
-        self.max_corners = p("flow", "max_corners", max_corners, f"an integer >= min_inliers ({self.min_inliers}; "
-                             "fewer features lose every track at once)", lambda v: v >= self.min_inliers,
-                             integer=True)
-        self.quality_level = p("flow", "quality_level", quality_level, "a number in (0, 1) (a corner's least "
-                               "quality relative to the best one, e.g. 0.01)", lambda v: 0 < v < 1)
-        self.min_distance_px = p("flow", "min_distance_px", min_distance_px, "a number >= 0 (pixels)",
-                                 lambda v: v >= 0)
+        self.min_inliers = _param(who, "min_inliers", min_inliers, "an integer >= 3 (a similarity needs 2 points "
+                                  "plus support)", lambda v: v >= 3, integer=True)
+        self.max_corners = _param(who, "max_corners", max_corners, f"an integer >= min_inliers ({self.min_inliers}; "
+                                  "fewer features lose every track at once)", lambda v: v >= self.min_inliers,
+                                  integer=True)
+        self.quality_level = _param(who, "quality_level", quality_level, "a number in (0, 1) (a corner's least "
+                                    "quality relative to the best one, e.g. 0.01)", lambda v: 0 < v < 1)
+        self.min_distance_px = _param(who, "min_distance_px", min_distance_px, "a number >= 0 (pixels)",
+                                      lambda v: v >= 0)
         # cv2.calcOpticalFlowPyrLK asserts winSize > 2 and maxLevel >= 0
-        win_px = p("flow", "win_px", win_px, "an integer >= 3 (the Lucas-Kanade window, pixels; e.g. 15)",
-                   lambda v: v >= 3, integer=True)
+        win_px = _param(who, "win_px", win_px, "an integer >= 3 (the Lucas-Kanade window, pixels; e.g. 15)",
+                        lambda v: v >= 3, integer=True)
         self.win = (win_px, win_px)
-        self.max_level = p("flow", "max_level", max_level, "an integer >= 0 (pyramid levels above the image; 0: "
-                           "none)", lambda v: v >= 0, integer=True)
-        self.fb_max_px = p("flow", "fb_max_px", fb_max_px, "a positive number (pixels)", lambda v: v > 0)
-        self.ransac_px = p("flow", "ransac_px", ransac_px, "a positive number (pixels)", lambda v: v > 0)
-        self.reseed_below = p("flow", "reseed_below", reseed_below, "an integer >= 0 (0: never top up)",
-                              lambda v: v >= 0, integer=True)
-        self.seed_margin_px = p("flow", "seed_margin_px", seed_margin_px, "a number >= 0 (pixels)", lambda v: v >= 0)
+        self.max_level = _param(who, "max_level", max_level, "an integer >= 0 (pyramid levels above the image; "
+                                "0: none)", lambda v: v >= 0, integer=True)
+        self.fb_max_px = _param(who, "fb_max_px", fb_max_px, "a positive number (pixels)", lambda v: v > 0)
+        self.ransac_px = _param(who, "ransac_px", ransac_px, "a positive number (pixels)", lambda v: v > 0)
+        self.reseed_below = _param(who, "reseed_below", reseed_below, "an integer >= 0 (0: never top up)",
+                                   lambda v: v >= 0, integer=True)
+        self.seed_margin_px = _param(who, "seed_margin_px", seed_margin_px, "a number >= 0 (pixels)",
+                                     lambda v: v >= 0)
         # the similarity since init: defined before any init, so that a failed one is a lost track, not a crash
         self._k, self._t, self._angle = 1.0 + 0.0j, 0.0 + 0.0j, 0.0
         self._criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)

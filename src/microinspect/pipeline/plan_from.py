@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from microinspect.errors import InputError
-from microinspect.io.run_folder import FOLDER_VERSIONS, reads_version
+from microinspect.io.run_folder import reads_version, refuse_unread_version
 from microinspect.planning.partition import Window
 
 PLAN_DIR = "plan"
@@ -137,12 +137,7 @@ def load_plan(run_dir) -> Plan:
         if not (root / "summary.json").is_file():
             raise InputError(f"--plan-from {root}: not a run folder (no summary.json, no plan/); pass the --out "
                              "folder of an earlier 'microinspect run' or an inspection_NNN/ of 'fly'")
-        version = None
-        try:
-            summary = json.loads((root / "summary.json").read_text())
-            version = summary.get("microinspect_version") if isinstance(summary, dict) else None
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            version = None
+        version = _summary_version(root)
         if version is not None and reads_version(version):
             # This version writes plan/ at the first partition: the run ended before it (a crash, a stop, no
             # surface found), so there is no plan to fly.
@@ -160,7 +155,7 @@ def load_plan(run_dir) -> Plan:
     try:
         windows = [Window(int(w["x0"]), int(w["y0"]), int(w["x1"]), int(w["y1"]), float(w["occupancy"]),
                           int(w["row"]), int(w["col"])) for w in doc["windows"]]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise InputError(f"--plan-from {d / 'plan.json'}: damaged ({e}); rerun that inspection") from None
     bgr = cv2.imread(str(d / "nav.png"), cv2.IMREAD_COLOR)
     mask = cv2.imread(str(d / "mask.png"), cv2.IMREAD_GRAYSCALE)
@@ -174,16 +169,18 @@ def load_plan(run_dir) -> Plan:
 def _check_version(root: Path, plan_doc) -> None:
     """Refuse a run folder whose summary or plan was written by a microinspect version this does not read (as
     ``report`` and ``compare`` refuse one); a version not recorded is let through (the files are checked as read)."""
-    versions = [plan_doc.get("microinspect_version") if isinstance(plan_doc, dict) else None]
+    # No summary (or a damaged one): the plan's own version decides.
+    for v in (_summary_version(root), plan_doc.get("microinspect_version") if isinstance(plan_doc, dict) else None):
+        refuse_unread_version(v, f"--plan-from {root}", "--plan-from", "rerun that inspection")
+
+
+def _summary_version(root: Path):
+    """The ``microinspect_version`` a run folder's summary.json records; None where it has none or does not read."""
     try:
         summary = json.loads((root / "summary.json").read_text())
-        versions.insert(0, summary.get("microinspect_version") if isinstance(summary, dict) else None)
     except (OSError, ValueError):
-        pass  # no summary (or a damaged one): the plan's own version decides
-    for v in versions:
-        if v is not None and not reads_version(v):
-            raise InputError(f"--plan-from {root}: run folder written by microinspect {v}; --plan-from reads folders "
-                             f"from version {', '.join(FOLDER_VERSIONS)}.x: rerun that inspection with this version")
+        return None
+    return summary.get("microinspect_version") if isinstance(summary, dict) else None
 
 
 def _grey(rgb: np.ndarray) -> np.ndarray:

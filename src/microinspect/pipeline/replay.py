@@ -143,10 +143,11 @@ def replay_bag(bag, out_dir=None, *, config: PipelineConfig | None = None, model
         summary = folder.summary(extra={"frames": folder.frames, "unpaired_images": unpaired,
                                         "recorded_captures": len(recorded),
                                         "same_captures_as_recorded": bool(recorded) and replayed == recorded})
-        summary.extra["interrupted"] = None  # as a simulated run's summary has it: null unless stopped
-        if stop is not None and stop():
+        interrupted = stop is not None and stop()
+        # as a simulated run's summary has it: null unless stopped
+        summary.extra["interrupted"] = (getattr(stop, "signal_name", None) or "stopped") if interrupted else None
+        if interrupted:
             summary.finished = False
-            summary.extra["interrupted"] = getattr(stop, "signal_name", None) or "stopped"
         doc = summary.to_json()
         folder.finish(doc, model=model, method="recorded", on_written=[on_written] if on_written else [])
     finally:

@@ -38,6 +38,7 @@ import numpy as np
 
 from microinspect.errors import InputError
 from microinspect.interfaces.values import json_text
+from microinspect.io.run_folder import check_dir_creatable
 
 log = logging.getLogger(__name__)
 
@@ -834,6 +835,7 @@ def _resolution_html(res: dict) -> str:
 
 def _check_inputs(run_a, run_b, out_dir, match_mm: float) -> None:
     """What can be refused before any report is built or any image read (each in one line, nothing written)."""
+    check_dir_creatable(out_dir)  # a file in the way or no permission: before the two reports are aligned
     if not (math.isfinite(match_mm) and match_mm > 0):
         raise InputError(f"--match-mm: expected a distance on the surface > 0 mm, got {match_mm:g}")
     if Path(run_a).resolve() == Path(run_b).resolve():

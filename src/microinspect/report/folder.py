@@ -19,10 +19,7 @@ import numpy as np
 from microinspect.errors import InputError
 from microinspect.geometry.kinematics import KinematicModel
 from microinspect.geometry.metrics import measurement_tolerance_px
-from microinspect.io.run_folder import FOLDER_VERSIONS, reads_version
-
-#: Run folders written by these microinspect versions can be reported on (the capture JSON fields read here).
-SUPPORTED_VERSIONS = FOLDER_VERSIONS
+from microinspect.io.run_folder import refuse_unread_version
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,12 +259,8 @@ def check_version(summary: dict, where: Path) -> None:
     if not isinstance(summary, dict):
         raise InputError(f"{Path(where) / 'summary.json'}: not a JSON object (it holds a {_json_kind(summary)}); the "
                          "run folder is damaged: rerun the inspection, or delete summary.json to report without it")
-    v = summary.get("microinspect_version")
-    if v is None:
-        return  # a replay's or flight's summary need not carry it; the fields are checked as they are read
-    if not reads_version(v):
-        raise InputError(f"{where}: run folder written by microinspect {v}; this report reads folders from "
-                         f"version {', '.join(SUPPORTED_VERSIONS)}.x: rerun the inspection with this version")
+    # A replay's or flight's summary need not carry a version; the fields are checked as they are read.
+    refuse_unread_version(summary.get("microinspect_version"), where, "this report", "rerun the inspection")
 
 
 def _json_kind(v) -> str:

@@ -70,6 +70,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 from collections import deque
 
 os.environ["MAVLINK20"] = "1"  # before pymavlink: it picks its v1 or v2 dialect modules from this variable
@@ -254,13 +255,27 @@ class SimMavlinkEndpoint(EndpointCommands, EndpointSetpoints):
 
     @staticmethod
     def _check_url(url) -> str:
+        """The URL, once its scheme is udpin/udpout, its port one from 1 to 65535 and its host resolves.
+
+        Checked before anything opens (an unresolvable ``udpout`` host otherwise stalled every send and a served
+        run ended with "received nothing", exit 0).
+
+        Raises:
+            InputError: the URL is not one of those (the message names it and the HOST:PORT form).
+        """
         if not isinstance(url, str) or not url.startswith(("udpin:", "udpout:")):
             raise InputError(f"simulator MAVLink endpoint url: expected 'udpin:HOST:PORT' or 'udpout:HOST:PORT', "
                              f"got {url!r}")
-        host, _, port = url.split(":", 1)[1].rpartition(":")
+        kind, _, rest = url.partition(":")
+        host, _, port = rest.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise InputError(f"simulator MAVLink endpoint url {url!r}: expected {url.split(':')[0]}:HOST:PORT, "
-                             "e.g. udpout:127.0.0.1:14540")
+            raise InputError(f"simulator MAVLink endpoint url {url!r}: expected {kind}:HOST:PORT with a port from 1 "
+                             f"to 65535, e.g. {kind}:127.0.0.1:14540")
+        try:
+            socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as e:
+            raise InputError(f"simulator MAVLink endpoint url {url!r}: cannot resolve the host {host!r} ({e}); give "
+                             "an IP address such as 127.0.0.1 or a name this machine resolves") from None
         return url
 
     # --- clock and state -----------------------------------------------------------------------------------

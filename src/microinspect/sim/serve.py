@@ -107,25 +107,6 @@ def serve_config(scene: str, *, gps_noise_m: float = 0.0, seed: int = 0, **overr
     return cfg
 
 
-def _check_net_url(url) -> None:
-    """A network URL's host resolves and its port is one: said before the simulator starts (an unresolvable
-    ``udpout`` host otherwise stalled every send and the run ended with "received nothing", exit 0)."""
-    import socket
-
-    if not isinstance(url, str) or not url.startswith(("udpin:", "udpout:", "tcp:")):
-        return
-    kind, _, rest = url.partition(":")
-    host, _, port = rest.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise InputError(f"--mavlink {url}: expected {kind}:HOST:PORT with a port from 1 to 65535, e.g. "
-                         f"{kind}:127.0.0.1:14540")
-    try:
-        socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM if kind != "tcp" else socket.SOCK_STREAM)
-    except (socket.gaierror, UnicodeError) as e:
-        raise InputError(f"--mavlink {url}: cannot resolve the host {host!r} ({e}); give an IP address such as "
-                         f"127.0.0.1 or a name this machine resolves") from None
-
-
 def serve(scene: str = "tree", url: str = DEFAULT_URL, *, profile: str = "px4", seconds: float | None = None,
           gps_noise_m: float = 0.0, seed: int = 0, stop: threading.Event | None = None,
           config: SimConfig | None = None, endpoint_options: dict | None = None,
@@ -165,7 +146,7 @@ def serve(scene: str = "tree", url: str = DEFAULT_URL, *, profile: str = "px4", 
                          f"got {seconds!r}")
     if not (isinstance(max_lag_s, (int, float)) and max_lag_s > 0):
         raise InputError(f"max_lag_s: expected a positive number of seconds, got {max_lag_s!r}")
-    _check_net_url(url)
+    SimMavlinkEndpoint._check_url(url)
     if config is None:
         config = serve_config(scene, gps_noise_m=gps_noise_m, seed=seed)
     stop = stop if stop is not None else threading.Event()
